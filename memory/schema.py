@@ -1,0 +1,222 @@
+"""The procedural-state schema: allowed field values, versioned, and :class:`ProceduralState`.
+
+VLA-Pro (eq. 2, appendix A.2) abstracts every execution stage into ``z = {a, o, e, p}``:
+``action``, ``entity_shape``, ``ee_orientation`` and ``target_point``, plus a free-text
+``subtask`` kept for reading only (never embedded, never scored).
+
+The paper's RoboTwin values are kept exactly as spelled in :data:`ROBOTWIN_VALUES`;
+:data:`METAWORLD_EXTENSION` adds what Meta-World's 50 tasks need. Both live here, once, so the
+suite's annotations and the memory bank speak the same schema. A saved bank records
+:data:`SCHEMA_VERSION`; a bank written under another schema version is refused on load.
+
+Meaning of the fields in this suite (the paper leaves them informal):
+
+* ``action``: the verb of the stage (what the end effector does to the entity).
+* ``entity_shape``: the geometry of the thing the stage acts on.
+* ``ee_orientation``: the direction the end effector approaches and acts along:
+  ``vertical`` (from above, along z) or ``horizontal`` (from the side, in the x-y plane).
+  Meta-World's gripper keeps a fixed orientation, so this is the approach axis.
+* ``target_point``: where on the entity (or relative to the goal marker) the stage acts.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass
+from types import MappingProxyType
+from typing import Any, Mapping
+
+__all__ = [
+    "FIELDS",
+    "SCORED_FIELDS",
+    "SCHEMA_VERSION",
+    "ROBOTWIN_VALUES",
+    "METAWORLD_EXTENSION",
+    "SCHEMA",
+    "ProceduralState",
+    "ProceduralStateError",
+    "allowed_values",
+    "encode_field",
+    "decode_field",
+]
+
+SCHEMA_VERSION = "vlapro-metaworld/1"
+"""Version of the allowed-values table. Bump it whenever a value is added, removed or renamed."""
+
+SCORED_FIELDS: tuple[str, ...] = ("action", "entity_shape", "ee_orientation", "target_point")
+"""The four fields of ``z = {a, o, e, p}`` that retrieval scores (VLA-Pro eq. 2, 5)."""
+
+FIELDS: tuple[str, ...] = ("subtask",) + SCORED_FIELDS
+"""Every key of a procedural state, in the order of the appendix A.1 prompt."""
+
+ROBOTWIN_VALUES: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "action": ("pick", "place", "press", "push", "drag"),
+        "entity_shape": (
+            "open_container",
+            "cuboid",
+            "spherical",
+            "handle",
+            "lying_cylindrical",
+            "upright_cylindrical",
+            "other",
+        ),
+        "ee_orientation": ("vertical", "horizontal"),
+        "target_point": ("front", "back", "left", "right", "center", "midpoint", "end", "top", "rim"),
+    }
+)
+"""VLA-Pro appendix A.2, spelled exactly as the paper does."""
+
+METAWORLD_EXTENSION: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "action": ("pull", "turn", "insert", "reach"),
+        "entity_shape": (
+            "button",
+            "lever",
+            "dial",
+            "drawer",
+            "door",
+            "window",
+            "faucet",
+            "peg",
+            "ring",
+            "plate",
+            "stick",
+        ),
+        "ee_orientation": (),
+        "target_point": ("inside", "bottom"),
+    }
+)
+"""Values Meta-World needs beyond the paper's (schema version :data:`SCHEMA_VERSION`)."""
+
+SCHEMA: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {f: ROBOTWIN_VALUES[f] + METAWORLD_EXTENSION[f] for f in SCORED_FIELDS}
+)
+"""The allowed values of every scored field: the paper's first, then the extension."""
+
+
+class ProceduralStateError(ValueError):
+    """A procedural state (or a VLM's answer meant to be one) breaks the schema."""
+
+
+def allowed_values(field: str) -> tuple[str, ...]:
+    """The allowed values of ``field``; raises :class:`ProceduralStateError` for an unknown field."""
+    try:
+        return SCHEMA[field]
+    except KeyError:
+        raise ProceduralStateError(
+            f"unknown procedural-state field {field!r}; the scored fields are {list(SCORED_FIELDS)}"
+        ) from None
+
+
+def encode_field(field: str, value: str) -> int:
+    """Integer code of ``value`` in ``field`` (its index in :data:`SCHEMA`), for compact storage."""
+    values = allowed_values(field)
+    try:
+        return values.index(value)
+    except ValueError:
+        raise ProceduralStateError(
+            f"{field}={value!r} is not allowed; allowed values: {list(values)}"
+        ) from None
+
+
+def decode_field(field: str, code: int) -> str:
+    """Inverse of :func:`encode_field`."""
+    values = allowed_values(field)
+    if not 0 <= int(code) < len(values):
+        raise ProceduralStateError(f"{field} code {code} is out of range 0..{len(values) - 1}")
+    return values[int(code)]
+
+
+_FENCE = re.compile(r"^\s*```(?:json|JSON)?\s*\n?(.*?)\n?\s*```\s*$", re.DOTALL)
+
+
+@dataclass(frozen=True)
+class ProceduralState:
+    """One structured procedural state ``z = {a, o, e, p}`` (VLA-Pro eq. 2, appendix A.2).
+
+    ``subtask`` is free text for reading and debugging; it never enters a similarity score.
+    The four scored fields must take values from :data:`SCHEMA`; anything else raises
+    :class:`ProceduralStateError` naming the field and listing what is allowed.
+
+    Example:
+        >>> z = ProceduralState("pick up the puck", "pick", "upright_cylindrical", "vertical", "center")
+        >>> z.action, z.key()
+        ('pick', ('pick', 'upright_cylindrical', 'vertical', 'center'))
+        >>> ProceduralState.from_json(z.to_json()) == z
+        True
+    """
+
+    subtask: str
+    action: str
+    entity_shape: str
+    ee_orientation: str
+    target_point: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.subtask, str):
+            raise ProceduralStateError(f"subtask must be a string, got {type(self.subtask).__name__}")
+        for field in SCORED_FIELDS:
+            value = getattr(self, field)
+            allowed = SCHEMA[field]
+            if not isinstance(value, str) or value not in allowed:
+                raise ProceduralStateError(
+                    f"{field}={value!r} is not allowed; allowed values: {list(allowed)}"
+                )
+
+    def key(self) -> tuple[str, str, str, str]:
+        """The four scored fields as a tuple (what retrieval compares; ``subtask`` excluded)."""
+        return (self.action, self.entity_shape, self.ee_orientation, self.target_point)
+
+    def to_dict(self) -> dict[str, str]:
+        """The five keys as a plain dict (the ``info["procedural_state"]`` form)."""
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "ProceduralState":
+        """Build from a mapping with exactly the keys of :data:`FIELDS` (strict)."""
+        if not isinstance(data, Mapping):
+            raise ProceduralStateError(
+                f"a procedural state must be a JSON object with keys {list(FIELDS)}, "
+                f"got {type(data).__name__}"
+            )
+        keys = set(data)
+        missing = [f for f in FIELDS if f not in keys]
+        extra = sorted(str(k) for k in keys - set(FIELDS))
+        if missing or extra:
+            parts = []
+            if missing:
+                parts.append(f"missing keys {missing}")
+            if extra:
+                parts.append(f"unexpected keys {extra}")
+            raise ProceduralStateError(
+                "; ".join(parts) + f"; a procedural state has exactly the keys {list(FIELDS)}"
+            )
+        return cls(**{f: data[f] for f in FIELDS})
+
+    @classmethod
+    def from_json(cls, text: str, *, lenient: bool = False) -> "ProceduralState":
+        """Parse a VLM's answer strictly, as VLA-Pro appendix A.1 asks.
+
+        Strict (default): ``text`` must be a JSON object with exactly the five keys and only
+        allowed values. ``lenient=True`` additionally strips one surrounding markdown code
+        fence (```` ```json ... ``` ````) and surrounding whitespace; it never fills in,
+        guesses or corrects a value.
+        """
+        if not isinstance(text, str):
+            raise ProceduralStateError(f"expected the answer as a string, got {type(text).__name__}")
+        if lenient:
+            match = _FENCE.match(text)
+            if match:
+                text = match.group(1)
+            text = text.strip()
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            hint = " (pass lenient=True to strip a markdown fence)" if "```" in text else ""
+            raise ProceduralStateError(f"the answer is not valid JSON: {exc}{hint}") from None
+        return cls.from_dict(data)
