@@ -1,0 +1,154 @@
+"""Writes vlapro_envs/data/tasks.json from the table below (kept for review; the JSON is the data).
+
+Stage tuple: (subtask, action, entity_shape, ee_orientation, target_point, completion predicates).
+"""
+import json, pathlib
+
+V, H = "vertical", "horizontal"
+SUCC = [["success"]]
+def near(a, b, r, axes="xyz"): return ["near", a, b, r, axes]
+def st(sub, a, o, e, p, done): return dict(subtask=sub, action=a, entity_shape=o, ee_orientation=e, target_point=p, done=done)
+def reach(obj, o, e, p, r=0.04, axes="xyz"): return st(f"reach the {obj}", "reach", o, e, p, [near("hand", "obj", r, axes)])
+def pick(obj, o, p, dz=0.01): return st(f"pick up the {obj}", "pick", o, V, p, [["grasped"], ["lifted", dz]])
+
+T = {}
+def task(name, family, split, instruction, stages, source=None, env=None):
+    T[name] = dict(name=name, env=env or f"{name}-v3", family=family, split=split, source_task=source,
+                   instruction=instruction, stages=stages)
+
+# --- press ------------------------------------------------------------------------------
+task("button-press-topdown", "press", "seen", "Press the button down from above.",
+     [reach("button", "button", V, "top", 0.03, "xy"), st("press the button down", "press", "button", V, "top", SUCC)])
+task("button-press", "press", "seen", "Push the button on the front of the box.",
+     [reach("button", "button", H, "front", 0.04, "xz"), st("press the button in", "press", "button", H, "front", SUCC)])
+task("handle-press", "press", "seen", "Press the handle down.",
+     [reach("handle", "handle", V, "front", 0.04, "xy"), st("press the handle down", "press", "handle", V, "front", SUCC)])
+task("coffee-button", "press", "pretrain", "Press the button on the coffee machine.",
+     [reach("coffee machine button", "button", H, "front", 0.04, "xz"), st("press the coffee button", "press", "button", H, "front", SUCC)])
+task("button-press-topdown-wall", "press", "pretrain", "Press the button from above, reaching past the wall.",
+     [reach("button", "button", V, "top", 0.03, "xy"), st("press the button down", "press", "button", V, "top", SUCC)])
+task("button-press-wall", "press", "unseen", "Reach over the wall and push the button.",
+     [st("reach over the wall", "reach", "other", V, "top", [near("hand", "obj", 0.1, "y")]),
+      reach("button", "button", H, "front", 0.04, "xz"), st("press the button in", "press", "button", H, "front", SUCC)],
+     source="button-press")
+task("handle-press-side", "press", "unseen", "Press down the end of the sideways handle.",
+     [reach("handle end", "handle", V, "end", 0.04, "xy"), st("press the handle end down", "press", "handle", V, "end", SUCC)],
+     source="handle-press")
+task("door-lock", "press", "unseen", "Lock the door by pressing the lock lever down.",
+     [reach("lock lever", "lever", V, "top", 0.04, "xy"), st("press the lock lever down", "press", "lever", V, "top", SUCC)],
+     source="handle-press")
+
+# --- push / slide -------------------------------------------------------------------------
+task("push", "push", "seen", "Push the puck to the goal.",
+     [reach("puck", "upright_cylindrical", V, "center", 0.03), st("push the puck to the goal", "push", "upright_cylindrical", V, "center", SUCC)])
+task("plate-slide", "push", "seen", "Slide the plate forward into the goal.",
+     [reach("plate", "plate", V, "front", 0.05), st("slide the plate into the goal", "push", "plate", H, "back", SUCC)])
+task("plate-slide-side", "push", "seen", "Slide the plate sideways into the goal.",
+     [reach("plate", "plate", V, "right", 0.05), st("slide the plate sideways into the goal", "push", "plate", H, "left", SUCC)])
+task("sweep-into", "push", "seen", "Sweep the block into the hole.",
+     [reach("block", "cuboid", V, "center", 0.03), st("sweep the block into the hole", "push", "cuboid", H, "inside", SUCC)])
+task("coffee-push", "push", "seen", "Push the mug under the coffee machine.",
+     [reach("mug", "upright_cylindrical", V, "center", 0.04), st("push the mug under the machine", "push", "upright_cylindrical", H, "back", SUCC)])
+task("push-wall", "push", "unseen", "Push the puck around the wall to the goal.",
+     [reach("puck", "upright_cylindrical", V, "center", 0.03),
+      st("push the puck around the wall", "push", "upright_cylindrical", V, "left", [["moved", "obj", 0.05]]),
+      st("push the puck to the goal", "push", "upright_cylindrical", V, "center", SUCC)], source="push")
+task("plate-slide-back-side", "push", "unseen", "Slide the plate sideways out of the goal toward the other side.",
+     [reach("plate", "plate", V, "left", 0.05), st("slide the plate to the right", "push", "plate", H, "right", SUCC)],
+     source="plate-slide-side")
+task("sweep", "push", "unseen", "Sweep the block off the edge of the table.",
+     [reach("block", "cuboid", V, "center", 0.03), st("sweep the block off the table edge", "push", "cuboid", H, "end", SUCC)],
+     source="sweep-into")
+task("soccer", "push", "unseen", "Kick the ball into the net.",
+     [reach("ball", "spherical", V, "center", 0.05), st("push the ball into the net", "push", "spherical", H, "inside", SUCC)],
+     source="push")
+task("plate-slide-back", "push", "pretrain", "Drag the plate back out of the goal.",
+     [reach("plate", "plate", V, "back", 0.05), st("drag the plate toward you", "drag", "plate", H, "front", SUCC)])
+task("push-back", "push", "pretrain", "Pull the puck back to the goal.",
+     [reach("puck", "upright_cylindrical", V, "center", 0.03), st("drag the puck back", "drag", "upright_cylindrical", V, "front", SUCC)])
+
+# --- articulated open / close ---------------------------------------------------------------
+task("drawer-open", "articulated", "seen", "Open the drawer.",
+     [reach("drawer handle", "drawer", V, "front", 0.04), st("pull the drawer open", "pull", "drawer", H, "front", SUCC)])
+task("drawer-close", "articulated", "seen", "Close the drawer.",
+     [reach("drawer front", "drawer", V, "front", 0.05), st("push the drawer closed", "push", "drawer", H, "back", SUCC)])
+task("door-open", "articulated", "seen", "Open the door.",
+     [reach("door handle", "door", H, "end", 0.05), st("pull the door open", "pull", "door", H, "end", SUCC)])
+task("window-open", "articulated", "seen", "Slide the window open.",
+     [reach("window handle", "window", H, "left", 0.05), st("slide the window open", "push", "window", H, "right", SUCC)])
+task("faucet-open", "articulated", "seen", "Turn the faucet on.",
+     [reach("faucet handle", "faucet", H, "end", 0.05), st("turn the faucet handle", "turn", "faucet", H, "right", SUCC)])
+task("door-unlock", "articulated", "seen", "Unlock the door by turning the lock.",
+     [reach("lock lever", "lever", V, "top", 0.05), st("turn the lock lever", "turn", "lever", H, "right", SUCC)])
+task("dial-turn", "articulated", "seen", "Turn the dial.",
+     [reach("dial", "dial", V, "rim", 0.05), st("turn the dial", "turn", "dial", H, "rim", SUCC)])
+task("door-close", "articulated", "unseen", "Close the door.",
+     [reach("door", "door", H, "end", 0.08), st("push the door closed", "push", "door", H, "end", SUCC)], source="drawer-close")
+task("window-close", "articulated", "unseen", "Slide the window closed.",
+     [reach("window handle", "window", H, "right", 0.05), st("slide the window closed", "push", "window", H, "left", SUCC)],
+     source="window-open")
+task("faucet-close", "articulated", "unseen", "Turn the faucet off.",
+     [reach("faucet handle", "faucet", H, "end", 0.05), st("turn the faucet handle back", "turn", "faucet", H, "left", SUCC)],
+     source="faucet-open")
+
+# --- pull -------------------------------------------------------------------------------------
+task("lever-pull", "pull", "seen", "Pull the lever up.",
+     [reach("lever end", "lever", H, "end", 0.06), st("pull the lever up", "pull", "lever", V, "end", SUCC)])
+task("handle-pull", "pull", "seen", "Pull the handle up.",
+     [reach("handle", "handle", H, "front", 0.05), st("pull the handle up", "pull", "handle", V, "front", SUCC)])
+task("coffee-pull", "pull", "seen", "Pull the mug out from under the coffee machine.",
+     [pick("mug", "upright_cylindrical", "center", 0.0), st("drag the mug toward you", "drag", "upright_cylindrical", V, "front", SUCC)])
+task("handle-pull-side", "pull", "unseen", "Pull up the end of the sideways handle.",
+     [reach("handle end", "handle", H, "end", 0.05), st("pull the handle end up", "pull", "handle", V, "end", SUCC)],
+     source="handle-pull")
+task("peg-unplug-side", "pull", "unseen", "Unplug the peg sideways.",
+     [pick("peg", "peg", "end", 0.0), st("pull the peg out sideways", "pull", "peg", H, "right", SUCC)], source="drawer-open")
+task("stick-pull", "pull", "pretrain", "Use the stick to pull the thermos to the goal.",
+     [pick("stick", "stick", "end"), st("hook the thermos handle with the stick", "insert", "stick", H, "inside", [near("obj", "obj2", 0.08)]),
+      st("drag the thermos to the goal", "drag", "upright_cylindrical", H, "front", SUCC)])
+
+# --- pick and place ---------------------------------------------------------------------------
+task("pick-place", "pick_place", "seen", "Pick up the puck and place it at the goal.",
+     [pick("puck", "upright_cylindrical", "center"), st("place the puck at the goal", "place", "upright_cylindrical", V, "center", SUCC)])
+task("bin-picking", "pick_place", "seen", "Pick up the cube and drop it into the other bin.",
+     [pick("cube", "cuboid", "center"), st("place the cube into the bin", "place", "cuboid", V, "inside", SUCC)])
+task("shelf-place", "pick_place", "seen", "Pick up the block and put it on the shelf.",
+     [pick("block", "cuboid", "center"), st("place the block on the shelf", "place", "cuboid", V, "top", SUCC)])
+task("basketball", "pick_place", "seen", "Pick up the ball and dunk it through the hoop.",
+     [pick("ball", "spherical", "center"), st("drop the ball into the hoop", "place", "spherical", V, "inside", SUCC)])
+task("box-close", "pick_place", "seen", "Pick up the lid and close the box with it.",
+     [pick("lid", "handle", "top"), st("place the lid on the box", "place", "handle", V, "top", SUCC)])
+task("assembly", "pick_place", "seen", "Pick up the ring and put it onto the peg.",
+     [pick("ring", "ring", "end"), st("place the ring over the peg", "place", "ring", V, "top", SUCC)])
+task("peg-insert-side", "pick_place", "seen", "Pick up the peg and insert it sideways into the hole.",
+     [pick("peg", "peg", "end"), st("insert the peg into the hole", "insert", "peg", H, "inside", SUCC)])
+task("pick-place-wall", "pick_place", "unseen", "Pick up the puck and place it at the goal behind the wall.",
+     [pick("puck", "upright_cylindrical", "center"),
+      st("lift the puck over the wall", "place", "upright_cylindrical", V, "top", [["lifted", 0.1]]),
+      st("place the puck at the goal", "place", "upright_cylindrical", V, "center", SUCC)], source="pick-place")
+task("pick-out-of-hole", "pick_place", "unseen", "Pick the puck out of the hole and place it at the goal.",
+     [pick("puck", "upright_cylindrical", "inside"), st("place the puck at the goal", "place", "upright_cylindrical", V, "center", SUCC)],
+     source="pick-place")
+task("disassemble", "pick_place", "unseen", "Pick up the ring and lift it off the peg.",
+     [pick("ring", "ring", "end"), st("pull the ring off the peg", "pull", "ring", V, "top", SUCC)], source="assembly")
+task("hand-insert", "pick_place", "unseen", "Pick up the puck and insert it into the hole.",
+     [pick("puck", "upright_cylindrical", "center", 0.0), st("insert the puck into the hole", "insert", "upright_cylindrical", V, "inside", SUCC)],
+     source="peg-insert-side")
+
+# --- reach ------------------------------------------------------------------------------------
+task("reach", "reach", "seen", "Reach the goal position.",
+     [st("reach the goal", "reach", "other", V, "center", SUCC)])
+task("reach-wall", "reach", "unseen", "Reach over the wall to the goal position.",
+     [st("reach over the wall", "reach", "other", V, "top", [near("hand", "goal", 0.2, "y")]),
+      st("reach the goal", "reach", "other", V, "center", SUCC)], source="reach")
+
+# --- tools (pretraining only) -------------------------------------------------------------------
+task("hammer", "tool", "pretrain", "Pick up the hammer and hammer the nail in.",
+     [pick("hammer", "handle", "end"), st("hit the nail with the hammer", "push", "other", H, "end", SUCC)])
+task("stick-push", "tool", "pretrain", "Use the stick to push the thermos to the goal.",
+     [pick("stick", "stick", "end"), st("push the thermos with the stick", "push", "upright_cylindrical", H, "back", SUCC)])
+
+out = pathlib.Path(__file__).resolve().parents[1] / "vlapro_envs" / "data" / "tasks.json"
+tasks = [T[name] for name in sorted(T)]
+out.write_text(json.dumps({"catalog_version": 1, "tasks": tasks}, indent=1) + "\n")
+print(len(tasks), "tasks;", {s: sum(t["split"] == s for t in tasks) for s in ("seen", "unseen", "pretrain")})

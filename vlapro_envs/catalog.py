@@ -1,0 +1,180 @@
+"""The task catalog: every task of the suite as data (``data/tasks.json``), checked on load.
+
+Each :class:`TaskSpec` names the Meta-World env it builds on, its family and split
+(``seen`` / ``unseen`` / ``pretrain``), its reference instruction and paraphrases, its
+procedural state sequence ``D_i`` (VLA-Pro sec. 3.1) with one completion test per stage, and,
+for an unseen task, its main source task (as VLA-Pro table 4 lists them).
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+from typing import Any
+
+from memory.schema import SCHEMA_VERSION, ProceduralState
+
+from .predicates import Predicate, parse_predicate
+
+__all__ = [
+    "SPLITS",
+    "TaskSpec",
+    "CatalogError",
+    "list_tasks",
+    "get_task",
+    "list_families",
+    "env_id",
+    "family_env_id",
+]
+
+SPLITS = ("seen", "unseen", "pretrain")
+NAMESPACE = "VLAPro"
+
+
+class CatalogError(ValueError):
+    """The catalog data breaks one of its rules (names the task and the rule)."""
+
+
+def env_id(task: str) -> str:
+    return f"{NAMESPACE}/{task}-v0"
+
+
+def family_env_id(family: str, split: str) -> str:
+    return f"{NAMESPACE}/{family}-{split}-v0"
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task of the suite. ``procedural_states`` is ``D_i``; ``stage_tests[m]`` completes stage m."""
+
+    name: str
+    metaworld_env: str
+    family: str
+    split: str
+    instruction: str
+    instructions: tuple[str, ...]
+    procedural_states: tuple[ProceduralState, ...]
+    stage_tests: tuple[tuple[Predicate, ...], ...]
+    source_task: str | None = None
+
+    @property
+    def env_id(self) -> str:
+        """The registered Gymnasium id, ``VLAPro/<name>-v0``."""
+        return env_id(self.name)
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.procedural_states)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "env_id": self.env_id,
+            "metaworld_env": self.metaworld_env,
+            "family": self.family,
+            "split": self.split,
+            "source_task": self.source_task,
+            "instruction": self.instruction,
+            "instructions": list(self.instructions),
+            "procedural_states": [s.to_dict() for s in self.procedural_states],
+        }
+
+
+def _read_json(name: str) -> Any:
+    path = resources.files("vlapro_envs").joinpath("data").joinpath(name)
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _parse_task(raw: dict[str, Any], paraphrases: dict[str, list[str]]) -> TaskSpec:
+    name = raw["name"]
+    try:
+        states, tests = [], []
+        for stage in raw["stages"]:
+            states.append(ProceduralState.from_dict({k: stage[k] for k in ProceduralState.__dataclass_fields__}))
+            tests.append(tuple(parse_predicate(p) for p in stage["done"]))
+    except (KeyError, ValueError) as exc:
+        raise CatalogError(f"task {name!r}: bad stage: {exc}") from None
+    if raw["split"] not in SPLITS:
+        raise CatalogError(f"task {name!r}: split {raw['split']!r} is not one of {SPLITS}")
+    reference = raw["instruction"]
+    extra = [p for p in paraphrases.get(name, []) if p != reference]
+    return TaskSpec(
+        name=name,
+        metaworld_env=raw["env"],
+        family=raw["family"],
+        split=raw["split"],
+        instruction=reference,
+        instructions=(reference, *extra),
+        procedural_states=tuple(states),
+        stage_tests=tuple(tests),
+        source_task=raw.get("source_task"),
+    )
+
+
+def _validate(tasks: dict[str, TaskSpec]) -> None:
+    seen = [t for t in tasks.values() if t.split == "seen"]
+    for t in tasks.values():
+        if t.split == "unseen":
+            src = tasks.get(t.source_task or "")
+            if src is None or src.split != "seen":
+                raise CatalogError(f"unseen task {t.name!r} needs a seen source_task, got {t.source_task!r}")
+            if not {s.action for s in t.procedural_states} & {s.action for s in src.procedural_states}:
+                raise CatalogError(f"unseen task {t.name!r} shares no stage action with its source {src.name!r}")
+            keys = tuple(s.key() for s in t.procedural_states)
+            for s in seen:
+                if keys == tuple(z.key() for z in s.procedural_states):
+                    raise CatalogError(f"unseen task {t.name!r} has the same D_i as seen task {s.name!r}")
+        elif t.source_task is not None:
+            raise CatalogError(f"{t.split} task {t.name!r} must not declare a source_task")
+
+
+@lru_cache(maxsize=1)
+def _catalog() -> dict[str, TaskSpec]:
+    data = _read_json("tasks.json")
+    para = (_read_json("instructions.json") or {}).get("paraphrases", {})
+    tasks = {raw["name"]: _parse_task(raw, para) for raw in data["tasks"]}
+    _validate(tasks)
+    return tasks
+
+
+def list_tasks(family: str | None = None, split: str | None = None) -> list[TaskSpec]:
+    """All tasks, optionally only one family and/or split, sorted by name."""
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if family is not None and family not in list_families():
+        raise ValueError(f"unknown family {family!r}; families are {sorted(list_families())}")
+    return [
+        t
+        for t in _catalog().values()
+        if (family is None or t.family == family) and (split is None or t.split == split)
+    ]
+
+
+def get_task(name: str) -> TaskSpec:
+    """The task called ``name`` (also accepts its env id ``VLAPro/<name>-v0``)."""
+    catalog = _catalog()
+    key = name
+    if key.startswith(NAMESPACE + "/") and key.endswith("-v0"):
+        key = key[len(NAMESPACE) + 1 : -3]
+    if key in catalog:
+        return catalog[key]
+    close = difflib.get_close_matches(key, list(catalog), n=3)
+    hint = f"; did you mean {close}?" if close else f"; see vlapro_envs.list_tasks() ({len(catalog)} tasks)"
+    raise KeyError(f"unknown task {name!r}{hint}")
+
+
+def list_families() -> dict[str, dict[str, list[str]]]:
+    """``family -> split -> task names`` for every family (splits with no task are omitted)."""
+    out: dict[str, dict[str, list[str]]] = {}
+    for t in _catalog().values():
+        out.setdefault(t.family, {}).setdefault(t.split, []).append(t.name)
+    return out
+
+
+def schema_version() -> str:
+    return SCHEMA_VERSION

@@ -1,0 +1,81 @@
+"""A family split (e.g. press / unseen) as one multi-task env that draws a task per reset."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from .catalog import SPLITS, list_families
+from .env import VLAProTaskEnv
+
+__all__ = ["VLAProFamilyEnv"]
+
+
+class VLAProFamilyEnv(gym.Env[Any, np.ndarray]):
+    """All tasks of one family and split; each reset draws one (or takes ``options={"task": name}``).
+
+    The task is drawn from the env's own generator, so ``reset(seed=s)`` fixes the task as well
+    as the episode. Every task shares one observation and action space. Keyword arguments are
+    passed to each task's :class:`~vlapro_envs.env.VLAProTaskEnv`; a task's env is built the
+    first time it is drawn.
+
+    Example:
+        >>> import gymnasium as gym, vlapro_envs
+        >>> env = gym.make("VLAPro/press-unseen-v0")
+        >>> _, info = env.reset(seed=0, options={"task": "door-lock"})
+        >>> info["task"]
+        'door-lock'
+        >>> env.close()
+    """
+
+    metadata = VLAProTaskEnv.metadata
+
+    def __init__(self, family: str, split: str, **task_kwargs: Any) -> None:
+        families = list_families()
+        if family not in families:
+            raise ValueError(f"unknown family {family!r}; families are {sorted(families)}")
+        if split not in SPLITS or split not in families[family]:
+            raise ValueError(f"family {family!r} has splits {sorted(families[family])}, got {split!r}")
+        self.family, self.split = family, split
+        self.tasks: tuple[str, ...] = tuple(families[family][split])
+        self._kwargs = task_kwargs
+        self._envs: dict[str, VLAProTaskEnv] = {}
+        self._current = self._env(self.tasks[0])
+        self.observation_space = self._current.observation_space
+        self.action_space = self._current.action_space
+        self.render_mode = self._current.render_mode
+
+    def _env(self, task: str) -> VLAProTaskEnv:
+        if task not in self._envs:
+            self._envs[task] = VLAProTaskEnv(task, **self._kwargs)
+        return self._envs[task]
+
+    @property
+    def current_task(self) -> str:
+        return self._current.task.name
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        task = options.pop("task", None)
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; the only option is 'task'")
+        if task is None:
+            task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
+        elif task not in self.tasks:
+            raise ValueError(f"task {task!r} is not in {self.family}/{self.split}; choose one of {list(self.tasks)}")
+        self._current = self._env(task)
+        return self._current.reset(seed=int(self.np_random.integers(2**63 - 1)))
+
+    def step(self, action: Any):
+        return self._current.step(action)
+
+    def render(self):
+        return self._current.render()
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
