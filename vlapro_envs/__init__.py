@@ -10,6 +10,12 @@ Example:
     'pick'
 """
 
+import os
+
+# MuJoCo picks its OpenGL backend when `mujoco` is first imported; headless EGL is the working
+# default here (see vlapro_envs/rendering.py). An explicit MUJOCO_GL is respected.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from .catalog import SPLITS, TaskSpec, get_task, list_families, list_tasks
 from .registration import register_envs
 

@@ -2,10 +2,10 @@
 
 Each stage of a task's procedural state sequence ``D_i`` (VLA-Pro sec. 3.1) carries a
 completion test, a conjunction of :mod:`~vlapro_envs.predicates`. The tracker starts at stage 0
-on reset; whenever the current stage's test holds it moves to the next (several in one step if
-their tests already hold). Meta-World's success check puts it on the last stage. The index never
+on reset; whenever the current stage's test holds it moves to the next. Meta-World's success check puts it on the last stage. The index never
 goes back within an episode: it records the furthest stage the *world* has reached, whatever
-acts on it.
+acts on it. An episode starts on stage 0 and moves at most one stage per env step, so the trace
+of stage indices visits ``D_i`` in order; only success may jump straight to the last stage.
 """
 
 from __future__ import annotations
@@ -37,13 +37,13 @@ class StageTracker:
 
     def reset(self, view: SimView) -> int:
         self.stage = 0
-        return self.update(view)
+        return self.stage
 
     def update(self, view: SimView) -> int:
         if view.info.get("success"):
             self.stage = self.last
             return self.stage
-        while self.stage < self.last and all(test(view) for test in self._tests[self.stage]):
+        if self.stage < self.last and all(test(view) for test in self._tests[self.stage]):
             self.stage += 1
         return self.stage
 

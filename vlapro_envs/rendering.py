@@ -2,11 +2,11 @@
 
 Stock Meta-World renders through Gymnasium's ``MujocoRenderer`` with shadows, reflections and
 4x offscreen multisampling: about 8 frames/s at 224 px on one core here, and its corner cameras
-come out upside down. This renderer turns those three off and flips the frame, which gives well
+come out upside down. This renderer turns those three off and turns the frame upright, which gives well
 over 50 frames/s at 224 px with ``MUJOCO_GL=egl`` (see ``benchmarks/bench_env.py``).
 
-``MUJOCO_GL`` must be set before MuJoCo creates its first GL context. Importing this module sets
-it to ``egl`` if the user has not chosen (``osmesa`` works too where Debian's ``libosmesa6`` is
+``MUJOCO_GL`` must be set before ``mujoco`` is first imported; ``import vlapro_envs`` sets it
+to ``egl`` if the user has not chosen (``osmesa`` works too where Debian's ``libosmesa6`` is
 installed; ``glfw`` needs a display).
 """
 
@@ -16,17 +16,33 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import atexit  # noqa: E402
+import weakref  # noqa: E402
 from typing import Any  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["FastRenderer", "CAMERAS", "DEFAULT_CAMERA"]
+__all__ = ["FastRenderer", "CAMERAS", "DEFAULT_CAMERA", "UPSIDE_DOWN"]
 
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 DEFAULT_CAMERA = "corner2"
-# Meta-World's scene cameras are mounted upside down; the wrist cameras are not.
-_FLIPPED = {"corner", "corner2", "corner3", "corner4", "topview"}
+# Meta-World's corner cameras are mounted rotated by 180 degrees about their optical axis (world
+# up maps to image down). A 180-degree rotation of the frame rights them without mirroring them
+# (a vertical flip alone would swap left and right). ``tests/test_env.py`` checks this set
+# against the camera poses.
+UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
+
+
+_LIVE: "weakref.WeakSet[FastRenderer]" = weakref.WeakSet()
+
+
+def _close_all() -> None:
+    # Free GL contexts while EGL is still up. Left to garbage collection at interpreter
+    # teardown, MuJoCo's EGL backend prints errors from __del__. Registered after the first
+    # context exists, so it runs before MuJoCo's own exit handler terminates the display.
+    for renderer in list(_LIVE):
+        renderer.close()
 
 
 class FastRenderer:
@@ -41,18 +57,28 @@ class FastRenderer:
         model.vis.quality.offsamples = 0
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))
-        self._renderer = mujoco.Renderer(model, height=int(height), width=int(width))
+        try:
+            self._renderer = mujoco.Renderer(model, height=int(height), width=int(width))
+        except mujoco.FatalError as exc:
+            raise RuntimeError(
+                f"MuJoCo could not create an offscreen OpenGL context ({exc}). MUJOCO_GL is "
+                f"{os.environ.get('MUJOCO_GL')!r}; set MUJOCO_GL=egl (or osmesa) before anything imports mujoco"
+            ) from None
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self.camera_name = camera_name
-        self._flip = camera_name in _FLIPPED
+        self.rotate180 = camera_name in UPSIDE_DOWN
         self.shape = (int(height), int(width), 3)
+        if not _LIVE:
+            atexit.unregister(_close_all)
+            atexit.register(_close_all)
+        _LIVE.add(self)
 
     def render(self, data: Any) -> np.ndarray:
         self._renderer.update_scene(data, camera=self.camera_name)
         frame = self._renderer.render()
-        return np.ascontiguousarray(frame[::-1]) if self._flip else frame
+        return np.ascontiguousarray(frame[::-1, ::-1]) if self.rotate180 else frame
 
     def close(self) -> None:
         if self._renderer is not None:

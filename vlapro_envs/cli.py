@@ -1,0 +1,106 @@
+"""The ``vlapro`` command line: list the catalog, run an expert with its stage trace.
+
+``vlapro tasks`` lists tasks (``--family``, ``--split``, ``--json``); ``vlapro families`` prints
+the family table; ``vlapro rollout --task T --expert`` runs one episode and prints each stage
+change with the step it happened at, then the success.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+__all__ = ["main"]
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from vlapro_envs import list_tasks
+
+    tasks = list_tasks(family=args.family, split=args.split)
+    if args.json:
+        print(json.dumps([t.to_dict() for t in tasks], indent=1))
+        return 0
+    print(f"| task | family | split | source | D_i (action/entity/ee/target) |")
+    print("|---|---|---|---|---|")
+    for t in tasks:
+        d = " ; ".join("/".join(s.key()) for s in t.procedural_states)
+        print(f"| {t.name} | {t.family} | {t.split} | {t.source_task or ''} | {d} |")
+    print(f"\n{len(tasks)} tasks")
+    return 0
+
+
+def _cmd_families(args: argparse.Namespace) -> int:
+    from vlapro_envs import list_families
+
+    fams = list_families()
+    if args.json:
+        print(json.dumps(fams, indent=1))
+        return 0
+    print("| family | seen | unseen | pretrain |\n|---|---|---|---|")
+    for fam, splits in sorted(fams.items()):
+        print(f"| {fam} | " + " | ".join(", ".join(splits.get(s, [])) for s in ("seen", "unseen", "pretrain")) + " |")
+    return 0
+
+
+def _cmd_rollout(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+    import numpy as np
+
+    from vlapro_envs import get_task
+    from vlapro_envs.experts import make_expert
+
+    task = get_task(args.task)
+    env = gym.make(task.env_id, max_episode_steps=args.max_steps)
+    policy = make_expert(args.policy_of or task.name) if args.expert else None
+    rng = np.random.default_rng(args.seed)
+    obs, info = env.reset(seed=args.seed)
+    print(f"task {task.name} seed {args.seed}: {info['instruction']!r}")
+    print(f"  step   0  stage 0  {info['procedural_state']}")
+    stage, ret, t = 0, 0.0, 0
+    for t in range(1, args.max_steps + 1):
+        action = policy(obs) if policy else rng.uniform(-1, 1, 4)
+        obs, reward, terminated, truncated, info = env.step(action)
+        ret += float(reward)
+        if info["stage"] != stage:
+            stage = info["stage"]
+            print(f"  step {t:3d}  stage {stage}  {info['procedural_state']}")
+        if info["success"] and not args.continue_after_success:
+            break
+        if terminated or truncated:
+            break
+    env.close()
+    print(f"success={info['success']} steps={t} return={ret:.1f}")
+    return 0 if info["success"] or not args.expert else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="vlapro", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("tasks", help="list the task catalog")
+    p.add_argument("--family")
+    p.add_argument("--split", choices=["seen", "unseen", "pretrain"])
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=_cmd_tasks)
+    p = sub.add_parser("families", help="family -> split -> tasks")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=_cmd_families)
+    p = sub.add_parser("rollout", help="run one episode and print its stage trace")
+    p.add_argument("--task", required=True)
+    p.add_argument("--expert", action="store_true", help="act with the task's scripted expert (else random)")
+    p.add_argument("--policy-of", help="use this task's expert instead (e.g. a source task on an unseen task)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--continue-after-success", action="store_true")
+    p.set_defaults(fn=_cmd_rollout)
+    args = parser.parse_args(argv)
+    try:
+        return args.fn(args)
+    except (KeyError, ValueError) as exc:
+        print(f"vlapro: error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
