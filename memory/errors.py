@@ -1,0 +1,65 @@
+"""Typed errors of the memory package: every one is a :class:`MemoryBankError` (a ``ValueError``).
+
+Each message names the thing that is wrong (file, key, task, value) and, where there is a
+short list, what would have been accepted.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "MemoryBankError",
+    "BankFormatError",
+    "ChecksumError",
+    "SchemaVersionError",
+    "AdapterShapeError",
+    "DuplicateTaskError",
+    "UnknownTaskError",
+    "EmbeddingError",
+    "RetrievalError",
+    "EmptyBankError",
+    "FusionError",
+]
+
+
+class MemoryBankError(ValueError):
+    """Base class of every error raised by :mod:`memory` (other than the schema's own)."""
+
+
+class BankFormatError(MemoryBankError):
+    """A bank directory, ``bank.json``, an adapter or a safetensors file is missing or malformed."""
+
+
+class ChecksumError(BankFormatError):
+    """A file's sha256 differs from the one recorded in ``bank.json`` (corrupt or edited)."""
+
+
+class SchemaVersionError(BankFormatError):
+    """A saved bank was written under another procedural-state schema or file-format version."""
+
+
+class AdapterShapeError(MemoryBankError):
+    """An adapter does not fit the module: unknown layer, not an ``nn.Linear``, or wrong shape."""
+
+
+class DuplicateTaskError(MemoryBankError):
+    """A task name is added to a bank twice."""
+
+
+class UnknownTaskError(MemoryBankError):
+    """A task name that the bank does not hold (e.g. in ``activate``)."""
+
+
+class EmbeddingError(MemoryBankError):
+    """An embedder returned something unusable (wrong shape, NaN/inf, zero vector) or mismatches."""
+
+
+class RetrievalError(MemoryBankError):
+    """A retrieval request that cannot be answered (``k`` out of range, bad query vector)."""
+
+
+class EmptyBankError(RetrievalError):
+    """Retrieval from a bank that holds no memories."""
+
+
+class FusionError(MemoryBankError):
+    """Bad fusion request: non-finite ``alpha``, module already attached, handle detached."""

@@ -1,0 +1,274 @@
+"""Fused LoRA on any torch module: ``W x + sum_j alpha_j s_j B_j A_j x`` for one chunk (VLA-Pro eq. 6).
+
+:func:`attach` patches the ``forward`` of every adapted ``nn.Linear`` of a module (the module
+keeps its type, parameters and ``state_dict``) and stacks every task's LoRA factors once, for
+all layers together: ``A`` as (n_tasks, r, sum of in_features) and ``s B^T`` as (n_tasks, r, sum
+of out_features), zero-padded to the largest rank. Activating ``{task: alpha}`` gathers the
+active tasks' rows of both stacks (two ``index_select`` of a few KB, one multiply by alpha) and
+gives each layer its column views; no base weight is copied. Each layer then computes
+
+    y = W x + b + (x A_act^T) (alpha * s * B^T)_act
+
+which is exactly the weighted sum of the *deltas* ``sum_j alpha_j s_j B_j A_j`` (eq. 6 for LoRA;
+summing A's and B's separately, as LoraHub does, adds cross terms and is not eq. 6). With no
+active set a layer runs ``F.linear(x, W, b)``, bit-identical to ``nn.Linear``.
+
+``mode="merged"`` instead writes ``W + sum_j alpha_j s_j B_j A_j`` into one preallocated buffer
+per layer at activation (a rank-k*r update; no allocation) and runs a plain ``F.linear``: a
+forward as cheap as the base, for a dearer switch. Choose it when a chunk runs many forwards.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import types
+from typing import Any, Iterable, Iterator, Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .errors import FusionError, UnknownTaskError
+from .lora import LoRAAdapter
+
+__all__ = ["attach", "FusedLoRAHandle", "reference_merged_weights"]
+
+_SLOT = "_memory_fused_slot"
+
+
+class _Slot:
+    __slots__ = ("A", "B", "W", "buf", "in_off", "out_off")
+
+    def __init__(self, in_off: int, out_off: int) -> None:
+        self.A = self.B = self.W = self.buf = None
+        self.in_off, self.out_off = in_off, out_off
+
+
+def _factored_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    y = F.linear(x, self.weight, self.bias)
+    s = self._memory_fused_slot
+    A = s.A
+    if A is None:
+        return y
+    if x.dim() == 2:
+        return torch.addmm(y, F.linear(x, A), s.B)
+    return y + F.linear(x, A) @ s.B
+
+
+def _merged_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    W = self._memory_fused_slot.W
+    return F.linear(x, self.weight if W is None else W, self.bias)
+
+
+def _adapters_of(bank: Any) -> dict[str, LoRAAdapter]:
+    if hasattr(bank, "adapters") and callable(bank.adapters):
+        adapters = bank.adapters()
+    elif isinstance(bank, Mapping):
+        adapters = {t: LoRAAdapter.coerce(a, where=f"adapter of task {t!r}") for t, a in bank.items()}
+    else:
+        raise FusionError(
+            f"bank must be a ProceduralMemoryBank or a mapping task -> adapter, got {type(bank).__name__}"
+        )
+    if not adapters:
+        raise FusionError("the bank holds no adapters; add tasks before attaching")
+    return dict(adapters)
+
+
+def _check_alphas(alphas: Any) -> dict[str, float]:
+    if isinstance(alphas, Mapping):
+        items = list(alphas.items())
+    else:
+        try:
+            items = [(r.task, r.weight) for r in alphas]
+        except (TypeError, AttributeError):
+            raise FusionError(
+                f"expected {{task: alpha}} or retrieval results (with .task, .weight), got {alphas!r}"
+            ) from None
+    out: dict[str, float] = {}
+    for task, alpha in items:
+        try:
+            if isinstance(alpha, (bool, str)):
+                raise TypeError
+            a = float(alpha)
+        except (TypeError, ValueError, RuntimeError):
+            raise FusionError(f"alpha for task {task!r} must be a number, got {alpha!r}") from None
+        if not math.isfinite(a):
+            raise FusionError(f"alpha for task {task!r} must be finite, got {alpha!r}")
+        if task in out:
+            raise FusionError(f"task {task!r} appears twice in the fused set")
+        out[task] = a
+    return out
+
+
+class FusedLoRAHandle:
+    """What :func:`attach` returns: switch fused LoRA sets on and off on the attached module.
+
+    Example:
+        >>> torch.manual_seed(0) and None
+        >>> net = nn.Sequential(nn.Linear(4, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> ad = {t: LoRAAdapter.from_state_dict({"0.lora_A.weight": torch.randn(2, 4),
+        ...                                       "0.lora_B.weight": torch.randn(8, 2)}, lora_alpha=2)
+        ...       for t in ("a", "b")}
+        >>> h = attach(net, ad)
+        >>> x = torch.randn(3, 4); base = net(x)
+        >>> with h.fused({"a": 0.7, "b": 0.3}):
+        ...     fused = net(x)
+        >>> bool((net(x) == base).all()), bool((fused != base).any())
+        (True, True)
+    """
+
+    def __init__(self, module: nn.Module, adapters: Mapping[str, LoRAAdapter], mode: str = "factored") -> None:
+        if not isinstance(module, nn.Module):
+            raise FusionError(f"module must be a torch nn.Module, got {type(module).__name__}")
+        if mode not in ("factored", "merged"):
+            raise FusionError(f"mode must be 'factored' or 'merged', got {mode!r}")
+        self.module = module
+        self.mode = mode
+        self.tasks = list(adapters)
+        self._task_index = {t: i for i, t in enumerate(self.tasks)}
+        for task, ad in adapters.items():
+            ad.check_module(module, where=f"adapter of task {task!r}")
+        used = set().union(*(ad.layers for ad in adapters.values()))
+        self.layer_names = [n for n, m in module.named_modules() if n in used]
+        self._linears = [module.get_submodule(n) for n in self.layer_names]
+        for name, lin in zip(self.layer_names, self._linears):
+            if _SLOT in lin.__dict__:
+                raise FusionError(f"layer {name!r} is already attached to a memory bank; detach() that handle first")
+        w0 = self._linears[0].weight
+        for name, lin in zip(self.layer_names, self._linears):
+            if lin.weight.dtype != w0.dtype or lin.weight.device != w0.device:
+                raise FusionError(
+                    f"layer {name!r} is {lin.weight.dtype} on {lin.weight.device}; all adapted layers must "
+                    f"share one dtype and device ({w0.dtype} on {w0.device})"
+                )
+        rank = max(l.rank for ad in adapters.values() for l in ad.layers.values())
+        n_in = sum(l.in_features for l in self._linears)
+        n_out = sum(l.out_features for l in self._linears)
+        kw = dict(dtype=w0.dtype, device=w0.device)
+        self._A = torch.zeros(len(self.tasks), rank, n_in, **kw)
+        self._Bt = torch.zeros(len(self.tasks), rank, n_out, **kw)
+        self._slots: list[_Slot] = []
+        io = oo = 0
+        for name, lin in zip(self.layer_names, self._linears):
+            for t, task in enumerate(self.tasks):
+                layer = adapters[task].layers.get(name)
+                if layer is not None:
+                    r = layer.rank
+                    self._A[t, :r, io : io + lin.in_features] = layer.A.to(**kw)
+                    self._Bt[t, :r, oo : oo + lin.out_features] = (layer.scaling * layer.B.double()).t().to(**kw)
+            self._slots.append(_Slot(io, oo))
+            io += lin.in_features
+            oo += lin.out_features
+        self._rank = rank
+        self._active: dict[str, float] = {}
+        self._attached = True
+        forward = _factored_forward if mode == "factored" else _merged_forward
+        for lin, slot in zip(self._linears, self._slots):
+            if mode == "merged":
+                slot.buf = torch.empty_like(lin.weight, requires_grad=False)
+            lin.__dict__[_SLOT] = slot
+            lin.forward = types.MethodType(forward, lin)
+
+    # ----------------------------------------------------------------- switching
+    @property
+    def active(self) -> dict[str, float]:
+        """The fused set now active (empty: base model)."""
+        return dict(self._active)
+
+    def activate(self, alphas: Mapping[str, float] | Iterable[Any]) -> None:
+        """Make every adapted layer compute ``W x + sum_j alpha_j s_j B_j A_j x`` (VLA-Pro eq. 6).
+
+        ``alphas``: ``{task: alpha}`` or retrieval results (``.task``, ``.weight``); an empty set
+        restores the base. Replaces any set active before.
+        """
+        if not self._attached:
+            raise FusionError("this handle was detached; attach() the module again")
+        alphas = _check_alphas(alphas)
+        try:
+            idx = [self._task_index[t] for t in alphas]
+        except KeyError as exc:
+            raise UnknownTaskError(
+                f"task {exc.args[0]!r} is not in the attached bank; it holds {self.tasks[:20]}"
+                + (" ..." if len(self.tasks) > 20 else "")
+                + " (re-attach after adding tasks)"
+            ) from None
+        if not idx:
+            self.deactivate()
+            return
+        with torch.no_grad():
+            k = len(idx)
+            index = torch.tensor(idx, device=self._A.device)
+            coef = torch.tensor(list(alphas.values()), dtype=self._A.dtype, device=self._A.device)
+            A = self._A.index_select(0, index).view(k * self._rank, -1)
+            B = self._Bt.index_select(0, index).mul_(coef.view(k, 1, 1)).view(k * self._rank, -1)
+            for lin, s in zip(self._linears, self._slots):
+                a = A[:, s.in_off : s.in_off + lin.in_features]
+                b = B[:, s.out_off : s.out_off + lin.out_features]
+                if self.mode == "factored":
+                    s.A, s.B = a, b
+                else:
+                    torch.addmm(lin.weight, b.t(), a, out=s.buf)
+                    s.W = s.buf
+        self._active = alphas
+
+    def deactivate(self) -> None:
+        """Restore the base model exactly (every layer runs its plain ``F.linear`` again)."""
+        for s in self._slots:
+            s.A = s.B = s.W = None
+        self._active = {}
+
+    @contextlib.contextmanager
+    def fused(self, alphas: Mapping[str, float] | Iterable[Any]) -> Iterator["FusedLoRAHandle"]:
+        """Activate ``alphas`` for one chunk; on exit restore what was active before (usually the base)."""
+        previous = self.active
+        self.activate(alphas)
+        try:
+            yield self
+        finally:
+            if previous:
+                self.activate(previous)
+            else:
+                self.deactivate()
+
+    def detach(self) -> None:
+        """Remove the patched forwards; the module is exactly as before :func:`attach`."""
+        if not self._attached:
+            return
+        self.deactivate()
+        for lin in self._linears:
+            lin.__dict__.pop("forward", None)
+            lin.__dict__.pop(_SLOT, None)
+        self._attached = False
+
+    def __repr__(self) -> str:
+        return (
+            f"FusedLoRAHandle(mode={self.mode!r}, tasks={len(self.tasks)}, layers={len(self.layer_names)}, "
+            f"active={self._active})"
+        )
+
+
+def attach(module: nn.Module, bank: Any, *, mode: str = "factored") -> FusedLoRAHandle:
+    """Attach every adapter of ``bank`` (a ``ProceduralMemoryBank`` or ``{task: adapter}``) to ``module``.
+
+    The adapters are checked against the module first (:class:`~memory.errors.AdapterShapeError`).
+    The handle snapshots the bank: re-attach after adding tasks.
+    """
+    return FusedLoRAHandle(module, _adapters_of(bank), mode=mode)
+
+
+def reference_merged_weights(
+    module: nn.Module, bank: Any, alphas: Mapping[str, float]
+) -> dict[str, torch.Tensor]:
+    """Explicit ``W + sum_j alpha_j s_j B_j A_j`` per adapted layer, in float64 (the test reference)."""
+    adapters = _adapters_of(bank)
+    alphas = _check_alphas(alphas)
+    out: dict[str, torch.Tensor] = {}
+    for task, alpha in alphas.items():
+        if task not in adapters:
+            raise UnknownTaskError(f"task {task!r} is not in the bank; it holds {list(adapters)[:20]}")
+        for name, layer in adapters[task].layers.items():
+            if name not in out:
+                out[name] = module.get_submodule(name).weight.detach().double().clone()
+            out[name] += alpha * layer.delta().to(out[name].device)
+    return out

@@ -1,0 +1,341 @@
+"""Action-aware procedural matching, task-wise max, top-k and softmax fusion weights (VLA-Pro 3.2-3.3).
+
+Two exact paths return the same top-k:
+
+* ``"exact"``: VLA-Pro eq. 5 evaluated for every stored state, vectorised: per query the cosine of
+  the query's field vector with each allowed value of that field is computed once (a few dozen
+  dot products, every value's text pre-encoded and cached), then gathered per state by its
+  integer codes and summed with the action-aware weights; eq. 4's per-task max is a segment max
+  (``np.maximum.reduceat``) over states stored sorted by task. O(states).
+* ``"index"``: an inner-product index. Because the vectors are unit length and the weights
+  depend only on the query's action, the eq. 5 score of a state is one inner product
+  ``<concat_f(w_f E(q_f)), concat_f(E(z_f))>``. The index holds the concatenated field vectors of
+  the *distinct* states (at most the product of the field sizes, whatever the bank size) and the
+  distinct (task, state) pairs sorted by task; a query is one blocked matmul, one gather and one
+  segment max. O(distinct pairs), so a bank of 1M states costs what its distinct pairs cost.
+
+Fusion temperature: eq. 6 is a plain softmax (``temperature=1``). Scores are weighted sums of
+cosines with weights summing to at most 1, so they lie in [-1, 1]; at T=1 the weights of k memories
+differ by at most a factor e^2 and, for typical score gaps of 0.05-0.2, are close to uniform
+(k=2, gap 0.1: 0.525 / 0.475). Lower T sharpens: alpha_j ∝ exp(s_j / T), T -> 0 is argmax.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from .errors import EmptyBankError, RetrievalError
+from .schema import SCHEMA, SCORED_FIELDS, ProceduralState
+
+__all__ = [
+    "RetrievalConfig",
+    "RetrievedMemory",
+    "ProceduralIndex",
+    "action_weights",
+    "procedural_similarity",
+    "task_scores",
+    "top_k",
+    "fusion_weights",
+]
+
+_PAPER_ACTION_WEIGHTS = {
+    # (w_a, w_o, w_e, w_p). Appendix A.2 gives only the emphasised weight (0.35); our choice:
+    # action keeps its default 0.35, the two other fields 0.15, so these rows sum to 1.
+    # The paper's default row (0.35, 0.15, 0.15, 0.15) is kept as printed: it sums to 0.8.
+    "pick": (0.35, 0.35, 0.15, 0.15),
+    "place": (0.35, 0.15, 0.15, 0.35),
+    "push": (0.35, 0.15, 0.35, 0.15),
+}
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    """Retrieval settings, paper defaults (VLA-Pro sec. 3.2.2, 4, appendix A.2).
+
+    Args:
+        k: memories retrieved (paper: 1 on RoboTwin, 2 on RLBench, the best of its k ablation).
+        temperature: softmax temperature of eq. 6; 1.0 is the paper's plain softmax.
+        min_score: candidates scoring below it are dropped; if none is left, retrieval returns
+            ``[]`` (the caller falls back to the base model). ``None``: no floor.
+        default_weights: ``(w_a, w_o, w_e, w_p)`` for actions without a row in ``action_weights``.
+        action_weights: per action ``(w_a, w_o, w_e, w_p)``; defaults emphasise ``o`` for pick,
+            ``p`` for place, ``e`` for push at 0.35 (the paper), action 0.35, others 0.15 (ours).
+        index_min_states: ``method="auto"`` uses the index path from this many stored states.
+        normalize_weights: divide each weight row by its sum. Off by default (paper values); the
+            paper's default row sums to 0.8, so for actions without an emphasis scores lie in
+            [-0.8, 0.8]. Top-k order for a query never changes; softmax sharpness and the scale
+            of ``min_score`` do.
+
+    Example:
+        >>> RetrievalConfig().weights_for("pick")
+        (0.35, 0.35, 0.15, 0.15)
+        >>> RetrievalConfig(k=0)
+        Traceback (most recent call last):
+        ...
+        memory.errors.RetrievalError: k must be an int >= 1, got 0
+    """
+
+    k: int = 2
+    temperature: float = 1.0
+    min_score: float | None = None
+    default_weights: tuple[float, float, float, float] = (0.35, 0.15, 0.15, 0.15)
+    action_weights: Mapping[str, tuple[float, float, float, float]] = field(
+        default_factory=lambda: dict(_PAPER_ACTION_WEIGHTS)
+    )
+    index_min_states: int = 4096
+    normalize_weights: bool = False
+
+    def __post_init__(self) -> None:
+        check_k(self.k)
+        if not _finite(self.temperature) or self.temperature <= 0:
+            raise RetrievalError(f"temperature must be a finite number > 0, got {self.temperature!r}")
+        if self.min_score is not None and not _finite(self.min_score):
+            raise RetrievalError(f"min_score must be a finite number or None, got {self.min_score!r}")
+        object.__setattr__(self, "default_weights", _check_weights("default_weights", self.default_weights))
+        if not isinstance(self.action_weights, Mapping):
+            raise RetrievalError(f"action_weights must be a mapping, got {self.action_weights!r}")
+        rows = {}
+        for action, w in self.action_weights.items():
+            if action not in SCHEMA["action"]:
+                raise RetrievalError(
+                    f"action_weights has unknown action {action!r}; allowed: {list(SCHEMA['action'])}"
+                )
+            rows[action] = _check_weights(f"action_weights[{action!r}]", w)
+        object.__setattr__(self, "action_weights", MappingProxyType(rows))
+        if not isinstance(self.index_min_states, int) or self.index_min_states < 0:
+            raise RetrievalError(f"index_min_states must be an int >= 0, got {self.index_min_states!r}")
+        if not isinstance(self.normalize_weights, bool):
+            raise RetrievalError(f"normalize_weights must be a bool, got {self.normalize_weights!r}")
+
+    def weights_for(self, action: str) -> tuple[float, float, float, float]:
+        return action_weights(action, self)
+
+    def to_dict(self) -> dict:
+        return {
+            "k": self.k,
+            "temperature": self.temperature,
+            "min_score": self.min_score,
+            "default_weights": list(self.default_weights),
+            "action_weights": {a: list(w) for a, w in self.action_weights.items()},
+            "index_min_states": self.index_min_states,
+            "normalize_weights": self.normalize_weights,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> "RetrievalConfig":
+        try:
+            return cls(
+                k=data["k"],
+                temperature=data["temperature"],
+                min_score=data["min_score"],
+                default_weights=tuple(data["default_weights"]),
+                action_weights={a: tuple(w) for a, w in data["action_weights"].items()},
+                index_min_states=data["index_min_states"],
+                normalize_weights=data.get("normalize_weights", False),
+            )
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise RetrievalError(f"bad retrieval config {data!r}: {exc!r}") from None
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float, np.floating, np.integer)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_weights(name: str, w) -> tuple[float, float, float, float]:
+    try:
+        vals = tuple(float(v) for v in w)
+    except (TypeError, ValueError):
+        raise RetrievalError(f"{name} must be 4 numbers (w_a, w_o, w_e, w_p), got {w!r}") from None
+    if len(vals) != 4 or not all(math.isfinite(v) and v >= 0 for v in vals) or sum(vals) <= 0:
+        raise RetrievalError(f"{name} must be 4 finite numbers >= 0, not all 0, got {w!r}")
+    return vals  # type: ignore[return-value]
+
+
+def check_k(k, n_tasks: int | None = None) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise RetrievalError(f"k must be an int >= 1, got {k!r}")
+    if n_tasks is not None and k > n_tasks:
+        raise RetrievalError(f"k={k} is larger than the bank, which holds {n_tasks} tasks")
+    return int(k)
+
+
+def action_weights(action: str, config: RetrievalConfig | None = None) -> tuple[float, float, float, float]:
+    """Action-aware weights ``w_f(a_hat)`` of VLA-Pro eq. 5 (table in appendix A.2), in field order a, o, e, p.
+
+    Example:
+        >>> action_weights("press"), action_weights("push")
+        ((0.35, 0.15, 0.15, 0.15), (0.35, 0.15, 0.35, 0.15))
+    """
+    config = config or _DEFAULT_CONFIG
+    w = config.action_weights.get(action, config.default_weights)
+    if config.normalize_weights:
+        total = sum(w)
+        w = tuple(v / total for v in w)
+    return w
+
+
+def procedural_similarity(query: np.ndarray, states: np.ndarray, weights: Sequence[float]) -> np.ndarray:
+    """VLA-Pro eq. 5: ``Sim(q, z) = sum_f w_f(a_hat) cos(E(q_f), E(z_f))``.
+
+    ``query``: (4, d) field vectors; ``states``: (..., 4, d); weights in field order a, o, e, p.
+    Vectors need not be normalised (cosine is taken here).
+
+    Example:
+        >>> q = np.eye(4)
+        >>> float(procedural_similarity(q, q, (0.35, 0.15, 0.15, 0.35)))
+        1.0
+    """
+    q = np.asarray(query, dtype=np.float64)
+    z = np.asarray(states, dtype=np.float64)
+    cos = (z * q).sum(-1) / (np.linalg.norm(z, axis=-1) * np.linalg.norm(q, axis=-1))
+    return cos @ np.asarray(weights, dtype=np.float64)
+
+
+def task_scores(state_scores: np.ndarray, task_starts: np.ndarray) -> np.ndarray:
+    """VLA-Pro eq. 4: ``s_i = max_m Sim(q, z_i^(m))``, a segment max over states sorted by task.
+
+    ``task_starts[i]`` is the first row of task i; every task has at least one row.
+
+    Example:
+        >>> task_scores(np.array([0.1, 0.5, 0.2, 0.3]), np.array([0, 2]))
+        array([0.5, 0.3])
+    """
+    return np.maximum.reduceat(state_scores, task_starts)
+
+
+def top_k(scores: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k largest scores, best first; ties go to the lower index (deterministic).
+
+    Example:
+        >>> top_k(np.array([0.2, 0.9, 0.9, 0.1]), 2)
+        array([1, 2])
+    """
+    n = scores.shape[0]
+    k = check_k(k, n)
+    if k < n:
+        kth = np.partition(scores, n - k)[n - k]
+        cand = np.flatnonzero(scores >= kth)
+    else:
+        cand = np.arange(n)
+    order = np.lexsort((cand, -scores[cand]))
+    return cand[order[:k]]
+
+
+def fusion_weights(scores: np.ndarray, temperature: float = 1.0) -> np.ndarray:
+    """VLA-Pro eq. 6 coefficients: ``alpha_j = softmax(s_j / T)`` over the retrieved scores.
+
+    Example:
+        >>> fusion_weights(np.array([0.6, 0.5])).round(3)
+        array([0.525, 0.475])
+    """
+    s = np.asarray(scores, dtype=np.float64) / float(temperature)
+    e = np.exp(s - s.max())
+    return e / e.sum()
+
+
+@dataclass(frozen=True)
+class RetrievedMemory:
+    """One retrieved memory: task, eq. 4 score, eq. 6 fusion weight, and its best-matching state."""
+
+    task: str
+    score: float
+    weight: float
+    state: ProceduralState
+    rank: int
+
+
+_DEFAULT_CONFIG = RetrievalConfig()
+_SIZES = tuple(len(SCHEMA[f]) for f in SCORED_FIELDS)
+
+
+class ProceduralIndex:
+    """Scores every stored state of a bank against a query; both paths of the module docstring.
+
+    ``codes``: (N, 4) integer codes of the states (index of each field's value in SCHEMA), sorted
+    by task; ``task_starts``: first row of each task; ``tables``: per field the (n_values, d)
+    unit vectors of its allowed values.
+    """
+
+    def __init__(self, codes: np.ndarray, task_starts: np.ndarray, tables: Mapping[str, np.ndarray]) -> None:
+        self.codes = np.ascontiguousarray(codes, dtype=np.int64)
+        self.task_starts = np.asarray(task_starts, dtype=np.int64)
+        self.tables = {f: np.asarray(tables[f], dtype=np.float32) for f in SCORED_FIELDS}
+        self._index = None
+
+    @property
+    def n_states(self) -> int:
+        return int(self.codes.shape[0])
+
+    def _query_vectors(self, query: ProceduralState) -> list[np.ndarray]:
+        return [self.tables[f][SCHEMA[f].index(getattr(query, f))] for f in SCORED_FIELDS]
+
+    def state_scores(self, query: ProceduralState, weights: Sequence[float]) -> np.ndarray:
+        """Eq. 5 for every stored state (the "exact" path), float64, shape (N,)."""
+        qv = self._query_vectors(query)
+        out = np.zeros(self.n_states, dtype=np.float64)
+        for j, f in enumerate(SCORED_FIELDS):
+            cos = self.tables[f].astype(np.float64) @ qv[j].astype(np.float64)
+            out += weights[j] * cos[self.codes[:, j]]
+        return out
+
+    def build_index(self) -> None:
+        """Distinct states (concatenated field vectors) and distinct (task, state) pairs."""
+        c = self.codes
+        key = ((c[:, 0] * _SIZES[1] + c[:, 1]) * _SIZES[2] + c[:, 2]) * _SIZES[3] + c[:, 3]
+        n_combo = int(np.prod(_SIZES))
+        task_of = np.repeat(np.arange(len(self.task_starts)), np.diff(np.append(self.task_starts, self.n_states)))
+        pair_key, pair_first = np.unique(task_of * n_combo + key, return_index=True)
+        pair_task = pair_key // n_combo
+        uniq_key, pair_uid = np.unique(pair_key % n_combo, return_inverse=True)
+        uc = np.stack(np.unravel_index(uniq_key, _SIZES), axis=1)
+        mat = np.concatenate([self.tables[f][uc[:, j]] for j, f in enumerate(SCORED_FIELDS)], axis=1)
+        starts = np.searchsorted(pair_task, np.arange(len(self.task_starts)))
+        self._index = (np.ascontiguousarray(mat, dtype=np.float32), pair_uid.astype(np.int64), pair_first, starts)
+
+    def index_scores(self, query: ProceduralState, weights: Sequence[float], block: int = 65536):
+        """Inner-product scores of the distinct states against ``concat_f(w_f E(q_f))``.
+
+        Returns (pair scores, their representative state rows, per-task starts into the pairs).
+        """
+        if self._index is None:
+            self.build_index()
+        mat, pair_uid, pair_first, starts = self._index
+        qv = np.concatenate([np.float32(w) * v for w, v in zip(weights, self._query_vectors(query))])
+        su = np.empty(mat.shape[0], dtype=np.float64)
+        for lo in range(0, mat.shape[0], block):
+            su[lo : lo + block] = mat[lo : lo + block] @ qv
+        return su[pair_uid], pair_first, starts
+
+    def search(self, query: ProceduralState, weights: Sequence[float], k: int, method: str = "exact"):
+        """Top-k tasks: (task indices best first, their scores, their best-matching state rows)."""
+        n_tasks = len(self.task_starts)
+        if n_tasks == 0:
+            raise EmptyBankError("the bank holds no memories; add tasks before retrieving")
+        k = check_k(k, n_tasks)
+        if method == "exact":
+            rows = self.state_scores(query, weights)
+            rep, starts = None, self.task_starts
+        elif method == "index":
+            rows, rep, starts = self.index_scores(query, weights)
+        else:
+            raise RetrievalError(f"method must be 'auto', 'exact' or 'index', got {method!r}")
+        scores = task_scores(rows, starts)
+        best = top_k(scores, k)
+        ends = np.append(starts[1:], len(rows))
+        best_rows = []
+        for t in best:
+            local = starts[t] + int(np.argmax(rows[starts[t] : ends[t]]))
+            best_rows.append(int(local if rep is None else rep[local]))
+        return best, scores[best], best_rows
+
+
+def validate_method(method: str) -> str:
+    if method not in ("auto", "exact", "index"):
+        raise RetrievalError(f"method must be 'auto', 'exact' or 'index', got {method!r}")
+    return method
+
