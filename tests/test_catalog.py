@@ -109,11 +109,13 @@ def test_bad_catalog_entries_raise(over, match):
 
 def test_validate_rejects_unseen_copy_of_seen():
     seen = _parse_task(_raw(name="a"), {})
-    unseen = _parse_task(_raw(name="b", split="unseen", source_task="a"), {})
+    unseen = _parse_task(_raw(name="b", split="unseen", source_task="a", rationale="why"), {})
     with pytest.raises(CatalogError, match="same D_i"):
         _validate({"a": seen, "b": unseen})
     with pytest.raises(CatalogError, match="seen source_task"):
-        _validate({"b": _parse_task(_raw(name="b", split="unseen", source_task=None), {})})
+        _validate({"b": _parse_task(_raw(name="b", split="unseen", source_task=None, rationale="why"), {})})
+    with pytest.raises(CatalogError, match="rationale"):
+        _validate({"a": seen, "b": _parse_task(_raw(name="b", split="unseen", source_task="a"), {})})
 
 
 def test_package_doctest_example():

@@ -12,9 +12,30 @@ def reach(obj, o, e, p, r=0.04, axes="xyz"): return st(f"reach the {obj}", "reac
 def pick(obj, o, p, dz=0.01): return st(f"pick up the {obj}", "pick", o, V, p, [["grasped"], ["lifted", dz]])
 
 T = {}
+RATIONALE = {
+ "button-press-wall": "Same horizontal button press as button-press, but a wall forces a first reach-over stage no seen task has.",
+ "handle-press-side": "handle-press's vertical press, on a handle turned sideways: the press point moves from the front to the end.",
+ "door-lock": "A vertical press like handle-press, on a lever instead of a handle: tests transfer across entity shape.",
+ "push-wall": "push's reach-and-push with an extra push-around stage: the dominant push must be bent around an obstacle.",
+ "plate-slide-back-side": "plate-slide-side mirrored: same plate push, the approach and target sides swap (left vs right).",
+ "sweep": "sweep-into's horizontal sweep of the block, but toward the table edge instead of into the hole.",
+ "soccer": "push's procedure on a ball (spherical, not a puck) into a net (inside, not onto a marker).",
+ "door-close": "drawer-close's horizontal push-to-close, on a hinged door instead of a sliding drawer.",
+ "window-close": "window-open in reverse: the same horizontal slide of the same handle, toward the other side.",
+ "faucet-close": "faucet-open in reverse: the same horizontal turn of the same handle, the other way.",
+ "handle-pull-side": "handle-pull's upward pull on the sideways handle: the pull point moves from the front to the end.",
+ "peg-unplug-side": "Grasp a peg and pull it out horizontally: shares drawer-open's horizontal pull, but needs a grasp first.",
+ "pick-place-wall": "pick-place with a lift-over-the-wall stage in between: the dominant pick-and-place must be raised.",
+ "pick-out-of-hole": "pick-place's pick and place, but the puck is grasped inside a hole (different target point).",
+ "disassemble": "assembly's ring grasp, then the reverse motion: pull the ring up off the peg instead of placing it on.",
+ "hand-insert": "Insertion like peg-insert-side, but vertical and with a puck: tests the insert action across orientation.",
+ "reach-wall": "reach with a wall in the way: a reach-over stage precedes the plain reach."
+}
+
+
 def task(name, family, split, instruction, stages, source=None, env=None):
     T[name] = dict(name=name, env=env or f"{name}-v3", family=family, split=split, source_task=source,
-                   instruction=instruction, stages=stages)
+                   rationale=RATIONALE.get(name), instruction=instruction, stages=stages)
 
 # --- press ------------------------------------------------------------------------------
 task("button-press-topdown", "press", "seen", "Press the button down from above.",
@@ -50,7 +71,7 @@ task("sweep-into", "push", "seen", "Sweep the block into the hole.",
 task("coffee-push", "push", "seen", "Push the mug under the coffee machine.",
      [reach("mug", "upright_cylindrical", V, "center", 0.04), st("push the mug under the machine", "push", "upright_cylindrical", H, "back", SUCC)])
 task("push-wall", "push", "unseen", "Push the puck around the wall to the goal.",
-     [reach("puck", "upright_cylindrical", V, "center", 0.03),
+     [reach("puck", "upright_cylindrical", V, "center", 0.05),
       st("push the puck around the wall", "push", "upright_cylindrical", V, "left", [["moved", "obj", 0.05]]),
       st("push the puck to the goal", "push", "upright_cylindrical", V, "center", SUCC)], source="push")
 task("plate-slide-back-side", "push", "unseen", "Slide the plate sideways out of the goal toward the other side.",

@@ -59,6 +59,8 @@ class TaskSpec:
     procedural_states: tuple[ProceduralState, ...]
     stage_tests: tuple[tuple[Predicate, ...], ...]
     source_task: str | None = None
+    rationale: str | None = None
+    """For an unseen task: why it is procedurally related to, and different from, its source."""
 
     @property
     def env_id(self) -> str:
@@ -77,6 +79,7 @@ class TaskSpec:
             "family": self.family,
             "split": self.split,
             "source_task": self.source_task,
+            "rationale": self.rationale,
             "instruction": self.instruction,
             "instructions": list(self.instructions),
             "procedural_states": [s.to_dict() for s in self.procedural_states],
@@ -113,6 +116,7 @@ def _parse_task(raw: dict[str, Any], paraphrases: dict[str, list[str]]) -> TaskS
         procedural_states=tuple(states),
         stage_tests=tuple(tests),
         source_task=raw.get("source_task"),
+        rationale=raw.get("rationale"),
     )
 
 
@@ -121,6 +125,8 @@ def _validate(tasks: dict[str, TaskSpec]) -> None:
     for t in tasks.values():
         if t.split == "unseen":
             src = tasks.get(t.source_task or "")
+            if not t.rationale:
+                raise CatalogError(f"unseen task {t.name!r} needs a one-line rationale for its source")
             if src is None or src.split != "seen":
                 raise CatalogError(f"unseen task {t.name!r} needs a seen source_task, got {t.source_task!r}")
             if not {s.action for s in t.procedural_states} & {s.action for s in src.procedural_states}:

@@ -44,6 +44,29 @@ def _cmd_families(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_design(args: argparse.Namespace) -> int:
+    """The README's family design table: D_i per task; source, reasoning and ceiling per unseen task."""
+    from pathlib import Path
+
+    from vlapro_envs import list_families, get_task
+
+    ceilings: dict[str, str] = {}
+    path = Path(args.ceiling)
+    if path.is_file():
+        for row in json.loads(path.read_text()).get("tasks", []):
+            ceilings[row["task"]] = f"{row['successes']}/{row['trials']}"
+    stage = lambda t: " → ".join("/".join(s.key()) for s in t.procedural_states)  # noqa: E731
+    print("| family | split | task | D_i (action/entity_shape/ee_orientation/target_point per stage) | source | transfer ceiling | why |")
+    print("|---|---|---|---|---|---|---|")
+    for fam, splits in sorted(list_families().items()):
+        for split in ("seen", "unseen", "pretrain"):
+            for name in splits.get(split, []):
+                t = get_task(name)
+                extra = (f"{t.source_task} | {ceilings.get(name, 'n/a')} | {t.rationale}" if split == "unseen" else " | | ")
+                print(f"| {fam} | {split} | {name} | {stage(t)} | {extra} |")
+    return 0
+
+
 def _cmd_rollout(args: argparse.Namespace) -> int:
     import gymnasium as gym
     import numpy as np
@@ -86,6 +109,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = sub.add_parser("families", help="family -> split -> tasks")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=_cmd_families)
+    p = sub.add_parser("design", help="Markdown table of families, D_i, sources and transfer ceilings")
+    p.add_argument("--ceiling", default="benchmarks/results/transfer_ceiling.json",
+                   help="results of benchmarks/transfer_ceiling.py (optional)")
+    p.set_defaults(fn=_cmd_design)
     p = sub.add_parser("rollout", help="run one episode and print its stage trace")
     p.add_argument("--task", required=True)
     p.add_argument("--expert", action="store_true", help="act with the task's scripted expert (else random)")
@@ -95,6 +122,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--continue-after-success", action="store_true")
     p.set_defaults(fn=_cmd_rollout)
     args = parser.parse_args(argv)
+    import warnings
+
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # Meta-World's experts
     try:
         return args.fn(args)
     except (KeyError, ValueError) as exc:
