@@ -43,7 +43,10 @@ class StageTracker:
         if view.info.get("success"):
             self.stage = self.last
             return self.stage
-        if self.stage < self.last and all(test(view) for test in self._tests[self.stage]):
+        if self.stage < self.last:
+            for test in self._tests[self.stage]:
+                if not test(view):
+                    return self.stage
             self.stage += 1
         return self.stage
 

@@ -18,10 +18,13 @@ from __future__ import annotations
 
 from typing import Any, SupportsFloat
 
+import math
+
 import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
+from numpy._core.umath import clip as _clip  # the ufunc: np.clip's wrapper costs 2 us a call
 
 from .annotation import StageTracker
 from .catalog import get_task
@@ -145,21 +148,24 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         mw.reset()
         mujoco.mj_forward(mw.model, mw.data)  # stock returns pre-reset object positions
         mw._prev_obs = mw._get_curr_obs_combined_no_goal()
-        state = np.clip(mw._get_obs(), self._low, self._high)
+        state = _clip(mw._get_obs(), self._low, self._high)
         _, mw_info = mw.evaluate_state(state, self._zero_action)
         self._view.update(state, mw_info, reset=True)
         self._tracker.reset(self._view)
         return self._observe(state), self._info(mw_info)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        a = np.asarray(action, dtype=np.float64)
+        a = np.array(action, dtype=np.float64)  # a copy: clipping below must not touch the caller's
         if a.shape != (4,):
             raise ValueError(f"action must have shape (4,) (dx, dy, dz, grip), got shape {a.shape}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        a = np.clip(a, -1.0, 1.0)
+        for x in a.tolist():
+            if not -1.0 <= x <= 1.0:  # rare path: NaN fails both comparisons
+                if not math.isfinite(x):
+                    raise ValueError(f"action must be finite, got {a.tolist()}")
+                _clip(a, -1.0, 1.0, out=a)
+                break
         state, reward, _, _, mw_info = self.unwrapped_metaworld.step(a)
-        state = np.clip(state, self._low, self._high)
+        _clip(state, self._low, self._high, out=state)
         self._view.update(state, mw_info)
         self._tracker.update(self._view)
         info = self._info(mw_info)

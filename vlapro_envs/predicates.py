@@ -123,11 +123,11 @@ class SimView:
         return q - self._init_q[name]
 
 
-def _axes(axes: str) -> list[int]:
-    try:
-        return [_AXES[a] for a in axes]
-    except KeyError:
-        raise ValueError(f"axes must be letters of 'xyz', got {axes!r}") from None
+def _axes(axes: str) -> np.ndarray:
+    """A 0/1 mask over x, y, z: distances over a subset of axes without fancy indexing."""
+    if not isinstance(axes, str) or not axes or any(a not in _AXES for a in axes):
+        raise ValueError(f"axes must be letters of 'xyz', got {axes!r}")
+    return np.array([float(a in axes) for a in "xyz"])
 
 
 def _point(name: str) -> str:
@@ -137,26 +137,26 @@ def _point(name: str) -> str:
 
 
 def _near(a: str, b: str, radius: float, axes: str = "xyz") -> Callable[[SimView], bool]:
-    a, b, idx = _point(a), _point(b), _axes(axes)
+    a, b, mask = _point(a), _point(b), _axes(axes)
     r2 = float(radius) ** 2
 
     def test(v: SimView) -> bool:
-        d = v.points[a][idx] - v.points[b][idx]
-        return float(d @ d) <= r2
+        d = v.points[a] - v.points[b]
+        return float((d * d) @ mask) <= r2
 
     return test
 
 
 def _moved(point: str, dist: float, axes: str = "xyz") -> Callable[[SimView], bool]:
-    point, idx = _point(point), _axes(axes)
-    init = point if point.endswith("_init") else point + "_init"
+    point, mask = _point(point), _axes(axes)
+    init = point + "_init"
     if init not in POINTS:
         raise ValueError(f"point {point!r} has no reset value to move from")
     d2 = float(dist) ** 2
 
     def test(v: SimView) -> bool:
-        d = v.points[point][idx] - v.points[init][idx]
-        return float(d @ d) >= d2
+        d = v.points[point] - v.points[init]
+        return float((d * d) @ mask) >= d2
 
     return test
 
