@@ -26,6 +26,8 @@ class _AfterGymnasium(importlib.abc.MetaPathFinder):
 
         def exec_then_register(module):  # noqa: ANN001
             exec_module(module)
+            if "vlapro_envs" in sys.modules:
+                return  # `import vlapro_envs` pulled gymnasium in; the package registers itself
             try:
                 from vlapro_envs.registration import register_envs
 
