@@ -36,13 +36,14 @@ from .lora import LoRAAdapter
 from .retrieval import (
     ProceduralIndex,
     RetrievalConfig,
+    VALUE_CODES,
     RetrievedMemory,
     action_weights,
     check_k,
     fusion_weights,
     validate_method,
 )
-from .schema import SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
+from .schema import SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
 from .storage import (
     atomic_directory,
     dumps_json,
@@ -57,7 +58,6 @@ __all__ = ["ProceduralMemoryBank", "BANK_FORMAT", "coerce_state"]
 BANK_FORMAT = "vlapro-memory-bank/1"
 _EMB_FILE = "embeddings.safetensors"
 _TEXTS_FILE = "embedding_texts.json"
-_CODE = {f: {v: i for i, v in enumerate(SCHEMA[f])} for f in SCORED_FIELDS}
 
 
 def coerce_state(state: Any) -> ProceduralState:
@@ -188,7 +188,7 @@ class ProceduralMemoryBank:
             key = z.key()
             c = memo.get(key)
             if c is None:
-                c = memo[key] = tuple(_CODE[f][v] for f, v in zip(SCORED_FIELDS, key))
+                c = memo[key] = tuple(VALUE_CODES[f][v] for f, v in zip(SCORED_FIELDS, key))
             codes[m] = c
         for name, layer in ad.layers.items():
             self._layer_shapes[name] = (int(layer.A.shape[1]), int(layer.B.shape[0]))

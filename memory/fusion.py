@@ -2,10 +2,11 @@
 
 :func:`attach` patches the ``forward`` of every adapted ``nn.Linear`` of a module (the module
 keeps its type, parameters and ``state_dict``) and stacks every task's LoRA factors once, for
-all layers together: ``A`` as (n_tasks, r, sum of in_features) and ``s B^T`` as (n_tasks, r, sum
-of out_features), zero-padded to the largest rank. Activating ``{task: alpha}`` gathers the
-active tasks' rows of both stacks (two ``index_select`` of a few KB, one multiply by alpha) and
-gives each layer its column views; no base weight is copied. Each layer then computes
+all layers and both factors together: row t is ``[A of every layer | s B^T of every layer]``,
+(n_tasks, r, sum of in_features + sum of out_features), zero-padded to the largest rank.
+Activating ``{task: alpha}`` gathers the active tasks' rows (one ``index_select`` of a few KB),
+multiplies their B part by alpha and hands each layer its views (one ``split``); no base weight
+is copied. Each layer then computes
 
     y = W x + b + (x A_act^T) (alpha * s * B^T)_act
 
@@ -38,11 +39,10 @@ _SLOT = "_memory_fused_slot"
 
 
 class _Slot:
-    __slots__ = ("A", "B", "W", "buf", "in_off", "out_off")
+    __slots__ = ("A", "B", "W", "buf")
 
-    def __init__(self, in_off: int, out_off: int) -> None:
+    def __init__(self) -> None:
         self.A = self.B = self.W = self.buf = None
-        self.in_off, self.out_off = in_off, out_off
 
 
 def _factored_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
@@ -51,8 +51,8 @@ def _factored_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
     A = s.A
     if A is None:
         return y
-    if x.dim() == 2:
-        return torch.addmm(y, F.linear(x, A), s.B)
+    if x.dim() == 2:  # in place on the fresh output: saves an allocation (linear's backward keeps no output)
+        return y.addmm_(F.linear(x, A), s.B)
     return y + F.linear(x, A) @ s.B
 
 
@@ -146,21 +146,24 @@ class FusedLoRAHandle:
         n_in = sum(l.in_features for l in self._linears)
         n_out = sum(l.out_features for l in self._linears)
         kw = dict(dtype=w0.dtype, device=w0.device)
-        self._A = torch.zeros(len(self.tasks), rank, n_in, **kw)
-        self._Bt = torch.zeros(len(self.tasks), rank, n_out, **kw)
+        # One stack for all layers and both factors: row t holds [A of every layer | s B^T of every layer].
+        self._AB = torch.zeros(len(self.tasks), rank, n_in + n_out, **kw)
         self._slots: list[_Slot] = []
-        io = oo = 0
+        io, oo = 0, n_in
         for name, lin in zip(self.layer_names, self._linears):
             for t, task in enumerate(self.tasks):
                 layer = adapters[task].layers.get(name)
                 if layer is not None:
                     r = layer.rank
-                    self._A[t, :r, io : io + lin.in_features] = layer.A.to(**kw)
-                    self._Bt[t, :r, oo : oo + lin.out_features] = (layer.scaling * layer.B.double()).t().to(**kw)
-            self._slots.append(_Slot(io, oo))
+                    self._AB[t, :r, io : io + lin.in_features] = layer.A.to(**kw)
+                    self._AB[t, :r, oo : oo + lin.out_features] = (layer.scaling * layer.B.double()).t().to(**kw)
+            self._slots.append(_Slot())
             io += lin.in_features
             oo += lin.out_features
         self._rank = rank
+        self._n_in = n_in
+        self._sizes = [lin.in_features for lin in self._linears] + [lin.out_features for lin in self._linears]
+        self._index_cache: dict[tuple, torch.Tensor] = {}
         self._active: dict[str, float] = {}
         self._attached = True
         forward = _factored_forward if mode == "factored" else _merged_forward
@@ -196,18 +199,24 @@ class FusedLoRAHandle:
         if not idx:
             self.deactivate()
             return
+        key = tuple(idx)
+        index = self._index_cache.get(key)
+        if index is None:
+            if len(self._index_cache) > 4096:
+                self._index_cache.clear()
+            index = self._index_cache[key] = torch.tensor(idx, device=self._AB.device)
+        k = len(idx)
         with torch.no_grad():
-            k = len(idx)
-            index = torch.tensor(idx, device=self._A.device)
-            coef = torch.tensor(list(alphas.values()), dtype=self._A.dtype, device=self._A.device)
-            A = self._A.index_select(0, index).view(k * self._rank, -1)
-            B = self._Bt.index_select(0, index).mul_(coef.view(k, 1, 1)).view(k * self._rank, -1)
-            for lin, s in zip(self._linears, self._slots):
-                a = A[:, s.in_off : s.in_off + lin.in_features]
-                b = B[:, s.out_off : s.out_off + lin.out_features]
-                if self.mode == "factored":
+            coef = torch.tensor(list(alphas.values()), dtype=self._AB.dtype, device=self._AB.device)
+            rows = self._AB.index_select(0, index)
+            rows[:, :, self._n_in :].mul_(coef.view(k, 1, 1))
+            parts = rows.view(k * self._rank, -1).split(self._sizes, 1)
+            n = len(self._slots)
+            if self.mode == "factored":
+                for s, a, b in zip(self._slots, parts[:n], parts[n:]):
                     s.A, s.B = a, b
-                else:
+            else:
+                for lin, s, a, b in zip(self._linears, self._slots, parts[:n], parts[n:]):
                     torch.addmm(lin.weight, b.t(), a, out=s.buf)
                     s.W = s.buf
         self._active = alphas

@@ -9,10 +9,12 @@ Two exact paths return the same top-k:
   (``np.maximum.reduceat``) over states stored sorted by task. O(states).
 * ``"index"``: an inner-product index. Because the vectors are unit length and the weights
   depend only on the query's action, the eq. 5 score of a state is one inner product
-  ``<concat_f(w_f E(q_f)), concat_f(E(z_f))>``. The index holds the concatenated field vectors of
-  the *distinct* states (at most the product of the field sizes, whatever the bank size) and the
-  distinct (task, state) pairs sorted by task; a query is one blocked matmul, one gather and one
-  segment max. O(distinct pairs), so a bank of 1M states costs what its distinct pairs cost.
+  ``<concat_f(w_f E(q_f)), concat_f(E(z_f))>``. Every ``E(z_f)`` is one of the few cached vectors
+  of that field's allowed values, so the inner product factorises: one query scores all
+  possible states at once (a broadcast sum of four value-cosine vectors, 3,564 entries for the
+  current schema), and the index keeps only the distinct (task, state) pairs, sorted by task,
+  for a gather and a segment max. O(distinct pairs): a bank of 1M states costs what its
+  distinct pairs cost. It returns the same scores as the exact path, bit for bit.
 
 Fusion temperature: eq. 6 is a plain softmax (``temperature=1``). Scores are weighted sums of
 cosines with weights summing to at most 1, so they lie in [-1, 1]; at T=1 the weights of k memories
@@ -217,6 +219,8 @@ def top_k(scores: np.ndarray, k: int) -> np.ndarray:
     """
     n = scores.shape[0]
     k = check_k(k, n)
+    if n <= 2048:  # a stable sort is cheaper than partitioning here
+        return np.argsort(-scores, kind="stable")[:k]
     if k < n:
         kth = np.partition(scores, n - k)[n - k]
         cand = np.flatnonzero(scores >= kth)
@@ -251,6 +255,9 @@ class RetrievedMemory:
 
 _DEFAULT_CONFIG = RetrievalConfig()
 _SIZES = tuple(len(SCHEMA[f]) for f in SCORED_FIELDS)
+_N_COMBOS = int(np.prod(_SIZES))
+VALUE_CODES = {f: {v: i for i, v in enumerate(SCHEMA[f])} for f in SCORED_FIELDS}
+"""Integer code of every allowed value, per field (its index in SCHEMA)."""
 
 
 class ProceduralIndex:
@@ -264,52 +271,57 @@ class ProceduralIndex:
     def __init__(self, codes: np.ndarray, task_starts: np.ndarray, tables: Mapping[str, np.ndarray]) -> None:
         self.codes = np.ascontiguousarray(codes, dtype=np.int64)
         self.task_starts = np.asarray(task_starts, dtype=np.int64)
-        self.tables = {f: np.asarray(tables[f], dtype=np.float32) for f in SCORED_FIELDS}
+        self.tables = {f: np.asarray(tables[f], dtype=np.float64) for f in SCORED_FIELDS}
+        # Value-by-value cosine matrix of each field (at most 18 x 18): a query reads one row.
+        self.gram = [self.tables[f] @ self.tables[f].T for f in SCORED_FIELDS]
+        self.task_ends = np.append(self.task_starts[1:], self.n_states)
         self._index = None
 
     @property
     def n_states(self) -> int:
         return int(self.codes.shape[0])
 
-    def _query_vectors(self, query: ProceduralState) -> list[np.ndarray]:
-        return [self.tables[f][SCHEMA[f].index(getattr(query, f))] for f in SCORED_FIELDS]
+    def weighted_value_cosines(self, query: ProceduralState, weights: Sequence[float]) -> list[np.ndarray]:
+        """Per field f, ``w_f * cos(E(q_f), E(v))`` for every allowed value v (float64)."""
+        return [
+            weights[j] * self.gram[j][VALUE_CODES[f][getattr(query, f)]] for j, f in enumerate(SCORED_FIELDS)
+        ]
 
     def state_scores(self, query: ProceduralState, weights: Sequence[float]) -> np.ndarray:
         """Eq. 5 for every stored state (the "exact" path), float64, shape (N,)."""
-        qv = self._query_vectors(query)
-        out = np.zeros(self.n_states, dtype=np.float64)
-        for j, f in enumerate(SCORED_FIELDS):
-            cos = self.tables[f].astype(np.float64) @ qv[j].astype(np.float64)
-            out += weights[j] * cos[self.codes[:, j]]
+        wc = self.weighted_value_cosines(query, weights)
+        out = wc[0][self.codes[:, 0]]
+        for j in range(1, 4):
+            out = out + wc[j][self.codes[:, j]]
         return out
 
     def build_index(self) -> None:
-        """Distinct states (concatenated field vectors) and distinct (task, state) pairs."""
+        """The distinct (task, state) pairs, sorted by task, with a representative state row each."""
         c = self.codes
-        key = ((c[:, 0] * _SIZES[1] + c[:, 1]) * _SIZES[2] + c[:, 2]) * _SIZES[3] + c[:, 3]
-        n_combo = int(np.prod(_SIZES))
-        task_of = np.repeat(np.arange(len(self.task_starts)), np.diff(np.append(self.task_starts, self.n_states)))
-        pair_key, pair_first = np.unique(task_of * n_combo + key, return_index=True)
-        pair_task = pair_key // n_combo
-        uniq_key, pair_uid = np.unique(pair_key % n_combo, return_inverse=True)
-        uc = np.stack(np.unravel_index(uniq_key, _SIZES), axis=1)
-        mat = np.concatenate([self.tables[f][uc[:, j]] for j, f in enumerate(SCORED_FIELDS)], axis=1)
-        starts = np.searchsorted(pair_task, np.arange(len(self.task_starts)))
-        self._index = (np.ascontiguousarray(mat, dtype=np.float32), pair_uid.astype(np.int64), pair_first, starts)
+        key = np.ravel_multi_index(tuple(c.T), _SIZES)
+        counts = np.diff(np.append(self.task_starts, self.n_states))
+        task_of = np.repeat(np.arange(len(self.task_starts)), counts)
+        pair_key, pair_first = np.unique(task_of * _N_COMBOS + key, return_index=True)
+        starts = np.searchsorted(pair_key // _N_COMBOS, np.arange(len(self.task_starts)))
+        ends = np.append(starts[1:], len(pair_key))
+        self._index = (pair_key % _N_COMBOS, pair_first, starts, ends)
 
-    def index_scores(self, query: ProceduralState, weights: Sequence[float], block: int = 65536):
-        """Inner-product scores of the distinct states against ``concat_f(w_f E(q_f))``.
+    def combo_scores(self, query: ProceduralState, weights: Sequence[float]) -> np.ndarray:
+        """``<concat_f(w_f E(q_f)), concat_f(E(z_f))>`` for every possible state z, flat, SCHEMA order.
 
-        Returns (pair scores, their representative state rows, per-task starts into the pairs).
+        Each ``E(z_f)`` is one of the field's cached value vectors, so the inner product
+        factorises into per-field value cosines, summed by broadcasting (as :meth:`state_scores`
+        sums them, so both paths give bit-identical scores).
         """
+        a, o, e, p = self.weighted_value_cosines(query, weights)
+        return (a[:, None, None, None] + o[None, :, None, None] + e[None, None, :, None] + p[None, None, None, :]).ravel()
+
+    def index_scores(self, query: ProceduralState, weights: Sequence[float]):
+        """(scores of the distinct pairs, their representative state rows, per-task starts)."""
         if self._index is None:
             self.build_index()
-        mat, pair_uid, pair_first, starts = self._index
-        qv = np.concatenate([np.float32(w) * v for w, v in zip(weights, self._query_vectors(query))])
-        su = np.empty(mat.shape[0], dtype=np.float64)
-        for lo in range(0, mat.shape[0], block):
-            su[lo : lo + block] = mat[lo : lo + block] @ qv
-        return su[pair_uid], pair_first, starts
+        pair_combo, pair_first, starts, ends = self._index
+        return self.combo_scores(query, weights)[pair_combo], pair_first, starts, ends
 
     def search(self, query: ProceduralState, weights: Sequence[float], k: int, method: str = "exact"):
         """Top-k tasks: (task indices best first, their scores, their best-matching state rows)."""
@@ -319,14 +331,13 @@ class ProceduralIndex:
         k = check_k(k, n_tasks)
         if method == "exact":
             rows = self.state_scores(query, weights)
-            rep, starts = None, self.task_starts
+            rep, starts, ends = None, self.task_starts, self.task_ends
         elif method == "index":
-            rows, rep, starts = self.index_scores(query, weights)
+            rows, rep, starts, ends = self.index_scores(query, weights)
         else:
             raise RetrievalError(f"method must be 'auto', 'exact' or 'index', got {method!r}")
         scores = task_scores(rows, starts)
         best = top_k(scores, k)
-        ends = np.append(starts[1:], len(rows))
         best_rows = []
         for t in best:
             local = starts[t] + int(np.argmax(rows[starts[t] : ends[t]]))

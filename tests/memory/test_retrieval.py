@@ -78,6 +78,9 @@ def test_min_score_falls_back_to_nothing(small_bank):
 def test_top_k_is_deterministic_on_ties():
     assert top_k(np.array([0.5, 0.5, 0.5, 0.1]), 2).tolist() == [0, 1]
     assert top_k(np.array([0.1, 0.9]), 2).tolist() == [1, 0]
+    assert top_k(np.zeros(5000), 3).tolist() == [0, 1, 2]  # the partition path
+    big = np.random.default_rng(0).integers(0, 50, size=5000) / 50.0
+    assert top_k(big, 40).tolist() == np.argsort(-big, kind="stable")[:40].tolist()
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -90,8 +93,8 @@ def test_index_path_returns_the_brute_force_top_k(seed):
         exact = bank.retrieve(q, k=5, method="exact")
         index = bank.retrieve(q, k=5, method="index")
         assert [r.task for r in exact] == [r.task for r in index]
-        assert np.allclose([r.score for r in exact], [r.score for r in index], atol=1e-5)
-        assert np.allclose([r.weight for r in exact], [r.weight for r in index], atol=1e-5)
+        assert [r.score for r in exact] == [r.score for r in index]  # bit for bit
+        assert [r.weight for r in exact] == [r.weight for r in index]
 
 
 def test_auto_uses_index_for_large_banks_and_agrees():
