@@ -77,6 +77,7 @@ def bench_retrieval(sizes, n_tasks, embedder, queries, rounds):
         for t in range(n_tasks):
             idx = rng.integers(len(pool), size=per_task)
             bank.add(f"task{t:02d}", [pool[i] for i in idx], tiny, lora_alpha=1)
+        bank.retrieve(qs[0], k=2, method="exact")  # embeds the field texts, gathers the codes
         t0 = time.perf_counter()
         bank.retrieve(qs[0], k=2, method="index")  # builds the index
         build = time.perf_counter() - t0

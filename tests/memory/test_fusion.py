@@ -198,3 +198,12 @@ def test_adapter_for_another_architecture():
                                                         "missing.lora_B.weight": torch.ones(16, 1)}, lora_alpha=1)})
     with pytest.raises(FusionError, match="mode must be"):
         attach(net, adapters_for(net), mode="lazy")
+
+
+def test_gradients_flow_through_the_fused_forward():
+    net = mlp()
+    handle = attach(net, adapters_for(net))
+    x = torch.randn(3, 16, requires_grad=True)
+    with handle.fused({"t0": 0.5, "t1": 0.5}):
+        net(x).sum().backward()
+    assert x.grad is not None and net[0].weight.grad.abs().sum() > 0
