@@ -87,7 +87,7 @@ class RetrievalConfig:
     min_score: float | None = None
     default_weights: tuple[float, float, float, float] = (0.35, 0.15, 0.15, 0.15)
     action_weights: Mapping[str, tuple[float, float, float, float]] = field(
-        default_factory=lambda: dict(_PAPER_ACTION_WEIGHTS)
+        default_factory=lambda: dict(_PAPER_ACTION_WEIGHTS), hash=False
     )
     index_min_states: int = 4096
     normalize_weights: bool = False

@@ -129,6 +129,16 @@ def decode_field(field: str, code: int) -> str:
     return values[int(code)]
 
 
+def _no_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """JSON object hook: a key given twice is an error (``json`` would keep the last silently)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise ProceduralStateError(f"key {key!r} appears twice; a procedural state has exactly the keys {list(FIELDS)}")
+        out[key] = value
+    return out
+
+
 _FENCE = re.compile(r"^\s*```(?:json|JSON)?\s*\n?(.*?)\n?\s*```\s*$", re.DOTALL)
 
 
@@ -215,7 +225,7 @@ class ProceduralState:
                 text = match.group(1)
             text = text.strip()
         try:
-            data = json.loads(text)
+            data = json.loads(text, object_pairs_hook=_no_repeated_keys)
         except json.JSONDecodeError as exc:
             hint = " (pass lenient=True to strip a markdown fence)" if "```" in text else ""
             raise ProceduralStateError(f"the answer is not valid JSON: {exc}{hint}") from None

@@ -36,6 +36,7 @@ def test_strict_round_trip_and_public_names():
         (json.dumps({**GOOD, "entity_shape": 3}), "entity_shape=3"),
         (json.dumps([GOOD]), "must be a JSON object"),
         ("```json\n" + json.dumps(GOOD) + "\n```", "lenient=True"),
+        (json.dumps(GOOD)[:-1] + ', "action": "place"}', "key 'action' appears twice"),
     ],
 )
 def test_strict_parsing_rejects_with_named_reason(text, needle):
