@@ -1,29 +1,59 @@
 """Procedural memory (VLA-Pro) and behavior prototypes (BehaviorVLA): schema, embedders, retrieval, fused LoRA.
 
-``import memory`` stays light: torch and numpy only; peft and sentence-transformers are imported
-when first needed.
+``import memory`` is light: only the schema is imported eagerly (the env suite reads it at
+import); the bank, fusion and embedders, and with them torch, peft and
+sentence-transformers, are imported on first attribute access (PEP 562).
 """
 
-from .bank import ProceduralMemoryBank
-from .embedders import Embedder, EmbeddingCache, ExactMatchEmbedder, FunctionEmbedder, MiniLMEmbedder, field_text
-from .errors import (
-    AdapterShapeError,
-    BankFormatError,
-    ChecksumError,
-    DuplicateTaskError,
-    EmbeddingError,
-    EmptyBankError,
-    FusionError,
-    MemoryBankError,
-    RetrievalError,
-    SchemaVersionError,
-    UnknownTaskError,
-)
-from .fusion import FusedLoRAHandle, attach, reference_merged_weights
-from .lora import LoRAAdapter, make_lora, save_adapter
-from .prototypes import PrototypeBank, PrototypeConfig, RetrievedPrototype
-from .retrieval import RetrievalConfig, RetrievedMemory
 from .schema import SCHEMA, SCHEMA_VERSION, ProceduralState, ProceduralStateError
+
+_LAZY = {
+    "ProceduralMemoryBank": "bank",
+    "Embedder": "embedders",
+    "EmbeddingCache": "embedders",
+    "ExactMatchEmbedder": "embedders",
+    "FunctionEmbedder": "embedders",
+    "MiniLMEmbedder": "embedders",
+    "field_text": "embedders",
+    "AdapterShapeError": "errors",
+    "BankFormatError": "errors",
+    "ChecksumError": "errors",
+    "DuplicateTaskError": "errors",
+    "EmbeddingError": "errors",
+    "EmptyBankError": "errors",
+    "FusionError": "errors",
+    "MemoryBankError": "errors",
+    "RetrievalError": "errors",
+    "SchemaVersionError": "errors",
+    "UnknownTaskError": "errors",
+    "FusedLoRAHandle": "fusion",
+    "attach": "fusion",
+    "reference_merged_weights": "fusion",
+    "LoRAAdapter": "lora",
+    "make_lora": "lora",
+    "save_adapter": "lora",
+    "PrototypeBank": "prototypes",
+    "PrototypeConfig": "prototypes",
+    "RetrievedPrototype": "prototypes",
+    "RetrievalConfig": "retrieval",
+    "RetrievedMemory": "retrieval",
+}
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'memory' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "ProceduralState",
