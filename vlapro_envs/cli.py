@@ -98,6 +98,36 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     return 0 if info["success"] or not args.expert else 1
 
 
+def _cmd_demos(args: argparse.Namespace) -> int:
+    """Record scripted-expert demonstrations as Minari datasets (resumable: rerun to continue)."""
+    import time
+
+    from vlapro_envs.demos import DemosError, default_root, record_split
+
+    tasks = [t for t in args.tasks.split(",") if t] if args.tasks else None
+    root = args.root if args.root is not None else default_root()
+    t0 = time.perf_counter()
+    try:
+        summaries = record_split(
+            args.split, args.episodes, root, seed=args.seed, keep_failures=args.keep_failures,
+            pixels=args.pixels, overwrite=args.overwrite, tasks=tasks, jpeg=args.jpeg,
+        )
+    except KeyboardInterrupt:
+        print("vlapro: interrupted; rerun the same command to continue from the finished episodes", file=sys.stderr)
+        return 130
+    except (DemosError, OSError) as exc:
+        print(f"vlapro: error: {exc}", file=sys.stderr)
+        return 2
+    print("| task | dataset | episodes | failed seeds | env steps | MB | s |\n|---|---|---|---|---|---|---|")
+    for s in summaries:
+        note = " (existing, same parameters: kept; --overwrite re-records)" if s.skipped_existing else ""
+        print(f"| {s.task} | {s.dataset_id}{note} | {s.episodes} | {len(s.failed_seeds)} | {s.env_steps} "
+              f"| {s.size_bytes / 1e6:.2f} | {s.wall_s:.1f} |")
+    total = sum(s.size_bytes for s in summaries) / 1e6
+    print(f"\n{len(summaries)} datasets under {root} ({total:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vlapro", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -121,6 +151,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--continue-after-success", action="store_true")
     p.set_defaults(fn=_cmd_rollout)
+    p = sub.add_parser("demos", help="record scripted-expert demonstrations as Minari datasets (resumable)")
+    p.add_argument("--split", default="seen", choices=["seen", "unseen", "pretrain"])
+    p.add_argument("--episodes", type=int, default=50, help="successful episodes per task (default 50)")
+    p.add_argument("--tasks", help="comma-separated task names (default: every task of --split)")
+    p.add_argument("--root", help="datasets folder (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets)")
+    p.add_argument("--pixels", action="store_true", help="also record 224x224 frames (obs_mode=state+pixels)")
+    p.add_argument("--jpeg", action="store_true", help="store frames JPEG-encoded (lossy, smaller)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
+    p.add_argument("--keep-failures", action="store_true", help="also keep failed episodes (success=False)")
+    p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    p.set_defaults(fn=_cmd_demos)
     args = parser.parse_args(argv)
     import warnings
 
