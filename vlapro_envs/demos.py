@@ -423,15 +423,17 @@ def _episode_metadata(meta: dict[str, Any], rewards: np.ndarray) -> dict[str, An
 
 
 def _build_dataset(cfg: _Config, task: TaskSpec, staging: _Staging, metas: list[dict[str, Any]],
-                   metadata: dict[str, Any], final: Path) -> None:
-    """Write the Minari dataset into a folder beside ``final``, then rename it into place."""
+                   metadata: dict[str, Any], final: Path, env: Any = None) -> None:
+    """Write the Minari dataset into a folder beside ``final``, then rename it into place.
+
+    ``env``: the (closed) recording env, for its spec and spaces; ``None`` builds one.
+    """
     from minari.dataset.minari_storage import MinariStorage
 
-    env = _make_env(cfg)
-    try:
-        spec, obs_space, act_space = env.spec, env.observation_space, env.action_space
-    finally:
+    if env is None:
+        env = _make_env(cfg)
         env.close()
+    spec, obs_space, act_space = env.spec, env.observation_space, env.action_space
     final.parent.mkdir(parents=True, exist_ok=True)
     building = Path(tempfile.mkdtemp(prefix=f".{final.name}.building-", dir=final.parent))
     try:
@@ -627,7 +629,7 @@ def record_demos(
         seeds = [m["seed"] for m in kept]
         skipped = [] if cfg.keep_failures else failed
         metadata = _dataset_metadata(cfg, spec, n, seeds, failed, skipped, attempts, steps)
-        _build_dataset(cfg, spec, staging, kept, metadata, final)
+        _build_dataset(cfg, spec, staging, kept, metadata, final, env)
     shutil.rmtree(staging.path, ignore_errors=True)
     return RecordSummary(
         task=spec.name, dataset_id=dataset_id(spec.name), path=final, episodes=len(kept),
