@@ -85,6 +85,8 @@ class MetaWorldExpert(Expert):
     def __init__(self, task: str, metaworld_env: str) -> None:
         from metaworld.policies import ENV_POLICY_MAP
 
+        if metaworld_env not in ENV_POLICY_MAP:
+            raise KeyError(f"no scripted expert for task {task!r}: Meta-World has no policy for {metaworld_env!r}")
         self._policy = ENV_POLICY_MAP[metaworld_env]()
         super().__init__(task)
 
@@ -107,7 +109,7 @@ def _action(delta: np.ndarray, grip: float) -> np.ndarray:
 class _Obs:
     """Named views of one 39-dim observation."""
 
-    __slots__ = ("hand", "grip", "obj", "quat", "obj2", "prev_hand", "prev_obj", "goal")
+    __slots__ = ("hand", "grip", "obj", "quat", "obj2", "prev_hand", "prev_grip", "prev_obj", "goal")
 
     def __init__(self, o: np.ndarray) -> None:
         self.hand = o[0:3]
@@ -116,6 +118,7 @@ class _Obs:
         self.quat = o[7:11]
         self.obj2 = o[11:14]
         self.prev_hand = o[18:21]
+        self.prev_grip = float(o[21])
         self.prev_obj = o[22:25]
         self.goal = o[36:39]
 
@@ -138,7 +141,7 @@ class _GraspCarry(Expert):
     hover = 0.12  # approach height above the grasp point
     xy_tol = 0.012  # approach -> descend
     z_tol = 0.008  # descend -> close
-    close_steps = 12
+    close_steps = 8  # at least; then until the fingers stop closing
     lost_tol = 0.03  # object farther than this from where the grasp held it: lost
     carry_gain = 12.0
     release_steps = 8
@@ -164,12 +167,13 @@ class _GraspCarry(Expert):
         self.count += 1
         gp = self._grasp_point(ob)
         if self.phase == "settle":
-            if ob.obj_speed < 5e-4 or self.count > 40:
+            if (self.count > 2 and ob.obj_speed < 5e-4) or self.count > 40:  # reset's obs has speed 0
                 self._set("approach")
             else:
                 return _action(np.zeros(3), _OPEN)
         if self.phase == "release":
             if self.count > self.release_steps:
+                self.mem.clear()
                 self._set("approach")
             else:
                 return _action(np.array([0.0, 0.0, 0.5]), _OPEN)
@@ -188,8 +192,9 @@ class _GraspCarry(Expert):
                 return _action(_toward(ob.hand, gp), _OPEN)
             self._set("close")
         if self.phase == "close":
-            if self.count <= self.close_steps:
-                return _action(_toward(ob.hand, np.array([*gp[:2], ob.hand[2]]), p=10.0) * 0, _CLOSE)
+            closing = abs(ob.grip - ob.prev_grip) > 2e-3
+            if self.count <= self.close_steps or (closing and self.count <= 3 * self.close_steps):
+                return _action(np.zeros(3), _CLOSE)
             self.hold = ob.obj - ob.hand
             self._set("carry")
         # carry
@@ -224,8 +229,166 @@ class BoxCloseExpert(_GraspCarry):
         return ob.goal.copy()
 
 
+class DisassembleExpert(_GraspCarry):
+    """disassemble: grasp the wrench's handle with the fingers open all the way down, lift it off.
+
+    Meta-World's policy aims 2 cm behind the handle's centre in x and starts closing the
+    fingers 7 cm above it. On seeds where the wrench starts turned (its handle 55 degrees or
+    more off the x axis) that puts a finger on the handle's edge: the hand stops 7 cm up and the grasp
+    slips (6/50 seeds). Here the fingers stay open down to the handle's centre.
+    """
+
+    grasp_offset = np.array([0.0, 0.0, 0.01])
+    hover = 0.1
+
+    def _carry_target(self, ob: _Obs) -> np.ndarray:
+        return np.array([*ob.obj[:2], ob.goal[2] + 0.06])
+
+
+def _rotate(quat_xyzw: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``v`` rotated by a unit quaternion in SciPy's order (x, y, z, w).
+
+    Meta-World's observation uses that order where it builds the quaternion with SciPy
+    (peg-insert-side), MuJoCo's (w, x, y, z) where it copies ``xquat``: check per env.
+    """
+    x, y, z, w = quat_xyzw / (np.linalg.norm(quat_xyzw) or 1.0)
+    r = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+    return r @ v
+
+
+class PegInsertSideExpert(_GraspCarry):
+    """peg-insert-side: grasp the peg, lift it, align its head with the hole, push it in.
+
+    Steers the peg's head (from the observed grasp point and quaternion; the head is 13 cm
+    from the grasp point along the peg) rather than the hand. Meta-World's policy re-grasps
+    whenever the hand is 2.5 cm above the peg, which the peg sagging in the grip triggers
+    mid-carry: the hand then pushes the held peg down onto the table (6/50 seeds).
+    """
+
+    grasp_offset = np.zeros(3)
+    hover = 0.1
+    xy_tol = 0.015
+    _HEAD = np.array([-0.13, 0.0, -0.01])  # pegHead - pegGrasp in the peg's frame
+
+    def _carry_target(self, ob: _Obs) -> np.ndarray:
+        head = ob.obj + _rotate(ob.quat, self._HEAD)
+        g = ob.goal
+        if not self.mem.get("lifted"):
+            if head[2] < g[2] - 0.02:
+                return ob.obj + np.array([0.0, 0.0, g[2] - head[2]])
+            self.mem["lifted"] = True
+        pre = np.array([g[0] + 0.12, g[1], g[2]])
+        if not self.mem.get("aligned"):
+            if np.linalg.norm(head - pre) > 0.01:
+                return ob.obj + (pre - head)
+            self.mem["aligned"] = True
+        into = np.array([g[0] - 0.05, g[1], g[2]])
+        return ob.obj + (into - head)
+
+
+class SweepIntoExpert(_GraspCarry):
+    """sweep-into: wait for the cube to land, grasp it, carry it just above the table to the hole.
+
+    The cube is dropped onto the table at reset; Meta-World's policy closes on it while it
+    falls, then pushes the tilted cube around with the hand stuck above it (4/50 seeds).
+    """
+
+    grasp_offset = np.array([-0.005, 0.0, 0.01])
+    hover = 0.1
+
+    def _carry_target(self, ob: _Obs) -> np.ndarray:
+        g = ob.goal
+        if np.linalg.norm(ob.obj[:2] - g[:2]) > 0.02:
+            return np.array([*g[:2], g[2] + 0.03])
+        return g.copy()
+
+
+class SoccerExpert(_GraspCarry):
+    """soccer: close the fingers around the ball and push it along the table into the goal.
+
+    The ball rolls almost without friction, so a ball struck by the hand keeps the direction of
+    the contact normal, which the fingers' flat faces and corners make very sensitive to the
+    hand's position (about 4 degrees per millimetre at a corner). Meta-World's policy strikes
+    it from a push point it reaches at ball height from anywhere, knocking the ball off line,
+    on some seeds out of the hand's reach (6/50 seeds). This expert instead comes down over
+    the ball with the fingers open, closes them on its sides, and moves it (still on the
+    table) in front of the goal's mouth, then in, to the back net; if the ball slips out of
+    the fingers it starts over.
+    """
+
+    grasp_offset = np.array([0.0, 0.0, 0.02])  # the hand can't go below ~4.6 cm; ball centre 2.6
+    hover = 0.08
+    xy_tol = 0.008
+
+    def _carry_target(self, ob: _Obs) -> np.ndarray:
+        # the goal is a box open toward -y: its mouth is 9 cm either side of the goal point
+        # (minus the ball's 2.6 cm radius), 6.35 cm in front of it; line up in x in front of it
+        (bx, by, bz), (gx, gy) = ob.obj, ob.goal[:2]
+        before_mouth = gy - 0.0635 - 0.026 - 0.012
+        if abs(bx - gx) > 0.03:
+            if by > before_mouth + 0.005 and abs(bx - gx) > 0.05:  # beside the goal: back out
+                return np.array([bx, before_mouth, bz])
+            return np.array([gx, min(by, before_mouth), bz])
+        return np.array([gx, gy - 0.03, bz])
+
+
+class ButtonPressWallExpert(Expert):
+    """button-press-wall: cross the wall high, come down between wall and button, press.
+
+    The wall is fixed (x 0..0.2, y 0.59..0.61, top at z 0.15); the button box moves with the
+    seed, its button's face (``obs[4:7]``) 4.6 to 9.6 cm behind the wall. Meta-World's policy
+    comes down 5 cm in front of the face, which for a button near the wall is on the wall's
+    top: the hand rests there (4/50 seeds). Here the closed fingers (3.7 cm deep in y) come
+    down in the gap, as far from the wall and the button as it allows, then push the button in.
+    """
+
+    WALL_X = (0.0, 0.2)
+    WALL_Y_MAX = 0.61
+    FINGERS_Y = (-0.0136, 0.0236)  # closed fingers' extent in y around the hand position
+    FINGERS_X = 0.016
+    HIGH = 0.3
+
+    def _reset(self) -> None:
+        self.phase = "over"
+
+    def _down_y(self, btn: np.ndarray) -> float:
+        preferred = btn[1] - self.FINGERS_Y[1] - 0.021
+        if not (self.WALL_X[0] - self.FINGERS_X - 0.005 < btn[0] < self.WALL_X[1] + self.FINGERS_X + 0.005):
+            return preferred
+        if preferred >= self.WALL_Y_MAX - self.FINGERS_Y[0] + 0.006:
+            return preferred
+        # midway in the gap between the wall's back face and the button's face
+        return 0.5 * (self.WALL_Y_MAX - self.FINGERS_Y[0] + btn[1] - self.FINGERS_Y[1])
+
+    def _act(self, o: np.ndarray) -> np.ndarray:
+        ob = _Obs(o)
+        hand, btn = ob.hand, ob.obj
+        spot = np.array([btn[0], self._down_y(btn)])
+        if self.phase == "over":
+            if np.linalg.norm(hand[:2] - spot) > 0.006:
+                if abs(hand[0] - btn[0]) > 0.02 and hand[1] < self.WALL_Y_MAX:
+                    return _action(_toward(hand, np.array([btn[0], hand[1], self.HIGH])), _CLOSE)
+                return _action(_toward(hand, np.array([*spot, self.HIGH])), _CLOSE)
+            self.phase = "down"
+        if self.phase == "down":
+            if abs(hand[2] - btn[2]) > 0.008:
+                return _action(_toward(hand, np.array([*spot, btn[2]])), _CLOSE)
+            self.phase = "press"
+        target = np.array([btn[0], btn[1] - self.FINGERS_Y[1] + 0.03, btn[2]])
+        return _action(_toward(hand, target, p=15.0), _CLOSE)
+
+
 IMPROVED: dict[str, Callable[[str], Expert]] = {
     "box-close": BoxCloseExpert,
+    "button-press-wall": ButtonPressWallExpert,
+    "disassemble": DisassembleExpert,
+    "peg-insert-side": PegInsertSideExpert,
+    "soccer": SoccerExpert,
+    "sweep-into": SweepIntoExpert,
 }
 """Tasks whose expert is defined here rather than Meta-World's, name -> factory."""
 

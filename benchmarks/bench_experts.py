@@ -1,0 +1,118 @@
+"""Success of every task's scripted expert (``vlapro_envs.experts.make_expert``) over seeds.
+
+    python benchmarks/bench_experts.py [--seeds 50] [--tasks a,b] [--workers 1]
+
+Each episode: ``env.reset(seed=s)`` for s in 0..N-1, at most 500 steps, success if
+``info["success"]`` holds at any step (the episode stops there). Also checks the stage trace
+invariant (stage starts at 0, moves by at most +1 per step, is the last stage at success).
+
+Writes ``benchmarks/results/experts.json`` (per task: successes, trials, seeds, mean steps to
+success, failed seeds, stage-trace violations) and ``experts.md``, atomically. With ``--tasks``
+the named tasks' entries replace theirs in an existing JSON and the others are kept (each entry
+records its own seeds). Prints the table; exits 1 if any task is under 95 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import (  # noqa: E402
+    MAX_STEPS, PASS_RATE, RESULTS, Job, environment, markdown_table, parse_seeds, pct, run_jobs,
+    seed_spec, write_json, write_text,
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=50, help="run seeds 0..N-1 (default 50)")
+    ap.add_argument("--seed-list", default=None, help="explicit seeds instead, e.g. 3,7,10-12")
+    ap.add_argument("--tasks", default=None, help="comma-separated task names (default: all)")
+    ap.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    ap.add_argument("--out", type=Path, default=RESULTS / "experts", help="output path without suffix")
+    ap.add_argument("--no-save", action="store_true", help="print only")
+    args = ap.parse_args(argv)
+
+    import vlapro_envs
+
+    names = [t.name for t in vlapro_envs.list_tasks()]
+    if args.tasks:
+        wanted = [n.strip() for n in args.tasks.split(",") if n.strip()]
+        names = [vlapro_envs.get_task(n).name for n in wanted]
+    seeds = parse_seeds(args.seeds, args.seed_list)
+
+    t0 = time.perf_counter()
+    jobs = [Job(n, n, seeds, args.max_steps) for n in names]
+    results = run_jobs(jobs, workers=args.workers, desc="experts")
+    wall = time.perf_counter() - t0
+
+    per_task = {}
+    for r in results:
+        s = r.summary()
+        per_task[r.job.env_task] = {k: s[k] for k in (
+            "successes", "trials", "success_rate", "seeds", "mean_steps_to_success", "failed_seeds",
+            "stage_trace_violations", "wall_s")}
+
+    json_path, md_path = args.out.with_suffix(".json"), args.out.with_suffix(".md")
+    merged = dict(per_task)
+    if args.tasks and json_path.exists() and not args.no_save:
+        old = json.loads(json_path.read_text()).get("tasks", {})
+        merged = {n: (per_task[n] if n in per_task else old[n]) for n in
+                  [t.name for t in vlapro_envs.list_tasks()] if n in per_task or n in old}
+
+    table = _table(per_task)
+    print(table)
+    below = [n for n, v in per_task.items() if v["success_rate"] < PASS_RATE]
+    bad_trace = [n for n, v in per_task.items() if v["stage_trace_violations"]]
+    tot_s = sum(v["successes"] for v in per_task.values())
+    tot_n = sum(v["trials"] for v in per_task.values())
+    print(f"\n{len(per_task)} tasks, {tot_s}/{tot_n} episodes successful, wall {wall:.0f} s"
+          f" ({args.workers} worker(s)); under {PASS_RATE:.0%}: {below or 'none'};"
+          f" stage-trace violations: {bad_trace or 'none'}")
+
+    if not args.no_save:
+        doc = {
+            "description": "Scripted expert success per task: env.reset(seed=s), <= max_steps steps, "
+                           "success = info['success'] at any step.",
+            "seeds": _seed_desc(merged),
+            "max_steps": args.max_steps,
+            "pass_rate": PASS_RATE,
+            "environment": environment(),
+            "last_run": {"tasks": list(per_task), "seeds": seed_spec(seeds), "wall_s": round(wall, 1),
+                         "workers": args.workers},
+            "tasks": merged,
+        }
+        write_json(json_path, doc)
+        m_below = [n for n, v in merged.items() if v["success_rate"] < PASS_RATE]
+        write_text(md_path, "# Scripted expert success\n\n"
+                   f"Seeds: {_seed_desc(merged)}; at most {args.max_steps} steps; success = "
+                   "`info[\"success\"]` at any step. Produced by `python benchmarks/bench_experts.py`.\n\n"
+                   + _table(merged) + f"\n\nUnder {PASS_RATE:.0%}: {', '.join(m_below) or 'none'}.\n")
+        print(f"wrote {json_path.relative_to(Path.cwd()) if json_path.is_relative_to(Path.cwd()) else json_path}"
+              f" and {md_path.name}")
+    return 1 if below else 0
+
+
+def _seed_desc(per_task: dict) -> str | list:
+    specs = {json.dumps(v["seeds"]) for v in per_task.values()}
+    return json.loads(specs.pop()) if len(specs) == 1 else "per task (see tasks.*.seeds)"
+
+
+def _table(per_task: dict) -> str:
+    rows = []
+    for name, v in per_task.items():
+        flag = "" if v["success_rate"] >= PASS_RATE else " ✗"
+        trace = "ok" if not v["stage_trace_violations"] else f"{len(v['stage_trace_violations'])} bad"
+        rows.append((name, f"{v['successes']}/{v['trials']}", pct(v["successes"], v["trials"]) + flag,
+                     v["mean_steps_to_success"], trace))
+    return markdown_table(("task", "successes", "rate", "mean steps to success", "stage trace"), rows)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
