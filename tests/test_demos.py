@@ -144,6 +144,28 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path, monkeypatch, r
         assert (x.seed, x.instruction, x.procedural_states) == (y.seed, y.instruction, y.procedural_states)
 
 
+def test_torn_staging_file_is_rerun(tmp_path, monkeypatch, recorded):
+    calls = {"n": 0}
+    real = demos._run_episode
+
+    def counting(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(demos, "_run_episode", counting)
+    with pytest.raises(KeyboardInterrupt):
+        record_demos(TASK, n_episodes=3, root=tmp_path, progress=False)
+    monkeypatch.setattr(demos, "_run_episode", real)
+    staging = demos._staging_path(TASK, tmp_path)
+    (staging / "seed_000000001.npz").write_bytes(b"not a zip file")  # e.g. a power cut mid-write
+    s = record_demos(TASK, n_episodes=3, root=tmp_path, progress=False)
+    assert s.resumed_episodes == 1
+    for x, y in zip(load_demos(TASK, root=tmp_path), load_demos(TASK, root=recorded[0]), strict=True):
+        np.testing.assert_array_equal(x.observations, y.observations)
+
+
 def test_staging_with_other_parameters_is_refused(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise KeyboardInterrupt

@@ -663,7 +663,7 @@ def record_split(
     max_episode_steps: int = MAX_EPISODE_STEPS,
     max_attempts: int | None = None,
 ) -> list[RecordSummary]:
-    """:func:`record_demos` for every task of ``split`` (or only ``tasks``), one bar over all.
+    """:func:`record_demos` for every task of ``split`` (or exactly ``tasks``, any split), one bar over all.
 
     Resuming a split: a task whose dataset already exists *with exactly these parameters* is
     complete and is skipped (``skipped_existing=True``), so rerunning an interrupted split run
@@ -706,7 +706,7 @@ def record_split(
     if progress and todo:
         from tqdm import tqdm
 
-        bar_cm = tqdm(total=n * len(todo), desc=f"{split} demos", unit="ep", dynamic_ncols=True, file=sys.stderr)
+        bar_cm = tqdm(total=n * len(todo), desc="demos" if tasks is not None else f"{split} demos", unit="ep", dynamic_ncols=True, file=sys.stderr)
     with bar_cm as bar:
         for name in todo:
             if bar is not None:
