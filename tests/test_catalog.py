@@ -10,12 +10,14 @@ from vlapro_envs import get_task, list_families, list_tasks
 from vlapro_envs.catalog import CatalogError, _parse_task, _validate
 
 
-def test_every_metaworld_v3_task_once():
+def test_every_metaworld_v3_task_once_plus_variants():
     from metaworld.env_dict import ENV_CLS_MAP
 
-    tasks = list_tasks()
-    assert sorted(t.metaworld_env for t in tasks) == sorted(ENV_CLS_MAP)
-    assert len({t.name for t in tasks}) == 50
+    from vlapro_envs.variants import VARIANTS
+
+    stock = [t for t in list_tasks() if not t.variant_of]
+    assert sorted(t.metaworld_env for t in stock) == sorted(ENV_CLS_MAP)
+    assert sorted(t.metaworld_env for t in list_tasks() if t.variant_of) == sorted(VARIANTS)
 
 
 def test_schema_keeps_paper_values_and_is_versioned():

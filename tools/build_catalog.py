@@ -13,6 +13,10 @@ def pick(obj, o, p, dz=0.01): return st(f"pick up the {obj}", "pick", o, V, p, [
 
 T = {}
 RATIONALE = {
+ "block-place-behind": "Dominant-bias test (like VLA-Pro's place_bell_behind): seven seen tasks place onto/into their goal; only pick-place-behind places behind the marker.",
+ "block-place-left": "Dominant-bias test: the seen set places onto the marker; only pick-place-left places to its left, and the block is a new entity.",
+ "block-place-right": "Dominant-bias test: the seen set places onto the marker; only pick-place-right places to its right, and the block is a new entity.",
+ "block-push-behind": "Dominant-bias test: seen pushes end on the goal (push, block-push); only push-behind pushes a tabletop object past the marker.",
  "button-press-wall": "Same horizontal button press as button-press, but a wall forces a first reach-over stage no seen task has.",
  "handle-press-side": "handle-press's vertical press, on a handle turned sideways: the press point moves from the front to the end.",
  "door-lock": "A vertical press like handle-press, on a lever instead of a handle: tests transfer across entity shape.",
@@ -33,9 +37,10 @@ RATIONALE = {
 }
 
 
-def task(name, family, split, instruction, stages, source=None, env=None):
+def task(name, family, split, instruction, stages, source=None, env=None, variant_of=None, biased=False):
     T[name] = dict(name=name, env=env or f"{name}-v3", family=family, split=split, source_task=source,
-                   rationale=RATIONALE.get(name), instruction=instruction, stages=stages)
+                   variant_of=variant_of, biased=biased, rationale=RATIONALE.get(name),
+                   instruction=instruction, stages=stages)
 
 # --- press ------------------------------------------------------------------------------
 task("button-press-topdown", "press", "seen", "Press the button down from above.",
@@ -168,6 +173,37 @@ task("hammer", "tool", "pretrain", "Pick up the hammer and hammer the nail in.",
      [pick("hammer", "handle", "end"), st("hit the nail with the hammer", "push", "other", H, "end", SUCC)])
 task("stick-push", "tool", "pretrain", "Use the stick to push the thermos to the goal.",
      [pick("stick", "stick", "end"), st("push the thermos with the stick", "push", "upright_cylindrical", H, "back", SUCC)])
+
+# --- procedural variants (vlapro_envs/variants.py): one field changed ---------------------------
+CYL, BOX = "upright_cylindrical", "cuboid"
+def place_rel(obj, o, where, p):
+    return st(f"place the {obj} {where} the marker", "place", o, V, p, SUCC)
+def push_rel(obj, o, where, p):
+    return st(f"push the {obj} {where} the marker", "push", o, V, p, SUCC)
+task("pick-place-behind", "relational", "seen", "Pick up the puck and place it behind the blue marker.",
+     [pick("puck", CYL, "center"), place_rel("puck", CYL, "behind", "back")], variant_of="pick-place")
+task("pick-place-left", "relational", "seen", "Pick up the puck and place it to the left of the blue marker.",
+     [pick("puck", CYL, "center"), place_rel("puck", CYL, "left of", "left")], variant_of="pick-place")
+task("pick-place-right", "relational", "seen", "Pick up the puck and place it to the right of the blue marker.",
+     [pick("puck", CYL, "center"), place_rel("puck", CYL, "right of", "right")], variant_of="pick-place")
+task("push-behind", "relational", "seen", "Push the puck past the blue marker so it stops behind it.",
+     [reach("puck", CYL, V, "center", 0.03), push_rel("puck", CYL, "behind", "back")], variant_of="push")
+task("block-place", "relational", "seen", "Pick up the block and place it on the blue marker.",
+     [pick("block", BOX, "center"), st("place the block on the marker", "place", BOX, V, "center", SUCC)], variant_of="pick-place")
+task("block-push", "relational", "seen", "Push the block onto the blue marker.",
+     [reach("block", BOX, V, "center", 0.03), st("push the block onto the marker", "push", BOX, V, "center", SUCC)], variant_of="push")
+task("block-place-behind", "relational", "unseen", "Pick up the block and set it down behind the blue marker.",
+     [pick("block", BOX, "center"), place_rel("block", BOX, "behind", "back")], source="pick-place-behind",
+     variant_of="block-place", biased=True)
+task("block-place-left", "relational", "unseen", "Pick up the block and set it down left of the blue marker.",
+     [pick("block", BOX, "center"), place_rel("block", BOX, "left of", "left")], source="pick-place-left",
+     variant_of="block-place", biased=True)
+task("block-place-right", "relational", "unseen", "Pick up the block and set it down right of the blue marker.",
+     [pick("block", BOX, "center"), place_rel("block", BOX, "right of", "right")], source="pick-place-right",
+     variant_of="block-place", biased=True)
+task("block-push-behind", "relational", "unseen", "Slide the block past the blue marker so it stops behind it.",
+     [reach("block", BOX, V, "center", 0.03), push_rel("block", BOX, "behind", "back")], source="push-behind",
+     variant_of="block-push", biased=True)
 
 out = pathlib.Path(__file__).resolve().parents[1] / "vlapro_envs" / "data" / "tasks.json"
 tasks = [T[name] for name in sorted(T)]

@@ -61,6 +61,11 @@ class TaskSpec:
     source_task: str | None = None
     rationale: str | None = None
     """For an unseen task: why it is procedurally related to, and different from, its source."""
+    variant_of: str | None = None
+    """For a procedural variant (:mod:`vlapro_envs.variants`): the task it changes in one field."""
+    biased: bool = False
+    """An unseen task built so that one seen procedure dominates while exactly one seen task (its
+    source) holds the procedure it needs (like VLA-Pro table 4's ``place_bell_behind``)."""
 
     @property
     def env_id(self) -> str:
@@ -80,6 +85,8 @@ class TaskSpec:
             "split": self.split,
             "source_task": self.source_task,
             "rationale": self.rationale,
+            "variant_of": self.variant_of,
+            "biased": self.biased,
             "instruction": self.instruction,
             "instructions": list(self.instructions),
             "procedural_states": [s.to_dict() for s in self.procedural_states],
@@ -117,12 +124,50 @@ def _parse_task(raw: dict[str, Any], paraphrases: dict[str, list[str]]) -> TaskS
         stage_tests=tuple(tests),
         source_task=raw.get("source_task"),
         rationale=raw.get("rationale"),
+        variant_of=raw.get("variant_of"),
+        biased=bool(raw.get("biased", False)),
     )
+
+
+def changed_fields(a: TaskSpec, b: TaskSpec) -> set[tuple[int, str]]:
+    """``(stage, field)`` pairs where the two tasks' ``D_i`` differ (same stage count assumed)."""
+    out = set()
+    for m, (za, zb) in enumerate(zip(a.procedural_states, b.procedural_states)):
+        for field, va, vb in zip(("action", "entity_shape", "ee_orientation", "target_point"), za.key(), zb.key()):
+            if va != vb:
+                out.add((m, field))
+    return out
+
+
+def needed_stage(task: TaskSpec, seen: list[TaskSpec]) -> ProceduralState | None:
+    """The first stage of ``task`` whose ``(action, ee_orientation, target_point)`` no seen task
+    but at most one holds in some stage; ``None`` if every stage is common. Used for biased splits."""
+    for z in task.procedural_states:
+        holders = [s for s in seen if any(_procedure(y) == _procedure(z) for y in s.procedural_states)]
+        if len(holders) <= 1:
+            return z
+    return None
+
+
+def _procedure(z: ProceduralState) -> tuple[str, str, str]:
+    return (z.action, z.ee_orientation, z.target_point)
 
 
 def _validate(tasks: dict[str, TaskSpec]) -> None:
     seen = [t for t in tasks.values() if t.split == "seen"]
     for t in tasks.values():
+        if t.variant_of is not None:
+            base = tasks.get(t.variant_of)
+            if base is None or base.num_stages != t.num_stages:
+                raise CatalogError(f"variant {t.name!r}: variant_of {t.variant_of!r} is unknown or has another stage count")
+            fields = {f for _, f in changed_fields(t, base)}
+            if len(fields) != 1:
+                raise CatalogError(f"variant {t.name!r} must differ from {base.name!r} in exactly one field, differs in {sorted(fields)}")
+        if t.biased:
+            z = needed_stage(t, seen)
+            holders = [s.name for s in seen if z is not None and any(_procedure(y) == _procedure(z) for y in s.procedural_states)]
+            if holders != [t.source_task]:
+                raise CatalogError(f"biased task {t.name!r}: its needed procedure must be held by exactly its source, held by {holders}")
         if t.split == "unseen":
             src = tasks.get(t.source_task or "")
             if not t.rationale:

@@ -98,6 +98,8 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
     ) -> None:
         from metaworld.env_dict import ENV_CLS_MAP
 
+        from .variants import VARIANT_ENVS
+
         self.task = get_task(task)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
@@ -109,7 +111,8 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         mw_kwargs: dict[str, Any] = {"width": int(width), "height": int(height)}
         if render_mode == "human":
             mw_kwargs.update(render_mode="human", camera_name=camera_name)
-        mw = ENV_CLS_MAP[self.task.metaworld_env](**mw_kwargs)
+        mw_cls = ENV_CLS_MAP.get(self.task.metaworld_env) or VARIANT_ENVS[self.task.metaworld_env]
+        mw = mw_cls(**mw_kwargs)
         mw._partially_observable = False  # goal position in obs[36:39]
         mw.__dict__.pop("sawyer_observation_space", None)
         mw._set_task_called = True

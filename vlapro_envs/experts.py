@@ -29,7 +29,7 @@ import numpy as np
 
 from .catalog import get_task
 
-__all__ = ["make_expert", "Expert", "MetaWorldExpert", "IMPROVED"]
+__all__ = ["make_expert", "Expert", "MetaWorldExpert", "RelativeTargetExpert", "IMPROVED"]
 
 _OPEN, _CLOSE = -1.0, 1.0
 
@@ -393,12 +393,41 @@ IMPROVED: dict[str, Callable[[str], Expert]] = {
 """Tasks whose expert is defined here rather than Meta-World's, name -> factory."""
 
 
+class RelativeTargetExpert(Expert):
+    """Expert of a procedural variant (:mod:`vlapro_envs.variants`): the base task's expert,
+    aimed at ``marker + offset`` instead of the marker it observes.
+
+    The offset is the task knowledge the instruction gives (behind / left of / right of the
+    marker); the expert still reads nothing but the observation.
+    """
+
+    def __init__(self, task: str, base: Expert, offset: np.ndarray) -> None:
+        self._base = base
+        self._offset = np.asarray(offset, dtype=np.float64)
+        super().__init__(task)
+
+    def reset(self) -> None:
+        super().reset()
+        self._base.reset()
+
+    def _act(self, o: np.ndarray) -> np.ndarray:
+        o = o.copy()
+        o[36:39] += self._offset
+        return self._base(o)
+
+
 def make_expert(task_name: str) -> Expert:
     """A fresh scripted expert of ``task_name``: a callable from the state observation to an action.
 
     Also accepts the env id ``VLAPro/<task>-v0``. See the module docstring for state and reset.
     """
+    from .variants import VARIANTS
+
     task = get_task(task_name)
+    variant = VARIANTS.get(task.metaworld_env)
+    if variant is not None:
+        base = make_expert(variant.base.removesuffix("-v3"))
+        return RelativeTargetExpert(task.name, base, variant.offset)
     factory = IMPROVED.get(task.name)
     if factory is not None:
         return factory(task.name)
