@@ -45,6 +45,7 @@ class Job:
     policy_task: str  # whose expert acts
     seeds: list[int]
     max_steps: int = MAX_STEPS
+    metaworld: bool = False  # Meta-World's own policy instead of make_expert's
 
 
 @dataclass
@@ -135,12 +136,16 @@ def run_job(job: Job, on_episode: Callable[[Episode], None] | None = None) -> Jo
     import gymnasium as gym
 
     import vlapro_envs  # noqa: F401  (registers the ids)
-    from vlapro_envs.experts import make_expert
+    from vlapro_envs.experts import MetaWorldExpert, make_expert
 
     t0 = time.perf_counter()
     task = vlapro_envs.get_task(job.env_task)
     env = gym.make(task.env_id, max_episode_steps=job.max_steps)
-    policy = make_expert(job.policy_task)
+    if job.metaworld:
+        source = vlapro_envs.get_task(job.policy_task)
+        policy = MetaWorldExpert(source.name, source.metaworld_env)
+    else:
+        policy = make_expert(job.policy_task)
     res = JobResult(job)
     try:
         for seed in job.seeds:
@@ -173,13 +178,14 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, desc: str = "episodes") -> l
                     results.append(res)
                     bar.set_postfix_str(_label(res.job))
                     bar.update(res.trials)
-    key = {(j.env_task, j.policy_task): i for i, j in enumerate(jobs)}  # back to the jobs' order
-    results.sort(key=lambda r: key[(r.job.env_task, r.job.policy_task)])
+    key = {(j.env_task, j.policy_task, j.metaworld): i for i, j in enumerate(jobs)}  # back to the jobs' order
+    results.sort(key=lambda r: key[(r.job.env_task, r.job.policy_task, r.job.metaworld)])
     return results
 
 
 def _label(job: Job) -> str:
-    return job.env_task if job.env_task == job.policy_task else f"{job.policy_task}->{job.env_task}"
+    label = job.env_task if job.env_task == job.policy_task else f"{job.policy_task}->{job.env_task}"
+    return label + (" (Meta-World)" if job.metaworld else "")
 
 
 def _atomic_write(path: Path, data: str) -> None:

@@ -6,8 +6,13 @@ Each episode: ``env.reset(seed=s)`` for s in 0..N-1, at most 500 steps, success 
 ``info["success"]`` holds at any step (the episode stops there). Also checks the stage trace
 invariant (stage starts at 0, moves by at most +1 per step, is the last stage at success).
 
-Writes ``benchmarks/results/experts.json`` (per task: successes, trials, seeds, mean steps to
-success, failed seeds, stage-trace violations) and ``experts.md``, atomically. With ``--tasks``
+For the tasks with an expert of their own (``vlapro_envs.experts.IMPROVED``) it also runs
+Meta-World's scripted policy on the same seeds, as the before/after baseline (``--no-baseline``
+skips it).
+
+Writes ``benchmarks/results/experts.json`` (per task: expert kind, successes, trials, seeds,
+mean steps to success, failed seeds, stage-trace violations, Meta-World's policy's score) and
+``experts.md``, atomically. With ``--tasks``
 the named tasks' entries replace theirs in an existing JSON and the others are kept (each entry
 records its own seeds). Prints the table; exits 1 if any task is under 95 %.
 """
@@ -36,10 +41,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
     ap.add_argument("--out", type=Path, default=RESULTS / "experts", help="output path without suffix")
+    ap.add_argument("--no-baseline", action="store_true",
+                    help="skip running Meta-World's own policy on the tasks that have an expert of their own")
     ap.add_argument("--no-save", action="store_true", help="print only")
     args = ap.parse_args(argv)
 
     import vlapro_envs
+    from vlapro_envs.experts import IMPROVED
 
     names = [t.name for t in vlapro_envs.list_tasks()]
     if args.tasks:
@@ -49,15 +57,25 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     jobs = [Job(n, n, seeds, args.max_steps) for n in names]
+    if not args.no_baseline:
+        jobs += [Job(n, n, seeds, args.max_steps, metaworld=True) for n in names if n in IMPROVED]
     results = run_jobs(jobs, workers=args.workers, desc="experts")
     wall = time.perf_counter() - t0
 
-    per_task = {}
+    per_task: dict[str, dict] = {}
     for r in results:
+        if r.job.metaworld:
+            continue
         s = r.summary()
-        per_task[r.job.env_task] = {k: s[k] for k in (
+        per_task[r.job.env_task] = {"expert": "own" if r.job.env_task in IMPROVED else "Meta-World"}
+        per_task[r.job.env_task].update({k: s[k] for k in (
             "successes", "trials", "success_rate", "seeds", "mean_steps_to_success", "failed_seeds",
-            "stage_trace_violations", "wall_s")}
+            "stage_trace_violations", "wall_s")})
+    for r in results:
+        if r.job.metaworld:
+            s = r.summary()
+            per_task[r.job.env_task]["metaworld_policy"] = {k: s[k] for k in (
+                "successes", "trials", "success_rate", "mean_steps_to_success", "failed_seeds")}
 
     json_path, md_path = args.out.with_suffix(".json"), args.out.with_suffix(".md")
     merged = dict(per_task)
@@ -92,7 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         m_below = [n for n, v in merged.items() if v["success_rate"] < PASS_RATE]
         write_text(md_path, "# Scripted expert success\n\n"
                    f"Seeds: {_seed_desc(merged)}; at most {args.max_steps} steps; success = "
-                   "`info[\"success\"]` at any step. Produced by `python benchmarks/bench_experts.py`.\n\n"
+                   "`info[\"success\"]` at any step. Produced by `python benchmarks/bench_experts.py`. "
+                   "*expert*: `own` = a policy of `vlapro_envs/experts.py` (the tasks where Meta-World's "
+                   "policy, whose score is the last column, is under 95 %), else Meta-World's scripted "
+                   "policy.\n\n"
                    + _table(merged) + f"\n\nUnder {PASS_RATE:.0%}: {', '.join(m_below) or 'none'}.\n")
         print(f"wrote {json_path.relative_to(Path.cwd()) if json_path.is_relative_to(Path.cwd()) else json_path}"
               f" and {md_path.name}")
@@ -109,9 +130,12 @@ def _table(per_task: dict) -> str:
     for name, v in per_task.items():
         flag = "" if v["success_rate"] >= PASS_RATE else " ✗"
         trace = "ok" if not v["stage_trace_violations"] else f"{len(v['stage_trace_violations'])} bad"
-        rows.append((name, f"{v['successes']}/{v['trials']}", pct(v["successes"], v["trials"]) + flag,
-                     v["mean_steps_to_success"], trace))
-    return markdown_table(("task", "successes", "rate", "mean steps to success", "stage trace"), rows)
+        mw = v.get("metaworld_policy")
+        before = f"{mw['successes']}/{mw['trials']}" if mw else ""
+        rows.append((name, v.get("expert", ""), f"{v['successes']}/{v['trials']}",
+                     pct(v["successes"], v["trials"]) + flag, v["mean_steps_to_success"], trace, before))
+    return markdown_table(("task", "expert", "successes", "rate", "mean steps to success", "stage trace",
+                           "Meta-World's policy"), rows)
 
 
 if __name__ == "__main__":
