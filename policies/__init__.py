@@ -1,9 +1,54 @@
 """Torch policies and the data they train on; importing the package loads numpy only.
 
-So far: :mod:`policies.data`, fixed-length training windows (action chunks) read from Minari
-demonstration datasets (``minari`` and ``torch`` load on first use).
+:mod:`policies.data`: fixed-length training windows (action chunks) read from Minari
+demonstration datasets (``minari`` and ``torch`` load on first use). :mod:`policies.base`: the
+base policy (state + instruction embedding -> action chunk), its checkpoints and runner;
+:mod:`policies.train`: VLA-Pro Algorithm 1's training loops (backbone, base LoRA, task LoRAs);
+:mod:`policies.extractors`: the procedural state extractors of VLA-Pro eq. 3 (oracle, VLM, learned).
+Their names are exported lazily (PEP 562), so ``import policies`` does not import torch.
 """
 
 from .data import DemoWindows, load_minari_episodes, make_windows
 
-__all__ = ["DemoWindows", "load_minari_episodes", "make_windows"]
+_LAZY = {
+    "PolicyConfig": "base",
+    "PolicyConfigError": "base",
+    "BasePolicy": "base",
+    "InstructionEncoder": "base",
+    "PolicyRunner": "base",
+    "save_policy": "base",
+    "load_policy": "base",
+    "TrainConfig": "train",
+    "LoRATrainConfig": "train",
+    "TrainResult": "train",
+    "TrainingError": "train",
+    "pretrain_backbone": "train",
+    "train_base_lora": "train",
+    "train_task_lora": "train",
+    "merge_adapter": "train",
+    "residual_memory": "train",
+    "ProceduralStateExtractor": "extractors",
+    "OracleExtractor": "extractors",
+    "VLMExtractor": "extractors",
+    "LearnedExtractor": "extractors",
+    "ExtractionError": "extractors",
+    "ExtractorFormatError": "extractors",
+}
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'policies' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
+
+__all__ = ["DemoWindows", "load_minari_episodes", "make_windows", *_LAZY]

@@ -1,0 +1,121 @@
+"""VLA-Pro Algorithm 1 end to end (vlapro_envs.pipeline): demos -> backbone -> LoRAs -> bank -> rollouts."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from memory import LoRAAdapter, ProceduralMemoryBank, attach
+from memory.embedders import ExactMatchEmbedder, FunctionEmbedder
+from policies.base import InstructionEncoder, PolicyConfig, PolicyRunner, load_policy
+from policies.train import LoRATrainConfig, TrainConfig
+from vlapro_envs import get_task
+from vlapro_envs.pipeline import PipelineConfig, PipelineError, build, evaluate, rollout_success
+
+
+def _hash_vec(text: str) -> np.ndarray:
+    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=384)
+
+
+HASH = FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash")
+
+
+def _tiny() -> PipelineConfig:
+    tc = dict(batch_size=32, progress=False, log_every=5)
+    return PipelineConfig(
+        seen_tasks=("reach", "push"), pretrain_tasks=("push-back",), episodes_seen=2, episodes_pretrain=2,
+        policy=PolicyConfig(hidden=(32, 32), language_dim=8),
+        pretrain=TrainConfig(steps=20, **tc),
+        base_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=15, lr=3e-3, **tc)),
+        task_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=10, lr=3e-3, instruction_dropout=0.5, **tc)),
+    )
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    return build(root, seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH, progress=False)
+
+
+def test_build_writes_every_artifact(built):
+    run = built.runs[0]
+    for key in ("backbone", "base_lora", "policy", "bank"):
+        assert run[key].is_dir(), key
+    for t in ("reach", "push"):
+        d = run["task_loras"] / t
+        assert (d / "adapter_config.json").is_file() and (d / "adapter_model.safetensors").is_file()
+        assert (d / "train_log.json").is_file()
+    summary = json.loads(built.summary_path.read_text())
+    stages = summary["stages"]["seed_0"]
+    assert set(stages["task_loras"]) == {"reach", "push"}
+    assert stages["pretrain"]["steps"] == 20 and len(stages["base_lora"]["losses"]) == 3
+    assert summary["config"]["seen_tasks"] == ["reach", "push"]
+    assert {r["task"] for r in summary["stages"]["demos"]["tasks"]} == {"reach", "push", "push-back"}
+    assert not list(built.root.rglob("*.pt")) and not list(built.root.rglob("*.pkl"))  # no pickle anywhere
+
+
+def test_bank_loads_and_attaches_to_the_policy(built):
+    run = built.runs[0]
+    policy = load_policy(run["policy"])
+    bank = ProceduralMemoryBank.load(run["bank"], module=policy)
+    assert bank.tasks == ["reach", "push"]
+    assert [z.key() for z in bank.states("push")] == [z.key() for z in get_task("push").procedural_states]
+    assert bank.retrieve(get_task("push").procedural_states[1], k=1)[0].task == "push"
+    obs, lang = torch.randn(3, 39), torch.randn(3, 384)
+    with torch.no_grad():
+        base = policy(obs, lang)
+        handle = attach(policy, bank)
+        with handle.fused({"push": 1.0}):
+            fused = policy(obs, lang)
+        assert torch.equal(policy(obs, lang), base)
+        # the bank's memory on the baseline == the paper's task LoRA on the backbone (eq. 6)
+        backbone = load_policy(run["backbone"])
+        ref = attach(backbone, {"push": LoRAAdapter.from_dir(run["task_loras"] / "push")})
+        with ref.fused({"push": 1.0}):
+            want = backbone(obs, lang)
+    torch.testing.assert_close(fused, want, rtol=1e-4, atol=1e-5)
+    handle.detach(), ref.detach()
+
+
+def test_rebuild_reuses_datasets_and_is_seeded(built, tmp_path):
+    again = build(built.root, seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH, progress=False)
+    assert not any(r["recorded"] for r in again.summary["stages"]["demos"]["tasks"])
+    a = LoRAAdapter.from_dir(again.runs[0]["task_loras"] / "reach").state_dict()
+    b = {k: v for k, v in LoRAAdapter.from_dir(built.runs[0]["task_loras"] / "reach").state_dict().items()}
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_rollout_success_with_and_without_a_memory(built):
+    run = built.runs[0]
+    policy = load_policy(run["policy"])
+    bank = ProceduralMemoryBank.load(run["bank"])
+    runner = PolicyRunner(policy, InstructionEncoder(HASH))
+    flags = rollout_success(runner, "reach", [0, 1], max_steps=16)
+    assert len(flags) == 2 and all(isinstance(f, bool) for f in flags)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    flags = rollout_success(runner, get_task("reach"), [0], adapter=bank.adapter("reach"), max_steps=16)
+    assert len(flags) == 1
+    assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())  # detached after
+    assert "forward" not in policy.head.__dict__
+    res = evaluate(runner, bank, seen=["push"], unseen=["soccer"], seeds=[0], ceiling=False, progress=False)
+    assert [r["memory"] for r in res["rows"]] == ["push", "push"]
+    with pytest.raises(PipelineError, match="lacks"):
+        evaluate(runner, bank, seen=[], unseen=["door-close"], seeds=[0], progress=False)
+    with pytest.raises(PipelineError, match="seeds"):
+        rollout_success(runner, "reach", 3)
+
+
+def test_config_errors_name_the_problem(tmp_path):
+    with pytest.raises(PipelineError, match="unknown task 'nope'"):
+        PipelineConfig(seen_tasks=("nope",)).resolved()
+    with pytest.raises(PipelineError, match="in the unseen split"):
+        PipelineConfig(seen_tasks=("soccer",)).resolved()
+    with pytest.raises(PipelineError, match="not among seen_tasks"):
+        PipelineConfig(seen_tasks=("push",), memory_tasks=("reach",)).resolved()
+    with pytest.raises(PipelineError, match="seeds"):
+        build(tmp_path, seeds=[], config=_tiny())
+    assert PipelineConfig.quick().resolved()[0][0] == "pick-place"

@@ -1,0 +1,509 @@
+"""VLA-Pro's Algorithm 1 end to end on the suite: demos -> backbone -> base LoRA -> task LoRAs -> bank.
+
+The top floor (it imports ``memory``, ``policies`` and the suite, lazily). :func:`build` does:
+
+1. record scripted-expert demonstrations (:func:`vlapro_envs.demos.record_split`) of the
+   pretrain and seen tasks, if missing (paper: 50 per seen task);
+2. :func:`policies.train.pretrain_backbone` on the pretrain split (the "pretrained VLA");
+3. :func:`policies.train.train_base_lora` on all seen tasks (Algorithm 1, lines 1-2: the
+   baseline), then :func:`policies.train.train_task_lora` per seen task (lines 3-5);
+4. a :class:`memory.ProceduralMemoryBank` of ``(D_i, dtheta_i)`` per seen task (line 6), with
+   the MiniLM embedder, saved under the run folder.
+
+The run-time policy is the baseline (backbone with ``dtheta_base`` merged, saved as
+``policy/``); the bank's adapters are the task LoRAs as residuals on it
+(:func:`policies.train.residual_memory`), so ``memory.attach(policy, bank)`` fuses exactly eq. 6
+on the backbone and an empty activation is the baseline. The task LoRAs themselves (on the
+backbone, the paper's ``dtheta_i``) are saved in peft's format under ``task_loras/<task>/``.
+
+How memories get something to add (DESIGN: a prototype's base fit every seen task and the
+source task's LoRA did not help on unseen ones). Two choices, both training recipes, not
+results: (a) the **base follows language loosely**: the instruction reaches the body through a
+32-feature projection and the base LoRA is trained with instruction dropout, at rank 8 across
+all seen tasks, so it leans toward the dominant procedure of a scene (put the object on the
+marker); (b) the **memory carries its procedure in its weights**: a task LoRA is fine-tuned
+with a higher instruction dropout, so it must reproduce its task even when the instruction
+says nothing, and does not just re-read the instruction. What that buys on seen and unseen
+tasks is measured by :func:`evaluate` (the report in the module's caller), never assumed.
+
+Quick mode (``quick=True``, ~5 min on 2 cores): 8 seen tasks (the pick-place / push family and
+their marker-relative variants: the sources of the 4 biased unseen tasks and the dominant
+procedures they compete with), 3 pretrain tasks, 15 demonstrations each, shorter training.
+Full mode: every seen and pretrain task, 50 demonstrations each, the default step counts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+__all__ = [
+    "PipelineConfig",
+    "PipelineError",
+    "BuildResult",
+    "build",
+    "load_run",
+    "rollout_success",
+    "expert_success",
+    "evaluate",
+    "QUICK_SEEN",
+    "QUICK_PRETRAIN",
+    "EVAL_SEEN",
+    "EVAL_UNSEEN",
+]
+
+QUICK_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
+              "block-place", "push", "push-behind", "block-push")
+QUICK_PRETRAIN = ("push-back", "plate-slide-back", "coffee-button")
+EVAL_SEEN = ("pick-place", "block-place", "pick-place-behind", "push-behind")
+EVAL_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
+
+
+class PipelineError(ValueError):
+    """A pipeline argument that cannot be used (the message names it and what is allowed)."""
+
+
+def _policy_config() -> Any:
+    from policies.base import PolicyConfig
+
+    return PolicyConfig()
+
+
+def _pretrain_config() -> Any:
+    from policies.train import TrainConfig
+
+    return TrainConfig(steps=4000, lr=1e-3, instruction_dropout=0.1)
+
+
+def _base_config() -> Any:
+    from policies.train import LoRATrainConfig, TrainConfig
+
+    return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=6000, lr=3e-3, instruction_dropout=0.3))
+
+
+def _task_config() -> Any:
+    from policies.train import LoRATrainConfig, TrainConfig
+
+    return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=1500, lr=1e-3, instruction_dropout=0.5))
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """What :func:`build` records and trains.
+
+    Args:
+        seen_tasks: seen tasks for the base LoRA and the memories (``None``: every seen task).
+        pretrain_tasks: tasks for the backbone (``None``: every pretrain task).
+        episodes_seen / episodes_pretrain: demonstrations per task (paper: 50).
+        demo_seed: first seed of the recorded demonstrations.
+        policy: :class:`policies.PolicyConfig`.
+        pretrain: :class:`policies.train.TrainConfig` of the backbone.
+        base_lora / task_lora: :class:`policies.train.LoRATrainConfig` of Algorithm 1's two LoRA stages.
+        memory_tasks: seen tasks that get a memory (``None``: all of ``seen_tasks``; the paper
+            keeps 8 of 18 on RLBench).
+    """
+
+    seen_tasks: tuple[str, ...] | None = None
+    pretrain_tasks: tuple[str, ...] | None = None
+    episodes_seen: int = 50
+    episodes_pretrain: int = 50
+    demo_seed: int = 0
+    policy: Any = field(default_factory=_policy_config)
+    pretrain: Any = field(default_factory=_pretrain_config)
+    base_lora: Any = field(default_factory=_base_config)
+    task_lora: Any = field(default_factory=_task_config)
+    memory_tasks: tuple[str, ...] | None = None
+
+    @classmethod
+    def quick(cls) -> "PipelineConfig":
+        """The quick preset (module docstring): 8 seen, 3 pretrain tasks, 15 demos each, shorter training."""
+        base, task, pre = _base_config(), _task_config(), _pretrain_config()
+        return cls(
+            seen_tasks=QUICK_SEEN, pretrain_tasks=QUICK_PRETRAIN, episodes_seen=15, episodes_pretrain=15,
+            pretrain=dataclasses.replace(pre, steps=1200),
+            base_lora=dataclasses.replace(base, train=dataclasses.replace(base.train, steps=2500)),
+            task_lora=dataclasses.replace(task, train=dataclasses.replace(task.train, steps=500)),
+        )
+
+    def resolved(self) -> tuple[list[str], list[str], list[str]]:
+        """(seen, pretrain, memory) task names, checked against the catalog."""
+        from .catalog import get_task, list_tasks
+
+        def names(tasks: Any, split: str, what: str) -> list[str]:
+            if tasks is None:
+                return [t.name for t in list_tasks(split=split)]
+            if isinstance(tasks, str):
+                raise PipelineError(f"{what} must be a list of task names, got the string {tasks!r}")
+            out = []
+            for t in tasks:
+                try:
+                    spec = get_task(t)
+                except KeyError:
+                    raise PipelineError(f"{what}: unknown task {t!r}; see `vlapro tasks --split {split}`") from None
+                if spec.split != split:
+                    raise PipelineError(f"{what}: task {t!r} is in the {spec.split} split, not {split}")
+                out.append(spec.name)
+            if not out:
+                raise PipelineError(f"{what} is empty; give at least one {split} task")
+            return out
+
+        seen = names(self.seen_tasks, "seen", "seen_tasks")
+        pre = names(self.pretrain_tasks, "pretrain", "pretrain_tasks")
+        mem = seen if self.memory_tasks is None else names(self.memory_tasks, "seen", "memory_tasks")
+        stray = sorted(set(mem) - set(seen))
+        if stray:
+            raise PipelineError(f"memory_tasks {stray} are not among seen_tasks {seen}")
+        for name in ("episodes_seen", "episodes_pretrain"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise PipelineError(f"{name} must be an int >= 1, got {v!r}")
+        return seen, pre, mem
+
+    def to_dict(self) -> dict[str, Any]:
+        seen, pre, mem = self.resolved()
+        return {"seen_tasks": seen, "pretrain_tasks": pre, "memory_tasks": mem,
+                "episodes_seen": self.episodes_seen, "episodes_pretrain": self.episodes_pretrain,
+                "demo_seed": self.demo_seed, "policy": self.policy.to_dict(), "pretrain": self.pretrain.to_dict(),
+                "base_lora": self.base_lora.to_dict(), "task_lora": self.task_lora.to_dict()}
+
+
+@dataclass
+class BuildResult:
+    """Paths and the JSON summary of one :func:`build` (``runs``: one dict of paths per training seed)."""
+
+    root: Path
+    datasets: Path
+    runs: list[dict[str, Any]]
+    summary: dict[str, Any]
+    summary_path: Path
+
+
+def _with_seed(cfg: Any, seed: int, progress: bool) -> Any:
+    from policies.train import LoRATrainConfig
+
+    if isinstance(cfg, LoRATrainConfig):
+        return dataclasses.replace(cfg, train=_with_seed(cfg.train, seed, progress))
+    return dataclasses.replace(cfg, seed=int(seed), progress=bool(progress))
+
+
+def _windows(tasks: Sequence[str], datasets: Path, horizon: int) -> Any:
+    from policies.data import DemoWindows
+
+    from .demos import dataset_path
+
+    return DemoWindows([dataset_path(t, datasets) for t in tasks], horizon=horizon, tasks=sorted(tasks))
+
+
+def _instructions(tasks: Iterable[str]) -> dict[str, list[str]]:
+    from .catalog import get_task
+
+    return {t: list(get_task(t).instructions) for t in tasks}
+
+
+def build(
+    root: str | Path,
+    *,
+    seeds: Sequence[int] = (0,),
+    quick: bool = False,
+    config: PipelineConfig | None = None,
+    embedder: Any = None,
+    instruction_embedder: Any = None,
+    progress: bool = True,
+) -> BuildResult:
+    """Record demos if missing, train backbone, base LoRA and task LoRAs, build and save the bank.
+
+    Args:
+        root: output folder: ``datasets/`` (``datasets-quick/`` in quick mode; Minari datasets),
+            ``seed_<s>/{backbone, base_lora, policy, task_loras/<task>, bank}`` per training seed,
+            and ``summary.json``.
+        seeds: training seeds (one full set of models each; use several for confidence intervals).
+        quick: the quick preset (:meth:`PipelineConfig.quick`) unless ``config`` is given.
+        config: a :class:`PipelineConfig` (overrides ``quick``'s preset).
+        embedder: field-text embedder of the bank (default :class:`memory.MiniLMEmbedder`).
+        instruction_embedder: text embedder of instructions for the policy (default: MiniLM, shared
+            with the bank's when both are defaults).
+        progress: tqdm bars.
+
+    Returns a :class:`BuildResult`; ``summary`` (also ``summary.json``) holds every stage's
+    losses and wall times.
+    """
+    from memory.bank import ProceduralMemoryBank
+    from memory.embedders import MiniLMEmbedder
+    from policies.base import InstructionEncoder, save_policy
+    from policies.train import (
+        merge_adapter,
+        pretrain_backbone,
+        residual_memory,
+        train_base_lora,
+        train_task_lora,
+    )
+    from memory.storage import atomic_write_text, dumps_json
+
+    from .catalog import get_task
+    from .demos import record_split
+
+    if isinstance(seeds, (int, str)) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
+        raise PipelineError(f"seeds must be a non-empty list of ints, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise PipelineError(f"seeds must be distinct, got {list(seeds)}")
+    if config is None:
+        config = PipelineConfig.quick() if quick else PipelineConfig()
+    if not isinstance(config, PipelineConfig):
+        raise PipelineError(f"config must be a PipelineConfig, got {type(config).__name__}")
+    seen, pre, mem = config.resolved()
+    root = Path(root).expanduser()
+    if root.exists() and not root.is_dir():
+        raise PipelineError(f"root {str(root)!r} is a file; give a folder")
+    datasets = root / ("datasets-quick" if quick and config.seen_tasks == QUICK_SEEN else "datasets")
+    t_all = time.perf_counter()
+    summary: dict[str, Any] = {"quick": bool(quick), "seeds": list(seeds), "config": config.to_dict(), "stages": {}}
+
+    # (a) demonstrations ------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    demo_rows = []
+    for split, tasks, n in (("pretrain", pre, config.episodes_pretrain), ("seen", seen, config.episodes_seen)):
+        for s in record_split(split, n, datasets, seed=config.demo_seed, tasks=tasks, progress=progress):
+            demo_rows.append({"task": s.task, "episodes": s.episodes, "env_steps": s.env_steps,
+                              "recorded": not s.skipped_existing, "wall_s": s.wall_s})
+    summary["stages"]["demos"] = {"wall_s": time.perf_counter() - t0, "datasets": str(datasets), "tasks": demo_rows}
+
+    field_embedder = embedder if embedder is not None else MiniLMEmbedder()
+    if instruction_embedder is None:
+        instruction_embedder = field_embedder if embedder is None else MiniLMEmbedder()
+    encoder = InstructionEncoder(instruction_embedder)
+    h = config.policy.horizon
+    t0 = time.perf_counter()
+    pre_w = _windows(pre, datasets, h)
+    seen_w = _windows(seen, datasets, h)
+    task_w = {t: _windows([t], datasets, h) for t in mem}
+    instr = _instructions([*pre, *seen])
+    summary["stages"]["windows"] = {"wall_s": time.perf_counter() - t0, "pretrain": len(pre_w), "seen": len(seen_w)}
+
+    runs = []
+    for seed in seeds:
+        run = root / f"seed_{seed}"
+        rs: dict[str, Any] = {"seed": seed}
+        # (b) training ----------------------------------------------------------------------
+        backbone, r_pre = pretrain_backbone(pre_w, policy_config=config.policy, train_config=_with_seed(config.pretrain, seed, progress),
+                                            encoder=encoder, instructions=instr, out_dir=run / "backbone")
+        rs["pretrain"] = _brief(r_pre)
+        base_model, r_base = train_base_lora(backbone, seen_w, config=_with_seed(config.base_lora, seed, progress), encoder=encoder,
+                                             instructions=instr, out_dir=run / "base_lora")
+        rs["base_lora"] = _brief(r_base)
+        policy = merge_adapter(backbone, run / "base_lora")
+        save_policy(policy, run / "policy", extra={"stage": "baseline (backbone + base LoRA merged)", "seed": seed})
+        task_results = {}
+        for t in mem:
+            _, r_task = train_task_lora(backbone, run / "base_lora", task_w[t], config=_with_seed(config.task_lora, seed, progress),
+                                        encoder=encoder, instructions=instr, out_dir=run / "task_loras" / t)
+            task_results[t] = _brief(r_task)
+        rs["task_loras"] = task_results
+        # (c) the bank ----------------------------------------------------------------------
+        t0 = time.perf_counter()
+        bank = ProceduralMemoryBank(field_embedder)
+        for t in mem:
+            bank.add(t, get_task(t).procedural_states, residual_memory(run / "task_loras" / t, run / "base_lora"))
+        bank.save(run / "bank")
+        rs["bank"] = {"wall_s": time.perf_counter() - t0, "tasks": bank.tasks, "n_states": bank.n_states}
+        runs.append({"seed": seed, "run": run, "backbone": run / "backbone", "base_lora": run / "base_lora",
+                     "policy": run / "policy", "task_loras": run / "task_loras", "bank": run / "bank"})
+        summary["stages"][f"seed_{seed}"] = rs
+    summary["instruction_embedder"] = encoder.id
+    summary["bank_embedder"] = str(getattr(field_embedder, "id", type(field_embedder).__name__))
+    summary["wall_s"] = time.perf_counter() - t_all
+    summary["runs"] = [{k: str(v) if isinstance(v, Path) else v for k, v in r.items()} for r in runs]
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(root / "summary.json", dumps_json(summary))
+    return BuildResult(root, datasets, runs, summary, root / "summary.json")
+
+
+def _brief(result: Any) -> dict[str, Any]:
+    log = result.log
+    return {"final_loss": result.final_loss, "first_loss": float(log[0]["loss"]) if log else None,
+            "wall_s": result.wall_s, "steps": result.steps, "windows": result.windows, "path": result.path,
+            "losses": [round(float(e["loss"]), 6) for e in log]}
+
+
+# -- evaluation ----------------------------------------------------------------------------------
+
+
+def load_run(run: str | Path, *, instruction_embedder: Any = None, embedder: Any = None, **runner_kwargs: Any) -> tuple[Any, Any]:
+    """``(PolicyRunner on the baseline policy, ProceduralMemoryBank)`` of one ``seed_<s>`` folder."""
+    from memory.bank import ProceduralMemoryBank
+    from policies.base import InstructionEncoder, PolicyRunner, load_policy
+
+    run = Path(run)
+    policy = load_policy(run / "policy")
+    bank = ProceduralMemoryBank.load(run / "bank", embedder=embedder, module=policy)
+    if instruction_embedder is None:
+        from memory.embedders import MiniLMEmbedder
+
+        instruction_embedder = MiniLMEmbedder()
+    return PolicyRunner(policy, InstructionEncoder(instruction_embedder), **runner_kwargs), bank
+
+
+def _spec(task: Any) -> Any:
+    from .catalog import TaskSpec, get_task
+
+    if isinstance(task, TaskSpec):
+        return task
+    if not isinstance(task, str):
+        raise PipelineError(f"task must be a task name or a TaskSpec, got {type(task).__name__}")
+    return get_task(task)
+
+
+def _seeds(seeds: Any) -> list[int]:
+    if isinstance(seeds, (int, str)) or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
+        raise PipelineError(f"seeds must be a list of ints, got {seeds!r}")
+    out = list(seeds)
+    if not out:
+        raise PipelineError("seeds is empty; give at least one seed")
+    return out
+
+
+def _episode(env: Any, seed: int, max_steps: int, act: Any) -> bool:
+    """One episode from ``reset(seed=seed)``: ``act(obs, instruction)`` until success (True) or the end."""
+    obs, info = env.reset(seed=seed)
+    instruction = info["instruction"]
+    for _ in range(max_steps):
+        obs, _, terminated, truncated, info = env.step(act(obs, instruction))
+        if info["success"]:
+            return True
+        if terminated or truncated:
+            return False
+    return False
+
+
+def rollout_success(
+    policy_runner: Any,
+    task: Any,
+    seeds: Sequence[int],
+    adapter: Any = None,
+    *,
+    max_steps: int = 500,
+    progress: bool = False,
+) -> list[bool]:
+    """Run the policy on ``task`` from ``reset(seed=s)`` for each seed; one success flag per seed.
+
+    An episode succeeds if ``info["success"]`` is ever true within ``max_steps`` (Meta-World's
+    convention); it stops at the first success. The instruction is the env's own paraphrase
+    (``info["instruction"]``). With ``adapter`` (a :class:`memory.LoRAAdapter`, a peft folder or
+    anything :func:`memory.attach` accepts), the runner's policy runs with
+    ``attach(policy, {task: adapter}).fused({task: 1.0})`` for every chunk, detached after.
+    Episodes run one after another in one env (the policy's forward is ~0.1 ms per chunk;
+    the env dominates and a vector env would not share the 2 cores any better).
+    """
+    import gymnasium as gym
+
+    from memory.fusion import attach
+
+    spec = _spec(task)
+    seeds = _seeds(seeds)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise PipelineError(f"max_steps must be an int >= 1, got {max_steps!r}")
+    env = gym.make(spec.env_id, max_episode_steps=max_steps)
+    handle = attach(policy_runner.policy, {spec.name: adapter}) if adapter is not None else None
+    out = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(seeds, desc=f"rollouts {spec.name}", leave=False)
+    try:
+        if handle is not None:
+            handle.activate({spec.name: 1.0})
+        for s in seeds:
+            policy_runner.reset()
+            out.append(_episode(env, s, max_steps, policy_runner.act))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+        if handle is not None:
+            handle.detach()
+        env.close()
+    return out
+
+
+def expert_success(task: Any, seeds: Sequence[int], expert_of: str | None = None, *, max_steps: int = 500) -> list[bool]:
+    """Success of a scripted expert (``expert_of``'s, default the task's own) on ``task``: the transfer ceiling."""
+    import gymnasium as gym
+
+    from .experts import make_expert
+
+    spec = _spec(task)
+    expert = make_expert(expert_of or spec.name)
+    env = gym.make(spec.env_id, max_episode_steps=max_steps)
+    out = []
+    try:
+        for s in _seeds(seeds):
+            if callable(getattr(expert, "reset", None)):
+                expert.reset()
+            out.append(_episode(env, s, max_steps, lambda obs, instruction: expert(obs)))
+    finally:
+        env.close()
+    return out
+
+
+def evaluate(
+    policy_runner: Any,
+    bank: Any,
+    *,
+    seen: Sequence[str] = EVAL_SEEN,
+    unseen: Sequence[str] = EVAL_UNSEEN,
+    seeds: Sequence[int] = tuple(range(1000, 1010)),
+    ceiling: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Base vs. base + memory on seen tasks (their own memory) and unseen tasks (their source's).
+
+    Seeds default to 1000-1009, disjoint from the demonstrations' (0, 1, ...). Each row: task,
+    split, memory used, successes of the base, of the base with the memory fused
+    (``{memory: 1.0}``), and with ``ceiling`` the memory task's scripted expert on the same
+    seeds (for an unseen task, the transfer ceiling). Returns ``{"rows": [...], "seeds": [...],
+    "means": {...}}``.
+    """
+    seeds = _seeds(seeds)
+    rows = []
+    jobs = [(t, "seen") for t in seen] + [(t, "unseen") for t in unseen]
+    for name, split in jobs:
+        spec = _spec(name)
+        mem = spec.name if split == "seen" else spec.source_task
+        if mem is None or mem not in bank:
+            raise PipelineError(f"{split} task {spec.name!r} needs memory {mem!r}, which the bank lacks; it holds {bank.tasks}")
+        t0 = time.perf_counter()
+        base = rollout_success(policy_runner, spec, seeds, progress=progress)
+        withm = rollout_success(policy_runner, spec, seeds, bank.adapter(mem), progress=progress)
+        row = {"task": spec.name, "split": split, "memory": mem, "biased": bool(spec.biased),
+               "base": int(sum(base)), "memory_fused": int(sum(withm)), "n": len(seeds),
+               "base_flags": base, "memory_flags": withm}
+        if ceiling:
+            row["expert_of_memory"] = int(sum(expert_success(spec, seeds, expert_of=mem)))
+        row["wall_s"] = time.perf_counter() - t0
+        rows.append(row)
+    means = {}
+    for split in ("seen", "unseen"):
+        rs = [r for r in rows if r["split"] == split]
+        if rs:
+            n = sum(r["n"] for r in rs)
+            means[split] = {k: sum(r[k] for r in rs) / n for k in ("base", "memory_fused")}
+            if ceiling:
+                means[split]["expert_of_memory"] = sum(r["expert_of_memory"] for r in rs) / n
+    return {"rows": rows, "seeds": seeds, "means": means}
+
+
+def format_table(result: Mapping[str, Any]) -> str:
+    """Markdown table of :func:`evaluate`'s rows."""
+    lines = ["| task | split | memory | base | base + memory | expert of memory |", "|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        ce = f"{r['expert_of_memory']}/{r['n']}" if "expert_of_memory" in r else "n/a"
+        lines.append(f"| {r['task']} | {r['split']} | {r['memory']} | {r['base']}/{r['n']} | {r['memory_fused']}/{r['n']} | {ce} |")
+    for split, m in result.get("means", {}).items():
+        ce = f"{m['expert_of_memory']:.2f}" if "expert_of_memory" in m else "n/a"
+        lines.append(f"| mean | {split} | | {m['base']:.2f} | {m['memory_fused']:.2f} | {ce} |")
+    return "\n".join(lines)
