@@ -1,0 +1,12 @@
+"""Gymnasium wrappers: VLA-Pro's per-chunk procedural memory, and the instruction's embedding.
+
+Wrappers import :mod:`policies` and :mod:`memory` and read the suite only through ``info``
+(``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``), so they wrap any env
+that keeps that contract. ``import wrappers`` loads Gymnasium and numpy; torch loads when a
+wrapper is given a module.
+"""
+
+from .instruction import InstructionEmbeddingWrapper
+from .memory import ProceduralMemoryWrapper, retrieve_memories
+
+__all__ = ["ProceduralMemoryWrapper", "InstructionEmbeddingWrapper", "retrieve_memories"]
