@@ -29,6 +29,7 @@ from .errors import (
     EmbeddingError,
     EmptyBankError,
     MemoryBankError,
+    RetrievalError,
     SchemaVersionError,
     UnknownTaskError,
 )
@@ -208,29 +209,36 @@ class ProceduralMemoryBank:
             self._index = ProceduralIndex(codes, starts, self._cache.field_tables())
         return self._index
 
-    def retrieve(self, query: Any, k: int | None = None, *, method: str = "auto") -> list[RetrievedMemory]:
+    def retrieve(
+        self, query: Any, k: int | None = None, *, method: str = "auto", config: RetrievalConfig | None = None
+    ) -> list[RetrievedMemory]:
         """Top-k memories for ``query`` with eq. 6 fusion weights, best first.
 
+        ``config`` (default: the bank's own) gives the weights, ``k``, temperature and floor for
+        this call only, so several callers with different settings can share one bank.
         ``k`` defaults to ``config.k`` (capped at the bank size); an explicit ``k`` larger than
         the bank raises :class:`~memory.errors.RetrievalError`. ``method``: ``"exact"``,
         ``"index"`` or ``"auto"`` (index from ``config.index_min_states`` states). Returns ``[]``
         when ``config.min_score`` rejects every candidate (the caller runs the base model).
         """
+        cfg = self.config if config is None else config
+        if not isinstance(cfg, RetrievalConfig):
+            raise RetrievalError(f"config must be a RetrievalConfig, got {type(cfg).__name__}")
         validate_method(method)
         query = coerce_state(query)
         if not self._tasks:
             raise EmptyBankError("the bank holds no memories; add tasks before retrieving")
-        k = min(self.config.k, len(self._tasks)) if k is None else check_k(k, len(self._tasks))
+        k = min(cfg.k, len(self._tasks)) if k is None else check_k(k, len(self._tasks))
         index = self._get_index()
         if method == "auto":
-            method = "index" if index.n_states >= self.config.index_min_states else "exact"
-        tasks, scores, rows = index.search(query, action_weights(query.action, self.config), k, method)
-        if self.config.min_score is not None:
-            keep = scores >= self.config.min_score
+            method = "index" if index.n_states >= cfg.index_min_states else "exact"
+        tasks, scores, rows = index.search(query, action_weights(query.action, cfg), k, method)
+        if cfg.min_score is not None:
+            keep = scores >= cfg.min_score
             tasks, scores, rows = tasks[keep], scores[keep], [r for r, kp in zip(rows, keep) if kp]
             if len(tasks) == 0:
                 return []
-        alphas = fusion_weights(scores, self.config.temperature)
+        alphas = fusion_weights(scores, cfg.temperature)
         starts = index.task_starts
         return [
             RetrievedMemory(self._tasks[t], float(s), float(a), self._states[t][r - starts[t]], rank)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import threading
 from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import gymnasium as gym
@@ -22,24 +21,16 @@ if TYPE_CHECKING:  # torch is imported only when a module is given
 
 __all__ = ["ProceduralMemoryWrapper", "retrieve_memories"]
 
-_CONFIG_LOCK = threading.Lock()
 
 
 def retrieve_memories(bank: "ProceduralMemoryBank", query: ProceduralState, config: "RetrievalConfig") -> list["RetrievedMemory"]:
     """VLA-Pro eq. 4-6 with ``config``'s k, temperature and floor: top-k memories and their ``alpha_j``.
 
-    :meth:`ProceduralMemoryBank.retrieve` reads its settings from ``bank.config``; this runs it
-    with ``config`` in its place for the one call (under a lock, restored on exit), so several
-    wrappers with different ``k``/``temperature``/``min_score`` can share one bank. ``k`` is capped
-    at the bank's size. Returns ``[]`` when no memory reaches ``config.min_score``.
+    Several wrappers with different ``k``/``temperature``/``min_score`` can share one bank: the
+    settings travel with the call. ``k`` is capped at the bank's size. Returns ``[]`` when no
+    memory reaches ``config.min_score``.
     """
-    with _CONFIG_LOCK:
-        saved = bank.config
-        bank.config = config
-        try:
-            return bank.retrieve(query)
-        finally:
-            bank.config = saved
+    return bank.retrieve(query, config=config)
 
 
 class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], gym.utils.RecordConstructorArgs):
