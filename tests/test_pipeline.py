@@ -119,3 +119,11 @@ def test_config_errors_name_the_problem(tmp_path):
     with pytest.raises(PipelineError, match="seeds"):
         build(tmp_path, seeds=[], config=_tiny())
     assert PipelineConfig.quick().resolved()[0][0] == "pick-place"
+
+
+def test_cli_has_a_train_command(capsys):
+    from vlapro_envs.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--help"])
+    assert exc.value.code == 0 and "--quick" in capsys.readouterr().out

@@ -53,8 +53,9 @@ def _cmd_design(args: argparse.Namespace) -> int:
     ceilings: dict[str, str] = {}
     path = Path(args.ceiling)
     if path.is_file():
-        for row in json.loads(path.read_text()).get("tasks", []):
-            ceilings[row["task"]] = f"{row['successes']}/{row['trials']}"
+        for name, row in json.loads(path.read_text()).get("tasks", {}).items():
+            best = "" if row.get("declared_is_best", True) else f" (best: {row['best_source']} {row['best_ceiling']:.0%})"
+            ceilings[name] = f"{row['successes']}/{row['trials']}{best}"
     stage = lambda t: " → ".join("/".join(s.key()) for s in t.procedural_states)  # noqa: E731
     print("| family | split | task | D_i (action/entity_shape/ee_orientation/target_point per stage) | source | transfer ceiling | why |")
     print("|---|---|---|---|---|---|---|")
@@ -128,6 +129,24 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    """VLA-Pro Algorithm 1: demos (if missing), backbone, base LoRA, task LoRAs, memory bank; optional evaluation."""
+    import json as _json
+
+    from vlapro_envs.pipeline import build, evaluate, format_table, load_run
+
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    result = build(args.root, seeds=seeds, quick=args.quick)
+    print(f"built {len(result.runs)} run(s) under {result.root} in {result.summary['wall_s']:.0f} s; summary: {result.summary_path}")
+    if args.eval:
+        for run in result.runs:
+            runner, bank = load_run(run["run"])
+            res = evaluate(runner, bank, seeds=range(args.eval_seed, args.eval_seed + args.eval_episodes))
+            (run["run"] / "eval.json").write_text(_json.dumps(res, indent=1) + "\n")
+            print(f"\nseed {run['seed']}:\n{format_table(res)}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vlapro", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -162,6 +181,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep-failures", action="store_true", help="also keep failed episodes (success=False)")
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.set_defaults(fn=_cmd_demos)
+    p = sub.add_parser("train", help="VLA-Pro Algorithm 1: backbone, base LoRA, task LoRAs and the memory bank")
+    p.add_argument("--root", required=True, help="output folder (datasets, runs, summary.json)")
+    p.add_argument("--quick", action="store_true", help="8 seen + 3 pretrain tasks, 15 demos each, short training (~5 min)")
+    p.add_argument("--seeds", default="0", help="comma-separated training seeds (default 0)")
+    p.add_argument("--eval", action="store_true", help="then measure base vs. base + memory on 4 seen and 4 unseen tasks")
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per task and condition (default 10)")
+    p.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed (default 1000)")
+    p.set_defaults(fn=_cmd_train)
     args = parser.parse_args(argv)
     import warnings
 

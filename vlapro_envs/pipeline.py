@@ -26,6 +26,13 @@ with a higher instruction dropout, so it must reproduce its task even when the i
 says nothing, and does not just re-read the instruction. What that buys on seen and unseen
 tasks is measured by :func:`evaluate` (the report in the module's caller), never assumed.
 
+A caution when reading the biased unseen tasks' figures with a *state* policy: the relational
+variants keep the stock target range and put the visible marker at target minus the offset, so
+the marker's own range differs by variant (``behind``: y in 0.68-0.78 against 0.80-0.90 for
+the on-marker tasks; ``left``/``right``: x shifted by 0.12). ``obs[36:39]`` alone can then tell
+a state policy which variant it faces, whatever the instruction says; compare against a run
+with a misleading instruction before crediting language or memory.
+
 Quick mode (``quick=True``, ~5 min on 2 cores): 8 seen tasks (the pick-place / push family and
 their marker-relative variants: the sources of the 4 biased unseen tasks and the dominant
 procedures they compete with), 3 pretrain tasks, 15 demonstrations each, shorter training.
