@@ -21,18 +21,18 @@ RATIONALE = {
  "handle-press-side": "handle-press's vertical press, on a handle turned sideways: the press point moves from the front to the end.",
  "door-lock": "A vertical press like handle-press, on a lever instead of a handle: tests transfer across entity shape.",
  "push-wall": "push's reach-and-push with an extra push-around stage: the dominant push must be bent around an obstacle.",
- "plate-slide-back-side": "plate-slide-side mirrored: same plate push, the approach and target sides swap (left vs right).",
+ "plate-slide-back-side": "A goal-directed tabletop push, which push's procedure does (88 %); plate-slide-side pushes the mirrored way (0 %).",
  "sweep": "sweep-into's horizontal sweep of the block, but toward the table edge instead of into the hole.",
  "soccer": "push's procedure on a ball (spherical, not a puck) into a net (inside, not onto a marker).",
- "door-close": "drawer-close's horizontal push-to-close, on a hinged door instead of a sliding drawer.",
+ "door-close": "Closing a hinged door is a horizontal sweep about a hinge, as faucet-open turns its handle (100 %); drawer-close's straight push reaches 22 %.",
  "window-close": "window-open in reverse: the same horizontal slide of the same handle, toward the other side.",
- "faucet-close": "faucet-open in reverse: the same horizontal turn of the same handle, the other way.",
- "handle-pull-side": "handle-pull's upward pull on the sideways handle: the pull point moves from the front to the end.",
- "peg-unplug-side": "Grasp a peg and pull it out horizontally: shares drawer-open's horizontal pull, but needs a grasp first.",
+ "faucet-close": "A horizontal push on a handle's end, as in drawer-close (72 %); faucet-open turns the same handle the other way and never closes it (0 %).",
+ "handle-pull-side": "Hard case, kept on purpose: handle-pull's upward pull on a handle turned sideways; no seen expert reaches under its end (0 % from every pull source).",
+ "peg-unplug-side": "Hard case, kept on purpose: drawer-open's horizontal pull is the procedure, but no seen expert grasps a sideways peg (every pull source <= 10 %).",
  "pick-place-wall": "pick-place with a lift-over-the-wall stage in between: the dominant pick-and-place must be raised.",
  "pick-out-of-hole": "pick-place's pick and place, but the puck is grasped inside a hole (different target point).",
- "disassemble": "assembly's ring grasp, then the reverse motion: pull the ring up off the peg instead of placing it on.",
- "hand-insert": "Insertion like peg-insert-side, but vertical and with a puck: tests the insert action across orientation.",
+ "disassemble": "Grasp an elongated part by its end and pull it free upward: peg-insert-side's end grasp carries over (98 %); assembly's expert places downward and fails (2 %).",
+ "hand-insert": "Lift a grasped object and lower it onto a target below its start, as box-close lowers the lid (100 %); peg-insert-side's horizontal insertion reaches 8 %.",
  "reach-wall": "reach with a wall in the way: a reach-over stage precedes the plain reach."
 }
 
@@ -81,7 +81,7 @@ task("push-wall", "push", "unseen", "Push the puck around the wall to the goal."
       st("push the puck to the goal", "push", "upright_cylindrical", V, "center", SUCC)], source="push")
 task("plate-slide-back-side", "push", "unseen", "Slide the plate sideways out of the goal toward the other side.",
      [reach("plate", "plate", V, "left", 0.05), st("slide the plate to the right", "push", "plate", H, "right", SUCC)],
-     source="plate-slide-side")
+     source="push")
 task("sweep", "push", "unseen", "Sweep the block off the edge of the table.",
      [reach("block", "cuboid", V, "center", 0.03), st("sweep the block off the table edge", "push", "cuboid", H, "end", SUCC)],
      source="sweep-into")
@@ -109,13 +109,13 @@ task("door-unlock", "articulated", "seen", "Unlock the door by turning the lock.
 task("dial-turn", "articulated", "seen", "Turn the dial.",
      [reach("dial", "dial", V, "rim", 0.05), st("turn the dial", "turn", "dial", H, "rim", SUCC)])
 task("door-close", "articulated", "unseen", "Close the door.",
-     [reach("door", "door", H, "end", 0.08), st("push the door closed", "push", "door", H, "end", SUCC)], source="drawer-close")
+     [reach("door", "door", H, "end", 0.08), st("push the door closed", "push", "door", H, "end", SUCC)], source="faucet-open")
 task("window-close", "articulated", "unseen", "Slide the window closed.",
      [reach("window handle", "window", H, "right", 0.05), st("slide the window closed", "push", "window", H, "left", SUCC)],
      source="window-open")
 task("faucet-close", "articulated", "unseen", "Turn the faucet off.",
      [reach("faucet handle", "faucet", H, "end", 0.05), st("turn the faucet handle back", "turn", "faucet", H, "left", SUCC)],
-     source="faucet-open")
+     source="drawer-close")
 
 # --- pull -------------------------------------------------------------------------------------
 task("lever-pull", "pull", "seen", "Pull the lever up.",
@@ -156,10 +156,10 @@ task("pick-out-of-hole", "pick_place", "unseen", "Pick the puck out of the hole 
      [pick("puck", "upright_cylindrical", "inside"), st("place the puck at the goal", "place", "upright_cylindrical", V, "center", SUCC)],
      source="pick-place")
 task("disassemble", "pick_place", "unseen", "Pick up the ring and lift it off the peg.",
-     [pick("ring", "ring", "end"), st("pull the ring off the peg", "pull", "ring", V, "top", SUCC)], source="assembly")
+     [pick("ring", "ring", "end"), st("pull the ring off the peg", "pull", "ring", V, "top", SUCC)], source="peg-insert-side")
 task("hand-insert", "pick_place", "unseen", "Pick up the puck and insert it into the hole.",
      [pick("puck", "upright_cylindrical", "center", 0.0), st("insert the puck into the hole", "insert", "upright_cylindrical", V, "inside", SUCC)],
-     source="peg-insert-side")
+     source="box-close")
 
 # --- reach ------------------------------------------------------------------------------------
 task("reach", "reach", "seen", "Reach the goal position.",
