@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         if r.job.metaworld:
             continue
         s = r.summary()
-        per_task[r.job.env_task] = {"expert": "own" if r.job.env_task in IMPROVED else "Meta-World"}
+        per_task[r.job.env_task] = {"expert": _kind(r.job.env_task)}
         per_task[r.job.env_task].update({k: s[k] for k in (
             "successes", "trials", "success_rate", "seeds", "mean_steps_to_success", "failed_seeds",
             "stage_trace_violations", "wall_s")})
@@ -112,12 +112,23 @@ def main(argv: list[str] | None = None) -> int:
                    f"Seeds: {_seed_desc(merged)}; at most {args.max_steps} steps; success = "
                    "`info[\"success\"]` at any step. Produced by `python benchmarks/bench_experts.py`. "
                    "*expert*: `own` = a policy of `vlapro_envs/experts.py` (the tasks where Meta-World's "
-                   "policy, whose score is the last column, is under 95 %), else Meta-World's scripted "
-                   "policy.\n\n"
+                   "policy, whose score is the last column, is under 95 %), `Meta-World` = its scripted "
+                   "policy, `RelativeTargetExpert` = the base task's expert aimed at the variant's true "
+                   "target.\n\n"
                    + _table(merged) + f"\n\nUnder {PASS_RATE:.0%}: {', '.join(m_below) or 'none'}.\n")
         print(f"wrote {json_path.relative_to(Path.cwd()) if json_path.is_relative_to(Path.cwd()) else json_path}"
               f" and {md_path.name}")
     return 1 if below else 0
+
+
+def _kind(task: str) -> str:
+    """``own`` (a policy of experts.py), ``Meta-World`` (its scripted policy) or the class name."""
+    from vlapro_envs.experts import IMPROVED, MetaWorldExpert, make_expert
+
+    if task in IMPROVED:
+        return "own"
+    cls = type(make_expert(task))
+    return "Meta-World" if cls is MetaWorldExpert else cls.__name__
 
 
 def _seed_desc(per_task: dict) -> str | list:
