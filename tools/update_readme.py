@@ -35,7 +35,8 @@ def body(name: str) -> str:
     if not path.is_file():
         return f"_`{name}` not generated yet._"
     text = path.read_text().strip()
-    return re.sub(r"^# .*\n+", "", text)
+    text = re.sub(r"^# .*\n+", "", text)
+    return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + 2) + " ", text, flags=re.MULTILINE)
 
 
 def experts_summary() -> str:
