@@ -81,3 +81,22 @@ def test_block_variants_swap_the_geometry():
     env.reset(seed=0)
     assert int(env.unwrapped.unwrapped_metaworld.model.geom("objGeom").type[0]) == int(mujoco.mjtGeom.mjGEOM_CYLINDER)
     env.close()
+
+
+@pytest.mark.parametrize("base", sorted({v.base for v in VARIANTS.values()}))
+def test_observation_does_not_reveal_the_relation(base):
+    """Same seed, same start and marker in every variant of a base: only the instruction differs."""
+    names = [t.name for t in VARIANT_TASKS if VARIANTS[t.metaworld_env].base == base]
+    assert len(names) >= 3
+    for seed in range(4):
+        first = None
+        for name in names:
+            env = gym.make(get_task(name).env_id)
+            obs, _ = env.reset(seed=seed)
+            env.close()
+            # hand, gripper, object x-y and marker x-y (a cube rests 0.5 mm higher than the puck:
+            # the shape is meant to be visible, the relation is not)
+            visible = np.concatenate([obs[0:6], obs[36:38]])
+            if first is None:
+                first = visible
+            assert np.allclose(visible, first, atol=1e-6), (name, seed)

@@ -5,10 +5,12 @@ a different procedure: ``place_bell_behind`` beside the dominant ``place_*_stand
 Meta-World has few such pairs, so this module makes them, as Meta-World subclasses:
 
 * **relative targets** (``target_point``): the blue goal marker stays visible (and is what
-  ``obs[36:39]`` reports), but success needs the object 12 cm behind / left of / right of / in
-  front of it. Only the instruction says which; the reward and the success check use the true
-  target. Target ranges are the stock task's, so every target stays reachable; the marker is
-  the target minus the offset.
+  ``obs[36:39]`` reports), but success needs the object 12 cm behind / left of / right of it.
+  Only the instruction says which; the reward and the success check use the true target.
+  Every variant of one base draws the object and the marker from **one shared distribution**
+  (:data:`MARKER_RANGES`, the stock object range, and a separation of 15 cm between the object
+  and every possible target), so nothing in the observation tells the variants apart: a
+  policy has to read the instruction (a marker range per variant would leak the relation).
 * **block objects** (``entity_shape``): the puck (a 4 cm upright cylinder) is replaced by a 4 cm
   cube with the same mass and contact parameters, by editing the scene with ``mujoco.MjSpec``.
 
@@ -27,7 +29,7 @@ import mujoco
 import numpy as np
 from gymnasium.spaces import Box
 
-__all__ = ["Variant", "VARIANTS", "VARIANT_ENVS", "OFFSETS", "TARGET_OFFSET"]
+__all__ = ["Variant", "VARIANTS", "VARIANT_ENVS", "OFFSETS", "TARGET_OFFSET", "MARKER_RANGES"]
 
 TARGET_OFFSET = 0.12
 """Metres between the marker and the true target: beyond every success radius (<= 0.07 m), so
@@ -40,6 +42,19 @@ OFFSETS = {
     "left": (-TARGET_OFFSET, 0.0, 0.0),
     "right": (TARGET_OFFSET, 0.0, 0.0),
 }
+
+
+MARKER_RANGES = {
+    # (low, high) of the marker, shared by every variant of the base. Inside the stock goal box
+    # in x and z, lowered in y so the "behind" target (marker + 12 cm) stays on the reachable
+    # table (hand y <= 1.0).
+    "pick-place-v3": ((-0.1, 0.75, 0.05), (0.1, 0.83, 0.3)),
+    # a pushed puck meets the back rail past y ~ 0.9 (measured), so push's markers sit lower
+    "push-v3": ((-0.1, 0.70, 0.02), (0.1, 0.78, 0.02)),
+}
+MIN_SEPARATION = 0.15
+"""Metres (x-y) between the object's start and the marker plus every offset (Meta-World's own
+pick-place/push rule, applied to every possible target, so the start distribution is one)."""
 
 
 @dataclass(frozen=True)
@@ -72,16 +87,36 @@ front of the marker sits on the straight path to it and a marker-seeking policy 
 through it (measured: 20/20 successes); behind/left/right are off that path (0-2/20)."""
 
 
+_USED_TARGETS = ("center", "back", "left", "right")
+
+
 class _MarkerOffset:
-    """The visible marker sits ``_offset`` away from the true target ``_target_pos``."""
+    """The visible marker sits ``_offset`` away from the true target ``_target_pos``; object and
+    marker come from one distribution shared by every variant of the base task."""
 
     _offset = np.zeros(3)
+    _marker_range: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
+
+    def _get_state_rand_vec(self) -> np.ndarray:
+        """``[object start, true target]`` for the stock ``reset_model``, drawn from ``np_random``."""
+        obj_low, obj_high = self._random_reset_space.low[:3], self._random_reset_space.high[:3]
+        offsets = np.array([OFFSETS[t] for t in _USED_TARGETS])[:, :2]
+        for _ in range(1000):
+            obj = self.np_random.uniform(obj_low, obj_high)
+            marker = self.np_random.uniform(*self._marker_range)
+            gaps = np.linalg.norm(marker[None, :2] + offsets - obj[None, :2], axis=1)
+            if gaps.min() >= MIN_SEPARATION:
+                vec = np.concatenate([obj, marker + self._offset])
+                self._last_rand_vec = vec
+                return vec
+        raise RuntimeError("could not draw an object start far enough from every target")
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        # Meta-World clips obs[36:39] to goal_space: widen it to hold the marker as well.
+        # Meta-World clips obs[36:39] to goal_space: widen it to hold every marker as well.
+        m_low, m_high = (np.asarray(b, dtype=np.float64) for b in self._marker_range)
         low, high = self.goal_space.low, self.goal_space.high
-        self.goal_space = Box(np.minimum(low, low - self._offset), np.maximum(high, high - self._offset), dtype=np.float64)
+        self.goal_space = Box(np.minimum(low, m_low), np.maximum(high, m_high), dtype=np.float64)
         self.__dict__.pop("sawyer_observation_space", None)
 
     @property
@@ -120,13 +155,12 @@ class _BlockObject:
 def _build(name: str, variant: Variant) -> type:
     from metaworld.env_dict import ENV_CLS_MAP
 
-    mixins: list[type] = []
-    if variant.target != "center":
-        mixins.append(_MarkerOffset)
+    mixins: list[type] = [_MarkerOffset]  # also for "center": the same start distribution
     if variant.block:
         mixins.append(_BlockObject)
     cls_name = "".join(part.capitalize() for part in name.removesuffix("-v3").split("-")) + "EnvV3"
-    return type(cls_name, (*mixins, ENV_CLS_MAP[variant.base]), {"_offset": variant.offset, "__module__": __name__})
+    attrs = {"_offset": variant.offset, "_marker_range": MARKER_RANGES[variant.base], "__module__": __name__}
+    return type(cls_name, (*mixins, ENV_CLS_MAP[variant.base]), attrs)
 
 
 VARIANT_ENVS: dict[str, type] = {name: _build(name, v) for name, v in VARIANTS.items()}
