@@ -20,7 +20,6 @@ JPEG option). Prints a Markdown table and writes ``benchmarks/results/demos_benc
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -34,28 +33,14 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 if str(ROOT) not in sys.path:  # run as `python benchmarks/bench_demos.py` from a checkout
     sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json, write_text  # noqa: E402
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 MODES = {"state": {"pixels": False, "jpeg": False},
          "pixels": {"pixels": True, "jpeg": False},
          "pixels+jpeg": {"pixels": True, "jpeg": True}}
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text if text.endswith("\n") else text + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _rollout(task: str, seeds: list[int], pixels: bool) -> tuple[float, int]:
@@ -157,8 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         "without a filter); 'pixels' stores the frames losslessly, 'pixels+jpeg' with Minari's JPEG option."
     )
     out = Path(args.out)
-    _atomic_write(out.with_suffix(".json"), json.dumps({"rows": rows, "environment": env, "notes": notes}, indent=1))
-    _atomic_write(out.with_suffix(".md"), f"# Demonstration recording\n\n{table}\n\n{notes}\n\nEnvironment: {env}\n")
+    write_json(out.with_suffix(".json"), {"rows": rows, "environment": env, "notes": notes})
+    write_text(out.with_suffix(".md"), f"# Demonstration recording\n\n{table}\n\n{notes}\n\nEnvironment: {env}\n")
     print(table)
     return 0
 

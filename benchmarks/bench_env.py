@@ -5,7 +5,9 @@
 For each task the same action sequence is replayed on (a) the stock Meta-World env and (b) our
 ``VLAProTaskEnv`` (unwrapped, i.e. the cost we add: validation, clipping, annotation) and
 (c) ``gym.make``'s full stack (adds Gymnasium's own TimeLimit/OrderEnforcing/checker wrappers),
-interleaved ``--repeats`` times on one thread; the best time of each is kept. Pixel frames/s at
+in short blocks of ``--block`` steps, interleaved (a, b, c, a, b, c, ...) ``--repeats`` times on
+one thread; each gets its best block. Interleaving short blocks and keeping the best makes the
+ratio robust to other load on the machine. Pixel frames/s at
 224x224 compares Meta-World's ``render()`` (Gymnasium's MujocoRenderer) with ours.
 Writes benchmarks/results/env_bench.{json,md,png}.
 """
@@ -13,7 +15,6 @@ Writes benchmarks/results/env_bench.{json,md,png}.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -28,6 +29,9 @@ from tqdm import tqdm  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import vlapro_envs  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json, write_text  # noqa: E402
 from vlapro_envs.env import VLAProTaskEnv  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -46,15 +50,14 @@ def stock_env(task: str, **kwargs):
     return mw
 
 
-def time_steps(env, actions: np.ndarray, reset) -> float:
-    reset()
+def time_steps(env, actions: np.ndarray) -> float:
     t0 = time.perf_counter()
     for a in actions:
         env.step(a)
     return (time.perf_counter() - t0) / len(actions)
 
 
-def bench_steps(tasks, steps, repeats):
+def bench_steps(tasks, steps, repeats, block):
     rows = []
     rng = np.random.default_rng(0)
     for task in tqdm(tasks, desc="step cost", unit="task"):
@@ -64,10 +67,13 @@ def bench_steps(tasks, steps, repeats):
         ours = VLAProTaskEnv(task)
         made = gym.make(vlapro_envs.get_task(task).env_id, max_episode_steps=10**9)
         best = {"raw": np.inf, "ours": np.inf, "gym_make": np.inf}
+        envs = {"raw": raw, "ours": ours, "gym_make": made}
         for _ in range(repeats):
-            best["raw"] = min(best["raw"], time_steps(raw, actions, raw.reset))
-            best["ours"] = min(best["ours"], time_steps(ours, actions, lambda: ours.reset(seed=0)))
-            best["gym_make"] = min(best["gym_make"], time_steps(made, actions, lambda: made.reset(seed=0)))
+            raw.reset(), ours.reset(seed=0), made.reset(seed=0)
+            for start in range(0, steps, block):
+                chunk = actions[start : start + block]
+                for name, env in envs.items():
+                    best[name] = min(best[name], time_steps(env, chunk))
         rows.append({
             "task": task,
             "raw_us": best["raw"] * 1e6,
@@ -96,16 +102,11 @@ def bench_pixels(frames: int):
             "size": "224x224", "mujoco_gl": os.environ.get("MUJOCO_GL")}
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--steps", type=int, default=400, help="steps per episode replayed")
+    p.add_argument("--repeats", type=int, default=5, help="episodes replayed per env")
+    p.add_argument("--block", type=int, default=50, help="steps per timed block")
     p.add_argument("--frames", type=int, default=200)
     p.add_argument("--tasks", default=DEFAULT_TASKS)
     args = p.parse_args(argv)
@@ -115,7 +116,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(1)
     except ImportError:
         pass
-    rows = bench_steps(args.tasks.split(","), args.steps, args.repeats)
+    rows = bench_steps(args.tasks.split(","), args.steps, args.repeats, args.block)
     pix = bench_pixels(args.frames)
     mean_ratio = float(np.mean([r["ratio_ours"] for r in rows]))
     md = ["| task | raw Meta-World (us/step) | VLAProTaskEnv (us/step) | ratio | gym.make stack (us/step) | ratio |",
@@ -130,9 +131,9 @@ def main(argv=None) -> int:
     print(text)
     RESULTS.mkdir(parents=True, exist_ok=True)
     payload = {"command": " ".join(["python", "benchmarks/bench_env.py", *(argv or sys.argv[1:])]),
-               "steps": args.steps, "repeats": args.repeats, "rows": rows, "mean_ratio": mean_ratio, "pixels": pix}
-    write_atomic(RESULTS / "env_bench.json", json.dumps(payload, indent=1) + "\n")
-    write_atomic(RESULTS / "env_bench.md", text + "\n")
+               "steps": args.steps, "repeats": args.repeats, "block": args.block, "rows": rows, "mean_ratio": mean_ratio, "pixels": pix}
+    write_json(RESULTS / "env_bench.json", payload)
+    write_text(RESULTS / "env_bench.md", text)
     import matplotlib
 
     matplotlib.use("Agg")

@@ -128,7 +128,8 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         self._view = SimView(mw)
         self._tracker = StageTracker(
             self.task.procedural_states,
-            [[p.compile() for p in tests] for tests in self.task.stage_tests],
+            # cheap tests first: a stage's conjunction stops at the first false one
+            [[p.compile() for p in sorted(tests, key=lambda p: p.cost)] for tests in self.task.stage_tests],
         )
         bounds = _state_space()
         self._low, self._high = bounds.low, bounds.high

@@ -29,6 +29,7 @@ import numpy as np
 __all__ = ["Predicate", "SimView", "PREDICATE_KINDS", "POINTS", "parse_predicate"]
 
 POINTS = ("hand", "obj", "obj2", "goal", "hand_init", "obj_init", "obj2_init")
+_EMPTY = np.zeros(0, dtype=np.int32)
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -54,7 +55,10 @@ class SimView:
             b for b in range(model.nbody) if self._is_descendant(model, b, hand_body)
         }
         self._is_hand_geom = np.isin(body_of_geom, sorted(hand_bodies))
-        self._pads = (model.geom("leftpad_geom").id, model.geom("rightpad_geom").id)
+        self._left_pad = np.zeros(model.ngeom, dtype=bool)
+        self._left_pad[model.geom("leftpad_geom").id] = True
+        self._right_pad = np.zeros(model.ngeom, dtype=bool)
+        self._right_pad[model.geom("rightpad_geom").id] = True
         self._joint_cache: dict[str, int] = {}
         self.points: dict[str, np.ndarray] = {}
         self.info: dict[str, Any] = {}
@@ -86,29 +90,30 @@ class SimView:
     # -- contacts ---------------------------------------------------------------------------
     def _contact_pairs(self) -> tuple[np.ndarray, np.ndarray]:
         if self._contacts is None:
-            data = self.env.data
-            n = data.ncon
-            self._contacts = (data.contact.geom1[:n].copy(), data.contact.geom2[:n].copy())
+            if self.env.data.ncon == 0:
+                self._contacts = (_EMPTY, _EMPTY)
+            else:
+                pairs = self.env.data.contact.geom  # (ncon, 2), one accessor call
+                self._contacts = (pairs[:, 0], pairs[:, 1])
         return self._contacts
 
     def object_roots_touched_by(self, geoms: np.ndarray | Sequence[int]) -> set[int]:
+        """Root bodies of the objects in contact with any geom whose mask in ``geoms`` is set."""
         g1, g2 = self._contact_pairs()
         if len(g1) == 0:
             return set()
-        mask_geoms = np.zeros(len(self._is_object_geom), dtype=bool)
-        mask_geoms[np.asarray(geoms)] = True
-        a = mask_geoms[g1] & self._is_object_geom[g2]
-        b = mask_geoms[g2] & self._is_object_geom[g1]
+        a = geoms[g1] & self._is_object_geom[g2]
+        b = geoms[g2] & self._is_object_geom[g1]
         return set(self._geom_root[g2[a]].tolist()) | set(self._geom_root[g1[b]].tolist())
 
     def grasped(self) -> bool:
-        left = self.object_roots_touched_by([self._pads[0]])
+        left = self.object_roots_touched_by(self._left_pad)
         if not left:
             return False
-        return bool(left & self.object_roots_touched_by([self._pads[1]]))
+        return bool(left & self.object_roots_touched_by(self._right_pad))
 
     def touching(self) -> bool:
-        return bool(self.object_roots_touched_by(np.flatnonzero(self._is_hand_geom)))
+        return bool(self.object_roots_touched_by(self._is_hand_geom))
 
     # -- joints -----------------------------------------------------------------------------
     def joint_q(self, name: str) -> float:
@@ -192,6 +197,11 @@ class Predicate:
 
     def compile(self) -> Callable[[SimView], bool]:
         return PREDICATE_KINDS[self.kind](*self.args)
+
+    @property
+    def cost(self) -> int:
+        """Relative cost: contact tests read MuJoCo's contact list, the others a few floats."""
+        return 1 if self.kind in ("grasped", "touching") else 0
 
     def to_json(self) -> list:
         return [self.kind, *self.args]
