@@ -147,6 +147,29 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    """VLA-Pro table 1: every method on unseen tasks, fixed seeds, 95 % CIs, MRR, plots (vlapro_envs.evaluation)."""
+    import shlex
+
+    from vlapro_envs.evaluation import FULL_TASKS, METHODS, QUICK_METHODS, EvalConfig, format_markdown, run_eval
+
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()] if args.seeds else [0]
+    split = lambda v: tuple(x for x in v.split(",") if x) if v else None  # noqa: E731
+    tasks = split(args.tasks) or (FULL_TASKS[:4] if args.quick else FULL_TASKS)
+    methods = split(args.methods) or (QUICK_METHODS if args.quick else METHODS)
+    trials = args.trials if args.trials is not None else (10 if args.quick else 30)
+    config = EvalConfig(tasks=tasks, methods=methods, trials=trials, eval_seed=args.eval_seed,
+                        max_steps=args.max_steps, workers=args.workers)
+    result = run_eval(args.root, seeds=seeds, quick=args.quick, config=config, reuse=not args.rebuild,
+                      out=args.out, plots=not args.no_plots, progress=not args.no_progress,
+                      command="vlapro " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if args.argv is None else args.argv)))
+    print(format_markdown(result))
+    w = result["wall_s"]
+    print(f"\nwall time {w['total']:.0f} s (build {w['build'] or 0:.0f} s, eval {w['eval']:.0f} s, {result['workers']} workers); "
+          f"written: {', '.join(result['written'])}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vlapro", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -189,6 +212,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per task and condition (default 10)")
     p.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed (default 1000)")
     p.set_defaults(fn=_cmd_train)
+    p = sub.add_parser("eval", help="VLA-Pro table 1 on unseen tasks: base, VLA-Pro k=1..3 (oracle/learned), references")
+    p.add_argument("--root", required=True, help="pipeline folder (runs are built there if missing, reused if complete)")
+    p.add_argument("--quick", action="store_true",
+                   help="quick pipeline, 4 biased relational tasks, 10 trials, the main methods (~10 min on 2 cores)")
+    p.add_argument("--seeds", help="comma-separated training seeds (default 0)")
+    p.add_argument("--tasks", help="comma-separated unseen tasks (default: the 4 biased ones with --quick, else 9)")
+    p.add_argument("--methods", help="comma-separated methods (default: all; the main 6 with --quick)")
+    p.add_argument("--trials", type=int, help="episodes per task, method and training seed (default 30; 10 with --quick)")
+    p.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed (default 1000)")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--workers", type=int, help="parallel sub-envs (default: the machine's cores)")
+    p.add_argument("--out", help="folder for vlapro_table1.{json,md} and the PNGs (default ROOT/eval)")
+    p.add_argument("--rebuild", action="store_true", help="retrain runs even if complete")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=_cmd_eval, argv=None if argv is None else list(argv))
     args = parser.parse_args(argv)
     import warnings
 

@@ -1,0 +1,134 @@
+"""`vlapro eval` (vlapro_envs.evaluation): table structure from a tiny run, CIs, MRR, fixed seeds."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from memory.embedders import ExactMatchEmbedder, FunctionEmbedder
+from policies.base import PolicyConfig
+from policies.train import LoRATrainConfig, TrainConfig
+from vlapro_envs.evaluation import (
+    METHODS,
+    EvalConfig,
+    EvalError,
+    bootstrap_ci,
+    evaluate_runs,
+    format_markdown,
+    mean_reciprocal_rank,
+    reciprocal_rank,
+    run_eval,
+    summarize,
+)
+from vlapro_envs.pipeline import PipelineConfig
+
+
+def _hash_vec(text: str) -> np.ndarray:
+    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=384)
+
+
+HASH = FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash")
+TASKS = ("reach-wall", "push-wall")
+
+
+def _tiny() -> PipelineConfig:
+    tc = dict(batch_size=32, progress=False, log_every=5)
+    return PipelineConfig(
+        seen_tasks=("reach", "push"), pretrain_tasks=("push-back",), episodes_seen=2, episodes_pretrain=2,
+        policy=PolicyConfig(hidden=(32, 32), language_dim=8),
+        pretrain=TrainConfig(steps=20, **tc),
+        base_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=15, lr=3e-3, **tc)),
+        task_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=10, lr=3e-3, instruction_dropout=0.5, **tc)),
+    )
+
+
+def _config(**kw) -> EvalConfig:
+    base = dict(tasks=TASKS, methods=METHODS, trials=3, max_steps=24, workers=2, learned_epochs=2, bootstrap=200)
+    return EvalConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    res = run_eval(root, seeds=[0], config=_config(), build_config=_tiny(), embedder=ExactMatchEmbedder(),
+                   instruction_embedder=HASH, progress=False, command="test")
+    return root, res
+
+
+def test_table_and_json_structure(result):
+    root, res = result
+    s = res["summary"]
+    assert list(s["methods"]) == list(METHODS)
+    for m, row in s["methods"].items():
+        assert set(row["tasks"]) == set(TASKS)
+        for t, c in row["tasks"].items():
+            assert c["trials"] == 3 and 0 <= c["successes"] <= 3
+            assert c["ci95"][0] <= c["mean"] <= c["ci95"][1]
+            assert [p["eval_seeds"] for p in c["per_seed"]] == [[1000, 1001, 1002]]
+            assert [p["train_seed"] for p in c["per_seed"]] == ([None] if m == "source_expert" else [0])
+    assert set(s["mrr"]) == {"oracle", "learned"}
+    for ext in ("oracle", "learned"):
+        for t in TASKS:
+            v = s["mrr"][ext]["tasks"][t]
+            assert 0 < v["mrr"] <= 1 and v["boundaries"] >= 3 * 3 * 3  # 3 k's x 3 episodes x >= 3 chunks
+    # the oracle reads the unseen task's true state: push-wall's push stages retrieve push's memory
+    assert s["mrr"]["oracle"]["tasks"]["push-wall"]["mrr"] > 0.5
+    assert {(r["task"], r["extractor"]) for r in s["similarity_gain"]} == {(t, e) for t in TASKS for e in ("oracle", "learned")}
+    saved = json.loads((root / "eval" / "vlapro_table1.json").read_text())
+    assert saved["summary"]["methods"]["base"]["tasks"]["reach-wall"]["successes"] == s["methods"]["base"]["tasks"]["reach-wall"]["successes"]
+    md = (root / "eval" / "vlapro_table1.md").read_text()
+    assert "| vlapro_oracle_k2 |" in md and "| mean |" not in md.split("\n")[0]
+    for name in ("bars", "k_heatmap", "mrr", "similarity_gain"):
+        assert (root / "eval" / f"vlapro_{name}.png").stat().st_size > 1000
+    assert format_markdown(res).count("\n| ") >= len(METHODS)
+    assert res["reused_seeds"] == [] and res["built_seeds"] == [0]
+
+
+def test_fixed_seeds_give_the_same_result_twice(result):
+    root, res = result
+    cfg = _config(methods=("base", "vlapro_oracle_k2", "source_lora", "reconditioned"), tasks=("push-wall",))
+    a = summarize(evaluate_runs(root, [(0, root / "seed_0")], cfg, instruction_embedder=HASH, progress=False), cfg)
+    b = summarize(evaluate_runs(root, [(0, root / "seed_0")], cfg, instruction_embedder=HASH, progress=False), cfg)
+    flags = lambda s: {m: [p["success_flags"] for p in r["tasks"]["push-wall"]["per_seed"]] for m, r in s["methods"].items()}  # noqa: E731
+    steps = lambda s: {m: [(p["mean_steps"], p["mean_return"]) for p in r["tasks"]["push-wall"]["per_seed"]] for m, r in s["methods"].items()}  # noqa: E731
+    assert flags(a) == flags(b) and steps(a) == steps(b)
+    assert a["mrr"] == b["mrr"]
+    # and equal to the first run's cells (same models, seeds; workers may interleave differently)
+    assert flags(a)["base"] == [p["success_flags"] for p in res["summary"]["methods"]["base"]["tasks"]["push-wall"]["per_seed"]]
+
+
+def test_bootstrap_ci():
+    m, lo, hi = bootstrap_ci(np.ones((3, 2, 10)))
+    assert (m, lo, hi) == (1.0, 1.0, 1.0)
+    x = np.zeros((2, 1, 40))
+    x[0, 0, :20] = 1
+    x[1, 0, :30] = 1
+    m, lo, hi = bootstrap_ci(x, draws=4000)
+    assert m == pytest.approx(50 / 80)
+    assert lo < m < hi and 0.3 < lo and hi < 0.85
+    # seed resampling widens the interval relative to pooling both seeds' episodes as one seed
+    _, lo1, hi1 = bootstrap_ci(x.reshape(1, 1, 80), draws=4000)
+    assert hi - lo > hi1 - lo1
+    assert bootstrap_ci(x, seed=3) == bootstrap_ci(x, seed=3)
+    with pytest.raises(EvalError, match="shape"):
+        bootstrap_ci(np.zeros((2, 0, 3)))
+
+
+def test_mrr_on_a_known_ranking():
+    assert reciprocal_rank(["a", "b", "c"], "a") == 1.0
+    assert reciprocal_rank(["a", "b", "c"], "c") == pytest.approx(1 / 3)
+    assert reciprocal_rank(["a", "b"], "z") == 0.0
+    assert mean_reciprocal_rank([["a", "b"], ["b", "a"], ["c", "b", "a"]], "a") == pytest.approx((1 + 0.5 + 1 / 3) / 3)
+    assert np.isnan(mean_reciprocal_rank([], "a"))
+
+
+def test_bad_config_is_rejected():
+    with pytest.raises(EvalError, match="unknown methods"):
+        EvalConfig(methods=("base", "vlapro_oracle_k9"))
+    with pytest.raises(EvalError, match="seen task"):
+        EvalConfig(tasks=("push",))
+    with pytest.raises(EvalError, match="trials"):
+        EvalConfig(trials=0)
