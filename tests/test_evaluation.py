@@ -77,6 +77,8 @@ def test_table_and_json_structure(result):
     # the oracle reads the unseen task's true state: push-wall's push stages retrieve push's memory
     assert s["mrr"]["oracle"]["tasks"]["push-wall"]["mrr"] > 0.5
     assert {(r["task"], r["extractor"]) for r in s["similarity_gain"]} == {(t, e) for t in TASKS for e in ("oracle", "learned")}
+    for t in TASKS:  # the learned extractor scored on the unseen tasks' own expert demos
+        assert 0 <= s["extraction"][t]["all"] <= 1 and s["extraction"][t]["n"] > 0
     saved = json.loads((root / "eval" / "vlapro_table1.json").read_text())
     assert saved["summary"]["methods"]["base"]["tasks"]["reach-wall"]["successes"] == s["methods"]["base"]["tasks"]["reach-wall"]["successes"]
     md = (root / "eval" / "vlapro_table1.md").read_text()

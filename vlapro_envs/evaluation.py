@@ -556,7 +556,8 @@ def evaluate_runs(root: str | Path, runs: Sequence[tuple[int, str | Path]], conf
     finally:
         if bar is not None:
             bar.close()
-    return {"episodes": episodes, "contexts": contexts, "wall_s": time.perf_counter() - t_all}
+    horizon = ctx.horizon if runs else 8
+    return {"episodes": episodes, "contexts": contexts, "wall_s": time.perf_counter() - t_all, "horizon": horizon}
 
 
 def get_task_names_seen(runs: Sequence[tuple[int, str | Path]]) -> list[str]:
@@ -585,6 +586,39 @@ class _JobController:
 
     def act(self, obs: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
         return self._cur.act(obs, info)
+
+
+def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
+                       extractor_embedder: Any = None, episodes: int = 5, seed: int = 2000, chunk_len: int = 8,
+                       progress: bool = False) -> dict[str, Any]:
+    """Per-field accuracy of each run's learned extractor on unseen tasks, along their own expert's demos.
+
+    The demos (``episodes`` per task from ``seed``, recorded once under ``root/datasets-unseen-eval``)
+    are used for this measurement only, never for training. Scored as the memory wrapper runs
+    the extractor (:meth:`policies.extractors.LearnedExtractor.evaluate`, one query per
+    ``chunk_len`` steps, history from its own predictions). Returns ``{task: {field: mean
+    accuracy over runs, "per_seed": [...]}}``; the oracle is exact by definition.
+    """
+    from policies.extractors import LearnedExtractor
+
+    from .demos import dataset_path, load_demos, record_demos
+
+    if extractor_embedder is None:
+        from memory.embedders import MiniLMEmbedder
+
+        extractor_embedder = MiniLMEmbedder()
+    data = Path(root) / "datasets-unseen-eval"
+    out: dict[str, Any] = {}
+    exts = {s: LearnedExtractor.load(Path(run) / "learned_extractor", extractor_embedder) for s, run in runs}
+    for t in tasks:
+        if not dataset_path(t, data).exists():
+            record_demos(t, n_episodes=episodes, root=data, seed=seed, progress=progress)
+        demos = load_demos(t, root=data)
+        per = [{"train_seed": s, **ext.evaluate(demos, chunk_len=chunk_len)} for s, ext in exts.items()]
+        keys = [k for k in per[0] if k not in ("train_seed", "n")]
+        out[t] = {**{k: float(np.mean([p[k] for p in per])) for k in keys}, "n": per[0]["n"],
+                  "demo_seeds": [d.seed for d in demos] if hasattr(demos[0], "seed") else None, "per_seed": per}
+    return out
 
 
 # -- summary -------------------------------------------------------------------------------------
@@ -687,6 +721,14 @@ def format_markdown(result: Mapping[str, Any]) -> str:
             cells = [f"{v['tasks'][t]['mrr']:.2f} / {v['tasks'][t]['top1']:.2f} / {v['tasks'][t]['source_score']:.2f}"
                      if t in v["tasks"] else "n/a" for t in tasks]
             lines.append(f"| {ext} | " + " | ".join(cells) + f" | {v['mean']:.2f} |")
+    if s.get("extraction"):
+        from memory.schema import SCORED_FIELDS
+
+        lines += ["", "Learned extractor on the unseen tasks (per-field accuracy at chunk boundaries along the task's "
+                  "own expert demos, not used in training; mean over training seeds; the oracle is exact).", "",
+                  "| task | " + " | ".join(SCORED_FIELDS) + " | all four |", "|---|" + "---|" * (len(SCORED_FIELDS) + 1)]
+        for t, v in s["extraction"].items():
+            lines.append(f"| {t} | " + " | ".join(f"{v[f]:.2f}" for f in SCORED_FIELDS) + f" | {v['all']:.2f} |")
     if s["similarity_gain"]:
         lines += ["", "Similarity vs. gain (fig. 7b): source score under the extractor's queries vs. "
                   "vlapro_<extractor>_k1 success minus base.", "", "| task | extractor | source score | MRR | gain |",
@@ -723,10 +765,10 @@ def _plots(result: Mapping[str, Any], out: Path, prefix: str) -> list[str]:
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.05)
     ax.set_title("unseen tasks: success with 95 % CI")
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, ncol=min(5, len(methods)), loc="upper center", bbox_to_anchor=(0.5, -0.32), frameon=False)
     fig.tight_layout()
     p = out / f"{prefix}bars.png"
-    fig.savefig(p, dpi=110)
+    fig.savefig(p, dpi=110, bbox_inches="tight")
     plt.close(fig)
     written.append(str(p))
     # k heatmap (fig. 8)
@@ -850,6 +892,9 @@ def run_eval(
     runs = [(s, root / f"seed_{s}") for s in seeds]
     raw = evaluate_runs(root, runs, config, instruction_embedder=instruction_embedder, progress=progress)
     summary = summarize(raw, config)
+    if any(m.startswith("vlapro_learned") for m in config.methods):
+        summary["extraction"] = extractor_accuracy(root, runs, config.tasks, extractor_embedder=instruction_embedder,
+                                                   chunk_len=raw["horizon"], progress=progress)
     from .catalog import get_task
 
     result = {
