@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import subprocess
 import sys
 import warnings
@@ -364,8 +365,11 @@ def test_docstring_examples_run():
 
 
 def test_import_wrappers_is_light():
+    # the installed .pth hook registers the VLAPro ids (importing vlapro_envs' catalog) whenever
+    # gymnasium is imported; switched off here, what is left is what `wrappers` itself imports
     code = "import sys, wrappers; print(sorted(m for m in ('torch', 'peft', 'vlapro_envs', 'mujoco') if m in sys.modules))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    env = {**os.environ, "VLAPRO_ENVS_NO_AUTOREGISTER": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     assert out.stdout.strip() == "[]"
 
 
