@@ -4,7 +4,8 @@
 demonstration datasets (``minari`` and ``torch`` load on first use). :mod:`policies.base`: the
 base policy (state + instruction embedding -> action chunk), its checkpoints and runner;
 :mod:`policies.train`: VLA-Pro Algorithm 1's training loops (backbone, base LoRA, task LoRAs);
-:mod:`policies.extractors`: the procedural state extractors of VLA-Pro eq. 3 (oracle, VLM, learned).
+:mod:`policies.extractors`: the procedural state extractors of VLA-Pro eq. 3 (oracle, VLM, learned);
+:mod:`policies.vbe`: BehaviorVLA's Visuomotor Behavior Encoder (eq. 2-5) and online phase state (eq. 7).
 Their names are exported lazily (PEP 562), so ``import policies`` does not import torch.
 """
 
@@ -33,6 +34,11 @@ _LAZY = {
     "LearnedExtractor": "extractors",
     "ExtractionError": "extractors",
     "ExtractorFormatError": "extractors",
+    "VBE": "vbe",
+    "VBEConfig": "vbe",
+    "VBEConfigError": "vbe",
+    "VBEOutput": "vbe",
+    "PhaseState": "vbe",
 }
 
 
