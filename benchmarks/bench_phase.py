@@ -11,7 +11,7 @@ Measures, on one core (``torch.set_num_threads(1)``), batch 1, under ``torch.no_
 
 Writes ``benchmarks/results/phase_bench.{json,md}`` atomically and prints the Markdown table.
 
-    python benchmarks/bench_phase.py            # full run (~1 min)
+    python benchmarks/bench_phase.py            # full run (~1-2 min)
     python benchmarks/bench_phase.py --quick    # fewer repetitions
 """
 
@@ -91,14 +91,32 @@ def main(argv=None) -> dict:
             s = st["fused"]
             done = s.t
 
+        # the floor: only the fused step's matrix products (its ~55 MB of fp32 weights read once)
+        eng = vbe._fused_engine()
+        xs = (torch.randn(3, 1, cfg.d_model), torch.randn(3, 1, ed), torch.randn(2, 1, cfg.d_model),
+              torch.randn(1, cfg.d_model))
+
+        def matmuls_only():
+            x3, xc, va, z1 = xs
+            for L in eng.layers:
+                dbc = torch.bmm(xc, L["x_w"])
+                torch.baddbmm(L["dt_b"], dbc[..., :L["dt_w"].shape[1]], L["dt_w"])
+                torch.bmm(x3, L["in_w"]), torch.baddbmm(x3, xc, L["out_w"])
+                torch.baddbmm(va, va, L["va_w"]), torch.matmul(va, L["kv_w"])
+                torch.addmm(L["q_b"], z1, L["q_w"]), torch.addmm(L["o_b"], z1, L["o_w"])
+
+        weight_mb = sum(t.numel() * t.element_size() for L in eng.layers for t in L.values()
+                        if isinstance(t, torch.Tensor)) / 1e6
+
         # 2. paper size, side by side, interleaved rounds
-        for f in (base_step, base_one, ours("fused"), ours("unfused")):
+        for f in (base_step, base_one, ours("fused"), ours("unfused"), matmuls_only):
             for _ in range(10):
                 f()
         rows = {"mambapy Mamba.step x3 streams (baseline)": [], "mambapy Mamba.step, one stream": [],
                 "ours: VBE.step fused (3 streams + eq. 4-5)": [],
-                "ours: VBE.step unfused (mambapy step per stream + eq. 4-5)": []}
-        fns = [base_step, base_one, ours("fused"), ours("unfused")]
+                "ours: VBE.step unfused (mambapy step per stream + eq. 4-5)": [],
+                "floor: the fused step's matrix products alone": []}
+        fns = [base_step, base_one, ours("fused"), ours("unfused"), matmuls_only]
         for _ in range(3):
             for name, f in zip(rows, fns):
                 rows[name].append(_time_steps(f, max(n // 3, 5)))
@@ -113,8 +131,10 @@ def main(argv=None) -> dict:
     flat_table = markdown_table(["t (steps already taken)", "fused VBE.step ms"],
                                 [[r["t"], f"{r['ms_per_step']:.2f}"] for r in flat])
     fused_ms = res["ours: VBE.step fused (3 streams + eq. 4-5)"]
+    floor_ms = res["floor: the fused step's matrix products alone"]
     verdict = (f"goal <= {goal_ms:.0f} ms per env step: {'met' if fused_ms <= goal_ms else 'not met'} "
-               f"(fused {fused_ms:.2f} ms)")
+               f"(fused {fused_ms:.2f} ms; its matrix products alone, reading {weight_mb:.0f} MB of fp32 "
+               f"weights per step, take {floor_ms:.2f} ms)")
     md = ("# BehaviorVLA phase state (eq. 7): per-step cost\n\n"
           "`python benchmarks/bench_phase.py`" + (" --quick" if args.quick else "") +
           f", torch threads = {args.threads}, median of interleaved rounds.\n\n"
@@ -122,7 +142,7 @@ def main(argv=None) -> dict:
     out = {"config": cfg.to_dict(), "threads": args.threads, "quick": args.quick,
            "paper_size_ms": res, "baseline_ms": base_ms, "fused_ms": fused_ms,
            "speedup_vs_baseline": base_ms / fused_ms, "goal_ms": goal_ms,
-           "goal_met": fused_ms <= goal_ms, "flat_in_t": flat, "torch": torch.__version__,
+           "goal_met": fused_ms <= goal_ms, "fused_weight_mb": weight_mb, "flat_in_t": flat, "torch": torch.__version__,
            "environment": environment()}
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_json(RESULTS / "phase_bench.json", out)

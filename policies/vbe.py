@@ -417,84 +417,91 @@ class VBE(nn.Module):
 class _FusedStep:
     """Eq. 2-5 for one step with the three streams of each layer batched (stacked weights).
 
-    Same parameters as the mambapy layers (copied, read-only); equality with mambapy's ``step``
-    is tested. Rebuilt by :meth:`VBE._fused_engine` whenever a parameter changes.
+    Same parameters as the mambapy layers and attention modules, copied and pre-folded (RMSNorm
+    and LayerNorm gains into the next projection, ``W_o W_v`` of eq. 4 into one matrix, the
+    1/sqrt(d_head) scale into the query); equality with the whole-sequence forward is tested.
+    Rebuilt by :meth:`VBE._fused_engine` whenever a parameter changes.
     """
 
     def __init__(self, vbe: VBE):
         cfg = vbe.config
-        self.N, self.R, self.K = cfg.d_state, None, cfg.d_conv
-        self.H = cfg.n_heads
+        self.N, self.H = cfg.d_state, cfg.n_heads
         self.layers = []
+        D = cfg.d_model
+        dh = D // cfg.n_heads
         with torch.no_grad():
             for blk in vbe.blocks:
                 ms = [rb.mixer for rb in blk.mamba]
                 norms = [rb.norm for rb in blk.mamba]
+                if any(m.config.bias for m in ms) or ms[0].dt_layernorm is not None:
+                    raise NotImplementedError("fused step supports mambapy's default layers")
                 self.R = ms[0].config.dt_rank
+                # eq. 4: fold LayerNorm gains of the key stream and W_o W_v into one matrix;
+                # slot 0 = vision queries action (reads norm_a(a)), slot 1 = action queries vision
+                va_w, va_b = [], []
+                for at, ln in ((blk.attn_v, blk.norm_a), (blk.attn_a, blk.norm_v)):
+                    W = at.o_proj.weight @ at.v_proj.weight  # (D, D)
+                    b = at.o_proj.weight @ at.v_proj.bias + at.o_proj.bias
+                    va_w.append((W * ln.weight).t())
+                    va_b.append(W @ ln.bias + b)
+                q, kv = blk.attn_z.q_proj, blk.attn_z.kv_proj
+                scale = 1.0 / math.sqrt(dh)
                 L = dict(
-                    rms_w=torch.stack([n.weight for n in norms]).unsqueeze(1),  # (3,1,D)
                     eps=norms[0].eps,
-                    in_w=torch.stack([m.in_proj.weight.t() for m in ms]).contiguous(),  # (3,D,2ED)
-                    conv_w=torch.stack([m.conv1d.weight[:, 0, :] for m in ms]).unsqueeze(1),  # (3,1,ED,K)
+                    in_w=torch.stack([(m.in_proj.weight * n.weight).t()
+                                      for m, n in zip(ms, norms)]).contiguous(),  # (3,D,2ED)
+                    conv_w=torch.stack([m.conv1d.weight[:, 0, :] for m in ms]).unsqueeze(1),
                     conv_b=torch.stack([m.conv1d.bias for m in ms]).unsqueeze(1),  # (3,1,ED)
                     x_w=torch.stack([m.x_proj.weight.t() for m in ms]).contiguous(),  # (3,ED,R+2N)
                     dt_w=torch.stack([m.dt_proj.weight.t() for m in ms]).contiguous(),  # (3,R,ED)
                     dt_b=torch.stack([m.dt_proj.bias for m in ms]).unsqueeze(1),  # (3,1,ED)
-                    A=torch.stack([-torch.exp(m.A_log.float()) for m in ms]).unsqueeze(1),  # (3,1,ED,N)
+                    A=torch.stack([-torch.exp(m.A_log.float()) for m in ms]).unsqueeze(1),
                     Dp=torch.stack([m.D.float() for m in ms]).unsqueeze(1),  # (3,1,ED)
                     out_w=torch.stack([m.out_proj.weight.t() for m in ms]).contiguous(),  # (3,ED,D)
-                    # eq. 4: W_o W_v fused, stacked over (vision<-action, action<-vision)
-                    va_w=torch.stack([(at.o_proj.weight @ at.v_proj.weight).t()
-                                      for at in (blk.attn_v, blk.attn_a)]).contiguous(),
-                    va_b=torch.stack([at.o_proj.weight @ at.v_proj.bias + at.o_proj.bias
-                                      for at in (blk.attn_v, blk.attn_a)]).unsqueeze(1),
-                    nva_w=torch.stack([blk.norm_v.weight, blk.norm_a.weight]).unsqueeze(1),
-                    nva_b=torch.stack([blk.norm_v.bias, blk.norm_a.bias]).unsqueeze(1),
+                    va_w=torch.stack(va_w).contiguous(), va_b=torch.stack(va_b).unsqueeze(1),
                     ln_eps=blk.norm_v.eps,
-                    norm_z=blk.norm_z, norm_k=blk.norm_k,
-                    q_w=blk.attn_z.q_proj.weight, q_b=blk.attn_z.q_proj.bias,
-                    kv_w=blk.attn_z.kv_proj.weight, kv_b=blk.attn_z.kv_proj.bias,
-                    o_w=blk.attn_z.o_proj.weight, o_b=blk.attn_z.o_proj.bias,
+                    q_w=(q.weight * blk.norm_z.weight * scale).t().contiguous(),
+                    q_b=(q.weight @ blk.norm_z.bias + q.bias) * scale,
+                    kv_w=(kv.weight * blk.norm_k.weight).t().contiguous(),
+                    kv_b=kv.weight @ blk.norm_k.bias + kv.bias,
+                    o_w=blk.attn_z.o_proj.weight.t().contiguous(), o_b=blk.attn_z.o_proj.bias,
                 )
-                if any(m.config.bias for m in ms) or ms[0].dt_layernorm is not None:
-                    raise NotImplementedError("fused step supports mambapy's default layers")
                 self.layers.append(L)
 
     def step(self, v, a, z, hs, ins):
-        N, R = self.N, self.R
+        N, R, H = self.N, self.R, self.H
         x = torch.stack([v, a, z])  # (3, B, D)
         B, D = x.shape[1], x.shape[2]
         new_h, new_in = [], []
         for L, h, inputs in zip(self.layers, hs, ins):
-            # eq. 2-3, three streams at once (mambapy ResidualBlock.step, batched)
-            xn = x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + L["eps"]) * L["rms_w"]
-            xz = torch.bmm(xn, L["in_w"])  # (3, B, 2ED)
+            # eq. 2-3, three streams at once (mambapy ResidualBlock.step, batched); the RMSNorm
+            # gain is folded into in_w, its 1/rms applied after the projection
+            r = torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + L["eps"])
+            xz = torch.bmm(x, L["in_w"]).mul_(r)  # (3, B, 2ED)
             xi, g = xz.chunk(2, dim=-1)
             win = torch.cat([inputs, xi.unsqueeze(-1)], dim=-1)  # (3, B, ED, K)
-            xc = F.silu((win * L["conv_w"]).sum(-1) + L["conv_b"])
+            xc = F.silu((win * L["conv_w"]).sum(-1).add_(L["conv_b"]))
             dbc = torch.bmm(xc, L["x_w"])
             dt, Bm, Cm = torch.split(dbc, [R, N, N], dim=-1)
             dt = F.softplus(torch.baddbmm(L["dt_b"], dt, L["dt_w"]))  # (3, B, ED)
-            dtu = dt.unsqueeze(-1)
-            h = torch.exp(dtu * L["A"]) * h + dtu * Bm.unsqueeze(2) * xc.unsqueeze(-1)
-            y = torch.matmul(h, Cm.unsqueeze(-1)).squeeze(-1) + L["Dp"] * xc
-            x = x + torch.bmm(y * F.silu(g), L["out_w"])
+            dA = torch.exp(dt.unsqueeze(-1) * L["A"])  # eq. 2 (ZOH, A diagonal)
+            h = torch.addcmul((dt * xc).unsqueeze(-1) * Bm.unsqueeze(2), dA, h)  # eq. 3
+            y = torch.addcmul(torch.matmul(h, Cm.unsqueeze(-1)).squeeze(-1), L["Dp"], xc)
+            x = torch.baddbmm(x, y.mul_(F.silu(g)), L["out_w"])
             new_h.append(h)
             new_in.append(win[..., 1:])
-            # eq. 4: vision <-> action, per step (one key each)
+            # eq. 4: vision <-> action, per step (one key each; LayerNorm gains folded)
             va = x[:2]
-            nva = F.layer_norm(va, (D,), eps=L["ln_eps"]) * L["nva_w"] + L["nva_b"]
-            va = va + torch.baddbmm(L["va_b"], nva.flip(0), L["va_w"])
-            # eq. 5: behavior queries [vision; action] of this step
+            va = torch.baddbmm(va + L["va_b"], F.layer_norm(va, (D,), eps=L["ln_eps"]).flip(0),
+                               L["va_w"])
+            # eq. 5: behavior queries K_t = [vision; action] of this step (two keys)
             zt = x[2]
-            keys = L["norm_k"](va.transpose(0, 1))  # (B, 2, D)
-            q = F.linear(L["norm_z"](zt), L["q_w"], L["q_b"]).view(B, self.H, -1)
-            k, vv = F.linear(keys, L["kv_w"], L["kv_b"]).chunk(2, dim=-1)
-            dh = D // self.H
-            k = k.reshape(B, 2, self.H, dh)
-            vv = vv.reshape(B, 2, self.H, dh)
-            w = (torch.einsum("bhd,bshd->bhs", q, k) / math.sqrt(dh)).softmax(-1)
-            att = torch.einsum("bhs,bshd->bhd", w, vv).reshape(B, D)
-            zt = zt + F.linear(att, L["o_w"], L["o_b"])
+            q = torch.addmm(L["q_b"], F.layer_norm(zt, (D,), eps=L["ln_eps"]), L["q_w"])
+            kv = torch.matmul(F.layer_norm(va, (D,), eps=L["ln_eps"]), L["kv_w"]).add_(L["kv_b"])
+            k, vv = kv.view(2, B, 2, H, D // H).unbind(2)  # (2, B, H, dh) each
+            s = (k * q.view(1, B, H, -1)).sum(-1)  # (2, B, H)
+            w0 = torch.sigmoid(s[0] - s[1]).unsqueeze(-1)  # softmax over the two keys
+            att = torch.addcmul(vv[1], w0, vv[0] - vv[1]).reshape(B, D)
+            zt = torch.addmm(zt + L["o_b"], att, L["o_w"])
             x = torch.cat([va, zt.unsqueeze(0)])
         return x[2], new_h, new_in
