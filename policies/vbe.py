@@ -480,13 +480,13 @@ class _FusedStep:
             xz = torch.bmm(x, L["in_w"]).mul_(r)  # (3, B, 2ED)
             xi, g = xz.chunk(2, dim=-1)
             win = torch.cat([inputs, xi.unsqueeze(-1)], dim=-1)  # (3, B, ED, K)
-            xc = F.silu((win * L["conv_w"]).sum(-1).add_(L["conv_b"]))
+            xc = F.silu((win * L["conv_w"]).sum(-1).add_(L["conv_b"]), inplace=True)
             dbc = torch.bmm(xc, L["x_w"])
             dt, Bm, Cm = torch.split(dbc, [R, N, N], dim=-1)
             dt = F.softplus(torch.baddbmm(L["dt_b"], dt, L["dt_w"]))  # (3, B, ED)
-            dA = torch.exp(dt.unsqueeze(-1) * L["A"])  # eq. 2 (ZOH, A diagonal)
-            h = torch.addcmul((dt * xc).unsqueeze(-1) * Bm.unsqueeze(2), dA, h)  # eq. 3
-            y = torch.addcmul(torch.matmul(h, Cm.unsqueeze(-1)).squeeze(-1), L["Dp"], xc)
+            dA = torch.mul(dt.unsqueeze(-1), L["A"]).exp_()  # eq. 2 (ZOH, A diagonal)
+            h = ((dt * xc).unsqueeze(-1) * Bm.unsqueeze(2)).addcmul_(dA, h)  # eq. 3
+            y = torch.matmul(h, Cm.unsqueeze(-1)).squeeze(-1).addcmul_(L["Dp"], xc)
             x = torch.baddbmm(x, y.mul_(F.silu(g)), L["out_w"])
             new_h.append(h)
             new_in.append(win[..., 1:])

@@ -168,3 +168,15 @@ def test_import_policies_stays_light():
     import policies
 
     assert policies.VBE is VBE and policies.PhaseState is PhaseState
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_step_leaves_input_state_untouched(fused):
+    cfg = VBEConfig(d_model=16)
+    vbe = VBE(cfg, seed=0).eval()
+    obs, act = _seq(1, 4, cfg)
+    with torch.no_grad():
+        _, s = _run_steps(vbe, obs, act, fused)
+        z1, _ = vbe.step(s, obs[:, 0], act[:, 0], fused=fused)
+        z2, _ = vbe.step(s, obs[:, 0], act[:, 0], fused=fused)
+    assert torch.equal(z1, z2)
