@@ -7,7 +7,9 @@ Measures, on one core (``torch.set_num_threads(1)``), batch 1, under ``torch.no_
 2. Paper size (L=8, D=256, three streams): our fused step (all three streams of a layer batched,
    plus eq. 4-5 attention), our unfused step (mambapy's ``ResidualBlock.step`` per stream), and
    the baseline -- mambapy's own ``Mamba(MambaConfig(d_model=256, n_layers=8)).step`` called once
-   per stream (three calls, no attention) -- timed side by side in the same run, interleaved.
+   per stream (three calls, no attention) -- timed side by side in the same run, interleaved;
+   and the fused step's matrix products alone (the fp32 weight-traffic floor).
+3. Vectorised envs: B = 1, 4, 16 envs stepped in one call, per env step, ours vs the baseline.
 
 Writes ``benchmarks/results/phase_bench.{json,md}`` atomically and prints the Markdown table.
 
@@ -18,6 +20,7 @@ Writes ``benchmarks/results/phase_bench.{json,md}`` atomically and prints the Ma
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -120,7 +123,29 @@ def main(argv=None) -> dict:
         for _ in range(3):
             for name, f in zip(rows, fns):
                 rows[name].append(_time_steps(f, max(n // 3, 5)))
+        # 3. vectorised envs: B envs step together (weights read once per call)
+        batched = []
+        for B in (1, 4, 16):
+            ob, ab, xb = torch.randn(B, cfg.obs_dim), torch.randn(B, cfg.action_dim), torch.randn(B, cfg.d_model)
+            sb = {"s": vbe.init_state(B)}
+            cb = [[(None, torch.zeros(B, ed, cfg.d_conv - 1)) for _ in range(cfg.n_layers)]
+                  for _ in range(3)]
+
+            def ours_b():
+                _, sb["s"] = vbe.step(sb["s"], ob, ab)
+
+            def base_b():
+                for st_ in range(3):
+                    _, cb[st_] = base[st_].step(xb, cb[st_])
+
+            for f in (ours_b, base_b):
+                for _ in range(5):
+                    f()
+            o_ms, b_ms = _time_steps(ours_b, max(n // 4, 5)), _time_steps(base_b, max(n // 4, 5))
+            batched.append({"batch": B, "fused_ms_per_call": o_ms, "fused_ms_per_env": o_ms / B,
+                            "baseline_ms_per_call": b_ms, "baseline_ms_per_env": b_ms / B})
     res = {name: statistics.median(v) for name, v in rows.items()}
+    load = os.getloadavg()
     base_ms = res["mambapy Mamba.step x3 streams (baseline)"]
     goal_ms = 3.0
 
@@ -130,6 +155,12 @@ def main(argv=None) -> dict:
         [[k, f"{v:.2f}", f"{base_ms / v:.2f}"] for k, v in res.items()])
     flat_table = markdown_table(["t (steps already taken)", "fused VBE.step ms"],
                                 [[r["t"], f"{r['ms_per_step']:.2f}"] for r in flat])
+    batch_table = markdown_table(
+        ["envs stepped together (B)", "fused ms / call", "fused ms / env step",
+         "baseline ms / env step", "baseline / fused"],
+        [[r["batch"], f"{r['fused_ms_per_call']:.2f}", f"{r['fused_ms_per_env']:.2f}",
+          f"{r['baseline_ms_per_env']:.2f}", f"{r['baseline_ms_per_call'] / r['fused_ms_per_call']:.2f}"]
+         for r in batched])
     fused_ms = res["ours: VBE.step fused (3 streams + eq. 4-5)"]
     floor_ms = res["floor: the fused step's matrix products alone"]
     verdict = (f"goal <= {goal_ms:.0f} ms per env step: {'met' if fused_ms <= goal_ms else 'not met'} "
@@ -137,12 +168,14 @@ def main(argv=None) -> dict:
                f"weights per step, take {floor_ms:.2f} ms)")
     md = ("# BehaviorVLA phase state (eq. 7): per-step cost\n\n"
           "`python benchmarks/bench_phase.py`" + (" --quick" if args.quick else "") +
-          f", torch threads = {args.threads}, median of interleaved rounds.\n\n"
-          f"{table}\n\n{verdict}\n\nFlat in t (the state is O(1)):\n\n{flat_table}\n")
+          f", torch threads = {args.threads}, median of interleaved rounds; "
+          f"{os.cpu_count()} CPUs, load average {load[0]:.1f} at the end of the run.\n\n"
+          f"{table}\n\n{verdict}\n\nFlat in t (the state is O(1)):\n\n{flat_table}\n\n"
+          f"Vectorised envs (one call steps B envs; paper size):\n\n{batch_table}\n")
     out = {"config": cfg.to_dict(), "threads": args.threads, "quick": args.quick,
            "paper_size_ms": res, "baseline_ms": base_ms, "fused_ms": fused_ms,
            "speedup_vs_baseline": base_ms / fused_ms, "goal_ms": goal_ms,
-           "goal_met": fused_ms <= goal_ms, "fused_weight_mb": weight_mb, "flat_in_t": flat, "torch": torch.__version__,
+           "goal_met": fused_ms <= goal_ms, "fused_weight_mb": weight_mb, "flat_in_t": flat, "batched": batched, "torch": torch.__version__, "loadavg": load,
            "environment": environment()}
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_json(RESULTS / "phase_bench.json", out)
