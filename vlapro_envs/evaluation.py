@@ -700,6 +700,15 @@ def _cell(c: Mapping[str, Any]) -> str:
     return f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
 
 
+def _run_line(result: Mapping[str, Any]) -> str:
+    w = result.get("wall_s", {})
+    build = f"build {w['build']:.0f} s, " if w.get("build") else ""
+    notes = " ".join(result.get("notes", []))
+    return (f"Wall time {w.get('total', 0):.0f} s ({build}eval {w.get('eval', 0):.0f} s) with {result.get('workers')} "
+            f"rollout workers; max {result['config']['max_steps']} steps per episode; sources: "
+            + ", ".join(f"{t} <- {s}" for t, s in result.get("sources", {}).items()) + (f". {notes}" if notes else "."))
+
+
 def format_markdown(result: Mapping[str, Any]) -> str:
     """Table 1 (rows methods, columns tasks, mean with 95 % CI, relative improvement), MRR and fig. 7b tables."""
     s = result["summary"]
@@ -707,6 +716,7 @@ def format_markdown(result: Mapping[str, Any]) -> str:
     lines = [f"Success rate, mean [95 % CI]; {result['config']['trials']} episodes per cell and training seed "
              f"(eval seeds {result['config']['eval_seeds'][0]}..{result['config']['eval_seeds'][-1]}), "
              f"training seeds {s['train_seeds']}.", "",
+             _run_line(result), "",
              "| method | " + " | ".join(tasks) + " | mean | vs base |",
              "|---|" + "---|" * (len(tasks) + 2)]
     for m, row in s["methods"].items():
@@ -735,6 +745,8 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                   "|---|---|---|---|---|"]
         for r in s["similarity_gain"]:
             lines.append(f"| {r['task']} | {r['extractor']} | {r['source_score']:.3f} | {r['mrr']:.2f} | {r['gain']:+.2f} |")
+    if result.get("findings"):
+        lines += ["", "## Reading", ""] + [f"- {f}" for f in result["findings"]]
     return "\n".join(lines)
 
 
@@ -752,8 +764,8 @@ def _plots(result: Mapping[str, Any], out: Path, prefix: str) -> list[str]:
     methods = list(s["methods"])
     written = []
     # per-task bars with CI error bars
-    fig, ax = plt.subplots(figsize=(max(8, 1.3 * (len(tasks) + 1) * max(1, len(methods)) / 4), 4.5))
     cols = tasks + ["mean"]
+    fig, ax = plt.subplots(figsize=(min(16, max(8, 0.2 * len(cols) * len(methods) + 2)), 4.5))
     w = 0.8 / len(methods)
     for j, m in enumerate(methods):
         row = s["methods"][m]
