@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 
 import numpy as np
 import pytest
 
-from memory.embedders import ExactMatchEmbedder, FunctionEmbedder
-from policies.base import PolicyConfig
-from policies.train import LoRATrainConfig, TrainConfig
+from memory.embedders import ExactMatchEmbedder
 from vlapro_envs.evaluation import (
     METHODS,
     EvalConfig,
@@ -23,26 +20,10 @@ from vlapro_envs.evaluation import (
     run_eval,
     summarize,
 )
-from vlapro_envs.pipeline import PipelineConfig
 
+from pipeline_support import HASH, tiny_pipeline as _tiny
 
-def _hash_vec(text: str) -> np.ndarray:
-    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=384)
-
-
-HASH = FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash")
 TASKS = ("reach-wall", "push-wall")
-
-
-def _tiny() -> PipelineConfig:
-    tc = dict(batch_size=32, progress=False, log_every=5)
-    return PipelineConfig(
-        seen_tasks=("reach", "push"), pretrain_tasks=("push-back",), episodes_seen=2, episodes_pretrain=2,
-        policy=PolicyConfig(hidden=(32, 32), language_dim=8),
-        pretrain=TrainConfig(steps=20, **tc),
-        base_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=15, lr=3e-3, **tc)),
-        task_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=10, lr=3e-3, instruction_dropout=0.5, **tc)),
-    )
 
 
 def _config(**kw) -> EvalConfig:

@@ -2,37 +2,18 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 
-import numpy as np
 import pytest
 import torch
 
 from memory import LoRAAdapter, ProceduralMemoryBank, attach
-from memory.embedders import ExactMatchEmbedder, FunctionEmbedder
-from policies.base import InstructionEncoder, PolicyConfig, PolicyRunner, load_policy
-from policies.train import LoRATrainConfig, TrainConfig
+from memory.embedders import ExactMatchEmbedder
+from policies.base import InstructionEncoder, PolicyRunner, load_policy
 from vlapro_envs import get_task
 from vlapro_envs.pipeline import PipelineConfig, PipelineError, build, evaluate, rollout_success
 
-
-def _hash_vec(text: str) -> np.ndarray:
-    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=384)
-
-
-HASH = FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash")
-
-
-def _tiny() -> PipelineConfig:
-    tc = dict(batch_size=32, progress=False, log_every=5)
-    return PipelineConfig(
-        seen_tasks=("reach", "push"), pretrain_tasks=("push-back",), episodes_seen=2, episodes_pretrain=2,
-        policy=PolicyConfig(hidden=(32, 32), language_dim=8),
-        pretrain=TrainConfig(steps=20, **tc),
-        base_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=15, lr=3e-3, **tc)),
-        task_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=10, lr=3e-3, instruction_dropout=0.5, **tc)),
-    )
+from pipeline_support import HASH, tiny_pipeline as _tiny
 
 
 @pytest.fixture(scope="module")

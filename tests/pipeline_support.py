@@ -1,0 +1,32 @@
+"""Shared by the pipeline and evaluation tests: a model-free text embedder and a tiny pipeline."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from memory.embedders import FunctionEmbedder
+from policies.base import PolicyConfig
+from policies.train import LoRATrainConfig, TrainConfig
+from vlapro_envs.pipeline import PipelineConfig
+
+
+def _hash_vec(text: str) -> np.ndarray:
+    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=384)
+
+
+HASH = FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash")
+"""Deterministic 384-dim pseudo-embeddings (one per distinct text), so tests need no model."""
+
+
+def tiny_pipeline() -> PipelineConfig:
+    """Two seen tasks, one pretrain task, two demos each, a few dozen training steps."""
+    tc = dict(batch_size=32, progress=False, log_every=5)
+    return PipelineConfig(
+        seen_tasks=("reach", "push"), pretrain_tasks=("push-back",), episodes_seen=2, episodes_pretrain=2,
+        policy=PolicyConfig(hidden=(32, 32), language_dim=8),
+        pretrain=TrainConfig(steps=20, **tc),
+        base_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=15, lr=3e-3, **tc)),
+        task_lora=LoRATrainConfig(r=2, alpha=2, train=TrainConfig(steps=10, lr=3e-3, instruction_dropout=0.5, **tc)),
+    )
