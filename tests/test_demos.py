@@ -374,3 +374,11 @@ def test_import_policies_is_light():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_relative_root_is_resolved(tmp_path, monkeypatch):
+    # Minari joined a relative data path onto itself (".../data/rel/.../data/main_data.hdf5")
+    monkeypatch.chdir(tmp_path)
+    record_demos(TASK, n_episodes=1, root="rel/demos", progress=False)
+    assert len(load_demos(TASK, root="rel/demos")) == 1
+    assert demos.dataset_path(TASK, "rel/demos").is_absolute()

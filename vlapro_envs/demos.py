@@ -132,7 +132,8 @@ def default_root() -> Path:
 
 
 def _root(root: str | os.PathLike | None) -> Path:
-    path = default_root() if root is None else Path(root).expanduser()
+    # absolute: Minari joins a relative data path onto itself (".../data/<root>/.../data/main_data.hdf5")
+    path = (default_root() if root is None else Path(root).expanduser()).absolute()
     if path.exists() and not path.is_dir():
         raise NotADirectoryError(f"root {str(path)!r} is a file; give a folder for the datasets")
     return path
