@@ -1,0 +1,393 @@
+"""BehaviorVLA's geometry-guided conditional flow-matching policy over action chunks.
+
+BehaviorVLA sec. 3.3.2 (eq. 11-12) and its training objective, sec. 3.4.2 (eq. 18-19). The
+*Corrector* of the predictor-corrector pair: a velocity field ``v_theta`` over the action chunk,
+conditioned on the state and instruction ``Phi(O_t, L)`` and (optionally) the retrieved prototype
+``z_hat_proto`` (eq. 12), whose noisy-action embedding is biased by the PBD's prior mean,
+``e~(a_s) = e(a_s) + lambda * Proj(mu_prior)`` (eq. 11; :mod:`policies.pbd` gives ``mu_prior``).
+
+Training (eq. 18-19): the optimal-transport path ``a_s = s*a_1 + (1-s)*a_0`` from the expert chunk
+``a_0`` (s=0) to noise ``a_1 ~ N(0, I)`` (s=1), regression target ``u = a_1 - a_0``, and ``lambda``
+replaced by a per-sample mask ``m ~ Bernoulli(p)``. Inference: integrate ``da = v ds`` from s=1
+(noise) to s=0 with Euler steps.
+
+Choices the paper leaves open (ours, documented):
+
+- ``p = prior_keep = 0.5`` (the paper gives no value); ``m`` is drawn once per sample.
+- The flow time ``s`` is uniform on [0, 1] in training and enters through a sinusoidal embedding
+  of ``time_dim`` features (frequencies geometric from 1 to 1000 rad per unit ``s``) and an MLP.
+- Actions are the chunk ``a_{t:t+H}`` (B, H, A) in the env's own ``[-1, 1]`` units; no action
+  normalisation and no clipping in :meth:`FlowPolicy.sample` (callers clip for the env).
+- ``e`` and ``Proj`` are ``Linear(H*A -> hidden)`` over the flattened chunk. ``Proj`` exists only
+  with ``use_prior=True``; ``use_prior=False`` (no prior injection) has no ``Proj`` parameters
+  and refuses a ``prior_mean``. A missing ``prior_mean`` (or ``lambda = 0``) embeds ``e(a_s)``
+  alone, exactly.
+- ``prior_mean`` is used as given: pass ``prior.mean.detach()`` to keep the flow loss out of the
+  PBD, or the live tensor for eq. 17's joint objective.
+- ``Phi(O_t, L)``: the state normalised by the ``obs_mean``/``obs_std`` buffers
+  (:meth:`FlowPolicy.set_normalizer`; the std is floored since the 39-dim Meta-World state has
+  all-zero slots), concatenated with the instruction embedding (MiniLM, 384) and ``z_hat_proto``
+  (``proto_dim`` > 0), through an MLP to ``hidden``.
+- ``v_theta``: ``n_layers`` pre-LayerNorm residual MLP blocks over ``[e~(a_s); cond + t(s)]``,
+  each block also adding its own projection of ``cond + t(s)``; a LayerNorm'ed linear output head
+  to ``H*A``. The flow loss is the MSE over valid (unmasked) steps and action dims.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import nn
+
+__all__ = [
+    "FlowConfig",
+    "FlowConfigError",
+    "FlowPolicy",
+    "time_embedding",
+]
+
+
+class FlowConfigError(ValueError):
+    """A :class:`FlowConfig` field has a bad value; ``field`` names it, ``value`` holds it."""
+
+    def __init__(self, field_name: str, value, why: str):
+        self.field = field_name
+        self.value = value
+        super().__init__(f"FlowConfig.{field_name}={value!r}: {why}")
+
+
+_POSITIVE_INTS = ("obs_dim", "instruction_dim", "action_dim", "horizon", "hidden", "n_layers",
+                  "euler_steps", "time_dim")
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Sizes and knobs of the flow policy (BehaviorVLA sec. 3.3.2, 3.4.2).
+
+    Fields: ``obs_dim`` state size (Meta-World: 39); ``instruction_dim`` instruction embedding
+    size (MiniLM: 384); ``action_dim`` A; ``horizon`` H, the chunk length; ``hidden`` width of
+    the velocity net; ``n_layers`` its residual blocks; ``proto_dim`` size of ``z_hat_proto`` in
+    eq. 12 (0: no prototype conditioning, the "flow alone" ablation); ``use_prior`` eq. 11's
+    prior injection; ``prior_keep`` p of eq. 19's ``m ~ Bernoulli(p)`` (ours: 0.5);
+    ``guidance`` lambda of eq. 11 at inference; ``euler_steps`` Euler steps from s=1 to 0;
+    ``time_dim`` (even) size of the sinusoidal embedding of s.
+
+    Example:
+        >>> cfg = FlowConfig(horizon=4, use_prior=True)
+        >>> FlowConfig.from_dict(cfg.to_dict()) == cfg
+        True
+        >>> try:
+        ...     FlowConfig(prior_keep=1.5)
+        ... except FlowConfigError as e:
+        ...     print(e.field)
+        prior_keep
+    """
+
+    obs_dim: int = 39
+    instruction_dim: int = 384
+    action_dim: int = 4
+    horizon: int = 8
+    hidden: int = 256
+    n_layers: int = 3
+    proto_dim: int = 0
+    use_prior: bool = False
+    prior_keep: float = 0.5
+    guidance: float = 1.0
+    euler_steps: int = 10
+    time_dim: int = 32
+
+    def __post_init__(self) -> None:
+        for name in _POSITIVE_INTS + ("proto_dim",):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise FlowConfigError(name, v, "must be an int")
+            if v < (0 if name == "proto_dim" else 1):
+                raise FlowConfigError(name, v, f"must be >= {0 if name == 'proto_dim' else 1}")
+        if not isinstance(self.use_prior, bool):
+            raise FlowConfigError("use_prior", self.use_prior, "must be a bool")
+        for name in ("prior_keep", "guidance"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise FlowConfigError(name, v, "must be a finite float")
+            if v < 0:
+                raise FlowConfigError(name, v, "must be >= 0")
+        if self.prior_keep > 1:
+            raise FlowConfigError("prior_keep", self.prior_keep, "must be in [0, 1]")
+        if self.time_dim % 2:
+            raise FlowConfigError("time_dim", self.time_dim, "must be even")
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict of the fields (for checkpoints)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FlowConfig":
+        """Inverse of :meth:`to_dict`; an unknown key raises :class:`FlowConfigError`."""
+        if not isinstance(d, dict):
+            raise TypeError(f"expected a dict, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        for k in d:
+            if k not in known:
+                raise FlowConfigError(str(k), d[k], "unknown field")
+        return cls(**d)
+
+
+def time_embedding(s: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal features of the flow time ``s`` (B,) -> (B, dim) (frequencies 1 .. 1000)."""
+    half = dim // 2
+    freqs = torch.exp(torch.linspace(0.0, math.log(1000.0), half, device=s.device,
+                                     dtype=s.dtype))
+    x = s.unsqueeze(-1) * freqs
+    return torch.cat([torch.sin(x), torch.cos(x)], dim=-1)
+
+
+class _Block(nn.Module):
+    """Pre-LN residual MLP block with an additive conditioning projection."""
+
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(hidden)
+        self.fc1 = nn.Linear(hidden, 2 * hidden)
+        self.cond = nn.Linear(hidden, 2 * hidden)
+        self.fc2 = nn.Linear(2 * hidden, hidden)
+        self.act = nn.GELU()
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return x + self.fc2(self.act(self.fc1(self.norm(x)) + self.cond(c)))
+
+
+class FlowPolicy(nn.Module):
+    """Geometry-guided conditional flow-matching policy (BehaviorVLA sec. 3.3.2, eq. 11-12, 18-19).
+
+    :meth:`loss` is eq. 19; :meth:`sample` integrates eq. 12 from noise at s=1 to s=0.
+
+    Example:
+        >>> import torch
+        >>> cfg = FlowConfig(obs_dim=39, instruction_dim=8, horizon=4, hidden=32, n_layers=1,
+        ...                  proto_dim=16, use_prior=True)
+        >>> pol = FlowPolicy(cfg, seed=0)
+        >>> obs, instr, z = torch.randn(2, 39), torch.randn(2, 8), torch.randn(2, 16)
+        >>> mu = torch.zeros(2, 4, 4)
+        >>> loss = pol.loss(torch.zeros(2, 4, 4), obs, instr, z_proto=z, prior_mean=mu)
+        >>> loss.backward()
+        >>> g = torch.Generator().manual_seed(0)
+        >>> pol.sample(obs, instr, z_proto=z, prior_mean=mu, steps=4, generator=g).shape
+        torch.Size([2, 4, 4])
+    """
+
+    def __init__(self, config: FlowConfig | None = None, *, seed: int | None = None):
+        super().__init__()
+        cfg = config if config is not None else FlowConfig()
+        if not isinstance(cfg, FlowConfig):
+            raise TypeError(f"config must be a FlowConfig, got {type(cfg).__name__}")
+        self.config = cfg
+        if seed is not None:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                self._build()
+        else:
+            self._build()
+        self.register_buffer("obs_mean", torch.zeros(cfg.obs_dim))
+        self.register_buffer("obs_std", torch.ones(cfg.obs_dim))
+
+    def _build(self) -> None:
+        cfg = self.config
+        h, ha = cfg.hidden, cfg.horizon * cfg.action_dim
+        d_cond = cfg.obs_dim + cfg.instruction_dim + cfg.proto_dim
+        self.cond_net = nn.Sequential(nn.Linear(d_cond, h), nn.GELU(), nn.Linear(h, h))  # Phi
+        self.time_net = nn.Sequential(nn.Linear(cfg.time_dim, h), nn.GELU(), nn.Linear(h, h))
+        self.action_embed = nn.Linear(ha, h)  # e of eq. 11
+        self.prior_proj = nn.Linear(ha, h) if cfg.use_prior else None  # Proj_phi of eq. 11
+        self.in_proj = nn.Linear(2 * h, h)
+        self.blocks = nn.ModuleList([_Block(h) for _ in range(cfg.n_layers)])
+        self.out_norm = nn.LayerNorm(h)
+        self.out = nn.Linear(h, ha)
+
+    # --------------------------------------------------------------- checks
+    def _ref(self) -> torch.Tensor:
+        return self.out.weight
+
+    def _check(self, name: str, x, shape: tuple) -> None:
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if x.dim() != len(shape) or any(s is not None and x.shape[i] != s
+                                        for i, s in enumerate(shape)):
+            want = tuple("B" if s is None else s for s in shape)
+            raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+
+    def _chunk_shape(self, B: int | None) -> tuple:
+        return (B, self.config.horizon, self.config.action_dim)
+
+    def _guidance(self, guidance, B: int):
+        """``lambda`` as a python float or a (B, 1) tensor."""
+        if isinstance(guidance, torch.Tensor):
+            if guidance.dim() == 0:
+                guidance = guidance.expand(B)
+            if guidance.shape != (B,):
+                raise ValueError(f"guidance must be a float or have shape ({B},), "
+                                 f"got {tuple(guidance.shape)}")
+            return guidance.to(self._ref().dtype).unsqueeze(-1)
+        if isinstance(guidance, bool) or not isinstance(guidance, (int, float)):
+            raise TypeError(f"guidance must be a float or a tensor, got {type(guidance).__name__}")
+        if not math.isfinite(guidance):
+            raise ValueError(f"guidance must be finite, got {guidance!r}")
+        return float(guidance)
+
+    # ------------------------------------------------------------ normaliser
+    def set_normalizer(self, mean, std, std_floor: float = 1e-2) -> None:
+        """Set the state normaliser ``(obs - mean) / max(std, std_floor)``; both (obs_dim,)."""
+        d = self.config.obs_dim
+        mean = torch.as_tensor(mean, dtype=self.obs_mean.dtype)
+        std = torch.as_tensor(std, dtype=self.obs_std.dtype)
+        for name, x in (("mean", mean), ("std", std)):
+            if x.shape != (d,):
+                raise ValueError(f"{name} must have shape ({d},), got {tuple(x.shape)}")
+            if not torch.isfinite(x).all():
+                raise ValueError(f"{name} has non-finite entries")
+        if not std_floor > 0:
+            raise ValueError(f"std_floor must be > 0, got {std_floor!r}")
+        self.obs_mean.copy_(mean)
+        self.obs_std.copy_(std.clamp_min(std_floor))
+
+    # ---------------------------------------------------------------- eq. 12
+    def condition(self, obs: torch.Tensor, instruction: torch.Tensor,
+                  z_proto: torch.Tensor | None = None) -> torch.Tensor:
+        """BehaviorVLA eq. 12's conditioning ``Phi(O_t, L)`` and ``z_hat_proto``; -> (B, hidden).
+
+        ``obs`` (B, obs_dim) raw state (normalised here), ``instruction`` (B, instruction_dim),
+        ``z_proto`` (B, proto_dim), required when ``proto_dim`` > 0 and refused when it is 0.
+        """
+        cfg = self.config
+        self._check("obs", obs, (None, cfg.obs_dim))
+        B = obs.shape[0]
+        self._check("instruction", instruction, (B, cfg.instruction_dim))
+        parts = [(obs - self.obs_mean) / self.obs_std, instruction]
+        if cfg.proto_dim == 0:
+            if z_proto is not None:
+                raise ValueError("z_proto given but FlowConfig.proto_dim=0 (no prototype "
+                                 "conditioning); build with proto_dim=D to use it")
+        else:
+            if z_proto is None:
+                raise ValueError(f"z_proto (B, {cfg.proto_dim}) is required: "
+                                 f"FlowConfig.proto_dim={cfg.proto_dim}")
+            self._check("z_proto", z_proto, (B, cfg.proto_dim))
+            parts.append(z_proto)
+        return self.cond_net(torch.cat(parts, dim=-1))
+
+    # ---------------------------------------------------------------- eq. 11
+    def embed(self, a_s: torch.Tensor, prior_mean: torch.Tensor | None = None,
+              guidance: float | torch.Tensor = 1.0) -> torch.Tensor:
+        """BehaviorVLA eq. 11: ``e~(a_s) = e(a_s) + lambda * Proj(mu_prior)``; -> (B, hidden).
+
+        ``a_s`` (B, H, A); ``prior_mean`` (B, H, A) or None (then ``e(a_s)`` alone);
+        ``guidance`` lambda, a float or a (B,) tensor (eq. 19's mask in training). A float
+        ``lambda = 0`` skips ``Proj`` altogether; a tensor of zeros gives the same values.
+        """
+        self._check("a_s", a_s, self._chunk_shape(None))
+        B = a_s.shape[0]
+        e = self.action_embed(a_s.flatten(1))
+        if prior_mean is None:
+            return e
+        if self.prior_proj is None:
+            raise ValueError("prior_mean given but FlowConfig.use_prior=False (no Proj of "
+                             "eq. 11); build with use_prior=True to inject the prior")
+        self._check("prior_mean", prior_mean, self._chunk_shape(B))
+        lam = self._guidance(guidance, B)
+        if isinstance(lam, float) and lam == 0.0:
+            return e
+        return e + lam * self.prior_proj(prior_mean.flatten(1))
+
+    def velocity(self, a_s: torch.Tensor, s: torch.Tensor, cond: torch.Tensor,
+                 prior_mean: torch.Tensor | None = None,
+                 guidance: float | torch.Tensor = 1.0) -> torch.Tensor:
+        """BehaviorVLA eq. 12: ``v_theta(e~(a_s), s, Phi(O_t, L), z_hat_proto)``; -> (B, H, A).
+
+        ``s`` (B,) flow times in [0, 1]; ``cond`` (B, hidden) from :meth:`condition`.
+        """
+        h = self.embed(a_s, prior_mean, guidance)
+        B = a_s.shape[0]
+        self._check("s", s, (B,))
+        self._check("cond", cond, (B, self.config.hidden))
+        c = cond + self.time_net(time_embedding(s.to(h.dtype), self.config.time_dim))
+        x = self.in_proj(torch.cat([h, c], dim=-1))
+        for blk in self.blocks:
+            x = blk(x, c)
+        return self.out(self.out_norm(x)).unflatten(-1, self._chunk_shape(None)[1:])
+
+    # ---------------------------------------------------------------- eq. 19
+    def loss(self, actions: torch.Tensor, obs: torch.Tensor, instruction: torch.Tensor,
+             z_proto: torch.Tensor | None = None, prior_mean: torch.Tensor | None = None,
+             action_mask: torch.Tensor | None = None,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """BehaviorVLA eq. 18-19: the conditional flow-matching loss, a scalar.
+
+        ``a_1 ~ N(0, I)``, ``s ~ U(0, 1)``, ``a_s = s*a_1 + (1-s)*a_0`` (eq. 18) with ``a_0`` =
+        ``actions`` (B, H, A); ``h_s = e(a_s) + m * Proj(mu_prior)``, ``m ~ Bernoulli(prior_keep)``
+        per sample; the MSE of ``v_theta`` against ``u = a_1 - a_0`` over the steps where
+        ``action_mask`` (B, H) is True (None: all). ``generator`` draws a_1, s and m.
+        """
+        cfg = self.config
+        self._check("actions", actions, self._chunk_shape(None))
+        B = actions.shape[0]
+        ref = self._ref()
+        a0 = actions.to(ref.dtype)
+        mask = None
+        if action_mask is not None:
+            self._check("action_mask", action_mask, (B, cfg.horizon))
+            mask = action_mask.to(torch.bool)
+            a0 = a0.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
+        cond = self.condition(obs, instruction, z_proto)
+        kw = dict(generator=generator, device=ref.device, dtype=ref.dtype)
+        a1 = torch.randn(a0.shape, **kw)
+        s = torch.rand(B, **kw)
+        m = None
+        if prior_mean is not None:
+            if self.prior_proj is None:
+                raise ValueError("prior_mean given but FlowConfig.use_prior=False (no Proj of "
+                                 "eq. 11); build with use_prior=True to inject the prior")
+            m = (torch.rand(B, **kw) < cfg.prior_keep).to(ref.dtype)  # eq. 19's m
+        st = s.view(B, 1, 1)
+        a_s = st * a1 + (1.0 - st) * a0  # eq. 18
+        u = a1 - a0
+        v = self.velocity(a_s, s, cond, prior_mean, m if m is not None else 1.0)
+        err = (v - u).pow(2)
+        if mask is None:
+            return err.mean()
+        w = mask.unsqueeze(-1).to(err.dtype)
+        denom = (w.sum() * cfg.action_dim).clamp_min(1.0)
+        return (err * w).sum() / denom
+
+    # ------------------------------------------------------------- inference
+    @torch.no_grad()
+    def sample(self, obs: torch.Tensor, instruction: torch.Tensor,
+               z_proto: torch.Tensor | None = None, prior_mean: torch.Tensor | None = None,
+               guidance: float | torch.Tensor | None = None, steps: int | None = None,
+               generator: torch.Generator | None = None,
+               noise: torch.Tensor | None = None) -> torch.Tensor:
+        """BehaviorVLA eq. 12: integrate ``da = v_theta ds`` from s=1 to s=0; -> (B, H, A).
+
+        Starts from ``noise`` (B, H, A) if given, else ``a_1 ~ N(0, I)`` drawn with
+        ``generator``; ``steps`` Euler steps (None: ``euler_steps``); ``guidance`` lambda of
+        eq. 11 (None: the config's). The result is not clipped.
+        """
+        cfg = self.config
+        steps = cfg.euler_steps if steps is None else steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+        lam = cfg.guidance if guidance is None else guidance
+        cond = self.condition(obs, instruction, z_proto)
+        B = cond.shape[0]
+        ref = self._ref()
+        if noise is None:
+            a = torch.randn(self._chunk_shape(B), generator=generator, device=ref.device,
+                            dtype=ref.dtype)
+        else:
+            self._check("noise", noise, self._chunk_shape(B))
+            a = noise.to(device=ref.device, dtype=ref.dtype).clone()
+        dt = 1.0 / steps
+        for i in range(steps):
+            s = torch.full((B,), 1.0 - i * dt, device=ref.device, dtype=ref.dtype)
+            a = a - dt * self.velocity(a, s, cond, prior_mean, lam)
+        return a
