@@ -115,3 +115,120 @@ def test_bad_config_is_rejected():
         EvalConfig(tasks=("push",))
     with pytest.raises(EvalError, match="trials"):
         EvalConfig(trials=0)
+
+
+# -- resumable evaluation: checkpoints under <out>/checkpoint -------------------------------------
+
+CKPT_CFG = dict(tasks=TASKS, methods=("base", "vlapro_oracle_k2", "vlapro_learned_k1", "source_expert"), trials=2)
+
+
+def _count_runs(monkeypatch):
+    """Record the (task, methods) of every batch of rollouts actually run."""
+    from vlapro_envs import evaluation
+
+    calls, real = [], evaluation._run_jobs
+
+    def counting(make_env, jobs, *a, **kw):
+        calls.append((jobs[0].task, jobs[0].train_seed, tuple(dict.fromkeys(j.method for j in jobs))))
+        return real(make_env, jobs, *a, **kw)
+
+    monkeypatch.setattr(evaluation, "_run_jobs", counting)
+    return calls
+
+
+def _rerun(root, out, **kw):
+    return run_eval(root, seeds=[0], config=_config(**{**CKPT_CFG, **kw.pop("cfg", {})}), build_config=_tiny(),
+                    embedder=ExactMatchEmbedder(), instruction_embedder=HASH, out=out, plots=False, progress=False, **kw)
+
+
+def _same_outputs(a, b):
+    """Everything but wall times and the checkpoint bookkeeping; the Markdown but its wall-time line."""
+    assert a["summary"] == b["summary"] and a["config"] == b["config"]
+    strip = lambda r: [ln for ln in format_markdown(r).splitlines() if not ln.startswith("Wall time")]  # noqa: E731
+    assert strip(a) == strip(b)
+
+
+# 3 groups (oracle k1: base; oracle k2; learned k1) x 2 tasks for training seed 0, + the expert on 2 tasks
+N_UNITS = 8
+
+
+@pytest.fixture(scope="module")
+def checkpointed(result, tmp_path_factory):
+    root, _ = result
+    out = tmp_path_factory.mktemp("ckpt_eval")
+    mp = pytest.MonkeyPatch()
+    try:
+        calls = _count_runs(mp)
+        res = _rerun(root, out)
+    finally:
+        mp.undo()
+    return root, out, res, calls
+
+
+def _copy(out, tmp_path):
+    import shutil
+
+    dst = tmp_path / "out"
+    shutil.copytree(out / "checkpoint", dst / "checkpoint")
+    return dst
+
+
+def test_checkpoints_are_written_per_unit(checkpointed):
+    root, out, res, calls = checkpointed
+    files = sorted(p.name for p in (out / "checkpoint").iterdir())
+    assert len(calls) == N_UNITS and len(files) == N_UNITS
+    assert "seed_0.push-wall.oracle_k2.json" in files and "source_expert.reach-wall.json" in files
+    assert not [f for f in files if f.startswith(".")]  # no temp files left
+    d = json.loads((out / "checkpoint" / "seed_0.push-wall.learned_k1.json").read_text())
+    fp = d["fingerprint"]
+    assert fp["unit"]["methods"] == ["vlapro_learned_k1"] and fp["config"]["eval_seeds"] == [1000, 1001]
+    assert fp["run"]["train_seed"] == 0 and fp["run"]["folder"] == str((root / "seed_0").resolve())
+    assert all(len(fp["run"][k]) == 64 for k in ("policy", "bank", "learned_extractor"))
+    assert fp["embedders"] == {"instruction": "test-hash", "extractor": "test-hash"}
+    assert [(e["method"], e["seed"]) for e in d["episodes"]] == [("vlapro_learned_k1", 1000), ("vlapro_learned_k1", 1001)]
+    assert res["checkpoint"]["units"] == N_UNITS and res["checkpoint"]["resumed"] == 0
+
+
+def test_rerun_resumes_every_unit(checkpointed, tmp_path, monkeypatch, capsys):
+    root, out, first, _ = checkpointed
+    calls = _count_runs(monkeypatch)
+    res = _rerun(root, _copy(out, tmp_path))
+    assert calls == []
+    assert res["checkpoint"]["resumed"] == N_UNITS and res["checkpoint"]["run"] == 0
+    assert f"{N_UNITS} of {N_UNITS} units resumed" in capsys.readouterr().err
+    _same_outputs(res, first)
+    saved = json.loads((tmp_path / "out" / "vlapro_table1.json").read_text())
+    assert saved["summary"] == json.loads(json.dumps(first["summary"]))
+
+
+def test_missing_and_corrupt_checkpoints_rerun_only_those(checkpointed, tmp_path, monkeypatch):
+    root, out, first, _ = checkpointed
+    dst = _copy(out, tmp_path)
+    (dst / "checkpoint" / "seed_0.reach-wall.oracle_k1.json").unlink()
+    p = dst / "checkpoint" / "source_expert.push-wall.json"
+    p.write_text(p.read_text()[:100])  # truncated JSON
+    calls = _count_runs(monkeypatch)
+    with pytest.warns(RuntimeWarning, match="source_expert.push-wall.json is unreadable"):
+        res = _rerun(root, dst)
+    assert sorted(calls) == [("push-wall", None, ("source_expert",)), ("reach-wall", 0, ("base",))]
+    assert res["checkpoint"]["resumed"] == N_UNITS - 2 and res["checkpoint"]["unreadable"] == ["source_expert.push-wall"]
+    _same_outputs(res, first)
+    json.loads(p.read_text())  # rewritten whole
+
+
+def test_changed_config_reruns_everything(checkpointed, tmp_path, monkeypatch, capsys):
+    root, out, _, _ = checkpointed
+    calls = _count_runs(monkeypatch)
+    res = _rerun(root, _copy(out, tmp_path), cfg={"trials": 1})
+    assert len(calls) == N_UNITS and res["checkpoint"]["resumed"] == 0
+    assert len(res["checkpoint"]["fingerprint_changed"]) == N_UNITS
+    assert "different config.trials, config.eval_seeds" in capsys.readouterr().err
+    assert res["summary"]["methods"]["base"]["tasks"]["push-wall"]["trials"] == 1
+
+
+def test_fresh_reruns_everything(checkpointed, tmp_path, monkeypatch):
+    root, out, first, _ = checkpointed
+    calls = _count_runs(monkeypatch)
+    res = _rerun(root, _copy(out, tmp_path), fresh=True)
+    assert len(calls) == N_UNITS and res["checkpoint"]["resumed"] == 0 and res["checkpoint"]["fresh"]
+    _same_outputs(res, first)

@@ -161,7 +161,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     config = EvalConfig(tasks=tasks, methods=methods, trials=trials, eval_seed=args.eval_seed,
                         max_steps=args.max_steps, workers=args.workers)
     result = run_eval(args.root, seeds=seeds, quick=args.quick, config=config, reuse=not args.rebuild,
-                      out=args.out, plots=not args.no_plots, progress=not args.no_progress,
+                      out=args.out, plots=not args.no_plots, progress=not args.no_progress, fresh=args.fresh,
                       command="vlapro " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if args.argv is None else args.argv)))
     print(format_markdown(result))
     w = result["wall_s"]
@@ -225,6 +225,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--workers", type=int, help="parallel sub-envs (default: the machine's cores)")
     p.add_argument("--out", help="folder for vlapro_table1.{json,md} and the PNGs (default ROOT/eval)")
     p.add_argument("--rebuild", action="store_true", help="retrain runs even if complete")
+    p.add_argument("--fresh", action="store_true",
+                   help="ignore the checkpoints in OUT/checkpoint and re-run every unit (default: an interrupted "
+                        "run resumes, loading each finished (training seed, task, extractor, k) unit whose "
+                        "fingerprint of config, run and model files still matches)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=_cmd_eval, argv=None if argv is None else list(argv))

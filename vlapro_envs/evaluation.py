@@ -33,6 +33,12 @@ against the wrapper's (``retrieved_this_step``) at every step, and a mismatch ra
 the policy forward across sub-envs is not done: the sub-envs' fused weights differ chunk by
 chunk, activation is per module, and the forward (~0.1 ms) is not the cost; the env steps are.
 
+Resuming. Each finished batch of rollouts (a training seed, task and memory wrapper
+``(extractor, k)``, or the expert on a task) is checkpointed as JSON under ``<out>/checkpoint/``
+with a fingerprint of what decides it; an interrupted ``vlapro eval`` rerun with the same output
+folder loads the units that still match and runs the rest (``--fresh``: all); see
+:func:`evaluate_runs`.
+
 Statistics. A cell's 95 % CI is a two-level percentile bootstrap (``bootstrap`` draws, fixed
 generator): training seeds are resampled with replacement, then episodes within each drawn
 seed; with one training seed this is the plain episode bootstrap. The mean over tasks is
@@ -49,8 +55,10 @@ against ``vlapro_oracle_k1`` minus ``base`` success.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -485,10 +493,156 @@ def _make_env_fn(env_id: str, max_steps: int, bank: Any = None, extractor: Any =
     return make
 
 
+# -- checkpoints ---------------------------------------------------------------------------------
+
+CHECKPOINT_FORMAT = "vlapro-eval-checkpoint/1"
+
+
+def _tree_digest(path: Path) -> str | None:
+    """sha256 over a folder's files (relative path and content sha256 of each, sorted); ``None`` if absent.
+
+    Hidden names (``.x.tmp-*`` of interrupted atomic writes) are skipped.
+    """
+    from memory.storage import sha256_file
+
+    if not path.is_dir():
+        return None
+    h = hashlib.sha256()
+    for p in sorted(q for q in path.rglob("*") if q.is_file()):
+        rel = p.relative_to(path)
+        if any(part.startswith(".") for part in rel.parts):
+            continue
+        h.update(f"{rel.as_posix()}\0{sha256_file(p)}\n".encode())
+    return h.hexdigest()
+
+
+def _normalized(obj: Any) -> Any:
+    """``obj`` as it reads back from JSON (tuples become lists), for comparing fingerprints."""
+    return json.loads(json.dumps(obj))
+
+
+def _fingerprint_diff(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """Dotted keys where two fingerprints differ (two levels deep), for the re-run log line."""
+    if not isinstance(old, dict) or not isinstance(new, dict):
+        return [prefix or "fingerprint"] if old != new else []
+    out = []
+    for k in list(new) + [k for k in old if k not in new]:
+        if old.get(k) != new.get(k):
+            sub = f"{prefix}.{k}" if prefix else str(k)
+            out += _fingerprint_diff(old.get(k), new.get(k), sub) if prefix == "" else [sub]
+    return out
+
+
+def _episode_to_json(e: Episode) -> dict[str, Any]:
+    return {"method": e.method, "task": e.task, "train_seed": e.train_seed, "seed": e.seed, "success": bool(e.success),
+            "steps": int(e.steps), "reward": float(e.reward), "queries": [list(q) for q in e.queries]}
+
+
+def _episode_from_json(d: Mapping[str, Any]) -> Episode:
+    return Episode(str(d["method"]), str(d["task"]), None if d["train_seed"] is None else int(d["train_seed"]),
+                   int(d["seed"]), success=bool(d["success"]), steps=int(d["steps"]), reward=float(d["reward"]),
+                   queries=[tuple(str(x) for x in q) for q in d["queries"]])
+
+
+class _Checkpoints:
+    """One JSON file per evaluation unit under ``folder`` (see :func:`evaluate_runs`); ``folder=None``: off."""
+
+    def __init__(self, folder: str | Path | None, fresh: bool, log: Callable[[str], None]) -> None:
+        self.folder = None if folder is None else Path(folder)
+        self.fresh, self.log = fresh, log
+        self.units: list[str] = []
+        self.resumed: list[str] = []
+        self.mismatched: list[str] = []
+        self.unreadable: list[str] = []
+
+    def path(self, unit: str) -> Path:
+        assert self.folder is not None
+        return self.folder / f"{unit}.json"
+
+    def load(self, unit: str, fingerprint: Mapping[str, Any], jobs: Sequence[Episode]) -> list[Episode] | None:
+        """The unit's episodes if its checkpoint exists, reads and matches ``fingerprint`` and ``jobs``; else ``None``."""
+        import warnings
+
+        self.units.append(unit)
+        if self.folder is None or self.fresh:
+            return None
+        p = self.path(unit)
+        if not p.is_file():
+            return None
+        try:
+            d = json.loads(p.read_text(encoding="utf-8"))
+            if not isinstance(d, dict) or d.get("format") != CHECKPOINT_FORMAT:
+                raise ValueError(f"format is not {CHECKPOINT_FORMAT!r}")
+            old = d["fingerprint"]
+            got = [_episode_from_json(e) for e in d["episodes"]]
+        except (OSError, ValueError, KeyError, TypeError) as exc:  # JSONDecodeError is a ValueError
+            self.unreadable.append(unit)
+            warnings.warn(f"vlapro eval: checkpoint {p} is unreadable ({type(exc).__name__}: {exc}); re-running {unit}",
+                          RuntimeWarning, stacklevel=3)
+            return None
+        new = _normalized(fingerprint)
+        if old != new:
+            self.mismatched.append(unit)
+            self.log(f"vlapro eval: checkpoint {p.name} was made with a different "
+                     f"{', '.join(_fingerprint_diff(old, new)) or 'fingerprint'}; re-running {unit}")
+            return None
+        if [(e.method, e.task, e.train_seed, e.seed) for e in got] != [(j.method, j.task, j.train_seed, j.seed) for j in jobs]:
+            self.unreadable.append(unit)
+            warnings.warn(f"vlapro eval: checkpoint {p} does not hold the unit's episodes; re-running {unit}",
+                          RuntimeWarning, stacklevel=3)
+            return None
+        self.resumed.append(unit)
+        return got
+
+    def save(self, unit: str, fingerprint: Mapping[str, Any], jobs: Sequence[Episode], wall_s: float) -> None:
+        from memory.storage import atomic_write_text, dumps_json
+
+        if self.folder is None:
+            return
+        fp = _normalized(fingerprint)
+        atomic_write_text(self.path(unit), dumps_json({
+            "format": CHECKPOINT_FORMAT, "unit": unit, "fingerprint": fp,
+            "fingerprint_sha256": hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest(),
+            "wall_s": wall_s, "episodes": [_episode_to_json(e) for e in jobs]}))
+
+    def info(self) -> dict[str, Any]:
+        return {"dir": None if self.folder is None else str(self.folder), "fresh": self.fresh, "units": len(self.units),
+                "resumed": len(self.resumed), "run": len(self.units) - len(self.resumed),
+                "fingerprint_changed": list(self.mismatched), "unreadable": list(self.unreadable)}
+
+
+def _unit_config(config: EvalConfig, learned: bool) -> dict[str, Any]:
+    """The part of the EvalConfig dict that decides a unit's episodes: not ``tasks`` / ``methods`` (the unit
+    records its own), ``workers`` (each episode is fixed by its seed, whichever sub-env runs it) or
+    ``bootstrap`` (statistics only); ``learned_epochs`` only for learned-extractor units."""
+    d = config.to_dict()
+    for k in ("tasks", "methods", "workers", "bootstrap") + (() if learned else ("learned_epochs",)):
+        d.pop(k)
+    return d
+
+
 def evaluate_runs(root: str | Path, runs: Sequence[tuple[int, str | Path]], config: EvalConfig, *,
                   instruction_embedder: Any = None, extractor_embedder: Any = None,
-                  progress: bool = True) -> dict[str, Any]:
-    """Every method of ``config`` on every task, per training seed ``(seed, run folder)``; raw episodes + summary."""
+                  progress: bool = True, checkpoint_dir: str | Path | None = None,
+                  fresh: bool = False) -> dict[str, Any]:
+    """Every method of ``config`` on every task, per training seed ``(seed, run folder)``; raw episodes + summary.
+
+    Checkpoints (``checkpoint_dir``; :func:`run_eval` uses ``<out>/checkpoint``). The unit is one
+    batch of rollouts: for a training seed and task, the methods whose sub-envs carry the same
+    memory wrapper (``extractor``, ``k``), file ``seed_<s>.<task>.<extractor>_k<k>.json``
+    (``oracle_k1`` also holds ``base``, ``source_lora`` and ``reconditioned``), and
+    ``source_expert.<task>.json`` for the expert. As each unit finishes, its episodes (method,
+    eval seed, success, steps, return, query keys) are written atomically (temp file + rename)
+    with a fingerprint of what decides them: the unit (task, env id, declared source, methods,
+    extractor, k), the EvalConfig dict less ``tasks`` / ``methods`` / ``workers`` / ``bootstrap``
+    (eval seeds, trials, max steps, and learned epochs for learned units), the run folder and
+    training seed, sha256 digests of the run's ``policy/`` and ``bank/`` folders (and
+    ``learned_extractor/`` for learned units) and the embedder ids. A later call with the same
+    folder loads each unit whose fingerprint matches instead of running it; a mismatching one
+    is re-run (one log line naming what changed), an unreadable one too (a ``RuntimeWarning``).
+    ``fresh`` ignores existing checkpoints (and overwrites them). Episode order, and so every
+    number of :func:`summarize`, is the same whether units were loaded or run.
+    """
     import torch
 
     from policies.base import InstructionEncoder
@@ -511,19 +665,46 @@ def evaluate_runs(root: str | Path, runs: Sequence[tuple[int, str | Path]], conf
     need_learned = any(m.startswith("vlapro_learned") for m in config.methods)
     policy_methods = [m for m in config.methods if m != "source_expert"]
     n_total = len(config.tasks) * config.trials * (len(policy_methods) * len(runs) + ("source_expert" in config.methods))
+    n_units = len(config.tasks) * (len(runs) * len({_method_parts(m) for m in policy_methods})
+                                   + ("source_expert" in config.methods))
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_total, desc="eval episodes", unit="ep")
+
+    def log(msg: str) -> None:
+        if bar is not None:
+            bar.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr)
+
+    ckpt = _Checkpoints(checkpoint_dir, fresh, log)
+
+    def unit(name: str, fingerprint: dict[str, Any], jobs: list[Episode], run: Callable[[], Any]) -> list[Episode]:
+        got = ckpt.load(name, fingerprint, jobs)
+        if got is not None:
+            if bar is not None:
+                bar.update(len(got))
+                bar.set_postfix_str(f"resumed {len(ckpt.resumed)}/{n_units} units", refresh=True)
+            return got
+        t0 = time.perf_counter()
+        run()
+        ckpt.save(name, fingerprint, jobs, time.perf_counter() - t0)
+        return jobs
+
     episodes: list[Episode] = []
     contexts: dict[int, dict[str, Any]] = {}
     t_all = time.perf_counter()
     try:
         for train_seed, run in runs:
             t0 = time.perf_counter()
-            ctx = _context(root, Path(run), train_seed, encoder, extractor_embedder, config.learned_epochs,
+            run = Path(run)
+            models = {"policy": _tree_digest(run / "policy"), "bank": _tree_digest(run / "bank")}
+            ctx = _context(root, run, train_seed, encoder, extractor_embedder, config.learned_epochs,
                            need_learned, instructions, progress=False)
+            if need_learned:
+                models["learned_extractor"] = _tree_digest(run / "learned_extractor")
             for t, spec in specs.items():
                 if spec.source_task not in ctx.bank:
                     raise EvalError(f"task {t!r}: its source {spec.source_task!r} is not in the bank of {run}; it holds {ctx.bank.tasks}")
@@ -533,11 +714,23 @@ def evaluate_runs(root: str | Path, runs: Sequence[tuple[int, str | Path]], conf
             for t, spec in specs.items():
                 for (ext, k), methods in groups.items():
                     jobs = [Episode(m, t, train_seed, s) for m in methods for s in config.seeds]
-                    log = {m: m.startswith("vlapro_") for m in methods}
-                    # one controller per sub-env; its method follows the job it runs (set in start)
-                    make = _make_env_fn(spec.env_id, config.max_steps, ctx.bank, ctx.extractors[ext], k, ctx.horizon)
-                    _run_jobs(make, jobs, lambda: _JobController(ctx, spec.source_task, log), config.n_workers, bar)
-                    episodes += jobs
+                    log_q = {m: m.startswith("vlapro_") for m in methods}
+                    learned = ext == "learned"
+                    fp = {"unit": {"train_seed": train_seed, "task": t, "env_id": spec.env_id, "source": spec.source_task,
+                                   "methods": methods, "extractor": ext, "k": k},
+                          "config": _unit_config(config, learned),
+                          "run": {"folder": str(run.resolve()), "train_seed": train_seed,
+                                  **{n: models[n] for n in ("policy", "bank") + (("learned_extractor",) if learned else ())}},
+                          "embedders": {"instruction": getattr(instruction_embedder, "id", type(instruction_embedder).__name__),
+                                        **({"extractor": getattr(extractor_embedder, "id", type(extractor_embedder).__name__)}
+                                           if learned else {})}}
+
+                    def go(spec=spec, ext=ext, k=k, jobs=jobs, log_q=log_q) -> None:
+                        # one controller per sub-env; its method follows the job it runs (set in start)
+                        make = _make_env_fn(spec.env_id, config.max_steps, ctx.bank, ctx.extractors[ext], k, ctx.horizon)
+                        _run_jobs(make, jobs, lambda: _JobController(ctx, spec.source_task, log_q), config.n_workers, bar)
+
+                    episodes += unit(f"seed_{train_seed}.{t}.{ext}_k{k}", fp, jobs, go)
             # MRR needs the bank's full ranking of every query seen: compute them while it is loaded
             for e in episodes:
                 if e.train_seed == train_seed:
@@ -550,14 +743,26 @@ def evaluate_runs(root: str | Path, runs: Sequence[tuple[int, str | Path]], conf
         if "source_expert" in config.methods:
             for t, spec in specs.items():
                 jobs = [Episode("source_expert", t, None, s) for s in config.seeds]
-                _run_jobs(_make_env_fn(spec.env_id, config.max_steps), jobs, lambda: _ExpertController(spec.source_task),
-                          config.n_workers, bar)
-                episodes += jobs
+                fp = {"unit": {"task": t, "env_id": spec.env_id, "source": spec.source_task, "methods": ["source_expert"]},
+                      "config": _unit_config(config, False)}
+
+                def go(spec=spec, jobs=jobs) -> None:
+                    _run_jobs(_make_env_fn(spec.env_id, config.max_steps), jobs,
+                              lambda: _ExpertController(spec.source_task), config.n_workers, bar)
+
+                episodes += unit(f"source_expert.{t}", fp, jobs, go)
+        if ckpt.folder is not None:
+            i = ckpt.info()
+            why = [f"{len(i['fingerprint_changed'])} with a changed fingerprint"] if i["fingerprint_changed"] else []
+            why += [f"{len(i['unreadable'])} unreadable"] if i["unreadable"] else []
+            log(f"vlapro eval: {i['resumed']} of {i['units']} units resumed from {ckpt.folder}, {i['run']} run"
+                + (f" ({', '.join(why)})" if why else "") + (" (--fresh)" if fresh else ""))
     finally:
         if bar is not None:
             bar.close()
     horizon = ctx.horizon if runs else 8
-    return {"episodes": episodes, "contexts": contexts, "wall_s": time.perf_counter() - t_all, "horizon": horizon}
+    return {"episodes": episodes, "contexts": contexts, "wall_s": time.perf_counter() - t_all, "horizon": horizon,
+            "checkpoint": ckpt.info()}
 
 
 def get_task_names_seen(runs: Sequence[tuple[int, str | Path]]) -> list[str]:
@@ -880,10 +1085,17 @@ def run_eval(
     plots: bool = True,
     progress: bool = True,
     command: str = "",
+    fresh: bool = False,
 ) -> dict[str, Any]:
     """Build the runs of ``seeds`` under ``root`` (reusing complete ``seed_<s>`` folders with
     ``reuse``), evaluate them with ``config`` and write the table, JSON and plots to ``out``
     (default ``root/eval``). Returns the JSON-ready result.
+
+    Resumable: each finished evaluation unit is checkpointed under ``<out>/checkpoint/`` and a
+    rerun with the same ``out`` loads the units whose fingerprint still matches (see
+    :func:`evaluate_runs`); ``fresh`` re-runs every unit. The result's ``checkpoint`` entry
+    counts the units resumed and run; everything else but the wall times is the same whether
+    or not the run was interrupted.
     """
     from .pipeline import build
 
@@ -902,7 +1114,9 @@ def run_eval(
                   instruction_embedder=instruction_embedder, progress=progress)
         build_wall = r.summary["wall_s"]
     runs = [(s, root / f"seed_{s}") for s in seeds]
-    raw = evaluate_runs(root, runs, config, instruction_embedder=instruction_embedder, progress=progress)
+    out = Path(out).expanduser() if out is not None else root / "eval"
+    raw = evaluate_runs(root, runs, config, instruction_embedder=instruction_embedder, progress=progress,
+                        checkpoint_dir=out / "checkpoint", fresh=fresh)
     summary = summarize(raw, config)
     if any(m.startswith("vlapro_learned") for m in config.methods):
         summary["extraction"] = extractor_accuracy(root, runs, config.tasks, extractor_embedder=instruction_embedder,
@@ -924,9 +1138,10 @@ def run_eval(
         "workers": config.n_workers,
         "runs": {str(s): {k: v for k, v in c.items() if k != "rankings"} for s, c in raw["contexts"].items()},
         "summary": summary,
+        "checkpoint": raw["checkpoint"],
         "environment": _environment(),
     }
-    result["written"] = write_outputs(result, out if out is not None else root / "eval", plots=plots)
+    result["written"] = write_outputs(result, out, plots=plots)
     return result
 
 
