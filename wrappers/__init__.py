@@ -1,4 +1,4 @@
-"""Gymnasium wrappers: VLA-Pro's per-chunk procedural memory, and the instruction's embedding.
+"""Gymnasium wrappers: VLA-Pro's per-chunk procedural memory, BehaviorVLA's phase prior, the instruction's embedding.
 
 Wrappers import :mod:`policies` and :mod:`memory` and read the suite only through ``info``
 (``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``), so they wrap any env
@@ -8,5 +8,6 @@ wrapper is given a module.
 
 from .instruction import InstructionEmbeddingWrapper
 from .memory import ProceduralMemoryWrapper, retrieve_memories
+from .phase_prior import PhasePriorWrapper
 
-__all__ = ["ProceduralMemoryWrapper", "InstructionEmbeddingWrapper", "retrieve_memories"]
+__all__ = ["ProceduralMemoryWrapper", "PhasePriorWrapper", "InstructionEmbeddingWrapper", "retrieve_memories"]

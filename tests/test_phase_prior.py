@@ -1,0 +1,307 @@
+"""PhasePriorWrapper (BehaviorVLA sec. 3.2.2 / 3.3.1) on a real, tiny trained BehaviorVLA."""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import vlapro_envs  # noqa: F401  (registers the VLAPro ids)
+from memory.embedders import FunctionEmbedder
+from memory.prototypes import PrototypeConfig
+from policies.base import InstructionEncoder
+from policies.behavior_data import BehaviorSequences
+from policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, OnlinePrior, build_prototype_bank, train_stage2
+from policies.stage1 import Stage1Config, train_stage1
+from policies.vbe import VBEConfig
+from vlapro_envs.demos import load_demos, record_demos
+from wrappers import PhasePriorWrapper
+
+torch.set_num_threads(1)
+
+DIM = 16
+TASK = "VLAPro/push-v0"
+
+
+def _hash_vec(text: str) -> np.ndarray:
+    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=DIM)
+
+
+EMBED = InstructionEncoder(FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash-16"))
+"""Deterministic 16-dim pseudo-embeddings, so no model loads."""
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    episodes = []
+    for task in ("reach", "push"):
+        record_demos(task, n_episodes=2, root=root, progress=False)
+        episodes += load_demos(task, root=root)
+    data = BehaviorSequences(episodes, frame_skip=4)
+    s1 = train_stage1(data, EMBED, Stage1Config(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2), steps=5,
+                                                batch_size=4, instruction_dim=DIM, progress=False))
+    bank = build_prototype_bank(s1, data, EMBED, PrototypeConfig(K=3, kappa=0.1))
+    kw = dict(obs_dim=data.obs_dim, action_dim=data.action_dim, instruction_dim=DIM, pooled=data.pooled,
+              stage1=s1, bank=bank)
+    model = BehaviorVLA(BehaviorVLAConfig(use_vbe=True, use_pbd=True, K=3, steps=5, batch_size=32, flow_hidden=32,
+                                          pbd_hidden=32, progress=False), **kw)
+    train_stage2(model, data, EMBED)
+    no_pbd = BehaviorVLA(BehaviorVLAConfig(use_vbe=True, use_pbd=False, K=3, steps=1, flow_hidden=8,
+                                           progress=False), **kw)
+    return model, no_pbd
+
+
+class Recorder(gym.Wrapper):
+    """Keeps every action the env below it receives."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.actions = []
+
+    def step(self, action):
+        self.actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+
+class NoInstruction(gym.Wrapper):
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        info.pop("instruction")
+        return obs, info
+
+
+def _actions(n, seed=0):
+    return np.random.default_rng(seed).uniform(-1, 1, (n, 4)).astype(np.float32)
+
+
+def _reference(model, actions, seed, *, guidance=None):
+    """OnlinePrior driven by hand on a bare env: per step (z_phase, mu_t, sigma_t, executed action)."""
+    env = gym.make(TASK)
+    obs, info = env.reset(seed=seed)
+    op = OnlinePrior(model, EMBED)
+    op.begin(obs[None].astype(np.float32), [info["instruction"]])
+    z, prior = op.observe(obs[None].astype(np.float32), None)
+    out = []
+    for t, a in enumerate(actions):
+        j = t % model.replan
+        mu, sigma = prior.mean[0, j].numpy(), prior.scale[0, j].numpy()
+        out.append((z[0].numpy(), mu, sigma))
+        executed = a if guidance is None else np.clip(guidance * mu.astype(np.float64) + a, -1, 1).astype(np.float32)
+        out[-1] += (executed,)
+        obs, *_ = env.step(executed)
+        if (t + 1) % model.replan == 0:
+            z, prior = op.observe(obs[None].astype(np.float32), executed[None])
+    j = len(actions) % model.replan
+    out.append((z[0].numpy(), prior.mean[0, j].numpy(), prior.scale[0, j].numpy(), None))
+    env.close()
+    return out, op
+
+
+def _rollout(env, actions, seed):
+    obs, info = env.reset(seed=seed)
+    seen, infos = [obs], [info]
+    for a in actions:
+        obs, _, _, _, info = env.step(a)
+        seen.append(obs)
+        infos.append(info)
+    return seen, infos
+
+
+# ------------------------------------------------------------------------------- content
+def test_observation_matches_online_prior_driven_by_hand(trained):
+    model, _ = trained
+    assert model.replan == 4
+    actions = _actions(13)
+    ref, op = _reference(model, actions, seed=3)
+    env = PhasePriorWrapper(gym.make(TASK), model, EMBED)
+    assert list(env.observation_space.spaces) == ["observation", "z_phase", "prior_mean", "prior_scale"]
+    seen, infos = _rollout(env, actions, seed=3)
+    for t, (obs, info, (z, mu, sigma, _)) in enumerate(zip(seen, infos, ref)):
+        assert env.observation_space.contains(obs), t
+        np.testing.assert_allclose(obs["z_phase"], z, rtol=1e-6, atol=1e-6, err_msg=f"t={t}")
+        np.testing.assert_allclose(obs["prior_mean"], mu, rtol=1e-6, atol=1e-6, err_msg=f"t={t}")
+        np.testing.assert_allclose(obs["prior_scale"], sigma, rtol=1e-6, atol=1e-6, err_msg=f"t={t}")
+        pp = info["phase_prior"]
+        assert pp["step_in_chunk"] == t % 4 and pp["phase_step"] == (t % 4 == 0)
+        assert pp["tasks"] == op.retrieved[0] and len(pp["tasks"]) == 3
+        np.testing.assert_allclose(pp["weights"], op.weights[0].numpy(), rtol=1e-6)
+        assert abs(sum(pp["weights"]) - 1) < 1e-5 and pp["weights"] == sorted(pp["weights"], reverse=True)
+    # the phase state changes exactly at the phase steps (every replan = 4 env steps)
+    changed = [not np.array_equal(seen[t]["z_phase"], seen[t - 1]["z_phase"]) for t in range(1, len(seen))]
+    assert changed == [t % 4 == 0 for t in range(1, len(seen))]
+    # within a chunk the prior moves along it (entry j, not always entry 0)
+    assert not np.allclose(seen[1]["prior_mean"], seen[0]["prior_mean"])
+    env.close()
+
+
+def test_flat_observation_is_the_dict_concatenated(trained):
+    model, _ = trained
+    actions = _actions(6, seed=1)
+    d_env = PhasePriorWrapper(gym.make(TASK), model, EMBED)
+    f_env = PhasePriorWrapper(gym.make(TASK), model, EMBED, flat=True)
+    assert f_env.observation_space.shape == (39 + model.d + 4 + 4,)
+    assert f_env.observation_space.dtype == np.float32
+    for d, f in zip(_rollout(d_env, actions, 2)[0], _rollout(f_env, actions, 2)[0]):
+        assert f.dtype == np.float32 and f_env.observation_space.contains(f)
+        want = np.concatenate([d["observation"].astype(np.float32), d["z_phase"], d["prior_mean"], d["prior_scale"]])
+        np.testing.assert_array_equal(f, want)
+
+
+def test_same_seed_same_observations(trained):
+    model, _ = trained
+    actions = _actions(9, seed=2)
+    a = _rollout(PhasePriorWrapper(gym.make(TASK), model, EMBED, residual=True), actions, 7)[0]
+    env = PhasePriorWrapper(gym.make(TASK), model, EMBED, residual=True)
+    _rollout(env, _actions(5, seed=9), 1)  # an unrelated episode first: no state may leak
+    b = _rollout(env, actions, 7)[0]
+    c = _rollout(env, actions, 8)[0]
+    for x, y in zip(a, b):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    assert not np.array_equal(a[0]["observation"], c[0]["observation"])
+
+
+def test_model_without_vbe_reads_the_frame_context(trained):
+    model, _ = trained
+    frame = BehaviorVLA(BehaviorVLAConfig(use_vbe=False, use_pbd=True, context_dim=8, steps=1, flow_hidden=8,
+                                          pbd_hidden=8, progress=False), obs_dim=39, action_dim=4,
+                        instruction_dim=DIM, pooled=model.pooled)
+    with pytest.raises(ValueError, match="no VBE and no bank"):
+        PhasePriorWrapper(gym.make(TASK), frame, EMBED, K=2)
+    env = PhasePriorWrapper(gym.make(TASK), frame, EMBED)
+    assert env.observation_space["z_phase"].shape == (8,)
+    seen, infos = _rollout(env, _actions(5), 0)
+    assert infos[0]["phase_prior"]["tasks"] == [] and infos[0]["phase_prior"]["weights"] == []
+    assert all(env.observation_space.contains(o) for o in seen)
+    assert not np.array_equal(seen[4]["z_phase"], seen[3]["z_phase"])
+
+
+# ------------------------------------------------------------------------------- residual
+def test_residual_executes_clipped_guided_prior_plus_action(trained):
+    model, _ = trained
+    g = 3.0  # large enough that some entries are clipped
+    actions = _actions(11, seed=4)
+    ref, _ = _reference(model, actions, seed=5, guidance=g)
+    rec = Recorder(gym.make(TASK))
+    env = PhasePriorWrapper(rec, model, EMBED, guidance=g, residual=True)
+    assert env.action_space == rec.action_space
+    seen, infos = _rollout(env, actions, seed=5)
+    want = np.stack([r[3] for r in ref[:-1]])
+    np.testing.assert_allclose(np.stack(rec.actions), want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.stack([i["phase_prior"]["executed_action"] for i in infos[1:]]), want, atol=1e-6)
+    assert (np.abs(want) == 1).any() and not np.allclose(want, actions)
+    # the phase state was stepped with the executed action, not the policy's correction
+    for obs, (z, mu, _, _) in zip(seen, ref):
+        np.testing.assert_allclose(obs["z_phase"], z, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(obs["prior_mean"], mu, rtol=1e-6, atol=1e-6)
+
+
+def test_residual_with_zero_guidance_is_the_plain_env(trained):
+    model, _ = trained
+    actions = _actions(9, seed=6)
+    rec = Recorder(gym.make(TASK))
+    res = PhasePriorWrapper(rec, model, EMBED, guidance=0.0, residual=True)
+    plain = PhasePriorWrapper(gym.make(TASK), model, EMBED)
+    r_obs = _rollout(res, actions, 4)[0]
+    p_obs = _rollout(plain, actions, 4)[0]
+    np.testing.assert_array_equal(np.stack(rec.actions), actions)
+    for x, y in zip(r_obs, p_obs):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+
+
+# ------------------------------------------------------------------------------- conformance
+@pytest.mark.parametrize("flat", [False, True])
+def test_env_checkers_pass(trained, flat):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    model, _ = trained
+    env = PhasePriorWrapper(gym.make(TASK, max_episode_steps=50), model, EMBED, residual=True, flat=flat)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # wrapped-env advice, not failures
+        # the close check rebuilds the env from env.spec, which cannot hold the live model
+        # (documented); closing is checked below instead
+        check_env(env, skip_render_check=True, skip_close_check=True)
+    sb3_check_env(env)
+    recorded = env.spec.additional_wrappers[-1]
+    assert recorded.name == "PhasePriorWrapper"
+    assert recorded.kwargs == {"guidance": 1.0, "residual": True, "flat": flat, "K": None}
+    env.close()
+    env.close()
+
+
+def test_bad_arguments_raise_clear_errors(trained):
+    model, no_pbd = trained
+    env = gym.make(TASK)
+    with pytest.raises(ValueError, match="needs the PBD.*use_pbd=False"):
+        PhasePriorWrapper(env, no_pbd, EMBED)
+    with pytest.raises(TypeError, match="BehaviorVLA, got str"):
+        PhasePriorWrapper(env, "model", EMBED)
+    for g in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=rf"guidance .*got {g!r}"):
+            PhasePriorWrapper(env, model, EMBED, guidance=g)
+    with pytest.raises(ValueError, match="guidance .*got True"):
+        PhasePriorWrapper(env, model, EMBED, guidance=True)
+    with pytest.raises(TypeError, match="flat must be a bool, got 1"):
+        PhasePriorWrapper(env, model, EMBED, flat=1)
+    with pytest.raises(TypeError, match="residual must be a bool, got 'yes'"):
+        PhasePriorWrapper(env, model, EMBED, residual="yes")
+    with pytest.raises(TypeError, match="embed must be a callable"):
+        PhasePriorWrapper(env, model, "minilm")
+    with pytest.raises(ValueError, match="K=99 exceeds"):
+        PhasePriorWrapper(env, model, EMBED, K=99)
+    with pytest.raises(ValueError, match="K must be .*got 0"):
+        PhasePriorWrapper(env, model, EMBED, K=0)
+    with pytest.raises(ValueError, match=r"observation space must be a Box of shape \(39,\)"):
+        PhasePriorWrapper(gym.make("CartPole-v1"), model, EMBED)
+    with pytest.raises(KeyError, match=r"info\['instruction'\].*'task'"):
+        PhasePriorWrapper(NoInstruction(gym.make(TASK)), model, EMBED).reset(seed=0)
+    wrong_dim = InstructionEncoder(FunctionEmbedder(lambda texts: [[1.0, 2.0, 3.0]] * len(texts), id="3d"))
+    with pytest.raises(ValueError, match=r"shape \(1, 3\); the model needs \(1, 16\)"):
+        PhasePriorWrapper(gym.make(TASK), model, wrong_dim).reset(seed=0)
+    with pytest.raises(gym.error.ResetNeeded):
+        PhasePriorWrapper(gym.make(TASK), model, EMBED).step(np.zeros(4, np.float32))
+    with pytest.raises(ValueError, match=r"action must have shape \(4,\)"):
+        res = PhasePriorWrapper(gym.make(TASK), model, EMBED, residual=True)
+        res.reset(seed=0)
+        res.step(np.zeros(3, np.float32))
+
+
+def test_docstring_example_runs():
+    import doctest
+
+    import wrappers.phase_prior
+
+    result = doctest.testmod(wrappers.phase_prior, optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0 and result.attempted > 0
+
+
+# ------------------------------------------------------------------------------- SB3
+@pytest.mark.parametrize("flat,policy", [(True, "MlpPolicy"), (False, "MultiInputPolicy")])
+def test_sb3_ppo_learns_a_residual_under_the_wrapper(trained, tmp_path, flat, policy):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    model, _ = trained
+
+    def make_env():
+        return Monitor(PhasePriorWrapper(gym.make(TASK, max_episode_steps=50), model, EMBED, residual=True,
+                                         guidance=1.0, flat=flat), str(tmp_path / f"monitor_{flat}"))
+
+    ppo = PPO(policy, make_env(), n_steps=64, batch_size=32, n_epochs=2, seed=0, device="cpu", verbose=0,
+              tensorboard_log=None, policy_kwargs=dict(net_arch=[32, 32]))
+    before = [p.detach().clone() for p in ppo.policy.parameters()]
+    ppo.learn(total_timesteps=192)
+    assert ppo.num_timesteps >= 192
+    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.policy.parameters()))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        mean, _ = evaluate_policy(ppo, make_env(), n_eval_episodes=1, deterministic=True)
+    assert np.isfinite(mean)
