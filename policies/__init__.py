@@ -5,7 +5,11 @@ demonstration datasets (``minari`` and ``torch`` load on first use). :mod:`polic
 base policy (state + instruction embedding -> action chunk), its checkpoints and runner;
 :mod:`policies.train`: VLA-Pro Algorithm 1's training loops (backbone, base LoRA, task LoRAs);
 :mod:`policies.extractors`: the procedural state extractors of VLA-Pro eq. 3 (oracle, VLM, learned);
-:mod:`policies.vbe`: BehaviorVLA's Visuomotor Behavior Encoder (eq. 2-5) and online phase state (eq. 7).
+:mod:`policies.vbe`: BehaviorVLA's Visuomotor Behavior Encoder (eq. 2-5) and online phase state (eq. 7);
+:mod:`policies.behavior_data` / :mod:`policies.stage1`: its training sequences and stage-1 losses
+(eq. 13-16); :mod:`policies.pbd`: the phase-conditioned prior (eq. 8-10, 20); :mod:`policies.flow`:
+the guided flow-matching policy (eq. 11-12, 18-19); :mod:`policies.behavior_vla`: the assembled
+model, stage 2 (eq. 17), the online prior and the run-time policy.
 Their names are exported lazily (PEP 562), so ``import policies`` does not import torch.
 """
 
@@ -39,6 +43,31 @@ _LAZY = {
     "VBEConfigError": "vbe",
     "VBEOutput": "vbe",
     "PhaseState": "vbe",
+    "NormStats": "behavior_data",
+    "BehaviorSequences": "behavior_data",
+    "BehaviorDataError": "behavior_data",
+    "Stage1Config": "stage1",
+    "Stage1ConfigError": "stage1",
+    "train_stage1": "stage1",
+    "save_stage1": "stage1",
+    "load_stage1": "stage1",
+    "PBDConfig": "pbd",
+    "PBDConfigError": "pbd",
+    "PhaseBehaviorDecoder": "pbd",
+    "GaussianPrior": "pbd",
+    "prior_nll": "pbd",
+    "FlowConfig": "flow",
+    "FlowConfigError": "flow",
+    "FlowPolicy": "flow",
+    "BehaviorVLAConfig": "behavior_vla",
+    "BehaviorVLAConfigError": "behavior_vla",
+    "BehaviorVLA": "behavior_vla",
+    "OnlinePrior": "behavior_vla",
+    "BehaviorVLAPolicy": "behavior_vla",
+    "build_prototype_bank": "behavior_vla",
+    "train_stage2": "behavior_vla",
+    "save_behavior_vla": "behavior_vla",
+    "load_behavior_vla": "behavior_vla",
 }
 
 

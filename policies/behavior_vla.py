@@ -1,0 +1,567 @@
+"""BehaviorVLA assembled: prototype bank, online phase prior, stage-2 training and the run-time policy.
+
+BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`policies.vbe` (eq. 2-5, 7),
+:mod:`policies.stage1` (eq. 13-16 and the query of eq. 6), :class:`memory.PrototypeBank`
+(eq. 6), :mod:`policies.pbd` (eq. 8-10, 20) and :mod:`policies.flow` (eq. 11-12, 18-19).
+
+* :func:`build_prototype_bank`: one row per demonstration, key ``q = MLP(Phi(O_0, L))``,
+  prototype ``z_proto`` (mean behavior token of the frame-skipped, task-normalised demo).
+* :class:`BehaviorVLA` holds the four ablation configurations of the paper's table 3 with one
+  code path: ``use_vbe`` (the flow is conditioned on the retrieved ``z_hat_proto``, eq. 12, and
+  the prior reads the VBE's ``z_proto``/``z_phase``) and ``use_pbd`` (the Gaussian prior is
+  injected, eq. 11). Without the VBE, PBD reads frame-level features instead (our reading of
+  "removing the VBE": ``z_proto`` from an MLP of ``(O_0, L)`` and ``z_phase`` from an MLP of
+  ``O_t``, trained in stage 2; no Mamba, no bank).
+* :func:`train_stage2` (eq. 17): ``L_flow + lambda_prior L_prior`` over every step of every demo.
+  Features are pre-extracted with the frozen VBE (appendix B.2); ``z_hat_proto`` is retrieved
+  leave-one-out (the demo's own row excluded), so training sees what inference sees.
+* :class:`OnlinePrior`: per episode retrieval (eq. 6) at reset; then every ``replan`` env steps the
+  O(1) phase update (eq. 7) from ``(O_t, a_{t-1})`` and the prior (eq. 10) over the next ``H``
+  actions. The VBE was trained with frame skip ``k``, so it is stepped every ``k`` env steps
+  (``replan = k``) with the action executed just before. An episode's VBE inputs are normalised
+  with the statistics of the task its top-1 prototype came from (unseen tasks have none of their
+  own; appendix B.1.1 normalises per task).
+* :class:`BehaviorVLAPolicy`: batched run-time policy, an action chunk of ``H`` from the flow
+  every ``replan`` steps, of which the first ``replan`` actions are executed.
+
+Checkpoints (:func:`save_behavior_vla` / :func:`load_behavior_vla`): one directory with
+``behavior_vla.json`` (configs, statistics, bank rows' tasks, log) and safetensors files
+(``model.safetensors``, the bank under ``prototypes/``); the stage-1 checkpoint is stored beside
+it in ``stage1/``. No pickle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from memory.prototypes import PrototypeBank, PrototypeConfig, prototype_pooling
+
+from .behavior_data import BehaviorSequences, NormStats
+from .flow import FlowConfig, FlowPolicy
+from .pbd import GaussianPrior, PBDConfig, PhaseBehaviorDecoder, prior_nll
+from .stage1 import Stage1Result, load_stage1, save_stage1
+
+__all__ = [
+    "BehaviorVLAConfig",
+    "BehaviorVLAConfigError",
+    "BehaviorVLA",
+    "FrameContext",
+    "OnlinePrior",
+    "BehaviorVLAPolicy",
+    "build_prototype_bank",
+    "stage2_features",
+    "train_stage2",
+    "save_behavior_vla",
+    "load_behavior_vla",
+    "ABLATIONS",
+]
+
+FORMAT = "behaviorvla/1"
+ABLATIONS = {"flow": (False, False), "flow+vbe": (True, False), "flow+pbd": (False, True), "behaviorvla": (True, True)}
+"""Table 3's four rows: name -> (use_vbe, use_pbd)."""
+
+
+class BehaviorVLAConfigError(ValueError):
+    """A :class:`BehaviorVLAConfig` field has a bad value; ``field`` names it."""
+
+    def __init__(self, field_name: str, value: Any, why: str) -> None:
+        self.field = field_name
+        self.value = value
+        super().__init__(f"BehaviorVLAConfig.{field_name}={value!r}: {why}")
+
+
+@dataclass(frozen=True)
+class BehaviorVLAConfig:
+    """Stage-2 model and training settings; paper defaults where it gives them (appendix B.2).
+
+    ``lr`` 5e-5 constant, ``batch_size`` 256 and ``steps`` 30,000 are the paper's (a pi0.5
+    backbone on 8 GPUs); the CPU runs of ``benchmarks/behaviorvla_eval.py`` use fewer steps and
+    a larger rate, and say so. ``K`` 5 (fig. 5). ``lambda_prior`` (eq. 17), ``guidance``
+    (lambda, eq. 11), ``prior_keep`` (p, eq. 19) and ``kappa`` are not given; ours are 1.0,
+    1.0, 0.5 and 0.1 (keys and queries are unit vectors, so ``<q, k>`` is a cosine).
+    ``replan`` None means the frame skip of the VBE (4).
+    """
+
+    use_vbe: bool = True
+    use_pbd: bool = True
+    horizon: int = 8
+    replan: int | None = None
+    K: int = 5
+    kappa: float = 0.1
+    lambda_prior: float = 1.0
+    guidance: float = 1.0
+    prior_keep: float = 0.5
+    euler_steps: int = 10
+    flow_hidden: int = 256
+    flow_layers: int = 3
+    pbd_hidden: int = 128
+    context_hidden: int = 128
+    context_dim: int = 64
+    batch_size: int = 256
+    steps: int = 30000
+    lr: float = 5e-5
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("use_vbe", "use_pbd", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise BehaviorVLAConfigError(name, getattr(self, name), "must be a bool")
+        for name in ("horizon", "K", "euler_steps", "flow_hidden", "flow_layers", "pbd_hidden", "context_hidden",
+                     "context_dim", "batch_size", "steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise BehaviorVLAConfigError(name, v, "must be an int >= 1")
+        if self.replan is not None and (isinstance(self.replan, bool) or not isinstance(self.replan, int)
+                                        or not 1 <= self.replan <= self.horizon):
+            raise BehaviorVLAConfigError("replan", self.replan, f"must be None or an int in 1..horizon={self.horizon}")
+        for name in ("kappa", "lr"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise BehaviorVLAConfigError(name, v, "must be a finite number > 0")
+        for name in ("lambda_prior", "guidance", "weight_decay", "grad_clip"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise BehaviorVLAConfigError(name, v, "must be a finite number >= 0")
+        if not (isinstance(self.prior_keep, (int, float)) and 0 <= self.prior_keep <= 1):
+            raise BehaviorVLAConfigError("prior_keep", self.prior_keep, "must be in [0, 1]")
+
+    @property
+    def name(self) -> str:
+        return {v: k for k, v in ABLATIONS.items()}[(self.use_vbe, self.use_pbd)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "BehaviorVLAConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise BehaviorVLAConfigError(unknown[0], d[unknown[0]], f"unknown field (known: {sorted(known)})")
+        return cls(**d)
+
+
+# -- the prototype bank ---------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def build_prototype_bank(stage1: Stage1Result, data: BehaviorSequences, embed: Any,
+                         config: PrototypeConfig | None = None) -> PrototypeBank:
+    """One row per demonstration (BehaviorVLA sec. 3.2.2): key ``q(O_0, L)``, ``z_proto``, task.
+
+    ``z_proto`` is the mean behavior token over the demo's offset-0 frame-skipped sequence,
+    normalised with the demo's task statistics (as in training).
+    """
+    model = stage1.model.eval()
+    keys, protos = [], []
+    for i in range(len(data)):
+        seq = data.sequence(i, 0, stats=stage1.stats.get(data.task_names[i], stage1.pooled))
+        out = model.vbe(torch.from_numpy(seq["obs"])[None], torch.from_numpy(seq["prev_actions"])[None])
+        protos.append(out.z_proto[0])
+        obs0 = torch.from_numpy(stage1.pooled.norm_obs(data.obs[i][0]))[None]
+        keys.append(model.query(obs0, embed([data.instructions[i]]))[0])
+    bank = PrototypeBank(config or PrototypeConfig())
+    bank.add(torch.stack(keys), torch.stack(protos), list(data.task_names))
+    return bank
+
+
+# -- the model ------------------------------------------------------------------------------------
+
+
+class FrameContext(nn.Module):
+    """Frame-level stand-ins for ``z_proto``/``z_phase`` when the VBE is ablated (table 3, "PBD only")."""
+
+    def __init__(self, obs_dim: int, instruction_dim: int, hidden: int, d: int) -> None:
+        super().__init__()
+        self.proto = nn.Sequential(nn.Linear(obs_dim + instruction_dim, hidden), nn.GELU(), nn.Linear(hidden, d))
+        self.phase = nn.Sequential(nn.Linear(obs_dim, hidden), nn.GELU(), nn.Linear(hidden, d))
+
+    def forward(self, obs0: torch.Tensor, instruction: torch.Tensor, obs_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.proto(torch.cat([obs0, instruction], -1)), self.phase(obs_t)
+
+
+class BehaviorVLA(nn.Module):
+    """The flow policy with the VBE and/or the PBD (BehaviorVLA eq. 1; table 3's four rows).
+
+    ``stage1`` and ``bank`` are required with ``use_vbe`` (the VBE is frozen: stage 2 trains the
+    PBD, the flow policy and, without the VBE, the frame context). ``pooled`` normalises the
+    task-independent inputs (the flow's state and the frame context).
+    """
+
+    def __init__(self, config: BehaviorVLAConfig, *, obs_dim: int, action_dim: int, instruction_dim: int,
+                 pooled: NormStats, stage1: Stage1Result | None = None, bank: PrototypeBank | None = None) -> None:
+        super().__init__()
+        if not isinstance(config, BehaviorVLAConfig):
+            raise TypeError(f"config must be a BehaviorVLAConfig, got {type(config).__name__}")
+        if config.use_vbe and (stage1 is None or bank is None or not len(bank)):
+            raise BehaviorVLAConfigError("use_vbe", True, "needs a trained stage-1 VBE and a non-empty prototype bank")
+        self.config = config
+        self.obs_dim, self.action_dim, self.instruction_dim = obs_dim, action_dim, instruction_dim
+        self.pooled = pooled
+        self.stage1 = stage1 if config.use_vbe else None
+        self.bank = bank if config.use_vbe else None
+        if self.bank is not None and (self.bank.config.K, self.bank.config.kappa) != (config.K, config.kappa):
+            # one source of truth: the model's K and kappa govern retrieval (and are saved with it)
+            self.bank.config = PrototypeConfig(K=min(config.K, len(self.bank)), kappa=config.kappa)
+        if self.stage1 is not None:
+            self.stage1.model.requires_grad_(False).eval()
+        d = self.stage1.model.config.vbe.d_model if config.use_vbe else config.context_dim
+        self.d = d
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            self.context = None if config.use_vbe else FrameContext(obs_dim, instruction_dim, config.context_hidden, d)
+            self.pbd = (PhaseBehaviorDecoder(PBDConfig(d_model=d, horizon=config.horizon, action_dim=action_dim,
+                                                       hidden=config.pbd_hidden), seed=config.seed + 1)
+                        if config.use_pbd else None)
+            self.flow = FlowPolicy(FlowConfig(
+                obs_dim=obs_dim, instruction_dim=instruction_dim, action_dim=action_dim, horizon=config.horizon,
+                hidden=config.flow_hidden, n_layers=config.flow_layers, proto_dim=d if config.use_vbe else 0,
+                use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
+                euler_steps=config.euler_steps), seed=config.seed + 2)
+        self.flow.set_normalizer(torch.from_numpy(pooled.obs_mean), torch.from_numpy(pooled.obs_std))
+
+    @property
+    def frame_skip(self) -> int:
+        return self.stage1.frame_skip if self.stage1 is not None else 4
+
+    @property
+    def replan(self) -> int:
+        return self.config.replan or min(self.frame_skip, self.config.horizon)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        mods = [m for m in (self.context, self.pbd, self.flow) if m is not None]
+        return [p for m in mods for p in m.parameters() if p.requires_grad]
+
+    def prior(self, z_proto: torch.Tensor | None, z_phase: torch.Tensor | None) -> GaussianPrior | None:
+        """BehaviorVLA eq. 8-10 (None without the PBD)."""
+        return None if self.pbd is None else self.pbd(z_proto, z_phase)
+
+    def retrieve(self, obs0_pooled: torch.Tensor, instruction: torch.Tensor, K: int | None = None,
+                 exclude: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Eq. 6 for a batch: (z_hat_proto (B, D), row indices (B, K), weights (B, K)).
+
+        ``exclude`` (B,) drops one bank row per query (leave-one-out, for stage-2 training).
+        """
+        bank = self.bank
+        K = min(K or self.config.K, len(bank) - (exclude is not None))
+        q = self.stage1.model.query(obs0_pooled, instruction)
+        if exclude is None:
+            pooled, idx, w, _ = prototype_pooling(q, bank.keys, bank.prototypes, K, float(self.config.kappa))
+            return pooled, idx, w
+        outs = []
+        all_rows = torch.arange(len(bank))
+        for b in range(len(q)):
+            rows = all_rows[all_rows != int(exclude[b])]
+            p, i, w, _ = prototype_pooling(q[b:b + 1], bank.keys[rows], bank.prototypes[rows], K, float(self.config.kappa))
+            outs.append((p[0], rows[i[0]], w[0]))
+        return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs]), torch.stack([o[2] for o in outs])
+
+
+# -- stage 2 ----------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> dict[str, torch.Tensor]:
+    """One training row per step ``t`` of every demo: state, instruction, chunk ``a[t:t+H]`` (+ mask), and
+    with the VBE the frozen features: leave-one-out ``z_hat_proto`` of the episode and ``z_phase`` at
+    ``t`` (the token at ``t`` of the frame-skipped sequence with offset ``t mod k``)."""
+    H = model.config.horizon
+    obs, instr_ids, eps, chunks, cmask, z_phase = [], [], [], [], [], []
+    texts = sorted(set(data.instructions))
+    tid = {t: i for i, t in enumerate(texts)}
+    instr_table = embed(texts).float()
+    obs0 = torch.from_numpy(data.pooled.norm_obs(np.stack([o[0] for o in data.obs])))
+    z_proto = None
+    if model.config.use_vbe:
+        z_proto, _, _ = model.retrieve(obs0, instr_table[[tid[t] for t in data.instructions]],
+                                       exclude=torch.arange(len(data)))
+    vbe = model.stage1.model.vbe if model.config.use_vbe else None
+    for i in range(len(data)):
+        act = data.actions[i]
+        T = len(act)
+        pad = np.concatenate([act, np.repeat(act[-1:], H, 0)])
+        t = np.arange(T)
+        chunks.append(np.stack([pad[s:s + H] for s in t]))
+        cmask.append((t[:, None] + np.arange(H)[None]) < T)
+        obs.append(data.obs[i][:T])
+        instr_ids.append(np.full(T, tid[data.instructions[i]]))
+        eps.append(np.full(T, i))
+        if vbe is not None:
+            zp = np.zeros((T, model.d), np.float32)
+            st = model.stage1.stats.get(data.task_names[i], model.stage1.pooled)
+            for o in range(min(data.frame_skip, T)):
+                seq = data.sequence(i, o, stats=st)
+                out = vbe(torch.from_numpy(seq["obs"])[None], torch.from_numpy(seq["prev_actions"])[None])
+                zp[seq["frames"]] = out.tokens[0].numpy()
+            z_phase.append(zp)
+    feats = {
+        "obs": torch.from_numpy(np.concatenate(obs).astype(np.float32)),
+        "instruction_ids": torch.from_numpy(np.concatenate(instr_ids)),
+        "episode": torch.from_numpy(np.concatenate(eps)),
+        "chunks": torch.from_numpy(np.concatenate(chunks).astype(np.float32)),
+        "chunk_mask": torch.from_numpy(np.concatenate(cmask)),
+        "instructions": instr_table,
+        "obs0": obs0,
+    }
+    if vbe is not None:
+        feats["z_phase"] = torch.from_numpy(np.concatenate(z_phase))
+        feats["z_proto"] = z_proto
+    return feats
+
+
+def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torch.Tensor,
+                gen: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """BehaviorVLA eq. 17: ``L_flow (eq. 19) + lambda_prior * L_prior (eq. 20)`` on rows ``idx``."""
+    obs = feats["obs"][idx]
+    ep = feats["episode"][idx]
+    instr = feats["instructions"][feats["instruction_ids"][idx]]
+    chunk, mask = feats["chunks"][idx], feats["chunk_mask"][idx]
+    z_proto = z_phase = None
+    if model.config.use_vbe:
+        z_proto, z_phase = feats["z_proto"][ep], feats["z_phase"][idx]
+    elif model.context is not None and model.pbd is not None:
+        obs_n = (obs - model.flow.obs_mean) / model.flow.obs_std
+        z_proto, z_phase = model.context(feats["obs0"][ep], instr, obs_n)
+    prior = model.prior(z_proto, z_phase)
+    flow = model.flow.loss(chunk, obs, instr, z_proto=z_proto if model.config.use_vbe else None,
+                           prior_mean=None if prior is None else prior.mean, action_mask=mask, generator=gen)
+    out = {"flow": flow}
+    total = flow
+    if prior is not None:
+        nll = prior_nll(prior, chunk, mask)
+        out["prior_nll"] = nll
+        total = total + model.config.lambda_prior * nll
+    out["loss"] = total
+    return out
+
+
+def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> list[dict[str, float]]:
+    """Train the flow policy and the PBD (and the frame context) by eq. 17; returns the loss log.
+
+    AdamW at a constant rate (appendix B.2.2), gradient clip, a progress bar; deterministic for a
+    given ``config.seed``.
+    """
+    from tqdm.auto import tqdm
+
+    cfg = model.config
+    feats = stage2_features(model, data, embed)
+    n = len(feats["obs"])
+    gen = torch.Generator().manual_seed(cfg.seed)
+    params = model.trainable_parameters()
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    log: list[dict[str, float]] = []
+    model.train()
+    if model.stage1 is not None:
+        model.stage1.model.eval()
+    bar = tqdm(range(cfg.steps), desc=f"stage 2 ({cfg.name})", disable=not cfg.progress)
+    for step in bar:
+        idx = torch.randint(0, n, (min(cfg.batch_size, n),), generator=gen)
+        losses = stage2_loss(model, feats, idx, gen)
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        if step % 25 == 0 or step == cfg.steps - 1:
+            row = {"step": step, **{k: float(v.detach()) for k, v in losses.items()}}
+            log.append(row)
+            bar.set_postfix(loss=f"{row['loss']:.3f}")
+    model.eval()
+    model.log = log
+    return log
+
+
+# -- run time -----------------------------------------------------------------------------------------
+
+
+class OnlinePrior:
+    """Episode-level retrieval and the per-step phase prior for ``B`` envs (BehaviorVLA eq. 6, 7, 8-10).
+
+    ``begin(obs0, instructions)`` at reset; ``observe(obs, a_prev)`` at each phase step (every
+    ``model.replan`` env steps) returns ``(z_phase, prior)``; ``prior`` is None without the PBD,
+    ``z_phase`` is None without the VBE and the PBD. Attributes after ``begin``: ``z_proto``
+    (B, D) or None, ``retrieved`` (per env, the bank rows' tasks, best first), ``weights`` (B, K).
+    """
+
+    def __init__(self, model: BehaviorVLA, embed: Any, *, K: int | None = None) -> None:
+        if not isinstance(model, BehaviorVLA):
+            raise TypeError(f"model must be a BehaviorVLA, got {type(model).__name__}")
+        if K is not None and (isinstance(K, bool) or not isinstance(K, int) or K < 1):
+            raise BehaviorVLAConfigError("K", K, "must be an int >= 1")
+        if K is not None and model.bank is not None and K > len(model.bank):
+            raise BehaviorVLAConfigError("K", K, f"the bank holds {len(model.bank)} prototypes")
+        self.model = model.eval()
+        self.embed = embed
+        self.K = K
+        self.instruction: torch.Tensor | None = None
+        self.z_proto: torch.Tensor | None = None
+        self.retrieved: list[list[str]] = []
+        self.weights: torch.Tensor | None = None
+        self._state = None
+        self._stats: list[NormStats] = []
+        self._ctx_proto: torch.Tensor | None = None
+
+    @property
+    def batch(self) -> int:
+        return 0 if self.instruction is None else int(self.instruction.shape[0])
+
+    @torch.no_grad()
+    def begin(self, obs0: Any, instructions: Sequence[str]) -> None:
+        """Eq. 6 once per episode: retrieve ``z_hat_proto`` from ``(O_0, L)``; reset the phase state."""
+        m = self.model
+        obs0 = np.asarray(obs0, dtype=np.float32)
+        if obs0.ndim != 2 or obs0.shape[1] != m.obs_dim or len(obs0) != len(instructions):
+            raise ValueError(f"begin needs obs0 (B, {m.obs_dim}) and B instructions, got {obs0.shape} and "
+                             f"{len(instructions)}")
+        m_instr = torch.as_tensor(np.asarray(self.embed(list(instructions)), dtype=np.float32))
+        if m_instr.shape != (len(instructions), m.instruction_dim):
+            raise ValueError(f"the embedder gave shape {tuple(m_instr.shape)} for {len(instructions)} instructions; "
+                             f"the model needs ({len(instructions)}, {m.instruction_dim})")
+        self.instruction = m_instr
+        obs0_n = torch.from_numpy(m.pooled.norm_obs(obs0))
+        self.z_proto, self.weights, self.retrieved = None, None, [[] for _ in instructions]
+        if m.config.use_vbe:
+            self.z_proto, idx, self.weights = m.retrieve(obs0_n, m_instr, K=self.K)
+            self.retrieved = [[m.bank.tasks[j] for j in row] for row in idx.tolist()]
+            self._stats = [m.stage1.stats.get(r[0], m.stage1.pooled) for r in self.retrieved]
+            self._state = m.stage1.model.vbe.init_state(len(obs0))
+        elif m.context is not None:
+            self._ctx_proto = m.context.proto(torch.cat([obs0_n, m_instr], -1))
+
+    @torch.no_grad()
+    def observe(self, obs: Any, a_prev: Any | None) -> tuple[torch.Tensor | None, GaussianPrior | None]:
+        """Eq. 7 (O(1) phase step from ``(O_t, a_{t-1})``, raw units; ``a_prev`` None at the first step)
+        then eq. 8-10. Returns ``(z_phase (B, D), prior)``."""
+        m = self.model
+        if self.instruction is None:
+            raise RuntimeError("call begin(obs0, instructions) before observe()")
+        obs = np.asarray(obs, dtype=np.float32)
+        B = self.batch
+        if obs.shape != (B, m.obs_dim):
+            raise ValueError(f"obs must be ({B}, {m.obs_dim}), got {obs.shape}")
+        z_phase = None
+        if m.config.use_vbe:
+            o = np.stack([st.norm_obs(obs[b]) for b, st in enumerate(self._stats)])
+            if a_prev is None:
+                a = np.zeros((B, m.action_dim), np.float32)
+            else:
+                a_prev = np.asarray(a_prev, dtype=np.float32).reshape(B, m.action_dim)
+                a = np.stack([st.norm_act(a_prev[b]) for b, st in enumerate(self._stats)])
+            z_phase, self._state = m.stage1.model.vbe.step(self._state, torch.from_numpy(o), torch.from_numpy(a))
+            prior = m.prior(self.z_proto, z_phase)
+        elif m.context is not None:
+            z_phase = m.context.phase(torch.from_numpy(m.pooled.norm_obs(obs)))
+            prior = m.prior(self._ctx_proto, z_phase)
+        else:
+            prior = None
+        return z_phase, prior
+
+
+class BehaviorVLAPolicy:
+    """Batched run-time policy: every ``replan`` steps a new chunk from the flow (eq. 12), guided
+    by the prior (eq. 11) with strength ``guidance`` (lambda; default the config's).
+
+    ``reset(obs0, instructions)``, then ``act(obs) -> (B, A)`` each env step, clipped to [-1, 1].
+    Each env's flow noise comes from its own generator (seeded in :meth:`reset`).
+    """
+
+    def __init__(self, model: BehaviorVLA, embed: Any, *, guidance: float | None = None, K: int | None = None) -> None:
+        self.model = model.eval()
+        self.online = OnlinePrior(model, embed, K=K)
+        if guidance is not None and (isinstance(guidance, bool) or not isinstance(guidance, (int, float))
+                                     or not math.isfinite(guidance) or guidance < 0):
+            raise BehaviorVLAConfigError("guidance", guidance, "must be a finite number >= 0")
+        self.guidance = model.config.guidance if guidance is None else float(guidance)
+        self._t = 0
+        self._chunk: np.ndarray | None = None
+        self._a_prev: np.ndarray | None = None
+        self._gens: list[torch.Generator] = []
+
+    def reset(self, obs0: Any, instructions: Sequence[str], seeds: Sequence[int] | None = None) -> None:
+        """Start ``B`` episodes; ``seeds`` (one per env, default 0..B-1) seed each env's flow noise,
+        so an episode does not depend on which others share its batch."""
+        self.online.begin(obs0, instructions)
+        seeds = list(range(len(instructions))) if seeds is None else [int(s) for s in seeds]
+        if len(seeds) != len(instructions):
+            raise ValueError(f"{len(instructions)} instructions but {len(seeds)} seeds")
+        self._gens = [torch.Generator().manual_seed(s) for s in seeds]
+        self._t, self._chunk, self._a_prev = 0, None, None
+
+    @torch.no_grad()
+    def act(self, obs: Any) -> np.ndarray:
+        m = self.model
+        if self._t % m.replan == 0:
+            _, prior = self.online.observe(obs, self._a_prev)
+            o = torch.from_numpy(np.asarray(obs, dtype=np.float32))
+            shape = (m.config.horizon, m.action_dim)
+            noise = torch.stack([torch.randn(shape, generator=g) for g in self._gens])
+            chunk = m.flow.sample(o, self.online.instruction, z_proto=self.online.z_proto,
+                                  prior_mean=None if prior is None else prior.mean, guidance=self.guidance,
+                                  noise=noise)
+            self._chunk = chunk.numpy()
+        a = np.clip(self._chunk[:, self._t % m.replan], -1.0, 1.0).astype(np.float32)
+        self._t += 1
+        self._a_prev = a
+        return a
+
+
+# -- checkpoints ------------------------------------------------------------------------------------
+
+
+def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
+    """Write the model (and its stage-1 VBE and prototype bank) to directory ``path`` atomically."""
+    from safetensors.torch import save
+
+    from memory.storage import atomic_directory, dumps_json
+
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()
+               if not k.startswith("stage1")}
+    meta = {"format": FORMAT, "config": model.config.to_dict(), "obs_dim": model.obs_dim,
+            "action_dim": model.action_dim, "instruction_dim": model.instruction_dim,
+            "pooled": model.pooled.to_dict(), "log": getattr(model, "log", [])}
+    path = Path(path)
+    with atomic_directory(path) as tmp:
+        (tmp / "behavior_vla.json").write_text(dumps_json(meta), encoding="utf-8")
+        (tmp / "model.safetensors").write_bytes(save(tensors, metadata={"format": "pt"}))
+        if model.stage1 is not None:
+            save_stage1(model.stage1, tmp / "stage1")
+            model.bank.save(tmp / "prototypes")
+    return path
+
+
+def load_behavior_vla(path: str | Path) -> BehaviorVLA:
+    """Read a :func:`save_behavior_vla` directory back (strict)."""
+    from safetensors.torch import load
+
+    path = Path(path)
+    meta_f = path / "behavior_vla.json"
+    if not meta_f.is_file():
+        raise FileNotFoundError(f"{path} is not a BehaviorVLA checkpoint (no behavior_vla.json)")
+    meta = json.loads(meta_f.read_text(encoding="utf-8"))
+    if meta.get("format") != FORMAT:
+        raise BehaviorVLAConfigError("format", meta.get("format"), f"expected {FORMAT!r}")
+    cfg = BehaviorVLAConfig.from_dict(meta["config"])
+    stage1 = bank = None
+    if cfg.use_vbe:
+        stage1 = load_stage1(path / "stage1")
+        bank = PrototypeBank.load(path / "prototypes", PrototypeConfig(K=cfg.K, kappa=cfg.kappa))
+    model = BehaviorVLA(cfg, obs_dim=meta["obs_dim"], action_dim=meta["action_dim"],
+                        instruction_dim=meta["instruction_dim"], pooled=NormStats.from_dict(meta["pooled"]),
+                        stage1=stage1, bank=bank)
+    missing, unexpected = model.load_state_dict(load((path / "model.safetensors").read_bytes()), strict=False)
+    missing = [k for k in missing if not k.startswith("stage1")]
+    if missing or unexpected:
+        raise BehaviorVLAConfigError("weights", str(path), f"missing {missing}, unexpected {unexpected}")
+    model.log = meta.get("log", [])
+    return model.eval()

@@ -1,0 +1,406 @@
+"""BehaviorVLA stage 1, behavior manifold learning: the VBE's losses, EMA target and training loop.
+
+BehaviorVLA sec. 3.4.1 (eq. 13-16) and appendix B.1. ``L = L_rec + alpha L_global + beta L_local``:
+
+* :func:`reconstruction_loss` (eq. 14, JEPA): from the behavior token at kept frame ``t`` predict
+  the next action ``a_t`` (the action that follows ``O_t``; eq. 14 writes ``a_{t+1}`` in an
+  indexing where the input action of step ``t`` is ``a_t``) and the EMA target encoder's latent
+  of the next kept observation, ``SG(Phi_ema(O_{t+k}))``. Predicting both from the *behavior*
+  token (not from the vision/action streams) is our reading: it is the token that becomes
+  ``z_phase`` and ``z_proto``, so the dynamics must pass through it.
+* :func:`supervised_contrastive_loss` (eq. 15) over the task-identity head's projection of
+  ``z_proto``, positives = same task (appendix B.1.1: behavior classes are the tasks);
+* :func:`temporal_infonce_loss` (eq. 16) over the temporal-progress head's projection of every
+  behavior token, other steps of the same sequence as negatives;
+* :func:`ema_update` (decay 0.99, appendix B.1.2) of the target vision encoder ``Phi_ema``.
+
+The retrieval query of eq. 6, ``q = MLP(Phi(O_0, L))``, is trained here too (the paper does not
+say how): :class:`QueryNet` reads the pooled-normalised first observation and the instruction
+embedding, and is trained to point at its own demonstration's (detached) ``z_proto`` by an
+in-batch InfoNCE (:func:`query_loss`); its output is unit-norm, and a bank row's key is the
+query of that demonstration, so ``<q, k_i>`` is a cosine. It does not change the VBE.
+
+Heads are two-layer MLPs 256 -> 128 (appendix B.1.2). Optimiser: AdamW, weight decay 1e-4,
+layer-wise learning rates (vision encoder 1e-5, the rest 1e-4), gradient clip 1.0, batch 16,
+40 epochs (appendix B.1.3); those are :class:`Stage1Config`'s defaults. Our vision encoder is a
+linear state embedding trained from scratch, not a pretrained CNN, so the CPU runs in
+``benchmarks/behaviorvla_eval.py`` raise both rates (documented there). Batches hold pairs of
+episodes per task so eq. 15 has positives; each sequence gets a random frame-skip offset.
+
+Checkpoints (:func:`save_stage1` / :func:`load_stage1`): one directory, ``stage1.json`` (config,
+task list, normalisation statistics, loss log) and ``stage1.safetensors``. No pickle.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .behavior_data import BehaviorSequences, NormStats
+from .vbe import VBE, VBEConfig
+
+__all__ = [
+    "Stage1Config",
+    "Stage1ConfigError",
+    "Stage1Model",
+    "Stage1Result",
+    "QueryNet",
+    "reconstruction_loss",
+    "supervised_contrastive_loss",
+    "temporal_infonce_loss",
+    "query_loss",
+    "ema_update",
+    "train_stage1",
+    "save_stage1",
+    "load_stage1",
+]
+
+FORMAT = "behaviorvla-stage1/1"
+_META, _WEIGHTS = "stage1.json", "stage1.safetensors"
+
+
+class Stage1ConfigError(ValueError):
+    """A :class:`Stage1Config` field has a bad value; ``field`` names it."""
+
+    def __init__(self, field_name: str, value: Any, why: str) -> None:
+        self.field = field_name
+        self.value = value
+        super().__init__(f"Stage1Config.{field_name}={value!r}: {why}")
+
+
+@dataclass(frozen=True)
+class Stage1Config:
+    """Stage-1 settings; defaults are the paper's (appendix B.1) where it gives one.
+
+    ``alpha``/``beta`` (eq. 13), ``gamma`` (eq. 15) and ``tau`` (eq. 16) are not given in the
+    paper; ours are 0.5, 0.1, 0.1 and 0.1. ``epochs`` counts passes over the episodes;
+    ``steps`` (if set) overrides it. ``instruction_dim`` is the text embedding's size (MiniLM 384).
+    """
+
+    vbe: VBEConfig = field(default_factory=VBEConfig)
+    frame_skip: int = 4
+    alpha: float = 0.5
+    beta: float = 0.1
+    gamma: float = 0.1
+    tau: float = 0.1
+    ema_decay: float = 0.99
+    head_hidden: int = 256
+    head_out: int = 128
+    query_hidden: int = 256
+    instruction_dim: int = 384
+    batch_size: int = 16
+    epochs: int = 40
+    steps: int | None = None
+    lr: float = 1e-4
+    vision_lr: float = 1e-5
+    query_lr: float = 1e-3
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.vbe, VBEConfig):
+            raise Stage1ConfigError("vbe", self.vbe, "must be a VBEConfig")
+        if self.vbe.vision != "state":
+            raise Stage1ConfigError("vbe", self.vbe.vision, "stage-1 training here reads state sequences; "
+                                    "use VBEConfig(vision='state')")
+        for name in ("frame_skip", "head_hidden", "head_out", "query_hidden", "instruction_dim", "batch_size", "epochs"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise Stage1ConfigError(name, v, "must be an int >= 1")
+        if self.batch_size < 2:
+            raise Stage1ConfigError("batch_size", self.batch_size, "must be >= 2 (eq. 15 needs positives)")
+        if self.steps is not None and (isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1):
+            raise Stage1ConfigError("steps", self.steps, "must be None or an int >= 1")
+        for name in ("alpha", "beta"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise Stage1ConfigError(name, v, "must be a finite number >= 0")
+        for name in ("gamma", "tau", "lr", "vision_lr", "query_lr", "grad_clip"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise Stage1ConfigError(name, v, "must be a finite number > 0")
+        if not (isinstance(self.weight_decay, (int, float)) and self.weight_decay >= 0):
+            raise Stage1ConfigError("weight_decay", self.weight_decay, "must be >= 0")
+        if not (isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1):
+            raise Stage1ConfigError("ema_decay", self.ema_decay, "must be in [0, 1)")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["vbe"] = self.vbe.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Stage1Config":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise Stage1ConfigError(sorted(unknown)[0], d[sorted(unknown)[0]], f"unknown field (known: {sorted(known)})")
+        kw = dict(d)
+        if "vbe" in kw:
+            kw["vbe"] = VBEConfig(**kw["vbe"])
+        return cls(**kw)
+
+
+def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.GELU(), nn.Linear(hidden, d_out))
+
+
+class QueryNet(nn.Module):
+    """``q = MLP(Phi(O_0, L))`` of BehaviorVLA sec. 3.2.2 / eq. 6, unit-norm output of size D."""
+
+    def __init__(self, obs_dim: int, instruction_dim: int, hidden: int, d_out: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + instruction_dim, hidden), nn.GELU(),
+                                 nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, d_out))
+
+    def forward(self, obs0: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.net(torch.cat([obs0, instruction], dim=-1)), dim=-1)
+
+
+class Stage1Model(nn.Module):
+    """The VBE plus what stage 1 trains around it: EMA target encoder, prediction and projection heads, query."""
+
+    def __init__(self, config: Stage1Config) -> None:
+        super().__init__()
+        self.config = config
+        v = config.vbe
+        D = v.d_model
+        self.vbe = VBE(v, seed=config.seed)
+        self.target_vision = copy.deepcopy(self.vbe.vision_embed).requires_grad_(False)
+        self.action_head = _mlp(D, config.head_hidden, v.action_dim)
+        self.latent_head = _mlp(D, config.head_hidden, D)
+        self.task_head = _mlp(D, config.head_hidden, config.head_out)
+        self.progress_head = _mlp(D, config.head_hidden, config.head_out)
+        self.query = QueryNet(v.obs_dim, config.instruction_dim, config.query_hidden, D)
+
+
+def ema_update(target: nn.Module, online: nn.Module, decay: float) -> None:
+    """EMA target of the JEPA loss (BehaviorVLA appendix B.1.2): ``t <- decay * t + (1 - decay) * o``."""
+    with torch.no_grad():
+        for pt, po in zip(target.parameters(), online.parameters()):
+            pt.mul_(decay).add_(po.detach(), alpha=1.0 - decay)
+
+
+def reconstruction_loss(pred_actions: torch.Tensor, actions: torch.Tensor, pred_latents: torch.Tensor,
+                        target_latents: torch.Tensor, mask: torch.Tensor, next_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """BehaviorVLA eq. 14: ``||a_hat_t - a_next||^2 + ||v_hat_t - SG(Phi_ema(O_next))||^2``.
+
+    Squared errors summed over dims, averaged over valid steps (``mask`` for the action term,
+    ``next_mask`` for the latent term). Returns (action term, latent term).
+    """
+    m = mask.to(pred_actions.dtype)
+    act = (((pred_actions - actions) ** 2).sum(-1) * m).sum() / m.sum().clamp_min(1.0)
+    nm = next_mask.to(pred_latents.dtype)
+    lat = (((pred_latents - target_latents.detach()) ** 2).sum(-1) * nm).sum() / nm.sum().clamp_min(1.0)
+    return act, lat
+
+
+def supervised_contrastive_loss(z: torch.Tensor, labels: torch.Tensor, gamma: float) -> torch.Tensor:
+    """BehaviorVLA eq. 15 (supervised contrastive): ``-1/|P(i)| sum_p log softmax_{k != i}(z_i . z_k / gamma)[p]``.
+
+    ``z`` (B, d) is normalised here; anchors without a positive in the batch are skipped; the
+    mean over anchors is returned (eq. 15 sums; the mean keeps the scale batch-independent).
+    """
+    z = F.normalize(z, dim=-1)
+    B = z.shape[0]
+    logits = z @ z.T / gamma
+    eye = torch.eye(B, dtype=torch.bool, device=z.device)
+    logits = logits.masked_fill(eye, float("-inf"))
+    log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)
+    pos = (labels[:, None] == labels[None, :]) & ~eye
+    n_pos = pos.sum(1)
+    keep = n_pos > 0
+    if not keep.any():
+        return z.sum() * 0.0
+    per = -(log_prob.masked_fill(~pos, 0.0)).sum(1)[keep] / n_pos[keep]
+    return per.mean()
+
+
+def temporal_infonce_loss(z: torch.Tensor, mask: torch.Tensor, tau: float) -> torch.Tensor:
+    """BehaviorVLA eq. 16: ``-sum_t log exp(z_t.z_t/tau) / sum_t' exp(z_t.z_t'/tau)`` within each sequence.
+
+    ``z`` (B, T, d) normalised here; ``t'`` runs over the valid steps of the same sequence;
+    averaged over valid steps. The positive is the token itself, so the loss pushes the steps of
+    one episode apart (temporal distinctiveness, against collapse).
+    """
+    z = F.normalize(z, dim=-1)
+    logits = torch.einsum("btd,bsd->bts", z, z) / tau
+    valid = mask.to(torch.bool)
+    logits = logits.masked_fill(~valid[:, None, :], float("-inf"))
+    diag = torch.diagonal(logits, dim1=1, dim2=2)
+    lse = torch.logsumexp(logits, dim=2)
+    per = (lse - diag).masked_fill(~valid, 0.0)
+    return per.sum() / valid.sum().clamp_min(1)
+
+
+def query_loss(q: torch.Tensor, z_proto: torch.Tensor, labels: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
+    """Train ``q = MLP(Phi(O_0, L))`` (eq. 6's query) to point at its own demonstration's ``SG(z_proto)``.
+
+    In-batch InfoNCE over cosine similarities; other episodes of the same task are not counted
+    as negatives (``labels``), so the query learns the task's prototype, not one episode's.
+    """
+    zp = F.normalize(z_proto.detach(), dim=-1)
+    logits = q @ zp.T / temperature
+    same = (labels[:, None] == labels[None, :]) & ~torch.eye(len(q), dtype=torch.bool, device=q.device)
+    logits = logits.masked_fill(same, float("-inf"))
+    return F.cross_entropy(logits, torch.arange(len(q), device=q.device))
+
+
+@dataclass
+class Stage1Result:
+    model: Stage1Model
+    tasks: list[str]
+    stats: dict[str, NormStats]
+    pooled: NormStats
+    log: list[dict[str, float]]
+    frame_skip: int
+
+    def to_meta(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "config": self.model.config.to_dict(),
+            "tasks": self.tasks,
+            "stats": {t: s.to_dict() for t, s in self.stats.items()},
+            "pooled": self.pooled.to_dict(),
+            "log": self.log,
+        }
+
+
+def _task_pairs(task_ids: np.ndarray, batch: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices with two episodes per task where possible (eq. 15 needs positives)."""
+    tasks = np.unique(task_ids)
+    n_tasks = max(1, min(len(tasks), batch // 2))
+    chosen = rng.choice(tasks, size=n_tasks, replace=False)
+    out: list[int] = []
+    for t in chosen:
+        pool = np.flatnonzero(task_ids == t)
+        out.extend(rng.choice(pool, size=2, replace=len(pool) < 2).tolist())
+    while len(out) < batch:
+        out.append(int(rng.integers(len(task_ids))))
+    return np.array(out[:batch])
+
+
+def stage1_losses(model: Stage1Model, batch: Mapping[str, torch.Tensor], instr: torch.Tensor) -> dict[str, torch.Tensor]:
+    """BehaviorVLA eq. 13: every stage-1 term for one padded batch (plus the query's loss)."""
+    cfg = model.config
+    out = model.vbe(batch["obs"], batch["prev_actions"], batch["mask"])
+    with torch.no_grad():
+        target = model.target_vision(batch["next_obs"])
+    act, lat = reconstruction_loss(model.action_head(out.tokens), batch["actions"], model.latent_head(out.tokens),
+                                   target, batch["mask"], batch["next_mask"] & batch["mask"])
+    glob = supervised_contrastive_loss(model.task_head(out.z_proto), batch["task_ids"], cfg.gamma)
+    loc = temporal_infonce_loss(model.progress_head(out.tokens), batch["mask"], cfg.tau)
+    q = model.query(batch["obs0"], instr)
+    ql = query_loss(q, out.z_proto, batch["task_ids"])
+    total = act + lat + cfg.alpha * glob + cfg.beta * loc
+    return {"loss": total, "action": act, "latent": lat, "global": glob, "local": loc, "query": ql}
+
+
+def _to_torch(b: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.asarray(v)) for k, v in b.items() if k != "instructions"}
+
+
+def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | None = None) -> Stage1Result:
+    """Train the VBE (eq. 13-16) and the retrieval query on ``data``.
+
+    ``embed``: callable ``list[str] -> (n, instruction_dim) tensor`` (e.g.
+    :class:`policies.base.InstructionEncoder`). Deterministic for a given ``config.seed``.
+    """
+    from tqdm.auto import tqdm
+
+    cfg = config if config is not None else Stage1Config()
+    if not isinstance(cfg, Stage1Config):
+        raise TypeError(f"config must be a Stage1Config, got {type(cfg).__name__}")
+    if not isinstance(data, BehaviorSequences):
+        raise TypeError(f"data must be BehaviorSequences, got {type(data).__name__}")
+    if data.frame_skip != cfg.frame_skip:
+        raise Stage1ConfigError("frame_skip", cfg.frame_skip, f"the data was built with frame_skip={data.frame_skip}")
+    if data.obs_dim != cfg.vbe.obs_dim or data.action_dim != cfg.vbe.action_dim:
+        raise Stage1ConfigError("vbe", (cfg.vbe.obs_dim, cfg.vbe.action_dim),
+                                f"the data has obs_dim={data.obs_dim}, action_dim={data.action_dim}")
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = Stage1Model(cfg)
+    instr_all = embed(sorted(set(data.instructions)))
+    if instr_all.shape[-1] != cfg.instruction_dim:
+        raise Stage1ConfigError("instruction_dim", cfg.instruction_dim, f"the embedder gives {instr_all.shape[-1]}")
+    vision = list(model.vbe.vision_embed.parameters())
+    vision_ids = {id(p) for p in vision}
+    rest = [p for n, p in model.named_parameters() if p.requires_grad and id(p) not in vision_ids
+            and not n.startswith("query.")]
+    opt = torch.optim.AdamW([{"params": vision, "lr": cfg.vision_lr}, {"params": rest, "lr": cfg.lr}],
+                            weight_decay=cfg.weight_decay)
+    qopt = torch.optim.AdamW(model.query.parameters(), lr=cfg.query_lr, weight_decay=cfg.weight_decay)
+    steps = cfg.steps or cfg.epochs * max(1, math.ceil(len(data) / cfg.batch_size))
+    log: list[dict[str, float]] = []
+    model.train()
+    bar = tqdm(range(steps), desc="stage 1 (VBE)", disable=not cfg.progress)
+    for step in bar:
+        idx = _task_pairs(data.task_ids, cfg.batch_size, rng)
+        offs = rng.integers(0, cfg.frame_skip, size=len(idx))
+        nb = data.batch(idx, offs)
+        b = _to_torch(nb)
+        instr = embed(nb["instructions"])
+        losses = stage1_losses(model, b, instr)
+        opt.zero_grad(set_to_none=True)
+        qopt.zero_grad(set_to_none=True)
+        (losses["loss"] + losses["query"]).backward()
+        torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], cfg.grad_clip)
+        opt.step()
+        qopt.step()
+        ema_update(model.target_vision, model.vbe.vision_embed, cfg.ema_decay)
+        if step % 10 == 0 or step == steps - 1:
+            row = {"step": step, **{k: float(v.detach()) for k, v in losses.items()}}
+            log.append(row)
+            bar.set_postfix(loss=f"{row['loss']:.3f}", q=f"{row['query']:.3f}")
+    model.eval()
+    return Stage1Result(model, list(data.tasks), dict(data.stats), data.pooled, log, data.frame_skip)
+
+
+def save_stage1(result: Stage1Result, path: str | Path) -> Path:
+    """Write ``stage1.json`` and ``stage1.safetensors`` to directory ``path`` atomically."""
+    from safetensors.torch import save
+
+    from memory.storage import atomic_directory, dumps_json
+
+    tensors = {k: v.detach().cpu().contiguous() for k, v in result.model.state_dict().items()}
+    path = Path(path)
+    with atomic_directory(path) as tmp:
+        (tmp / _META).write_text(dumps_json(result.to_meta()), encoding="utf-8")
+        (tmp / _WEIGHTS).write_bytes(save(tensors, metadata={"format": "pt"}))
+    return path
+
+
+def load_stage1(path: str | Path) -> Stage1Result:
+    """Read a :func:`save_stage1` directory (strict: every tensor, no extra key)."""
+    from safetensors.torch import load
+
+    path = Path(path)
+    meta_f, w_f = path / _META, path / _WEIGHTS
+    for f in (meta_f, w_f):
+        if not f.is_file():
+            raise FileNotFoundError(f"stage-1 checkpoint {path} lacks {f.name} (expected {_META} and {_WEIGHTS})")
+    try:
+        meta = json.loads(meta_f.read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise Stage1ConfigError("file", str(meta_f), f"not valid JSON: {exc}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise Stage1ConfigError("format", meta.get("format") if isinstance(meta, dict) else None, f"expected {FORMAT!r}")
+    cfg = Stage1Config.from_dict(meta["config"])
+    model = Stage1Model(cfg)
+    model.load_state_dict(load(w_f.read_bytes()), strict=True)
+    model.eval()
+    stats = {t: NormStats.from_dict(s) for t, s in meta["stats"].items()}
+    return Stage1Result(model, list(meta["tasks"]), stats, NormStats.from_dict(meta["pooled"]), list(meta["log"]),
+                        cfg.frame_skip)

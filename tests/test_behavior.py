@@ -1,0 +1,267 @@
+"""BehaviorVLA's data, stage-1 losses, assembled model, online prior and run-time policy (synthetic demos, no env)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline_support import HASH
+from policies.base import InstructionEncoder
+from policies.behavior_data import BehaviorDataError, BehaviorSequences, NormStats
+from policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, BehaviorVLAConfigError,
+                                   BehaviorVLAPolicy, OnlinePrior, build_prototype_bank, load_behavior_vla,
+                                   save_behavior_vla, stage2_features, train_stage2)
+from policies.stage1 import (Stage1Config, Stage1ConfigError, ema_update, load_stage1, save_stage1,
+                             supervised_contrastive_loss, temporal_infonce_loss, train_stage1)
+from policies.vbe import VBEConfig
+
+EMBED = InstructionEncoder(HASH)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _episodes(n_per_task=4, tasks=("a", "b"), T=23, seed=0):
+    rng = np.random.default_rng(seed)
+    eps = []
+    for k, task in enumerate(tasks):
+        for i in range(n_per_task):
+            T_i = T + i
+            obs = np.cumsum(rng.normal(size=(T_i + 1, 39)) * 0.05, 0) + k
+            act = np.tanh(rng.normal(size=(T_i, 4)) * 0.5 + (0.5 if k else -0.5)).astype(np.float32)
+            eps.append({"observations": obs, "actions": act, "task": task, "instruction": f"do {task} #{i % 2}"})
+    return eps
+
+
+def _stage1_cfg(**kw):
+    base = dict(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2), steps=12, batch_size=4, head_hidden=16,
+                head_out=8, query_hidden=16, lr=3e-3, vision_lr=3e-3, progress=False)
+    base.update(kw)
+    return Stage1Config(**base)
+
+
+def _vla_cfg(name="behaviorvla", **kw):
+    v, p = ABLATIONS[name]
+    base = dict(use_vbe=v, use_pbd=p, steps=30, batch_size=64, lr=3e-3, flow_hidden=32, flow_layers=1,
+                pbd_hidden=16, context_hidden=16, context_dim=16, K=3, euler_steps=4, progress=False)
+    base.update(kw)
+    return BehaviorVLAConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    torch.set_num_threads(1)
+    data = BehaviorSequences(_episodes(), frame_skip=4)
+    s1 = train_stage1(data, EMBED, _stage1_cfg())
+    bank = build_prototype_bank(s1, data, EMBED)
+    return data, s1, bank
+
+
+def _model(trained, name="behaviorvla", train=True, **kw):
+    data, s1, bank = trained
+    cfg = _vla_cfg(name, **kw)
+    m = BehaviorVLA(cfg, obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled,
+                    stage1=s1 if cfg.use_vbe else None, bank=bank if cfg.use_vbe else None)
+    if train:
+        train_stage2(m, data, EMBED)
+    return m
+
+
+# -- data -------------------------------------------------------------------------------------------
+
+
+def test_offsets_cover_every_step_once_and_align_actions():
+    eps = _episodes(1, ("a",), T=13)
+    data = BehaviorSequences(eps, frame_skip=4)
+    frames = np.concatenate([data.frames(0, o) for o in range(4)])
+    assert sorted(frames.tolist()) == list(range(13))
+    st = data.stats["a"]
+    seq = data.sequence(0, 1)
+    assert seq["frames"].tolist() == [1, 5, 9]
+    np.testing.assert_allclose(seq["prev_actions"], st.norm_act(eps[0]["actions"][[0, 4, 8]]), rtol=1e-6)
+    np.testing.assert_allclose(seq["actions"], st.norm_act(eps[0]["actions"][[1, 5, 9]]), rtol=1e-6)
+    np.testing.assert_allclose(seq["next_obs"][:2], st.norm_obs(eps[0]["observations"][[5, 9]]), rtol=1e-5)
+    assert seq["next_mask"].tolist() == [True, True, True]  # 9 + 4 = 13 = T: O_13 exists
+    s0 = data.sequence(0, 0)
+    assert (s0["prev_actions"][0] == 0).all() and s0["next_mask"].tolist() == [True, True, True, False]
+
+
+def test_per_task_statistics_and_padding():
+    data = BehaviorSequences(_episodes(), frame_skip=4)
+    assert data.tasks == ["a", "b"]
+    a_obs = np.concatenate([e for e, n in zip(data.obs, data.task_names) if n == "a"])
+    np.testing.assert_allclose(data.stats["a"].obs_mean, a_obs.mean(0), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(data.stats["a"].act_mean, data.stats["b"].act_mean)
+    b = data.batch([0, 7], offsets=[0, 3])
+    lengths = [len(data.frames(0, 0)), len(data.frames(7, 3))]
+    assert b["obs"].shape == (2, max(lengths), 39)
+    assert b["mask"].sum(1).tolist() == lengths
+    assert (b["obs"][~b["mask"]] == 0).all()
+    assert NormStats.from_dict(data.pooled.to_dict()).obs_std.tolist() == data.pooled.obs_std.tolist()
+
+
+def test_bad_sequences_are_refused():
+    with pytest.raises(BehaviorDataError, match="frame_skip"):
+        BehaviorSequences(_episodes(), frame_skip=0)
+    bad = _episodes(1, ("a",))
+    bad[0]["actions"] = bad[0]["actions"][:-2]
+    with pytest.raises(BehaviorDataError, match=r"\(T\+1, d\)"):
+        BehaviorSequences(bad)
+    with pytest.raises(BehaviorDataError, match="offset"):
+        BehaviorSequences(_episodes(1, ("a",))).frames(0, 4)
+
+
+# -- stage-1 losses -----------------------------------------------------------------------------------
+
+
+def test_supcon_prefers_clustered_labels_and_matches_the_formula():
+    labels = torch.tensor([0, 0, 1, 1])
+    clustered = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [0.1, 0.9]])
+    mixed = clustered[[0, 2, 1, 3]]
+    assert supervised_contrastive_loss(clustered, labels, 0.1) < supervised_contrastive_loss(mixed, labels, 0.1)
+    z = torch.nn.functional.normalize(torch.randn(4, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    sims = z @ z.T / 0.5
+    expected = []
+    for i in range(4):
+        others = [k for k in range(4) if k != i]
+        denom = torch.logsumexp(sims[i, others], 0)
+        pos = [p for p in others if labels[p] == labels[i]]
+        expected.append(-sum(sims[i, p] - denom for p in pos) / len(pos))
+    assert torch.allclose(supervised_contrastive_loss(z, labels, 0.5), torch.stack(expected).mean(), atol=1e-6)
+
+
+def test_temporal_infonce_ignores_padding_and_matches_the_formula():
+    z = torch.randn(2, 5, 3, generator=torch.Generator().manual_seed(1))
+    mask = torch.tensor([[True] * 5, [True, True, True, False, False]])
+    z2 = z.clone()
+    z2[1, 3:] = 100.0
+    a, b = temporal_infonce_loss(z, mask, 0.2), temporal_infonce_loss(z2, mask, 0.2)
+    assert torch.allclose(a, b)
+    zn = torch.nn.functional.normalize(z, dim=-1)
+    terms = []
+    for bi, n in ((0, 5), (1, 3)):
+        s = zn[bi, :n] @ zn[bi, :n].T / 0.2
+        terms.append(torch.logsumexp(s, 1) - torch.diagonal(s))
+    assert torch.allclose(a, torch.cat(terms).mean(), atol=1e-6)
+
+
+def test_ema_update_moves_the_target_by_one_minus_decay():
+    t, o = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    before = t.weight.detach().clone()
+    ema_update(t, o, 0.99)
+    assert torch.allclose(t.weight, 0.99 * before + 0.01 * o.weight)
+
+
+def test_stage1_learns_is_deterministic_and_round_trips(trained, tmp_path):
+    data, s1, _ = trained
+    first, last = s1.log[0], s1.log[-1]
+    assert last["action"] < first["action"] and last["latent"] < first["latent"]
+    again = train_stage1(data, EMBED, _stage1_cfg())
+    for (k, v), (_, w) in zip(s1.model.state_dict().items(), again.model.state_dict().items()):
+        assert torch.equal(v, w), k
+    back = load_stage1(save_stage1(s1, tmp_path / "s1"))
+    for (k, v), (_, w) in zip(s1.model.state_dict().items(), back.model.state_dict().items()):
+        assert torch.equal(v, w), k
+    assert back.stats["b"].act_mean.tolist() == s1.stats["b"].act_mean.tolist()
+    with pytest.raises(Stage1ConfigError, match="batch_size"):
+        _stage1_cfg(batch_size=1)
+    with pytest.raises(Stage1ConfigError, match="frame_skip"):
+        train_stage1(BehaviorSequences(_episodes(), frame_skip=2), EMBED, _stage1_cfg())
+
+
+def test_bank_holds_one_unit_key_per_demo(trained):
+    data, s1, bank = trained
+    assert len(bank) == len(data) and bank.tasks == data.task_names
+    assert torch.allclose(bank.keys.norm(dim=1), torch.ones(len(bank)), atol=1e-5)
+    assert bank.prototypes.shape == (len(data), 16)
+
+
+# -- stage 2, online prior, policy --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_every_ablation_trains(trained, name):
+    m = _model(trained, name, steps=40)
+    assert m.log[-1]["loss"] < m.log[0]["loss"]
+    assert ("prior_nll" in m.log[0]) == m.config.use_pbd
+    assert (m.flow.config.proto_dim > 0) == m.config.use_vbe
+
+
+def test_leave_one_out_retrieval_never_returns_the_demo_itself(trained):
+    data, s1, bank = trained
+    m = _model(trained, train=False)
+    instr = EMBED(data.instructions)
+    obs0 = torch.from_numpy(data.pooled.norm_obs(np.stack([o[0] for o in data.obs])))
+    _, idx, w = m.retrieve(obs0, instr, exclude=torch.arange(len(data)))
+    assert not (idx == torch.arange(len(data))[:, None]).any()
+    assert torch.allclose(w.sum(1), torch.ones(len(data)))
+
+
+def test_online_phase_steps_equal_the_offline_training_features(trained):
+    """The run-time prior (eq. 7 every k steps) sees exactly what stage 2 trained on (offset 0 rows)."""
+    data, s1, bank = trained
+    m = _model(trained, train=False, K=1)
+    feats = stage2_features(m, data, EMBED)
+    i = 2  # an episode of task "a"
+    online = OnlinePrior(m, EMBED, K=1)
+    obs, act = data.obs[i], data.actions[i]
+    online.begin(obs[:1], [data.instructions[i]])
+    online._stats = [s1.stats[data.task_names[i]]]  # the episode's own task (top-1 may differ when untrained)
+    rows = torch.nonzero(feats["episode"] == i).flatten()
+    for f in data.frames(i, 0):
+        z, prior = online.observe(obs[f:f + 1], None if f == 0 else act[f - 1:f])
+        assert torch.allclose(z[0], feats["z_phase"][rows[f]], atol=1e-4)
+        assert prior.mean.shape == (1, m.config.horizon, 4)
+
+
+def test_policy_is_deterministic_per_seed_whatever_the_batch(trained):
+    data, _, _ = trained
+    m = _model(trained, steps=10)
+    obs = np.stack([data.obs[0][0], data.obs[5][0]]).astype(np.float32)
+    instr = [data.instructions[0], data.instructions[5]]
+    pol = BehaviorVLAPolicy(m, EMBED)
+    pol.reset(obs, instr, seeds=[7, 8])
+    a = np.stack([pol.act(obs) for _ in range(6)])
+    pol.reset(obs[1:], instr[1:], seeds=[8])
+    b = np.stack([pol.act(obs[1:]) for _ in range(6)])
+    np.testing.assert_allclose(a[:, 1], b[:, 0], atol=1e-5)
+    assert np.abs(a).max() <= 1.0
+    pol.reset(obs, instr, seeds=[7, 9])
+    c = np.stack([pol.act(obs) for _ in range(6)])
+    assert np.allclose(a[:, 0], c[:, 0], atol=1e-5) and not np.allclose(a[:, 1], c[:, 1])
+
+
+@pytest.mark.parametrize("name", ["behaviorvla", "flow+pbd"])
+def test_checkpoint_round_trip_gives_the_same_actions(trained, tmp_path, name):
+    data, _, _ = trained
+    m = _model(trained, name, steps=10)
+    back = load_behavior_vla(save_behavior_vla(m, tmp_path / name))
+    obs = np.stack([data.obs[3][0]]).astype(np.float32)
+    out = []
+    for model in (m, back):
+        pol = BehaviorVLAPolicy(model, EMBED, guidance=0.5)
+        pol.reset(obs, [data.instructions[3]], seeds=[1])
+        out.append(np.stack([pol.act(obs) for _ in range(5)]))
+    np.testing.assert_array_equal(out[0], out[1])
+    assert not any(p.name.endswith((".pkl", ".pt", ".pth")) for p in (tmp_path / name).rglob("*"))
+
+
+def test_config_errors_name_the_field(trained):
+    with pytest.raises(BehaviorVLAConfigError, match="replan"):
+        BehaviorVLAConfig(replan=9, horizon=8)
+    with pytest.raises(BehaviorVLAConfigError, match="prior_keep"):
+        BehaviorVLAConfig(prior_keep=1.5)
+    data, _, _ = trained
+    with pytest.raises(BehaviorVLAConfigError, match="use_vbe"):
+        BehaviorVLA(BehaviorVLAConfig(), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
+    m = _model(trained, train=False)
+    with pytest.raises(BehaviorVLAConfigError, match="K"):
+        OnlinePrior(m, EMBED, K=len(m.bank) + 1)
+    with pytest.raises(BehaviorVLAConfigError, match="guidance"):
+        BehaviorVLAPolicy(m, EMBED, guidance=-1.0)
