@@ -1,0 +1,499 @@
+"""BehaviorVLA's evaluation on the suite: table-3 ablation, lambda and K sweeps, prototype map, PPO curves.
+
+For each training seed: record (or reuse) expert demonstrations of the 8 seen tasks of the
+pick-place / push family (:data:`vlapro_envs.behavior.BEHAVIOR_SEEN`), train stage 1 (the VBE,
+eq. 13-16), build the prototype bank, and train the four rows of the paper's table 3 by eq. 17:
+the flow policy alone, +VBE, +PBD, and both (:data:`policies.behavior_vla.ABLATIONS`). Then:
+
+1. **Ablation** (table 3): success of every configuration on 4 seen tasks (in distribution) and
+   the family's 4 unseen tasks, ``--episodes`` fixed env seeds each (1000, 1001, ...), pooled
+   over the training seeds, with two-level bootstrap 95 % CIs
+   (:func:`vlapro_envs.evaluation.bootstrap_ci`).
+2. **Lambda sweep** (fig. 4): the full model at guidance strengths ``--lambdas``.
+3. **K sweep** (fig. 5): the full model retrieving ``--ks`` prototypes.
+4. **Prototype map** (fig. 7): a 2-D PCA of the bank's ``z_proto``, coloured by task.
+5. **PPO curves**: SB3 PPO from scratch on two unseen tasks, on the plain env and under
+   :class:`wrappers.PhasePriorWrapper` in residual mode (``clip(lambda mu_t + a)``), same seeds
+   and step budget; success measured every ``--ppo-eval-every`` steps.
+
+CPU settings (documented departures from the paper's GPU recipe, appendix B): stage 1 runs
+``--stage1-steps`` steps at learning rate 1e-3 for every group (our vision encoder is a linear
+state embedding trained from scratch, not a pretrained CNN that a 1e-5 rate would preserve);
+stage 2 ``--stage2-steps`` steps at 1e-3, batch 256. Everything else is the config default.
+
+Every unit (a training seed's models, one evaluation cell, one PPO run) is cached as JSON under
+``--out`` and reused on a rerun with the same settings (``--fresh`` ignores the cache), so an
+interrupted run resumes. Results: ``benchmarks/results/behaviorvla_ablation.{json,md}`` and PNGs
+``behaviorvla_{ablation,lambda,k,prototypes,ppo}.png``.
+
+    python benchmarks/behaviorvla_eval.py                 # the full run (see README for its time)
+    python benchmarks/behaviorvla_eval.py --quick         # 1 seed, 10 episodes, short training
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_text
+
+EVAL_SEEN = ("pick-place", "pick-place-behind", "push", "block-place")
+EVAL_SEED0 = 1000
+_CACHE: dict[str, Any] = {}
+
+
+def _threads() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _embed() -> Any:
+    if "embed" not in _CACHE:
+        from policies.base import InstructionEncoder
+
+        _CACHE["embed"] = InstructionEncoder()
+    return _CACHE["embed"]
+
+
+def _key(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _cached(path: Path, fingerprint: dict, fresh: bool) -> dict | None:
+    if fresh or not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except ValueError:
+        return None
+    return d if d.get("fingerprint") == fingerprint else None
+
+
+# -- jobs (run in worker processes) --------------------------------------------------------------
+
+
+def train_job(args: dict) -> dict:
+    """Stage 1 + the four table-3 rows for one training seed; writes ``<run>/<config>/``."""
+    _threads()
+    from policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
+    from policies.stage1 import Stage1Config
+    from vlapro_envs.behavior import build_behavior, load_training_demos
+
+    run = Path(args["run"])
+    done = run / "build.json"
+    c = _cached(done, args, args["fresh"])
+    if c is not None:
+        return c
+    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
+    s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3)
+    cfgs = {n: BehaviorVLAConfig(use_vbe=v, use_pbd=p, steps=args["stage2_steps"], lr=1e-3)
+            for n, (v, p) in ABLATIONS.items()}
+    t0 = time.perf_counter()
+    r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs, progress=False)
+    out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
+           "stage1_last": r["stage1"].log[-1], "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
+    write_json(done, out)
+    return out
+
+
+def eval_job(args: dict) -> dict:
+    """One cell: a model, a task, a lambda and a K over ``episodes`` env seeds."""
+    _threads()
+    from policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
+    from vlapro_envs.behavior import rollout_success
+
+    path = Path(args["cell"])
+    c = _cached(path, args["fingerprint"], args["fresh"])
+    if c is not None:
+        return c
+    key = args["model"]
+    if key not in _CACHE:
+        _CACHE[key] = load_behavior_vla(key)
+    model = _CACHE[key]
+    K = args["K"] if model.config.use_vbe else None
+    pol = BehaviorVLAPolicy(model, _embed(), guidance=args["guidance"], K=K)
+    t0 = time.perf_counter()
+    seeds = list(range(EVAL_SEED0, EVAL_SEED0 + args["episodes"]))
+    flags = rollout_success(pol, args["task"], seeds, n_envs=args["n_envs"])
+    out = {"fingerprint": args["fingerprint"], "successes": [bool(f) for f in flags], "seeds": seeds,
+           "wall_s": time.perf_counter() - t0}
+    write_json(path, out)
+    return out
+
+
+def ppo_job(args: dict) -> dict:
+    """SB3 PPO on one unseen task, plain or under the residual phase prior; success every few steps."""
+    _threads()
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vlapro_envs.catalog import get_task
+
+    path = Path(args["cell"])
+    c = _cached(path, args["fingerprint"], args["fresh"])
+    if c is not None:
+        return c
+    spec = get_task(args["task"])
+    model = None
+    if args["prior"]:
+        from policies.behavior_vla import load_behavior_vla
+
+        model = load_behavior_vla(args["model"])
+
+    def make(max_steps: int) -> Any:
+        env = gym.make(spec.env_id, max_episode_steps=max_steps)
+        if model is not None:
+            from wrappers import PhasePriorWrapper
+
+            env = PhasePriorWrapper(env, model, _embed(), guidance=args["guidance"], residual=True, flat=True)
+        return env
+
+    eval_env = make(args["max_steps"])
+
+    def success_rate(agent: Any) -> float:
+        wins = 0
+        for s in range(args["eval_episodes"]):
+            obs, _ = eval_env.reset(seed=EVAL_SEED0 + s)
+            for _ in range(args["max_steps"]):
+                a, _ = agent.predict(obs, deterministic=True)
+                obs, _, term, trunc, info = eval_env.step(a)
+                if info.get("success"):
+                    wins += 1
+                    break
+                if term or trunc:
+                    break
+        return wins / args["eval_episodes"]
+
+    curve: list[tuple[int, float]] = []
+
+    class Every(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % args["eval_every"] == 0:
+                curve.append((int(self.num_timesteps), success_rate(self.model)))
+            return True
+
+    env = make(args["max_steps"])
+    env.reset(seed=args["seed"])
+    agent = PPO("MlpPolicy", env, seed=args["seed"], n_steps=512, batch_size=64, verbose=0, device="cpu")
+    t0 = time.perf_counter()
+    curve.append((0, success_rate(agent)))
+    agent.learn(total_timesteps=args["steps"], callback=Every())
+    out = {"fingerprint": args["fingerprint"], "curve": curve, "wall_s": time.perf_counter() - t0}
+    write_json(path, out)
+    env.close()
+    eval_env.close()
+    return out
+
+
+# -- orchestration ---------------------------------------------------------------------------------
+
+
+def _pool_map(fn, jobs: Sequence[dict], workers: int, desc: str) -> list[dict]:
+    from tqdm.auto import tqdm
+
+    if not jobs:
+        return []
+    results: list[dict | None] = [None] * len(jobs)
+    if workers <= 1:
+        for i, j in enumerate(tqdm(jobs, desc=desc)):
+            results[i] = fn(j)
+        return results  # type: ignore[return-value]
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
+        for f in tqdm(as_completed(futs), total=len(futs), desc=desc):
+            results[futs[f]] = f.result()
+    return results  # type: ignore[return-value]
+
+
+def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
+               guidances: Sequence[float], ks: Sequence[int], episodes: int) -> list[dict]:
+    jobs = []
+    for s in seeds:
+        for c in configs:
+            for t in tasks:
+                for g in guidances:
+                    for k in ks:
+                        model = str(out / f"seed_{s}" / c)
+                        fp = {"model": model, "train": _key(_train_args(a, out, s)), "task": t, "guidance": g, "K": k,
+                              "episodes": episodes}
+                        jobs.append({"cell": str(out / "cells" / f"{_key(fp)}.json"), "fingerprint": fp,
+                                     "model": model, "task": t, "guidance": g, "K": k, "episodes": episodes,
+                                     "n_envs": a.n_envs, "fresh": a.fresh, "seed": s, "config": c})
+    return jobs
+
+
+def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
+    from vlapro_envs.behavior import BEHAVIOR_SEEN
+
+    return {"run": str(out / f"seed_{s}"), "seed": s, "tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root),
+            "demos": a.demos, "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh}
+
+
+def _rate_table(cells: list[dict], results: list[dict], by: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
+    """{row value: {task: {successes, trials, seeds}, "mean", "ci"}} pooled over training seeds."""
+    from vlapro_envs.evaluation import bootstrap_ci
+
+    rows: dict[Any, dict] = {}
+    for j, r in zip(cells, results):
+        row = rows.setdefault(j[by], {})
+        cell = row.setdefault(j["task"], {"successes": 0, "trials": 0, "seeds": [], "flags": {}})
+        cell["successes"] += sum(r["successes"])
+        cell["trials"] += len(r["successes"])
+        cell["seeds"].append(j["seed"])
+        cell["flags"][j["seed"]] = r["successes"]
+    out = {}
+    for key, row in rows.items():
+        flags = np.array([[row[t]["flags"][s] for t in tasks] for s in seeds], dtype=float)
+        m, lo, hi = bootstrap_ci(flags)
+        out[key] = {t: {k: row[t][k] for k in ("successes", "trials", "seeds")} for t in tasks}
+        out[key]["mean"] = m
+        out[key]["ci95"] = [lo, hi]
+    return out
+
+
+def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    abl = result["ablation"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
+    for ax, split in zip(axes, ("seen", "unseen")):
+        tasks = result["tasks"][split]
+        names = list(abl[split])
+        w = 0.8 / len(names)
+        for i, n in enumerate(names):
+            rates = [abl[split][n][t]["successes"] / abl[split][n][t]["trials"] for t in tasks]
+            ax.bar(np.arange(len(tasks)) + i * w, rates, w, label=f"{n} ({abl[split][n]['mean']:.2f})")
+        ax.set_xticks(np.arange(len(tasks)) + 0.4 - w / 2, tasks, rotation=20, ha="right", fontsize=8)
+        ax.set_title(f"{split} tasks")
+        ax.set_ylim(0, 1)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("success rate")
+    fig.tight_layout()
+    files.append(_save(fig, out_dir / "behaviorvla_ablation.png"))
+    for name, xlabel in (("lambda", "guidance strength lambda"), ("k", "retrieved prototypes K")):
+        sweep = result.get(f"{name}_sweep")
+        if not sweep:
+            continue
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for split in ("seen", "unseen"):
+            xs = sorted(sweep[split], key=float)
+            ys = [sweep[split][x]["mean"] for x in xs]
+            lo = [sweep[split][x]["ci95"][0] for x in xs]
+            hi = [sweep[split][x]["ci95"][1] for x in xs]
+            ax.errorbar([float(x) for x in xs], ys, yerr=[np.subtract(ys, lo), np.subtract(hi, ys)], marker="o",
+                        capsize=3, label=split)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("mean success")
+        ax.legend()
+        fig.tight_layout()
+        files.append(_save(fig, out_dir / f"behaviorvla_{name}.png"))
+    if bank_path is not None:
+        from memory.prototypes import PrototypeBank
+
+        bank = PrototypeBank.load(bank_path)
+        z = bank.prototypes.numpy()
+        zc = z - z.mean(0)
+        _, _, vt = np.linalg.svd(zc, full_matrices=False)
+        xy = zc @ vt[:2].T
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        for t in sorted(set(bank.tasks)):
+            m = np.array([x == t for x in bank.tasks])
+            ax.scatter(xy[m, 0], xy[m, 1], s=12, label=t)
+        ax.set_title("behavior prototypes z_proto (PCA, seed 0)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        files.append(_save(fig, out_dir / "behaviorvla_prototypes.png"))
+    ppo = result.get("ppo")
+    if ppo:
+        fig, axes = plt.subplots(1, len(ppo), figsize=(5 * len(ppo), 3.5), squeeze=False)
+        for ax, (task, variants) in zip(axes[0], ppo.items()):
+            for v, d in variants.items():
+                steps = np.array(d["steps"])
+                mean = np.array(d["mean"])
+                ax.plot(steps, mean, marker="o", label=v)
+                ax.fill_between(steps, d["min"], d["max"], alpha=0.2)
+            ax.set_title(f"PPO on {task}")
+            ax.set_xlabel("env steps")
+            ax.set_ylabel("success rate")
+            ax.set_ylim(0, 1)
+            ax.legend()
+        fig.tight_layout()
+        files.append(_save(fig, out_dir / "behaviorvla_ppo.png"))
+    return files
+
+
+def _save(fig: Any, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return str(path)
+
+
+def _pct(c: dict) -> str:
+    return f"{c['successes']}/{c['trials']}"
+
+
+def format_markdown(result: dict) -> str:
+    lines = [f"# BehaviorVLA on the suite ({result['run_line']})", ""]
+    for split in ("seen", "unseen"):
+        tasks = result["tasks"][split]
+        rows = []
+        for name, row in result["ablation"][split].items():
+            vbe, pbd = result["ablations"][name]
+            rows.append([name, "x" if vbe else "", "x" if pbd else "", *(_pct(row[t]) for t in tasks),
+                         f"{row['mean']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]"])
+        lines += [f"## Table 3 ablation, {split} tasks", "",
+                  markdown_table(["config", "VBE", "PBD", *tasks, "mean [95% CI]"], rows), ""]
+    for name, label in (("lambda_sweep", "lambda"), ("k_sweep", "K")):
+        sweep = result.get(name)
+        if not sweep:
+            continue
+        rows = []
+        for split in ("seen", "unseen"):
+            for x in sorted(sweep[split], key=float):
+                c = sweep[split][x]
+                rows.append([split, x, f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"])
+        lines += [f"## Sweep over {label} (full model)", "", markdown_table(["split", label, "mean [95% CI]"], rows), ""]
+    if result.get("ppo"):
+        rows = []
+        for task, variants in result["ppo"].items():
+            for v, d in variants.items():
+                rows.append([task, v, " ".join(f"{s}:{m:.2f}" for s, m in zip(d["steps"], d["mean"]))])
+        lines += ["## PPO success (mean over seeds) at env steps", "", markdown_table(["task", "variant", "curve"], rows), ""]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="1 seed, 10 episodes, short training, no sweeps/PPO")
+    p.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
+    p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30, the paper's table count)")
+    p.add_argument("--sweep-episodes", type=int, default=20, help="episodes per sweep cell (default 20)")
+    p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
+    p.add_argument("--stage1-steps", type=int, default=600)
+    p.add_argument("--stage2-steps", type=int, default=2000)
+    p.add_argument("--lambdas", default="0,0.5,1,2,4")
+    p.add_argument("--ks", default="1,3,5,10")
+    p.add_argument("--ppo-tasks", default="block-place-behind,block-push-behind")
+    p.add_argument("--ppo-steps", type=int, default=20000)
+    p.add_argument("--ppo-eval-every", type=int, default=4096)
+    p.add_argument("--ppo-seeds", default="0,1,2")
+    p.add_argument("--ppo-max-steps", type=int, default=200)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--n-envs", type=int, default=10, help="envs stepped together per rollout batch")
+    p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "behaviorvla")
+    p.add_argument("--demos-root", type=Path, default=None)
+    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--fresh", action="store_true", help="ignore cached units")
+    p.add_argument("--skip", default="", help="comma list of parts to skip: lambda,k,ppo")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
+        a.skip = "lambda,k,ppo"
+    a.demos_root = a.demos_root or a.out / "demos"
+    skip = set(filter(None, a.skip.split(",")))
+    seeds = [int(s) for s in a.seeds.split(",")]
+    from policies.behavior_vla import ABLATIONS
+    from vlapro_envs.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
+
+    t_start = time.perf_counter()
+    load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos)  # record once, in this process
+    train = _pool_map(train_job, [_train_args(a, a.out, s) for s in seeds], a.workers, "train (seeds)")
+    tasks = {"seen": list(EVAL_SEEN), "unseen": list(BEHAVIOR_UNSEEN)}
+    result: dict[str, Any] = {"tasks": tasks, "ablations": {k: list(v) for k, v in ABLATIONS.items()},
+                              "seeds": seeds, "episodes": a.episodes, "train": train}
+    jobs = {"ablation": _cell_jobs(a, a.out, seeds, list(ABLATIONS), tasks["seen"] + tasks["unseen"], [1.0], [5],
+                                   a.episodes)}
+    sweep_tasks = [tasks["seen"][0], tasks["seen"][2], tasks["unseen"][0], tasks["unseen"][3]]
+    if "lambda" not in skip:
+        jobs["lambda"] = _cell_jobs(a, a.out, seeds, ["behaviorvla"], sweep_tasks,
+                                    [float(x) for x in a.lambdas.split(",")], [5], a.sweep_episodes)
+    if "k" not in skip:
+        jobs["k"] = _cell_jobs(a, a.out, seeds, ["behaviorvla"], sweep_tasks, [1.0],
+                               [int(x) for x in a.ks.split(",")], a.sweep_episodes)
+    flat = [j for js in jobs.values() for j in js]
+    res = _pool_map(eval_job, flat, a.workers, "rollout cells")
+    it = iter(res)
+    got = {name: [next(it) for _ in js] for name, js in jobs.items()}
+    result["ablation"] = {
+        split: _rate_table([j for j in jobs["ablation"] if j["task"] in tasks[split]],
+                           [r for j, r in zip(jobs["ablation"], got["ablation"]) if j["task"] in tasks[split]],
+                           "config", tasks[split], seeds)
+        for split in ("seen", "unseen")
+    }
+    for name, by in (("lambda", "guidance"), ("k", "K")):
+        if name not in jobs:
+            continue
+        result[f"{name}_sweep"] = {}
+        for split in ("seen", "unseen"):
+            st = [t for t in sweep_tasks if t in tasks[split]]
+            sel = [(j, r) for j, r in zip(jobs[name], got[name]) if j["task"] in st]
+            table = _rate_table([j for j, _ in sel], [r for _, r in sel], by, st, seeds)
+            result[f"{name}_sweep"][split] = {str(k): v for k, v in table.items()}
+    if "ppo" not in skip:
+        ppo_jobs = []
+        for t in a.ppo_tasks.split(","):
+            for prior in (False, True):
+                for s in [int(x) for x in a.ppo_seeds.split(",")]:
+                    model = str(a.out / f"seed_{seeds[0]}" / "behaviorvla")
+                    fp = {"task": t, "prior": prior, "seed": s, "steps": a.ppo_steps, "every": a.ppo_eval_every,
+                          "max_steps": a.ppo_max_steps, "model": model if prior else None,
+                          "train": _key(_train_args(a, a.out, seeds[0])) if prior else None}
+                    ppo_jobs.append({"cell": str(a.out / "ppo" / f"{_key(fp)}.json"), "fingerprint": fp, "task": t,
+                                     "prior": prior, "seed": s, "steps": a.ppo_steps, "eval_every": a.ppo_eval_every,
+                                     "eval_episodes": 10, "max_steps": a.ppo_max_steps, "model": model,
+                                     "guidance": 1.0, "fresh": a.fresh})
+        ppo_res = _pool_map(ppo_job, ppo_jobs, a.workers, "PPO runs")
+        result["ppo"] = {}
+        for j, r in zip(ppo_jobs, ppo_res):
+            v = "residual prior" if j["prior"] else "plain PPO"
+            d = result["ppo"].setdefault(j["task"], {}).setdefault(v, {"runs": {}})
+            d["runs"][j["seed"]] = r["curve"]
+        for task, variants in result["ppo"].items():
+            for v, d in variants.items():
+                curves = list(d["runs"].values())
+                n = min(len(c) for c in curves)
+                d["steps"] = [c[0] for c in curves[0][:n]]
+                vals = np.array([[c[i][1] for i in range(n)] for c in curves])
+                d["mean"], d["min"], d["max"] = vals.mean(0).tolist(), vals.min(0).tolist(), vals.max(0).tolist()
+    wall = time.perf_counter() - t_start
+    result["wall_s"] = wall
+    result["run_line"] = (f"`python benchmarks/behaviorvla_eval.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+                          f"; {len(seeds)} training seeds x {a.episodes} episodes; {wall:.0f} s on this machine")
+    result["environment"] = environment()
+    a.results.mkdir(parents=True, exist_ok=True)
+    prefix = "behaviorvla_quick" if a.quick else "behaviorvla"
+    bank = a.out / f"seed_{seeds[0]}" / "behaviorvla" / "prototypes"
+    write_json(a.results / f"{prefix}_ablation.json", result)
+    md = format_markdown(result)
+    write_text(a.results / f"{prefix}_ablation.md", md)
+    if not a.quick:
+        _plots(result, a.results, bank if bank.is_dir() else None)
+    print(md)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""BehaviorVLA on the suite's envs: demos -> build -> batched rollouts (tiny models, real MuJoCo)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline_support import HASH
+from policies.base import InstructionEncoder
+from policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy, load_behavior_vla
+from policies.stage1 import Stage1Config
+from policies.vbe import VBEConfig
+from vlapro_envs.behavior import BehaviorBuildError, build_behavior, load_training_demos, rollout_success
+
+EMBED = InstructionEncoder(HASH)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("bvla")
+    demos = load_training_demos(["reach", "push"], root / "demos", 2, progress=False)
+    s1 = Stage1Config(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2), steps=4, batch_size=4, head_hidden=16,
+                      head_out=8, query_hidden=16)
+    cfgs = {n: BehaviorVLAConfig(use_vbe=v, use_pbd=p, steps=4, batch_size=32, flow_hidden=32, flow_layers=1,
+                                 pbd_hidden=16, context_dim=16, context_hidden=16, K=2, euler_steps=2)
+            for n, (v, p) in ABLATIONS.items()}
+    out = build_behavior(demos, root / "run", seed=3, embed=EMBED, stage1=s1, configs=cfgs, progress=False)
+    return root, demos, out
+
+
+def test_demos_are_recorded_once_and_counted(built, tmp_path):
+    root, demos, _ = built
+    assert len(demos) == 4 and {d.task for d in demos} == {"reach", "push"}
+    with pytest.raises(BehaviorBuildError, match="holds 2 episodes, 3 were asked"):
+        load_training_demos(["reach"], root / "demos", 3, progress=False)
+
+
+def test_build_trains_and_saves_every_ablation(built):
+    root, _, out = built
+    assert set(out["models"]) == set(ABLATIONS)
+    assert len(out["bank"]) == 4
+    for name, model in out["models"].items():
+        assert model.config.seed == 3
+        back = load_behavior_vla(root / "run" / name)
+        assert back.config == model.config
+
+
+def test_rollouts_are_seeded_per_episode_whatever_the_batch(built):
+    _, _, out = built
+    model = out["models"]["behaviorvla"]
+    seeds = [0, 1, 2]
+    steps = []
+
+    class Counting(BehaviorVLAPolicy):
+        def act(self, obs):
+            a = super().act(obs)
+            steps.append(a.copy())
+            return a
+
+    one = rollout_success(Counting(model, EMBED), "reach", seeds, n_envs=1, max_steps=12)
+    trace_one = [s[0] for s in steps]
+    steps.clear()
+    three = rollout_success(Counting(model, EMBED), "reach", seeds, n_envs=3, max_steps=12)
+    trace_three = [s[0] for s in steps]
+    assert one == three and len(one) == 3
+    # the first episode's actions (seed 0) are the same alone and in a batch of three (up to
+    # float rounding: batched matmuls may sum in another order)
+    assert len(trace_one) >= 12 and all(np.allclose(a, b, atol=1e-4) for a, b in zip(trace_one[:12], trace_three[:12]))
+
+
+def test_rollout_arguments_are_checked(built):
+    _, _, out = built
+    pol = BehaviorVLAPolicy(out["models"]["flow"], EMBED)
+    with pytest.raises(BehaviorBuildError, match="seeds is empty"):
+        rollout_success(pol, "reach", [])
+    with pytest.raises(BehaviorBuildError, match="n_envs"):
+        rollout_success(pol, "reach", [0], n_envs=0)
+    with pytest.raises(BehaviorBuildError, match="max_steps"):
+        rollout_success(pol, "reach", [0], max_steps=True)
