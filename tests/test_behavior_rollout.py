@@ -79,3 +79,16 @@ def test_rollout_arguments_are_checked(built):
         rollout_success(pol, "reach", [0], n_envs=0)
     with pytest.raises(BehaviorBuildError, match="max_steps"):
         rollout_success(pol, "reach", [0], max_steps=True)
+
+
+def test_cli_trains_saves_and_evaluates(tmp_path, capsys):
+    from vlapro_envs.cli import main
+
+    args = ["behavior", "--root", str(tmp_path), "--tasks", "reach", "--demos", "2", "--stage1-steps", "2",
+            "--stage2-steps", "2"]
+    assert main(args + ["--configs", "flow+pbd,behaviorvla", "--eval-episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "| behaviorvla |" in out and "| flow+pbd |" in out
+    assert load_behavior_vla(tmp_path / "seed_0" / "behaviorvla").config.use_vbe
+    assert main(args + ["--configs", "nope"]) == 2
+    assert "unknown ['nope']" in capsys.readouterr().err

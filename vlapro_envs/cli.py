@@ -147,6 +147,41 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_behavior(args: argparse.Namespace) -> int:
+    """BehaviorVLA: demos (if missing), stage 1 (VBE), prototype bank, stage 2 for each table-3 configuration."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from policies.base import InstructionEncoder
+    from policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy
+    from policies.stage1 import Stage1Config
+    from vlapro_envs.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, rollout_success
+
+    tasks = [t for t in args.tasks.split(",") if t] if args.tasks else list(BEHAVIOR_SEEN)
+    names = [c for c in args.configs.split(",") if c]
+    bad = [c for c in names if c not in ABLATIONS]
+    if bad:
+        raise ValueError(f"--configs: unknown {bad}; choose from {sorted(ABLATIONS)}")
+    root = Path(args.root)
+    embed = InstructionEncoder()
+    demos = load_training_demos(tasks, root / "demos", args.demos)
+    s1 = Stage1Config(steps=args.stage1_steps, lr=args.lr, vision_lr=args.lr)
+    cfgs = {n: BehaviorVLAConfig(use_vbe=ABLATIONS[n][0], use_pbd=ABLATIONS[n][1], steps=args.stage2_steps, lr=args.lr)
+            for n in names}
+    out = build_behavior(demos, root / f"seed_{args.seed}", seed=args.seed, embed=embed, stage1=s1, configs=cfgs)
+    secs = ", ".join(f"{k} {v:.0f} s" for k, v in out["seconds"].items())
+    print(f"trained {', '.join(names)} under {root / f'seed_{args.seed}'} ({secs})")
+    if args.eval_episodes:
+        seeds = range(args.eval_seed, args.eval_seed + args.eval_episodes)
+        print("| config | " + " | ".join(tasks) + " |")
+        print("|---|" + "---|" * len(tasks))
+        for n, model in out["models"].items():
+            rates = [np.mean(rollout_success(BehaviorVLAPolicy(model, embed), t, seeds)) for t in tasks]
+            print(f"| {n} | " + " | ".join(f"{r:.2f}" for r in rates) + " |")
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     """VLA-Pro table 1: every method on unseen tasks, fixed seeds, 95 % CIs, MRR, plots (vlapro_envs.evaluation)."""
     import shlex
@@ -212,6 +247,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per task and condition (default 10)")
     p.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed (default 1000)")
     p.set_defaults(fn=_cmd_train)
+    p = sub.add_parser("behavior", help="BehaviorVLA: stage 1 (VBE), prototype bank, stage 2 for table 3's configurations")
+    p.add_argument("--root", required=True, help="output folder (demos/, seed_<s>/<config>/ checkpoints)")
+    p.add_argument("--tasks", help="comma-separated training tasks (default: the pick-place/push family's 8 seen tasks)")
+    p.add_argument("--demos", type=int, default=30, help="demonstrations per task (default 30)")
+    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    p.add_argument("--configs", default="behaviorvla", help="comma-separated: flow, flow+vbe, flow+pbd, behaviorvla")
+    p.add_argument("--stage1-steps", type=int, default=600)
+    p.add_argument("--stage2-steps", type=int, default=2000)
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate of both stages (CPU recipe; paper 1e-4/5e-5)")
+    p.add_argument("--eval-episodes", type=int, default=0, help="then this many episodes per training task (default 0)")
+    p.add_argument("--eval-seed", type=int, default=1000)
+    p.set_defaults(fn=_cmd_behavior)
     p = sub.add_parser("eval", help="VLA-Pro table 1 on unseen tasks: base, VLA-Pro k=1..3 (oracle/learned), references")
     p.add_argument("--root", required=True, help="pipeline folder (runs are built there if missing, reused if complete)")
     p.add_argument("--quick", action="store_true",

@@ -2,8 +2,8 @@
 
 Wrappers import :mod:`policies` and :mod:`memory` and read the suite only through ``info``
 (``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``), so they wrap any env
-that keeps that contract. ``import wrappers`` loads Gymnasium and numpy; torch loads when a
-wrapper is given a module.
+that keeps that contract. ``import wrappers`` loads Gymnasium, numpy and the torch-free parts of
+:mod:`policies`; torch loads when a wrapper is given a module or a model.
 """
 
 from .instruction import InstructionEmbeddingWrapper
