@@ -17,6 +17,11 @@ episodes, or any mapping with ``observations`` (T+1, obs_dim), ``actions`` (T, A
   vector in normalised units at the episode start); the next action ``a_f`` (eq. 14's action
   target); and the next kept observation ``O_{f+k}`` (eq. 14's latent target; masked where the
   episode has ended).
+* **Pixels** (``pixels=True``, for the VBE's light-CNN vision stream): the episodes'
+  observations are ``{"state", "pixels"}`` dicts (``obs_mode="state+pixels"`` recordings,
+  ``vlapro demos --pixels``); sequences then also hold ``pixels``/``next_pixels`` (n, 3, H, W)
+  uint8 at the same frames (the CNN divides by 255). States stay in every sequence: the retrieval
+  query and the flow policy read them.
 * **Padded batches**: sequences are zero-padded at the end to the longest in the batch, with a
   boolean ``mask`` (True on valid frames) and ``next_mask`` (True where ``O_{f+k}`` exists).
 
@@ -110,27 +115,47 @@ class BehaviorSequences:
         episodes: demonstrations (see the module docstring); state observations only.
         frame_skip: ``k``, paper 4.
         std_floor: floor of every std.
+        pixels: also keep the episodes' frames (their observations must be dicts with ``pixels``).
     """
 
-    def __init__(self, episodes: Sequence[Any], frame_skip: int = 4, std_floor: float = STD_FLOOR) -> None:
+    def __init__(self, episodes: Sequence[Any], frame_skip: int = 4, std_floor: float = STD_FLOOR, *,
+                 pixels: bool = False) -> None:
         if isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1:
             raise BehaviorDataError(f"frame_skip must be an int >= 1, got {frame_skip!r}")
         episodes = list(episodes)
         if not episodes:
             raise BehaviorDataError("no episodes given")
+        if not isinstance(pixels, bool):
+            raise BehaviorDataError(f"pixels must be a bool, got {pixels!r}")
         self.frame_skip = frame_skip
+        self.has_pixels = pixels
+        self.pixels: list[np.ndarray] = []
         self.obs: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
         self.task_names: list[str] = []
         self.instructions: list[str] = []
         for i, ep in enumerate(episodes):
             obs = _field(ep, "observations")
+            if pixels:
+                if not isinstance(obs, Mapping) or "pixels" not in obs:
+                    raise BehaviorDataError(f"episode {i}: pixels=True needs observations {{'state', 'pixels'}} "
+                                            f"(record with obs_mode='state+pixels' / `vlapro demos --pixels`)")
+                frames = np.asarray(obs["pixels"])
+                if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+                    raise BehaviorDataError(f"episode {i}: pixels must be uint8 (T+1, H, W, 3), got "
+                                            f"{frames.dtype} {frames.shape}")
+                if self.pixels and frames.shape[1:] != self.pixels[0].shape[1:]:
+                    raise BehaviorDataError(f"episode {i}: frames {frames.shape[1:]} differ from the first "
+                                            f"episode's {self.pixels[0].shape[1:]}")
+                self.pixels.append(frames)
             if isinstance(obs, Mapping):
                 if "state" not in obs:
                     raise BehaviorDataError(f"episode {i}: observations dict has no 'state' key")
                 obs = obs["state"]
             obs = np.asarray(obs, dtype=np.float32)
             act = np.asarray(_field(ep, "actions"), dtype=np.float32)
+            if pixels and len(self.pixels[-1]) != len(obs):
+                raise BehaviorDataError(f"episode {i}: {len(self.pixels[-1])} frames for {len(obs)} states")
             if obs.ndim != 2 or act.ndim != 2 or len(obs) != len(act) + 1 or len(act) < 1:
                 raise BehaviorDataError(
                     f"episode {i}: need observations (T+1, d) and actions (T, a) with T >= 1, "
@@ -159,6 +184,11 @@ class BehaviorSequences:
         return int(self.obs[0].shape[1])
 
     @property
+    def image_shape(self) -> tuple[int, int] | None:
+        """(H, W) of the frames, None without pixels."""
+        return tuple(self.pixels[0].shape[1:3]) if self.has_pixels else None
+
+    @property
     def action_dim(self) -> int:
         return int(self.actions[0].shape[1])
 
@@ -178,7 +208,13 @@ class BehaviorSequences:
         prev = st.norm_act(act[np.maximum(f - 1, 0)])
         prev[f == 0] = 0.0
         nxt = np.minimum(f + self.frame_skip, T)
+        extra = {}
+        if self.has_pixels:
+            px = self.pixels[i]
+            extra = {"pixels": np.ascontiguousarray(px[f].transpose(0, 3, 1, 2)),
+                     "next_pixels": np.ascontiguousarray(px[nxt].transpose(0, 3, 1, 2))}
         return {
+            **extra,
             "frames": f,
             "obs": st.norm_obs(obs[f]),
             "prev_actions": prev,
@@ -189,7 +225,7 @@ class BehaviorSequences:
 
     def batch(self, indices: Sequence[int], offsets: Sequence[int] | None = None) -> dict[str, Any]:
         """Padded batch (numpy): ``obs``/``next_obs`` (B, T, d), ``prev_actions``/``actions`` (B, T, a),
-        ``mask``/``next_mask`` (B, T) bool, ``task_ids`` (B,), ``obs0`` (B, d) pooled-normalised
+        ``mask``/``next_mask`` (B, T) bool, with pixels ``pixels``/``next_pixels`` (B, T, 3, H, W) uint8, ``task_ids`` (B,), ``obs0`` (B, d) pooled-normalised
         first observations, ``instructions`` (list of B str)."""
         indices = [int(i) for i in indices]
         offsets = [0] * len(indices) if offsets is None else [int(o) for o in offsets]
@@ -203,9 +239,15 @@ class BehaviorSequences:
             "prev_actions": np.zeros((B, Tm, a), np.float32), "actions": np.zeros((B, Tm, a), np.float32),
             "mask": np.zeros((B, Tm), bool), "next_mask": np.zeros((B, Tm), bool),
         }
+        keys = ["obs", "next_obs", "prev_actions", "actions", "next_mask"]
+        if self.has_pixels:
+            shape = seqs[0]["pixels"].shape[1:]
+            out["pixels"] = np.zeros((B, Tm, *shape), np.uint8)
+            out["next_pixels"] = np.zeros((B, Tm, *shape), np.uint8)
+            keys += ["pixels", "next_pixels"]
         for b, s in enumerate(seqs):
             n = len(s["frames"])
-            for k in ("obs", "next_obs", "prev_actions", "actions", "next_mask"):
+            for k in keys:
                 out[k][b, :n] = s[k]
             out["mask"][b, :n] = True
         out["task_ids"] = self.task_ids[indices]
@@ -214,5 +256,6 @@ class BehaviorSequences:
         return out
 
     def __repr__(self) -> str:
+        px = f", pixels {self.image_shape}" if self.has_pixels else ""
         return (f"BehaviorSequences({len(self)} episodes, {len(self.tasks)} tasks, "
-                f"frame_skip={self.frame_skip})")
+                f"frame_skip={self.frame_skip}{px})")

@@ -21,6 +21,9 @@ BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`policies.vbe` (eq. 2-5, 7
   (``replan = k``) with the action executed just before. An episode's VBE inputs are normalised
   with the statistics of the task its top-1 prototype came from (unseen tasks have none of their
   own; appendix B.1.1 normalises per task).
+* Vision: the VBE reads states, or frames with a pixel VBE (``VBEConfig(vision="pixels")``,
+  demonstrations recorded with pixels); the retrieval query and the flow policy read states
+  (``Phi(O_t, L)`` = state + instruction embedding) in both cases.
 * :class:`BehaviorVLAPolicy`: batched run-time policy, an action chunk of ``H`` from the flow
   every ``replan`` steps, of which the first ``replan`` actions are executed.
 
@@ -48,7 +51,7 @@ from memory.prototypes import PrototypeBank, PrototypeConfig, prototype_pooling
 from .behavior_data import BehaviorSequences, NormStats
 from .flow import FlowConfig, FlowPolicy
 from .pbd import GaussianPrior, PBDConfig, PhaseBehaviorDecoder, prior_nll
-from .stage1 import Stage1Result, load_stage1, save_stage1
+from .stage1 import Stage1Result, load_stage1, save_stage1, vision_inputs
 
 __all__ = [
     "BehaviorVLAConfig",
@@ -168,7 +171,8 @@ def build_prototype_bank(stage1: Stage1Result, data: BehaviorSequences, embed: A
     keys, protos = [], []
     for i in range(len(data)):
         seq = data.sequence(i, 0, stats=stage1.stats.get(data.task_names[i], stage1.pooled))
-        out = model.vbe(torch.from_numpy(seq["obs"])[None], torch.from_numpy(seq["prev_actions"])[None])
+        vis = torch.from_numpy(vision_inputs(model.config.vbe, seq))[None]
+        out = model.vbe(vis, torch.from_numpy(seq["prev_actions"])[None])
         protos.append(out.z_proto[0])
         obs0 = torch.from_numpy(stage1.pooled.norm_obs(data.obs[i][0]))[None]
         keys.append(model.query(obs0, embed([data.instructions[i]]))[0])
@@ -303,7 +307,8 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
             st = model.stage1.stats.get(data.task_names[i], model.stage1.pooled)
             for o in range(min(data.frame_skip, T)):
                 seq = data.sequence(i, o, stats=st)
-                out = vbe(torch.from_numpy(seq["obs"])[None], torch.from_numpy(seq["prev_actions"])[None])
+                vis = torch.from_numpy(vision_inputs(model.stage1.model.config.vbe, seq))[None]
+                out = vbe(vis, torch.from_numpy(seq["prev_actions"])[None])
                 zp[seq["frames"]] = out.tokens[0].numpy()
             z_phase.append(zp)
     feats = {
@@ -439,10 +444,17 @@ class OnlinePrior:
         elif m.context is not None:
             self._ctx_proto = m.context.proto(torch.cat([obs0_n, m_instr], -1))
 
+    @property
+    def needs_pixels(self) -> bool:
+        """True when the VBE's vision stream reads frames (``observe`` then needs ``pixels``)."""
+        m = self.model
+        return m.stage1 is not None and m.stage1.model.config.vbe.vision == "pixels"
+
     @torch.no_grad()
-    def observe(self, obs: Any, a_prev: Any | None) -> tuple[torch.Tensor | None, GaussianPrior | None]:
+    def observe(self, obs: Any, a_prev: Any | None, pixels: Any = None) -> tuple[torch.Tensor | None, GaussianPrior | None]:
         """Eq. 7 (O(1) phase step from ``(O_t, a_{t-1})``, raw units; ``a_prev`` None at the first step)
-        then eq. 8-10. Returns ``(z_phase (B, D), prior)``."""
+        then eq. 8-10. Returns ``(z_phase (B, D), prior)``. ``pixels`` (B, H, W, 3) uint8 frames, needed
+        (only) when the VBE reads pixels."""
         m = self.model
         if self.instruction is None:
             raise RuntimeError("call begin(obs0, instructions) before observe()")
@@ -458,7 +470,16 @@ class OnlinePrior:
             else:
                 a_prev = np.asarray(a_prev, dtype=np.float32).reshape(B, m.action_dim)
                 a = np.stack([st.norm_act(a_prev[b]) for b, st in enumerate(self._stats)])
-            z_phase, self._state = m.stage1.model.vbe.step(self._state, torch.from_numpy(o), torch.from_numpy(a))
+            vis = torch.from_numpy(o)
+            if self.needs_pixels:
+                if pixels is None:
+                    raise ValueError("this model's VBE reads pixels: pass observe(obs, a_prev, pixels=(B, H, W, 3) "
+                                     "uint8 frames), e.g. from an obs_mode='state+pixels' env")
+                px = np.asarray(pixels)
+                if px.dtype != np.uint8 or px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3:
+                    raise ValueError(f"pixels must be uint8 ({B}, H, W, 3), got {px.dtype} {px.shape}")
+                vis = torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
+            z_phase, self._state = m.stage1.model.vbe.step(self._state, vis, torch.from_numpy(a))
             prior = m.prior(self.z_proto, z_phase)
         elif m.context is not None:
             z_phase = m.context.phase(torch.from_numpy(m.pooled.norm_obs(obs)))
@@ -499,10 +520,11 @@ class BehaviorVLAPolicy:
         self._t, self._chunk, self._a_prev = 0, None, None
 
     @torch.no_grad()
-    def act(self, obs: Any) -> np.ndarray:
+    def act(self, obs: Any, pixels: Any = None) -> np.ndarray:
+        """Actions (B, A) for states ``obs`` (B, obs_dim); ``pixels`` (B, H, W, 3) when the VBE reads frames."""
         m = self.model
         if self._t % m.replan == 0:
-            _, prior = self.online.observe(obs, self._a_prev)
+            _, prior = self.online.observe(obs, self._a_prev, pixels)
             o = torch.from_numpy(np.asarray(obs, dtype=np.float32))
             shape = (m.config.horizon, m.action_dim)
             noise = torch.stack([torch.randn(shape, generator=g) for g in self._gens])

@@ -27,6 +27,10 @@ linear state embedding trained from scratch, not a pretrained CNN, so the CPU ru
 ``benchmarks/behaviorvla_eval.py`` raise both rates (documented there). Batches hold pairs of
 episodes per task so eq. 15 has positives; each sequence gets a random frame-skip offset.
 
+Vision stream: states by default; with ``VBEConfig(vision="pixels")`` the light CNN reads the
+demonstrations' frames (:class:`~policies.behavior_data.BehaviorSequences` with ``pixels=True``)
+and the EMA target is a copy of that CNN.
+
 Checkpoints (:func:`save_stage1` / :func:`load_stage1`): one directory, ``stage1.json`` (config,
 task list, normalisation statistics, loss log) and ``stage1.safetensors``. No pickle.
 """
@@ -59,6 +63,7 @@ __all__ = [
     "temporal_infonce_loss",
     "query_loss",
     "ema_update",
+    "vision_inputs",
     "train_stage1",
     "save_stage1",
     "load_stage1",
@@ -111,9 +116,6 @@ class Stage1Config:
     def __post_init__(self) -> None:
         if not isinstance(self.vbe, VBEConfig):
             raise Stage1ConfigError("vbe", self.vbe, "must be a VBEConfig")
-        if self.vbe.vision != "state":
-            raise Stage1ConfigError("vbe", self.vbe.vision, "stage-1 training here reads state sequences; "
-                                    "use VBEConfig(vision='state')")
         for name in ("frame_skip", "head_hidden", "head_out", "query_hidden", "instruction_dim", "batch_size", "epochs"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -265,6 +267,7 @@ class Stage1Result:
     pooled: NormStats
     log: list[dict[str, float]]
     frame_skip: int
+    image_shape: tuple[int, int] | None = None  # (H, W) of the training frames with a pixel VBE
 
     def to_meta(self) -> dict[str, Any]:
         return {
@@ -274,6 +277,7 @@ class Stage1Result:
             "stats": {t: s.to_dict() for t, s in self.stats.items()},
             "pooled": self.pooled.to_dict(),
             "log": self.log,
+            "image_shape": None if self.image_shape is None else list(self.image_shape),
         }
 
 
@@ -291,12 +295,31 @@ def _task_pairs(task_ids: np.ndarray, batch: int, rng: np.random.Generator) -> n
     return np.array(out[:batch])
 
 
+def vision_inputs(config: VBEConfig, batch: Mapping[str, Any], key: str = "obs") -> Any:
+    """What the VBE's vision stream reads from a batch or sequence: states, or frames for ``vision="pixels"``."""
+    if config.vision == "pixels":
+        name = key.replace("obs", "pixels")
+        if name not in batch:
+            raise Stage1ConfigError("vbe", config.vision, "the VBE reads pixels but the data has none; build "
+                                    "BehaviorSequences(..., pixels=True) from pixel demonstrations")
+        return batch[name]
+    return batch[key]
+
+
+def _encode(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """Apply a vision encoder to (B, T, ...) inputs (a CNN takes (N, C, H, W))."""
+    if x.dim() <= 3:
+        return module(x)
+    B, T = x.shape[:2]
+    return module(x.reshape(B * T, *x.shape[2:])).reshape(B, T, -1)
+
+
 def stage1_losses(model: Stage1Model, batch: Mapping[str, torch.Tensor], instr: torch.Tensor) -> dict[str, torch.Tensor]:
     """BehaviorVLA eq. 13: every stage-1 term for one padded batch (plus the query's loss)."""
     cfg = model.config
-    out = model.vbe(batch["obs"], batch["prev_actions"], batch["mask"])
+    out = model.vbe(vision_inputs(cfg.vbe, batch), batch["prev_actions"], batch["mask"])
     with torch.no_grad():
-        target = model.target_vision(batch["next_obs"])
+        target = _encode(model.target_vision, vision_inputs(cfg.vbe, batch, "next_obs"))
     act, lat = reconstruction_loss(model.action_head(out.tokens), batch["actions"], model.latent_head(out.tokens),
                                    target, batch["mask"], batch["next_mask"] & batch["mask"])
     glob = supervised_contrastive_loss(model.task_head(out.z_proto), batch["task_ids"], cfg.gamma)
@@ -326,6 +349,9 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
         raise TypeError(f"data must be BehaviorSequences, got {type(data).__name__}")
     if data.frame_skip != cfg.frame_skip:
         raise Stage1ConfigError("frame_skip", cfg.frame_skip, f"the data was built with frame_skip={data.frame_skip}")
+    if cfg.vbe.vision == "pixels" and not data.has_pixels:
+        raise Stage1ConfigError("vbe", cfg.vbe.vision, "the VBE reads pixels but the data has none; build "
+                                "BehaviorSequences(..., pixels=True) from pixel demonstrations")
     if data.obs_dim != cfg.vbe.obs_dim or data.action_dim != cfg.vbe.action_dim:
         raise Stage1ConfigError("vbe", (cfg.vbe.obs_dim, cfg.vbe.action_dim),
                                 f"the data has obs_dim={data.obs_dim}, action_dim={data.action_dim}")
@@ -365,7 +391,8 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
             log.append(row)
             bar.set_postfix(loss=f"{row['loss']:.3f}", q=f"{row['query']:.3f}")
     model.eval()
-    return Stage1Result(model, list(data.tasks), dict(data.stats), data.pooled, log, data.frame_skip)
+    return Stage1Result(model, list(data.tasks), dict(data.stats), data.pooled, log, data.frame_skip,
+                        data.image_shape if cfg.vbe.vision == "pixels" else None)
 
 
 def save_stage1(result: Stage1Result, path: str | Path) -> Path:
@@ -402,5 +429,6 @@ def load_stage1(path: str | Path) -> Stage1Result:
     model.load_state_dict(load(w_f.read_bytes()), strict=True)
     model.eval()
     stats = {t: NormStats.from_dict(s) for t, s in meta["stats"].items()}
+    shape = meta.get("image_shape")
     return Stage1Result(model, list(meta["tasks"]), stats, NormStats.from_dict(meta["pooled"]), list(meta["log"]),
-                        cfg.frame_skip)
+                        cfg.frame_skip, None if shape is None else (int(shape[0]), int(shape[1])))

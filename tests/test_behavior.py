@@ -265,3 +265,55 @@ def test_config_errors_name_the_field(trained):
         OnlinePrior(m, EMBED, K=len(m.bank) + 1)
     with pytest.raises(BehaviorVLAConfigError, match="guidance"):
         BehaviorVLAPolicy(m, EMBED, guidance=-1.0)
+
+
+# -- the pixel vision stream --------------------------------------------------------------------------
+
+
+def _pixel_episodes(**kw):
+    eps = _episodes(**kw)
+    rng = np.random.default_rng(5)
+    for e in eps:
+        n = len(e["observations"])
+        e["observations"] = {"state": e["observations"],
+                             "pixels": rng.integers(0, 255, size=(n, 16, 16, 3), dtype=np.uint8)}
+    return eps
+
+
+def test_pixel_sequences_keep_frames_aligned_with_states():
+    eps = _pixel_episodes(n_per_task=1, tasks=("a",))
+    data = BehaviorSequences(eps, frame_skip=4, pixels=True)
+    assert data.image_shape == (16, 16)
+    seq = data.sequence(0, 2)
+    frames = eps[0]["observations"]["pixels"]
+    np.testing.assert_array_equal(seq["pixels"], frames[seq["frames"]].transpose(0, 3, 1, 2))
+    np.testing.assert_array_equal(seq["next_pixels"][0], frames[seq["frames"][0] + 4].transpose(2, 0, 1))
+    b = data.batch([0, 0], offsets=[0, 3])
+    assert b["pixels"].shape[:2] == b["obs"].shape[:2] and b["pixels"].dtype == np.uint8
+    with pytest.raises(BehaviorDataError, match="pixels=True needs observations"):
+        BehaviorSequences(_episodes(1, ("a",)), pixels=True)
+
+
+def test_pixel_vbe_trains_and_its_online_steps_equal_the_offline_features():
+    data = BehaviorSequences(_pixel_episodes(n_per_task=2), frame_skip=4, pixels=True)
+    cfg = _stage1_cfg(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2, vision="pixels", cnn_width=4), steps=6)
+    with pytest.raises(Stage1ConfigError, match="reads pixels"):
+        train_stage1(BehaviorSequences(_episodes(2), frame_skip=4), EMBED, cfg)
+    s1 = train_stage1(data, EMBED, cfg)
+    assert s1.image_shape == (16, 16)
+    bank = build_prototype_bank(s1, data, EMBED)
+    m = BehaviorVLA(_vla_cfg(K=1), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled,
+                    stage1=s1, bank=bank)
+    feats = stage2_features(m, data, EMBED)
+    online = OnlinePrior(m, EMBED, K=1)
+    assert online.needs_pixels
+    i = 1
+    obs, act, px = data.obs[i], data.actions[i], data.pixels[i]
+    online.begin(obs[:1], [data.instructions[i]])
+    online._stats = [s1.stats[data.task_names[i]]]
+    with pytest.raises(ValueError, match="reads pixels"):
+        online.observe(obs[:1], None)
+    rows = torch.nonzero(feats["episode"] == i).flatten()
+    for f in data.frames(i, 0):
+        z, _ = online.observe(obs[f:f + 1], None if f == 0 else act[f - 1:f], px[f:f + 1])
+        assert torch.allclose(z[0], feats["z_phase"][rows[f]], atol=1e-4)

@@ -92,3 +92,55 @@ def test_cli_trains_saves_and_evaluates(tmp_path, capsys):
     assert load_behavior_vla(tmp_path / "seed_0" / "behaviorvla").config.use_vbe
     assert main(args + ["--configs", "nope"]) == 2
     assert "unknown ['nope']" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def pixel_model(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("bvla_px")
+    demos = load_training_demos(["reach"], root / "demos", 2, pixels=True, progress=False)
+    s1 = Stage1Config(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2, vision="pixels", cnn_width=4), steps=2,
+                      batch_size=2, head_hidden=16, head_out=8, query_hidden=16)
+    cfg = BehaviorVLAConfig(steps=2, batch_size=32, flow_hidden=32, flow_layers=1, pbd_hidden=16, K=2, euler_steps=2)
+    out = build_behavior(demos, root / "run", seed=0, embed=EMBED, stage1=s1, configs={"behaviorvla": cfg},
+                         progress=False)
+    return root, out["models"]["behaviorvla"]
+
+
+def test_pixel_vbe_runs_on_state_pixel_envs(pixel_model):
+    root, model = pixel_model
+    assert model.stage1.image_shape == (224, 224)
+    load_training_demos(["push"], root / "state_demos", 1, progress=False)  # recorded without frames
+    with pytest.raises(BehaviorBuildError, match="has no frames"):
+        load_training_demos(["push"], root / "state_demos", 1, pixels=True, progress=False)
+    flags = rollout_success(BehaviorVLAPolicy(model, EMBED), "reach", [0], max_steps=6)
+    assert flags == [False] or flags == [True]
+    back = load_behavior_vla(root / "run" / "behaviorvla")
+    assert back.stage1.image_shape == (224, 224)
+
+
+def test_phase_prior_wrapper_reads_frames_for_a_pixel_vbe(pixel_model):
+    import gymnasium as gym
+
+    from wrappers import PhasePriorWrapper
+
+    _, model = pixel_model
+    with pytest.raises(ValueError, match="reads pixels"):
+        PhasePriorWrapper(gym.make("VLAPro/reach-v0"), model, EMBED)
+    env = PhasePriorWrapper(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", max_episode_steps=10), model, EMBED,
+                            residual=True)
+    inner = list(env.env.observation_space.spaces)
+    assert sorted(inner) == ["pixels", "state"]
+    assert list(env.observation_space.spaces) == [*inner, "z_phase", "prior_mean", "prior_scale"]
+    obs, info = env.reset(seed=0)
+    z0 = obs["z_phase"].copy()
+    for _ in range(4):
+        obs, *_ = env.step(np.zeros(4, np.float32))
+    assert not np.allclose(obs["z_phase"], z0)  # the phase stepped from the new frame
+    flat = PhasePriorWrapper(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", max_episode_steps=10), model,
+                             EMBED, flat=True)
+    o, _ = flat.reset(seed=0)
+    assert o.shape == (39 + 16 + 4 + 4,)
+    np.testing.assert_allclose(o[39:55], z0, atol=1e-6)
+    env.close()
+    flat.close()

@@ -62,6 +62,8 @@ SECTIONS = {
     "env_bench": lambda: body("env_bench.md"),
     "memory_bench": lambda: body("memory_bench.md"),
     "demos_bench": lambda: body("demos_bench.md"),
+    "behaviorvla": lambda: body("behaviorvla_ablation.md"),
+    "phase_bench": lambda: body("phase_bench.md"),
 }
 
 

@@ -41,8 +41,11 @@ class BehaviorBuildError(ValueError):
 
 
 def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *, seed: int = 0,
-                        progress: bool = True) -> list[Any]:
-    """The tasks' expert demonstrations under ``root`` (recorded first where missing), ``episodes`` each."""
+                        pixels: bool = False, progress: bool = True) -> list[Any]:
+    """The tasks' expert demonstrations under ``root`` (recorded first where missing), ``episodes`` each.
+
+    ``pixels``: record missing datasets with frames (224x224) and refuse state-only ones.
+    """
     from .catalog import get_task
     from .demos import dataset_path, load_demos, record_demos
 
@@ -50,8 +53,11 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
     for t in tasks:
         name = get_task(t).name
         if not (dataset_path(name, root) / "data" / "metadata.json").is_file():
-            record_demos(name, n_episodes=episodes, root=root, seed=seed, progress=progress)
+            record_demos(name, n_episodes=episodes, root=root, seed=seed, pixels=pixels, progress=progress)
         eps = load_demos(name, root=root)
+        if pixels and not isinstance(eps[0].observations, Mapping):
+            raise BehaviorBuildError(f"{dataset_path(name, root)} has no frames; a pixel VBE needs demos recorded with "
+                                     f"pixels (`vlapro demos --tasks {name} --pixels --overwrite`)")
         if len(eps) < episodes:
             raise BehaviorBuildError(f"{dataset_path(name, root)} holds {len(eps)} episodes, {episodes} were asked "
                                      f"for; record more with `vlapro demos --tasks {name} --episodes {episodes} "
@@ -78,7 +84,7 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     s1cfg = replace(stage1 or Stage1Config(), seed=seed, progress=progress)
     if configs is None:
         configs = {name: BehaviorVLAConfig(use_vbe=v, use_pbd=p) for name, (v, p) in ABLATIONS.items()}
-    data = BehaviorSequences(demos, frame_skip=s1cfg.frame_skip)
+    data = BehaviorSequences(demos, frame_skip=s1cfg.frame_skip, pixels=s1cfg.vbe.vision == "pixels")
     out = Path(out)
     secs: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -107,7 +113,8 @@ def rollout_success(policy: Any, task: str, seeds: Sequence[int], *, n_envs: int
     ``reset(seed=s)`` for each seed, ``n_envs`` episodes at a time; one success flag per seed.
 
     The instruction is each env's own paraphrase (``info["instruction"]``); the flow noise of an
-    episode is seeded by its env seed, so a seed gives the same episode in any batch.
+    episode is seeded by its env seed, so a seed gives the same episode in any batch. A model
+    whose VBE reads pixels runs on ``obs_mode="state+pixels"`` envs at its training frame size.
     """
     import gymnasium as gym
 
@@ -121,28 +128,42 @@ def rollout_success(policy: Any, task: str, seeds: Sequence[int], *, n_envs: int
         raise BehaviorBuildError(f"n_envs must be an int >= 1, got {n_envs!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise BehaviorBuildError(f"max_steps must be an int >= 1, got {max_steps!r}")
-    envs = [gym.make(spec.env_id, max_episode_steps=max_steps) for _ in range(min(n_envs, len(seeds)))]
+    online = getattr(policy, "online", None)
+    shape = None
+    if online is not None and online.needs_pixels:
+        shape = policy.model.stage1.image_shape or (224, 224)
+    kw = {} if shape is None else {"obs_mode": "state+pixels", "height": int(shape[0]), "width": int(shape[1])}
+    envs = [gym.make(spec.env_id, max_episode_steps=max_steps, **kw) for _ in range(min(n_envs, len(seeds)))]
+
+    def split(o: Any) -> tuple[np.ndarray, Any]:
+        return (o["state"], o["pixels"]) if shape is not None else (o, None)
+
     results: list[bool] = []
     try:
         for start in range(0, len(seeds), len(envs)):
             batch = seeds[start:start + len(envs)]
             active = envs[:len(batch)]
-            obs, instr = [], []
+            obs, frames, instr = [], [], []
             for env, s in zip(active, batch):
                 o, info = env.reset(seed=s)
-                obs.append(o)
+                st, px = split(o)
+                obs.append(st)
+                frames.append(px)
                 instr.append(info["instruction"])
             obs = np.stack(obs)
+            px = np.stack(frames) if shape is not None else None
             policy.reset(obs, instr, seeds=batch)
             done = np.zeros(len(batch), bool)
             success = np.zeros(len(batch), bool)
             for _ in range(max_steps):
-                actions = policy.act(obs)
+                actions = policy.act(obs) if px is None else policy.act(obs, px)
                 for i, env in enumerate(active):
                     if done[i]:
                         continue
                     o, _, term, trunc, info = env.step(actions[i])
-                    obs[i] = o
+                    obs[i], frame = split(o)
+                    if px is not None:
+                        px[i] = frame
                     if info["success"]:
                         success[i] = done[i] = True
                     elif term or trunc:

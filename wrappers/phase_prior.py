@@ -49,7 +49,12 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
       deviation (> 0).
 
     With ``flat=True`` it is one float32 Box, ``concat(observation, z_phase, prior_mean,
-    prior_scale)`` in that order (for ``MlpPolicy``; needs a 1-D Box observation).
+    prior_scale)`` in that order (for ``MlpPolicy``).
+
+    An env with ``obs_mode="state+pixels"`` (Dict ``state``, ``pixels``) works too, and is required
+    when the model's VBE reads pixels: the Dict then holds the env's own entries at the top level
+    (``state``, ``pixels``, ``z_phase``, ...; SB3's ``MultiInputPolicy`` puts a CNN on the image),
+    and ``flat=True`` concatenates ``state`` (not the frame) with the prior's entries.
 
     With ``residual=True`` the action is a *correction*: the wrapped env executes
     ``clip(guidance * mu_t + a, low, high)`` (the action space is unchanged), so an RL policy
@@ -156,9 +161,15 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
                 raise ValueError(f"K={K!r} exceeds the prototype bank's {len(model.bank)} rows")
             K = int(K)
         inner_obs, inner_act = env.observation_space, env.action_space
-        if not isinstance(inner_obs, spaces.Box) or inner_obs.shape != (model.obs_dim,):
+        self._dict_obs = isinstance(inner_obs, spaces.Dict)
+        state_space = inner_obs["state"] if self._dict_obs and "state" in inner_obs.spaces else inner_obs
+        if not isinstance(state_space, spaces.Box) or state_space.shape != (model.obs_dim,):
             raise ValueError(f"the env's observation space must be a Box of shape ({model.obs_dim},) (the model's "
-                             f"obs_dim), got {inner_obs}")
+                             f"obs_dim), or a Dict with such a 'state' entry (obs_mode='state+pixels'), got {inner_obs}")
+        needs_pixels = model.stage1 is not None and model.stage1.model.config.vbe.vision == "pixels"
+        if needs_pixels and not (self._dict_obs and "pixels" in inner_obs.spaces):
+            raise ValueError(f"this model's VBE reads pixels: wrap an env made with obs_mode='state+pixels' "
+                             f"(a Dict observation with 'state' and 'pixels'), got {inner_obs}")
         if not isinstance(inner_act, spaces.Box) or inner_act.shape != (model.action_dim,):
             raise ValueError(f"the env's action space must be a Box of shape ({model.action_dim},) (the model's "
                              f"action_dim), got {inner_act}")
@@ -187,10 +198,13 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         }
         if flat:
             self.observation_space = spaces.Box(
-                np.concatenate([inner_obs.low.astype(f32)] + [p.low for p in parts.values()]),
-                np.concatenate([inner_obs.high.astype(f32)] + [p.high for p in parts.values()]),
+                np.concatenate([state_space.low.astype(f32)] + [p.low for p in parts.values()]),
+                np.concatenate([state_space.high.astype(f32)] + [p.high for p in parts.values()]),
                 dtype=f32,
             )
+        elif self._dict_obs:
+            # the env's own entries first ('state', 'pixels'), one level, as SB3's MultiInputPolicy needs
+            self.observation_space = spaces.Dict([*inner_obs.spaces.items(), *parts.items()])
         else:
             # a sequence of pairs keeps this order (a plain dict would be sorted by key)
             self.observation_space = spaces.Dict([("observation", inner_obs), *parts.items()])
@@ -216,10 +230,14 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
                              "(pass the embedder the model was trained with)")
         return out.float()
 
+    def _state(self, obs: Any) -> np.ndarray:
+        return np.asarray(obs["state"] if self._dict_obs else obs, dtype=np.float32)
+
     def _phase_step(self, obs: Any, a_prev: np.ndarray | None) -> None:
         """Eq. 7 from ``(O_t, a_{t-1})``, then eq. 8-10: the prior over the next ``H`` actions."""
-        o = np.asarray(obs, dtype=np.float32)[None]
-        z_phase, prior = self.online.observe(o, None if a_prev is None else a_prev[None])
+        o = self._state(obs)[None]
+        px = np.asarray(obs["pixels"])[None] if self.online.needs_pixels else None
+        z_phase, prior = self.online.observe(o, None if a_prev is None else a_prev[None], px)
         self._z_phase = z_phase[0].numpy().astype(np.float32)
         self._mean = prior.mean[0].numpy().astype(np.float32)
         self._scale = prior.scale[0].numpy().astype(np.float32)
@@ -240,8 +258,11 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
     def _observation(self, obs: Any) -> Any:
         mu, sigma = self.prior_action
         if self.flat:
-            return np.concatenate([np.asarray(obs, dtype=np.float32), self._z_phase, mu, sigma]).astype(np.float32)
-        return {"observation": obs, "z_phase": self._z_phase.copy(), "prior_mean": mu, "prior_scale": sigma}
+            return np.concatenate([self._state(obs), self._z_phase, mu, sigma]).astype(np.float32)
+        parts = {"z_phase": self._z_phase.copy(), "prior_mean": mu, "prior_scale": sigma}
+        if self._dict_obs:
+            return {**obs, **parts}
+        return {"observation": obs, **parts}
 
     def _annotate(self, info: dict[str, Any], phase_step: bool, executed: np.ndarray | None) -> dict[str, Any]:
         weights = self.online.weights
@@ -264,7 +285,7 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
                            f"this env's info has {sorted(info)}")
         if not isinstance(instruction, str) or not instruction.strip():
             raise TypeError(f"info['instruction'] must be a non-empty str, got {instruction!r}")
-        self.online.begin(np.asarray(obs, dtype=np.float32)[None], [instruction])
+        self.online.begin(self._state(obs)[None], [instruction])
         self._t = 0
         self._phase_step(obs, None)
         self._needs_reset = False
