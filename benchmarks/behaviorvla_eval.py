@@ -9,12 +9,18 @@ the flow policy alone, +VBE, +PBD, and both (:data:`policies.behavior_vla.ABLATI
    the family's 4 unseen tasks, ``--episodes`` fixed env seeds each (1000, 1001, ...), pooled
    over the training seeds, with two-level bootstrap 95 % CIs
    (:func:`vlapro_envs.evaluation.bootstrap_ci`).
-2. **Lambda sweep** (fig. 4): the full model at guidance strengths ``--lambdas``.
+2. **Lambda sweep** (fig. 4): the full model at guidance strengths ``--lambdas``; the lambda
+   with the best mean on the *seen* sweep tasks is then evaluated on every task (an extra
+   table row, "behaviorvla (lambda=...)"): chosen without looking at unseen tasks.
 3. **K sweep** (fig. 5): the full model retrieving ``--ks`` prototypes.
 4. **Prototype map** (fig. 7): a 2-D PCA of the bank's ``z_proto``, coloured by task.
+   And an open-loop check of the prior (:func:`prior_fit`) along held-out expert demos.
 5. **PPO curves**: SB3 PPO from scratch on two unseen tasks, on the plain env and under
-   :class:`wrappers.PhasePriorWrapper` in residual mode (``clip(lambda mu_t + a)``), same seeds
-   and step budget; success measured every ``--ppo-eval-every`` steps.
+   :class:`wrappers.PhasePriorWrapper` in residual mode (``clip(lambda mu_t + a)``), same seeds,
+   step budget and hyperparameters (SB3 defaults but ``n_steps=512``, ``batch_size=64`` and an
+   initial policy std of 0.37, ``--ppo-log-std-init``: with SB3's default std 1 the
+   exploration noise swamps the prior's actions); episodes of ``--ppo-max-steps``; success
+   (deterministic actions, 10 fixed seeds) every ``--ppo-eval-every`` steps.
 
 CPU settings (documented departures from the paper's GPU recipe, appendix B): stage 1 runs
 ``--stage1-steps`` steps at learning rate 1e-3 for every group (our vision encoder is a linear
@@ -187,7 +193,8 @@ def ppo_job(args: dict) -> dict:
 
     env = make(args["max_steps"])
     env.reset(seed=args["seed"])
-    agent = PPO("MlpPolicy", env, seed=args["seed"], n_steps=512, batch_size=64, verbose=0, device="cpu")
+    agent = PPO("MlpPolicy", env, seed=args["seed"], n_steps=512, batch_size=64, verbose=0, device="cpu",
+                policy_kwargs={"log_std_init": args["log_std_init"]})
     t0 = time.perf_counter()
     curve.append((0, success_rate(agent)))
     agent.learn(total_timesteps=args["steps"], callback=Every())
@@ -196,6 +203,42 @@ def ppo_job(args: dict) -> dict:
     env.close()
     eval_env.close()
     return out
+
+
+def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, demo_seed: int = 500) -> dict:
+    """Open-loop check of the PBD prior along held-out expert demos (seeds ``demo_seed``..): at every
+    phase step (each ``replan`` steps, the online path of eq. 6-10 fed the expert's own states and
+    actions) the prior mean's squared error against the expert's next ``H`` actions, next to that of
+    the demo's mean action; and how often the top-1 retrieved prototype is the task's own."""
+    from policies.behavior_vla import OnlinePrior, load_behavior_vla
+    from vlapro_envs.demos import dataset_path, load_demos, record_demos
+
+    root = out / "heldout_demos"
+    for t in tasks:
+        if not (dataset_path(t, root) / "data" / "metadata.json").is_file():
+            record_demos(t, n_episodes=episodes, root=root, seed=demo_seed, progress=False)
+    result: dict[str, dict] = {}
+    for name in ("flow+pbd", "behaviorvla"):
+        model = load_behavior_vla(out / f"seed_{seed}" / name)
+        for t in tasks:
+            prior_err, mean_err, own = [], [], []
+            for ep in load_demos(t, root=root)[:episodes]:
+                obs = np.asarray(ep.observations, np.float32)
+                act = np.asarray(ep.actions, np.float32)
+                online = OnlinePrior(model, _embed())
+                online.begin(obs[:1], [ep.instruction])
+                if online.retrieved and online.retrieved[0]:
+                    own.append(online.retrieved[0][0] == t)
+                for f in range(0, len(act), model.replan):
+                    _, prior = online.observe(obs[f:f + 1], None if f == 0 else act[f - 1:f])
+                    target = act[f:f + model.config.horizon]
+                    prior_err.append(float(((prior.mean[0, :len(target)].numpy() - target) ** 2).mean()))
+                    mean_err.append(float(((target - act.mean(0)) ** 2).mean()))
+            result.setdefault(name, {})[t] = {
+                "prior_mse": float(np.mean(prior_err)), "mean_action_mse": float(np.mean(mean_err)),
+                "top1_own_task": None if not own else float(np.mean(own)), "episodes": episodes,
+                "demo_seeds": [demo_seed, demo_seed + episodes - 1]}
+    return result
 
 
 # -- orchestration ---------------------------------------------------------------------------------
@@ -284,8 +327,9 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
             ax.bar(np.arange(len(tasks)) + i * w, rates, w, label=f"{n} ({abl[split][n]['mean']:.2f})")
         ax.set_xticks(np.arange(len(tasks)) + 0.4 - w / 2, tasks, rotation=20, ha="right", fontsize=8)
         ax.set_title(f"{split} tasks")
-        ax.set_ylim(0, 1)
-        ax.legend(fontsize=7)
+        ax.set_ylim(0, 1.3)
+        ax.set_yticks(np.linspace(0, 1, 6))
+        ax.legend(fontsize=7, loc="upper center", ncol=3)
     axes[0].set_ylabel("success rate")
     fig.tight_layout()
     files.append(_save(fig, out_dir / "behaviorvla_ablation.png"))
@@ -365,6 +409,8 @@ def format_markdown(result: dict) -> str:
             rows.append([name, "x" if vbe else "", "x" if pbd else "", *(_pct(row[t]) for t in tasks),
                          f"{row['mean']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]"])
         lines += [f"## Table 3 ablation, {split} tasks", "",
+                  "Successes / trials pooled over the training seeds; guidance lambda = 1 (the config default) "
+                  "where the PBD is on unless the row names another; K = 5.", "",
                   markdown_table(["config", "VBE", "PBD", *tasks, "mean [95% CI]"], rows), ""]
     for name, label in (("lambda_sweep", "lambda"), ("k_sweep", "K")):
         sweep = result.get(name)
@@ -376,6 +422,16 @@ def format_markdown(result: dict) -> str:
                 c = sweep[split][x]
                 rows.append([split, x, f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"])
         lines += [f"## Sweep over {label} (full model)", "", markdown_table(["split", label, "mean [95% CI]"], rows), ""]
+    if result.get("prior_fit"):
+        rows = []
+        for name, per in result["prior_fit"].items():
+            for t, c in per.items():
+                own = "-" if c["top1_own_task"] is None else f"{c['top1_own_task']:.2f}"
+                rows.append([name, t, f"{c['prior_mse']:.3f}", f"{c['mean_action_mse']:.3f}",
+                             f"{c['mean_action_mse'] / max(c['prior_mse'], 1e-9):.1f}x", own])
+        lines += ["## The prior along held-out expert demos (open loop, training seed 0)", "",
+                  markdown_table(["config", "task", "prior mean MSE", "demo mean-action MSE", "ratio",
+                                  "top-1 prototype from the task itself"], rows), ""]
     if result.get("ppo"):
         rows = []
         for task, variants in result["ppo"].items():
@@ -401,17 +457,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--ppo-eval-every", type=int, default=4096)
     p.add_argument("--ppo-seeds", default="0,1,2")
     p.add_argument("--ppo-max-steps", type=int, default=200)
+    p.add_argument("--ppo-log-std-init", type=float, default=-1.0,
+                   help="initial log std of both PPO variants' Gaussian policy (default -1.0: std 0.37)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--n-envs", type=int, default=10, help="envs stepped together per rollout batch")
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "behaviorvla")
     p.add_argument("--demos-root", type=Path, default=None)
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
-    p.add_argument("--skip", default="", help="comma list of parts to skip: lambda,k,ppo")
+    p.add_argument("--skip", default="", help="comma list of parts to skip: lambda,k,ppo,prior_fit")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = "lambda,k,ppo"
+        a.skip = "lambda,k,ppo,prior_fit"
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -452,6 +510,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
             sel = [(j, r) for j, r in zip(jobs[name], got[name]) if j["task"] in st]
             table = _rate_table([j for j, _ in sel], [r for _, r in sel], by, st, seeds)
             result[f"{name}_sweep"][split] = {str(k): v for k, v in table.items()}
+    if "lambda" in jobs:
+        seen_sweep = result["lambda_sweep"]["seen"]
+        best = max(sorted(seen_sweep, key=float), key=lambda x: seen_sweep[x]["mean"])  # ties: the smaller lambda
+        result["lambda_selected"] = float(best)
+        sel = _cell_jobs(a, a.out, seeds, ["behaviorvla"], tasks["seen"] + tasks["unseen"], [float(best)], [5],
+                         a.episodes)
+        sel_res = _pool_map(eval_job, sel, a.workers, f"full model at lambda={best}")
+        got["lambda_selected"] = sel_res
+        name = f"behaviorvla (lambda={float(best):g})"
+        result["ablations"][name] = [True, True]
+        for split in ("seen", "unseen"):
+            pick = [(j, r) for j, r in zip(sel, sel_res) if j["task"] in tasks[split]]
+            row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
+            result["ablation"][split][name] = row["behaviorvla"]
     if "ppo" not in skip:
         ppo_jobs = []
         for t in a.ppo_tasks.split(","):
@@ -460,12 +532,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     model = str(a.out / f"seed_{seeds[0]}" / "behaviorvla")
                     fp = {"task": t, "prior": prior, "seed": s, "steps": a.ppo_steps, "every": a.ppo_eval_every,
                           "max_steps": a.ppo_max_steps, "model": model if prior else None,
+                          "log_std_init": a.ppo_log_std_init,
                           "train": _key(_train_args(a, a.out, seeds[0])) if prior else None}
                     ppo_jobs.append({"cell": str(a.out / "ppo" / f"{_key(fp)}.json"), "fingerprint": fp, "task": t,
                                      "prior": prior, "seed": s, "steps": a.ppo_steps, "eval_every": a.ppo_eval_every,
                                      "eval_episodes": 10, "max_steps": a.ppo_max_steps, "model": model,
+                                     "log_std_init": a.ppo_log_std_init,
                                      "guidance": 1.0, "fresh": a.fresh})
         ppo_res = _pool_map(ppo_job, ppo_jobs, a.workers, "PPO runs")
+        result["_ppo_raw"] = ppo_res
         result["ppo"] = {}
         for j, r in zip(ppo_jobs, ppo_res):
             v = "residual prior" if j["prior"] else "plain PPO"
@@ -478,10 +553,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 d["steps"] = [c[0] for c in curves[0][:n]]
                 vals = np.array([[c[i][1] for i in range(n)] for c in curves])
                 d["mean"], d["min"], d["max"] = vals.mean(0).tolist(), vals.min(0).tolist(), vals.max(0).tolist()
+    if "prior_fit" not in skip:
+        result["prior_fit"] = prior_fit(a.out, seeds[0], sweep_tasks)
     wall = time.perf_counter() - t_start
     result["wall_s"] = wall
+    # every unit's own time, whether it ran now or was loaded from the cache of an earlier invocation
+    units = [r["wall_s"] for r in train] + [r["wall_s"] for rs in got.values() for r in rs]
+    units += [r["wall_s"] for r in result.get("_ppo_raw", [])]
+    result.pop("_ppo_raw", None)
+    result["unit_seconds"] = float(sum(units))
     result["run_line"] = (f"`python benchmarks/behaviorvla_eval.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
-                          f"; {len(seeds)} training seeds x {a.episodes} episodes; {wall:.0f} s on this machine")
+                          f"; {len(seeds)} training seeds x {a.episodes} episodes; {sum(units):.0f} s of training "
+                          f"and rollout units on {a.workers} worker processes (this invocation: {wall:.0f} s wall, "
+                          f"cached units reused)")
     result["environment"] = environment()
     a.results.mkdir(parents=True, exist_ok=True)
     prefix = "behaviorvla_quick" if a.quick else "behaviorvla"
