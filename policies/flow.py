@@ -41,6 +41,8 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import nn
 
+from ._seeded import seeded_build
+
 __all__ = [
     "FlowConfig",
     "FlowConfigError",
@@ -183,12 +185,7 @@ class FlowPolicy(nn.Module):
         if not isinstance(cfg, FlowConfig):
             raise TypeError(f"config must be a FlowConfig, got {type(cfg).__name__}")
         self.config = cfg
-        if seed is not None:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                self._build()
-        else:
-            self._build()
+        seeded_build(self._build, seed)
         self.register_buffer("obs_mean", torch.zeros(cfg.obs_dim))
         self.register_buffer("obs_std", torch.ones(cfg.obs_dim))
 

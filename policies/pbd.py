@@ -35,6 +35,8 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from ._seeded import seeded_build
+
 __all__ = [
     "PBDConfig",
     "PBDConfigError",
@@ -153,12 +155,7 @@ class PhaseBehaviorDecoder(nn.Module):
         if not isinstance(cfg, PBDConfig):
             raise TypeError(f"config must be a PBDConfig, got {type(cfg).__name__}")
         self.config = cfg
-        if seed is not None:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                self._build()
-        else:
-            self._build()
+        seeded_build(self._build, seed)
 
     def _build(self) -> None:
         cfg = self.config

@@ -37,6 +37,8 @@ import torch.nn.functional as F
 from mambapy.mamba import MambaConfig, ResidualBlock
 from torch import nn
 
+from ._seeded import seeded_build
+
 __all__ = [
     "VBEConfig",
     "VBEConfigError",
@@ -289,12 +291,7 @@ class VBE(nn.Module):
         if not isinstance(cfg, VBEConfig):
             raise TypeError(f"config must be a VBEConfig, got {type(cfg).__name__}")
         self.config = cfg
-        if seed is not None:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                self._build()
-        else:
-            self._build()
+        seeded_build(self._build, seed)
         self._fused = None
         self._fused_key = None
 

@@ -317,3 +317,17 @@ def test_pixel_vbe_trains_and_its_online_steps_equal_the_offline_features():
     for f in data.frames(i, 0):
         z, _ = online.observe(obs[f:f + 1], None if f == 0 else act[f - 1:f], px[f:f + 1])
         assert torch.allclose(z[0], feats["z_phase"][rows[f]], atol=1e-4)
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import policies._seeded
+    import policies.behavior_data
+    import policies.flow
+    import policies.pbd
+    import policies.vbe
+
+    for module in (policies._seeded, policies.behavior_data, policies.vbe, policies.pbd, policies.flow):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert result.failed == 0 and result.attempted > 0, module.__name__
