@@ -43,7 +43,6 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from memory.prototypes import PrototypeBank, PrototypeConfig, prototype_pooling
@@ -431,8 +430,8 @@ class OnlinePrior:
                              f"{len(instructions)}")
         m_instr = torch.as_tensor(np.asarray(self.embed(list(instructions)), dtype=np.float32))
         if m_instr.shape != (len(instructions), m.instruction_dim):
-            raise ValueError(f"the embedder gave shape {tuple(m_instr.shape)} for {len(instructions)} instructions; "
-                             f"the model needs ({len(instructions)}, {m.instruction_dim})")
+            raise ValueError(f"the embedder gave instruction embeddings of shape {tuple(m_instr.shape)}; the model "
+                             f"needs {(len(instructions), m.instruction_dim)} (pass the embedder it was trained with)")
         self.instruction = m_instr
         obs0_n = torch.from_numpy(m.pooled.norm_obs(obs0))
         self.z_proto, self.weights, self.retrieved = None, None, [[] for _ in instructions]
@@ -547,8 +546,8 @@ def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
 
     from memory.storage import atomic_directory, dumps_json
 
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()
-               if not k.startswith("stage1")}
+    # the frozen stage-1 model is not a submodule: its tensors are saved by save_stage1 below
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     meta = {"format": FORMAT, "config": model.config.to_dict(), "obs_dim": model.obs_dim,
             "action_dim": model.action_dim, "instruction_dim": model.instruction_dim,
             "pooled": model.pooled.to_dict(), "log": getattr(model, "log", [])}
@@ -581,9 +580,9 @@ def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     model = BehaviorVLA(cfg, obs_dim=meta["obs_dim"], action_dim=meta["action_dim"],
                         instruction_dim=meta["instruction_dim"], pooled=NormStats.from_dict(meta["pooled"]),
                         stage1=stage1, bank=bank)
-    missing, unexpected = model.load_state_dict(load((path / "model.safetensors").read_bytes()), strict=False)
-    missing = [k for k in missing if not k.startswith("stage1")]
-    if missing or unexpected:
-        raise BehaviorVLAConfigError("weights", str(path), f"missing {missing}, unexpected {unexpected}")
+    try:
+        model.load_state_dict(load((path / "model.safetensors").read_bytes()), strict=True)
+    except RuntimeError as exc:
+        raise BehaviorVLAConfigError("weights", str(path), f"do not fit the config: {exc}") from None
     model.log = meta.get("log", [])
     return model.eval()

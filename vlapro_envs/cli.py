@@ -22,7 +22,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps([t.to_dict() for t in tasks], indent=1))
         return 0
-    print(f"| task | family | split | source | D_i (action/entity/ee/target) |")
+    print("| task | family | split | source | D_i (action/entity/ee/target) |")
     print("|---|---|---|---|---|")
     for t in tasks:
         d = " ; ".join("/".join(s.key()) for s in t.procedural_states)

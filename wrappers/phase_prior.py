@@ -12,8 +12,6 @@ from gymnasium.core import ActType, ObsType
 from gymnasium.error import ResetNeeded
 
 if TYPE_CHECKING:  # torch and the policies load only when a wrapper is built
-    import torch
-
     from policies.behavior_vla import BehaviorVLA
 
 __all__ = ["PhasePriorWrapper"]
@@ -187,7 +185,7 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         self.residual = residual
         self.flat = flat
         self.replan = int(model.replan)
-        self.online = OnlinePrior(model, self._embed, K=K)
+        self.online = OnlinePrior(model, embed, K=K)  # it checks the embeddings' shape
 
         D, A = int(model.d), int(model.action_dim)
         f32 = np.float32
@@ -218,18 +216,6 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         self._needs_reset = True
 
     # ----------------------------------------------------------------- BehaviorVLA eq. 6-10
-    def _embed(self, texts: Sequence[str]) -> "torch.Tensor":
-        """``embed`` with its output checked: a float32 tensor ``(n, model.instruction_dim)``."""
-        import torch
-
-        out = self.embed(list(texts))
-        out = out if isinstance(out, torch.Tensor) else torch.as_tensor(np.asarray(out, dtype=np.float32))
-        want = (len(texts), self.model.instruction_dim)
-        if tuple(out.shape) != want:
-            raise ValueError(f"embed gave instruction embeddings of shape {tuple(out.shape)}; the model needs {want} "
-                             "(pass the embedder the model was trained with)")
-        return out.float()
-
     def _state(self, obs: Any) -> np.ndarray:
         return np.asarray(obs["state"] if self._dict_obs else obs, dtype=np.float32)
 
