@@ -212,6 +212,15 @@ def write_text(path: Path, text: str) -> None:
     _atomic_write(path, text if text.endswith("\n") else text + "\n")
 
 
+def publish(name: str, result: dict[str, Any], md: str) -> dict[str, Any]:
+    """Write ``results/<name>.json`` and ``results/<name>.md`` atomically, print the Markdown, return ``result``."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_json(RESULTS / f"{name}.json", result)
+    write_text(RESULTS / f"{name}.md", md)
+    print(md)
+    return result
+
+
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join("" if c is None else str(c) for c in row) + " |" for row in rows]

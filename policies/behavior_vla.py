@@ -396,11 +396,18 @@ class OnlinePrior:
     ``model.replan`` env steps) returns ``(z_phase, prior)``; ``prior`` is None without the PBD,
     ``z_phase`` is None without the VBE and the PBD. Attributes after ``begin``: ``z_proto``
     (B, D) or None, ``retrieved`` (per env, the bank rows' tasks, best first), ``weights`` (B, K).
+    ``phase_engine`` picks how eq. 7 is computed (:data:`policies.vbe.PHASE_ENGINES`; default
+    ``"fused"``, exact; ``"native-int8"`` is the fast one, see :mod:`policies.phase_kernel`).
     """
 
-    def __init__(self, model: BehaviorVLA, embed: Any, *, K: int | None = None) -> None:
+    def __init__(self, model: BehaviorVLA, embed: Any, *, K: int | None = None, phase_engine: str = "fused") -> None:
+        from .vbe import PHASE_ENGINES
+
         if not isinstance(model, BehaviorVLA):
             raise TypeError(f"model must be a BehaviorVLA, got {type(model).__name__}")
+        if phase_engine not in PHASE_ENGINES:
+            raise ValueError(f"phase_engine must be one of {PHASE_ENGINES}, got {phase_engine!r}")
+        self.phase_engine = phase_engine
         if K is not None and (isinstance(K, bool) or not isinstance(K, int) or K < 1):
             raise BehaviorVLAConfigError("K", K, "must be an int >= 1")
         if K is not None and model.bank is not None and K > len(model.bank):
@@ -478,7 +485,8 @@ class OnlinePrior:
                 if px.dtype != np.uint8 or px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3:
                     raise ValueError(f"pixels must be uint8 ({B}, H, W, 3), got {px.dtype} {px.shape}")
                 vis = torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
-            z_phase, self._state = m.stage1.model.vbe.step(self._state, vis, torch.from_numpy(a))
+            z_phase, self._state = m.stage1.model.vbe.step(self._state, vis, torch.from_numpy(a),
+                                                           engine=self.phase_engine)
             prior = m.prior(self.z_proto, z_phase)
         elif m.context is not None:
             z_phase = m.context.phase(torch.from_numpy(m.pooled.norm_obs(obs)))
@@ -493,12 +501,14 @@ class BehaviorVLAPolicy:
     by the prior (eq. 11) with strength ``guidance`` (lambda; default the config's).
 
     ``reset(obs0, instructions)``, then ``act(obs) -> (B, A)`` each env step, clipped to [-1, 1].
-    Each env's flow noise comes from its own generator (seeded in :meth:`reset`).
+    Each env's flow noise comes from its own generator (seeded in :meth:`reset`). ``phase_engine``
+    as in :class:`OnlinePrior`.
     """
 
-    def __init__(self, model: BehaviorVLA, embed: Any, *, guidance: float | None = None, K: int | None = None) -> None:
+    def __init__(self, model: BehaviorVLA, embed: Any, *, guidance: float | None = None, K: int | None = None,
+                 phase_engine: str = "fused") -> None:
         self.model = model.eval()
-        self.online = OnlinePrior(model, embed, K=K)
+        self.online = OnlinePrior(model, embed, K=K, phase_engine=phase_engine)
         if guidance is not None and (isinstance(guidance, bool) or not isinstance(guidance, (int, float))
                                      or not math.isfinite(guidance) or guidance < 0):
             raise BehaviorVLAConfigError("guidance", guidance, "must be a finite number >= 0")

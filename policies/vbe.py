@@ -23,7 +23,8 @@ Outputs (:class:`VBEOutput`): behavior tokens per step; ``z_proto`` = mean of th
 over the valid steps (sec. 3.2.2); ``z_phase`` = the behavior token at the last valid step.
 :meth:`VBE.step` is eq. 7: ``z_phase_t, state = vbe.step(state, obs_t, a_prev)`` in O(1) per step
 through Mamba's recurrent step; under ``torch.no_grad`` it runs a fused path that batches the
-three streams of a layer (stacked weights, one ``bmm`` per projection).
+three streams of a layer (stacked weights, one ``bmm`` per projection), and ``engine="native"``
+/ ``"native-int8"`` run the same step as one C++ call (:mod:`policies.phase_kernel`).
 """
 
 from __future__ import annotations
@@ -51,9 +52,11 @@ __all__ = [
     "LightCNN",
     "shift_actions",
     "prototype_mean",
+    "PHASE_ENGINES",
 ]
 
 STREAMS = ("vision", "action", "behavior")
+PHASE_ENGINES = ("mambapy", "fused", "native", "native-int8")
 
 
 class VBEConfigError(ValueError):
@@ -294,6 +297,8 @@ class VBE(nn.Module):
         seeded_build(self._build, seed)
         self._fused = None
         self._fused_key = None
+        self._native: dict = {}
+        self._step_params: list | None = None
 
     def _build(self) -> None:
         cfg = self.config
@@ -373,26 +378,38 @@ class VBE(nn.Module):
         return PhaseState(h, inp)
 
     def step(self, state: PhaseState, obs_t: torch.Tensor, a_prev: torch.Tensor,
-             fused: bool | None = None) -> tuple[torch.Tensor, PhaseState]:
+             fused: bool | None = None, engine: str | None = None) -> tuple[torch.Tensor, PhaseState]:
         """BehaviorVLA eq. 7: ``z_phase^(t) = VBE_causal(z_phase^(t-1), O_t, a_{t-1})``, O(1).
 
         ``obs_t`` (B, obs_dim) or (B, C, H, W); ``a_prev`` (B, A). Returns ``z_phase_t`` (B, D)
-        and the new state (the input state is not modified). ``fused=None`` picks the fused
-        three-streams-at-once path when autograd is off, else mambapy's own ``step`` per stream.
+        and the new state (the input state is not modified).
+
+        ``engine`` (one of :data:`PHASE_ENGINES`): ``"mambapy"`` calls mambapy's own ``step`` per
+        stream (differentiable); ``"fused"`` batches the three streams of a layer in eager
+        PyTorch; ``"native"`` runs all blocks in one C++ call (:mod:`policies.phase_kernel`,
+        compiled on first use; same result to float rounding); ``"native-int8"`` does so with
+        int8 weight-only projections (4x less weight traffic; not exact, see that module).
+        ``None`` means ``"fused"`` when autograd is off, else ``"mambapy"``; the older
+        ``fused=True/False`` still selects ``"fused"`` / ``"mambapy"``. The non-mambapy engines
+        run under ``torch.no_grad``.
         """
         if not isinstance(state, PhaseState):
             raise TypeError(f"state must be a PhaseState, got {type(state).__name__}")
-        if fused is None:
-            fused = not torch.is_grad_enabled()
+        if engine is None:
+            if fused is None:
+                fused = not torch.is_grad_enabled()
+            engine = "fused" if fused else "mambapy"
+        elif engine not in PHASE_ENGINES:
+            raise ValueError(f"engine must be one of {PHASE_ENGINES}, got {engine!r}")
         v = self._embed_obs(obs_t, 1)
         a = self._embed_act(a_prev, 1)
         if v.shape[0] != state.h[0].shape[1] or a.shape[0] != v.shape[0]:
             raise ValueError(f"batch mismatch: state {state.h[0].shape[1]}, obs {v.shape[0]}, "
                              f"a_prev {a.shape[0]}")
         z = self.behavior_token.expand(v.shape[0], -1)
-        if fused:
+        if engine != "mambapy":
             with torch.no_grad():
-                z, hs, ins = self._fused_engine().step(v, a, z, state.h, state.inputs)
+                z, hs, ins = self._engine(engine).step(v, a, z, state.h, state.inputs)
         else:
             hs, ins = [], []
             for l, blk in enumerate(self.blocks):
@@ -403,12 +420,35 @@ class VBE(nn.Module):
         z = self.out_norm(z)
         return z, PhaseState(hs, ins, state.t + 1, z)
 
+    def _apply(self, fn, *args, **kwargs):
+        # .to() / .float() / .cuda() may swap parameter storage: rebuild the step engines
+        self._fused, self._step_params = None, None
+        return super()._apply(fn, *args, **kwargs)
+
     def _fused_engine(self) -> "_FusedStep":
-        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        # The key is every parameter's in-place version counter (optimiser steps and
+        # load_state_dict bump it), read from a cached parameter list: walking the module tree
+        # each env step would cost ~0.5 ms at the paper's size.
+        if self._step_params is None:
+            self._step_params = list(self.parameters())
+        key = tuple(p._version for p in self._step_params)
         if self._fused is None or self._fused_key != key:
             self._fused = _FusedStep(self)
             self._fused_key = key
+            self._native = {}
         return self._fused
+
+    def _engine(self, engine: str):
+        """The step engine (rebuilt from the current parameters whenever one has changed)."""
+        fused = self._fused_engine()
+        if engine == "fused":
+            return fused
+        weights = "int8" if engine == "native-int8" else "fp32"
+        if weights not in self._native:
+            from .phase_kernel import NativePhaseStep
+
+            self._native[weights] = NativePhaseStep(fused, weights)
+        return self._native[weights]
 
 
 class _FusedStep:

@@ -231,7 +231,8 @@ def test_env_checkers_pass(trained, flat):
     sb3_check_env(env)
     recorded = env.spec.additional_wrappers[-1]
     assert recorded.name == "PhasePriorWrapper"
-    assert recorded.kwargs == {"guidance": 1.0, "residual": True, "flat": flat, "K": None}
+    assert recorded.kwargs == {"guidance": 1.0, "residual": True, "flat": flat, "K": None,
+                               "phase_engine": "fused"}
     env.close()
     env.close()
 
@@ -305,3 +306,18 @@ def test_sb3_ppo_learns_a_residual_under_the_wrapper(trained, tmp_path, flat, po
         warnings.simplefilter("ignore")
         mean, _ = evaluate_policy(ppo, make_env(), n_eval_episodes=1, deterministic=True)
     assert np.isfinite(mean)
+
+
+def test_native_phase_engines_give_the_same_observations(trained):
+    model, _ = trained
+    actions = _actions(9, seed=4)
+    ref = _rollout(PhasePriorWrapper(gym.make(TASK), model, EMBED), actions, 5)[0]
+    for engine, tol in (("native", 1e-5), ("native-int8", 0.1)):
+        env = PhasePriorWrapper(gym.make(TASK), model, EMBED, phase_engine=engine)
+        assert env.spec.additional_wrappers[-1].kwargs["phase_engine"] == engine
+        got = _rollout(env, actions, 5)[0]
+        for x, y in zip(ref, got):
+            np.testing.assert_allclose(y["z_phase"], x["z_phase"], atol=tol, err_msg=engine)
+            np.testing.assert_allclose(y["prior_mean"], x["prior_mean"], atol=tol, err_msg=engine)
+    with pytest.raises(ValueError, match="phase_engine must be one of"):
+        PhasePriorWrapper(gym.make(TASK), model, EMBED, phase_engine="gpu")

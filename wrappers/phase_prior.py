@@ -81,8 +81,11 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         residual: execute ``clip(guidance * mu_t + a)`` instead of ``a``.
         flat: one flat Box observation instead of the Dict.
         K: prototypes pooled by eq. 6 (``None``: the model's ``config.K``; at most the bank's size).
+        phase_engine: how eq. 7 is computed each step, one of ``policies.vbe.PHASE_ENGINES``
+            (default ``"fused"``, exact; ``"native-int8"``, the fast one, runs in one C++ call with
+            int8 weights, see ``policies.phase_kernel``).
 
-    Only ``guidance``, ``residual``, ``flat`` and ``K`` are recorded for ``env.spec``: the model
+    Only ``guidance``, ``residual``, ``flat``, ``K`` and ``phase_engine`` are recorded for ``env.spec``: the model
     and embedder are live objects, so rebuilding from a spec needs them passed again.
 
     Example:
@@ -131,6 +134,7 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         residual: bool = False,
         flat: bool = False,
         K: int | None = None,
+        phase_engine: str = "fused",
     ) -> None:
         from policies.behavior_vla import BehaviorVLA, OnlinePrior
 
@@ -172,7 +176,8 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
             raise ValueError(f"the env's action space must be a Box of shape ({model.action_dim},) (the model's "
                              f"action_dim), got {inner_act}")
 
-        gym.utils.RecordConstructorArgs.__init__(self, guidance=guidance, residual=residual, flat=flat, K=K)
+        gym.utils.RecordConstructorArgs.__init__(self, guidance=guidance, residual=residual, flat=flat, K=K,
+                                                 phase_engine=phase_engine)
         gym.Wrapper.__init__(self, env)
 
         if embed is None:
@@ -185,7 +190,8 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         self.residual = residual
         self.flat = flat
         self.replan = int(model.replan)
-        self.online = OnlinePrior(model, embed, K=K)  # it checks the embeddings' shape
+        # it checks the embeddings' shape and the phase engine's name
+        self.online = OnlinePrior(model, embed, K=K, phase_engine=phase_engine)
 
         D, A = int(model.d), int(model.action_dim)
         f32 = np.float32
