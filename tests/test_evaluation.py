@@ -197,6 +197,12 @@ def test_rerun_resumes_every_unit(checkpointed, tmp_path, monkeypatch, capsys):
     assert res["checkpoint"]["resumed"] == N_UNITS and res["checkpoint"]["run"] == 0
     assert f"{N_UNITS} of {N_UNITS} units resumed" in capsys.readouterr().err
     _same_outputs(res, first)
+    # the unit time is what the units took when they ran, not the (near-zero) resumed run's
+    assert first["checkpoint"]["unit_seconds"] > 0
+    assert res["checkpoint"]["unit_seconds"] == pytest.approx(first["checkpoint"]["unit_seconds"])
+    assert (f"({N_UNITS} of {N_UNITS} units resumed from checkpoints; "
+            f"{first['checkpoint']['unit_seconds']:.0f} s of unit time") in format_markdown(res)
+    assert "resumed from checkpoints" not in format_markdown(first)
     saved = json.loads((tmp_path / "out" / "vlapro_table1.json").read_text())
     assert saved["summary"] == json.loads(json.dumps(first["summary"]))
 

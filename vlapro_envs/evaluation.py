@@ -554,6 +554,7 @@ class _Checkpoints:
         self.resumed: list[str] = []
         self.mismatched: list[str] = []
         self.unreadable: list[str] = []
+        self.unit_s = 0.0  # rollout seconds of every unit, resumed ones as recorded when they ran
 
     def path(self, unit: str) -> Path:
         assert self.folder is not None
@@ -592,11 +593,13 @@ class _Checkpoints:
                           RuntimeWarning, stacklevel=3)
             return None
         self.resumed.append(unit)
+        self.unit_s += float(d.get("wall_s") or 0.0)
         return got
 
     def save(self, unit: str, fingerprint: Mapping[str, Any], jobs: Sequence[Episode], wall_s: float) -> None:
         from memory.storage import atomic_write_text, dumps_json
 
+        self.unit_s += float(wall_s)
         if self.folder is None:
             return
         fp = _normalized(fingerprint)
@@ -608,7 +611,7 @@ class _Checkpoints:
     def info(self) -> dict[str, Any]:
         return {"dir": None if self.folder is None else str(self.folder), "fresh": self.fresh, "units": len(self.units),
                 "resumed": len(self.resumed), "run": len(self.units) - len(self.resumed),
-                "fingerprint_changed": list(self.mismatched), "unreadable": list(self.unreadable)}
+                "unit_seconds": self.unit_s, "fingerprint_changed": list(self.mismatched), "unreadable": list(self.unreadable)}
 
 
 def _unit_config(config: EvalConfig, learned: bool) -> dict[str, Any]:
@@ -909,8 +912,11 @@ def _run_line(result: Mapping[str, Any]) -> str:
     w = result.get("wall_s", {})
     build = f"build {w['build']:.0f} s, " if w.get("build") else ""
     notes = " ".join(result.get("notes", []))
-    return (f"Wall time {w.get('total', 0):.0f} s ({build}eval {w.get('eval', 0):.0f} s) with {result.get('workers')} "
-            f"rollout workers; max {result['config']['max_steps']} steps per episode; sources: "
+    ck = result.get("checkpoint") or {}
+    resumed = (f" ({ck['resumed']} of {ck['units']} units resumed from checkpoints; {ck['unit_seconds']:.0f} s of "
+               f"unit time in all, as each unit measured when it ran)" if ck.get("resumed") else "")
+    return (f"Wall time {w.get('total', 0):.0f} s ({build}eval {w.get('eval', 0):.0f} s){resumed} with "
+            f"{result.get('workers')} rollout workers; max {result['config']['max_steps']} steps per episode; sources: "
             + ", ".join(f"{t} <- {s}" for t, s in result.get("sources", {}).items()) + (f". {notes}" if notes else "."))
 
 
