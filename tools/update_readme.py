@@ -64,8 +64,8 @@ SECTIONS = {
     "demos_bench": lambda: body("demos_bench.md"),
     "behaviorvla": lambda: body("behaviorvla_ablation.md"),
     "phase_bench": lambda: body("phase_bench.md"),
-    "vlapro_full12": lambda: body("vlapro_table1_full12.md"),
-    "vlapro_quick6": lambda: body("vlapro_table1.md"),
+    "vlapro_full": lambda: body("vlapro_table1.md"),
+    "vlapro_quick6": lambda: body("vlapro_table1_quick6.md"),
     "vlapro_quick_extra": lambda: body("vlapro_table1_extra.md"),
 }
 
