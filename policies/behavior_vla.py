@@ -407,6 +407,10 @@ class OnlinePrior:
             raise TypeError(f"model must be a BehaviorVLA, got {type(model).__name__}")
         if phase_engine not in PHASE_ENGINES:
             raise ValueError(f"phase_engine must be one of {PHASE_ENGINES}, got {phase_engine!r}")
+        if phase_engine.startswith("native") and model.config.use_vbe:
+            from .phase_kernel import load_extension
+
+            load_extension()  # build (or load) it now: a missing compiler fails here, not mid-episode
         self.phase_engine = phase_engine
         if K is not None and (isinstance(K, bool) or not isinstance(K, int) or K < 1):
             raise BehaviorVLAConfigError("K", K, "must be an int >= 1")
