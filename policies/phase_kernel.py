@@ -1,7 +1,7 @@
 """BehaviorVLA eq. 7 in one native call per env step: the VBE's recurrent step as a C++ kernel.
 
 The fused eager step (:class:`policies.vbe._FusedStep`) spends most of its time in some 300
-PyTorch calls per env step and in reading 53 MB of fp32 weights at the paper's size (L=8, D=256,
+PyTorch calls per env step and in reading 55 MB of fp32 weights at the paper's size (L=8, D=256,
 three streams). :class:`NativePhaseStep` runs the same arithmetic -- the same folded weights,
 taken from ``_FusedStep`` -- as one call into ``csrc/phase_step.cpp``, compiled on first use with
 :func:`torch.utils.cpp_extension.load` (needs a C++ compiler and ninja; cached under
@@ -10,8 +10,8 @@ taken from ``_FusedStep`` -- as one call into ``csrc/phase_step.cpp``, compiled 
 ``weights="fp32"`` is exact to float rounding (tested against the whole-sequence forward).
 ``weights="int8"`` stores the large projections (Mamba in/out projections, eq. 4-5 attention) as
 int8 with one fp32 scale per output row, symmetric, weight-only -- activations, the SSM state and
-the small ``x_proj`` / ``dt_proj`` stay fp32 -- which cuts the weight traffic per step 4x (53 MB ->
-15 MB). Its deviation from fp32 is measured in ``benchmarks/bench_phase.py`` and bounded in the
+the small ``x_proj`` / ``dt_proj`` stay fp32 -- which cuts the weight traffic per step about 3x (55 MB
+-> 17 MB). Its deviation from fp32 is measured in ``benchmarks/bench_phase.py`` and bounded in the
 tests. Select an engine with ``VBE.step(..., engine="native")`` / ``"native-int8"``.
 """
 
@@ -38,7 +38,7 @@ class PhaseKernelUnavailable(RuntimeError):
 
 
 def load_extension(verbose: bool = False):
-    """Build (first call, ~30-60 s) or load the cached ``phase_step`` extension and return it."""
+    """Build (first call: about 35 s on an idle machine, 90 s under load) or load the cached ``phase_step`` extension and return it."""
     global _EXT, _EXT_ERROR
     with _LOCK:
         if _EXT is not None:

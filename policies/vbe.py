@@ -388,7 +388,7 @@ class VBE(nn.Module):
         stream (differentiable); ``"fused"`` batches the three streams of a layer in eager
         PyTorch; ``"native"`` runs all blocks in one C++ call (:mod:`policies.phase_kernel`,
         compiled on first use; same result to float rounding); ``"native-int8"`` does so with
-        int8 weight-only projections (4x less weight traffic; not exact, see that module).
+        int8 weight-only projections (about 3x less weight traffic; not exact, see that module).
         ``None`` means ``"fused"`` when autograd is off, else ``"mambapy"``; the older
         ``fused=True/False`` still selects ``"fused"`` / ``"mambapy"``. The non-mambapy engines
         run under ``torch.no_grad``.

@@ -107,9 +107,7 @@ inline float silu_f(float x) { return x / (1.0f + exp_f(-x)); }
 // torch.nn.functional.softplus (beta 1, threshold 20)
 inline float softplus_f(float x) { return x > 20.0f ? x : std::log1p(exp_f(x)); }
 
-// y[b, o] (+)= scale[o] * <w[o, :], x[b, :]> + bias[o], for b < B. w (O, I) row-major, fp32 or
-// int8 (converted to fp32 in registers); scale may be null (fp32 weights), bias may be null.
-// Four rows per pass share the loads of x.
+// <r[i0:I], x[i0:I]>: the part of a row past the last full 16-lane vector.
 template <typename W>
 inline float dot_tail(const W* r, const float* x, int64_t i0, int64_t I) {
   float s = 0.0f;
@@ -117,8 +115,7 @@ inline float dot_tail(const W* r, const float* x, int64_t i0, int64_t I) {
   return s;
 }
 
-// Four rows against every x[b]: the rows' loads (and int8 conversions) are shared by nothing, so
-// batched int8 calls convert each 4-row block to fp32 once (below) and come here with float rows.
+// Four rows against x[b0 .. b0 + nb): each load of x[b] serves all four rows.
 template <typename W>
 inline void gemv4(const W* r0, int64_t I, const float* x, int64_t ldx, int64_t B, float out[][4],
                   int64_t b0, int64_t nb) {
@@ -143,6 +140,9 @@ inline void gemv4(const W* r0, int64_t I, const float* x, int64_t ldx, int64_t B
   }
 }
 
+// y[b, o] (+)= scale[o] * <w[o, :], x[b, :]> + bias[o], for b < B. w (O, I) row-major, fp32 or
+// int8 (converted to fp32 in registers); scale may be null (fp32 weights), bias may be null. With
+// several envs, int8 rows are widened to fp32 once per 4-row block instead of once per env.
 template <typename W>
 void gemv(const W* w, const float* scale, const float* bias, const float* x, int64_t ldx, int64_t B,
           int64_t O, int64_t I, float* y, int64_t ldy, bool accumulate) {
@@ -153,9 +153,9 @@ void gemv(const W* w, const float* scale, const float* bias, const float* x, int
   };
   constexpr int64_t BB = 16;  // envs per pass
   float acc[BB][4];
-  std::vector<float> rows;
+  thread_local std::vector<float> rows;  // reused across calls: no allocation per projection
   const bool widen = !std::is_same<W, float>::value && B > 1;
-  if (widen) rows.resize(4 * I);
+  if (widen && rows.size() < static_cast<size_t>(4 * I)) rows.resize(4 * I);
   int64_t o = 0;
   for (; o + 4 <= O; o += 4) {
     const W* r0 = w + o * I;
