@@ -1,14 +1,14 @@
 """BehaviorVLA's evaluation on the suite: table-3 ablation, lambda and K sweeps, prototype map, PPO curves.
 
 For each training seed: record (or reuse) expert demonstrations of the 8 seen tasks of the
-pick-place / push family (:data:`vlapro_envs.behavior.BEHAVIOR_SEEN`), train stage 1 (the VBE,
+pick-place / push family (:data:`vlapro_envs.experiments.behavior.BEHAVIOR_SEEN`), train stage 1 (the VBE,
 eq. 13-16), build the prototype bank, and train the four rows of the paper's table 3 by eq. 17:
-the flow policy alone, +VBE, +PBD, and both (:data:`policies.behavior_vla.ABLATIONS`). Then:
+the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`). Then:
 
 1. **Ablation** (table 3): success of every configuration on 4 seen tasks (in distribution) and
    the family's 4 unseen tasks, ``--episodes`` fixed env seeds each (1000, 1001, ...), pooled
    over the training seeds, with two-level bootstrap 95 % CIs
-   (:func:`vlapro_envs.evaluation.bootstrap_ci`).
+   (:func:`vlapro_envs.experiments.evaluation.bootstrap_ci`).
 2. **Lambda sweep** (fig. 4): the full model at guidance strengths ``--lambdas``; the lambda
    with the best mean on the *seen* sweep tasks is then evaluated on every task (an extra
    table row, "behaviorvla (lambda=...)"): chosen without looking at unseen tasks.
@@ -16,7 +16,7 @@ the flow policy alone, +VBE, +PBD, and both (:data:`policies.behavior_vla.ABLATI
 4. **Prototype map** (fig. 7): a 2-D PCA of the bank's ``z_proto``, coloured by task.
    And an open-loop check of the prior (:func:`prior_fit`) along held-out expert demos.
 5. **PPO curves**: SB3 PPO from scratch on two unseen tasks, on the plain env and under
-   :class:`wrappers.PhasePriorWrapper` in residual mode (``clip(lambda mu_t + a)``), same seeds,
+   :class:`vlapro_envs.wrappers.PhasePriorWrapper` in residual mode (``clip(lambda mu_t + a)``), same seeds,
    step budget and hyperparameters (SB3 defaults but ``n_steps=512``, ``batch_size=64`` and an
    initial policy std of 0.37, ``--ppo-log-std-init``: with SB3's default std 1 the
    exploration noise swamps the prior's actions); episodes of ``--ppo-max-steps``; success
@@ -66,7 +66,7 @@ def _threads() -> None:
 
 def _embed() -> Any:
     if "embed" not in _CACHE:
-        from policies.base import InstructionEncoder
+        from vlapro_envs.policies.base import InstructionEncoder
 
         _CACHE["embed"] = InstructionEncoder()
     return _CACHE["embed"]
@@ -92,9 +92,9 @@ def _cached(path: Path, fingerprint: dict, fresh: bool) -> dict | None:
 def train_job(args: dict) -> dict:
     """Stage 1 + the four table-3 rows for one training seed; writes ``<run>/<config>/``."""
     _threads()
-    from policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
-    from policies.stage1 import Stage1Config
-    from vlapro_envs.behavior import build_behavior, load_training_demos
+    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
+    from vlapro_envs.policies.stage1 import Stage1Config
+    from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
 
     run = Path(args["run"])
     done = run / "build.json"
@@ -116,8 +116,8 @@ def train_job(args: dict) -> dict:
 def eval_job(args: dict) -> dict:
     """One cell: a model, a task, a lambda and a K over ``episodes`` env seeds."""
     _threads()
-    from policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
-    from vlapro_envs.behavior import rollout_success
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
+    from vlapro_envs.experiments.behavior import rollout_success
 
     path = Path(args["cell"])
     c = _cached(path, args["fingerprint"], args["fresh"])
@@ -154,14 +154,14 @@ def ppo_job(args: dict) -> dict:
     spec = get_task(args["task"])
     model = None
     if args["prior"]:
-        from policies.behavior_vla import load_behavior_vla
+        from vlapro_envs.policies.behavior_vla import load_behavior_vla
 
         model = load_behavior_vla(args["model"])
 
     def make(max_steps: int) -> Any:
         env = gym.make(spec.env_id, max_episode_steps=max_steps)
         if model is not None:
-            from wrappers import PhasePriorWrapper
+            from vlapro_envs.wrappers import PhasePriorWrapper
 
             env = PhasePriorWrapper(env, model, _embed(), guidance=args["guidance"], residual=True, flat=True)
         return env
@@ -209,8 +209,8 @@ def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, dem
     phase step (each ``replan`` steps, the online path of eq. 6-10 fed the expert's own states and
     actions) the prior mean's squared error against the expert's next ``H`` actions, next to that of
     the demo's mean action; and how often the top-1 retrieved prototype is the task's own."""
-    from policies.behavior_vla import OnlinePrior, load_behavior_vla
-    from vlapro_envs.demos import dataset_path, load_demos, record_demos
+    from vlapro_envs.policies.behavior_vla import OnlinePrior, load_behavior_vla
+    from vlapro_envs.experiments.demos import dataset_path, load_demos, record_demos
 
     root = out / "heldout_demos"
     for t in tasks:
@@ -280,7 +280,7 @@ def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: 
 
 
 def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
-    from vlapro_envs.behavior import BEHAVIOR_SEEN
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN
 
     return {"run": str(out / f"seed_{s}"), "seed": s, "tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root),
             "demos": a.demos, "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh}
@@ -288,7 +288,7 @@ def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
 
 def _rate_table(cells: list[dict], results: list[dict], by: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
     """{row value: {task: {successes, trials, seeds}, "mean", "ci"}} pooled over training seeds."""
-    from vlapro_envs.evaluation import bootstrap_ci
+    from vlapro_envs.experiments.evaluation import bootstrap_ci
 
     rows: dict[Any, dict] = {}
     for j, r in zip(cells, results):
@@ -350,7 +350,7 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
         fig.tight_layout()
         files.append(_save(fig, out_dir / f"behaviorvla_{name}.png"))
     if bank_path is not None:
-        from memory.prototypes import PrototypeBank
+        from vlapro_envs.memory.prototypes import PrototypeBank
 
         bank = PrototypeBank.load(bank_path)
         z = bank.prototypes.numpy()
@@ -472,8 +472,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
-    from policies.behavior_vla import ABLATIONS
-    from vlapro_envs.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
+    from vlapro_envs.policies.behavior_vla import ABLATIONS
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
 
     t_start = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos)  # record once, in this process

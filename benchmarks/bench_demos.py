@@ -1,11 +1,11 @@
-"""Demonstration recording speed and dataset size: ``vlapro_envs.demos`` vs a bare expert rollout.
+"""Demonstration recording speed and dataset size: ``vlapro_envs.experiments.demos`` vs a bare expert rollout.
 
 For each (task, observation mode) it runs, side by side in one process and on the same seeds:
 
 * ``rollout``: the scripted expert in the env, nothing stored (same stopping rule: 10 steps
   after the first success);
-* ``record``: :func:`vlapro_envs.demos.record_demos` into a temporary root (staging files,
-  Minari HDF5 build, atomic rename), then :func:`vlapro_envs.demos.load_demos` of it.
+* ``record``: :func:`vlapro_envs.experiments.demos.record_demos` into a temporary root (staging files,
+  Minari HDF5 build, atomic rename), then :func:`vlapro_envs.experiments.demos.load_demos` of it.
 
 and reports episodes/s and env steps/s of both, the recording overhead (record / rollout
 time), the load speed, and the dataset's size on disk per episode and per step. Modes:
@@ -48,7 +48,7 @@ def _rollout(task: str, seeds: list[int], pixels: bool) -> tuple[float, int]:
     import gymnasium as gym
 
     import vlapro_envs
-    from vlapro_envs.demos import POST_SUCCESS_STEPS
+    from vlapro_envs.experiments.demos import POST_SUCCESS_STEPS
     from vlapro_envs.experts import make_expert
 
     kwargs = {"obs_mode": "state+pixels"} if pixels else {}
@@ -72,7 +72,7 @@ def _rollout(task: str, seeds: list[int], pixels: bool) -> tuple[float, int]:
 
 
 def _measure(task: str, mode: str, n: int) -> dict[str, Any]:
-    from vlapro_envs.demos import load_demos, record_demos
+    from vlapro_envs.experiments.demos import load_demos, record_demos
 
     opts = MODES[mode]
     with tempfile.TemporaryDirectory(prefix="bench_demos_") as root:

@@ -28,10 +28,10 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from memory import FunctionEmbedder, LoRAAdapter, MiniLMEmbedder, ProceduralMemoryBank, ProceduralState, attach  # noqa: E402
-from memory.embedders import schema_texts  # noqa: E402
-from memory.schema import SCHEMA  # noqa: E402
-from memory.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
+from vlapro_envs.memory import FunctionEmbedder, LoRAAdapter, MiniLMEmbedder, ProceduralMemoryBank, ProceduralState, attach  # noqa: E402
+from vlapro_envs.memory.embedders import schema_texts  # noqa: E402
+from vlapro_envs.memory.schema import SCHEMA  # noqa: E402
+from vlapro_envs.memory.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
 
 torch.set_num_threads(1)
 RESULTS = ROOT / "benchmarks" / "results"

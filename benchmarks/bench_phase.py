@@ -6,7 +6,7 @@ Measures, on one core (``torch.set_num_threads(1)``), batch 1, under ``torch.no_
    (paper size), which must not grow with t (the state is O(1)).
 2. Paper size (L=8, D=256, three streams): our fused step (all three streams of a layer batched,
    plus eq. 4-5 attention), our unfused step (mambapy's ``ResidualBlock.step`` per stream), the
-   native engines (:mod:`policies.phase_kernel`: the whole step as one C++ call, fp32 or int8
+   native engines (:mod:`vlapro_envs.policies.phase_kernel`: the whole step as one C++ call, fp32 or int8
    weight-only) with their accuracy against the whole-sequence forward, and
    the baseline -- mambapy's own ``Mamba(MambaConfig(d_model=256, n_layers=8)).step`` called once
    per stream (three calls, no attention) -- timed side by side in the same run, interleaved;
@@ -49,8 +49,8 @@ def main(argv=None) -> dict:
     import torch
     from mambapy.mamba import Mamba, MambaConfig
 
-    from policies.phase_kernel import load_extension
-    from policies.vbe import VBE, VBEConfig
+    from vlapro_envs.policies.phase_kernel import load_extension
+    from vlapro_envs.policies.vbe import VBE, VBEConfig
 
     torch.set_num_threads(args.threads)
     n = 20 if args.quick else 60

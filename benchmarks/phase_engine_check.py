@@ -2,9 +2,9 @@
 
 For each trained full model (``<root>/seed_<s>/behaviorvla``, as built by
 ``benchmarks/behaviorvla_eval.py``), each task of that script's table 3 (4 seen, 4 unseen) and
-each env seed, the same episode is run twice through :class:`policies.behavior_vla.BehaviorVLAPolicy`
+each env seed, the same episode is run twice through :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy`
 (lambda 1, K 5): once with the exact eager ``phase_engine="fused"`` and once with
-``"native-int8"`` (:mod:`policies.phase_kernel`). Reports success per engine, the fraction of
+``"native-int8"`` (:mod:`vlapro_envs.policies.phase_kernel`). Reports success per engine, the fraction of
 episodes whose outcome agrees, and the wall time per episode. Writes
 ``benchmarks/results/phase_engine_check.{json,md}`` atomically.
 
@@ -35,8 +35,8 @@ def main(argv=None) -> dict:
     import torch
     from tqdm import tqdm
 
-    from policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
-    from vlapro_envs.behavior import BEHAVIOR_UNSEEN, rollout_success
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
+    from vlapro_envs.experiments.behavior import BEHAVIOR_UNSEEN, rollout_success
 
     torch.set_num_threads(1)
     seeds = [int(s) for s in a.seeds.split(",")]

@@ -1,6 +1,6 @@
 """VLA-Pro's procedural memory bank ``M = {(D_i, dtheta_i)}``: states, adapters, retrieval, storage.
 
-On disk a bank is one directory (saved atomically, see :mod:`memory.storage`)::
+On disk a bank is one directory (saved atomically, see :mod:`vlapro_envs.memory.storage`)::
 
     bank.json                  format and schema versions, embedder id, retrieval config,
                                entries (task, D_i, adapter path, sha256 of its files),
@@ -81,14 +81,14 @@ class ProceduralMemoryBank:
     takes the top k and turns their scores into fusion weights with a softmax (eq. 6).
 
     Args:
-        embedder: field-text embedder (:class:`~memory.embedders.Embedder`); default
-            :class:`~memory.embedders.MiniLMEmbedder`, loaded on first use. Every allowed field
+        embedder: field-text embedder (:class:`~vlapro_envs.memory.embedders.Embedder`); default
+            :class:`~vlapro_envs.memory.embedders.MiniLMEmbedder`, loaded on first use. Every allowed field
             value is embedded once, on first use, and cached in the bank.
-        config: :class:`~memory.retrieval.RetrievalConfig` (paper defaults).
+        config: :class:`~vlapro_envs.memory.retrieval.RetrievalConfig` (paper defaults).
 
     Example:
         >>> import torch
-        >>> from memory.embedders import ExactMatchEmbedder
+        >>> from vlapro_envs.memory.embedders import ExactMatchEmbedder
         >>> bank = ProceduralMemoryBank(ExactMatchEmbedder())
         >>> lora = {"0.lora_A.weight": torch.zeros(1, 3), "0.lora_B.weight": torch.zeros(2, 1)}
         >>> s = lambda a, o: ProceduralState("", a, o, "vertical", "center")
@@ -142,7 +142,7 @@ class ProceduralMemoryBank:
         return self._adapters[self._row(task)]
 
     def adapters(self) -> dict[str, LoRAAdapter]:
-        """``{task: LoRAAdapter}`` in insertion order (what :func:`memory.attach` stacks)."""
+        """``{task: LoRAAdapter}`` in insertion order (what :func:`vlapro_envs.memory.attach` stacks)."""
         return dict(zip(self._tasks, self._adapters))
 
     def _row(self, task: str) -> int:
@@ -217,7 +217,7 @@ class ProceduralMemoryBank:
         ``config`` (default: the bank's own) gives the weights, ``k``, temperature and floor for
         this call only, so several callers with different settings can share one bank.
         ``k`` defaults to ``config.k`` (capped at the bank size); an explicit ``k`` larger than
-        the bank raises :class:`~memory.errors.RetrievalError`. ``method``: ``"exact"``,
+        the bank raises :class:`~vlapro_envs.memory.errors.RetrievalError`. ``method``: ``"exact"``,
         ``"index"`` or ``"auto"`` (index from ``config.index_min_states`` states). Returns ``[]``
         when ``config.min_score`` rejects every candidate (the caller runs the base model).
         """

@@ -6,6 +6,8 @@ short list, what would have been accepted.
 
 from __future__ import annotations
 
+from vlapro_envs.errors import VLAProError
+
 __all__ = [
     "MemoryBankError",
     "BankFormatError",
@@ -21,7 +23,7 @@ __all__ = [
 ]
 
 
-class MemoryBankError(ValueError):
+class MemoryBankError(VLAProError, ValueError):
     """Base class of every error raised by :mod:`memory` (other than the schema's own)."""
 
 

@@ -260,7 +260,7 @@ class FusedLoRAHandle:
 def attach(module: nn.Module, bank: Any, *, mode: str = "factored") -> FusedLoRAHandle:
     """Attach every adapter of ``bank`` (a ``ProceduralMemoryBank`` or ``{task: adapter}``) to ``module``.
 
-    The adapters are checked against the module first (:class:`~memory.errors.AdapterShapeError`).
+    The adapters are checked against the module first (:class:`~vlapro_envs.memory.errors.AdapterShapeError`).
     The handle snapshots the bank: re-attach after adding tasks.
     """
     return FusedLoRAHandle(module, _adapters_of(bank), mode=mode)

@@ -1,6 +1,6 @@
 """BehaviorVLA's prototype bank: (key, prototype, task) rows, top-K softmax pooling (BehaviorVLA eq. 6).
 
-Stored as one directory (atomic, see :mod:`memory.storage`): ``prototypes.safetensors`` with
+Stored as one directory (atomic, see :mod:`vlapro_envs.memory.storage`): ``prototypes.safetensors`` with
 ``keys`` (n, d_k) and ``prototypes`` (n, d_p), and ``prototypes.json`` with the format version,
 the task of each row, the config and the sha256 of the tensor file. No pickle.
 """
@@ -38,7 +38,7 @@ class PrototypeConfig:
         >>> PrototypeConfig(kappa=0)
         Traceback (most recent call last):
         ...
-        memory.errors.RetrievalError: kappa must be a finite number > 0, got 0
+        vlapro_envs.memory.errors.RetrievalError: kappa must be a finite number > 0, got 0
     """
 
     K: int = 5
@@ -139,7 +139,7 @@ class PrototypeBank:
         """Pool the top-K prototypes for ``query`` (d_k,) or (B, d_k) (BehaviorVLA eq. 6).
 
         ``K`` defaults to ``config.K`` capped at the bank size; an explicit ``K`` larger than the
-        bank raises :class:`~memory.errors.RetrievalError`. The result is on the query's device.
+        bank raises :class:`~vlapro_envs.memory.errors.RetrievalError`. The result is on the query's device.
         """
         if not len(self):
             raise EmptyBankError("the prototype bank is empty; add prototypes before retrieving")

@@ -79,7 +79,7 @@ class RetrievalConfig:
         >>> RetrievalConfig(k=0)
         Traceback (most recent call last):
         ...
-        memory.errors.RetrievalError: k must be an int >= 1, got 0
+        vlapro_envs.memory.errors.RetrievalError: k must be an int >= 1, got 0
     """
 
     k: int = 2

@@ -26,6 +26,7 @@ import re
 from dataclasses import asdict, dataclass
 from types import MappingProxyType
 from typing import Any, Mapping
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "FIELDS",
@@ -96,7 +97,7 @@ SCHEMA: Mapping[str, tuple[str, ...]] = MappingProxyType(
 """The allowed values of every scored field: the paper's first, then the extension."""
 
 
-class ProceduralStateError(ValueError):
+class ProceduralStateError(VLAProError, ValueError):
     """A procedural state (or a VLM's answer meant to be one) breaks the schema."""
 
 

@@ -1,14 +1,14 @@
 """Torch policies and the data they train on; importing the package loads numpy only.
 
-:mod:`policies.data`: fixed-length training windows (action chunks) read from Minari
-demonstration datasets (``minari`` and ``torch`` load on first use). :mod:`policies.base`: the
+:mod:`vlapro_envs.policies.data`: fixed-length training windows (action chunks) read from Minari
+demonstration datasets (``minari`` and ``torch`` load on first use). :mod:`vlapro_envs.policies.base`: the
 base policy (state + instruction embedding -> action chunk), its checkpoints and runner;
-:mod:`policies.train`: VLA-Pro Algorithm 1's training loops (backbone, base LoRA, task LoRAs);
-:mod:`policies.extractors`: the procedural state extractors of VLA-Pro eq. 3 (oracle, VLM, learned);
-:mod:`policies.vbe`: BehaviorVLA's Visuomotor Behavior Encoder (eq. 2-5) and online phase state (eq. 7);
-:mod:`policies.behavior_data` / :mod:`policies.stage1`: its training sequences and stage-1 losses
-(eq. 13-16); :mod:`policies.pbd`: the phase-conditioned prior (eq. 8-10, 20); :mod:`policies.flow`:
-the guided flow-matching policy (eq. 11-12, 18-19); :mod:`policies.behavior_vla`: the assembled
+:mod:`vlapro_envs.policies.train`: VLA-Pro Algorithm 1's training loops (backbone, base LoRA, task LoRAs);
+:mod:`vlapro_envs.policies.extractors`: the procedural state extractors of VLA-Pro eq. 3 (oracle, VLM, learned);
+:mod:`vlapro_envs.policies.vbe`: BehaviorVLA's Visuomotor Behavior Encoder (eq. 2-5) and online phase state (eq. 7);
+:mod:`vlapro_envs.policies.behavior_data` / :mod:`vlapro_envs.policies.stage1`: its training sequences and stage-1 losses
+(eq. 13-16); :mod:`vlapro_envs.policies.pbd`: the phase-conditioned prior (eq. 8-10, 20); :mod:`vlapro_envs.policies.flow`:
+the guided flow-matching policy (eq. 11-12, 18-19); :mod:`vlapro_envs.policies.behavior_vla`: the assembled
 model, stage 2 (eq. 17), the online prior and the run-time policy.
 Their names are exported lazily (PEP 562), so ``import policies`` does not import torch.
 """

@@ -1,8 +1,8 @@
 """The base policy: state (+ optional pixels) and an instruction embedding -> an action chunk.
 
 A stand-in, scaled to a laptop, for the VLA that VLA-Pro adapts (VLA-Pro sec. 3, Algorithm 1):
-a network whose body is plain ``nn.Linear`` layers, so :func:`memory.make_lora` (every
-``nn.Linear`` by default) and :func:`memory.attach` adapt all of it.
+a network whose body is plain ``nn.Linear`` layers, so :func:`vlapro_envs.memory.make_lora` (every
+``nn.Linear`` by default) and :func:`vlapro_envs.memory.attach` adapt all of it.
 
 Inputs:
 
@@ -42,6 +42,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "PolicyConfig",
@@ -63,7 +64,7 @@ QUATERNION_SLOTS = (7, 8, 9, 10, 25, 26, 27, 28)
 """Object-1 quaternion in the current (7:11) and previous (25:29) frame of Meta-World's state."""
 
 
-class PolicyConfigError(ValueError):
+class PolicyConfigError(VLAProError, ValueError):
     """A policy configuration, checkpoint or input that cannot be used (the message says why)."""
 
 
@@ -264,7 +265,7 @@ def save_policy(policy: BasePolicy, path: str | Path, extra: Mapping[str, Any] |
     """Write ``config.json`` and ``model.safetensors`` to directory ``path`` atomically (no pickle)."""
     from safetensors.torch import save
 
-    from memory.storage import atomic_directory, dumps_json
+    from vlapro_envs.memory.storage import atomic_directory, dumps_json
 
     if not isinstance(policy, BasePolicy):
         raise PolicyConfigError(f"save_policy takes a BasePolicy, got {type(policy).__name__}")
@@ -312,13 +313,13 @@ def load_policy(path: str | Path) -> BasePolicy:
 class InstructionEncoder:
     """Instruction text -> unit embedding (float32 tensor), cached per text.
 
-    ``embedder``: any :class:`memory.Embedder` (default :class:`memory.MiniLMEmbedder`, the real
+    ``embedder``: any :class:`vlapro_envs.memory.Embedder` (default :class:`vlapro_envs.memory.MiniLMEmbedder`, the real
     all-MiniLM-L6-v2, loaded offline on first use).
     """
 
     def __init__(self, embedder: Any = None) -> None:
         if embedder is None:
-            from memory.embedders import MiniLMEmbedder
+            from vlapro_envs.memory.embedders import MiniLMEmbedder
 
             embedder = MiniLMEmbedder()
         self.embedder = embedder
@@ -329,7 +330,7 @@ class InstructionEncoder:
         return str(getattr(self.embedder, "id", type(self.embedder).__name__))
 
     def __call__(self, texts: Sequence[str]) -> torch.Tensor:
-        from memory.embedders import embed_texts
+        from vlapro_envs.memory.embedders import embed_texts
 
         if isinstance(texts, str):
             raise PolicyConfigError("InstructionEncoder takes a list of instructions, got one str; wrap it in a list")

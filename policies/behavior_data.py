@@ -1,13 +1,13 @@
 """BehaviorVLA's training sequences: frame skip, per-task normalisation, padded batches with masks.
 
-BehaviorVLA appendix B.1.1, on the suite's demonstrations (:func:`vlapro_envs.demos.load_demos`
+BehaviorVLA appendix B.1.1, on the suite's demonstrations (:func:`vlapro_envs.experiments.demos.load_demos`
 episodes, or any mapping with ``observations`` (T+1, obs_dim), ``actions`` (T, A), ``task`` and
 ``instruction``):
 
 * **Task-specific normalisation**: per task, mean and std of the states and actions
   (:class:`NormStats`, std floored: the 39-dim Meta-World state has all-zero slots). A task with no
   statistics (an unseen task) is normalised with the statistics of the task its retrieved
-  prototype came from (see :mod:`policies.behavior_vla`); the pooled statistics of every episode
+  prototype came from (see :mod:`vlapro_envs.policies.behavior_vla`); the pooled statistics of every episode
   are kept too (:attr:`BehaviorSequences.pooled`), for inputs that must not depend on the task
   (the retrieval query of eq. 6).
 * **Frame skip** ``k`` (paper: 4): a sequence keeps frames ``o, o + k, o + 2k, ...`` of one
@@ -43,13 +43,14 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from vlapro_envs.errors import VLAProError
 
 __all__ = ["NormStats", "BehaviorSequences", "BehaviorDataError", "STD_FLOOR"]
 
 STD_FLOOR = 1e-2
 
 
-class BehaviorDataError(ValueError):
+class BehaviorDataError(VLAProError, ValueError):
     """Demonstrations or arguments that cannot make BehaviorVLA sequences (the message says why)."""
 
 

@@ -1,8 +1,8 @@
 """BehaviorVLA assembled: prototype bank, online phase prior, stage-2 training and the run-time policy.
 
-BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`policies.vbe` (eq. 2-5, 7),
-:mod:`policies.stage1` (eq. 13-16 and the query of eq. 6), :class:`memory.PrototypeBank`
-(eq. 6), :mod:`policies.pbd` (eq. 8-10, 20) and :mod:`policies.flow` (eq. 11-12, 18-19).
+BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`vlapro_envs.policies.vbe` (eq. 2-5, 7),
+:mod:`vlapro_envs.policies.stage1` (eq. 13-16 and the query of eq. 6), :class:`vlapro_envs.memory.PrototypeBank`
+(eq. 6), :mod:`vlapro_envs.policies.pbd` (eq. 8-10, 20) and :mod:`vlapro_envs.policies.flow` (eq. 11-12, 18-19).
 
 * :func:`build_prototype_bank`: one row per demonstration, key ``q = MLP(Phi(O_0, L))``,
   prototype ``z_proto`` (mean behavior token of the frame-skipped, task-normalised demo).
@@ -45,7 +45,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from memory.prototypes import PrototypeBank, PrototypeConfig, prototype_pooling
+from vlapro_envs.errors import ConfigError
+
+from vlapro_envs.memory.prototypes import PrototypeBank, PrototypeConfig, prototype_pooling
 
 from .behavior_data import BehaviorSequences, NormStats
 from .flow import FlowConfig, FlowPolicy
@@ -72,13 +74,12 @@ ABLATIONS = {"flow": (False, False), "flow+vbe": (True, False), "flow+pbd": (Fal
 """Table 3's four rows: name -> (use_vbe, use_pbd)."""
 
 
-class BehaviorVLAConfigError(ValueError):
-    """A :class:`BehaviorVLAConfig` field has a bad value; ``field`` names it."""
+class BehaviorVLAConfigError(ConfigError):
+    """A :class:`BehaviorVLAConfig` field has a bad value (``field``, ``value``, ``why``)."""
 
     def __init__(self, field_name: str, value: Any, why: str) -> None:
+        super().__init__(f"BehaviorVLAConfig.{field_name}", value, why)
         self.field = field_name
-        self.value = value
-        super().__init__(f"BehaviorVLAConfig.{field_name}={value!r}: {why}")
 
 
 @dataclass(frozen=True)
@@ -396,8 +397,8 @@ class OnlinePrior:
     ``model.replan`` env steps) returns ``(z_phase, prior)``; ``prior`` is None without the PBD,
     ``z_phase`` is None without the VBE and the PBD. Attributes after ``begin``: ``z_proto``
     (B, D) or None, ``retrieved`` (per env, the bank rows' tasks, best first), ``weights`` (B, K).
-    ``phase_engine`` picks how eq. 7 is computed (:data:`policies.vbe.PHASE_ENGINES`; default
-    ``"fused"``, exact; ``"native-int8"`` is the fast one, see :mod:`policies.phase_kernel`).
+    ``phase_engine`` picks how eq. 7 is computed (:data:`vlapro_envs.policies.vbe.PHASE_ENGINES`; default
+    ``"fused"``, exact; ``"native-int8"`` is the fast one, see :mod:`vlapro_envs.policies.phase_kernel`).
     """
 
     def __init__(self, model: BehaviorVLA, embed: Any, *, K: int | None = None, phase_engine: str = "fused") -> None:
@@ -558,7 +559,7 @@ def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
     """Write the model (and its stage-1 VBE and prototype bank) to directory ``path`` atomically."""
     from safetensors.torch import save
 
-    from memory.storage import atomic_directory, dumps_json
+    from vlapro_envs.memory.storage import atomic_directory, dumps_json
 
     # the frozen stage-1 model is not a submodule: its tensors are saved by save_stage1 below
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}

@@ -106,7 +106,7 @@ class DemoWindows:
         episodes: dicts or objects with ``observations`` (``(T+1, ...)`` array or a dict of such
             arrays), ``actions`` (``(T, action_dim)``), optionally ``stages`` (``(T+1,)``),
             ``task`` and ``instruction``: e.g. :func:`load_minari_episodes`'s output or
-            ``vlapro_envs.demos.load_demos``'s episodes. A ``MinariDataset``, a dataset id or
+            ``vlapro_envs.experiments.demos.load_demos``'s episodes. A ``MinariDataset``, a dataset id or
             path, or a list of those, is read with :func:`load_minari_episodes`.
         horizon: ``H``, actions per window (the action chunk).
         history: observations per window (default 1: only ``obs[t]``).

@@ -24,7 +24,8 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence, runtime
 
 import numpy as np
 
-from memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
+from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "ProceduralStateExtractor",
@@ -47,7 +48,7 @@ class ExtractionError(ProceduralStateError):
     """An extractor could not produce a valid procedural state (e.g. a VLM kept answering badly)."""
 
 
-class ExtractorFormatError(ValueError):
+class ExtractorFormatError(VLAProError, ValueError):
     """A saved :class:`LearnedExtractor` directory is missing, malformed, or does not fit."""
 
 
@@ -156,7 +157,7 @@ FIELD_CONSTRAINTS: Mapping[str, str] = {
     ),
 }
 """The "(constraints)" lines of the appendix A.1 prompt, which the paper leaves to the schema:
-this suite's meaning of each field (see :mod:`memory.schema`)."""
+this suite's meaning of each field (see :mod:`vlapro_envs.memory.schema`)."""
 
 _SYSTEM_PROMPT = """\
 Role: Embodied AI subtask target-point predictor with vision-language input.
@@ -182,8 +183,8 @@ Hard constraints:
 def build_prompt(instruction: str, history: Sequence[Any]) -> str:
     """The extraction prompt of VLA-Pro appendix A.1, filled from the schema, the instruction and ``H_<t``.
 
-    The system part is the paper's, with the JSON template's keys in :data:`~memory.schema.FIELDS`
-    order, each scored field's allowed values from :data:`~memory.schema.SCHEMA` and its
+    The system part is the paper's, with the JSON template's keys in :data:`~vlapro_envs.memory.schema.FIELDS`
+    order, each scored field's allowed values from :data:`~vlapro_envs.memory.schema.SCHEMA` and its
     constraint from :data:`FIELD_CONSTRAINTS`. Then the full instruction, and the history as
     one JSON object per line, oldest first (the paper also shows the earlier images; this prompt
     carries their states only, the current image goes with the call).
@@ -224,7 +225,7 @@ class VLMExtractor:
             (:meth:`ProceduralState.from_json`); values are never guessed or corrected.
         retries: how many times a rejected answer is asked again; each retry appends the
             rejection reason to the prompt. After the last, :class:`ExtractionError` (a
-            :class:`~memory.schema.ProceduralStateError`) names every rejection.
+            :class:`~vlapro_envs.memory.schema.ProceduralStateError`) names every rejection.
 
     A client for an OpenAI-compatible endpoint, for example (not part of this package)::
 
@@ -310,7 +311,7 @@ HISTORY_DIM = 2 * sum(_SIZES) + 1
 
 
 def state_codes(state: ProceduralState) -> tuple[int, int, int, int]:
-    """Index of each scored field's value in :data:`~memory.schema.SCHEMA`."""
+    """Index of each scored field's value in :data:`~vlapro_envs.memory.schema.SCHEMA`."""
     return tuple(SCHEMA[f].index(getattr(state, f)) for f in SCORED_FIELDS)  # type: ignore[return-value]
 
 
@@ -318,7 +319,7 @@ def history_features(history: Sequence[ProceduralState]) -> np.ndarray:
     """The learned extractor's view of ``H_<t``: a bag and the last state, per field, one-hot.
 
     ``[multi-hot of every value in the history | one-hot of the last state | history empty]``,
-    each field's block in :data:`~memory.schema.SCHEMA` order; :data:`HISTORY_DIM` floats.
+    each field's block in :data:`~vlapro_envs.memory.schema.SCHEMA` order; :data:`HISTORY_DIM` floats.
     """
     out = np.zeros(HISTORY_DIM, dtype=np.float32)
     if not history:
@@ -362,7 +363,7 @@ def _episode_parts(ep: Any, i: int, task_states: Mapping[str, Sequence[Any]] | N
         if stages is None or d is None:
             raise ValueError(
                 f"episode {i} (task {task!r}) has no 'procedural_states'; give episodes that carry them "
-                f"(vlapro_envs.demos.load_demos) or pass task_states={{task: D_i}} to decode its 'stages'"
+                f"(vlapro_envs.experiments.demos.load_demos) or pass task_states={{task: D_i}} to decode its 'stages'"
             )
         d = [_as_state(s, f"task_states[{task!r}]") for s in d]
         stages = np.asarray(stages, dtype=np.int64)
@@ -408,9 +409,9 @@ class LearnedExtractor:
 
     Input: the state observation normalised by the training mean and std (the std floored at
     ``std_floor``, as constant slots need), the instruction's embedding (any
-    :class:`memory.Embedder`; :class:`memory.MiniLMEmbedder` in real use) and
+    :class:`vlapro_envs.memory.Embedder`; :class:`vlapro_envs.memory.MiniLMEmbedder` in real use) and
     :func:`history_features` of ``H_<t``. A two-layer GELU trunk feeds one softmax head per
-    scored field, over that field's values in :data:`~memory.schema.SCHEMA`; the prediction is
+    scored field, over that field's values in :data:`~vlapro_envs.memory.schema.SCHEMA`; the prediction is
     each head's argmax. ``subtask`` is the most frequent training subtask of the predicted four
     fields, or ``""`` for a combination never seen in training (it is for reading only).
 
@@ -436,7 +437,7 @@ class LearnedExtractor:
 
     # ------------------------------------------------------------------- features
     def _embed(self, texts: Sequence[str]) -> np.ndarray:
-        from memory.embedders import embed_texts
+        from vlapro_envs.memory.embedders import embed_texts
 
         new = [t for t in dict.fromkeys(texts) if t not in self._emb_cache]
         if new:
@@ -500,8 +501,8 @@ class LearnedExtractor:
     ) -> "LearnedExtractor":
         """Train on demonstrations; returns the extractor, its per-epoch mean losses in ``.losses``.
 
-        ``episodes``: :class:`vlapro_envs.demos.DemoEpisode` s (their ``procedural_states``), or
-        :func:`policies.data.load_minari_episodes` dicts with ``task_states={task: D_i}`` to
+        ``episodes``: :class:`vlapro_envs.experiments.demos.DemoEpisode` s (their ``procedural_states``), or
+        :func:`vlapro_envs.policies.data.load_minari_episodes` dicts with ``task_states={task: D_i}`` to
         decode their ``stages``. AdamW (``lr``, ``weight_decay``), linear warm-up over
         ``warmup_frac`` of the steps then cosine decay, summed cross-entropy of the four heads.
         Seeded: the same arguments give the same weights (on one machine and thread count).
@@ -557,7 +558,7 @@ class LearnedExtractor:
         prefix_table = np.stack(prefix_rows)
         run_idx, prefix_base, ep_start, steps = (np.asarray(a) for a in (run_idx, prefix_base, ep_start, steps))
 
-        from memory.embedders import embed_texts
+        from vlapro_envs.memory.embedders import embed_texts
 
         texts = list(dict.fromkeys(p[2] for p in parts))
         vecs = embed_texts(embedder, texts)
@@ -651,7 +652,7 @@ class LearnedExtractor:
         """Write ``extractor.json`` and ``model.safetensors`` into directory ``path`` atomically."""
         from safetensors.torch import save_file
 
-        from memory.storage import atomic_directory, dumps_json
+        from vlapro_envs.memory.storage import atomic_directory, dumps_json
 
         import torch
 

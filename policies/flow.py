@@ -4,7 +4,7 @@ BehaviorVLA sec. 3.3.2 (eq. 11-12) and its training objective, sec. 3.4.2 (eq. 1
 *Corrector* of the predictor-corrector pair: a velocity field ``v_theta`` over the action chunk,
 conditioned on the state and instruction ``Phi(O_t, L)`` and (optionally) the retrieved prototype
 ``z_hat_proto`` (eq. 12), whose noisy-action embedding is biased by the PBD's prior mean,
-``e~(a_s) = e(a_s) + lambda * Proj(mu_prior)`` (eq. 11; :mod:`policies.pbd` gives ``mu_prior``).
+``e~(a_s) = e(a_s) + lambda * Proj(mu_prior)`` (eq. 11; :mod:`vlapro_envs.policies.pbd` gives ``mu_prior``).
 
 Training (eq. 18-19): the optimal-transport path ``a_s = s*a_1 + (1-s)*a_0`` from the expert chunk
 ``a_0`` (s=0) to noise ``a_1 ~ N(0, I)`` (s=1), regression target ``u = a_1 - a_0``, and ``lambda``
@@ -35,11 +35,15 @@ Choices the paper leaves open (ours, documented):
 
 from __future__ import annotations
 
+from typing import Any
+
 import math
 from dataclasses import asdict, dataclass, fields
 
 import torch
 from torch import nn
+
+from vlapro_envs.errors import ConfigError
 
 from ._seeded import seeded_build
 
@@ -51,13 +55,12 @@ __all__ = [
 ]
 
 
-class FlowConfigError(ValueError):
-    """A :class:`FlowConfig` field has a bad value; ``field`` names it, ``value`` holds it."""
+class FlowConfigError(ConfigError):
+    """A :class:`FlowConfig` field has a bad value (``field``, ``value``, ``why``)."""
 
-    def __init__(self, field_name: str, value, why: str):
+    def __init__(self, field_name: str, value: Any, why: str) -> None:
+        super().__init__(f"FlowConfig.{field_name}", value, why)
         self.field = field_name
-        self.value = value
-        super().__init__(f"FlowConfig.{field_name}={value!r}: {why}")
 
 
 _POSITIVE_INTS = ("obs_dim", "instruction_dim", "action_dim", "horizon", "hidden", "n_layers",

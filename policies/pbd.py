@@ -5,7 +5,7 @@ the predictor-corrector pair: the retrieved prototype ``z_proto`` is unfolded in
 anchors ``M = G(z_proto) (+) P_pos`` (eq. 8); the online phase state ``z_phase`` queries them,
 ``c_t = Progress-Attn(Q=z_phase, K=M, V=M)`` (eq. 9); two heads map ``c_t`` to a diagonal
 Gaussian over the next action chunk, ``N(mu(c_t), diag(exp(sigma(c_t))))`` (eq. 10). Its mean is
-the ``mu_prior`` that :mod:`policies.flow` injects into the flow policy (eq. 11).
+the ``mu_prior`` that :mod:`vlapro_envs.policies.flow` injects into the flow policy (eq. 11).
 
 Choices the paper leaves open (ours, documented):
 
@@ -13,7 +13,7 @@ Choices the paper leaves open (ours, documented):
   ``G`` is an MLP ``D -> hidden -> H*D`` (GELU).
 - Progress-Attn is standard multi-head attention (:class:`torch.nn.MultiheadAttention`) with
   ``z_phase`` as a single query token over the ``H`` anchors; query and anchors are LayerNorm'ed
-  first (pre-norm, as in :mod:`policies.vbe`). ``c_t`` is the attention output itself, no residual
+  first (pre-norm, as in :mod:`vlapro_envs.policies.vbe`). ``c_t`` is the attention output itself, no residual
   (eq. 9 as written). The head-averaged attention weights (B, H) are returned on request.
 - ``sigma`` of eq. 10 is a *log-variance* (the covariance is ``diag(exp(sigma))``). It is
   squashed softly into ``[log_var_min, log_var_max]`` by a scaled ``tanh`` so that the NLL can
@@ -30,10 +30,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
+
+from vlapro_envs.errors import ConfigError
 
 from ._seeded import seeded_build
 
@@ -48,13 +50,12 @@ __all__ = [
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-class PBDConfigError(ValueError):
-    """A :class:`PBDConfig` field has a bad value; ``field`` names it, ``value`` holds it."""
+class PBDConfigError(ConfigError):
+    """A :class:`PBDConfig` field has a bad value (``field``, ``value``, ``why``)."""
 
-    def __init__(self, field_name: str, value, why: str):
+    def __init__(self, field_name: str, value: Any, why: str) -> None:
+        super().__init__(f"PBDConfig.{field_name}", value, why)
         self.field = field_name
-        self.value = value
-        super().__init__(f"PBDConfig.{field_name}={value!r}: {why}")
 
 
 @dataclass(frozen=True)

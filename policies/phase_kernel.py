@@ -1,6 +1,6 @@
 """BehaviorVLA eq. 7 in one native call per env step: the VBE's recurrent step as a C++ kernel.
 
-The fused eager step (:class:`policies.vbe._FusedStep`) spends most of its time in some 300
+The fused eager step (:class:`vlapro_envs.policies.vbe._FusedStep`) spends most of its time in some 300
 PyTorch calls per env step and in reading 55 MB of fp32 weights at the paper's size (L=8, D=256,
 three streams). :class:`NativePhaseStep` runs the same arithmetic -- the same folded weights,
 taken from ``_FusedStep`` -- as one call into ``csrc/phase_step.cpp``, compiled on first use with
@@ -23,6 +23,7 @@ import threading
 from pathlib import Path
 
 import torch
+from vlapro_envs.errors import VLAProError
 
 __all__ = ["NativePhaseStep", "PhaseKernelUnavailable", "load_extension", "WEIGHTS"]
 
@@ -33,7 +34,7 @@ _EXT = None
 _EXT_ERROR: str | None = None
 
 
-class PhaseKernelUnavailable(RuntimeError):
+class PhaseKernelUnavailable(VLAProError, RuntimeError):
     """The native phase step could not be built here (no C++ compiler or ninja); the message says why."""
 
 
@@ -93,7 +94,7 @@ def quantize_rows(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 class NativePhaseStep:
     """The eq. 2-5 part of :meth:`VBE.step` (all blocks) as one native call; same contract as ``_FusedStep.step``.
 
-    Built from a :class:`policies.vbe._FusedStep` (its folded weights, transposed to row-major
+    Built from a :class:`vlapro_envs.policies.vbe._FusedStep` (its folded weights, transposed to row-major
     ``(out, in)``); rebuilt by the VBE whenever a parameter changes.
     """
 

@@ -28,7 +28,7 @@ linear state embedding trained from scratch, not a pretrained CNN, so the CPU ru
 episodes per task so eq. 15 has positives; each sequence gets a random frame-skip offset.
 
 Vision stream: states by default; with ``VBEConfig(vision="pixels")`` the light CNN reads the
-demonstrations' frames (:class:`~policies.behavior_data.BehaviorSequences` with ``pixels=True``)
+demonstrations' frames (:class:`~vlapro_envs.policies.behavior_data.BehaviorSequences` with ``pixels=True``)
 and the EMA target is a copy of that CNN.
 
 Checkpoints (:func:`save_stage1` / :func:`load_stage1`): one directory, ``stage1.json`` (config,
@@ -48,6 +48,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from vlapro_envs.errors import ConfigError
 
 from .behavior_data import BehaviorSequences, NormStats
 from .vbe import VBE, VBEConfig
@@ -73,13 +75,12 @@ FORMAT = "behaviorvla-stage1/1"
 _META, _WEIGHTS = "stage1.json", "stage1.safetensors"
 
 
-class Stage1ConfigError(ValueError):
-    """A :class:`Stage1Config` field has a bad value; ``field`` names it."""
+class Stage1ConfigError(ConfigError):
+    """A :class:`Stage1Config` field has a bad value (``field``, ``value``, ``why``)."""
 
     def __init__(self, field_name: str, value: Any, why: str) -> None:
+        super().__init__(f"Stage1Config.{field_name}", value, why)
         self.field = field_name
-        self.value = value
-        super().__init__(f"Stage1Config.{field_name}={value!r}: {why}")
 
 
 @dataclass(frozen=True)
@@ -338,7 +339,7 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
     """Train the VBE (eq. 13-16) and the retrieval query on ``data``.
 
     ``embed``: callable ``list[str] -> (n, instruction_dim) tensor`` (e.g.
-    :class:`policies.base.InstructionEncoder`). Deterministic for a given ``config.seed``.
+    :class:`vlapro_envs.policies.base.InstructionEncoder`). Deterministic for a given ``config.seed``.
     """
     from tqdm.auto import tqdm
 
@@ -399,7 +400,7 @@ def save_stage1(result: Stage1Result, path: str | Path) -> Path:
     """Write ``stage1.json`` and ``stage1.safetensors`` to directory ``path`` atomically."""
     from safetensors.torch import save
 
-    from memory.storage import atomic_directory, dumps_json
+    from vlapro_envs.memory.storage import atomic_directory, dumps_json
 
     tensors = {k: v.detach().cpu().contiguous() for k, v in result.model.state_dict().items()}
     path = Path(path)

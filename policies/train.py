@@ -1,6 +1,6 @@
 """Training loops of VLA-Pro's Algorithm 1, scaled down: backbone, base LoRA, task LoRAs.
 
-* :func:`pretrain_backbone`: full training of :class:`~policies.base.BasePolicy` on the
+* :func:`pretrain_backbone`: full training of :class:`~vlapro_envs.policies.base.BasePolicy` on the
   **pretrain** split (the stand-in for the VLA's pretraining data; VLA-Pro starts from a
   pretrained checkpoint independent of the benchmark, sec. 4.2).
 * :func:`train_base_lora`: one LoRA ``dtheta_base`` on all seen tasks on top of the frozen
@@ -17,7 +17,7 @@ usual stable peak is 1e-3 (backbone) and a few times higher for LoRA factors (3e
 B starts at zero. Warm-up is the paper's 1,000 of 5,000 steps (20 %), as a fraction.
 
 Loss: mean squared error (or L1) over the action chunk, counting only the steps the
-:class:`~policies.data.DemoWindows` ``action_mask`` marks as inside the episode.
+:class:`~vlapro_envs.policies.data.DemoWindows` ``action_mask`` marks as inside the episode.
 
 Instructions: every window's instruction is drawn, per sample, from its task's paraphrase list
 (``instructions``; the env draws one paraphrase per episode, so the policy must accept them all),
@@ -41,11 +41,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from memory.lora import LoRAAdapter, make_lora, save_adapter
-from memory.storage import atomic_write_text, dumps_json
+from vlapro_envs.memory.lora import LoRAAdapter, make_lora, save_adapter
+from vlapro_envs.memory.storage import atomic_write_text, dumps_json
 
 from .base import BasePolicy, InstructionEncoder, PolicyConfig, PolicyConfigError, load_policy, save_policy
 from .data import DemoWindows
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "TrainConfig",
@@ -67,7 +68,7 @@ __all__ = [
 LOG_FILE = "train_log.json"
 
 
-class TrainingError(ValueError):
+class TrainingError(VLAProError, ValueError):
     """A training input or configuration that cannot be used (the message says what and what is allowed)."""
 
 
@@ -247,7 +248,7 @@ class WindowTensors:
     def __init__(self, windows: DemoWindows, encoder: InstructionEncoder,
                  instructions: Mapping[str, Sequence[str]] | None = None) -> None:
         if not isinstance(windows, DemoWindows):
-            raise TrainingError(f"windows must be a policies.DemoWindows, got {type(windows).__name__}")
+            raise TrainingError(f"windows must be a vlapro_envs.policies.DemoWindows, got {type(windows).__name__}")
         a = windows.arrays()
         obs = a["obs"]
         self.pixels = None
@@ -377,7 +378,7 @@ def pretrain_backbone(
     """Full training of the backbone on pretrain-split windows (VLA-Pro sec. 4.2: the pretrained VLA).
 
     The state normaliser is fitted on these windows and then stays fixed (a buffer LoRA never
-    touches). With ``out_dir`` the policy is saved there (:func:`~policies.base.save_policy`)
+    touches). With ``out_dir`` the policy is saved there (:func:`~vlapro_envs.policies.base.save_policy`)
     with ``train_log.json``. Returns the policy (eval mode) and the :class:`TrainResult`.
     """
     policy_config = PolicyConfig() if policy_config is None else policy_config
@@ -430,7 +431,7 @@ def train_base_lora(
 
     ``backbone`` is not modified (peft wraps a deep copy). Returns the ``PeftModel`` (the
     baseline policy of line 2) and the :class:`TrainResult`; with ``out_dir`` the adapter is
-    saved there in peft's format (:func:`memory.save_adapter`) with ``train_log.json``.
+    saved there in peft's format (:func:`vlapro_envs.memory.save_adapter`) with ``train_log.json``.
     """
     return _lora_stage("train_base_lora", backbone, windows, None, config, encoder, instructions, out_dir)
 
@@ -466,7 +467,7 @@ def _lora_modules(model: Any) -> dict[str, Any]:
 def init_from_base(model: Any, base: Any) -> None:
     """Set the task LoRA of ``model`` (a fresh peft model) to ``dtheta_base`` (VLA-Pro Algorithm 1, line 5).
 
-    ``base``: the base ``PeftModel``, a peft adapter folder or a :class:`memory.LoRAAdapter`.
+    ``base``: the base ``PeftModel``, a peft adapter folder or a :class:`vlapro_envs.memory.LoRAAdapter`.
     The task rank must be at least the base rank: the base factors fill the leading rows of A
     and columns of B (B rescaled by ``s_base / s_task``, so ``s_task B A`` equals the base
     delta exactly); the remaining B columns are zero, the remaining A rows keep peft's init.
@@ -504,7 +505,7 @@ def train_task_lora(
     """VLA-Pro Algorithm 1, line 5: fine-tune from ``dtheta_base`` on one seen task's demos -> ``dtheta_i``.
 
     ``windows`` must hold exactly one task. With ``out_dir`` the task LoRA is saved in peft's
-    format (:func:`memory.save_adapter`), with ``train_log.json``.
+    format (:func:`vlapro_envs.memory.save_adapter`), with ``train_log.json``.
     """
     if not isinstance(windows, DemoWindows) or len(windows.tasks) != 1:
         raise TrainingError(f"a task LoRA trains on one task's windows, got tasks {list(getattr(windows, 'tasks', []))}")

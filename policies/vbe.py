@@ -24,19 +24,21 @@ over the valid steps (sec. 3.2.2); ``z_phase`` = the behavior token at the last 
 :meth:`VBE.step` is eq. 7: ``z_phase_t, state = vbe.step(state, obs_t, a_prev)`` in O(1) per step
 through Mamba's recurrent step; under ``torch.no_grad`` it runs a fused path that batches the
 three streams of a layer (stacked weights, one ``bmm`` per projection), and ``engine="native"``
-/ ``"native-int8"`` run the same step as one C++ call (:mod:`policies.phase_kernel`).
+/ ``"native-int8"`` run the same step as one C++ call (:mod:`vlapro_envs.policies.phase_kernel`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from mambapy.mamba import MambaConfig, ResidualBlock
 from torch import nn
+
+from vlapro_envs.errors import ConfigError
 
 from ._seeded import seeded_build
 
@@ -59,13 +61,12 @@ STREAMS = ("vision", "action", "behavior")
 PHASE_ENGINES = ("mambapy", "fused", "native", "native-int8")
 
 
-class VBEConfigError(ValueError):
-    """A :class:`VBEConfig` field has a bad value; ``field`` names it."""
+class VBEConfigError(ConfigError):
+    """A :class:`VBEConfig` field has a bad value (``field``, ``value``, ``why``)."""
 
-    def __init__(self, field_name: str, value, why: str):
+    def __init__(self, field_name: str, value: Any, why: str) -> None:
+        super().__init__(f"VBEConfig.{field_name}", value, why)
         self.field = field_name
-        self.value = value
-        super().__init__(f"VBEConfig.{field_name}={value!r}: {why}")
 
 
 @dataclass(frozen=True)
@@ -386,7 +387,7 @@ class VBE(nn.Module):
 
         ``engine`` (one of :data:`PHASE_ENGINES`): ``"mambapy"`` calls mambapy's own ``step`` per
         stream (differentiable); ``"fused"`` batches the three streams of a layer in eager
-        PyTorch; ``"native"`` runs all blocks in one C++ call (:mod:`policies.phase_kernel`,
+        PyTorch; ``"native"`` runs all blocks in one C++ call (:mod:`vlapro_envs.policies.phase_kernel`,
         compiled on first use; same result to float rounding); ``"native-int8"`` does so with
         int8 weight-only projections (about 3x less weight traffic; not exact, see that module).
         ``None`` means ``"fused"`` when autograd is off, else ``"mambapy"``; the older

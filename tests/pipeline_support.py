@@ -6,10 +6,10 @@ import hashlib
 
 import numpy as np
 
-from memory.embedders import FunctionEmbedder
-from policies.base import PolicyConfig
-from policies.train import LoRATrainConfig, TrainConfig
-from vlapro_envs.pipeline import PipelineConfig
+from vlapro_envs.memory.embedders import FunctionEmbedder
+from vlapro_envs.policies.base import PolicyConfig
+from vlapro_envs.policies.train import LoRATrainConfig, TrainConfig
+from vlapro_envs.experiments.pipeline import PipelineConfig
 
 
 def _hash_vec(text: str) -> np.ndarray:

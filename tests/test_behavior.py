@@ -7,14 +7,14 @@ import pytest
 import torch
 
 from pipeline_support import HASH
-from policies.base import InstructionEncoder
-from policies.behavior_data import BehaviorDataError, BehaviorSequences, NormStats
-from policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, BehaviorVLAConfigError,
+from vlapro_envs.policies.base import InstructionEncoder
+from vlapro_envs.policies.behavior_data import BehaviorDataError, BehaviorSequences, NormStats
+from vlapro_envs.policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, BehaviorVLAConfigError,
                                    BehaviorVLAPolicy, OnlinePrior, build_prototype_bank, load_behavior_vla,
                                    save_behavior_vla, stage2_features, train_stage2)
-from policies.stage1 import (Stage1Config, Stage1ConfigError, ema_update, load_stage1, save_stage1,
+from vlapro_envs.policies.stage1 import (Stage1Config, Stage1ConfigError, ema_update, load_stage1, save_stage1,
                              supervised_contrastive_loss, temporal_infonce_loss, train_stage1)
-from policies.vbe import VBEConfig
+from vlapro_envs.policies.vbe import VBEConfig
 
 EMBED = InstructionEncoder(HASH)
 
@@ -322,12 +322,12 @@ def test_pixel_vbe_trains_and_its_online_steps_equal_the_offline_features():
 def test_docstring_examples_run():
     import doctest
 
-    import policies._seeded
-    import policies.behavior_data
-    import policies.flow
-    import policies.pbd
-    import policies.vbe
+    import vlapro_envs.policies._seeded
+    import vlapro_envs.policies.behavior_data
+    import vlapro_envs.policies.flow
+    import vlapro_envs.policies.pbd
+    import vlapro_envs.policies.vbe
 
-    for module in (policies._seeded, policies.behavior_data, policies.vbe, policies.pbd, policies.flow):
+    for module in (vlapro_envs.policies._seeded, vlapro_envs.policies.behavior_data, vlapro_envs.policies.vbe, vlapro_envs.policies.pbd, vlapro_envs.policies.flow):
         result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
         assert result.failed == 0 and result.attempted > 0, module.__name__

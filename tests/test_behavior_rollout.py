@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from pipeline_support import HASH
-from policies.base import InstructionEncoder
-from policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy, load_behavior_vla
-from policies.stage1 import Stage1Config
-from policies.vbe import VBEConfig
-from vlapro_envs.behavior import BehaviorBuildError, build_behavior, load_training_demos, rollout_success
+from vlapro_envs.policies.base import InstructionEncoder
+from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy, load_behavior_vla
+from vlapro_envs.policies.stage1 import Stage1Config
+from vlapro_envs.policies.vbe import VBEConfig
+from vlapro_envs.experiments.behavior import BehaviorBuildError, build_behavior, load_training_demos, rollout_success
 
 EMBED = InstructionEncoder(HASH)
 
@@ -82,7 +82,7 @@ def test_rollout_arguments_are_checked(built):
 
 
 def test_cli_trains_saves_and_evaluates(tmp_path, capsys):
-    from vlapro_envs.cli import main
+    from vlapro_envs.experiments.cli import main
 
     args = ["behavior", "--root", str(tmp_path), "--tasks", "reach", "--demos", "2", "--stage1-steps", "2",
             "--stage2-steps", "2"]
@@ -122,7 +122,7 @@ def test_pixel_vbe_runs_on_state_pixel_envs(pixel_model):
 def test_phase_prior_wrapper_reads_frames_for_a_pixel_vbe(pixel_model):
     import gymnasium as gym
 
-    from wrappers import PhasePriorWrapper
+    from vlapro_envs.wrappers import PhasePriorWrapper
 
     _, model = pixel_model
     with pytest.raises(ValueError, match="reads pixels"):

@@ -1,4 +1,4 @@
-"""Demonstration datasets (vlapro_envs.demos) and training windows (policies.data)."""
+"""Demonstration datasets (vlapro_envs.experiments.demos) and training windows (vlapro_envs.policies.data)."""
 
 import json
 import os
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import vlapro_envs
-from memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS
-from policies import DemoWindows, load_minari_episodes
-from vlapro_envs import demos
-from vlapro_envs.demos import (
+from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS
+from vlapro_envs.policies import DemoWindows, load_minari_episodes
+from vlapro_envs.experiments import demos
+from vlapro_envs.experiments.demos import (
     DatasetExistsError,
     ExpertFailureError,
     StagingMismatchError,
@@ -269,7 +269,7 @@ def test_pixels_round_trip_lossless(tmp_path):
 
 
 def test_cli(tmp_path, capsys):
-    from vlapro_envs.cli import main
+    from vlapro_envs.experiments.cli import main
 
     assert main(["demos", "--tasks", "reach", "--episodes", "1", "--root", str(tmp_path)]) == 0
     assert "vlapro/reach/expert-v0" in capsys.readouterr().out

@@ -1,4 +1,4 @@
-"""`vlapro eval` (vlapro_envs.evaluation): table structure from a tiny run, CIs, MRR, fixed seeds."""
+"""`vlapro eval` (vlapro_envs.experiments.evaluation): table structure from a tiny run, CIs, MRR, fixed seeds."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from memory.embedders import ExactMatchEmbedder
-from vlapro_envs.evaluation import (
+from vlapro_envs.memory.embedders import ExactMatchEmbedder
+from vlapro_envs.experiments.evaluation import (
     METHODS,
     EvalConfig,
     EvalError,
@@ -124,7 +124,7 @@ CKPT_CFG = dict(tasks=TASKS, methods=("base", "vlapro_oracle_k2", "vlapro_learne
 
 def _count_runs(monkeypatch):
     """Record the (task, methods) of every batch of rollouts actually run."""
-    from vlapro_envs import evaluation
+    from vlapro_envs.experiments import evaluation
 
     calls, real = [], evaluation._run_jobs
 

@@ -1,4 +1,4 @@
-"""Procedural state extractors (policies.extractors): oracle, VLM prompt and parsing, learned classifier."""
+"""Procedural state extractors (vlapro_envs.policies.extractors): oracle, VLM prompt and parsing, learned classifier."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ import pytest
 import torch
 
 import vlapro_envs
-from memory import FunctionEmbedder, ProceduralState, ProceduralStateError
-from memory.schema import FIELDS, SCHEMA, SCORED_FIELDS
-from policies import load_minari_episodes
-from policies.extractors import (
+from vlapro_envs.memory import FunctionEmbedder, ProceduralState, ProceduralStateError
+from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCORED_FIELDS
+from vlapro_envs.policies import load_minari_episodes
+from vlapro_envs.policies.extractors import (
     FIELD_CONSTRAINTS,
     ExtractionError,
     ExtractorFormatError,
@@ -28,7 +28,7 @@ from policies.extractors import (
     dedup_states,
     image_of,
 )
-from vlapro_envs.demos import dataset_id, load_demos, record_demos
+from vlapro_envs.experiments.demos import dataset_id, load_demos, record_demos
 
 torch.set_num_threads(1)
 
@@ -245,9 +245,9 @@ def test_learned_extractor_fit_is_seeded_and_reads_minari_episodes(demos):
 
 def test_learned_extractor_runs_under_the_memory_wrapper(learned):
     """Closed loop on a held-out seed: the learned query states mostly agree with the oracle's."""
-    from memory import ExactMatchEmbedder, ProceduralMemoryBank
+    from vlapro_envs.memory import ExactMatchEmbedder, ProceduralMemoryBank
     from vlapro_envs.experts import make_expert
-    from wrappers import ProceduralMemoryWrapper
+    from vlapro_envs.wrappers import ProceduralMemoryWrapper
 
     bank = ProceduralMemoryBank(ExactMatchEmbedder())
     lora = {"0.lora_A.weight": torch.zeros(1, 3), "0.lora_B.weight": torch.zeros(2, 1)}

@@ -19,7 +19,7 @@ from gymnasium.error import ResetNeeded
 from torch import nn
 
 import vlapro_envs
-from memory import (
+from vlapro_envs.memory import (
     AdapterShapeError,
     EmptyBankError,
     ExactMatchEmbedder,
@@ -33,9 +33,9 @@ from memory import (
     reference_merged_weights,
     save_adapter,
 )
-from memory.retrieval import fusion_weights
-from policies.extractors import OracleExtractor, dedup_states
-from wrappers import InstructionEmbeddingWrapper, ProceduralMemoryWrapper
+from vlapro_envs.memory.retrieval import fusion_weights
+from vlapro_envs.policies.extractors import OracleExtractor, dedup_states
+from vlapro_envs.wrappers import InstructionEmbeddingWrapper, ProceduralMemoryWrapper
 
 torch.set_num_threads(1)
 
@@ -255,7 +255,7 @@ def test_bad_arguments_raise_typed_errors(adapters):
         (dict(chunk_len=2.0), ValueError, "got 2.0"),
         (dict(temperature=0), RetrievalError, "temperature must be a finite number > 0, got 0"),
         (dict(min_score=float("nan")), RetrievalError, "min_score must be a finite number or None, got nan"),
-        (dict(bank={"reach": adapters["reach"]}), TypeError, "bank must be a memory.ProceduralMemoryBank, got dict"),
+        (dict(bank={"reach": adapters["reach"]}), TypeError, "bank must be a vlapro_envs.memory.ProceduralMemoryBank, got dict"),
         (dict(bank=ProceduralMemoryBank(ExactMatchEmbedder())), EmptyBankError, "no memories"),
         (dict(extractor=lambda o, i, h: z()), TypeError, "extractor must have reset"),
         (dict(module=nn.Sequential(nn.Linear(10, 4))), AdapterShapeError, "Linear\\(10, 4\\)"),
@@ -305,7 +305,7 @@ def test_spec_records_the_scalar_arguments(adapters):
     env = ProceduralMemoryWrapper(gym.make("VLAPro/reach-v0"), make_bank(adapters), OracleExtractor(), k=1,
                                   chunk_len=4, min_score=0.1)
     spec = env.spec.additional_wrappers[-1]
-    assert spec.entry_point == "wrappers.memory:ProceduralMemoryWrapper"
+    assert spec.entry_point == "vlapro_envs.wrappers.memory:ProceduralMemoryWrapper"
     assert spec.kwargs == {"k": 1, "chunk_len": 4, "temperature": 1.0, "min_score": 0.1}
     assert '"chunk_len": 4' in env.spec.to_json()
 
@@ -355,11 +355,11 @@ def test_instruction_embedding_wrapper():
 def test_docstring_examples_run():
     import doctest
 
-    import policies.extractors
-    import wrappers.instruction
-    import wrappers.memory
+    import vlapro_envs.policies.extractors
+    import vlapro_envs.wrappers.instruction
+    import vlapro_envs.wrappers.memory
 
-    for module in (wrappers.memory, wrappers.instruction, policies.extractors):
+    for module in (vlapro_envs.wrappers.memory, vlapro_envs.wrappers.instruction, vlapro_envs.policies.extractors):
         result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
         assert result.failed == 0 and result.attempted > 0, module.__name__
 
@@ -367,7 +367,7 @@ def test_docstring_examples_run():
 def test_import_wrappers_is_light():
     # the installed .pth hook registers the VLAPro ids (importing vlapro_envs' catalog) whenever
     # gymnasium is imported; switched off here, what is left is what `wrappers` itself imports
-    code = "import sys, wrappers; print(sorted(m for m in ('torch', 'peft', 'vlapro_envs', 'mujoco') if m in sys.modules))"
+    code = "import sys, vlapro_envs.wrappers; print(sorted(m for m in ('torch', 'peft', 'mujoco', 'vlapro_envs.experiments', 'vlapro_envs.env') if m in sys.modules))"
     env = {**os.environ, "VLAPRO_ENVS_NO_AUTOREGISTER": "1"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     assert out.stdout.strip() == "[]"

@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from policies.flow import FlowConfig, FlowConfigError, FlowPolicy, time_embedding
-from policies.pbd import (GaussianPrior, PBDConfig, PBDConfigError, PhaseBehaviorDecoder,
+from vlapro_envs.policies.flow import FlowConfig, FlowConfigError, FlowPolicy, time_embedding
+from vlapro_envs.policies.pbd import (GaussianPrior, PBDConfig, PBDConfigError, PhaseBehaviorDecoder,
                           prior_nll)
 
 

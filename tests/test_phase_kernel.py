@@ -1,4 +1,4 @@
-"""The native eq. 7 step (policies.phase_kernel, csrc/phase_step.cpp): exactness, int8 bound, contract."""
+"""The native eq. 7 step (vlapro_envs.policies.phase_kernel, csrc/phase_step.cpp): exactness, int8 bound, contract."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import os
 import pytest
 import torch
 
-from policies.phase_kernel import NativePhaseStep, PhaseKernelUnavailable, load_extension, quantize_rows
-from policies.vbe import PHASE_ENGINES, VBE, VBEConfig, shift_actions
+from vlapro_envs.policies.phase_kernel import NativePhaseStep, PhaseKernelUnavailable, load_extension, quantize_rows
+from vlapro_envs.policies.vbe import PHASE_ENGINES, VBE, VBEConfig, shift_actions
 
 torch.set_num_threads(1)
 

@@ -11,15 +11,15 @@ import pytest
 import torch
 
 import vlapro_envs  # noqa: F401  (registers the VLAPro ids)
-from memory.embedders import FunctionEmbedder
-from memory.prototypes import PrototypeConfig
-from policies.base import InstructionEncoder
-from policies.behavior_data import BehaviorSequences
-from policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, OnlinePrior, build_prototype_bank, train_stage2
-from policies.stage1 import Stage1Config, train_stage1
-from policies.vbe import VBEConfig
-from vlapro_envs.demos import load_demos, record_demos
-from wrappers import PhasePriorWrapper
+from vlapro_envs.memory.embedders import FunctionEmbedder
+from vlapro_envs.memory.prototypes import PrototypeConfig
+from vlapro_envs.policies.base import InstructionEncoder
+from vlapro_envs.policies.behavior_data import BehaviorSequences
+from vlapro_envs.policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, OnlinePrior, build_prototype_bank, train_stage2
+from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
+from vlapro_envs.policies.vbe import VBEConfig
+from vlapro_envs.experiments.demos import load_demos, record_demos
+from vlapro_envs.wrappers import PhasePriorWrapper
 
 torch.set_num_threads(1)
 
@@ -277,9 +277,9 @@ def test_bad_arguments_raise_clear_errors(trained):
 def test_docstring_example_runs():
     import doctest
 
-    import wrappers.phase_prior
+    import vlapro_envs.wrappers.phase_prior
 
-    result = doctest.testmod(wrappers.phase_prior, optionflags=doctest.ELLIPSIS)
+    result = doctest.testmod(vlapro_envs.wrappers.phase_prior, optionflags=doctest.ELLIPSIS)
     assert result.failed == 0 and result.attempted > 0
 
 

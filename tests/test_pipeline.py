@@ -1,4 +1,4 @@
-"""VLA-Pro Algorithm 1 end to end (vlapro_envs.pipeline): demos -> backbone -> LoRAs -> bank -> rollouts."""
+"""VLA-Pro Algorithm 1 end to end (vlapro_envs.experiments.pipeline): demos -> backbone -> LoRAs -> bank -> rollouts."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import json
 import pytest
 import torch
 
-from memory import LoRAAdapter, ProceduralMemoryBank, attach
-from memory.embedders import ExactMatchEmbedder
-from policies.base import InstructionEncoder, PolicyRunner, load_policy
+from vlapro_envs.memory import LoRAAdapter, ProceduralMemoryBank, attach
+from vlapro_envs.memory.embedders import ExactMatchEmbedder
+from vlapro_envs.policies.base import InstructionEncoder, PolicyRunner, load_policy
 from vlapro_envs import get_task
-from vlapro_envs.pipeline import PipelineConfig, PipelineError, build, evaluate, rollout_success
+from vlapro_envs.experiments.pipeline import PipelineConfig, PipelineError, build, evaluate, rollout_success
 
 from pipeline_support import HASH, tiny_pipeline as _tiny
 
@@ -103,7 +103,7 @@ def test_config_errors_name_the_problem(tmp_path):
 
 
 def test_cli_has_a_train_command(capsys):
-    from vlapro_envs.cli import main
+    from vlapro_envs.experiments.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["train", "--help"])

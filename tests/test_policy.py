@@ -1,4 +1,4 @@
-"""Base policy (policies.base) and VLA-Pro Algorithm 1 training loops (policies.train)."""
+"""Base policy (vlapro_envs.policies.base) and VLA-Pro Algorithm 1 training loops (vlapro_envs.policies.train)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from memory import LoRAAdapter, attach
-from memory.embedders import FunctionEmbedder
-from policies.base import (
+from vlapro_envs.memory import LoRAAdapter, attach
+from vlapro_envs.memory.embedders import FunctionEmbedder
+from vlapro_envs.policies.base import (
     BasePolicy,
     InstructionEncoder,
     PolicyConfig,
@@ -22,8 +22,8 @@ from policies.base import (
     load_policy,
     save_policy,
 )
-from policies.data import DemoWindows
-from policies.train import (
+from vlapro_envs.policies.data import DemoWindows
+from vlapro_envs.policies.train import (
     LoRATrainConfig,
     TrainConfig,
     TrainingError,
@@ -36,7 +36,7 @@ from policies.train import (
     train_base_lora,
     train_task_lora,
 )
-from memory.lora import make_lora
+from vlapro_envs.memory.lora import make_lora
 
 H = 4
 SMALL = PolicyConfig(hidden=(32, 32), horizon=H, language_dim=8, dropout=0.0)
@@ -115,7 +115,7 @@ def test_bad_inputs_are_typed_errors():
 
 
 def test_body_is_linear_layers_lora_adapts():
-    from memory.lora import linear_names
+    from vlapro_envs.memory.lora import linear_names
 
     names = linear_names(BasePolicy(SMALL))
     assert names == ["obs_in", "lang_in", "blocks.0", "blocks.1", "head"]

@@ -1,4 +1,4 @@
-"""BehaviorVLA's Visuomotor Behavior Encoder (policies.vbe): shapes, causality, eq. 7 step == forward."""
+"""BehaviorVLA's Visuomotor Behavior Encoder (vlapro_envs.policies.vbe): shapes, causality, eq. 7 step == forward."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from policies.vbe import VBE, PhaseState, VBEConfig, VBEConfigError, prototype_mean, shift_actions
+from vlapro_envs.policies.vbe import VBE, PhaseState, VBEConfig, VBEConfigError, prototype_mean, shift_actions
 
 torch.set_num_threads(1)
 
@@ -165,9 +165,9 @@ def test_import_policies_stays_light():
     code = ("import sys, policies; assert 'torch' not in sys.modules; "
             "assert 'VBE' in dir(policies)")
     subprocess.run([sys.executable, "-c", code], check=True)
-    import policies
+    import vlapro_envs.policies
 
-    assert policies.VBE is VBE and policies.PhaseState is PhaseState
+    assert vlapro_envs.policies.VBE is VBE and vlapro_envs.policies.PhaseState is PhaseState
 
 
 @pytest.mark.parametrize("fused", [False, True])

@@ -21,7 +21,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 
 def design() -> str:
-    from vlapro_envs.cli import main
+    from vlapro_envs.experiments.cli import main
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):

@@ -15,9 +15,10 @@ from functools import lru_cache
 from importlib import resources
 from typing import Any
 
-from memory.schema import SCHEMA_VERSION, ProceduralState
+from vlapro_envs.memory.schema import SCHEMA_VERSION, ProceduralState
 
 from .predicates import Predicate, parse_predicate
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "SPLITS",
@@ -34,7 +35,7 @@ SPLITS = ("seen", "unseen", "pretrain")
 NAMESPACE = "VLAPro"
 
 
-class CatalogError(ValueError):
+class CatalogError(VLAProError, ValueError):
     """The catalog data breaks one of its rules (names the task and the rule)."""
 
 

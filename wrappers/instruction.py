@@ -23,9 +23,9 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
 
     Args:
         env: an env with ``info["instruction"]`` at reset (the suite's info contract).
-        embedder: any :class:`memory.Embedder` (``list[str] -> (n, d)`` with an ``id``), e.g.
-            :class:`memory.MiniLMEmbedder`; vectors are checked and normalised by
-            :func:`memory.embedders.embed_texts`.
+        embedder: any :class:`vlapro_envs.memory.Embedder` (``list[str] -> (n, d)`` with an ``id``), e.g.
+            :class:`vlapro_envs.memory.MiniLMEmbedder`; vectors are checked and normalised by
+            :func:`vlapro_envs.memory.embedders.embed_texts`.
         flatten: ``False``: a Dict observation ``{"state": obs, "instruction": (d,)}`` (or the
             wrapped Dict's keys plus ``"instruction"``), for SB3's ``MultiInputPolicy``;
             ``True``: one flat Box, ``concat(obs, embedding)``, for ``MlpPolicy`` (needs a 1-D Box).
@@ -35,7 +35,7 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
 
     Example:
         >>> import gymnasium as gym
-        >>> from memory import FunctionEmbedder
+        >>> from vlapro_envs.memory import FunctionEmbedder
         >>> emb = FunctionEmbedder(lambda texts: [[len(t), 1.0] for t in texts], id="length")
         >>> env = InstructionEmbeddingWrapper(gym.make("VLAPro/reach-v0"), emb, flatten=True)
         >>> env.observation_space.shape
@@ -47,7 +47,7 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
     """
 
     def __init__(self, env: gym.Env[ObsType, ActType], embedder: Any, *, flatten: bool = False, dim: int | None = None) -> None:
-        from memory.embedders import embed_texts
+        from vlapro_envs.memory.embedders import embed_texts
 
         if not (callable(embedder) and isinstance(getattr(embedder, "id", None), str)):
             raise TypeError(f"embedder must be callable as embedder(list[str]) -> (n, d) with a string `id`, got {embedder!r}")

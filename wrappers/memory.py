@@ -9,15 +9,15 @@ import gymnasium as gym
 from gymnasium.core import ActType, ObsType
 from gymnasium.error import ResetNeeded
 
-from memory.schema import ProceduralState
-from policies.extractors import append_dedup
+from vlapro_envs.memory.schema import ProceduralState
+from vlapro_envs.policies.extractors import append_dedup
 
 if TYPE_CHECKING:  # torch is imported only when a module is given
     from torch import nn
 
-    from memory.bank import ProceduralMemoryBank
-    from memory.fusion import FusedLoRAHandle
-    from memory.retrieval import RetrievalConfig, RetrievedMemory
+    from vlapro_envs.memory.bank import ProceduralMemoryBank
+    from vlapro_envs.memory.fusion import FusedLoRAHandle
+    from vlapro_envs.memory.retrieval import RetrievalConfig, RetrievedMemory
 
 __all__ = ["ProceduralMemoryWrapper", "retrieve_memories"]
 
@@ -60,17 +60,17 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
       ``active`` (a fused adapter is loaded on ``module`` now).
 
     The env must keep the suite's ``info`` contract (``instruction``; ``procedural_state`` for
-    an :class:`~policies.extractors.OracleExtractor`); the wrapper imports nothing of the suite.
+    an :class:`~vlapro_envs.policies.extractors.OracleExtractor`); the wrapper imports nothing of the suite.
 
     Args:
         env: the env to wrap.
-        bank: the :class:`memory.ProceduralMemoryBank` of seen tasks.
-        extractor: a :class:`~policies.extractors.ProceduralStateExtractor` (oracle, VLM, learned).
+        bank: the :class:`vlapro_envs.memory.ProceduralMemoryBank` of seen tasks.
+        extractor: a :class:`~vlapro_envs.policies.extractors.ProceduralStateExtractor` (oracle, VLM, learned).
         module: the policy's torch module whose ``nn.Linear`` layers the bank's adapters adapt
-            (a base policy, SB3's ``model.policy``), or a :class:`memory.FusedLoRAHandle` already
+            (a base policy, SB3's ``model.policy``), or a :class:`vlapro_envs.memory.FusedLoRAHandle` already
             attached to it (e.g. ``mode="merged"``), or ``None`` to annotate retrieval only. A
-            module is attached here (``memory.attach``, which raises
-            :class:`memory.AdapterShapeError` for layers it lacks) and detached on ``close``.
+            module is attached here (``vlapro_envs.memory.attach``, which raises
+            :class:`vlapro_envs.memory.AdapterShapeError` for layers it lacks) and detached on ``close``.
             One module serves one wrapper at a time.
         k: memories fused per chunk (paper: 2 on RLBench, 1 on RoboTwin); capped at the bank's size.
         chunk_len: the policy's action chunk length ``H``: env steps per retrieval.
@@ -85,8 +85,8 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
     Example:
         >>> import tempfile, gymnasium as gym, torch
         >>> from torch import nn
-        >>> from memory import ExactMatchEmbedder, ProceduralMemoryBank, ProceduralState, make_lora, save_adapter
-        >>> from policies.extractors import OracleExtractor
+        >>> from vlapro_envs.memory import ExactMatchEmbedder, ProceduralMemoryBank, ProceduralState, make_lora, save_adapter
+        >>> from vlapro_envs.policies.extractors import OracleExtractor
         >>> _ = torch.manual_seed(0)
         >>> policy = nn.Sequential(nn.Linear(39, 16), nn.Tanh(), nn.Linear(16, 4))
         >>> bank, tmp = ProceduralMemoryBank(ExactMatchEmbedder()), tempfile.TemporaryDirectory()
@@ -119,17 +119,17 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         temperature: float = 1.0,
         min_score: float | None = None,
     ) -> None:
-        from memory.bank import ProceduralMemoryBank
-        from memory.errors import EmptyBankError
+        from vlapro_envs.memory.bank import ProceduralMemoryBank
+        from vlapro_envs.memory.errors import EmptyBankError
 
         if not isinstance(bank, ProceduralMemoryBank):
-            raise TypeError(f"bank must be a memory.ProceduralMemoryBank, got {type(bank).__name__}: {bank!r}")
+            raise TypeError(f"bank must be a vlapro_envs.memory.ProceduralMemoryBank, got {type(bank).__name__}: {bank!r}")
         if len(bank) == 0:
             raise EmptyBankError("the bank holds no memories; add seen tasks before wrapping")
         if not (callable(extractor) and callable(getattr(extractor, "reset", None))):
             raise TypeError(
                 "extractor must have reset(instruction) and __call__(obs, info, history) -> ProceduralState "
-                f"(policies.extractors.ProceduralStateExtractor), got {extractor!r}"
+                f"(vlapro_envs.policies.extractors.ProceduralStateExtractor), got {extractor!r}"
             )
         if isinstance(chunk_len, bool) or not isinstance(chunk_len, int) or chunk_len < 1:
             raise ValueError(f"chunk_len must be an int >= 1 (env steps per action chunk), got {chunk_len!r}")
@@ -159,8 +159,8 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
     def _attach(module: Any, bank: "ProceduralMemoryBank") -> tuple["FusedLoRAHandle | None", bool]:
         if module is None:
             return None, False
-        from memory.errors import FusionError
-        from memory.fusion import FusedLoRAHandle, attach
+        from vlapro_envs.memory.errors import FusionError
+        from vlapro_envs.memory.fusion import FusedLoRAHandle, attach
 
         if isinstance(module, FusedLoRAHandle):
             missing = [t for t in bank.tasks if t not in module.tasks]

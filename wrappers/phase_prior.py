@@ -12,7 +12,7 @@ from gymnasium.core import ActType, ObsType
 from gymnasium.error import ResetNeeded
 
 if TYPE_CHECKING:  # torch and the policies load only when a wrapper is built
-    from policies.behavior_vla import BehaviorVLA
+    from vlapro_envs.policies.behavior_vla import BehaviorVLA
 
 __all__ = ["PhasePriorWrapper"]
 
@@ -71,32 +71,32 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         env: an env with a 1-D Box observation of ``model.obs_dim`` and a Box action of
             ``model.action_dim`` (the suite's ``VLAPro/<task>-v0``: 39 and 4), and
             ``info["instruction"]`` at reset (the suite's info contract).
-        model: a trained :class:`policies.behavior_vla.BehaviorVLA` with ``config.use_pbd``
+        model: a trained :class:`vlapro_envs.policies.behavior_vla.BehaviorVLA` with ``config.use_pbd``
             (a prior needs the PBD); with ``use_vbe`` the prototype is retrieved from its bank,
             without it the PBD reads the frame-level context the model was trained with.
         embed: ``list[str] -> (n, model.instruction_dim)`` tensor (or array), the embedder the
-            model was trained with; ``None``: :class:`policies.base.InstructionEncoder` (the real
+            model was trained with; ``None``: :class:`vlapro_envs.policies.base.InstructionEncoder` (the real
             all-MiniLM-L6-v2, offline, loaded at the first reset).
         guidance: ``lambda >= 0``, the prior's weight in residual mode.
         residual: execute ``clip(guidance * mu_t + a)`` instead of ``a``.
         flat: one flat Box observation instead of the Dict.
         K: prototypes pooled by eq. 6 (``None``: the model's ``config.K``; at most the bank's size).
-        phase_engine: how eq. 7 is computed each step, one of ``policies.vbe.PHASE_ENGINES``
+        phase_engine: how eq. 7 is computed each step, one of ``vlapro_envs.policies.vbe.PHASE_ENGINES``
             (default ``"fused"``, exact; ``"native-int8"``, the fast one, runs in one C++ call with
-            int8 weights, see ``policies.phase_kernel``).
+            int8 weights, see ``vlapro_envs.policies.phase_kernel``).
 
     Only ``guidance``, ``residual``, ``flat``, ``K`` and ``phase_engine`` are recorded for ``env.spec``: the model
     and embedder are live objects, so rebuilding from a spec needs them passed again.
 
     Example:
         >>> import gymnasium as gym, numpy as np, torch
-        >>> from memory import FunctionEmbedder
-        >>> from memory.prototypes import PrototypeConfig
-        >>> from policies.base import InstructionEncoder
-        >>> from policies.behavior_data import BehaviorSequences
-        >>> from policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, build_prototype_bank, train_stage2
-        >>> from policies.stage1 import Stage1Config, train_stage1
-        >>> from policies.vbe import VBEConfig
+        >>> from vlapro_envs.memory import FunctionEmbedder
+        >>> from vlapro_envs.memory.prototypes import PrototypeConfig
+        >>> from vlapro_envs.policies.base import InstructionEncoder
+        >>> from vlapro_envs.policies.behavior_data import BehaviorSequences
+        >>> from vlapro_envs.policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, build_prototype_bank, train_stage2
+        >>> from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
+        >>> from vlapro_envs.policies.vbe import VBEConfig
         >>> rng = np.random.default_rng(0)  # four made-up 30-step demos of two tasks
         >>> demos = [{"observations": rng.normal(size=(31, 39)), "actions": rng.uniform(-1, 1, (30, 4)),
         ...           "task": t, "instruction": f"do {t}"} for t in ("reach", "push") for _ in range(2)]
@@ -136,10 +136,10 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         K: int | None = None,
         phase_engine: str = "fused",
     ) -> None:
-        from policies.behavior_vla import BehaviorVLA, OnlinePrior
+        from vlapro_envs.policies.behavior_vla import BehaviorVLA, OnlinePrior
 
         if not isinstance(model, BehaviorVLA):
-            raise TypeError(f"model must be a policies.behavior_vla.BehaviorVLA, got {type(model).__name__}: {model!r:.200}")
+            raise TypeError(f"model must be a vlapro_envs.policies.behavior_vla.BehaviorVLA, got {type(model).__name__}: {model!r:.200}")
         if not model.config.use_pbd or model.pbd is None:
             raise ValueError(
                 f"a phase prior needs the PBD: this model's config has use_pbd={model.config.use_pbd!r} "
@@ -181,7 +181,7 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         gym.Wrapper.__init__(self, env)
 
         if embed is None:
-            from policies.base import InstructionEncoder
+            from vlapro_envs.policies.base import InstructionEncoder
 
             embed = InstructionEncoder()
         self.model = model

@@ -7,9 +7,9 @@ import pytest
 import torch
 from torch import nn
 
-from memory import ExactMatchEmbedder, FunctionEmbedder, ProceduralMemoryBank, ProceduralState
-from memory.embedders import schema_texts
-from memory.schema import SCHEMA
+from vlapro_envs.memory import ExactMatchEmbedder, FunctionEmbedder, ProceduralMemoryBank, ProceduralState
+from vlapro_envs.memory.embedders import schema_texts
+from vlapro_envs.memory.schema import SCHEMA
 
 torch.set_num_threads(1)
 

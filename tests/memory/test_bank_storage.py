@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from conftest import mlp, random_lora, state
-from memory import (
+from vlapro_envs.memory import (
     AdapterShapeError,
     BankFormatError,
     ChecksumError,
@@ -181,7 +181,7 @@ def test_embedder_mismatch(saved):
 
 
 def test_duplicate_task_and_bad_arguments(small_bank):
-    from memory import MemoryBankError
+    from vlapro_envs.memory import MemoryBankError
 
     lora = random_lora(mlp())
     with pytest.raises(DuplicateTaskError, match="'push-block' is already in the bank"):
@@ -202,9 +202,9 @@ def test_duplicate_task_and_bad_arguments(small_bank):
 def test_no_pickle_in_package():
     import pathlib
 
-    import memory
+    import vlapro_envs.memory
 
-    src = " ".join(p.read_text() for p in pathlib.Path(memory.__file__).parent.glob("*.py"))
+    src = " ".join(p.read_text() for p in pathlib.Path(vlapro_envs.memory.__file__).parent.glob("*.py"))
     assert "torch.load" not in src and "import pickle" not in src
 
 

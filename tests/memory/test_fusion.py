@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from conftest import mlp, random_lora
-from memory import (
+from vlapro_envs.memory import (
     AdapterShapeError,
     FusionError,
     LoRAAdapter,
@@ -150,7 +150,7 @@ def test_stable_baselines3_policy():
 def test_matches_peft_and_peft_loads_our_adapter(tmp_path):
     from peft import PeftModel
 
-    from memory import make_lora, save_adapter
+    from vlapro_envs.memory import make_lora, save_adapter
 
     torch.manual_seed(0)
     net = mlp()

@@ -5,8 +5,8 @@ import json
 import pytest
 import torch
 
-from memory import BankFormatError, ChecksumError, EmptyBankError, MemoryBankError, PrototypeBank, RetrievalError, SchemaVersionError
-from memory.prototypes import PrototypeConfig
+from vlapro_envs.memory import BankFormatError, ChecksumError, EmptyBankError, MemoryBankError, PrototypeBank, RetrievalError, SchemaVersionError
+from vlapro_envs.memory.prototypes import PrototypeConfig
 
 
 def filled(n=8, dk=6, dp=4, seed=0):

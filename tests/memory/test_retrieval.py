@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from conftest import mlp, random_embedder, random_lora, random_states, state
-from memory import (
+from vlapro_envs.memory import (
     EmbeddingError,
     EmptyBankError,
     ExactMatchEmbedder,
@@ -16,9 +16,9 @@ from memory import (
     RetrievalConfig,
     RetrievalError,
 )
-from memory.embedders import embed_texts, field_text
-from memory.retrieval import action_weights, fusion_weights, procedural_similarity, top_k
-from memory.schema import SCHEMA, SCORED_FIELDS
+from vlapro_envs.memory.embedders import embed_texts, field_text
+from vlapro_envs.memory.retrieval import action_weights, fusion_weights, procedural_similarity, top_k
+from vlapro_envs.memory.schema import SCHEMA, SCORED_FIELDS
 
 TINY = {"0.lora_A.weight": torch.zeros(1, 2), "0.lora_B.weight": torch.zeros(2, 1)}
 
@@ -107,7 +107,7 @@ def test_auto_uses_index_for_large_banks_and_agrees():
 
 
 def test_minilm_embedder_ranks_related_values():
-    from memory import MiniLMEmbedder
+    from vlapro_envs.memory import MiniLMEmbedder
 
     emb = MiniLMEmbedder()
     v = embed_texts(emb, [field_text("entity_shape", s) for s in ("lying_cylindrical", "upright_cylindrical", "button")])
@@ -164,7 +164,7 @@ def test_config_checks_show_the_value(kwargs, needle):
 
 
 def test_bad_query_and_bad_states(small_bank):
-    from memory import MemoryBankError, ProceduralStateError
+    from vlapro_envs.memory import MemoryBankError, ProceduralStateError
 
     with pytest.raises(ProceduralStateError, match="not allowed"):
         small_bank.retrieve({**state().to_dict(), "action": "grab"})

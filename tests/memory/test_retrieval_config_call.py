@@ -2,7 +2,7 @@
 
 import pytest
 
-from memory import ExactMatchEmbedder, ProceduralMemoryBank, ProceduralState, RetrievalConfig, RetrievalError
+from vlapro_envs.memory import ExactMatchEmbedder, ProceduralMemoryBank, ProceduralState, RetrievalConfig, RetrievalError
 
 
 def _bank():

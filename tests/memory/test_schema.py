@@ -4,9 +4,9 @@ import json
 
 import pytest
 
-import memory
-from memory import ProceduralState, ProceduralStateError
-from memory.schema import FIELDS, ROBOTWIN_VALUES, SCHEMA, SCORED_FIELDS, decode_field, encode_field
+import vlapro_envs.memory
+from vlapro_envs.memory import ProceduralState, ProceduralStateError
+from vlapro_envs.memory.schema import FIELDS, ROBOTWIN_VALUES, SCHEMA, SCORED_FIELDS, decode_field, encode_field
 
 GOOD = {"subtask": "grab the mug", "action": "pick", "entity_shape": "handle",
         "ee_orientation": "horizontal", "target_point": "rim"}
@@ -20,8 +20,8 @@ def test_paper_values_kept_first_and_spelled_exactly():
 
 def test_strict_round_trip_and_public_names():
     z = ProceduralState.from_json(json.dumps(GOOD))
-    assert z.to_dict() == GOOD and memory.ProceduralState is ProceduralState
-    assert issubclass(memory.ProceduralStateError, ValueError)
+    assert z.to_dict() == GOOD and vlapro_envs.memory.ProceduralState is ProceduralState
+    assert issubclass(vlapro_envs.memory.ProceduralStateError, ValueError)
     assert FIELDS == ("subtask",) + SCORED_FIELDS
 
 

@@ -16,7 +16,7 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 
-from memory.schema import FIELDS, ProceduralState
+from vlapro_envs.memory.schema import FIELDS, ProceduralState
 
 __all__ = [
     "check_suite_env",

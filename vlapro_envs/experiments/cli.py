@@ -103,7 +103,7 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     """Record scripted-expert demonstrations as Minari datasets (resumable: rerun to continue)."""
     import time
 
-    from vlapro_envs.demos import DemosError, default_root, record_split
+    from vlapro_envs.experiments.demos import DemosError, default_root, record_split
 
     tasks = [t for t in args.tasks.split(",") if t] if args.tasks else None
     root = args.root if args.root is not None else default_root()
@@ -133,7 +133,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     """VLA-Pro Algorithm 1: demos (if missing), backbone, base LoRA, task LoRAs, memory bank; optional evaluation."""
     import json as _json
 
-    from vlapro_envs.pipeline import build, evaluate, format_table, load_run
+    from vlapro_envs.experiments.pipeline import build, evaluate, format_table, load_run
 
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     result = build(args.root, seeds=seeds, quick=args.quick)
@@ -153,10 +153,10 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from policies.base import InstructionEncoder
-    from policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy
-    from policies.stage1 import Stage1Config
-    from vlapro_envs.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, rollout_success
+    from vlapro_envs.policies.base import InstructionEncoder
+    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy
+    from vlapro_envs.policies.stage1 import Stage1Config
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, rollout_success
 
     tasks = [t for t in args.tasks.split(",") if t] if args.tasks else list(BEHAVIOR_SEEN)
     names = [c for c in args.configs.split(",") if c]
@@ -183,10 +183,10 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    """VLA-Pro table 1: every method on unseen tasks, fixed seeds, 95 % CIs, MRR, plots (vlapro_envs.evaluation)."""
+    """VLA-Pro table 1: every method on unseen tasks, fixed seeds, 95 % CIs, MRR, plots (vlapro_envs.experiments.evaluation)."""
     import shlex
 
-    from vlapro_envs.evaluation import FULL_TASKS, METHODS, QUICK_METHODS, EvalConfig, format_markdown, run_eval
+    from vlapro_envs.experiments.evaluation import FULL_TASKS, METHODS, QUICK_METHODS, EvalConfig, format_markdown, run_eval
 
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()] if args.seeds else [0]
     split = lambda v: tuple(x for x in v.split(",") if x) if v else None  # noqa: E731

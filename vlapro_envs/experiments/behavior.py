@@ -1,10 +1,10 @@
 """BehaviorVLA on the suite: demonstrations -> stage 1 (VBE) -> prototype bank -> stage 2 -> rollouts.
 
 The top floor for BehaviorVLA (it imports ``policies``, ``memory`` and the suite), as
-:mod:`vlapro_envs.pipeline` is for VLA-Pro. :func:`build_behavior` trains one stage-1 VBE per
+:mod:`vlapro_envs.experiments.pipeline` is for VLA-Pro. :func:`build_behavior` trains one stage-1 VBE per
 training seed and, on it, every requested ablation of the paper's table 3
-(:data:`policies.behavior_vla.ABLATIONS`); :func:`rollout_success` runs a
-:class:`policies.behavior_vla.BehaviorVLAPolicy` on ``B`` envs of one task at once (one batched
+(:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`); :func:`rollout_success` runs a
+:class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` on ``B`` envs of one task at once (one batched
 policy call per step), one success flag per seed, stopping each episode at its first success.
 
 The default task set (:data:`BEHAVIOR_SEEN`) is the pick-place / push family with its
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "BEHAVIOR_SEEN",
@@ -36,7 +37,7 @@ BEHAVIOR_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-pla
 BEHAVIOR_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
 
 
-class BehaviorBuildError(ValueError):
+class BehaviorBuildError(VLAProError, ValueError):
     """A BehaviorVLA build or rollout argument that cannot be used (the message says what is allowed)."""
 
 
@@ -46,7 +47,7 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
 
     ``pixels``: record missing datasets with frames (224x224) and refuse state-only ones.
     """
-    from .catalog import get_task
+    from ..catalog import get_task
     from .demos import dataset_path, load_demos, record_demos
 
     out = []
@@ -71,15 +72,15 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
                    progress: bool = True) -> dict[str, Any]:
     """Train stage 1 and every configuration in ``configs`` (name -> BehaviorVLAConfig) for one seed.
 
-    Writes ``<out>/<name>/`` checkpoints (:func:`policies.behavior_vla.save_behavior_vla`) and
+    Writes ``<out>/<name>/`` checkpoints (:func:`vlapro_envs.policies.behavior_vla.save_behavior_vla`) and
     returns ``{"models": {name: BehaviorVLA}, "stage1": Stage1Result, "bank": PrototypeBank,
     "seconds": {...}}``. ``configs`` default: the four rows of table 3 at the config defaults.
     """
-    from memory.prototypes import PrototypeConfig
-    from policies.behavior_data import BehaviorSequences
-    from policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, build_prototype_bank,
+    from vlapro_envs.memory.prototypes import PrototypeConfig
+    from vlapro_envs.policies.behavior_data import BehaviorSequences
+    from vlapro_envs.policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, build_prototype_bank,
                                        save_behavior_vla, train_stage2)
-    from policies.stage1 import Stage1Config, train_stage1
+    from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
 
     s1cfg = replace(stage1 or Stage1Config(), seed=seed, progress=progress)
     if configs is None:
@@ -109,7 +110,7 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
 
 def rollout_success(policy: Any, task: str, seeds: Sequence[int], *, n_envs: int = 10, max_steps: int = 500,
                     bar: Any = None) -> list[bool]:
-    """Run ``policy`` (a :class:`policies.behavior_vla.BehaviorVLAPolicy`) on ``task`` from
+    """Run ``policy`` (a :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy`) on ``task`` from
     ``reset(seed=s)`` for each seed, ``n_envs`` episodes at a time; one success flag per seed.
 
     The instruction is each env's own paraphrase (``info["instruction"]``); the flow noise of an
@@ -118,7 +119,7 @@ def rollout_success(policy: Any, task: str, seeds: Sequence[int], *, n_envs: int
     """
     import gymnasium as gym
 
-    from .catalog import get_task
+    from ..catalog import get_task
 
     spec = get_task(task)
     seeds = [int(s) for s in seeds]

@@ -2,17 +2,17 @@
 
 The top floor (it imports ``memory``, ``policies`` and the suite, lazily). :func:`build` does:
 
-1. record scripted-expert demonstrations (:func:`vlapro_envs.demos.record_split`) of the
+1. record scripted-expert demonstrations (:func:`vlapro_envs.experiments.demos.record_split`) of the
    pretrain and seen tasks, if missing (paper: 50 per seen task);
-2. :func:`policies.train.pretrain_backbone` on the pretrain split (the "pretrained VLA");
-3. :func:`policies.train.train_base_lora` on all seen tasks (Algorithm 1, lines 1-2: the
-   baseline), then :func:`policies.train.train_task_lora` per seen task (lines 3-5);
-4. a :class:`memory.ProceduralMemoryBank` of ``(D_i, dtheta_i)`` per seen task (line 6), with
+2. :func:`vlapro_envs.policies.train.pretrain_backbone` on the pretrain split (the "pretrained VLA");
+3. :func:`vlapro_envs.policies.train.train_base_lora` on all seen tasks (Algorithm 1, lines 1-2: the
+   baseline), then :func:`vlapro_envs.policies.train.train_task_lora` per seen task (lines 3-5);
+4. a :class:`vlapro_envs.memory.ProceduralMemoryBank` of ``(D_i, dtheta_i)`` per seen task (line 6), with
    the MiniLM embedder, saved under the run folder.
 
 The run-time policy is the baseline (backbone with ``dtheta_base`` merged, saved as
 ``policy/``); the bank's adapters are the task LoRAs as residuals on it
-(:func:`policies.train.residual_memory`), so ``memory.attach(policy, bank)`` fuses exactly eq. 6
+(:func:`vlapro_envs.policies.train.residual_memory`), so ``vlapro_envs.memory.attach(policy, bank)`` fuses exactly eq. 6
 on the backbone and an empty activation is the baseline. The task LoRAs themselves (on the
 backbone, the paper's ``dtheta_i``) are saved in peft's format under ``task_loras/<task>/``.
 
@@ -47,6 +47,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "PipelineConfig",
@@ -70,30 +71,30 @@ EVAL_SEEN = ("pick-place", "block-place", "pick-place-behind", "push-behind")
 EVAL_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
 
 
-class PipelineError(ValueError):
+class PipelineError(VLAProError, ValueError):
     """A pipeline argument that cannot be used (the message names it and what is allowed)."""
 
 
 def _policy_config() -> Any:
-    from policies.base import PolicyConfig
+    from vlapro_envs.policies.base import PolicyConfig
 
     return PolicyConfig()
 
 
 def _pretrain_config() -> Any:
-    from policies.train import TrainConfig
+    from vlapro_envs.policies.train import TrainConfig
 
     return TrainConfig(steps=4000, lr=1e-3, instruction_dropout=0.1)
 
 
 def _base_config() -> Any:
-    from policies.train import LoRATrainConfig, TrainConfig
+    from vlapro_envs.policies.train import LoRATrainConfig, TrainConfig
 
     return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=6000, lr=3e-3, instruction_dropout=0.3))
 
 
 def _task_config() -> Any:
-    from policies.train import LoRATrainConfig, TrainConfig
+    from vlapro_envs.policies.train import LoRATrainConfig, TrainConfig
 
     return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=1500, lr=1e-3, instruction_dropout=0.5))
 
@@ -107,9 +108,9 @@ class PipelineConfig:
         pretrain_tasks: tasks for the backbone (``None``: every pretrain task).
         episodes_seen / episodes_pretrain: demonstrations per task (paper: 50).
         demo_seed: first seed of the recorded demonstrations.
-        policy: :class:`policies.PolicyConfig`.
-        pretrain: :class:`policies.train.TrainConfig` of the backbone.
-        base_lora / task_lora: :class:`policies.train.LoRATrainConfig` of Algorithm 1's two LoRA stages.
+        policy: :class:`vlapro_envs.policies.PolicyConfig`.
+        pretrain: :class:`vlapro_envs.policies.train.TrainConfig` of the backbone.
+        base_lora / task_lora: :class:`vlapro_envs.policies.train.LoRATrainConfig` of Algorithm 1's two LoRA stages.
         memory_tasks: seen tasks that get a memory (``None``: all of ``seen_tasks``; the paper
             keeps 8 of 18 on RLBench).
     """
@@ -138,7 +139,7 @@ class PipelineConfig:
 
     def resolved(self) -> tuple[list[str], list[str], list[str]]:
         """(seen, pretrain, memory) task names, checked against the catalog."""
-        from .catalog import get_task, list_tasks
+        from ..catalog import get_task, list_tasks
 
         def names(tasks: Any, split: str, what: str) -> list[str]:
             if tasks is None:
@@ -190,7 +191,7 @@ class BuildResult:
 
 
 def _with_seed(cfg: Any, seed: int, progress: bool) -> Any:
-    from policies.train import LoRATrainConfig
+    from vlapro_envs.policies.train import LoRATrainConfig
 
     if isinstance(cfg, LoRATrainConfig):
         return dataclasses.replace(cfg, train=_with_seed(cfg.train, seed, progress))
@@ -198,7 +199,7 @@ def _with_seed(cfg: Any, seed: int, progress: bool) -> Any:
 
 
 def _windows(tasks: Sequence[str], datasets: Path, horizon: int) -> Any:
-    from policies.data import DemoWindows
+    from vlapro_envs.policies.data import DemoWindows
 
     from .demos import dataset_path
 
@@ -206,7 +207,7 @@ def _windows(tasks: Sequence[str], datasets: Path, horizon: int) -> Any:
 
 
 def _instructions(tasks: Iterable[str]) -> dict[str, list[str]]:
-    from .catalog import get_task
+    from ..catalog import get_task
 
     return {t: list(get_task(t).instructions) for t in tasks}
 
@@ -230,7 +231,7 @@ def build(
         seeds: training seeds (one full set of models each; use several for confidence intervals).
         quick: the quick preset (:meth:`PipelineConfig.quick`) unless ``config`` is given.
         config: a :class:`PipelineConfig` (overrides ``quick``'s preset).
-        embedder: field-text embedder of the bank (default :class:`memory.MiniLMEmbedder`).
+        embedder: field-text embedder of the bank (default :class:`vlapro_envs.memory.MiniLMEmbedder`).
         instruction_embedder: text embedder of instructions for the policy (default: MiniLM, shared
             with the bank's when both are defaults).
         progress: tqdm bars.
@@ -238,19 +239,19 @@ def build(
     Returns a :class:`BuildResult`; ``summary`` (also ``summary.json``) holds every stage's
     losses and wall times.
     """
-    from memory.bank import ProceduralMemoryBank
-    from memory.embedders import MiniLMEmbedder
-    from policies.base import InstructionEncoder, save_policy
-    from policies.train import (
+    from vlapro_envs.memory.bank import ProceduralMemoryBank
+    from vlapro_envs.memory.embedders import MiniLMEmbedder
+    from vlapro_envs.policies.base import InstructionEncoder, save_policy
+    from vlapro_envs.policies.train import (
         merge_adapter,
         pretrain_backbone,
         residual_memory,
         train_base_lora,
         train_task_lora,
     )
-    from memory.storage import atomic_write_text, dumps_json
+    from vlapro_envs.memory.storage import atomic_write_text, dumps_json
 
-    from .catalog import get_task
+    from ..catalog import get_task
     from .demos import record_split
 
     if isinstance(seeds, (int, str)) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
@@ -340,21 +341,21 @@ def _brief(result: Any) -> dict[str, Any]:
 
 def load_run(run: str | Path, *, instruction_embedder: Any = None, embedder: Any = None, **runner_kwargs: Any) -> tuple[Any, Any]:
     """``(PolicyRunner on the baseline policy, ProceduralMemoryBank)`` of one ``seed_<s>`` folder."""
-    from memory.bank import ProceduralMemoryBank
-    from policies.base import InstructionEncoder, PolicyRunner, load_policy
+    from vlapro_envs.memory.bank import ProceduralMemoryBank
+    from vlapro_envs.policies.base import InstructionEncoder, PolicyRunner, load_policy
 
     run = Path(run)
     policy = load_policy(run / "policy")
     bank = ProceduralMemoryBank.load(run / "bank", embedder=embedder, module=policy)
     if instruction_embedder is None:
-        from memory.embedders import MiniLMEmbedder
+        from vlapro_envs.memory.embedders import MiniLMEmbedder
 
         instruction_embedder = MiniLMEmbedder()
     return PolicyRunner(policy, InstructionEncoder(instruction_embedder), **runner_kwargs), bank
 
 
 def _spec(task: Any) -> Any:
-    from .catalog import TaskSpec, get_task
+    from ..catalog import TaskSpec, get_task
 
     if isinstance(task, TaskSpec):
         return task
@@ -398,15 +399,15 @@ def rollout_success(
 
     An episode succeeds if ``info["success"]`` is ever true within ``max_steps`` (Meta-World's
     convention); it stops at the first success. The instruction is the env's own paraphrase
-    (``info["instruction"]``). With ``adapter`` (a :class:`memory.LoRAAdapter`, a peft folder or
-    anything :func:`memory.attach` accepts), the runner's policy runs with
+    (``info["instruction"]``). With ``adapter`` (a :class:`vlapro_envs.memory.LoRAAdapter`, a peft folder or
+    anything :func:`vlapro_envs.memory.attach` accepts), the runner's policy runs with
     ``attach(policy, {task: adapter}).fused({task: 1.0})`` for every chunk, detached after.
     Episodes run one after another in one env (the policy's forward is ~0.1 ms per chunk;
     the env dominates and a vector env would not share the 2 cores any better).
     """
     import gymnasium as gym
 
-    from memory.fusion import attach
+    from vlapro_envs.memory.fusion import attach
 
     spec = _spec(task)
     seeds = _seeds(seeds)
@@ -441,7 +442,7 @@ def expert_success(task: Any, seeds: Sequence[int], expert_of: str | None = None
     """Success of a scripted expert (``expert_of``'s, default the task's own) on ``task``: the transfer ceiling."""
     import gymnasium as gym
 
-    from .experts import make_expert
+    from ..experts import make_expert
 
     spec = _spec(task)
     expert = make_expert(expert_of or spec.name)

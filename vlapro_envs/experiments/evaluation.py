@@ -1,15 +1,15 @@
 """VLA-Pro's table 1 on the suite: every method on unseen tasks, fixed seeds, 95 % CIs, MRR, plots.
 
 The top floor (imports ``memory``, ``policies``, ``wrappers`` and the suite, lazily). ``vlapro
-eval`` calls :func:`run_eval`, which builds (or reuses) :func:`vlapro_envs.pipeline.build`'s runs,
+eval`` calls :func:`run_eval`, which builds (or reuses) :func:`vlapro_envs.experiments.pipeline.build`'s runs,
 one per training seed, and measures on each unseen task, from ``reset(seed=s)`` for the fixed
 evaluation seeds ``eval_seed .. eval_seed + trials - 1``:
 
 * ``base``: the baseline (backbone + base LoRA merged) on the task's own instruction;
 * ``vlapro_<ext>_k<k>``: VLA-Pro, Algorithm 1 lines 8-15: a
-  :class:`wrappers.ProceduralMemoryWrapper` (``chunk_len`` = the policy's ``H``) extracts the
+  :class:`vlapro_envs.wrappers.ProceduralMemoryWrapper` (``chunk_len`` = the policy's ``H``) extracts the
   procedural state with ``ext`` (``oracle``: ``info["procedural_state"]``; ``learned``: a
-  :class:`policies.extractors.LearnedExtractor` fitted, per training seed with that seed, on the
+  :class:`vlapro_envs.policies.extractors.LearnedExtractor` fitted, per training seed with that seed, on the
   seen demonstrations the pipeline recorded, cached as ``seed_<s>/learned_extractor``),
   retrieves the top-``k`` memories and their eq. 6 weights; the chunk is planned under their
   fused LoRA;
@@ -25,7 +25,7 @@ Parallel rollouts. Episodes run in ``gymnasium.vector.AsyncVectorEnv`` workers (
 process per sub-env, autoreset disabled: a finished sub-env is reset with the next job's seed
 through ``reset_mask``). Each sub-env carries its own memory wrapper with ``module=None``: it
 extracts and retrieves in the worker and reports ``info["memory"]``. The policy stays in the
-main process, with the bank attached once (:func:`memory.attach`); a chunk is planned for one
+main process, with the bank attached once (:func:`vlapro_envs.memory.attach`); a chunk is planned for one
 sub-env at a time with that sub-env's retrieved weights activated for the one forward pass and
 deactivated right after. Because a chunk is executed open loop, this is exactly the wrapper
 holding the fused adapter for the whole chunk; the runner's chunk boundaries are checked
@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "METHODS",
@@ -101,7 +102,7 @@ LABELS = {
 }
 
 
-class EvalError(ValueError):
+class EvalError(VLAProError, ValueError):
     """An evaluation argument that cannot be used (the message names it and what is allowed)."""
 
 
@@ -138,7 +139,7 @@ class EvalConfig:
     bootstrap: int = 2000
 
     def __post_init__(self) -> None:
-        from .catalog import get_task
+        from ..catalog import get_task
 
         for name in ("tasks", "methods"):
             v = getattr(self, name)
@@ -258,7 +259,7 @@ class _PolicyController:
     """Plans chunks for one sub-env: weights / instruction from its ``info["memory"]`` and the method."""
 
     def __init__(self, ctx: "_RunContext", method: str, source: str, log: bool) -> None:
-        from policies.base import PolicyRunner
+        from vlapro_envs.policies.base import PolicyRunner
 
         self.ctx, self.method, self.source, self.log = ctx, method, source, log
         self.runner = PolicyRunner(ctx.policy, ctx.encoder)
@@ -299,7 +300,7 @@ class _PolicyController:
 
 class _ExpertController:
     def __init__(self, source: str) -> None:
-        from .experts import make_expert
+        from ..experts import make_expert
 
         self.expert = make_expert(source)
 
@@ -392,14 +393,14 @@ class _RunContext:
     _rankings: dict[tuple[str, ...], tuple[list[str], list[float]]] = field(default_factory=dict)
 
     def instruction_of(self, task: str) -> str:
-        from .catalog import get_task
+        from ..catalog import get_task
 
         return get_task(task).instructions[0]
 
     def ranking(self, key: tuple[str, ...]) -> tuple[list[str], list[float]]:
         """The bank's full ranking (tasks, eq. 4 scores, best first) for a query state key."""
         if key not in self._rankings:
-            from memory.schema import ProceduralState
+            from vlapro_envs.memory.schema import ProceduralState
 
             res = self.bank.retrieve(ProceduralState("", *key), k=len(self.bank))
             self._rankings[key] = ([r.task for r in res], [float(r.score) for r in res])
@@ -434,10 +435,10 @@ def _seen_tasks(root: Path, bank: Any) -> list[str]:
 
 def _context(root: Path, run: Path, train_seed: int, encoder: Any, extractor_embedder: Any,
              learned_epochs: int, need_learned: bool, instructions: Sequence[str], progress: bool) -> _RunContext:
-    from memory.bank import ProceduralMemoryBank
-    from memory.fusion import attach
-    from policies.base import load_policy
-    from policies.extractors import ExtractorFormatError, LearnedExtractor, OracleExtractor
+    from vlapro_envs.memory.bank import ProceduralMemoryBank
+    from vlapro_envs.memory.fusion import attach
+    from vlapro_envs.policies.base import load_policy
+    from vlapro_envs.policies.extractors import ExtractorFormatError, LearnedExtractor, OracleExtractor
 
     policy = load_policy(run / "policy")
     bank = ProceduralMemoryBank.load(run / "bank", module=policy)
@@ -472,7 +473,7 @@ def _context(root: Path, run: Path, train_seed: int, encoder: Any, extractor_emb
 
 
 def _any_state() -> Any:
-    from memory.schema import ProceduralState
+    from vlapro_envs.memory.schema import ProceduralState
 
     return ProceduralState("", "reach", "other", "vertical", "center")
 
@@ -486,7 +487,7 @@ def _make_env_fn(env_id: str, max_steps: int, bank: Any = None, extractor: Any =
         env = gym.make(env_id, max_episode_steps=max_steps, terminate_on_success=True)
         if bank is None:
             return env
-        from wrappers.memory import ProceduralMemoryWrapper
+        from vlapro_envs.wrappers.memory import ProceduralMemoryWrapper
 
         return ProceduralMemoryWrapper(env, bank, extractor, None, k=min(k, len(bank)), chunk_len=chunk_len)
 
@@ -503,7 +504,7 @@ def _tree_digest(path: Path) -> str | None:
 
     Hidden names (``.x.tmp-*`` of interrupted atomic writes) are skipped.
     """
-    from memory.storage import sha256_file
+    from vlapro_envs.memory.storage import sha256_file
 
     if not path.is_dir():
         return None
@@ -597,7 +598,7 @@ class _Checkpoints:
         return got
 
     def save(self, unit: str, fingerprint: Mapping[str, Any], jobs: Sequence[Episode], wall_s: float) -> None:
-        from memory.storage import atomic_write_text, dumps_json
+        from vlapro_envs.memory.storage import atomic_write_text, dumps_json
 
         self.unit_s += float(wall_s)
         if self.folder is None:
@@ -648,15 +649,15 @@ def evaluate_runs(root: str | Path, runs: Sequence[tuple[int, str | Path]], conf
     """
     import torch
 
-    from policies.base import InstructionEncoder
+    from vlapro_envs.policies.base import InstructionEncoder
 
-    from .catalog import get_task
+    from ..catalog import get_task
 
     torch.set_num_threads(1)
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     root = Path(root)
     if instruction_embedder is None:
-        from memory.embedders import MiniLMEmbedder
+        from vlapro_envs.memory.embedders import MiniLMEmbedder
 
         instruction_embedder = MiniLMEmbedder()
     if extractor_embedder is None:
@@ -770,7 +771,7 @@ def evaluate_runs(root: str | Path, runs: Sequence[tuple[int, str | Path]], conf
 
 def get_task_names_seen(runs: Sequence[tuple[int, str | Path]]) -> list[str]:
     """Bank tasks of the first run (their instructions are what ``reconditioned`` may swap in)."""
-    from memory.bank import ProceduralMemoryBank
+    from vlapro_envs.memory.bank import ProceduralMemoryBank
 
     if not runs:
         return []
@@ -803,16 +804,16 @@ def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]],
 
     The demos (``episodes`` per task from ``seed``, recorded once under ``root/datasets-unseen-eval``)
     are used for this measurement only, never for training. Scored as the memory wrapper runs
-    the extractor (:meth:`policies.extractors.LearnedExtractor.evaluate`, one query per
+    the extractor (:meth:`vlapro_envs.policies.extractors.LearnedExtractor.evaluate`, one query per
     ``chunk_len`` steps, history from its own predictions). Returns ``{task: {field: mean
     accuracy over runs, "per_seed": [...]}}``; the oracle is exact by definition.
     """
-    from policies.extractors import LearnedExtractor
+    from vlapro_envs.policies.extractors import LearnedExtractor
 
     from .demos import dataset_path, load_demos, record_demos
 
     if extractor_embedder is None:
-        from memory.embedders import MiniLMEmbedder
+        from vlapro_envs.memory.embedders import MiniLMEmbedder
 
         extractor_embedder = MiniLMEmbedder()
     data = Path(root) / "datasets-unseen-eval"
@@ -834,7 +835,7 @@ def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]],
 
 def summarize(raw: Mapping[str, Any], config: EvalConfig) -> dict[str, Any]:
     """Per method and task: successes, trials and seeds per training seed, mean and 95 % CI; means; MRR; fig. 7b."""
-    from .catalog import get_task
+    from ..catalog import get_task
 
     eps: list[Episode] = raw["episodes"]
     train_seeds = sorted({e.train_seed for e in eps if e.train_seed is not None})
@@ -943,7 +944,7 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                      if t in v["tasks"] else "n/a" for t in tasks]
             lines.append(f"| {ext} | " + " | ".join(cells) + f" | {v['mean']:.2f} |")
     if s.get("extraction"):
-        from memory.schema import SCORED_FIELDS
+        from vlapro_envs.memory.schema import SCORED_FIELDS
 
         lines += ["", "Learned extractor on the unseen tasks (per-field accuracy at chunk boundaries along the task's "
                   "own expert demos, not used in training; mean over training seeds; the oracle is exact).", "",
@@ -1053,7 +1054,7 @@ def _plots(result: Mapping[str, Any], out: Path, prefix: str) -> list[str]:
 
 def write_outputs(result: Mapping[str, Any], out: str | Path, *, prefix: str = "vlapro_", plots: bool = True) -> list[str]:
     """``<prefix>table1.json``, ``<prefix>table1.md`` and (``plots``) the PNGs into ``out``; returns the paths."""
-    from memory.storage import atomic_write_text, dumps_json
+    from vlapro_envs.memory.storage import atomic_write_text, dumps_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -1127,10 +1128,10 @@ def run_eval(
     if any(m.startswith("vlapro_learned") for m in config.methods):
         summary["extraction"] = extractor_accuracy(root, runs, config.tasks, extractor_embedder=instruction_embedder,
                                                    chunk_len=raw["horizon"], progress=progress)
-    from .catalog import get_task
+    from ..catalog import get_task
 
     result = {
-        "description": "VLA-Pro table 1 on vlapro-envs (vlapro_envs.evaluation; see its docstring for methods and statistics)",
+        "description": "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation; see its docstring for methods and statistics)",
         "command": command,
         "root": str(root),
         "quick": bool(quick),

@@ -13,7 +13,7 @@ first from ``reset``):
   ``actions`` (the expert's float32 actions), ``rewards``, ``terminations``, ``truncations``;
 * ``infos["stage"]`` (int16, the tracker's stage index), ``infos["success"]`` (bool), and
   ``infos["procedural_state"]``: one int16 code per field. The four scored fields are coded by
-  :func:`memory.schema.encode_field` (the index in :data:`memory.schema.SCHEMA`); ``subtask``
+  :func:`vlapro_envs.memory.schema.encode_field` (the index in :data:`vlapro_envs.memory.schema.SCHEMA`); ``subtask``
   (free text) is an index into the dataset metadata's ``subtasks`` list;
 * episode metadata: Minari's ``seed`` (``env.reset(seed=seed)`` replays it), ``instruction``
   (the drawn paraphrase, as text) and ``instruction_index`` (its index in the metadata's
@@ -44,7 +44,7 @@ Rules of recording (the paper's default: 50 successful demonstrations per seen t
 
 Example:
     >>> import tempfile
-    >>> from vlapro_envs.demos import record_demos, load_demos
+    >>> from vlapro_envs.experiments.demos import record_demos, load_demos
     >>> root = tempfile.mkdtemp()
     >>> summary = record_demos("reach", n_episodes=2, root=root, progress=False)
     >>> eps = load_demos("reach", root=root)
@@ -68,9 +68,10 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, encode_field
+from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, encode_field
 
-from .catalog import SPLITS, TaskSpec, get_task, list_tasks
+from ..catalog import SPLITS, TaskSpec, get_task, list_tasks
+from vlapro_envs.errors import VLAProError
 
 __all__ = [
     "NAMESPACE",
@@ -101,7 +102,7 @@ FORMAT_VERSION = "vlapro-demos/1"
 MAX_EPISODE_STEPS = 500
 
 
-class DemosError(Exception):
+class DemosError(VLAProError):
     """Base of this module's errors."""
 
 
@@ -382,7 +383,7 @@ def _dataset_metadata(cfg: _Config, task: TaskSpec, n_episodes: int, seeds: list
 
 
 def _expert(task: str) -> Any:
-    from .experts import make_expert
+    from ..experts import make_expert
 
     return make_expert(task)
 
@@ -765,7 +766,7 @@ def open_dataset(task: str, root: str | os.PathLike | None = None) -> Any:
     if not (path / "metadata.json").is_file():
         raise FileNotFoundError(
             f"no dataset {dataset_id(task)!r} under {_root(root)}; record it with "
-            f"`vlapro demos --tasks {get_task(task).name}` or vlapro_envs.demos.record_demos"
+            f"`vlapro demos --tasks {get_task(task).name}` or vlapro_envs.experiments.demos.record_demos"
         )
     from minari import MinariDataset
 
