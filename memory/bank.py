@@ -78,7 +78,9 @@ class ProceduralMemoryBank:
     """Procedural memories of seen tasks: each a state sequence ``D_i`` and a LoRA (VLA-Pro sec. 3.1-3.3).
 
     Retrieval scores the query against every state (eq. 5), keeps each task's best (eq. 4),
-    takes the top k and turns their scores into fusion weights with a softmax (eq. 6).
+    takes the top k and turns their scores into fusion weights with a softmax (eq. 6). Exact
+    ties at the k-th score never go by insertion order: by default every tied memory is fused
+    (``RetrievalConfig.ties``, :mod:`vlapro_envs.memory.retrieval`).
 
     Args:
         embedder: field-text embedder (:class:`~vlapro_envs.memory.embedders.Embedder`); default
@@ -115,6 +117,7 @@ class ProceduralMemoryBank:
         self._codes: list[np.ndarray] = []
         self._adapters: list[LoRAAdapter] = []
         self._index: ProceduralIndex | None = None
+        self._rank: np.ndarray | None = None
 
     # ----------------------------------------------------------------- contents
     @property
@@ -199,8 +202,17 @@ class ProceduralMemoryBank:
         self._codes.append(codes)
         self._adapters.append(ad)
         self._index = None
+        self._rank = None
 
     # ----------------------------------------------------------------- retrieval
+    def _name_rank(self) -> np.ndarray:
+        """Each stored task's rank by name: the order-free secondary key of tie handling."""
+        if self._rank is None or len(self._rank) != len(self._tasks):
+            rank = np.empty(len(self._tasks), dtype=np.int64)
+            rank[np.argsort(np.array(self._tasks, dtype=object), kind="stable")] = np.arange(len(self._tasks))
+            self._rank = rank
+        return self._rank
+
     def _get_index(self) -> ProceduralIndex:
         if self._index is None:
             self._cache.ensure(schema_texts())
@@ -220,6 +232,8 @@ class ProceduralMemoryBank:
         the bank raises :class:`~vlapro_envs.memory.errors.RetrievalError`. ``method``: ``"exact"``,
         ``"index"`` or ``"auto"`` (index from ``config.index_min_states`` states). Returns ``[]``
         when ``config.min_score`` rejects every candidate (the caller runs the base model).
+        With ``config.ties="fuse"`` (default) memories tied with the k-th score are all
+        returned, so the list can be longer than ``k``; order: score, then task name.
         """
         cfg = self.config if config is None else config
         if not isinstance(cfg, RetrievalConfig):
@@ -232,7 +246,8 @@ class ProceduralMemoryBank:
         index = self._get_index()
         if method == "auto":
             method = "index" if index.n_states >= cfg.index_min_states else "exact"
-        tasks, scores, rows = index.search(query, action_weights(query.action, cfg), k, method)
+        tasks, scores, rows = index.search(query, action_weights(query.action, cfg), k, method,
+                                           name_rank=self._name_rank(), ties=cfg.ties)
         if cfg.min_score is not None:
             keep = scores >= cfg.min_score
             tasks, scores, rows = tasks[keep], scores[keep], [r for r, kp in zip(rows, keep) if kp]

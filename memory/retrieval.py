@@ -20,6 +20,21 @@ Fusion temperature: eq. 6 is a plain softmax (``temperature=1``). Scores are wei
 cosines with weights summing to at most 1, so they lie in [-1, 1]; at T=1 the weights of k memories
 differ by at most a factor e^2 and, for typical score gaps of 0.05-0.2, are close to uniform
 (k=2, gap 0.1: 0.525 / 0.475). Lower T sharpens: alpha_j ∝ exp(s_j / T), T -> 0 is argmax.
+
+Exact ties (the paper has no rule for them): with field-text embeddings, two memories whose
+best states carry the same four values score the same, and so can two different states (an
+exact-match embedder makes that common). Which memories are retrieved must not depend on the
+order the bank was filled in. :attr:`RetrievalConfig.ties` picks the rule, both independent of
+insertion order:
+
+* ``"fuse"`` (default): every memory tied with the k-th score (within :data:`TIE_TOL`) joins the
+  retrieved set, and eq. 6 fuses them all (tied scores get equal weights). Ties are evidence
+  that the query cannot tell these memories apart, so none is preferred; the set may then hold
+  more than k memories.
+* ``"name"``: exactly k, ties broken by task name (alphabetical), a fixed arbitrary order (the
+  ablation of ``"fuse"``; names carry no procedural meaning).
+
+Results are ordered by score (best first), then task name.
 """
 
 from __future__ import annotations
@@ -42,8 +57,17 @@ __all__ = [
     "procedural_similarity",
     "task_scores",
     "top_k",
+    "top_k_ties",
     "fusion_weights",
+    "TIE_RULES",
+    "TIE_TOL",
 ]
+
+TIE_RULES = ("fuse", "name")
+"""How exact ties at the k-th score are resolved (module docstring)."""
+
+TIE_TOL = 1e-12
+"""Scores closer than this are a tie (scores are sums of four products in [-1, 1])."""
 
 _PAPER_ACTION_WEIGHTS = {
     # (w_a, w_o, w_e, w_p). Appendix A.2 gives only the emphasised weight (0.35); our choice:
@@ -68,6 +92,9 @@ class RetrievalConfig:
         action_weights: per action ``(w_a, w_o, w_e, w_p)``; defaults emphasise ``o`` for pick,
             ``p`` for place, ``e`` for push at 0.35 (the paper), action 0.35, others 0.15 (ours).
         index_min_states: ``method="auto"`` uses the index path from this many stored states.
+        ties: ``"fuse"`` (default) fuses every memory tied with the k-th score; ``"name"`` keeps
+            exactly k, ties broken by task name. Neither depends on the bank's insertion order
+            (module docstring).
         normalize_weights: divide each weight row by its sum. Off by default (paper values); the
             paper's default row sums to 0.8, so for actions without an emphasis scores lie in
             [-0.8, 0.8]. Top-k order for a query never changes; softmax sharpness and the scale
@@ -91,6 +118,7 @@ class RetrievalConfig:
     )
     index_min_states: int = 4096
     normalize_weights: bool = False
+    ties: str = "fuse"
 
     def __post_init__(self) -> None:
         check_k(self.k)
@@ -113,6 +141,8 @@ class RetrievalConfig:
             raise RetrievalError(f"index_min_states must be an int >= 0, got {self.index_min_states!r}")
         if not isinstance(self.normalize_weights, bool):
             raise RetrievalError(f"normalize_weights must be a bool, got {self.normalize_weights!r}")
+        if self.ties not in TIE_RULES:
+            raise RetrievalError(f"ties must be one of {list(TIE_RULES)}, got {self.ties!r}")
 
     def weights_for(self, action: str) -> tuple[float, float, float, float]:
         return action_weights(action, self)
@@ -126,6 +156,7 @@ class RetrievalConfig:
             "action_weights": {a: list(w) for a, w in self.action_weights.items()},
             "index_min_states": self.index_min_states,
             "normalize_weights": self.normalize_weights,
+            "ties": self.ties,
         }
 
     @classmethod
@@ -139,6 +170,7 @@ class RetrievalConfig:
                 action_weights={a: tuple(w) for a, w in data["action_weights"].items()},
                 index_min_states=data["index_min_states"],
                 normalize_weights=data.get("normalize_weights", False),
+                ties=data.get("ties", "fuse"),
             )
         except (KeyError, TypeError, AttributeError) as exc:
             raise RetrievalError(f"bad retrieval config {data!r}: {exc!r}") from None
@@ -228,6 +260,34 @@ def top_k(scores: np.ndarray, k: int) -> np.ndarray:
         cand = np.arange(n)
     order = np.lexsort((cand, -scores[cand]))
     return cand[order[:k]]
+
+
+def top_k_ties(scores: np.ndarray, k: int, name_rank: np.ndarray, ties: str = "fuse") -> np.ndarray:
+    """Top-k indices, best first, with exact ties resolved independently of index order.
+
+    ``name_rank[i]``: the rank of task i's name in alphabetical order (the secondary key, so
+    the result is the same whatever order the tasks were stored in). ``ties="fuse"`` extends the
+    set with every score tied with the k-th (within :data:`TIE_TOL`); ``"name"`` keeps k.
+
+    Example:
+        >>> s = np.array([0.5, 0.9, 0.5, 0.1]); names = np.array([3, 0, 1, 2])
+        >>> top_k_ties(s, 2, names).tolist(), top_k_ties(s, 2, names, "name").tolist()
+        ([1, 2, 0], [1, 2])
+    """
+    n = scores.shape[0]
+    k = check_k(k, n)
+    if ties not in TIE_RULES:
+        raise RetrievalError(f"ties must be one of {list(TIE_RULES)}, got {ties!r}")
+    name_rank = np.asarray(name_rank)
+    # Tie groups: runs of the sorted scores with gaps <= TIE_TOL (the sorted values, hence the
+    # groups, do not depend on the order the tasks are stored in).
+    order = np.argsort(-scores, kind="stable")
+    group = np.empty(n, dtype=np.int64)
+    group[order] = np.concatenate([[0], np.cumsum(-np.diff(scores[order]) > TIE_TOL)])
+    ranked = np.lexsort((name_rank, group))  # best group first, then by name inside a group
+    if ties == "name":
+        return ranked[:k]
+    return ranked[: int(np.count_nonzero(group <= group[ranked[k - 1]]))]
 
 
 def fusion_weights(scores: np.ndarray, temperature: float = 1.0) -> np.ndarray:
@@ -323,8 +383,13 @@ class ProceduralIndex:
         pair_combo, pair_first, starts, ends = self._index
         return self.combo_scores(query, weights)[pair_combo], pair_first, starts, ends
 
-    def search(self, query: ProceduralState, weights: Sequence[float], k: int, method: str = "exact"):
-        """Top-k tasks: (task indices best first, their scores, their best-matching state rows)."""
+    def search(self, query: ProceduralState, weights: Sequence[float], k: int, method: str = "exact",
+               name_rank: np.ndarray | None = None, ties: str = "fuse"):
+        """Top-k tasks: (task indices best first, their scores, their best-matching state rows).
+
+        ``name_rank``: each task's rank by name (:func:`top_k_ties`); ``None``: plain
+        :func:`top_k` (ties to the lower index, i.e. to storage order).
+        """
         n_tasks = len(self.task_starts)
         if n_tasks == 0:
             raise EmptyBankError("the bank holds no memories; add tasks before retrieving")
@@ -337,7 +402,7 @@ class ProceduralIndex:
         else:
             raise RetrievalError(f"method must be 'auto', 'exact' or 'index', got {method!r}")
         scores = task_scores(rows, starts)
-        best = top_k(scores, k)
+        best = top_k(scores, k) if name_rank is None else top_k_ties(scores, k, name_rank, ties)
         best_rows = []
         for t in best:
             local = starts[t] + int(np.argmax(rows[starts[t] : ends[t]]))

@@ -20,7 +20,7 @@ def test_per_call_config():
     q = ProceduralState("q", "place", "cuboid", "vertical", "back")
     assert [r.task for r in bank.retrieve(q)] == ["b"]
     two = bank.retrieve(q, config=RetrievalConfig(k=2, temperature=0.1))
-    assert len(two) == 2 and two[0].task == "b" and two[0].weight > 0.9
+    assert len(two) == 3 and two[0].task == "b" and two[0].weight > 0.9  # a and c tie at k=2: both fused
     assert bank.retrieve(q, config=RetrievalConfig(k=3, min_score=0.99))[0].task == "b"
     assert len(bank.retrieve(q)) == 1  # the bank's own config is untouched
     with pytest.raises(RetrievalError, match="RetrievalConfig"):
