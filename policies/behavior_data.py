@@ -4,12 +4,15 @@ BehaviorVLA appendix B.1.1, on the suite's demonstrations (:func:`vlapro_envs.ex
 episodes, or any mapping with ``observations`` (T+1, obs_dim), ``actions`` (T, A), ``task`` and
 ``instruction``):
 
-* **Task-specific normalisation**: per task, mean and std of the states and actions
-  (:class:`NormStats`, std floored: the 39-dim Meta-World state has all-zero slots). A task with no
-  statistics (an unseen task) is normalised with the statistics of the task its retrieved
-  prototype came from (see :mod:`vlapro_envs.policies.behavior_vla`); the pooled statistics of every episode
-  are kept too (:attr:`BehaviorSequences.pooled`), for inputs that must not depend on the task
-  (the retrieval query of eq. 6).
+* **Normalisation** (:data:`NORMALIZATIONS`, :meth:`BehaviorSequences.stats_for`): per task,
+  mean and std of the states and actions (:class:`NormStats`, std floored: the 39-dim Meta-World
+  state has all-zero slots), and the pooled statistics of every episode
+  (:attr:`BehaviorSequences.pooled`). ``"task"`` normalises each episode by its own task's
+  statistics (appendix B.1.1); ``"pooled"`` uses the pooled ones for every episode, so nothing
+  downstream depends on task identity (the retrieval query of eq. 6 always reads pooled
+  states). Which one the VBE was trained with, and what inference then looks up, is
+  :attr:`vlapro_envs.policies.stage1.Stage1Config.normalization` and
+  :attr:`vlapro_envs.policies.behavior_vla.BehaviorVLAConfig.normalization`.
 * **Frame skip** ``k`` (paper: 4): a sequence keeps frames ``o, o + k, o + 2k, ...`` of one
   episode (offset ``o`` in ``0..k-1``, so every step belongs to one offset's sequence). At kept
   frame ``f``: the observation ``O_f``; the previous action ``a_{f-1}`` (the action executed just
@@ -45,9 +48,11 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from vlapro_envs.errors import VLAProError
 
-__all__ = ["NormStats", "BehaviorSequences", "BehaviorDataError", "STD_FLOOR"]
+__all__ = ["NormStats", "BehaviorSequences", "BehaviorDataError", "STD_FLOOR", "NORMALIZATIONS"]
 
 STD_FLOOR = 1e-2
+NORMALIZATIONS = ("pooled", "task")
+"""How training sequences are normalised: every episode by the pooled statistics, or by its own task's."""
 
 
 class BehaviorDataError(VLAProError, ValueError):
@@ -200,6 +205,18 @@ class BehaviorSequences:
         T = len(self.actions[i])
         return np.arange(offset, T, self.frame_skip)
 
+    def stats_for(self, task: str | None, normalization: str = "task") -> NormStats:
+        """The statistics that normalise an episode of ``task`` under ``normalization``.
+
+        ``"pooled"``: :attr:`pooled` whatever the task; ``"task"``: the task's own statistics
+        (appendix B.1.1), :attr:`pooled` for a task without any (``None`` or unseen).
+        """
+        if normalization not in NORMALIZATIONS:
+            raise BehaviorDataError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
+        if normalization == "pooled" or task is None:
+            return self.pooled
+        return self.stats.get(task, self.pooled)
+
     def sequence(self, i: int, offset: int = 0, stats: NormStats | None = None) -> dict[str, np.ndarray]:
         """One episode's sequence at ``offset``, normalised with ``stats`` (default: its task's)."""
         st = self.stats[self.task_names[i]] if stats is None else stats
@@ -224,15 +241,20 @@ class BehaviorSequences:
             "next_mask": (f + self.frame_skip) <= T,
         }
 
-    def batch(self, indices: Sequence[int], offsets: Sequence[int] | None = None) -> dict[str, Any]:
+    def batch(self, indices: Sequence[int], offsets: Sequence[int] | None = None,
+              normalization: str = "task") -> dict[str, Any]:
         """Padded batch (numpy): ``obs``/``next_obs`` (B, T, d), ``prev_actions``/``actions`` (B, T, a),
         ``mask``/``next_mask`` (B, T) bool, with pixels ``pixels``/``next_pixels`` (B, T, 3, H, W) uint8, ``task_ids`` (B,), ``obs0`` (B, d) pooled-normalised
-        first observations, ``instructions`` (list of B str)."""
+        first observations, ``instructions`` (list of B str). Sequences are normalised as
+        :meth:`stats_for` says for ``normalization``."""
+        if normalization not in NORMALIZATIONS:
+            raise BehaviorDataError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
         indices = [int(i) for i in indices]
         offsets = [0] * len(indices) if offsets is None else [int(o) for o in offsets]
         if len(offsets) != len(indices):
             raise BehaviorDataError(f"{len(indices)} indices but {len(offsets)} offsets")
-        seqs = [self.sequence(i, o) for i, o in zip(indices, offsets)]
+        seqs = [self.sequence(i, o, self.stats_for(self.task_names[i], normalization))
+                for i, o in zip(indices, offsets)]
         B, Tm = len(seqs), max(len(s["frames"]) for s in seqs)
         d, a = self.obs_dim, self.action_dim
         out = {

@@ -18,9 +18,12 @@ BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`vlapro_envs.policies.vbe`
 * :class:`OnlinePrior`: per episode retrieval (eq. 6) at reset; then every ``replan`` env steps the
   O(1) phase update (eq. 7) from ``(O_t, a_{t-1})`` and the prior (eq. 10) over the next ``H``
   actions. The VBE was trained with frame skip ``k``, so it is stepped every ``k`` env steps
-  (``replan = k``) with the action executed just before. An episode's VBE inputs are normalised
-  with the statistics of the task its top-1 prototype came from (unseen tasks have none of their
-  own; appendix B.1.1 normalises per task).
+  (``replan = k``) with the action executed just before. How an episode's VBE inputs are
+  normalised is :attr:`BehaviorVLAConfig.normalization` (:meth:`BehaviorVLA.vbe_stats`): by
+  default with the pooled statistics of the training tasks (the VBE trained so), or the paper's
+  per-task statistics looked up by the episode's own task where it is known (pooled otherwise),
+  never by which prototype was retrieved; ``"retrieved"`` keeps the earlier build's top-1
+  prototype's task as an ablation.
 * Vision: the VBE reads states, or frames with a pixel VBE (``VBEConfig(vision="pixels")``,
   demonstrations recorded with pixels); the retrieval query and the flow policy read states
   (``Phi(O_t, L)`` = state + instruction embedding) in both cases.
@@ -67,11 +70,14 @@ __all__ = [
     "save_behavior_vla",
     "load_behavior_vla",
     "ABLATIONS",
+    "VBE_NORMALIZATIONS",
 ]
 
 FORMAT = "behaviorvla/1"
 ABLATIONS = {"flow": (False, False), "flow+vbe": (True, False), "flow+pbd": (False, True), "behaviorvla": (True, True)}
 """Table 3's four rows: name -> (use_vbe, use_pbd)."""
+VBE_NORMALIZATIONS = ("pooled", "task", "retrieved")
+"""How the VBE's inputs are normalised at inference (:attr:`BehaviorVLAConfig.normalization`)."""
 
 
 class BehaviorVLAConfigError(ConfigError):
@@ -92,6 +98,24 @@ class BehaviorVLAConfig:
     (lambda, eq. 11), ``prior_keep`` (p, eq. 19) and ``kappa`` are not given; ours are 1.0,
     1.0, 0.5 and 0.1 (keys and queries are unit vectors, so ``<q, k>`` is a cosine).
     ``replan`` None means the frame skip of the VBE (4).
+
+    ``normalization`` (:data:`VBE_NORMALIZATIONS`; only the VBE's inputs, the flow and the
+    frame context always read pooled-normalised states): ``"pooled"`` (default) one set of
+    statistics over the training tasks, the stage-1 VBE trained with them
+    (``Stage1Config(normalization="pooled")``); ``"task"`` appendix B.1.1's per-task statistics,
+    looked up at inference by the episode's own task where it has statistics (``tasks=`` of
+    :meth:`OnlinePrior.begin`, ``info["task"]`` in :class:`~vlapro_envs.wrappers.PhasePriorWrapper`)
+    and pooled otherwise; ``"retrieved"`` the earlier build's rule, the statistics of the top-1
+    retrieved prototype's task (an ablation: it makes the VBE's input depend on retrieval). The
+    last two need a stage-1 VBE trained per task (``Stage1Config(normalization="task")``).
+
+    Prior strength in training (eq. 19, :func:`vlapro_envs.policies.flow.prior_mask`):
+    ``prior_keep`` is p, the probability that the prior is injected at all (the mask sweep:
+    0.2 / 0.5 / 0.8); ``prior_scale_max`` None is the paper's ``m`` in {0, 1}, a number draws the
+    injected strength uniformly in ``[0, prior_scale_max]``, so inference strengths ``guidance``
+    up to it were trained (ours, for the lambda sweep of fig. 4). ``detach_prior`` keeps the
+    flow loss out of the PBD (it then learns from eq. 20's NLL alone); the paper trains both
+    end to end (appendix B.2.1), our default.
     """
 
     use_vbe: bool = True
@@ -116,9 +140,18 @@ class BehaviorVLAConfig:
     grad_clip: float = 1.0
     seed: int = 0
     progress: bool = True
+    normalization: str = "pooled"
+    prior_scale_max: float | None = None
+    detach_prior: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("use_vbe", "use_pbd", "progress"):
+        v = self.prior_scale_max
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                              or v <= 0):
+            raise BehaviorVLAConfigError("prior_scale_max", v, "must be None or a finite number > 0")
+        if self.normalization not in VBE_NORMALIZATIONS:
+            raise BehaviorVLAConfigError("normalization", self.normalization, f"must be one of {VBE_NORMALIZATIONS}")
+        for name in ("use_vbe", "use_pbd", "progress", "detach_prior"):
             if not isinstance(getattr(self, name), bool):
                 raise BehaviorVLAConfigError(name, getattr(self, name), "must be a bool")
         for name in ("horizon", "K", "euler_steps", "flow_hidden", "flow_layers", "pbd_hidden", "context_hidden",
@@ -165,12 +198,12 @@ def build_prototype_bank(stage1: Stage1Result, data: BehaviorSequences, embed: A
     """One row per demonstration (BehaviorVLA sec. 3.2.2): key ``q(O_0, L)``, ``z_proto``, task.
 
     ``z_proto`` is the mean behavior token over the demo's offset-0 frame-skipped sequence,
-    normalised with the demo's task statistics (as in training).
+    normalised as the VBE was trained (:meth:`~vlapro_envs.policies.stage1.Stage1Result.stats_for`).
     """
     model = stage1.model.eval()
     keys, protos = [], []
     for i in range(len(data)):
-        seq = data.sequence(i, 0, stats=stage1.stats.get(data.task_names[i], stage1.pooled))
+        seq = data.sequence(i, 0, stats=stage1.stats_for(data.task_names[i]))
         vis = torch.from_numpy(vision_inputs(model.config.vbe, seq))[None]
         out = model.vbe(vis, torch.from_numpy(seq["prev_actions"])[None])
         protos.append(out.z_proto[0])
@@ -220,6 +253,12 @@ class BehaviorVLA(nn.Module):
             # one source of truth: the model's K and kappa govern retrieval (and are saved with it)
             self.bank.config = PrototypeConfig(K=min(config.K, len(self.bank)), kappa=config.kappa)
         if self.stage1 is not None:
+            need = "pooled" if config.normalization == "pooled" else "task"
+            if self.stage1.normalization != need:
+                raise BehaviorVLAConfigError(
+                    "normalization", config.normalization,
+                    f"needs a stage-1 VBE trained with Stage1Config(normalization={need!r}); this one was trained "
+                    f"with {self.stage1.normalization!r}")
             self.stage1.model.requires_grad_(False).eval()
         d = self.stage1.model.config.vbe.d_model if config.use_vbe else config.context_dim
         self.d = d
@@ -233,7 +272,7 @@ class BehaviorVLA(nn.Module):
                 obs_dim=obs_dim, instruction_dim=instruction_dim, action_dim=action_dim, horizon=config.horizon,
                 hidden=config.flow_hidden, n_layers=config.flow_layers, proto_dim=d if config.use_vbe else 0,
                 use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
-                euler_steps=config.euler_steps), seed=config.seed + 2)
+                euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max), seed=config.seed + 2)
         self.flow.set_normalizer(torch.from_numpy(pooled.obs_mean), torch.from_numpy(pooled.obs_std))
 
     @property
@@ -243,6 +282,21 @@ class BehaviorVLA(nn.Module):
     @property
     def replan(self) -> int:
         return self.config.replan or min(self.frame_skip, self.config.horizon)
+
+    def vbe_stats(self, task: str | None = None, retrieved_task: str | None = None) -> NormStats:
+        """Statistics that normalise one episode's VBE inputs (:attr:`BehaviorVLAConfig.normalization`).
+
+        ``"pooled"``: the pooled training statistics; ``"task"``: appendix B.1.1's statistics of
+        ``task`` (the episode's own task) where stage 1 has them, pooled otherwise; ``"retrieved"``
+        (ablation): those of ``retrieved_task``, the top-1 prototype's task. Only the last reads
+        retrieval.
+        """
+        if self.stage1 is None:
+            raise BehaviorVLAConfigError("use_vbe", False, "a model without the VBE normalises nothing for it")
+        mode = self.config.normalization
+        if mode == "retrieved":
+            return self.stage1.stats.get(retrieved_task, self.stage1.pooled)
+        return self.stage1.stats_for(task)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         mods = [m for m in (self.context, self.pbd, self.flow) if m is not None]
@@ -304,7 +358,7 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
         eps.append(np.full(T, i))
         if vbe is not None:
             zp = np.zeros((T, model.d), np.float32)
-            st = model.stage1.stats.get(data.task_names[i], model.stage1.pooled)
+            st = model.stage1.stats_for(data.task_names[i])  # the demo's task, as the VBE was trained
             for o in range(min(data.frame_skip, T)):
                 seq = data.sequence(i, o, stats=st)
                 vis = torch.from_numpy(vision_inputs(model.stage1.model.config.vbe, seq))[None]
@@ -328,7 +382,11 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
 
 def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torch.Tensor,
                 gen: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-    """BehaviorVLA eq. 17: ``L_flow (eq. 19) + lambda_prior * L_prior (eq. 20)`` on rows ``idx``."""
+    """BehaviorVLA eq. 17: ``L_flow (eq. 19) + lambda_prior * L_prior (eq. 20)`` on rows ``idx``.
+
+    With ``config.detach_prior`` the flow reads ``mu_prior`` detached, so ``L_flow`` trains the flow
+    (and its ``Proj``) but not the PBD, which then learns from ``L_prior`` alone.
+    """
     obs = feats["obs"][idx]
     ep = feats["episode"][idx]
     instr = feats["instructions"][feats["instruction_ids"][idx]]
@@ -340,8 +398,9 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
         obs_n = (obs - model.flow.obs_mean) / model.flow.obs_std
         z_proto, z_phase = model.context(feats["obs0"][ep], instr, obs_n)
     prior = model.prior(z_proto, z_phase)
+    mu = None if prior is None else (prior.mean.detach() if model.config.detach_prior else prior.mean)
     flow = model.flow.loss(chunk, obs, instr, z_proto=z_proto if model.config.use_vbe else None,
-                           prior_mean=None if prior is None else prior.mean, action_mask=mask, generator=gen)
+                           prior_mean=mu, action_mask=mask, generator=gen)
     out = {"flow": flow}
     total = flow
     if prior is not None:
@@ -393,10 +452,12 @@ def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> lis
 class OnlinePrior:
     """Episode-level retrieval and the per-step phase prior for ``B`` envs (BehaviorVLA eq. 6, 7, 8-10).
 
-    ``begin(obs0, instructions)`` at reset; ``observe(obs, a_prev)`` at each phase step (every
+    ``begin(obs0, instructions, tasks)`` at reset; ``observe(obs, a_prev)`` at each phase step (every
     ``model.replan`` env steps) returns ``(z_phase, prior)``; ``prior`` is None without the PBD,
     ``z_phase`` is None without the VBE and the PBD. Attributes after ``begin``: ``z_proto``
-    (B, D) or None, ``retrieved`` (per env, the bank rows' tasks, best first), ``weights`` (B, K).
+    (B, D) or None, ``retrieved`` (per env, the bank rows' tasks, best first), ``weights`` (B, K),
+    ``normalized_by`` (per env, whose statistics normalise the VBE's inputs: ``"pooled"`` or a
+    task name).
     ``phase_engine`` picks how eq. 7 is computed (:data:`vlapro_envs.policies.vbe.PHASE_ENGINES`; default
     ``"fused"``, exact; ``"native-int8"`` is the fast one, see :mod:`vlapro_envs.policies.phase_kernel`).
     """
@@ -426,6 +487,7 @@ class OnlinePrior:
         self.weights: torch.Tensor | None = None
         self._state = None
         self._stats: list[NormStats] = []
+        self.normalized_by: list[str] = []
         self._ctx_proto: torch.Tensor | None = None
 
     @property
@@ -433,13 +495,21 @@ class OnlinePrior:
         return 0 if self.instruction is None else int(self.instruction.shape[0])
 
     @torch.no_grad()
-    def begin(self, obs0: Any, instructions: Sequence[str]) -> None:
-        """Eq. 6 once per episode: retrieve ``z_hat_proto`` from ``(O_0, L)``; reset the phase state."""
+    def begin(self, obs0: Any, instructions: Sequence[str], tasks: Sequence[str | None] | None = None) -> None:
+        """Eq. 6 once per episode: retrieve ``z_hat_proto`` from ``(O_0, L)``; reset the phase state.
+
+        ``tasks`` (one per env, ``None`` where unknown) are read only with
+        ``normalization="task"``, to pick the episode's own statistics (appendix B.1.1).
+        """
         m = self.model
         obs0 = np.asarray(obs0, dtype=np.float32)
         if obs0.ndim != 2 or obs0.shape[1] != m.obs_dim or len(obs0) != len(instructions):
             raise ValueError(f"begin needs obs0 (B, {m.obs_dim}) and B instructions, got {obs0.shape} and "
                              f"{len(instructions)}")
+        tasks = [None] * len(instructions) if tasks is None else list(tasks)
+        if len(tasks) != len(instructions) or not all(t is None or isinstance(t, str) for t in tasks):
+            raise ValueError(f"tasks must be None or one str (or None) per env, {len(instructions)} of them; got "
+                             f"{tasks!r:.200}")
         m_instr = torch.as_tensor(np.asarray(self.embed(list(instructions)), dtype=np.float32))
         if m_instr.shape != (len(instructions), m.instruction_dim):
             raise ValueError(f"the embedder gave instruction embeddings of shape {tuple(m_instr.shape)}; the model "
@@ -450,7 +520,9 @@ class OnlinePrior:
         if m.config.use_vbe:
             self.z_proto, idx, self.weights = m.retrieve(obs0_n, m_instr, K=self.K)
             self.retrieved = [[m.bank.tasks[j] for j in row] for row in idx.tolist()]
-            self._stats = [m.stage1.stats.get(r[0], m.stage1.pooled) for r in self.retrieved]
+            self._stats = [m.vbe_stats(t, r[0]) for t, r in zip(tasks, self.retrieved)]
+            by = {id(st): name for name, st in m.stage1.stats.items()}
+            self.normalized_by = ["pooled" if st is m.stage1.pooled else by[id(st)] for st in self._stats]
             self._state = m.stage1.model.vbe.init_state(len(obs0))
         elif m.context is not None:
             self._ctx_proto = m.context.proto(torch.cat([obs0_n, m_instr], -1))
@@ -523,10 +595,12 @@ class BehaviorVLAPolicy:
         self._a_prev: np.ndarray | None = None
         self._gens: list[torch.Generator] = []
 
-    def reset(self, obs0: Any, instructions: Sequence[str], seeds: Sequence[int] | None = None) -> None:
+    def reset(self, obs0: Any, instructions: Sequence[str], seeds: Sequence[int] | None = None,
+              tasks: Sequence[str | None] | None = None) -> None:
         """Start ``B`` episodes; ``seeds`` (one per env, default 0..B-1) seed each env's flow noise,
-        so an episode does not depend on which others share its batch."""
-        self.online.begin(obs0, instructions)
+        so an episode does not depend on which others share its batch; ``tasks`` as in
+        :meth:`OnlinePrior.begin` (read only with ``normalization="task"``)."""
+        self.online.begin(obs0, instructions, tasks)
         seeds = list(range(len(instructions))) if seeds is None else [int(s) for s in seeds]
         if len(seeds) != len(instructions):
             raise ValueError(f"{len(instructions)} instructions but {len(seeds)} seeds")
@@ -587,7 +661,9 @@ def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     meta = json.loads(meta_f.read_text(encoding="utf-8"))
     if meta.get("format") != FORMAT:
         raise BehaviorVLAConfigError("format", meta.get("format"), f"expected {FORMAT!r}")
-    cfg = BehaviorVLAConfig.from_dict(meta["config"])
+    conf = dict(meta["config"])
+    conf.setdefault("normalization", "retrieved")  # checkpoints from before the field used the retrieved task
+    cfg = BehaviorVLAConfig.from_dict(conf)
     stage1 = bank = None
     if cfg.use_vbe:
         stage1 = load_stage1(path / "stage1")

@@ -13,7 +13,11 @@ replaced by a per-sample mask ``m ~ Bernoulli(p)``. Inference: integrate ``da = 
 
 Choices the paper leaves open (ours, documented):
 
-- ``p = prior_keep = 0.5`` (the paper gives no value); ``m`` is drawn once per sample.
+- ``p = prior_keep = 0.5`` (the paper gives no value); ``m`` is drawn once per sample
+  (:func:`prior_mask`). ``m`` in {0, 1} trains the flow only at ``lambda`` 0 and 1, so an
+  inference sweep over ``lambda`` (fig. 4) leaves training elsewhere; ``prior_scale_max`` (ours,
+  off by default) draws ``m = b * u``, ``b ~ Bernoulli(p)``, ``u ~ U(0, prior_scale_max)``, so
+  every ``lambda`` in ``[0, prior_scale_max]`` is inside training.
 - The flow time ``s`` is uniform on [0, 1] in training and enters through a sinusoidal embedding
   of ``time_dim`` features (frequencies geometric from 1 to 1000 rad per unit ``s``) and an MLP.
 - Actions are the chunk ``a_{t:t+H}`` (B, H, A) in the env's own ``[-1, 1]`` units; no action
@@ -52,6 +56,7 @@ __all__ = [
     "FlowConfigError",
     "FlowPolicy",
     "time_embedding",
+    "prior_mask",
 ]
 
 
@@ -77,7 +82,8 @@ class FlowConfig:
     eq. 12 (0: no prototype conditioning, the "flow alone" ablation); ``use_prior`` eq. 11's
     prior injection; ``prior_keep`` p of eq. 19's ``m ~ Bernoulli(p)`` (ours: 0.5);
     ``guidance`` lambda of eq. 11 at inference; ``euler_steps`` Euler steps from s=1 to 0;
-    ``time_dim`` (even) size of the sinusoidal embedding of s.
+    ``time_dim`` (even) size of the sinusoidal embedding of s; ``prior_scale_max`` None (the
+    paper's ``m`` in {0, 1}) or the top of the prior scale drawn in training (:func:`prior_mask`).
 
     Example:
         >>> cfg = FlowConfig(horizon=4, use_prior=True)
@@ -102,8 +108,13 @@ class FlowConfig:
     guidance: float = 1.0
     euler_steps: int = 10
     time_dim: int = 32
+    prior_scale_max: float | None = None
 
     def __post_init__(self) -> None:
+        v = self.prior_scale_max
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                              or v <= 0):
+            raise FlowConfigError("prior_scale_max", v, "must be None or a finite number > 0")
         for name in _POSITIVE_INTS + ("proto_dim",):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
@@ -146,6 +157,33 @@ def time_embedding(s: torch.Tensor, dim: int) -> torch.Tensor:
                                      dtype=s.dtype))
     x = s.unsqueeze(-1) * freqs
     return torch.cat([torch.sin(x), torch.cos(x)], dim=-1)
+
+
+def prior_mask(batch: int, keep: float, scale_max: float | None = None, *,
+               generator: torch.Generator | None = None, device: Any = None,
+               dtype: torch.dtype | None = None) -> torch.Tensor:
+    """BehaviorVLA eq. 19: the stochastic stand-in ``m`` for eq. 11's ``lambda`` in training; (batch,).
+
+    ``scale_max`` None: the paper's ``m ~ Bernoulli(keep)``, so the flow is trained at ``lambda``
+    0 and 1 only. A number (ours): ``m = b * u`` with ``b ~ Bernoulli(keep)`` and
+    ``u ~ U(0, scale_max)``, the dropout of eq. 19 kept (``m = 0`` with probability
+    ``1 - keep``) and every strength in ``[0, scale_max]`` seen in training, so an inference
+    ``lambda`` there (fig. 4's sweep) is in distribution. ``b`` is drawn first, from the same
+    generator stream as before, so ``scale_max=None`` reproduces the earlier masks exactly.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> m = prior_mask(10000, 0.5, 4.0, generator=g)
+        >>> bool((m >= 0).all() and (m <= 4).all()), round(float((m == 0).float().mean()), 1)
+        (True, 0.5)
+        >>> sorted(set(prior_mask(100, 0.5, generator=g).tolist()))
+        [0.0, 1.0]
+    """
+    kw = dict(generator=generator, device=device, dtype=dtype)
+    m = (torch.rand(batch, **kw) < keep).to(dtype or torch.get_default_dtype())
+    if scale_max is not None:
+        m = m * torch.rand(batch, **kw) * float(scale_max)
+    return m
 
 
 class _Block(nn.Module):
@@ -324,8 +362,8 @@ class FlowPolicy(nn.Module):
         """BehaviorVLA eq. 18-19: the conditional flow-matching loss, a scalar.
 
         ``a_1 ~ N(0, I)``, ``s ~ U(0, 1)``, ``a_s = s*a_1 + (1-s)*a_0`` (eq. 18) with ``a_0`` =
-        ``actions`` (B, H, A); ``h_s = e(a_s) + m * Proj(mu_prior)``, ``m ~ Bernoulli(prior_keep)``
-        per sample; the MSE of ``v_theta`` against ``u = a_1 - a_0`` over the steps where
+        ``actions`` (B, H, A); ``h_s = e(a_s) + m * Proj(mu_prior)``, ``m`` from :func:`prior_mask`
+        per sample (``Bernoulli(prior_keep)``, times ``U(0, prior_scale_max)`` when set); the MSE of ``v_theta`` against ``u = a_1 - a_0`` over the steps where
         ``action_mask`` (B, H) is True (None: all). ``generator`` draws a_1, s and m.
         """
         cfg = self.config
@@ -347,7 +385,7 @@ class FlowPolicy(nn.Module):
             if self.prior_proj is None:
                 raise ValueError("prior_mean given but FlowConfig.use_prior=False (no Proj of "
                                  "eq. 11); build with use_prior=True to inject the prior")
-            m = (torch.rand(B, **kw) < cfg.prior_keep).to(ref.dtype)  # eq. 19's m
+            m = prior_mask(B, cfg.prior_keep, cfg.prior_scale_max, **kw)  # eq. 19's m
         st = s.view(B, 1, 1)
         a_s = st * a1 + (1.0 - st) * a0  # eq. 18
         u = a1 - a0

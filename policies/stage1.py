@@ -51,7 +51,7 @@ from torch import nn
 
 from vlapro_envs.errors import ConfigError
 
-from .behavior_data import BehaviorSequences, NormStats
+from .behavior_data import NORMALIZATIONS, BehaviorSequences, NormStats
 from .vbe import VBE, VBEConfig
 
 __all__ = [
@@ -90,6 +90,11 @@ class Stage1Config:
     ``alpha``/``beta`` (eq. 13), ``gamma`` (eq. 15) and ``tau`` (eq. 16) are not given in the
     paper; ours are 0.5, 0.1, 0.1 and 0.1. ``epochs`` counts passes over the episodes;
     ``steps`` (if set) overrides it. ``instruction_dim`` is the text embedding's size (MiniLM 384).
+
+    ``normalization`` (:data:`~vlapro_envs.policies.behavior_data.NORMALIZATIONS`): how the VBE's
+    training sequences are normalised. ``"task"`` is appendix B.1.1 (each demo by its task's
+    statistics); ``"pooled"`` (our default) uses one set of statistics over all training tasks, so
+    at inference the VBE's inputs need neither the task's identity nor the retrieved prototype's.
     """
 
     vbe: VBEConfig = field(default_factory=VBEConfig)
@@ -113,8 +118,11 @@ class Stage1Config:
     grad_clip: float = 1.0
     seed: int = 0
     progress: bool = True
+    normalization: str = "pooled"
 
     def __post_init__(self) -> None:
+        if self.normalization not in NORMALIZATIONS:
+            raise Stage1ConfigError("normalization", self.normalization, f"must be one of {NORMALIZATIONS}")
         if not isinstance(self.vbe, VBEConfig):
             raise Stage1ConfigError("vbe", self.vbe, "must be a VBEConfig")
         for name in ("frame_skip", "head_hidden", "head_out", "query_hidden", "instruction_dim", "batch_size", "epochs"):
@@ -270,6 +278,21 @@ class Stage1Result:
     frame_skip: int
     image_shape: tuple[int, int] | None = None  # (H, W) of the training frames with a pixel VBE
 
+    @property
+    def normalization(self) -> str:
+        """How the VBE was trained: ``"pooled"`` or ``"task"`` (:attr:`Stage1Config.normalization`)."""
+        return self.model.config.normalization
+
+    def stats_for(self, task: str | None) -> NormStats:
+        """Statistics that normalise the VBE's inputs for an episode of ``task`` as in training.
+
+        Pooled training: :attr:`pooled` whatever the task. Task training (appendix B.1.1): the
+        task's own statistics, :attr:`pooled` for ``None`` or a task without statistics (unseen).
+        """
+        if self.normalization == "pooled" or task is None:
+            return self.pooled
+        return self.stats.get(task, self.pooled)
+
     def to_meta(self) -> dict[str, Any]:
         return {
             "format": FORMAT,
@@ -376,7 +399,7 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
     for step in bar:
         idx = _task_pairs(data.task_ids, cfg.batch_size, rng)
         offs = rng.integers(0, cfg.frame_skip, size=len(idx))
-        nb = data.batch(idx, offs)
+        nb = data.batch(idx, offs, normalization=cfg.normalization)
         b = _to_torch(nb)
         instr = embed(nb["instructions"])
         losses = stage1_losses(model, b, instr)
@@ -425,7 +448,9 @@ def load_stage1(path: str | Path) -> Stage1Result:
         raise Stage1ConfigError("file", str(meta_f), f"not valid JSON: {exc}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise Stage1ConfigError("format", meta.get("format") if isinstance(meta, dict) else None, f"expected {FORMAT!r}")
-    cfg = Stage1Config.from_dict(meta["config"])
+    conf = dict(meta["config"])
+    conf.setdefault("normalization", "task")  # checkpoints from before the field were trained per task
+    cfg = Stage1Config.from_dict(conf)
     model = Stage1Model(cfg)
     model.load_state_dict(load(w_f.read_bytes()), strict=True)
     model.eval()

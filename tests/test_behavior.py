@@ -203,16 +203,27 @@ def test_leave_one_out_retrieval_never_returns_the_demo_itself(trained):
     assert torch.allclose(w.sum(1), torch.ones(len(data)))
 
 
-def test_online_phase_steps_equal_the_offline_training_features(trained):
+@pytest.fixture(scope="module")
+def trained_per_task():
+    """The same data with a stage-1 VBE trained on per-task statistics (appendix B.1.1)."""
+    torch.set_num_threads(1)
+    data = BehaviorSequences(_episodes(), frame_skip=4)
+    s1 = train_stage1(data, EMBED, _stage1_cfg(normalization="task"))
+    return data, s1, build_prototype_bank(s1, data, EMBED)
+
+
+@pytest.mark.parametrize("normalization", ["pooled", "task"])
+def test_online_phase_steps_equal_the_offline_training_features(trained, trained_per_task, normalization):
     """The run-time prior (eq. 7 every k steps) sees exactly what stage 2 trained on (offset 0 rows)."""
-    data, s1, bank = trained
-    m = _model(trained, train=False, K=1)
+    fixture = trained if normalization == "pooled" else trained_per_task
+    data, s1, bank = fixture
+    m = _model(fixture, train=False, K=1, normalization=normalization)
     feats = stage2_features(m, data, EMBED)
     i = 2  # an episode of task "a"
     online = OnlinePrior(m, EMBED, K=1)
     obs, act = data.obs[i], data.actions[i]
-    online.begin(obs[:1], [data.instructions[i]])
-    online._stats = [s1.stats[data.task_names[i]]]  # the episode's own task (top-1 may differ when untrained)
+    online.begin(obs[:1], [data.instructions[i]], tasks=[data.task_names[i]])
+    assert online.normalized_by == ["pooled" if normalization == "pooled" else "a"]
     rows = torch.nonzero(feats["episode"] == i).flatten()
     for f in data.frames(i, 0):
         z, prior = online.observe(obs[f:f + 1], None if f == 0 else act[f - 1:f])
@@ -267,6 +278,103 @@ def test_config_errors_name_the_field(trained):
         BehaviorVLAPolicy(m, EMBED, guidance=-1.0)
 
 
+# -- normalisation independent of retrieval -----------------------------------------------------------
+
+
+def _run(m, data, i, tasks, steps=9, K=None):
+    pol = BehaviorVLAPolicy(m, EMBED, K=K)
+    pol.reset(data.obs[i][:1].astype(np.float32), [data.instructions[i]], seeds=[3], tasks=tasks)
+    return np.stack([pol.act(data.obs[i][t:t + 1].astype(np.float32)) for t in range(steps)]), pol.online
+
+
+@pytest.mark.parametrize("normalization", ["pooled", "task", "retrieved"])
+def test_actions_do_not_depend_on_the_retrieved_prototypes_task(trained, trained_per_task, normalization):
+    """Same prototypes, bank rows relabelled with the other task: only the 'retrieved' ablation changes."""
+    fixture = trained if normalization == "pooled" else trained_per_task
+    data, _, bank = fixture
+    m = _model(fixture, steps=10, normalization=normalization, K=1)
+    i = 0  # task "a"
+    labels = list(bank.tasks)
+    try:
+        base, online = _run(m, data, i, ["a"])
+        top1 = online.retrieved[0][0]
+        bank.tasks = ["b" if t == "a" else "a" for t in labels]
+        relabelled, online2 = _run(m, data, i, ["a"])
+        assert online2.retrieved[0][0] != top1
+    finally:
+        bank.tasks = labels
+    if normalization == "retrieved":
+        assert online.normalized_by == [top1] and online2.normalized_by != online.normalized_by
+        assert not np.allclose(base, relabelled)
+    else:
+        assert online.normalized_by == online2.normalized_by == ["pooled" if normalization == "pooled" else "a"]
+        np.testing.assert_array_equal(base, relabelled)
+
+
+@pytest.mark.parametrize("normalization", ["pooled", "task", "retrieved"])
+def test_bank_order_does_not_change_the_actions(trained, trained_per_task, normalization):
+    from vlapro_envs.memory.prototypes import PrototypeBank
+
+    fixture = trained if normalization == "pooled" else trained_per_task
+    data, _, bank = fixture
+    m = _model(fixture, steps=10, normalization=normalization, K=3)
+    base, _ = _run(m, data, 5, ["b"])
+    perm = torch.randperm(len(bank), generator=torch.Generator().manual_seed(0))
+    shuffled = PrototypeBank(bank.config)
+    shuffled.add(bank.keys[perm], bank.prototypes[perm], [bank.tasks[j] for j in perm.tolist()])
+    m.bank = shuffled
+    got, _ = _run(m, data, 5, ["b"])
+    np.testing.assert_allclose(got, base, atol=1e-5)
+
+
+def test_per_task_normalisation_falls_back_to_pooled_where_the_task_is_unknown(trained_per_task):
+    data, s1, _ = trained_per_task
+    m = _model(trained_per_task, train=False, normalization="task", K=1)
+    for tasks, want in ((None, "pooled"), (["unseen-task"], "pooled"), (["b"], "b")):
+        _, online = _run(m, data, 0, tasks, steps=1)
+        assert online.normalized_by == [want]
+    assert m.vbe_stats("b") is s1.stats["b"] and m.vbe_stats(None) is s1.pooled
+
+
+def test_normalisation_must_match_how_the_vbe_was_trained(trained, trained_per_task, tmp_path):
+    with pytest.raises(BehaviorVLAConfigError, match="normalization"):
+        _model(trained, train=False, normalization="task")  # a pooled VBE
+    with pytest.raises(BehaviorVLAConfigError, match="normalization"):
+        _model(trained_per_task, train=False, normalization="pooled")
+    with pytest.raises(BehaviorVLAConfigError, match="normalization"):
+        BehaviorVLAConfig(normalization="per-prototype")
+    with pytest.raises(Stage1ConfigError, match="normalization"):
+        Stage1Config(normalization="retrieved")
+    data, s1, _ = trained_per_task
+    assert load_stage1(save_stage1(s1, tmp_path / "s1")).normalization == "task"
+
+
+@pytest.mark.parametrize("name", ["behaviorvla", "flow+pbd"])
+def test_detached_prior_keeps_the_flow_loss_out_of_the_pbd(trained, name):
+    from vlapro_envs.policies.behavior_vla import stage2_loss
+
+    data, _, _ = trained
+    grads = {}
+    for detach in (False, True):
+        m = _model(trained, name, train=False, detach_prior=detach, prior_keep=1.0)
+        feats = stage2_features(m, data, EMBED)
+        losses = stage2_loss(m, feats, torch.arange(64), torch.Generator().manual_seed(0))
+        losses["flow"].backward()
+        upstream = [p for mod in (m.pbd, m.context) if mod is not None for p in mod.parameters()]
+        grads[detach] = sum(float(p.grad.abs().sum()) for p in upstream if p.grad is not None)
+        assert m.flow.prior_proj.weight.grad.abs().sum() > 0  # the flow's Proj still learns
+    assert grads[False] > 0 and grads[True] == 0
+
+
+def test_new_training_options_round_trip(trained, trained_per_task, tmp_path):
+    m = _model(trained_per_task, steps=3, normalization="task", prior_scale_max=4.0, prior_keep=0.2,
+               detach_prior=True)
+    back = load_behavior_vla(save_behavior_vla(m, tmp_path / "m"))
+    assert back.config == m.config and back.flow.config.prior_scale_max == 4.0
+    with pytest.raises(BehaviorVLAConfigError, match="prior_scale_max"):
+        BehaviorVLAConfig(prior_scale_max=-1.0)
+
+
 # -- the pixel vision stream --------------------------------------------------------------------------
 
 
@@ -310,7 +418,7 @@ def test_pixel_vbe_trains_and_its_online_steps_equal_the_offline_features():
     i = 1
     obs, act, px = data.obs[i], data.actions[i], data.pixels[i]
     online.begin(obs[:1], [data.instructions[i]])
-    online._stats = [s1.stats[data.task_names[i]]]
+    assert online.normalized_by == ["pooled"]
     with pytest.raises(ValueError, match="reads pixels"):
         online.observe(obs[:1], None)
     rows = torch.nonzero(feats["episode"] == i).flatten()

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from vlapro_envs.policies.flow import FlowConfig, FlowConfigError, FlowPolicy, time_embedding
+from vlapro_envs.policies.flow import FlowConfig, FlowConfigError, FlowPolicy, prior_mask, time_embedding
 from vlapro_envs.policies.pbd import (GaussianPrior, PBDConfig, PBDConfigError, PhaseBehaviorDecoder,
                           prior_nll)
 
@@ -198,7 +198,8 @@ def test_pbd_nll_training_fits_phase_dependent_chunks():
     (dict(use_prior=1), "use_prior"), (dict(prior_keep=1.5), "prior_keep"),
     (dict(prior_keep=-0.1), "prior_keep"), (dict(guidance=float("inf")), "guidance"),
     (dict(euler_steps=0), "euler_steps"), (dict(time_dim=7), "time_dim"),
-    (dict(n_layers=True), "n_layers"),
+    (dict(n_layers=True), "n_layers"), (dict(prior_scale_max=0.0), "prior_scale_max"),
+    (dict(prior_scale_max=float("nan")), "prior_scale_max"), (dict(prior_scale_max=True), "prior_scale_max"),
 ])
 def test_flow_config_errors_name_field(kw, name):
     with pytest.raises(FlowConfigError) as ei:
@@ -365,6 +366,42 @@ def test_bernoulli_mask_gates_gradient_into_proj():
     pol, mu = _proj_grad(0.5)
     kept = (mu.grad.flatten(1).abs().sum(-1) > 0).sum().item()
     assert 2 <= kept <= 14
+
+
+@pytest.mark.parametrize("keep", [0.2, 0.5, 0.8])
+def test_prior_mask_keeps_p_and_spans_the_trained_scale(keep):
+    """Eq. 19's m: Bernoulli(p) in {0, 1}; with prior_scale_max, zero with prob 1-p else U(0, max)."""
+    g = torch.Generator().manual_seed(1)
+    m = prior_mask(20000, keep, generator=g)
+    assert set(m.unique().tolist()) <= {0.0, 1.0}
+    assert abs(float(m.mean()) - keep) < 0.02
+    m = prior_mask(20000, keep, 4.0, generator=g)
+    on = m[m > 0]
+    assert abs(len(on) / len(m) - keep) < 0.02
+    assert float(on.max()) <= 4.0 and float(on.min()) < 0.1 and float(on.max()) > 3.9
+    assert abs(float(on.mean()) - 2.0) < 0.1
+    for lam in (0.5, 2.0, 3.5):  # every strength of the sweep has training mass around it
+        assert ((on - lam).abs() < 0.25).float().mean() > 0.1
+
+
+@pytest.mark.parametrize("scale_max", [None, 4.0])
+def test_flow_loss_injects_the_prior_at_the_drawn_scales(scale_max, monkeypatch):
+    """L_flow's eq. 11 embedding gets lambda = m from prior_mask: {0, 1}, or [0, max] with a range."""
+    cfg = FlowConfig(obs_dim=3, instruction_dim=2, action_dim=2, horizon=4, hidden=16, n_layers=1, use_prior=True,
+                     prior_keep=0.5, prior_scale_max=scale_max)
+    pol = FlowPolicy(cfg, seed=0)
+    seen = []
+    embed = pol.embed
+    monkeypatch.setattr(pol, "embed", lambda a, mu, g: seen.append(g) or embed(a, mu, g))
+    pol.loss(torch.randn(4096, 4, 2), torch.randn(4096, 3), torch.randn(4096, 2), prior_mean=torch.randn(4096, 4, 2),
+             generator=torch.Generator().manual_seed(0))
+    (m,) = seen
+    assert m.shape == (4096,) and abs(float((m > 0).float().mean()) - 0.5) < 0.05
+    if scale_max is None:
+        assert set(m.unique().tolist()) == {0.0, 1.0}
+    else:
+        on = m[m > 0]
+        assert float(on.max()) <= 4.0 and float(on.max()) > 3.8 and ((on > 1.5) & (on < 2.5)).any()
 
 
 def test_flow_loss_masks_padded_steps():

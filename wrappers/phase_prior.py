@@ -61,7 +61,9 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
 
     ``info["phase_prior"]`` at reset and after every step: ``tasks`` and ``weights``, the
     retrieved prototypes' tasks, best first, and their eq. 6 weights (empty for a model without
-    the VBE); ``step_in_chunk`` ``j``; ``phase_step`` (the phase state was updated for this
+    the VBE); ``normalized_by``, whose statistics normalise the VBE's inputs (``"pooled"`` or a
+    task name, ``None`` without the VBE; ``info["task"]`` is read at reset for a model that
+    normalises per task); ``step_in_chunk`` ``j``; ``phase_step`` (the phase state was updated for this
     observation); ``executed_action``, the action the wrapped env received (``None`` at reset;
     in residual mode ``clip(guidance * mu_t + a)``).
 
@@ -261,6 +263,7 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         info["phase_prior"] = {
             "tasks": list(self.online.retrieved[0]) if self.online.retrieved else [],
             "weights": [] if weights is None else [float(w) for w in weights[0]],
+            "normalized_by": self.online.normalized_by[0] if self.online.normalized_by else None,
             "step_in_chunk": self.step_in_chunk,
             "phase_step": phase_step,
             "executed_action": None if executed is None else np.array(executed, copy=True),
@@ -277,7 +280,8 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
                            f"this env's info has {sorted(info)}")
         if not isinstance(instruction, str) or not instruction.strip():
             raise TypeError(f"info['instruction'] must be a non-empty str, got {instruction!r}")
-        self.online.begin(self._state(obs)[None], [instruction])
+        task = info.get("task")  # read only by a model normalising per task (BehaviorVLAConfig.normalization)
+        self.online.begin(self._state(obs)[None], [instruction], [task if isinstance(task, str) else None])
         self._t = 0
         self._phase_step(obs, None)
         self._needs_reset = False
