@@ -42,8 +42,11 @@ __all__ = [
     "decode_field",
 ]
 
-SCHEMA_VERSION = "vlapro-metaworld/1"
-"""Version of the allowed-values table. Bump it whenever a value is added, removed or renamed."""
+SCHEMA_VERSION = "vlapro-metaworld/2"
+"""Version of the schema: its allowed values and what they mean. Bump it whenever a value is
+added, removed, renamed or changes meaning. ``/2``: ``reach`` no longer marks an approach (the
+approach belongs to the stage it serves, as in the paper's schema); it is only a task's own
+reaching procedure, so states saved under ``/1`` mean something else and are refused."""
 
 SCORED_FIELDS: tuple[str, ...] = ("action", "entity_shape", "ee_orientation", "target_point")
 """The four fields of ``z = {a, o, e, p}`` that retrieval scores (VLA-Pro eq. 2, 5)."""

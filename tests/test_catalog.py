@@ -50,7 +50,20 @@ def test_unseen_task_rules(task):
     assert {s.action for s in t.procedural_states} & {s.action for s in src.procedural_states}
     mine = [s.key() for s in t.procedural_states]
     for other in list_tasks(split="seen"):
-        assert mine != [s.key() for s in other.procedural_states], f"same D_i as {other.name}"
+        if other.name != t.source_task:  # only the declared source may share D_i
+            assert mine != [s.key() for s in other.procedural_states], f"same D_i as {other.name}"
+
+
+def test_no_separate_approach_stage_and_versions():
+    from vlapro_envs.catalog import CATALOG_VERSION, catalog_version
+
+    assert catalog_version() == CATALOG_VERSION == 2 and SCHEMA_VERSION.endswith("/2")
+    for t in list_tasks():
+        actions = [z.action for z in t.procedural_states]
+        # reach survives only as the task's own procedure: nothing but reaching follows it
+        for m, a in enumerate(actions):
+            if a == "reach":
+                assert set(actions[m:]) == {"reach"}, (t.name, actions)
 
 
 def _norm(text):
@@ -111,9 +124,11 @@ def test_bad_catalog_entries_raise(over, match):
 
 def test_validate_rejects_unseen_copy_of_seen():
     seen = _parse_task(_raw(name="a"), {})
+    other = _parse_task(_raw(name="c"), {})
     unseen = _parse_task(_raw(name="b", split="unseen", source_task="a", rationale="why"), {})
-    with pytest.raises(CatalogError, match="same D_i"):
-        _validate({"a": seen, "b": unseen})
+    _validate({"a": seen, "b": unseen})  # its declared source may share D_i
+    with pytest.raises(CatalogError, match="same D_i as seen task 'c'"):
+        _validate({"a": seen, "b": unseen, "c": other})
     with pytest.raises(CatalogError, match="seen source_task"):
         _validate({"b": _parse_task(_raw(name="b", split="unseen", source_task=None, rationale="why"), {})})
     with pytest.raises(CatalogError, match="rationale"):

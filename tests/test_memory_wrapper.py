@@ -223,10 +223,10 @@ def test_min_score_fallback_runs_the_base_module(adapters):
     policy = tiny_policy()
     plain = copy.deepcopy(policy)
     x = torch.randn(3, 39)
-    # no memory of reaching the goal: button-press and push score 0.35 and 0.65 at most ...
+    # no memory of reaching the goal: button-press and push score 0.0 and 0.3 (no approach stages) ...
     bank = make_bank(adapters, ["button-press", "push"])
     env = ProceduralMemoryWrapper(gym.make("VLAPro/reach-v0", max_episode_steps=5), bank, OracleExtractor(), policy,
-                                  chunk_len=2, min_score=0.7)
+                                  chunk_len=2, min_score=0.4)
     spy = SpyHandle(env.handle)
     for info in run_episode(env):
         m = info["memory"]
@@ -238,7 +238,7 @@ def test_min_score_fallback_runs_the_base_module(adapters):
     env.close()
     # ... while a floor between the two keeps only the better one, at weight 1
     env = ProceduralMemoryWrapper(gym.make("VLAPro/reach-v0"), bank, OracleExtractor(), tiny_policy(), chunk_len=2,
-                                  min_score=0.5)
+                                  min_score=0.2)
     m = env.reset(seed=0)[1]["memory"]
     assert m["tasks"] == ["push"] and m["weights"] == [1.0] and m["active"]
     env.close()

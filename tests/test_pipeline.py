@@ -45,7 +45,7 @@ def test_bank_loads_and_attaches_to_the_policy(built):
     bank = ProceduralMemoryBank.load(run["bank"], module=policy)
     assert bank.tasks == ["reach", "push"]
     assert [z.key() for z in bank.states("push")] == [z.key() for z in get_task("push").procedural_states]
-    assert bank.retrieve(get_task("push").procedural_states[1], k=1)[0].task == "push"
+    assert bank.retrieve(get_task("push").procedural_states[-1], k=1)[0].task == "push"
     obs, lang = torch.randn(3, 39), torch.randn(3, 384)
     with torch.no_grad():
         base = policy(obs, lang)

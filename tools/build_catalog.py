@@ -1,6 +1,14 @@
 """Writes vlapro_envs/data/tasks.json from the table below (kept for review; the JSON is the data).
 
 Stage tuple: (subtask, action, entity_shape, ee_orientation, target_point, completion predicates).
+
+Approach stages (catalog version 2): the tables below still write each task's approach as a
+``reach`` stage, as the experts execute it, but VLA-Pro's schema (appendix A.2) has no
+separate approach stage: the approach is part of the stage whose action it serves. Before the
+JSON is written, :func:`merge_approach` folds every ``reach`` stage that precedes a non-reach
+stage into that stage (its subtask says "reach ... and ..."; its completion test is the served
+stage's). A ``reach`` stage survives only where reaching is the procedure itself (``reach``,
+``reach-wall``: nothing follows it but more reaching).
 """
 import json, pathlib
 
@@ -24,9 +32,9 @@ RATIONALE = {
  "plate-slide-back-side": "A goal-directed tabletop push, which push's procedure does (88 %); plate-slide-side pushes the mirrored way (0 %).",
  "sweep": "sweep-into's horizontal sweep of the block, but toward the table edge instead of into the hole.",
  "soccer": "push's procedure on a ball (spherical, not a puck) into a net (inside, not onto a marker).",
- "door-close": "Closing a hinged door is a horizontal sweep about a hinge, as faucet-open turns its handle (100 %); drawer-close's straight push reaches 22 %.",
+ "door-close": "A horizontal push that swings a hinged panel shut, as window-open pushes its sash sideways (72 %); faucet-open's expert also closes the door (100 %) but turns, a different action (catalog 1's source).",
  "window-close": "window-open in reverse: the same horizontal slide of the same handle, toward the other side.",
- "faucet-close": "A horizontal push on a handle's end, as in drawer-close (72 %); faucet-open turns the same handle the other way and never closes it (0 %).",
+ "faucet-close": "faucet-open's turn of the same handle, the other way round (its expert: 0 %); drawer-close's horizontal push closes it (72 %) but is another action (catalog 1's source).",
  "handle-pull-side": "Hard case, kept on purpose: handle-pull's upward pull on a handle turned sideways; no seen expert reaches under its end (0 % from every pull source).",
  "peg-unplug-side": "Hard case, kept on purpose: drawer-open's horizontal pull is the procedure, but no seen expert grasps a sideways peg (every pull source <= 10 %).",
  "pick-place-wall": "pick-place with a lift-over-the-wall stage in between: the dominant pick-and-place must be raised.",
@@ -109,13 +117,13 @@ task("door-unlock", "articulated", "seen", "Unlock the door by turning the lock.
 task("dial-turn", "articulated", "seen", "Turn the dial.",
      [reach("dial", "dial", V, "rim", 0.05), st("turn the dial", "turn", "dial", H, "rim", SUCC)])
 task("door-close", "articulated", "unseen", "Close the door.",
-     [reach("door", "door", H, "end", 0.08), st("push the door closed", "push", "door", H, "end", SUCC)], source="faucet-open")
+     [reach("door", "door", H, "end", 0.08), st("push the door closed", "push", "door", H, "end", SUCC)], source="window-open")
 task("window-close", "articulated", "unseen", "Slide the window closed.",
      [reach("window handle", "window", H, "right", 0.05), st("slide the window closed", "push", "window", H, "left", SUCC)],
      source="window-open")
 task("faucet-close", "articulated", "unseen", "Turn the faucet off.",
      [reach("faucet handle", "faucet", H, "end", 0.05), st("turn the faucet handle back", "turn", "faucet", H, "left", SUCC)],
-     source="drawer-close")
+     source="faucet-open")
 
 # --- pull -------------------------------------------------------------------------------------
 task("lever-pull", "pull", "seen", "Pull the lever up.",
@@ -205,7 +213,30 @@ task("block-push-behind", "relational", "unseen", "Slide the block past the blue
      [reach("block", BOX, V, "center", 0.03), push_rel("block", BOX, "behind", "back")], source="push-behind",
      variant_of="block-push", biased=True)
 
+CATALOG_VERSION = 2
+"""1: approach (``reach``) stages of their own; 2: approach folded into the stage it serves."""
+
+
+def merge_approach(stages):
+    """Fold each ``reach`` stage that precedes a non-reach stage into the next non-reach stage."""
+    out, pending = [], []
+    for i, stage in enumerate(stages):
+        later = stages[i + 1:]
+        if stage["action"] == "reach" and any(z["action"] != "reach" for z in later):
+            pending.append(stage)
+            continue
+        if pending:
+            lead = " and ".join(z["subtask"] for z in pending)
+            stage = dict(stage, subtask=f"{lead}, then {stage['subtask']}")
+            pending = []
+        out.append(stage)
+    return out
+
+
+for t in T.values():
+    t["stages"] = merge_approach(t["stages"])
+
 out = pathlib.Path(__file__).resolve().parents[1] / "vlapro_envs" / "data" / "tasks.json"
 tasks = [T[name] for name in sorted(T)]
-out.write_text(json.dumps({"catalog_version": 1, "tasks": tasks}, indent=1) + "\n")
+out.write_text(json.dumps({"catalog_version": CATALOG_VERSION, "tasks": tasks}, indent=1) + "\n")
 print(len(tasks), "tasks;", {s: sum(t["split"] == s for t in tasks) for s in ("seen", "unseen", "pretrain")})

@@ -4,6 +4,12 @@ Each :class:`TaskSpec` names the Meta-World env it builds on, its family and spl
 (``seen`` / ``unseen`` / ``pretrain``), its reference instruction and paraphrases, its
 procedural state sequence ``D_i`` (VLA-Pro sec. 3.1) with one completion test per stage, and,
 for an unseen task, its main source task (as VLA-Pro table 4 lists them).
+
+Catalog version :data:`CATALOG_VERSION` (``tasks.json``'s ``catalog_version``; a file of another
+version is refused). Version 2 follows the paper's schema on stages: there is no separate
+approach stage; the approach to an entity is part of the stage whose action it serves
+(``tools/build_catalog.py``, ``merge_approach``). ``reach`` remains only where reaching is the
+task's own procedure.
 """
 
 from __future__ import annotations
@@ -29,9 +35,13 @@ __all__ = [
     "list_families",
     "env_id",
     "family_env_id",
+    "CATALOG_VERSION",
+    "catalog_version",
 ]
 
 SPLITS = ("seen", "unseen", "pretrain")
+CATALOG_VERSION = 2
+"""Version of ``data/tasks.json`` this code reads (1: separate approach stages; 2: folded in)."""
 NAMESPACE = "VLAPro"
 
 
@@ -179,7 +189,9 @@ def _validate(tasks: dict[str, TaskSpec]) -> None:
                 raise CatalogError(f"unseen task {t.name!r} shares no stage action with its source {src.name!r}")
             keys = tuple(s.key() for s in t.procedural_states)
             for s in seen:
-                if keys == tuple(z.key() for z in s.procedural_states):
+                # The declared source may share D_i (as table 4's upright bottle and glue both
+                # are upright cylinders placed on a stand): the scene differs, the procedure not.
+                if s.name != t.source_task and keys == tuple(z.key() for z in s.procedural_states):
                     raise CatalogError(f"unseen task {t.name!r} has the same D_i as seen task {s.name!r}")
         elif t.source_task is not None:
             raise CatalogError(f"{t.split} task {t.name!r} must not declare a source_task")
@@ -188,6 +200,11 @@ def _validate(tasks: dict[str, TaskSpec]) -> None:
 @lru_cache(maxsize=1)
 def _catalog() -> dict[str, TaskSpec]:
     data = _read_json("tasks.json")
+    if data.get("catalog_version") != CATALOG_VERSION:
+        raise CatalogError(
+            f"data/tasks.json has catalog_version {data.get('catalog_version')!r}; this code reads {CATALOG_VERSION} "
+            "(rebuild it with tools/build_catalog.py)"
+        )
     para = (_read_json("instructions.json") or {}).get("paraphrases", {})
     tasks = {raw["name"]: _parse_task(raw, para) for raw in data["tasks"]}
     _validate(tasks)
@@ -230,3 +247,8 @@ def list_families() -> dict[str, dict[str, list[str]]]:
 
 def schema_version() -> str:
     return SCHEMA_VERSION
+
+
+def catalog_version() -> int:
+    """The version of the task catalog (:data:`CATALOG_VERSION`; bumped whenever a ``D_i`` changes)."""
+    return CATALOG_VERSION
