@@ -24,12 +24,13 @@ from typing import Any
 from vlapro_envs.memory.schema import SCHEMA_VERSION, ProceduralState
 
 from .predicates import Predicate, parse_predicate
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import ConfigError, VLAProError, check_choice, short_repr
 
 __all__ = [
     "SPLITS",
     "TaskSpec",
     "CatalogError",
+    "UnknownTaskError",
     "list_tasks",
     "get_task",
     "list_families",
@@ -47,6 +48,12 @@ NAMESPACE = "VLAPro"
 
 class CatalogError(VLAProError, ValueError):
     """The catalog data breaks one of its rules (names the task and the rule)."""
+
+
+class UnknownTaskError(CatalogError, KeyError):
+    """A task name (or env id) that the catalog does not hold; a ``KeyError`` and a ``ValueError``."""
+
+    __str__ = Exception.__str__  # KeyError's str() would quote the whole message
 
 
 def env_id(task: str) -> str:
@@ -213,10 +220,10 @@ def _catalog() -> dict[str, TaskSpec]:
 
 def list_tasks(family: str | None = None, split: str | None = None) -> list[TaskSpec]:
     """All tasks, optionally only one family and/or split, sorted by name."""
-    if split is not None and split not in SPLITS:
-        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    if family is not None and family not in list_families():
-        raise ValueError(f"unknown family {family!r}; families are {sorted(list_families())}")
+    if split is not None:
+        check_choice("split", split, SPLITS)
+    if family is not None and (not isinstance(family, str) or family not in list_families()):
+        raise ConfigError("family", family, f"is an unknown family; families are {sorted(list_families())}")
     return [
         t
         for t in _catalog().values()
@@ -225,16 +232,36 @@ def list_tasks(family: str | None = None, split: str | None = None) -> list[Task
 
 
 def get_task(name: str) -> TaskSpec:
-    """The task called ``name`` (also accepts its env id ``VLAPro/<name>-v0``)."""
+    """The task called ``name`` (also accepts its env id ``VLAPro/<name>-v0``).
+
+    Anything else raises :class:`UnknownTaskError` (a ``KeyError``) with close names, if any.
+
+    Example:
+        >>> get_task("VLAPro/pick-place-v0").name
+        'pick-place'
+        >>> get_task(None)
+        Traceback (most recent call last):
+        ...
+        vlapro_envs.catalog.UnknownTaskError: unknown task None: a task is named by a string such as 'pick-place' or its env id 'VLAPro/pick-place-v0'
+    """
     catalog = _catalog()
+    if not isinstance(name, str):
+        raise UnknownTaskError(
+            f"unknown task {short_repr(name)}: a task is named by a string such as 'pick-place' "
+            f"or its env id 'VLAPro/pick-place-v0'"
+        )
     key = name
     if key.startswith(NAMESPACE + "/") and key.endswith("-v0"):
         key = key[len(NAMESPACE) + 1 : -3]
     if key in catalog:
         return catalog[key]
-    close = difflib.get_close_matches(key, list(catalog), n=3)
-    hint = f"; did you mean {close}?" if close else f"; see vlapro_envs.list_tasks() ({len(catalog)} tasks)"
-    raise KeyError(f"unknown task {name!r}{hint}")
+    family = next((f"{fam}-{sp}" for fam, splits in list_families().items() for sp in splits if key == f"{fam}-{sp}"), None)
+    if family is not None:
+        hint = f"; {family_env_id(*family.rsplit('-', 1))} is a family env (several tasks): see list_tasks(family=...)"
+    else:
+        close = difflib.get_close_matches(key, list(catalog), n=3) if len(key) <= 100 else []
+        hint = f"; did you mean {close}?" if close else f"; see vlapro_envs.list_tasks() ({len(catalog)} tasks)"
+    raise UnknownTaskError(f"unknown task {short_repr(name)}{hint}")
 
 
 def list_families() -> dict[str, dict[str, list[str]]]:

@@ -7,8 +7,11 @@ What it changes on top of stock Meta-World 3.1.1 (each measured there):
 * the observation returned by ``reset`` is computed after ``mj_forward`` (stock returns object
   positions from before the reset for articulated tasks, e.g. drawer, dial);
 * ``observation_space`` contains every observation (stock fails ``check_env``);
-* an action that is not 4 finite numbers raises ``ValueError``; finite values outside
-  ``[-1, 1]`` are clipped, as Meta-World itself does;
+* an action that is not 4 finite real numbers raises :class:`ActionError` (a ``ValueError``);
+  finite values outside ``[-1, 1]`` are clipped, as Meta-World itself does; every constructor
+  argument is checked at construction (:func:`check_env_kwargs`, :class:`ConfigError`), and a
+  closed env refuses ``reset``/``step`` (:class:`EnvClosedError`);
+* MuJoCo's warnings go to the ``vlapro_envs.mujoco`` logger, never to ``MUJOCO_LOG.TXT``;
 * no exception at step 500: the registered ``TimeLimit`` truncates (``max_episode_steps``);
 * ``info`` carries the ground-truth annotation at reset and every step: ``task``,
   ``instruction``, ``stage``, ``procedural_state`` and ``success``.
@@ -26,18 +29,130 @@ import numpy as np
 from gymnasium import spaces
 from numpy._core.umath import clip as _clip  # the ufunc: np.clip's wrapper costs 2 us a call
 
+from vlapro_envs.errors import ConfigError, VLAProError, check_bool, check_choice, check_int, short_repr
+
 from .annotation import StageTracker
 from .catalog import get_task
+from .mujoco_log import mujoco_warnings_to_logging
 from .predicates import SimView
-from .rendering import DEFAULT_CAMERA, FastRenderer
+from .rendering import CAMERAS, DEFAULT_CAMERA, FastRenderer, check_human_rendering
 
-__all__ = ["VLAProTaskEnv", "OBS_MODES", "make_observation_space", "STATE_DIM"]
+__all__ = [
+    "VLAProTaskEnv",
+    "OBS_MODES",
+    "make_observation_space",
+    "STATE_DIM",
+    "ActionError",
+    "EnvClosedError",
+    "check_action",
+    "check_env_kwargs",
+    "check_seed",
+    "FRAME_SIZE_RANGE",
+]
 
 OBS_MODES = ("state", "pixels", "state+pixels")
 STATE_DIM = 39
 _HAND_LOW = np.array([-0.525, 0.348, -0.0525])
 _HAND_HIGH = np.array([0.525, 1.025, 0.7])
 _POS_BOUND = 3.0
+FRAME_SIZE_RANGE = (16, 2048)
+"""Allowed ``width`` / ``height`` of frames, in pixels (both ends included)."""
+_RENDER_MODES = ("rgb_array", "human")
+
+
+class ActionError(VLAProError, ValueError):
+    """An action that is not 4 finite real numbers ``(dx, dy, dz, grip)``."""
+
+
+class EnvClosedError(VLAProError, RuntimeError):
+    """``reset``/``step``/``render`` on an env after ``close()`` (or ``step`` before the first ``reset``)."""
+
+
+_ACTION_RULE = "must be 4 finite real numbers (dx, dy, dz, grip); values outside [-1, 1] are clipped"
+
+
+def _action_error(why: str, action: Any) -> ActionError:
+    return ActionError(f"action {why}; got {short_repr(action)}")
+
+
+def check_action(action: Any) -> np.ndarray:
+    """``action`` as a new float64 array of shape (4,), clipped to ``[-1, 1]``; else :class:`ActionError`.
+
+    Refused: NaN or infinity anywhere (not only in the first out-of-range entry), other shapes,
+    bool, complex, string and object arrays, mappings, ``None``.
+
+    Example:
+        >>> check_action([2, 0, 0, 0.5]).tolist()
+        [1.0, 0.0, 0.0, 0.5]
+        >>> check_action([2, float("nan"), 0, 0])
+        Traceback (most recent call last):
+        ...
+        vlapro_envs.env.ActionError: action must be 4 finite real numbers (dx, dy, dz, grip); values outside [-1, 1] are clipped; got array([ 2., nan,  0.,  0.])
+    """
+    if type(action) is np.ndarray and action.dtype.kind == "f":
+        a = action.astype(np.float64)  # a copy: clipping below must not touch the caller's
+    else:
+        if action is None or isinstance(action, (str, bytes, dict, set, frozenset)) or hasattr(action, "keys"):
+            raise _action_error(_ACTION_RULE, action)
+        try:
+            raw = np.asarray(action)
+        except Exception:  # ragged lists, tensors that need grad, broken __array__
+            raise _action_error(_ACTION_RULE, action) from None
+        if raw.dtype.kind not in "iuf":
+            raise _action_error(f"{_ACTION_RULE} (dtype {raw.dtype} is refused)", action)
+        a = raw.astype(np.float64)
+    if a.shape != (4,):
+        raise _action_error(f"{_ACTION_RULE}; shape must be (4,), not {a.shape}", action)
+    vals = a.tolist()
+    for x in vals:
+        if not -1.0 <= x <= 1.0:  # rare path: NaN fails both comparisons
+            if not all(map(math.isfinite, vals)):
+                raise _action_error(_ACTION_RULE, a)
+            _clip(a, -1.0, 1.0, out=a)
+            break
+    return a
+
+
+def check_seed(seed: Any) -> int | None:
+    """``seed`` for ``reset``: ``None`` or an int >= 0 (numpy ints too; bools refused)."""
+    if seed is None:
+        return None
+    try:
+        return check_int("seed", seed, low=0)
+    except ConfigError:
+        raise ConfigError("reset(seed=...)", seed, "must be None or an int >= 0 (not a bool)") from None
+
+
+def check_env_kwargs(
+    *,
+    obs_mode: Any = "state",
+    render_mode: Any = None,
+    camera_name: Any = DEFAULT_CAMERA,
+    width: Any = 224,
+    height: Any = 224,
+    terminate_on_success: Any = False,
+) -> dict[str, Any]:
+    """The constructor arguments of :class:`VLAProTaskEnv`, checked (the one place they are).
+
+    Every argument is checked whatever the mode (a state env refuses ``width=0`` too), before
+    anything is allocated; raises :class:`~vlapro_envs.errors.ConfigError` naming the argument,
+    what is allowed and the value received.
+
+    Example:
+        >>> check_env_kwargs(width=0)
+        Traceback (most recent call last):
+        ...
+        vlapro_envs.errors.ConfigError: width must be an int in [16, 2048]; got 0
+    """
+    lo, hi = FRAME_SIZE_RANGE
+    return {
+        "obs_mode": check_choice("obs_mode", obs_mode, OBS_MODES),
+        "render_mode": check_choice("render_mode", render_mode, (None, *_RENDER_MODES)),
+        "camera_name": check_choice("camera_name", camera_name, CAMERAS),
+        "width": check_int("width", width, low=lo, high=hi),
+        "height": check_int("height", height, low=lo, high=hi),
+        "terminate_on_success": check_bool("terminate_on_success", terminate_on_success),
+    }
 
 
 def _state_space() -> spaces.Box:
@@ -50,10 +165,13 @@ def _state_space() -> spaces.Box:
 
 
 def make_observation_space(obs_mode: str, width: int, height: int) -> spaces.Space:
-    if obs_mode not in OBS_MODES:
-        raise ValueError(f"obs_mode must be one of {list(OBS_MODES)}, got {obs_mode!r}")
+    """The observation space of ``obs_mode`` with ``height x width`` frames (arguments checked first)."""
+    kw = check_env_kwargs(obs_mode=obs_mode, width=width, height=height)
+    obs_mode, width, height = kw["obs_mode"], kw["width"], kw["height"]
     state = _state_space()
-    pixels = spaces.Box(0, 255, (int(height), int(width), 3), dtype=np.uint8)
+    if obs_mode == "state":
+        return state
+    pixels = spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)
     if obs_mode == "state":
         return state
     if obs_mode == "pixels":
@@ -84,6 +202,8 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 80}
+    _COPIED = ("_np_random", "_np_random_seed", "_instruction", "_needs_reset", "_last_frame")
+    """Attributes of the episode that pickle and ``copy.deepcopy`` carry (see :mod:`vlapro_envs.envstate`)."""
 
     def __init__(
         self,
@@ -100,19 +220,26 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
 
         from .variants import VARIANT_ENVS
 
+        self._closed = True  # until construction succeeds: close() and __del__ have nothing to free
+        self._renderer: FastRenderer | None = None
         self.task = get_task(task)
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        kw = check_env_kwargs(obs_mode=obs_mode, render_mode=render_mode, camera_name=camera_name,
+                              width=width, height=height, terminate_on_success=terminate_on_success)
+        obs_mode, render_mode, camera_name = kw["obs_mode"], kw["render_mode"], kw["camera_name"]
+        width, height = kw["width"], kw["height"]
         self.observation_space = make_observation_space(obs_mode, width, height)
         self.obs_mode = obs_mode
         self.render_mode = render_mode
-        self.terminate_on_success = bool(terminate_on_success)
+        self.terminate_on_success = kw["terminate_on_success"]
+        self._ctor: dict[str, Any] = {"task": self.task.name, **kw}  # what pickle rebuilds from
 
         mw_kwargs: dict[str, Any] = {"width": int(width), "height": int(height)}
         if render_mode == "human":
+            check_human_rendering()  # a clear error before GLFW is touched (it aborts without a display)
             mw_kwargs.update(render_mode="human", camera_name=camera_name)
         mw_cls = ENV_CLS_MAP.get(self.task.metaworld_env) or VARIANT_ENVS[self.task.metaworld_env]
-        mw = mw_cls(**mw_kwargs)
+        with mujoco_warnings_to_logging():
+            mw = mw_cls(**mw_kwargs)
         mw._partially_observable = False  # goal position in obs[36:39]
         mw.__dict__.pop("sawyer_observation_space", None)
         mw._set_task_called = True
@@ -122,8 +249,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         self.unwrapped_metaworld = mw
         self.action_space = spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
 
-        self._renderer: FastRenderer | None = None
-        if obs_mode != "state" or render_mode == "rgb_array":
+        if obs_mode != "state" or render_mode == "rgb_array":  # no GL yet: made at the first frame, where it renders
             self._renderer = FastRenderer(mw.model, width=width, height=height, camera_name=camera_name)
         self._view = SimView(mw)
         self._tracker = StageTracker(
@@ -136,39 +262,45 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         self._instruction = self.task.instruction
         self._zero_action = np.zeros(4, dtype=np.float64)
         self._last_frame: np.ndarray | None = None
+        self._closed = False
+        self._needs_reset = True
 
     # -- gymnasium API ---------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        if options:
-            unknown = sorted(set(options) - {"task"})
-            if unknown or options.get("task", self.task.name) != self.task.name:
-                raise ValueError(
-                    f"{self.task.env_id} accepts options {{'task': {self.task.name!r}}} only, got {options!r}"
+        self._check_open("reset")
+        seed = check_seed(seed)
+        if options is not None:
+            ok = isinstance(options, dict) and set(options) <= {"task"} and (
+                "task" not in options or (isinstance(options["task"], str) and options["task"] == self.task.name)
+            )
+            if not ok:
+                raise ConfigError(
+                    "options", options,
+                    f"must be None, {{}} or {{'task': {self.task.name!r}}} ({self.task.env_id} accepts options "
+                    f"{{'task': {self.task.name!r}}} only)",
                 )
+        super().reset(seed=seed)
         mw = self.unwrapped_metaworld
         mw.np_random = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
         self._instruction = self.task.instructions[int(self.np_random.integers(len(self.task.instructions)))]
-        mw.reset()
-        mujoco.mj_forward(mw.model, mw.data)  # stock returns pre-reset object positions
+        with mujoco_warnings_to_logging():
+            mw.reset()
+            mujoco.mj_forward(mw.model, mw.data)  # stock returns pre-reset object positions
         mw._prev_obs = mw._get_curr_obs_combined_no_goal()
         state = _clip(mw._get_obs(), self._low, self._high)
         _, mw_info = mw.evaluate_state(state, self._zero_action)
         self._view.update(state, mw_info, reset=True)
         self._tracker.reset(self._view)
+        self._needs_reset = False
         return self._observe(state), self._info(mw_info)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        a = np.array(action, dtype=np.float64)  # a copy: clipping below must not touch the caller's
-        if a.shape != (4,):
-            raise ValueError(f"action must have shape (4,) (dx, dy, dz, grip), got shape {a.shape}")
-        for x in a.tolist():
-            if not -1.0 <= x <= 1.0:  # rare path: NaN fails both comparisons
-                if not math.isfinite(x):
-                    raise ValueError(f"action must be finite, got {a.tolist()}")
-                _clip(a, -1.0, 1.0, out=a)
-                break
-        state, reward, _, _, mw_info = self.unwrapped_metaworld.step(a)
+        if self._needs_reset:
+            self._check_open("step")
+            raise EnvClosedError(f"{self.task.env_id}: call reset() before the first step()")
+        a = check_action(action)
+        with mujoco_warnings_to_logging():
+            state, reward, _, _, mw_info = self.unwrapped_metaworld.step(a)
         _clip(state, self._low, self._high, out=state)
         self._view.update(state, mw_info)
         self._tracker.update(self._view)
@@ -177,6 +309,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         return self._observe(state), float(reward), terminated, False, info
 
     def render(self) -> np.ndarray | None:
+        self._check_open("render")
         if self.render_mode == "rgb_array":
             return self._frame()
         if self.render_mode == "human":
@@ -184,10 +317,33 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         return None
 
     def close(self) -> None:
+        """Free the renderer and Meta-World's env; idempotent. The env refuses reset/step afterwards."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-        self.unwrapped_metaworld.close()
+        if not self._closed:
+            self._closed = True
+            self._needs_reset = True
+            self.unwrapped_metaworld.close()
+
+    def _check_open(self, what: str) -> None:
+        if self._closed:
+            raise EnvClosedError(f"{what}() on a closed env ({self.task.env_id}); make a new one with gym.make")
+
+    # -- pickle and copy.deepcopy: rebuilt from the constructor arguments, then the exact state
+    def __reduce__(self) -> tuple[Any, ...]:
+        from .envstate import rebuild, snapshot
+
+        state = {"closed": True} if self._closed else snapshot(self)
+        return (rebuild, (type(self), dict(self._ctor)), state)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        from .envstate import restore
+
+        if state.get("closed"):
+            self.close()
+        else:
+            restore(self, state)
 
     # -- helpers ---------------------------------------------------------------------------
     @property
@@ -200,7 +356,8 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         return self._tracker.stage
 
     def _frame(self) -> np.ndarray:
-        assert self._renderer is not None
+        if self._renderer is None:  # only after close(), which reset/step/render refuse first
+            raise EnvClosedError(f"{self.task.env_id}: no renderer (the env was closed)")
         return self._renderer.render(self.unwrapped_metaworld.data)
 
     def _observe(self, state: np.ndarray) -> Any:
@@ -219,4 +376,5 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
             procedural_state=self._tracker.state_dict(),
             success=bool(mw_info.get("success", False)),
         )
+        info["is_success"] = info["success"]  # where SB3's Monitor, EvalCallback and rollout/success_rate look
         return info

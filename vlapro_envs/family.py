@@ -7,8 +7,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from vlapro_envs.errors import ConfigError, check_choice
+
 from .catalog import SPLITS, list_families
-from .env import VLAProTaskEnv
+from .env import VLAProTaskEnv, check_seed
 
 __all__ = ["VLAProFamilyEnv"]
 
@@ -34,10 +36,9 @@ class VLAProFamilyEnv(gym.Env[Any, np.ndarray]):
 
     def __init__(self, family: str, split: str, **task_kwargs: Any) -> None:
         families = list_families()
-        if family not in families:
-            raise ValueError(f"unknown family {family!r}; families are {sorted(families)}")
-        if split not in SPLITS or split not in families[family]:
-            raise ValueError(f"family {family!r} has splits {sorted(families[family])}, got {split!r}")
+        if not isinstance(family, str) or family not in families:
+            raise ConfigError("family", family, f"is an unknown family; families are {sorted(families)}")
+        check_choice(f"split of family {family!r}", split, sorted(families[family]))
         self.family, self.split = family, split
         self.tasks: tuple[str, ...] = tuple(families[family][split])
         self._kwargs = task_kwargs
@@ -57,15 +58,22 @@ class VLAProFamilyEnv(gym.Env[Any, np.ndarray]):
         return self._current.task.name
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
+        seed = check_seed(seed)
+        if options is not None and not isinstance(options, dict):
+            raise ConfigError("options", options, "must be None or a dict such as {'task': name}")
         options = dict(options or {})
-        task = options.pop("task", None)
-        if options:
-            raise ValueError(f"unknown reset options {sorted(options)}; the only option is 'task'")
-        if task is None:
+        if set(options) - {"task"}:
+            raise ConfigError("options", options, "has unknown keys; the only option is 'task'")
+        if "task" in options:
+            task = options["task"]
+            if not isinstance(task, str) or task not in self.tasks:
+                raise ConfigError(
+                    "options['task']", task,
+                    f"is not in {self.family}/{self.split}; choose one of {list(self.tasks)} (omit it to draw one)",
+                )
+        super().reset(seed=seed)
+        if "task" not in options:
             task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
-        elif task not in self.tasks:
-            raise ValueError(f"task {task!r} is not in {self.family}/{self.split}; choose one of {list(self.tasks)}")
         self._current = self._env(task)
         return self._current.reset(seed=int(self.np_random.integers(2**63 - 1)))
 
