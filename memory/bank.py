@@ -45,13 +45,20 @@ from .retrieval import (
     validate_method,
 )
 from .schema import SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
+from vlapro_envs.errors import short_repr
+
 from .storage import (
     atomic_directory,
     dumps_json,
+    inside,
+    leftovers,
+    locate_saved,
+    path_lock,
+    prepare_save,
     read_bytes,
     read_json,
-    recover_interrupted_save,
     sha256_bytes,
+    sha256_file,
 )
 
 __all__ = ["ProceduralMemoryBank", "BANK_FORMAT", "coerce_state"]
@@ -70,7 +77,7 @@ def coerce_state(state: Any) -> ProceduralState:
     if isinstance(state, Mapping):
         return ProceduralState.from_dict(state)
     raise ProceduralStateError(
-        f"expected a ProceduralState, a mapping or JSON text, got {type(state).__name__}: {state!r}"
+        f"expected a ProceduralState, a mapping or JSON text, got {type(state).__name__}: {short_repr(state)}"
     )
 
 
@@ -104,7 +111,7 @@ class ProceduralMemoryBank:
         if config is None:
             config = RetrievalConfig()
         if not isinstance(config, RetrievalConfig):
-            raise MemoryBankError(f"config must be a RetrievalConfig, got {config!r}")
+            raise MemoryBankError(f"config must be a RetrievalConfig, got {short_repr(config)}")
         self._init(EmbeddingCache(embedder if embedder is not None else MiniLMEmbedder()), config)
 
     def _init(self, cache: EmbeddingCache, config: RetrievalConfig) -> None:
@@ -152,7 +159,7 @@ class ProceduralMemoryBank:
         try:
             return self._task_row[task]
         except (KeyError, TypeError):
-            raise UnknownTaskError(f"task {task!r} is not in the bank; it holds {self._tasks[:20]}") from None
+            raise UnknownTaskError(f"task {short_repr(task)} is not in the bank; it holds {short_repr(self._tasks)}") from None
 
     def add(
         self,
@@ -169,9 +176,9 @@ class ProceduralMemoryBank:
         mappings or JSON text), at least one.
         """
         if not isinstance(task, str) or not task:
-            raise MemoryBankError(f"task must be a non-empty string, got {task!r}")
+            raise MemoryBankError(f"task must be a non-empty string, got {short_repr(task)}")
         if task in self._task_row:
-            raise DuplicateTaskError(f"task {task!r} is already in the bank")
+            raise DuplicateTaskError(f"task {short_repr(task)} is already in the bank")
         if isinstance(states, (str, bytes, Mapping, ProceduralState)):
             raise MemoryBankError(f"states of {task!r} must be a sequence of procedural states, got one {type(states).__name__}")
         states = [coerce_state(s) for s in states]
@@ -262,11 +269,23 @@ class ProceduralMemoryBank:
 
     # ----------------------------------------------------------------- storage
     def save(self, path: str | Path) -> Path:
-        """Write the bank to directory ``path`` atomically (old content kept if this fails)."""
+        """Write the bank to directory ``path`` atomically (old content kept if this fails or is killed).
+
+        Refuses (:class:`~vlapro_envs.memory.storage.SaveTargetError`) a regular file, a symlink
+        or a non-empty folder that holds no bank; a second process saving to the same path gets
+        :class:`~vlapro_envs.memory.storage.SaveLockedError`. Leftovers of killed saves are
+        cleaned first (see :mod:`vlapro_envs.memory.storage`).
+        """
         from safetensors.numpy import save as st_save
 
         self._cache.ensure(schema_texts())
         path = Path(path)
+        with path_lock(path, "a memory bank"):
+            prepare_save(path, bank_is_complete, marker="bank.json", what="memory bank")
+            self._write(path, st_save)
+        return path
+
+    def _write(self, path: Path, st_save: Any) -> None:
         with atomic_directory(path) as tmp:
             entries = []
             for i, (task, states, ad) in enumerate(zip(self._tasks, self._states, self._adapters)):
@@ -291,7 +310,6 @@ class ProceduralMemoryBank:
                 "entries": entries,
             }
             (tmp / "bank.json").write_text(dumps_json(meta))
-        return path
 
     @classmethod
     def load(
@@ -312,11 +330,15 @@ class ProceduralMemoryBank:
         from safetensors import SafetensorError
         from safetensors.numpy import load as st_load
 
-        path = Path(path)
-        recover_interrupted_save(path)
-        if not path.is_dir():
-            raise BankFormatError(f"{path}: no memory bank directory here")
-        meta_path = path / "bank.json"
+        asked = Path(path)
+        path = locate_saved(asked, bank_is_complete)  # read-only: the next save() repairs the disk
+        if path is None or not path.is_dir():
+            stale = [p.name for p in leftovers(asked)]
+            raise BankFormatError(
+                f"{asked}: no memory bank directory here"
+                + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else "")
+            )
+        meta_path = inside(path, "bank.json", path)
         meta = read_json(meta_path, "bank.json")
         if not isinstance(meta, dict):
             raise BankFormatError(f"{meta_path}: must be a JSON object, got {type(meta).__name__}")
@@ -325,16 +347,20 @@ class ProceduralMemoryBank:
         if missing:
             raise BankFormatError(f"{meta_path}: missing keys {missing}")
         if meta["format"] != BANK_FORMAT:
-            raise SchemaVersionError(f"{meta_path}: format {meta['format']!r} is not supported; this code reads {BANK_FORMAT!r}")
+            raise SchemaVersionError(f"{meta_path}: format {short_repr(meta['format'])} is not supported; this code reads {BANK_FORMAT!r}")
         if meta["schema_version"] != SCHEMA_VERSION:
             raise SchemaVersionError(
-                f"{meta_path}: written under procedural-state schema {meta['schema_version']!r}; "
+                f"{meta_path}: written under procedural-state schema {short_repr(meta['schema_version'])}; "
                 f"this code uses {SCHEMA_VERSION!r}"
             )
+        if not isinstance(meta["embedder_id"], str) or not meta["embedder_id"]:
+            raise BankFormatError(f"{meta_path}: 'embedder_id' must be a non-empty string, got {short_repr(meta['embedder_id'])}")
+        if isinstance(meta["embedding_dim"], bool) or not isinstance(meta["embedding_dim"], int) or meta["embedding_dim"] < 1:
+            raise BankFormatError(f"{meta_path}: 'embedding_dim' must be an int >= 1, got {short_repr(meta['embedding_dim'])}")
         if embedder is not None and getattr(embedder, "id", None) != meta["embedder_id"]:
             raise EmbeddingError(
-                f"{meta_path}: the bank was embedded with {meta['embedder_id']!r}, "
-                f"the embedder given is {getattr(embedder, 'id', None)!r}"
+                f"{meta_path}: the bank was embedded with {short_repr(meta['embedder_id'])}, "
+                f"the embedder given is {short_repr(getattr(embedder, 'id', None))}"
             )
         try:
             cfg = config if config is not None else RetrievalConfig.from_dict(meta["retrieval_config"])
@@ -348,7 +374,7 @@ class ProceduralMemoryBank:
             raise BankFormatError(f"{meta_path}: 'embeddings' must give file, sha256, texts_file, texts_sha256")
         blobs = {}
         for fkey, skey in (("file", "sha256"), ("texts_file", "texts_sha256")):
-            fpath = _inside(path, emb_meta[fkey], meta_path)
+            fpath = inside(path, emb_meta[fkey], meta_path)
             data = read_bytes(fpath, "embedding cache file")
             if sha256_bytes(data) != emb_meta[skey]:
                 raise ChecksumError(
@@ -381,19 +407,24 @@ class ProceduralMemoryBank:
             raise BankFormatError(f"{meta_path}: 'entries' must be a list")
         for i, entry in enumerate(entries):
             where = f"{meta_path}: entries[{i}]"
-            if not isinstance(entry, dict) or not {"task", "states", "adapter", "sha256"} <= set(entry):
-                raise BankFormatError(f"{where} must be an object with task, states, adapter, sha256")
+            if not isinstance(entry, dict) or not {"task", "states", "adapter", "sha256", "shapes"} <= set(entry):
+                raise BankFormatError(f"{where} must be an object with task, states, adapter, sha256, shapes")
             if not isinstance(entry["states"], list):
                 raise BankFormatError(f"{where}: 'states' must be a list")
             try:
                 states = [ProceduralState.from_dict(s) for s in entry["states"]]
             except ProceduralStateError as exc:
-                raise BankFormatError(f"{where} (task {entry['task']!r}): {exc}") from None
+                raise BankFormatError(f"{where} (task {short_repr(entry['task'])}): {exc}") from None
             if not isinstance(entry["sha256"], dict):
                 raise BankFormatError(f"{where}: 'sha256' must map file names to digests")
-            ad = LoRAAdapter.from_dir(_inside(path, entry["adapter"], meta_path), expected_sha256=entry["sha256"])
+            ad = LoRAAdapter.from_dir(inside(path, entry["adapter"], meta_path), expected_sha256=entry["sha256"], within=path)
+            if ad.shapes() != entry["shapes"]:
+                raise BankFormatError(
+                    f"{where}: 'shapes' records {short_repr(entry['shapes'])}, the adapter files hold "
+                    f"{short_repr(ad.shapes())}; bank.json or the adapter was edited"
+                )
             if module is not None:
-                ad.check_module(module, where=f"{path / str(entry['adapter'])} (task {entry['task']!r})")
+                ad.check_module(module, where=f"{path / str(entry['adapter'])} (task {short_repr(entry['task'])})")
             bank.add(entry["task"], states, ad)
         return bank
 
@@ -401,8 +432,19 @@ class ProceduralMemoryBank:
         return f"ProceduralMemoryBank(tasks={len(self)}, states={self.n_states}, embedder={self.embedder_id!r})"
 
 
-def _inside(root: Path, rel: Any, meta_path: Path) -> Path:
-    if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
-        raise BankFormatError(f"{meta_path}: path {rel!r} must be relative and inside the bank directory")
-    return root / rel
+def bank_is_complete(path: Path) -> bool:
+    """Whether the folder holds a whole saved bank: ``bank.json`` parses and every file it names is
+    present, inside the folder, with its recorded sha256 (what recovery checks before picking a copy)."""
+    try:
+        meta = read_json(inside(path, "bank.json", path), "bank.json")
+        emb = meta["embeddings"]
+        files = [(emb["file"], emb["sha256"]), (emb["texts_file"], emb["texts_sha256"])]
+        for entry in meta["entries"]:
+            digests = entry["sha256"]
+            if set(digests) != {"adapter_config.json", "adapter_model.safetensors"}:
+                return False
+            files += [(f"{entry['adapter']}/{name}", sha) for name, sha in digests.items()]
+        return all(sha256_file(inside(path, rel, path)) == sha for rel, sha in files)
+    except (OSError, MemoryBankError, KeyError, TypeError, ValueError, AttributeError):
+        return False
 

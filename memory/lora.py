@@ -21,9 +21,15 @@ import torch
 from torch import nn
 
 from .errors import AdapterShapeError, BankFormatError
-from .storage import atomic_directory, dumps_json, is_finite_number, read_bytes, read_json, sha256_bytes
+from vlapro_envs.errors import short_repr
+
+from .storage import atomic_directory, dumps_json, inside, is_finite_number, read_bytes, read_json, sha256_bytes
 
 __all__ = ["LoRALayer", "LoRAAdapter", "make_lora", "save_adapter", "linear_names", "CONFIG_FILE", "WEIGHTS_FILE"]
+
+MAX_LORA_ALPHA = 1e6
+"""Largest ``|lora_alpha|`` (and ``alpha_pattern`` value) accepted: beyond it the fused float32
+outputs overflow to inf/NaN for ordinary weights (peft's own defaults are 8-64)."""
 
 CONFIG_FILE = "adapter_config.json"
 WEIGHTS_FILE = "adapter_model.safetensors"
@@ -38,7 +44,11 @@ def linear_names(module: nn.Module) -> list[str]:
 def _pattern_get(patterns: Mapping[str, Any], name: str, default: Any) -> Any:
     """peft's ``get_pattern_key`` rule: a pattern matches a name ending in ``.<pattern>``."""
     for key, value in patterns.items():
-        if re.match(rf"(.*\.)?({key})$", name):
+        try:
+            hit = re.match(rf"(.*\.)?({key})$", name)
+        except (re.error, TypeError, RecursionError):
+            raise BankFormatError(f"adapter config pattern {short_repr(key)} is not a valid regular expression") from None
+        if hit:
             return value
     return default
 
@@ -95,18 +105,19 @@ class LoRAAdapter:
             m = _KEY.match(key)
             if m is None:
                 raise BankFormatError(
-                    f"{where}: key {key!r} is not a LoRA A/B weight; only plain LoRA on nn.Linear "
+                    f"{where}: key {short_repr(key)} is not a LoRA A/B weight; only plain LoRA on nn.Linear "
                     "is supported (no biases, DoRA magnitudes, embeddings or modules_to_save)"
                 )
             if not isinstance(tensor, torch.Tensor) or tensor.ndim != 2:
-                raise BankFormatError(f"{where}: {key!r} must be a 2-D tensor, got {getattr(tensor, 'shape', tensor)!r}")
+                raise BankFormatError(f"{where}: {short_repr(key)} must be a 2-D tensor, got {short_repr(getattr(tensor, 'shape', tensor))}")
             if not torch.isfinite(tensor).all():
                 raise BankFormatError(f"{where}: {key!r} holds NaN or inf")
             pairs.setdefault(m["name"], {})[m["ab"]] = tensor.detach()
         if config is None:
-            if not is_finite_number(lora_alpha):
+            if not is_finite_number(lora_alpha) or abs(lora_alpha) > MAX_LORA_ALPHA:
                 raise BankFormatError(
-                    f"{where}: a bare state dict needs lora_alpha (a finite number), got {lora_alpha!r}"
+                    f"{where}: a bare state dict needs lora_alpha, a finite number with |lora_alpha| <= "
+                    f"{MAX_LORA_ALPHA:g}; got {short_repr(lora_alpha)}"
                 )
             ranks = {n: int(p["A"].shape[0]) for n, p in pairs.items() if "A" in p}
             r0 = next(iter(ranks.values()), 0)
@@ -132,12 +143,23 @@ class LoRAAdapter:
                 )
             a = _pattern_get(alpha_pattern, name, alpha)
             scaling = a / math.sqrt(rank) if rslora else a / rank
+            big_b = float(B.abs().max()) if B.numel() else 0.0
+            big_a = float(A.abs().max()) if A.numel() else 0.0
+            if big_b * abs(scaling) > 1e30 or big_a > 1e30:
+                raise BankFormatError(
+                    f"{where}: layer {short_repr(name)}: |scaling * B| or |A| exceeds 1e30 (lora_alpha {a:g}); "
+                    "the fused float32 outputs would overflow to inf/NaN"
+                )
             layers[name] = LoRALayer(A.contiguous(), B.contiguous(), float(scaling))
         return cls(layers, config)
 
     @classmethod
-    def from_dir(cls, path: str | Path, expected_sha256: Mapping[str, str] | None = None) -> "LoRAAdapter":
-        """Read a peft adapter directory; verify sha256 of its two files when given."""
+    def from_dir(cls, path: str | Path, expected_sha256: Mapping[str, str] | None = None, *,
+                 within: str | Path | None = None) -> "LoRAAdapter":
+        """Read a peft adapter directory; verify sha256 of its two files when given.
+
+        ``within``: a folder (the bank) that both files must stay inside once symlinks are resolved.
+        """
         from safetensors import SafetensorError
         from safetensors.torch import load as st_load
 
@@ -146,7 +168,11 @@ class LoRAAdapter:
         path = Path(path)
         blobs = {}
         for fname in (CONFIG_FILE, WEIGHTS_FILE):
-            data = read_bytes(path / fname, f"adapter file {fname}")
+            fpath = path / fname
+            if within is not None:
+                root = Path(within)
+                fpath = inside(root, str(fpath.relative_to(root)), path)
+            data = read_bytes(fpath, f"adapter file {fname}")
             if expected_sha256 is not None:
                 want = expected_sha256.get(fname)
                 got = sha256_bytes(data)
@@ -244,7 +270,7 @@ def _check_config(config: Any, where: str):
         raise BankFormatError(f"{where}: adapter config must be a JSON object, got {type(config).__name__}")
 
     def bad(key, msg):
-        raise BankFormatError(f"{where}: adapter config {key!r} {msg} (got {config.get(key)!r})")
+        raise BankFormatError(f"{where}: adapter config {key!r} {msg} (got {short_repr(config.get(key))})")
 
     if str(config.get("peft_type", "")).upper() not in ("LORA", "PEFTTYPE.LORA"):
         bad("peft_type", "must be 'LORA'")
@@ -252,8 +278,8 @@ def _check_config(config: Any, where: str):
     if isinstance(r, bool) or not isinstance(r, int) or r < 1:
         bad("r", "must be an int >= 1")
     alpha = config.get("lora_alpha")
-    if not is_finite_number(alpha):
-        bad("lora_alpha", "must be a finite number")
+    if not is_finite_number(alpha) or abs(alpha) > MAX_LORA_ALPHA:
+        bad("lora_alpha", f"must be a finite number with |lora_alpha| <= {MAX_LORA_ALPHA:g}")
     for key, ok in (
         ("use_dora", (False, None)),
         ("lora_bias", (False, None)),
@@ -270,8 +296,11 @@ def _check_config(config: Any, where: str):
     patterns = []
     for key in ("rank_pattern", "alpha_pattern"):
         p = config.get(key) or {}
-        if not isinstance(p, Mapping) or not all(is_finite_number(v) for v in p.values()):
-            bad(key, "must map patterns to numbers")
+        if not isinstance(p, Mapping) or not all(
+            is_finite_number(v) and abs(v) <= MAX_LORA_ALPHA and (key != "rank_pattern" or (isinstance(v, int) and v >= 1))
+            for v in p.values()
+        ):
+            bad(key, "must map patterns to finite numbers (ranks: ints >= 1; alphas: |a| <= 1e6)")
         patterns.append(dict(p))
     return r, float(alpha), rslora, patterns[0], patterns[1]
 

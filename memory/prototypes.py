@@ -16,7 +16,21 @@ import torch
 
 from .errors import BankFormatError, ChecksumError, EmptyBankError, MemoryBankError, RetrievalError, SchemaVersionError
 from .retrieval import check_k
-from .storage import atomic_directory, dumps_json, read_bytes, read_json, recover_interrupted_save, sha256_bytes
+from vlapro_envs.errors import short_repr
+
+from .storage import (
+    atomic_directory,
+    dumps_json,
+    inside,
+    leftovers,
+    locate_saved,
+    path_lock,
+    prepare_save,
+    read_bytes,
+    read_json,
+    sha256_bytes,
+    sha256_file,
+)
 
 __all__ = ["PrototypeConfig", "PrototypeBank", "RetrievedPrototype", "prototype_pooling"]
 
@@ -112,7 +126,7 @@ class PrototypeBank:
         if config is None:
             config = PrototypeConfig()
         if not isinstance(config, PrototypeConfig):
-            raise MemoryBankError(f"config must be a PrototypeConfig, got {config!r}")
+            raise MemoryBankError(f"config must be a PrototypeConfig, got {short_repr(config)}")
         self.config = config
         self.keys = torch.zeros(0, 0)
         self.prototypes = torch.zeros(0, 0)
@@ -130,7 +144,7 @@ class PrototypeBank:
         if not (len(k) == len(p) == len(tasks)):
             raise MemoryBankError(f"got {len(k)} keys, {len(p)} prototypes and {len(tasks)} tasks; they must match")
         if not all(isinstance(t, str) and t for t in tasks):
-            raise MemoryBankError(f"tasks must be non-empty strings, got {tasks!r}")
+            raise MemoryBankError(f"tasks must be non-empty strings, got {short_repr(tasks)}")
         self.keys = k if first else torch.cat([self.keys, k])
         self.prototypes = p if first else torch.cat([self.prototypes, p])
         self.tasks.extend(tasks)
@@ -156,7 +170,8 @@ class PrototypeBank:
         return RetrievedPrototype(pooled.to(device), idx, w.to(device), s.to(device), tasks)
 
     def save(self, path: str | Path) -> Path:
-        """Write atomically to directory ``path``."""
+        """Write atomically to directory ``path`` (same rules as :meth:`ProceduralMemoryBank.save`:
+        locked, refuses a file, a symlink or a folder that is no prototype bank, cleans leftovers)."""
         from safetensors.torch import save as st_save
 
         path = Path(path)
@@ -167,9 +182,11 @@ class PrototypeBank:
             "tasks": self.tasks,
             "sha256": {_TENSORS: sha256_bytes(blob)},
         }
-        with atomic_directory(path) as tmp:
-            (tmp / _TENSORS).write_bytes(blob)
-            (tmp / _META).write_text(dumps_json(meta))
+        with path_lock(path, "a prototype bank"):
+            prepare_save(path, prototypes_complete, marker=_META, what="prototype bank")
+            with atomic_directory(path) as tmp:
+                (tmp / _TENSORS).write_bytes(blob)
+                (tmp / _META).write_text(dumps_json(meta))
         return path
 
     @classmethod
@@ -178,18 +195,26 @@ class PrototypeBank:
         from safetensors import SafetensorError
         from safetensors.torch import load as st_load
 
-        path = Path(path)
-        recover_interrupted_save(path)
-        meta_path = path / _META
+        asked = Path(path)
+        path = locate_saved(asked, prototypes_complete)  # read-only: the next save() repairs the disk
+        if path is None or not path.is_dir():
+            stale = [p.name for p in leftovers(asked)]
+            raise BankFormatError(
+                f"{asked}: no prototype bank directory here"
+                + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else "")
+            )
+        meta_path = inside(path, _META, path)
         meta = read_json(meta_path, _META)
         if not isinstance(meta, dict) or not {"format", "config", "tasks", "sha256"} <= set(meta):
             raise BankFormatError(f"{meta_path}: must be an object with format, config, tasks, sha256")
         if meta["format"] != PROTOTYPE_FORMAT:
-            raise SchemaVersionError(f"{meta_path}: format {meta['format']!r} is not supported; this code reads {PROTOTYPE_FORMAT!r}")
-        data = read_bytes(path / _TENSORS, "prototype tensors")
+            raise SchemaVersionError(f"{meta_path}: format {short_repr(meta['format'])} is not supported; this code reads {PROTOTYPE_FORMAT!r}")
+        if not isinstance(meta["tasks"], list):
+            raise BankFormatError(f"{meta_path}: 'tasks' must be a list of task names, got {short_repr(meta['tasks'])}")
+        data = read_bytes(inside(path, _TENSORS, meta_path), "prototype tensors")
         want = meta["sha256"].get(_TENSORS) if isinstance(meta["sha256"], dict) else None
         if sha256_bytes(data) != want:
-            raise ChecksumError(f"{path / _TENSORS}: sha256 is {sha256_bytes(data)}, {_META} records {want}")
+            raise ChecksumError(f"{path / _TENSORS}: sha256 is {sha256_bytes(data)}, {_META} records {short_repr(want)}")
         try:
             t = st_load(data)
             keys, protos = t["keys"], t["prototypes"]
@@ -198,7 +223,7 @@ class PrototypeBank:
         try:
             cfg = config or PrototypeConfig(**meta["config"])
         except (TypeError, MemoryBankError) as exc:
-            raise BankFormatError(f"{meta_path}: bad config {meta['config']!r}: {exc}") from None
+            raise BankFormatError(f"{meta_path}: bad config {short_repr(meta['config'])}: {exc}") from None
         bank = cls(cfg)
         if len(meta["tasks"]):
             try:
@@ -209,3 +234,13 @@ class PrototypeBank:
 
     def __repr__(self) -> str:
         return f"PrototypeBank(n={len(self)}, K={self.config.K}, kappa={self.config.kappa})"
+
+
+def prototypes_complete(path: Path) -> bool:
+    """Whether the folder holds a whole saved prototype bank (its index parses and the tensor file has
+    its recorded sha256): what recovery checks before it picks a copy."""
+    try:
+        meta = read_json(inside(path, _META, path), _META)
+        return sha256_file(inside(path, _TENSORS, path)) == meta["sha256"][_TENSORS]
+    except (OSError, MemoryBankError, KeyError, TypeError, ValueError):
+        return False

@@ -6,9 +6,22 @@ cannot run code when loaded.
 Atomic directory save (:func:`atomic_directory`): the new content is written into a temporary
 sibling ``.<name>.tmp-<id>``, every file and the directory are fsynced, then the old directory (if
 any) is renamed to ``.<name>.old-<id>``, the temporary one is renamed into place and the old one
-removed. An exception or crash while writing leaves the old directory untouched; a crash between
-the two renames leaves the complete old copy as ``.<name>.old-<id>``, which
-:func:`recover_interrupted_save` puts back.
+removed. An exception or crash while writing leaves the old directory untouched.
+
+Recovery after a crash (SIGKILL, power loss) at any point, one routine for every bank
+(:func:`locate_saved`, :func:`prepare_save`):
+
+* the copy to read is ``<name>`` itself when it exists; else, only when a save was killed
+  between its two renames (the pair ``.<name>.old-<id>`` and ``.<name>.tmp-<id>`` of one save,
+  same ``<id>``), the complete one of the pair, the new copy first. Completeness is checked
+  (every file the bank's index names is present with its recorded sha256) before a copy is
+  picked, never guessed from names or modification times;
+* a lone ``.<name>.old-<id>`` (a save killed while removing the old copy) is never put back: a
+  bank its user deleted stays deleted;
+* :meth:`load` never changes the disk; the next save first puts the complete copy back in place
+  (one rename), then removes every leftover ``.tmp-``/``.old-`` folder and stale lock;
+* a save holds ``.<name>.lock`` (``fcntl.flock``; a second writer gets :class:`SaveLockedError`),
+  refuses to replace a regular file, a symlink or a folder that is not a bank of its kind.
 """
 
 from __future__ import annotations
@@ -21,7 +34,9 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
+
+from vlapro_envs.errors import VLAProError, short_repr
 
 from .errors import BankFormatError
 
@@ -31,10 +46,25 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_directory",
+    "locate_saved",
+    "prepare_save",
     "recover_interrupted_save",
+    "leftovers",
+    "path_lock",
+    "SaveLockedError",
+    "SaveTargetError",
+    "inside",
     "read_json",
     "read_bytes",
 ]
+
+
+class SaveLockedError(VLAProError, BlockingIOError):
+    """Another process holds the lock of the folder being written (two writers on one path)."""
+
+
+class SaveTargetError(VLAProError, FileExistsError):
+    """A save would replace something that is not a saved artifact of its kind (a file, a symlink, a folder)."""
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -117,23 +147,157 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def recover_interrupted_save(target: str | os.PathLike) -> bool:
-    """Put back the old copy left by a save that crashed between its two renames.
+def leftovers(target: str | os.PathLike) -> list[Path]:
+    """The ``.<name>.tmp-*`` and ``.<name>.old-*`` siblings of ``target`` (killed or unfinished saves)."""
+    target = Path(target)
+    if not target.parent.is_dir():
+        return []
+    return sorted(p for kind in ("tmp", "old") for p in target.parent.glob(f".{target.name}.{kind}-*"))
 
-    Returns True when ``target`` was missing and a complete ``.<name>.old-*`` sibling (one with a
-    ``bank.json``) was renamed back to it. Stale temporary directories are left alone.
+
+def _interrupted_copies(target: Path) -> list[Path]:
+    """Copies of a save killed between its renames: for each ``old-<id>`` with a ``tmp-<id>`` of the
+    same id, the new copy then the old one; newest save first."""
+    pairs = []
+    for old in target.parent.glob(f".{target.name}.old-*"):
+        token = old.name.rsplit(".old-", 1)[1]
+        tmp = target.with_name(f".{target.name}.tmp-{token}")
+        if tmp.is_dir() and not tmp.is_symlink() and old.is_dir() and not old.is_symlink():
+            pairs.append((tmp.stat().st_mtime, tmp, old))
+    pairs.sort(key=lambda p: p[0], reverse=True)
+    return [p for _, tmp, old in pairs for p in (tmp, old)]
+
+
+def locate_saved(target: str | os.PathLike, is_complete: Callable[[Path], bool]) -> Path | None:
+    """The folder that holds the artifact saved at ``target``, read-only (the disk is not changed).
+
+    ``target`` itself when it exists; else the complete copy (``is_complete``) of a save killed
+    between its two renames, the new copy before the old; ``None`` when there is neither (a lone
+    ``.old-`` copy of a deleted bank is not one).
     """
     target = Path(target)
-    if target.exists() or not target.parent.is_dir():
+    if target.exists():
+        return target
+    if target.is_symlink() or not target.parent.is_dir():
+        return None
+    for copy in _interrupted_copies(target):
+        if _safe_complete(is_complete, copy):
+            return copy
+    return None
+
+
+def _safe_complete(is_complete: Callable[[Path], bool], path: Path) -> bool:
+    try:
+        return bool(is_complete(path))
+    except Exception:  # a half-deleted copy may fail in any way: it is simply not complete
         return False
-    olds = sorted(
-        (p for p in target.parent.glob(f".{target.name}.old-*") if (p / "bank.json").is_file()),
-        key=lambda p: p.stat().st_mtime,
-    )
-    if not olds:
+
+
+def recover_interrupted_save(target: str | os.PathLike, is_complete: Callable[[Path], bool]) -> bool:
+    """Put the complete copy of a save killed between its renames back at ``target`` (one rename).
+
+    Returns True when it did. Never resurrects a lone ``.old-`` copy (see :func:`locate_saved`).
+    Called by the next save, never by a load.
+    """
+    target = Path(target)
+    if target.exists() or target.is_symlink():
         return False
-    os.rename(olds[-1], target)
+    copy = locate_saved(target, is_complete)
+    if copy is None:
+        return False
+    os.rename(copy, target)
+    _fsync_dir(target.parent)
     return True
+
+
+def _check_target(target: Path, marker: str, what: str) -> None:
+    if target.is_symlink():
+        raise SaveTargetError(f"{target}: is a symlink; save {what} to a real folder path (the link is not followed)")
+    if target.exists() and not target.is_dir():
+        raise SaveTargetError(f"{target}: is a regular file, not a {what} folder; refusing to replace it")
+    if target.is_dir() and not (target / marker).is_file() and any(target.iterdir()):
+        raise SaveTargetError(
+            f"{target}: is a folder that holds no {what} (no {marker}); refusing to replace it. "
+            f"Save to a new or empty folder, or onto an existing {what}"
+        )
+
+
+def prepare_save(target: str | os.PathLike, is_complete: Callable[[Path], bool], *, marker: str, what: str) -> None:
+    """Before a save to ``target`` (under its :func:`path_lock`): check the target, finish a
+    killed save's swap, then remove every leftover copy and temp folder.
+
+    Refuses (:class:`SaveTargetError`) a regular file, a symlink, or a non-empty folder without
+    ``marker`` (``bank.json``...). Safe to kill at any point: leftovers are removed only once the
+    complete copy is back in place.
+    """
+    target = Path(target)
+    _check_target(target, marker, what)
+    recover_interrupted_save(target, is_complete)
+    for p in leftovers(target):
+        shutil.rmtree(p, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def path_lock(target: str | os.PathLike, what: str = "this folder") -> Iterator[Path]:
+    """Hold ``.<name>.lock`` beside ``target`` (exclusive, non-blocking ``flock``) while writing it.
+
+    A second writer gets :class:`SaveLockedError` at once. The lock of a killed process is freed
+    by the kernel; its file is reused and removed by the next holder. Where ``fcntl`` is missing
+    (Windows) no lock is taken.
+    """
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    lock = target.with_name(f".{target.name}.lock")
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield lock
+        return
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            try:
+                holder = lock.read_text().strip() or "?"
+            except OSError:
+                holder = "?"
+            raise SaveLockedError(
+                f"{target}: another process (pid {short_repr(holder, 20)}) is writing {what} now "
+                f"(lock {lock.name}); wait for it to finish, or write to another path"
+            ) from None
+        try:
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino  # not unlinked by the previous holder
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        yield lock
+    finally:
+        try:
+            os.unlink(lock)
+        finally:
+            os.close(fd)
+
+
+def inside(root: Path, rel: Any, where: Any) -> Path:
+    """``root / rel`` for a relative path that stays inside ``root`` once symlinks are resolved.
+
+    Raises :class:`BankFormatError` for an absolute path, ``..``, or a symlink that leaves ``root``.
+    """
+    if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
+        raise BankFormatError(f"{where}: path {short_repr(rel)} must be relative and inside the bank directory")
+    path = root / rel
+    real_root = root.resolve()
+    real = path.resolve()
+    if real != real_root and real_root not in real.parents:
+        raise BankFormatError(f"{where}: {rel} leads outside the bank directory (a symlink to {real}); refused")
+    return path
 
 
 def read_bytes(path: Path, what: str) -> bytes:

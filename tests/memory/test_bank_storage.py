@@ -86,8 +86,18 @@ def test_crash_mid_save_leaves_old_bank_loadable(saved, monkeypatch, tmp_path):
 def test_crash_between_renames_is_recovered(saved):
     bank, path = saved
     backup = path.with_name(".bank.old-deadbeef")
-    path.rename(backup)  # what a crash after the first rename leaves
+    shutil.copytree(path, path.with_name(".bank.tmp-deadbeef"))  # the new copy, complete
+    path.rename(backup)  # what a crash after the first rename leaves: the pair of one save
+    listing = sorted(p.name for p in path.parent.iterdir())
     assert ProceduralMemoryBank.load(path).tasks == bank.tasks
+    assert sorted(p.name for p in path.parent.iterdir()) == listing  # load() changed nothing
+
+
+def test_lone_old_copy_of_a_deleted_bank_is_not_resurrected(saved):
+    _, path = saved
+    path.rename(path.with_name(".bank.old-deadbeef"))  # a killed clean-up, then the user deleted the bank
+    with pytest.raises(BankFormatError, match="never resurrected"):
+        ProceduralMemoryBank.load(path)
 
 
 # ----------------------------------------------------------------- malformed banks
