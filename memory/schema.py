@@ -26,7 +26,7 @@ import re
 from dataclasses import asdict, dataclass
 from types import MappingProxyType
 from typing import Any, Mapping
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import VLAProError, short_repr
 
 __all__ = [
     "FIELDS",
@@ -40,6 +40,8 @@ __all__ = [
     "allowed_values",
     "encode_field",
     "decode_field",
+    "MAX_ANSWER_CHARS",
+    "MAX_SUBTASK_CHARS",
 ]
 
 SCHEMA_VERSION = "vlapro-metaworld/2"
@@ -104,13 +106,19 @@ class ProceduralStateError(VLAProError, ValueError):
     """A procedural state (or a VLM's answer meant to be one) breaks the schema."""
 
 
+MAX_ANSWER_CHARS = 100_000
+"""Longest text :meth:`ProceduralState.from_json` parses (a state is about 150 characters)."""
+MAX_SUBTASK_CHARS = 2_000
+"""Longest ``subtask`` accepted (one sentence, read by people; never scored)."""
+
+
 def allowed_values(field: str) -> tuple[str, ...]:
     """The allowed values of ``field``; raises :class:`ProceduralStateError` for an unknown field."""
     try:
         return SCHEMA[field]
     except KeyError:
         raise ProceduralStateError(
-            f"unknown procedural-state field {field!r}; the scored fields are {list(SCORED_FIELDS)}"
+            f"unknown procedural-state field {short_repr(field)}; the scored fields are {list(SCORED_FIELDS)}"
         ) from None
 
 
@@ -121,7 +129,7 @@ def encode_field(field: str, value: str) -> int:
         return values.index(value)
     except ValueError:
         raise ProceduralStateError(
-            f"{field}={value!r} is not allowed; allowed values: {list(values)}"
+            f"{field}={short_repr(value)} is not allowed; allowed values: {list(values)}"
         ) from None
 
 
@@ -138,7 +146,7 @@ def _no_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in pairs:
         if key in out:
-            raise ProceduralStateError(f"key {key!r} appears twice; a procedural state has exactly the keys {list(FIELDS)}")
+            raise ProceduralStateError(f"key {short_repr(key)} appears twice; a procedural state has exactly the keys {list(FIELDS)}")
         out[key] = value
     return out
 
@@ -171,12 +179,17 @@ class ProceduralState:
     def __post_init__(self) -> None:
         if not isinstance(self.subtask, str):
             raise ProceduralStateError(f"subtask must be a string, got {type(self.subtask).__name__}")
+        if len(self.subtask) > MAX_SUBTASK_CHARS:
+            raise ProceduralStateError(
+                f"subtask must be at most {MAX_SUBTASK_CHARS} characters (one sentence), got {len(self.subtask)}: "
+                f"{short_repr(self.subtask, 80)}"
+            )
         for field in SCORED_FIELDS:
             value = getattr(self, field)
             allowed = SCHEMA[field]
             if not isinstance(value, str) or value not in allowed:
                 raise ProceduralStateError(
-                    f"{field}={value!r} is not allowed; allowed values: {list(allowed)}"
+                    f"{field}={short_repr(value)} is not allowed; allowed values: {list(allowed)}"
                 )
 
     def key(self) -> tuple[str, str, str, str]:
@@ -200,13 +213,15 @@ class ProceduralState:
             )
         keys = set(data)
         missing = [f for f in FIELDS if f not in keys]
-        extra = sorted(str(k) for k in keys - set(FIELDS))
+        extra = [k for k in keys if k not in FIELDS]
         if missing or extra:
             parts = []
             if missing:
                 parts.append(f"missing keys {missing}")
             if extra:
-                parts.append(f"unexpected keys {extra}")
+                shown = sorted(short_repr(k, 40) for k in extra[:1000])[:5]
+                more = f" and {len(extra) - 5} more" if len(extra) > 5 else ""
+                parts.append(f"unexpected keys [{', '.join(shown)}]{more}")
             raise ProceduralStateError(
                 "; ".join(parts) + f"; a procedural state has exactly the keys {list(FIELDS)}"
             )
@@ -223,6 +238,11 @@ class ProceduralState:
         """
         if not isinstance(text, str):
             raise ProceduralStateError(f"expected the answer as a string, got {type(text).__name__}")
+        if len(text) > MAX_ANSWER_CHARS:
+            raise ProceduralStateError(
+                f"the answer has {len(text)} characters, more than {MAX_ANSWER_CHARS}; a procedural "
+                f"state is one small JSON object: {short_repr(text, 80)}"
+            )
         if lenient:
             match = _FENCE.match(text)
             if match:
@@ -231,6 +251,18 @@ class ProceduralState:
         try:
             data = json.loads(text, object_pairs_hook=_no_repeated_keys)
         except json.JSONDecodeError as exc:
-            hint = " (pass lenient=True to strip a markdown fence)" if "```" in text else ""
-            raise ProceduralStateError(f"the answer is not valid JSON: {exc}{hint}") from None
+            if "```" not in text:
+                hint = ""
+            elif lenient:
+                hint = (" (lenient=True strips only a fence around the whole answer; text before or "
+                        "after the fence is refused)")
+            else:
+                hint = " (pass lenient=True to strip a markdown fence)"
+            raise ProceduralStateError(
+                f"the answer is not valid JSON: {exc.msg} at character {exc.pos}{hint}: {short_repr(text, 120)}"
+            ) from None
+        except RecursionError:
+            raise ProceduralStateError(
+                f"the answer nests too deeply to be a procedural state (a flat JSON object): {short_repr(text, 80)}"
+            ) from None
         return cls.from_dict(data)

@@ -25,12 +25,14 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence, runtime
 import numpy as np
 
 from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import VLAProError, short_repr
 
 __all__ = [
     "ProceduralStateExtractor",
     "ExtractionError",
     "ExtractorFormatError",
+    "ExtractorArgumentError",
+    "ExtractorStateError",
     "append_dedup",
     "dedup_states",
     "image_of",
@@ -50,6 +52,18 @@ class ExtractionError(ProceduralStateError):
 
 class ExtractorFormatError(VLAProError, ValueError):
     """A saved :class:`LearnedExtractor` directory is missing, malformed, or does not fit."""
+
+
+class ExtractorArgumentError(VLAProError, TypeError, ValueError):
+    """A bad argument to an extractor (type or value); a ``TypeError`` and a ``ValueError``."""
+
+
+class ExtractorStateError(VLAProError, RuntimeError):
+    """An extractor used out of order (e.g. called before ``reset(instruction)``)."""
+
+
+MAX_REJECTION_CHARS = 400
+"""Characters of a rejection reason repeated to the VLM in a retry prompt (the prompt stays bounded)."""
 
 
 @runtime_checkable
@@ -99,7 +113,12 @@ def _as_state(value: Any, what: str) -> ProceduralState:
         return value
     if isinstance(value, Mapping):
         return ProceduralState.from_dict(value)
-    raise ProceduralStateError(f"{what} must be a ProceduralState or a mapping with keys {list(FIELDS)}, got {value!r}")
+    raise ProceduralStateError(f"{what} must be a ProceduralState or a mapping with keys {list(FIELDS)}, got {short_repr(value)}")
+
+
+def _clip_text(text: str, limit: int) -> str:
+    """``text`` cut to about ``limit`` characters (plain text, not a repr), its length said when cut."""
+    return text if len(text) <= limit else f"{text[: limit - 30]}... ({len(text)} chars in all)"
 
 
 def image_of(obs: Any) -> Any | None:
@@ -197,7 +216,7 @@ def build_prompt(instruction: str, history: Sequence[Any]) -> str:
         'History: none (this is the first subtask of the episode).'
     """
     if not isinstance(instruction, str):
-        raise TypeError(f"instruction must be a string, got {type(instruction).__name__}: {instruction!r}")
+        raise ExtractorArgumentError(f"instruction must be a string, got {type(instruction).__name__}: {short_repr(instruction)}")
     template = "{\n" + ",\n".join(
         f'  "{f}": "{"sentence" if f == "subtask" else "word"}"' for f in FIELDS
     ) + "\n}"
@@ -256,11 +275,11 @@ class VLMExtractor:
 
     def __init__(self, client: Callable[[str, Any | None], str], *, lenient: bool = False, retries: int = 0) -> None:
         if not callable(client):
-            raise TypeError(f"client must be callable as client(prompt, image) -> str, got {client!r}")
+            raise ExtractorArgumentError(f"client must be callable as client(prompt, image) -> str, got {short_repr(client)}")
         if not isinstance(lenient, bool):
-            raise TypeError(f"lenient must be a bool, got {lenient!r}")
+            raise ExtractorArgumentError(f"lenient must be a bool, got {short_repr(lenient)}")
         if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-            raise ValueError(f"retries must be an int >= 0, got {retries!r}")
+            raise ExtractorArgumentError(f"retries must be an int >= 0, got {short_repr(retries)}")
         self.client = client
         self.lenient = lenient
         self.retries = retries
@@ -269,7 +288,7 @@ class VLMExtractor:
 
     def reset(self, instruction: str) -> None:
         if not isinstance(instruction, str):
-            raise TypeError(f"instruction must be a string, got {type(instruction).__name__}: {instruction!r}")
+            raise ExtractorArgumentError(f"instruction must be a string, got {type(instruction).__name__}: {short_repr(instruction)}")
         self.instruction = instruction
 
     def build_prompt(self, instruction: str, history: Sequence[Any]) -> str:
@@ -278,22 +297,25 @@ class VLMExtractor:
 
     def __call__(self, obs: Any, info: Mapping[str, Any], history: Sequence[ProceduralState]) -> ProceduralState:
         if self.instruction is None:
-            raise RuntimeError("VLMExtractor: call reset(instruction) at the start of the episode first")
+            raise ExtractorStateError("VLMExtractor: call reset(instruction) at the start of the episode first")
         prompt = build_prompt(self.instruction, history)
         image = image_of(obs)
         errors: list[str] = []
         for _ in range(self.retries + 1):
             asked = prompt
-            if errors:
-                asked += f"\n\nYour previous answer was rejected: {errors[-1]}\nAnswer again with the JSON object only."
+            if errors:  # only the last reason, bounded: the prompt does not grow with bad answers
+                asked += (f"\n\nYour previous answer was rejected: {_clip_text(errors[-1], MAX_REJECTION_CHARS)}"
+                          "\nAnswer again with the JSON object only.")
             self.calls += 1
             answer = self.client(asked, image)
             try:
                 return ProceduralState.from_json(answer, lenient=self.lenient)
             except ProceduralStateError as exc:
-                errors.append(f"{exc} (answer: {str(answer)[:200]!r})")
+                errors.append(f"{exc} (answer: {short_repr(answer, 120)})")
+        shown = errors[-3:]
+        more = f" (the last {len(shown)} of {len(errors)})" if len(errors) > len(shown) else ""
         raise ExtractionError(
-            f"the VLM gave no valid procedural state in {len(errors)} attempt(s): " + "; ".join(errors)
+            f"the VLM gave no valid procedural state in {len(errors)} attempt(s){more}: " + "; ".join(shown)
         )
 
     def __repr__(self) -> str:
@@ -338,7 +360,7 @@ def _state_vector(obs: Any) -> np.ndarray:
     x = obs["state"] if isinstance(obs, Mapping) else obs
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 1:
-        raise ValueError(f"LearnedExtractor reads a 1-D state observation (or a Dict with 'state'), got shape {x.shape}")
+        raise ExtractorArgumentError(f"LearnedExtractor reads a 1-D state observation (or a Dict with 'state'), got shape {x.shape}")
     return x
 
 
@@ -350,10 +372,10 @@ def _episode_parts(ep: Any, i: int, task_states: Mapping[str, Sequence[Any]] | N
 
     obs = get("observations")
     if obs is None:
-        raise ValueError(f"episode {i} has no 'observations'")
+        raise ExtractorArgumentError(f"episode {i} has no 'observations'")
     obs = np.asarray(obs["state"] if isinstance(obs, Mapping) else obs, dtype=np.float64)
     if obs.ndim != 2:
-        raise ValueError(f"episode {i}: observations must be (T+1, d) state vectors, got shape {obs.shape}")
+        raise ExtractorArgumentError(f"episode {i}: observations must be (T+1, d) state vectors, got shape {obs.shape}")
     states = get("procedural_states")
     if states is not None:
         states = [_as_state(s, f"episode {i} procedural state") for s in states]
@@ -361,21 +383,21 @@ def _episode_parts(ep: Any, i: int, task_states: Mapping[str, Sequence[Any]] | N
         stages, task = get("stages"), get("task")
         d = None if task_states is None else task_states.get(task)
         if stages is None or d is None:
-            raise ValueError(
-                f"episode {i} (task {task!r}) has no 'procedural_states'; give episodes that carry them "
+            raise ExtractorArgumentError(
+                f"episode {i} (task {short_repr(task)}) has no 'procedural_states'; give episodes that carry them "
                 f"(vlapro_envs.experiments.demos.load_demos) or pass task_states={{task: D_i}} to decode its 'stages'"
             )
         d = [_as_state(s, f"task_states[{task!r}]") for s in d]
         stages = np.asarray(stages, dtype=np.int64)
         if stages.min() < 0 or stages.max() >= len(d):
-            raise ValueError(f"episode {i}: stages span {stages.min()}..{stages.max()}, task {task!r} has {len(d)} states")
+            raise ExtractorArgumentError(f"episode {i}: stages span {stages.min()}..{stages.max()}, task {short_repr(task)} has {len(d)} states")
         states = [d[s] for s in stages]
     n = min(len(obs), len(states))
     if n == 0:
-        raise ValueError(f"episode {i} has no observations with procedural states")
+        raise ExtractorArgumentError(f"episode {i} has no observations with procedural states")
     instruction = get("instruction")
     if not isinstance(instruction, str):
-        raise ValueError(f"episode {i} needs its instruction as a string, got {instruction!r}")
+        raise ExtractorArgumentError(f"episode {i} needs its instruction as a string, got {short_repr(instruction)}")
     return obs[:n], states[:n], instruction
 
 
@@ -444,7 +466,7 @@ class LearnedExtractor:
             vecs = embed_texts(self.embedder, new)
             dim = self.config.get("embedding_dim")
             if dim is not None and vecs.shape[1] != dim:
-                raise ValueError(f"embedder {self.embedder.id!r} gives dimension {vecs.shape[1]}, the extractor was trained with {dim}")
+                raise ExtractorArgumentError(f"embedder {short_repr(self.embedder.id)} gives dimension {vecs.shape[1]}, the extractor was trained with {dim}")
             self._emb_cache.update(zip(new, vecs))
         return np.stack([self._emb_cache[t] for t in texts])
 
@@ -466,16 +488,16 @@ class LearnedExtractor:
     # ------------------------------------------------------------------- extractor API
     def reset(self, instruction: str) -> None:
         if not isinstance(instruction, str):
-            raise TypeError(f"instruction must be a string, got {type(instruction).__name__}: {instruction!r}")
+            raise ExtractorArgumentError(f"instruction must be a string, got {type(instruction).__name__}: {short_repr(instruction)}")
         self.instruction = instruction
         self._embed([instruction])
 
     def __call__(self, obs: Any, info: Mapping[str, Any], history: Sequence[ProceduralState]) -> ProceduralState:
         if self.instruction is None:
-            raise RuntimeError("LearnedExtractor: call reset(instruction) at the start of the episode first")
+            raise ExtractorStateError("LearnedExtractor: call reset(instruction) at the start of the episode first")
         x = _state_vector(obs)
         if x.shape != self.obs_mean.shape:
-            raise ValueError(f"state observation has shape {x.shape}, the extractor was trained on {self.obs_mean.shape}")
+            raise ExtractorArgumentError(f"state observation has shape {x.shape}, the extractor was trained on {self.obs_mean.shape}")
         hist = history_features([_as_state(s, "history entry") for s in history])
         inp = self._inputs(x[None], self._embed([self.instruction]), hist[None])
         return self._decode(self._predict(inp)[0])
@@ -513,23 +535,23 @@ class LearnedExtractor:
         for name, value, low in (("epochs", epochs, 1), ("batch_size", batch_size, 1), ("hidden", hidden, 1),
                                  ("history_lag", history_lag, 1), ("seed", seed, 0)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+                raise ExtractorArgumentError(f"{name} must be an int >= {low}, got {short_repr(value)}")
         for name, value in (("lr", lr), ("std_floor", std_floor)):
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+                raise ExtractorArgumentError(f"{name} must be a finite number > 0, got {short_repr(value)}")
         if not isinstance(weight_decay, (int, float)) or not math.isfinite(weight_decay) or weight_decay < 0:
-            raise ValueError(f"weight_decay must be a finite number >= 0, got {weight_decay!r}")
+            raise ExtractorArgumentError(f"weight_decay must be a finite number >= 0, got {short_repr(weight_decay)}")
         if not isinstance(warmup_frac, (int, float)) or not 0 <= warmup_frac < 1:
-            raise ValueError(f"warmup_frac must be in [0, 1), got {warmup_frac!r}")
+            raise ExtractorArgumentError(f"warmup_frac must be in [0, 1), got {short_repr(warmup_frac)}")
         if not (callable(embedder) and isinstance(getattr(embedder, "id", None), str)):
-            raise TypeError(f"embedder must be callable as embedder(list[str]) -> array with a string `id`, got {embedder!r}")
+            raise ExtractorArgumentError(f"embedder must be callable as embedder(list[str]) -> array with a string `id`, got {short_repr(embedder)}")
 
         parts = [_episode_parts(ep, i, task_states) for i, ep in enumerate(episodes)]
         if not parts:
-            raise ValueError("no episodes given; the learned extractor needs at least one demonstration")
+            raise ExtractorArgumentError("no episodes given; the learned extractor needs at least one demonstration")
         dims = {p[0].shape[1] for p in parts}
         if len(dims) != 1:
-            raise ValueError(f"episodes have state observations of different sizes {sorted(dims)}")
+            raise ExtractorArgumentError(f"episodes have state observations of different sizes {sorted(dims)}")
 
         obs = np.concatenate([p[0] for p in parts])
         targets = np.asarray([state_codes(s) for p in parts for s in p[1]], dtype=np.int64)
@@ -629,7 +651,7 @@ class LearnedExtractor:
         ``"all"`` (all four right) and ``"n"`` (states scored).
         """
         if isinstance(chunk_len, bool) or not isinstance(chunk_len, int) or chunk_len < 1:
-            raise ValueError(f"chunk_len must be an int >= 1, got {chunk_len!r}")
+            raise ExtractorArgumentError(f"chunk_len must be an int >= 1, got {short_repr(chunk_len)}")
         right = np.zeros(len(SCORED_FIELDS) + 1)
         count = 0
         for i, ep in enumerate(episodes):
@@ -643,7 +665,7 @@ class LearnedExtractor:
                 count += 1
                 append_dedup(history, states[t] if teacher_forcing else pred)
         if count == 0:
-            raise ValueError("no episodes given to evaluate")
+            raise ExtractorArgumentError("no episodes given to evaluate")
         acc = right / count
         return {**{f: float(a) for f, a in zip(SCORED_FIELDS, acc[:-1])}, "all": float(acc[-1]), "n": count}
 
@@ -694,11 +716,11 @@ class LearnedExtractor:
             raise ExtractorFormatError(f"{cfg_path}: not readable JSON: {exc}") from None
         if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
             got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-            raise ExtractorFormatError(f"{cfg_path}: format {got!r} is not {_FORMAT!r}")
+            raise ExtractorFormatError(f"{cfg_path}: format {short_repr(got)} is not {short_repr(_FORMAT)}")
         if meta.get("schema_version") != SCHEMA_VERSION or meta.get("values") != {f: list(SCHEMA[f]) for f in SCORED_FIELDS}:
             raise ExtractorFormatError(
-                f"{cfg_path}: trained under procedural-state schema {meta.get('schema_version')!r}; this code uses "
-                f"{SCHEMA_VERSION!r} (retrain the extractor)"
+                f"{cfg_path}: trained under procedural-state schema {short_repr(meta.get('schema_version'))}; this code uses "
+                f"{short_repr(SCHEMA_VERSION)} (retrain the extractor)"
             )
         need = ("obs_dim", "embedder_id", "embedding_dim", "hidden", "subtasks", "losses")
         missing = [k for k in need if k not in meta]
@@ -706,8 +728,8 @@ class LearnedExtractor:
             raise ExtractorFormatError(f"{cfg_path}: missing keys {missing}")
         if getattr(embedder, "id", None) != meta["embedder_id"]:
             raise ExtractorFormatError(
-                f"{cfg_path}: trained with embedder {meta['embedder_id']!r}, the embedder given is "
-                f"{getattr(embedder, 'id', None)!r}"
+                f"{cfg_path}: trained with embedder {short_repr(meta['embedder_id'])}, the embedder given is "
+                f"{short_repr(getattr(embedder, 'id', None))}"
             )
         try:
             tensors = load_file(str(w_path))
