@@ -30,12 +30,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vlapro_envs.errors import short_repr
+
 from .errors import FusionError, UnknownTaskError
 from .lora import LoRAAdapter
 
 __all__ = ["attach", "FusedLoRAHandle", "reference_merged_weights"]
 
 _SLOT = "_memory_fused_slot"
+MAX_ALPHA = 1e3
+"""Largest ``|alpha|`` accepted by ``activate``: eq. 6's softmax weights lie in [0, 1]; beyond a few
+thousand, fused outputs overflow to inf/NaN for ordinary adapters."""
 
 
 class _Slot:
@@ -83,7 +88,7 @@ def _check_alphas(alphas: Any) -> dict[str, float]:
             items = [(r.task, r.weight) for r in alphas]
         except (TypeError, AttributeError):
             raise FusionError(
-                f"expected {{task: alpha}} or retrieval results (with .task, .weight), got {alphas!r}"
+                f"expected {{task: alpha}} or retrieval results (with .task, .weight), got {short_repr(alphas)}"
             ) from None
     out: dict[str, float] = {}
     for task, alpha in items:
@@ -92,11 +97,16 @@ def _check_alphas(alphas: Any) -> dict[str, float]:
                 raise TypeError
             a = float(alpha)
         except (TypeError, ValueError, RuntimeError):
-            raise FusionError(f"alpha for task {task!r} must be a number, got {alpha!r}") from None
+            raise FusionError(f"alpha for task {short_repr(task)} must be a number, got {short_repr(alpha)}") from None
         if not math.isfinite(a):
-            raise FusionError(f"alpha for task {task!r} must be finite, got {alpha!r}")
+            raise FusionError(f"alpha for task {short_repr(task)} must be finite, got {short_repr(alpha)}")
+        if abs(a) > MAX_ALPHA:
+            raise FusionError(
+                f"alpha for task {short_repr(task)} must be a finite number with |alpha| <= {MAX_ALPHA:g} "
+                f"(eq. 6 weights lie in [0, 1]); got {short_repr(alpha)}"
+            )
         if task in out:
-            raise FusionError(f"task {task!r} appears twice in the fused set")
+            raise FusionError(f"task {short_repr(task)} appears twice in the fused set")
         out[task] = a
     return out
 
