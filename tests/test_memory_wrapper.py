@@ -301,13 +301,17 @@ def test_handle_as_module_and_reset_mid_chunk(adapters):
                                 attach(tiny_policy(), make_bank(adapters, ["reach"])), chunk_len=1)
 
 
-def test_spec_records_the_scalar_arguments(adapters):
+def test_no_spec_to_rebuild_and_gymnasium_check_env_passes(adapters):
+    from gymnasium.utils.env_checker import check_env
+
     env = ProceduralMemoryWrapper(gym.make("VLAPro/reach-v0"), make_bank(adapters), OracleExtractor(), k=1,
                                   chunk_len=4, min_score=0.1)
-    spec = env.spec.additional_wrappers[-1]
-    assert spec.entry_point == "vlapro_envs.wrappers.memory:ProceduralMemoryWrapper"
-    assert spec.kwargs == {"k": 1, "chunk_len": 4, "temperature": 1.0, "min_score": 0.1}
-    assert '"chunk_len": 4' in env.spec.to_json()
+    assert env.spec is None  # the bank and extractor are live objects: no spec could rebuild it
+    assert env._saved_kwargs == {"k": 1, "chunk_len": 4, "temperature": 1.0, "min_score": 0.1}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # wrapped-env advice, not failures
+        check_env(env)
+    env.close()
 
 
 # ------------------------------------------------------------------------------------ instruction

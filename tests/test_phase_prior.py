@@ -225,14 +225,11 @@ def test_env_checkers_pass(trained, flat):
     env = PhasePriorWrapper(gym.make(TASK, max_episode_steps=50), model, EMBED, residual=True, flat=flat)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # wrapped-env advice, not failures
-        # the close check rebuilds the env from env.spec, which cannot hold the live model
-        # (documented); closing is checked below instead
-        check_env(env, skip_render_check=True, skip_close_check=True)
+        check_env(env)  # env.spec is None (the model is live), so nothing is rebuilt from it
     sb3_check_env(env)
-    recorded = env.spec.additional_wrappers[-1]
-    assert recorded.name == "PhasePriorWrapper"
-    assert recorded.kwargs == {"guidance": 1.0, "residual": True, "flat": flat, "K": None,
-                               "phase_engine": "fused"}
+    assert env.spec is None
+    assert env._saved_kwargs == {"guidance": 1.0, "residual": True, "flat": flat, "K": None,
+                                 "phase_engine": "fused"}
     env.close()
     env.close()
 
@@ -314,7 +311,7 @@ def test_native_phase_engines_give_the_same_observations(trained):
     ref = _rollout(PhasePriorWrapper(gym.make(TASK), model, EMBED), actions, 5)[0]
     for engine, tol in (("native", 1e-5), ("native-int8", 0.1)):
         env = PhasePriorWrapper(gym.make(TASK), model, EMBED, phase_engine=engine)
-        assert env.spec.additional_wrappers[-1].kwargs["phase_engine"] == engine
+        assert env._saved_kwargs["phase_engine"] == engine
         got = _rollout(env, actions, 5)[0]
         for x, y in zip(ref, got):
             np.testing.assert_allclose(y["z_phase"], x["z_phase"], atol=tol, err_msg=engine)

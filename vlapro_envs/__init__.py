@@ -10,12 +10,8 @@ Example:
     'pick'
 """
 
-import os
-
-# MuJoCo picks its OpenGL backend when `mujoco` is first imported; headless EGL is the working
-# default here (see vlapro_envs/rendering.py). An explicit MUJOCO_GL is respected.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
+# Importing changes no environment variable: the renderer picks its OpenGL backend at the first
+# frame (MUJOCO_GL if set, else headless EGL where no display exists; see vlapro_envs/rendering.py).
 from .catalog import SPLITS, TaskSpec, get_task, list_families, list_tasks
 from .registration import register_envs
 

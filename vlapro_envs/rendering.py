@@ -1,29 +1,59 @@
-"""Fast, upright offscreen frames from a MuJoCo model for pixel observations and ``render()``.
+"""Fast, upright offscreen frames of a MuJoCo model, with the GL context made lazily where it renders.
 
 Stock Meta-World renders through Gymnasium's ``MujocoRenderer`` with shadows, reflections and
 4x offscreen multisampling: about 8 frames/s at 224 px on one core here, and its corner cameras
-come out upside down. This renderer turns those three off and turns the frame upright, which gives well
-over 50 frames/s at 224 px with ``MUJOCO_GL=egl`` (see ``benchmarks/bench_env.py``).
+come out upside down. :class:`FastRenderer` turns those three off and turns the frame upright,
+which gives well over 50 frames/s at 224 px headless (see ``benchmarks/bench_env.py``).
 
-``MUJOCO_GL`` must be set before ``mujoco`` is first imported; ``import vlapro_envs`` sets it
-to ``egl`` if the user has not chosen (``osmesa`` works too where Debian's ``libosmesa6`` is
-installed; ``glfw`` needs a display).
+**Lazy context.** A :class:`FastRenderer` holds no OpenGL state until its first
+:meth:`~FastRenderer.render`; the context is made then, in the process that renders, and made
+again if that process is a fork of the one that made it (a GL context does not survive
+``fork``). So an env built in a parent and stepped in ``AsyncVectorEnv`` workers works under
+every start method (fork, spawn, forkserver), as Gymnasium's own MuJoCo envs do.
+
+**Backend, without touching the environment.** Importing this module changes no environment
+variable. The backend is chosen at the first render: ``MUJOCO_GL`` if the user set it
+(``egl``, ``osmesa`` or ``glfw``); otherwise ``glfw`` where a display exists (``DISPLAY`` or
+``WAYLAND_DISPLAY``) and headless EGL elsewhere (OSMesa if EGL cannot start). MuJoCo's
+``mujoco.egl`` / ``mujoco.osmesa`` modules set ``PYOPENGL_PLATFORM`` when imported; we import
+them at that first render and put the variable back as it was once PyOpenGL has read it, so
+child processes see the environment the user gave.
+
+Example:
+    >>> import mujoco
+    >>> model = mujoco.MjModel.from_xml_string(
+    ...     '<mujoco><worldbody><camera name="corner2" pos="0 -1 1" xyaxes="1 0 0 0 1 1"/>'
+    ...     '<geom type="box" size=".1 .1 .1"/></worldbody></mujoco>')
+    >>> renderer = FastRenderer(model, width=32, height=24)
+    >>> renderer.is_open          # nothing made yet
+    False
+    >>> renderer.render(mujoco.MjData(model)).shape, renderer.is_open
+    ((24, 32, 3), True)
+    >>> renderer.close()
 """
 
 from __future__ import annotations
 
+import atexit
 import os
+import weakref
+from typing import Any, Callable
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-import atexit  # noqa: E402
-import weakref  # noqa: E402
-from typing import Any  # noqa: E402
+from vlapro_envs.errors import VLAProError
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-__all__ = ["FastRenderer", "CAMERAS", "DEFAULT_CAMERA", "UPSIDE_DOWN"]
+__all__ = [
+    "FastRenderer",
+    "RenderBackendError",
+    "CAMERAS",
+    "DEFAULT_CAMERA",
+    "UPSIDE_DOWN",
+    "has_display",
+    "gl_backend",
+    "check_human_rendering",
+]
 
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 DEFAULT_CAMERA = "corner2"
@@ -32,9 +62,84 @@ DEFAULT_CAMERA = "corner2"
 # (a vertical flip alone would swap left and right). ``tests/test_env.py`` checks this set
 # against the camera poses.
 UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
+BACKENDS = ("egl", "osmesa", "glfw")
+
+
+class RenderBackendError(VLAProError, RuntimeError):
+    """No OpenGL backend can render here (names ``MUJOCO_GL`` and what to set)."""
+
+
+def has_display() -> bool:
+    """Whether a window system is reachable (``DISPLAY`` or ``WAYLAND_DISPLAY`` is set)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def gl_backend() -> str:
+    """The backend the first render will use: ``MUJOCO_GL`` if set, else glfw with a display, else egl."""
+    chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if chosen:
+        if chosen not in BACKENDS:
+            raise RenderBackendError(f"MUJOCO_GL={chosen!r} is not one this renderer supports; use one of {list(BACKENDS)}")
+        return chosen
+    return "glfw" if has_display() else "egl"
+
+
+def check_human_rendering() -> None:
+    """Raise :class:`RenderBackendError` before GLFW is touched if no display can show a window."""
+    if not has_display():
+        raise RenderBackendError(
+            "render_mode='human' opens a window, but no display is reachable (DISPLAY and WAYLAND_DISPLAY "
+            "are unset); use render_mode='rgb_array' for offscreen frames, headless with MUJOCO_GL=egl or "
+            "MUJOCO_GL=osmesa"
+        )
+
+
+def _context_class(backend: str) -> type:
+    """MuJoCo's ``GLContext`` class for ``backend``, imported without leaving env vars changed."""
+    if backend == "glfw":
+        if not has_display():
+            raise RenderBackendError(
+                "MUJOCO_GL='glfw' needs a display (DISPLAY and WAYLAND_DISPLAY are unset); set MUJOCO_GL=egl "
+                "or MUJOCO_GL=osmesa for headless rendering"
+            )
+        from mujoco.glfw import GLContext
+
+        return GLContext
+    before = os.environ.get("PYOPENGL_PLATFORM")
+    try:
+        if backend == "egl":
+            from mujoco.egl import GLContext
+        else:
+            from mujoco.osmesa import GLContext
+    finally:
+        # mujoco.egl/osmesa set PYOPENGL_PLATFORM for PyOpenGL, which has read it by now
+        if before is None:
+            os.environ.pop("PYOPENGL_PLATFORM", None)
+    return GLContext
+
+
+def _open_context(width: int, height: int) -> Any:
+    backend = gl_backend()
+    tried = [backend] if os.environ.get("MUJOCO_GL") else [backend, *(["osmesa"] if backend == "egl" else [])]
+    errors = []
+    for name in tried:
+        try:
+            ctx = _context_class(name)(width, height)
+            ctx.make_current()
+            return ctx
+        except RenderBackendError:
+            raise
+        except Exception as exc:  # a missing libEGL/libOSMesa or a driver refusal
+            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+    raise RenderBackendError(
+        "MuJoCo could not create an offscreen OpenGL context (" + "; ".join(errors) + "). Set MUJOCO_GL=egl "
+        "(needs libEGL) or MUJOCO_GL=osmesa (needs libOSMesa) before the first render, or use obs_mode='state' "
+        "and render_mode=None"
+    )
 
 
 _LIVE: "weakref.WeakSet[FastRenderer]" = weakref.WeakSet()
+_ABANDONED: list[Any] = []  # GL objects inherited through fork: never freed in the child
 
 
 def _close_all() -> None:
@@ -46,41 +151,104 @@ def _close_all() -> None:
 
 
 class FastRenderer:
-    """Renders ``(height, width, 3)`` uint8 frames of ``model`` from one named camera."""
+    """Renders ``(height, width, 3)`` uint8 frames of ``model`` from one named camera.
 
-    def __init__(self, model: Any, *, width: int = 224, height: int = 224, camera_name: str = DEFAULT_CAMERA) -> None:
+    Args:
+        model: the ``mujoco.MjModel`` to draw (its offscreen buffer is enlarged to fit).
+        width, height: frame size in pixels, each in [16, 2048].
+        camera_name: one of :data:`CAMERAS`.
+        decorate: optional ``f(scene)`` called after the scene is built and before it is drawn,
+            to add visual-only geoms (``vlapro_envs.visual`` draws distractors with it).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        width: int = 224,
+        height: int = 224,
+        camera_name: str = DEFAULT_CAMERA,
+        decorate: Callable[[Any], None] | None = None,
+    ) -> None:
         if camera_name not in CAMERAS:
             raise ValueError(f"camera_name must be one of {list(CAMERAS)}, got {camera_name!r}")
         for label, value in (("width", width), ("height", height)):
-            if not isinstance(value, (int, np.integer)) or value < 16 or value > 2048:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 16 or value > 2048:
                 raise ValueError(f"{label} must be an int in [16, 2048], got {value!r}")
         model.vis.quality.offsamples = 0
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))
-        try:
-            self._renderer = mujoco.Renderer(model, height=int(height), width=int(width))
-        except mujoco.FatalError as exc:
-            raise RuntimeError(
-                f"MuJoCo could not create an offscreen OpenGL context ({exc}). MUJOCO_GL is "
-                f"{os.environ.get('MUJOCO_GL')!r}; set MUJOCO_GL=egl (or osmesa) before anything imports mujoco"
-            ) from None
-        flags = self._renderer.scene.flags
-        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        self.model = model
         self.camera_name = camera_name
         self.rotate180 = camera_name in UPSIDE_DOWN
         self.shape = (int(height), int(width), 3)
+        self.decorate = decorate
+        self._pid: int | None = None
+        self._gl: Any = None
+        self._con: Any = None
+        self._scene: Any = None
+
+    @property
+    def is_open(self) -> bool:
+        """Whether this process holds a GL context for this renderer."""
+        return self._gl is not None and self._pid == os.getpid()
+
+    def _open(self) -> None:
+        if self._gl is not None:  # made by the process we were forked from: unusable here
+            _ABANDONED.append((self._gl, self._con, self._scene))
+            self._gl = self._con = self._scene = None
+        height, width, _ = self.shape
+        gl = _open_context(width, height)
+        model = self.model
+        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+        self._scene = mujoco.MjvScene(model, maxgeom=10000)
+        flags = self._scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        self._opt = mujoco.MjvOption()
+        self._pert = mujoco.MjvPerturb()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = model.camera(self.camera_name).id
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._buf = np.empty((height, width, 3), dtype=np.uint8)
+        self._gl, self._pid = gl, os.getpid()
         if not _LIVE:
             atexit.unregister(_close_all)
             atexit.register(_close_all)
         _LIVE.add(self)
 
     def render(self, data: Any) -> np.ndarray:
-        self._renderer.update_scene(data, camera=self.camera_name)
-        frame = self._renderer.render()
-        return np.ascontiguousarray(frame[::-1, ::-1]) if self.rotate180 else frame
+        """One upright frame of ``data`` (makes the GL context on the first call in this process)."""
+        if not self.is_open:
+            self._open()
+        self._gl.make_current()
+        mujoco.mjv_updateScene(self.model, data, self._opt, self._pert, self._cam,
+                               mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        if self.decorate is not None:
+            self.decorate(self._scene)
+        mujoco.mjr_render(self._rect, self._scene, self._con)
+        mujoco.mjr_readPixels(self._buf, None, self._rect, self._con)
+        # OpenGL's rows run bottom-up: flip vertically, or rotate by 180 degrees for the corner cameras
+        return np.ascontiguousarray(self._buf[:, ::-1] if self.rotate180 else self._buf[::-1])
+
+    def upload_texture(self, texid: int) -> None:
+        """Send ``model.tex_data`` of texture ``texid`` to the GPU (no-op before the first render)."""
+        if self.is_open:
+            self._gl.make_current()
+            mujoco.mjr_uploadTexture(self.model, self._con, int(texid))
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Free the GL context (only one this process made)."""
+        if self._gl is not None and self._pid == os.getpid():
+            self._gl.make_current()
+            self._con.free()
+            self._gl.free()
+        elif self._gl is not None:
+            _ABANDONED.append((self._gl, self._con, self._scene))
+        self._gl = self._con = self._scene = None
+        _LIVE.discard(self)
+
+    def __getstate__(self) -> dict[str, Any]:
+        raise TypeError("FastRenderer holds a GL context and does not pickle; envs rebuild theirs lazily")

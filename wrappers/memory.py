@@ -77,10 +77,9 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         temperature: softmax temperature of eq. 6 (1.0: the paper's plain softmax).
         min_score: memories scoring below it are not fused; ``None``: no floor.
 
-    Only the scalar arguments (``k``, ``chunk_len``, ``temperature``, ``min_score``) are recorded
-    for ``env.spec``: the bank, extractor and module are live objects (tensors, clients) that
-    Gymnasium would deep-copy on every ``spec`` access and cannot write to JSON, so rebuilding
-    from a spec needs them passed again.
+    ``env.spec`` is ``None``: the bank, extractor and module are live objects (tensors, clients)
+    that Gymnasium would deep-copy on every ``spec`` access and cannot write to JSON, so no spec
+    could rebuild the wrapper (the scalar arguments are still kept by ``RecordConstructorArgs``).
 
     Example:
         >>> import tempfile, gymnasium as gym, torch
@@ -106,6 +105,13 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         (1, True)
         >>> env.close(); tmp.cleanup()
     """
+
+    @property
+    def spec(self) -> None:
+        """``None``: the bank, extractor and module are live objects a spec cannot hold, so no spec can rebuild
+        this wrapper; Gymnasium's ``check_env`` then skips its rebuild checks (as for any env without
+        a spec), and wrappers above this one report no spec either."""
+        return None
 
     def __init__(
         self,

@@ -87,8 +87,8 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
             (default ``"fused"``, exact; ``"native-int8"``, the fast one, runs in one C++ call with
             int8 weights, see ``vlapro_envs.policies.phase_kernel``).
 
-    Only ``guidance``, ``residual``, ``flat``, ``K`` and ``phase_engine`` are recorded for ``env.spec``: the model
-    and embedder are live objects, so rebuilding from a spec needs them passed again.
+    ``env.spec`` is ``None``: the model and embedder are live objects, so no spec could rebuild the wrapper
+    (``guidance``, ``residual``, ``flat``, ``K`` and ``phase_engine`` are still kept by ``RecordConstructorArgs``).
 
     Example:
         >>> import gymnasium as gym, numpy as np, torch
@@ -125,6 +125,13 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         (1, True)
         >>> env.close()
     """
+
+    @property
+    def spec(self) -> None:
+        """``None``: the model and embedder are live objects a spec cannot hold, so no spec can rebuild
+        this wrapper; Gymnasium's ``check_env`` then skips its rebuild checks (as for any env without
+        a spec), and wrappers above this one report no spec either."""
+        return None
 
     def __init__(
         self,
