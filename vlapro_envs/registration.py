@@ -42,3 +42,6 @@ def register_envs() -> None:
                     kwargs={"family": family, "split": split},
                     max_episode_steps=MAX_EPISODE_STEPS,
                 )
+    from .bimanual import register_bimanual_envs  # the two-arm family (JSON only; no MuJoCo)
+
+    register_bimanual_envs()

@@ -1,0 +1,194 @@
+"""The Gymnasium view of a bimanual task: one 8-dim action (left arm, then right arm)."""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..catalog import SPLITS
+from ..rendering import DEFAULT_CAMERA, FastRenderer
+from .catalog import AGENTS, CatalogError, bimanual_splits, get_bimanual_task
+from .core import BimanualCore, agent_observation_space
+
+__all__ = ["BimanualGymEnv", "BimanualFamilyEnv", "OBS_MODES", "joint_observation_space"]
+
+OBS_MODES = ("state", "pixels", "state+pixels")
+
+
+def joint_observation_space() -> spaces.Box:
+    """Both agents' observations side by side (86 numbers: left's 43, then right's 43)."""
+    one = agent_observation_space()
+    return spaces.Box(np.concatenate([one.low, one.low]), np.concatenate([one.high, one.high]), dtype=np.float64)
+
+
+def _observation_space(obs_mode: str, width: int, height: int) -> spaces.Space:
+    if obs_mode not in OBS_MODES:
+        raise CatalogError(f"obs_mode must be one of {list(OBS_MODES)}, got {obs_mode!r}")
+    state = joint_observation_space()
+    pixels = spaces.Box(0, 255, (int(height), int(width), 3), dtype=np.uint8)
+    return {"state": state, "pixels": pixels, "state+pixels": spaces.Dict({"state": state, "pixels": pixels})}[obs_mode]
+
+
+class BimanualGymEnv(gym.Env[Any, np.ndarray]):
+    """A two-arm task as one Gymnasium env: ``action[0:4]`` drives the left arm, ``[4:8]`` the right.
+
+    The observation is the two agents' observations concatenated (see
+    :mod:`vlapro_envs.bimanual.core`). ``info`` keeps the suite's annotation contract:
+    ``procedural_state`` and ``stage`` are the task's primary arm's (its ``D_i`` is the one
+    :func:`~vlapro_envs.bimanual.catalog.task_view` reports), ``info["arms"]`` holds both arms'
+    ``procedural_state`` and ``stage``, ``success`` is the task's. The time limit is the
+    registered ``TimeLimit`` (500 steps), as for the single-arm ids.
+
+    Args:
+        task: bimanual task name, e.g. ``"bimanual-handover"``.
+        obs_mode: ``"state"`` (86-dim Box), ``"pixels"`` or ``"state+pixels"``.
+        render_mode: ``None`` or ``"rgb_array"``.
+        camera_name, width, height: the frame (default ``corner2``, 224x224).
+        terminate_on_success: end the episode on success (default: never terminates).
+
+    Example:
+        >>> import gymnasium as gym, vlapro_envs
+        >>> env = gym.make("VLAPro/bimanual-handover-v0")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, env.action_space.shape, info["arms"]["right"]["procedural_state"]["action"]
+        ((86,), (8,), 'pick')
+        >>> env.close()
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        obs_mode: str = "state",
+        render_mode: str | None = None,
+        camera_name: str = DEFAULT_CAMERA,
+        width: int = 224,
+        height: int = 224,
+        terminate_on_success: bool = False,
+    ) -> None:
+        spec = get_bimanual_task(task)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise CatalogError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.observation_space = _observation_space(obs_mode, width, height)
+        self.action_space = spaces.Box(-1.0, 1.0, (8,), dtype=np.float32)
+        self.obs_mode, self.render_mode = obs_mode, render_mode
+        self.terminate_on_success = bool(terminate_on_success)
+        self.core = BimanualCore(spec, width=width, height=height)
+        self.task = spec
+        self._renderer: FastRenderer | None = None
+        if obs_mode != "state" or render_mode == "rgb_array":
+            self._renderer = FastRenderer(self.core.sim.model, width=width, height=height, camera_name=camera_name)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if options:
+            unknown = sorted(set(options) - {"task"})
+            if unknown or options.get("task", self.task.name) != self.task.name:
+                raise CatalogError(f"{self.task.env_id} accepts options {{'task': {self.task.name!r}}} only, got {options!r}")
+        self.core.reset(np.random.default_rng(int(self.np_random.integers(2**63 - 1))))
+        return self._observe(), self._info()
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        a = BimanualCore.check_action(action, (8,), "the bimanual")
+        self.core.step(a.reshape(2, 4))
+        info = self._info()
+        return self._observe(), float(self.core.reward()), bool(self.terminate_on_success and info["success"]), False, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode == "rgb_array":
+            return self._frame()
+        return None
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    @property
+    def instruction(self) -> str:
+        return self.core.instruction
+
+    def _frame(self) -> np.ndarray:
+        assert self._renderer is not None
+        return self._renderer.render(self.core.sim.data)
+
+    def _observe(self) -> Any:
+        if self.obs_mode == "pixels":
+            return self._frame()
+        state = np.concatenate([self.core.observation(side) for side in AGENTS])
+        if self.obs_mode == "state":
+            return state
+        return {"state": state, "pixels": self._frame()}
+
+    def _info(self) -> dict[str, Any]:
+        arms = {side: self.core.arm_info(side) for side in AGENTS}
+        info = dict(arms[self.task.primary])
+        info["arms"] = {side: {"stage": a["stage"], "procedural_state": a["procedural_state"]} for side, a in arms.items()}
+        return info
+
+
+class BimanualFamilyEnv(gym.Env[Any, np.ndarray]):
+    """All bimanual tasks of one split; each reset draws one (or takes ``options={"task": name}``).
+
+    Example:
+        >>> import gymnasium as gym, vlapro_envs
+        >>> env = gym.make("VLAPro/bimanual-unseen-v0")
+        >>> _, info = env.reset(seed=0, options={"task": "bimanual-stack"})
+        >>> info["task"]
+        'bimanual-stack'
+        >>> env.close()
+    """
+
+    metadata = BimanualGymEnv.metadata
+
+    def __init__(self, split: str, **task_kwargs: Any) -> None:
+        splits = bimanual_splits()
+        if split not in SPLITS or split not in splits:
+            raise CatalogError(f"the bimanual family has splits {sorted(splits)}, got {split!r}")
+        self.split = split
+        self.tasks: tuple[str, ...] = tuple(splits[split])
+        self._kwargs = task_kwargs
+        self._envs: dict[str, BimanualGymEnv] = {}
+        self._current = self._env(self.tasks[0])
+        self.observation_space = self._current.observation_space
+        self.action_space = self._current.action_space
+        self.render_mode = self._current.render_mode
+
+    def _env(self, task: str) -> BimanualGymEnv:
+        if task not in self._envs:
+            self._envs[task] = BimanualGymEnv(task, **self._kwargs)
+        return self._envs[task]
+
+    @property
+    def current_task(self) -> str:
+        return self._current.task.name
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        task = options.pop("task", None)
+        if options:
+            raise CatalogError(f"unknown reset options {sorted(options)}; the only option is 'task'")
+        if task is None:
+            task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
+        elif task not in self.tasks:
+            raise CatalogError(f"task {task!r} is not in bimanual/{self.split}; choose one of {list(self.tasks)}")
+        self._current = self._env(task)
+        return self._current.reset(seed=int(self.np_random.integers(2**63 - 1)))
+
+    def step(self, action: Any):
+        return self._current.step(action)
+
+    def render(self):
+        return self._current.render()
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
