@@ -71,6 +71,7 @@ import numpy as np
 from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, encode_field
 
 from ..catalog import SPLITS, TaskSpec, get_task, list_tasks
+from ..bimanual.catalog import resolve_task as get_task  # single-arm and VLAPro/bimanual-* ids
 from vlapro_envs.errors import VLAProError
 
 __all__ = [
@@ -383,7 +384,7 @@ def _dataset_metadata(cfg: _Config, task: TaskSpec, n_episodes: int, seeds: list
 
 
 def _expert(task: str) -> Any:
-    from ..experts import make_expert
+    from ..bimanual.experts import make_expert  # falls back to the single-arm experts
 
     return make_expert(task)
 
