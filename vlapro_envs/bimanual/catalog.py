@@ -38,6 +38,7 @@ __all__ = [
     "arm_layout",
     "object_types",
     "task_view",
+    "arm_view",
     "resolve_task",
 ]
 
@@ -311,6 +312,21 @@ def get_bimanual_task(name: str) -> BimanualTaskSpec:
     )
 
 
+def arm_view(name: str, side: str) -> TaskSpec:
+    """One arm's ``D_i`` as a :class:`~vlapro_envs.catalog.TaskSpec` (what that agent's
+    ``infos[side]`` annotation is checked against)."""
+    t = get_bimanual_task(name)
+    if side not in AGENTS:
+        raise CatalogError(f"side must be one of {list(AGENTS)}, got {short_repr(side)}")
+    arm = t.arms[side]
+    return TaskSpec(
+        name=t.name, metaworld_env="bimanual", family=t.family, split=t.split,
+        instruction=t.instruction, instructions=t.instructions,
+        procedural_states=arm.procedural_states, stage_tests=arm.stage_tests,
+        source_task=t.source_task, rationale=t.rationale,
+    )
+
+
 def task_view(name: str) -> TaskSpec:
     """The task as the suite's :class:`~vlapro_envs.catalog.TaskSpec` seen through its primary arm.
 
@@ -318,14 +334,7 @@ def task_view(name: str) -> TaskSpec:
     (the other arm's annotation is under ``info["arms"]``), so code written for single-arm specs
     (demonstration recording, :func:`vlapro_envs.testing.check_annotation`) reads it unchanged.
     """
-    t = get_bimanual_task(name)
-    arm = t.arms[t.primary]
-    return TaskSpec(
-        name=t.name, metaworld_env="bimanual", family=t.family, split=t.split,
-        instruction=t.instruction, instructions=t.instructions,
-        procedural_states=arm.procedural_states, stage_tests=arm.stage_tests,
-        source_task=t.source_task, rationale=t.rationale,
-    )
+    return arm_view(name, get_bimanual_task(name).primary)
 
 
 def resolve_task(name: str) -> TaskSpec:

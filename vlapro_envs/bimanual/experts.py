@@ -165,10 +165,8 @@ class _Stack(_DualPlace):
     def _act(self, arms: dict[str, _Arm]) -> dict[str, np.ndarray]:
         left, right = arms["left"], arms["right"]
         out = {"left": self._pick_place("left", left)}
-        if self.phase["left"] == "retreat" and self.count["left"] > 0:
-            away = left.hand.copy()
-            away[:] = [-0.35, 0.55, 0.25]
-            out["left"] = self._hold(left, away, _OPEN)
+        if self.phase["left"] == "retreat" and left.hand[2] > 0.15:  # up first, then aside
+            out["left"] = self._hold(left, np.array([-0.35, 0.55, 0.25]), _OPEN)
         # right: pick up, then wait above until the red block is placed and the left hand is away
         if self.phase["right"] in ("held", "park") and not self.memo.get("go"):
             clear = self.phase["left"] == "retreat" and np.linalg.norm(right.other_hand[:2] - right.obj2[:2]) > 0.15

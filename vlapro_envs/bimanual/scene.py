@@ -15,6 +15,7 @@ on every reset) is computed once per scene and restored by copying ``qpos``.
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -106,6 +107,17 @@ def build_spec(task: BimanualTaskSpec) -> mujoco.MjSpec:
     return world
 
 
+_MODELS: dict[str, mujoco.MjModel] = {}
+_SETTLED: dict[str, np.ndarray] = {}  # per task: qpos after the once-run settling (deterministic)
+
+
+def _compiled(task: BimanualTaskSpec) -> mujoco.MjModel:
+    """A fresh copy of the task's compiled model (compiled once per process: about 0.3 s)."""
+    if task.name not in _MODELS:
+        _MODELS[task.name] = build_spec(task).compile()
+    return copy.deepcopy(_MODELS[task.name])
+
+
 @dataclass
 class _Arm:
     mocap: int
@@ -166,7 +178,7 @@ class BimanualSim:
 
     def __init__(self, task: BimanualTaskSpec, *, width: int = 224, height: int = 224) -> None:  # noqa: D107
         self.task = task
-        self.model = build_spec(task).compile()
+        self.model = _compiled(task)
         m = self.model
         m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), int(width))
         m.vis.global_.offheight = max(int(m.vis.global_.offheight), int(height))
@@ -207,7 +219,9 @@ class BimanualSim:
         self.points: dict[str, np.ndarray] = {p: np.zeros(3) for p in task.points()}
         self._goal_values: dict[str, np.ndarray] = {}
         self.views = {side: ArmView(m, self.data, f"{side}/", list(self._obj_body.values())) for side in AGENTS}
-        self._settled_qpos = self._settle()
+        if task.name not in _SETTLED:
+            _SETTLED[task.name] = self._settle()
+        self._settled_qpos = _SETTLED[task.name]
 
     # -- reset ---------------------------------------------------------------------------
     def _settle(self) -> np.ndarray:
