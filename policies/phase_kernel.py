@@ -4,8 +4,13 @@ The fused eager step (:class:`vlapro_envs.policies.vbe._FusedStep`) spends most 
 PyTorch calls per env step and in reading 55 MB of fp32 weights at the paper's size (L=8, D=256,
 three streams). :class:`NativePhaseStep` runs the same arithmetic -- the same folded weights,
 taken from ``_FusedStep`` -- as one call into ``csrc/phase_step.cpp``, compiled on first use with
-:func:`torch.utils.cpp_extension.load` (needs a C++ compiler and ninja; cached under
-``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``).
+:func:`torch.utils.cpp_extension.load` (needs a C++ compiler and ninja). The build is cached in
+vlapro-envs' one cache folder (:func:`vlapro_envs.cache.cache_dir`: ``$VLAPRO_CACHE``, else
+``~/.cache/vlapro-envs``) under ``native/phase_step-<key>/``, where the key hashes the source, the
+compiler flags, ``$CXX``, the torch and Python versions and this CPU's ISA flags
+(:func:`vlapro_envs.cache.build_key`): a ``-march=native`` build made on another CPU is never
+loaded here, and torch's shared ``~/.cache/torch_extensions`` is not used. No environment
+variable is changed (``ninja`` is put on ``PATH`` for the build only, then ``PATH`` is restored).
 
 ``weights="fp32"`` is exact to float rounding (tested against the whole-sequence forward).
 ``weights="int8"`` stores the large projections (Mamba in/out projections, eq. 4-5 attention) as
@@ -17,12 +22,14 @@ tests. Select an engine with ``VBE.step(..., engine="native")`` / ``"native-int8
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import threading
 from pathlib import Path
 
 import torch
+from vlapro_envs.cache import build_key, cache_dir
 from vlapro_envs.errors import VLAProError
 
 __all__ = ["NativePhaseStep", "PhaseKernelUnavailable", "load_extension", "WEIGHTS"]
@@ -48,14 +55,18 @@ def load_extension(verbose: bool = False):
             raise PhaseKernelUnavailable(_EXT_ERROR)
         from torch.utils import cpp_extension
 
-        _put_ninja_on_path()
         errors = []
+        source = _SOURCE.read_bytes()
         # -march=native first (AVX-512 / AVX2 here); a portable build if the compiler refuses it
         for flags in (["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd"], ["-O3", "-fopenmp-simd"]):
-            name = "vlapro_phase_step_" + ("native" if "-march=native" in flags else "generic")
+            key = build_key(source, flags, torch.__version__, os.environ.get("CXX", ""))
+            name = "vlapro_phase_step_" + ("native" if "-march=native" in flags else "generic") + f"_{key}"
+            build_dir = build_directory(flags)
             try:
-                _EXT = cpp_extension.load(name=name, sources=[str(_SOURCE)], extra_cflags=flags,
-                                          verbose=verbose)
+                build_dir.mkdir(parents=True, exist_ok=True)
+                with _ninja_on_path():
+                    _EXT = cpp_extension.load(name=name, sources=[str(_SOURCE)], extra_cflags=flags,
+                                              build_directory=str(build_dir), verbose=verbose)
                 return _EXT
             except Exception as e:  # compiler or ninja missing, or a failed build
                 errors.append(f"{' '.join(flags)}: {type(e).__name__}: {str(e).strip()[-400:]}")
@@ -65,8 +76,16 @@ def load_extension(verbose: bool = False):
         raise PhaseKernelUnavailable(_EXT_ERROR)
 
 
-def _put_ninja_on_path() -> None:
-    """torch runs ``ninja`` from PATH; the pip-installed one sits beside the interpreter or in the ninja package."""
+def build_directory(flags: list[str]) -> Path:
+    """Where the build for ``flags`` on this CPU, torch, Python and source lives (see the module doc)."""
+    key = build_key(_SOURCE.read_bytes(), flags, torch.__version__, os.environ.get("CXX", ""))
+    return cache_dir("native", f"phase_step-{key}")
+
+
+@contextlib.contextmanager
+def _ninja_on_path():
+    """torch runs ``ninja`` from PATH; the pip-installed one sits beside the interpreter or in the
+    ninja package. PATH gets them for the build only and is restored after (held under ``_LOCK``)."""
     dirs = [os.path.dirname(sys.executable)]
     try:
         import ninja
@@ -74,8 +93,16 @@ def _put_ninja_on_path() -> None:
         dirs.append(ninja.BIN_DIR)
     except (ImportError, AttributeError):
         pass
-    path = os.environ.get("PATH", "").split(os.pathsep)
+    before = os.environ.get("PATH")
+    path = (before or "").split(os.pathsep)
     os.environ["PATH"] = os.pathsep.join([*(d for d in dirs if d not in path), *path])
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("PATH", None)
+        else:
+            os.environ["PATH"] = before
 
 
 # per-layer parameter order of csrc/phase_step.cpp (enum P)
