@@ -40,6 +40,13 @@ Rules of recording (the paper's default: 50 successful demonstrations per seen t
   dataset is then built from those files in a folder of its own and renamed into place. After
   an interruption the same call continues from the staged seeds, so the result equals an
   uninterrupted run; staging made with other parameters is refused (:class:`StagingMismatchError`);
+* staged files are fsynced and checked when read back (a readable zip whose every member passes
+  its CRC, whose ``meta`` names the seed of its file name): a truncated, corrupt or copied file is
+  dropped, with a warning, and its seed recorded again, so one bad file never blocks a resume;
+* one recorder per dataset at a time: a second one on the same root and task gets
+  :class:`RecorderBusyError` at once (a ``.<name>.lock`` beside the dataset, freed by the kernel
+  when a recorder is killed); leftovers of killed runs (``.<name>.building-*``, ``.<name>.old-*``,
+  temporary staged files) are removed by the next run;
 * an existing dataset is never replaced unless ``overwrite=True`` (:class:`DatasetExistsError`).
 
 Example:
@@ -57,11 +64,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zipfile
 import sys
 import tempfile
 import time
 import warnings
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -72,7 +80,7 @@ from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIE
 
 from ..catalog import SPLITS, TaskSpec, get_task, list_tasks
 from ..bimanual.catalog import resolve_task as get_task  # single-arm and VLAPro/bimanual-* ids
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import VLAProError, short_repr
 
 __all__ = [
     "NAMESPACE",
@@ -85,6 +93,8 @@ __all__ = [
     "DatasetExistsError",
     "ExpertFailureError",
     "StagingMismatchError",
+    "RecorderBusyError",
+    "DatasetNotFoundError",
     "dataset_id",
     "dataset_path",
     "default_root",
@@ -119,6 +129,22 @@ class StagingMismatchError(DemosError, ValueError):
     """Staged episodes of an interrupted run were recorded with other parameters."""
 
 
+class RecorderBusyError(DemosError, BlockingIOError):
+    """Another process is recording the same dataset (same root and task) right now."""
+
+
+class DatasetNotFoundError(DemosError, FileNotFoundError):
+    """No recorded dataset of the task under the root."""
+
+
+class DemosArgumentError(DemosError, TypeError, ValueError):
+    """A bad argument to the recorder or loader (a ``TypeError`` and a ``ValueError``)."""
+
+
+class DemosRootError(DemosError, NotADirectoryError):
+    """The datasets root is a file, not a folder."""
+
+
 # -- names and paths ------------------------------------------------------------------------
 
 
@@ -137,7 +163,7 @@ def _root(root: str | os.PathLike | None) -> Path:
     # absolute: Minari joins a relative data path onto itself (".../data/<root>/.../data/main_data.hdf5")
     path = (default_root() if root is None else Path(root).expanduser()).absolute()
     if path.exists() and not path.is_dir():
-        raise NotADirectoryError(f"root {str(path)!r} is a file; give a folder for the datasets")
+        raise DemosRootError(f"root {short_repr(str(path))} is a file; give a folder for the datasets")
     return path
 
 
@@ -156,9 +182,9 @@ def _staging_path(task: str, root: Path) -> Path:
 
 def _check_int(name: str, value: Any, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an int >= {low}, got {value!r} ({type(value).__name__})")
+        raise DemosArgumentError(f"{name} must be an int >= {low}, got {short_repr(value)} ({type(value).__name__})")
     if value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
+        raise DemosArgumentError(f"{name} must be >= {low}, got {value}")
     return int(value)
 
 
@@ -272,11 +298,27 @@ def _atomic_write_bytes(path: Path, write: Callable[[Any], None]) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
+            f.flush()
+            os.fsync(f.fileno())  # the bytes are on disk before the name is
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
 
 
 def _atomic_write_json(path: Path, obj: Any) -> None:
@@ -292,16 +334,25 @@ class _Staging:
 
     def open(self) -> None:
         cfg_file = self.path / "config.json"
+        if self.path.is_dir():
+            for tmp in self.path.glob(".*.tmp"):  # temporary files of a killed write
+                tmp.unlink(missing_ok=True)
         if cfg_file.is_file():
             try:
                 found = json.loads(cfg_file.read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 found = None
+            if found is None:  # unreadable: nothing staged can be trusted; start again
+                warnings.warn(f"{cfg_file} is unreadable; discarding the staged episodes and recording again",
+                              RuntimeWarning, stacklevel=3)
+                shutil.rmtree(self.path)
+                self.open()
+                return
             if found != self.cfg.to_dict():
                 raise StagingMismatchError(
                     f"{self.path} holds episodes of an interrupted run recorded with other parameters "
-                    f"({found}) than now ({self.cfg.to_dict()}); rerun with those parameters to resume, "
-                    f"or pass overwrite=True (--overwrite) to discard them"
+                    f"({short_repr(found, 400)}) than now ({self.cfg.to_dict()}); rerun with those parameters "
+                    f"to resume, or pass overwrite=True (--overwrite) to discard them"
                 )
         else:
             self.path.mkdir(parents=True, exist_ok=True)
@@ -311,22 +362,55 @@ class _Staging:
         return self.path / f"seed_{seed:09d}.npz"
 
     def load_meta(self, seed: int) -> dict[str, Any] | None:
-        """The staged episode's meta, or None when absent or unreadable (it is then rerun)."""
+        """The staged episode's meta, or None when absent; a bad file is removed (then rerun).
+
+        Bad: not a complete zip (truncated), a member failing its CRC, no readable ``meta``, a
+        ``meta`` whose seed differs from the file name's (a copied file), or missing arrays.
+        """
         path = self.file(seed)
         if not path.is_file():
             return None
+        why = self._check(path, seed)
+        if why is None:
+            with np.load(path, allow_pickle=False) as z:
+                return json.loads(str(z["meta"][()]))
+        warnings.warn(f"staged episode {path.name} is unusable ({why}); it is removed and seed {seed} recorded again",
+                      RuntimeWarning, stacklevel=2)
+        path.unlink(missing_ok=True)
+        return None
+
+    @staticmethod
+    def _check(path: Path, seed: int) -> str | None:
+        """Why the staged file cannot be used, or None when it is whole and belongs to ``seed``."""
         try:
+            with zipfile.ZipFile(path) as zf:
+                bad = zf.testzip()  # reads every member and checks its CRC
+                if bad is not None:
+                    return f"member {bad} fails its CRC"
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"][()]))
-                if meta.get("has_arrays") and not {"actions", "stage"} <= set(z.files):
-                    return None
-                return meta
-        except (OSError, ValueError, KeyError, EOFError):
-            return None
+                if not isinstance(meta, dict):
+                    return "its meta is not an object"
+                if meta.get("seed") != seed:
+                    return f"it holds seed {short_repr(meta.get('seed'))}, not {seed} (a copied or renamed file)"
+                if not {"steps", "success"} <= set(meta):
+                    return "its meta lacks steps/success"
+                if meta.get("has_arrays") and not {"actions", "stage", "rewards"} <= set(z.files):
+                    return "arrays are missing"
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, TypeError) as exc:
+            return f"{type(exc).__name__}: {short_repr(str(exc), 120)}"
+        return None
 
     def load_arrays(self, seed: int) -> dict[str, np.ndarray]:
-        with np.load(self.file(seed), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files if k != "meta"}
+        try:
+            with np.load(self.file(seed), allow_pickle=False) as z:
+                return {k: z[k] for k in z.files if k != "meta"}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            self.file(seed).unlink(missing_ok=True)
+            raise DemosError(
+                f"staged episode {self.file(seed).name} became unreadable while the dataset was built "
+                f"({type(exc).__name__}); it was removed: rerun the same call to record it again"
+            ) from None
 
     def save(self, episode: dict[str, Any], keep_arrays: bool) -> dict[str, Any]:
         meta = dict(episode["meta"], has_arrays=keep_arrays)
@@ -519,6 +603,26 @@ def _config(task: str, seed: Any, keep_failures: bool, pixels: bool, jpeg: bool,
     )
 
 
+@contextmanager
+def _recorder_lock(final: Path, task: str) -> Iterator[None]:
+    """One recorder per dataset: :class:`RecorderBusyError` for a second one (see the module doc)."""
+    from vlapro_envs.memory.storage import SaveLockedError, path_lock
+
+    try:
+        with path_lock(final, f"the demonstrations of task {task!r}"):
+            yield
+    except SaveLockedError as exc:
+        raise RecorderBusyError(f"{exc}; two recorders cannot share one dataset") from None
+
+
+def _clean_leftovers(final: Path) -> None:
+    """Remove what killed runs left beside the dataset: ``.building-*`` and ``.old-*`` folders."""
+    if final.parent.is_dir():
+        for kind in ("building", "old"):
+            for p in final.parent.glob(f".{final.name}.{kind}-*"):
+                shutil.rmtree(p, ignore_errors=True)
+
+
 def _exists_error(task: str, path: Path) -> DatasetExistsError:
     return DatasetExistsError(
         f"dataset {dataset_id(task)!r} already exists at {path}; pass overwrite=True "
@@ -570,75 +674,77 @@ def record_demos(
     cap = 2 * n + 10 if max_attempts is None else _check_int("max_attempts", max_attempts, n)
     root_p = _root(root)
     final = root_p / dataset_id(spec.name)
-    if final.exists() and not overwrite:
-        raise _exists_error(spec.name, final)
-    staging = _Staging(_staging_path(spec.name, root_p), cfg)
-    try:
-        staging.open()
-    except StagingMismatchError:
-        if not overwrite:
-            raise
-        shutil.rmtree(staging.path)
-        staging.open()
-
-    own_bar = _bar is None and progress
-    bar_cm: Any = nullcontext(_bar)
-    if own_bar:
-        from tqdm import tqdm
-
-        bar_cm = tqdm(total=n, desc=spec.name, unit="ep", dynamic_ncols=True, file=sys.stderr)
-    env = expert = None
-    kept: list[dict[str, Any]] = []
-    failed: list[int] = []
-    successes = resumed = steps = attempts = 0
-    with bar_cm as bar, warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
-        try:
-            s = cfg.seed
-            while successes < n:
-                if attempts >= cap:
-                    raise ExpertFailureError(
-                        f"the {spec.name!r} expert reached {successes}/{n} successes in {attempts} seeds "
-                        f"({cfg.seed}..{s - 1}; failed: {failed}); raise max_attempts, lower n_episodes, "
-                        f"or pass keep_failures=True to keep the failures"
-                    )
-                attempts += 1
-                meta = staging.load_meta(s)
-                if meta is not None:
-                    resumed += 1
-                else:
-                    if env is None:
-                        env, expert = _make_env(cfg), _expert(spec.name)
-                    episode = _run_episode(env, expert, s, cfg, spec)
-                    meta = staging.save(episode, keep_arrays=episode["meta"]["success"] or cfg.keep_failures)
-                steps += meta["steps"]
-                if meta["success"]:
-                    successes += 1
-                    kept.append(meta)
-                    if bar is not None:
-                        bar.update(1)
-                else:
-                    failed.append(s)
-                    if cfg.keep_failures:
-                        kept.append(meta)
-                    if bar is not None:
-                        bar.set_postfix_str(f"{spec.name} failed seeds {len(failed)}")
-                s += 1
-        finally:
-            if env is not None:
-                env.close()
-        if final.exists() and not overwrite:  # appeared while we recorded
+    with _recorder_lock(final, spec.name):
+        _clean_leftovers(final)
+        if final.exists() and not overwrite:
             raise _exists_error(spec.name, final)
-        seeds = [m["seed"] for m in kept]
-        skipped = [] if cfg.keep_failures else failed
-        metadata = _dataset_metadata(cfg, spec, n, seeds, failed, skipped, attempts, steps)
-        _build_dataset(cfg, spec, staging, kept, metadata, final, env)
-    shutil.rmtree(staging.path, ignore_errors=True)
-    return RecordSummary(
-        task=spec.name, dataset_id=dataset_id(spec.name), path=final, episodes=len(kept),
-        successes=successes, seeds=seeds, failed_seeds=failed, attempts=attempts, env_steps=steps,
-        resumed_episodes=resumed, wall_s=time.perf_counter() - t0, size_bytes=_size(final),
-    )
+        staging = _Staging(_staging_path(spec.name, root_p), cfg)
+        try:
+            staging.open()
+        except StagingMismatchError:
+            if not overwrite:
+                raise
+            shutil.rmtree(staging.path)
+            staging.open()
+
+        own_bar = _bar is None and progress
+        bar_cm: Any = nullcontext(_bar)
+        if own_bar:
+            from tqdm import tqdm
+
+            bar_cm = tqdm(total=n, desc=spec.name, unit="ep", dynamic_ncols=True, file=sys.stderr)
+        env = expert = None
+        kept: list[dict[str, Any]] = []
+        failed: list[int] = []
+        successes = resumed = steps = attempts = 0
+        with bar_cm as bar, warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+            try:
+                s = cfg.seed
+                while successes < n:
+                    if attempts >= cap:
+                        raise ExpertFailureError(
+                            f"the {spec.name!r} expert reached {successes}/{n} successes in {attempts} seeds "
+                            f"({cfg.seed}..{s - 1}; failed: {failed}); raise max_attempts, lower n_episodes, "
+                            f"or pass keep_failures=True to keep the failures"
+                        )
+                    attempts += 1
+                    meta = staging.load_meta(s)
+                    if meta is not None:
+                        resumed += 1
+                    else:
+                        if env is None:
+                            env, expert = _make_env(cfg), _expert(spec.name)
+                        episode = _run_episode(env, expert, s, cfg, spec)
+                        meta = staging.save(episode, keep_arrays=episode["meta"]["success"] or cfg.keep_failures)
+                    steps += meta["steps"]
+                    if meta["success"]:
+                        successes += 1
+                        kept.append(meta)
+                        if bar is not None:
+                            bar.update(1)
+                    else:
+                        failed.append(s)
+                        if cfg.keep_failures:
+                            kept.append(meta)
+                        if bar is not None:
+                            bar.set_postfix_str(f"{spec.name} failed seeds {len(failed)}")
+                    s += 1
+            finally:
+                if env is not None:
+                    env.close()
+            if final.exists() and not overwrite:  # appeared while we recorded
+                raise _exists_error(spec.name, final)
+            seeds = [m["seed"] for m in kept]
+            skipped = [] if cfg.keep_failures else failed
+            metadata = _dataset_metadata(cfg, spec, n, seeds, failed, skipped, attempts, steps)
+            _build_dataset(cfg, spec, staging, kept, metadata, final, env)
+        shutil.rmtree(staging.path, ignore_errors=True)
+        return RecordSummary(
+            task=spec.name, dataset_id=dataset_id(spec.name), path=final, episodes=len(kept),
+            successes=successes, seeds=seeds, failed_seeds=failed, attempts=attempts, env_steps=steps,
+            resumed_episodes=resumed, wall_s=time.perf_counter() - t0, size_bytes=_size(final),
+        )
 
 
 def _matches(path: Path, cfg: _Config, n: int) -> bool:
@@ -674,15 +780,15 @@ def record_split(
     recorded, unless ``overwrite=True``.
     """
     if split not in SPLITS:
-        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+        raise DemosArgumentError(f"split must be one of {list(SPLITS)}, got {short_repr(split)}")
     if tasks is None:
         names = [t.name for t in list_tasks(split=split)]
     else:
         if isinstance(tasks, str):
-            raise TypeError(f"tasks must be a list of task names, got the string {tasks!r}")
+            raise DemosArgumentError(f"tasks must be a list of task names, got the string {short_repr(tasks)}")
         names = [get_task(t).name for t in tasks]
         if not names:
-            raise ValueError("tasks is empty; give at least one task name")
+            raise DemosArgumentError("tasks is empty; give at least one task name")
     n = _check_int("n_episodes", n_episodes, 1)
     root_p = _root(root)
     todo, done = [], []
@@ -765,7 +871,7 @@ def open_dataset(task: str, root: str | os.PathLike | None = None) -> Any:
     """The task's dataset as a :class:`minari.MinariDataset` (``FileNotFoundError`` if absent)."""
     path = dataset_path(task, root) / "data"
     if not (path / "metadata.json").is_file():
-        raise FileNotFoundError(
+        raise DatasetNotFoundError(
             f"no dataset {dataset_id(task)!r} under {_root(root)}; record it with "
             f"`vlapro demos --tasks {get_task(task).name}` or vlapro_envs.experiments.demos.record_demos"
         )
