@@ -1,0 +1,243 @@
+"""The bimanual family: catalog as data, the two-arm MjSpec scene, PettingZoo and Gymnasium views,
+per-arm annotation, scripted experts on a few seeds, errors, and the lazy PettingZoo import."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import vlapro_envs  # noqa: F401  (registers the ids)
+from vlapro_envs.bimanual import (
+    AGENTS,
+    UnknownBimanualTaskError,
+    bimanual_ids,
+    get_bimanual_task,
+    list_bimanual_tasks,
+    make_expert,
+    parallel_env,
+    resolve_task,
+)
+from vlapro_envs.bimanual.catalog import arm_view
+from vlapro_envs.bimanual.core import BimanualActionError, BimanualCore
+from vlapro_envs.errors import VLAProError
+from vlapro_envs.memory.schema import SCHEMA
+from vlapro_envs.testing import check_suite_env
+from vlapro_envs.testing.multiagent import check_multiagent_env
+
+TASKS = [t.name for t in list_bimanual_tasks()]
+
+
+# -- catalog ----------------------------------------------------------------------------------
+def test_catalog_has_seen_and_unseen_tasks_related_to_a_seen_source():
+    assert len(TASKS) >= 6
+    seen = {t.name for t in list_bimanual_tasks("seen")}
+    unseen = list_bimanual_tasks("unseen")
+    assert len(seen) >= 3 and len(unseen) >= 3
+    for t in unseen:
+        assert t.source_task in seen and t.rationale
+        src = get_bimanual_task(t.source_task)
+        assert {z.action for a in t.arms.values() for z in a.procedural_states} & {
+            z.action for a in src.arms.values() for z in a.procedural_states}
+    for t in list_bimanual_tasks():
+        for side in AGENTS:
+            for z in t.arms[side].procedural_states:  # every value is the schema's
+                assert z.action in SCHEMA["action"] and z.target_point in SCHEMA["target_point"]
+
+
+def test_handover_reverse_swaps_the_arms_roles():
+    a, b = get_bimanual_task("bimanual-handover"), get_bimanual_task("bimanual-handover-reverse")
+    assert [z.action for z in a.arms["left"].procedural_states] == [z.action for z in b.arms["right"].procedural_states]
+    assert a.arms["left"].procedural_states[0].target_point == "left"
+    assert b.arms["right"].procedural_states[0].target_point == "right"
+
+
+def test_ids_are_registered_and_resolve():
+    ids = bimanual_ids()
+    assert "VLAPro/bimanual-handover-v0" in ids and "VLAPro/bimanual-seen-v0" in ids and "VLAPro/bimanual-unseen-v0" in ids
+    assert all(i in gym.registry for i in ids)
+    assert resolve_task("VLAPro/bimanual-stack-v0").procedural_states == get_bimanual_task("bimanual-stack").arms["right"].procedural_states
+    assert resolve_task("pick-place").name == "pick-place"
+
+
+def test_unknown_task_is_a_typed_error_with_suggestions():
+    with pytest.raises(UnknownBimanualTaskError, match="did you mean") as e:
+        get_bimanual_task("bimanual-handvoer")
+    assert isinstance(e.value, VLAProError) and isinstance(e.value, KeyError)
+    with pytest.raises(KeyError):
+        resolve_task("no-such-task")
+
+
+def test_catalog_rejects_a_bad_point(monkeypatch):
+    from vlapro_envs.bimanual import catalog
+    from vlapro_envs.catalog import CatalogError
+
+    raw = json.loads(json.dumps(catalog._data()))
+    raw["tasks"][0]["arms"]["left"]["goal"] = "nowhere"
+    with pytest.raises(CatalogError, match="nowhere"):
+        catalog._parse(raw["tasks"][0], raw["object_types"])
+
+
+# -- scene ------------------------------------------------------------------------------------
+def test_two_prefixed_arms_driven_by_their_own_mocap():
+    core = BimanualCore("bimanual-dual-place")
+    m = core.sim.model
+    for side in AGENTS:
+        assert m.body(f"{side}/hand").id > 0 and m.body(f"{side}/mocap").mocapid[0] >= 0
+    core.reset(np.random.default_rng(0))
+    left0, right0 = core.observation("left")[0:3], core.observation("right")[0:3]
+    assert left0[0] < -0.2 and right0[0] > 0.2  # the arms stand side by side
+    act = np.zeros((2, 4))
+    act[0, 0] = 1.0  # left arm: +x at full speed, right arm: still
+    for _ in range(20):
+        core.step(act)
+    left1, right1 = core.observation("left")[0:3], core.observation("right")[0:3]
+    assert 0.12 < left1[0] - left0[0] < 0.21  # 1 cm per step, as Meta-World's action_scale
+    assert np.abs(right1 - right0).max() < 0.005
+    act = np.array([[0, 0, 0, 1.0], [0, 0, 0, -1.0]])  # left closes, right stays open
+    for _ in range(15):
+        core.step(act)
+    assert core.observation("left")[3] < 0.6 < core.observation("right")[3]
+    assert core.observation("left")[42] == core.observation("right")[3]  # the partner's gripper
+
+
+def test_seeding_same_seed_same_episode():
+    a, b = parallel_env("bimanual-stack"), parallel_env("bimanual-stack")
+    oa, _ = a.reset(seed=5)
+    ob, _ = b.reset(seed=5)
+    assert all(np.array_equal(oa[k], ob[k]) for k in AGENTS)
+    oc, _ = b.reset(seed=6)
+    assert not np.array_equal(oa["left"], oc["left"])
+
+
+# -- PettingZoo -------------------------------------------------------------------------------
+def test_parallel_env_passes_pettingzoo_and_annotation_checks():
+    check_multiagent_env(lambda **kw: parallel_env("bimanual-handover", **kw), num_cycles=25)
+
+
+def test_parallel_env_contract():
+    env = parallel_env("bimanual-lift", max_cycles=3)
+    assert env.possible_agents == ["left", "right"]
+    assert env.action_space("left") is env.action_space("left")
+    assert env.action_space("left") == env.action_space("right") == gym.spaces.Box(-1, 1, (4,), np.float32)
+    assert env.observation_space("left") == env.observation_space("right")
+    obs, infos = env.reset(seed=0)
+    assert infos["left"]["procedural_state"]["target_point"] == "left"
+    assert infos["right"]["procedural_state"]["target_point"] == "right"
+    for t in range(3):
+        obs, rew, term, trunc, infos = env.step({a: np.zeros(4) for a in env.agents})
+        assert rew["left"] == rew["right"]
+    assert all(trunc.values()) and env.agents == []
+    assert env.state().shape == env.state_space.shape
+    with pytest.raises(VLAProError, match="reset"):
+        env.step({})
+    env.reset(seed=0)
+    with pytest.raises(VLAProError, match="lack agents"):
+        env.step({"left": np.zeros(4)})
+    with pytest.raises(BimanualActionError, match="finite"):
+        env.step({"left": np.full(4, np.nan), "right": np.zeros(4)})
+
+
+def test_aec_form_by_pettingzoo_conversion():
+    from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+
+    from vlapro_envs.bimanual import env as aec_env
+
+    env = aec_env("bimanual-dual-place", max_cycles=4)
+    assert isinstance(env.unwrapped, parallel_to_aec_wrapper) or isinstance(env.env, parallel_to_aec_wrapper)
+    env.reset(seed=0)
+    steps = 0
+    for agent in env.agent_iter():
+        obs, rew, term, trunc, info = env.last()
+        assert info["procedural_state"]["action"] == "pick"
+        env.step(None if term or trunc else env.action_space(agent).sample())
+        steps += 1
+    assert steps == 2 * 4 + 2
+
+
+# -- Gymnasium --------------------------------------------------------------------------------
+@pytest.mark.parametrize("env_id", ["VLAPro/bimanual-handover-v0", "VLAPro/bimanual-unseen-v0"])
+def test_gym_view_passes_the_suite_checks(env_id):
+    check_suite_env(env_id, steps=30)
+
+
+def test_gym_view_reports_both_arms():
+    env = gym.make("VLAPro/bimanual-stack-v0")
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (86,) and env.action_space.shape == (8,)
+    assert info["procedural_state"] == info["arms"]["right"]["procedural_state"]  # stack's primary arm
+    assert info["arms"]["left"]["procedural_state"]["subtask"] == "pick up the red block"
+    with pytest.raises(ValueError, match=r"shape \(8,\)"):
+        env.step(np.zeros(4))
+    env.close()
+
+
+# -- experts and per-arm annotation -----------------------------------------------------------
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds_and_stages_follow_each_arm_d_i(task):
+    env = gym.make(f"VLAPro/{task}-v0")
+    expert = make_expert(task)
+    specs = {side: arm_view(task, side) for side in AGENTS}
+    for seed in (0, 1):
+        expert.reset()
+        obs, info = env.reset(seed=seed)
+        trace = {side: [0] for side in AGENTS}
+        for _ in range(500):
+            obs, _, _, _, info = env.step(expert(obs))
+            for side in AGENTS:
+                arm = info["arms"][side]
+                assert arm["procedural_state"] == specs[side].procedural_states[arm["stage"]].to_dict()
+                if arm["stage"] != trace[side][-1]:
+                    trace[side].append(arm["stage"])
+            if info["success"]:
+                break
+        assert info["success"], f"{task} seed {seed}"
+        for side in AGENTS:  # stages visited in order, the last one on success
+            assert trace[side] == sorted(trace[side]) and trace[side][-1] == specs[side].num_stages - 1
+    env.close()
+
+
+def test_expert_drives_the_parallel_env_too():
+    env, expert = parallel_env("bimanual-dual-place"), make_expert("bimanual-dual-place")
+    obs, infos = env.reset(seed=3)
+    for _ in range(300):
+        obs, rew, term, trunc, infos = env.step(expert(obs))
+        if infos["left"]["success"]:
+            break
+    assert infos["left"]["success"] and infos["right"]["success"]
+    assert rew["left"] == rew["right"] == 10.0
+
+
+# -- the lazy import and the README example ---------------------------------------------------
+def test_base_install_works_without_pettingzoo():
+    code = (
+        "import sys; sys.modules['pettingzoo'] = None\n"
+        "import gymnasium as gym, vlapro_envs\n"
+        "gym.make('VLAPro/reach-v0').reset(seed=0)\n"
+        "gym.make('VLAPro/bimanual-lift-v0').reset(seed=0)\n"
+        "from vlapro_envs.bimanual import parallel_env, PettingZooMissingError\n"
+        "try:\n    parallel_env('bimanual-lift')\nexcept PettingZooMissingError as e:\n    print('MISSING', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "MISSING" in out.stdout and "pip install 'vlapro-envs[pettingzoo]'" in out.stdout
+
+
+README_EXAMPLE = """\
+from vlapro_envs.bimanual import parallel_env, make_expert
+env, expert = parallel_env("bimanual-handover"), make_expert("bimanual-handover")
+obs, infos = env.reset(seed=0)
+while env.agents and not infos["left"]["success"]:
+    obs, rewards, terminations, truncations, infos = env.step(expert(obs))
+"""
+
+
+def test_readme_example_runs_as_written():
+    scope: dict = {}
+    exec(compile(README_EXAMPLE, "README", "exec"), scope)
+    assert len(README_EXAMPLE.strip().splitlines()) == 5
+    assert scope["infos"]["left"]["success"] and scope["infos"]["right"]["procedural_state"]["action"] == "place"
