@@ -241,3 +241,14 @@ def test_readme_example_runs_as_written():
     exec(compile(README_EXAMPLE, "README", "exec"), scope)
     assert len(README_EXAMPLE.strip().splitlines()) == 5
     assert scope["infos"]["left"]["success"] and scope["infos"]["right"]["procedural_state"]["action"] == "place"
+
+
+@pytest.mark.parametrize("module", ["vlapro_envs.bimanual", "vlapro_envs.bimanual.catalog", "vlapro_envs.bimanual.gym_env",
+                                    "vlapro_envs.bimanual.pettingzoo_env", "vlapro_envs.bimanual.experts",
+                                    "vlapro_envs.testing.multiagent"])
+def test_docstring_examples_run(module):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0

@@ -11,6 +11,8 @@ Needs the ``pettingzoo`` extra.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import types
 import warnings
 from typing import Any, Callable, Mapping
@@ -90,7 +92,8 @@ def check_multiagent_env(
         warnings.simplefilter("ignore")
         env = parallel_env_fn()
         try:
-            parallel_api_test(env, num_cycles=num_cycles)
+            with contextlib.redirect_stdout(io.StringIO()):  # it prints "Passed Parallel API test"
+                parallel_api_test(env, num_cycles=num_cycles)
         finally:
             env.close()
         parallel_seed_test(parallel_env_fn, num_cycles=num_cycles)
