@@ -47,7 +47,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .errors import EmptyBankError, RetrievalError
-from .schema import SCHEMA, SCORED_FIELDS, ProceduralState
+from .schema import PAPER_ACTION_WEIGHTS, PAPER_DEFAULT_WEIGHTS, SCHEMA, SCORED_FIELDS, ProceduralState
 
 __all__ = [
     "RetrievalConfig",
@@ -69,14 +69,7 @@ TIE_RULES = ("fuse", "name")
 TIE_TOL = 1e-12
 """Scores closer than this are a tie (scores are sums of four products in [-1, 1])."""
 
-_PAPER_ACTION_WEIGHTS = {
-    # (w_a, w_o, w_e, w_p). Appendix A.2 gives only the emphasised weight (0.35); our choice:
-    # action keeps its default 0.35, the two other fields 0.15, so these rows sum to 1.
-    # The paper's default row (0.35, 0.15, 0.15, 0.15) is kept as printed: it sums to 0.8.
-    "pick": (0.35, 0.35, 0.15, 0.15),
-    "place": (0.35, 0.15, 0.15, 0.35),
-    "push": (0.35, 0.15, 0.35, 0.15),
-}
+_PAPER_ACTION_WEIGHTS = dict(PAPER_ACTION_WEIGHTS)  # appendix A.2's table, kept in the schema module
 
 
 @dataclass(frozen=True)
@@ -112,7 +105,7 @@ class RetrievalConfig:
     k: int = 2
     temperature: float = 1.0
     min_score: float | None = None
-    default_weights: tuple[float, float, float, float] = (0.35, 0.15, 0.15, 0.15)
+    default_weights: tuple[float, float, float, float] = PAPER_DEFAULT_WEIGHTS
     action_weights: Mapping[str, tuple[float, float, float, float]] = field(
         default_factory=lambda: dict(_PAPER_ACTION_WEIGHTS), hash=False
     )

@@ -102,6 +102,37 @@ SCHEMA: Mapping[str, tuple[str, ...]] = MappingProxyType(
 """The allowed values of every scored field: the paper's first, then the extension."""
 
 
+PAPER_DEFAULT_WEIGHTS: tuple[float, float, float, float] = (0.35, 0.15, 0.15, 0.15)
+"""VLA-Pro appendix A.2, "Default" row: ``(w_a, w_o, w_e, w_p)``, action consistency emphasised."""
+
+PAPER_ACTION_WEIGHTS: Mapping[str, tuple[float, float, float, float]] = MappingProxyType(
+    {
+        # (w_a, w_o, w_e, w_p). Appendix A.2 gives only the emphasised weight (0.35); our choice:
+        # action keeps its default 0.35, the two other fields 0.15, so these rows sum to 1.
+        # The paper's default row (0.35, 0.15, 0.15, 0.15) is kept as printed: it sums to 0.8.
+        "pick": (0.35, 0.35, 0.15, 0.15),
+        "place": (0.35, 0.15, 0.15, 0.35),
+        "push": (0.35, 0.15, 0.35, 0.15),
+    }
+)
+"""VLA-Pro appendix A.2, the action-aware rows of eq. 5 (the matching-weights table)."""
+
+EMPHASIZED_FIELD: Mapping[str, str] = MappingProxyType(
+    {"pick": "entity_shape", "place": "target_point", "push": "ee_orientation"}
+)
+"""The field each action emphasises (appendix A.2); every other action emphasises ``action``."""
+
+
+def emphasized_field(action: str) -> str:
+    """The field eq. 5 weighs most for ``action`` (appendix A.2: pick -> shape, place -> point, push -> orientation).
+
+    Example:
+        >>> emphasized_field("place"), emphasized_field("press")
+        ('target_point', 'action')
+    """
+    return EMPHASIZED_FIELD.get(action, "action")
+
+
 class ProceduralStateError(VLAProError, ValueError):
     """A procedural state (or a VLM's answer meant to be one) breaks the schema."""
 

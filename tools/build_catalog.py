@@ -239,4 +239,33 @@ for t in T.values():
 out = pathlib.Path(__file__).resolve().parents[1] / "vlapro_envs" / "data" / "tasks.json"
 tasks = [T[name] for name in sorted(T)]
 out.write_text(json.dumps({"catalog_version": CATALOG_VERSION, "tasks": tasks}, indent=1) + "\n")
+
+# --- tracks (vlapro_envs/tracks.py checks the table-4 rule on load) ------------------------------
+PAPER_SEEN = ("pick-place", "block-place", "shelf-place", "pick-place-behind", "pick-place-left", "pick-place-right",
+              "push", "push-behind", "sweep-into", "window-open", "drawer-close", "coffee-push")
+PAPER_UNSEEN = [
+    ("block-place-behind", "pick-place-behind", -1,
+     "place_bell_behind's test: two seen tasks place on the marker; only pick-place-behind places behind it."),
+    ("block-place-left", "pick-place-left", -1, "The place-on-marker habit against the one seen place-left memory."),
+    ("block-place-right", "pick-place-right", -1, "The place-on-marker habit against the one seen place-right memory."),
+    ("block-push-behind", "push-behind", -1, "A vertical push past the marker; the seen horizontal pushes end at the back rail."),
+    ("pick-place-wall", "shelf-place", 1,
+     "Its procedure departs from pick-place at the lift over the wall (a place at the top, as onto the shelf); "
+     "the last stage is pick-place's own."),
+    ("sweep", "sweep-into", -1, "sweep-into's horizontal sweep of the same block, off the edge instead of into the hole."),
+    ("soccer", "sweep-into", -1, "A horizontal push of an object into an opening (the net), as sweep-into pushes the block into the hole."),
+    ("window-close", "window-open", -1, "The same horizontal slide of the same window handle, toward the other side."),
+    ("plate-slide-back-side", "window-open", -1,
+     "A horizontal sideways push toward the right, window-open's procedure, on a plate instead of a window."),
+    ("push-wall", "push", -1, "push's vertical push of the puck onto the goal, after a detour around the wall."),
+]
+TRACKS = [{
+    "name": "paper", "family": "paper",
+    "description": "VLA-Pro's protocol (sec. 4.1, 5.2, table 4): a curated memory set biased toward the "
+                   "opposite procedure, each unseen task with a unique most similar source sharing the field "
+                   "its stage's action emphasises.",
+    "seen": list(PAPER_SEEN), "memories": list(PAPER_SEEN),
+    "unseen": [dict(task=t, source=s, stage=m, rationale=r) for t, s, m, r in PAPER_UNSEEN],
+}]
+(out.parent / "tracks.json").write_text(json.dumps({"tracks_version": 1, "tracks": TRACKS}, indent=1) + "\n")
 print(len(tasks), "tasks;", {s: sum(t["split"] == s for t in tasks) for s in ("seen", "unseen", "pretrain")})

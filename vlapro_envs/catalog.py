@@ -205,7 +205,23 @@ def _validate(tasks: dict[str, TaskSpec]) -> None:
 
 
 @lru_cache(maxsize=1)
+def _load() -> tuple[dict[str, TaskSpec], dict[str, Any]]:
+    """Read and check ``tasks.json`` and ``tracks.json`` (the tracks' table-4 rule included), once."""
+    from .tracks import load_tracks
+
+    tasks = _load_tasks()
+    return tasks, load_tracks(_read_json("tracks.json"), tasks)
+
+
 def _catalog() -> dict[str, TaskSpec]:
+    return _load()[0]
+
+
+def _tracks() -> dict[str, Any]:
+    return _load()[1]
+
+
+def _load_tasks() -> dict[str, TaskSpec]:
     data = _read_json("tasks.json")
     if data.get("catalog_version") != CATALOG_VERSION:
         raise CatalogError(

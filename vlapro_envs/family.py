@@ -11,6 +11,7 @@ from vlapro_envs.errors import ConfigError, check_choice
 
 from .catalog import SPLITS, list_families
 from .env import VLAProTaskEnv, check_seed
+from .tracks import track_families
 
 __all__ = ["VLAProFamilyEnv"]
 
@@ -35,7 +36,7 @@ class VLAProFamilyEnv(gym.Env[Any, np.ndarray]):
     metadata = VLAProTaskEnv.metadata
 
     def __init__(self, family: str, split: str, **task_kwargs: Any) -> None:
-        families = list_families()
+        families = {**list_families(), **track_families()}  # the open track's families, then each track's
         if not isinstance(family, str) or family not in families:
             raise ConfigError("family", family, f"is an unknown family; families are {sorted(families)}")
         check_choice(f"split of family {family!r}", split, sorted(families[family]))
