@@ -82,6 +82,12 @@ def build_spec(task: BimanualTaskSpec) -> mujoco.MjSpec:
                 cam.delete()
         frame = world.worldbody.add_frame(pos=list(layout[side]["base"]))
         world.attach(arm, frame=frame, prefix=f"{side}/")
+    for geom in world.geoms:
+        # Meta-World's arm has fully transparent collision shells drawn in group 1; a renderer
+        # still sorts and blends them (half the frame time with two arms). Group 3 is not drawn
+        # by default and takes no part in inertia (the compiler reads groups 4-5): physics unchanged.
+        if geom.rgba[3] == 0 and geom.group < 3:
+            geom.group = 3
     types = object_types()
     for o in task.objects:
         t = types[o.type]

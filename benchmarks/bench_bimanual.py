@@ -1,0 +1,240 @@
+"""Bimanual family benchmark: expert success per task, step cost against one-arm Meta-World, pixel frames/s.
+
+Measures, in one run on one machine:
+
+* the scripted experts (``vlapro_envs.bimanual.make_expert``) on every bimanual task over seeds
+  ``0..N-1`` (an episode succeeds when ``info["success"]`` holds at some step within 500), with
+  the per-arm stage traces checked (start at 0, never go back, last stage on success);
+* the cost of one env step, replayed from the same random actions in interleaved blocks (best
+  block of several repeats): the bimanual Gymnasium view and PettingZoo parallel env against a
+  stock single-arm Meta-World ``pick-place-v3`` step and the suite's ``VLAPro/pick-place-v0``;
+* frames/s of ``render()`` at 224x224 (the bimanual scene and, for reference, one arm).
+
+Writes ``benchmarks/results/bimanual.json``, the tables into ``docs/bimanual.md`` (between its
+``bench`` markers) and ``docs/bimanual.png``; every file is written to a temporary name, then
+renamed.
+
+Usage: ``python benchmarks/bench_bimanual.py [--seeds 50] [--steps 400] [--repeats 5] [--frames 300]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks._common import RESULTS, write_json, write_text  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+
+import vlapro_envs  # noqa: E402,F401
+from vlapro_envs.bimanual import AGENTS, list_bimanual_tasks, make_expert, parallel_env  # noqa: E402
+from vlapro_envs.bimanual.catalog import arm_view  # noqa: E402
+from vlapro_envs.bimanual.gym_env import BimanualGymEnv  # noqa: E402
+from vlapro_envs.env import VLAProTaskEnv  # noqa: E402
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+BEGIN, END = "<!-- bench:begin (written by benchmarks/bench_bimanual.py) -->", "<!-- bench:end -->"
+STEP_GOAL, FPS_GOAL, SUCCESS_GOAL = 2.2, 50.0, 0.95
+
+
+def bench_experts(seeds: list[int]) -> list[dict]:
+    rows = []
+    tasks = list_bimanual_tasks()
+    bar = tqdm(total=len(tasks) * len(seeds), desc="expert episodes", unit="ep")
+    for task in tasks:
+        env = gym.make(task.env_id)
+        expert = make_expert(task.name)
+        specs = {side: arm_view(task.name, side) for side in AGENTS}
+        wins, steps, bad_traces, failed = 0, [], [], []
+        t0 = time.perf_counter()
+        for seed in seeds:
+            expert.reset()
+            obs, info = env.reset(seed=seed)
+            last = {side: 0 for side in AGENTS}
+            ok_trace, success = True, False
+            for t in range(1, 501):
+                obs, _, terminated, truncated, info = env.step(expert(obs))
+                for side in AGENTS:
+                    s = info["arms"][side]["stage"]
+                    ok_trace &= s >= last[side]
+                    last[side] = s
+                if info["success"]:
+                    success = True
+                    ok_trace &= all(last[side] == specs[side].num_stages - 1 for side in AGENTS)
+                    steps.append(t)
+                    break
+                if terminated or truncated:
+                    break
+            wins += success
+            if not success:
+                failed.append(seed)
+            if not ok_trace:
+                bad_traces.append(seed)
+            bar.update(1)
+        env.close()
+        rows.append({"task": task.name, "split": task.split, "successes": wins, "trials": len(seeds),
+                     "rate": wins / len(seeds), "mean_steps": float(np.mean(steps)) if steps else None,
+                     "failed_seeds": failed, "trace_violations": bad_traces, "wall_s": time.perf_counter() - t0})
+    bar.close()
+    return rows
+
+
+def _stock_pick_place():
+    from metaworld.env_dict import ENV_CLS_MAP
+
+    mw = ENV_CLS_MAP["pick-place-v3"]()
+    mw._partially_observable = False
+    mw.__dict__.pop("sawyer_observation_space", None)
+    mw._set_task_called = True
+    mw._freeze_rand_vec = False
+    mw.max_path_length = 10**9
+    mw.reset()
+    return mw
+
+
+def bench_steps(task: str, steps: int, repeats: int, block: int) -> dict:
+    rng = np.random.default_rng(0)
+    one = rng.uniform(-1, 1, (steps, 4)).astype(np.float32)
+    two = rng.uniform(-1, 1, (steps, 8)).astype(np.float32)
+    stock, ours = _stock_pick_place(), VLAProTaskEnv("pick-place")
+    bim, par = BimanualGymEnv(task), parallel_env(task, max_cycles=10**9)
+    dicts = [{"left": a[:4], "right": a[4:]} for a in two]
+    runs = {
+        "metaworld_one_arm": (stock, one, lambda e: e.reset()),
+        "suite_one_arm": (ours, one, lambda e: e.reset(seed=0)),
+        "bimanual_gym": (bim, two, lambda e: e.reset(seed=0)),
+        "bimanual_parallel": (par, dicts, lambda e: e.reset(seed=0)),
+    }
+    best = {k: np.inf for k in runs}
+    for _ in tqdm(range(repeats), desc="step cost", unit="repeat"):
+        for env, _, reset in runs.values():
+            reset(env)
+        for start in range(0, steps, block):
+            for name, (env, actions, _) in runs.items():  # interleaved: the same machine load for all
+                chunk = actions[start:start + block]
+                t0 = time.perf_counter()
+                for a in chunk:
+                    env.step(a)
+                best[name] = min(best[name], (time.perf_counter() - t0) / len(chunk))
+    for env, _, _ in runs.values():
+        env.close()
+    us = {k: v * 1e6 for k, v in best.items()}
+    return {"task": task, "us": us,
+            "ratio_gym_vs_metaworld": best["bimanual_gym"] / best["metaworld_one_arm"],
+            "ratio_parallel_vs_metaworld": best["bimanual_parallel"] / best["metaworld_one_arm"],
+            "ratio_gym_vs_suite": best["bimanual_gym"] / best["suite_one_arm"]}
+
+
+def bench_pixels(task: str, frames: int) -> dict:
+    out = {}
+    for name, env in (("bimanual", BimanualGymEnv(task, render_mode="rgb_array")),
+                      ("one_arm", VLAProTaskEnv("pick-place", render_mode="rgb_array"))):
+        env.reset(seed=0)
+        frame = env.render()
+        assert frame.shape == (224, 224, 3)
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            env.render()
+        out[name] = frames / (time.perf_counter() - t0)
+        env.close()
+    return {"bimanual_fps": out["bimanual"], "one_arm_fps": out["one_arm"], "size": "224x224",
+            "mujoco_gl": os.environ.get("MUJOCO_GL", "(default)")}
+
+
+def _tables(experts: list[dict], steps: dict, pix: dict, command: str) -> str:
+    md = [f"Command: `{command}`", "", "### Scripted experts", "",
+          "| task | split | success | mean steps to success | failed seeds | stage-trace violations |",
+          "|---|---|---|---|---|---|"]
+    for r in experts:
+        mean = f"{r['mean_steps']:.0f}" if r["mean_steps"] is not None else "-"
+        md.append(f"| {r['task']} | {r['split']} | {r['successes']}/{r['trials']} ({100 * r['rate']:.0f} %) | {mean} | "
+                  f"{r['failed_seeds'] or '-'} | {len(r['trace_violations'])} |")
+    worst = min(r["rate"] for r in experts)
+    md += ["", f"Lowest task success: {100 * worst:.0f} % (goal >= {100 * SUCCESS_GOAL:.0f} %).", "",
+           f"### Step cost (task `{steps['task']}`, best block of interleaved replays)", "",
+           "| env | us/step | ratio to one-arm Meta-World |", "|---|---|---|"]
+    base = steps["us"]["metaworld_one_arm"]
+    names = {"metaworld_one_arm": "Meta-World `pick-place-v3` (one arm, stock)",
+             "suite_one_arm": "`VLAPro/pick-place-v0` (one arm, this suite)",
+             "bimanual_gym": "`VLAPro/bimanual-*` Gymnasium view (two arms)",
+             "bimanual_parallel": "PettingZoo parallel env (two arms)"}
+    for k, label in names.items():
+        md.append(f"| {label} | {steps['us'][k]:.0f} | {steps['us'][k] / base:.2f}x |")
+    md += ["", f"Goal: a two-arm step at most {STEP_GOAL}x a one-arm Meta-World step; measured "
+           f"{steps['ratio_gym_vs_metaworld']:.2f}x (Gymnasium view), {steps['ratio_parallel_vs_metaworld']:.2f}x (parallel).",
+           "", f"### Pixels ({pix['size']}, MUJOCO_GL={pix['mujoco_gl']})", "",
+           "| scene | frames/s |", "|---|---|",
+           f"| two arms (bimanual) | {pix['bimanual_fps']:.0f} |", f"| one arm (`VLAPro/pick-place-v0`) | {pix['one_arm_fps']:.0f} |",
+           "", f"Goal: at least {FPS_GOAL:.0f} frames/s at 224 px for the two-arm scene."]
+    return "\n".join(md)
+
+
+def _figure(experts: list[dict], steps: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
+    names = [r["task"].removeprefix("bimanual-") for r in experts]
+    a.bar(names, [100 * r["rate"] for r in experts], color=["tab:blue" if r["split"] == "seen" else "tab:orange" for r in experts])
+    a.axhline(100 * SUCCESS_GOAL, color="k", ls="--", lw=1)
+    a.set_ylabel("expert success (%)")
+    a.set_ylim(0, 105)
+    a.tick_params(axis="x", rotation=30)
+    a.set_title("scripted experts (blue: seen, orange: unseen)")
+    keys = ["metaworld_one_arm", "suite_one_arm", "bimanual_gym", "bimanual_parallel"]
+    b.bar(["MW one arm", "suite one arm", "bimanual gym", "bimanual PZ"], [steps["us"][k] for k in keys], color="tab:gray")
+    b.axhline(STEP_GOAL * steps["us"]["metaworld_one_arm"], color="k", ls="--", lw=1, label=f"{STEP_GOAL}x one arm")
+    b.set_ylabel("us per step")
+    b.legend()
+    b.set_title("step cost")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _write_doc(tables: str) -> None:
+    path = DOCS / "bimanual.md"
+    text = path.read_text(encoding="utf-8") if path.exists() else f"# Bimanual family\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in text or END not in text:
+        text = text.rstrip() + f"\n\n## Measured\n\n{BEGIN}\n{END}\n"
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    write_text(path, head + BEGIN + "\n" + tables + "\n" + END + tail)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=50, help="expert episodes per task (seeds 0..N-1)")
+    p.add_argument("--steps", type=int, default=400, help="steps replayed per repeat")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--block", type=int, default=50, help="steps per timed block")
+    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--task", default="bimanual-handover", help="task of the step-cost and pixel runs")
+    args = p.parse_args(argv)
+    command = " ".join(["python", "benchmarks/bench_bimanual.py", *(sys.argv[1:] if argv is None else argv)])
+    experts = bench_experts(list(range(args.seeds)))
+    steps = bench_steps(args.task, args.steps, args.repeats, args.block)
+    pix = bench_pixels(args.task, args.frames)
+    tables = _tables(experts, steps, pix, command)
+    print(tables)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_json(RESULTS / "bimanual.json", {"command": command, "experts": experts, "steps": steps, "pixels": pix})
+    DOCS.mkdir(parents=True, exist_ok=True)
+    _write_doc(tables)
+    _figure(experts, steps, DOCS / "bimanual.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
