@@ -61,7 +61,8 @@ def env_id(task: str) -> str:
 
 
 def family_env_id(family: str, split: str) -> str:
-    return f"{NAMESPACE}/{family}-{split}-v0"
+    """``VLAPro/<family>-<split>-v0``, hyphens only (``pick_place`` -> ``VLAPro/pick-place-seen-v0``)."""
+    return f"{NAMESPACE}/{family.replace('_', '-')}-{split}-v0"
 
 
 @dataclass(frozen=True)
@@ -271,7 +272,7 @@ def get_task(name: str) -> TaskSpec:
         key = key[len(NAMESPACE) + 1 : -3]
     if key in catalog:
         return catalog[key]
-    family = next((f"{fam}-{sp}" for fam, splits in list_families().items() for sp in splits if key == f"{fam}-{sp}"), None)
+    family = next((f"{fam}-{sp}" for fam, splits in list_families().items() for sp in splits if key in (f"{fam}-{sp}", f"{fam.replace('_', '-')}-{sp}")), None)
     if family is not None:
         hint = f"; {family_env_id(*family.rsplit('-', 1))} is a family env (several tasks): see list_tasks(family=...)"
     else:

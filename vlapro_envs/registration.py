@@ -50,6 +50,9 @@ def register_envs() -> None:
                     kwargs={"family": family, "split": split},
                     max_episode_steps=MAX_EPISODE_STEPS,
                 )
+    from .protocols import register_protocol_envs  # MT / ML-train / ML-test vector ids, old id spellings
+
+    register_protocol_envs()
     from .bimanual import register_bimanual_envs  # the two-arm family (JSON only; no MuJoCo)
 
     register_bimanual_envs()
