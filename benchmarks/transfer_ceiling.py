@@ -11,6 +11,13 @@ U's family (``by_source``), to show whether the declared source is the best one.
 Writes ``benchmarks/results/transfer_ceiling.json`` (with the seeds used) and
 ``transfer_ceiling.md``, atomically, and prints both tables. With ``--tasks`` the named unseen
 tasks' entries replace theirs in an existing JSON; the others are kept (each records its seeds).
+
+    python benchmarks/transfer_ceiling.py --track paper [--seeds 30]
+
+A track's unseen tasks instead (:mod:`vlapro_envs.tracks`): for each, the expert of its declared
+source, of the two next memories by eq. 4 score at its defining stage (the runners-up a
+retrieval error would pick) and of the seen tasks holding the base's habit; written to
+``docs/transfer_ceiling_<track>.{json,md,png}`` with each source's eq. 4 score.
 """
 
 from __future__ import annotations
@@ -37,6 +44,122 @@ def sources_for(task) -> list[str]:
     return [task.source_task] + sorted(n for n in family if n != task.source_task)
 
 
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def track_sources(track, task: str) -> tuple[list[str], dict]:
+    """Declared source, the two best other memories (eq. 4, exact-match fields), the habit holders."""
+    from vlapro_envs.catalog import _catalog
+    from vlapro_envs.tracks import pair_check
+
+    tasks = _catalog()
+    p = track.pair(task)
+    c = pair_check(tasks[task], p.stage, [tasks[m] for m in track.memories], [tasks[s] for s in track.seen],
+                   source=p.source)
+    runners = [n for n in c.scores if n != p.source][:2]
+    srcs = list(dict.fromkeys([p.source, *runners, *c.habit_holders]))
+    role = {s: ("declared" if s == p.source else "habit" if s in c.habit_holders else "runner-up") for s in srcs}
+    return srcs, {"check": c, "role": role}
+
+
+def run_track(args) -> int:
+    import vlapro_envs  # noqa: F401  (registers the ids)
+    from vlapro_envs.tracks import get_track
+
+    track = get_track(args.track)
+    seeds = parse_seeds(args.seeds, args.seed_list)
+    plan = {t: track_sources(track, t) for t in track.unseen_tasks}
+    jobs = [Job(t, s, seeds, args.max_steps) for t, (srcs, _) in plan.items() for s in srcs]
+    t0 = time.perf_counter()
+    results = run_jobs(jobs, workers=args.workers, desc=f"transfer ({track.name} track)")
+    wall = time.perf_counter() - t0
+    per_task = {}
+    for t, (srcs, info) in plan.items():
+        c, role = info["check"], info["role"]
+        rows = {r.job.policy_task: r.summary() for r in results if r.job.env_task == t}
+        per_task[t] = {
+            "source": track.source_of(t), "stage": c.stage, "query": c.query.to_dict(), "margin": c.margin,
+            "habit": list(c.habit) if c.habit else None,
+            "ceiling": rows[track.source_of(t)]["success_rate"],
+            "by_source": {s: {"role": role[s], "eq4_score": c.scores[s], "success_rate": rows[s]["success_rate"],
+                              "successes": rows[s]["successes"], "trials": rows[s]["trials"]} for s in srcs},
+        }
+    mean = sum(v["ceiling"] for v in per_task.values()) / len(per_task)
+    habit = [max((b["success_rate"] for b in v["by_source"].values() if b["role"] == "habit"), default=None)
+             for v in per_task.values()]
+    table = _track_table(per_task)
+    print(table)
+    print(f"\n{len(per_task)} unseen tasks, {len(jobs)} pairs x {len(seeds)} seeds, wall {wall:.0f} s; "
+          f"mean declared-source ceiling {mean:.2f}")
+    if args.no_save:
+        return 0
+    out = DOCS / f"transfer_ceiling_{track.name}"
+    doc = {"description": f"Transfer ceilings of the {track.name} track's unseen tasks: each source's scripted "
+                          "expert, unchanged, on the unseen task (success = info['success'] at any step).",
+           "track": track.to_dict(), "seeds": seed_spec(seeds), "max_steps": args.max_steps,
+           "environment": environment(), "wall_s": round(wall, 1), "mean_ceiling": mean,
+           "mean_best_habit_expert": (sum(h for h in habit if h is not None) / max(1, sum(h is not None for h in habit))),
+           "tasks": per_task}
+    write_json(out.with_suffix(".json"), doc)
+    write_text(out.with_suffix(".md"),
+               f"# Transfer ceilings, {track.name} track\n\nFor each unseen task of the `{track.name}` track "
+               "(`vlapro_envs/data/tracks.json`), the scripted expert of each candidate source, unchanged, on the "
+               f"unseen task: seeds {seed_spec(seeds)}, at most {args.max_steps} steps. *declared*: the track's "
+               "source (the unique eq. 4 top-1 at the defining stage); *runner-up*: the next memories by eq. 4 "
+               "score (exact-match fields); *habit*: seen tasks holding the base's dominant habit for the "
+               f"stage's action. Mean declared-source ceiling: **{mean:.2f}**. Produced by "
+               f"`python benchmarks/transfer_ceiling.py --track {track.name} --seeds {len(seeds)}`.\n\n"
+               + table + "\n\n![ceilings](" + out.with_suffix(".png").name + ")\n")
+    _track_plot(per_task, out.with_suffix(".png"), track.name)
+    print(f"wrote {out.with_suffix('.json')}, .md and .png")
+    return 0
+
+
+def _track_table(per_task: dict) -> str:
+    rows = []
+    for t, v in per_task.items():
+        cells = [f"{s} ({b['role']}, s={b['eq4_score']:.2f}) {b['success_rate']:.0%}" for s, b in v["by_source"].items()]
+        rows.append((t, v["stage"], v["source"], f"{v['margin']:.2f}", " / ".join(v["habit"] or []),
+                     f"{v['ceiling']:.0%}", "; ".join(cells[1:])))
+    return markdown_table(("unseen task", "defining stage", "declared source", "eq. 4 margin", "seen habit",
+                           "ceiling", "other sources"), rows)
+
+
+def _track_plot(per_task: dict, path: Path, name: str) -> None:
+    import os
+    import tempfile
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(per_task)
+    roles = ("declared", "runner-up", "habit")
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(tasks)), 3.6))
+    width = 0.27
+    for i, role in enumerate(roles):
+        vals = [max((b["success_rate"] for b in per_task[t]["by_source"].values() if b["role"] == role), default=0.0)
+                for t in tasks]
+        ax.bar([j + (i - 1) * width for j in range(len(tasks))], vals, width, label=f"best {role} source")
+    ax.set_xticks(range(len(tasks)), tasks, rotation=35, ha="right", fontsize=8)
+    ax.set_ylabel("source expert success")
+    ax.set_ylim(0, 1.05)
+    ax.set_title(f"Transfer ceilings, {name} track")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=120)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=50, help="run seeds 0..N-1 (default 50)")
@@ -47,7 +170,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
     ap.add_argument("--out", type=Path, default=RESULTS / "transfer_ceiling", help="output path without suffix")
     ap.add_argument("--no-save", action="store_true", help="print only")
+    ap.add_argument("--track", default=None, help="a track of data/tracks.json (e.g. paper): its unseen tasks, to docs/")
     args = ap.parse_args(argv)
+    if args.track:
+        return run_track(args)
 
     import vlapro_envs
 
