@@ -202,9 +202,8 @@ class FusedLoRAHandle:
             idx = [self._task_index[t] for t in alphas]
         except KeyError as exc:
             raise UnknownTaskError(
-                f"task {exc.args[0]!r} is not in the attached bank; it holds {self.tasks[:20]}"
-                + (" ..." if len(self.tasks) > 20 else "")
-                + " (re-attach after adding tasks)"
+                f"task {short_repr(exc.args[0])} is not in the attached bank; it holds {short_repr(self.tasks)}"
+                " (re-attach after adding tasks)"
             ) from None
         if not idx:
             self.deactivate()
@@ -285,7 +284,7 @@ def reference_merged_weights(
     out: dict[str, torch.Tensor] = {}
     for task, alpha in alphas.items():
         if task not in adapters:
-            raise UnknownTaskError(f"task {task!r} is not in the bank; it holds {list(adapters)[:20]}")
+            raise UnknownTaskError(f"task {short_repr(task)} is not in the bank; it holds {short_repr(list(adapters))}")
         for name, layer in adapters[task].layers.items():
             if name not in out:
                 out[name] = module.get_submodule(name).weight.detach().double().clone()
