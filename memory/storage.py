@@ -264,7 +264,7 @@ def path_lock(target: str | os.PathLike, what: str = "this folder") -> Iterator[
             except OSError:
                 holder = "?"
             raise SaveLockedError(
-                f"{target}: another process (pid {short_repr(holder, 20)}) is writing {what} now "
+                f"{target}: another process (pid {holder[:20]}) is writing {what} now "
                 f"(lock {lock.name}); wait for it to finish, or write to another path"
             ) from None
         try:
@@ -320,7 +320,9 @@ def read_json(path: Path, what: str, data: bytes | None = None) -> Any:
     try:
         return json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError) as exc:
-        raise BankFormatError(f"{path}: {what} is not valid JSON: {exc}") from None
+        raise BankFormatError(f"{path}: {what} is not valid JSON: {short_repr(str(exc), 200)}") from None
+    except RecursionError:
+        raise BankFormatError(f"{path}: {what} is not valid JSON for this format: it nests too deeply") from None
 
 
 def dumps_json(obj: Any) -> str:
