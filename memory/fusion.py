@@ -24,7 +24,7 @@ from __future__ import annotations
 import contextlib
 import math
 import types
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -44,10 +44,10 @@ thousand, fused outputs overflow to inf/NaN for ordinary adapters."""
 
 
 class _Slot:
-    __slots__ = ("A", "B", "W", "buf")
+    __slots__ = ("A", "B", "W", "buf", "scale")
 
     def __init__(self) -> None:
-        self.A = self.B = self.W = self.buf = None
+        self.A = self.B = self.W = self.buf = self.scale = None
 
 
 def _factored_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
@@ -56,9 +56,17 @@ def _factored_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
     A = s.A
     if A is None:
         return y
+    h = F.linear(x, A)
+    if s.scale is not None:  # per-sample weights (activate_batch): row i of h scaled by sample i's alphas
+        if h.shape[:-1] != s.scale.shape[:-1]:
+            raise FusionError(
+                f"activate_batch was given {s.scale.shape[0]} samples' weights, but the layer got input "
+                f"{tuple(x.shape)}; the batch must be (n_samples, in_features)"
+            )
+        h = h.mul_(s.scale)
     if x.dim() == 2:  # in place on the fresh output: saves an allocation (linear's backward keeps no output)
-        return y.addmm_(F.linear(x, A), s.B)
-    return y + F.linear(x, A) @ s.B
+        return y.addmm_(h, s.B)
+    return y + h @ s.B
 
 
 def _merged_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
@@ -175,6 +183,7 @@ class FusedLoRAHandle:
         self._sizes = [lin.in_features for lin in self._linears] + [lin.out_features for lin in self._linears]
         self._index_cache: dict[tuple, torch.Tensor] = {}
         self._active: dict[str, float] = {}
+        self._batch: list[dict[str, float]] | None = None
         self._attached = True
         forward = _factored_forward if mode == "factored" else _merged_forward
         for lin, slot in zip(self._linears, self._slots):
@@ -188,6 +197,11 @@ class FusedLoRAHandle:
     def active(self) -> dict[str, float]:
         """The fused set now active (empty: base model)."""
         return dict(self._active)
+
+    @property
+    def active_batch(self) -> list[dict[str, float]] | None:
+        """The per-sample sets of :meth:`activate_batch` now active, or ``None``."""
+        return None if self._batch is None else [dict(a) for a in self._batch]
 
     def activate(self, alphas: Mapping[str, float] | Iterable[Any]) -> None:
         """Make every adapted layer compute ``W x + sum_j alpha_j s_j B_j A_j x`` (VLA-Pro eq. 6).
@@ -223,18 +237,63 @@ class FusedLoRAHandle:
             n = len(self._slots)
             if self.mode == "factored":
                 for s, a, b in zip(self._slots, parts[:n], parts[n:]):
-                    s.A, s.B = a, b
+                    s.A, s.B, s.scale = a, b, None
             else:
                 for lin, s, a, b in zip(self._linears, self._slots, parts[:n], parts[n:]):
                     torch.addmm(lin.weight, b.t(), a, out=s.buf)
                     s.W = s.buf
         self._active = alphas
+        self._batch = None
+
+    def activate_batch(self, alphas: Sequence[Mapping[str, float] | Iterable[Any]]) -> None:
+        """Per-sample fused sets: sample ``i`` of the next forwards computes eq. 6 with ``alphas[i]``.
+
+        VLA-Pro eq. 6 for a batch of episodes that each retrieved their own memories: row ``i``
+        of a ``(len(alphas), in_features)`` input gets ``W x_i + sum_j alpha_ij s_j B_j A_j x_i``.
+        The union of the tasks named in the batch is gathered once; each layer then adds two
+        matmuls whatever the batch or ``k`` (``x A_u^T``, scaled per row by that row's alphas, times
+        ``s B_u^T``), so a batch of episodes runs one forward. A sample with an empty set runs
+        the base (its alphas are all zero). Factored mode only; replaces any set active before.
+        """
+        if not self._attached:
+            raise FusionError("this handle was detached; attach() the module again")
+        if self.mode != "factored":
+            raise FusionError("activate_batch needs mode='factored' (merged mode holds one weight per layer)")
+        if isinstance(alphas, Mapping) or not isinstance(alphas, Sequence) or not alphas:
+            raise FusionError(f"alphas must be a non-empty list with one {{task: alpha}} per sample, got {short_repr(alphas)}")
+        per = [_check_alphas(a) for a in alphas]
+        union: dict[str, int] = {}
+        for a in per:
+            for t in a:
+                union.setdefault(t, len(union))
+        if not union:
+            self.deactivate()
+            return
+        try:
+            idx = [self._task_index[t] for t in union]
+        except KeyError as exc:
+            raise UnknownTaskError(f"task {exc.args[0]!r} is not in the attached bank; it holds {short_repr(self.tasks)}") from None
+        u, r = len(idx), self._rank
+        with torch.no_grad():
+            coef = torch.zeros(len(per), u, dtype=self._AB.dtype, device=self._AB.device)
+            for i, a in enumerate(per):
+                for t, w in a.items():
+                    coef[i, union[t]] = w
+            rows = self._AB.index_select(0, torch.tensor(idx, device=self._AB.device))
+            parts = rows.view(u * r, -1).split(self._sizes, 1)
+            scale = coef.repeat_interleave(r, dim=1)  # (n_samples, u * r): sample i's alpha on task j's r rows
+            n = len(self._slots)
+            for s, a, b in zip(self._slots, parts[:n], parts[n:]):
+                s.A, s.B, s.scale = a, b, scale
+        self._active = {}
+        self._batch = per
 
     def deactivate(self) -> None:
         """Restore the base model exactly (every layer runs its plain ``F.linear`` again)."""
         for s in self._slots:
-            s.A = s.B = s.W = None
+            s.A = s.B = s.W = s.scale = None
         self._active = {}
+        self._batch = None
 
     @contextlib.contextmanager
     def fused(self, alphas: Mapping[str, float] | Iterable[Any]) -> Iterator["FusedLoRAHandle"]:

@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import hashlib
-
-import numpy as np
-
-from vlapro_envs.memory.embedders import FunctionEmbedder
+from vlapro_envs.experiments.embedders import resolve_embedder
 from vlapro_envs.policies.base import PolicyConfig
 from vlapro_envs.policies.train import LoRATrainConfig, TrainConfig
 from vlapro_envs.experiments.pipeline import PipelineConfig
 
 
-def _hash_vec(text: str) -> np.ndarray:
-    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=384)
-
-
-HASH = FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash")
-"""Deterministic 384-dim pseudo-embeddings (one per distinct text), so tests need no model."""
+HASH = resolve_embedder("hash")
+"""Deterministic 384-dim pseudo-embeddings (one per distinct text), so tests need no model; worker
+processes build the same one from its name, ``"hash"``."""
 
 
 def tiny_pipeline() -> PipelineConfig:

@@ -11,7 +11,9 @@ from vlapro_envs.policies.base import InstructionEncoder
 from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy, load_behavior_vla
 from vlapro_envs.policies.stage1 import Stage1Config
 from vlapro_envs.policies.vbe import VBEConfig
+from vlapro_envs.errors import VLAProError
 from vlapro_envs.experiments.behavior import BehaviorBuildError, build_behavior, load_training_demos, rollout_success
+from vlapro_envs.experiments.engine import Job, Method, run_job
 
 EMBED = InstructionEncoder(HASH)
 
@@ -48,37 +50,25 @@ def test_build_trains_and_saves_every_ablation(built):
 
 
 def test_rollouts_are_seeded_per_episode_whatever_the_batch(built):
-    _, _, out = built
-    model = out["models"]["behaviorvla"]
-    seeds = [0, 1, 2]
-    steps = []
-
-    class Counting(BehaviorVLAPolicy):
-        def act(self, obs):
-            a = super().act(obs)
-            steps.append(a.copy())
-            return a
-
-    one = rollout_success(Counting(model, EMBED), "reach", seeds, n_envs=1, max_steps=12)
-    trace_one = [s[0] for s in steps]
-    steps.clear()
-    three = rollout_success(Counting(model, EMBED), "reach", seeds, n_envs=3, max_steps=12)
-    trace_three = [s[0] for s in steps]
-    assert one == three and len(one) == 3
-    # the first episode's actions (seed 0) are the same alone and in a batch of three (up to
-    # float rounding: batched matmuls may sum in another order)
-    assert len(trace_one) >= 12 and all(np.allclose(a, b, atol=1e-4) for a, b in zip(trace_one[:12], trace_three[:12]))
+    root, _, _ = built
+    run = root / "run" / "behaviorvla"
+    seeds = (0, 1, 2)
+    job = lambda s: Job(Method("behaviorvla"), "reach", s, 3, str(run), 12, options=(("embedder", "hash"),))  # noqa: E731
+    together = run_job(job(seeds))
+    alone = [run_job(job((s,)))[0] for s in seeds]
+    assert [r.seed for r in together] == list(seeds)
+    for a, b in zip(together, alone):
+        assert (a.success, a.steps) == (b.success, b.steps)
+        assert abs(a.reward - b.reward) < 1e-3 * max(1.0, abs(b.reward))  # batched matmuls may round differently
+    assert rollout_success(run, "reach", [0, 1], max_steps=12, embedder="hash") == [r.success for r in together[:2]]
 
 
 def test_rollout_arguments_are_checked(built):
-    _, _, out = built
-    pol = BehaviorVLAPolicy(out["models"]["flow"], EMBED)
-    with pytest.raises(BehaviorBuildError, match="seeds is empty"):
-        rollout_success(pol, "reach", [])
-    with pytest.raises(BehaviorBuildError, match="n_envs"):
-        rollout_success(pol, "reach", [0], n_envs=0)
-    with pytest.raises(BehaviorBuildError, match="max_steps"):
-        rollout_success(pol, "reach", [0], max_steps=True)
+    root, _, _ = built
+    with pytest.raises(VLAProError, match="seeds"):
+        rollout_success(root / "run" / "flow", "reach", [], embedder="hash")
+    with pytest.raises(VLAProError, match="max_steps"):
+        rollout_success(root / "run" / "flow", "reach", [0], max_steps=True, embedder="hash")
 
 
 def test_cli_trains_saves_and_evaluates(tmp_path, capsys):
@@ -91,7 +81,7 @@ def test_cli_trains_saves_and_evaluates(tmp_path, capsys):
     assert "| behaviorvla |" in out and "| flow+pbd |" in out
     assert load_behavior_vla(tmp_path / "seed_0" / "behaviorvla").config.use_vbe
     assert main(args + ["--configs", "nope"]) == 2
-    assert "unknown ['nope']" in capsys.readouterr().err
+    assert "--configs must be among" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +103,7 @@ def test_pixel_vbe_runs_on_state_pixel_envs(pixel_model):
     load_training_demos(["push"], root / "state_demos", 1, progress=False)  # recorded without frames
     with pytest.raises(BehaviorBuildError, match="has no frames"):
         load_training_demos(["push"], root / "state_demos", 1, pixels=True, progress=False)
-    flags = rollout_success(BehaviorVLAPolicy(model, EMBED), "reach", [0], max_steps=6)
+    flags = rollout_success(root / "run" / "behaviorvla", "reach", [0], max_steps=6, embedder="hash")
     assert flags == [False] or flags == [True]
     back = load_behavior_vla(root / "run" / "behaviorvla")
     assert back.stage1.image_shape == (224, 224)

@@ -11,7 +11,8 @@ from vlapro_envs.memory import LoRAAdapter, ProceduralMemoryBank, attach
 from vlapro_envs.memory.embedders import ExactMatchEmbedder
 from vlapro_envs.policies.base import InstructionEncoder, PolicyRunner, load_policy
 from vlapro_envs import get_task
-from vlapro_envs.experiments.pipeline import PipelineConfig, PipelineError, build, evaluate, rollout_success
+from vlapro_envs.experiments.engine import EngineError, LocalBackend
+from vlapro_envs.experiments.pipeline import PipelineConfig, PipelineError, build, evaluate
 
 from pipeline_support import HASH, tiny_pipeline as _tiny
 
@@ -70,24 +71,22 @@ def test_rebuild_reuses_datasets_and_is_seeded(built, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_rollout_success_with_and_without_a_memory(built):
+def test_evaluate_runs_base_and_memory_on_the_engine(built):
     run = built.runs[0]
     policy = load_policy(run["policy"])
-    bank = ProceduralMemoryBank.load(run["bank"])
-    runner = PolicyRunner(policy, InstructionEncoder(HASH))
-    flags = rollout_success(runner, "reach", [0, 1], max_steps=16)
-    assert len(flags) == 2 and all(isinstance(f, bool) for f in flags)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
-    flags = rollout_success(runner, get_task("reach"), [0], adapter=bank.adapter("reach"), max_steps=16)
-    assert len(flags) == 1
-    assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())  # detached after
-    assert "forward" not in policy.head.__dict__
-    res = evaluate(runner, bank, seen=["push"], unseen=["soccer"], seeds=[0], ceiling=False, progress=False)
+    res = evaluate(run["run"], seen=["push"], unseen=["soccer"], seeds=[0, 1], ceiling=True, embedder="hash",
+                   backend=LocalBackend(1), progress=False)
     assert [r["memory"] for r in res["rows"]] == ["push", "push"]
-    with pytest.raises(PipelineError, match="lacks"):
-        evaluate(runner, bank, seen=[], unseen=["door-close"], seeds=[0], progress=False)
+    assert all(r["n"] == 2 and 0 <= r["base"] <= 2 and 0 <= r["memory_fused"] <= 2 for r in res["rows"])
+    assert res["rows"][0]["expert_of_memory"] == 2  # push's own expert solves push
+    assert set(res["means"]) == {"seen", "unseen"}
+    assert all(torch.equal(before[k], v) for k, v in load_policy(run["policy"]).state_dict().items())
+    with pytest.raises(EngineError, match="not in the bank"):
+        evaluate(run["run"], seen=[], unseen=["door-close"], seeds=[0], embedder="hash", backend=LocalBackend(1),
+                 progress=False)
     with pytest.raises(PipelineError, match="seeds"):
-        rollout_success(runner, "reach", 3)
+        evaluate(run["run"], seeds=3)
 
 
 def test_config_errors_name_the_problem(tmp_path):

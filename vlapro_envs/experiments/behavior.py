@@ -3,9 +3,10 @@
 The top floor for BehaviorVLA (it imports ``policies``, ``memory`` and the suite), as
 :mod:`vlapro_envs.experiments.pipeline` is for VLA-Pro. :func:`build_behavior` trains one stage-1 VBE per
 training seed and, on it, every requested ablation of the paper's table 3
-(:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`); :func:`rollout_success` runs a
-:class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` on ``B`` envs of one task at once (one batched
-policy call per step), one success flag per seed, stopping each episode at its first success.
+(:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`); the engine's ``behaviorvla`` method
+kind (:func:`build_behavior_method`) runs a saved model's
+:class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` over a job's episodes (one batched
+policy call per step); :func:`rollout_success` is a one-job shortcut.
 
 The default task set (:data:`BEHAVIOR_SEEN`) is the pick-place / push family with its
 marker-relative variants (the same 8 seen tasks as VLA-Pro's quick pipeline), so both methods
@@ -30,6 +31,8 @@ __all__ = [
     "load_training_demos",
     "build_behavior",
     "rollout_success",
+    "build_behavior_method",
+    "BehaviorController",
 ]
 
 BEHAVIOR_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
@@ -108,73 +111,78 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     return {"models": models, "stage1": s1, "bank": bank, "data": data, "seconds": secs}
 
 
-def rollout_success(policy: Any, task: str, seeds: Sequence[int], *, n_envs: int = 10, max_steps: int = 500,
-                    bar: Any = None) -> list[bool]:
-    """Run ``policy`` (a :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy`) on ``task`` from
-    ``reset(seed=s)`` for each seed, ``n_envs`` episodes at a time; one success flag per seed.
+class BehaviorController:
+    """A :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` over a job's episodes: one batched call per step.
 
     The instruction is each env's own paraphrase (``info["instruction"]``); the flow noise of an
     episode is seeded by its env seed, so a seed gives the same episode in any batch. A model
     whose VBE reads pixels runs on ``obs_mode="state+pixels"`` envs at its training frame size.
     """
+
+    def __init__(self, policy: Any, seeds: Sequence[int], pixels: bool) -> None:
+        self.policy, self.seeds, self.pixels = policy, list(seeds), pixels
+
+    def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None:
+        state = obs["state"] if self.pixels else obs
+        self.policy.reset(np.asarray(state), [str(i["instruction"]) for i in infos], seeds=self.seeds)
+
+    def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
+        if self.pixels:
+            return self.policy.act(np.asarray(obs["state"]), np.asarray(obs["pixels"]))
+        return self.policy.act(np.asarray(obs))
+
+    def extra(self, i: int) -> dict[str, Any]:
+        return {}
+
+
+def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
+    """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
+    :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
+    prototypes retrieved (default the config's; ignored without a VBE)."""
     import gymnasium as gym
 
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
+
     from ..catalog import get_task
+    from .embedders import resolve_embedder
 
-    spec = get_task(task)
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise BehaviorBuildError("seeds is empty; give at least one episode seed")
-    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
-        raise BehaviorBuildError(f"n_envs must be an int >= 1, got {n_envs!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-        raise BehaviorBuildError(f"max_steps must be an int >= 1, got {max_steps!r}")
-    online = getattr(policy, "online", None)
+    if job.run is None:
+        raise BehaviorBuildError("a behaviorvla job needs run=<model folder>")
+    key = ("behaviorvla", job.run)
+    if key not in cache:
+        cache[key] = load_behavior_vla(job.run)
+    model = cache[key]
+    ekey = ("instruction-encoder", job.option("embedder", "minilm"))
+    if ekey not in cache:
+        from vlapro_envs.policies.base import InstructionEncoder
+
+        cache[ekey] = InstructionEncoder(resolve_embedder(ekey[1]))
+    guidance = job.method.param("guidance")
+    K = job.method.param("K") if model.config.use_vbe else None
+    policy = BehaviorVLAPolicy(model, cache[ekey], guidance=guidance, K=K,
+                               **({"phase_engine": job.option("phase_engine")} if job.option("phase_engine") else {}))
     shape = None
-    if online is not None and online.needs_pixels:
-        shape = policy.model.stage1.image_shape or (224, 224)
+    if policy.online is not None and policy.online.needs_pixels:
+        shape = model.stage1.image_shape or (224, 224)
     kw = {} if shape is None else {"obs_mode": "state+pixels", "height": int(shape[0]), "width": int(shape[1])}
-    envs = [gym.make(spec.env_id, max_episode_steps=max_steps, **kw) for _ in range(min(n_envs, len(seeds)))]
+    kw.update(dict(job.env_kwargs))
+    env_id = get_task(job.task).env_id
 
-    def split(o: Any) -> tuple[np.ndarray, Any]:
-        return (o["state"], o["pixels"]) if shape is not None else (o, None)
+    def make(i: int) -> Any:
+        return gym.make(env_id, max_episode_steps=job.max_steps, terminate_on_success=True, **kw)
 
-    results: list[bool] = []
-    try:
-        for start in range(0, len(seeds), len(envs)):
-            batch = seeds[start:start + len(envs)]
-            active = envs[:len(batch)]
-            obs, frames, instr = [], [], []
-            for env, s in zip(active, batch):
-                o, info = env.reset(seed=s)
-                st, px = split(o)
-                obs.append(st)
-                frames.append(px)
-                instr.append(info["instruction"])
-            obs = np.stack(obs)
-            px = np.stack(frames) if shape is not None else None
-            policy.reset(obs, instr, seeds=batch)
-            done = np.zeros(len(batch), bool)
-            success = np.zeros(len(batch), bool)
-            for _ in range(max_steps):
-                actions = policy.act(obs) if px is None else policy.act(obs, px)
-                for i, env in enumerate(active):
-                    if done[i]:
-                        continue
-                    o, _, term, trunc, info = env.step(actions[i])
-                    obs[i], frame = split(o)
-                    if px is not None:
-                        px[i] = frame
-                    if info["success"]:
-                        success[i] = done[i] = True
-                    elif term or trunc:
-                        done[i] = True
-                    if done[i] and bar is not None:
-                        bar.update(1)
-                if done.all():
-                    break
-            results.extend(bool(x) for x in success)
-    finally:
-        for env in envs:
-            env.close()
-    return results
+    return BehaviorController(policy, job.seeds, shape is not None), make
+
+
+def rollout_success(run: str | Path, task: str, seeds: Sequence[int], *, guidance: float | None = None,
+                    K: int | None = None, max_steps: int = 500, embedder: str = "minilm", backend: Any = None
+                    ) -> list[bool]:
+    """Success flags of the BehaviorVLA model saved at ``run`` on ``task`` from ``reset(seed=s)``, on the engine."""
+    from .engine import Job, Method, run_jobs
+
+    params = tuple((k, v) for k, v in (("guidance", guidance), ("K", K)) if v is not None)
+    job = Job(Method("behaviorvla", params=params), task, tuple(seeds), 0, str(Path(run).resolve()), max_steps,
+              options=(("embedder", embedder),))
+    from .engine import LocalBackend
+
+    return [r.success for r in run_jobs([job], backend or LocalBackend(1), progress=False)]

@@ -10,7 +10,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Sequence
+
+from vlapro_envs.errors import ConfigError, VLAProError
+
+from .cliargs import int_list, name_list, nonneg_int, pos_float, pos_int
+from .engine import make_backend
 
 __all__ = ["main"]
 
@@ -131,18 +137,15 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     """VLA-Pro Algorithm 1: demos (if missing), backbone, base LoRA, task LoRAs, memory bank; optional evaluation."""
-    import json as _json
+    from vlapro_envs.experiments.pipeline import build, evaluate, format_table
+    from vlapro_envs.memory.storage import atomic_write_text, dumps_json
 
-    from vlapro_envs.experiments.pipeline import build, evaluate, format_table, load_run
-
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    result = build(args.root, seeds=seeds, quick=args.quick)
+    result = build(args.root, seeds=list(args.seeds), quick=args.quick)
     print(f"built {len(result.runs)} run(s) under {result.root} in {result.summary['wall_s']:.0f} s; summary: {result.summary_path}")
     if args.eval:
         for run in result.runs:
-            runner, bank = load_run(run["run"])
-            res = evaluate(runner, bank, seeds=range(args.eval_seed, args.eval_seed + args.eval_episodes))
-            (run["run"] / "eval.json").write_text(_json.dumps(res, indent=1) + "\n")
+            res = evaluate(run["run"], seeds=range(args.eval_seed, args.eval_seed + args.eval_episodes))
+            atomic_write_text(run["run"] / "eval.json", dumps_json(res))
             print(f"\nseed {run['seed']}:\n{format_table(res)}")
     return 0
 
@@ -153,56 +156,70 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
+    from vlapro_envs.experiments.engine import Job, Method, run_jobs
     from vlapro_envs.policies.base import InstructionEncoder
-    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy
+    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
     from vlapro_envs.policies.stage1 import Stage1Config
-    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, rollout_success
 
-    tasks = [t for t in args.tasks.split(",") if t] if args.tasks else list(BEHAVIOR_SEEN)
-    names = [c for c in args.configs.split(",") if c]
+    tasks = list(args.tasks) if args.tasks else list(BEHAVIOR_SEEN)
+    names = list(args.configs)
     bad = [c for c in names if c not in ABLATIONS]
     if bad:
-        raise ValueError(f"--configs: unknown {bad}; choose from {sorted(ABLATIONS)}")
+        raise ConfigError("--configs", ",".join(bad), f"must be among {sorted(ABLATIONS)}")
     root = Path(args.root)
     embed = InstructionEncoder()
     demos = load_training_demos(tasks, root / "demos", args.demos)
     s1 = Stage1Config(steps=args.stage1_steps, lr=args.lr, vision_lr=args.lr)
     cfgs = {n: BehaviorVLAConfig(use_vbe=ABLATIONS[n][0], use_pbd=ABLATIONS[n][1], steps=args.stage2_steps, lr=args.lr)
             for n in names}
-    out = build_behavior(demos, root / f"seed_{args.seed}", seed=args.seed, embed=embed, stage1=s1, configs=cfgs)
+    run = root / f"seed_{args.seed}"
+    out = build_behavior(demos, run, seed=args.seed, embed=embed, stage1=s1, configs=cfgs)
     secs = ", ".join(f"{k} {v:.0f} s" for k, v in out["seconds"].items())
-    print(f"trained {', '.join(names)} under {root / f'seed_{args.seed}'} ({secs})")
+    print(f"trained {', '.join(names)} under {run} ({secs})")
     if args.eval_episodes:
-        seeds = range(args.eval_seed, args.eval_seed + args.eval_episodes)
+        seeds = tuple(range(args.eval_seed, args.eval_seed + args.eval_episodes))
+        jobs = [Job(Method("behaviorvla", params=(("config", n),)), t, seeds, args.seed, str((run / n).resolve()))
+                for n in out["models"] for t in tasks]
+        recs = run_jobs(jobs, make_backend(args.backend, workers=args.workers, address=args.address))
         print("| config | " + " | ".join(tasks) + " |")
         print("|---|" + "---|" * len(tasks))
-        for n, model in out["models"].items():
-            rates = [np.mean(rollout_success(BehaviorVLAPolicy(model, embed), t, seeds)) for t in tasks]
+        for n in out["models"]:
+            m = f"behaviorvla[config={n}]"
+            rates = [np.mean([r.success for r in recs if r.method == m and r.task == t]) for t in tasks]
             print(f"| {n} | " + " | ".join(f"{r:.2f}" for r in rates) + " |")
     return 0
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    """VLA-Pro table 1: every method on unseen tasks, fixed seeds, 95 % CIs, MRR, plots (vlapro_envs.experiments.evaluation)."""
+    """VLA-Pro table 1 on unseen tasks on the rollout engine (vlapro_envs.experiments.evaluation)."""
     import shlex
 
-    from vlapro_envs.experiments.evaluation import FULL_TASKS, METHODS, QUICK_METHODS, EvalConfig, format_markdown, run_eval
+    from vlapro_envs.experiments.engine import DEFAULT_K
+    from vlapro_envs.experiments.evaluation import (
+        FULL_TASKS, QUICK_TASKS, TABLE1_KINDS, EvalConfig, format_markdown, run_eval, table1_methods)
 
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()] if args.seeds else [0]
-    split = lambda v: tuple(x for x in v.split(",") if x) if v else None  # noqa: E731
-    tasks = split(args.tasks) or (FULL_TASKS[:4] if args.quick else FULL_TASKS)
-    methods = split(args.methods) or (QUICK_METHODS if args.quick else METHODS)
+    tasks = tuple(args.tasks) if args.tasks else (QUICK_TASKS if args.quick else FULL_TASKS)
+    kinds = tuple(args.methods) if args.methods else TABLE1_KINDS
+    ks = tuple(args.k) if args.k else ((DEFAULT_K,) if args.quick else (1, 2, 3))
+    methods = table1_methods(kinds, extractors=tuple(args.extractors), ks=ks)
     trials = args.trials if args.trials is not None else (10 if args.quick else 30)
-    config = EvalConfig(tasks=tasks, methods=methods, trials=trials, eval_seed=args.eval_seed,
-                        max_steps=args.max_steps, workers=args.workers)
-    result = run_eval(args.root, seeds=seeds, quick=args.quick, config=config, reuse=not args.rebuild,
+    config = EvalConfig(tasks=tasks, methods=methods, trials=trials, eval_seed=args.eval_seed, max_steps=args.max_steps)
+    argv = sys.argv[1:] if args.argv is None else args.argv
+    result = run_eval(args.root, seeds=list(args.seeds), quick=args.quick, config=config, reuse=not args.rebuild,
+                      backend=args.backend, workers=args.workers, address=args.address,
                       out=args.out, plots=not args.no_plots, progress=not args.no_progress, fresh=args.fresh,
-                      command="vlapro " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if args.argv is None else args.argv)))
+                      command="vlapro " + " ".join(shlex.quote(a) for a in argv))
     print(format_markdown(result))
-    w = result["wall_s"]
-    print(f"\nwall time {w['total']:.0f} s (build {w['build'] or 0:.0f} s, eval {w['eval']:.0f} s, {result['workers']} workers); "
-          f"written: {', '.join(result['written'])}")
+    print(f"written to {args.out or Path(args.root) / 'eval'}: {', '.join(result['written'])}")
     return 0
+
+
+def _add_backend(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", default="local", choices=["local", "ray"],
+                   help="local worker processes (default) or a Ray cluster")
+    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--workers", type=pos_int, help="local worker processes / local Ray CPUs (default: all cores)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -224,58 +241,62 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--task", required=True)
     p.add_argument("--expert", action="store_true", help="act with the task's scripted expert (else random)")
     p.add_argument("--policy-of", help="use this task's expert instead (e.g. a source task on an unseen task)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--max-steps", type=pos_int, default=500)
     p.add_argument("--continue-after-success", action="store_true")
     p.set_defaults(fn=_cmd_rollout)
     p = sub.add_parser("demos", help="record scripted-expert demonstrations as Minari datasets (resumable)")
     p.add_argument("--split", default="seen", choices=["seen", "unseen", "pretrain"])
-    p.add_argument("--episodes", type=int, default=50, help="successful episodes per task (default 50)")
-    p.add_argument("--tasks", help="comma-separated task names (default: every task of --split)")
+    p.add_argument("--episodes", type=pos_int, default=50, help="successful episodes per task (default 50)")
+    p.add_argument("--tasks", type=name_list, help="comma-separated task names (default: every task of --split)")
     p.add_argument("--root", help="datasets folder (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets)")
     p.add_argument("--pixels", action="store_true", help="also record 224x224 frames (obs_mode=state+pixels)")
     p.add_argument("--jpeg", action="store_true", help="store frames JPEG-encoded (lossy, smaller)")
     p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
     p.add_argument("--keep-failures", action="store_true", help="also keep failed episodes (success=False)")
-    p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="first seed (default 0)")
     p.set_defaults(fn=_cmd_demos)
     p = sub.add_parser("train", help="VLA-Pro Algorithm 1: backbone, base LoRA, task LoRAs and the memory bank")
     p.add_argument("--root", required=True, help="output folder (datasets, runs, summary.json)")
     p.add_argument("--quick", action="store_true", help="8 seen + 3 pretrain tasks, 15 demos each, short training (~5 min)")
-    p.add_argument("--seeds", default="0", help="comma-separated training seeds (default 0)")
+    p.add_argument("--seeds", type=int_list, default=(0,), help="comma-separated training seeds (default 0)")
     p.add_argument("--eval", action="store_true", help="then measure base vs. base + memory on 4 seen and 4 unseen tasks")
-    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per task and condition (default 10)")
-    p.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed (default 1000)")
+    p.add_argument("--eval-episodes", type=pos_int, default=10, help="episodes per task and condition (default 10)")
+    p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
     p.set_defaults(fn=_cmd_train)
     p = sub.add_parser("behavior", help="BehaviorVLA: stage 1 (VBE), prototype bank, stage 2 for table 3's configurations")
     p.add_argument("--root", required=True, help="output folder (demos/, seed_<s>/<config>/ checkpoints)")
-    p.add_argument("--tasks", help="comma-separated training tasks (default: the pick-place/push family's 8 seen tasks)")
-    p.add_argument("--demos", type=int, default=30, help="demonstrations per task (default 30)")
-    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    p.add_argument("--configs", default="behaviorvla", help="comma-separated: flow, flow+vbe, flow+pbd, behaviorvla")
-    p.add_argument("--stage1-steps", type=int, default=600)
-    p.add_argument("--stage2-steps", type=int, default=2000)
-    p.add_argument("--lr", type=float, default=1e-3, help="learning rate of both stages (CPU recipe; paper 1e-4/5e-5)")
-    p.add_argument("--eval-episodes", type=int, default=0, help="then this many episodes per training task (default 0)")
-    p.add_argument("--eval-seed", type=int, default=1000)
+    p.add_argument("--tasks", type=name_list, help="comma-separated training tasks (default: the pick-place/push family's 8 seen tasks)")
+    p.add_argument("--demos", type=pos_int, default=30, help="demonstrations per task (default 30)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
+    p.add_argument("--configs", type=name_list, default=("behaviorvla",), help="comma-separated: flow, flow+vbe, flow+pbd, behaviorvla")
+    p.add_argument("--stage1-steps", type=pos_int, default=600)
+    p.add_argument("--stage2-steps", type=pos_int, default=2000)
+    p.add_argument("--lr", type=pos_float, default=1e-3, help="learning rate of both stages (CPU recipe; paper 1e-4/5e-5)")
+    p.add_argument("--eval-episodes", type=nonneg_int, default=0, help="then this many episodes per training task (default 0)")
+    p.add_argument("--eval-seed", type=nonneg_int, default=1000)
+    _add_backend(p)
     p.set_defaults(fn=_cmd_behavior)
-    p = sub.add_parser("eval", help="VLA-Pro table 1 on unseen tasks: base, VLA-Pro k=1..3 (oracle/learned), references")
+    p = sub.add_parser("eval", help="VLA-Pro table 1 on unseen tasks: base, VLA-Pro (oracle/learned, k), references")
     p.add_argument("--root", required=True, help="pipeline folder (runs are built there if missing, reused if complete)")
     p.add_argument("--quick", action="store_true",
-                   help="quick pipeline, 4 biased relational tasks, 10 trials, the main methods (~10 min on 2 cores)")
-    p.add_argument("--seeds", help="comma-separated training seeds (default 0)")
-    p.add_argument("--tasks", help="comma-separated unseen tasks (default: the 4 biased ones with --quick, else 9)")
-    p.add_argument("--methods", help="comma-separated methods (default: all; the main 6 with --quick)")
-    p.add_argument("--trials", type=int, help="episodes per task, method and training seed (default 30; 10 with --quick)")
-    p.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed (default 1000)")
-    p.add_argument("--max-steps", type=int, default=500)
-    p.add_argument("--workers", type=int, help="parallel sub-envs (default: the machine's cores)")
+                   help="quick pipeline, the 4 biased relational tasks, 10 trials, k=2 (a few minutes on 2 cores)")
+    p.add_argument("--seeds", type=int_list, default=(0,), help="comma-separated training seeds (default 0)")
+    p.add_argument("--tasks", type=name_list, help="comma-separated unseen tasks (default: the 4 biased ones with --quick, else 9)")
+    p.add_argument("--methods", type=name_list,
+                   help="comma-separated row kinds: base, vlapro, source_lora, reconditioned, source_expert (default: all)")
+    p.add_argument("--extractors", type=name_list, default=("oracle", "learned"),
+                   help="procedural-state extractors of the vlapro rows (default oracle,learned)")
+    p.add_argument("--k", type=int_list, help="memories fused per chunk, e.g. 1,2,3 (default 1,2,3; 2 with --quick)")
+    p.add_argument("--trials", type=pos_int, help="episodes per task, method and training seed (default 30; 10 with --quick)")
+    p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
+    p.add_argument("--max-steps", type=pos_int, default=500)
+    _add_backend(p)
     p.add_argument("--out", help="folder for vlapro_table1.{json,md} and the PNGs (default ROOT/eval)")
     p.add_argument("--rebuild", action="store_true", help="retrain runs even if complete")
     p.add_argument("--fresh", action="store_true",
-                   help="ignore the checkpoints in OUT/checkpoint and re-run every unit (default: an interrupted "
-                        "run resumes, loading each finished (training seed, task, extractor, k) unit whose "
-                        "fingerprint of config, run and model files still matches)")
+                   help="ignore the checkpoints in OUT/checkpoint and re-run every job (default: an interrupted run "
+                        "resumes, loading each finished job whose fingerprint of the job and model files matches)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=_cmd_eval, argv=None if argv is None else list(argv))
@@ -285,7 +306,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # Meta-World's experts
     try:
         return args.fn(args)
-    except (KeyError, ValueError) as exc:
+    except (VLAProError, KeyError, ValueError) as exc:
         print(f"vlapro: error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
 

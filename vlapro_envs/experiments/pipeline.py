@@ -16,15 +16,12 @@ The run-time policy is the baseline (backbone with ``dtheta_base`` merged, saved
 on the backbone and an empty activation is the baseline. The task LoRAs themselves (on the
 backbone, the paper's ``dtheta_i``) are saved in peft's format under ``task_loras/<task>/``.
 
-How memories get something to add (DESIGN: a prototype's base fit every seen task and the
-source task's LoRA did not help on unseen ones). Two choices, both training recipes, not
-results: (a) the **base follows language loosely**: the instruction reaches the body through a
-32-feature projection and the base LoRA is trained with instruction dropout, at rank 8 across
-all seen tasks, so it leans toward the dominant procedure of a scene (put the object on the
-marker); (b) the **memory carries its procedure in its weights**: a task LoRA is fine-tuned
-with a higher instruction dropout, so it must reproduce its task even when the instruction
-says nothing, and does not just re-read the instruction. What that buys on seen and unseen
-tasks is measured by :func:`evaluate` (the report in the module's caller), never assumed.
+Training follows the paper (Algorithm 1, sec. 3.1, appendix C, scaled; docs/vlapro.md): the
+base LoRA on all seen tasks, each task LoRA fine-tuned from it on the task's own demonstrations
+with their instructions, no instruction dropout. The former recipe (instruction dropout 0.3 on
+the base, 0.5 on the memories, so a memory reproduces its task whatever the instruction says)
+is kept as an ablation: ``PipelineConfig(instruction_dropout=DROPOUT_ABLATION)``.
+:meth:`PipelineConfig.for_track` builds a track's seen set and curated memories.
 
 A caution when reading the biased unseen tasks' figures with a *state* policy: the relational
 variants keep the stock target range and put the visible marker at target minus the offset, so
@@ -55,13 +52,12 @@ __all__ = [
     "BuildResult",
     "build",
     "load_run",
-    "rollout_success",
-    "expert_success",
     "evaluate",
     "QUICK_SEEN",
     "QUICK_PRETRAIN",
     "EVAL_SEEN",
     "EVAL_UNSEEN",
+    "DROPOUT_ABLATION",
 ]
 
 QUICK_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
@@ -69,6 +65,8 @@ QUICK_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-
 QUICK_PRETRAIN = ("push-back", "plate-slide-back", "coffee-button")
 EVAL_SEEN = ("pick-place", "block-place", "pick-place-behind", "push-behind")
 EVAL_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
+DROPOUT_ABLATION = (0.3, 0.5)
+"""``PipelineConfig.instruction_dropout`` of the ablation row: this build's former (base LoRA, task LoRA) recipe."""
 
 
 class PipelineError(VLAProError, ValueError):
@@ -90,13 +88,15 @@ def _pretrain_config() -> Any:
 def _base_config() -> Any:
     from vlapro_envs.policies.train import LoRATrainConfig, TrainConfig
 
-    return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=6000, lr=3e-3, instruction_dropout=0.3))
+    # The paper fine-tunes with the instructions as given: no instruction dropout (ablation: PipelineConfig.instruction_dropout).
+    return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=6000, lr=3e-3, instruction_dropout=0.0))
 
 
 def _task_config() -> Any:
     from vlapro_envs.policies.train import LoRATrainConfig, TrainConfig
 
-    return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=1500, lr=1e-3, instruction_dropout=0.5))
+    # Algorithm 1 line 5: from dtheta_base (same rank), on the task's own demos with their instructions.
+    return LoRATrainConfig(r=8, alpha=8.0, train=TrainConfig(steps=1500, lr=1e-3, instruction_dropout=0.0))
 
 
 @dataclass(frozen=True)
@@ -113,6 +113,10 @@ class PipelineConfig:
         base_lora / task_lora: :class:`vlapro_envs.policies.train.LoRATrainConfig` of Algorithm 1's two LoRA stages.
         memory_tasks: seen tasks that get a memory (``None``: all of ``seen_tasks``; the paper
             keeps 8 of 18 on RLBench).
+        instruction_dropout: ablation only: ``(base LoRA, task LoRA)`` probabilities of replacing a
+            window's instruction with the null embedding, overriding ``base_lora``/``task_lora``'s
+            (``None``: theirs, 0.0 by default: the paper trains with the instructions as given).
+            :data:`DROPOUT_ABLATION` is this build's former recipe, ``(0.3, 0.5)``.
     """
 
     seen_tasks: tuple[str, ...] | None = None
@@ -125,6 +129,32 @@ class PipelineConfig:
     base_lora: Any = field(default_factory=_base_config)
     task_lora: Any = field(default_factory=_task_config)
     memory_tasks: tuple[str, ...] | None = None
+    instruction_dropout: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.instruction_dropout is None:
+            return
+        d = self.instruction_dropout
+        if (isinstance(d, (str, bytes)) or not hasattr(d, "__len__") or len(d) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1 for x in d)):
+            raise PipelineError(f"instruction_dropout must be None or two numbers in [0, 1] (base LoRA, task LoRA), got {d!r}")
+        object.__setattr__(self, "instruction_dropout", (float(d[0]), float(d[1])))
+        for name, p in (("base_lora", d[0]), ("task_lora", d[1])):
+            lora = getattr(self, name)
+            object.__setattr__(self, name, dataclasses.replace(lora, train=dataclasses.replace(lora.train, instruction_dropout=float(p))))
+
+    @classmethod
+    def for_track(cls, track: str, *, quick: bool = False, **overrides: Any) -> "PipelineConfig":
+        """A track's seen tasks and curated memories (:mod:`vlapro_envs.tracks`, e.g. ``"paper"``).
+
+        ``quick``: the quick preset's demo counts and step counts. ``overrides``: any other field.
+        """
+        from ..tracks import get_track
+
+        t = get_track(track)
+        base = cls.quick() if quick else cls()
+        fields = {"seen_tasks": t.seen, "memory_tasks": t.memories, **overrides}
+        return dataclasses.replace(base, **fields)
 
     @classmethod
     def quick(cls) -> "PipelineConfig":
@@ -176,7 +206,8 @@ class PipelineConfig:
         return {"seen_tasks": seen, "pretrain_tasks": pre, "memory_tasks": mem,
                 "episodes_seen": self.episodes_seen, "episodes_pretrain": self.episodes_pretrain,
                 "demo_seed": self.demo_seed, "policy": self.policy.to_dict(), "pretrain": self.pretrain.to_dict(),
-                "base_lora": self.base_lora.to_dict(), "task_lora": self.task_lora.to_dict()}
+                "base_lora": self.base_lora.to_dict(), "task_lora": self.task_lora.to_dict(),
+                "instruction_dropout": None if self.instruction_dropout is None else list(self.instruction_dropout)}
 
 
 @dataclass
@@ -354,6 +385,65 @@ def load_run(run: str | Path, *, instruction_embedder: Any = None, embedder: Any
     return PolicyRunner(policy, InstructionEncoder(instruction_embedder), **runner_kwargs), bank
 
 
+def evaluate(
+    run: str | Path,
+    *,
+    seen: Sequence[str] = EVAL_SEEN,
+    unseen: Sequence[str] = EVAL_UNSEEN,
+    seeds: Sequence[int] = tuple(range(1000, 1010)),
+    ceiling: bool = True,
+    embedder: str = "minilm",
+    backend: Any = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Base vs. base + memory on seen tasks (their own memory) and unseen tasks (their source's), on the engine.
+
+    Seeds default to 1000-1009, disjoint from the demonstrations' (0, 1, ...). Each row: task,
+    split, memory used, successes of the base (``base``), of the base with that memory fused with
+    weight 1 (``source_lora``; a seen task's source is itself) and, with ``ceiling``, of the
+    memory task's scripted expert on the same seeds (for an unseen task, the transfer ceiling).
+    Returns ``{"rows": [...], "seeds": [...], "means": {...}}``.
+    """
+    from .engine import Job, Method, run_jobs
+
+    seeds = tuple(_seeds(seeds))
+    run = str(Path(run).resolve())
+    opts = (("embedder", embedder),)
+    plan = [(t, "seen") for t in seen] + [(t, "unseen") for t in unseen]
+    jobs = []
+    for name, split in plan:
+        spec = _spec(name)
+        if split == "unseen" and spec.source_task is None:
+            raise PipelineError(f"unseen task {spec.name!r} has no declared source")
+        jobs += [Job(Method("base"), spec.name, seeds, 0, run, options=opts),
+                 Job(Method("source_lora"), spec.name, seeds, 0, run, options=opts)]
+        if ceiling:
+            jobs.append(Job(Method("expert" if split == "seen" else "source_expert"), spec.name, seeds))
+    records = run_jobs(jobs, backend, progress=progress, desc="pipeline eval")
+    by = {(r.method, r.task): [] for r in records}
+    for r in records:
+        by[(r.method, r.task)].append(bool(r.success))
+    rows = []
+    for name, split in plan:
+        spec = _spec(name)
+        base, withm = by[("base", spec.name)], by[("source_lora", spec.name)]
+        row = {"task": spec.name, "split": split, "memory": spec.name if split == "seen" else spec.source_task,
+               "biased": bool(spec.biased), "base": int(sum(base)), "memory_fused": int(sum(withm)), "n": len(seeds),
+               "base_flags": base, "memory_flags": withm}
+        if ceiling:
+            row["expert_of_memory"] = int(sum(by[("expert" if split == "seen" else "source_expert", spec.name)]))
+        rows.append(row)
+    means = {}
+    for split in ("seen", "unseen"):
+        rs = [r for r in rows if r["split"] == split]
+        if rs:
+            n = sum(r["n"] for r in rs)
+            means[split] = {k: sum(r[k] for r in rs) / n for k in ("base", "memory_fused")}
+            if ceiling:
+                means[split]["expert_of_memory"] = sum(r["expert_of_memory"] for r in rs) / n
+    return {"rows": rows, "seeds": list(seeds), "means": means}
+
+
 def _spec(task: Any) -> Any:
     from ..catalog import TaskSpec, get_task
 
@@ -371,138 +461,6 @@ def _seeds(seeds: Any) -> list[int]:
     if not out:
         raise PipelineError("seeds is empty; give at least one seed")
     return out
-
-
-def _episode(env: Any, seed: int, max_steps: int, act: Any) -> bool:
-    """One episode from ``reset(seed=seed)``: ``act(obs, instruction)`` until success (True) or the end."""
-    obs, info = env.reset(seed=seed)
-    instruction = info["instruction"]
-    for _ in range(max_steps):
-        obs, _, terminated, truncated, info = env.step(act(obs, instruction))
-        if info["success"]:
-            return True
-        if terminated or truncated:
-            return False
-    return False
-
-
-def rollout_success(
-    policy_runner: Any,
-    task: Any,
-    seeds: Sequence[int],
-    adapter: Any = None,
-    *,
-    max_steps: int = 500,
-    progress: bool = False,
-) -> list[bool]:
-    """Run the policy on ``task`` from ``reset(seed=s)`` for each seed; one success flag per seed.
-
-    An episode succeeds if ``info["success"]`` is ever true within ``max_steps`` (Meta-World's
-    convention); it stops at the first success. The instruction is the env's own paraphrase
-    (``info["instruction"]``). With ``adapter`` (a :class:`vlapro_envs.memory.LoRAAdapter`, a peft folder or
-    anything :func:`vlapro_envs.memory.attach` accepts), the runner's policy runs with
-    ``attach(policy, {task: adapter}).fused({task: 1.0})`` for every chunk, detached after.
-    Episodes run one after another in one env (the policy's forward is ~0.1 ms per chunk;
-    the env dominates and a vector env would not share the 2 cores any better).
-    """
-    import gymnasium as gym
-
-    from vlapro_envs.memory.fusion import attach
-
-    spec = _spec(task)
-    seeds = _seeds(seeds)
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-        raise PipelineError(f"max_steps must be an int >= 1, got {max_steps!r}")
-    env = gym.make(spec.env_id, max_episode_steps=max_steps)
-    handle = attach(policy_runner.policy, {spec.name: adapter}) if adapter is not None else None
-    out = []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(seeds, desc=f"rollouts {spec.name}", leave=False)
-    try:
-        if handle is not None:
-            handle.activate({spec.name: 1.0})
-        for s in seeds:
-            policy_runner.reset()
-            out.append(_episode(env, s, max_steps, policy_runner.act))
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-        if handle is not None:
-            handle.detach()
-        env.close()
-    return out
-
-
-def expert_success(task: Any, seeds: Sequence[int], expert_of: str | None = None, *, max_steps: int = 500) -> list[bool]:
-    """Success of a scripted expert (``expert_of``'s, default the task's own) on ``task``: the transfer ceiling."""
-    import gymnasium as gym
-
-    from ..experts import make_expert
-
-    spec = _spec(task)
-    expert = make_expert(expert_of or spec.name)
-    env = gym.make(spec.env_id, max_episode_steps=max_steps)
-    out = []
-    try:
-        for s in _seeds(seeds):
-            if callable(getattr(expert, "reset", None)):
-                expert.reset()
-            out.append(_episode(env, s, max_steps, lambda obs, instruction: expert(obs)))
-    finally:
-        env.close()
-    return out
-
-
-def evaluate(
-    policy_runner: Any,
-    bank: Any,
-    *,
-    seen: Sequence[str] = EVAL_SEEN,
-    unseen: Sequence[str] = EVAL_UNSEEN,
-    seeds: Sequence[int] = tuple(range(1000, 1010)),
-    ceiling: bool = True,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Base vs. base + memory on seen tasks (their own memory) and unseen tasks (their source's).
-
-    Seeds default to 1000-1009, disjoint from the demonstrations' (0, 1, ...). Each row: task,
-    split, memory used, successes of the base, of the base with the memory fused
-    (``{memory: 1.0}``), and with ``ceiling`` the memory task's scripted expert on the same
-    seeds (for an unseen task, the transfer ceiling). Returns ``{"rows": [...], "seeds": [...],
-    "means": {...}}``.
-    """
-    seeds = _seeds(seeds)
-    rows = []
-    jobs = [(t, "seen") for t in seen] + [(t, "unseen") for t in unseen]
-    for name, split in jobs:
-        spec = _spec(name)
-        mem = spec.name if split == "seen" else spec.source_task
-        if mem is None or mem not in bank:
-            raise PipelineError(f"{split} task {spec.name!r} needs memory {mem!r}, which the bank lacks; it holds {bank.tasks}")
-        t0 = time.perf_counter()
-        base = rollout_success(policy_runner, spec, seeds, progress=progress)
-        withm = rollout_success(policy_runner, spec, seeds, bank.adapter(mem), progress=progress)
-        row = {"task": spec.name, "split": split, "memory": mem, "biased": bool(spec.biased),
-               "base": int(sum(base)), "memory_fused": int(sum(withm)), "n": len(seeds),
-               "base_flags": base, "memory_flags": withm}
-        if ceiling:
-            row["expert_of_memory"] = int(sum(expert_success(spec, seeds, expert_of=mem)))
-        row["wall_s"] = time.perf_counter() - t0
-        rows.append(row)
-    means = {}
-    for split in ("seen", "unseen"):
-        rs = [r for r in rows if r["split"] == split]
-        if rs:
-            n = sum(r["n"] for r in rs)
-            means[split] = {k: sum(r[k] for r in rs) / n for k in ("base", "memory_fused")}
-            if ceiling:
-                means[split]["expert_of_memory"] = sum(r["expert_of_memory"] for r in rs) / n
-    return {"rows": rows, "seeds": seeds, "means": means}
 
 
 def format_table(result: Mapping[str, Any]) -> str:

@@ -1,0 +1,171 @@
+"""The one rollout engine: typed jobs, batched episodes, same records on any backend, re-runs, resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vlapro_envs.errors import ConfigError, VLAProError
+from vlapro_envs.experiments.engine import (
+    FAULT_ENV,
+    EngineError,
+    Job,
+    LocalBackend,
+    Method,
+    RayBackend,
+    make_backend,
+    run_job,
+    run_jobs,
+)
+from vlapro_envs.memory.embedders import ExactMatchEmbedder
+
+from pipeline_support import tiny_pipeline
+
+SEEDS = (3, 4, 5)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    from vlapro_envs.experiments.pipeline import build
+
+    root = tmp_path_factory.mktemp("engine")
+    from vlapro_envs.experiments.embedders import resolve_embedder
+
+    build(root, seeds=[0], config=tiny_pipeline(), embedder=ExactMatchEmbedder(), instruction_embedder=resolve_embedder("hash"),
+          progress=False)
+    return str(root / "seed_0")
+
+
+def _jobs(run: str) -> list[Job]:
+    opts = (("embedder", "hash"),)
+    return [
+        Job(Method("expert"), "reach", SEEDS, max_steps=60),
+        Job(Method("source_expert"), "push-wall", SEEDS, max_steps=40),
+        Job(Method("base"), "push-wall", SEEDS, 0, run, max_steps=24, options=opts),
+        Job(Method("vlapro", extractor="oracle", k=2), "push-wall", SEEDS, 0, run, max_steps=24, options=opts),
+        Job(Method("source_lora"), "reach-wall", SEEDS, 0, run, max_steps=24, options=opts),
+        Job(Method("reconditioned"), "reach-wall", SEEDS, 0, run, max_steps=24, options=opts),
+    ]
+
+
+def _dicts(records):
+    return [r.to_dict() for r in records]
+
+
+def test_methods_are_typed_values():
+    assert Method("vlapro", extractor="learned", k=3).name == "vlapro[learned,k=3]"
+    assert Method.from_dict(Method("vlapro", extractor="oracle", k=1).to_dict()) == Method("vlapro", extractor="oracle", k=1)
+    with pytest.raises(ConfigError, match="Method.kind must be one of"):
+        Method("vlapro_oracle_k2")
+    with pytest.raises(ConfigError, match="Method.k must be an int in"):
+        Method("vlapro", extractor="oracle", k=0)
+    with pytest.raises(ConfigError, match="applies to kind 'vlapro' only"):
+        Method("base", k=2)
+    with pytest.raises(EngineError):
+        Job(Method("base"), "reach", seeds=())
+    with pytest.raises(VLAProError, match="Job.seeds"):
+        Job(Method("base"), "reach", seeds=(1, -2))
+    job = Job(Method("expert"), "reach", (0, 1))
+    assert Job.from_dict(json.loads(json.dumps(job.to_dict()))) == job
+    with pytest.raises(EngineError, match="same job twice"):
+        run_jobs([job, job], LocalBackend(1), progress=False)
+    with pytest.raises(ConfigError, match="backend must be one of"):
+        make_backend("slurm")
+
+
+def test_episodes_step_together_and_end_at_first_success():
+    recs = run_job(Job(Method("expert"), "reach", (0, 1, 2), max_steps=200))
+    assert [r.seed for r in recs] == [0, 1, 2]
+    for r in recs:
+        assert r.success and r.first_success == r.steps < 200  # stopped at the first success
+    # the same seed alone gives the same episode
+    alone = run_job(Job(Method("expert"), "reach", (1,), max_steps=200))
+    assert alone[0].to_dict() == recs[1].to_dict()
+
+
+def test_policy_rows_run_batched_with_retrieval_logs(run_dir):
+    jobs = _jobs(run_dir)
+    recs = run_jobs(jobs, LocalBackend(1), progress=False)
+    assert len(recs) == len(jobs) * len(SEEDS)
+    vl = [r for r in recs if r.method == "vlapro[oracle,k=2]"]
+    # 24 steps at H=8: boundaries at 0, 8, 16 -> 3 logged queries per episode, source 'push' ranked
+    for r in vl:
+        qs = r.extra["queries"]
+        assert len(qs) == 3 and all(len(q[1]) == 2 for q in qs)
+        assert all(q[3] is not None and q[3] >= 1 for q in qs)
+    assert any(q[3] == 1 for r in vl for q in r.extra["queries"])  # the oracle finds push for push-wall
+
+
+def test_batched_forward_matches_one_episode_at_a_time(run_dir):
+    """Each episode's fused adapter in a batch (activate_batch) equals running that episode alone."""
+    opts = (("embedder", "hash"),)
+    m = Method("vlapro", extractor="oracle", k=2)
+    together = run_job(Job(m, "push-wall", SEEDS, 0, run_dir, max_steps=24, options=opts))
+    alone = [run_job(Job(m, "push-wall", (s,), 0, run_dir, max_steps=24, options=opts))[0] for s in SEEDS]
+    for a, b in zip(together, alone):
+        assert a.extra == b.extra and a.success == b.success and a.steps == b.steps
+        assert abs(a.reward - b.reward) < 1e-3 * max(1.0, abs(b.reward))
+
+
+def test_same_records_whatever_the_workers(run_dir):
+    jobs = _jobs(run_dir)
+    one = run_jobs(jobs, LocalBackend(1), progress=False)
+    two = run_jobs(jobs, LocalBackend(2), progress=False)
+    assert _dicts(one) == _dicts(two)
+
+
+def test_a_killed_worker_has_its_job_rerun(run_dir, tmp_path, monkeypatch):
+    jobs = _jobs(run_dir)[:3]
+    marker = tmp_path / "killed"
+    monkeypatch.setenv(FAULT_ENV, f"{marker}:{jobs[2].key}:5")
+    got = run_jobs(jobs, LocalBackend(2), progress=False)
+    assert marker.read_text() == jobs[2].key  # the worker did die mid-job
+    monkeypatch.delenv(FAULT_ENV)
+    assert _dicts(got) == _dicts(run_jobs(jobs, LocalBackend(1), progress=False))
+
+
+def test_checkpoints_resume_and_notice_changes(run_dir, tmp_path):
+    jobs = _jobs(run_dir)[:3]
+    st: dict = {}
+    first = run_jobs(jobs, LocalBackend(1), checkpoint_dir=tmp_path, progress=False, stats=st)
+    assert st["run"] == 3 and len(list(tmp_path.glob("*.json"))) == 3
+    again = run_jobs(jobs, LocalBackend(1), checkpoint_dir=tmp_path, progress=False, stats=st)
+    assert st["resumed"] == 3 and st["run"] == 0 and _dicts(again) == _dicts(first)
+    # a corrupt checkpoint re-runs that job only; fresh re-runs all
+    victim = tmp_path / f"{jobs[0].key}.json"
+    victim.write_text("{not json")
+    with pytest.warns(RuntimeWarning, match="unreadable"):
+        run_jobs(jobs, LocalBackend(1), checkpoint_dir=tmp_path, progress=False, stats=st)
+    assert st["run"] == 1
+    run_jobs(jobs, LocalBackend(1), checkpoint_dir=tmp_path, fresh=True, progress=False, stats=st)
+    assert st["run"] == 3
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(tmp_path_factory):
+    """A real local Ray instance (2 CPUs), started by the backend and shut down after the module."""
+    ray = pytest.importorskip("ray")
+    assert not ray.is_initialized()
+    yield ray, tmp_path_factory.mktemp("ray") / "killed"
+    ray.shutdown()
+
+
+def test_ray_gives_the_local_records_bit_for_bit_and_reruns_a_killed_task(run_dir, ray_cluster, tmp_path):
+    import os
+
+    ray, marker = ray_cluster
+    jobs = _jobs(run_dir)
+    os.environ[FAULT_ENV] = f"{marker}:{jobs[3].key}:9"  # before ray.init: the raylet inherits it
+    backend = RayBackend(num_cpus=2)
+    st: dict = {}
+    on_ray = run_jobs(jobs, backend, checkpoint_dir=tmp_path / "ckpt", progress=False, stats=st)
+    assert marker.read_text() == jobs[3].key  # a Ray worker was killed mid-job, and the task re-ran
+    os.environ.pop(FAULT_ENV)
+    local = run_jobs(jobs, LocalBackend(1), progress=False)
+    assert _dicts(on_ray) == _dicts(local)
+    # checkpoints written on Ray resume on the local backend
+    resumed = run_jobs(jobs, LocalBackend(1), checkpoint_dir=tmp_path / "ckpt", progress=False, stats=st)
+    assert st["resumed"] == len(jobs) and _dicts(resumed) == _dicts(local)
+    assert np.isfinite([r.reward for r in on_ray]).all()

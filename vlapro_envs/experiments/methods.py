@@ -1,0 +1,272 @@
+"""The rows of VLA-Pro's table 1 and the scripted experts, as batched controllers for the engine.
+
+A job's episodes share one :class:`PolicyController`: at every chunk boundary (step 0, ``H``,
+``2H``... of all episodes at once, since they start together) it plans the next chunk of every
+running episode in **one** forward of the base policy, with each episode's own fused adapter
+(:meth:`vlapro_envs.memory.FusedLoRAHandle.activate_batch`, VLA-Pro eq. 6 per sample), then
+executes the chunks open loop. What each row fuses or reads:
+
+* ``base``: the baseline (backbone + base LoRA merged) on the task's own instruction;
+* ``vlapro[<extractor>,k=<k>]``: VLA-Pro, Algorithm 1 lines 8-15. Each episode's env carries a
+  :class:`vlapro_envs.wrappers.ProceduralMemoryWrapper` (``module=None``, ``chunk_len=H``) that
+  extracts the procedural state (eq. 3) and retrieves the top-``k`` memories with their eq. 6
+  weights once per chunk (``info["memory"]``); the chunk is planned under that fused adapter;
+* ``source_lora``: the declared source task's memory (a seen task's own) with weight 1 for
+  every chunk (adapter transfer when retrieval always finds the source);
+* ``reconditioned``: no adapter; each chunk is planned on the first catalog instruction of the
+  top-1 task of oracle retrieval (retrieval as re-conditioning: what retrieval alone adds);
+* ``expert`` / ``source_expert``: the task's own / its declared source's scripted expert
+  (``source_expert`` on an unseen task is the transfer ceiling).
+
+Retrieval logs (``vlapro`` rows): at each boundary the query state, the retrieved tasks and
+weights, and the rank of the declared source in the bank's full eq. 4 ranking of that query
+(memoised per distinct query, for VLA-Pro fig. 7a's MRR).
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from .engine import Job
+
+__all__ = ["build_policy_method", "build_expert_method", "load_run_context", "RunContext"]
+
+
+class RunContext:
+    """One training seed's models, loaded once per worker process and shared by its jobs."""
+
+    def __init__(self, run: str, embedder: str) -> None:
+        from vlapro_envs.memory.bank import ProceduralMemoryBank
+        from vlapro_envs.memory.fusion import attach
+        from vlapro_envs.policies.base import InstructionEncoder, load_policy
+        from vlapro_envs.policies.extractors import OracleExtractor
+
+        from .embedders import resolve_embedder
+
+        run_path = Path(run)
+        self.run = run
+        self.policy = load_policy(run_path / "policy").eval()
+        self.bank = ProceduralMemoryBank.load(run_path / "bank", module=self.policy)
+        self.handle = attach(self.policy, self.bank)
+        self.embedder = resolve_embedder(embedder)
+        self.encoder = InstructionEncoder(self.embedder)
+        self.horizon = self.policy.config.horizon
+        self.extractors: dict[str, Any] = {"oracle": OracleExtractor()}
+        self._learned_path = run_path / "learned_extractor"
+        self._rankings: dict[tuple[str, ...], list[str]] = {}
+
+    def extractor(self, name: str) -> Any:
+        if name not in self.extractors:
+            from vlapro_envs.policies.extractors import LearnedExtractor
+
+            if not self._learned_path.is_dir():
+                from .engine import EngineError
+
+                raise EngineError(f"no learned extractor in {self._learned_path}; fit it before evaluating "
+                                  "(vlapro_envs.experiments.evaluation.prepare_learned_extractors)")
+            self.extractors[name] = LearnedExtractor.load(self._learned_path, self.embedder)
+        return self.extractors[name]
+
+    def ranking(self, key: tuple[str, ...]) -> list[str]:
+        """The bank's tasks ranked by eq. 4 for a query state key (action, shape, orientation, target)."""
+        r = self._rankings.get(key)
+        if r is None:
+            from vlapro_envs.memory.schema import ProceduralState
+
+            res = self.bank.retrieve(ProceduralState("", *key), k=len(self.bank))
+            r = self._rankings[key] = [m.task for m in res]
+        return r
+
+
+def load_run_context(job: Job, cache: dict) -> RunContext:
+    if job.run is None:
+        from .engine import EngineError
+
+        raise EngineError(f"method {job.method.name} reads trained models: the job needs run=<model folder>")
+    embedder = str(job.option("embedder", "minilm"))
+    key = ("run", job.run, embedder)
+    if key not in cache:
+        cache[key] = RunContext(job.run, embedder)
+    return cache[key]
+
+
+def _make_env_fn(job: Job, wrap: Callable[[Any], Any] | None = None) -> Callable[[int], Any]:
+    from vlapro_envs.catalog import get_task
+
+    env_id = get_task(job.task).env_id
+
+    def make(i: int) -> Any:
+        import gymnasium as gym
+
+        env = gym.make(env_id, max_episode_steps=job.max_steps, terminate_on_success=True, **dict(job.env_kwargs))
+        return env if wrap is None else wrap(env)
+
+    return make
+
+
+class PolicyController:
+    """Plans every running episode's chunk in one batched forward, each under its own fused adapter."""
+
+    def __init__(self, ctx: RunContext, job: Job) -> None:
+        from vlapro_envs.catalog import get_task
+
+        self.ctx = ctx
+        self.kind = job.method.kind
+        self.source = _memory_of(get_task(job.task))
+        self.H = ctx.horizon
+        self.action_dim = ctx.policy.config.action_dim
+        self.log = self.kind == "vlapro"
+
+    def reset(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
+        n = len(infos)
+        self.instructions = [str(info["instruction"]) for info in infos]
+        self.chunks = np.zeros((n, self.H, self.action_dim))
+        self.t = 0
+        self.queries: list[list[Any]] = [[] for _ in range(n)]
+
+    def _weights_and_instruction(self, i: int, info: Mapping[str, Any]) -> tuple[dict[str, float], str]:
+        if self.kind == "base":
+            return {}, self.instructions[i]
+        if self.kind == "source_lora":
+            return {self.source: 1.0}, self.instructions[i]
+        mem = info["memory"]
+        if not mem["retrieved_this_step"]:
+            raise RuntimeError(f"the memory wrapper did not retrieve at step {self.t}, a chunk boundary (chunk_len != H?)")
+        if self.kind == "reconditioned":
+            if not mem["tasks"]:
+                return {}, self.instructions[i]
+            from vlapro_envs.catalog import get_task
+
+            return {}, get_task(mem["tasks"][0]).instructions[0]
+        weights = {t: float(w) for t, w in zip(mem["tasks"], mem["weights"])}
+        if self.log:
+            q = mem["query_state"]
+            key = (q["action"], q["entity_shape"], q["ee_orientation"], q["target_point"])
+            ranking = self.ctx.ranking(key)
+            rank = ranking.index(self.source) + 1 if self.source in ranking else None
+            self.queries[i].append([list(key), list(mem["tasks"]), [round(w, 6) for w in mem["weights"]], rank,
+                                    bool(mem.get("gated", False))])
+        return weights, self.instructions[i]
+
+    def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
+        if self.t % self.H == 0:
+            import torch
+
+            idx = np.flatnonzero(active)
+            plans = [self._weights_and_instruction(i, infos[i]) for i in idx]
+            emb = self.ctx.encoder([p[1] for p in plans])
+            weights = [p[0] for p in plans]
+            x = torch.as_tensor(np.asarray(obs, dtype=np.float32)[idx])
+            with torch.no_grad():
+                if any(weights):
+                    self.ctx.handle.activate_batch(weights)
+                try:
+                    out = self.ctx.policy(x, emb)
+                finally:
+                    self.ctx.handle.deactivate()
+            self.chunks[idx] = out.numpy().astype(np.float64)
+        a = self.chunks[:, self.t % self.H]
+        self.t += 1
+        return np.clip(a, -1.0, 1.0)
+
+    def extra(self, i: int) -> dict[str, Any]:
+        return {"queries": self.queries[i]} if self.log else {}
+
+
+def _memory_of(spec: Any) -> str:
+    """The memory ``source_lora`` fuses: an unseen task's declared source, a seen task's own."""
+    return spec.source_task or spec.name
+
+
+def build_policy_method(job: Job, cache: dict) -> tuple[PolicyController, Callable[[int], Any]]:
+    """``base``, ``vlapro``, ``source_lora`` and ``reconditioned`` on one run's models."""
+    from vlapro_envs.catalog import get_task
+
+    ctx = load_run_context(job, cache)
+    spec = get_task(job.task)
+    m = job.method
+    if m.kind == "source_lora" and _memory_of(spec) not in ctx.bank:
+        from .engine import EngineError
+
+        raise EngineError(f"{job.task!r}: its memory {_memory_of(spec)!r} is not in the bank of {job.run}; "
+                          f"it holds {short(ctx.bank.tasks)}")
+    wrap = None
+    if m.kind in ("vlapro", "reconditioned"):
+        from vlapro_envs.wrappers.memory import ProceduralMemoryWrapper
+
+        ext_name = m.extractor if m.kind == "vlapro" else "oracle"
+        k = min(m.k if m.kind == "vlapro" else 1, len(ctx.bank))
+        base_ext = ctx.extractor(ext_name)
+        gate = None
+        if m.gate is not None:
+            gate = _load_gate(ctx, m.gate)
+
+        def wrap(env: Any) -> Any:
+            kw = {} if gate is None else {"gate": gate}
+            return ProceduralMemoryWrapper(env, ctx.bank, copy.copy(base_ext), None, k=k, chunk_len=ctx.horizon, **kw)
+
+    return PolicyController(ctx, job), _make_env_fn(job, wrap)
+
+
+def _load_gate(ctx: RunContext, name: str) -> Any:
+    """The frozen gate ``name`` saved beside the run's models (``<run>/gates/<name>.json``)."""
+    from vlapro_envs.policies import gate as gate_module  # the gate lives with the policies
+
+    return gate_module.load_gate(Path(ctx.run) / "gates" / f"{name}.json")
+
+
+class ExpertController:
+    """One scripted expert per episode (experts keep per-episode state)."""
+
+    def __init__(self, task: str, policy: str) -> None:
+        self.task, self.policy = task, policy
+
+    def _make(self) -> Any:
+        from vlapro_envs.catalog import get_task
+        from vlapro_envs.experts import MetaWorldExpert, make_expert
+
+        if self.policy == "metaworld":
+            spec = get_task(self.task)
+            return MetaWorldExpert(spec.name, spec.metaworld_env)
+        return make_expert(self.task)
+
+    def reset(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
+        self.experts = [self._make() for _ in infos]
+
+    def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(self.experts), 4))
+        for i in np.flatnonzero(active):
+            out[i] = self.experts[i](obs[i])
+        return out
+
+    def extra(self, i: int) -> dict[str, Any]:
+        return {}
+
+
+def build_expert_method(job: Job, cache: dict) -> tuple[ExpertController, Callable[[int], Any]]:
+    """``expert``: the task's own scripted expert; ``source_expert``: its declared source's.
+
+    ``params`` ``policy="metaworld"`` runs Meta-World's stock scripted policy instead of ours.
+    """
+    from vlapro_envs.catalog import get_task
+
+    from .engine import EngineError
+
+    spec = get_task(job.task)
+    who = spec.name if job.method.kind == "expert" else spec.source_task
+    if who is None:
+        raise EngineError(f"source_expert needs a task with a declared source; {job.task!r} has none")
+    policy = job.method.param("policy", "suite")
+    if policy not in ("suite", "metaworld"):
+        raise EngineError(f"expert policy must be 'suite' or 'metaworld', got {short(policy)}")
+    return ExpertController(who, policy), _make_env_fn(job)
+
+
+def short(v: Any) -> str:
+    from vlapro_envs.errors import short_repr
+
+    return short_repr(v)
