@@ -21,7 +21,8 @@ Loss: mean squared error (or L1) over the action chunk, counting only the steps 
 
 Instructions: every window's instruction is drawn, per sample, from its task's paraphrase list
 (``instructions``; the env draws one paraphrase per episode, so the policy must accept them all),
-then replaced by the null (all-zero) embedding with probability ``instruction_dropout``.
+then replaced by the null (all-zero) embedding with probability ``instruction_dropout`` (0 by
+default: VLA-Pro fine-tunes on the demonstrations with their instructions; dropout is an ablation).
 
 Every run is seeded (parameters, LoRA init, batches, dropout, paraphrase draws): the same seed
 gives bit-identical weights on the same machine and thread count. Checkpoints are safetensors
@@ -86,7 +87,8 @@ class TrainConfig:
         betas: AdamW's betas (paper: 0.9, 0.95).
         grad_clip: max global gradient norm (paper: 1.0).
         loss: ``"mse"`` or ``"l1"`` over the masked action chunk.
-        instruction_dropout: probability of replacing a window's instruction with the null embedding.
+        instruction_dropout: probability of replacing a window's instruction with the null embedding
+            (paper: none; an ablation option).
         seed: seeds parameters, batches, dropout and paraphrase draws.
         log_every: steps per logged mean loss.
         progress: show a tqdm bar.
@@ -102,7 +104,7 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.95)
     grad_clip: float = 1.0
     loss: str = "mse"
-    instruction_dropout: float = 0.1
+    instruction_dropout: float = 0.0
     seed: int = 0
     log_every: int = 50
     progress: bool = True
@@ -144,10 +146,13 @@ class TrainConfig:
 class LoRATrainConfig:
     """A LoRA stage: peft LoRA shape (``r``, ``alpha``, ``dropout``, ``target_modules``) and its :class:`TrainConfig`.
 
-    Paper (π0.5, appendix C): rank 32, alpha 32 on attention and MLP projections. Ours: every
-    ``nn.Linear`` (``target_modules=None``), rank 8 and alpha 8 for the base (scaling 1, as the
-    paper's alpha = r); our widest layer has 256 features, so 8 keeps the paper's ratio of rank
-    to width in the same small range (32 / 2048 for Gemma-2B's MLP).
+    Paper (π0.5, appendix C): rank 32, alpha 32 on the attention and MLP projections of the
+    Gemma backbone and the action expert; each task adapter is fine-tuned from the base
+    adapter, so it has the base's rank. Ours: every ``nn.Linear`` (``target_modules=None``:
+    the state, language, body and head projections; our policy has no attention), rank 8 and
+    alpha 8 for the base and every task LoRA (scaling 1, as the paper's alpha = r); our widest
+    layer has 256 features, so 8 keeps the paper's ratio of rank to width in the same small
+    range (32 / 2048 for Gemma-2B's MLP).
     """
 
     r: int = 8
