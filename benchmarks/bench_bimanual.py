@@ -8,13 +8,14 @@ Measures, in one run on one machine:
 * the cost of one env step, replayed from the same random actions in interleaved blocks (best
   block of several repeats): the bimanual Gymnasium view and PettingZoo parallel env against a
   stock single-arm Meta-World ``pick-place-v3`` step and the suite's ``VLAPro/pick-place-v0``;
-* frames/s of ``render()`` at 224x224 (the bimanual scene and, for reference, one arm).
+* frames/s of ``render()`` at 224x224 (the bimanual scene and, for reference, one arm);
+* SuperSuit -> SB3 PPO with one policy shared by both arms: the episode return over training.
 
-Writes ``benchmarks/results/bimanual.json``, the tables into ``docs/bimanual.md`` (between its
+Writes ``docs/results/bimanual.json``, the tables into ``docs/bimanual.md`` (between its
 ``bench`` markers) and ``docs/bimanual.png``; every file is written to a temporary name, then
 renamed.
 
-Usage: ``python benchmarks/bench_bimanual.py [--seeds 50] [--steps 400] [--repeats 5] [--frames 300]``
+Usage: ``python benchmarks/bench_bimanual.py [--seeds 50] [--steps 400] [--repeats 5] [--frames 300] [--ppo-steps 20000]``
 """
 
 from __future__ import annotations
@@ -148,7 +149,54 @@ def bench_pixels(task: str, frames: int) -> dict:
             "mujoco_gl": os.environ.get("MUJOCO_GL", "(default)")}
 
 
-def _tables(experts: list[dict], steps: dict, pix: dict, command: str) -> str:
+def bench_ppo(task: str, timesteps: int, seed: int = 0) -> dict:
+    """SuperSuit -> SB3 PPO, one policy shared by both arms: episode returns during training."""
+    import supersuit as ss
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    torch.set_num_threads(1)
+    max_cycles = 100
+    vec = ss.pettingzoo_env_to_vec_env_v1(parallel_env(task, max_cycles=max_cycles))
+    vec = VecMonitor(ss.concat_vec_envs_v1(vec, 2, num_cpus=0, base_class="stable_baselines3"))
+    set_random_seed(seed)  # SB3's seed= would call VecEnv.seed, which SuperSuit's vector env lacks
+    vec.reset()
+
+    class Returns(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.curve: list[tuple[int, float]] = []
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            buf = self.model.ep_info_buffer
+            if buf:
+                self.curve.append((self.num_timesteps, float(np.mean([e["r"] for e in buf]))))
+
+    cb = Returns()
+    model = PPO("MlpPolicy", vec, n_steps=256, batch_size=256, n_epochs=5, device="cpu", verbose=0)
+    t0 = time.perf_counter()
+    with tqdm(total=timesteps, desc="PPO (shared policy)", unit="step") as bar:
+        class Bar(BaseCallback):
+            def _on_step(self) -> bool:
+                bar.update(self.training_env.num_envs)
+                return True
+
+        model.learn(timesteps, callback=[cb, Bar()])
+    wall = time.perf_counter() - t0
+    vec.close()
+    curve = cb.curve
+    return {"task": task, "timesteps": model.num_timesteps, "agents_x_copies": 4, "max_cycles": max_cycles,
+            "curve": curve, "first_return": curve[0][1] if curve else None,
+            "last_return": curve[-1][1] if curve else None, "wall_s": wall}
+
+
+def _tables(experts: list[dict], steps: dict, pix: dict, command: str, ppo: dict | None = None) -> str:
     md = [f"Command: `{command}`", "", "### Scripted experts", "",
           "| task | split | success | mean steps to success | failed seeds | stage-trace violations |",
           "|---|---|---|---|---|---|"]
@@ -173,16 +221,22 @@ def _tables(experts: list[dict], steps: dict, pix: dict, command: str) -> str:
            "| scene | frames/s |", "|---|---|",
            f"| two arms (bimanual) | {pix['bimanual_fps']:.0f} |", f"| one arm (`VLAPro/pick-place-v0`) | {pix['one_arm_fps']:.0f} |",
            "", f"Goal: at least {FPS_GOAL:.0f} frames/s at 224 px for the two-arm scene."]
+    if ppo is not None and ppo["curve"]:
+        md += ["", f"### SuperSuit -> SB3 PPO, one policy for both arms (`{ppo['task']}`)", "",
+               f"{ppo['timesteps']} agent-steps (2 env copies x 2 arms, episodes of {ppo['max_cycles']} steps) in "
+               f"{ppo['wall_s']:.0f} s: mean episode return {ppo['first_return']:.2f} after the first rollout, "
+               f"{ppo['last_return']:.2f} after the last (the shared reward; 10 per success step). "
+               "This shows the pipeline trains; it is not tuned to solve the task."]
     return "\n".join(md)
 
 
-def _figure(experts: list[dict], steps: dict, path: Path) -> None:
+def _figure(experts: list[dict], steps: dict, path: Path, ppo: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(15, 3.8))
     names = [r["task"].removeprefix("bimanual-") for r in experts]
     a.bar(names, [100 * r["rate"] for r in experts], color=["tab:blue" if r["split"] == "seen" else "tab:orange" for r in experts])
     a.axhline(100 * SUCCESS_GOAL, color="k", ls="--", lw=1)
@@ -196,6 +250,14 @@ def _figure(experts: list[dict], steps: dict, path: Path) -> None:
     b.set_ylabel("us per step")
     b.legend()
     b.set_title("step cost")
+    if ppo is not None and ppo["curve"]:
+        xs, ys = zip(*ppo["curve"])
+        c.plot(xs, ys, marker=".")
+        c.set_xlabel("agent-steps")
+        c.set_ylabel("mean episode return")
+        c.set_title(f"PPO, shared policy ({ppo['task'].removeprefix('bimanual-')})")
+    else:
+        c.axis("off")
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=110)
@@ -221,18 +283,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--block", type=int, default=50, help="steps per timed block")
     p.add_argument("--frames", type=int, default=300)
     p.add_argument("--task", default="bimanual-handover", help="task of the step-cost and pixel runs")
+    p.add_argument("--ppo-steps", type=int, default=20000, help="PPO agent-steps (0: skip)")
+    p.add_argument("--ppo-task", default="bimanual-lift")
     args = p.parse_args(argv)
     command = " ".join(["python", "benchmarks/bench_bimanual.py", *(sys.argv[1:] if argv is None else argv)])
     experts = bench_experts(list(range(args.seeds)))
     steps = bench_steps(args.task, args.steps, args.repeats, args.block)
     pix = bench_pixels(args.task, args.frames)
-    tables = _tables(experts, steps, pix, command)
+    ppo = bench_ppo(args.ppo_task, args.ppo_steps) if args.ppo_steps > 0 else None
+    tables = _tables(experts, steps, pix, command, ppo)
     print(tables)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    write_json(RESULTS / "bimanual.json", {"command": command, "experts": experts, "steps": steps, "pixels": pix})
+    write_json(RESULTS / "bimanual.json", {"command": command, "experts": experts, "steps": steps, "pixels": pix, "ppo": ppo})
     DOCS.mkdir(parents=True, exist_ok=True)
     _write_doc(tables)
-    _figure(experts, steps, DOCS / "bimanual.png")
+    _figure(experts, steps, DOCS / "bimanual.png", ppo)
     return 0
 
 

@@ -252,3 +252,66 @@ def test_docstring_examples_run(module):
 
     result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def _teleport(core, name, xyz):
+    adr = core.sim._obj_qpos[name]
+    core.sim.data.qpos[adr:adr + 7] = [*xyz, 1.0, 0.0, 0.0, 0.0]
+    core.sim.data.qvel[:] = 0.0
+
+
+def test_success_is_the_data_conjunction():
+    core = BimanualCore("bimanual-dual-place")
+    core.reset(np.random.default_rng(0))
+    ga, gb = core.sim.points["goal_a"].copy(), core.sim.points["goal_b"].copy()
+    _teleport(core, "block_a", ga)
+    core.step(np.zeros((2, 4)))
+    assert not core.success  # one block on its goal is half the conjunction
+    _teleport(core, "block_b", gb)
+    core.step(np.zeros((2, 4)))
+    assert core.success and core.reward() == 10.0
+    assert core.arm_info("left")["stage"] == core.arm_info("right")["stage"] == 1  # success: last stage of D_i
+
+    stack = BimanualCore("bimanual-stack")
+    stack.reset(np.random.default_rng(0))
+    goal = stack.sim.points["goal_a"].copy()
+    _teleport(stack, "block_a", goal)
+    _teleport(stack, "block_b", goal + [0.0, 0.0, 0.04])  # on top, both hands far: the "not touching" terms hold
+    stack.step(np.zeros((2, 4)))
+    assert stack.success
+    _teleport(stack, "block_b", goal + [0.06, 0.0, 0.0])  # beside the red block, not on it
+    stack.step(np.zeros((2, 4)))
+    assert not stack.success
+
+
+def test_pixel_observations():
+    env = gym.make("VLAPro/bimanual-lift-v0", obs_mode="state+pixels", width=64, height=48)
+    obs, _ = env.reset(seed=0)
+    assert obs["state"].shape == (86,) and obs["pixels"].shape == (48, 64, 3) and obs["pixels"].std() > 5
+    assert env.observation_space.contains(obs)
+    env.close()
+
+
+def test_light_visual_meshes_leave_the_physics_bit_identical():
+    import mujoco
+
+    from vlapro_envs.bimanual.scene import BimanualSim
+
+    task = get_bimanual_task("bimanual-handover")
+    light, full = BimanualSim(task), BimanualSim(task, light_meshes=False)
+
+    def drawn(m):
+        return sum(int(m.mesh_facenum[m.geom_dataid[g]]) for g in range(m.ngeom)
+                   if m.geom_group[g] < 3 and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH)
+
+    assert drawn(light.model) < 0.5 * drawn(full.model)
+    assert np.array_equal(light.model.body_mass, full.model.body_mass)
+    assert np.array_equal(light.model.body_inertia, full.model.body_inertia)
+    for sim in (light, full):
+        sim.reset(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    for _ in range(60):
+        act = rng.uniform(-1, 1, (2, 4))
+        light.step(act)
+        full.step(act)
+    assert np.array_equal(light.data.qpos, full.data.qpos)

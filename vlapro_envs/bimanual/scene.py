@@ -27,7 +27,8 @@ import numpy as np
 from ..predicates import SimView
 from .catalog import AGENTS, BimanualTaskSpec, arm_layout, object_types
 
-__all__ = ["BimanualSim", "ArmView", "ACTION_SCALE", "FRAME_SKIP", "metaworld_assets"]
+__all__ = ["BimanualSim", "ArmView", "ACTION_SCALE", "FRAME_SKIP", "MESH_CELL", "metaworld_assets", "build_spec",
+           "cluster_vertices"]
 
 ACTION_SCALE = 1.0 / 100  # Meta-World's SawyerXYZEnv.action_scale
 FRAME_SKIP = 5  # Meta-World's frame_skip
@@ -35,6 +36,10 @@ _MOCAP_QUAT = np.array([1.0, 0.0, 1.0, 0.0])  # Meta-World's mocap orientation (
 _WELD_DATA = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])  # reset_mocap_welds
 _SETTLE_STEPS = 50  # Meta-World's _reset_hand
 _WORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4")
+MESH_CELL = 0.006
+"""Metres: cell of the arms' simplified visual meshes. A 224-px frame from the corner cameras
+spans about 8 mm per pixel at the table, so the simplification is below one pixel there (the
+arms' meshes drop from 133,000 to about 40,000 drawn triangles: the frame rate roughly doubles)."""
 
 
 def metaworld_assets() -> str:
@@ -67,13 +72,76 @@ def _world_xml(assets: str) -> str:
 </mujoco>"""
 
 
-def build_spec(task: BimanualTaskSpec) -> mujoco.MjSpec:
-    """The task's scene as an ``MjSpec`` (both arms attached, objects and goal markers added)."""
+def _read_stl(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices ``(n, 3)`` and faces ``(m, 3)`` of a binary STL file (Meta-World's mesh format)."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    n = int.from_bytes(raw[80:84], "little")
+    if len(raw) != 84 + 50 * n:
+        raise ValueError(f"{path} is not a binary STL file")
+    record = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    tri = np.frombuffer(raw, dtype=record, count=n, offset=84)["v"].reshape(-1, 3).astype(np.float64)
+    vert, inv = np.unique(tri, axis=0, return_inverse=True)
+    return vert, inv.reshape(n, 3)
+
+
+def cluster_vertices(vert: np.ndarray, face: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex-clustering simplification (Rossignac and Borrel, 1993): vertices in one cubic cell of
+    side ``cell`` merge into their mean; faces that collapse, or repeat, are dropped."""
+    key = np.floor(vert / cell).astype(np.int64)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    count = np.bincount(inv)
+    merged = np.zeros((len(count), 3))
+    np.add.at(merged, inv, vert)
+    merged /= count[:, None]
+    f = inv[face]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    return merged, f[np.sort(first)]
+
+
+def _light_visual_meshes(arm: mujoco.MjSpec, assets: str) -> None:
+    """Draw the arm with simplified copies of its meshes (:data:`MESH_CELL`); collide as before.
+
+    A visual-only geom (``contype = conaffinity = 0``) takes the simplified mesh; a colliding
+    mesh geom keeps its mesh and collision, is hidden (group 3), and gets a visual-only twin
+    with the simplified mesh. The compiler reads inertia from geom groups 4-5 only, so no body's
+    mass or inertia changes: the physics is the same, bit for bit (tested).
+    """
+    light: dict[str, str] = {}
+    for mesh in list(arm.meshes):
+        if not mesh.file.lower().endswith(".stl"):
+            continue
+        vert, face = cluster_vertices(*_read_stl(os.path.join(assets, "sawyer_xyz", mesh.file)), MESH_CELL)
+        name = f"{mesh.name}_light"
+        arm.add_mesh(name=name, uservert=vert.ravel().tolist(), userface=face.ravel().tolist(), scale=mesh.scale)
+        light[mesh.name] = name
+    for geom in list(arm.geoms):
+        if geom.type != mujoco.mjtGeom.mjGEOM_MESH or geom.meshname not in light or geom.group >= 3:
+            continue
+        if geom.contype == 0 and geom.conaffinity == 0:
+            geom.meshname = light[geom.meshname]
+            continue
+        twin = geom.parent.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=light[geom.meshname], pos=geom.pos,
+                                    quat=geom.quat, rgba=geom.rgba, material=geom.material, group=geom.group,
+                                    contype=0, conaffinity=0)
+        twin.alt = geom.alt
+        geom.group = 3
+
+
+def build_spec(task: BimanualTaskSpec, *, light_meshes: bool = True) -> mujoco.MjSpec:
+    """The task's scene as an ``MjSpec`` (both arms attached, objects and goal markers added).
+
+    ``light_meshes``: draw the arms with simplified meshes (see :func:`_light_visual_meshes`).
+    """
     assets = metaworld_assets()
     world = mujoco.MjSpec.from_string(_world_xml(assets))
     layout = arm_layout()
     for side in AGENTS:
         arm = mujoco.MjSpec.from_string(_arm_xml(assets))
+        if light_meshes:
+            _light_visual_meshes(arm, assets)
         for cam in list(arm.cameras):
             if cam.name in _WORLD_CAMERAS:  # scene cameras: keep one world copy, unprefixed
                 if side == AGENTS[0]:
@@ -113,15 +181,16 @@ def build_spec(task: BimanualTaskSpec) -> mujoco.MjSpec:
     return world
 
 
-_MODELS: dict[str, mujoco.MjModel] = {}
-_SETTLED: dict[str, np.ndarray] = {}  # per task: qpos after the once-run settling (deterministic)
+_MODELS: dict[tuple[str, bool], mujoco.MjModel] = {}
+_SETTLED: dict[tuple[str, bool], np.ndarray] = {}  # qpos after the once-run settling (deterministic)
 
 
-def _compiled(task: BimanualTaskSpec) -> mujoco.MjModel:
+def _compiled(task: BimanualTaskSpec, light_meshes: bool) -> mujoco.MjModel:
     """A fresh copy of the task's compiled model (compiled once per process: about 0.3 s)."""
-    if task.name not in _MODELS:
-        _MODELS[task.name] = build_spec(task).compile()
-    return copy.deepcopy(_MODELS[task.name])
+    key = (task.name, light_meshes)
+    if key not in _MODELS:
+        _MODELS[key] = build_spec(task, light_meshes=light_meshes).compile()
+    return copy.deepcopy(_MODELS[key])
 
 
 @dataclass
@@ -182,9 +251,10 @@ class BimanualSim:
     (``task.points()``), refreshed by :meth:`reset` and :meth:`step`.
     """
 
-    def __init__(self, task: BimanualTaskSpec, *, width: int = 224, height: int = 224) -> None:  # noqa: D107
+    def __init__(self, task: BimanualTaskSpec, *, width: int = 224, height: int = 224,
+                 light_meshes: bool = True) -> None:  # noqa: D107
         self.task = task
-        self.model = _compiled(task)
+        self.model = _compiled(task, light_meshes)
         m = self.model
         m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), int(width))
         m.vis.global_.offheight = max(int(m.vis.global_.offheight), int(height))
@@ -225,9 +295,10 @@ class BimanualSim:
         self.points: dict[str, np.ndarray] = {p: np.zeros(3) for p in task.points()}
         self._goal_values: dict[str, np.ndarray] = {}
         self.views = {side: ArmView(m, self.data, f"{side}/", list(self._obj_body.values())) for side in AGENTS}
-        if task.name not in _SETTLED:
-            _SETTLED[task.name] = self._settle()
-        self._settled_qpos = _SETTLED[task.name]
+        key = (task.name, light_meshes)
+        if key not in _SETTLED:
+            _SETTLED[key] = self._settle()
+        self._settled_qpos = _SETTLED[key]
 
     # -- reset ---------------------------------------------------------------------------
     def _settle(self) -> np.ndarray:
