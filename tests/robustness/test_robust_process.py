@@ -52,6 +52,11 @@ SCRIPT = textwrap.dedent(
     # third-party libraries first: what they set on import is theirs (torch: KMP_*, ...)
     import numpy, torch, gymnasium, mujoco, metaworld, safetensors, sentence_transformers, peft
     import torch.utils.cpp_extension
+    for optional in ("pettingzoo", "supersuit", "minari", "matplotlib", "ray", "stable_baselines3", "rliable"):
+        try:
+            __import__(optional)  # pettingzoo sets SDL_AUDIODRIVER on import: theirs, not ours
+        except ImportError:
+            pass
     before = dict(os.environ)
     cwd_before = sorted(os.listdir("."))
     import importlib, pkgutil
@@ -63,6 +68,7 @@ SCRIPT = textwrap.dedent(
     from vlapro_envs.env import VLAProTaskEnv
     env = gym.make("VLAPro/reach-v0"); env.reset(seed=0); env.step(np.zeros(4)); env.close()
     env = gym.make("VLAPro/press-unseen-v0"); env.reset(seed=1); env.close()
+    env = gym.make("VLAPro/reach-v0", obs_mode="pixels", width=32, height=32); env.reset(seed=0); env.close()
     from vlapro_envs.memory import MiniLMEmbedder, ProceduralMemoryBank
     emb = MiniLMEmbedder(); emb(["action: pick"])          # loads the shipped model
     ProceduralMemoryBank(emb)
@@ -79,9 +85,11 @@ SCRIPT = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_no_environment_variable_changed_and_nothing_written_to_cwd(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")}
-    env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
+@pytest.mark.parametrize("gl", ["egl", None])
+def test_no_environment_variable_changed_and_nothing_written_to_cwd(tmp_path, gl):
+    env = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "MUJOCO_GL")}
+    if gl is not None:
+        env["MUJOCO_GL"] = gl
     out = subprocess.run([sys.executable, "-c", SCRIPT % {"packages": PACKAGES}], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
