@@ -96,6 +96,11 @@ def prototype_pooling(query: torch.Tensor, keys: torch.Tensor, prototypes: torch
 
 
 def _as_matrix(x: Any, name: str, dim: int | None) -> torch.Tensor:
+    kind = getattr(getattr(x, "dtype", None), "kind", None)  # numpy
+    if isinstance(x, torch.Tensor):
+        kind = "c" if x.is_complex() else "b" if x.dtype == torch.bool else "f"
+    if kind in ("b", "c", "U", "S", "O"):
+        raise MemoryBankError(f"{name} must hold real numbers, got dtype {short_repr(x.dtype)}")
     try:
         t = torch.as_tensor(x, dtype=torch.float32).detach().cpu()
     except (TypeError, ValueError, RuntimeError):

@@ -219,3 +219,21 @@ def test_bad_task_names_on_add(task):
     with pytest.raises(MemoryBankError) as info:
         bank.add(task, [ProceduralState("", "pick", "cuboid", "vertical", "center")], lora(mlp(), 0), lora_alpha=4)
     assert len(str(info.value)) <= MAX_MESSAGE
+
+
+@pytest.mark.parametrize("query", [torch.full((4,), math.nan), torch.zeros(5), "x", None,
+                                   torch.zeros(4, dtype=torch.complex64), torch.ones(4, dtype=torch.bool),
+                                   __import__("numpy").zeros(4, dtype=complex), torch.zeros(2, 3, 4)])
+def test_bad_prototype_queries(query):
+    with pytest.raises(MemoryBankError) as info:
+        prototype_bank(2).retrieve(query)
+    assert len(str(info.value)) <= MAX_MESSAGE
+
+
+@pytest.mark.parametrize("k", [True, 0, -1, 10**9, "2", 1.5, math.nan])
+def test_bad_k(k):
+    bank = memory_bank(2)
+    with pytest.raises(MemoryBankError, match="k"):
+        bank.retrieve(ProceduralState("", "pick", "cuboid", "vertical", "center"), k=k)
+    with pytest.raises(MemoryBankError, match="k"):
+        prototype_bank(2).retrieve(torch.zeros(4), K=k)
