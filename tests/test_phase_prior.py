@@ -318,3 +318,85 @@ def test_native_phase_engines_give_the_same_observations(trained):
             np.testing.assert_allclose(y["prior_mean"], x["prior_mean"], atol=tol, err_msg=engine)
     with pytest.raises(ValueError, match="phase_engine must be one of"):
         PhasePriorWrapper(gym.make(TASK), model, EMBED, phase_engine="gpu")
+
+
+# ------------------------------------------------------------------------------- residual RL
+def _residual_env(model, flat, guidance=1.5, max_steps=40):
+    return PhasePriorWrapper(gym.make(TASK, max_episode_steps=max_steps), model, EMBED, residual=True,
+                             guidance=guidance, flat=flat)
+
+
+def _rl_kwargs(algo):
+    kw = dict(seed=0, policy_kwargs=dict(net_arch=[16, 16]))
+    if algo == "PPO":
+        return {**kw, "n_steps": 32, "batch_size": 32, "n_epochs": 2}
+    return {**kw, "batch_size": 32, "buffer_size": 500}
+
+
+@pytest.mark.parametrize("algo", ["PPO", "SAC"])
+@pytest.mark.parametrize("flat", [True, False])
+def test_zero_initialised_correction_executes_exactly_the_prior(trained, algo, flat):
+    """At step 0 the residual model's deterministic action is 0: the env runs clip(lambda * mu_t), the prior."""
+    from vlapro_envs.policies.residual import make_residual_model
+
+    model, _ = trained
+    env = _residual_env(model, flat)
+    rl = make_residual_model(env, algo, **_rl_kwargs(algo))
+    ref = PhasePriorWrapper(gym.make(TASK, max_episode_steps=40), model, EMBED)  # the prior executed by hand
+    obs, _ = env.reset(seed=3)
+    robs, _ = ref.reset(seed=3)
+    for _ in range(10):
+        a, _ = rl.predict(obs, deterministic=True)
+        assert a.shape == (4,) and not a.any()
+        prior = np.clip(1.5 * ref.prior_action[0].astype(np.float64), -1, 1).astype(np.float32)
+        obs, _, _, _, info = env.step(a)
+        robs, *_ = ref.step(prior)
+        np.testing.assert_array_equal(info["phase_prior"]["executed_action"], prior)
+        got = obs[:39] if flat else obs["observation"]
+        np.testing.assert_array_equal(got, robs["observation"].astype(got.dtype))
+    std = (rl.policy.log_std if algo == "PPO" else rl.actor.log_std.bias).detach().exp()
+    np.testing.assert_allclose(std.numpy(), np.exp(-2.0), rtol=1e-6)
+
+
+@pytest.mark.parametrize("algo", ["PPO", "SAC"])
+def test_critic_warmup_trains_the_critic_first_then_the_correction(trained, algo):
+    from vlapro_envs.policies.residual import CriticWarmup, _actor_parameters, make_residual_model
+
+    model, _ = trained
+    rl = make_residual_model(_residual_env(model, True), algo, **_rl_kwargs(algo))
+    actor = [p.detach().clone() for p in _actor_parameters(rl)]
+    critic_mod = rl.policy.value_net if algo == "PPO" else rl.critic
+    critic = [p.detach().clone() for p in critic_mod.parameters()]
+    rl.learn(64, callback=CriticWarmup(10_000))
+    assert all(torch.equal(a, b) for a, b in zip(actor, _actor_parameters(rl)))  # the correction is still zero
+    assert any(not torch.equal(a, b) for a, b in zip(critic, critic_mod.parameters()))
+    assert all(p.requires_grad for p in _actor_parameters(rl))  # unfrozen when learn() ends
+    rl.learn(64, callback=CriticWarmup(0), reset_num_timesteps=False)
+    assert any(not torch.equal(a, b) for a, b in zip(actor, _actor_parameters(rl)))
+
+
+def test_residual_helper_refuses_what_would_not_be_a_correction(trained):
+    from vlapro_envs.policies.residual import CriticWarmup, ResidualError, make_residual_model, residual_policy_kwargs
+
+    model, _ = trained
+    plain = PhasePriorWrapper(gym.make(TASK), model, EMBED, flat=True)
+    with pytest.raises(ResidualError, match="residual=True"):
+        make_residual_model(plain, "PPO")
+    with pytest.raises(ResidualError, match="algo must be one of"):
+        make_residual_model(_residual_env(model, True), "DQN")
+    with pytest.raises(ResidualError, match="symmetric"):
+        make_residual_model(gym.wrappers.RescaleAction(gym.make("MountainCarContinuous-v0"), np.float32(0.0),
+                                                       np.float32(1.0)), "SAC")
+    with pytest.raises(ResidualError, match="log_std_init"):
+        residual_policy_kwargs("PPO", float("nan"))
+    with pytest.raises(ResidualError, match="steps"):
+        CriticWarmup(-1)
+
+
+def test_residual_docstring_examples_run():
+    import doctest
+
+    import vlapro_envs.policies.residual
+
+    result = doctest.testmod(vlapro_envs.policies.residual, optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0 and result.attempted > 0

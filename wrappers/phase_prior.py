@@ -57,6 +57,10 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
     With ``residual=True`` the action is a *correction*: the wrapped env executes
     ``clip(guidance * mu_t + a, low, high)`` (the action space is unchanged), so an RL policy
     learns on top of the prior, the residual-policy reading of eq. 11's ``lambda * mu_prior``.
+    Train the correction with :func:`vlapro_envs.policies.residual.make_residual_model` (SB3 PPO or
+    SAC whose correction starts at exactly zero with small noise, plus an optional
+    :class:`~vlapro_envs.policies.residual.CriticWarmup`): SB3's defaults (std 1, a random output
+    layer) wash the prior out in the first updates.
     Without it, actions pass through unchanged and ``guidance`` is unused.
 
     ``info["phase_prior"]`` at reset and after every step: ``tasks`` and ``weights``, the
