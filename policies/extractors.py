@@ -41,6 +41,9 @@ __all__ = [
     "VLMExtractor",
     "LearnedExtractor",
     "FIELD_CONSTRAINTS",
+    "ARCHITECTURES",
+    "DEFAULT_VIEWS",
+    "INPUT_SEGMENTS",
 ]
 
 logger = logging.getLogger(__name__)
@@ -312,10 +315,10 @@ class VLMExtractor:
                 return ProceduralState.from_json(answer, lenient=self.lenient)
             except ProceduralStateError as exc:
                 errors.append(f"{exc} (answer: {short_repr(answer, 120)})")
-        shown = errors[-3:]
-        more = f" (the last {len(shown)} of {len(errors)})" if len(errors) > len(shown) else ""
+        earlier = f"; the first was: {_clip_text(errors[0], 120)}" if len(errors) > 1 else ""
         raise ExtractionError(
-            f"the VLM gave no valid procedural state in {len(errors)} attempt(s){more}: " + "; ".join(shown)
+            f"the VLM gave no valid procedural state in {len(errors)} attempt(s); the last was rejected: "
+            f"{_clip_text(errors[-1], 330)}{earlier}"
         )
 
     def __repr__(self) -> str:
@@ -409,9 +412,69 @@ def _cosine_warmup(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
-def _build_net(in_dim: int, hidden: int):
+ARCHITECTURES = ("factored", "shared")
+"""``"factored"``: one network per field, each on its own input view (composes); ``"shared"``: one trunk, four heads."""
+
+INPUT_SEGMENTS = ("obs", "instruction", "history")
+"""The parts of the learned extractor's input a field's view may read."""
+
+DEFAULT_VIEWS: Mapping[str, tuple[str, ...]] = {
+    "action": ("obs", "instruction", "history"),
+    "entity_shape": ("instruction",),
+    "ee_orientation": ("obs", "instruction", "history"),
+    "target_point": ("obs", "instruction", "history"),
+}
+"""Default input view per field of the factored extractor: the entity is named by the
+instruction (an observation would identify the seen task, and with it every field's value);
+the stage-dependent fields also read the state and the history."""
+
+
+def _segment_index(views: Mapping[str, Sequence[str]], obs_dim: int, emb_dim: int) -> dict[str, list[int]]:
+    """Input columns each field reads, from its view (segments in :data:`INPUT_SEGMENTS` order)."""
+    spans = {"obs": (0, obs_dim), "instruction": (obs_dim, obs_dim + emb_dim),
+             "history": (obs_dim + emb_dim, obs_dim + emb_dim + HISTORY_DIM)}
+    return {f: [i for seg in INPUT_SEGMENTS if seg in views[f] for i in range(*spans[seg])] for f in SCORED_FIELDS}
+
+
+def _check_views(views: Any) -> dict[str, tuple[str, ...]]:
+    if views is None:
+        return {f: tuple(v) for f, v in DEFAULT_VIEWS.items()}
+    if not isinstance(views, Mapping) or set(views) != set(SCORED_FIELDS):
+        raise ExtractorArgumentError(f"views must map each of {list(SCORED_FIELDS)} to input segments, got {short_repr(views)}")
+    out = {}
+    for f in SCORED_FIELDS:
+        v = views[f]
+        if isinstance(v, str) or not v or not set(v) <= set(INPUT_SEGMENTS):
+            raise ExtractorArgumentError(f"views[{f!r}] must be a non-empty list of {list(INPUT_SEGMENTS)}, got {short_repr(v)}")
+        out[f] = tuple(seg for seg in INPUT_SEGMENTS if seg in v)
+    return out
+
+
+def _build_net(in_dim: int, hidden: int, architecture: str = "shared", columns: Mapping[str, Sequence[int]] | None = None):
     import torch
     from torch import nn
+
+    if architecture == "factored":
+
+        class _FactoredNet(nn.Module):
+            """One small network per field on its own input columns: no hidden unit is shared, so a
+            field's prediction cannot carry another field's evidence (and an unseen combination of
+            seen values can come out)."""
+
+            def __init__(self) -> None:
+                super().__init__()
+                for f in SCORED_FIELDS:
+                    self.register_buffer(f"cols_{f}", torch.tensor(list(columns[f]), dtype=torch.long), persistent=False)
+                self.nets = nn.ModuleDict({
+                    f: nn.Sequential(nn.Linear(len(columns[f]), hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                                     nn.Linear(hidden, n))
+                    for f, n in zip(SCORED_FIELDS, _SIZES)
+                })
+
+            def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+                return {f: net(x.index_select(1, getattr(self, f"cols_{f}"))) for f, net in self.nets.items()}
+
+        return _FactoredNet()
 
     class _Net(nn.Module):
         def __init__(self) -> None:
@@ -432,9 +495,15 @@ class LearnedExtractor:
     Input: the state observation normalised by the training mean and std (the std floored at
     ``std_floor``, as constant slots need), the instruction's embedding (any
     :class:`vlapro_envs.memory.Embedder`; :class:`vlapro_envs.memory.MiniLMEmbedder` in real use) and
-    :func:`history_features` of ``H_<t``. A two-layer GELU trunk feeds one softmax head per
-    scored field, over that field's values in :data:`~vlapro_envs.memory.schema.SCHEMA`; the prediction is
-    each head's argmax. ``subtask`` is the most frequent training subtask of the predicted four
+    :func:`history_features` of ``H_<t``. One softmax output per scored field, over that field's
+    values in :data:`~vlapro_envs.memory.schema.SCHEMA`; the prediction is each output's argmax.
+
+    ``architecture="factored"`` (default): one two-layer GELU network per field, each reading
+    only its view of the input (:data:`DEFAULT_VIEWS`: the entity from the instruction alone;
+    action, orientation and target point from state, instruction and history). Nothing is
+    shared between fields, so the four predictions can form a combination no seen task has (an
+    unseen task's block from "block", its "behind" from "behind"), which one shared trunk,
+    learning task identity, does not produce. ``"shared"``: one trunk feeding four heads. ``subtask`` is the most frequent training subtask of the predicted four
     fields, or ``""`` for a combination never seen in training (it is for reading only).
 
     Build one with :meth:`fit` or :meth:`load`. Training samples every step of every
@@ -520,6 +589,8 @@ class LearnedExtractor:
         history_lag: int = 16,
         task_states: Mapping[str, Sequence[Any]] | None = None,
         progress: bool = True,
+        architecture: str = "factored",
+        views: Mapping[str, Sequence[str]] | None = None,
     ) -> "LearnedExtractor":
         """Train on demonstrations; returns the extractor, its per-epoch mean losses in ``.losses``.
 
@@ -528,6 +599,7 @@ class LearnedExtractor:
         decode their ``stages``. AdamW (``lr``, ``weight_decay``), linear warm-up over
         ``warmup_frac`` of the steps then cosine decay, summed cross-entropy of the four heads.
         Seeded: the same arguments give the same weights (on one machine and thread count).
+        ``architecture`` and ``views``: see the class docstring (``views`` only for ``"factored"``).
         """
         import torch
         from tqdm.auto import tqdm
@@ -543,6 +615,9 @@ class LearnedExtractor:
             raise ExtractorArgumentError(f"weight_decay must be a finite number >= 0, got {short_repr(weight_decay)}")
         if not isinstance(warmup_frac, (int, float)) or not 0 <= warmup_frac < 1:
             raise ExtractorArgumentError(f"warmup_frac must be in [0, 1), got {short_repr(warmup_frac)}")
+        if architecture not in ARCHITECTURES:
+            raise ExtractorArgumentError(f"architecture must be one of {list(ARCHITECTURES)}, got {short_repr(architecture)}")
+        views = _check_views(views)
         if not (callable(embedder) and isinstance(getattr(embedder, "id", None), str)):
             raise ExtractorArgumentError(f"embedder must be callable as embedder(list[str]) -> array with a string `id`, got {short_repr(embedder)}")
 
@@ -595,6 +670,8 @@ class LearnedExtractor:
             "embedding_dim": int(vecs.shape[1]),
             "hidden": int(hidden),
             "std_floor": float(std_floor),
+            "architecture": architecture,
+            "views": {f: list(v) for f, v in views.items()},
             "fit": {"epochs": int(epochs), "seed": int(seed), "lr": float(lr), "weight_decay": float(weight_decay),
                     "batch_size": int(batch_size), "warmup_frac": float(warmup_frac), "history_lag": int(history_lag),
                     "episodes": len(parts), "samples": int(len(obs))},
@@ -603,7 +680,8 @@ class LearnedExtractor:
         rng = np.random.default_rng(seed)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            net = _build_net(static.shape[1] + HISTORY_DIM, hidden)
+            net = _build_net(static.shape[1] + HISTORY_DIM, hidden, architecture,
+                             _segment_index(views, int(obs.shape[1]), int(vecs.shape[1])))
         opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
         n = len(static)
         per_epoch = math.ceil(n / batch_size)
@@ -668,6 +746,23 @@ class LearnedExtractor:
             raise ExtractorArgumentError("no episodes given to evaluate")
         acc = right / count
         return {**{f: float(a) for f, a in zip(SCORED_FIELDS, acc[:-1])}, "all": float(acc[-1]), "n": count}
+
+    def evaluate_by_task(self, episodes: Iterable[Any], **kwargs: Any) -> dict[str, dict[str, float]]:
+        """:meth:`evaluate` per task (``ep.task``), e.g. on unseen tasks' demonstrations, plus ``"mean"``
+        (the unweighted mean over tasks of each field's and ``"all"``'s accuracy)."""
+        groups: dict[str, list[Any]] = {}
+        for i, ep in enumerate(episodes):
+            task = ep.get("task") if isinstance(ep, Mapping) else getattr(ep, "task", None)
+            if not isinstance(task, str):
+                raise ExtractorArgumentError(f"episode {i} has no task name; evaluate_by_task groups episodes by task")
+            groups.setdefault(task, []).append(ep)
+        if not groups:
+            raise ExtractorArgumentError("no episodes given to evaluate")
+        out = {t: self.evaluate(eps, **kwargs) for t, eps in groups.items()}
+        keys = (*SCORED_FIELDS, "all")
+        out["mean"] = {k: float(np.mean([out[t][k] for t in groups])) for k in keys}
+        out["mean"]["n"] = int(sum(out[t]["n"] for t in groups))
+        return out
 
     # ------------------------------------------------------------------- storage
     def save(self, path: str | Path) -> Path:
@@ -739,16 +834,23 @@ class LearnedExtractor:
             raise ExtractorFormatError(f"{w_path}: not a readable safetensors file: {exc}") from None
         try:
             mean, std = tensors.pop("obs_mean").numpy(), tensors.pop("obs_std").numpy()
-            net = _build_net(int(meta["obs_dim"]) + int(meta["embedding_dim"]) + HISTORY_DIM, int(meta["hidden"]))
+            arch = meta.get("architecture", "shared")  # files written before the factored design
+            if arch not in ARCHITECTURES:
+                raise ValueError(f"architecture {arch!r} is not one of {list(ARCHITECTURES)}")
+            views = _check_views(meta.get("views")) if arch == "factored" else _check_views(None)
+            net = _build_net(int(meta["obs_dim"]) + int(meta["embedding_dim"]) + HISTORY_DIM, int(meta["hidden"]), arch,
+                             _segment_index(views, int(meta["obs_dim"]), int(meta["embedding_dim"])))
             net.load_state_dict({k[len("net."):]: v for k, v in tensors.items() if k.startswith("net.")}, strict=True)
             subtasks = {tuple(row[:4]): str(row[4]) for row in meta["subtasks"]}
-        except (KeyError, RuntimeError, TypeError, ValueError, IndexError) as exc:
+        except (KeyError, RuntimeError, TypeError, ValueError, IndexError, ExtractorArgumentError) as exc:
             raise ExtractorFormatError(f"{w_path}: tensors do not fit the recorded config: {exc}") from None
         if mean.shape != (meta["obs_dim"],) or std.shape != mean.shape or not (std > 0).all():
             raise ExtractorFormatError(f"{w_path}: obs_mean/obs_std must be ({meta['obs_dim']},) with std > 0")
-        config = {k: meta[k] for k in ("obs_dim", "embedder_id", "embedding_dim", "hidden", "std_floor", "fit") if k in meta}
+        config = {k: meta[k] for k in ("obs_dim", "embedder_id", "embedding_dim", "hidden", "std_floor", "fit",
+                                       "architecture", "views") if k in meta}
+        config.setdefault("architecture", "shared")
         return cls(net, embedder, obs_mean=mean, obs_std=std, subtasks=subtasks, config=config, losses=meta["losses"])
 
     def __repr__(self) -> str:
         return (f"LearnedExtractor(obs_dim={self.config.get('obs_dim')}, embedder={self.config.get('embedder_id')!r}, "
-                f"hidden={self.config.get('hidden')})")
+                f"hidden={self.config.get('hidden')}, architecture={self.config.get('architecture', 'shared')!r})")
