@@ -36,6 +36,7 @@ from .catalog import get_task
 from .mujoco_log import mujoco_warnings_to_logging
 from .predicates import SimView
 from .rendering import CAMERAS, DEFAULT_CAMERA, FastRenderer, check_human_rendering
+from .visual import VisualRandomizer, resolve_visual
 
 __all__ = [
     "VLAProTaskEnv",
@@ -191,6 +192,11 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         width, height: frame size for pixels and ``rgb_array`` (default 224x224).
         terminate_on_success: end the episode (``terminated=True``) on success. Meta-World's
             convention, the default, never terminates.
+        visual: seeded visual randomisation of every episode (:mod:`vlapro_envs.visual`):
+            ``None`` (clean, default), ``"randomized"``, a level (``"low"``, ``"medium"``,
+            ``"high"``), or a dict of per-axis overrides such as ``{"level": "high",
+            "distractors": 0}``. It edits only what is drawn: states, rewards and annotation stay
+            those of the clean env.
 
     Example:
         >>> import gymnasium as gym, vlapro_envs
@@ -215,6 +221,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         width: int = 224,
         height: int = 224,
         terminate_on_success: bool = False,
+        visual: Any = None,
     ) -> None:
         from metaworld.env_dict import ENV_CLS_MAP
 
@@ -232,6 +239,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         self.render_mode = render_mode
         self.terminate_on_success = kw["terminate_on_success"]
         self._ctor: dict[str, Any] = {"task": self.task.name, **kw}  # what pickle rebuilds from
+        self._ctor["visual"] = visual_config = resolve_visual(visual)  # ConfigError before anything is built
 
         mw_kwargs: dict[str, Any] = {"width": int(width), "height": int(height)}
         if render_mode == "human":
@@ -251,6 +259,10 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
 
         if obs_mode != "state" or render_mode == "rgb_array":  # no GL yet: made at the first frame, where it renders
             self._renderer = FastRenderer(mw.model, width=width, height=height, camera_name=camera_name)
+        # drawing fields only (colours, textures, lights, camera, scene-only distractors): never physics
+        self._visual = None if visual_config is None else VisualRandomizer(mw.model, visual_config, camera_name)
+        if self._visual is not None and self._renderer is not None:
+            self._renderer.decorate = self._visual.decorate
         self._view = SimView(mw)
         self._tracker = StageTracker(
             self.task.procedural_states,
@@ -281,7 +293,8 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
                 )
         super().reset(seed=seed)
         mw = self.unwrapped_metaworld
-        mw.np_random = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
+        episode_seed = int(self.np_random.integers(2**63 - 1))
+        mw.np_random = np.random.default_rng(episode_seed)
         self._instruction = self.task.instructions[int(self.np_random.integers(len(self.task.instructions)))]
         with mujoco_warnings_to_logging():
             mw.reset()
@@ -290,6 +303,8 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         state = _clip(mw._get_obs(), self._low, self._high)
         _, mw_info = mw.evaluate_state(state, self._zero_action)
         self._view.update(state, mw_info, reset=True)
+        if self._visual is not None:  # its own stream of this episode's seed: consumes nothing of ours
+            self._apply_visual(episode_seed)
         self._tracker.reset(self._view)
         self._needs_reset = False
         return self._observe(state), self._info(mw_info)
@@ -346,6 +361,14 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
             restore(self, state)
 
     # -- helpers ---------------------------------------------------------------------------
+    def _apply_visual(self, episode_seed: int) -> None:
+        assert self._visual is not None
+        self._visual.apply(episode_seed, self.unwrapped_metaworld.data, self._view.points)
+        if self._renderer is not None:
+            for texid in self._visual.uploads:
+                self._renderer.upload_texture(texid)
+        self._visual.uploads.clear()
+
     @property
     def instruction(self) -> str:
         """The paraphrase drawn for the current episode."""
