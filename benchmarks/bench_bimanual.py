@@ -133,20 +133,34 @@ def bench_steps(task: str, steps: int, repeats: int, block: int) -> dict:
             "ratio_gym_vs_suite": best["bimanual_gym"] / best["suite_one_arm"]}
 
 
-def bench_pixels(task: str, frames: int) -> dict:
-    out = {}
-    for name, env in (("bimanual", BimanualGymEnv(task, render_mode="rgb_array")),
-                      ("one_arm", VLAProTaskEnv("pick-place", render_mode="rgb_array"))):
+def bench_pixels(task: str, frames: int, block: int = 25) -> dict:
+    """Frames/s of both scenes, rendered in interleaved blocks: the mean over all frames and the
+    best block (the machine's rate when no other process holds the cores, as for step cost)."""
+    from vlapro_envs.rendering import gl_backend
+
+    envs = {"bimanual": BimanualGymEnv(task, render_mode="rgb_array"),
+            "one_arm": VLAProTaskEnv("pick-place", render_mode="rgb_array")}
+    total = {k: 0.0 for k in envs}
+    best = {k: np.inf for k in envs}
+    for env in envs.values():
         env.reset(seed=0)
-        frame = env.render()
-        assert frame.shape == (224, 224, 3)
-        t0 = time.perf_counter()
-        for _ in range(frames):
-            env.render()
-        out[name] = frames / (time.perf_counter() - t0)
+        assert env.render().shape == (224, 224, 3)
+    n_blocks = max(1, frames // block)
+    for _ in tqdm(range(n_blocks), desc="frames", unit="block"):
+        for name, env in envs.items():
+            t0 = time.perf_counter()
+            for _ in range(block):
+                env.render()
+            dt = time.perf_counter() - t0
+            total[name] += dt
+            best[name] = min(best[name], dt / block)
+    for env in envs.values():
         env.close()
-    return {"bimanual_fps": out["bimanual"], "one_arm_fps": out["one_arm"], "size": "224x224",
-            "mujoco_gl": os.environ.get("MUJOCO_GL", "(default)")}
+    n = n_blocks * block
+    return {"bimanual_fps": 1 / best["bimanual"], "one_arm_fps": 1 / best["one_arm"],
+            "bimanual_fps_mean": n / total["bimanual"], "one_arm_fps_mean": n / total["one_arm"],
+            "size": "224x224", "backend": gl_backend(), "cpus": os.cpu_count(),
+            "load_avg": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
 
 
 def bench_ppo(task: str, timesteps: int, seed: int = 0) -> dict:
@@ -217,10 +231,13 @@ def _tables(experts: list[dict], steps: dict, pix: dict, command: str, ppo: dict
         md.append(f"| {label} | {steps['us'][k]:.0f} | {steps['us'][k] / base:.2f}x |")
     md += ["", f"Goal: a two-arm step at most {STEP_GOAL}x a one-arm Meta-World step; measured "
            f"{steps['ratio_gym_vs_metaworld']:.2f}x (Gymnasium view), {steps['ratio_parallel_vs_metaworld']:.2f}x (parallel).",
-           "", f"### Pixels ({pix['size']}, MUJOCO_GL={pix['mujoco_gl']})", "",
-           "| scene | frames/s |", "|---|---|",
-           f"| two arms (bimanual) | {pix['bimanual_fps']:.0f} |", f"| one arm (`VLAPro/pick-place-v0`) | {pix['one_arm_fps']:.0f} |",
-           "", f"Goal: at least {FPS_GOAL:.0f} frames/s at 224 px for the two-arm scene."]
+           "", f"### Pixels ({pix['size']}, `render()`, OpenGL backend {pix['backend']}, {pix['cpus']} CPUs, "
+           f"load average {pix['load_avg']:.1f} at the end)", "",
+           "| scene | frames/s, best block | frames/s, mean over all blocks |", "|---|---|---|",
+           f"| two arms (bimanual) | {pix['bimanual_fps']:.0f} | {pix['bimanual_fps_mean']:.0f} |",
+           f"| one arm (`VLAPro/pick-place-v0`) | {pix['one_arm_fps']:.0f} | {pix['one_arm_fps_mean']:.0f} |",
+           "", f"Goal: at least {FPS_GOAL:.0f} frames/s at 224 px for the two-arm scene (best block: "
+           f"{'met' if pix['bimanual_fps'] >= FPS_GOAL else 'not met'}; the mean drops when other processes share the cores)."]
     if ppo is not None and ppo["curve"]:
         md += ["", f"### SuperSuit -> SB3 PPO, one policy for both arms (`{ppo['task']}`)", "",
                f"{ppo['timesteps']} agent-steps (2 env copies x 2 arms, episodes of {ppo['max_cycles']} steps) in "

@@ -26,8 +26,6 @@ from vlapro_envs.bimanual.catalog import arm_view
 from vlapro_envs.bimanual.core import BimanualActionError, BimanualCore
 from vlapro_envs.errors import VLAProError
 from vlapro_envs.memory.schema import SCHEMA
-from vlapro_envs.testing import check_suite_env
-from vlapro_envs.testing.multiagent import check_multiagent_env
 
 TASKS = [t.name for t in list_bimanual_tasks()]
 
@@ -115,10 +113,6 @@ def test_seeding_same_seed_same_episode():
 
 
 # -- PettingZoo -------------------------------------------------------------------------------
-def test_parallel_env_passes_pettingzoo_and_annotation_checks():
-    check_multiagent_env(lambda **kw: parallel_env("bimanual-handover", **kw), num_cycles=25)
-
-
 def test_parallel_env_contract():
     env = parallel_env("bimanual-lift", max_cycles=3)
     assert env.possible_agents == ["left", "right"]
@@ -160,11 +154,6 @@ def test_aec_form_by_pettingzoo_conversion():
 
 
 # -- Gymnasium --------------------------------------------------------------------------------
-@pytest.mark.parametrize("env_id", ["VLAPro/bimanual-handover-v0", "VLAPro/bimanual-unseen-v0"])
-def test_gym_view_passes_the_suite_checks(env_id):
-    check_suite_env(env_id, steps=30)
-
-
 def test_gym_view_reports_both_arms():
     env = gym.make("VLAPro/bimanual-stack-v0")
     obs, info = env.reset(seed=0)

@@ -20,7 +20,7 @@ from typing import Any, Mapping
 from vlapro_envs.errors import VLAProError, short_repr
 from vlapro_envs.memory.schema import ProceduralState
 
-from ..catalog import SPLITS, CatalogError, TaskSpec, env_id, family_env_id, get_task
+from ..catalog import SPLITS, CatalogError, TaskSpec, env_id, get_task
 from ..predicates import Predicate, parse_predicate
 
 __all__ = [
@@ -347,7 +347,3 @@ def resolve_task(name: str) -> TaskSpec:
         except UnknownBimanualTaskError:
             raise single from None
 
-
-def family_ids() -> list[str]:
-    """``VLAPro/bimanual-<split>-v0`` for each split that has tasks."""
-    return [family_env_id(FAMILY, s) for s in SPLITS if s in bimanual_splits()]

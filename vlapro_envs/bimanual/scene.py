@@ -36,10 +36,11 @@ _MOCAP_QUAT = np.array([1.0, 0.0, 1.0, 0.0])  # Meta-World's mocap orientation (
 _WELD_DATA = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])  # reset_mocap_welds
 _SETTLE_STEPS = 50  # Meta-World's _reset_hand
 _WORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4")
-MESH_CELL = 0.006
+MESH_CELL = 0.01
 """Metres: cell of the arms' simplified visual meshes. A 224-px frame from the corner cameras
-spans about 8 mm per pixel at the table, so the simplification is below one pixel there (the
-arms' meshes drop from 133,000 to about 40,000 drawn triangles: the frame rate roughly doubles)."""
+spans about 8 mm per pixel at the arms, so the simplification is about one pixel there: the
+arms drop from 133,000 to 26,000 drawn triangles, a 224-px ``corner2`` frame differs from the
+full meshes' by under 1/255 per pixel on average, and frames/s triple on a software renderer."""
 
 
 def metaworld_assets() -> str:
