@@ -1,7 +1,8 @@
 """Registers the ``VLAPro/...`` ids the first time ``gymnasium`` is imported; keeps the old import names (stdlib only).
 
-Gymnasium 1.x no longer loads entry-point plugins, so the wheel ships
-``vlapro_envs_autoregister.pth``, which imports this module at interpreter start. It costs one
+Gymnasium 1.x no longer loads entry-point plugins, so the wheel (and the editable wheel of
+``pip install -e .``, see setup.py) ships ``vlapro_envs_autoregister.pth``, which imports this
+module at interpreter start; so do SubprocVecEnv and AsyncVectorEnv workers. It costs one
 entry on ``sys.meta_path``: nothing is imported until a program imports ``gymnasium`` itself,
 and then only the JSON catalog is read. Set ``VLAPRO_ENVS_NO_AUTOREGISTER=1`` to turn it off.
 
