@@ -58,15 +58,19 @@ def _factored_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
         return y
     h = F.linear(x, A)
     if s.scale is not None:  # per-sample weights (activate_batch): row i of h scaled by sample i's alphas
-        if h.shape[:-1] != s.scale.shape[:-1]:
-            raise FusionError(
-                f"activate_batch was given {s.scale.shape[0]} samples' weights, but the layer got input "
-                f"{tuple(x.shape)}; the batch must be (n_samples, in_features)"
-            )
+        _check_batch(h, s.scale, x)
         h = h.mul_(s.scale)
     if x.dim() == 2:  # in place on the fresh output: saves an allocation (linear's backward keeps no output)
         return y.addmm_(h, s.B)
     return y + h @ s.B
+
+
+def _check_batch(h: torch.Tensor, scale: torch.Tensor, x: torch.Tensor) -> None:
+    if h.shape[:-1] != scale.shape[:-1]:
+        raise FusionError(
+            f"activate_batch was given {scale.shape[0]} samples' weights, but the layer got input "
+            f"{tuple(x.shape)}; the batch must be (n_samples, in_features)"
+        )
 
 
 def _merged_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
