@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -282,8 +283,6 @@ def test_pixel_observations():
 
 
 def test_light_visual_meshes_leave_the_physics_bit_identical():
-    import mujoco
-
     from vlapro_envs.bimanual.scene import BimanualSim
 
     task = get_bimanual_task("bimanual-handover")
@@ -304,3 +303,18 @@ def test_light_visual_meshes_leave_the_physics_bit_identical():
         light.step(act)
         full.step(act)
     assert np.array_equal(light.data.qpos, full.data.qpos)
+
+
+def test_carry_success_needs_the_bar_level():
+    core = BimanualCore("bimanual-carry")
+    core.reset(np.random.default_rng(0))
+    goal = core.sim.points["goal"].copy()
+    adr = core.sim._obj_qpos["bar"]
+    for tilt, expected in ((0.0, True), (np.radians(45), False)):
+        # the bar's centre on the goal, rotated about y by `tilt` (one end up), at rest
+        core.sim.data.qpos[adr:adr + 7] = [*goal, np.cos(tilt / 2), 0.0, np.sin(tilt / 2), 0.0]
+        core.sim.data.qvel[:] = 0.0
+        mujoco.mj_forward(core.sim.model, core.sim.data)
+        core.sim._refresh()
+        core._observe(reset=False)
+        assert core.success is expected, tilt
