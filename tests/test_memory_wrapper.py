@@ -196,7 +196,9 @@ def test_module_none_annotates_retrieval_only(adapters):
     infos = run_episode(env)
     for info in infos:
         m = info["memory"]
-        assert set(m) == {"query_state", "tasks", "scores", "weights", "chunk_index", "retrieved_this_step", "active"}
+        assert set(m) == {"query_state", "tasks", "scores", "weights", "chunk_index", "retrieved_this_step", "active",
+                          "gated", "gate_features"}
+        assert m["gated"] is False and m["gate_features"] is None  # no gate: always fused (the paper)
         assert m["active"] is False and m["tasks"] == ["reach", "push"]
         if m["retrieved_this_step"]:
             assert m["query_state"] == info["procedural_state"]

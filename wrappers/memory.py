@@ -57,7 +57,10 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
     * ``tasks``, ``scores``, ``weights``: the retrieved memories, best first (eq. 4 scores,
       eq. 6 weights; empty when ``min_score`` rejected all);
     * ``chunk_index`` (0 at reset), ``retrieved_this_step`` (a boundary was crossed here),
-      ``active`` (a fused adapter is loaded on ``module`` now).
+      ``active`` (a fused adapter is loaded on ``module`` now);
+    * ``gated`` (the ``gate`` judged this chunk's retrieval unsure, so it runs the base: the
+      retrieved memories are still reported, none is loaded) and ``gate_features`` (what the
+      gate read, a dict; ``None`` without a gate).
 
     The env must keep the suite's ``info`` contract (``instruction``; ``procedural_state`` for
     an :class:`~vlapro_envs.policies.extractors.OracleExtractor`); the wrapper imports nothing of the suite.
@@ -76,6 +79,9 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         chunk_len: the policy's action chunk length ``H``: env steps per retrieval.
         temperature: softmax temperature of eq. 6 (1.0: the paper's plain softmax).
         min_score: memories scoring below it are not fused; ``None``: no floor.
+        gate: a :class:`vlapro_envs.policies.gate.RetrievalGate` (beyond the paper): per chunk, from
+            the top-1 score, the top-1/top-2 margin and action agreement, it either lets the fused
+            memories run or runs the base; ``None``: always fuse (the paper).
 
     ``env.spec`` is ``None``: the bank, extractor and module are live objects (tensors, clients)
     that Gymnasium would deep-copy on every ``spec`` access and cannot write to JSON, so no spec
@@ -124,6 +130,7 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         chunk_len: int,
         temperature: float = 1.0,
         min_score: float | None = None,
+        gate: Any = None,
     ) -> None:
         from vlapro_envs.memory.bank import ProceduralMemoryBank
         from vlapro_envs.memory.errors import EmptyBankError
@@ -139,6 +146,11 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
             )
         if isinstance(chunk_len, bool) or not isinstance(chunk_len, int) or chunk_len < 1:
             raise ValueError(f"chunk_len must be an int >= 1 (env steps per action chunk), got {chunk_len!r}")
+        if gate is not None:
+            from vlapro_envs.policies.gate import RetrievalGate
+
+            if not isinstance(gate, RetrievalGate):
+                raise TypeError(f"gate must be a vlapro_envs.policies.gate.RetrievalGate or None, got {type(gate).__name__}: {gate!r}")
         # RetrievalConfig checks k >= 1, temperature > 0 and a finite min_score (RetrievalError).
         config = dataclasses.replace(bank.config, k=k, temperature=temperature, min_score=min_score)
 
@@ -151,6 +163,9 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         self.extractor = extractor
         self.config = config
         self.chunk_len = chunk_len
+        self.gate = gate
+        self._gated = False
+        self._gate_features: dict[str, Any] | None = None
         self.handle, self._owns_handle = self._attach(module, bank)
         self.module = None if self.handle is None else self.handle.module
 
@@ -192,7 +207,15 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         self._query = query
         self._retrieved = retrieve_memories(self.bank, query, self.config)
         self._chunk += 1
-        if self.handle is not None and self._retrieved:
+        self._gated, self._gate_features = False, None
+        if self.gate is not None and self._retrieved:
+            from vlapro_envs.policies.gate import gate_features
+
+            two = dataclasses.replace(self.config, k=min(2, len(self.bank)), min_score=None)
+            feats = gate_features(query, self.bank.retrieve(query, config=two))
+            self._gate_features = feats.to_dict()
+            self._gated = not self.gate.opens(feats)
+        if self.handle is not None and self._retrieved and not self._gated:
             self.handle.activate({r.task: r.weight for r in self._retrieved})
         append_dedup(self._history, query)
 
@@ -210,6 +233,8 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
             "chunk_index": self._chunk,
             "retrieved_this_step": retrieved,
             "active": bool(self.handle is not None and self.handle.active),
+            "gated": self._gated,
+            "gate_features": self._gate_features,
         }
         return info
 
