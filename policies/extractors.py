@@ -247,7 +247,7 @@ class VLMExtractor:
             (:meth:`ProceduralState.from_json`); values are never guessed or corrected.
         retries: how many times a rejected answer is asked again; each retry appends the
             rejection reason to the prompt. After the last, :class:`ExtractionError` (a
-            :class:`~vlapro_envs.memory.schema.ProceduralStateError`) names every rejection.
+            :class:`~vlapro_envs.memory.schema.ProceduralStateError`) names the last rejection and the first, bounded.
 
     A client for an OpenAI-compatible endpoint, for example (not part of this package)::
 

@@ -206,7 +206,10 @@ def test_bad_fusion_sets(alphas):
     assert len(str(info.value)) <= MAX_MESSAGE
 
 
-@pytest.mark.parametrize("lora_alpha", [1e308, math.inf, math.nan, None, "8", True, -2e6])
+LORA_ALPHAS = [1e308, math.inf, math.nan, None, "8", True, -2e6]
+
+
+@pytest.mark.parametrize("lora_alpha", LORA_ALPHAS)
 def test_bad_lora_alpha_on_add(lora_alpha):
     bank = ProceduralMemoryBank(memory_bank(0)._cache.embedder)
     with pytest.raises(BankFormatError, match="lora_alpha"):
@@ -221,16 +224,21 @@ def test_bad_task_names_on_add(task):
     assert len(str(info.value)) <= MAX_MESSAGE
 
 
-@pytest.mark.parametrize("query", [torch.full((4,), math.nan), torch.zeros(5), "x", None,
-                                   torch.zeros(4, dtype=torch.complex64), torch.ones(4, dtype=torch.bool),
-                                   __import__("numpy").zeros(4, dtype=complex), torch.zeros(2, 3, 4)])
+PROTO_QUERIES = [torch.full((4,), math.nan), torch.zeros(5), "x", None, torch.zeros(4, dtype=torch.complex64),
+                 torch.ones(4, dtype=torch.bool), __import__("numpy").zeros(4, dtype=complex), torch.zeros(2, 3, 4)]
+
+
+@pytest.mark.parametrize("query", PROTO_QUERIES, ids=[f"pq{i}" for i in range(len(PROTO_QUERIES))])
 def test_bad_prototype_queries(query):
     with pytest.raises(MemoryBankError) as info:
         prototype_bank(2).retrieve(query)
     assert len(str(info.value)) <= MAX_MESSAGE
 
 
-@pytest.mark.parametrize("k", [True, 0, -1, 10**9, "2", 1.5, math.nan])
+BAD_K = [True, 0, -1, 10**9, "2", 1.5, math.nan]
+
+
+@pytest.mark.parametrize("k", BAD_K)
 def test_bad_k(k):
     bank = memory_bank(2)
     with pytest.raises(MemoryBankError, match="k"):

@@ -134,8 +134,11 @@ def test_make_observation_space_checks_too():
     assert make_observation_space("pixels", 32, 16).shape == (16, 32, 3)
 
 
-@pytest.mark.parametrize("task", [None, 5, "", "nope", "x" * 10**6, ["reach"], "VLAPro/nope-v0", "press-unseen",
-                                  "VLAPro/press-unseen-v0"])
+BAD_TASKS = [None, 5, "", "nope", "x" * 10**6, ["reach"], "VLAPro/nope-v0", "press-unseen", "VLAPro/press-unseen-v0",
+             b"reach", 3.5, "reach\x00", "REACH"]
+
+
+@pytest.mark.parametrize("task", BAD_TASKS, ids=[f"t{i}" for i in range(len(BAD_TASKS))])
 def test_bad_task_names(task):
     with pytest.raises(UnknownTaskError) as info:
         vlapro_envs.get_task(task)

@@ -74,15 +74,21 @@ def test_lenient_message_is_about_lenient():
     assert ProceduralState.from_json("```json\n" + with_() + "\n```", lenient=True).action == "press"
 
 
-@pytest.mark.parametrize("obj", [None, 5, "pick", [GOOD], {**GOOD, "action": "x" * 10**6},
-                                 {f"k{i}": i for i in range(50_000)}, {1: 2, (3,): 4}])
+FROM_DICT = [None, 5, "pick", [GOOD], {**GOOD, "action": "x" * 10**6}, {f"k{i}": i for i in range(50_000)},
+             {1: 2, (3,): 4}]
+
+
+@pytest.mark.parametrize("obj", FROM_DICT, ids=[f"d{i}" for i in range(len(FROM_DICT))])
 def test_bad_from_dict(obj):
     with pytest.raises(ProceduralStateError) as info:
         ProceduralState.from_dict(obj)
     assert len(str(info.value)) <= MAX_MESSAGE
 
 
-@pytest.mark.parametrize("obj", [None, 5, b"{}", object(), "x" * 10**6, [1, 2]])
+QUERIES = [None, 5, b"{}", object(), "x" * 10**6, [1, 2]]
+
+
+@pytest.mark.parametrize("obj", QUERIES, ids=[f"q{i}" for i in range(len(QUERIES))])
 def test_bank_queries_are_typed(obj):
     bank = ProceduralMemoryBank(ExactMatchEmbedder())
     with pytest.raises(ProceduralStateError) as info:
@@ -101,7 +107,7 @@ def test_vlm_bad_answers_give_bounded_extraction_errors(answer):
     ex.reset("press the button")
     with pytest.raises(ExtractionError) as info:
         ex(np.zeros(39), {}, [])
-    assert len(str(info.value)) <= 3000 and "5 attempt(s)" in str(info.value)
+    assert len(str(info.value)) <= 600 and "5 attempt(s)" in str(info.value)
     assert len(prompts) == 5
     assert max(map(len, prompts)) <= len(prompts[0]) + 600  # the retry prompt stays bounded
     assert len(set(map(len, prompts[1:]))) <= 1 or max(map(len, prompts[1:])) - min(map(len, prompts[1:])) <= 600
@@ -117,10 +123,13 @@ def test_vlm_retry_prompt_does_not_grow_with_each_bad_answer():
     assert max(map(len, prompts)) < len(prompts[0]) + 600  # was 1.6 k -> 1 M characters
 
 
-@pytest.mark.parametrize("kwargs", [{"client": None}, {"client": 5}, {"client": print, "lenient": "yes"},
-                                    {"client": print, "retries": -1}, {"client": print, "retries": True},
-                                    {"client": print, "retries": 1.5}])
+VLM_KWARGS = [{"client": None}, {"client": 5}, {"client": print, "lenient": "yes"},
+              {"client": print, "retries": -1}, {"client": print, "retries": True}, {"client": print, "retries": 1.5}]
+
+
+@pytest.mark.parametrize("kwargs", VLM_KWARGS, ids=[f"c{i}" for i in range(len(VLM_KWARGS))])
 def test_vlm_constructor_arguments(kwargs):
+    kwargs = dict(kwargs)
     client = kwargs.pop("client")
     with pytest.raises(ExtractorArgumentError) as info:
         VLMExtractor(client, **kwargs)
@@ -141,8 +150,11 @@ def test_vlm_order_and_instruction_checks():
         build_prompt("x", [{"action": "x" * 10**6}])
 
 
-@pytest.mark.parametrize("info", [None, {}, {"procedural_state": None}, {"procedural_state": "x" * 10**6},
-                                  {"procedural_state": {**GOOD, "action": "fly"}}, [1, 2]])
+ORACLE_INFO = [None, {}, {"procedural_state": None}, {"procedural_state": "x" * 10**6},
+               {"procedural_state": {**GOOD, "action": "fly"}}, [1, 2]]
+
+
+@pytest.mark.parametrize("info", ORACLE_INFO, ids=[f"o{i}" for i in range(len(ORACLE_INFO))])
 def test_oracle_on_bad_info(info):
     with pytest.raises(ProceduralStateError) as exc:
         OracleExtractor()(None, info, [])
