@@ -1,9 +1,10 @@
 """Shared helpers for the benchmark scripts: episodes, progress bar, atomic JSON / Markdown output.
 
-``run_job`` runs one policy (an expert of some task) on one task's env over a list of seeds and
-returns one :class:`Episode` per seed; ``run_jobs`` runs many jobs serially (progress bar per
-episode) or in a process pool (``workers > 1``, progress per job). Results are written with
-``write_json`` / ``write_text``: to a temp file in the same folder, then ``os.replace``.
+A benchmark :class:`Job` is an expert of some task on one task's env over a list of seeds;
+``run_jobs`` runs them on the project's rollout engine (:mod:`vlapro_envs.experiments.engine`)
+and returns one :class:`JobResult` per job (``wall_s``: the run's wall time shared out by
+episodes). Results are written with ``write_json`` / ``write_text``: to a temp file in the same
+folder, then ``os.replace``, into ``docs/results/``.
 """
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = ROOT / "docs" / "results"
 if str(ROOT) not in sys.path:  # run as `python benchmarks/x.py` from a checkout
     sys.path.insert(0, str(ROOT))
 
@@ -104,88 +105,31 @@ def parse_seeds(n: int | None, spec: str | None) -> list[int]:
     return list(range(int(n if n is not None else 50)))
 
 
-def _quiet() -> None:
-    warnings.filterwarnings("ignore")  # Meta-World's "Constant(s) may be too high" etc.
+def engine_job(job: Job) -> Any:
+    """The rollout engine's job for a benchmark job: the expert of ``policy_task`` on ``env_task``."""
+    from vlapro_envs.experiments.engine import Job as EngineJob, Method
+
+    params = (() if job.policy_task == job.env_task else (("of", job.policy_task),)) + \
+        ((("policy", "metaworld"),) if job.metaworld else ())
+    return EngineJob(Method("expert", params=params), job.env_task, tuple(job.seeds), max_steps=job.max_steps)
 
 
-def run_episode(env: Any, policy: Callable[[np.ndarray], np.ndarray], seed: int, max_steps: int,
-                num_stages: int) -> Episode:
-    reset = getattr(policy, "reset", None)
-    if callable(reset):
-        reset()
-    obs, info = env.reset(seed=seed)
-    stage = info["stage"]
-    ok = stage == 0
-    for t in range(1, max_steps + 1):
-        obs, _, terminated, truncated, info = env.step(policy(obs))
-        new = info["stage"]
-        if not 0 <= new - stage <= 1:
-            ok = False
-        stage = new
-        if info["success"]:
-            if stage != num_stages - 1:
-                ok = False
-            return Episode(seed, True, t, t, ok)
-        if terminated or truncated:
-            break
-    return Episode(seed, False, None, t, ok)
+def run_jobs(jobs: Sequence[Job], workers: int = 1, desc: str = "episodes", backend: Any = None) -> list[JobResult]:
+    """Run ``jobs`` on the rollout engine (``workers`` local processes, or ``backend``), in the jobs' order."""
+    from vlapro_envs.experiments.engine import LocalBackend, run_jobs as engine_run
 
-
-def run_job(job: Job, on_episode: Callable[[Episode], None] | None = None) -> JobResult:
-    _quiet()
-    import gymnasium as gym
-
-    import vlapro_envs  # noqa: F401  (registers the ids)
-    from vlapro_envs.experts import MetaWorldExpert, make_expert
-
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     t0 = time.perf_counter()
-    task = vlapro_envs.get_task(job.env_task)
-    env = gym.make(task.env_id, max_episode_steps=job.max_steps)
-    if job.metaworld:
-        source = vlapro_envs.get_task(job.policy_task)
-        policy = MetaWorldExpert(source.name, source.metaworld_env)
-    else:
-        policy = make_expert(job.policy_task)
-    res = JobResult(job)
-    try:
-        for seed in job.seeds:
-            ep = run_episode(env, policy, seed, job.max_steps, task.num_stages)
-            res.episodes.append(ep)
-            if on_episode is not None:
-                on_episode(ep)
-    finally:
-        env.close()
-    res.wall_s = time.perf_counter() - t0
-    return res
-
-
-def run_jobs(jobs: Sequence[Job], workers: int = 1, desc: str = "episodes") -> list[JobResult]:
-    """Run ``jobs`` (serially, or over ``workers`` processes), with one tqdm bar over episodes."""
-    from tqdm import tqdm
-
-    total = sum(len(j.seeds) for j in jobs)
-    results: list[JobResult] = []
-    with tqdm(total=total, desc=desc, unit="ep", dynamic_ncols=True, file=sys.stderr) as bar:
-        if workers <= 1:
-            for job in jobs:
-                bar.set_postfix_str(_label(job))
-                results.append(run_job(job, on_episode=lambda ep: bar.update(1)))
-        else:
-            import multiprocessing as mp
-
-            with mp.get_context("spawn").Pool(workers) as pool:
-                for res in pool.imap_unordered(run_job, jobs):
-                    results.append(res)
-                    bar.set_postfix_str(_label(res.job))
-                    bar.update(res.trials)
-    key = {(j.env_task, j.policy_task, j.metaworld): i for i, j in enumerate(jobs)}  # back to the jobs' order
-    results.sort(key=lambda r: key[(r.job.env_task, r.job.policy_task, r.job.metaworld)])
+    records = engine_run([engine_job(j) for j in jobs], backend or LocalBackend(max(1, workers)), desc=desc)
+    wall = time.perf_counter() - t0
+    results, i = [], 0
+    for j in jobs:
+        res = JobResult(j, wall_s=wall * len(j.seeds) / max(1, sum(len(x.seeds) for x in jobs)))
+        for r in records[i:i + len(j.seeds)]:
+            res.episodes.append(Episode(r.seed, r.success, r.first_success, r.steps, r.extra["stage_trace_ok"]))
+        i += len(j.seeds)
+        results.append(res)
     return results
-
-
-def _label(job: Job) -> str:
-    label = job.env_task if job.env_task == job.policy_task else f"{job.policy_task}->{job.env_task}"
-    return label + (" (Meta-World)" if job.metaworld else "")
 
 
 def _atomic_write(path: Path, data: str) -> None:
@@ -245,6 +189,6 @@ def pct(successes: int, trials: int) -> str:
 
 __all__ = [
     "Episode", "Job", "JobResult", "MAX_STEPS", "PASS_RATE", "RESULTS", "ROOT", "environment",
-    "markdown_table", "parse_seeds", "pct", "run_episode", "run_job", "run_jobs", "seed_spec",
+    "markdown_table", "parse_seeds", "pct", "engine_job", "run_jobs", "seed_spec",
     "write_json", "write_text",
 ]

@@ -8,7 +8,9 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
 1. **Ablation** (table 3): success of every configuration on 4 seen tasks (in distribution) and
    the family's 4 unseen tasks, ``--episodes`` fixed env seeds each (1000, 1001, ...), pooled
    over the training seeds, with two-level bootstrap 95 % CIs
-   (:func:`vlapro_envs.experiments.evaluation.bootstrap_ci`).
+   (:func:`vlapro_envs.experiments.stats.bootstrap_ci`). Every rollout cell is one job of the
+   project's rollout engine (:mod:`vlapro_envs.experiments.engine`, method kind ``behaviorvla``),
+   on local processes or Ray (``--backend``), checkpointed under ``<out>/cells``.
 2. **Lambda sweep** (fig. 4): the full model at guidance strengths ``--lambdas``; the lambda
    with the best mean on the *seen* sweep tasks is then evaluated on every task (an extra
    table row, "behaviorvla (lambda=...)"): chosen without looking at unseen tasks.
@@ -29,7 +31,7 @@ stage 2 ``--stage2-steps`` steps at 1e-3, batch 256. Everything else is the conf
 
 Every unit (a training seed's models, one evaluation cell, one PPO run) is cached as JSON under
 ``--out`` and reused on a rerun with the same settings (``--fresh`` ignores the cache), so an
-interrupted run resumes. Results: ``benchmarks/results/behaviorvla_ablation.{json,md}`` and PNGs
+interrupted run resumes. Results: ``docs/results/behaviorvla_ablation.{json,md}`` and PNGs
 ``behaviorvla_{ablation,lambda,k,prototypes,ppo}.png``.
 
     python benchmarks/behaviorvla_eval.py                 # the full run (see README for its time)
@@ -110,31 +112,6 @@ def train_job(args: dict) -> dict:
     out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
            "stage1_last": r["stage1"].log[-1], "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
     write_json(done, out)
-    return out
-
-
-def eval_job(args: dict) -> dict:
-    """One cell: a model, a task, a lambda and a K over ``episodes`` env seeds."""
-    _threads()
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
-    from vlapro_envs.experiments.behavior import rollout_success
-
-    path = Path(args["cell"])
-    c = _cached(path, args["fingerprint"], args["fresh"])
-    if c is not None:
-        return c
-    key = args["model"]
-    if key not in _CACHE:
-        _CACHE[key] = load_behavior_vla(key)
-    model = _CACHE[key]
-    K = args["K"] if model.config.use_vbe else None
-    pol = BehaviorVLAPolicy(model, _embed(), guidance=args["guidance"], K=K)
-    t0 = time.perf_counter()
-    seeds = list(range(EVAL_SEED0, EVAL_SEED0 + args["episodes"]))
-    flags = rollout_success(pol, args["task"], seeds, n_envs=args["n_envs"])
-    out = {"fingerprint": args["fingerprint"], "successes": [bool(f) for f in flags], "seeds": seeds,
-           "wall_s": time.perf_counter() - t0}
-    write_json(path, out)
     return out
 
 
@@ -264,19 +241,39 @@ def _pool_map(fn, jobs: Sequence[dict], workers: int, desc: str) -> list[dict]:
 
 def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
                guidances: Sequence[float], ks: Sequence[int], episodes: int) -> list[dict]:
-    jobs = []
+    """One rollout-engine job per cell (model, task, lambda, K) over ``episodes`` fixed env seeds."""
+    from vlapro_envs.experiments.engine import Job, Method
+
+    env_seeds = tuple(range(EVAL_SEED0, EVAL_SEED0 + episodes))
+    cells = []
     for s in seeds:
         for c in configs:
             for t in tasks:
                 for g in guidances:
                     for k in ks:
-                        model = str(out / f"seed_{s}" / c)
-                        fp = {"model": model, "train": _key(_train_args(a, out, s)), "task": t, "guidance": g, "K": k,
-                              "episodes": episodes}
-                        jobs.append({"cell": str(out / "cells" / f"{_key(fp)}.json"), "fingerprint": fp,
-                                     "model": model, "task": t, "guidance": g, "K": k, "episodes": episodes,
-                                     "n_envs": a.n_envs, "fresh": a.fresh, "seed": s, "config": c})
-    return jobs
+                        job = Job(Method("behaviorvla", params=(("config", c), ("guidance", float(g)), ("K", int(k)))),
+                                  t, env_seeds, s, str((out / f"seed_{s}" / c).resolve()))
+                        cells.append({"job": job, "task": t, "guidance": g, "K": k, "seed": s, "config": c})
+    return cells
+
+
+def _run_cells(a: argparse.Namespace, cells: Sequence[dict], desc: str) -> list[dict]:
+    """Run cells on the rollout engine (checkpointed under ``<out>/cells``); ``{"successes": [...]}`` per cell."""
+    from vlapro_envs.experiments.engine import make_backend, run_jobs
+
+    if not cells:
+        return []
+    jobs = [c["job"] for c in cells]
+    t0 = time.perf_counter()
+    records = run_jobs(jobs, make_backend(a.backend, workers=a.workers, address=a.address),
+                       checkpoint_dir=a.out / "cells", fresh=a.fresh, desc=desc)
+    wall = (time.perf_counter() - t0) / len(jobs)
+    out, i = [], 0
+    for j in jobs:
+        out.append({"successes": [bool(r.success) for r in records[i:i + len(j.seeds)]], "seeds": list(j.seeds),
+                    "wall_s": wall})
+        i += len(j.seeds)
+    return out
 
 
 def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
@@ -288,7 +285,7 @@ def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
 
 def _rate_table(cells: list[dict], results: list[dict], by: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
     """{row value: {task: {successes, trials, seeds}, "mean", "ci"}} pooled over training seeds."""
-    from vlapro_envs.experiments.evaluation import bootstrap_ci
+    from vlapro_envs.experiments.stats import bootstrap_ci
 
     rows: dict[Any, dict] = {}
     for j, r in zip(cells, results):
@@ -458,8 +455,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--ppo-max-steps", type=int, default=200)
     p.add_argument("--ppo-log-std-init", type=float, default=-1.0,
                    help="initial log std of both PPO variants' Gaussian policy (default -1.0: std 0.37)")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--n-envs", type=int, default=10, help="envs stepped together per rollout batch")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes / local Ray CPUs")
+    p.add_argument("--backend", default="local", choices=["local", "ray"], help="rollout engine backend")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: a local instance)")
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "behaviorvla")
     p.add_argument("--demos-root", type=Path, default=None)
     p.add_argument("--results", type=Path, default=RESULTS)
@@ -491,7 +489,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         jobs["k"] = _cell_jobs(a, a.out, seeds, ["behaviorvla"], sweep_tasks, [1.0],
                                [int(x) for x in a.ks.split(",")], a.sweep_episodes)
     flat = [j for js in jobs.values() for j in js]
-    res = _pool_map(eval_job, flat, a.workers, "rollout cells")
+    res = _run_cells(a, flat, "rollout cells")
     it = iter(res)
     got = {name: [next(it) for _ in js] for name, js in jobs.items()}
     result["ablation"] = {
@@ -515,7 +513,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         result["lambda_selected"] = float(best)
         sel = _cell_jobs(a, a.out, seeds, ["behaviorvla"], tasks["seen"] + tasks["unseen"], [float(best)], [5],
                          a.episodes)
-        sel_res = _pool_map(eval_job, sel, a.workers, f"full model at lambda={best}")
+        sel_res = _run_cells(a, sel, f"full model at lambda={best}")
         got["lambda_selected"] = sel_res
         name = f"behaviorvla (lambda={float(best):g})"
         result["ablations"][name] = [True, True]

@@ -9,7 +9,7 @@ in short blocks of ``--block`` steps, interleaved (a, b, c, a, b, c, ...) ``--re
 one thread; each gets its best block. Interleaving short blocks and keeping the best makes the
 ratio robust to other load on the machine. Pixel frames/s at
 224x224 compares Meta-World's ``render()`` (Gymnasium's MujocoRenderer) with ours.
-Writes benchmarks/results/env_bench.{json,md,png}.
+Writes docs/results/env_bench.{json,md,png}.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json, write_text  # noqa: E402
 from vlapro_envs.env import VLAProTaskEnv  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 DEFAULT_TASKS = "reach,pick-place,drawer-open,button-press,door-open,assembly"
 
 

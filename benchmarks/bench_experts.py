@@ -10,7 +10,7 @@ For the tasks with an expert of their own (``vlapro_envs.experts.IMPROVED``) it 
 Meta-World's scripted policy on the same seeds, as the before/after baseline (``--no-baseline``
 skips it).
 
-Writes ``benchmarks/results/experts.json`` (per task: expert kind, successes, trials, seeds,
+Writes ``docs/results/experts.json`` (per task: expert kind, successes, trials, seeds,
 mean steps to success, failed seeds, stage-trace violations, Meta-World's policy's score) and
 ``experts.md``, atomically. With ``--tasks``
 the named tasks' entries replace theirs in an existing JSON and the others are kept (each entry

@@ -13,7 +13,7 @@ Measures, on one core (``torch.set_num_threads(1)``), batch 1, under ``torch.no_
    and the fused step's matrix products alone (the fp32 weight-traffic floor).
 3. Vectorised envs: B = 1, 4, 16 envs stepped in one call, per env step, ours vs the baseline.
 
-Writes ``benchmarks/results/phase_bench.{json,md}`` atomically and prints the Markdown table.
+Writes ``docs/results/phase_bench.{json,md}`` atomically and prints the Markdown table.
 
     python benchmarks/bench_phase.py            # full run (~1-2 min)
     python benchmarks/bench_phase.py --quick    # fewer repetitions

@@ -6,7 +6,7 @@ each env seed, the same episode is run twice through :class:`vlapro_envs.policie
 (lambda 1, K 5): once with the exact eager ``phase_engine="fused"`` and once with
 ``"native-int8"`` (:mod:`vlapro_envs.policies.phase_kernel`). Reports success per engine, the fraction of
 episodes whose outcome agrees, and the wall time per episode. Writes
-``benchmarks/results/phase_engine_check.{json,md}`` atomically.
+``docs/results/phase_engine_check.{json,md}`` atomically.
 
     python benchmarks/phase_engine_check.py                      # seed 0, 30 episodes per task
     python benchmarks/phase_engine_check.py --seeds 0,1,2 --episodes 10

@@ -18,7 +18,7 @@ where that policy falls under 95 % success over seeds 0..49 get a policy of thei
   env at a time.
 
 Per-task success over 50 seeds is measured by ``benchmarks/bench_experts.py`` and written to
-``benchmarks/results/experts.md``.
+``docs/results/experts.md``.
 """
 
 from __future__ import annotations

@@ -131,7 +131,7 @@ class BehaviorController:
             return self.policy.act(np.asarray(obs["state"]), np.asarray(obs["pixels"]))
         return self.policy.act(np.asarray(obs))
 
-    def extra(self, i: int) -> dict[str, Any]:
+    def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
         return {}
 
 

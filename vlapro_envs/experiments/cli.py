@@ -234,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=_cmd_families)
     p = sub.add_parser("design", help="Markdown table of families, D_i, sources and transfer ceilings")
-    p.add_argument("--ceiling", default="benchmarks/results/transfer_ceiling.json",
+    p.add_argument("--ceiling", default="docs/results/transfer_ceiling.json",
                    help="results of benchmarks/transfer_ceiling.py (optional)")
     p.set_defaults(fn=_cmd_design)
     p = sub.add_parser("rollout", help="run one episode and print its stage trace")

@@ -287,14 +287,15 @@ class Controller(Protocol):
     ``reset`` gets every episode's first observation (stacked) and info; ``act`` is called once
     per step with the current observations of *all* episodes, their latest infos and the mask of
     those still running, and returns one action per episode (rows of finished episodes are
-    ignored). ``extra(i)`` is episode ``i``'s log for its record (JSON-ready), read at the end.
+    ignored). ``extra(i, info)`` is episode ``i``'s log for its record (JSON-ready), read at the
+    end with the episode's last ``info``.
     """
 
     def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None: ...
 
     def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray: ...
 
-    def extra(self, i: int) -> dict[str, Any]: ...
+    def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]: ...
 
 
 # -- one job ---------------------------------------------------------------------------------------
@@ -367,7 +368,7 @@ def run_job(job: Job, cache: dict | None = None) -> list[EpisodeRecord]:
                     active[i] = False
             t += 1
         for i, rec in enumerate(records):
-            rec.extra = controller.extra(i)
+            rec.extra = controller.extra(i, infos[i])
     finally:
         for env in envs:
             env.close()

@@ -173,7 +173,7 @@ class PolicyController:
         self.t += 1
         return np.clip(a, -1.0, 1.0)
 
-    def extra(self, i: int) -> dict[str, Any]:
+    def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
         return {"queries": self.queries[i]} if self.log else {}
 
 
@@ -220,10 +220,15 @@ def _load_gate(ctx: RunContext, name: str) -> Any:
 
 
 class ExpertController:
-    """One scripted expert per episode (experts keep per-episode state)."""
+    """One scripted expert per episode (experts keep per-episode state).
 
-    def __init__(self, task: str, policy: str) -> None:
-        self.task, self.policy = task, policy
+    Logs whether each episode's stage trace is well formed (``stage_trace_ok``: it starts at 0,
+    moves by 0 or +1 a step, and sits on the last stage once successful), the annotation check
+    the expert benchmark reports.
+    """
+
+    def __init__(self, task: str, policy: str, num_stages: int) -> None:
+        self.task, self.policy, self.num_stages = task, policy, num_stages
 
     def _make(self) -> Any:
         from vlapro_envs.catalog import get_task
@@ -236,19 +241,31 @@ class ExpertController:
 
     def reset(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
         self.experts = [self._make() for _ in infos]
+        self.stage = [int(info["stage"]) for info in infos]
+        self.ok = [s == 0 for s in self.stage]
+
+    def _trace(self, i: int, info: Mapping[str, Any]) -> None:
+        new = int(info["stage"])
+        if not 0 <= new - self.stage[i] <= 1:
+            self.ok[i] = False
+        self.stage[i] = new
 
     def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
         out = np.zeros((len(self.experts), 4))
         for i in np.flatnonzero(active):
+            self._trace(i, infos[i])
             out[i] = self.experts[i](obs[i])
         return out
 
-    def extra(self, i: int) -> dict[str, Any]:
-        return {}
+    def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
+        self._trace(i, info)
+        if info.get("success") and self.stage[i] != self.num_stages - 1:
+            self.ok[i] = False
+        return {"stage_trace_ok": bool(self.ok[i])}
 
 
 def build_expert_method(job: Job, cache: dict) -> tuple[ExpertController, Callable[[int], Any]]:
-    """``expert``: the task's own scripted expert; ``source_expert``: its declared source's.
+    """``expert``: the task's own scripted expert (or task ``params["of"]``'s); ``source_expert``: its declared source's.
 
     ``params`` ``policy="metaworld"`` runs Meta-World's stock scripted policy instead of ours.
     """
@@ -257,13 +274,13 @@ def build_expert_method(job: Job, cache: dict) -> tuple[ExpertController, Callab
     from .engine import EngineError
 
     spec = get_task(job.task)
-    who = spec.name if job.method.kind == "expert" else spec.source_task
+    who = (job.method.param("of") or spec.name) if job.method.kind == "expert" else spec.source_task
     if who is None:
         raise EngineError(f"source_expert needs a task with a declared source; {job.task!r} has none")
     policy = job.method.param("policy", "suite")
     if policy not in ("suite", "metaworld"):
         raise EngineError(f"expert policy must be 'suite' or 'metaworld', got {short(policy)}")
-    return ExpertController(who, policy), _make_env_fn(job)
+    return ExpertController(get_task(who).name, policy, spec.num_stages), _make_env_fn(job)
 
 
 def short(v: Any) -> str:
