@@ -248,7 +248,7 @@ PAPER_UNSEEN = [
      "place_bell_behind's test: two seen tasks place on the marker; only pick-place-behind places behind it."),
     ("block-place-left", "pick-place-left", -1, "The place-on-marker habit against the one seen place-left memory."),
     ("block-place-right", "pick-place-right", -1, "The place-on-marker habit against the one seen place-right memory."),
-    ("block-push-behind", "push-behind", -1, "A vertical push past the marker; the seen horizontal pushes end at the back rail."),
+    ("block-push-behind", "push-behind", -1, "The seen push habit is horizontal toward the back (drawer-close, coffee-push); push-behind is the one vertical push past a marker."),
     ("pick-place-wall", "shelf-place", 1,
      "Its procedure departs from pick-place at the lift over the wall (a place at the top, as onto the shelf); "
      "the last stage is pick-place's own."),
