@@ -113,6 +113,21 @@ def bench_steps(task: str, steps: int, repeats: int, block: int) -> dict:
         "bimanual_gym": (bim, two, lambda e: e.reset(seed=0)),
         "bimanual_parallel": (par, dicts, lambda e: e.reset(seed=0)),
     }
+    import mujoco
+
+    class _Physics:  # MuJoCo alone, as both envs call it per step: 5 substeps, then a forward pass
+        def __init__(self, model, data) -> None:
+            self.model, self.data = model, data
+
+        def step(self, _action) -> None:
+            mujoco.mj_step(self.model, self.data, nstep=5)
+            mujoco.mj_forward(self.model, self.data)
+
+        def close(self) -> None:
+            pass
+
+    runs["physics_one_arm"] = (_Physics(stock.model, stock.data), one, lambda e: None)
+    runs["physics_two_arms"] = (_Physics(bim.core.sim.model, bim.core.sim.data), two, lambda e: None)
     best = {k: np.inf for k in runs}
     for _ in tqdm(range(repeats), desc="step cost", unit="repeat"):
         for env, _, reset in runs.values():
@@ -130,7 +145,8 @@ def bench_steps(task: str, steps: int, repeats: int, block: int) -> dict:
     return {"task": task, "us": us,
             "ratio_gym_vs_metaworld": best["bimanual_gym"] / best["metaworld_one_arm"],
             "ratio_parallel_vs_metaworld": best["bimanual_parallel"] / best["metaworld_one_arm"],
-            "ratio_gym_vs_suite": best["bimanual_gym"] / best["suite_one_arm"]}
+            "ratio_gym_vs_suite": best["bimanual_gym"] / best["suite_one_arm"],
+            "ratio_physics": best["physics_two_arms"] / best["physics_one_arm"]}
 
 
 def bench_pixels(task: str, frames: int, block: int = 25) -> dict:
@@ -226,11 +242,16 @@ def _tables(experts: list[dict], steps: dict, pix: dict, command: str, ppo: dict
     names = {"metaworld_one_arm": "Meta-World `pick-place-v3` (one arm, stock)",
              "suite_one_arm": "`VLAPro/pick-place-v0` (one arm, this suite)",
              "bimanual_gym": "`VLAPro/bimanual-*` Gymnasium view (two arms)",
-             "bimanual_parallel": "PettingZoo parallel env (two arms)"}
+             "bimanual_parallel": "PettingZoo parallel env (two arms)",
+             "physics_one_arm": "MuJoCo alone, one-arm scene (5 substeps + forward)",
+             "physics_two_arms": "MuJoCo alone, two-arm scene (5 substeps + forward)"}
     for k, label in names.items():
         md.append(f"| {label} | {steps['us'][k]:.0f} | {steps['us'][k] / base:.2f}x |")
     md += ["", f"Goal: a two-arm step at most {STEP_GOAL}x a one-arm Meta-World step; measured "
-           f"{steps['ratio_gym_vs_metaworld']:.2f}x (Gymnasium view), {steps['ratio_parallel_vs_metaworld']:.2f}x (parallel).",
+           f"{steps['ratio_gym_vs_metaworld']:.2f}x (Gymnasium view), {steps['ratio_parallel_vs_metaworld']:.2f}x (parallel). "
+           f"The physics alone costs {steps['ratio_physics']:.2f}x one arm's (two arms' dynamics); the whole step is "
+           "cheaper than Meta-World's because Meta-World spends most of its step in Python (its shaped reward "
+           "and observation code), which this env does not run.",
            "", f"### Pixels ({pix['size']}, `render()`, OpenGL backend {pix['backend']}, {pix['cpus']} CPUs, "
            f"load average {pix['load_avg']:.1f} at the end)", "",
            "| scene | frames/s, best block | frames/s, mean over all blocks |", "|---|---|---|",
