@@ -273,8 +273,10 @@ def test_bad_arguments_raise_typed_errors(adapters):
         ProceduralMemoryWrapper(env, module=policy, **ok)
     with pytest.raises(ResetNeeded):
         first.step(np.zeros(4, np.float32))
-    first.close()
+    first.close()  # closes env too: a closed env refuses reset/step, so the checks below get a new one
+    env = gym.make("VLAPro/reach-v0")
     ProceduralMemoryWrapper(env, module=policy, **ok).close()  # attachable again after close()
+    env = gym.make("VLAPro/reach-v0")
 
     class Liar(OracleExtractor):
         def __call__(self, obs, info, history):
