@@ -48,6 +48,7 @@ from .schema import SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralSt
 from vlapro_envs.errors import short_repr
 
 from .storage import (
+    as_path,
     atomic_directory,
     dumps_json,
     inside,
@@ -278,8 +279,8 @@ class ProceduralMemoryBank:
         """
         from safetensors.numpy import save as st_save
 
+        path = as_path(path, "save(path)")
         self._cache.ensure(schema_texts())
-        path = Path(path)
         with path_lock(path, "a memory bank"):
             prepare_save(path, bank_is_complete, marker="bank.json", what="memory bank")
             self._write(path, st_save)
@@ -330,7 +331,7 @@ class ProceduralMemoryBank:
         from safetensors import SafetensorError
         from safetensors.numpy import load as st_load
 
-        asked = Path(path)
+        asked = as_path(path, "load(path)")
         path = locate_saved(asked, bank_is_complete)  # read-only: the next save() repairs the disk
         if path is None or not path.is_dir():
             stale = [p.name for p in leftovers(asked)]

@@ -19,6 +19,7 @@ from .retrieval import check_k
 from vlapro_envs.errors import short_repr
 
 from .storage import (
+    as_path,
     atomic_directory,
     dumps_json,
     inside,
@@ -179,7 +180,7 @@ class PrototypeBank:
         locked, refuses a file, a symlink or a folder that is no prototype bank, cleans leftovers)."""
         from safetensors.torch import save as st_save
 
-        path = Path(path)
+        path = as_path(path, "save(path)")
         blob = st_save({"keys": self.keys.contiguous(), "prototypes": self.prototypes.contiguous()})
         meta = {
             "format": PROTOTYPE_FORMAT,
@@ -200,7 +201,7 @@ class PrototypeBank:
         from safetensors import SafetensorError
         from safetensors.torch import load as st_load
 
-        asked = Path(path)
+        asked = as_path(path, "load(path)")
         path = locate_saved(asked, prototypes_complete)  # read-only: the next save() repairs the disk
         if path is None or not path.is_dir():
             stale = [p.name for p in leftovers(asked)]

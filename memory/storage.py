@@ -50,6 +50,7 @@ __all__ = [
     "prepare_save",
     "recover_interrupted_save",
     "leftovers",
+    "as_path",
     "path_lock",
     "SaveLockedError",
     "SaveTargetError",
@@ -145,6 +146,13 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     os.rename(tmp, target)
     _fsync_dir(target.parent)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def as_path(path: Any, what: str = "path") -> Path:
+    """``path`` as a :class:`~pathlib.Path` if it is a ``str`` or ``os.PathLike``; else :class:`BankFormatError`."""
+    if isinstance(path, (str, os.PathLike)) and str(path):
+        return Path(path)
+    raise BankFormatError(f"{what} must be a non-empty str or os.PathLike, got {short_repr(path)}")
 
 
 def leftovers(target: str | os.PathLike) -> list[Path]:

@@ -245,3 +245,11 @@ def test_bad_k(k):
         bank.retrieve(ProceduralState("", "pick", "cuboid", "vertical", "center"), k=k)
     with pytest.raises(MemoryBankError, match="k"):
         prototype_bank(2).retrieve(torch.zeros(4), K=k)
+
+
+@pytest.mark.parametrize("path", [None, 5, "", b"bank", ["bank"]])
+def test_bad_paths(path):
+    for call in (lambda: memory_bank(0).save(path), lambda: ProceduralMemoryBank.load(path),
+                 lambda: prototype_bank(0).save(path), lambda: PrototypeBank.load(path)):
+        with pytest.raises(BankFormatError, match="must be a non-empty str or os.PathLike"):
+            call()

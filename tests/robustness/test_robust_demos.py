@@ -117,7 +117,8 @@ def test_two_recorders_on_one_dataset(tmp_path):
 @pytest.mark.parametrize("kwargs, needle", [({"n_episodes": 0}, "n_episodes"), ({"n_episodes": "3"}, "n_episodes"),
                                             ({"seed": -1}, "seed"), ({"seed": True}, "seed"),
                                             ({"max_attempts": 0}, "max_attempts"), ({"task": None}, "unknown task"),
-                                            ({"task": "x" * 10**6}, "unknown task")])
+                                            ({"task": "x" * 10**6}, "unknown task"),
+                                            ({"root": 5}, "root"), ({"root": ""}, "root")])
 def test_bad_record_arguments(tmp_path, kwargs, needle):
     kw = {"task": TASK, "n_episodes": 1, "root": tmp_path, "progress": False, **kwargs}
     with pytest.raises(VLAProError) as info:

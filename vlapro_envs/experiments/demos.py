@@ -161,6 +161,8 @@ def default_root() -> Path:
 
 def _root(root: str | os.PathLike | None) -> Path:
     # absolute: Minari joins a relative data path onto itself (".../data/<root>/.../data/main_data.hdf5")
+    if root is not None and not (isinstance(root, (str, os.PathLike)) and str(root)):
+        raise DemosArgumentError(f"root must be None or a folder path (str or os.PathLike), got {short_repr(root)}")
     path = (default_root() if root is None else Path(root).expanduser()).absolute()
     if path.exists() and not path.is_dir():
         raise DemosRootError(f"root {short_repr(str(path))} is a file; give a folder for the datasets")
