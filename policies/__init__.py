@@ -9,7 +9,8 @@ base policy (state + instruction embedding -> action chunk), its checkpoints and
 :mod:`vlapro_envs.policies.behavior_data` / :mod:`vlapro_envs.policies.stage1`: its training sequences and stage-1 losses
 (eq. 13-16); :mod:`vlapro_envs.policies.pbd`: the phase-conditioned prior (eq. 8-10, 20); :mod:`vlapro_envs.policies.flow`:
 the guided flow-matching policy (eq. 11-12, 18-19); :mod:`vlapro_envs.policies.behavior_vla`: the assembled
-model, stage 2 (eq. 17), the online prior and the run-time policy.
+model, stage 2 (eq. 17), the online prior and the run-time policy; :mod:`vlapro_envs.policies.residual`:
+SB3 PPO/SAC whose residual correction of a prior starts at zero (for ``PhasePriorWrapper(residual=True)``).
 Their names are exported lazily (PEP 562), so ``import policies`` does not import torch.
 """
 
@@ -68,6 +69,11 @@ _LAZY = {
     "train_stage2": "behavior_vla",
     "save_behavior_vla": "behavior_vla",
     "load_behavior_vla": "behavior_vla",
+    "BEHAVIOR_PRESETS": "behavior_vla",
+    "behavior_preset": "behavior_vla",
+    "make_residual_model": "residual",
+    "residual_policy_kwargs": "residual",
+    "CriticWarmup": "residual",
 }
 
 

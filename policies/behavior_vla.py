@@ -71,6 +71,9 @@ __all__ = [
     "load_behavior_vla",
     "ABLATIONS",
     "VBE_NORMALIZATIONS",
+    "BehaviorPreset",
+    "BEHAVIOR_PRESETS",
+    "behavior_preset",
 ]
 
 FORMAT = "behaviorvla/1"
@@ -116,6 +119,11 @@ class BehaviorVLAConfig:
     up to it were trained (ours, for the lambda sweep of fig. 4). ``detach_prior`` keeps the
     flow loss out of the PBD (it then learns from eq. 20's NLL alone); the paper trains both
     end to end (appendix B.2.1), our default.
+
+    ``preset``: the named size this config was made for (:data:`BEHAVIOR_PRESETS`, ``"small"``
+    or ``"paper"``; None: a custom size). A model checks that its VBE has the preset's ``L`` and
+    ``D``, so a result that names the preset names the size that produced it
+    (:attr:`BehaviorVLA.size`).
     """
 
     use_vbe: bool = True
@@ -143,8 +151,11 @@ class BehaviorVLAConfig:
     normalization: str = "pooled"
     prior_scale_max: float | None = None
     detach_prior: bool = False
+    preset: str | None = None
 
     def __post_init__(self) -> None:
+        if self.preset is not None and self.preset not in ("small", "paper"):
+            raise BehaviorVLAConfigError("preset", self.preset, "must be None, 'small' or 'paper'")
         v = self.prior_scale_max
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
                               or v <= 0):
@@ -187,6 +198,63 @@ class BehaviorVLAConfig:
         if unknown:
             raise BehaviorVLAConfigError(unknown[0], d[unknown[0]], f"unknown field (known: {sorted(known)})")
         return cls(**d)
+
+
+@dataclass(frozen=True)
+class BehaviorPreset:
+    """A named model size: its stage-1 and stage-2 settings and the CPU budget it is sized for.
+
+    ``budget`` states the training cost per training seed as measured here (one torch thread per
+    process on a shared 2-core machine); ``stage2`` is the full model's row, the other table-3
+    rows are ``dataclasses.replace(stage2, use_vbe=..., use_pbd=...)``.
+    """
+
+    name: str
+    stage1: Any
+    stage2: BehaviorVLAConfig
+    budget: str
+
+
+def _presets() -> dict[str, BehaviorPreset]:
+    from .stage1 import Stage1Config
+    from .vbe import VBEConfig
+
+    return {
+        "small": BehaviorPreset(
+            "small", Stage1Config(vbe=VBEConfig(), steps=600, lr=1e-3, vision_lr=1e-3),
+            BehaviorVLAConfig(steps=2000, lr=1e-3, preset="small"),
+            "L=2, D=64: stage 1 600 steps + 4 table-3 rows x 2,000 stage-2 steps, about 10 CPU-minutes per "
+            "training seed on a quiet core (530-585 s per seed, 2 worker processes, 1 thread each); "
+            "stage 1 took 12 min on the shared machine under load"),
+        "paper": BehaviorPreset(
+            "paper", Stage1Config(vbe=VBEConfig.paper(), steps=200, lr=1e-3, vision_lr=1e-3),
+            BehaviorVLAConfig(steps=3000, lr=1e-3, pbd_hidden=256, context_hidden=256, context_dim=256,
+                              preset="paper"),
+            "L=8, D=256 (appendix B.1.2; the paper's 30,000 stage-2 steps on 8 GPUs cut to 3,000 and its 40 "
+            "stage-1 epochs to 200 steps): about 2 CPU-hours per training seed on one loaded core (measured "
+            "here: ~29 s per stage-1 step at batch 16, ~0.3 s per stage-2 step at batch 256, ~90 s of VBE "
+            "feature extraction per 32 demonstrations of 120 steps)"),
+    }
+
+
+BEHAVIOR_PRESETS: dict[str, BehaviorPreset] = {}
+"""``"small"`` (L=2, D=64, today's CPU runs) and ``"paper"`` (L=8, D=256, appendix B.1.2); filled below."""
+
+
+def behavior_preset(name: str, **stage2_overrides: Any) -> tuple[Any, BehaviorVLAConfig]:
+    """``(Stage1Config, BehaviorVLAConfig)`` of a named size (:data:`BEHAVIOR_PRESETS`), the second with overrides.
+
+    Example:
+        >>> s1, cfg = behavior_preset("paper", use_pbd=False)
+        >>> (s1.vbe.n_layers, s1.vbe.d_model, cfg.preset, cfg.use_pbd)
+        (8, 256, 'paper', False)
+    """
+    if name not in BEHAVIOR_PRESETS:
+        raise BehaviorVLAConfigError("preset", name, f"must be one of {sorted(BEHAVIOR_PRESETS)}")
+    p = BEHAVIOR_PRESETS[name]
+    from dataclasses import replace
+
+    return p.stage1, replace(p.stage2, **stage2_overrides)
 
 
 # -- the prototype bank ---------------------------------------------------------------------------
@@ -260,6 +328,13 @@ class BehaviorVLA(nn.Module):
                     f"needs a stage-1 VBE trained with Stage1Config(normalization={need!r}); this one was trained "
                     f"with {self.stage1.normalization!r}")
             self.stage1.model.requires_grad_(False).eval()
+            if config.preset is not None:
+                want = BEHAVIOR_PRESETS[config.preset].stage1.vbe
+                got = self.stage1.model.config.vbe
+                if (got.n_layers, got.d_model) != (want.n_layers, want.d_model):
+                    raise BehaviorVLAConfigError(
+                        "preset", config.preset, f"names L={want.n_layers}, D={want.d_model}, but the stage-1 VBE has "
+                        f"L={got.n_layers}, D={got.d_model}; set preset=None for a custom size")
         d = self.stage1.model.config.vbe.d_model if config.use_vbe else config.context_dim
         self.d = d
         with torch.random.fork_rng(devices=[]):
@@ -274,6 +349,15 @@ class BehaviorVLA(nn.Module):
                 use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
                 euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max), seed=config.seed + 2)
         self.flow.set_normalizer(torch.from_numpy(pooled.obs_mean), torch.from_numpy(pooled.obs_std))
+
+    @property
+    def size(self) -> dict[str, Any]:
+        """Which size produced this model, for result rows: preset name, VBE ``L``/``D``, flow width, steps."""
+        v = self.stage1.model.config.vbe if self.stage1 is not None else None
+        return {"preset": self.config.preset, "vbe_layers": None if v is None else v.n_layers, "d_model": self.d,
+                "flow_hidden": self.config.flow_hidden, "flow_layers": self.config.flow_layers,
+                "stage1_steps": None if self.stage1 is None else self.stage1.model.config.steps,
+                "stage2_steps": self.config.steps}
 
     @property
     def frame_skip(self) -> int:
@@ -677,3 +761,6 @@ def load_behavior_vla(path: str | Path) -> BehaviorVLA:
         raise BehaviorVLAConfigError("weights", str(path), f"do not fit the config: {exc}") from None
     model.log = meta.get("log", [])
     return model.eval()
+
+
+BEHAVIOR_PRESETS.update(_presets())

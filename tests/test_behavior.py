@@ -375,6 +375,27 @@ def test_new_training_options_round_trip(trained, trained_per_task, tmp_path):
         BehaviorVLAConfig(prior_scale_max=-1.0)
 
 
+def test_presets_name_the_size_that_produced_a_model(trained):
+    import doctest
+
+    import vlapro_envs.policies.behavior_vla as bv
+    from vlapro_envs.policies.behavior_vla import BEHAVIOR_PRESETS, behavior_preset
+
+    s1cfg, cfg = behavior_preset("paper")
+    assert (s1cfg.vbe.n_layers, s1cfg.vbe.d_model, cfg.preset) == (8, 256, "paper")
+    s1cfg, cfg = behavior_preset("small", use_vbe=False, steps=5)
+    assert (s1cfg.vbe.n_layers, s1cfg.vbe.d_model, cfg.preset, cfg.use_vbe, cfg.steps) == (2, 64, "small", False, 5)
+    assert all(p.budget for p in BEHAVIOR_PRESETS.values())
+    with pytest.raises(BehaviorVLAConfigError, match="preset"):
+        behavior_preset("huge")
+    with pytest.raises(BehaviorVLAConfigError, match="L=2, D=64"):
+        _model(trained, train=False, preset="small")  # this VBE is L=1, D=16
+    m = _model(trained, train=False)
+    assert (m.size["preset"], m.size["vbe_layers"], m.size["d_model"], m.size["stage2_steps"]) == (None, 1, 16, 30)
+    res = doctest.testmod(bv)
+    assert res.failed == 0 and res.attempted > 0
+
+
 # -- the pixel vision stream --------------------------------------------------------------------------
 
 
