@@ -645,6 +645,10 @@ class OnlinePrior:
                 px = np.asarray(pixels)
                 if px.dtype != np.uint8 or px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3:
                     raise ValueError(f"pixels must be uint8 ({B}, H, W, 3), got {px.dtype} {px.shape}")
+                want = m.stage1.image_shape
+                if want is not None and tuple(px.shape[1:3]) != tuple(want):
+                    raise ValueError(f"pixels are {tuple(px.shape[1:3])} but the VBE was trained on {tuple(want)} "
+                                     f"frames; render the env at that size (height={want[0]}, width={want[1]})")
                 vis = torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
             z_phase, self._state = m.stage1.model.vbe.step(self._state, vis, torch.from_numpy(a),
                                                            engine=self.phase_engine)

@@ -134,3 +134,46 @@ def test_phase_prior_wrapper_reads_frames_for_a_pixel_vbe(pixel_model):
     np.testing.assert_allclose(o[39:55], z0, atol=1e-6)
     env.close()
     flat.close()
+
+
+def test_pixel_prior_runs_under_seeded_visual_randomisation(pixel_model):
+    """Nothing assumes clean scenes: recoloured frames (a stand-in for the suite's randomised visuals) change
+    the phase state the VBE reads, but not retrieval or normalisation (both read states), and stay seeded."""
+    import gymnasium as gym
+
+    from vlapro_envs.wrappers import PhasePriorWrapper
+
+    class Recolor(gym.ObservationWrapper):
+        def reset(self, *, seed=None, options=None):
+            rng = np.random.default_rng(seed)
+            self.gain, self.shift = rng.uniform(0.5, 1.5, 3), rng.uniform(-60, 60, 3)
+            return super().reset(seed=seed, options=options)
+
+        def observation(self, obs):
+            px = np.clip(obs["pixels"] * self.gain + self.shift, 0, 255).astype(np.uint8)
+            return {**obs, "pixels": px}
+
+    _, model = pixel_model
+
+    def run(shifted):
+        env = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", max_episode_steps=10)
+        env = PhasePriorWrapper(Recolor(env) if shifted else env, model, EMBED, residual=True)
+        obs, info = env.reset(seed=4)
+        out = [(obs, info["phase_prior"])]
+        for _ in range(5):
+            obs, _, _, _, info = env.step(np.zeros(4, np.float32))
+            out.append((obs, info["phase_prior"]))
+        env.close()
+        return out
+
+    clean, shifted, again = run(False), run(True), run(True)
+    for (a, ia), (b, ib), (c, _) in zip(clean, shifted, again):
+        np.testing.assert_array_equal(b["z_phase"], c["z_phase"])  # same seed, same randomised episode
+        assert ia["tasks"] == ib["tasks"] and ia["weights"] == ib["weights"]  # retrieval reads states
+        assert ia["normalized_by"] == ib["normalized_by"] == "pooled"
+        assert not np.array_equal(a["pixels"], b["pixels"])
+    assert not np.allclose(clean[-1][0]["z_phase"], shifted[-1][0]["z_phase"])  # the VBE reads the frames
+    online = PhasePriorWrapper(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=64, width=64), model,
+                               EMBED)
+    with pytest.raises(ValueError, match="trained on"):
+        online.reset(seed=0)
