@@ -1,0 +1,132 @@
+"""A short sanity check of two BehaviorVLA fixes: the lambda sweep on seen tasks, before and after.
+
+Before (``old``): the stage-1 VBE trained on per-task statistics and, at inference, fed with the
+statistics of the top-1 retrieved prototype's task (``normalization="retrieved"``), the prior
+mask ``m`` in {0, 1} (eq. 19). After: ``pooled`` (one set of statistics, nothing depends on
+retrieval), ``pooled+range`` (and the prior scale drawn in [0, 4] in training,
+``prior_scale_max=4``), ``task+range`` (appendix B.1.1's per-task statistics looked up by the
+episode's own task, the same scale range). Every variant is trained on the same demonstrations
+of the 8 seen tasks with the same seed, then run at each ``--lambdas`` strength on
+``--tasks`` (seen tasks), ``--episodes`` fixed env seeds each.
+
+This is one training seed and few episodes: a check that the monotone collapse of success with
+lambda is gone, not a result table (the evaluation engine runs those). Output:
+``docs/behaviorvla_lambda_check.{json,md,png}``.
+
+    python benchmarks/behaviorvla_lambda_check.py            # about 30-40 min on 2 busy cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from _common import ROOT, environment, markdown_table, write_json, write_text
+
+DOCS = ROOT / "docs"
+VARIANTS = {  # name -> (stage-1 normalization, BehaviorVLAConfig overrides)
+    "old": ("task", dict(normalization="retrieved")),
+    "pooled": ("pooled", dict(normalization="pooled")),
+    "pooled+range": ("pooled", dict(normalization="pooled", prior_scale_max=4.0)),
+    "task+range": ("task", dict(normalization="task", prior_scale_max=4.0)),
+}
+
+
+class _KnownTask:
+    """A BehaviorVLAPolicy that is told each episode's task (read by ``normalization="task"`` only)."""
+
+    def __init__(self, policy, task: str) -> None:
+        self.policy, self.task = policy, task
+        self.online, self.model = policy.online, policy.model
+
+    def reset(self, obs0, instructions, seeds=None):
+        self.policy.reset(obs0, instructions, seeds=seeds, tasks=[self.task] * len(instructions))
+
+    def act(self, obs, pixels=None):
+        return self.policy.act(obs, pixels)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--demos", type=int, default=20)
+    p.add_argument("--stage1-steps", type=int, default=400)
+    p.add_argument("--stage2-steps", type=int, default=1500)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--tasks", default="pick-place,push")
+    p.add_argument("--lambdas", default="0,1,2,4")
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "bvla_check")
+    a = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(1)  # one core: on a shared machine more threads only wait for each other
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, rollout_success
+    from vlapro_envs.policies.base import InstructionEncoder
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, BehaviorVLAPolicy
+    from vlapro_envs.policies.stage1 import Stage1Config
+
+    variants = a.variants.split(",")
+    tasks, lambdas = a.tasks.split(","), [float(x) for x in a.lambdas.split(",")]
+    embed = InstructionEncoder()
+    t0 = time.perf_counter()
+    demos = load_training_demos(BEHAVIOR_SEEN, a.out / "demos", a.demos)
+    models = {}
+    for norm in ("task", "pooled"):
+        cfgs = {v: BehaviorVLAConfig(steps=a.stage2_steps, lr=1e-3, **kw) for v, (n, kw) in VARIANTS.items()
+                if n == norm and v in variants}
+        if cfgs:
+            s1 = Stage1Config(steps=a.stage1_steps, lr=1e-3, vision_lr=1e-3, normalization=norm)
+            models.update(build_behavior(demos, a.out / f"stage1_{norm}", seed=a.seed, embed=embed, stage1=s1,
+                                         configs=cfgs)["models"])
+    train_s = time.perf_counter() - t0
+    seeds = list(range(1000, 1000 + a.episodes))
+    rates: dict[str, dict[str, dict[str, float]]] = {}
+    for v in variants:
+        for lam in lambdas:
+            for t in tasks:
+                pol = _KnownTask(BehaviorVLAPolicy(models[v], embed, guidance=lam), t)
+                flags = rollout_success(pol, t, seeds, n_envs=min(10, len(seeds)))
+                rates.setdefault(v, {}).setdefault(str(lam), {})[t] = float(np.mean(flags))
+                print(f"{v:13s} lambda={lam:<4} {t:12s} {np.mean(flags):.2f}", flush=True)
+    cmd = "python benchmarks/behaviorvla_lambda_check.py" + "".join(f" {x}" for x in (argv or []))
+    result = {"command": cmd, "variants": {v: VARIANTS[v] for v in variants}, "tasks": tasks, "lambdas": lambdas,
+              "episodes": a.episodes, "seed": a.seed, "demos": a.demos, "stage1_steps": a.stage1_steps,
+              "stage2_steps": a.stage2_steps, "rates": rates, "train_s": train_s,
+              "wall_s": time.perf_counter() - t0, "environment": environment()}
+    DOCS.mkdir(exist_ok=True)
+    write_json(DOCS / "behaviorvla_lambda_check.json", result)
+    rows = [[v, *(f"{np.mean(list(rates[v][str(l)].values())):.2f}" for l in lambdas)] for v in variants]
+    md = [f"# BehaviorVLA lambda check (`{cmd}`)", "",
+          f"Mean success on {', '.join(tasks)} (seen), {a.episodes} episodes each, one training seed "
+          f"({a.demos} demos per seen task, stage 1 {a.stage1_steps} steps, stage 2 {a.stage2_steps} steps); "
+          f"{result['wall_s']:.0f} s.", "",
+          markdown_table(["variant", *(f"lambda={l:g}" for l in lambdas)], rows), ""]
+    write_text(DOCS / "behaviorvla_lambda_check.md", "\n".join(md))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for v in variants:
+        ax.plot(lambdas, [np.mean(list(rates[v][str(l)].values())) for l in lambdas], marker="o", label=v)
+    ax.set_xlabel("guidance strength lambda")
+    ax.set_ylabel(f"mean success ({', '.join(tasks)})")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    fig.tight_layout()
+    tmp = DOCS / ".behaviorvla_lambda_check.tmp.png"
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, DOCS / "behaviorvla_lambda_check.png")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
