@@ -421,12 +421,15 @@ INPUT_SEGMENTS = ("obs", "instruction", "history")
 DEFAULT_VIEWS: Mapping[str, tuple[str, ...]] = {
     "action": ("obs", "instruction", "history"),
     "entity_shape": ("instruction",),
-    "ee_orientation": ("obs", "instruction", "history"),
-    "target_point": ("obs", "instruction", "history"),
+    "ee_orientation": ("instruction", "history"),
+    "target_point": ("instruction", "history"),
 }
-"""Default input view per field of the factored extractor: the entity is named by the
-instruction (an observation would identify the seen task, and with it every field's value);
-the stage-dependent fields also read the state and the history."""
+"""Default input view per field of the factored extractor. The state observation identifies
+a seen task, and with it every field's value, so only the action (whose stage the state shows:
+grasped, lifted, near) reads it; the entity is named by the instruction; orientation and
+target point read the instruction and the history (the last state gives the stage). On the
+paper track's unseen tasks this view beat giving those two fields the state as well: retrieval
+agreement 0.54 vs 0.46, all four 0.38 vs 0.36 (2 seeds; ``benchmarks/extractor_compose.py``)."""
 
 
 def _segment_index(views: Mapping[str, Sequence[str]], obs_dim: int, emb_dim: int) -> dict[str, list[int]]:
@@ -499,8 +502,8 @@ class LearnedExtractor:
     values in :data:`~vlapro_envs.memory.schema.SCHEMA`; the prediction is each output's argmax.
 
     ``architecture="factored"`` (default): one two-layer GELU network per field, each reading
-    only its view of the input (:data:`DEFAULT_VIEWS`: the entity from the instruction alone;
-    action, orientation and target point from state, instruction and history). Nothing is
+    only its view of the input (:data:`DEFAULT_VIEWS`: the entity from the instruction alone,
+    orientation and target point from instruction and history, the action from all three). Nothing is
     shared between fields, so the four predictions can form a combination no seen task has (an
     unseen task's block from "block", its "behind" from "behind"), which one shared trunk,
     learning task identity, does not produce. ``"shared"``: one trunk feeding four heads. ``subtask`` is the most frequent training subtask of the predicted four
