@@ -400,3 +400,20 @@ def test_residual_docstring_examples_run():
 
     result = doctest.testmod(vlapro_envs.policies.residual, optionflags=doctest.ELLIPSIS)
     assert result.failed == 0 and result.attempted > 0
+
+
+def test_per_task_normalisation_reads_the_task_from_info(trained):
+    """With normalization="task" the VBE's inputs use the statistics of info["task"], not of a retrieved prototype."""
+    import copy
+    from dataclasses import replace
+
+    model, _ = trained
+    env = PhasePriorWrapper(gym.make(TASK), model, EMBED)
+    assert env.reset(seed=0)[1]["phase_prior"]["normalized_by"] == "pooled"
+    per_task = copy.deepcopy(model)  # the same weights, relabelled as trained per task
+    per_task.stage1.model.config = replace(per_task.stage1.model.config, normalization="task")
+    per_task.config = replace(per_task.config, normalization="task")
+    env = PhasePriorWrapper(gym.make(TASK), per_task, EMBED)
+    _, info = env.reset(seed=0)
+    assert info["task"] == "push" and info["phase_prior"]["normalized_by"] == "push"
+    assert env.online._stats[0] is per_task.stage1.stats["push"]
