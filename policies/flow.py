@@ -320,8 +320,10 @@ class FlowPolicy(nn.Module):
         """BehaviorVLA eq. 11: ``e~(a_s) = e(a_s) + lambda * Proj(mu_prior)``; -> (B, hidden).
 
         ``a_s`` (B, H, A); ``prior_mean`` (B, H, A) or None (then ``e(a_s)`` alone);
-        ``guidance`` lambda, a float or a (B,) tensor (eq. 19's mask in training). A float
-        ``lambda = 0`` skips ``Proj`` altogether; a tensor of zeros gives the same values.
+        ``guidance`` lambda, a float or a (B,) tensor (eq. 19's mask in training, from
+        :func:`prior_mask`: keep inference strengths inside what it drew, ``[0, 1]`` or
+        ``[0, prior_scale_max]``). A float ``lambda = 0`` skips ``Proj`` altogether; a tensor of
+        zeros gives the same values.
         """
         self._check("a_s", a_s, self._chunk_shape(None))
         B = a_s.shape[0]
