@@ -22,7 +22,8 @@ makes the residual recipe the default:
 * :func:`make_residual_model`: ``"PPO"`` or ``"SAC"`` on an env, the right policy class for its
   observation space (Box or Dict), checks that a zero action means "no correction", and
   residual-friendly defaults (SAC: ``learning_starts=0``, so its first steps are the prior with
-  small noise instead of uniform random corrections). :func:`residual_policy_kwargs` gives the
+  small noise instead of uniform random corrections, and ``ent_coef="auto_0.1"``, an entropy
+  temperature starting at 0.1 instead of 1, which would first push the small std up). :func:`residual_policy_kwargs` gives the
   ``policy_kwargs`` alone for users who build the SB3 model themselves.
 
 At step 0, ``model.predict(obs, deterministic=True)`` is exactly zero, so the wrapped env executes
@@ -211,7 +212,7 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     must be a Box holding 0 (SAC: symmetric, ``low == -high``, since its actor's zero maps to the
     middle). ``policy_kwargs`` are merged over :func:`residual_policy_kwargs`; ``algo_kwargs`` go
     to the SB3 constructor (``seed``, ``n_steps``, ``learning_rate``...; ``device`` defaults to
-    ``"cpu"``; SAC's ``learning_starts`` defaults to 0). Train with
+    ``"cpu"``; SAC's ``learning_starts`` defaults to 0 and ``ent_coef`` to ``"auto_0.1"``). Train with
     ``model.learn(n, callback=CriticWarmup(k))`` for a critic warm-up of ``k`` env steps.
     """
     from stable_baselines3 import PPO, SAC
@@ -238,5 +239,6 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
         policy = ResidualMultiInputActorCriticPolicy if dict_obs else ResidualActorCriticPolicy
         return PPO(policy, env, policy_kwargs=kwargs, **algo_kwargs)
     algo_kwargs.setdefault("learning_starts", 0)
+    algo_kwargs.setdefault("ent_coef", "auto_0.1")
     policy = ResidualMultiInputSACPolicy if dict_obs else ResidualSACPolicy
     return SAC(policy, env, policy_kwargs=kwargs, **algo_kwargs)
