@@ -262,47 +262,29 @@ class BasePolicy(nn.Module):
 
 
 def save_policy(policy: BasePolicy, path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
-    """Write ``config.json`` and ``model.safetensors`` to directory ``path`` atomically (no pickle)."""
-    from safetensors.torch import save
+    """Write ``config.json`` and ``model.safetensors`` to directory ``path`` atomically (no pickle).
 
-    from vlapro_envs.memory.storage import atomic_directory, dumps_json
+    The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`).
+    """
+    from vlapro_envs.memory.checkpoint import save_checkpoint
 
     if not isinstance(policy, BasePolicy):
         raise PolicyConfigError(f"save_policy takes a BasePolicy, got {type(policy).__name__}")
-    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    meta = {"format": CHECKPOINT_FORMAT, "config": policy.config.to_dict(), "extra": dict(extra or {})}
-    path = Path(path)
-    with atomic_directory(path) as tmp:
-        (tmp / CONFIG_FILE).write_text(dumps_json(meta), encoding="utf-8")
-        (tmp / WEIGHTS_FILE).write_bytes(save(tensors, metadata={"format": "pt"}))
-    return path
+    return save_checkpoint(path, format=CHECKPOINT_FORMAT, meta={"config": policy.config.to_dict(), "extra": dict(extra or {})},
+                           tensors=policy.state_dict(), meta_file=CONFIG_FILE, weights_file=WEIGHTS_FILE)
 
 
 def load_policy(path: str | Path) -> BasePolicy:
     """Read a :func:`save_policy` directory back exactly (strict: every tensor, no extra key)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load
+    from vlapro_envs.memory.checkpoint import load_checkpoint
 
-    path = Path(path)
-    cfg_file, w_file = path / CONFIG_FILE, path / WEIGHTS_FILE
-    for f in (cfg_file, w_file):
-        if not f.is_file():
-            raise FileNotFoundError(f"policy checkpoint {path} lacks {f.name} (expected {CONFIG_FILE} and {WEIGHTS_FILE})")
-    try:
-        meta = json.loads(cfg_file.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise PolicyConfigError(f"{cfg_file}: not valid JSON: {exc}") from None
-    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
-        raise PolicyConfigError(f"{cfg_file}: format is {meta.get('format') if isinstance(meta, dict) else meta!r}, expected {CHECKPOINT_FORMAT!r}")
+    meta, tensors = load_checkpoint(path, format=CHECKPOINT_FORMAT, meta_file=CONFIG_FILE, weights_file=WEIGHTS_FILE,
+                                    error=PolicyConfigError)
     policy = BasePolicy(PolicyConfig.from_dict(meta.get("config", {})))
-    try:
-        tensors = load(w_file.read_bytes())
-    except (SafetensorError, ValueError, OSError) as exc:
-        raise PolicyConfigError(f"{w_file}: not a readable safetensors file: {exc}") from None
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
-        raise PolicyConfigError(f"{w_file} does not fit the config in {cfg_file}: {exc}") from None
+        raise PolicyConfigError(f"{Path(path) / WEIGHTS_FILE} does not fit the config in {CONFIG_FILE}: {exc}") from None
     policy.eval()
     return policy
 

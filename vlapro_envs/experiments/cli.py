@@ -111,7 +111,7 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
     from vlapro_envs.experiments.demos import DemosError, default_root, record_split
 
-    tasks = [t for t in args.tasks.split(",") if t] if args.tasks else None
+    tasks = list(args.tasks) if args.tasks else None
     root = args.root if args.root is not None else default_root()
     t0 = time.perf_counter()
     try:

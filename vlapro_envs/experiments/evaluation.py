@@ -375,6 +375,9 @@ def run_eval(
                   instruction_embedder=resolve_embedder(instruction_embedder), progress=progress)
         build_wall = r.summary["wall_s"]
     runs = [(s, root / f"seed_{s}") for s in seeds]
+    import torch
+
+    torch.set_num_threads(1)  # as in every engine worker: small nets, and the cores go to the rollouts
     learned = (prepare_learned_extractors(root, runs, epochs=config.learned_epochs, embedder=instruction_embedder,
                                           progress=progress) if config.needs_learned else {})
     out = Path(out).expanduser() if out is not None else root / "eval"

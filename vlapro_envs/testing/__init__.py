@@ -334,6 +334,8 @@ def check_suite_env(
             sb3 = True
         except ImportError:
             sb3 = False
+            warnings.warn("check_suite_env: Stable-Baselines3 is not installed, so SB3's check_env was skipped "
+                          "(pip install 'vlapro-envs[policies]' to run it)", UserWarning, stacklevel=2)
     try:
         # our checks first: their messages say expected vs got, the library checkers' may not
         obs, info = env.reset(seed=seed)
