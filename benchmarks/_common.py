@@ -13,7 +13,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -132,28 +131,23 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, desc: str = "episodes", back
     return results
 
 
-def _atomic_write(path: Path, data: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_json(path: Path, obj: Any) -> None:
-    _atomic_write(path, json.dumps(obj, indent=1) + "\n")
+    from vlapro_envs.memory.storage import atomic_write_text
+
+    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 def write_text(path: Path, text: str) -> None:
-    _atomic_write(path, text if text.endswith("\n") else text + "\n")
+    from vlapro_envs.memory.storage import atomic_write_text
+
+    atomic_write_text(path, text if text.endswith("\n") else text + "\n")
+
+
+def write_png(fig: Any, path: Path, dpi: int = 120) -> str:
+    """Save a matplotlib figure as PNG atomically (the project's one figure writer)."""
+    from vlapro_envs.experiments.report import save_figure
+
+    return save_figure(fig, path, dpi=dpi)
 
 
 def publish(name: str, result: dict[str, Any], md: str) -> dict[str, Any]:
@@ -190,5 +184,5 @@ def pct(successes: int, trials: int) -> str:
 __all__ = [
     "Episode", "Job", "JobResult", "MAX_STEPS", "PASS_RATE", "RESULTS", "ROOT", "environment",
     "markdown_table", "parse_seeds", "pct", "engine_job", "run_jobs", "seed_spec",
-    "write_json", "write_text",
+    "write_json", "write_text", "write_png",
 ]

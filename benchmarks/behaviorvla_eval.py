@@ -52,7 +52,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_text
+from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_png, write_text
 
 EVAL_SEEN = ("pick-place", "pick-place-behind", "push", "block-place")
 EVAL_SEED0 = 1000
@@ -382,13 +382,7 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
 
 
 def _save(fig: Any, path: Path) -> str:
-    import matplotlib.pyplot as plt
-
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return str(path)
+    return write_png(fig, path, dpi=110)
 
 
 def _pct(c: dict) -> str:

@@ -31,7 +31,7 @@ import gymnasium as gym  # noqa: E402
 import vlapro_envs  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_json, write_text  # noqa: E402
+from _common import write_json, write_png, write_text  # noqa: E402
 from vlapro_envs.env import VLAProTaskEnv  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
@@ -147,9 +147,7 @@ def main(argv=None) -> int:
     ax.set_ylabel("us per step (1 core)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = RESULTS / ".env_bench.png.tmp.png"
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, RESULTS / "env_bench.png")
+    write_png(fig, RESULTS / "env_bench.png", dpi=110)
     return 0
 
 
