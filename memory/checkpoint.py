@@ -95,7 +95,7 @@ def load_checkpoint(
     try:
         meta = json.loads(meta_f.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
-        raise error(f"{meta_f}: not valid JSON ({type(exc).__name__})") from None
+        raise error(f"{meta_f}: not readable JSON ({type(exc).__name__})") from None
     if not isinstance(meta, dict) or meta.get("format") not in formats:
         got = meta.get("format") if isinstance(meta, dict) else meta
         raise error(f"{meta_f}: format is {short_repr(got)}, expected {' or '.join(repr(f) for f in formats)}")

@@ -769,19 +769,18 @@ class LearnedExtractor:
 
     # ------------------------------------------------------------------- storage
     def save(self, path: str | Path) -> Path:
-        """Write ``extractor.json`` and ``model.safetensors`` into directory ``path`` atomically."""
-        from safetensors.torch import save_file
+        """Write ``extractor.json`` and ``model.safetensors`` into directory ``path`` atomically.
 
-        from vlapro_envs.memory.storage import atomic_directory, dumps_json
-
+        The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`).
+        """
         import torch
 
-        path = Path(path)
-        tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
+        from vlapro_envs.memory.checkpoint import save_checkpoint
+
+        tensors = {f"net.{k}": v for k, v in self.net.state_dict().items()}
         tensors["obs_mean"] = torch.from_numpy(self.obs_mean.copy())
         tensors["obs_std"] = torch.from_numpy(self.obs_std.copy())
         meta = {
-            "format": _FORMAT,
             "schema_version": SCHEMA_VERSION,
             "fields": list(SCORED_FIELDS),
             "values": {f: list(SCHEMA[f]) for f in SCORED_FIELDS},
@@ -789,10 +788,8 @@ class LearnedExtractor:
             "subtasks": [[*k, v] for k, v in sorted(self.subtasks.items())],
             "losses": self.losses,
         }
-        with atomic_directory(path) as tmp:
-            save_file(tensors, str(tmp / _WEIGHTS_FILE), metadata={"format": _FORMAT})
-            (tmp / _CONFIG_FILE).write_text(dumps_json(meta))
-        return path
+        return save_checkpoint(path, format=_FORMAT, meta=meta, tensors=tensors, meta_file=_CONFIG_FILE,
+                               weights_file=_WEIGHTS_FILE)
 
     @classmethod
     def load(cls, path: str | Path, embedder: Any) -> "LearnedExtractor":
@@ -801,20 +798,15 @@ class LearnedExtractor:
         Raises :class:`ExtractorFormatError` naming the file and the problem (missing, not JSON,
         other format or schema version, wrong tensors, another embedder).
         """
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
+        from vlapro_envs.memory.checkpoint import CheckpointNotFoundError, load_checkpoint
 
         path = Path(path)
         cfg_path, w_path = path / _CONFIG_FILE, path / _WEIGHTS_FILE
         try:
-            meta = json.loads(cfg_path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ExtractorFormatError(f"{cfg_path}: missing; {path} is not a saved LearnedExtractor") from None
-        except (OSError, UnicodeDecodeError, ValueError) as exc:
-            raise ExtractorFormatError(f"{cfg_path}: not readable JSON: {exc}") from None
-        if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
-            got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-            raise ExtractorFormatError(f"{cfg_path}: format {short_repr(got)} is not {short_repr(_FORMAT)}")
+            meta, tensors = load_checkpoint(path, format=_FORMAT, meta_file=_CONFIG_FILE, weights_file=_WEIGHTS_FILE,
+                                            error=ExtractorFormatError)
+        except CheckpointNotFoundError as exc:
+            raise ExtractorFormatError(f"{exc}: missing; {path} is not a saved LearnedExtractor") from None
         if meta.get("schema_version") != SCHEMA_VERSION or meta.get("values") != {f: list(SCHEMA[f]) for f in SCORED_FIELDS}:
             raise ExtractorFormatError(
                 f"{cfg_path}: trained under procedural-state schema {short_repr(meta.get('schema_version'))}; this code uses "
@@ -829,12 +821,6 @@ class LearnedExtractor:
                 f"{cfg_path}: trained with embedder {short_repr(meta['embedder_id'])}, the embedder given is "
                 f"{short_repr(getattr(embedder, 'id', None))}"
             )
-        try:
-            tensors = load_file(str(w_path))
-        except FileNotFoundError:
-            raise ExtractorFormatError(f"{w_path}: missing") from None
-        except (SafetensorError, OSError, ValueError) as exc:
-            raise ExtractorFormatError(f"{w_path}: not a readable safetensors file: {exc}") from None
         try:
             mean, std = tensors.pop("obs_mean").numpy(), tensors.pop("obs_std").numpy()
             arch = meta.get("architecture", "shared")  # files written before the factored design

@@ -126,6 +126,22 @@ def test_bad_config_is_rejected():
         EvalConfig(trials=0)
     with pytest.raises(EvalError, match="repeat"):
         EvalConfig(methods=(Method("base"), Method("base")))
+    with pytest.raises(EvalError, match="track"):
+        EvalConfig(track="nope")
+    with pytest.raises(EvalError, match="not an unseen task of track 'paper'"):
+        EvalConfig(track="paper", tasks=("door-close",))
+
+
+def test_tracks_give_their_own_sources():
+    from vlapro_envs.experiments.evaluation import table1_jobs
+    from vlapro_envs.tracks import get_track
+
+    cfg = EvalConfig(track="paper", tasks=("pick-place-wall", "window-close"), methods=table1_methods(ks=(2,)), trials=2)
+    track = get_track("paper")
+    assert cfg.sources == {t: track.source_of(t) for t in cfg.tasks}
+    jobs = table1_jobs(cfg, [(0, "run")])
+    assert {j.option("source") for j in jobs if j.task == "pick-place-wall"} == {track.source_of("pick-place-wall")}
+    assert len(jobs) == 2 * (len(cfg.methods) - 1) + 2  # source_expert once per task
 
 
 def test_cli_flags_are_typed(capsys):

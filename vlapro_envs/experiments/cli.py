@@ -199,16 +199,23 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from vlapro_envs.experiments.evaluation import (
         FULL_TASKS, QUICK_TASKS, TABLE1_KINDS, EvalConfig, format_markdown, run_eval, table1_methods)
 
-    tasks = tuple(args.tasks) if args.tasks else (QUICK_TASKS if args.quick else FULL_TASKS)
+    if args.track == "open":
+        tasks = tuple(args.tasks) if args.tasks else (QUICK_TASKS if args.quick else FULL_TASKS)
+    else:
+        from vlapro_envs.tracks import get_track
+
+        tasks = tuple(args.tasks) if args.tasks else get_track(args.track).unseen_tasks
     kinds = tuple(args.methods) if args.methods else TABLE1_KINDS
     ks = tuple(args.k) if args.k else ((DEFAULT_K,) if args.quick else (1, 2, 3))
     methods = table1_methods(kinds, extractors=tuple(args.extractors), ks=ks)
     trials = args.trials if args.trials is not None else (10 if args.quick else 30)
-    config = EvalConfig(tasks=tasks, methods=methods, trials=trials, eval_seed=args.eval_seed, max_steps=args.max_steps)
+    config = EvalConfig(tasks=tasks, methods=methods, track=args.track, trials=trials, eval_seed=args.eval_seed,
+                        max_steps=args.max_steps)
     argv = sys.argv[1:] if args.argv is None else args.argv
     result = run_eval(args.root, seeds=list(args.seeds), quick=args.quick, config=config, reuse=not args.rebuild,
                       backend=args.backend, workers=args.workers, address=args.address,
-                      out=args.out, plots=not args.no_plots, progress=not args.no_progress, fresh=args.fresh,
+                      out=args.out, name=f"vlapro_{args.track}_table1", plots=not args.no_plots,
+                      progress=not args.no_progress, fresh=args.fresh,
                       command="vlapro " + " ".join(shlex.quote(a) for a in argv))
     print(format_markdown(result))
     print(f"written to {args.out or Path(args.root) / 'eval'}: {', '.join(result['written'])}")
@@ -280,9 +287,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = sub.add_parser("eval", help="VLA-Pro table 1 on unseen tasks: base, VLA-Pro (oracle/learned, k), references")
     p.add_argument("--root", required=True, help="pipeline folder (runs are built there if missing, reused if complete)")
     p.add_argument("--quick", action="store_true",
-                   help="quick pipeline, the 4 biased relational tasks, 10 trials, k=2 (a few minutes on 2 cores)")
+                   help="the track's quick pipeline preset (15 demos per seen task, short training), 10 trials, k=2")
+    p.add_argument("--track", default="paper",
+                   help="paper (VLA-Pro's protocol: curated memories, table-4 pairs; default) or open (every catalog "
+                        "family); the two are reported side by side, never pooled")
     p.add_argument("--seeds", type=int_list, default=(0,), help="comma-separated training seeds (default 0)")
-    p.add_argument("--tasks", type=name_list, help="comma-separated unseen tasks (default: the 4 biased ones with --quick, else 9)")
+    p.add_argument("--tasks", type=name_list,
+                   help="comma-separated unseen tasks (default: the track's; open: the 4 biased ones with --quick, else 9)")
     p.add_argument("--methods", type=name_list,
                    help="comma-separated row kinds: base, vlapro, source_lora, reconditioned, source_expert (default: all)")
     p.add_argument("--extractors", type=name_list, default=("oracle", "learned"),
@@ -292,7 +303,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
     p.add_argument("--max-steps", type=pos_int, default=500)
     _add_backend(p)
-    p.add_argument("--out", help="folder for vlapro_table1.{json,md} and the PNGs (default ROOT/eval)")
+    p.add_argument("--out", help="folder for vlapro_<track>_table1.{json,md} and the PNGs (default ROOT/eval)")
     p.add_argument("--rebuild", action="store_true", help="retrain runs even if complete")
     p.add_argument("--fresh", action="store_true",
                    help="ignore the checkpoints in OUT/checkpoint and re-run every job (default: an interrupted run "

@@ -106,6 +106,9 @@ class EvalConfig:
     Args:
         tasks: unseen tasks with a declared source in the bank.
         methods: the rows (:class:`Method` values; :func:`table1_methods`).
+        track: ``"open"`` (every catalog family; sources from the catalog) or a track of
+            :mod:`vlapro_envs.tracks` (``"paper"``: VLA-Pro's protocol; sources from the track).
+            Tracks are reported side by side, never pooled.
         trials: episodes per task, method and training seed (paper table 1: 30).
         eval_seed: first evaluation seed; seeds are ``eval_seed .. eval_seed + trials - 1``.
         max_steps: episode limit (Meta-World: 500).
@@ -115,6 +118,7 @@ class EvalConfig:
 
     tasks: tuple[str, ...] = FULL_TASKS
     methods: tuple[Method, ...] = table1_methods()
+    track: str = "open"
     trials: int = 30
     eval_seed: int = 1000
     max_steps: int = 500
@@ -136,19 +140,40 @@ class EvalConfig:
         names = [m.name for m in self.methods]
         if len(set(names)) != len(names):
             raise EvalError("EvalConfig.methods", names, "must not repeat a row")
+        if self.track != "open":
+            from ..tracks import list_tracks
+
+            tracks = list_tracks()
+            if self.track not in tracks:
+                raise EvalError("EvalConfig.track", self.track, f"must be 'open' or one of {sorted(tracks)}")
         for t in self.tasks:
             try:
                 spec = get_task(t)
             except (KeyError, VLAProError):
                 raise EvalError("EvalConfig.tasks", t, "must be catalog task names (see `vlapro tasks --split unseen`)") from None
-            if spec.split != "unseen" or not spec.source_task:
+            if self.track == "open" and (spec.split != "unseen" or not spec.source_task):
                 raise EvalError("EvalConfig.tasks", t, f"is a {spec.split} task; evaluation runs unseen tasks with a declared source")
+            if self.track != "open" and t not in tracks[self.track].unseen_tasks:
+                raise EvalError("EvalConfig.tasks", t, f"is not an unseen task of track {self.track!r} "
+                                f"({list(tracks[self.track].unseen_tasks)})")
         for name, low in (("trials", 1), ("max_steps", 1), ("learned_epochs", 1), ("bootstrap", 10), ("eval_seed", 0)):
             check_int(f"EvalConfig.{name}", getattr(self, name), low=low, error=EvalError)
 
     @property
     def seeds(self) -> tuple[int, ...]:
         return tuple(range(self.eval_seed, self.eval_seed + self.trials))
+
+    @property
+    def sources(self) -> dict[str, str]:
+        """Each task's declared source memory on this config's track."""
+        if self.track == "open":
+            from ..catalog import get_task
+
+            return {t: get_task(t).source_task for t in self.tasks}
+        from ..tracks import get_track
+
+        tr = get_track(self.track)
+        return {t: tr.source_of(t) for t in self.tasks}
 
     @property
     def needs_learned(self) -> bool:
@@ -163,14 +188,15 @@ class EvalConfig:
 def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *, embedder: str = "minilm") -> list[Job]:
     """One job per (method, task, training seed); ``source_expert`` once per task (it does not train)."""
     jobs = []
+    sources = config.sources
     for t in config.tasks:
         for m in config.methods:
             if m.kind == "source_expert":
-                jobs.append(Job(m, t, config.seeds, None, None, config.max_steps))
+                jobs.append(Job(m, t, config.seeds, None, None, config.max_steps, options=(("source", sources[t]),)))
                 continue
             for seed, run in runs:
                 jobs.append(Job(m, t, config.seeds, seed, str(Path(run).resolve()), config.max_steps,
-                                options=(("embedder", embedder),)))
+                                options=(("embedder", embedder), ("source", sources[t]))))
     return jobs
 
 
@@ -231,10 +257,8 @@ def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str |
 # -- summary -------------------------------------------------------------------------------------------
 
 
-def retrieval_summary(records: Sequence[EpisodeRecord], tasks: Sequence[str]) -> dict[str, Any]:
+def retrieval_summary(records: Sequence[EpisodeRecord], sources: Mapping[str, str]) -> dict[str, Any]:
     """Per ``vlapro`` row and task: MRR / top-1 rate of the declared source, the most frequent top-1 memory."""
-    from ..catalog import get_task
-
     out: dict[str, Any] = {}
     for r in records:
         if not r.method.startswith("vlapro["):
@@ -247,7 +271,7 @@ def retrieval_summary(records: Sequence[EpisodeRecord], tasks: Sequence[str]) ->
             cell["gated"] += int(gated)
     for m, per in out.items():
         for t, c in list(per.items()):
-            src = get_task(t).source_task
+            src = sources[t]
             ranks = c["ranks"]
             top = c["top1"].most_common(3)
             per[t] = {"source": src, "boundaries": len(ranks),
@@ -266,7 +290,7 @@ def summarize(records: Sequence[EpisodeRecord], config: EvalConfig) -> dict[str,
     names = [m.name for m in config.methods]
     s = summarize_records(records, names, config.tasks, baseline="base", reps=config.bootstrap,
                           labels={m.name: label(m) for m in config.methods})
-    s["retrieval"] = retrieval_summary(records, config.tasks)
+    s["retrieval"] = retrieval_summary(records, config.sources)
     return s
 
 
@@ -359,6 +383,10 @@ def run_eval(
 
     if config is None:
         config = EvalConfig(tasks=QUICK_TASKS, methods=QUICK_METHODS, trials=10) if quick else EvalConfig()
+    if build_config is None and config.track != "open":
+        from .pipeline import PipelineConfig
+
+        build_config = PipelineConfig.for_track(config.track, quick=quick)
     if not isinstance(config, EvalConfig):
         raise EvalError("config", config, "must be an EvalConfig")
     if isinstance(seeds, (int, str)) or not seeds:
@@ -391,8 +419,6 @@ def run_eval(
     if config.needs_learned:
         summary["extraction"] = extractor_accuracy(root, runs, config.tasks, embedder=instruction_embedder,
                                                    progress=progress)
-    from ..catalog import get_task
-
     result = {
         "description": "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)",
         "command": command,
@@ -400,7 +426,8 @@ def run_eval(
         "config": config.to_dict(),
         "training_seeds": list(seeds),
         "built_seeds": todo,
-        "sources": {t: get_task(t).source_task for t in config.tasks},
+        "track": config.track,
+        "sources": config.sources,
         "ci": "rliable stratified bootstrap (runs = training seeds) for aggregates; two-level percentile "
               "bootstrap (training seeds, then episodes) per task",
         "wall_s": {"total": time.perf_counter() - t0, "build": build_wall, "eval": eval_wall},

@@ -12,7 +12,8 @@ executes the chunks open loop. What each row fuses or reads:
   extracts the procedural state (eq. 3) and retrieves the top-``k`` memories with their eq. 6
   weights once per chunk (``info["memory"]``); the chunk is planned under that fused adapter;
 * ``source_lora``: the declared source task's memory (a seen task's own) with weight 1 for
-  every chunk (adapter transfer when retrieval always finds the source);
+  every chunk (adapter transfer when retrieval always finds the source). The source is the
+  job's ``options["source"]`` (a track's pair, :mod:`vlapro_envs.tracks`) or else the catalog's;
 * ``reconditioned``: no adapter; each chunk is planned on the first catalog instruction of the
   top-1 task of oracle retrieval (retrieval as re-conditioning: what retrieval alone adds);
 * ``expert`` / ``source_expert``: the task's own / its declared source's scripted expert
@@ -116,7 +117,7 @@ class PolicyController:
 
         self.ctx = ctx
         self.kind = job.method.kind
-        self.source = _memory_of(get_task(job.task))
+        self.source = job.option("source") or _memory_of(get_task(job.task))
         self.H = ctx.horizon
         self.action_dim = ctx.policy.config.action_dim
         self.log = self.kind == "vlapro"
@@ -189,10 +190,11 @@ def build_policy_method(job: Job, cache: dict) -> tuple[PolicyController, Callab
     ctx = load_run_context(job, cache)
     spec = get_task(job.task)
     m = job.method
-    if m.kind == "source_lora" and _memory_of(spec) not in ctx.bank:
+    memory = job.option("source") or _memory_of(spec)
+    if m.kind == "source_lora" and memory not in ctx.bank:
         from .engine import EngineError
 
-        raise EngineError(f"{job.task!r}: its memory {_memory_of(spec)!r} is not in the bank of {job.run}; "
+        raise EngineError(f"{job.task!r}: its memory {memory!r} is not in the bank of {job.run}; "
                           f"it holds {short(ctx.bank.tasks)}")
     wrap = None
     if m.kind in ("vlapro", "reconditioned"):
@@ -274,7 +276,7 @@ def build_expert_method(job: Job, cache: dict) -> tuple[ExpertController, Callab
     from .engine import EngineError
 
     spec = get_task(job.task)
-    who = (job.method.param("of") or spec.name) if job.method.kind == "expert" else spec.source_task
+    who = (job.method.param("of") or spec.name) if job.method.kind == "expert" else (job.option("source") or spec.source_task)
     if who is None:
         raise EngineError(f"source_expert needs a task with a declared source; {job.task!r} has none")
     policy = job.method.param("policy", "suite")

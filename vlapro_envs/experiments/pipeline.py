@@ -297,7 +297,7 @@ def build(
     root = Path(root).expanduser()
     if root.exists() and not root.is_dir():
         raise PipelineError(f"root {str(root)!r} is a file; give a folder")
-    datasets = root / ("datasets-quick" if quick and config.seen_tasks == QUICK_SEEN else "datasets")
+    datasets = root / ("datasets-quick" if quick else "datasets")  # the quick preset's demo counts differ
     t_all = time.perf_counter()
     summary: dict[str, Any] = {"quick": bool(quick), "seeds": list(seeds), "config": config.to_dict(), "stages": {}}
 
