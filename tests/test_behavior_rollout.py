@@ -137,27 +137,17 @@ def test_phase_prior_wrapper_reads_frames_for_a_pixel_vbe(pixel_model):
 
 
 def test_pixel_prior_runs_under_seeded_visual_randomisation(pixel_model):
-    """Nothing assumes clean scenes: recoloured frames (a stand-in for the suite's randomised visuals) change
-    the phase state the VBE reads, but not retrieval or normalisation (both read states), and stay seeded."""
+    """Nothing assumes clean scenes: the suite's randomised visuals change the phase state the VBE reads, but
+    not retrieval or normalisation (both read states), and the same seed gives the same episode."""
     import gymnasium as gym
 
     from vlapro_envs.wrappers import PhasePriorWrapper
 
-    class Recolor(gym.ObservationWrapper):
-        def reset(self, *, seed=None, options=None):
-            rng = np.random.default_rng(seed)
-            self.gain, self.shift = rng.uniform(0.5, 1.5, 3), rng.uniform(-60, 60, 3)
-            return super().reset(seed=seed, options=options)
-
-        def observation(self, obs):
-            px = np.clip(obs["pixels"] * self.gain + self.shift, 0, 255).astype(np.uint8)
-            return {**obs, "pixels": px}
-
     _, model = pixel_model
 
-    def run(shifted):
-        env = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", max_episode_steps=10)
-        env = PhasePriorWrapper(Recolor(env) if shifted else env, model, EMBED, residual=True)
+    def run(**visual):
+        env = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", max_episode_steps=10, **visual)
+        env = PhasePriorWrapper(env, model, EMBED)  # the same actions in both scenes
         obs, info = env.reset(seed=4)
         out = [(obs, info["phase_prior"])]
         for _ in range(5):
@@ -166,14 +156,15 @@ def test_pixel_prior_runs_under_seeded_visual_randomisation(pixel_model):
         env.close()
         return out
 
-    clean, shifted, again = run(False), run(True), run(True)
+    clean, shifted, again = run(), run(visual="randomized"), run(visual="randomized")
     for (a, ia), (b, ib), (c, _) in zip(clean, shifted, again):
         np.testing.assert_array_equal(b["z_phase"], c["z_phase"])  # same seed, same randomised episode
+        np.testing.assert_array_equal(a["state"], b["state"])
         assert ia["tasks"] == ib["tasks"] and ia["weights"] == ib["weights"]  # retrieval reads states
         assert ia["normalized_by"] == ib["normalized_by"] == "pooled"
         assert not np.array_equal(a["pixels"], b["pixels"])
     assert not np.allclose(clean[-1][0]["z_phase"], shifted[-1][0]["z_phase"])  # the VBE reads the frames
-    online = PhasePriorWrapper(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=64, width=64), model,
-                               EMBED)
+    small = PhasePriorWrapper(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=64, width=64), model,
+                              EMBED)
     with pytest.raises(ValueError, match="trained on"):
-        online.reset(seed=0)
+        small.reset(seed=0)
