@@ -44,14 +44,17 @@ from _common import RESULTS, ROOT, environment, markdown_table, write_json, writ
 
 
 def raw_steps_per_s(task: str, steps: int = 1000, block: int = 250) -> float:
-    from bench_env import stock_env, time_steps
+    """Raw Meta-World ``step`` of the task's own Meta-World class (a stock task, or the variant subclass)."""
+    from bench_env import time_steps
 
-    env = stock_env(task)
-    env.max_path_length = 10**9
+    from vlapro_envs.env import VLAProTaskEnv
+
+    env = VLAProTaskEnv(task).unwrapped_metaworld  # the Meta-World env itself, set up as bench_env's stock_env
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (steps, 4)).astype(np.float32)
     env.reset()
     best = min(time_steps(env, actions[i:i + block]) for i in range(0, steps, block))
+    env.close()
     return 1.0 / best
 
 

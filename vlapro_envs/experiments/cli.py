@@ -306,7 +306,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", help="folder for vlapro_<track>_table1.{json,md} and the PNGs (default ROOT/eval)")
     p.add_argument("--rebuild", action="store_true", help="retrain runs even if complete")
     p.add_argument("--fresh", action="store_true",
-                   help="ignore the checkpoints in OUT/checkpoint and re-run every job (default: an interrupted run "
+                   help="ignore the checkpoints in ROOT/eval/checkpoint and re-run every job (default: an interrupted run "
                         "resumes, loading each finished job whose fingerprint of the job and model files matches)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")

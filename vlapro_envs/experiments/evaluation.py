@@ -5,7 +5,7 @@
 each run if a learned row is asked for, turns :class:`EvalConfig` into one engine
 :class:`~vlapro_envs.experiments.engine.Job` per (method, task, training seed) over the fixed
 evaluation seeds ``eval_seed .. eval_seed + trials - 1``, runs them on the chosen backend
-(local processes or Ray; checkpointed under ``<out>/checkpoint`` so an interrupted run resumes),
+(local processes or Ray; checkpointed under ``<root>/eval/checkpoint`` so an interrupted run resumes),
 and reports with rliable (:mod:`.stats`, :mod:`.report`). The rows
 (:mod:`vlapro_envs.experiments.methods` says what each one runs) are typed
 :class:`~vlapro_envs.experiments.engine.Method` values: ``base``, ``vlapro[oracle|learned,k=K]``,
@@ -376,7 +376,7 @@ def run_eval(
 
     ``instruction_embedder`` is a name (``"minilm"``, ``"hash"`` or ``"module:attribute"``, see
     :mod:`.embedders`) so every worker builds the same one. Resumable: each finished job is
-    checkpointed under ``<out>/checkpoint/``; ``fresh`` re-runs all.
+    checkpointed under ``<root>/eval/checkpoint/`` (whatever ``out`` is); ``fresh`` re-runs all.
     """
     from .embedders import resolve_embedder
     from .pipeline import build
@@ -412,7 +412,7 @@ def run_eval(
     jobs = table1_jobs(config, runs, embedder=instruction_embedder)
     t_eval = time.perf_counter()
     engine_stats: dict[str, Any] = {}
-    records = run_jobs(jobs, backend_obj, checkpoint_dir=out / "checkpoint", fresh=fresh, progress=progress,
+    records = run_jobs(jobs, backend_obj, checkpoint_dir=root / "eval" / "checkpoint", fresh=fresh, progress=progress,
                        desc="eval episodes", stats=engine_stats)
     eval_wall = time.perf_counter() - t_eval
     summary = summarize(records, config)
