@@ -177,10 +177,11 @@ def check_annotation(info: dict[str, Any], task_spec: Any | None = None) -> None
 
 
 def _spec_of(info: dict[str, Any]) -> Any | None:
+    """The catalog entry (single-arm task, or a bimanual task's primary-arm view) of ``info["task"]``."""
     try:
-        from vlapro_envs.catalog import get_task
+        from vlapro_envs.bimanual.catalog import resolve_task
 
-        return get_task(info["task"])
+        return resolve_task(info["task"])
     except (KeyError, TypeError):
         return None
 
