@@ -36,18 +36,38 @@ VARIANTS = {  # name -> (stage-1 normalization, BehaviorVLAConfig overrides)
 }
 
 
-class _KnownTask:
-    """A BehaviorVLAPolicy that is told each episode's task (read by ``normalization="task"`` only)."""
+def success_flags(policy, task: str, seeds: list[int], max_steps: int = 500) -> list[bool]:
+    """Run a BehaviorVLAPolicy (state observations) on ``task`` from ``reset(seed=s)``, all seeds as one batch.
 
-    def __init__(self, policy, task: str) -> None:
-        self.policy, self.task = policy, task
-        self.online, self.model = policy.online, policy.model
+    Each episode's task and instruction come from its env's ``info`` (the task is read only by
+    ``normalization="task"``); the flow noise is seeded by the env seed. An episode stops at its
+    first success.
+    """
+    import gymnasium as gym
 
-    def reset(self, obs0, instructions, seeds=None):
-        self.policy.reset(obs0, instructions, seeds=seeds, tasks=[self.task] * len(instructions))
+    from vlapro_envs.catalog import get_task
 
-    def act(self, obs, pixels=None):
-        return self.policy.act(obs, pixels)
+    envs = [gym.make(get_task(task).env_id, max_episode_steps=max_steps) for _ in seeds]
+    try:
+        first = [env.reset(seed=s) for env, s in zip(envs, seeds)]
+        obs = np.stack([o for o, _ in first]).astype(np.float32)
+        policy.reset(obs, [i["instruction"] for _, i in first], seeds=seeds, tasks=[i["task"] for _, i in first])
+        done, success = np.zeros(len(seeds), bool), np.zeros(len(seeds), bool)
+        for _ in range(max_steps):
+            actions = policy.act(obs)
+            for k, env in enumerate(envs):
+                if done[k]:
+                    continue
+                o, _, term, trunc, info = env.step(actions[k])
+                obs[k] = o
+                success[k] = bool(info["success"])
+                done[k] = success[k] or term or trunc
+            if done.all():
+                break
+        return [bool(x) for x in success]
+    finally:
+        for env in envs:
+            env.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,14 +81,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "bvla_check")
+    p.add_argument("--reuse", action="store_true", help="load the variants already trained under --out")
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     torch.set_num_threads(1)  # one core: on a shared machine more threads only wait for each other
-    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, rollout_success
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
     from vlapro_envs.policies.base import InstructionEncoder
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, BehaviorVLAPolicy
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, BehaviorVLAPolicy, load_behavior_vla
     from vlapro_envs.policies.stage1 import Stage1Config
 
     variants = a.variants.split(",")
@@ -77,9 +98,16 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     demos = load_training_demos(BEHAVIOR_SEEN, a.out / "demos", a.demos)
     models = {}
+    reused: set[str] = set()
+    if a.reuse:
+        for v in variants:
+            path = a.out / f"stage1_{VARIANTS[v][0]}" / v
+            if (path / "behavior_vla.json").is_file():
+                models[v] = load_behavior_vla(path)
+                reused.add(v)
     for norm in ("task", "pooled"):
         cfgs = {v: BehaviorVLAConfig(steps=a.stage2_steps, lr=1e-3, **kw) for v, (n, kw) in VARIANTS.items()
-                if n == norm and v in variants}
+                if n == norm and v in variants and v not in models}
         if cfgs:
             s1 = Stage1Config(steps=a.stage1_steps, lr=1e-3, vision_lr=1e-3, normalization=norm)
             models.update(build_behavior(demos, a.out / f"stage1_{norm}", seed=a.seed, embed=embed, stage1=s1,
@@ -90,14 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants:
         for lam in lambdas:
             for t in tasks:
-                pol = _KnownTask(BehaviorVLAPolicy(models[v], embed, guidance=lam), t)
-                flags = rollout_success(pol, t, seeds, n_envs=min(10, len(seeds)))
+                flags = success_flags(BehaviorVLAPolicy(models[v], embed, guidance=lam), t, seeds)
                 rates.setdefault(v, {}).setdefault(str(lam), {})[t] = float(np.mean(flags))
                 print(f"{v:13s} lambda={lam:<4} {t:12s} {np.mean(flags):.2f}", flush=True)
-    cmd = "python benchmarks/behaviorvla_lambda_check.py" + "".join(f" {x}" for x in (argv or []))
+    import sys
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    cmd = "python benchmarks/behaviorvla_lambda_check.py" + "".join(f" {x}" for x in args)
     result = {"command": cmd, "variants": {v: VARIANTS[v] for v in variants}, "tasks": tasks, "lambdas": lambdas,
               "episodes": a.episodes, "seed": a.seed, "demos": a.demos, "stage1_steps": a.stage1_steps,
-              "stage2_steps": a.stage2_steps, "rates": rates, "train_s": train_s,
+              "stage2_steps": a.stage2_steps, "rates": rates, "train_s": train_s, "reused": sorted(reused),
               "wall_s": time.perf_counter() - t0, "environment": environment()}
     DOCS.mkdir(exist_ok=True)
     write_json(DOCS / "behaviorvla_lambda_check.json", result)
@@ -105,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     md = [f"# BehaviorVLA lambda check (`{cmd}`)", "",
           f"Mean success on {', '.join(tasks)} (seen), {a.episodes} episodes each, one training seed "
           f"({a.demos} demos per seen task, stage 1 {a.stage1_steps} steps, stage 2 {a.stage2_steps} steps); "
-          f"{result['wall_s']:.0f} s.", "",
+          f"{result['wall_s']:.0f} s ({train_s:.0f} s training"
+          + (f", {', '.join(sorted(reused))} loaded from an earlier run" if reused else "") + ").", "",
           markdown_table(["variant", *(f"lambda={l:g}" for l in lambdas)], rows), ""]
     write_text(DOCS / "behaviorvla_lambda_check.md", "\n".join(md))
     import matplotlib
