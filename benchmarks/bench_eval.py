@@ -76,11 +76,9 @@ def forward_ratios(run: Path, trials: int = 300) -> dict:
 
     torch.set_num_threads(1)
     pol = load_policy(run / "policy").eval()
+    merged_pol = copy.deepcopy(pol)  # before anything is attached: a copy would carry the patched layers
     bank = ProceduralMemoryBank.load(run / "bank", module=pol)
     two = {t: w for t, w in zip(bank.tasks[:2], (0.6, 0.4))}
-    fact = attach(pol, bank)
-    merged_pol = copy.deepcopy(pol)
-    fact.detach()
     merged = attach(merged_pol, bank, mode="merged")
     fact = attach(pol, bank)
     out = {}

@@ -440,7 +440,7 @@ def run_eval(
     result["summary"] = summary
     from .report import write_report
 
-    result["written"] = write_report(summary, out, name, title="VLA-Pro table 1 on vlapro-envs",
+    result["written"] = write_report(summary, out, name, title=f"VLA-Pro table 1 on vlapro-envs, {config.track} track",
                                      markdown=f"Command: `{command}`\n\n" + format_markdown(result),
                                      extra={k: v for k, v in result.items() if k != "summary"}, plots=plots)
     return result

@@ -163,7 +163,10 @@ class PolicyController:
             weights = [p[0] for p in plans]
             x = torch.as_tensor(np.asarray(obs, dtype=np.float32)[idx])
             with torch.no_grad():
-                if any(weights):
+                if all(w == weights[0] for w in weights):  # one set for the whole batch: the plain fused forward
+                    if weights[0]:
+                        self.ctx.handle.activate(weights[0])
+                elif any(weights):
                     self.ctx.handle.activate_batch(weights)
                 try:
                     out = self.ctx.policy(x, emb)
