@@ -297,10 +297,9 @@ def _figure(experts: list[dict], steps: dict, path: Path, ppo: dict | None = Non
     else:
         c.axis("off")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    from vlapro_envs.experiments.report import save_figure
+
+    save_figure(fig, path, dpi=110)
 
 
 def _write_doc(tables: str) -> None:

@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -41,12 +40,9 @@ MAX_STEPS = 500
 
 
 def _write(path: Path, text: str | bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(text.encode() if isinstance(text, str) else text)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    from vlapro_envs.memory.storage import atomic_write_bytes
+
+    atomic_write_bytes(path, text.encode() if isinstance(text, str) else text)
 
 
 def episode(env, expert, seed: int, render_every: int | None) -> tuple[bool, int]:
@@ -146,12 +142,9 @@ def grid(level: str, path: Path) -> None:
                 ax.set_ylabel(task, fontsize=9)
     fig.suptitle("vlapro_envs.visual: clean vs randomised first frames (corner2, 224 px)", fontsize=10)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(prefix=".visual_grid.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    from vlapro_envs.experiments.report import save_figure
+
+    save_figure(fig, path, dpi=80)
 
 
 def markdown(out: dict) -> str:

@@ -160,10 +160,9 @@ def _plot(results, tasks, path: Path) -> None:
         ax.set_ylim(0, 1.05)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    from vlapro_envs.experiments.report import save_figure
+
+    save_figure(fig, path, dpi=120)
 
 
 if __name__ == "__main__":

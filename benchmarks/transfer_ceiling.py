@@ -8,7 +8,7 @@ success = ``info["success"]`` at any step): its success rate is U's transfer cei
 policy that only replays the source skill reaches. The same is measured for every seen task of
 U's family (``by_source``), to show whether the declared source is the best one.
 
-Writes ``benchmarks/results/transfer_ceiling.json`` (with the seeds used) and
+Writes ``docs/results/transfer_ceiling.json`` (with the seeds used) and
 ``transfer_ceiling.md``, atomically, and prints both tables. With ``--tasks`` the named unseen
 tasks' entries replace theirs in an existing JSON; the others are kept (each records its seeds).
 
@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import (  # noqa: E402
     MAX_STEPS, RESULTS, Job, environment, markdown_table, parse_seeds, pct, run_jobs, seed_spec,
-    write_json, write_text,
+    write_json, write_png, write_text,
 )
 
 
@@ -126,9 +126,6 @@ def _track_table(per_task: dict) -> str:
 
 
 def _track_plot(per_task: dict, path: Path, name: str) -> None:
-    import os
-    import tempfile
-
     import matplotlib
 
     matplotlib.use("Agg")
@@ -148,16 +145,7 @@ def _track_plot(per_task: dict, path: Path, name: str) -> None:
     ax.set_title(f"Transfer ceilings, {name} track")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_png(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:
