@@ -139,8 +139,6 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
     :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
     prototypes retrieved (default the config's; ignored without a VBE)."""
-    import gymnasium as gym
-
     from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
 
     from ..catalog import get_task
@@ -167,10 +165,12 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     kw = {} if shape is None else {"obs_mode": "state+pixels", "height": int(shape[0]), "width": int(shape[1])}
     kw.update(dict(job.env_kwargs))
     env_id = get_task(job.task).env_id
+    from .engine import pooled_env
 
     def make(i: int) -> Any:
-        return gym.make(env_id, max_episode_steps=job.max_steps, terminate_on_success=True, **kw)
+        return pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
 
+    make.pooled = True
     return BehaviorController(policy, job.seeds, shape is not None), make
 
 

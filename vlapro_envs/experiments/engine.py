@@ -58,6 +58,7 @@ __all__ = [
     "register_method_kind",
     "run_job",
     "run_jobs",
+    "pooled_env",
     "LocalBackend",
     "RayBackend",
     "make_backend",
@@ -304,6 +305,36 @@ _WORKER_CACHE: dict[Any, Any] = {}
 """Per-process cache the builders share (loaded models, embedders): one load per worker and run."""
 
 
+POOLS_KEPT = 3
+"""Env pools a worker keeps (one per env id and settings), least recently used closed first."""
+
+
+def pooled_env(cache: dict, env_id: str, i: int, *, max_steps: int, **kwargs: Any) -> Any:
+    """Env ``i`` of this worker's pool for ``(env_id, max_steps, kwargs)``, made once and reused by later jobs.
+
+    Making a suite env parses its MuJoCo model (a few hundred ms); stepping it costs about a
+    millisecond, so a job of 30 episodes would spend as long building its envs as running them.
+    Reuse is safe because ``reset(seed=s)`` fully determines an episode (the suite's seeding
+    contract, checked by ``check_suite_env``), whatever the env ran before. The pool's envs are
+    made with ``terminate_on_success=True``; the pools of the :data:`POOLS_KEPT` most recently
+    used ``(env_id, ...)`` keys are kept (jobs come task by task), older ones closed.
+    """
+    import gymnasium as gym
+
+    key = ("env-pool", env_id, max_steps, tuple(sorted(kwargs.items())))
+    order = cache.setdefault(("env-pool-order",), [])
+    if key in order:
+        order.remove(key)
+    order.append(key)
+    while len(order) > POOLS_KEPT:
+        for env in cache.pop(order.pop(0), []):
+            env.close()
+    pool = cache.setdefault(key, [])
+    while len(pool) <= i:
+        pool.append(gym.make(env_id, max_episode_steps=max_steps, terminate_on_success=True, **kwargs))
+    return pool[i]
+
+
 def _builder(kind: str) -> Callable[[Job, dict], tuple[Controller, Callable[[int], Any]]]:
     path = METHOD_KINDS[kind]
     module, fn = path.split(":")
@@ -370,8 +401,9 @@ def run_job(job: Job, cache: dict | None = None) -> list[EpisodeRecord]:
         for i, rec in enumerate(records):
             rec.extra = controller.extra(i, infos[i])
     finally:
-        for env in envs:
-            env.close()
+        if not getattr(make_env, "pooled", False):
+            for env in envs:
+                env.close()
     return records
 
 

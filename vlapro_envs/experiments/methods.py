@@ -95,17 +95,19 @@ def load_run_context(job: Job, cache: dict) -> RunContext:
     return cache[key]
 
 
-def _make_env_fn(job: Job, wrap: Callable[[Any], Any] | None = None) -> Callable[[int], Any]:
+def _make_env_fn(job: Job, cache: dict, wrap: Callable[[Any], Any] | None = None) -> Callable[[int], Any]:
+    """Episode ``i``'s env: the worker's pooled suite env (:func:`.engine.pooled_env`), wrapped anew per job."""
     from vlapro_envs.catalog import get_task
+
+    from .engine import pooled_env
 
     env_id = get_task(job.task).env_id
 
     def make(i: int) -> Any:
-        import gymnasium as gym
-
-        env = gym.make(env_id, max_episode_steps=job.max_steps, terminate_on_success=True, **dict(job.env_kwargs))
+        env = pooled_env(cache, env_id, i, max_steps=job.max_steps, **dict(job.env_kwargs))
         return env if wrap is None else wrap(env)
 
+    make.pooled = True  # the engine leaves pooled envs open for the next job
     return make
 
 
@@ -214,7 +216,7 @@ def build_policy_method(job: Job, cache: dict) -> tuple[PolicyController, Callab
             kw = {} if gate is None else {"gate": gate}
             return ProceduralMemoryWrapper(env, ctx.bank, copy.copy(base_ext), None, k=k, chunk_len=ctx.horizon, **kw)
 
-    return PolicyController(ctx, job), _make_env_fn(job, wrap)
+    return PolicyController(ctx, job), _make_env_fn(job, cache, wrap)
 
 
 def _load_gate(ctx: RunContext, name: str) -> Any:
@@ -285,7 +287,7 @@ def build_expert_method(job: Job, cache: dict) -> tuple[ExpertController, Callab
     policy = job.method.param("policy", "suite")
     if policy not in ("suite", "metaworld"):
         raise EngineError(f"expert policy must be 'suite' or 'metaworld', got {short(policy)}")
-    return ExpertController(get_task(who).name, policy, spec.num_stages), _make_env_fn(job)
+    return ExpertController(get_task(who).name, policy, spec.num_stages), _make_env_fn(job, cache)
 
 
 def short(v: Any) -> str:
