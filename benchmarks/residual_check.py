@@ -44,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default="ppo (old),ppo (residual),sac (residual)")
     p.add_argument("--residual-lr", type=float, default=None, help="learning rate of the residual models "
                    "(default: make_residual_model's)")
+    p.add_argument("--log-std-init", type=float, default=None, help="residual models' initial log-std (default: "
+                   "the helper's)")
     p.add_argument("--target-kl", type=float, default=None, help="residual PPO's target_kl (default: the helper's)")
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -103,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             algo = v.split()[0].upper()
             kw = dict(n_steps=512, batch_size=64) if algo == "PPO" else {}
+            if a.log_std_init is not None:
+                kw["log_std_init"] = a.log_std_init
             if a.residual_lr is not None:
                 kw["learning_rate"] = a.residual_lr
             if algo == "PPO" and a.target_kl is not None:
@@ -116,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     cmd = "python benchmarks/residual_check.py" + "".join(f" {x!r}" if " " in str(x) else f" {x}" for x in args)
     result = {"command": cmd, "task": a.task, "steps": a.steps, "seed": a.seed, "warmup": a.warmup,
-              "residual_lr": a.residual_lr, "target_kl": a.target_kl,
+              "residual_lr": a.residual_lr, "target_kl": a.target_kl, "log_std_init": a.log_std_init,
               "eval_episodes": a.eval_episodes, "max_steps": a.max_steps, "curves": curves,
               "wall_s": time.perf_counter() - t0, "environment": environment()}
     DOCS.mkdir(exist_ok=True)
