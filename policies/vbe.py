@@ -301,6 +301,12 @@ class VBE(nn.Module):
         self._native: dict = {}
         self._step_params: list | None = None
 
+    def __getstate__(self) -> dict:
+        """Copies and pickles drop the derived step engines (the native one holds a loaded C++ module)."""
+        state = self.__dict__.copy()
+        state.update(_fused=None, _fused_key=None, _native={}, _step_params=None)
+        return state
+
     def _build(self) -> None:
         cfg = self.config
         D = cfg.d_model

@@ -124,7 +124,8 @@ class BehaviorController:
 
     def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None:
         state = obs["state"] if self.pixels else obs
-        self.policy.reset(np.asarray(state), [str(i["instruction"]) for i in infos], seeds=self.seeds)
+        self.policy.reset(np.asarray(state), [str(i["instruction"]) for i in infos], seeds=self.seeds,
+                          tasks=[i.get("task") for i in infos])  # "task" normalisation reads the episode's task
 
     def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
         if self.pixels:
