@@ -36,40 +36,6 @@ VARIANTS = {  # name -> (stage-1 normalization, BehaviorVLAConfig overrides)
 }
 
 
-def success_flags(policy, task: str, seeds: list[int], max_steps: int = 500) -> list[bool]:
-    """Run a BehaviorVLAPolicy (state observations) on ``task`` from ``reset(seed=s)``, all seeds as one batch.
-
-    Each episode's task and instruction come from its env's ``info`` (the task is read only by
-    ``normalization="task"``); the flow noise is seeded by the env seed. An episode stops at its
-    first success.
-    """
-    import gymnasium as gym
-
-    from vlapro_envs.catalog import get_task
-
-    envs = [gym.make(get_task(task).env_id, max_episode_steps=max_steps) for _ in seeds]
-    try:
-        first = [env.reset(seed=s) for env, s in zip(envs, seeds)]
-        obs = np.stack([o for o, _ in first]).astype(np.float32)
-        policy.reset(obs, [i["instruction"] for _, i in first], seeds=seeds, tasks=[i["task"] for _, i in first])
-        done, success = np.zeros(len(seeds), bool), np.zeros(len(seeds), bool)
-        for _ in range(max_steps):
-            actions = policy.act(obs)
-            for k, env in enumerate(envs):
-                if done[k]:
-                    continue
-                o, _, term, trunc, info = env.step(actions[k])
-                obs[k] = o
-                success[k] = bool(info["success"])
-                done[k] = success[k] or term or trunc
-            if done.all():
-                break
-        return [bool(x) for x in success]
-    finally:
-        for env in envs:
-            env.close()
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--demos", type=int, default=20)
@@ -89,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)  # one core: on a shared machine more threads only wait for each other
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
     from vlapro_envs.policies.base import InstructionEncoder
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, BehaviorVLAPolicy, load_behavior_vla
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, load_behavior_vla
     from vlapro_envs.policies.stage1 import Stage1Config
 
     variants = a.variants.split(",")
@@ -113,14 +79,21 @@ def main(argv: list[str] | None = None) -> int:
             models.update(build_behavior(demos, a.out / f"stage1_{norm}", seed=a.seed, embed=embed, stage1=s1,
                                          configs=cfgs)["models"])
     train_s = time.perf_counter() - t0
-    seeds = list(range(1000, 1000 + a.episodes))
+    # every cell is one job of the rollout engine (method kind "behaviorvla": the episodes of a cell
+    # step together, each env's task and instruction from its info, the flow noise seeded by the env seed)
+    from vlapro_envs.experiments.engine import Job, LocalBackend, Method, run_jobs
+
+    seeds = tuple(range(1000, 1000 + a.episodes))
+    paths = {v: a.out / f"stage1_{VARIANTS[v][0]}" / v for v in variants}
+    cells = [(v, lam, t) for v in variants for lam in lambdas for t in tasks]
+    jobs = [Job(Method("behaviorvla", params=(("variant", v), ("guidance", float(lam)))), t, seeds, a.seed,
+                str(paths[v].resolve())) for v, lam, t in cells]
+    records = run_jobs(jobs, LocalBackend(1), desc="lambda check")
     rates: dict[str, dict[str, dict[str, float]]] = {}
-    for v in variants:
-        for lam in lambdas:
-            for t in tasks:
-                flags = success_flags(BehaviorVLAPolicy(models[v], embed, guidance=lam), t, seeds)
-                rates.setdefault(v, {}).setdefault(str(lam), {})[t] = float(np.mean(flags))
-                print(f"{v:13s} lambda={lam:<4} {t:12s} {np.mean(flags):.2f}", flush=True)
+    for (v, lam, t), job in zip(cells, jobs):
+        flags = [r.success for r in records if r.method == job.method.name and r.task == t]
+        rates.setdefault(v, {}).setdefault(str(lam), {})[t] = float(np.mean(flags))
+        print(f"{v:13s} lambda={lam:<4} {t:12s} {np.mean(flags):.2f}", flush=True)
     import sys
 
     args = sys.argv[1:] if argv is None else list(argv)
