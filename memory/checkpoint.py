@@ -74,11 +74,12 @@ def load_checkpoint(
     format: str | tuple[str, ...],
     meta_file: str = "config.json",
     weights_file: str = "model.safetensors",
-    error: type[Exception] = CheckpointError,
+    error: Callable[[str], Exception] = CheckpointError,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """``(meta, tensors)`` of a :func:`save_checkpoint` directory; ``error`` for anything wrong in it.
 
     A missing directory or file raises :class:`CheckpointNotFoundError` (a ``FileNotFoundError``).
+    ``error`` is the caller's typed error (any callable taking the message).
 
     ``format`` may list several accepted tags (older versions a reader still understands). A
     checkpoint written before the sha256 was recorded loads without that check.

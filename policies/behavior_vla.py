@@ -718,37 +718,34 @@ class BehaviorVLAPolicy:
 
 
 def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
-    """Write the model (and its stage-1 VBE and prototype bank) to directory ``path`` atomically."""
-    from safetensors.torch import save
+    """Write the model (and its stage-1 VBE and prototype bank) to directory ``path`` atomically.
 
-    from vlapro_envs.memory.storage import atomic_directory, dumps_json
+    The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`), with
+    the frozen stage-1 checkpoint and the prototype bank written inside the same atomic directory.
+    """
+    from vlapro_envs.memory.checkpoint import save_checkpoint
 
     # the frozen stage-1 model is not a submodule: its tensors are saved by save_stage1 below
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    meta = {"format": FORMAT, "config": model.config.to_dict(), "obs_dim": model.obs_dim,
+    meta = {"config": model.config.to_dict(), "obs_dim": model.obs_dim,
             "action_dim": model.action_dim, "instruction_dim": model.instruction_dim,
             "pooled": model.pooled.to_dict(), "log": getattr(model, "log", [])}
-    path = Path(path)
-    with atomic_directory(path) as tmp:
-        (tmp / "behavior_vla.json").write_text(dumps_json(meta), encoding="utf-8")
-        (tmp / "model.safetensors").write_bytes(save(tensors, metadata={"format": "pt"}))
+
+    def nested(tmp: Path) -> None:
         if model.stage1 is not None:
             save_stage1(model.stage1, tmp / "stage1")
             model.bank.save(tmp / "prototypes")
-    return path
+
+    return save_checkpoint(path, format=FORMAT, meta=meta, tensors=model.state_dict(), meta_file="behavior_vla.json",
+                           weights_file="model.safetensors", also=nested)
 
 
 def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     """Read a :func:`save_behavior_vla` directory back (strict)."""
-    from safetensors.torch import load
+    from vlapro_envs.memory.checkpoint import load_checkpoint
 
     path = Path(path)
-    meta_f = path / "behavior_vla.json"
-    if not meta_f.is_file():
-        raise FileNotFoundError(f"{path} is not a BehaviorVLA checkpoint (no behavior_vla.json)")
-    meta = json.loads(meta_f.read_text(encoding="utf-8"))
-    if meta.get("format") != FORMAT:
-        raise BehaviorVLAConfigError("format", meta.get("format"), f"expected {FORMAT!r}")
+    meta, tensors = load_checkpoint(path, format=FORMAT, meta_file="behavior_vla.json", weights_file="model.safetensors",
+                                    error=lambda msg: BehaviorVLAConfigError("checkpoint", str(path), msg))
     conf = dict(meta["config"])
     conf.setdefault("normalization", "retrieved")  # checkpoints from before the field used the retrieved task
     cfg = BehaviorVLAConfig.from_dict(conf)
@@ -760,7 +757,7 @@ def load_behavior_vla(path: str | Path) -> BehaviorVLA:
                         instruction_dim=meta["instruction_dim"], pooled=NormStats.from_dict(meta["pooled"]),
                         stage1=stage1, bank=bank)
     try:
-        model.load_state_dict(load((path / "model.safetensors").read_bytes()), strict=True)
+        model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
         raise BehaviorVLAConfigError("weights", str(path), f"do not fit the config: {exc}") from None
     model.log = meta.get("log", [])

@@ -420,39 +420,32 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
 
 
 def save_stage1(result: Stage1Result, path: str | Path) -> Path:
-    """Write ``stage1.json`` and ``stage1.safetensors`` to directory ``path`` atomically."""
-    from safetensors.torch import save
+    """Write ``stage1.json`` and ``stage1.safetensors`` to directory ``path`` atomically.
 
-    from vlapro_envs.memory.storage import atomic_directory, dumps_json
+    The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`).
+    """
+    from vlapro_envs.memory.checkpoint import save_checkpoint
 
-    tensors = {k: v.detach().cpu().contiguous() for k, v in result.model.state_dict().items()}
-    path = Path(path)
-    with atomic_directory(path) as tmp:
-        (tmp / _META).write_text(dumps_json(result.to_meta()), encoding="utf-8")
-        (tmp / _WEIGHTS).write_bytes(save(tensors, metadata={"format": "pt"}))
-    return path
+    meta = {k: v for k, v in result.to_meta().items() if k != "format"}
+    return save_checkpoint(path, format=FORMAT, meta=meta, tensors=result.model.state_dict(), meta_file=_META,
+                           weights_file=_WEIGHTS)
 
 
 def load_stage1(path: str | Path) -> Stage1Result:
     """Read a :func:`save_stage1` directory (strict: every tensor, no extra key)."""
-    from safetensors.torch import load
+    from vlapro_envs.memory.checkpoint import load_checkpoint
 
     path = Path(path)
-    meta_f, w_f = path / _META, path / _WEIGHTS
-    for f in (meta_f, w_f):
-        if not f.is_file():
-            raise FileNotFoundError(f"stage-1 checkpoint {path} lacks {f.name} (expected {_META} and {_WEIGHTS})")
-    try:
-        meta = json.loads(meta_f.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise Stage1ConfigError("file", str(meta_f), f"not valid JSON: {exc}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise Stage1ConfigError("format", meta.get("format") if isinstance(meta, dict) else None, f"expected {FORMAT!r}")
+    meta, tensors = load_checkpoint(path, format=FORMAT, meta_file=_META, weights_file=_WEIGHTS,
+                                    error=lambda msg: Stage1ConfigError("checkpoint", str(path), msg))
     conf = dict(meta["config"])
     conf.setdefault("normalization", "task")  # checkpoints from before the field were trained per task
     cfg = Stage1Config.from_dict(conf)
     model = Stage1Model(cfg)
-    model.load_state_dict(load(w_f.read_bytes()), strict=True)
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise Stage1ConfigError("checkpoint", str(path), f"weights do not fit the config: {exc}") from None
     model.eval()
     stats = {t: NormStats.from_dict(s) for t, s in meta["stats"].items()}
     shape = meta.get("image_shape")
