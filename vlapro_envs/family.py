@@ -13,10 +13,71 @@ from .catalog import SPLITS, list_families
 from .env import VLAProTaskEnv, check_seed
 from .tracks import track_families
 
-__all__ = ["VLAProFamilyEnv"]
+__all__ = ["MultiTaskEnv", "VLAProFamilyEnv"]
 
 
-class VLAProFamilyEnv(gym.Env[Any, np.ndarray]):
+class MultiTaskEnv(gym.Env[Any, np.ndarray]):
+    """Several task envs behind one: each reset draws a task (or takes ``options={"task": name}``).
+
+    The task is drawn from this env's own generator, so ``reset(seed=s)`` fixes the task as well
+    as the episode. Every task shares one observation and action space. ``task_env`` builds a
+    task's env (``task_env(name, **task_kwargs)``) the first time it is drawn. Subclasses name
+    the task set (:class:`VLAProFamilyEnv`: a family split; the bimanual family's splits).
+    """
+
+    def __init__(self, label: str, tasks: tuple[str, ...], task_env: Any, **task_kwargs: Any) -> None:
+        self.label = label
+        self.tasks: tuple[str, ...] = tuple(tasks)
+        self._task_env = task_env
+        self._kwargs = task_kwargs
+        self._envs: dict[str, Any] = {}
+        self._current = self._env(self.tasks[0])
+        self.observation_space = self._current.observation_space
+        self.action_space = self._current.action_space
+        self.render_mode = self._current.render_mode
+
+    def _env(self, task: str) -> Any:
+        if task not in self._envs:
+            self._envs[task] = self._task_env(task, **self._kwargs)
+        return self._envs[task]
+
+    @property
+    def current_task(self) -> str:
+        return self._current.task.name
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        seed = check_seed(seed)
+        if options is not None and not isinstance(options, dict):
+            raise ConfigError("options", options, "must be None or a dict such as {'task': name}")
+        options = dict(options or {})
+        if set(options) - {"task"}:
+            raise ConfigError("options", options, "has unknown keys; the only option is 'task'")
+        if "task" in options:
+            task = options["task"]
+            if not isinstance(task, str) or task not in self.tasks:
+                raise ConfigError(
+                    "options['task']", task,
+                    f"is not in {self.label}; choose one of {list(self.tasks)} (omit it to draw one)",
+                )
+        super().reset(seed=seed)
+        if "task" not in options:
+            task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
+        self._current = self._env(task)
+        return self._current.reset(seed=int(self.np_random.integers(2**63 - 1)))
+
+    def step(self, action: Any):
+        return self._current.step(action)
+
+    def render(self):
+        return self._current.render()
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+
+class VLAProFamilyEnv(MultiTaskEnv):
     """All tasks of one family and split; each reset draws one (or takes ``options={"task": name}``).
 
     The task is drawn from the env's own generator, so ``reset(seed=s)`` fixes the task as well
@@ -41,50 +102,4 @@ class VLAProFamilyEnv(gym.Env[Any, np.ndarray]):
             raise ConfigError("family", family, f"is an unknown family; families are {sorted(families)}")
         check_choice(f"split of family {family!r}", split, sorted(families[family]))
         self.family, self.split = family, split
-        self.tasks: tuple[str, ...] = tuple(families[family][split])
-        self._kwargs = task_kwargs
-        self._envs: dict[str, VLAProTaskEnv] = {}
-        self._current = self._env(self.tasks[0])
-        self.observation_space = self._current.observation_space
-        self.action_space = self._current.action_space
-        self.render_mode = self._current.render_mode
-
-    def _env(self, task: str) -> VLAProTaskEnv:
-        if task not in self._envs:
-            self._envs[task] = VLAProTaskEnv(task, **self._kwargs)
-        return self._envs[task]
-
-    @property
-    def current_task(self) -> str:
-        return self._current.task.name
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        seed = check_seed(seed)
-        if options is not None and not isinstance(options, dict):
-            raise ConfigError("options", options, "must be None or a dict such as {'task': name}")
-        options = dict(options or {})
-        if set(options) - {"task"}:
-            raise ConfigError("options", options, "has unknown keys; the only option is 'task'")
-        if "task" in options:
-            task = options["task"]
-            if not isinstance(task, str) or task not in self.tasks:
-                raise ConfigError(
-                    "options['task']", task,
-                    f"is not in {self.family}/{self.split}; choose one of {list(self.tasks)} (omit it to draw one)",
-                )
-        super().reset(seed=seed)
-        if "task" not in options:
-            task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
-        self._current = self._env(task)
-        return self._current.reset(seed=int(self.np_random.integers(2**63 - 1)))
-
-    def step(self, action: Any):
-        return self._current.step(action)
-
-    def render(self):
-        return self._current.render()
-
-    def close(self) -> None:
-        for env in self._envs.values():
-            env.close()
-        self._envs.clear()
+        super().__init__(f"{family}/{split}", tuple(families[family][split]), VLAProTaskEnv, **task_kwargs)

@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..catalog import SPLITS
+from ..family import MultiTaskEnv
 from ..rendering import DEFAULT_CAMERA, FastRenderer
 from .catalog import AGENTS, CatalogError, bimanual_splits, get_bimanual_task
 from .core import BimanualCore, agent_observation_space
@@ -132,7 +133,7 @@ class BimanualGymEnv(gym.Env[Any, np.ndarray]):
         return info
 
 
-class BimanualFamilyEnv(gym.Env[Any, np.ndarray]):
+class BimanualFamilyEnv(MultiTaskEnv):
     """All bimanual tasks of one split; each reset draws one (or takes ``options={"task": name}``).
 
     Example:
@@ -151,44 +152,4 @@ class BimanualFamilyEnv(gym.Env[Any, np.ndarray]):
         if split not in SPLITS or split not in splits:
             raise CatalogError(f"the bimanual family has splits {sorted(splits)}, got {split!r}")
         self.split = split
-        self.tasks: tuple[str, ...] = tuple(splits[split])
-        self._kwargs = task_kwargs
-        self._envs: dict[str, BimanualGymEnv] = {}
-        self._current = self._env(self.tasks[0])
-        self.observation_space = self._current.observation_space
-        self.action_space = self._current.action_space
-        self.render_mode = self._current.render_mode
-
-    def _env(self, task: str) -> BimanualGymEnv:
-        if task not in self._envs:
-            self._envs[task] = BimanualGymEnv(task, **self._kwargs)
-        return self._envs[task]
-
-    @property
-    def current_task(self) -> str:
-        return self._current.task.name
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        options = dict(options or {})
-        task = options.pop("task", None)
-        if options:
-            raise CatalogError(f"unknown reset options {sorted(options)}; the only option is 'task'")
-        if task is None:
-            task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
-        elif task not in self.tasks:
-            raise CatalogError(f"task {task!r} is not in bimanual/{self.split}; choose one of {list(self.tasks)}")
-        self._current = self._env(task)
-        return self._current.reset(seed=int(self.np_random.integers(2**63 - 1)))
-
-    def step(self, action: Any):
-        return self._current.step(action)
-
-    def render(self):
-        return self._current.render()
-
-    def close(self) -> None:
-        for env in self._envs.values():
-            env.close()
-        self._envs.clear()
-
+        super().__init__(f"bimanual/{split}", tuple(splits[split]), BimanualGymEnv, **task_kwargs)

@@ -81,6 +81,7 @@ from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIE
 from ..catalog import SPLITS, TaskSpec, get_task, list_tasks
 from ..bimanual.catalog import resolve_task as get_task  # single-arm and VLAPro/bimanual-* ids
 from vlapro_envs.errors import VLAProError, short_repr
+from vlapro_envs.memory.storage import fsync_dir as _fsync_dir
 
 __all__ = [
     "NAMESPACE",
@@ -308,19 +309,6 @@ def _atomic_write_bytes(path: Path, write: Callable[[Any], None]) -> None:
             os.unlink(tmp)
         raise
     _fsync_dir(path.parent)
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
 
 
 def _atomic_write_json(path: Path, obj: Any) -> None:
