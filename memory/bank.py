@@ -52,8 +52,7 @@ from .storage import (
     atomic_directory,
     dumps_json,
     inside,
-    leftovers,
-    locate_saved,
+    open_saved,
     path_lock,
     prepare_save,
     read_bytes,
@@ -331,14 +330,7 @@ class ProceduralMemoryBank:
         from safetensors import SafetensorError
         from safetensors.numpy import load as st_load
 
-        asked = as_path(path, "load(path)")
-        path = locate_saved(asked, bank_is_complete)  # read-only: the next save() repairs the disk
-        if path is None or not path.is_dir():
-            stale = [p.name for p in leftovers(asked)]
-            raise BankFormatError(
-                f"{asked}: no memory bank directory here"
-                + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else "")
-            )
+        asked, path = open_saved(path, bank_is_complete, "memory bank")  # read-only: the next save() repairs the disk
         meta_path = inside(path, "bank.json", path)
         meta = read_json(meta_path, "bank.json")
         if not isinstance(meta, dict):

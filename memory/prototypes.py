@@ -23,8 +23,7 @@ from .storage import (
     atomic_directory,
     dumps_json,
     inside,
-    leftovers,
-    locate_saved,
+    open_saved,
     path_lock,
     prepare_save,
     read_bytes,
@@ -201,14 +200,7 @@ class PrototypeBank:
         from safetensors import SafetensorError
         from safetensors.torch import load as st_load
 
-        asked = as_path(path, "load(path)")
-        path = locate_saved(asked, prototypes_complete)  # read-only: the next save() repairs the disk
-        if path is None or not path.is_dir():
-            stale = [p.name for p in leftovers(asked)]
-            raise BankFormatError(
-                f"{asked}: no prototype bank directory here"
-                + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else "")
-            )
+        asked, path = open_saved(path, prototypes_complete, "prototype bank")  # read-only: the next save() repairs the disk
         meta_path = inside(path, _META, path)
         meta = read_json(meta_path, _META)
         if not isinstance(meta, dict) or not {"format", "config", "tasks", "sha256"} <= set(meta):

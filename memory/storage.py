@@ -47,6 +47,7 @@ __all__ = [
     "atomic_write_text",
     "atomic_directory",
     "locate_saved",
+    "open_saved",
     "prepare_save",
     "recover_interrupted_save",
     "leftovers",
@@ -178,6 +179,23 @@ def _interrupted_copies(target: Path) -> list[Path]:
             pairs.append((tmp.stat().st_mtime, tmp, old))
     pairs.sort(key=lambda p: p[0], reverse=True)
     return [p for _, tmp, old in pairs for p in (tmp, old)]
+
+
+def open_saved(path: Any, is_complete: Callable[[Path], bool], what: str) -> tuple[Path, Path]:
+    """``(asked, found)``: the folder a bank's ``load(path)`` reads, located read-only, or a typed error.
+
+    ``what`` names the artifact in the message ("memory bank", "prototype bank"). Leftovers of
+    earlier saves are never resurrected: they are only named.
+    """
+    asked = as_path(path, "load(path)")
+    found = locate_saved(asked, is_complete)  # read-only: the next save() repairs the disk
+    if found is None or not found.is_dir():
+        stale = [p.name for p in leftovers(asked)]
+        raise BankFormatError(
+            f"{asked}: no {what} directory here"
+            + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else "")
+        )
+    return asked, found
 
 
 def locate_saved(target: str | os.PathLike, is_complete: Callable[[Path], bool]) -> Path | None:
