@@ -318,3 +318,13 @@ def test_carry_success_needs_the_bar_level():
         core.sim._refresh()
         core._observe(reset=False)
         assert core.success is expected, tilt
+
+
+@pytest.mark.parametrize("kw, match", [({"width": 0}, "width must be an int"), ({"width": "64"}, "width"),
+                                       ({"terminate_on_success": "no"}, "True or False")])
+def test_bad_constructor_arguments_get_the_suites_typed_error(kw, match):
+    from vlapro_envs.bimanual.gym_env import BimanualGymEnv
+    from vlapro_envs.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=match):
+        BimanualGymEnv("bimanual-handover", **kw)

@@ -10,6 +10,7 @@ from gymnasium import spaces
 
 from ..catalog import SPLITS
 from ..family import MultiTaskEnv
+from ..env import check_env_kwargs
 from ..rendering import DEFAULT_CAMERA, FastRenderer
 from .catalog import AGENTS, CatalogError, bimanual_splits, get_bimanual_task
 from .core import BimanualCore, agent_observation_space
@@ -73,6 +74,9 @@ class BimanualGymEnv(gym.Env[Any, np.ndarray]):
         terminate_on_success: bool = False,
     ) -> None:
         spec = get_bimanual_task(task)
+        # the suite's one check of constructor arguments (sizes, flags), before anything is built
+        checked = check_env_kwargs(obs_mode=obs_mode, width=width, height=height, terminate_on_success=terminate_on_success)
+        width, height, terminate_on_success = checked["width"], checked["height"], checked["terminate_on_success"]
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise CatalogError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.observation_space = _observation_space(obs_mode, width, height)

@@ -14,6 +14,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import conversions
 
+from ..env import check_env_kwargs
 from ..rendering import DEFAULT_CAMERA, FastRenderer
 from .catalog import AGENTS, CatalogError, get_bimanual_task
 from .core import BimanualCore, agent_observation_space, state_space
@@ -58,6 +59,9 @@ class BimanualParallelEnv(ParallelEnv):
         terminate_on_success: bool = False,
     ) -> None:
         spec = get_bimanual_task(task)
+        # the suite's one check of constructor arguments (sizes, flags), before anything is built
+        checked = check_env_kwargs(width=width, height=height, terminate_on_success=terminate_on_success)
+        width, height, terminate_on_success = checked["width"], checked["height"], checked["terminate_on_success"]
         if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 1:
             raise CatalogError(f"max_cycles must be an int >= 1, got {max_cycles!r}")
         if render_mode not in (None, *self.metadata["render_modes"]):
