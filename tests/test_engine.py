@@ -169,3 +169,24 @@ def test_ray_gives_the_local_records_bit_for_bit_and_reruns_a_killed_task(run_di
     resumed = run_jobs(jobs, LocalBackend(1), checkpoint_dir=tmp_path / "ckpt", progress=False, stats=st)
     assert st["resumed"] == len(jobs) and _dicts(resumed) == _dicts(local)
     assert np.isfinite([r.reward for r in on_ray]).all()
+
+
+def test_a_gated_row_loads_its_frozen_gate_and_falls_back_to_the_base(run_dir):
+    """Method(gate=name) reads <run>/gates/<name>.json; a gate that closes everything runs the base."""
+    import shutil
+    from pathlib import Path
+
+    from vlapro_envs.policies.gate import RetrievalGate
+
+    gates = Path(run_dir) / "gates"
+    gates.mkdir(exist_ok=True)
+    try:
+        RetrievalGate(min_score=2.0).save(gates / "closed.json")  # no eq. 4 score reaches 2: every chunk gated
+        opts = (("embedder", "hash"),)
+        gated = run_job(Job(Method("vlapro", extractor="oracle", k=2, gate="closed"), "push-wall", SEEDS, 0, run_dir,
+                            max_steps=24, options=opts))
+        base = run_job(Job(Method("base"), "push-wall", SEEDS, 0, run_dir, max_steps=24, options=opts))
+        assert all(q[4] for r in gated for q in r.extra["queries"])  # every boundary says gated
+        assert [(r.success, r.steps) for r in gated] == [(r.success, r.steps) for r in base]
+    finally:
+        shutil.rmtree(gates)

@@ -145,7 +145,8 @@ class PolicyController:
             from vlapro_envs.catalog import get_task
 
             return {}, get_task(mem["tasks"][0]).instructions[0]
-        weights = {t: float(w) for t, w in zip(mem["tasks"], mem["weights"])}
+        # a gated chunk (the wrapper's gate judged retrieval unsure) runs the base: nothing is fused
+        weights = {} if mem.get("gated") else {t: float(w) for t, w in zip(mem["tasks"], mem["weights"])}
         if self.log:
             q = mem["query_state"]
             key = (q["action"], q["entity_shape"], q["ee_orientation"], q["target_point"])
@@ -221,9 +222,9 @@ def build_policy_method(job: Job, cache: dict) -> tuple[PolicyController, Callab
 
 def _load_gate(ctx: RunContext, name: str) -> Any:
     """The frozen gate ``name`` saved beside the run's models (``<run>/gates/<name>.json``)."""
-    from vlapro_envs.policies import gate as gate_module  # the gate lives with the policies
+    from vlapro_envs.policies.gate import RetrievalGate
 
-    return gate_module.load_gate(Path(ctx.run) / "gates" / f"{name}.json")
+    return RetrievalGate.load(Path(ctx.run) / "gates" / f"{name}.json")
 
 
 class ExpertController:
