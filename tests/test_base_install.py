@@ -25,6 +25,11 @@ SCRIPT = textwrap.dedent("""
     import gymnasium as gym                                  # registers the ids (the .pth hook)
     import memory                                            # the user's own memory.py, beside this script
     assert memory.MINE == 1, "a user's memory.py must stay theirs"
+    with warnings.catch_warnings(record=True) as old_name:
+        warnings.simplefilter("always")
+        import wrappers                                      # the old top-level name, kept for one release
+    assert wrappers is sys.modules["vlapro_envs.wrappers"], "the old name must alias the new package"
+    assert any("deprecated" in str(w.message) for w in old_name), "the old name must warn"
     from vlapro_envs.registration import registered_ids
     from vlapro_envs.testing import check_suite_env
     absent = [m for m in ("torch", "peft", "minari", "stable_baselines3") if importlib.util.find_spec(m)]
