@@ -10,7 +10,6 @@ folder, then ``os.replace``, into ``docs/results/``.
 from __future__ import annotations
 
 import json
-import os
 import platform
 import sys
 import time

@@ -31,10 +31,9 @@ temporal ensembling (re-plans every step and averages the overlapping chunks' pr
 
 from __future__ import annotations
 
-import json
 import math
 from collections import deque
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 

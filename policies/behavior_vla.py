@@ -38,7 +38,6 @@ it in ``stage1/``. No pickle.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path

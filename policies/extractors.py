@@ -15,7 +15,6 @@ Only :class:`LearnedExtractor` needs torch, and imports it on first use.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from collections import Counter

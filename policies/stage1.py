@@ -38,7 +38,6 @@ task list, normalisation statistics, loss log) and ``stage1.safetensors``. No pi
 from __future__ import annotations
 
 import copy
-import json
 import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path

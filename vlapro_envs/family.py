@@ -9,7 +9,7 @@ import numpy as np
 
 from vlapro_envs.errors import ConfigError, check_choice
 
-from .catalog import SPLITS, list_families
+from .catalog import list_families
 from .env import VLAProTaskEnv, check_seed
 from .tracks import track_families
 

@@ -78,7 +78,7 @@ import numpy as np
 
 from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, encode_field
 
-from ..catalog import SPLITS, TaskSpec, get_task, list_tasks
+from ..catalog import SPLITS, TaskSpec, list_tasks
 from ..bimanual.catalog import resolve_task as get_task  # single-arm and VLAPro/bimanual-* ids
 from vlapro_envs.errors import VLAProError, short_repr
 from vlapro_envs.memory.storage import fsync_dir as _fsync_dir

@@ -21,7 +21,7 @@ import numpy as np
 
 from vlapro_envs.errors import ConfigError
 
-__all__ = ["resolve_embedder", "HashEmbedder", "embedder_name"]
+__all__ = ["resolve_embedder", "HashEmbedder"]
 
 _BUILT: dict[str, Any] = {}
 
@@ -64,12 +64,3 @@ def resolve_embedder(name: str) -> Any:
         else:
             raise ConfigError("embedder", name, "must be 'minilm', 'hash' or 'module:attribute'")
     return _BUILT[name]
-
-
-def embedder_name(embedder: Any) -> str:
-    """The name of an embedder object this module built (the inverse of :func:`resolve_embedder`)."""
-    for name, obj in _BUILT.items():
-        if obj is embedder:
-            return name
-    raise ConfigError("embedder", embedder, "must be given by name ('minilm', 'hash' or 'module:attribute') "
-                      "so every worker can build it")

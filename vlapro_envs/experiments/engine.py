@@ -31,13 +31,11 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import importlib
 import json
 import os
 import signal
-import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -94,9 +92,6 @@ METHOD_KINDS: dict[str, str] = {
     "behaviorvla": "vlapro_envs.experiments.behavior:build_behavior_method",
 }
 """Method kind -> ``"module:function"`` of its builder ``(job, cache) -> (Controller, make_env)``."""
-
-_KIND_OPTIONS = {"vlapro": ("extractor", "k")}
-
 
 def register_method_kind(kind: str, builder: str) -> None:
     """Add a method kind: ``builder`` is ``"module:function"``, importable in every worker."""
@@ -494,7 +489,7 @@ class RayBackend:
 
     def __init__(self, address: str | None = None, *, num_cpus: int | None = None, max_retries: int = 3) -> None:
         try:
-            import ray  # noqa: F401
+            import ray  # noqa: F401  (only: is it installed)
         except ImportError:
             raise EngineError("backend 'ray' needs Ray: pip install 'vlapro-envs[ray]'") from None
         self.address = address

@@ -39,7 +39,6 @@ Full mode: every seen and pretrain task, 50 demonstrations each, the default ste
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
