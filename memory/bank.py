@@ -211,6 +211,32 @@ class ProceduralMemoryBank:
         self._index = None
         self._rank = None
 
+    def without(self, tasks: Iterable[str]) -> "ProceduralMemoryBank":
+        """A bank of every memory but ``tasks`` (leave-one-task-out), sharing this one's adapters,
+        embeddings and retrieval config (nothing is copied); this bank is unchanged.
+
+        Example:
+            >>> import torch
+            >>> from vlapro_envs.memory.embedders import ExactMatchEmbedder
+            >>> from vlapro_envs.memory.schema import ProceduralState
+            >>> bank = ProceduralMemoryBank(ExactMatchEmbedder())
+            >>> lora = {"0.lora_A.weight": torch.zeros(1, 3), "0.lora_B.weight": torch.zeros(2, 1)}
+            >>> z = ProceduralState("", "push", "cuboid", "vertical", "back")
+            >>> for t in ("push", "push-back"):
+            ...     bank.add(t, [z], lora, lora_alpha=1)
+            >>> bank.without(["push"]).tasks, bank.tasks
+            (['push-back'], ['push', 'push-back'])
+        """
+        drop = [tasks] if isinstance(tasks, str) else list(tasks)
+        for t in drop:
+            self._row(t)  # an unknown task is an error, not a silent no-op
+        out = type(self).__new__(type(self))
+        out._init(self._cache, self.config)
+        for task, states, ad in zip(self._tasks, self._states, self._adapters):
+            if task not in drop:
+                out.add(task, states, ad)
+        return out
+
     # ----------------------------------------------------------------- retrieval
     def _name_rank(self) -> np.ndarray:
         """Each stored task's rank by name: the order-free secondary key of tie handling."""

@@ -190,3 +190,54 @@ def test_a_gated_row_loads_its_frozen_gate_and_falls_back_to_the_base(run_dir):
         assert [(r.success, r.steps) for r in gated] == [(r.success, r.steps) for r in base]
     finally:
         shutil.rmtree(gates)
+
+
+def test_a_left_out_memory_is_never_retrieved_and_the_gate_features_are_logged(run_dir):
+    """Option exclude=T: the bank less T's memory (as an unseen task finds it); gate_features: what a gate reads."""
+    opts = (("embedder", "hash"), ("exclude", "push"), ("gate_features", True), ("source", "push"))
+    recs = run_job(Job(Method("vlapro", extractor="oracle", k=1), "push", SEEDS, 0, run_dir, max_steps=24, options=opts))
+    queries = [q for r in recs for q in r.extra["queries"]]
+    assert queries and all(q[1] == ["reach"] for q in queries)  # only the other memory is left to retrieve
+    assert all(q[3] is None for q in queries)  # the source (the task itself) is not in the bank it searched
+    for q in queries:
+        f = q[5]
+        assert set(f) == {"score", "margin", "action_agreement"} and f["margin"] == f["score"]  # one memory: s2 = 0
+        assert q[4] is False  # the always-open gate opens every chunk
+
+
+def test_fit_gates_saves_a_frozen_gate_from_seen_tasks_that_a_gated_row_then_reads(run_dir, tmp_path):
+    import shutil
+    from pathlib import Path
+
+    from vlapro_envs.experiments.engine import gate_path
+    from vlapro_envs.experiments.gating import fit_gates, gate_name
+    from vlapro_envs.policies.gate import GateError, RetrievalGate
+
+    name = gate_name("oracle", 1)
+    try:
+        rep = fit_gates([(0, run_dir)], ["reach", "push"], extractors=["oracle"], k=1, trials=2, max_steps=24,
+                        embedder="hash", backend=LocalBackend(1), checkpoint_dir=tmp_path / "ck")
+        gate = RetrievalGate.load(gate_path(run_dir, name))
+        assert gate.fitted_on == ("push", "reach") and rep["gates"]["0"][name] == gate.to_dict()
+        assert gate.report["samples"] == 2 * 2 * 3  # 2 tasks x 2 episodes x 3 chunk boundaries
+        assert set(rep["success"]["0"]) == {"base", "vlapro[oracle,k=1]"}
+        # writing the gate leaves the other jobs' checkpoints valid: a re-fit resumes every rollout
+        st: dict = {}
+        from vlapro_envs.experiments.gating import gate_jobs
+
+        jobs = gate_jobs([(0, run_dir)], ["reach", "push"], extractors=["oracle"], k=1, seeds=(2000, 2001),
+                         max_steps=24, embedder="hash")
+        run_jobs(jobs, LocalBackend(1), checkpoint_dir=tmp_path / "ck", progress=False, stats=st)
+        assert st["resumed"] == len(jobs)
+        gated = run_job(Job(Method("vlapro", extractor="oracle", k=1, gate=name), "push-wall", SEEDS, 0, run_dir,
+                            max_steps=24, options=(("embedder", "hash"),)))
+        from vlapro_envs.policies.gate import GateFeatures
+
+        for q in (q for r in gated for q in r.extra["queries"]):  # each boundary: gated iff the frozen gate closes
+            assert q[4] == (not gate.opens(GateFeatures(**q[5])))
+        with pytest.raises(GateError, match="not seen tasks"):
+            from vlapro_envs.policies.gate import GateFeatures, GateSample, fit_gate
+
+            fit_gate([GateSample("push-wall", GateFeatures(1.0, 0.5, True), 1.0)], seen_tasks=["reach", "push"])
+    finally:
+        shutil.rmtree(Path(run_dir) / "gates", ignore_errors=True)

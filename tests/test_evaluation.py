@@ -25,7 +25,7 @@ METHODS = table1_methods(ks=(1, 2))
 
 
 def _config(**kw) -> EvalConfig:
-    base = dict(tasks=TASKS, methods=METHODS, trials=3, max_steps=24, learned_epochs=2, bootstrap=200)
+    base = dict(tasks=TASKS, methods=METHODS, trials=3, max_steps=24, learned_epochs=2, bootstrap=200, gate_trials=2)
     return EvalConfig(**{**base, **kw})
 
 
@@ -72,6 +72,32 @@ def test_table_and_json_structure(result):
     assert format_markdown(res).count("\n| ") >= 2 * len(METHODS)
     assert res["built_seeds"] == [0]
     assert "/tmp/" not in (root / "eval" / "vlapro_table1.md").read_text()
+
+
+def test_gated_and_dropout_rows_read_their_own_gate_and_build(result):
+    """Gates are fitted on the seen tasks (own memory left out) before the unseen rows; the dropout row has its build."""
+    from vlapro_envs.experiments.engine import gate_path
+    from vlapro_envs.policies.gate import RetrievalGate
+
+    root, res = result
+    names = [m.name for m in METHODS]
+    assert "vlapro[oracle,k=2,gate=loto-oracle-k2]" in names and "vlapro[learned,k=2,gate=loto-learned-k2]" in names
+    assert "vlapro[oracle,k=2,build=dropout]" in names
+    for g in ("loto-oracle-k2", "loto-learned-k2"):
+        gate = RetrievalGate.load(gate_path(root / "seed_0", g))
+        assert gate.fitted_on == ("push", "reach")  # the seen tasks with a memory, never an unseen one
+        assert res["gates"][g]["gates"]["0"] == gate.to_dict() and res["gates"][g]["seeds"] == [2000, 2001]
+    # gated boundaries follow the frozen gate
+    gate = RetrievalGate.load(gate_path(root / "seed_0", "loto-oracle-k2"))
+    from vlapro_envs.policies.gate import GateFeatures
+
+    qs = [q for r in res["records"] if r["method"] == "vlapro[oracle,k=2,gate=loto-oracle-k2]" for q in r["extra"]["queries"]]
+    assert qs and all(q[4] == (not gate.opens(GateFeatures(**q[5]))) for q in qs)
+    abl = json.loads((root / "dropout" / "summary.json").read_text())
+    assert abl["config"]["base_lora"]["train"]["instruction_dropout"] == 0.3
+    assert abl["config"]["task_lora"]["train"]["instruction_dropout"] == 0.5
+    assert not (root / "dropout" / "datasets").exists()  # the same demonstrations, not a second recording
+    assert "Retrieval gates, fitted on seen tasks only" in format_markdown(res)
 
 
 def test_rerun_resumes_from_checkpoints_with_the_same_numbers(result):
@@ -139,9 +165,12 @@ def test_tracks_give_their_own_sources():
     cfg = EvalConfig(track="paper", tasks=("pick-place-wall", "window-close"), methods=table1_methods(ks=(2,)), trials=2)
     track = get_track("paper")
     assert cfg.sources == {t: track.source_of(t) for t in cfg.tasks}
-    jobs = table1_jobs(cfg, [(0, "run")])
+    jobs = table1_jobs(cfg, [(0, "run")], ablation_runs=[(0, "dropout-run")])
     assert {j.option("source") for j in jobs if j.task == "pick-place-wall"} == {track.source_of("pick-place-wall")}
     assert len(jobs) == 2 * (len(cfg.methods) - 1) + 2  # source_expert once per task
+    assert {j.run.rsplit("/", 1)[-1] for j in jobs if j.method.param("build") == "dropout"} == {"dropout-run"}
+    with pytest.raises(EvalError, match="ablation_runs"):
+        table1_jobs(cfg, [(0, "run")])
 
 
 def test_cli_flags_are_typed(capsys):

@@ -73,3 +73,15 @@ def test_top_k_ties_function_and_bad_rule():
     with pytest.raises(RetrievalError, match="ties must be one of"):
         RetrievalConfig(ties="first")
     assert RetrievalConfig.from_dict(RetrievalConfig(ties="name").to_dict()).ties == "name"
+
+
+def test_a_bank_without_a_task_retrieves_as_one_built_without_it():
+    """Leave-one-task-out: bank.without(T) ranks like a bank never given T, and the full bank is untouched."""
+    q = ProceduralState("", "place", "cuboid", "vertical", "back")
+    full = _bank(list(MEMORIES))
+    loo = full.without(["zz-best"])
+    assert _result(loo, q) == _result(_bank([t for t in MEMORIES if t != "zz-best"]), q)
+    assert full.tasks == list(MEMORIES) and _result(full, q)[0][0] == "zz-best"
+    assert loo.adapter("push-d") is full.adapter("push-d")  # shared, not copied
+    with pytest.raises(Exception, match="not in the bank"):
+        full.without(["no-such-task"])

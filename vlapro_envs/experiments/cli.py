@@ -197,7 +197,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     from vlapro_envs.experiments.engine import DEFAULT_K
     from vlapro_envs.experiments.evaluation import (
-        FULL_TASKS, QUICK_TASKS, TABLE1_KINDS, EvalConfig, format_markdown, run_eval, table1_methods)
+        FULL_TASKS, QUICK_TASKS, ROW_KINDS, TABLE1_KINDS, EvalConfig, format_markdown, run_eval, table1_methods)
 
     if args.track == "open":
         tasks = tuple(args.tasks) if args.tasks else (QUICK_TASKS if args.quick else FULL_TASKS)
@@ -205,12 +205,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from vlapro_envs.tracks import get_track
 
         tasks = tuple(args.tasks) if args.tasks else get_track(args.track).unseen_tasks
-    kinds = tuple(args.methods) if args.methods else TABLE1_KINDS
+    kinds = tuple(args.methods) if args.methods else (TABLE1_KINDS if args.quick else ROW_KINDS)
     ks = tuple(args.k) if args.k else ((DEFAULT_K,) if args.quick else (1, 2, 3))
     methods = table1_methods(kinds, extractors=tuple(args.extractors), ks=ks)
     trials = args.trials if args.trials is not None else (10 if args.quick else 30)
     config = EvalConfig(tasks=tasks, methods=methods, track=args.track, trials=trials, eval_seed=args.eval_seed,
-                        max_steps=args.max_steps)
+                        max_steps=args.max_steps, gate_trials=args.gate_trials)
     argv = sys.argv[1:] if args.argv is None else args.argv
     result = run_eval(args.root, seeds=list(args.seeds), quick=args.quick, config=config, reuse=not args.rebuild,
                       backend=args.backend, workers=args.workers, address=args.address,
@@ -295,12 +295,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--tasks", type=name_list,
                    help="comma-separated unseen tasks (default: the track's; open: the 4 biased ones with --quick, else 9)")
     p.add_argument("--methods", type=name_list,
-                   help="comma-separated row kinds: base, vlapro, source_lora, reconditioned, source_expert (default: all)")
+                   help="comma-separated row kinds: base, vlapro, gated (k=2, gate fitted leave one task out on seen "
+                        "tasks), dropout (k=2 oracle on a build with instruction dropout), source_lora, reconditioned, "
+                        "source_expert (default: all; with --quick all but gated and dropout)")
     p.add_argument("--extractors", type=name_list, default=("oracle", "learned"),
                    help="procedural-state extractors of the vlapro rows (default oracle,learned)")
     p.add_argument("--k", type=int_list, help="memories fused per chunk, e.g. 1,2,3 (default 1,2,3; 2 with --quick)")
     p.add_argument("--trials", type=pos_int, help="episodes per task, method and training seed (default 30; 10 with --quick)")
     p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
+    p.add_argument("--gate-trials", type=pos_int, default=10,
+                   help="episodes per seen task of the gated rows' gate-fitting rollouts (default 10)")
     p.add_argument("--max-steps", type=pos_int, default=500)
     _add_backend(p)
     p.add_argument("--out", help="folder for vlapro_<track>_table1.{json,md} and the PNGs (default ROOT/eval)")

@@ -63,6 +63,8 @@ __all__ = [
     "BACKENDS",
     "records_to_json",
     "records_from_json",
+    "GATES_DIR",
+    "gate_path",
 ]
 
 CHECKPOINT_FORMAT = "vlapro-engine-checkpoint/1"
@@ -536,15 +538,25 @@ def make_backend(name: str = "local", *, workers: int | None = None, address: st
 # -- checkpoints -----------------------------------------------------------------------------------
 
 
-def _tree_digest(path: Path) -> str | None:
-    """sha256 over a folder's files (relative path + content hash), hidden names skipped; None if absent."""
+GATES_DIR = "gates"
+"""Where a run folder keeps its fitted retrieval gates (``<run>/gates/<name>.json``)."""
+
+
+def gate_path(run: str | Path, name: str) -> Path:
+    """The file of gate ``name`` beside a run's models."""
+    return Path(run) / GATES_DIR / f"{name}.json"
+
+
+def _tree_digest(path: Path, skip: tuple[str, ...] = ()) -> str | None:
+    """sha256 over a folder's files (relative path + content hash), hidden names and top-level
+    folders ``skip`` left out; None if absent."""
     if not path.exists():
         return None
     h = hashlib.sha256()
     files = [path] if path.is_file() else sorted(q for q in path.rglob("*") if q.is_file())
     for p in files:
         rel = p.relative_to(path) if p != path else Path(p.name)
-        if any(part.startswith(".") for part in rel.parts):
+        if any(part.startswith(".") for part in rel.parts) or (p != path and rel.parts[0] in skip):
             continue
         d = hashlib.sha256()
         with open(p, "rb") as f:
@@ -567,9 +579,11 @@ class _Checkpoints:
     def fingerprint(self, job: Job) -> dict[str, Any]:
         fp = {"format": CHECKPOINT_FORMAT, "job": job.to_dict()}
         if job.run is not None:
-            if job.run not in self._digests:
-                self._digests[job.run] = _tree_digest(Path(job.run))
+            if job.run not in self._digests:  # gates are fitted after some jobs ran: each gated job digests its own
+                self._digests[job.run] = _tree_digest(Path(job.run), skip=(GATES_DIR,))
             fp["run_digest"] = self._digests[job.run]
+            if job.method.gate is not None:
+                fp["gate_digest"] = _tree_digest(gate_path(job.run, job.method.gate))
             fp["job"] = {**fp["job"], "run": None}  # the folder's content decides, not where it lies
         return fp
 

@@ -38,6 +38,8 @@ __all__ = [
     "EvalError",
     "EvalConfig",
     "TABLE1_KINDS",
+    "ROW_KINDS",
+    "ABLATION_BUILD",
     "table1_methods",
     "QUICK_METHODS",
     "FULL_TASKS",
@@ -53,6 +55,13 @@ __all__ = [
 ]
 
 TABLE1_KINDS = ("base", "vlapro", "source_lora", "reconditioned", "source_expert")
+"""The engine method kinds of table 1's rows."""
+ROW_KINDS = ("base", "vlapro", "gated", "dropout", "source_lora", "reconditioned", "source_expert")
+"""What ``--methods`` names: the kinds, plus ``gated`` (``vlapro`` at k=2 with the gate fitted leave
+one task out on seen tasks, :mod:`.gating`, per extractor) and ``dropout`` (oracle ``vlapro`` at
+k=2 on a second build whose LoRAs were trained with instruction dropout, the ablation row)."""
+ABLATION_BUILD = "dropout"
+"""``Method.params`` ``build`` value of the dropout-ablation row; its runs live in ``<root>/dropout/``."""
 FULL_TASKS = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind",
               "pick-out-of-hole", "pick-place-wall", "push-wall", "soccer", "plate-slide-back-side")
 """The 4 biased relational unseen tasks and the 5 unseen tasks whose source is in the quick seen set."""
@@ -69,7 +78,9 @@ LABELS = {
 def label(m: Method) -> str:
     if m.kind == "vlapro":
         return (f"VLA-Pro: {m.extractor} procedural state, top-{m.k} memories fused (eq. 4-6) per chunk"
-                + (f", gate {m.gate}" if m.gate else ""))
+                + (f", gate {m.gate} (base where retrieval is unsure; fitted on seen tasks only)" if m.gate else "")
+                + (", memories trained with instruction dropout (0.3 base, 0.5 task; ablation)"
+                   if m.param("build") == ABLATION_BUILD else ""))
     return LABELS.get(m.kind, m.kind)
 
 
@@ -77,26 +88,37 @@ class EvalError(ConfigError):
     """An evaluation argument that cannot be used (``field``, ``value``, what is allowed)."""
 
 
-def table1_methods(kinds: Sequence[str] = TABLE1_KINDS, *, extractors: Sequence[str] = ("oracle", "learned"),
-                   ks: Sequence[int] = (1, 2, 3), gates: Sequence[str | None] = (None,)) -> tuple[Method, ...]:
-    """The rows for ``kinds``; ``vlapro`` expands to every (extractor, k, gate).
+def table1_methods(kinds: Sequence[str] = ROW_KINDS, *, extractors: Sequence[str] = ("oracle", "learned"),
+                   ks: Sequence[int] = (1, 2, 3), gates: Sequence[str | None] = (None,),
+                   k: int = DEFAULT_K) -> tuple[Method, ...]:
+    """The rows for ``kinds`` (:data:`ROW_KINDS`); ``vlapro`` expands to every (extractor, k in
+    ``ks``, gate), ``gated`` to each extractor at ``k`` with its leave-one-task-out gate and
+    ``dropout`` to the oracle at ``k`` on the dropout-ablation build.
 
     Example:
-        >>> [m.name for m in table1_methods(("base", "vlapro"), extractors=("oracle",), ks=(1, 2))]
-        ['base', 'vlapro[oracle,k=1]', 'vlapro[oracle,k=2]']
+        >>> [m.name for m in table1_methods(("base", "vlapro", "gated", "dropout"), extractors=("oracle",), ks=(1, 2))]
+        ['base', 'vlapro[oracle,k=1]', 'vlapro[oracle,k=2]', 'vlapro[oracle,k=2,gate=loto-oracle-k2]', 'vlapro[oracle,k=2,build=dropout]']
     """
+    from .gating import gate_name
+
     out: list[Method] = []
     for kind in kinds:
-        if kind not in TABLE1_KINDS:
-            raise EvalError("methods", kind, f"must be among {list(TABLE1_KINDS)}")
+        if kind not in ROW_KINDS:
+            raise EvalError("methods", kind, f"must be among {list(ROW_KINDS)}")
         if kind == "vlapro":
-            out += [Method("vlapro", extractor=e, k=int(k), gate=g) for e in extractors for k in ks for g in gates]
+            out += [Method("vlapro", extractor=e, k=int(kk), gate=g) for e in extractors for kk in ks for g in gates]
+        elif kind == "gated":
+            out += [Method("vlapro", extractor=e, k=int(k), gate=gate_name(e, k)) for e in extractors]
+        elif kind == "dropout":
+            out.append(Method("vlapro", extractor="oracle", k=int(k), params=(("build", ABLATION_BUILD),)))
         else:
             out.append(Method(kind))
     return tuple(out)
 
 
-QUICK_METHODS = table1_methods(ks=(DEFAULT_K,))
+QUICK_METHODS = table1_methods(TABLE1_KINDS, ks=(DEFAULT_K,))
+"""The quick preset's rows: every kind at k=2, without the gated and dropout rows (they need
+seen-task rollouts and a second build; add them with ``--methods``)."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +136,8 @@ class EvalConfig:
         max_steps: episode limit (Meta-World: 500).
         learned_epochs: epochs of the learned extractor.
         bootstrap: bootstrap draws for the CIs.
+        gate_trials: episodes per seen task of the gate-fitting rollouts (gated rows only, :mod:`.gating`).
+        gate_seed: their first episode seed (disjoint from the demos' and the evaluation's).
     """
 
     tasks: tuple[str, ...] = FULL_TASKS
@@ -124,6 +148,8 @@ class EvalConfig:
     max_steps: int = 500
     learned_epochs: int = 30
     bootstrap: int = 2000
+    gate_trials: int = 10
+    gate_seed: int = 2000
 
     def __post_init__(self) -> None:
         from ..catalog import get_task
@@ -156,7 +182,8 @@ class EvalConfig:
             if self.track != "open" and t not in tracks[self.track].unseen_tasks:
                 raise EvalError("EvalConfig.tasks", t, f"is not an unseen task of track {self.track!r} "
                                 f"({list(tracks[self.track].unseen_tasks)})")
-        for name, low in (("trials", 1), ("max_steps", 1), ("learned_epochs", 1), ("bootstrap", 10), ("eval_seed", 0)):
+        for name, low in (("trials", 1), ("max_steps", 1), ("learned_epochs", 1), ("bootstrap", 10), ("eval_seed", 0),
+                          ("gate_trials", 1), ("gate_seed", 0)):
             check_int(f"EvalConfig.{name}", getattr(self, name), low=low, error=EvalError)
 
     @property
@@ -179,22 +206,41 @@ class EvalConfig:
     def needs_learned(self) -> bool:
         return any(m.kind == "vlapro" and m.extractor == "learned" for m in self.methods)
 
+    @property
+    def fitted_gates(self) -> tuple[tuple[str, int], ...]:
+        """``(extractor, k)`` of each row whose gate :func:`run_eval` fits (named by :func:`.gating.gate_name`)."""
+        from .gating import gate_name
+
+        return tuple(dict.fromkeys((m.extractor, m.k) for m in self.methods
+                                   if m.kind == "vlapro" and m.gate == gate_name(m.extractor, m.k)))
+
+    @property
+    def needs_ablation(self) -> bool:
+        return any(m.param("build") == ABLATION_BUILD for m in self.methods)
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["tasks"], d["methods"], d["eval_seeds"] = list(self.tasks), [m.name for m in self.methods], list(self.seeds)
         return d
 
 
-def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *, embedder: str = "minilm") -> list[Job]:
-    """One job per (method, task, training seed); ``source_expert`` once per task (it does not train)."""
+def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *, embedder: str = "minilm",
+                ablation_runs: Sequence[tuple[int, str | Path]] = ()) -> list[Job]:
+    """One job per (method, task, training seed); ``source_expert`` once per task (it does not train).
+
+    The dropout-ablation rows read ``ablation_runs`` (the same training seeds, built with
+    instruction dropout) instead of ``runs``.
+    """
     jobs = []
     sources = config.sources
+    if config.needs_ablation and not ablation_runs:
+        raise EvalError("ablation_runs", [], "the dropout-ablation rows need the runs of the dropout build")
     for t in config.tasks:
         for m in config.methods:
             if m.kind == "source_expert":
                 jobs.append(Job(m, t, config.seeds, None, None, config.max_steps, options=(("source", sources[t]),)))
                 continue
-            for seed, run in runs:
+            for seed, run in (ablation_runs if m.param("build") == ABLATION_BUILD else runs):
                 jobs.append(Job(m, t, config.seeds, seed, str(Path(run).resolve()), config.max_steps,
                                 options=(("embedder", embedder), ("source", sources[t]))))
     return jobs
@@ -265,7 +311,7 @@ def retrieval_summary(records: Sequence[EpisodeRecord], sources: Mapping[str, st
             continue
         q = r.extra.get("queries", [])
         cell = out.setdefault(r.method, {}).setdefault(r.task, {"ranks": [], "top1": Counter(), "gated": 0})
-        for key, tops, weights, rank, gated in q:
+        for key, tops, weights, rank, gated, *_ in q:
             cell["ranks"].append(rank)
             cell["top1"][tops[0] if tops else "(none)"] += 1
             cell["gated"] += int(gated)
@@ -322,6 +368,20 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                 if c:
                     tops = ", ".join(f"{n} {share:.0%}" for n, share in c["top1_memories"])
                     text += f"| {m} | {t} | {c['source']} | {tops} |\n"
+    if result.get("gates"):
+        text += ("\nRetrieval gates, fitted on seen tasks only (each task's own memory left out of the bank) and frozen "
+                 "before the unseen episodes: the gate opens iff top-1 score >= min score and top-1/top-2 margin >= "
+                 "min margin (and, where required, the actions agree). Gain: chunk-summed success over the base on "
+                 "seen tasks; leave-one-task-out is the gain on each task under the gate fitted without it.\n\n"
+                 "| gate | training seed | min score | min margin | action agreement | LOTO gain | always-open gain "
+                 "| seen chunks |\n|---|---|---|---|---|---|---|---|\n")
+        fmt_t = lambda v: "none" if v is None else f"{v:.3f}"  # noqa: E731
+        for name, g in result["gates"].items():
+            for seed, d in g["gates"].items():
+                r = d.get("report", {})
+                text += (f"| {name} | {seed} | {fmt_t(d['min_score'])} | {fmt_t(d['min_margin'])} | "
+                         f"{'required' if d['require_action_agreement'] else 'no'} | {r.get('loto_gain', float('nan')):.1f} | "
+                         f"{r.get('always_open_gain', float('nan')):.1f} | {r.get('samples', 0)} |\n")
     if s.get("extraction"):
         from vlapro_envs.memory.schema import SCORED_FIELDS
 
@@ -408,8 +468,18 @@ def run_eval(
     torch.set_num_threads(1)  # as in every engine worker: small nets, and the cores go to the rollouts
     learned = (prepare_learned_extractors(root, runs, epochs=config.learned_epochs, embedder=instruction_embedder,
                                           progress=progress) if config.needs_learned else {})
+    ablation_runs: list[tuple[int, Path]] = []
+    ablation_wall = None
+    if config.needs_ablation:
+        ablation_runs, ablation_wall = _ablation_runs(root, seeds, quick=quick, build_config=build_config, embedder=embedder,
+                                                      instruction_embedder=instruction_embedder, reuse=reuse,
+                                                      progress=progress)
+    t_gates = time.perf_counter()
+    gates = _fit_gates(root, runs, config, backend_obj, embedder=instruction_embedder, reuse=reuse and not fresh,
+                       progress=progress) if config.fitted_gates else {}
+    gates_wall = time.perf_counter() - t_gates if config.fitted_gates else None
     out = Path(out).expanduser() if out is not None else root / "eval"
-    jobs = table1_jobs(config, runs, embedder=instruction_embedder)
+    jobs = table1_jobs(config, runs, embedder=instruction_embedder, ablation_runs=ablation_runs)
     t_eval = time.perf_counter()
     engine_stats: dict[str, Any] = {}
     records = run_jobs(jobs, backend_obj, checkpoint_dir=root / "eval" / "checkpoint", fresh=fresh, progress=progress,
@@ -430,7 +500,9 @@ def run_eval(
         "sources": config.sources,
         "ci": "rliable stratified bootstrap (runs = training seeds) for aggregates; two-level percentile "
               "bootstrap (training seeds, then episodes) per task",
-        "wall_s": {"total": time.perf_counter() - t0, "build": build_wall, "eval": eval_wall},
+        "wall_s": {"total": time.perf_counter() - t0, "build": build_wall, "ablation_build": ablation_wall,
+                   "gates": gates_wall, "eval": eval_wall},
+        "gates": gates,
         "workers": getattr(backend_obj, "workers", workers),
         "engine": engine_stats,
         "learned_extractor": {str(k): v for k, v in learned.items()},
@@ -444,6 +516,57 @@ def run_eval(
                                      markdown=f"Command: `{command}`\n\n" + format_markdown(result),
                                      extra={k: v for k, v in result.items() if k != "summary"}, plots=plots)
     return result
+
+
+def _ablation_runs(root: Path, seeds: Sequence[int], *, quick: bool, build_config: Any, embedder: Any,
+                   instruction_embedder: str, reuse: bool, progress: bool) -> tuple[list[tuple[int, Path]], float | None]:
+    """The dropout-ablation build under ``<root>/dropout`` (same seeds, same demos, instruction dropout on)."""
+    from .embedders import resolve_embedder
+    from .pipeline import DROPOUT_ABLATION, PipelineConfig, build
+
+    abl = root / ABLATION_BUILD
+    todo = [s for s in seeds if not (reuse and _complete(abl / f"seed_{s}"))]
+    wall = None
+    if todo:
+        base = build_config if build_config is not None else (PipelineConfig.quick() if quick else PipelineConfig())
+        cfg = dataclasses.replace(base, instruction_dropout=DROPOUT_ABLATION)
+        r = build(abl, seeds=todo, quick=quick, config=cfg, embedder=embedder, datasets=_datasets(root, quick),
+                  instruction_embedder=resolve_embedder(instruction_embedder), progress=progress)
+        wall = r.summary["wall_s"]
+    return [(s, abl / f"seed_{s}") for s in seeds], wall
+
+
+def _datasets(root: Path, quick: bool) -> Path:
+    return root / ("datasets-quick" if quick else "datasets")
+
+
+def _memory_tasks(run: Path) -> list[str]:
+    """The tasks that hold a memory in a run's saved bank (its ``bank.json``; no adapter is loaded)."""
+    return [e["task"] for e in json.loads((run / "bank" / "bank.json").read_text(encoding="utf-8"))["entries"]]
+
+
+def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig, backend: Any, *, embedder: str,
+               reuse: bool, progress: bool) -> dict[str, Any]:
+    """Fit (or reuse) the leave-one-task-out gate of each gated row's (extractor, k), before any unseen episode."""
+    from .engine import gate_path
+    from .gating import fit_gates, gate_name
+
+    out: dict[str, Any] = {}
+    for extractor, k in config.fitted_gates:
+        name = gate_name(extractor, k)
+        if reuse and all(gate_path(run, name).is_file() for _, run in runs):
+            from vlapro_envs.policies.gate import RetrievalGate
+
+            out[name] = {"reused": True, "gates": {str(s): RetrievalGate.load(gate_path(run, name)).to_dict()
+                                                   for s, run in runs}}
+            continue
+        tasks = _memory_tasks(Path(runs[0][1]))
+        rep = fit_gates(runs, tasks, extractors=[extractor], k=k, trials=config.gate_trials, seed=config.gate_seed,
+                        max_steps=config.max_steps, embedder=embedder, backend=backend,
+                        checkpoint_dir=root / "eval" / "gate-checkpoint", progress=progress)
+        out[name] = {"reused": False, "tasks": rep["tasks"], "seeds": rep["seeds"], "wall_s": rep["wall_s"],
+                     "success": rep["success"], "gates": {s: g[name] for s, g in rep["gates"].items()}}
+    return out
 
 
 def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,

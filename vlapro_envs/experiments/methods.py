@@ -19,9 +19,14 @@ executes the chunks open loop. What each row fuses or reads:
 * ``expert`` / ``source_expert``: the task's own / its declared source's scripted expert
   (``source_expert`` on an unseen task is the transfer ceiling).
 
-Retrieval logs (``vlapro`` rows): at each boundary the query state, the retrieved tasks and
-weights, and the rank of the declared source in the bank's full eq. 4 ranking of that query
-(memoised per distinct query, for VLA-Pro fig. 7a's MRR).
+Job options the policy rows read: ``source`` (above), ``embedder`` (the instruction embedder's
+name), ``exclude`` (a task whose memory retrieval leaves out: a seen task evaluated as an unseen
+one would find the bank, for fitting the gate leave-one-task-out, :mod:`.gating`) and
+``gate_features`` (true: report per chunk what a gate reads, with an always-open gate).
+
+Retrieval logs (``vlapro`` rows): at each boundary ``[query state, retrieved tasks, weights,
+rank of the declared source in the bank's full eq. 4 ranking of that query (memoised per
+distinct query, for VLA-Pro fig. 7a's MRR), gated, gate features or None]``.
 """
 
 from __future__ import annotations
@@ -58,7 +63,8 @@ class RunContext:
         self.horizon = self.policy.config.horizon
         self.extractors: dict[str, Any] = {"oracle": OracleExtractor()}
         self._learned_path = run_path / "learned_extractor"
-        self._rankings: dict[tuple[str, ...], list[str]] = {}
+        self._rankings: dict[tuple, list[str]] = {}
+        self._without: dict[str, Any] = {}
 
     def extractor(self, name: str) -> Any:
         if name not in self.extractors:
@@ -72,14 +78,23 @@ class RunContext:
             self.extractors[name] = LearnedExtractor.load(self._learned_path, self.embedder)
         return self.extractors[name]
 
-    def ranking(self, key: tuple[str, ...]) -> list[str]:
-        """The bank's tasks ranked by eq. 4 for a query state key (action, shape, orientation, target)."""
-        r = self._rankings.get(key)
+    def bank_without(self, task: str | None) -> Any:
+        """The bank less ``task``'s memory (leave-one-task-out; memoised), or the whole bank for ``None``."""
+        if task is None:
+            return self.bank
+        if task not in self._without:
+            self._without[task] = self.bank.without([task])
+        return self._without[task]
+
+    def ranking(self, key: tuple[str, ...], exclude: str | None = None) -> list[str]:
+        """The bank's tasks (less ``exclude``) ranked by eq. 4 for a query state key (action, shape, orientation, target)."""
+        r = self._rankings.get((key, exclude))
         if r is None:
             from vlapro_envs.memory.schema import ProceduralState
 
-            res = self.bank.retrieve(ProceduralState("", *key), k=len(self.bank))
-            r = self._rankings[key] = [m.task for m in res]
+            bank = self.bank_without(exclude)
+            res = bank.retrieve(ProceduralState("", *key), k=len(bank))
+            r = self._rankings[(key, exclude)] = [m.task for m in res]
         return r
 
 
@@ -120,6 +135,7 @@ class PolicyController:
         self.ctx = ctx
         self.kind = job.method.kind
         self.source = job.option("source") or _memory_of(get_task(job.task))
+        self.exclude = job.option("exclude")
         self.H = ctx.horizon
         self.action_dim = ctx.policy.config.action_dim
         self.log = self.kind == "vlapro"
@@ -150,10 +166,10 @@ class PolicyController:
         if self.log:
             q = mem["query_state"]
             key = (q["action"], q["entity_shape"], q["ee_orientation"], q["target_point"])
-            ranking = self.ctx.ranking(key)
+            ranking = self.ctx.ranking(key, self.exclude)
             rank = ranking.index(self.source) + 1 if self.source in ranking else None
             self.queries[i].append([list(key), list(mem["tasks"]), [round(w, 6) for w in mem["weights"]], rank,
-                                    bool(mem.get("gated", False))])
+                                    bool(mem.get("gated", False)), mem.get("gate_features")])
         return weights, self.instructions[i]
 
     def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
@@ -212,10 +228,15 @@ def build_policy_method(job: Job, cache: dict) -> tuple[PolicyController, Callab
         gate = None
         if m.gate is not None:
             gate = _load_gate(ctx, m.gate)
+        elif job.option("gate_features"):
+            from vlapro_envs.policies.gate import RetrievalGate
+
+            gate = RetrievalGate()  # always open: the wrapper reports what a gate would read, for fitting one
+        bank = ctx.bank_without(job.option("exclude"))
 
         def wrap(env: Any) -> Any:
             kw = {} if gate is None else {"gate": gate}
-            return ProceduralMemoryWrapper(env, ctx.bank, copy.copy(base_ext), None, k=k, chunk_len=ctx.horizon, **kw)
+            return ProceduralMemoryWrapper(env, bank, copy.copy(base_ext), None, k=k, chunk_len=ctx.horizon, **kw)
 
     return PolicyController(ctx, job), _make_env_fn(job, cache, wrap)
 
@@ -224,7 +245,9 @@ def _load_gate(ctx: RunContext, name: str) -> Any:
     """The frozen gate ``name`` saved beside the run's models (``<run>/gates/<name>.json``)."""
     from vlapro_envs.policies.gate import RetrievalGate
 
-    return RetrievalGate.load(Path(ctx.run) / "gates" / f"{name}.json")
+    from .engine import gate_path
+
+    return RetrievalGate.load(gate_path(ctx.run, name))
 
 
 class ExpertController:

@@ -251,6 +251,7 @@ def build(
     embedder: Any = None,
     instruction_embedder: Any = None,
     progress: bool = True,
+    datasets: str | Path | None = None,
 ) -> BuildResult:
     """Record demos if missing, train backbone, base LoRA and task LoRAs, build and save the bank.
 
@@ -265,6 +266,9 @@ def build(
         instruction_embedder: text embedder of instructions for the policy (default: MiniLM, shared
             with the bank's when both are defaults).
         progress: tqdm bars.
+        datasets: folder of the demonstrations (recorded there if missing; default
+            ``root/datasets``, ``root/datasets-quick`` in quick mode), e.g. another build's, to
+            train a variant on the same demos.
 
     Returns a :class:`BuildResult`; ``summary`` (also ``summary.json``) holds every stage's
     losses and wall times.
@@ -296,7 +300,9 @@ def build(
     root = Path(root).expanduser()
     if root.exists() and not root.is_dir():
         raise PipelineError(f"root {str(root)!r} is a file; give a folder")
-    datasets = root / ("datasets-quick" if quick else "datasets")  # the quick preset's demo counts differ
+    if datasets is None:
+        datasets = root / ("datasets-quick" if quick else "datasets")  # the quick preset's demo counts differ
+    datasets = Path(datasets).expanduser()
     t_all = time.perf_counter()
     summary: dict[str, Any] = {"quick": bool(quick), "seeds": list(seeds), "config": config.to_dict(), "stages": {}}
 

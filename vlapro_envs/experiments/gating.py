@@ -1,0 +1,109 @@
+"""Fitting the retrieval gate of the ``vlapro`` rows on seen tasks, leave one task out, on the engine.
+
+VLA-Pro fuses its retrieved memories on every chunk; the gate
+(:mod:`vlapro_envs.policies.gate`, beyond the paper) runs the base instead where retrieval is
+unsure. It must be fitted without any unseen task, and on retrievals that look like an unseen
+task's: for each seen task ``T`` that holds a memory, :func:`fit_gates` runs
+
+* ``base`` on ``T`` (its own instruction), and
+* ``vlapro[<extractor>,k=<k>]`` on ``T`` with ``T``'s own memory left out of the bank
+  (job option ``exclude``) and an always-open gate that reports per chunk what a gate reads
+  (top-1 score, top-1/top-2 margin, action agreement),
+
+on the same episode seeds (:data:`GATE_SEED` onwards, disjoint from the demonstrations'
+``0..`` and the evaluation's ``1000..``). Every chunk of a ``vlapro`` episode is one
+:class:`~vlapro_envs.policies.gate.GateSample` whose gain is that episode's success minus the
+base's on the same seed. :func:`~vlapro_envs.policies.gate.fit_gate` picks the thresholds (with
+its own leave-one-task-out report) per training seed and extractor, and the gate is saved as
+``<run>/gates/<gate_name(extractor, k)>.json`` and frozen before any unseen evaluation reads it.
+
+Example (the rows of a gated evaluation):
+    >>> from vlapro_envs.experiments.engine import Method
+    >>> gate_name("oracle", 2)
+    'loto-oracle-k2'
+    >>> Method("vlapro", extractor="oracle", k=2, gate=gate_name("oracle", 2)).name
+    'vlapro[oracle,k=2,gate=loto-oracle-k2]'
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Sequence
+
+from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
+
+__all__ = ["GATE_SEED", "gate_name", "gate_jobs", "gate_samples", "fit_gates"]
+
+GATE_SEED = 2000
+"""First episode seed of the gate-fitting rollouts (demos use 0.., the evaluation 1000..)."""
+
+
+def gate_name(extractor: str, k: int) -> str:
+    """The saved gate of the ``vlapro[<extractor>,k=<k>]`` rows: fitted on that extractor's queries at that k."""
+    return f"loto-{extractor}-k{int(k)}"
+
+
+def gate_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, extractors: Sequence[str], k: int,
+              seeds: Sequence[int], max_steps: int = 500, embedder: str = "minilm") -> list[Job]:
+    """Per run and seen task: ``base``, and ``vlapro`` per extractor with the task's memory left out."""
+    jobs = []
+    for seed, run in runs:
+        run = str(Path(run).resolve())
+        for t in tasks:
+            jobs.append(Job(Method("base"), t, tuple(seeds), seed, run, max_steps, options=(("embedder", embedder),)))
+            for e in extractors:
+                jobs.append(Job(Method("vlapro", extractor=e, k=int(k)), t, tuple(seeds), seed, run, max_steps,
+                                options=(("embedder", embedder), ("exclude", t), ("gate_features", True),
+                                         ("source", t))))
+    return jobs
+
+
+def gate_samples(records: Sequence[EpisodeRecord], method: str) -> dict[int | None, list[Any]]:
+    """``{training seed: [GateSample, ...]}``: every chunk of ``method``'s episodes, gain against ``base``."""
+    from vlapro_envs.policies.gate import GateFeatures, GateSample
+
+    base = {(r.train_seed, r.task, r.seed): float(r.success) for r in records if r.method == "base"}
+    out: dict[int | None, list[Any]] = defaultdict(list)
+    for r in records:
+        if r.method != method:
+            continue
+        gain = float(r.success) - base[(r.train_seed, r.task, r.seed)]
+        for q in r.extra.get("queries", []):
+            f = q[5] if len(q) > 5 else None
+            if f is None:  # nothing retrieved (an empty bank or a score floor): no gate decision here
+                continue
+            out[r.train_seed].append(GateSample(r.task, GateFeatures(f["score"], f["margin"], f["action_agreement"]), gain))
+    return dict(out)
+
+
+def fit_gates(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, extractors: Sequence[str], k: int,
+              trials: int = 10, seed: int = GATE_SEED, max_steps: int = 500, embedder: str = "minilm",
+              backend: Any = None, checkpoint_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Fit and save one gate per (run, extractor) on ``tasks`` (seen tasks with a memory; module docstring).
+
+    Returns ``{"tasks", "seeds", "wall_s", "gates": {train seed: {gate name: gate.to_dict()}},
+    "success": {train seed: {method: mean success over tasks}}}``; the gate's own ``report``
+    holds the leave-one-task-out gains.
+    """
+    from vlapro_envs.policies.gate import fit_gate
+
+    t0 = time.perf_counter()
+    seeds = tuple(range(seed, seed + trials))
+    jobs = gate_jobs(runs, tasks, extractors=extractors, k=k, seeds=seeds, max_steps=max_steps, embedder=embedder)
+    records = run_jobs(jobs, backend, checkpoint_dir=checkpoint_dir, progress=progress, desc="gate-fitting episodes")
+    run_of = {s: r for s, r in runs}
+    gates: dict[str, Any] = {}
+    success: dict[str, Any] = {}
+    for e in extractors:
+        method = Method("vlapro", extractor=e, k=int(k)).name
+        for train_seed, samples in gate_samples(records, method).items():
+            gate = fit_gate(samples, seen_tasks=tasks)
+            gate.save(gate_path(run_of[train_seed], gate_name(e, k)))
+            gates.setdefault(str(train_seed), {})[gate_name(e, k)] = gate.to_dict()
+    for r in records:
+        success.setdefault(str(r.train_seed), {}).setdefault(r.method, []).append(float(r.success))
+    success = {s: {m: sum(v) / len(v) for m, v in per.items()} for s, per in success.items()}
+    return {"tasks": list(tasks), "seeds": list(seeds), "k": int(k), "wall_s": time.perf_counter() - t0,
+            "gates": gates, "success": success}
