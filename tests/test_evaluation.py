@@ -65,6 +65,8 @@ def test_table_and_json_structure(result):
     saved = json.loads((root / "eval" / "vlapro_table1.json").read_text())
     assert saved["summary"]["cells"]["base"]["reach-wall"]["successes"] == s["cells"]["base"]["reach-wall"]["successes"]
     assert len(saved["records"]) == 3 * 2 * len(METHODS)
+    assert not any("queries" in r["extra"] for r in saved["records"])  # outcomes on disk; the logs in the checkpoints
+    assert any("queries" in r["extra"] for r in res["records"])
     md = (root / "eval" / "vlapro_table1.md").read_text()
     assert "| vlapro[oracle,k=2] |" in md and "IQM" in md and "P(> base)" in md
     for name in ("aggregate", "gain", "profiles"):

@@ -429,6 +429,7 @@ def run_eval(
     progress: bool = True,
     command: str = "",
     fresh: bool = False,
+    full_records: bool = False,
 ) -> dict[str, Any]:
     """Build the runs of ``seeds`` under ``root`` (reusing complete ``seed_<s>`` folders with
     ``reuse``), evaluate them with ``config`` on ``backend`` and write ``<name>.{json,md}`` and the
@@ -437,6 +438,8 @@ def run_eval(
     ``instruction_embedder`` is a name (``"minilm"``, ``"hash"`` or ``"module:attribute"``, see
     :mod:`.embedders`) so every worker builds the same one. Resumable: each finished job is
     checkpointed under ``<root>/eval/checkpoint/`` (whatever ``out`` is); ``fresh`` re-runs all.
+    The written JSON holds every episode's outcome; ``full_records`` keeps their per-chunk
+    retrieval logs too (the returned result always has them).
     """
     from .embedders import resolve_embedder
     from .pipeline import build
@@ -512,9 +515,13 @@ def run_eval(
     result["summary"] = summary
     from .report import write_report
 
+    extra = {k: v for k, v in result.items() if k != "summary"}
+    if not full_records:  # the per-chunk retrieval logs stay in the checkpoints; the summary holds their analysis
+        extra["records"] = [{**r, "extra": {k: v for k, v in r["extra"].items() if k != "queries"}} for r in extra["records"]]
+        extra["records_note"] = "per-episode outcomes; the per-chunk retrieval logs are in <root>/eval/checkpoint"
     result["written"] = write_report(summary, out, name, title=f"VLA-Pro table 1 on vlapro-envs, {config.track} track",
                                      markdown=f"Command: `{command}`\n\n" + format_markdown(result),
-                                     extra={k: v for k, v in result.items() if k != "summary"}, plots=plots)
+                                     extra=extra, plots=plots)
     return result
 
 
