@@ -117,6 +117,12 @@ def test_aggregates_follow_rliable():
     assert a["better"]["p_improve"] == pytest.approx(1.0) and a["better"]["diff_vs_base"] > 0.3
     assert a["base"]["iqm_ci95"][0] <= a["base"]["iqm"] <= a["base"]["iqm_ci95"][1]
     assert aggregate(scores, reps=300) == a  # a fixed generator: the same numbers every time
+    lo, hi = a["better"]["diff_ci95"]
+    assert 0.3 < lo <= a["better"]["diff_vs_base"] <= hi
+    # a method equal to the base plus noise of either sign: its difference CI straddles zero
+    noisy = {"base": scores["base"], "same": np.clip(scores["base"] + rng.normal(0, 0.05, (3, 5)), 0, 1)}
+    lo, hi = aggregate(noisy, reps=300)["same"]["diff_ci95"]
+    assert lo < 0 < hi
 
 
 def test_bootstrap_ci():

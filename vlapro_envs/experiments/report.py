@@ -50,13 +50,14 @@ def format_markdown(summary: Mapping[str, Any], *, title: str = "", notes: Seque
     base = summary.get("baseline")
     lines = [f"## {title}", ""] if title else []
     lines += list(notes) + ([""] if notes else [])
-    lines += ["| method | what it is | mean [95 % CI] | IQM [95 % CI] | P(> base) | runs x tasks |",
-              "|---|---|---|---|---|---|"]
+    lines += ["| method | what it is | mean [95 % CI] | IQM [95 % CI] | P(> base) | difference to base [95 % CI] "
+              "| runs x tasks |", "|---|---|---|---|---|---|---|"]
     for m in m_list:
         a = agg[m]
         p = f"{a['p_improve']:.2f} [{a['p_improve_ci95'][0]:.2f}, {a['p_improve_ci95'][1]:.2f}]" if "p_improve" in a else ""
+        d = _ci(a["diff_vs_base"], a["diff_ci95"]) if "diff_ci95" in a else ""
         lines.append(f"| {m} | {labels.get(m, '')} | {_ci(a['mean'], a['mean_ci95'])} | {_ci(a['iqm'], a['iqm_ci95'])} "
-                     f"| {p} | {a['runs']} x {a['tasks']} |")
+                     f"| {p} | {d} | {a['runs']} x {a['tasks']} |")
     lines += ["", "Per task: success rate, mean [95 % CI] (two-level bootstrap: training seeds, then episodes)"
               + (f"; last column: mean gain over {base}." if base else "."), ""]
     lines += ["| method | " + " | ".join(tasks) + (" | gain |" if base else " |"), "|---|" + "---|" * (len(tasks) + bool(base))]

@@ -54,7 +54,9 @@ def score_matrix(records: Sequence[EpisodeRecord], method: str, tasks: Sequence[
 
 def aggregate(scores: Mapping[str, np.ndarray], *, baseline: str | None = "base", reps: int = 2000,
               seed: int = 0) -> dict[str, dict[str, Any]]:
-    """Mean and IQM (stratified bootstrap 95 % CIs) per method, and P(method > baseline).
+    """Mean and IQM (stratified bootstrap 95 % CIs) per method, P(method > baseline), and the
+    mean paired difference to the baseline (``diff_vs_base``) with its stratified bootstrap 95 %
+    CI (``diff_ci95``: rliable's interval over the (run, task) matrix of differences).
 
     ``scores``: method -> ``(runs, tasks)``. A method with fewer runs than the baseline (a
     scripted expert has one) is compared on the baseline's runs by repeating its row.
@@ -84,11 +86,16 @@ def aggregate(scores: Mapping[str, np.ndarray], *, baseline: str | None = "base"
             with _global_seed(seed + 1):
                 p, c = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
                                                   random_state=np.random.RandomState(seed + 1))
+            diffs = {m: x - bb for m, (x, bb) in pairs.items()}  # paired by (run, task)
+            with _global_seed(seed + 2):
+                dp, dc = rly.get_interval_estimates(diffs, lambda d: np.array([metrics.aggregate_mean(d)]), reps=reps,
+                                                    random_state=np.random.RandomState(seed + 2))
             for m in pairs:
                 out[m]["p_improve"] = float(np.asarray(p[m]).ravel()[0])
                 out[m]["p_improve_ci95"] = [float(np.asarray(c[m]).ravel()[0]), float(np.asarray(c[m]).ravel()[1])]
                 diff = pairs[m][0].mean(axis=1) - b.mean(axis=1)
                 out[m]["diff_vs_base"] = float(pairs[m][0].mean() - b.mean())
+                out[m]["diff_ci95"] = [float(np.asarray(dc[m]).ravel()[0]), float(np.asarray(dc[m]).ravel()[1])]
                 out[m]["diff_runs"] = [float(d) for d in diff]
     return out
 
