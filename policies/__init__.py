@@ -60,6 +60,7 @@ _LAZY = {
     "FlowConfig": "flow",
     "FlowConfigError": "flow",
     "FlowPolicy": "flow",
+    "FrameShapeError": "flow",
     "BehaviorVLAConfig": "behavior_vla",
     "BehaviorVLAConfigError": "behavior_vla",
     "BehaviorVLA": "behavior_vla",

@@ -25,8 +25,13 @@ BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`vlapro_envs.policies.vbe`
   never by which prototype was retrieved; ``"retrieved"`` keeps the earlier build's top-1
   prototype's task as an ablation.
 * Vision: the VBE reads states, or frames with a pixel VBE (``VBEConfig(vision="pixels")``,
-  demonstrations recorded with pixels); the retrieval query and the flow policy read states
-  (``Phi(O_t, L)`` = state + instruction embedding) in both cases.
+  demonstrations recorded with pixels); the retrieval query reads states in both cases. The
+  flow policy's ``Phi(O_t, L)`` is :attr:`BehaviorVLAConfig.flow_obs`: ``"state"`` (default,
+  state + instruction embedding), ``"pixels"`` (a light-CNN embedding of the current frame +
+  the robot's proprioceptive state slots :data:`PROPRIO_DIMS` + instruction; object and goal
+  positions dropped, as the paper's pi0.5 reads images and proprioception) or
+  ``"pixels+state"`` (frame + the whole state). Any table-3 row can read frames this way,
+  with or without a pixel VBE; the frame context of the rows without the VBE stays on states.
 * :class:`BehaviorVLAPolicy`: batched run-time policy, an action chunk of ``H`` from the flow
   every ``replan`` steps, of which the first ``replan`` actions are executed.
 
@@ -52,7 +57,7 @@ from vlapro_envs.errors import ConfigError
 from vlapro_envs.memory.prototypes import PrototypeBank, PrototypeConfig, prototype_pooling
 
 from .behavior_data import BehaviorSequences, NormStats
-from .flow import FlowConfig, FlowPolicy
+from .flow import FlowConfig, FlowPolicy, FrameShapeError
 from .pbd import GaussianPrior, PBDConfig, PhaseBehaviorDecoder, prior_nll
 from .stage1 import Stage1Result, load_stage1, save_stage1, vision_inputs
 
@@ -70,6 +75,9 @@ __all__ = [
     "load_behavior_vla",
     "ABLATIONS",
     "VBE_NORMALIZATIONS",
+    "FLOW_OBS",
+    "PROPRIO_DIMS",
+    "FrameShapeError",
     "BehaviorPreset",
     "BEHAVIOR_PRESETS",
     "behavior_preset",
@@ -80,6 +88,11 @@ ABLATIONS = {"flow": (False, False), "flow+vbe": (True, False), "flow+pbd": (Fal
 """Table 3's four rows: name -> (use_vbe, use_pbd)."""
 VBE_NORMALIZATIONS = ("pooled", "task", "retrieved")
 """How the VBE's inputs are normalised at inference (:attr:`BehaviorVLAConfig.normalization`)."""
+FLOW_OBS = ("state", "pixels", "pixels+state")
+"""What the flow's ``Phi(O_t, L)`` reads besides the instruction (:attr:`BehaviorVLAConfig.flow_obs`)."""
+PROPRIO_DIMS = (0, 1, 2, 3, 18, 19, 20, 21)
+"""The robot's own slots of the 39-dim Meta-World state: hand xyz and gripper opening, now (0-3) and at the
+previous frame (18-21). Object poses (4-17, 22-35) and the goal (36-38) are left out; in the frames they are seen."""
 
 
 class BehaviorVLAConfigError(ConfigError):
@@ -119,6 +132,14 @@ class BehaviorVLAConfig:
     flow loss out of the PBD (it then learns from eq. 20's NLL alone); the paper trains both
     end to end (appendix B.2.1), our default.
 
+    ``flow_obs`` (:data:`FLOW_OBS`): what the flow policy's ``Phi(O_t, L)`` (eq. 12) reads besides
+    the instruction. ``"state"`` (default, every row before this field): the pooled-normalised
+    state. ``"pixels"``: the current frame through a light CNN (``flow_cnn_width``, ``flow_image_dim``
+    features; :class:`~vlapro_envs.policies.vbe.LightCNN`, trained with the flow) plus the robot's
+    proprioceptive state slots (:data:`PROPRIO_DIMS`, 39-dim states only), the paper's images +
+    proprioception. ``"pixels+state"``: the frame plus the whole state. Frame-reading rows train on
+    demos with frames (``BehaviorSequences(pixels=True)``) and act from ``act(obs, pixels=...)``.
+
     ``preset``: the named size this config was made for (:data:`BEHAVIOR_PRESETS`, ``"small"``
     or ``"paper"``; None: a custom size). A model checks that its VBE has the preset's ``L`` and
     ``D``, so a result that names the preset names the size that produced it
@@ -151,8 +172,13 @@ class BehaviorVLAConfig:
     prior_scale_max: float | None = None
     detach_prior: bool = False
     preset: str | None = None
+    flow_obs: str = "state"
+    flow_cnn_width: int = 16
+    flow_image_dim: int = 64
 
     def __post_init__(self) -> None:
+        if self.flow_obs not in FLOW_OBS:
+            raise BehaviorVLAConfigError("flow_obs", self.flow_obs, f"must be one of {FLOW_OBS}")
         if self.preset is not None and self.preset not in ("small", "paper"):
             raise BehaviorVLAConfigError("preset", self.preset, "must be None, 'small' or 'paper'")
         v = self.prior_scale_max
@@ -165,7 +191,7 @@ class BehaviorVLAConfig:
             if not isinstance(getattr(self, name), bool):
                 raise BehaviorVLAConfigError(name, getattr(self, name), "must be a bool")
         for name in ("horizon", "K", "euler_steps", "flow_hidden", "flow_layers", "pbd_hidden", "context_hidden",
-                     "context_dim", "batch_size", "steps"):
+                     "context_dim", "batch_size", "steps", "flow_cnn_width", "flow_image_dim"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise BehaviorVLAConfigError(name, v, "must be an int >= 1")
@@ -301,11 +327,14 @@ class BehaviorVLA(nn.Module):
 
     ``stage1`` and ``bank`` are required with ``use_vbe`` (the VBE is frozen: stage 2 trains the
     PBD, the flow policy and, without the VBE, the frame context). ``pooled`` normalises the
-    task-independent inputs (the flow's state and the frame context).
+    task-independent inputs (the flow's state and the frame context). ``image_shape`` (H, W) fixes
+    the frame size of a frame-reading flow (:attr:`BehaviorVLAConfig.flow_obs`); None: a pixel
+    VBE's training size, else the training frames' (:func:`train_stage2` sets it).
     """
 
     def __init__(self, config: BehaviorVLAConfig, *, obs_dim: int, action_dim: int, instruction_dim: int,
-                 pooled: NormStats, stage1: Stage1Result | None = None, bank: PrototypeBank | None = None) -> None:
+                 pooled: NormStats, stage1: Stage1Result | None = None, bank: PrototypeBank | None = None,
+                 image_shape: tuple[int, int] | None = None) -> None:
         super().__init__()
         if not isinstance(config, BehaviorVLAConfig):
             raise TypeError(f"config must be a BehaviorVLAConfig, got {type(config).__name__}")
@@ -313,6 +342,10 @@ class BehaviorVLA(nn.Module):
             raise BehaviorVLAConfigError("use_vbe", True, "needs a trained stage-1 VBE and a non-empty prototype bank")
         self.config = config
         self.obs_dim, self.action_dim, self.instruction_dim = obs_dim, action_dim, instruction_dim
+        if config.flow_obs == "pixels" and obs_dim != 39:
+            raise BehaviorVLAConfigError("flow_obs", config.flow_obs,
+                                         f"keeps the proprioceptive slots {PROPRIO_DIMS} of the 39-dim Meta-World state; "
+                                         f"this model's states have obs_dim={obs_dim} (use 'pixels+state')")
         self.pooled = pooled
         self.stage1 = stage1 if config.use_vbe else None
         self.bank = bank if config.use_vbe else None
@@ -346,8 +379,44 @@ class BehaviorVLA(nn.Module):
                 obs_dim=obs_dim, instruction_dim=instruction_dim, action_dim=action_dim, horizon=config.horizon,
                 hidden=config.flow_hidden, n_layers=config.flow_layers, proto_dim=d if config.use_vbe else 0,
                 use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
-                euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max), seed=config.seed + 2)
+                euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max, **self._flow_vision(config)),
+                seed=config.seed + 2)
         self.flow.set_normalizer(torch.from_numpy(pooled.obs_mean), torch.from_numpy(pooled.obs_std))
+        if image_shape is None and self.flow.reads_pixels and self.stage1 is not None:
+            image_shape = self.stage1.image_shape
+        if image_shape is not None:
+            if not self.flow.reads_pixels:
+                raise BehaviorVLAConfigError("flow_obs", config.flow_obs, f"image_shape={image_shape!r} given, but "
+                                             f"this flow reads no frames")
+            self.flow.set_image_shape(*image_shape)
+
+    @staticmethod
+    def _flow_vision(config: BehaviorVLAConfig) -> dict[str, Any]:
+        """FlowConfig fields of :attr:`BehaviorVLAConfig.flow_obs` (none for ``"state"``: the flow stays as before)."""
+        if config.flow_obs == "state":
+            return {}
+        return dict(vision="pixels", state_dims=PROPRIO_DIMS if config.flow_obs == "pixels" else None,
+                    cnn_width=config.flow_cnn_width, image_dim=config.flow_image_dim)
+
+    @property
+    def flow_reads_pixels(self) -> bool:
+        """True when the flow's ``Phi(O_t, L)`` reads frames (:attr:`BehaviorVLAConfig.flow_obs`)."""
+        return self.flow.reads_pixels
+
+    @property
+    def needs_pixels(self) -> bool:
+        """True when the VBE or the flow reads frames: :meth:`BehaviorVLAPolicy.act` then needs ``pixels``."""
+        vbe_px = self.stage1 is not None and self.stage1.model.config.vbe.vision == "pixels"
+        return vbe_px or self.flow_reads_pixels
+
+    @property
+    def image_shape(self) -> tuple[int, int] | None:
+        """(H, W) the frames must have: the frame-reading flow's, else a pixel VBE's; None without either."""
+        if self.flow_reads_pixels and self.flow.image_shape is not None:
+            return self.flow.image_shape
+        if self.stage1 is not None and self.stage1.model.config.vbe.vision == "pixels":
+            return self.stage1.image_shape
+        return None
 
     @property
     def size(self) -> dict[str, Any]:
@@ -355,6 +424,7 @@ class BehaviorVLA(nn.Module):
         v = self.stage1.model.config.vbe if self.stage1 is not None else None
         return {"preset": self.config.preset, "vbe_layers": None if v is None else v.n_layers, "d_model": self.d,
                 "flow_hidden": self.config.flow_hidden, "flow_layers": self.config.flow_layers,
+                "flow_obs": self.config.flow_obs,
                 "stage1_steps": None if self.stage1 is None else self.stage1.model.config.steps,
                 "stage2_steps": self.config.steps}
 
@@ -417,9 +487,13 @@ class BehaviorVLA(nn.Module):
 def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> dict[str, torch.Tensor]:
     """One training row per step ``t`` of every demo: state, instruction, chunk ``a[t:t+H]`` (+ mask), and
     with the VBE the frozen features: leave-one-out ``z_hat_proto`` of the episode and ``z_phase`` at
-    ``t`` (the token at ``t`` of the frame-skipped sequence with offset ``t mod k``)."""
+    ``t`` (the token at ``t`` of the frame-skipped sequence with offset ``t mod k``). With a
+    frame-reading flow also ``step`` (the row's ``t``) and ``pixels``, the episodes' own uint8 frame
+    arrays (T+1, H, W, 3) (not copied; :func:`stage2_loss` gathers each batch's frames from them)."""
     H = model.config.horizon
-    obs, instr_ids, eps, chunks, cmask, z_phase = [], [], [], [], [], []
+    if model.flow_reads_pixels:
+        _check_frame_data(model, data)
+    obs, instr_ids, eps, steps, chunks, cmask, z_phase = [], [], [], [], [], [], []
     texts = sorted(set(data.instructions))
     tid = {t: i for i, t in enumerate(texts)}
     instr_table = embed(texts).float()
@@ -439,6 +513,7 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
         obs.append(data.obs[i][:T])
         instr_ids.append(np.full(T, tid[data.instructions[i]]))
         eps.append(np.full(T, i))
+        steps.append(t)
         if vbe is not None:
             zp = np.zeros((T, model.d), np.float32)
             st = model.stage1.stats_for(data.task_names[i])  # the demo's task, as the VBE was trained
@@ -460,7 +535,34 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
     if vbe is not None:
         feats["z_phase"] = torch.from_numpy(np.concatenate(z_phase))
         feats["z_proto"] = z_proto
+    if model.flow_reads_pixels:
+        feats["step"] = torch.from_numpy(np.concatenate(steps))
+        feats["pixels"] = [torch.from_numpy(np.ascontiguousarray(px)) for px in data.pixels]
     return feats
+
+
+def _check_frame_data(model: BehaviorVLA, data: BehaviorSequences) -> None:
+    """A frame-reading flow trains on demos with frames of its own size."""
+    if not data.has_pixels:
+        raise BehaviorVLAConfigError("flow_obs", model.config.flow_obs,
+                                     "reads frames: train on BehaviorSequences(..., pixels=True) of demos recorded with "
+                                     "pixels (obs_mode='state+pixels', `vlapro demos --pixels`)")
+    want = model.flow.image_shape
+    if want is not None and tuple(data.image_shape) != tuple(want):
+        raise FrameShapeError("the training frames", ("T+1", *want, 3), ("T+1", *data.image_shape, 3),
+                              f"this model's flow reads {want[0]}x{want[1]} frames")
+
+
+def _frames(pixels: Any, B: int, want: tuple[int, int] | None, name: str = "pixels") -> torch.Tensor:
+    """Env frames (B, H, W, 3) uint8 -> (B, 3, H, W) uint8 tensor for the flow, checked against ``want``."""
+    px = np.asarray(pixels)
+    exp = (B, *(want if want is not None else ("H", "W")), 3)
+    if px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3 or (want is not None and tuple(px.shape[1:3]) != tuple(want)):
+        hint = "" if want is None else f"render the env at height={want[0]}, width={want[1]}"
+        raise FrameShapeError(name, exp, tuple(px.shape), hint)
+    if px.dtype != np.uint8:
+        raise ValueError(f"{name} must be uint8 frames {exp}, got {px.dtype}")
+    return torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
 
 
 def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torch.Tensor,
@@ -468,7 +570,8 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
     """BehaviorVLA eq. 17: ``L_flow (eq. 19) + lambda_prior * L_prior (eq. 20)`` on rows ``idx``.
 
     With ``config.detach_prior`` the flow reads ``mu_prior`` detached, so ``L_flow`` trains the flow
-    (and its ``Proj``) but not the PBD, which then learns from ``L_prior`` alone.
+    (and its ``Proj``) but not the PBD, which then learns from ``L_prior`` alone. A frame-reading
+    flow (``flow_obs``) reads each row's frame at ``O_t``.
     """
     obs = feats["obs"][idx]
     ep = feats["episode"][idx]
@@ -482,8 +585,13 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
         z_proto, z_phase = model.context(feats["obs0"][ep], instr, obs_n)
     prior = model.prior(z_proto, z_phase)
     mu = None if prior is None else (prior.mean.detach() if model.config.detach_prior else prior.mean)
+    pixels = None
+    if model.flow_reads_pixels:
+        frames = feats["pixels"]
+        pixels = torch.stack([frames[e][t] for e, t in zip(ep.tolist(), feats["step"][idx].tolist())])
+        pixels = pixels.permute(0, 3, 1, 2)  # (B, H, W, 3) -> (B, 3, H, W), uint8
     flow = model.flow.loss(chunk, obs, instr, z_proto=z_proto if model.config.use_vbe else None,
-                           prior_mean=mu, action_mask=mask, generator=gen)
+                           prior_mean=mu, action_mask=mask, generator=gen, pixels=pixels)
     out = {"flow": flow}
     total = flow
     if prior is not None:
@@ -498,11 +606,16 @@ def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> lis
     """Train the flow policy and the PBD (and the frame context) by eq. 17; returns the loss log.
 
     AdamW at a constant rate (appendix B.2.2), gradient clip, a progress bar; deterministic for a
-    given ``config.seed``.
+    given ``config.seed``. A frame-reading flow's frame size is fixed here to the demos' (where not
+    fixed already).
     """
     from tqdm.auto import tqdm
 
     cfg = model.config
+    if model.flow_reads_pixels:
+        _check_frame_data(model, data)
+        if model.flow.image_shape is None:
+            model.flow.set_image_shape(*data.image_shape)
     feats = stage2_features(model, data, embed)
     n = len(feats["obs"])
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -646,8 +759,10 @@ class OnlinePrior:
                     raise ValueError(f"pixels must be uint8 ({B}, H, W, 3), got {px.dtype} {px.shape}")
                 want = m.stage1.image_shape
                 if want is not None and tuple(px.shape[1:3]) != tuple(want):
-                    raise ValueError(f"pixels are {tuple(px.shape[1:3])} but the VBE was trained on {tuple(want)} "
-                                     f"frames; render the env at that size (height={want[0]}, width={want[1]})")
+                    raise FrameShapeError("pixels", (B, *want, 3), px.shape,
+                                          f"the VBE was trained on {tuple(want)} frames, these are "
+                                          f"{tuple(px.shape[1:3])}; render the env at that size "
+                                          f"(height={want[0]}, width={want[1]})")
                 vis = torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
             z_phase, self._state = m.stage1.model.vbe.step(self._state, vis, torch.from_numpy(a),
                                                            engine=self.phase_engine)
@@ -664,7 +779,9 @@ class BehaviorVLAPolicy:
     """Batched run-time policy: every ``replan`` steps a new chunk from the flow (eq. 12), guided
     by the prior (eq. 11) with strength ``guidance`` (lambda; default the config's).
 
-    ``reset(obs0, instructions)``, then ``act(obs) -> (B, A)`` each env step, clipped to [-1, 1].
+    ``reset(obs0, instructions)``, then ``act(obs) -> (B, A)`` each env step, clipped to [-1, 1];
+    ``act(obs, pixels)`` when the model reads frames (:attr:`BehaviorVLA.needs_pixels`: a pixel VBE
+    or a frame-reading flow, :attr:`BehaviorVLAConfig.flow_obs`).
     Each env's flow noise comes from its own generator (seeded in :meth:`reset`). ``phase_engine``
     as in :class:`OnlinePrior`.
     """
@@ -696,16 +813,24 @@ class BehaviorVLAPolicy:
 
     @torch.no_grad()
     def act(self, obs: Any, pixels: Any = None) -> np.ndarray:
-        """Actions (B, A) for states ``obs`` (B, obs_dim); ``pixels`` (B, H, W, 3) when the VBE reads frames."""
+        """Actions (B, A) for states ``obs`` (B, obs_dim); ``pixels`` (B, H, W, 3) uint8 frames when the VBE or
+        the flow reads frames (:attr:`BehaviorVLA.needs_pixels`; a wrong size raises :class:`FrameShapeError`)."""
         m = self.model
         if self._t % m.replan == 0:
+            frames = None
+            if m.flow_reads_pixels and self.online.batch:  # checked before the VBE steps: a bad frame changes nothing
+                if pixels is None:
+                    raise ValueError(f"this model's flow reads frames (flow_obs={m.config.flow_obs!r}): pass "
+                                     f"act(obs, pixels=(B, H, W, 3) uint8 frames), e.g. from an "
+                                     f"obs_mode='state+pixels' env")
+                frames = _frames(pixels, self.online.batch, m.flow.image_shape)
             _, prior = self.online.observe(obs, self._a_prev, pixels)
             o = torch.from_numpy(np.asarray(obs, dtype=np.float32))
             shape = (m.config.horizon, m.action_dim)
             noise = torch.stack([torch.randn(shape, generator=g) for g in self._gens])
             chunk = m.flow.sample(o, self.online.instruction, z_proto=self.online.z_proto,
                                   prior_mean=None if prior is None else prior.mean, guidance=self.guidance,
-                                  noise=noise)
+                                  noise=noise, pixels=frames)
             self._chunk = chunk.numpy()
         a = np.clip(self._chunk[:, self._t % m.replan], -1.0, 1.0).astype(np.float32)
         self._t += 1

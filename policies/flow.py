@@ -32,6 +32,15 @@ Choices the paper leaves open (ours, documented):
   (:meth:`FlowPolicy.set_normalizer`; the std is floored since the 39-dim Meta-World state has
   all-zero slots), concatenated with the instruction embedding (MiniLM, 384) and ``z_hat_proto``
   (``proto_dim`` > 0), through an MLP to ``hidden``.
+- ``vision="pixels"`` (ours; the paper's pi0.5 reads images): ``Phi(O_t, L)`` also holds
+  ``image_dim`` features of the current frame from the VBE's light CNN
+  (:class:`vlapro_envs.policies.vbe.LightCNN`, a separate copy trained with the flow), and
+  ``state_dims`` picks which slots of the normalised state are kept (``None``: all; the
+  BehaviorVLA model keeps the robot's proprioceptive slots only, see
+  :data:`vlapro_envs.policies.behavior_vla.PROPRIO_DIMS`). Frames are (B, C, H, W), uint8 (divided
+  by 255) or float in [0, 1]; once :meth:`FlowPolicy.set_image_shape` has fixed ``(H, W)`` (the
+  training frames' size), any other size raises :class:`FrameShapeError`. ``vision="state"``
+  (default) builds exactly the state-only flow, parameter for parameter.
 - ``v_theta``: ``n_layers`` pre-LayerNorm residual MLP blocks over ``[e~(a_s); cond + t(s)]``,
   each block also adding its own projection of ``cond + t(s)``; a LayerNorm'ed linear output head
   to ``H*A``. The flow loss is the MSE over valid (unmasked) steps and action dims.
@@ -42,12 +51,13 @@ from __future__ import annotations
 from typing import Any
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, fields
 
 import torch
 from torch import nn
 
-from vlapro_envs.errors import ConfigError
+from vlapro_envs.errors import ConfigError, VLAProError
 
 from ._seeded import seeded_build
 
@@ -55,6 +65,8 @@ __all__ = [
     "FlowConfig",
     "FlowConfigError",
     "FlowPolicy",
+    "FrameShapeError",
+    "FLOW_VISIONS",
     "time_embedding",
     "prior_mask",
 ]
@@ -68,8 +80,25 @@ class FlowConfigError(ConfigError):
         self.field = field_name
 
 
+class FrameShapeError(VLAProError, ValueError):
+    """Frames whose shape is not the one a frame-reading policy needs; ``expected``/``got`` are the shapes.
+
+    ``expected`` holds ``"B"`` for the batch and ``"H"``/``"W"`` where any size is accepted.
+    """
+
+    def __init__(self, name: str, expected: tuple, got: tuple, hint: str = "") -> None:
+        self.name, self.expected, self.got, self.hint = name, tuple(expected), tuple(got), hint
+        super().__init__(f"{name} must have shape {self.expected}, got {self.got}" + (f"; {hint}" if hint else ""))
+
+    def __reduce__(self):  # picklable across process pools (the default replays args=(message,))
+        return (type(self), (self.name, self.expected, self.got, self.hint))
+
+
+FLOW_VISIONS = ("state", "pixels")
+"""What ``Phi(O_t, L)`` reads besides the instruction: the state, or a frame (plus ``state_dims`` of the state)."""
+
 _POSITIVE_INTS = ("obs_dim", "instruction_dim", "action_dim", "horizon", "hidden", "n_layers",
-                  "euler_steps", "time_dim")
+                  "euler_steps", "time_dim", "image_channels", "cnn_width", "image_dim")
 
 
 @dataclass(frozen=True)
@@ -83,7 +112,12 @@ class FlowConfig:
     prior injection; ``prior_keep`` p of eq. 19's ``m ~ Bernoulli(p)`` (ours: 0.5);
     ``guidance`` lambda of eq. 11 at inference; ``euler_steps`` Euler steps from s=1 to 0;
     ``time_dim`` (even) size of the sinusoidal embedding of s; ``prior_scale_max`` None (the
-    paper's ``m`` in {0, 1}) or the top of the prior scale drawn in training (:func:`prior_mask`).
+    paper's ``m`` in {0, 1}) or the top of the prior scale drawn in training (:func:`prior_mask`);
+    ``vision`` (:data:`FLOW_VISIONS`) ``"state"`` (default: ``Phi`` reads the state) or
+    ``"pixels"`` (``Phi`` also reads a frame through a :class:`~vlapro_envs.policies.vbe.LightCNN`
+    of ``image_channels`` inputs, first width ``cnn_width``, ``image_dim`` outputs);
+    ``state_dims`` None (every state slot) or the indices of the normalised state kept in
+    ``Phi`` (a tuple; may be empty with ``vision="pixels"``: the frame alone).
 
     Example:
         >>> cfg = FlowConfig(horizon=4, use_prior=True)
@@ -109,8 +143,15 @@ class FlowConfig:
     euler_steps: int = 10
     time_dim: int = 32
     prior_scale_max: float | None = None
+    vision: str = "state"
+    state_dims: tuple[int, ...] | None = None
+    image_channels: int = 3
+    cnn_width: int = 16
+    image_dim: int = 64
 
     def __post_init__(self) -> None:
+        if self.vision not in FLOW_VISIONS:
+            raise FlowConfigError("vision", self.vision, f"must be one of {FLOW_VISIONS}")
         v = self.prior_scale_max
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
                               or v <= 0):
@@ -133,6 +174,25 @@ class FlowConfig:
             raise FlowConfigError("prior_keep", self.prior_keep, "must be in [0, 1]")
         if self.time_dim % 2:
             raise FlowConfigError("time_dim", self.time_dim, "must be even")
+        dims = self.state_dims
+        if dims is not None:
+            if isinstance(dims, (str, bytes)) or not hasattr(dims, "__iter__"):
+                raise FlowConfigError("state_dims", dims, "must be None or a sequence of state indices")
+            dims = tuple(dims)
+            if not all(isinstance(i, numbers.Integral) and not isinstance(i, bool) and 0 <= i < self.obs_dim
+                       for i in dims):
+                raise FlowConfigError("state_dims", dims, f"must hold ints in 0..obs_dim-1={self.obs_dim - 1}")
+            dims = tuple(int(i) for i in dims)
+            if len(set(dims)) != len(dims):
+                raise FlowConfigError("state_dims", dims, "must not repeat an index")
+            if not dims and self.vision == "state":
+                raise FlowConfigError("state_dims", dims, "is empty: with vision='state' Phi would read no observation")
+            object.__setattr__(self, "state_dims", dims)  # a JSON list comes back as the tuple
+
+    @property
+    def state_width(self) -> int:
+        """How many state slots ``Phi(O_t, L)`` reads."""
+        return self.obs_dim if self.state_dims is None else len(self.state_dims)
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the fields (for checkpoints)."""
@@ -229,11 +289,18 @@ class FlowPolicy(nn.Module):
         seeded_build(self._build, seed)
         self.register_buffer("obs_mean", torch.zeros(cfg.obs_dim))
         self.register_buffer("obs_std", torch.ones(cfg.obs_dim))
+        if cfg.vision == "pixels":
+            # (H, W) of the training frames, saved with the weights; (0, 0): not fixed yet, any size
+            self.register_buffer("image_hw", torch.zeros(2, dtype=torch.int64))
+        if cfg.state_dims is not None:  # derived from the config, so not saved with the weights
+            self.register_buffer("state_index", torch.tensor(cfg.state_dims, dtype=torch.long), persistent=False)
 
     def _build(self) -> None:
         cfg = self.config
         h, ha = cfg.hidden, cfg.horizon * cfg.action_dim
-        d_cond = cfg.obs_dim + cfg.instruction_dim + cfg.proto_dim
+        d_cond = cfg.state_width + cfg.instruction_dim + cfg.proto_dim
+        if cfg.vision == "pixels":
+            d_cond += cfg.image_dim
         self.cond_net = nn.Sequential(nn.Linear(d_cond, h), nn.GELU(), nn.Linear(h, h))  # Phi
         self.time_net = nn.Sequential(nn.Linear(cfg.time_dim, h), nn.GELU(), nn.Linear(h, h))
         self.action_embed = nn.Linear(ha, h)  # e of eq. 11
@@ -242,6 +309,10 @@ class FlowPolicy(nn.Module):
         self.blocks = nn.ModuleList([_Block(h) for _ in range(cfg.n_layers)])
         self.out_norm = nn.LayerNorm(h)
         self.out = nn.Linear(h, ha)
+        if cfg.vision == "pixels":  # built last: the state-only flow's parameters are drawn as before
+            from .vbe import LightCNN
+
+            self.image_encoder = LightCNN(cfg.image_channels, cfg.image_dim, cfg.cnn_width)
 
     # --------------------------------------------------------------- checks
     def _ref(self) -> torch.Tensor:
@@ -289,19 +360,69 @@ class FlowPolicy(nn.Module):
         self.obs_mean.copy_(mean)
         self.obs_std.copy_(std.clamp_min(std_floor))
 
+    # ---------------------------------------------------------------- frames
+    @property
+    def reads_pixels(self) -> bool:
+        """True with ``vision="pixels"``: :meth:`condition`, :meth:`loss` and :meth:`sample` need ``pixels``."""
+        return self.config.vision == "pixels"
+
+    @property
+    def image_shape(self) -> tuple[int, int] | None:
+        """(H, W) the frames must have (set by :meth:`set_image_shape`); None: not fixed, or a state flow."""
+        if not self.reads_pixels:
+            return None
+        h, w = (int(v) for v in self.image_hw.tolist())
+        return None if h == 0 else (h, w)
+
+    def set_image_shape(self, height: int, width: int) -> None:
+        """Fix the frame size (the training frames'): later frames of another size raise :class:`FrameShapeError`."""
+        if not self.reads_pixels:
+            raise ValueError("set_image_shape needs FlowConfig(vision='pixels'); this flow reads states")
+        for name, v in (("height", height), ("width", width)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        self.image_hw.copy_(torch.tensor([int(height), int(width)], dtype=torch.int64))
+
+    def _check_pixels(self, pixels, B: int) -> torch.Tensor:
+        cfg = self.config
+        if not isinstance(pixels, torch.Tensor):
+            raise TypeError(f"pixels must be a torch.Tensor (B, C, H, W), got {type(pixels).__name__}")
+        hw = self.image_shape
+        want = (B, cfg.image_channels, *(hw if hw is not None else ("H", "W")))
+        got = tuple(pixels.shape)
+        if pixels.dim() != 4 or got[0] != B or got[1] != cfg.image_channels or (hw is not None and got[2:] != hw):
+            hint = "" if hw is None or got[2:] == hw else (
+                f"this flow was trained on {hw[0]}x{hw[1]} frames: render the env at height={hw[0]}, width={hw[1]}")
+            raise FrameShapeError("pixels", want, got, hint)
+        if pixels.dtype != torch.uint8 and not pixels.is_floating_point():
+            raise TypeError(f"pixels must be uint8 or float, got {pixels.dtype}")
+        return pixels
+
     # ---------------------------------------------------------------- eq. 12
     def condition(self, obs: torch.Tensor, instruction: torch.Tensor,
-                  z_proto: torch.Tensor | None = None) -> torch.Tensor:
+                  z_proto: torch.Tensor | None = None, pixels: torch.Tensor | None = None) -> torch.Tensor:
         """BehaviorVLA eq. 12's conditioning ``Phi(O_t, L)`` and ``z_hat_proto``; -> (B, hidden).
 
-        ``obs`` (B, obs_dim) raw state (normalised here), ``instruction`` (B, instruction_dim),
-        ``z_proto`` (B, proto_dim), required when ``proto_dim`` > 0 and refused when it is 0.
+        ``obs`` (B, obs_dim) raw state (normalised here; only ``state_dims`` of it are read),
+        ``instruction`` (B, instruction_dim), ``z_proto`` (B, proto_dim), required when
+        ``proto_dim`` > 0 and refused when it is 0; ``pixels`` (B, C, H, W) the current frame,
+        required with ``vision="pixels"`` (its CNN features join ``Phi``) and refused otherwise.
         """
         cfg = self.config
         self._check("obs", obs, (None, cfg.obs_dim))
         B = obs.shape[0]
         self._check("instruction", instruction, (B, cfg.instruction_dim))
-        parts = [(obs - self.obs_mean) / self.obs_std, instruction]
+        state = (obs - self.obs_mean) / self.obs_std
+        if cfg.state_dims is not None:
+            state = state.index_select(-1, self.state_index)
+        parts = [state, instruction]
+        if cfg.vision == "pixels":
+            if pixels is None:
+                raise ValueError(f"pixels (B, {cfg.image_channels}, H, W) are required: FlowConfig.vision='pixels'")
+            parts.append(self.image_encoder(self._check_pixels(pixels, B).to(self._ref().device)))
+        elif pixels is not None:
+            raise ValueError("pixels given but FlowConfig.vision='state' (Phi reads no frames); build with "
+                             "vision='pixels' to use them")
         if cfg.proto_dim == 0:
             if z_proto is not None:
                 raise ValueError("z_proto given but FlowConfig.proto_dim=0 (no prototype "
@@ -360,13 +481,14 @@ class FlowPolicy(nn.Module):
     def loss(self, actions: torch.Tensor, obs: torch.Tensor, instruction: torch.Tensor,
              z_proto: torch.Tensor | None = None, prior_mean: torch.Tensor | None = None,
              action_mask: torch.Tensor | None = None,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+             generator: torch.Generator | None = None, pixels: torch.Tensor | None = None) -> torch.Tensor:
         """BehaviorVLA eq. 18-19: the conditional flow-matching loss, a scalar.
 
         ``a_1 ~ N(0, I)``, ``s ~ U(0, 1)``, ``a_s = s*a_1 + (1-s)*a_0`` (eq. 18) with ``a_0`` =
         ``actions`` (B, H, A); ``h_s = e(a_s) + m * Proj(mu_prior)``, ``m`` from :func:`prior_mask`
         per sample (``Bernoulli(prior_keep)``, times ``U(0, prior_scale_max)`` when set); the MSE of ``v_theta`` against ``u = a_1 - a_0`` over the steps where
-        ``action_mask`` (B, H) is True (None: all). ``generator`` draws a_1, s and m.
+        ``action_mask`` (B, H) is True (None: all). ``generator`` draws a_1, s and m. ``pixels``
+        (B, C, H, W) frames at ``O_t``, as in :meth:`condition` (``vision="pixels"`` only).
         """
         cfg = self.config
         self._check("actions", actions, self._chunk_shape(None))
@@ -378,7 +500,7 @@ class FlowPolicy(nn.Module):
             self._check("action_mask", action_mask, (B, cfg.horizon))
             mask = action_mask.to(torch.bool)
             a0 = a0.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
-        cond = self.condition(obs, instruction, z_proto)
+        cond = self.condition(obs, instruction, z_proto, pixels)
         kw = dict(generator=generator, device=ref.device, dtype=ref.dtype)
         a1 = torch.randn(a0.shape, **kw)
         s = torch.rand(B, **kw)
@@ -405,19 +527,20 @@ class FlowPolicy(nn.Module):
                z_proto: torch.Tensor | None = None, prior_mean: torch.Tensor | None = None,
                guidance: float | torch.Tensor | None = None, steps: int | None = None,
                generator: torch.Generator | None = None,
-               noise: torch.Tensor | None = None) -> torch.Tensor:
+               noise: torch.Tensor | None = None, pixels: torch.Tensor | None = None) -> torch.Tensor:
         """BehaviorVLA eq. 12: integrate ``da = v_theta ds`` from s=1 to s=0; -> (B, H, A).
 
         Starts from ``noise`` (B, H, A) if given, else ``a_1 ~ N(0, I)`` drawn with
         ``generator``; ``steps`` Euler steps (None: ``euler_steps``); ``guidance`` lambda of
-        eq. 11 (None: the config's). The result is not clipped.
+        eq. 11 (None: the config's); ``pixels`` the current frames (``vision="pixels"`` only, see
+        :meth:`condition`). The result is not clipped.
         """
         cfg = self.config
         steps = cfg.euler_steps if steps is None else steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"steps must be an int >= 1, got {steps!r}")
         lam = cfg.guidance if guidance is None else guidance
-        cond = self.condition(obs, instruction, z_proto)
+        cond = self.condition(obs, instruction, z_proto, pixels)
         B = cond.shape[0]
         ref = self._ref()
         if noise is None:

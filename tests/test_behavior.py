@@ -19,12 +19,7 @@ from vlapro_envs.policies.vbe import VBEConfig
 EMBED = InstructionEncoder(HASH)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _episodes(n_per_task=4, tasks=("a", "b"), T=23, seed=0):

@@ -88,7 +88,8 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     s1cfg = replace(stage1 or Stage1Config(), seed=seed, progress=progress)
     if configs is None:
         configs = {name: BehaviorVLAConfig(use_vbe=v, use_pbd=p) for name, (v, p) in ABLATIONS.items()}
-    data = BehaviorSequences(demos, frame_skip=s1cfg.frame_skip, pixels=s1cfg.vbe.vision == "pixels")
+    pixels = s1cfg.vbe.vision == "pixels" or any(getattr(c, "flow_obs", "state") != "state" for c in configs.values())
+    data = BehaviorSequences(demos, frame_skip=s1cfg.frame_skip, pixels=pixels)
     out = Path(out)
     secs: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -116,7 +117,7 @@ class BehaviorController:
 
     The instruction is each env's own paraphrase (``info["instruction"]``); the flow noise of an
     episode is seeded by its env seed, so a seed gives the same episode in any batch. A model
-    whose VBE reads pixels runs on ``obs_mode="state+pixels"`` envs at its training frame size.
+    whose VBE or flow reads pixels runs on ``obs_mode="state+pixels"`` envs at its training frame size.
     """
 
     def __init__(self, policy: Any, seeds: Sequence[int], pixels: bool) -> None:
@@ -161,8 +162,8 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     policy = BehaviorVLAPolicy(model, cache[ekey], guidance=guidance, K=K,
                                **({"phase_engine": job.option("phase_engine")} if job.option("phase_engine") else {}))
     shape = None
-    if policy.online is not None and policy.online.needs_pixels:
-        shape = model.stage1.image_shape or (224, 224)
+    if model.needs_pixels:  # the VBE's vision stream or the flow (BehaviorVLAConfig.flow_obs) reads frames
+        shape = model.image_shape or (224, 224)
     kw = {} if shape is None else {"obs_mode": "state+pixels", "height": int(shape[0]), "width": int(shape[1])}
     kw.update(dict(job.env_kwargs))
     env_id = get_task(job.task).env_id

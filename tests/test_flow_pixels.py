@@ -1,0 +1,303 @@
+"""The frame-reading flow policy (``BehaviorVLAConfig.flow_obs``): every table-3 row can see pixels.
+
+Real MuJoCo frames (32x32, scripted-expert demos of reach and push), tiny models, a dozen stage-2
+steps. The default (``flow_obs="state"``) is checked against numbers recorded from the code before
+the option existed.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from pipeline_support import HASH
+from vlapro_envs.experts import make_expert
+from vlapro_envs.policies.base import InstructionEncoder
+from vlapro_envs.policies.behavior_data import BehaviorSequences
+from vlapro_envs.policies.behavior_vla import (ABLATIONS, PROPRIO_DIMS, BehaviorVLA, BehaviorVLAConfig,
+                                               BehaviorVLAConfigError, BehaviorVLAPolicy, build_prototype_bank,
+                                               load_behavior_vla, save_behavior_vla, train_stage2)
+from vlapro_envs.policies.flow import FlowConfig, FlowConfigError, FlowPolicy, FrameShapeError
+from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
+from vlapro_envs.policies.vbe import VBEConfig
+
+EMBED = InstructionEncoder(HASH)
+HW = 32
+
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _record(task, seed, steps=20, **visual):
+    env = gym.make(f"VLAPro/{task}-v0", obs_mode="state+pixels", height=HW, width=HW, max_episode_steps=steps,
+                   **visual)
+    expert = make_expert(task)
+    obs, info = env.reset(seed=seed)
+    states, frames, acts = [obs["state"]], [obs["pixels"]], []
+    for _ in range(steps):
+        a = expert(obs)
+        obs, _, term, trunc, _ = env.step(a)
+        states.append(obs["state"])
+        frames.append(obs["pixels"])
+        acts.append(a)
+        if term or trunc:
+            break
+    env.close()
+    return {"observations": {"state": np.stack(states), "pixels": np.stack(frames)}, "actions": np.stack(acts),
+            "task": task, "instruction": info["instruction"]}
+
+
+def _s1_cfg(vision="state"):
+    return Stage1Config(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2, vision=vision, cnn_width=4), steps=3,
+                        batch_size=4, head_hidden=16, head_out=8, query_hidden=16, lr=3e-3, vision_lr=3e-3,
+                        progress=False)
+
+
+def _cfg(name, flow_obs="pixels", **kw):
+    v, p = ABLATIONS[name]
+    base = dict(use_vbe=v, use_pbd=p, steps=12, batch_size=16, lr=3e-3, flow_hidden=16, flow_layers=1, pbd_hidden=16,
+                context_hidden=16, context_dim=8, K=2, horizon=4, euler_steps=3, progress=False, flow_obs=flow_obs,
+                flow_cnn_width=4, flow_image_dim=8)
+    base.update(kw)
+    return BehaviorVLAConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def demos():
+    """Two real pixel demos per task, a state-VBE stage 1 and its bank, and one scene seen clean and randomised."""
+    torch.set_num_threads(1)
+    eps = [_record(t, s) for t in ("reach", "push") for s in (0, 1)]
+    data = BehaviorSequences(eps, frame_skip=4, pixels=True)
+    s1 = train_stage1(data, EMBED, _s1_cfg())
+    bank = build_prototype_bank(s1, data, EMBED)
+    scene = {}
+    for key, visual in (("clean", {}), ("shifted", {"visual": "randomized"})):
+        env = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=HW, width=HW, **visual)
+        obs, info = env.reset(seed=7)
+        env.close()
+        scene[key] = obs
+    scene["instruction"] = info["instruction"]
+    return data, s1, bank, scene
+
+
+def _model(demos, name, flow_obs="pixels", stage1=None, **kw):
+    data, s1, bank, _ = demos
+    cfg = _cfg(name, flow_obs, **kw)
+    s1 = stage1 or s1
+    m = BehaviorVLA(cfg, obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled,
+                    stage1=s1 if cfg.use_vbe else None,
+                    bank=(build_prototype_bank(s1, data, EMBED) if stage1 else bank) if cfg.use_vbe else None)
+    train_stage2(m, data, EMBED)
+    return m
+
+
+def _chunk(model, state, frames, instruction, steps=4):
+    """A whole chunk of actions for B envs that share one state and flow-noise seed but see ``frames``."""
+    B = len(frames)
+    pol = BehaviorVLAPolicy(model, EMBED)
+    pol.reset(np.repeat(state[None], B, 0), [instruction] * B, seeds=[0] * B)
+    return np.stack([pol.act(np.repeat(state[None], B, 0), np.stack(frames)) for _ in range(steps)])
+
+
+# -- (a) the frame reaches the actions in pixels mode, and only there -----------------------------
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_actions_follow_the_frame_only_when_the_flow_reads_pixels(demos, name):
+    _, _, _, scene = demos
+    clean, shifted = scene["clean"], scene["shifted"]
+    np.testing.assert_array_equal(clean["state"], shifted["state"])  # visual randomisation leaves the state alone
+    assert not np.array_equal(clean["pixels"], shifted["pixels"])
+    frames = [clean["pixels"], shifted["pixels"]]
+    px = _model(demos, name, "pixels")
+    assert px.flow_reads_pixels and px.needs_pixels and px.image_shape == (HW, HW)
+    a = _chunk(px, clean["state"], frames, scene["instruction"])
+    # same state, same noise, another frame: other actions (a small change after 12 steps, but far above
+    # float32 rounding, and the state flow below gives bitwise equal rows)
+    assert np.abs(a[:, 0] - a[:, 1]).max() > 1e-6
+    st = _model(demos, name, "state")
+    assert not st.flow_reads_pixels and not st.needs_pixels
+    b = _chunk(st, clean["state"], frames, scene["instruction"])
+    np.testing.assert_array_equal(b[:, 0], b[:, 1])  # the state flow (and the state VBE) never read the frame
+
+
+def test_pixels_mode_keeps_proprioception_and_drops_object_positions():
+    cfg = dict(obs_dim=39, instruction_dim=8, horizon=4, hidden=16, n_layers=1, vision="pixels", cnn_width=4,
+               image_dim=8)
+    pol = FlowPolicy(FlowConfig(**cfg, state_dims=PROPRIO_DIMS), seed=0)
+    full = FlowPolicy(FlowConfig(**cfg), seed=0)
+    assert pol.cond_net[0].in_features == len(PROPRIO_DIMS) + 8 + 8
+    assert full.cond_net[0].in_features == 39 + 8 + 8
+    obs, instr = torch.zeros(1, 39), torch.ones(1, 8)
+    frame = torch.randint(0, 255, (1, 3, HW, HW), generator=torch.Generator().manual_seed(0), dtype=torch.uint8)
+    base = pol.condition(obs, instr, pixels=frame)
+    obj = obs.clone()
+    obj[0, [4, 5, 6, 36, 37, 38]] = 0.3  # object and goal positions: not read
+    assert torch.equal(pol.condition(obj, instr, pixels=frame), base)
+    assert not torch.equal(full.condition(obj, instr, pixels=frame), full.condition(obs, instr, pixels=frame))
+    hand = obs.clone()
+    hand[0, 0] = 0.3  # hand position: read
+    assert not torch.equal(pol.condition(hand, instr, pixels=frame), base)
+    assert not torch.equal(pol.condition(obs, instr, pixels=255 - frame), base)
+
+
+# -- (b) checkpoints ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name, vbe_vision", [("flow", "state"), ("behaviorvla", "pixels")])
+def test_checkpoint_round_trip_gives_identical_actions(demos, tmp_path, name, vbe_vision):
+    data, _, _, scene = demos
+    s1 = train_stage1(data, EMBED, _s1_cfg(vbe_vision)) if vbe_vision == "pixels" else None
+    m = _model(demos, name, "pixels", stage1=s1)
+    save_behavior_vla(m, tmp_path / name)
+    meta = json.loads((tmp_path / name / "behavior_vla.json").read_text())
+    assert meta["config"]["flow_obs"] == "pixels"
+    back = load_behavior_vla(tmp_path / name)
+    assert back.config == m.config and back.flow.config == m.flow.config
+    assert back.flow.config.state_dims == PROPRIO_DIMS and back.flow.image_shape == (HW, HW)
+    frames = [scene["clean"]["pixels"], scene["shifted"]["pixels"]]
+    np.testing.assert_array_equal(_chunk(back, scene["clean"]["state"], frames, scene["instruction"]),
+                                  _chunk(m, scene["clean"]["state"], frames, scene["instruction"]))
+
+
+def test_flow_config_round_trips_the_new_fields():
+    cfg = FlowConfig(vision="pixels", state_dims=(0, 3, 18), cnn_width=4, image_dim=8)
+    assert FlowConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    for kw, field in ((dict(vision="rgb"), "vision"), (dict(state_dims=(0, 39)), "state_dims"),
+                      (dict(state_dims=(1, 1)), "state_dims"), (dict(state_dims=()), "state_dims"),
+                      (dict(image_dim=0), "image_dim")):
+        with pytest.raises(FlowConfigError) as ei:
+            FlowConfig(**kw)
+        assert ei.value.field == field
+    assert FlowConfig(vision="pixels", state_dims=()).state_width == 0  # the frame alone
+    with pytest.raises(BehaviorVLAConfigError, match="flow_obs"):
+        BehaviorVLAConfig(flow_obs="rgb")
+
+
+# -- (c) wrong frames --------------------------------------------------------------------------------
+
+
+def test_wrong_frames_raise_a_typed_error_naming_the_expected_shape(demos):
+    data, _, _, scene = demos
+    m = _model(demos, "flow+pbd", "pixels", steps=2)
+    state = np.repeat(scene["clean"]["state"][None], 2, 0)
+    pol = BehaviorVLAPolicy(m, EMBED)
+    pol.reset(state, [scene["instruction"]] * 2)
+    small = np.zeros((2, 16, 16, 3), np.uint8)
+    with pytest.raises(FrameShapeError, match=r"\(2, 32, 32, 3\)") as ei:
+        pol.act(state, small)
+    assert isinstance(ei.value, ValueError) and ei.value.expected == (2, HW, HW, 3) and ei.value.got == small.shape
+    assert "height=32, width=32" in str(ei.value)
+    with pytest.raises(FrameShapeError):
+        pol.act(state, np.zeros((1, HW, HW, 3), np.uint8))  # one frame for two envs
+    with pytest.raises(ValueError, match="flow reads frames"):
+        pol.act(state)
+    with pytest.raises(FrameShapeError, match=r"\(1, 3, 32, 32\)"):
+        m.flow.sample(torch.zeros(1, 39), torch.zeros(1, 384), pixels=torch.zeros(1, 3, 16, 16))
+    with pytest.raises(ValueError, match="pixels given"):
+        _model(demos, "flow", "state", steps=1).flow.condition(torch.zeros(1, 39), torch.zeros(1, 384),
+                                                               pixels=torch.zeros(1, 3, HW, HW))
+    # training: frames of another size than the model's, or no frames at all
+    eps = [{"observations": {"state": s, "pixels": p[:, :16, :16]}, "actions": a, "task": t, "instruction": i}
+           for s, p, a, t, i in zip(data.obs, data.pixels, data.actions, data.task_names, data.instructions)]
+    with pytest.raises(FrameShapeError, match="32x32"):
+        train_stage2(m, BehaviorSequences(eps, frame_skip=4, pixels=True), EMBED)
+    with pytest.raises(BehaviorVLAConfigError, match="pixels=True"):
+        train_stage2(m, BehaviorSequences([{**e, "observations": e["observations"]["state"]} for e in eps]), EMBED)
+
+
+# -- (d) the default is today's state flow, number for number -----------------------------------------
+
+# recorded with the code before flow_obs existed (same setup as below)
+GOLDEN_FLOW = [-0.38121, 0.52829, -0.58435, -0.93273, -1.31832, -0.54722, 0.05673, -0.01754, -0.81606, -1.358,
+               -1.0022, -0.45757, -0.04869, -0.47128, -0.18572, 0.26636, 0.28077, 1.36144, 0.18258, -0.3866, 0.38923,
+               0.90652, 0.45651, 1.37542, 0.02663, 0.11587, -0.17953, 0.06487, 0.89262, 0.61117, 0.76265, 1.15322]
+GOLDEN_KEYS = ['action_embed.bias', 'action_embed.weight', 'blocks.0.cond.bias', 'blocks.0.cond.weight',
+               'blocks.0.fc1.bias', 'blocks.0.fc1.weight', 'blocks.0.fc2.bias', 'blocks.0.fc2.weight',
+               'blocks.0.norm.bias', 'blocks.0.norm.weight', 'cond_net.0.bias', 'cond_net.0.weight', 'cond_net.2.bias',
+               'cond_net.2.weight', 'in_proj.bias', 'in_proj.weight', 'obs_mean', 'obs_std', 'out.bias', 'out.weight',
+               'out_norm.bias', 'out_norm.weight', 'time_net.0.bias', 'time_net.0.weight', 'time_net.2.bias',
+               'time_net.2.weight']
+GOLDEN_ROWS = {
+    "flow": (1.129951, [-1, -1, -0.37457, -0.51859, -1, -0.06579, -0.20959, -1, 0.53772, 0.62953, 0.27543, -1, 0.01887,
+                        -0.48272, -0.45744, -1, 0.45291, -1, 0.04481, 0.14079, -0.50193, -0.12643, -0.95503, -0.12284,
+                        -0.16106, 1, 0.31121, -0.9656, 0.09842, 1, -0.24956, 0.18302, -1, -1, 0.60949, 0.27608,
+                        -0.23184, -1, 0.81875, -0.04638, 0.3337, -1, 0.13823, 1, 0.53099, 0.17566, -0.60233,
+                        0.55392]),
+    "flow+pbd": (23.92363, [-1, -1, -0.13963, -0.96224, -0.6613, -0.09262, -0.25271, -1, 0.48539, 0.60827, 0.14081, -1,
+                            0.21665, 0.00901, -0.80277, -1, 0.63801, -1, 0.21567, -0.41221, -0.7078, 0.19747, -0.32619,
+                            -0.21354, -0.096, 1, 1, -0.53928, -0.37562, 1, 0.58047, 0.76015, -1, -1, 0.60183, 0.66231,
+                            -0.36882, -1, 0.64225, 0.69913, 0.33119, -1, 0.05983, 1, 0.89737, 0.83913, -0.20616, 1]),
+    "behaviorvla": (15.188014, [-1, -1, -0.04656, -0.72686, -0.93909, -0.44476, -0.04121, -0.87319, 0.41103, 0.67728,
+                                -0.28952, -1, -0.23797, -0.48188, -1, -1, -0.12639, -1, 0.29024, -0.46742, -0.62389, 1,
+                                -0.15491, -0.12799, -0.29632, 0.92672, 1, -0.80632, -0.42082, 1, 0.36362, 0.91049,
+                                -0.95637, -1, 0.59399, 0.4705, -0.66867, -1, 0.72509, 0.13489, 0.37218, -1, -0.33958,
+                                1, 1, 0.54087, -0.28777, 1]),
+}
+
+
+def _synthetic():
+    rng = np.random.default_rng(0)
+    eps = []
+    for k, task in enumerate(("a", "b")):
+        for _ in range(2):
+            obs = np.cumsum(rng.normal(size=(19, 39)) * 0.05, 0) + k
+            act = np.tanh(rng.normal(size=(18, 4)) * 0.5 + (0.5 if k else -0.5)).astype(np.float32)
+            eps.append({"observations": obs, "actions": act, "task": task, "instruction": f"do {task}"})
+    return BehaviorSequences(eps, frame_skip=4)
+
+
+def test_default_config_gives_the_state_flow_of_before(tmp_path):
+    assert BehaviorVLAConfig().flow_obs == "state" and FlowConfig().vision == "state"
+    pol = FlowPolicy(FlowConfig(obs_dim=39, instruction_dim=8, horizon=4, hidden=16, n_layers=1), seed=0)
+    assert sorted(pol.state_dict()) == GOLDEN_KEYS and not pol.reads_pixels and pol.image_shape is None
+    obs, instr = torch.linspace(-1, 1, 2 * 39).reshape(2, 39), torch.linspace(0, 1, 16).reshape(2, 8)
+    a = pol.sample(obs, instr, steps=3, noise=torch.linspace(-1, 1, 32).reshape(2, 4, 4))
+    np.testing.assert_allclose(a.flatten().numpy(), GOLDEN_FLOW, atol=1e-4)
+
+    data = _synthetic()
+    s1 = train_stage1(data, EMBED, replace(_s1_cfg(), steps=3))
+    bank = build_prototype_bank(s1, data, EMBED)
+    for name, (loss, actions) in GOLDEN_ROWS.items():
+        v, p = ABLATIONS[name]
+        cfg = BehaviorVLAConfig(use_vbe=v, use_pbd=p, steps=12, batch_size=16, lr=3e-3, flow_hidden=16, flow_layers=1,
+                                pbd_hidden=16, context_hidden=16, context_dim=8, K=2, horizon=4, euler_steps=3,
+                                progress=False)
+        m = BehaviorVLA(cfg, obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled,
+                        stage1=s1 if v else None, bank=bank if v else None)
+        log = train_stage2(m, data, EMBED)
+
+        def run(model):
+            pol = BehaviorVLAPolicy(model, EMBED)
+            pol.reset(np.stack([data.obs[0][0], data.obs[2][0]]), [data.instructions[0], data.instructions[2]],
+                      seeds=[0, 1])
+            return np.stack([pol.act(np.stack([data.obs[0][t], data.obs[2][t]])) for t in range(6)])
+
+        assert abs(log[-1]["loss"] - loss) < 1e-4, name
+        np.testing.assert_allclose(run(m).flatten(), actions, atol=1e-4, err_msg=name)
+        if name == "flow":  # a checkpoint written before the field existed loads as the state flow
+            save_behavior_vla(m, tmp_path / name)
+            meta_file = tmp_path / name / "behavior_vla.json"
+            meta = json.loads(meta_file.read_text())
+            for k in ("flow_obs", "flow_cnn_width", "flow_image_dim"):
+                del meta["config"][k]
+            meta_file.write_text(json.dumps(meta))
+            back = load_behavior_vla(tmp_path / name)
+            assert back.config.flow_obs == "state"
+            np.testing.assert_array_equal(run(back), run(m))
+
+
+def test_the_engine_runs_a_pixel_flow_row_on_frame_envs(demos, tmp_path):
+    """A behaviorvla job whose flow (not its VBE) reads frames gets state+pixels envs at the training frame size."""
+    from vlapro_envs.experiments.engine import Job, Method, run_job
+
+    path = save_behavior_vla(_model(demos, "flow", "pixels"), tmp_path / "flow-px")
+    recs = run_job(Job(Method("behaviorvla"), "reach", (3, 4), 0, str(path), max_steps=8, options=(("embedder", "hash"),)))
+    assert [r.steps for r in recs] == [8, 8] and all(np.isfinite(r.reward) for r in recs)
+    again = run_job(Job(Method("behaviorvla"), "reach", (3, 4), 0, str(path), max_steps=8, options=(("embedder", "hash"),)))
+    assert [r.to_dict() for r in again] == [r.to_dict() for r in recs]  # seeded: same episodes
