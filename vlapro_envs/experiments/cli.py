@@ -214,7 +214,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     argv = sys.argv[1:] if args.argv is None else args.argv
     result = run_eval(args.root, seeds=list(args.seeds), quick=args.quick, config=config, reuse=not args.rebuild,
                       backend=args.backend, workers=args.workers, address=args.address,
-                      out=args.out, name=f"vlapro_{args.track}_table1", plots=not args.no_plots,
+                      out=args.out, name=f"vlapro_{args.track}{'_quick' if args.quick else ''}_table1", plots=not args.no_plots,
                       progress=not args.no_progress, fresh=args.fresh,
                       command="vlapro " + " ".join(shlex.quote(a) for a in argv))
     print(format_markdown(result))
@@ -307,7 +307,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="episodes per seen task of the gated rows' gate-fitting rollouts (default 10)")
     p.add_argument("--max-steps", type=pos_int, default=500)
     _add_backend(p)
-    p.add_argument("--out", help="folder for vlapro_<track>_table1.{json,md} and the PNGs (default ROOT/eval)")
+    p.add_argument("--out", help="folder for vlapro_<track>[_quick]_table1.{json,md} and the PNGs (default ROOT/eval)")
     p.add_argument("--rebuild", action="store_true", help="retrain runs even if complete")
     p.add_argument("--fresh", action="store_true",
                    help="ignore the checkpoints in ROOT/eval/checkpoint and re-run every job (default: an interrupted run "
