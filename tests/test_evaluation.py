@@ -67,6 +67,11 @@ def test_table_and_json_structure(result):
     assert len(saved["records"]) == 3 * 2 * len(METHODS)
     assert not any("queries" in r["extra"] for r in saved["records"])  # outcomes on disk; the logs in the checkpoints
     assert any("queries" in r["extra"] for r in res["records"])
+    vr = s["vs_reconditioned"]  # fusion against re-conditioning, paired over (seed, task)
+    assert set(vr) == {m.name for m in METHODS if m.kind == "vlapro"}
+    for m, v in vr.items():
+        mean_diff = np.mean(np.asarray(s["scores"][m]) - np.asarray(s["scores"]["reconditioned"]))
+        assert v["diff_vs_base"] == pytest.approx(mean_diff) and v["diff_ci95"][0] <= mean_diff <= v["diff_ci95"][1]
     md = (root / "eval" / "vlapro_table1.md").read_text()
     assert "| vlapro[oracle,k=2] |" in md and "IQM" in md and "P(> base)" in md
     for name in ("aggregate", "gain", "profiles"):

@@ -337,6 +337,14 @@ def summarize(records: Sequence[EpisodeRecord], config: EvalConfig) -> dict[str,
     s = summarize_records(records, names, config.tasks, baseline="base", reps=config.bootstrap,
                           labels={m.name: label(m) for m in config.methods})
     s["retrieval"] = retrieval_summary(records, config.sources)
+    if "reconditioned" in names:  # fusion against retrieval as re-conditioning alone (paired, same runs and tasks)
+        from .stats import aggregate
+
+        ref = np.asarray(s["scores"]["reconditioned"])
+        rows = [m.name for m in config.methods if m.kind == "vlapro"]
+        agg = aggregate({"reconditioned": ref, **{m: np.asarray(s["scores"][m]) for m in rows}},
+                        baseline="reconditioned", reps=config.bootstrap)
+        s["vs_reconditioned"] = {m: {k: agg[m][k] for k in ("diff_vs_base", "diff_ci95", "p_improve")} for m in rows}
     return s
 
 
@@ -368,6 +376,13 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                 if c:
                     tops = ", ".join(f"{n} {share:.0%}" for n, share in c["top1_memories"])
                     text += f"| {m} | {t} | {c['source']} | {tops} |\n"
+    if s.get("vs_reconditioned"):
+        text += ("\nFusion against re-conditioning (the base on the top-1 retrieved task's instruction, no adapter): "
+                 "paired difference over (training seed, task), stratified bootstrap 95 % CI.\n\n"
+                 "| row | minus reconditioned [95 % CI] | P(> reconditioned) |\n|---|---|---|\n")
+        for m, v in s["vs_reconditioned"].items():
+            text += (f"| {m} | {v['diff_vs_base']:+.2f} [{v['diff_ci95'][0]:+.2f}, {v['diff_ci95'][1]:+.2f}] "
+                     f"| {v['p_improve']:.2f} |\n")
     if result.get("gates"):
         text += ("\nRetrieval gates, fitted on seen tasks only (each task's own memory left out of the bank) and frozen "
                  "before the unseen episodes: the gate opens iff top-1 score >= min score and top-1/top-2 margin >= "
@@ -397,7 +412,8 @@ def _run_line(result: Mapping[str, Any]) -> str:
     w = result.get("wall_s", {})
     ck = result.get("engine", {})
     resumed = f", {ck.get('resumed')} of {ck.get('jobs')} jobs resumed from checkpoints" if ck.get("resumed") else ""
-    return (f"wall time {w.get('total', 0):.0f} s (build {w.get('build') or 0:.0f} s, eval {w.get('eval', 0):.0f} s"
+    build = "runs reused" if w.get("build") is None else f"build {w['build']:.0f} s"
+    return (f"wall time {w.get('total', 0):.0f} s ({build}, eval {w.get('eval', 0):.0f} s"
             f"{resumed}) on backend {ck.get('backend')} with {result.get('workers')} workers; max "
             f"{result['config']['max_steps']} steps; sources: "
             + ", ".join(f"{t} <- {s}" for t, s in result.get("sources", {}).items()) + ".")
