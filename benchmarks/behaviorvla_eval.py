@@ -105,7 +105,9 @@ def train_job(args: dict) -> dict:
         return c
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
     s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3)
-    cfgs = {n: BehaviorVLAConfig(use_vbe=v, use_pbd=p, steps=args["stage2_steps"], lr=1e-3)
+    scale = args.get("prior_scale_max")  # fix 2 (docs/behaviorvla.md): the prior strength drawn over [0, max] in training
+    cfgs = {n: BehaviorVLAConfig(use_vbe=v, use_pbd=p, steps=args["stage2_steps"], lr=1e-3,
+                                 prior_scale_max=scale if p else None)
             for n, (v, p) in ABLATIONS.items()}
     t0 = time.perf_counter()
     r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs, progress=False)
@@ -280,7 +282,8 @@ def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN
 
     return {"run": str(out / f"seed_{s}"), "seed": s, "tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root),
-            "demos": a.demos, "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh}
+            "demos": a.demos, "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh,
+            "prior_scale_max": a.prior_scale_max}
 
 
 def _rate_table(cells: list[dict], results: list[dict], by: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
@@ -440,6 +443,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
+    p.add_argument("--prior-scale-max", type=lambda v: None if v.lower() == "none" else float(v), default=4.0,
+                   help="the PBD rows' BehaviorVLAConfig.prior_scale_max: training draws the prior strength in [0, max] "
+                        "(default 4.0, the largest lambda swept); 'none' is the paper's mask m in {0, 1}")
     p.add_argument("--lambdas", default="0,0.5,1,2,4")
     p.add_argument("--ks", default="1,3,5,10")
     p.add_argument("--ppo-tasks", default="block-place-behind,block-push-behind")
