@@ -545,7 +545,7 @@ def _ablation_runs(root: Path, seeds: Sequence[int], *, quick: bool, build_confi
                    instruction_embedder: str, reuse: bool, progress: bool) -> tuple[list[tuple[int, Path]], float | None]:
     """The dropout-ablation build under ``<root>/dropout`` (same seeds, same demos, instruction dropout on)."""
     from .embedders import resolve_embedder
-    from .pipeline import DROPOUT_ABLATION, PipelineConfig, build
+    from .pipeline import DROPOUT_ABLATION, PipelineConfig, build, datasets_dir
 
     abl = root / ABLATION_BUILD
     todo = [s for s in seeds if not (reuse and _complete(abl / f"seed_{s}"))]
@@ -553,14 +553,10 @@ def _ablation_runs(root: Path, seeds: Sequence[int], *, quick: bool, build_confi
     if todo:
         base = build_config if build_config is not None else (PipelineConfig.quick() if quick else PipelineConfig())
         cfg = dataclasses.replace(base, instruction_dropout=DROPOUT_ABLATION)
-        r = build(abl, seeds=todo, quick=quick, config=cfg, embedder=embedder, datasets=_datasets(root, quick),
+        r = build(abl, seeds=todo, quick=quick, config=cfg, embedder=embedder, datasets=datasets_dir(root, quick),
                   instruction_embedder=resolve_embedder(instruction_embedder), progress=progress)
         wall = r.summary["wall_s"]
     return [(s, abl / f"seed_{s}") for s in seeds], wall
-
-
-def _datasets(root: Path, quick: bool) -> Path:
-    return root / ("datasets-quick" if quick else "datasets")
 
 
 def _memory_tasks(run: Path) -> list[str]:
@@ -574,21 +570,26 @@ def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig,
     from .engine import gate_path
     from .gating import fit_gates, gate_name
 
+    from vlapro_envs.policies.gate import RetrievalGate
+
     out: dict[str, Any] = {}
+    todo: dict[int, list[str]] = {}  # k -> extractors to fit: one rollout set per k, the base runs shared
     for extractor, k in config.fitted_gates:
         name = gate_name(extractor, k)
         if reuse and all(gate_path(run, name).is_file() for _, run in runs):
-            from vlapro_envs.policies.gate import RetrievalGate
-
             out[name] = {"reused": True, "gates": {str(s): RetrievalGate.load(gate_path(run, name)).to_dict()
                                                    for s, run in runs}}
-            continue
-        tasks = _memory_tasks(Path(runs[0][1]))
-        rep = fit_gates(runs, tasks, extractors=[extractor], k=k, trials=config.gate_trials, seed=config.gate_seed,
+        else:
+            todo.setdefault(k, []).append(extractor)
+    tasks = _memory_tasks(Path(runs[0][1])) if todo else []
+    for k, extractors in todo.items():
+        rep = fit_gates(runs, tasks, extractors=extractors, k=k, trials=config.gate_trials, seed=config.gate_seed,
                         max_steps=config.max_steps, embedder=embedder, backend=backend,
                         checkpoint_dir=root / "eval" / "gate-checkpoint", progress=progress)
-        out[name] = {"reused": False, "tasks": rep["tasks"], "seeds": rep["seeds"], "wall_s": rep["wall_s"],
-                     "success": rep["success"], "gates": {s: g[name] for s, g in rep["gates"].items()}}
+        for extractor in extractors:
+            name = gate_name(extractor, k)
+            out[name] = {"reused": False, "tasks": rep["tasks"], "seeds": rep["seeds"], "wall_s": rep["wall_s"],
+                         "success": rep["success"], "gates": {s: g[name] for s, g in rep["gates"].items()}}
     return out
 
 

@@ -57,6 +57,7 @@ __all__ = [
     "EVAL_SEEN",
     "EVAL_UNSEEN",
     "DROPOUT_ABLATION",
+    "datasets_dir",
 ]
 
 QUICK_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
@@ -300,9 +301,7 @@ def build(
     root = Path(root).expanduser()
     if root.exists() and not root.is_dir():
         raise PipelineError(f"root {str(root)!r} is a file; give a folder")
-    if datasets is None:
-        datasets = root / ("datasets-quick" if quick else "datasets")  # the quick preset's demo counts differ
-    datasets = Path(datasets).expanduser()
+    datasets = datasets_dir(root, quick) if datasets is None else Path(datasets).expanduser()
     t_all = time.perf_counter()
     summary: dict[str, Any] = {"quick": bool(quick), "seeds": list(seeds), "config": config.to_dict(), "stages": {}}
 
@@ -363,6 +362,11 @@ def build(
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "summary.json", dumps_json(summary))
     return BuildResult(root, datasets, runs, summary, root / "summary.json")
+
+
+def datasets_dir(root: str | Path, quick: bool) -> Path:
+    """Where :func:`build` keeps a root's demonstrations by default (the quick preset's demo counts differ)."""
+    return Path(root).expanduser() / ("datasets-quick" if quick else "datasets")
 
 
 def _brief(result: Any) -> dict[str, Any]:
