@@ -1,4 +1,4 @@
-"""BehaviorVLA's evaluation on the suite: table-3 ablation, lambda and K sweeps, prototype map, PPO curves.
+"""BehaviorVLA's evaluation on the suite: table-3 ablation, lambda / K / mask sweeps, prototype map, residual RL.
 
 For each training seed: record (or reuse) expert demonstrations of the 8 seen tasks of the
 pick-place / push family (:data:`vlapro_envs.experiments.behavior.BEHAVIOR_SEEN`), train stage 1 (the VBE,
@@ -17,22 +17,23 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
 3. **K sweep** (fig. 5): the full model retrieving ``--ks`` prototypes.
 4. **Prototype map** (fig. 7): a 2-D PCA of the bank's ``z_proto``, coloured by task.
    And an open-loop check of the prior (:func:`prior_fit`) along held-out expert demos.
-5. **PPO curves**: SB3 PPO from scratch on two unseen tasks, on the plain env and under
-   :class:`vlapro_envs.wrappers.PhasePriorWrapper` in residual mode (``clip(lambda mu_t + a)``), same seeds,
-   step budget and hyperparameters (SB3 defaults but ``n_steps=512``, ``batch_size=64`` and an
-   initial policy std of 0.37, ``--ppo-log-std-init``: with SB3's default std 1 the
-   exploration noise swamps the prior's actions); episodes of ``--ppo-max-steps``; success
-   (deterministic actions, 10 fixed seeds) every ``--ppo-eval-every`` steps.
+5. **Variants** (:data:`VARIANTS`): the mask sweep p = 0.2 / 0.8 (0.5 is the table's row), the
+   detached prior and the paper's mask m in {0, 1}, each a full model trained on the same seed's
+   VBE, on every task at lambda = 1.
+6. **Residual RL** (:mod:`residual_rl`): SB3 PPO and SAC corrections of the full model's prior on
+   two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone.
+
+Every table row also has its paired difference to the plain flow (rliable, over training seed x task).
 
 CPU settings (documented departures from the paper's GPU recipe, appendix B): stage 1 runs
 ``--stage1-steps`` steps at learning rate 1e-3 for every group (our vision encoder is a linear
 state embedding trained from scratch, not a pretrained CNN that a 1e-5 rate would preserve);
 stage 2 ``--stage2-steps`` steps at 1e-3, batch 256. Everything else is the config default.
 
-Every unit (a training seed's models, one evaluation cell, one PPO run) is cached as JSON under
+Every unit (a training seed's models, one evaluation cell, one residual run) is cached as JSON under
 ``--out`` and reused on a rerun with the same settings (``--fresh`` ignores the cache), so an
 interrupted run resumes. Results: ``docs/results/behaviorvla_ablation.{json,md}`` and PNGs
-``behaviorvla_{ablation,lambda,k,prototypes,ppo}.png``.
+``behaviorvla_{ablation,lambda,k,prototypes}.png``, and ``behaviorvla_residual.{json,md,png}``.
 
     python benchmarks/behaviorvla_eval.py                 # the full run (see README for its time)
     python benchmarks/behaviorvla_eval.py --quick         # 1 seed, 10 episodes, short training
@@ -55,6 +56,15 @@ import numpy as np
 from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_png, write_text
 
 EVAL_SEEN = ("pick-place", "pick-place-behind", "push", "block-place")
+VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the full model's); trained on its VBE
+    "behaviorvla (p=0.2)": ("variant-p0.2", {"prior_keep": 0.2}),
+    "behaviorvla (p=0.8)": ("variant-p0.8", {"prior_keep": 0.8}),
+    "behaviorvla (detached prior)": ("variant-detached", {"detach_prior": True}),
+    "behaviorvla (paper mask m in {0,1})": ("variant-paper-mask", {"prior_scale_max": None}),
+}
+PAPER_MASK = "behaviorvla (paper mask m in {0,1})"
+"""The mask sweep (p = 0.2 / 0.5 / 0.8; 0.5 is the table's row), the detached prior and the paper's
+mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank."""
 EVAL_SEED0 = 1000
 _CACHE: dict[str, Any] = {}
 
@@ -85,7 +95,7 @@ def _cached(path: Path, fingerprint: dict, fresh: bool) -> dict | None:
         d = json.loads(path.read_text())
     except ValueError:
         return None
-    return d if d.get("fingerprint") == fingerprint else None
+    return d if d.get("fingerprint") == json.loads(json.dumps(fingerprint)) else None  # tuples were saved as lists
 
 
 # -- jobs (run in worker processes) --------------------------------------------------------------
@@ -117,69 +127,26 @@ def train_job(args: dict) -> dict:
     return out
 
 
-def ppo_job(args: dict) -> dict:
-    """SB3 PPO on one unseen task, plain or under the residual phase prior; success every few steps."""
+def variant_job(args: dict) -> dict:
+    """The :data:`VARIANTS` rows for one training seed, on the VBE of its ``behaviorvla`` model."""
     _threads()
-    import gymnasium as gym
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
+    from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
 
-    from vlapro_envs.catalog import get_task
-
-    path = Path(args["cell"])
-    c = _cached(path, args["fingerprint"], args["fresh"])
+    run = Path(args["run"])
+    done = run / "variants.json"
+    c = _cached(done, args, args["fresh"])
     if c is not None:
         return c
-    spec = get_task(args["task"])
-    model = None
-    if args["prior"]:
-        from vlapro_envs.policies.behavior_vla import load_behavior_vla
-
-        model = load_behavior_vla(args["model"])
-
-    def make(max_steps: int) -> Any:
-        env = gym.make(spec.env_id, max_episode_steps=max_steps)
-        if model is not None:
-            from vlapro_envs.wrappers import PhasePriorWrapper
-
-            env = PhasePriorWrapper(env, model, _embed(), guidance=args["guidance"], residual=True, flat=True)
-        return env
-
-    eval_env = make(args["max_steps"])
-
-    def success_rate(agent: Any) -> float:
-        wins = 0
-        for s in range(args["eval_episodes"]):
-            obs, _ = eval_env.reset(seed=EVAL_SEED0 + s)
-            for _ in range(args["max_steps"]):
-                a, _ = agent.predict(obs, deterministic=True)
-                obs, _, term, trunc, info = eval_env.step(a)
-                if info.get("success"):
-                    wins += 1
-                    break
-                if term or trunc:
-                    break
-        return wins / args["eval_episodes"]
-
-    curve: list[tuple[int, float]] = []
-
-    class Every(BaseCallback):
-        def _on_step(self) -> bool:
-            if self.num_timesteps % args["eval_every"] == 0:
-                curve.append((int(self.num_timesteps), success_rate(self.model)))
-            return True
-
-    env = make(args["max_steps"])
-    env.reset(seed=args["seed"])
-    agent = PPO("MlpPolicy", env, seed=args["seed"], n_steps=512, batch_size=64, verbose=0, device="cpu",
-                policy_kwargs={"log_std_init": args["log_std_init"]})
+    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
+    base = {"use_vbe": True, "use_pbd": True, "steps": args["stage2_steps"], "lr": 1e-3,
+            "prior_scale_max": args["prior_scale_max"]}
+    cfgs = {folder: BehaviorVLAConfig(**{**base, **over}) for folder, over in args["variants"].values()}
     t0 = time.perf_counter()
-    curve.append((0, success_rate(agent)))
-    agent.learn(total_timesteps=args["steps"], callback=Every())
-    out = {"fingerprint": args["fingerprint"], "curve": curve, "wall_s": time.perf_counter() - t0}
-    write_json(path, out)
-    env.close()
-    eval_env.close()
+    r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), configs=cfgs, progress=False,
+                       stage1_from=run / "behaviorvla")
+    out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0}
+    write_json(done, out)
     return out
 
 
@@ -265,17 +232,17 @@ def _run_cells(a: argparse.Namespace, cells: Sequence[dict], desc: str) -> list[
 
     if not cells:
         return []
-    jobs = [c["job"] for c in cells]
+    jobs = list(dict.fromkeys(c["job"] for c in cells))  # a sweep cell may be a table cell too (same lambda, K, seeds)
     t0 = time.perf_counter()
     records = run_jobs(jobs, make_backend(a.backend, workers=a.workers, address=a.address),
                        checkpoint_dir=a.out / "cells", fresh=a.fresh, desc=desc)
     wall = (time.perf_counter() - t0) / len(jobs)
-    out, i = [], 0
+    by_job, i = {}, 0
     for j in jobs:
-        out.append({"successes": [bool(r.success) for r in records[i:i + len(j.seeds)]], "seeds": list(j.seeds),
-                    "wall_s": wall})
+        by_job[j] = {"successes": [bool(r.success) for r in records[i:i + len(j.seeds)]], "seeds": list(j.seeds),
+                     "wall_s": wall}
         i += len(j.seeds)
-    return out
+    return [by_job[c["job"]] for c in cells]
 
 
 def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
@@ -302,10 +269,59 @@ def _rate_table(cells: list[dict], results: list[dict], by: str, tasks: Sequence
     for key, row in rows.items():
         flags = np.array([[row[t]["flags"][s] for t in tasks] for s in seeds], dtype=float)
         m, lo, hi = bootstrap_ci(flags)
-        out[key] = {t: {k: row[t][k] for k in ("successes", "trials", "seeds")} for t in tasks}
+        out[key] = {t: {k: row[t][k] for k in ("successes", "trials", "seeds", "flags")} for t in tasks}
         out[key]["mean"] = m
         out[key]["ci95"] = [lo, hi]
     return out
+
+
+def _sweep_table(cells: list[dict], results: list[dict], by: str, sweep_tasks: Sequence[str], tasks: dict,
+                 seeds: Sequence[int]) -> dict:
+    """{split: {value of ``by``: rate row}} of a sweep over the sweep tasks of each split."""
+    out = {}
+    for split in ("seen", "unseen"):
+        st = [t for t in sweep_tasks if t in tasks[split]]
+        sel = [(j, r) for j, r in zip(cells, results) if j["task"] in st]
+        table = _rate_table([j for j, _ in sel], [r for _, r in sel], by, st, seeds)
+        out[split] = {str(k): v for k, v in table.items()}
+    return out
+
+
+def _chosen_lambda_row(a: argparse.Namespace, result: dict, got: dict, folder: str, name: str, sweep: dict,
+                       tasks: dict, seeds: Sequence[int]) -> None:
+    """Pick lambda by the best mean on the *seen* sweep tasks (ties: the smaller) and add the model at that
+    lambda on every task as a table row "<name> (lambda=...)": chosen without looking at unseen tasks."""
+    seen = sweep["seen"]
+    best = float(max(sorted(seen, key=float), key=lambda x: seen[x]["mean"]))
+    result.setdefault("lambda_selected_by_model", {})[name] = best
+    if folder == "behaviorvla":
+        result["lambda_selected"] = best
+    sel = _cell_jobs(a, a.out, seeds, [folder], tasks["seen"] + tasks["unseen"], [best], [5], a.episodes)
+    res = _run_cells(a, sel, f"{name} at lambda={best:g}")
+    got[f"lambda_selected:{folder}"] = res
+    row_name = f"{name} (lambda={best:g}, chosen on seen)"
+    result["ablations"][row_name] = [True, True]
+    for split in ("seen", "unseen"):
+        pick = [(j, r) for j, r in zip(sel, res) if j["task"] in tasks[split]]
+        row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
+        result["ablation"][split][row_name] = row[folder]
+
+
+def _versus_flow(rows: dict, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
+    """Each row's mean paired difference to the plain flow over (training seed, task), with rliable's
+    stratified-bootstrap 95 % CI (:func:`vlapro_envs.experiments.stats.aggregate`)."""
+    from vlapro_envs.experiments.stats import aggregate
+
+    scores = {}
+    for name, row in rows.items():
+        per = np.zeros((len(seeds), len(tasks)))
+        for ti, t in enumerate(tasks):
+            flags = row[t]["flags"]
+            for si, sd in enumerate(seeds):
+                per[si, ti] = float(np.mean(flags[str(sd)] if str(sd) in flags else flags[sd]))
+        scores[name] = per
+    agg = aggregate(scores, baseline="flow")
+    return {n: {"diff": agg[n]["diff_vs_base"], "diff_ci95": agg[n]["diff_ci95"]} for n in rows if n != "flow"}
 
 
 def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
@@ -336,14 +352,18 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
         sweep = result.get(f"{name}_sweep")
         if not sweep:
             continue
-        fig, ax = plt.subplots(figsize=(5, 3.5))
-        for split in ("seen", "unseen"):
-            xs = sorted(sweep[split], key=float)
-            ys = [sweep[split][x]["mean"] for x in xs]
-            lo = [sweep[split][x]["ci95"][0] for x in xs]
-            hi = [sweep[split][x]["ci95"][1] for x in xs]
-            ax.errorbar([float(x) for x in xs], ys, yerr=[np.subtract(ys, lo), np.subtract(hi, ys)], marker="o",
-                        capsize=3, label=split)
+        fig, ax = plt.subplots(figsize=(5.5, 3.8))
+        curves = [(sweep, "prior strength drawn in training", "-")]
+        if name == "lambda" and result.get("lambda_sweep_paper_mask"):
+            curves.append((result["lambda_sweep_paper_mask"], "paper mask", "--"))
+        for sw, label, ls in curves:
+            for split in ("seen", "unseen"):
+                xs = sorted(sw[split], key=float)
+                ys = [sw[split][x]["mean"] for x in xs]
+                lo = [sw[split][x]["ci95"][0] for x in xs]
+                hi = [sw[split][x]["ci95"][1] for x in xs]
+                ax.errorbar([float(x) for x in xs], ys, yerr=[np.subtract(ys, lo), np.subtract(hi, ys)], marker="o",
+                            capsize=3, ls=ls, label=f"{split}, {label}" if len(curves) > 1 else split)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("mean success")
         ax.legend()
@@ -365,22 +385,6 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
         ax.legend(fontsize=7)
         fig.tight_layout()
         files.append(_save(fig, out_dir / "behaviorvla_prototypes.png"))
-    ppo = result.get("ppo")
-    if ppo:
-        fig, axes = plt.subplots(1, len(ppo), figsize=(5 * len(ppo), 3.5), squeeze=False)
-        for ax, (task, variants) in zip(axes[0], ppo.items()):
-            for v, d in variants.items():
-                steps = np.array(d["steps"])
-                mean = np.array(d["mean"])
-                ax.plot(steps, mean, marker="o", label=v)
-                ax.fill_between(steps, d["min"], d["max"], alpha=0.2)
-            ax.set_title(f"PPO on {task}")
-            ax.set_xlabel("env steps")
-            ax.set_ylabel("success rate")
-            ax.set_ylim(0, 1)
-            ax.legend()
-        fig.tight_layout()
-        files.append(_save(fig, out_dir / "behaviorvla_ppo.png"))
     return files
 
 
@@ -399,22 +403,27 @@ def format_markdown(result: dict) -> str:
         rows = []
         for name, row in result["ablation"][split].items():
             vbe, pbd = result["ablations"][name]
+            vs = result.get("versus_flow", {}).get(split, {}).get(name)
+            diff = "" if vs is None else f"{vs['diff']:+.2f} [{vs['diff_ci95'][0]:+.2f}, {vs['diff_ci95'][1]:+.2f}]"
             rows.append([name, "x" if vbe else "", "x" if pbd else "", *(_pct(row[t]) for t in tasks),
-                         f"{row['mean']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]"])
+                         f"{row['mean']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]", diff])
         lines += [f"## Table 3 ablation, {split} tasks", "",
                   "Successes / trials pooled over the training seeds; guidance lambda = 1 (the config default) "
                   "where the PBD is on unless the row names another; K = 5.", "",
-                  markdown_table(["config", "VBE", "PBD", *tasks, "mean [95% CI]"], rows), ""]
-    for name, label in (("lambda_sweep", "lambda"), ("k_sweep", "K")):
+                  markdown_table(["config", "VBE", "PBD", *tasks, "mean [95% CI]", "minus flow [95% CI]"], rows),
+                  "", "Minus flow: the mean paired difference over (training seed, task), rliable's stratified "
+                  "bootstrap 95 % CI.", ""]
+    for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"), ("k_sweep", "K")):
         sweep = result.get(name)
         if not sweep:
             continue
+        model = PAPER_MASK if name.endswith("paper_mask") else "full model"
         rows = []
         for split in ("seen", "unseen"):
             for x in sorted(sweep[split], key=float):
                 c = sweep[split][x]
                 rows.append([split, x, f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"])
-        lines += [f"## Sweep over {label} (full model)", "", markdown_table(["split", label, "mean [95% CI]"], rows), ""]
+        lines += [f"## Sweep over {label} ({model})", "", markdown_table(["split", label, "mean [95% CI]"], rows), ""]
     if result.get("prior_fit"):
         rows = []
         for name, per in result["prior_fit"].items():
@@ -425,18 +434,12 @@ def format_markdown(result: dict) -> str:
         lines += ["## The prior along held-out expert demos (open loop, training seed 0)", "",
                   markdown_table(["config", "task", "prior mean MSE", "demo mean-action MSE", "ratio",
                                   "top-1 prototype from the task itself"], rows), ""]
-    if result.get("ppo"):
-        rows = []
-        for task, variants in result["ppo"].items():
-            for v, d in variants.items():
-                rows.append([task, v, " ".join(f"{s}:{m:.2f}" for s, m in zip(d["steps"], d["mean"]))])
-        lines += ["## PPO success (mean over seeds) at env steps", "", markdown_table(["task", "variant", "curve"], rows), ""]
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="1 seed, 10 episodes, short training, no sweeps/PPO")
+    p.add_argument("--quick", action="store_true", help="1 seed, 10 episodes, short training, no sweeps, variants or residual RL")
     p.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
     p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30, the paper's table count)")
     p.add_argument("--sweep-episodes", type=int, default=20, help="episodes per sweep cell (default 20)")
@@ -448,13 +451,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "(default 4.0, the largest lambda swept); 'none' is the paper's mask m in {0, 1}")
     p.add_argument("--lambdas", default="0,0.5,1,2,4")
     p.add_argument("--ks", default="1,3,5,10")
-    p.add_argument("--ppo-tasks", default="block-place-behind,block-push-behind")
-    p.add_argument("--ppo-steps", type=int, default=20000)
-    p.add_argument("--ppo-eval-every", type=int, default=4096)
-    p.add_argument("--ppo-seeds", default="0,1,2")
-    p.add_argument("--ppo-max-steps", type=int, default=200)
-    p.add_argument("--ppo-log-std-init", type=float, default=-1.0,
-                   help="initial log std of both PPO variants' Gaussian policy (default -1.0: std 0.37)")
     p.add_argument("--workers", type=int, default=2, help="local worker processes / local Ray CPUs")
     p.add_argument("--backend", default="local", choices=["local", "ray"], help="rollout engine backend")
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local instance)")
@@ -462,11 +458,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--demos-root", type=Path, default=None)
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
-    p.add_argument("--skip", default="", help="comma list of parts to skip: lambda,k,ppo,prior_fit")
+    p.add_argument("--skip", default="", help="comma list of parts to skip: lambda,k,variants,residual,prior_fit")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = "lambda,k,ppo,prior_fit"
+        a.skip = "lambda,k,variants,residual,prior_fit"
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -501,63 +497,46 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for name, by in (("lambda", "guidance"), ("k", "K")):
         if name not in jobs:
             continue
-        result[f"{name}_sweep"] = {}
-        for split in ("seen", "unseen"):
-            st = [t for t in sweep_tasks if t in tasks[split]]
-            sel = [(j, r) for j, r in zip(jobs[name], got[name]) if j["task"] in st]
-            table = _rate_table([j for j, _ in sel], [r for _, r in sel], by, st, seeds)
-            result[f"{name}_sweep"][split] = {str(k): v for k, v in table.items()}
+        result[f"{name}_sweep"] = _sweep_table(jobs[name], got[name], by, sweep_tasks, tasks, seeds)
     if "lambda" in jobs:
-        seen_sweep = result["lambda_sweep"]["seen"]
-        best = max(sorted(seen_sweep, key=float), key=lambda x: seen_sweep[x]["mean"])  # ties: the smaller lambda
-        result["lambda_selected"] = float(best)
-        sel = _cell_jobs(a, a.out, seeds, ["behaviorvla"], tasks["seen"] + tasks["unseen"], [float(best)], [5],
-                         a.episodes)
-        sel_res = _run_cells(a, sel, f"full model at lambda={best}")
-        got["lambda_selected"] = sel_res
-        name = f"behaviorvla (lambda={float(best):g})"
-        result["ablations"][name] = [True, True]
-        for split in ("seen", "unseen"):
-            pick = [(j, r) for j, r in zip(sel, sel_res) if j["task"] in tasks[split]]
-            row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
-            result["ablation"][split][name] = row["behaviorvla"]
-    if "ppo" not in skip:
-        ppo_jobs = []
-        for t in a.ppo_tasks.split(","):
-            for prior in (False, True):
-                for s in [int(x) for x in a.ppo_seeds.split(",")]:
-                    model = str(a.out / f"seed_{seeds[0]}" / "behaviorvla")
-                    fp = {"task": t, "prior": prior, "seed": s, "steps": a.ppo_steps, "every": a.ppo_eval_every,
-                          "max_steps": a.ppo_max_steps, "model": model if prior else None,
-                          "log_std_init": a.ppo_log_std_init,
-                          "train": _key(_train_args(a, a.out, seeds[0])) if prior else None}
-                    ppo_jobs.append({"cell": str(a.out / "ppo" / f"{_key(fp)}.json"), "fingerprint": fp, "task": t,
-                                     "prior": prior, "seed": s, "steps": a.ppo_steps, "eval_every": a.ppo_eval_every,
-                                     "eval_episodes": 10, "max_steps": a.ppo_max_steps, "model": model,
-                                     "log_std_init": a.ppo_log_std_init,
-                                     "guidance": 1.0, "fresh": a.fresh})
-        ppo_res = _pool_map(ppo_job, ppo_jobs, a.workers, "PPO runs")
-        result["_ppo_raw"] = ppo_res
-        result["ppo"] = {}
-        for j, r in zip(ppo_jobs, ppo_res):
-            v = "residual prior" if j["prior"] else "plain PPO"
-            d = result["ppo"].setdefault(j["task"], {}).setdefault(v, {"runs": {}})
-            d["runs"][j["seed"]] = r["curve"]
-        for task, variants in result["ppo"].items():
-            for v, d in variants.items():
-                curves = list(d["runs"].values())
-                n = min(len(c) for c in curves)
-                d["steps"] = [c[0] for c in curves[0][:n]]
-                vals = np.array([[c[i][1] for i in range(n)] for c in curves])
-                d["mean"], d["min"], d["max"] = vals.mean(0).tolist(), vals.min(0).tolist(), vals.max(0).tolist()
+        _chosen_lambda_row(a, result, got, "behaviorvla", "behaviorvla", result["lambda_sweep"], tasks, seeds)
+    if "variants" not in skip:
+        vargs = [{**_train_args(a, a.out, s), "variants": VARIANTS, "train": _key(_train_args(a, a.out, s))}
+                 for s in seeds]
+        result["variants_train"] = _pool_map(variant_job, vargs, a.workers, "train (variants)")
+        folders = [f for f, _ in VARIANTS.values()]
+        vcells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
+        vres = _run_cells(a, vcells, "variant cells")
+        got["variants"] = vres
+        for name, (folder, over) in VARIANTS.items():
+            result["ablations"][name] = [True, True]
+            result.setdefault("variants", {})[name] = {"folder": folder, "config": over}
+            for split in ("seen", "unseen"):
+                pick = [(j, r) for j, r in zip(vcells, vres) if j["task"] in tasks[split] and j["config"] == folder]
+                row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
+                result["ablation"][split][name] = row[folder]
+    if "variants" not in skip and "lambda" not in skip:  # the paper's mask gets its lambda chosen on seen tasks too
+        folder = VARIANTS[PAPER_MASK][0]
+        pj = _cell_jobs(a, a.out, seeds, [folder], sweep_tasks, [float(x) for x in a.lambdas.split(",")], [5],
+                        a.sweep_episodes)
+        pr = _run_cells(a, pj, "lambda sweep (paper mask)")
+        result["lambda_sweep_paper_mask"] = _sweep_table(pj, pr, "guidance", sweep_tasks, tasks, seeds)
+        _chosen_lambda_row(a, result, got, folder, PAPER_MASK, result["lambda_sweep_paper_mask"], tasks, seeds)
+    result["versus_flow"] = {split: _versus_flow(result["ablation"][split], tasks[split], seeds)
+                             for split in ("seen", "unseen")}
+    if "residual" not in skip:  # residual PPO / SAC on the full model's prior (benchmarks/residual_rl.py)
+        import residual_rl
+
+        rargs = ["--priors", str(a.out), "--seeds", a.seeds, "--workers", str(a.workers), "--out",
+                 str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
+        result["residual"] = {"results": "behaviorvla_residual.{json,md,png}",
+                              "summary": residual_rl.main(rargs)["summary"]}
     if "prior_fit" not in skip:
         result["prior_fit"] = prior_fit(a.out, seeds[0], sweep_tasks)
     wall = time.perf_counter() - t_start
     result["wall_s"] = wall
     # every unit's own time, whether it ran now or was loaded from the cache of an earlier invocation
     units = [r["wall_s"] for r in train] + [r["wall_s"] for rs in got.values() for r in rs]
-    units += [r["wall_s"] for r in result.get("_ppo_raw", [])]
-    result.pop("_ppo_raw", None)
     result["unit_seconds"] = float(sum(units))
     result["run_line"] = (f"`python benchmarks/behaviorvla_eval.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
                           f"; {len(seeds)} training seeds x {a.episodes} episodes; {sum(units):.0f} s of training "

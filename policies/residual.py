@@ -19,6 +19,13 @@ makes the residual recipe the default:
 * :class:`CriticWarmup`: a callback that freezes the actor's parameters for the first
   ``steps`` env steps, so only the critic (PPO's value head; SAC's Q-networks) learns while the
   prior acts.
+* :class:`BoundedCorrection` (``make_residual_model(..., bound=b)``): the agent acts in
+  ``[-1, 1]`` and the env receives ``b * a``, so the correction can never move an action by more
+  than ``b`` (the bounded residual of Yuan et al. 2024, "Policy Decorator"): an early, badly
+  informed update cannot wash the prior out, only nudge it.
+* :func:`save_correction` / :class:`ResidualCorrection`: a trained correction's policy weights as
+  safetensors plus a JSON of what rebuilds it (no pickle, unlike SB3's ``.zip``), loaded for
+  batched deterministic acting, e.g. by the rollout engine's ``residual`` method kind.
 * :func:`make_residual_model`: ``"PPO"`` or ``"SAC"`` on an env, the right policy class for its
   observation space (Box or Dict), checks that a zero action means "no correction", and
   residual-friendly defaults (SAC: ``learning_starts=0``, so its first steps are the prior with
@@ -43,6 +50,7 @@ Example:
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -66,6 +74,11 @@ __all__ = [
     "CriticWarmup",
     "residual_policy_kwargs",
     "make_residual_model",
+    "BoundedCorrection",
+    "CorrectionPenalty",
+    "CORRECTION_FORMAT",
+    "save_correction",
+    "ResidualCorrection",
 ]
 
 LOG_STD_INIT = -2.0
@@ -171,6 +184,81 @@ class CriticWarmup(BaseCallback):
             self._set(False)
 
 
+class BoundedCorrection(gym.ActionWrapper):
+    """The agent's action ``a`` in ``[-1, 1]^d`` reaches the env as the correction ``bound * a``.
+
+    Wrap a residual env (``PhasePriorWrapper(residual=True)``, whose action is the correction): a
+    correction then moves no executed action by more than ``bound``. ``make_residual_model(env,
+    algo, bound=b)`` adds it; :func:`save_correction` records the bound and
+    :class:`ResidualCorrection` applies it, so a saved correction acts as it was trained.
+
+    Example:
+        >>> env = BoundedCorrection(gym.make("Pendulum-v1"), 0.5)
+        >>> env.action_space.low.tolist(), env.action(np.array([1.0], np.float32)).tolist()
+        ([-1.0], [0.5])
+    """
+
+    def __init__(self, env: Any, bound: float) -> None:
+        if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound) or bound <= 0:
+            raise ResidualError(f"bound must be a finite number > 0 (the largest correction), got {short_repr(bound)}")
+        space = env.action_space
+        if not isinstance(space, spaces.Box):
+            raise ResidualError(f"a bounded correction needs a Box action space, got {short_repr(space)}")
+        super().__init__(env)
+        self.correction_bound = float(bound)
+        self.action_space = spaces.Box(-1.0, 1.0, space.shape, np.float32)
+
+    def action(self, action: Any) -> np.ndarray:
+        return (self.correction_bound * np.asarray(action, np.float32)).astype(self.env.action_space.dtype)
+
+
+class CorrectionPenalty(gym.Wrapper):
+    """Subtract ``beta * sum(a ** 2)`` from the reward for the agent's correction ``a`` (the action it sends).
+
+    An L2 penalty on the residual: the critic learns from data what a large correction costs, so
+    the actor has a reason to stay at the prior where the task reward does not say otherwise.
+    ``make_residual_model(..., penalty=beta)`` adds it (inside :class:`BoundedCorrection`, so ``a``
+    is in the agent's units). The env's own reward stays in ``info["task_reward"]``.
+
+    Example:
+        >>> env = CorrectionPenalty(gym.make("Pendulum-v1"), 0.5)
+        >>> _ = env.reset(seed=0)
+        >>> _, r, *_, info = env.step(np.array([2.0], np.float32))
+        >>> round(info["task_reward"] - r, 3)
+        2.0
+    """
+
+    def __init__(self, env: Any, beta: float) -> None:
+        if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not math.isfinite(beta) or beta < 0:
+            raise ResidualError(f"penalty must be a finite number >= 0, got {short_repr(beta)}")
+        super().__init__(env)
+        self.correction_penalty = float(beta)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        info["task_reward"] = float(reward)
+        cost = self.correction_penalty * float(np.sum(np.square(np.asarray(action, np.float64))))
+        return obs, float(reward) - cost, terminated, truncated, info
+
+
+def _residual_sac_class() -> type:
+    from stable_baselines3 import SAC
+
+    class ResidualSAC(SAC):
+        """SB3 SAC whose actor may learn at its own rate (``actor_lr_scale`` times the critic's)."""
+
+        actor_lr_scale: float = 1.0
+
+        def _update_learning_rate(self, optimizers: Any) -> None:
+            super()._update_learning_rate(optimizers)
+            if self.actor_lr_scale != 1.0:
+                for group in self.actor.optimizer.param_groups:
+                    group["lr"] = group["lr"] * self.actor_lr_scale
+
+    return ResidualSAC
+
+
 def _check_algo(algo: str) -> str:
     if not isinstance(algo, str) or algo.upper() not in ALGOS:
         raise ResidualError(f"algo must be one of {ALGOS}, got {short_repr(algo)}")
@@ -204,7 +292,8 @@ def _residual_wrapper(env: Any) -> Any:
 
 
 def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LOG_STD_INIT,
-                        policy_kwargs: dict[str, Any] | None = None, **algo_kwargs: Any) -> Any:
+                        policy_kwargs: dict[str, Any] | None = None, bound: float | None = None,
+                        actor_lr_scale: float = 1.0, penalty: float | None = None, **algo_kwargs: Any) -> Any:
     """An SB3 ``algo`` model ("PPO" or "SAC") whose residual correction starts at zero (module docstring).
 
     ``env``: a gymnasium env (or SB3 VecEnv) whose zero action means "no correction", typically
@@ -214,8 +303,16 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     to the SB3 constructor (``seed``, ``n_steps``, ``learning_rate``...; ``device`` defaults to
     ``"cpu"``; SAC's ``learning_starts`` defaults to 0 and ``ent_coef`` to ``"auto_0.1"``). Train with
     ``model.learn(n, callback=CriticWarmup(k))`` for a critic warm-up of ``k`` env steps.
+    ``bound``: the largest correction (:class:`BoundedCorrection` is put around a gymnasium ``env``;
+    None, the default, leaves the correction free in the env's action space).
+    ``penalty``: an L2 cost ``penalty * sum(a ** 2)`` on the correction, subtracted from the reward
+    (:class:`CorrectionPenalty`; in the agent's units, inside the bound).
+    ``actor_lr_scale`` (SAC): the actor's learning rate as a fraction of the critic's. Adam moves
+    every weight by about the learning rate per step whatever the gradient's size, so an actor
+    following an early, poorly fitted critic saturates a zero-initialised correction within a few
+    thousand steps; a small scale keeps it near the prior while the critic catches up.
     """
-    from stable_baselines3 import PPO, SAC
+    from stable_baselines3 import PPO
 
     algo = _check_algo(algo)
     space = env.action_space
@@ -232,6 +329,19 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     if wrapper is not None and not wrapper.residual:
         raise ResidualError("the env's PhasePriorWrapper has residual=False: the action would replace the prior, "
                             "not correct it; build it with PhasePriorWrapper(..., residual=True)")
+    if (isinstance(actor_lr_scale, bool) or not isinstance(actor_lr_scale, (int, float))
+            or not math.isfinite(actor_lr_scale) or actor_lr_scale <= 0):
+        raise ResidualError(f"actor_lr_scale must be a finite number > 0, got {short_repr(actor_lr_scale)}")
+    if algo == "PPO" and actor_lr_scale != 1.0:
+        raise ResidualError("actor_lr_scale is for SAC (its actor and critics have their own optimizers); PPO has "
+                            "one optimizer: lower learning_rate or target_kl instead")
+    if (bound is not None or penalty is not None) and not isinstance(env, gym.Env):
+        raise ResidualError("bound= and penalty= wrap a gymnasium env (BoundedCorrection, CorrectionPenalty); with a "
+                            "VecEnv, wrap each env yourself")
+    if bound is not None:
+        env = BoundedCorrection(env, bound)
+    if penalty is not None:
+        env = CorrectionPenalty(env, penalty)
     dict_obs = isinstance(env.observation_space, spaces.Dict)
     kwargs = residual_policy_kwargs(algo, log_std_init, **(policy_kwargs or {}))
     algo_kwargs.setdefault("device", "cpu")
@@ -241,4 +351,113 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     algo_kwargs.setdefault("learning_starts", 0)
     algo_kwargs.setdefault("ent_coef", "auto_0.1")
     policy = ResidualMultiInputSACPolicy if dict_obs else ResidualSACPolicy
-    return SAC(policy, env, policy_kwargs=kwargs, **algo_kwargs)
+    model = _residual_sac_class()(policy, env, policy_kwargs=kwargs, **algo_kwargs)
+    model.actor_lr_scale = float(actor_lr_scale)
+    return model
+
+
+CORRECTION_FORMAT = "vlapro-residual-correction/1"
+
+
+def _algo_of(model: Any) -> str:
+    from stable_baselines3 import PPO, SAC
+
+    if isinstance(model, PPO):
+        return "PPO"
+    if isinstance(model, SAC):
+        return "SAC"
+    raise ResidualError(f"save_correction takes an SB3 PPO or SAC model, got {type(model).__name__}")
+
+
+def _policy_class(algo: str) -> type:
+    return ResidualActorCriticPolicy if algo == "PPO" else ResidualSACPolicy
+
+
+def save_correction(model: Any, path: Any) -> Path:
+    """Save a residual correction (a :func:`make_residual_model` PPO or SAC) for acting: its policy's
+    weights (``model.safetensors``) and ``config.json`` (algo, spaces, ``policy_kwargs``, the
+    :class:`BoundedCorrection` bound, env steps trained), written atomically. Only flat Box observations (``PhasePriorWrapper(flat=True)``).
+
+    Load it with :meth:`ResidualCorrection.load`.
+    """
+    import json
+
+    from vlapro_envs.memory.checkpoint import save_checkpoint
+
+    algo = _algo_of(model)
+    obs, act = model.observation_space, model.action_space
+    if not isinstance(obs, spaces.Box) or not isinstance(act, spaces.Box):
+        raise ResidualError(f"save_correction needs Box observation and action spaces (PhasePriorWrapper(flat=True)), "
+                            f"got {short_repr(obs)} and {short_repr(act)}")
+    kwargs = dict(model.policy_kwargs)
+    try:
+        json.dumps(kwargs)
+    except TypeError:
+        raise ResidualError(f"the model's policy_kwargs must be plain JSON values (numbers, strings, lists) to be "
+                            f"saved without pickle, got {short_repr(kwargs)}") from None
+    bound = None
+    venv = model.get_env()
+    if venv is not None:
+        try:
+            bound = float(venv.get_attr("correction_bound")[0])
+        except AttributeError:
+            bound = None
+    meta = {"algo": algo, "policy_kwargs": kwargs, "observation_shape": list(obs.shape), "bound": bound,
+            "action_low": np.asarray(act.low, np.float64).tolist(),
+            "action_high": np.asarray(act.high, np.float64).tolist(),
+            "num_timesteps": int(model.num_timesteps)}
+    return save_checkpoint(path, format=CORRECTION_FORMAT, meta=meta, tensors=model.policy.state_dict())
+
+
+class ResidualCorrection:
+    """A saved correction for acting: ``predict(obs)`` gives the deterministic corrections of a batch.
+
+    Example:
+        >>> import tempfile, gymnasium as gym
+        >>> env = gym.make("Pendulum-v1")
+        >>> path = save_correction(make_residual_model(env, "PPO", seed=0, n_steps=64, batch_size=32),
+        ...                        tempfile.mkdtemp() + "/c")
+        >>> c = ResidualCorrection.load(path)
+        >>> c.algo, c.predict(np.zeros((2, 3), np.float32)).tolist()
+        ('PPO', [[0.0], [0.0]])
+    """
+
+    def __init__(self, algo: str, policy: Any, meta: dict[str, Any]) -> None:
+        self.algo, self.policy, self.meta = algo, policy, meta
+
+    @property
+    def num_timesteps(self) -> int:
+        """Env steps the correction was trained for when it was saved."""
+        return int(self.meta["num_timesteps"])
+
+    @classmethod
+    def load(cls, path: Any) -> "ResidualCorrection":
+        """The correction saved at ``path`` by :func:`save_correction` (typed errors for a wrong folder)."""
+        from vlapro_envs.memory.checkpoint import load_checkpoint
+
+        meta, tensors = load_checkpoint(path, format=CORRECTION_FORMAT, error=ResidualError)
+        algo = _check_algo(meta.get("algo"))
+        obs = spaces.Box(-np.inf, np.inf, tuple(meta["observation_shape"]), np.float32)
+        act = spaces.Box(np.asarray(meta["action_low"], np.float32), np.asarray(meta["action_high"], np.float32),
+                         dtype=np.float32)
+        policy = _policy_class(algo)(obs, act, lambda _: 0.0, **meta["policy_kwargs"])
+        try:
+            policy.load_state_dict(tensors)
+        except RuntimeError as exc:
+            raise ResidualError(f"{path}: the weights do not fit a {algo} policy with {meta['policy_kwargs']} "
+                                f"({str(exc).splitlines()[0]})") from None
+        policy.set_training_mode(False)
+        return cls(algo, policy, meta)
+
+    def predict(self, obs: Any) -> np.ndarray:
+        """Deterministic corrections ``(B, action_dim)`` for observations ``(B, obs_dim)``, as the env receives
+        them (times the :class:`BoundedCorrection` bound the model was trained with, if any)."""
+        x = np.asarray(obs, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1:] != tuple(self.meta["observation_shape"]):
+            raise ResidualError(f"observations must be shaped (batch, {self.meta['observation_shape'][0]}), "
+                                f"got {x.shape}")
+        with torch.no_grad():
+            a, _ = self.policy.predict(x, deterministic=True)
+        a = np.asarray(a, dtype=np.float32)
+        bound = self.meta.get("bound")
+        return a if bound is None else (np.float32(bound) * a).astype(np.float32)

@@ -168,3 +168,104 @@ def test_pixel_prior_runs_under_seeded_visual_randomisation(pixel_model):
                               EMBED)
     with pytest.raises(ValueError, match="trained on"):
         small.reset(seed=0)
+
+
+# ------------------------------------------------------------------------------- residual corrections on the engine
+def _residual_rl(model, algo, max_steps=20, bound=None):
+    import gymnasium as gym
+
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.policies.residual import make_residual_model
+    from vlapro_envs.wrappers import PhasePriorWrapper
+
+    env = PhasePriorWrapper(gym.make(get_task("reach").env_id, max_episode_steps=max_steps), model, EMBED,
+                            residual=True, flat=True)
+    kw = {"n_steps": 32, "batch_size": 32, "n_epochs": 1} if algo == "PPO" else {"batch_size": 16, "buffer_size": 200}
+    return env, make_residual_model(env, algo, seed=0, policy_kwargs={"net_arch": [16, 16]}, bound=bound, **kw)
+
+
+def _residual_job(run, correction=None, seeds=(0, 1)):
+    opts = (("embedder", "hash"),) + ((("correction", str(correction)),) if correction is not None else ())
+    return Job(Method("residual", params=(("guidance", 1.0),)), "reach", seeds, 3, str(run), 15, options=opts)
+
+
+@pytest.mark.parametrize("algo,bound", [("PPO", None), ("SAC", None), ("SAC", 0.25)])
+def test_a_saved_correction_acts_as_the_trained_model(built, tmp_path, algo, bound):
+    from vlapro_envs.policies.residual import ResidualCorrection, save_correction
+
+    root, _, out = built
+    env, rl = _residual_rl(out["models"]["behaviorvla"], algo, bound=bound)
+    rl.learn(64)
+    path = save_correction(rl, tmp_path / "c")
+    assert not any(p.suffix == ".pkl" or p.suffix == ".zip" for p in path.iterdir())
+    back = ResidualCorrection.load(path)
+    assert back.algo == algo and back.num_timesteps == rl.num_timesteps and back.meta["bound"] == bound
+    obs = np.stack([env.reset(seed=s)[0] for s in range(3)])
+    want = np.stack([rl.predict(o, deterministic=True)[0] for o in obs]) * (1.0 if bound is None else bound)
+    if bound is not None:  # the env receives bound * a: no executed action moves by more than the bound
+        assert np.abs(back.predict(obs)).max() <= bound + 1e-6
+    assert np.abs(want).sum() > 0  # trained: the correction is no longer zero
+    np.testing.assert_allclose(back.predict(obs), want, atol=1e-6)
+
+
+def test_the_residual_engine_job_at_step_zero_is_the_prior_alone(built, tmp_path):
+    from vlapro_envs.policies.residual import save_correction
+
+    root, _, out = built
+    run = root / "run" / "behaviorvla"
+    _, rl = _residual_rl(out["models"]["behaviorvla"], "SAC")
+    zero = save_correction(rl, tmp_path / "zero")  # zero-initialised: no correction yet
+    prior = run_job(_residual_job(run))
+    at_zero = run_job(_residual_job(run, zero))
+    assert [(r.steps, r.reward) for r in prior] == [(r.steps, r.reward) for r in at_zero]
+    assert [(r.steps, r.reward) for r in run_job(_residual_job(run))] == [(r.steps, r.reward) for r in prior]
+    rl.learn(64)
+    moved = run_job(_residual_job(run, save_correction(rl, tmp_path / "moved")))
+    assert [r.reward for r in moved] != [r.reward for r in prior]
+
+
+def test_residual_corrections_refuse_bad_input(built, tmp_path):
+    from vlapro_envs.memory.checkpoint import CheckpointNotFoundError
+    from vlapro_envs.policies.residual import ResidualCorrection, ResidualError, save_correction
+
+    root, _, out = built
+    env, rl = _residual_rl(out["models"]["behaviorvla"], "PPO")
+    c = ResidualCorrection.load(save_correction(rl, tmp_path / "c"))
+    with pytest.raises(ResidualError, match=r"shaped \(batch, \d+\), got \(3,\)"):
+        c.predict(np.zeros(3, np.float32))
+    with pytest.raises(CheckpointNotFoundError):
+        ResidualCorrection.load(tmp_path / "nowhere")
+    with pytest.raises(ResidualError, match="save_correction takes an SB3 PPO or SAC model"):
+        save_correction(object(), tmp_path / "x")
+    from vlapro_envs.policies.residual import make_residual_model
+
+    odd = make_residual_model(env, "PPO", n_steps=32, batch_size=32, policy_kwargs={"activation_fn": torch.nn.ReLU})
+    with pytest.raises(ResidualError, match="plain JSON values"):
+        save_correction(odd, tmp_path / "y")
+    assert not (tmp_path / "y").exists()
+    from vlapro_envs.policies.residual import BoundedCorrection
+
+    for bad in (0, -0.1, float("inf"), True):
+        with pytest.raises(ResidualError, match="bound must be a finite number > 0"):
+            BoundedCorrection(env, bad)
+    with pytest.raises(BehaviorBuildError, match="run=<the prior's model folder>"):
+        run_job(Job(Method("residual"), "reach", (0,), 3, None, 5))
+
+
+def test_more_configurations_reuse_a_builds_vbe_and_bank(built):
+    root, demos, out = built
+    src = root / "run" / "behaviorvla"
+    cfg = BehaviorVLAConfig(steps=4, batch_size=32, flow_hidden=32, flow_layers=1, pbd_hidden=16, context_dim=16,
+                            context_hidden=16, K=2, euler_steps=2, prior_keep=0.8, detach_prior=True)
+    more = build_behavior(demos, root / "run", seed=3, embed=EMBED, configs={"variant": cfg}, progress=False,
+                          stage1_from=src)
+    back = load_behavior_vla(root / "run" / "variant")
+    orig = load_behavior_vla(src)
+    assert back.config.prior_keep == 0.8 and back.config.detach_prior
+    for (k, a), (_, b) in zip(orig.stage1.model.state_dict().items(), back.stage1.model.state_dict().items()):
+        assert torch.equal(a, b), k
+    assert torch.equal(orig.bank.prototypes, back.bank.prototypes) and orig.bank.tasks == back.bank.tasks
+    assert set(more["models"]) == {"variant"}
+    with pytest.raises(BehaviorBuildError, match="without a VBE"):
+        build_behavior(demos, root / "run", seed=3, embed=EMBED, configs={"x": cfg}, progress=False,
+                       stage1_from=root / "run" / "flow")

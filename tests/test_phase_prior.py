@@ -393,6 +393,23 @@ def test_residual_helper_refuses_what_would_not_be_a_correction(trained):
         CriticWarmup(-1)
 
 
+def test_sac_actor_learns_at_its_own_rate(trained):
+    """actor_lr_scale: the SAC actor's Adam steps are a fraction of the critic's; PPO refuses it."""
+    from vlapro_envs.policies.residual import ResidualError, make_residual_model
+
+    model, _ = trained
+    kw = {**_rl_kwargs("SAC"), "learning_rate": 1e-3}
+    rl = make_residual_model(_residual_env(model, True), "SAC", actor_lr_scale=0.1, **kw)
+    rl.learn(40)
+    assert rl.actor.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    assert rl.critic.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    with pytest.raises(ResidualError, match="actor_lr_scale is for SAC"):
+        make_residual_model(_residual_env(model, True), "PPO", actor_lr_scale=0.1)
+    for bad in (0, -1.0, float("nan"), True):
+        with pytest.raises(ResidualError, match="actor_lr_scale must be a finite number > 0"):
+            make_residual_model(_residual_env(model, True), "SAC", actor_lr_scale=bad, **_rl_kwargs("SAC"))
+
+
 def test_residual_docstring_examples_run():
     import doctest
 

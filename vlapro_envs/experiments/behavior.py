@@ -72,12 +72,16 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
 
 def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: Any,
                    stage1: Any = None, configs: Mapping[str, Any] | None = None,
-                   progress: bool = True) -> dict[str, Any]:
+                   progress: bool = True, stage1_from: str | Path | None = None) -> dict[str, Any]:
     """Train stage 1 and every configuration in ``configs`` (name -> BehaviorVLAConfig) for one seed.
 
     Writes ``<out>/<name>/`` checkpoints (:func:`vlapro_envs.policies.behavior_vla.save_behavior_vla`) and
     returns ``{"models": {name: BehaviorVLA}, "stage1": Stage1Result, "bank": PrototypeBank,
     "seconds": {...}}``. ``configs`` default: the four rows of table 3 at the config defaults.
+
+    ``stage1_from``: a saved model folder with a VBE from an earlier build (e.g. ``<out>/behaviorvla``);
+    its stage 1 and prototype bank are reused instead of trained, so more configurations (the mask
+    sweep, a detached prior) share the table's VBE; ``stage1`` is then ignored.
     """
     from vlapro_envs.memory.prototypes import PrototypeConfig
     from vlapro_envs.policies.behavior_data import BehaviorSequences
@@ -88,14 +92,24 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     s1cfg = replace(stage1 or Stage1Config(), seed=seed, progress=progress)
     if configs is None:
         configs = {name: BehaviorVLAConfig(use_vbe=v, use_pbd=p) for name, (v, p) in ABLATIONS.items()}
-    pixels = s1cfg.vbe.vision == "pixels" or any(getattr(c, "flow_obs", "state") != "state" for c in configs.values())
-    data = BehaviorSequences(demos, frame_skip=s1cfg.frame_skip, pixels=pixels)
+    source = None
+    if stage1_from is not None:
+        from vlapro_envs.policies.behavior_vla import load_behavior_vla
+
+        source = load_behavior_vla(stage1_from)
+        if source.stage1 is None:
+            raise BehaviorBuildError(f"stage1_from={stage1_from} is a model without a VBE; give a folder of a "
+                                     f"configuration with use_vbe=True (e.g. <build>/behaviorvla)")
+    vision = (source.stage1.model.config.vbe.vision if source is not None else s1cfg.vbe.vision)
+    pixels = vision == "pixels" or any(getattr(c, "flow_obs", "state") != "state" for c in configs.values())
+    frame_skip = source.stage1.frame_skip if source is not None else s1cfg.frame_skip
+    data = BehaviorSequences(demos, frame_skip=frame_skip, pixels=pixels)
     out = Path(out)
     secs: dict[str, float] = {}
     t0 = time.perf_counter()
-    s1 = train_stage1(data, embed, s1cfg)
+    s1 = source.stage1 if source is not None else train_stage1(data, embed, s1cfg)
     secs["stage1"] = time.perf_counter() - t0
-    bank = None
+    bank = None if source is None else source.bank
     models = {}
     for name, cfg in configs.items():
         cfg = replace(cfg, seed=seed, progress=progress)
@@ -137,29 +151,37 @@ class BehaviorController:
         return {}
 
 
-def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
-    """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
-    :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
-    prototypes retrieved (default the config's; ignored without a VBE)."""
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
+def _model_and_encoder(job: Any, cache: dict, missing_run: str) -> tuple[Any, Any]:
+    """The BehaviorVLA model at ``job.run`` and the instruction encoder of option ``embedder``, once per worker."""
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
 
-    from ..catalog import get_task
     from .embedders import resolve_embedder
 
     if job.run is None:
-        raise BehaviorBuildError("a behaviorvla job needs run=<model folder>")
+        raise BehaviorBuildError(missing_run)
     key = ("behaviorvla", job.run)
     if key not in cache:
         cache[key] = load_behavior_vla(job.run)
-    model = cache[key]
     ekey = ("instruction-encoder", job.option("embedder", "minilm"))
     if ekey not in cache:
         from vlapro_envs.policies.base import InstructionEncoder
 
         cache[ekey] = InstructionEncoder(resolve_embedder(ekey[1]))
+    return cache[key], cache[ekey]
+
+
+def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
+    """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
+    :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
+    prototypes retrieved (default the config's; ignored without a VBE)."""
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy
+
+    from ..catalog import get_task
+
+    model, encoder = _model_and_encoder(job, cache, "a behaviorvla job needs run=<model folder>")
     guidance = job.method.param("guidance")
     K = job.method.param("K") if model.config.use_vbe else None
-    policy = BehaviorVLAPolicy(model, cache[ekey], guidance=guidance, K=K,
+    policy = BehaviorVLAPolicy(model, encoder, guidance=guidance, K=K,
                                **({"phase_engine": job.option("phase_engine")} if job.option("phase_engine") else {}))
     shape = None
     if model.needs_pixels:  # the VBE's vision stream or the flow (BehaviorVLAConfig.flow_obs) reads frames
@@ -174,6 +196,62 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
 
     make.pooled = True
     return BehaviorController(policy, job.seeds, shape is not None), make
+
+
+class ResidualController:
+    """A residual correction (:class:`vlapro_envs.policies.residual.ResidualCorrection`) over a job's episodes.
+
+    Each env is ``PhasePriorWrapper(residual=True, flat=True)`` around the suite env, so it executes
+    ``clip(lambda * mu_t + a)``; ``a`` is the correction's deterministic action for the whole batch in
+    one call, or zero without a correction (the prior alone).
+    """
+
+    def __init__(self, correction: Any, action_dim: int) -> None:
+        self.correction, self.action_dim = correction, int(action_dim)
+
+    def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None:
+        pass
+
+    def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
+        if self.correction is None:
+            return np.zeros((len(active), self.action_dim), np.float32)
+        return self.correction.predict(np.asarray(obs))
+
+    def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
+        return {}
+
+
+def build_residual_method(job: Any, cache: dict) -> tuple[ResidualController, Any]:
+    """Engine method kind ``residual``: BehaviorVLA's residual prior corrected by a trained policy.
+
+    ``job.run`` is the prior's model folder (a config folder of :func:`build_behavior`); the job
+    option ``correction`` is a :func:`vlapro_envs.policies.residual.save_correction` folder (absent:
+    zero correction, the prior's own actions ``clip(lambda * mu_t)``); ``params["guidance"]`` is lambda
+    (default 1). The envs are the suite's pooled envs under
+    ``PhasePriorWrapper(residual=True, flat=True)``, as the correction was trained.
+    """
+    from vlapro_envs.policies.residual import ResidualCorrection
+    from vlapro_envs.wrappers import PhasePriorWrapper
+
+    from ..catalog import get_task
+    from .engine import pooled_env
+
+    model, encoder = _model_and_encoder(job, cache, "a residual job needs run=<the prior's model folder>")
+    guidance = float(job.method.param("guidance", 1.0))
+    path = job.option("correction")
+    correction = None if path is None else ResidualCorrection.load(path)
+    env_id = get_task(job.task).env_id
+    kw = dict(job.env_kwargs)
+
+    def make(i: int) -> Any:
+        wkey = ("residual-env", job.run, guidance, env_id, job.max_steps, tuple(sorted(kw.items())), i)
+        if wkey not in cache:
+            base = pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
+            cache[wkey] = PhasePriorWrapper(base, model, encoder, guidance=guidance, residual=True, flat=True)
+        return cache[wkey]
+
+    make.pooled = True
+    return ResidualController(correction, model.action_dim), make
 
 
 def rollout_success(run: str | Path, task: str, seeds: Sequence[int], *, guidance: float | None = None,

@@ -92,6 +92,8 @@ METHOD_KINDS: dict[str, str] = {
     "source_expert": "vlapro_envs.experiments.methods:build_expert_method",
     # BehaviorVLA (vlapro_envs.experiments.behavior)
     "behaviorvla": "vlapro_envs.experiments.behavior:build_behavior_method",
+    # a residual correction (SB3 PPO / SAC) on BehaviorVLA's prior, or the prior alone
+    "residual": "vlapro_envs.experiments.behavior:build_residual_method",
 }
 """Method kind -> ``"module:function"`` of its builder ``(job, cache) -> (Controller, make_env)``."""
 

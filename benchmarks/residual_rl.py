@@ -1,0 +1,315 @@
+"""Residual RL on BehaviorVLA's prior: SB3 PPO and SAC curves against the prior alone, evaluated on the engine.
+
+Each run is one (task, algorithm, seed): the env is ``PhasePriorWrapper(residual=True, flat=True)``
+around the suite env, so it executes ``clip(lambda * mu_t + a)`` with the prior of the BehaviorVLA
+model trained with the same seed (``<priors>/seed_<s>/behaviorvla``, from
+``benchmarks/behaviorvla_eval.py``). The correction ``a`` is
+:func:`vlapro_envs.policies.residual.make_residual_model` (output layer zero-initialised, initial
+std ``exp(--log-std-init)``) trained with :class:`~vlapro_envs.policies.residual.CriticWarmup`
+(``--warmup`` env steps in which only the critic learns) on the suite's shaped reward, episodes
+of ``--max-steps`` steps.
+
+Every ``--eval-every`` env steps (and at step 0) the correction is saved
+(:func:`~vlapro_envs.policies.residual.save_correction`: safetensors + JSON) and evaluated on the
+rollout engine, method kind ``residual`` (deterministic corrections, ``--eval-episodes`` fixed env
+seeds 1000.., episodes of ``--max-steps`` steps ending at success). The prior alone is the same
+engine job without a correction. At step 0 a residual model executes exactly the prior, so its
+first point equals the prior's line.
+
+Outputs (``--results``): ``behaviorvla_residual.{json,md,png}``: per task and algorithm the mean
+success over seeds at every evaluation step with the two-level bootstrap 95 % CI, the paired
+difference of the last point to the prior alone, and whether the mean curve ever falls below the
+prior. Runs are cached under ``--out/runs`` (a run interrupted mid-training restarts; its
+evaluation cells are checkpointed by the engine under ``--out/cells``).
+
+    python benchmarks/residual_rl.py                      # 2 tasks x PPO, SAC x 3 seeds x 50k steps
+    python benchmarks/residual_rl.py --steps 4000 --eval-every 2000 --seeds 0 --eval-episodes 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_png, write_text
+
+EVAL_SEED0 = 1000
+PRIOR = "prior alone"
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """The residual models' SB3 settings (beyond :func:`make_residual_model`'s zero-initialised correction)."""
+
+    bound: float | None = 0.2
+    """The largest correction (:class:`BoundedCorrection`): the agent's [-1, 1] reaches the env as 0.2 * a."""
+    log_std_init: float = -1.0
+    """Initial std exp(-1) = 0.37 in the agent's [-1, 1], 0.07 in the env's units under the 0.2 bound."""
+    penalty: float | None = None
+    """L2 cost on the agent's correction subtracted from the reward (:class:`CorrectionPenalty`); None: none."""
+    warmup: int = 5000
+    """Env steps of critic warm-up (:class:`CriticWarmup`): the critic learns the prior's returns first."""
+    ppo: dict = field(default_factory=lambda: {"n_steps": 1024, "batch_size": 64, "n_epochs": 5,
+                                               "learning_rate": 1e-4, "clip_range": 0.1, "target_kl": 0.01,
+                                               "ent_coef": 0.0})
+    actor_lr_scale: float = 0.1
+    """SAC: the actor learns at 0.1 x the critic's rate (3e-5 against 3e-4)."""
+    sac: dict = field(default_factory=lambda: {"learning_rate": 3e-4, "batch_size": 256, "buffer_size": 100_000,
+                                               "train_freq": 2, "gradient_steps": 1})
+    """SAC: one gradient step every 2 env steps (SB3's default is every step), for the CPU budget."""
+
+
+def _key(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _eval_job(task: str, seed: int, prior: str, episodes: int, max_steps: int, guidance: float,
+              correction: Path | None) -> Any:
+    from vlapro_envs.experiments.engine import Job, Method
+
+    options = ()
+    if correction is not None:  # the weights' digest is part of the job: a retrained correction is a new cell
+        sha = json.loads((correction / "config.json").read_text())["weights"]["sha256"]
+        options = (("correction", str(correction)), ("correction_sha256", sha))
+    return Job(Method("residual", params=(("guidance", float(guidance)),)), task,
+               tuple(range(EVAL_SEED0, EVAL_SEED0 + episodes)), seed, prior, max_steps, options=options)
+
+
+def train_run(args: dict) -> dict:
+    """One residual run (worker process): train, and evaluate on the engine every ``eval_every`` steps."""
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium as gym
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.experiments.engine import LocalBackend, run_jobs
+    from vlapro_envs.policies.base import InstructionEncoder
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
+    from vlapro_envs.policies.residual import CriticWarmup, make_residual_model, save_correction
+    from vlapro_envs.wrappers import PhasePriorWrapper
+
+    run = Path(args["dir"])
+    done = run / "result.json"
+    if not args["fresh"] and done.is_file():
+        d = json.loads(done.read_text())
+        if d.get("fingerprint") == args["fingerprint"]:
+            return d
+    fp, recipe = args["fingerprint"], args["fingerprint"]["recipe"]
+    env = PhasePriorWrapper(gym.make(get_task(fp["task"]).env_id, max_episode_steps=fp["max_steps"]),
+                            load_behavior_vla(fp["prior"]), InstructionEncoder(), guidance=fp["guidance"],
+                            residual=True, flat=True)
+    env.reset(seed=fp["seed"])
+    kw = dict(recipe["ppo"] if fp["algo"] == "PPO" else recipe["sac"])
+    model = make_residual_model(env, fp["algo"], seed=fp["seed"], log_std_init=recipe["log_std_init"],
+                                bound=recipe["bound"], penalty=recipe["penalty"], **kw,
+                                **({"actor_lr_scale": recipe["actor_lr_scale"]} if fp["algo"] == "SAC" else {}))
+    backend = LocalBackend(1)
+    curve: list[dict] = []
+
+    def evaluate() -> None:
+        n = int(model.num_timesteps)
+        path = save_correction(model, run / f"step_{n:07d}")
+        job = _eval_job(fp["task"], fp["seed"], fp["prior"], fp["eval_episodes"], fp["max_steps"], fp["guidance"], path)
+        recs = run_jobs([job], backend, checkpoint_dir=args["cells"], progress=False)
+        curve.append({"step": n, "successes": [bool(r.success) for r in recs]})
+        write_json(run / "curve.json", {"fingerprint": fp, "curve": curve})
+
+    class Every(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % fp["eval_every"] == 0:
+                evaluate()
+            return True
+
+    t0 = time.perf_counter()
+    evaluate()
+    model.learn(fp["steps"], callback=[CriticWarmup(recipe["warmup"]), Every()])
+    out = {"fingerprint": fp, "curve": curve, "wall_s": time.perf_counter() - t0}
+    write_json(done, out)
+    env.close()
+    return out
+
+
+def _pool(fn: Any, jobs: Sequence[dict], workers: int, desc: str) -> list[dict]:
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import multiprocessing as mp
+
+    from tqdm.auto import tqdm
+
+    if workers <= 1:
+        return [fn(j) for j in tqdm(jobs, desc=desc)]
+    results: list[Any] = [None] * len(jobs)
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
+        for f in tqdm(as_completed(futs), total=len(futs), desc=desc):
+            results[futs[f]] = f.result()
+    return results
+
+
+def summarize(runs: Sequence[dict], prior_flags: dict, tasks: Sequence[str], algos: Sequence[str],
+              seeds: Sequence[int]) -> dict:
+    """Per task: the prior's line and each algorithm's curve (mean, 95 % CI over seeds x episodes) and verdicts."""
+    from vlapro_envs.experiments.stats import bootstrap_ci
+
+    out: dict[str, Any] = {}
+    for t in tasks:
+        base = np.array([prior_flags[(t, s)] for s in seeds], float)  # (seeds, episodes)
+        m, lo, hi = bootstrap_ci(base)
+        row: dict[str, Any] = {PRIOR: {"mean": m, "ci95": [lo, hi], "per_seed": base.mean(1).tolist()}}
+        for algo in algos:
+            mine = {r["fingerprint"]["seed"]: r["curve"] for r in runs
+                    if r["fingerprint"]["task"] == t and r["fingerprint"]["algo"] == algo}
+            steps = sorted({p["step"] for c in mine.values() for p in c})
+            steps = [s for s in steps if all(any(p["step"] == s for p in mine[k]) for k in seeds)]
+            pts = []
+            for st in steps:
+                flags = np.array([next(p["successes"] for p in mine[k] if p["step"] == st) for k in seeds], float)
+                m, lo, hi = bootstrap_ci(flags)
+                pts.append({"step": st, "mean": m, "ci95": [lo, hi], "per_seed": flags.mean(1).tolist()})
+            last = np.array([next(p["successes"] for p in mine[k] if p["step"] == steps[-1]) for k in seeds], float)
+            d, dlo, dhi = bootstrap_ci(last - base)  # paired: same env seeds, same prior model per seed
+            row[algo] = {"curve": pts, "last_minus_prior": d, "last_minus_prior_ci95": [dlo, dhi],
+                         "min_mean_minus_prior": min(p["mean"] for p in pts) - row[PRIOR]["mean"],
+                         "goal_met": bool(d >= 0.10 and min(p["mean"] for p in pts) >= row[PRIOR]["mean"] - 1e-9)}
+        out[t] = row
+    return out
+
+
+def format_markdown(result: dict) -> str:
+    s = result["summary"]
+    lines = [f"# Residual RL on BehaviorVLA's prior ({result['run_line']})", "",
+             f"Success of deterministic actions, {result['eval_episodes']} episodes of at most {result['max_steps']} "
+             f"steps per seed and point, {len(result['seeds'])} seeds (each with the prior trained with its seed); "
+             f"lambda = {result['guidance']:g}. Mean over seeds [two-level bootstrap 95 % CI]. The goal: the last "
+             "point at least 0.10 above the prior alone, and the mean curve never below it.", ""]
+    rows = []
+    for t, row in s.items():
+        p = row[PRIOR]
+        for algo in result["algos"]:
+            r = row[algo]
+            rows.append([t, algo, f"{p['mean']:.2f}", f"{r['curve'][-1]['mean']:.2f}",
+                         f"{r['last_minus_prior']:+.2f} [{r['last_minus_prior_ci95'][0]:+.2f}, "
+                         f"{r['last_minus_prior_ci95'][1]:+.2f}]", f"{r['min_mean_minus_prior']:+.2f}",
+                         "yes" if r["goal_met"] else "no"])
+    lines += [markdown_table(["task", "algorithm", "prior alone", f"at {result['steps']} steps",
+                              "last minus prior [95% CI]", "lowest mean minus prior", "goal met"], rows), ""]
+    for t, row in s.items():
+        lines += [f"## {t}", ""]
+        steps = [p["step"] for p in row[result["algos"][0]]["curve"]]
+        crow = [[PRIOR, *(f"{row[PRIOR]['mean']:.2f}" for _ in steps)]]
+        for algo in result["algos"]:
+            crow.append([algo, *(f"{p['mean']:.2f}" for p in row[algo]["curve"])])
+        lines += [markdown_table(["curve", *(str(x) for x in steps)], crow), ""]
+    lines += ["Recipe: " + ", ".join(f"{k}={v}" for k, v in result["recipe"].items()), ""]
+    return "\n".join(lines)
+
+
+def plot(result: dict, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = result["summary"]
+    fig, axes = plt.subplots(1, len(s), figsize=(5.5 * len(s), 3.8), squeeze=False)
+    for ax, (t, row) in zip(axes[0], s.items()):
+        steps = [p["step"] for p in row[result["algos"][0]]["curve"]]
+        p = row[PRIOR]
+        ax.axhline(p["mean"], color="k", ls="--", label=f"{PRIOR} ({p['mean']:.2f})")
+        ax.axhspan(p["ci95"][0], p["ci95"][1], color="k", alpha=0.08)
+        for algo in result["algos"]:
+            c = row[algo]["curve"]
+            ax.plot(steps, [q["mean"] for q in c], marker="o", label=f"residual {algo}")
+            ax.fill_between(steps, [q["ci95"][0] for q in c], [q["ci95"][1] for q in c], alpha=0.2)
+        ax.set_title(t)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(0, 1)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return write_png(fig, path, dpi=110)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--priors", type=Path, default=ROOT / "artifacts" / "behaviorvla",
+                   help="benchmarks/behaviorvla_eval.py's --out: the prior of seed s is <priors>/seed_<s>/behaviorvla")
+    p.add_argument("--tasks", default="block-place-behind,block-push-behind")
+    p.add_argument("--algos", default="PPO,SAC")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", type=int, default=50_000)
+    p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument("--eval-episodes", type=int, default=30)
+    p.add_argument("--max-steps", type=int, default=200, help="episode length in training and evaluation")
+    p.add_argument("--guidance", type=float, default=1.0, help="lambda, the prior's weight")
+    p.add_argument("--log-std-init", type=float, default=Recipe.log_std_init)
+    p.add_argument("--warmup", type=int, default=Recipe.warmup)
+    p.add_argument("--bound", type=lambda v: None if v.lower() == "none" else float(v), default=Recipe.bound,
+                   help="largest correction (BoundedCorrection); 'none' leaves it free in [-1, 1]")
+    p.add_argument("--penalty", type=lambda v: None if v.lower() == "none" else float(v), default=Recipe.penalty,
+                   help="L2 cost on the correction in the reward (CorrectionPenalty); 'none' for no cost")
+    p.add_argument("--actor-lr-scale", type=float, default=Recipe.actor_lr_scale, help="SAC actor lr / critic lr")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "residual")
+    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--fresh", action="store_true", help="ignore cached runs")
+    a = p.parse_args(argv)
+    from vlapro_envs.experiments.engine import make_backend, run_jobs
+
+    tasks, algos = a.tasks.split(","), [x.upper() for x in a.algos.split(",")]
+    seeds = [int(s) for s in a.seeds.split(",")]
+    recipe = asdict(Recipe(bound=a.bound, penalty=a.penalty, log_std_init=a.log_std_init, warmup=a.warmup,
+                           actor_lr_scale=a.actor_lr_scale))
+    priors = {s: a.priors / f"seed_{s}" / "behaviorvla" for s in seeds}
+    for s, pr in priors.items():
+        if not (pr / "behavior_vla.json").is_file():
+            sys.exit(f"no BehaviorVLA model at {pr}: train it with benchmarks/behaviorvla_eval.py --out {a.priors}")
+    t0 = time.perf_counter()
+    prior_jobs = {(t, s): _eval_job(t, s, str(priors[s].resolve()), a.eval_episodes, a.max_steps, a.guidance, None)
+                  for t in tasks for s in seeds}
+    recs = run_jobs(list(prior_jobs.values()), make_backend("local", workers=a.workers), checkpoint_dir=a.out / "cells",
+                    fresh=a.fresh, desc="prior alone")
+    prior_flags, i = {}, 0
+    for k, j in prior_jobs.items():
+        prior_flags[k] = [bool(r.success) for r in recs[i:i + len(j.seeds)]]
+        i += len(j.seeds)
+    jobs = []
+    for t in tasks:
+        for algo in algos:
+            for s in seeds:
+                fp = {"task": t, "algo": algo, "seed": s, "prior": str(priors[s].resolve()), "steps": a.steps,
+                      "eval_every": a.eval_every, "eval_episodes": a.eval_episodes, "max_steps": a.max_steps,
+                      "guidance": a.guidance, "recipe": recipe,
+                      "prior_digest": hashlib.sha256((priors[s] / "model.safetensors").read_bytes()).hexdigest()}
+                jobs.append({"dir": str(a.out / "runs" / f"{t}.{algo}.seed{s}.{_key(fp)}"), "fingerprint": fp,
+                             "cells": str(a.out / "cells"), "fresh": a.fresh})
+    runs = _pool(train_run, jobs, a.workers, "residual runs")
+    args = sys.argv[1:] if argv is None else list(argv)
+    result = {"tasks": tasks, "algos": algos, "seeds": seeds, "steps": a.steps, "eval_every": a.eval_every,
+              "eval_episodes": a.eval_episodes, "max_steps": a.max_steps, "guidance": a.guidance, "recipe": recipe,
+              "summary": summarize(runs, prior_flags, tasks, algos, seeds),
+              "run_seconds": [r["wall_s"] for r in runs], "wall_s": time.perf_counter() - t0,
+              "run_line": f"`python benchmarks/residual_rl.py {' '.join(args)}`".replace(" `", "`"),
+              "environment": environment()}
+    a.results.mkdir(parents=True, exist_ok=True)
+    write_json(a.results / "behaviorvla_residual.json", result)
+    md = format_markdown(result)
+    write_text(a.results / "behaviorvla_residual.md", md)
+    plot(result, a.results / "behaviorvla_residual.png")
+    print(md)
+    return result
+
+
+if __name__ == "__main__":
+    main()
