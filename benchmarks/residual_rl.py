@@ -157,6 +157,23 @@ def _pool(fn: Any, jobs: Sequence[dict], workers: int, desc: str) -> list[dict]:
     return results
 
 
+def _collect(jobs: Sequence[dict]) -> list[dict | None]:
+    """``--report-only``: each job's finished run, or its curve so far (``complete: False``), or None."""
+    out: list[dict | None] = []
+    for j in jobs:
+        run = Path(j["dir"])
+        got = None
+        for name, complete in (("result.json", True), ("curve.json", False)):
+            f = run / name
+            if f.is_file():
+                d = json.loads(f.read_text())
+                if d.get("fingerprint") == j["fingerprint"]:
+                    got = {**d, "complete": complete}
+                    break
+        out.append(got)
+    return out
+
+
 def summarize(runs: Sequence[dict], prior_flags: dict, tasks: Sequence[str], algos: Sequence[str],
               seeds: Sequence[int]) -> dict:
     """Per task: the prior's line and each algorithm's curve (mean, 95 % CI over seeds x episodes) and verdicts."""
@@ -170,6 +187,8 @@ def summarize(runs: Sequence[dict], prior_flags: dict, tasks: Sequence[str], alg
         for algo in algos:
             mine = {r["fingerprint"]["seed"]: r["curve"] for r in runs
                     if r["fingerprint"]["task"] == t and r["fingerprint"]["algo"] == algo}
+            if any(k not in mine for k in seeds):
+                continue  # not every seed has started (--report-only): no row
             steps = sorted({p["step"] for c in mine.values() for p in c})
             steps = [s for s in steps if all(any(p["step"] == s for p in mine[k]) for k in seeds)]
             pts = []
@@ -179,7 +198,7 @@ def summarize(runs: Sequence[dict], prior_flags: dict, tasks: Sequence[str], alg
                 pts.append({"step": st, "mean": m, "ci95": [lo, hi], "per_seed": flags.mean(1).tolist()})
             last = np.array([next(p["successes"] for p in mine[k] if p["step"] == steps[-1]) for k in seeds], float)
             d, dlo, dhi = bootstrap_ci(last - base)  # paired: same env seeds, same prior model per seed
-            row[algo] = {"curve": pts, "last_minus_prior": d, "last_minus_prior_ci95": [dlo, dhi],
+            row[algo] = {"curve": pts, "last_step": steps[-1], "last_minus_prior": d, "last_minus_prior_ci95": [dlo, dhi],
                          "min_mean_minus_prior": min(p["mean"] for p in pts) - row[PRIOR]["mean"],
                          "goal_met": bool(d >= 0.10 and min(p["mean"] for p in pts) >= row[PRIOR]["mean"] - 1e-9)}
         out[t] = row
@@ -196,21 +215,28 @@ def format_markdown(result: dict) -> str:
     rows = []
     for t, row in s.items():
         p = row[PRIOR]
-        for algo in result["algos"]:
+        for algo in [x for x in result["algos"] if x in row]:
             r = row[algo]
-            rows.append([t, algo, f"{p['mean']:.2f}", f"{r['curve'][-1]['mean']:.2f}",
+            rows.append([t, algo, f"{p['mean']:.2f}", r["last_step"], f"{r['curve'][-1]['mean']:.2f}",
                          f"{r['last_minus_prior']:+.2f} [{r['last_minus_prior_ci95'][0]:+.2f}, "
                          f"{r['last_minus_prior_ci95'][1]:+.2f}]", f"{r['min_mean_minus_prior']:+.2f}",
                          "yes" if r["goal_met"] else "no"])
-    lines += [markdown_table(["task", "algorithm", "prior alone", f"at {result['steps']} steps",
+    lines += [markdown_table(["task", "algorithm", "prior alone", "last step", "success there",
                               "last minus prior [95% CI]", "lowest mean minus prior", "goal met"], rows), ""]
     for t, row in s.items():
         lines += [f"## {t}", ""]
-        steps = [p["step"] for p in row[result["algos"][0]]["curve"]]
+        have = [x for x in result["algos"] if x in row]
+        if not have:
+            continue
+        steps = sorted({p["step"] for x in have for p in row[x]["curve"]})
         crow = [[PRIOR, *(f"{row[PRIOR]['mean']:.2f}" for _ in steps)]]
-        for algo in result["algos"]:
-            crow.append([algo, *(f"{p['mean']:.2f}" for p in row[algo]["curve"])])
+        for algo in have:
+            got = {p["step"]: p["mean"] for p in row[algo]["curve"]}
+            crow.append([algo, *(f"{got[x]:.2f}" if x in got else "-" for x in steps)])
         lines += [markdown_table(["curve", *(str(x) for x in steps)], crow), ""]
+    if result.get("incomplete_runs"):
+        lines += ["Not finished when this table was written (their points so far are in the curves): " + ", ".join(
+            f"{r['task']} {r['algo']} seed {r['seed']}" for r in result["incomplete_runs"]), ""]
     lines += ["Recipe: " + ", ".join(f"{k}={v}" for k, v in result["recipe"].items()), ""]
     return "\n".join(lines)
 
@@ -224,12 +250,12 @@ def plot(result: dict, path: Path) -> str:
     s = result["summary"]
     fig, axes = plt.subplots(1, len(s), figsize=(5.5 * len(s), 3.8), squeeze=False)
     for ax, (t, row) in zip(axes[0], s.items()):
-        steps = [p["step"] for p in row[result["algos"][0]]["curve"]]
         p = row[PRIOR]
         ax.axhline(p["mean"], color="k", ls="--", label=f"{PRIOR} ({p['mean']:.2f})")
         ax.axhspan(p["ci95"][0], p["ci95"][1], color="k", alpha=0.08)
-        for algo in result["algos"]:
+        for algo in [x for x in result["algos"] if x in row]:
             c = row[algo]["curve"]
+            steps = [q["step"] for q in c]
             ax.plot(steps, [q["mean"] for q in c], marker="o", label=f"residual {algo}")
             ax.fill_between(steps, [q["ci95"][0] for q in c], [q["ci95"][1] for q in c], alpha=0.2)
         ax.set_title(t)
@@ -264,6 +290,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "residual")
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached runs")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: write the tables from the runs finished so far (and the curves of unfinished ones)")
     a = p.parse_args(argv)
     from vlapro_envs.experiments.engine import make_backend, run_jobs
 
@@ -294,12 +322,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
                       "prior_digest": hashlib.sha256((priors[s] / "model.safetensors").read_bytes()).hexdigest()}
                 jobs.append({"dir": str(a.out / "runs" / f"{t}.{algo}.seed{s}.{_key(fp)}"), "fingerprint": fp,
                              "cells": str(a.out / "cells"), "fresh": a.fresh})
-    runs = _pool(train_run, jobs, a.workers, "residual runs")
+    runs = _collect(jobs) if a.report_only else _pool(train_run, jobs, a.workers, "residual runs")
+    missing = [j["fingerprint"] for j, r in zip(jobs, runs) if r is None or not r.get("complete", True)]
+    runs = [r for r in runs if r is not None]
     args = sys.argv[1:] if argv is None else list(argv)
     result = {"tasks": tasks, "algos": algos, "seeds": seeds, "steps": a.steps, "eval_every": a.eval_every,
               "eval_episodes": a.eval_episodes, "max_steps": a.max_steps, "guidance": a.guidance, "recipe": recipe,
               "summary": summarize(runs, prior_flags, tasks, algos, seeds),
-              "run_seconds": [r["wall_s"] for r in runs], "wall_s": time.perf_counter() - t0,
+              "incomplete_runs": [{k: f[k] for k in ("task", "algo", "seed")} for f in missing],
+              "run_seconds": [r["wall_s"] for r in runs if "wall_s" in r], "wall_s": time.perf_counter() - t0,
               "run_line": f"`python benchmarks/residual_rl.py {' '.join(args)}`".replace(" `", "`"),
               "environment": environment()}
     a.results.mkdir(parents=True, exist_ok=True)
