@@ -366,7 +366,7 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
                             capsize=3, ls=ls, label=f"{split}, {label}" if len(curves) > 1 else split)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("mean success")
-        ax.legend()
+        ax.legend(fontsize=7, loc="lower left")
         fig.tight_layout()
         files.append(_save(fig, out_dir / f"behaviorvla_{name}.png"))
     if bank_path is not None:
