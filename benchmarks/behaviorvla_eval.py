@@ -61,7 +61,9 @@ VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the fu
     "behaviorvla (p=0.8)": ("variant-p0.8", {"prior_keep": 0.8}),
     "behaviorvla (detached prior)": ("variant-detached", {"detach_prior": True}),
     "behaviorvla (paper mask m in {0,1})": ("variant-paper-mask", {"prior_scale_max": None}),
+    "flow+pbd (paper mask m in {0,1})": ("variant-pbd-paper-mask", {"use_vbe": False, "prior_scale_max": None}),
 }
+EARLIER_VARIANTS = {k: VARIANTS[k] for k in list(VARIANTS)[:4]}  # trained together before per-variant caching
 PAPER_MASK = "behaviorvla (paper mask m in {0,1})"
 """The mask sweep (p = 0.2 / 0.5 / 0.8; 0.5 is the table's row), the detached prior and the paper's
 mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank."""
@@ -128,25 +130,37 @@ def train_job(args: dict) -> dict:
 
 
 def variant_job(args: dict) -> dict:
-    """The :data:`VARIANTS` rows for one training seed, on the VBE of its ``behaviorvla`` model."""
+    """The :data:`VARIANTS` rows for one training seed, on the VBE of its ``behaviorvla`` model.
+
+    Each variant is cached on its own (``<run>/<folder>.variant.json``: the training settings and
+    that variant's fields), so adding a variant trains only the new one."""
     _threads()
     from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
     from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
 
     run = Path(args["run"])
-    done = run / "variants.json"
-    c = _cached(done, args, args["fresh"])
-    if c is not None:
-        return c
+    common = {k: v for k, v in args.items() if k not in ("variants", "earlier")}
+    earlier = _cached(run / "variants.json", {**common, "variants": args.get("earlier", {})}, args["fresh"])
+    todo, out = {}, {"seconds": {}, "wall_s": 0.0}
+    for name, (folder, over) in args["variants"].items():
+        fp = {**common, "variant": {"name": name, "folder": folder, "config": over}}
+        marker = run / f"{folder}.variant.json"
+        if earlier is not None and name in earlier["fingerprint"]["variants"] and not marker.is_file():
+            write_json(marker, {"fingerprint": fp, "trained_with": "variants.json"})  # trained by an earlier run
+        if _cached(marker, fp, args["fresh"]) is None:
+            todo[folder] = (over, fp, marker)
+    if not todo:
+        return out
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
     base = {"use_vbe": True, "use_pbd": True, "steps": args["stage2_steps"], "lr": 1e-3,
             "prior_scale_max": args["prior_scale_max"]}
-    cfgs = {folder: BehaviorVLAConfig(**{**base, **over}) for folder, over in args["variants"].values()}
+    cfgs = {folder: BehaviorVLAConfig(**{**base, **over}) for folder, (over, _, _) in todo.items()}
     t0 = time.perf_counter()
     r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), configs=cfgs, progress=False,
                        stage1_from=run / "behaviorvla")
-    out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0}
-    write_json(done, out)
+    for folder, (_, fp, marker) in todo.items():
+        write_json(marker, {"fingerprint": fp, "seconds": r["seconds"].get(folder)})
+    out = {"seconds": r["seconds"], "wall_s": time.perf_counter() - t0}
     return out
 
 
@@ -501,15 +515,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if "lambda" in jobs:
         _chosen_lambda_row(a, result, got, "behaviorvla", "behaviorvla", result["lambda_sweep"], tasks, seeds)
     if "variants" not in skip:
-        vargs = [{**_train_args(a, a.out, s), "variants": VARIANTS, "train": _key(_train_args(a, a.out, s))}
-                 for s in seeds]
+        vargs = [{**_train_args(a, a.out, s), "variants": VARIANTS, "train": _key(_train_args(a, a.out, s)),
+                  "earlier": EARLIER_VARIANTS} for s in seeds]
         result["variants_train"] = _pool_map(variant_job, vargs, a.workers, "train (variants)")
         folders = [f for f, _ in VARIANTS.values()]
         vcells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
         vres = _run_cells(a, vcells, "variant cells")
         got["variants"] = vres
         for name, (folder, over) in VARIANTS.items():
-            result["ablations"][name] = [True, True]
+            result["ablations"][name] = [over.get("use_vbe", True), True]
             result.setdefault("variants", {})[name] = {"folder": folder, "config": over}
             for split in ("seen", "unseen"):
                 pick = [(j, r) for j, r in zip(vcells, vres) if j["task"] in tasks[split] and j["config"] == folder]
