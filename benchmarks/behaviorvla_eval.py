@@ -456,7 +456,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--quick", action="store_true", help="1 seed, 10 episodes, short training, no sweeps, variants or residual RL")
     p.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
     p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30, the paper's table count)")
-    p.add_argument("--sweep-episodes", type=int, default=20, help="episodes per sweep cell (default 20)")
+    p.add_argument("--sweep-episodes", type=int, default=30, help="episodes per sweep cell (default 30)")
     p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
