@@ -130,6 +130,43 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, desc: str = "episodes", back
     return results
 
 
+def digest(obj: Any, length: int = 16) -> str:
+    """A short, stable hex name for a JSON-able fingerprint (sorted keys)."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:length]
+
+
+def cached_json(path: Path, fingerprint: Any, fresh: bool = False) -> dict | None:
+    """The JSON at ``path`` if it records ``fingerprint`` (compared as JSON: tuples were saved as lists)."""
+    if fresh or not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except ValueError:
+        return None
+    return d if d.get("fingerprint") == json.loads(json.dumps(fingerprint)) else None
+
+
+def pool_map(fn: Any, jobs: Sequence[dict], workers: int, desc: str) -> list[Any]:
+    """``[fn(j) for j in jobs]`` on ``workers`` spawned processes (in this process for 1), in order, with a bar."""
+    from tqdm.auto import tqdm
+
+    if not jobs:
+        return []
+    if workers <= 1:
+        return [fn(j) for j in tqdm(jobs, desc=desc)]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    results: list[Any] = [None] * len(jobs)
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
+        for f in tqdm(as_completed(futs), total=len(futs), desc=desc):
+            results[futs[f]] = f.result()
+    return results
+
+
 def write_json(path: Path, obj: Any) -> None:
     from vlapro_envs.memory.storage import atomic_write_text
 

@@ -42,18 +42,16 @@ interrupted run resumes. Results: ``docs/results/behaviorvla_ablation.{json,md}`
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_png, write_text
+from _common import (RESULTS, ROOT, cached_json, digest, environment, markdown_table, pool_map, write_json,
+                     write_png, write_text)
 
 EVAL_SEEN = ("pick-place", "pick-place-behind", "push", "block-place")
 VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the full model's); trained on its VBE
@@ -86,20 +84,6 @@ def _embed() -> Any:
     return _CACHE["embed"]
 
 
-def _key(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def _cached(path: Path, fingerprint: dict, fresh: bool) -> dict | None:
-    if fresh or not path.is_file():
-        return None
-    try:
-        d = json.loads(path.read_text())
-    except ValueError:
-        return None
-    return d if d.get("fingerprint") == json.loads(json.dumps(fingerprint)) else None  # tuples were saved as lists
-
-
 # -- jobs (run in worker processes) --------------------------------------------------------------
 
 
@@ -112,7 +96,7 @@ def train_job(args: dict) -> dict:
 
     run = Path(args["run"])
     done = run / "build.json"
-    c = _cached(done, args, args["fresh"])
+    c = cached_json(done, args, args["fresh"])
     if c is not None:
         return c
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
@@ -140,14 +124,14 @@ def variant_job(args: dict) -> dict:
 
     run = Path(args["run"])
     common = {k: v for k, v in args.items() if k not in ("variants", "earlier")}
-    earlier = _cached(run / "variants.json", {**common, "variants": args.get("earlier", {})}, args["fresh"])
+    earlier = cached_json(run / "variants.json", {**common, "variants": args.get("earlier", {})}, args["fresh"])
     todo, out = {}, {"seconds": {}, "wall_s": 0.0}
     for name, (folder, over) in args["variants"].items():
         fp = {**common, "variant": {"name": name, "folder": folder, "config": over}}
         marker = run / f"{folder}.variant.json"
         if earlier is not None and name in earlier["fingerprint"]["variants"] and not marker.is_file():
             write_json(marker, {"fingerprint": fp, "trained_with": "variants.json"})  # trained by an earlier run
-        if _cached(marker, fp, args["fresh"]) is None:
+        if cached_json(marker, fp, args["fresh"]) is None:
             todo[folder] = (over, fp, marker)
     if not todo:
         return out
@@ -201,25 +185,6 @@ def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, dem
 
 
 # -- orchestration ---------------------------------------------------------------------------------
-
-
-def _pool_map(fn, jobs: Sequence[dict], workers: int, desc: str) -> list[dict]:
-    from tqdm.auto import tqdm
-
-    if not jobs:
-        return []
-    results: list[dict | None] = [None] * len(jobs)
-    if workers <= 1:
-        for i, j in enumerate(tqdm(jobs, desc=desc)):
-            results[i] = fn(j)
-        return results  # type: ignore[return-value]
-    import multiprocessing as mp
-
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
-        for f in tqdm(as_completed(futs), total=len(futs), desc=desc):
-            results[futs[f]] = f.result()
-    return results  # type: ignore[return-value]
 
 
 def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
@@ -485,7 +450,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     t_start = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos)  # record once, in this process
-    train = _pool_map(train_job, [_train_args(a, a.out, s) for s in seeds], a.workers, "train (seeds)")
+    train = pool_map(train_job, [_train_args(a, a.out, s) for s in seeds], a.workers, "train (seeds)")
     tasks = {"seen": list(EVAL_SEEN), "unseen": list(BEHAVIOR_UNSEEN)}
     result: dict[str, Any] = {"tasks": tasks, "ablations": {k: list(v) for k, v in ABLATIONS.items()},
                               "seeds": seeds, "episodes": a.episodes, "train": train}
@@ -515,9 +480,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if "lambda" in jobs:
         _chosen_lambda_row(a, result, got, "behaviorvla", "behaviorvla", result["lambda_sweep"], tasks, seeds)
     if "variants" not in skip:
-        vargs = [{**_train_args(a, a.out, s), "variants": VARIANTS, "train": _key(_train_args(a, a.out, s)),
+        vargs = [{**_train_args(a, a.out, s), "variants": VARIANTS, "train": digest(_train_args(a, a.out, s)),
                   "earlier": EARLIER_VARIANTS} for s in seeds]
-        result["variants_train"] = _pool_map(variant_job, vargs, a.workers, "train (variants)")
+        result["variants_train"] = pool_map(variant_job, vargs, a.workers, "train (variants)")
         folders = [f for f, _ in VARIANTS.values()]
         vcells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
         vres = _run_cells(a, vcells, "variant cells")

@@ -29,7 +29,6 @@ evaluation cells are checkpointed by the engine under ``--out/cells``).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -40,7 +39,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_png, write_text
+from _common import (RESULTS, ROOT, cached_json, digest, environment, markdown_table, pool_map, write_json,
+                     write_png, write_text)
 
 EVAL_SEED0 = 1000
 PRIOR = "prior alone"
@@ -66,10 +66,6 @@ class Recipe:
     sac: dict = field(default_factory=lambda: {"learning_rate": 3e-4, "batch_size": 256, "buffer_size": 100_000,
                                                "train_freq": 2, "gradient_steps": 1})
     """SAC: one gradient step every 2 env steps (SB3's default is every step), for the CPU budget."""
-
-
-def _key(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def _eval_job(task: str, seed: int, prior: str, episodes: int, max_steps: int, guidance: float,
@@ -102,10 +98,9 @@ def train_run(args: dict) -> dict:
 
     run = Path(args["dir"])
     done = run / "result.json"
-    if not args["fresh"] and done.is_file():
-        d = json.loads(done.read_text())
-        if d.get("fingerprint") == args["fingerprint"]:
-            return d
+    d = cached_json(done, args["fingerprint"], args["fresh"])
+    if d is not None:
+        return d
     fp, recipe = args["fingerprint"], args["fingerprint"]["recipe"]
     env = PhasePriorWrapper(gym.make(get_task(fp["task"]).env_id, max_episode_steps=fp["max_steps"]),
                             load_behavior_vla(fp["prior"]), InstructionEncoder(), guidance=fp["guidance"],
@@ -141,22 +136,6 @@ def train_run(args: dict) -> dict:
     return out
 
 
-def _pool(fn: Any, jobs: Sequence[dict], workers: int, desc: str) -> list[dict]:
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    import multiprocessing as mp
-
-    from tqdm.auto import tqdm
-
-    if workers <= 1:
-        return [fn(j) for j in tqdm(jobs, desc=desc)]
-    results: list[Any] = [None] * len(jobs)
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
-        for f in tqdm(as_completed(futs), total=len(futs), desc=desc):
-            results[futs[f]] = f.result()
-    return results
-
-
 def _collect(jobs: Sequence[dict]) -> list[dict | None]:
     """``--report-only``: each job's finished run, or its curve so far (``complete: False``), or None."""
     out: list[dict | None] = []
@@ -164,12 +143,10 @@ def _collect(jobs: Sequence[dict]) -> list[dict | None]:
         run = Path(j["dir"])
         got = None
         for name, complete in (("result.json", True), ("curve.json", False)):
-            f = run / name
-            if f.is_file():
-                d = json.loads(f.read_text())
-                if d.get("fingerprint") == j["fingerprint"]:
-                    got = {**d, "complete": complete}
-                    break
+            d = cached_json(run / name, j["fingerprint"])
+            if d is not None:
+                got = {**d, "complete": complete}
+                break
         out.append(got)
     return out
 
@@ -294,6 +271,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="train nothing: write the tables from the runs finished so far (and the curves of unfinished ones)")
     a = p.parse_args(argv)
     from vlapro_envs.experiments.engine import make_backend, run_jobs
+    from vlapro_envs.memory.storage import sha256_file
 
     tasks, algos = a.tasks.split(","), [x.upper() for x in a.algos.split(",")]
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -319,10 +297,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 fp = {"task": t, "algo": algo, "seed": s, "prior": str(priors[s].resolve()), "steps": a.steps,
                       "eval_every": a.eval_every, "eval_episodes": a.eval_episodes, "max_steps": a.max_steps,
                       "guidance": a.guidance, "recipe": recipe,
-                      "prior_digest": hashlib.sha256((priors[s] / "model.safetensors").read_bytes()).hexdigest()}
-                jobs.append({"dir": str(a.out / "runs" / f"{t}.{algo}.seed{s}.{_key(fp)}"), "fingerprint": fp,
+                      "prior_digest": sha256_file(priors[s] / "model.safetensors")}
+                jobs.append({"dir": str(a.out / "runs" / f"{t}.{algo}.seed{s}.{digest(fp, 12)}"), "fingerprint": fp,
                              "cells": str(a.out / "cells"), "fresh": a.fresh})
-    runs = _collect(jobs) if a.report_only else _pool(train_run, jobs, a.workers, "residual runs")
+    runs = _collect(jobs) if a.report_only else pool_map(train_run, jobs, a.workers, "residual runs")
     missing = [j["fingerprint"] for j, r in zip(jobs, runs) if r is None or not r.get("complete", True)]
     runs = [r for r in runs if r is not None]
     args = sys.argv[1:] if argv is None else list(argv)

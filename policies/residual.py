@@ -49,7 +49,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +60,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import ActorCriticPolicy, MultiInputActorCriticPolicy
 from stable_baselines3.sac.policies import Actor, MultiInputPolicy as SACMultiInputPolicy, SACPolicy
 
-from vlapro_envs.errors import VLAProError, short_repr
+from vlapro_envs.errors import ConfigError, VLAProError, check_number, short_repr
 
 __all__ = [
     "ResidualError",
@@ -88,6 +87,10 @@ ALGOS = ("PPO", "SAC")
 
 class ResidualError(VLAProError, ValueError):
     """An argument of the residual-RL helpers that cannot be used (the message says what is allowed)."""
+
+
+class _ResidualArgError(ConfigError, ResidualError):
+    """A numeric argument out of range (:func:`vlapro_envs.errors.check_number`), still a :class:`ResidualError`."""
 
 
 def _zero_(layer: torch.nn.Module) -> None:
@@ -199,13 +202,12 @@ class BoundedCorrection(gym.ActionWrapper):
     """
 
     def __init__(self, env: Any, bound: float) -> None:
-        if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not math.isfinite(bound) or bound <= 0:
-            raise ResidualError(f"bound must be a finite number > 0 (the largest correction), got {short_repr(bound)}")
+        bound = check_number("bound", bound, low=0, low_open=True, error=_ResidualArgError)
         space = env.action_space
         if not isinstance(space, spaces.Box):
             raise ResidualError(f"a bounded correction needs a Box action space, got {short_repr(space)}")
         super().__init__(env)
-        self.correction_bound = float(bound)
+        self.correction_bound = bound
         self.action_space = spaces.Box(-1.0, 1.0, space.shape, np.float32)
 
     def action(self, action: Any) -> np.ndarray:
@@ -229,10 +231,9 @@ class CorrectionPenalty(gym.Wrapper):
     """
 
     def __init__(self, env: Any, beta: float) -> None:
-        if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not math.isfinite(beta) or beta < 0:
-            raise ResidualError(f"penalty must be a finite number >= 0, got {short_repr(beta)}")
+        beta = check_number("penalty", beta, low=0, error=_ResidualArgError)
         super().__init__(env)
-        self.correction_penalty = float(beta)
+        self.correction_penalty = beta
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -277,9 +278,7 @@ def residual_policy_kwargs(algo: str, log_std_init: float = LOG_STD_INIT, **extr
         {'log_std_init': -2.0, 'net_arch': [64, 64]}
     """
     _check_algo(algo)
-    if isinstance(log_std_init, bool) or not isinstance(log_std_init, (int, float)) or not math.isfinite(log_std_init):
-        raise ResidualError(f"log_std_init must be a finite number, got {short_repr(log_std_init)}")
-    return {"log_std_init": float(log_std_init), **extra}
+    return {"log_std_init": check_number("log_std_init", log_std_init, error=_ResidualArgError), **extra}
 
 
 def _residual_wrapper(env: Any) -> Any:
@@ -329,9 +328,7 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     if wrapper is not None and not wrapper.residual:
         raise ResidualError("the env's PhasePriorWrapper has residual=False: the action would replace the prior, "
                             "not correct it; build it with PhasePriorWrapper(..., residual=True)")
-    if (isinstance(actor_lr_scale, bool) or not isinstance(actor_lr_scale, (int, float))
-            or not math.isfinite(actor_lr_scale) or actor_lr_scale <= 0):
-        raise ResidualError(f"actor_lr_scale must be a finite number > 0, got {short_repr(actor_lr_scale)}")
+    actor_lr_scale = check_number("actor_lr_scale", actor_lr_scale, low=0, low_open=True, error=_ResidualArgError)
     if algo == "PPO" and actor_lr_scale != 1.0:
         raise ResidualError("actor_lr_scale is for SAC (its actor and critics have their own optimizers); PPO has "
                             "one optimizer: lower learning_rate or target_kl instead")
@@ -352,7 +349,7 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     algo_kwargs.setdefault("ent_coef", "auto_0.1")
     policy = ResidualMultiInputSACPolicy if dict_obs else ResidualSACPolicy
     model = _residual_sac_class()(policy, env, policy_kwargs=kwargs, **algo_kwargs)
-    model.actor_lr_scale = float(actor_lr_scale)
+    model.actor_lr_scale = actor_lr_scale
     return model
 
 
@@ -395,13 +392,12 @@ def save_correction(model: Any, path: Any) -> Path:
     except TypeError:
         raise ResidualError(f"the model's policy_kwargs must be plain JSON values (numbers, strings, lists) to be "
                             f"saved without pickle, got {short_repr(kwargs)}") from None
-    bound = None
-    venv = model.get_env()
+    bound, venv = None, model.get_env()
     if venv is not None:
         try:
             bound = float(venv.get_attr("correction_bound")[0])
-        except AttributeError:
-            bound = None
+        except AttributeError:  # no BoundedCorrection around the env
+            pass
     meta = {"algo": algo, "policy_kwargs": kwargs, "observation_shape": list(obs.shape), "bound": bound,
             "action_low": np.asarray(act.low, np.float64).tolist(),
             "action_high": np.asarray(act.high, np.float64).tolist(),
