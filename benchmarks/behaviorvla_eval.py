@@ -21,7 +21,10 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    detached prior and the paper's mask m in {0, 1}, each a full model trained on the same seed's
    VBE, on every task at lambda = 1.
 6. **Residual RL** (:mod:`residual_rl`): SB3 PPO and SAC corrections of the full model's prior on
-   two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone.
+   two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone; then
+   SAC again with TD3+BC's term toward the prior (``prior_bc``).
+7. **Visual shift** (:mod:`behaviorvla_visual`): table 3 with pixel models trained on clean scenes,
+   evaluated on clean and ``visual="randomized"`` scenes.
 
 Every table row also has its paired difference to the plain flow (rliable, over training seed x task).
 
@@ -63,6 +66,8 @@ VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the fu
 }
 EARLIER_VARIANTS = {k: VARIANTS[k] for k in list(VARIANTS)[:4]}  # trained together before per-variant caching
 PAPER_MASK = "behaviorvla (paper mask m in {0,1})"
+PRIOR_BC = 2.5
+"""SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
 """The mask sweep (p = 0.2 / 0.5 / 0.8; 0.5 is the table's row), the detached prior and the paper's
 mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank."""
 EVAL_SEED0 = 1000
@@ -88,27 +93,38 @@ def _embed() -> Any:
 
 
 def train_job(args: dict) -> dict:
-    """Stage 1 + the four table-3 rows for one training seed; writes ``<run>/<config>/``."""
+    """Stage 1 + the table-3 rows for one training seed; writes ``<run>/<config>/``.
+
+    Optional keys (absent from the state table's fingerprints): ``configs`` (the rows to train,
+    default all four; a job without a VBE row trains no stage 1), ``vision`` (the VBE's stream),
+    ``flow_obs`` (what the flow reads) and ``frame_size`` (the demos' frame side) for the pixel models.
+    """
     _threads()
     from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
     from vlapro_envs.policies.stage1 import Stage1Config
+    from vlapro_envs.policies.vbe import VBEConfig
     from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
 
     run = Path(args["run"])
-    done = run / "build.json"
+    names = args.get("configs", list(ABLATIONS))
+    done = run / ("build.json" if "configs" not in args else f"build-{'_'.join(names).replace('+', '-')}.json")
     c = cached_json(done, args, args["fresh"])
     if c is not None:
         return c
-    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
-    s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3)
+    vision, flow_obs = args.get("vision", "state"), args.get("flow_obs", "state")
+    pixels = vision == "pixels" or flow_obs != "state"
+    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], pixels=pixels,
+                                frame_size=args.get("frame_size"), progress=False)
+    s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(vision=vision))
     scale = args.get("prior_scale_max")  # fix 2 (docs/behaviorvla.md): the prior strength drawn over [0, max] in training
     cfgs = {n: BehaviorVLAConfig(use_vbe=v, use_pbd=p, steps=args["stage2_steps"], lr=1e-3,
-                                 prior_scale_max=scale if p else None)
-            for n, (v, p) in ABLATIONS.items()}
+                                 prior_scale_max=scale if p else None, flow_obs=flow_obs)
+            for n, (v, p) in ABLATIONS.items() if n in names}
     t0 = time.perf_counter()
     r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs, progress=False)
     out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
-           "stage1_last": r["stage1"].log[-1], "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
+           "stage1_last": None if r["stage1"] is None else r["stage1"].log[-1],
+           "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
     write_json(done, out)
     return out
 
@@ -188,8 +204,12 @@ def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, dem
 
 
 def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
-               guidances: Sequence[float], ks: Sequence[int], episodes: int) -> list[dict]:
-    """One rollout-engine job per cell (model, task, lambda, K) over ``episodes`` fixed env seeds."""
+               guidances: Sequence[float], ks: Sequence[int], episodes: int, env_kwargs: Any = (),
+               max_steps: int = 500) -> list[dict]:
+    """One rollout-engine job per cell (model, task, lambda, K) over ``episodes`` fixed env seeds.
+
+    ``env_kwargs``: extra ``gym.make`` arguments of every cell's envs (e.g. ``{"visual": "randomized"}``);
+    ``max_steps``: the episode limit (Meta-World's 500)."""
     from vlapro_envs.experiments.engine import Job, Method
 
     env_seeds = tuple(range(EVAL_SEED0, EVAL_SEED0 + episodes))
@@ -200,8 +220,10 @@ def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: 
                 for g in guidances:
                     for k in ks:
                         job = Job(Method("behaviorvla", params=(("config", c), ("guidance", float(g)), ("K", int(k)))),
-                                  t, env_seeds, s, str((out / f"seed_{s}" / c).resolve()))
-                        cells.append({"job": job, "task": t, "guidance": g, "K": k, "seed": s, "config": c})
+                                  t, env_seeds, s, str((out / f"seed_{s}" / c).resolve()), max_steps,
+                                  env_kwargs=env_kwargs)
+                        cells.append({"job": job, "task": t, "guidance": g, "K": k, "seed": s, "config": c,
+                                      "env_kwargs": dict(job.env_kwargs)})
     return cells
 
 
@@ -437,11 +459,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--demos-root", type=Path, default=None)
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
-    p.add_argument("--skip", default="", help="comma list of parts to skip: lambda,k,variants,residual,prior_fit")
+    p.add_argument("--skip", default="",
+                   help="comma list of parts to skip: lambda,k,variants,residual,residual_bc,visual,prior_fit")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = "lambda,k,variants,residual,prior_fit"
+        a.skip = "lambda,k,variants,residual,residual_bc,visual,prior_fit"
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -510,6 +533,22 @@ def main(argv: Sequence[str] | None = None) -> dict:
                  str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
         result["residual"] = {"results": "behaviorvla_residual.{json,md,png}",
                               "summary": residual_rl.main(rargs)["summary"]}
+    if "residual_bc" not in skip:  # SAC again on the same prior, held to it by TD3+BC's term (prior_bc)
+        import residual_rl
+
+        rargs = ["--priors", str(a.out), "--algos", "SAC", "--prior-bc", str(PRIOR_BC), "--name",
+                 "behaviorvla_residual_sac_bc", "--seeds", a.seeds, "--workers", str(a.workers), "--out",
+                 str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
+        result["residual_bc"] = {"results": "behaviorvla_residual_sac_bc.{json,md,png}",
+                                 "summary": residual_rl.main(rargs)["summary"]}
+    if "visual" not in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
+        import behaviorvla_visual
+
+        vres = behaviorvla_visual.main(["--out", str(a.out / "visual"), "--seeds", a.seeds, "--workers", str(a.workers),
+                                        "--episodes", str(a.episodes), "--results", str(a.results)]
+                                       + (["--fresh"] if a.fresh else []))
+        result["visual"] = {"results": "behaviorvla_visual.{json,md,png}",
+                            "vbe_vs_twin": vres["vbe_vs_twin"], "shift": vres["shift"]}
     if "prior_fit" not in skip:
         result["prior_fit"] = prior_fit(a.out, seeds[0], sweep_tasks)
     wall = time.perf_counter() - t_start

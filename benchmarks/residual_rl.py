@@ -2,7 +2,7 @@
 
 Each run is one (task, algorithm, seed): the env is ``PhasePriorWrapper(residual=True, flat=True)``
 around the suite env, so it executes ``clip(lambda * mu_t + a)`` with the prior of the BehaviorVLA
-model trained with the same seed (``<priors>/seed_<s>/behaviorvla``, from
+model trained with the same seed (``<priors>/seed_<s>/<--prior-config>``, default ``behaviorvla``, from
 ``benchmarks/behaviorvla_eval.py``). The correction ``a`` is
 :func:`vlapro_envs.policies.residual.make_residual_model` (output layer zero-initialised, initial
 std ``exp(--log-std-init)``) trained with :class:`~vlapro_envs.policies.residual.CriticWarmup`
@@ -66,6 +66,15 @@ class Recipe:
     sac: dict = field(default_factory=lambda: {"learning_rate": 3e-4, "batch_size": 256, "buffer_size": 100_000,
                                                "train_freq": 2, "gradient_steps": 1})
     """SAC: one gradient step every 2 env steps (SB3's default is every step), for the CPU budget."""
+    prior_bc: float | None = None
+    """SAC: TD3+BC's alpha toward a zero correction (``make_residual_model(prior_bc=...)``); None: plain SAC."""
+
+    def fingerprint(self) -> dict:
+        """The settings as a dict; ``prior_bc`` only when set (runs made before it existed keep their cache)."""
+        d = asdict(self)
+        if d["prior_bc"] is None:
+            del d["prior_bc"]
+        return d
 
 
 def _eval_job(task: str, seed: int, prior: str, episodes: int, max_steps: int, guidance: float,
@@ -109,7 +118,8 @@ def train_run(args: dict) -> dict:
     kw = dict(recipe["ppo"] if fp["algo"] == "PPO" else recipe["sac"])
     model = make_residual_model(env, fp["algo"], seed=fp["seed"], log_std_init=recipe["log_std_init"],
                                 bound=recipe["bound"], penalty=recipe["penalty"], **kw,
-                                **({"actor_lr_scale": recipe["actor_lr_scale"]} if fp["algo"] == "SAC" else {}))
+                                **({"actor_lr_scale": recipe["actor_lr_scale"], "prior_bc": recipe.get("prior_bc")}
+                                   if fp["algo"] == "SAC" else {}))
     backend = LocalBackend(1)
     curve: list[dict] = []
 
@@ -187,7 +197,8 @@ def format_markdown(result: dict) -> str:
     lines = [f"# Residual RL on BehaviorVLA's prior ({result['run_line']})", "",
              f"Success of deterministic actions, {result['eval_episodes']} episodes of at most {result['max_steps']} "
              f"steps per seed and point, {len(result['seeds'])} seeds (each with the prior trained with its seed); "
-             f"lambda = {result['guidance']:g}. Mean over seeds [two-level bootstrap 95 % CI]. The goal: the last "
+             f"lambda = {result['guidance']:g}; prior: the `{result.get('prior_config', 'behaviorvla')}` model"
+             f"{'' if result['recipe'].get('prior_bc') is None else ', SAC with prior_bc = %g' % result['recipe']['prior_bc']}. Mean over seeds [two-level bootstrap 95 % CI]. The goal: the last "
              "point at least 0.10 above the prior alone, and the mean curve never below it.", ""]
     rows = []
     for t, row in s.items():
@@ -247,7 +258,12 @@ def plot(result: dict, path: Path) -> str:
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--priors", type=Path, default=ROOT / "artifacts" / "behaviorvla",
-                   help="benchmarks/behaviorvla_eval.py's --out: the prior of seed s is <priors>/seed_<s>/behaviorvla")
+                   help="benchmarks/behaviorvla_eval.py's --out: the prior of seed s is <priors>/seed_<s>/<--prior-config>")
+    p.add_argument("--prior-config", default="behaviorvla",
+                   help="the prior's model folder in each seed's build (default behaviorvla; e.g. variant-paper-mask)")
+    p.add_argument("--name", default="behaviorvla_residual", help="results file stem (default behaviorvla_residual)")
+    p.add_argument("--prior-bc", type=lambda v: None if v.lower() == "none" else float(v), default=None,
+                   help="SAC: TD3+BC's alpha toward a zero correction (default none: plain SAC)")
     p.add_argument("--tasks", default="block-place-behind,block-push-behind")
     p.add_argument("--algos", default="PPO,SAC")
     p.add_argument("--seeds", default="0,1,2")
@@ -275,9 +291,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     tasks, algos = a.tasks.split(","), [x.upper() for x in a.algos.split(",")]
     seeds = [int(s) for s in a.seeds.split(",")]
-    recipe = asdict(Recipe(bound=a.bound, penalty=a.penalty, log_std_init=a.log_std_init, warmup=a.warmup,
-                           actor_lr_scale=a.actor_lr_scale))
-    priors = {s: a.priors / f"seed_{s}" / "behaviorvla" for s in seeds}
+    recipe = Recipe(bound=a.bound, penalty=a.penalty, log_std_init=a.log_std_init, warmup=a.warmup,
+                    actor_lr_scale=a.actor_lr_scale, prior_bc=a.prior_bc).fingerprint()
+    priors = {s: a.priors / f"seed_{s}" / a.prior_config for s in seeds}
     for s, pr in priors.items():
         if not (pr / "behavior_vla.json").is_file():
             sys.exit(f"no BehaviorVLA model at {pr}: train it with benchmarks/behaviorvla_eval.py --out {a.priors}")
@@ -312,10 +328,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
               "run_line": f"`python benchmarks/residual_rl.py {' '.join(args)}`".replace(" `", "`"),
               "environment": environment()}
     a.results.mkdir(parents=True, exist_ok=True)
-    write_json(a.results / "behaviorvla_residual.json", result)
+    result["prior_config"] = a.prior_config
+    write_json(a.results / f"{a.name}.json", result)
     md = format_markdown(result)
-    write_text(a.results / "behaviorvla_residual.md", md)
-    plot(result, a.results / "behaviorvla_residual.png")
+    write_text(a.results / f"{a.name}.md", md)
+    plot(result, a.results / f"{a.name}.png")
     print(md)
     return result
 

@@ -23,6 +23,9 @@ makes the residual recipe the default:
   ``[-1, 1]`` and the env receives ``b * a``, so the correction can never move an action by more
   than ``b`` (the bounded residual of Yuan et al. 2024, "Policy Decorator"): an early, badly
   informed update cannot wash the prior out, only nudge it.
+* ``prior_bc`` (SAC, ``make_residual_model(..., prior_bc=alpha)``): TD3+BC's behaviour-cloning
+  term in the actor's loss with the prior as the behaviour policy, so the correction leaves zero
+  only where the critic's gain is worth it.
 * :func:`save_correction` / :class:`ResidualCorrection`: a trained correction's policy weights as
   safetensors plus a JSON of what rebuilds it (no pickle, unlike SB3's ``.zip``), loaded for
   batched deterministic acting, e.g. by the rollout engine's ``residual`` method kind.
@@ -247,15 +250,41 @@ def _residual_sac_class() -> type:
     from stable_baselines3 import SAC
 
     class ResidualSAC(SAC):
-        """SB3 SAC whose actor may learn at its own rate (``actor_lr_scale`` times the critic's)."""
+        """SB3 SAC whose actor may learn at its own rate (``actor_lr_scale`` times the critic's) and be held
+        near the prior (``prior_bc``, :meth:`hold_to_prior`)."""
 
         actor_lr_scale: float = 1.0
+        prior_bc: float | None = None
 
         def _update_learning_rate(self, optimizers: Any) -> None:
             super()._update_learning_rate(optimizers)
             if self.actor_lr_scale != 1.0:
                 for group in self.actor.optimizer.param_groups:
                     group["lr"] = group["lr"] * self.actor_lr_scale
+
+        def hold_to_prior(self, alpha: float) -> None:
+            """TD3+BC's behaviour-cloning term (Fujimoto & Gu 2021) with the prior as the behaviour policy.
+
+            TD3+BC maximises ``lambda * Q(s, pi(s)) - (pi(s) - a)^2`` with ``lambda = alpha / mean|Q|``.
+            Here the behaviour action is the prior's own, a zero correction, so each actor update
+            also descends ``mean|Q| / alpha * mean(pi_det(s)^2)`` (the same objective on SAC's
+            actor-loss scale) on a fresh replay batch: the correction moves only where the critic's
+            gain outweighs leaving the prior. Smaller ``alpha`` holds it closer (TD3+BC's default: 2.5).
+            Added as a step pre-hook of the actor's optimizer, so SB3's ``train`` runs unchanged.
+            """
+            if self.prior_bc is None:
+                self.actor.optimizer.register_step_pre_hook(self._prior_bc_hook)
+            self.prior_bc = float(alpha)
+
+        def _prior_bc_hook(self, optimizer: Any, args: Any, kwargs: Any) -> None:
+            data = self.replay_buffer.sample(self.batch_size, env=self._vec_normalize_env)
+            mean_actions = self.actor(data.observations, deterministic=True)
+            if not mean_actions.requires_grad:  # the actor is frozen (CriticWarmup): nothing to hold
+                return
+            with torch.no_grad():
+                q = torch.cat(self.critic(data.observations, mean_actions), dim=1).min(dim=1).values
+                weight = q.abs().mean() / self.prior_bc
+            (weight * mean_actions.pow(2).mean()).backward()
 
     return ResidualSAC
 
@@ -292,7 +321,8 @@ def _residual_wrapper(env: Any) -> Any:
 
 def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LOG_STD_INIT,
                         policy_kwargs: dict[str, Any] | None = None, bound: float | None = None,
-                        actor_lr_scale: float = 1.0, penalty: float | None = None, **algo_kwargs: Any) -> Any:
+                        actor_lr_scale: float = 1.0, penalty: float | None = None, prior_bc: float | None = None,
+                        **algo_kwargs: Any) -> Any:
     """An SB3 ``algo`` model ("PPO" or "SAC") whose residual correction starts at zero (module docstring).
 
     ``env``: a gymnasium env (or SB3 VecEnv) whose zero action means "no correction", typically
@@ -310,6 +340,9 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     every weight by about the learning rate per step whatever the gradient's size, so an actor
     following an early, poorly fitted critic saturates a zero-initialised correction within a few
     thousand steps; a small scale keeps it near the prior while the critic catches up.
+    ``prior_bc`` (SAC): TD3+BC's ``alpha`` with the prior as the behaviour policy: the actor's loss
+    also pulls the correction toward zero, weighted by ``mean|Q| / alpha`` (``ResidualSAC.hold_to_prior``;
+    None, the default, is plain SAC; TD3+BC uses 2.5).
     """
     from stable_baselines3 import PPO
 
@@ -332,6 +365,11 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     if algo == "PPO" and actor_lr_scale != 1.0:
         raise ResidualError("actor_lr_scale is for SAC (its actor and critics have their own optimizers); PPO has "
                             "one optimizer: lower learning_rate or target_kl instead")
+    if prior_bc is not None:
+        prior_bc = check_number("prior_bc", prior_bc, low=0, low_open=True, error=_ResidualArgError)
+        if algo == "PPO":
+            raise ResidualError("prior_bc is for SAC (an extra term in its actor loss); PPO's clipped objective and "
+                                "target_kl already bound each update")
     if (bound is not None or penalty is not None) and not isinstance(env, gym.Env):
         raise ResidualError("bound= and penalty= wrap a gymnasium env (BoundedCorrection, CorrectionPenalty); with a "
                             "VecEnv, wrap each env yourself")
@@ -350,6 +388,8 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     policy = ResidualMultiInputSACPolicy if dict_obs else ResidualSACPolicy
     model = _residual_sac_class()(policy, env, policy_kwargs=kwargs, **algo_kwargs)
     model.actor_lr_scale = actor_lr_scale
+    if prior_bc is not None:
+        model.hold_to_prior(prior_bc)
     return model
 
 

@@ -107,6 +107,8 @@ def test_pixel_vbe_runs_on_state_pixel_envs(pixel_model):
     assert flags == [False] or flags == [True]
     back = load_behavior_vla(root / "run" / "behaviorvla")
     assert back.stage1.image_shape == (224, 224)
+    with pytest.raises(BehaviorBuildError, match="holds 224x224 frames, 32x32 were asked"):
+        load_training_demos(["reach"], root / "demos", 2, pixels=True, frame_size=32, progress=False)
 
 
 def test_phase_prior_wrapper_reads_frames_for_a_pixel_vbe(pixel_model):
@@ -250,6 +252,16 @@ def test_residual_corrections_refuse_bad_input(built, tmp_path):
             BoundedCorrection(env, bad)
     with pytest.raises(BehaviorBuildError, match="run=<the prior's model folder>"):
         run_job(Job(Method("residual"), "reach", (0,), 3, None, 5))
+
+
+def test_a_build_without_a_vbe_row_trains_no_stage1_and_the_same_flow(built, tmp_path):
+    _, demos, out = built
+    cfgs = {n: out["models"][n].config for n in ("flow", "flow+pbd")}
+    alone = build_behavior(demos, tmp_path / "run", seed=3, embed=EMBED, configs=cfgs, progress=False)
+    assert alone["stage1"] is None and alone["bank"] is None
+    for n in cfgs:  # seeded by its config: the same weights as when trained after a stage 1
+        for (k, a), (_, b) in zip(out["models"][n].state_dict().items(), alone["models"][n].state_dict().items()):
+            assert torch.equal(a, b), (n, k)
 
 
 def test_more_configurations_reuse_a_builds_vbe_and_bank(built):

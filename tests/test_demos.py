@@ -16,6 +16,7 @@ from vlapro_envs.policies import DemoWindows, load_minari_episodes
 from vlapro_envs.experiments import demos
 from vlapro_envs.experiments.demos import (
     DatasetExistsError,
+    DemosArgumentError,
     ExpertFailureError,
     StagingMismatchError,
     load_demos,
@@ -27,9 +28,9 @@ from vlapro_envs.experts import make_expert
 TASK = "pick-place"  # several stages, about 50 steps an episode
 
 
-def _replay(task, seed, max_steps=500, post=demos.POST_SUCCESS_STEPS, obs_mode="state"):
+def _replay(task, seed, max_steps=500, post=demos.POST_SUCCESS_STEPS, obs_mode="state", **env_kw):
     """A fresh rollout of the expert from reset(seed): what the dataset must hold."""
-    env = gym.make(vlapro_envs.get_task(task).env_id, max_episode_steps=max_steps, obs_mode=obs_mode)
+    env = gym.make(vlapro_envs.get_task(task).env_id, max_episode_steps=max_steps, obs_mode=obs_mode, **env_kw)
     expert = make_expert(task)
     obs, info = env.reset(seed=seed)
     out = {"obs": [obs], "infos": [info], "actions": [], "rewards": [], "term": [], "trunc": []}
@@ -266,6 +267,22 @@ def test_pixels_round_trip_lossless(tmp_path):
     w = DemoWindows(demos.dataset_path("reach", tmp_path), horizon=4, history=2)
     item = w[0]
     assert item["obs"]["pixels"].shape == (2, 224, 224, 3) and item["obs"]["state"].shape == (2, 39)
+
+
+def test_pixels_at_a_chosen_frame_size(tmp_path):
+    s = record_demos("reach", 1, tmp_path, pixels=True, frame_size=32, progress=False)
+    ep = load_demos("reach", root=tmp_path)[0]
+    ref = _replay("reach", s.seeds[0], obs_mode="state+pixels", height=32, width=32)
+    assert ep.observations["pixels"].shape[1:] == (32, 32, 3)  # rendered at that size, not resized
+    np.testing.assert_array_equal(ep.observations["pixels"], np.stack([o["pixels"] for o in ref["obs"]]))
+    again = record_split(tasks=["reach"], n_episodes=1, root=tmp_path, pixels=True, frame_size=32, progress=False)
+    assert again[0].skipped_existing  # same parameters: complete
+    with pytest.raises(DatasetExistsError):  # another frame size is another recording
+        record_split(tasks=["reach"], n_episodes=1, root=tmp_path, pixels=True, frame_size=48, progress=False)
+    with pytest.raises(DemosArgumentError, match="pass pixels=True"):
+        record_demos("reach", 1, tmp_path / "x", frame_size=32, progress=False)
+    with pytest.raises(DemosArgumentError, match="frame_size"):
+        record_demos("reach", 1, tmp_path / "x", pixels=True, frame_size=4, progress=False)
 
 
 def test_cli(tmp_path, capsys):

@@ -410,6 +410,28 @@ def test_sac_actor_learns_at_its_own_rate(trained):
             make_residual_model(_residual_env(model, True), "SAC", actor_lr_scale=bad, **_rl_kwargs("SAC"))
 
 
+def test_sac_prior_bc_holds_the_correction_near_the_prior():
+    """prior_bc: TD3+BC's term toward a zero correction; the same SAC run moves far less with it. PPO refuses it."""
+    from vlapro_envs.policies.residual import CriticWarmup, ResidualError, make_residual_model
+
+    obs = np.stack([gym.make("Pendulum-v1").reset(seed=s)[0] for s in range(64)])
+    kw = dict(seed=0, learning_rate=3e-3, batch_size=32, buffer_size=1000, policy_kwargs=dict(net_arch=[16, 16]))
+    moved = {}
+    for bc in (None, 0.05):
+        rl = make_residual_model(gym.make("Pendulum-v1"), "SAC", prior_bc=bc, **kw)
+        rl.learn(300)
+        moved[bc] = float(np.abs(rl.predict(obs, deterministic=True)[0]).mean())
+    assert moved[None] > 0.05 and moved[0.05] < 0.1 * moved[None], moved
+    held = make_residual_model(gym.make("Pendulum-v1"), "SAC", prior_bc=0.05, **kw)
+    held.learn(120, callback=CriticWarmup(60))  # the hook skips while the actor is frozen
+    assert held.num_timesteps == 120
+    with pytest.raises(ResidualError, match="prior_bc is for SAC"):
+        make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=2.5)
+    for bad in (0, -1.0, float("nan")):
+        with pytest.raises(ResidualError, match="prior_bc must be a finite number > 0"):
+            make_residual_model(gym.make("Pendulum-v1"), "SAC", prior_bc=bad)
+
+
 def test_residual_docstring_examples_run():
     import doctest
 

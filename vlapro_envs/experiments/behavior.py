@@ -45,23 +45,32 @@ class BehaviorBuildError(VLAProError, ValueError):
 
 
 def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *, seed: int = 0,
-                        pixels: bool = False, progress: bool = True) -> list[Any]:
+                        pixels: bool = False, frame_size: int | None = None, progress: bool = True) -> list[Any]:
     """The tasks' expert demonstrations under ``root`` (recorded first where missing), ``episodes`` each.
 
-    ``pixels``: record missing datasets with frames (224x224) and refuse state-only ones.
+    ``pixels``: record missing datasets with frames (``frame_size`` square, default 224) and refuse
+    state-only ones, or ones whose frames are of another size.
     """
     from ..catalog import get_task
-    from .demos import dataset_path, load_demos, record_demos
+    from .demos import DEFAULT_FRAME_SIZE, dataset_path, load_demos, record_demos
 
     out = []
     for t in tasks:
         name = get_task(t).name
         if not (dataset_path(name, root) / "data" / "metadata.json").is_file():
-            record_demos(name, n_episodes=episodes, root=root, seed=seed, pixels=pixels, progress=progress)
+            record_demos(name, n_episodes=episodes, root=root, seed=seed, pixels=pixels, progress=progress,
+                         frame_size=frame_size if pixels else None)
         eps = load_demos(name, root=root)
         if pixels and not isinstance(eps[0].observations, Mapping):
             raise BehaviorBuildError(f"{dataset_path(name, root)} has no frames; a pixel VBE needs demos recorded with "
                                      f"pixels (`vlapro demos --tasks {name} --pixels --overwrite`)")
+        if pixels:
+            side = DEFAULT_FRAME_SIZE if frame_size is None else int(frame_size)
+            got = tuple(eps[0].observations["pixels"].shape[1:3])
+            if got != (side, side):
+                raise BehaviorBuildError(f"{dataset_path(name, root)} holds {got[0]}x{got[1]} frames, {side}x{side} were "
+                                         f"asked for; record them with `vlapro demos --tasks {name} --pixels "
+                                         f"--frame-size {side} --overwrite` or ask for frame_size={got[0]}")
         if len(eps) < episodes:
             raise BehaviorBuildError(f"{dataset_path(name, root)} holds {len(eps)} episodes, {episodes} were asked "
                                      f"for; record more with `vlapro demos --tasks {name} --episodes {episodes} "
@@ -78,6 +87,7 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     Writes ``<out>/<name>/`` checkpoints (:func:`vlapro_envs.policies.behavior_vla.save_behavior_vla`) and
     returns ``{"models": {name: BehaviorVLA}, "stage1": Stage1Result, "bank": PrototypeBank,
     "seconds": {...}}``. ``configs`` default: the four rows of table 3 at the config defaults.
+    Without a configuration that uses the VBE no stage 1 is trained (``"stage1"`` and ``"bank"`` are None).
 
     ``stage1_from``: a saved model folder with a VBE from an earlier build (e.g. ``<out>/behaviorvla``);
     its stage 1 and prototype bank are reused instead of trained, so more configurations (the mask
@@ -107,7 +117,8 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     out = Path(out)
     secs: dict[str, float] = {}
     t0 = time.perf_counter()
-    s1 = source.stage1 if source is not None else train_stage1(data, embed, s1cfg)
+    needs_vbe = any(c.use_vbe for c in configs.values())  # the flow and flow+pbd rows need no stage 1
+    s1 = source.stage1 if source is not None else train_stage1(data, embed, s1cfg) if needs_vbe else None
     secs["stage1"] = time.perf_counter() - t0
     bank = None if source is None else source.bank
     models = {}

@@ -117,7 +117,7 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     try:
         summaries = record_split(
             args.split, args.episodes, root, seed=args.seed, keep_failures=args.keep_failures,
-            pixels=args.pixels, overwrite=args.overwrite, tasks=tasks, jpeg=args.jpeg,
+            pixels=args.pixels, overwrite=args.overwrite, tasks=tasks, jpeg=args.jpeg, frame_size=args.frame_size,
         )
     except KeyboardInterrupt:
         print("vlapro: interrupted; rerun the same command to continue from the finished episodes", file=sys.stderr)
@@ -257,7 +257,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--episodes", type=pos_int, default=50, help="successful episodes per task (default 50)")
     p.add_argument("--tasks", type=name_list, help="comma-separated task names (default: every task of --split)")
     p.add_argument("--root", help="datasets folder (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets)")
-    p.add_argument("--pixels", action="store_true", help="also record 224x224 frames (obs_mode=state+pixels)")
+    p.add_argument("--pixels", action="store_true", help="also record frames (obs_mode=state+pixels; 224x224 unless --frame-size)")
+    p.add_argument("--frame-size", type=pos_int, default=None, help="frames' side in pixels with --pixels (default 224)")
     p.add_argument("--jpeg", action="store_true", help="store frames JPEG-encoded (lossy, smaller)")
     p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
     p.add_argument("--keep-failures", action="store_true", help="also keep failed episodes (success=False)")

@@ -112,6 +112,9 @@ POST_SUCCESS_STEPS = 10
 FORMAT_VERSION = "vlapro-demos/1"
 """Layout of the ``infos`` and metadata written here; bumped if either changes."""
 MAX_EPISODE_STEPS = 500
+DEFAULT_FRAME_SIZE = 224
+"""Frames' side with ``pixels=True`` unless ``frame_size`` says otherwise (the paper's image size)."""
+MIN_FRAME_SIZE = 16
 
 
 class DemosError(VLAProError):
@@ -202,10 +205,14 @@ class _Config:
     jpeg: bool
     post_success_steps: int
     max_episode_steps: int
+    frame_size: int | None = None  # frames' side with pixels (None: state only); 224 is recorded as before
     format: str = FORMAT_VERSION
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        d = dict(self.__dict__)
+        if d["frame_size"] in (None, DEFAULT_FRAME_SIZE):  # recordings made before the option carry no key
+            del d["frame_size"]
+        return d
 
 
 # -- one episode ------------------------------------------------------------------------------
@@ -216,7 +223,7 @@ def _make_env(cfg: _Config) -> Any:
 
     kwargs: dict[str, Any] = {"max_episode_steps": cfg.max_episode_steps}
     if cfg.pixels:
-        kwargs["obs_mode"] = "state+pixels"
+        kwargs.update(obs_mode="state+pixels", height=cfg.frame_size, width=cfg.frame_size)
     return gym.make(get_task(cfg.task).env_id, **kwargs)
 
 
@@ -581,7 +588,9 @@ def _size(path: Path) -> int:
 
 
 def _config(task: str, seed: Any, keep_failures: bool, pixels: bool, jpeg: bool,
-            post_success_steps: Any, max_episode_steps: Any) -> _Config:
+            post_success_steps: Any, max_episode_steps: Any, frame_size: Any = None) -> _Config:
+    if frame_size is not None and not pixels:
+        raise DemosArgumentError(f"frame_size={short_repr(frame_size)} is for frames; pass pixels=True with it")
     return _Config(
         task=get_task(task).name,
         seed=_check_int("seed", seed, 0),
@@ -590,6 +599,8 @@ def _config(task: str, seed: Any, keep_failures: bool, pixels: bool, jpeg: bool,
         jpeg=bool(jpeg),
         post_success_steps=_check_int("post_success_steps", post_success_steps, 0),
         max_episode_steps=_check_int("max_episode_steps", max_episode_steps, 1),
+        frame_size=(None if not pixels else DEFAULT_FRAME_SIZE if frame_size is None
+                    else _check_int("frame_size", frame_size, MIN_FRAME_SIZE)),
     )
 
 
@@ -634,6 +645,7 @@ def record_demos(
     post_success_steps: int = POST_SUCCESS_STEPS,
     max_episode_steps: int = MAX_EPISODE_STEPS,
     max_attempts: int | None = None,
+    frame_size: int | None = None,
     _bar: Any = None,
 ) -> RecordSummary:
     """Record ``n_episodes`` successful scripted-expert episodes of ``task`` as a Minari dataset.
@@ -644,7 +656,7 @@ def record_demos(
         root: datasets folder (``None``: Minari's default, see :func:`default_root`).
         seed: first seed; seeds ``seed, seed + 1, ...`` are drawn in order.
         keep_failures: also keep the failed episodes met on the way (``success=False``).
-        pixels: record ``obs_mode="state+pixels"`` (a Dict observation with a 224x224 frame).
+        pixels: record ``obs_mode="state+pixels"`` (a Dict observation with a square frame).
         overwrite: replace an existing dataset (else :class:`DatasetExistsError`); also discards
             staged episodes recorded with other parameters.
         progress: show a tqdm bar.
@@ -653,6 +665,8 @@ def record_demos(
         post_success_steps: steps kept after the first success (default 10).
         max_episode_steps: the time limit (500, Meta-World's).
         max_attempts: seeds tried at most (default ``2 * n_episodes + 10``).
+        frame_size: the frames' side in pixels with ``pixels=True`` (default 224; e.g. 64 for a
+            CPU-sized pixel policy), rendered at that size, not resized.
 
     Returns:
         a :class:`RecordSummary`.
@@ -660,7 +674,7 @@ def record_demos(
     t0 = time.perf_counter()
     spec = get_task(task)
     n = _check_int("n_episodes", n_episodes, 1)
-    cfg = _config(spec.name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps)
+    cfg = _config(spec.name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps, frame_size)
     cap = 2 * n + 10 if max_attempts is None else _check_int("max_attempts", max_attempts, n)
     root_p = _root(root)
     final = root_p / dataset_id(spec.name)
@@ -761,6 +775,7 @@ def record_split(
     post_success_steps: int = POST_SUCCESS_STEPS,
     max_episode_steps: int = MAX_EPISODE_STEPS,
     max_attempts: int | None = None,
+    frame_size: int | None = None,
 ) -> list[RecordSummary]:
     """:func:`record_demos` for every task of ``split`` (or exactly ``tasks``, any split), one bar over all.
 
@@ -783,7 +798,7 @@ def record_split(
     root_p = _root(root)
     todo, done = [], []
     for name in names:
-        cfg = _config(name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps)
+        cfg = _config(name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps, frame_size)
         path = root_p / dataset_id(name)
         if path.exists() and not overwrite:
             if not _matches(path, cfg, n):
@@ -813,7 +828,7 @@ def record_split(
             summaries[name] = record_demos(
                 name, n, root_p, seed, keep_failures, pixels, overwrite, progress=False, jpeg=jpeg,
                 post_success_steps=post_success_steps, max_episode_steps=max_episode_steps,
-                max_attempts=max_attempts, _bar=bar,
+                max_attempts=max_attempts, frame_size=frame_size, _bar=bar,
             )
     return [summaries[name] for name in names]
 

@@ -1,0 +1,202 @@
+"""BehaviorVLA under visual shift: table 3 with pixel models, in clean and in randomised scenes.
+
+The paper's claim for its behavior encoder is robustness to visual distribution shift (RoboTwin 2.0
+domain randomisation, LIBERO variants). This measures it on the suite:
+
+* **Training, clean scenes only.** Per training seed, expert demonstrations of the 8 seen tasks
+  (:data:`vlapro_envs.experiments.behavior.BEHAVIOR_SEEN`) recorded with ``--frame-size`` square
+  frames (default 64, rendered at that size), stage 1 with the light-CNN VBE
+  (``VBEConfig(vision="pixels")``), and the four rows of table 3 with a frame-reading flow
+  (``BehaviorVLAConfig(flow_obs="pixels")``: the frame plus the robot's own state slots, so every
+  row sees the scene only through pixels). The PBD rows use the paper's recipe (pooled
+  normalisation, mask m in {0, 1}), the recipe that measured best on states.
+* **Evaluation**, on the rollout engine (:mod:`vlapro_envs.experiments.engine`): every row on the
+  table's 4 seen and 4 unseen tasks at lambda = 1, K = 5, ``--episodes`` fixed env seeds
+  (1000, ...), once on clean scenes and once on ``visual="randomized"`` (the suite's seeded
+  randomisation of textures, colours, lighting, camera and distractors; same physics, so the
+  scripted experts' outcomes are identical). Retrieval keys and normalisation read states, so
+  the shift reaches the models through their frames: the VBE's vision stream and the flow's.
+* **Results**: table 3 under both conditions with rliable paired differences (each row minus
+  the flow; the VBE rows minus their VBE-free twins; randomised minus clean), written to
+  ``<results>/behaviorvla_visual.{json,md,png}``.
+
+Every unit (a seed's models, a cell) is cached under ``--out`` and reused on a rerun with the same
+settings, so an interrupted run resumes. CPU departures from the paper: 64x64 frames (the paper
+uses 224), a light CNN trained from scratch, stage-1 / stage-2 steps as in the state table.
+
+    python benchmarks/behaviorvla_visual.py --out artifacts/behaviorvla-visual --results docs/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from _common import RESULTS, ROOT, environment, markdown_table, pool_map, write_json, write_png, write_text
+from behaviorvla_eval import EVAL_SEEN, _cell_jobs, _rate_table, _run_cells, _versus_flow, train_job
+
+LEVELS = ("clean", "randomized")
+VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
+"""Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
+
+
+def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
+    """Per seed two jobs, so two cores stay busy: the VBE rows (stage 1 first) and the VBE-free rows."""
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN
+
+    base = {"tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root), "demos": a.demos,
+            "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh,
+            "prior_scale_max": None, "vision": "pixels", "flow_obs": "pixels", "frame_size": a.frame_size}
+    groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
+    return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": g} for g in groups for s in seeds]
+
+
+def _paired(rows: dict, a: str, b: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
+    """Mean paired difference ``a - b`` over (training seed, task), rliable stratified-bootstrap 95 % CI."""
+    out = _versus_flow({"flow": rows[b], a: rows[a]}, tasks, seeds)[a]
+    return {"diff": out["diff"], "diff_ci95": out["diff_ci95"]}
+
+
+def _shift(clean: dict, rand: dict, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
+    """Randomised minus clean for one row: the drop the shift causes."""
+    return _paired({"clean": clean, "randomized": rand}, "randomized", "clean", tasks, seeds)
+
+
+def _fmt(d: dict | None) -> str:
+    return "" if d is None else f"{d['diff']:+.2f} [{d['diff_ci95'][0]:+.2f}, {d['diff_ci95'][1]:+.2f}]"
+
+
+def format_markdown(result: dict) -> str:
+    lines = [f"# BehaviorVLA under visual shift ({result['run_line']})", "",
+             f"Pixel models ({result['frame_size']}x{result['frame_size']} frames) trained on clean scenes, "
+             f"{len(result['seeds'])} training seeds x {result['episodes']} episodes per cell of at most "
+             f"{result['max_steps']} steps, lambda = 1, K = 5. "
+             "Differences: mean paired difference over (training seed, task), rliable stratified bootstrap 95 % CI.", ""]
+    for split in ("seen", "unseen"):
+        tasks = result["tasks"][split]
+        rows = []
+        for name in result["rows"]:
+            c, r = (result["table"][lv][split][name] for lv in LEVELS)
+            rows.append([name, f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]",
+                         _fmt(result["versus_flow"]["clean"][split].get(name)),
+                         f"{r['mean']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]",
+                         _fmt(result["versus_flow"]["randomized"][split].get(name)),
+                         _fmt(result["shift"][split][name])])
+        lines += [f"## Table 3, {split} tasks ({', '.join(tasks)})", "",
+                  markdown_table(["row", "clean", "minus flow", "randomised", "minus flow", "randomised minus clean"],
+                                 rows), ""]
+    rows = [[f"{a} minus {b}", split, *(_fmt(result["vbe_vs_twin"][lv][split][a]) for lv in LEVELS)]
+            for a, b in VBE_TWINS.items() for split in ("seen", "unseen")]
+    lines += ["## With the VBE minus without it (the paper's claim: above zero under shift)", "",
+              markdown_table(["pair", "split", "clean", "randomised"], rows), ""]
+    per = []
+    for lv in LEVELS:
+        for split in ("seen", "unseen"):
+            for name in result["rows"]:
+                row = result["table"][lv][split][name]
+                per.append([lv, split, name, *(f"{row[t]['successes']}/{row[t]['trials']}"
+                                               for t in result["tasks"][split])])
+    lines += ["## Per task (successes / trials over the training seeds)", "",
+              markdown_table(["scene", "split", "row", "task 1", "task 2", "task 3", "task 4"], per), "",
+              "Tasks in the order of the table headings above.", ""]
+    return "\n".join(lines)
+
+
+def _plot(result: dict, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    names = result["rows"]
+    w = 0.8 / len(names)
+    for ax, split in zip(axes, ("seen", "unseen")):
+        for i, n in enumerate(names):
+            m = [result["table"][lv][split][n]["mean"] for lv in LEVELS]
+            ci = np.array([result["table"][lv][split][n]["ci95"] for lv in LEVELS]).T
+            x = np.arange(len(LEVELS)) + (i - (len(names) - 1) / 2) * w
+            ax.bar(x, m, w, yerr=[np.array(m) - ci[0], ci[1] - np.array(m)], capsize=3, label=n)
+        ax.set_xticks(np.arange(len(LEVELS)), LEVELS)
+        ax.set_title(f"{split} tasks")
+        ax.set_ylim(0, 1)
+    axes[0].set_ylabel("success rate (95% CI)")
+    axes[1].legend(fontsize=8)
+    fig.suptitle(f"BehaviorVLA, pixel models ({result['frame_size']} px), trained on clean scenes")
+    fig.tight_layout()
+    return write_png(fig, path)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
+    p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30)")
+    p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
+    p.add_argument("--frame-size", type=int, default=64, help="frames' side in pixels (default 64; the paper's 224)")
+    p.add_argument("--stage1-steps", type=int, default=600)
+    p.add_argument("--stage2-steps", type=int, default=2000)
+    p.add_argument("--max-steps", type=int, default=200,
+                   help="episode limit (default 200, as the residual runs; each step renders a frame, about 10 ms "
+                        "on a CPU; the state table's 500 would cost about twice the frames)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes / local Ray CPUs")
+    p.add_argument("--backend", default="local", choices=["local", "ray"], help="rollout engine backend")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: a local instance)")
+    p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "behaviorvla-visual")
+    p.add_argument("--demos-root", type=Path, default=None, help="frame demos (default <out>/demos)")
+    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--fresh", action="store_true", help="ignore cached units")
+    p.add_argument("--train-only", action="store_true", help="train (or load) the models and stop")
+    a = p.parse_args(argv)
+    a.demos_root = a.demos_root or a.out / "demos"
+    seeds = [int(s) for s in a.seeds.split(",")]
+    from vlapro_envs.policies.behavior_vla import ABLATIONS
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
+
+    t0 = time.perf_counter()
+    load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size)  # once, here
+    train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
+    if a.train_only:
+        return {"train": train}
+    tasks = {"seen": list(EVAL_SEEN), "unseen": list(BEHAVIOR_UNSEEN)}
+    rows = list(ABLATIONS)
+    # seed by seed, both scenes of a seed together: a run stopped early has whole seeds checkpointed
+    per = [(lv, c) for s in seeds for lv in LEVELS
+           for c in _cell_jobs(a, a.out, [s], rows, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes,
+                               env_kwargs={} if lv == "clean" else {"visual": lv}, max_steps=a.max_steps)]
+    res = _run_cells(a, [c for _, c in per], "rollout cells (clean + randomised)")
+    cells = {lv: [c for l2, c in per if l2 == lv] for lv in LEVELS}
+    got = {lv: [r for (l2, _), r in zip(per, res) if l2 == lv] for lv in LEVELS}
+    table = {lv: {split: _rate_table([c for c in cells[lv] if c["task"] in tasks[split]],
+                                     [r for c, r in zip(cells[lv], got[lv]) if c["task"] in tasks[split]],
+                                     "config", tasks[split], seeds)
+                  for split in ("seen", "unseen")} for lv in LEVELS}
+    result: dict[str, Any] = {
+        "tasks": tasks, "rows": rows, "seeds": seeds, "episodes": a.episodes, "frame_size": a.frame_size,
+        "max_steps": a.max_steps,
+        "levels": list(LEVELS), "train": train, "table": table,
+        "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
+        "vbe_vs_twin": {lv: {sp: {v: _paired(table[lv][sp], v, b, tasks[sp], seeds) for v, b in VBE_TWINS.items()}
+                             for sp in tasks} for lv in LEVELS},
+        "shift": {sp: {n: _shift(table["clean"][sp][n], table["randomized"][sp][n], tasks[sp], seeds) for n in rows}
+                  for sp in tasks},
+    }
+    units = [r["wall_s"] for r in train] + [r["wall_s"] for lv in LEVELS for r in got[lv]]
+    result["unit_seconds"] = float(sum(units))
+    result["wall_s"] = time.perf_counter() - t0
+    result["run_line"] = f"`python benchmarks/behaviorvla_visual.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+    result["environment"] = environment()
+    a.results.mkdir(parents=True, exist_ok=True)
+    write_json(a.results / "behaviorvla_visual.json", result)
+    write_text(a.results / "behaviorvla_visual.md", format_markdown(result))
+    _plot(result, a.results / "behaviorvla_visual.png")
+    print(format_markdown(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
