@@ -10,8 +10,9 @@ domain randomisation, LIBERO variants). This measures it on the suite:
   (``BehaviorVLAConfig(flow_obs="pixels")``: the frame plus the robot's own state slots, so every
   row sees the scene only through pixels). The PBD rows use the paper's recipe (pooled
   normalisation, mask m in {0, 1}), the recipe that measured best on states.
-* **Evaluation**, on the rollout engine (:mod:`vlapro_envs.experiments.engine`): every row on the
-  table's 4 seen and 4 unseen tasks at lambda = 1, K = 5, ``--episodes`` fixed env seeds
+* **Evaluation**, on the rollout engine (:mod:`vlapro_envs.experiments.engine`): every row on
+  ``--tasks`` (default one seen and one unseen task of the state table; any of its 8) at lambda = 1,
+  K = 5, ``--episodes`` fixed env seeds
   (1000, ...), once on clean scenes and once on ``visual="randomized"`` (the suite's seeded
   randomisation of textures, colours, lighting, camera and distractors; same physics, so the
   scripted experts' outcomes are identical). Retrieval keys and normalisation read states, so
@@ -94,16 +95,13 @@ def format_markdown(result: dict) -> str:
             for a, b in VBE_TWINS.items() for split in ("seen", "unseen")]
     lines += ["## With the VBE minus without it (the paper's claim: above zero under shift)", "",
               markdown_table(["pair", "split", "clean", "randomised"], rows), ""]
-    per = []
+    per, cols = [], [(sp, t) for sp in ("seen", "unseen") for t in result["tasks"][sp]]
     for lv in LEVELS:
-        for split in ("seen", "unseen"):
-            for name in result["rows"]:
-                row = result["table"][lv][split][name]
-                per.append([lv, split, name, *(f"{row[t]['successes']}/{row[t]['trials']}"
-                                               for t in result["tasks"][split])])
+        for name in result["rows"]:
+            per.append([lv, name, *(f"{result['table'][lv][sp][name][t]['successes']}/"
+                                    f"{result['table'][lv][sp][name][t]['trials']}" for sp, t in cols)])
     lines += ["## Per task (successes / trials over the training seeds)", "",
-              markdown_table(["scene", "split", "row", "task 1", "task 2", "task 3", "task 4"], per), "",
-              "Tasks in the order of the table headings above.", ""]
+              markdown_table(["scene", "row", *(f"{t} ({sp})" for sp, t in cols)], per), ""]
     return "\n".join(lines)
 
 
@@ -140,6 +138,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--frame-size", type=int, default=64, help="frames' side in pixels (default 64; the paper's 224)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
+    p.add_argument("--tasks", default="pick-place,block-place-behind",
+                   help="evaluation tasks, at least one seen and one unseen of the state table's (default "
+                        "pick-place,block-place-behind: each pixel cell renders a frame per step, about 10 ms on a CPU)")
     p.add_argument("--max-steps", type=int, default=200,
                    help="episode limit (default 200, as the residual runs; each step renders a frame, about 10 ms "
                         "on a CPU; the state table's 500 would cost about twice the frames)")
@@ -157,12 +158,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from vlapro_envs.policies.behavior_vla import ABLATIONS
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
 
+    chosen = [t.strip() for t in a.tasks.split(",") if t.strip()]
+    bad = [t for t in chosen if t not in EVAL_SEEN + BEHAVIOR_UNSEEN]
+    if bad or not any(t in EVAL_SEEN for t in chosen) or not any(t in BEHAVIOR_UNSEEN for t in chosen):
+        p.error(f"--tasks must name at least one of the table's seen tasks {list(EVAL_SEEN)} and one of its unseen "
+                f"tasks {list(BEHAVIOR_UNSEEN)}; got {chosen}")
+    tasks = {"seen": [t for t in EVAL_SEEN if t in chosen], "unseen": [t for t in BEHAVIOR_UNSEEN if t in chosen]}
     t0 = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size)  # once, here
     train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
     if a.train_only:
         return {"train": train}
-    tasks = {"seen": list(EVAL_SEEN), "unseen": list(BEHAVIOR_UNSEEN)}
     rows = list(ABLATIONS)
     # seed by seed, both scenes of a seed together: a run stopped early has whole seeds checkpointed
     per = [(lv, c) for s in seeds for lv in LEVELS

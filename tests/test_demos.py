@@ -295,6 +295,8 @@ def test_cli(tmp_path, capsys):
     assert main(["demos", "--tasks", "reach", "--episodes", "2", "--root", str(tmp_path), "--overwrite"]) == 0
     assert main(["demos", "--tasks", "nope", "--root", str(tmp_path)]) == 2
     assert "unknown task" in capsys.readouterr().err
+    assert main(["demos", "--tasks", "reach", "--root", str(tmp_path / "f"), "--frame-size", "32"]) == 2
+    assert "pass pixels=True" in capsys.readouterr().err
 
 
 # -- training windows ---------------------------------------------------------------------

@@ -241,3 +241,20 @@ def test_fit_gates_saves_a_frozen_gate_from_seen_tasks_that_a_gated_row_then_rea
             fit_gate([GateSample("push-wall", GateFeatures(1.0, 0.5, True), 1.0)], seen_tasks=["reach", "push"])
     finally:
         shutil.rmtree(Path(run_dir) / "gates", ignore_errors=True)
+
+
+def test_env_pools_are_bounded_by_count_and_cost(monkeypatch):
+    """Pools of the most recent keys are kept; fewer when they would hold more than POOL_COST_KEPT."""
+    from vlapro_envs.experiments import engine
+
+    assert engine._env_cost({"obs_mode": "state+pixels"}) == engine.PIXEL_ENV_COST > engine._env_cost({}) == 1
+    monkeypatch.setattr(engine, "POOL_COST_KEPT", 5)
+    cache: dict = {}
+    a = [engine.pooled_env(cache, "VLAPro/reach-v0", i, max_steps=10) for i in range(3)]
+    assert engine.pooled_env(cache, "VLAPro/reach-v0", 1, max_steps=10) is a[1]  # reused
+    b = [engine.pooled_env(cache, "VLAPro/reach-v0", i, max_steps=20) for i in range(2)]
+    assert len(cache[("env-pool-order",)]) == 2  # 3 + 2 envs: within the cost
+    engine.pooled_env(cache, "VLAPro/reach-v0", 2, max_steps=20)  # a sixth env: the oldest pool goes
+    assert cache[("env-pool-order",)] == [("env-pool", "VLAPro/reach-v0", 20, ())]
+    assert engine.pooled_env(cache, "VLAPro/reach-v0", 0, max_steps=20) is b[0]
+    assert engine.pooled_env(cache, "VLAPro/reach-v0", 0, max_steps=10) is not a[0]  # closed, made again

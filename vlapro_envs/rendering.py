@@ -176,6 +176,7 @@ class FastRenderer:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 16 or value > 2048:
                 raise ValueError(f"{label} must be an int in [16, 2048], got {value!r}")
         model.vis.quality.offsamples = 0
+        model.vis.quality.shadowsize = 0
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))
         self.model = model

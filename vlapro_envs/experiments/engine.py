@@ -306,6 +306,16 @@ _WORKER_CACHE: dict[Any, Any] = {}
 
 POOLS_KEPT = 3
 """Env pools a worker keeps (one per env id and settings), least recently used closed first."""
+POOL_COST_KEPT = 200
+"""Most env cost a worker's pools hold: a state env costs 1 (about 40 MB), one that renders frames
+:data:`PIXEL_ENV_COST` (its GL context and buffers: about 120 MB at 64x64). Three pools of 30 state envs
+fit; of pixel envs two, so two workers stay within a 24 GB machine."""
+PIXEL_ENV_COST = 3
+
+
+def _env_cost(kwargs: Mapping[str, Any]) -> int:
+    renders = "pixels" in str(kwargs.get("obs_mode", "state")) or kwargs.get("render_mode") is not None
+    return PIXEL_ENV_COST if renders else 1
 
 
 def pooled_env(cache: dict, env_id: str, i: int, *, max_steps: int, **kwargs: Any) -> Any:
@@ -316,7 +326,8 @@ def pooled_env(cache: dict, env_id: str, i: int, *, max_steps: int, **kwargs: An
     Reuse is safe because ``reset(seed=s)`` fully determines an episode (the suite's seeding
     contract, checked by ``check_suite_env``), whatever the env ran before. The pool's envs are
     made with ``terminate_on_success=True``; the pools of the :data:`POOLS_KEPT` most recently
-    used ``(env_id, ...)`` keys are kept (jobs come task by task), older ones closed.
+    used ``(env_id, ...)`` keys are kept (jobs come task by task), older ones closed, and fewer
+    while the pools would hold more than :data:`POOL_COST_KEPT` (frame-rendering envs are heavy).
     """
     import gymnasium as gym
 
@@ -325,7 +336,12 @@ def pooled_env(cache: dict, env_id: str, i: int, *, max_steps: int, **kwargs: An
     if key in order:
         order.remove(key)
     order.append(key)
-    while len(order) > POOLS_KEPT:
+
+    def cost() -> int:
+        held = sum(len(cache.get(k, [])) * _env_cost(dict(k[3])) for k in order)
+        return held + (_env_cost(kwargs) if len(cache.get(key, [])) <= i else 0)  # and the env about to be made
+
+    while len(order) > POOLS_KEPT or (len(order) > 1 and cost() > POOL_COST_KEPT):
         for env in cache.pop(order.pop(0), []):
             env.close()
     pool = cache.setdefault(key, [])
