@@ -308,9 +308,9 @@ def _chosen_lambda_row(a: argparse.Namespace, result: dict, got: dict, folder: s
         result["ablation"][split][row_name] = row[folder]
 
 
-def _versus_flow(rows: dict, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
-    """Each row's mean paired difference to the plain flow over (training seed, task), with rliable's
-    stratified-bootstrap 95 % CI (:func:`vlapro_envs.experiments.stats.aggregate`)."""
+def _versus_flow(rows: dict, tasks: Sequence[str], seeds: Sequence[int], baseline: str = "flow") -> dict:
+    """Each row's mean paired difference to ``baseline`` (default the plain flow) over (training seed, task),
+    with rliable's stratified-bootstrap 95 % CI (:func:`vlapro_envs.experiments.stats.aggregate`)."""
     from vlapro_envs.experiments.stats import aggregate
 
     scores = {}
@@ -321,8 +321,8 @@ def _versus_flow(rows: dict, tasks: Sequence[str], seeds: Sequence[int]) -> dict
             for si, sd in enumerate(seeds):
                 per[si, ti] = float(np.mean(flags[str(sd)] if str(sd) in flags else flags[sd]))
         scores[name] = per
-    agg = aggregate(scores, baseline="flow")
-    return {n: {"diff": agg[n]["diff_vs_base"], "diff_ci95": agg[n]["diff_ci95"]} for n in rows if n != "flow"}
+    agg = aggregate(scores, baseline=baseline)
+    return {n: {"diff": agg[n]["diff_vs_base"], "diff_ci95": agg[n]["diff_ci95"]} for n in rows if n != baseline}
 
 
 def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:

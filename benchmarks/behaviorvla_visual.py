@@ -59,13 +59,7 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
 
 def _paired(rows: dict, a: str, b: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
     """Mean paired difference ``a - b`` over (training seed, task), rliable stratified-bootstrap 95 % CI."""
-    out = _versus_flow({"flow": rows[b], a: rows[a]}, tasks, seeds)[a]
-    return {"diff": out["diff"], "diff_ci95": out["diff_ci95"]}
-
-
-def _shift(clean: dict, rand: dict, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
-    """Randomised minus clean for one row: the drop the shift causes."""
-    return _paired({"clean": clean, "randomized": rand}, "randomized", "clean", tasks, seeds)
+    return _versus_flow({a: rows[a], b: rows[b]}, tasks, seeds, baseline=b)[a]
 
 
 def _fmt(d: dict | None) -> str:
@@ -188,7 +182,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
         "vbe_vs_twin": {lv: {sp: {v: _paired(table[lv][sp], v, b, tasks[sp], seeds) for v, b in VBE_TWINS.items()}
                              for sp in tasks} for lv in LEVELS},
-        "shift": {sp: {n: _shift(table["clean"][sp][n], table["randomized"][sp][n], tasks[sp], seeds) for n in rows}
+        "shift": {sp: {n: _paired({lv: table[lv][sp][n] for lv in LEVELS}, "randomized", "clean", tasks[sp], seeds)
+                       for n in rows}
                   for sp in tasks},
     }
     units = [r["wall_s"] for r in train] + [r["wall_s"] for lv in LEVELS for r in got[lv]]
