@@ -19,10 +19,11 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    And an open-loop check of the prior (:func:`prior_fit`) along held-out expert demos.
 5. **Variants** (:data:`VARIANTS`): the mask sweep p = 0.2 / 0.8 (0.5 is the table's row), the
    detached prior and the paper's mask m in {0, 1}, each a full model trained on the same seed's
-   VBE, on every task at lambda = 1.
+   VBE, on every task at lambda = 1. And the normalisation rows (:data:`NORMALIZATION_ROWS`):
+   per-task statistics and the earlier retrieved-task rule, on a VBE trained per task.
 6. **Residual RL** (:mod:`residual_rl`): SB3 PPO and SAC corrections of the full model's prior on
    two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone; then
-   SAC again with TD3+BC's term toward the prior (``prior_bc``).
+   both again with TD3+BC's term toward the prior (``prior_bc``).
 7. **Visual shift** (:mod:`behaviorvla_visual`): table 3 with pixel models trained on clean scenes,
    evaluated on clean and ``visual="randomized"`` scenes.
 
@@ -64,12 +65,20 @@ VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the fu
     "behaviorvla (paper mask m in {0,1})": ("variant-paper-mask", {"prior_scale_max": None}),
     "flow+pbd (paper mask m in {0,1})": ("variant-pbd-paper-mask", {"use_vbe": False, "prior_scale_max": None}),
 }
-EARLIER_VARIANTS = {k: VARIANTS[k] for k in list(VARIANTS)[:4]}  # trained together before per-variant caching
-PAPER_MASK = "behaviorvla (paper mask m in {0,1})"
-PRIOR_BC = 2.5
-"""SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
 """The mask sweep (p = 0.2 / 0.5 / 0.8; 0.5 is the table's row), the detached prior and the paper's
 mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank."""
+EARLIER_VARIANTS = {k: VARIANTS[k] for k in list(VARIANTS)[:4]}  # trained together before per-variant caching
+PAPER_MASK = "behaviorvla (paper mask m in {0,1})"
+NORMALIZATION_ROWS = {  # table row -> (model folder, BehaviorVLAConfig.normalization); on a VBE trained per task
+    "behaviorvla (per-task statistics)": ("norm-task", "task"),
+    "behaviorvla (retrieved task's statistics, the earlier rule)": ("norm-retrieved", "retrieved"),
+}
+"""Fix 1's ablation: appendix B.1.1's per-task statistics (looked up by the episode's task, pooled
+where it has none) and the earlier build's rule (the top-1 retrieved prototype's task), both full
+models on a second stage-1 VBE per seed, ``Stage1Config(normalization="task")``; the table's
+``behaviorvla`` row is the pooled one."""
+PRIOR_BC = 2.5
+"""PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
 EVAL_SEED0 = 1000
 _CACHE: dict[str, Any] = {}
 
@@ -100,7 +109,9 @@ def train_job(args: dict) -> dict:
     ``flow_obs`` (what the flow reads) and ``frame_size`` (the demos' frame side) for the pixel models.
     """
     _threads()
-    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
+    from dataclasses import replace
+
+    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, behavior_preset
     from vlapro_envs.policies.stage1 import Stage1Config
     from vlapro_envs.policies.vbe import VBEConfig
     from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
@@ -115,10 +126,15 @@ def train_job(args: dict) -> dict:
     pixels = vision == "pixels" or flow_obs != "state"
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], pixels=pixels,
                                 frame_size=args.get("frame_size"), progress=False)
-    s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(vision=vision))
     scale = args.get("prior_scale_max")  # fix 2 (docs/behaviorvla.md): the prior strength drawn over [0, max] in training
-    cfgs = {n: BehaviorVLAConfig(use_vbe=v, use_pbd=p, steps=args["stage2_steps"], lr=1e-3,
-                                 prior_scale_max=scale if p else None, flow_obs=flow_obs)
+    over = dict(steps=args["stage2_steps"], lr=1e-3, flow_obs=flow_obs)
+    if args.get("preset") is None:  # today's small size, as every state table before the presets was trained
+        s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(vision=vision))
+        base = BehaviorVLAConfig()
+    else:  # a named size (behavior_preset): its VBE and widths, this script's steps and rates
+        s1p, base = behavior_preset(args["preset"])
+        s1 = replace(s1p, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1p.vbe, vision=vision))
+    cfgs = {n: replace(base, use_vbe=v, use_pbd=p, prior_scale_max=scale if p else None, **over)
             for n, (v, p) in ABLATIONS.items() if n in names}
     t0 = time.perf_counter()
     r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs, progress=False)
@@ -161,6 +177,34 @@ def variant_job(args: dict) -> dict:
     for folder, (_, fp, marker) in todo.items():
         write_json(marker, {"fingerprint": fp, "seconds": r["seconds"].get(folder)})
     out = {"seconds": r["seconds"], "wall_s": time.perf_counter() - t0}
+    return out
+
+
+def normalization_job(args: dict) -> dict:
+    """The :data:`NORMALIZATION_ROWS` for one training seed: a stage-1 VBE trained on per-task
+    statistics, then a full model per row on it (the same settings as the table's ``behaviorvla``
+    row but ``normalization``). Cached in ``<run>/normalization.json``."""
+    _threads()
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
+    from vlapro_envs.policies.stage1 import Stage1Config
+    from vlapro_envs.policies.vbe import VBEConfig
+    from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
+
+    run = Path(args["run"])
+    done = run / "normalization.json"
+    c = cached_json(done, args, args["fresh"])
+    if c is not None:
+        return c
+    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
+    s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(), normalization="task")
+    cfgs = {folder: BehaviorVLAConfig(use_vbe=True, use_pbd=True, steps=args["stage2_steps"], lr=1e-3,
+                                      prior_scale_max=args["prior_scale_max"], normalization=mode)
+            for folder, mode in args["rows"].values()}
+    t0 = time.perf_counter()
+    r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs, progress=False)
+    out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
+           "stage1_last": r["stage1"].log[-1], "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
+    write_json(done, out)
     return out
 
 
@@ -251,7 +295,24 @@ def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
 
     return {"run": str(out / f"seed_{s}"), "seed": s, "tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root),
             "demos": a.demos, "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh,
-            "prior_scale_max": a.prior_scale_max}
+            "prior_scale_max": a.prior_scale_max,
+            **({} if getattr(a, "preset", "small") == "small" else {"preset": a.preset})}
+
+
+def _extra_rows(a: argparse.Namespace, result: dict, rows: dict, tasks: dict, seeds: Sequence[int],
+                desc: str) -> list[dict]:
+    """Table-3 rows of extra full models (``{row name: (model folder, uses the VBE)}``), every task at
+    lambda = 1, K = 5: run their cells and add the rows to ``result["ablation"]``; returns the cells' results."""
+    folders = [f for f, _ in rows.values()]
+    cells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
+    res = _run_cells(a, cells, desc)
+    for name, (folder, vbe) in rows.items():
+        result["ablations"][name] = [vbe, True]
+        for split in ("seen", "unseen"):
+            pick = [(j, r) for j, r in zip(cells, res) if j["task"] in tasks[split] and j["config"] == folder]
+            row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
+            result["ablation"][split][name] = row[folder]
+    return res
 
 
 def _rate_table(cells: list[dict], results: list[dict], by: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
@@ -399,6 +460,10 @@ def _pct(c: dict) -> str:
 
 def format_markdown(result: dict) -> str:
     lines = [f"# BehaviorVLA on the suite ({result['run_line']})", ""]
+    if result.get("size"):
+        z = result["size"]
+        lines += [f"Model size: preset `{z['preset']}` (VBE L = {z['vbe_layers']}, D = {z['d_model']}); "
+                  f"{z['stage1_steps']} stage-1 and {z['stage2_steps']} stage-2 steps.", ""]
     for split in ("seen", "unseen"):
         tasks = result["tasks"][split]
         rows = []
@@ -445,6 +510,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30, the paper's table count)")
     p.add_argument("--sweep-episodes", type=int, default=30, help="episodes per sweep cell (default 30)")
     p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
+    p.add_argument("--preset", default="small", choices=["small", "paper"],
+                   help="model size (policies.behavior_vla.BEHAVIOR_PRESETS): small (L=2, D=64, default) or paper "
+                        "(L=8, D=256); only the table-3 rows and the sweeps, not the variants or residual RL")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
     p.add_argument("--prior-scale-max", type=lambda v: None if v.lower() == "none" else float(v), default=4.0,
@@ -460,11 +528,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
-                   help="comma list of parts to skip: lambda,k,variants,residual,residual_bc,visual,prior_fit")
+                   help="comma list of parts to skip: lambda,k,variants,normalization,residual,residual_bc,visual,prior_fit")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = "lambda,k,variants,residual,residual_bc,visual,prior_fit"
+        a.skip = "lambda,k,variants,normalization,residual,residual_bc,visual,prior_fit"
+    if a.preset != "small":  # the variants, normalisation rows and residual priors are trained at the small size
+        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | {"variants", "normalization", "residual",
+                                                                           "residual_bc", "visual"}))
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -477,6 +548,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     tasks = {"seen": list(EVAL_SEEN), "unseen": list(BEHAVIOR_UNSEEN)}
     result: dict[str, Any] = {"tasks": tasks, "ablations": {k: list(v) for k, v in ABLATIONS.items()},
                               "seeds": seeds, "episodes": a.episodes, "train": train}
+    from vlapro_envs.policies.behavior_vla import BEHAVIOR_PRESETS
+
+    vbe = BEHAVIOR_PRESETS[a.preset].stage1.vbe
+    result["size"] = {"preset": a.preset, "vbe_layers": vbe.n_layers, "d_model": vbe.d_model,
+                      "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps}
     jobs = {"ablation": _cell_jobs(a, a.out, seeds, list(ABLATIONS), tasks["seen"] + tasks["unseen"], [1.0], [5],
                                    a.episodes)}
     sweep_tasks = [tasks["seen"][0], tasks["seen"][2], tasks["unseen"][0], tasks["unseen"][3]]
@@ -506,17 +582,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
         vargs = [{**_train_args(a, a.out, s), "variants": VARIANTS, "train": digest(_train_args(a, a.out, s)),
                   "earlier": EARLIER_VARIANTS} for s in seeds]
         result["variants_train"] = pool_map(variant_job, vargs, a.workers, "train (variants)")
-        folders = [f for f, _ in VARIANTS.values()]
-        vcells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
-        vres = _run_cells(a, vcells, "variant cells")
-        got["variants"] = vres
+        got["variants"] = _extra_rows(a, result, {n: (f, over.get("use_vbe", True)) for n, (f, over) in VARIANTS.items()},
+                                      tasks, seeds, "variant cells")
         for name, (folder, over) in VARIANTS.items():
-            result["ablations"][name] = [over.get("use_vbe", True), True]
             result.setdefault("variants", {})[name] = {"folder": folder, "config": over}
-            for split in ("seen", "unseen"):
-                pick = [(j, r) for j, r in zip(vcells, vres) if j["task"] in tasks[split] and j["config"] == folder]
-                row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
-                result["ablation"][split][name] = row[folder]
     if "variants" not in skip and "lambda" not in skip:  # the paper's mask gets its lambda chosen on seen tasks too
         folder = VARIANTS[PAPER_MASK][0]
         pj = _cell_jobs(a, a.out, seeds, [folder], sweep_tasks, [float(x) for x in a.lambdas.split(",")], [5],
@@ -524,6 +593,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
         pr = _run_cells(a, pj, "lambda sweep (paper mask)")
         result["lambda_sweep_paper_mask"] = _sweep_table(pj, pr, "guidance", sweep_tasks, tasks, seeds)
         _chosen_lambda_row(a, result, got, folder, PAPER_MASK, result["lambda_sweep_paper_mask"], tasks, seeds)
+    if "normalization" not in skip:  # fix 1's ablation: per-task statistics and the earlier retrieved-task rule
+        nargs = [{**_train_args(a, a.out, s), "rows": NORMALIZATION_ROWS} for s in seeds]
+        result["normalization_train"] = pool_map(normalization_job, nargs, a.workers, "train (normalisation rows)")
+        got["normalization"] = _extra_rows(a, result, {n: (f, True) for n, (f, _) in NORMALIZATION_ROWS.items()},
+                                           tasks, seeds, "normalisation cells")
+        for name, (folder, mode) in NORMALIZATION_ROWS.items():
+            result.setdefault("normalization_rows", {})[name] = {"folder": folder, "normalization": mode}
     result["versus_flow"] = {split: _versus_flow(result["ablation"][split], tasks[split], seeds)
                              for split in ("seen", "unseen")}
     if "residual" not in skip:  # residual PPO / SAC on the full model's prior (benchmarks/residual_rl.py)
@@ -533,13 +609,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
                  str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
         result["residual"] = {"results": "behaviorvla_residual.{json,md,png}",
                               "summary": residual_rl.main(rargs)["summary"]}
-    if "residual_bc" not in skip:  # SAC again on the same prior, held to it by TD3+BC's term (prior_bc)
+    if "residual_bc" not in skip:  # PPO and SAC again on the same prior, held to it by TD3+BC's term (prior_bc)
         import residual_rl
 
-        rargs = ["--priors", str(a.out), "--algos", "SAC", "--prior-bc", str(PRIOR_BC), "--name",
-                 "behaviorvla_residual_sac_bc", "--seeds", a.seeds, "--workers", str(a.workers), "--out",
+        rargs = ["--priors", str(a.out), "--algos", "PPO,SAC", "--prior-bc", str(PRIOR_BC), "--name",
+                 "behaviorvla_residual_bc", "--seeds", a.seeds, "--workers", str(a.workers), "--out",
                  str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
-        result["residual_bc"] = {"results": "behaviorvla_residual_sac_bc.{json,md,png}",
+        result["residual_bc"] = {"results": "behaviorvla_residual_bc.{json,md,png}",
                                  "summary": residual_rl.main(rargs)["summary"]}
     if "visual" not in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
         import behaviorvla_visual
@@ -554,7 +630,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     wall = time.perf_counter() - t_start
     result["wall_s"] = wall
     # every unit's own time, whether it ran now or was loaded from the cache of an earlier invocation
-    units = [r["wall_s"] for r in train] + [r["wall_s"] for rs in got.values() for r in rs]
+    units = ([r["wall_s"] for r in train + result.get("normalization_train", [])]
+             + [r["wall_s"] for rs in got.values() for r in rs])
     result["unit_seconds"] = float(sum(units))
     result["run_line"] = (f"`python benchmarks/behaviorvla_eval.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
                           f"; {len(seeds)} training seeds x {a.episodes} episodes; {sum(units):.0f} s of training "

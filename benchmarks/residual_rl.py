@@ -67,7 +67,7 @@ class Recipe:
                                                "train_freq": 2, "gradient_steps": 1})
     """SAC: one gradient step every 2 env steps (SB3's default is every step), for the CPU budget."""
     prior_bc: float | None = None
-    """SAC: TD3+BC's alpha toward a zero correction (``make_residual_model(prior_bc=...)``); None: plain SAC."""
+    """TD3+BC's alpha toward a zero correction, PPO and SAC (``make_residual_model(prior_bc=...)``); None: the plain algorithm."""
 
     def fingerprint(self) -> dict:
         """The settings as a dict; ``prior_bc`` only when set (runs made before it existed keep their cache)."""
@@ -118,8 +118,8 @@ def train_run(args: dict) -> dict:
     kw = dict(recipe["ppo"] if fp["algo"] == "PPO" else recipe["sac"])
     model = make_residual_model(env, fp["algo"], seed=fp["seed"], log_std_init=recipe["log_std_init"],
                                 bound=recipe["bound"], penalty=recipe["penalty"], **kw,
-                                **({"actor_lr_scale": recipe["actor_lr_scale"], "prior_bc": recipe.get("prior_bc")}
-                                   if fp["algo"] == "SAC" else {}))
+                                prior_bc=recipe.get("prior_bc"),
+                                **({"actor_lr_scale": recipe["actor_lr_scale"]} if fp["algo"] == "SAC" else {}))
     backend = LocalBackend(1)
     curve: list[dict] = []
 
@@ -198,7 +198,7 @@ def format_markdown(result: dict) -> str:
              f"Success of deterministic actions, {result['eval_episodes']} episodes of at most {result['max_steps']} "
              f"steps per seed and point, {len(result['seeds'])} seeds (each with the prior trained with its seed); "
              f"lambda = {result['guidance']:g}; prior: the `{result.get('prior_config', 'behaviorvla')}` model"
-             f"{'' if result['recipe'].get('prior_bc') is None else ', SAC with prior_bc = %g' % result['recipe']['prior_bc']}. Mean over seeds [two-level bootstrap 95 % CI]. The goal: the last "
+             f"{'' if result['recipe'].get('prior_bc') is None else ', %s with prior_bc = %g' % ('/'.join(result['algos']), result['recipe']['prior_bc'])}. Mean over seeds [two-level bootstrap 95 % CI]. The goal: the last "
              "point at least 0.10 above the prior alone, and the mean curve never below it.", ""]
     rows = []
     for t, row in s.items():
@@ -263,7 +263,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="the prior's model folder in each seed's build (default behaviorvla; e.g. variant-paper-mask)")
     p.add_argument("--name", default="behaviorvla_residual", help="results file stem (default behaviorvla_residual)")
     p.add_argument("--prior-bc", type=lambda v: None if v.lower() == "none" else float(v), default=None,
-                   help="SAC: TD3+BC's alpha toward a zero correction (default none: plain SAC)")
+                   help="TD3+BC's alpha toward a zero correction, for PPO and SAC (default none: the plain algorithms)")
     p.add_argument("--tasks", default="block-place-behind,block-push-behind")
     p.add_argument("--algos", default="PPO,SAC")
     p.add_argument("--seeds", default="0,1,2")

@@ -23,9 +23,9 @@ makes the residual recipe the default:
   ``[-1, 1]`` and the env receives ``b * a``, so the correction can never move an action by more
   than ``b`` (the bounded residual of Yuan et al. 2024, "Policy Decorator"): an early, badly
   informed update cannot wash the prior out, only nudge it.
-* ``prior_bc`` (SAC, ``make_residual_model(..., prior_bc=alpha)``): TD3+BC's behaviour-cloning
-  term in the actor's loss with the prior as the behaviour policy, so the correction leaves zero
-  only where the critic's gain is worth it.
+* ``prior_bc`` (``make_residual_model(..., prior_bc=alpha)``, PPO and SAC): TD3+BC's
+  behaviour-cloning term in the actor's loss with the prior as the behaviour policy, so the
+  correction leaves zero only where the critic's (SAC) or the advantage's (PPO) gain is worth it.
 * :func:`save_correction` / :class:`ResidualCorrection`: a trained correction's policy weights as
   safetensors plus a JSON of what rebuilds it (no pickle, unlike SB3's ``.zip``), loaded for
   batched deterministic acting, e.g. by the rollout engine's ``residual`` method kind.
@@ -102,10 +102,37 @@ def _zero_(layer: torch.nn.Module) -> None:
             p.zero_()
 
 
+class _AddToLoss(torch.autograd.Function):
+    """Identity on ``x`` whose backward also back-propagates the scalar ``extra`` with gradient 1.
+
+    So a term computed where only the output ``x`` reaches the loss (a policy's ``evaluate_actions``)
+    joins the same ``loss.backward()``, before the caller's gradient-norm clip."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+        ctx.extra_shape = extra.shape
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return grad, grad.new_ones(ctx.extra_shape)
+
+
 class _ZeroMean:
+    prior_bc: float | None = None
+    """``ResidualPPO.hold_to_prior``'s alpha (None: PPO's own loss)."""
+
     def _build(self, lr_schedule: Any) -> None:
         super()._build(lr_schedule)  # type: ignore[misc]
         _zero_(self.action_net)  # type: ignore[attr-defined]  # the correction's mean starts at 0
+
+    def evaluate_actions(self, obs: Any, actions: torch.Tensor) -> tuple[Any, torch.Tensor, Any]:
+        values, log_prob, entropy = super().evaluate_actions(obs, actions)  # type: ignore[misc]
+        if self.prior_bc is not None and torch.is_grad_enabled():
+            mean = self.get_distribution(obs).distribution.mean  # type: ignore[attr-defined]
+            if mean.requires_grad:  # not while CriticWarmup freezes the actor
+                log_prob = _AddToLoss.apply(log_prob, mean.pow(2).mean() / self.prior_bc)
+        return values, log_prob, entropy
 
 
 class ResidualActorCriticPolicy(_ZeroMean, ActorCriticPolicy):
@@ -289,6 +316,36 @@ def _residual_sac_class() -> type:
     return ResidualSAC
 
 
+def _residual_ppo_class() -> type:
+    from stable_baselines3 import PPO
+
+    class ResidualPPO(PPO):
+        """SB3 PPO that may be held near the prior (``prior_bc``, :meth:`hold_to_prior`)."""
+
+        prior_bc: float | None = None
+
+        def hold_to_prior(self, alpha: float) -> None:
+            """TD3+BC's behaviour-cloning term (Fujimoto & Gu 2021) with the prior as the behaviour policy, for PPO.
+
+            TD3+BC minimises ``-lambda * Q(s, pi(s)) + (pi(s) - a)^2`` with ``lambda = alpha / mean|Q|``,
+            i.e. ``-Q / mean|Q| + (pi(s) - a)^2 / alpha``. PPO's surrogate ``A * ratio`` plays the role of
+            ``Q``, and its advantages are normalised per minibatch (``normalize_advantage``), so each
+            minibatch's loss gains ``mean(mu(s)^2) / alpha`` (``mu``: the Gaussian's mean, the
+            deterministic correction; the behaviour action: a zero correction). The correction leaves
+            zero only where the advantage is worth it, however many updates there are; PPO's clip and
+            ``target_kl`` bound each update but not where the updates drift. The term enters the same
+            backward pass as PPO's loss, before its gradient-norm clip (the policy's ``evaluate_actions``
+            adds it), so both are clipped together and SB3's ``train`` runs unchanged.
+            """
+            if not self.normalize_advantage:
+                raise ResidualError("prior_bc for PPO weighs the term against normalised advantages: keep "
+                                    "normalize_advantage=True")
+            self.prior_bc = float(alpha)
+            self.policy.prior_bc = self.prior_bc
+
+    return ResidualPPO
+
+
 def _check_algo(algo: str) -> str:
     if not isinstance(algo, str) or algo.upper() not in ALGOS:
         raise ResidualError(f"algo must be one of {ALGOS}, got {short_repr(algo)}")
@@ -340,12 +397,11 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     every weight by about the learning rate per step whatever the gradient's size, so an actor
     following an early, poorly fitted critic saturates a zero-initialised correction within a few
     thousand steps; a small scale keeps it near the prior while the critic catches up.
-    ``prior_bc`` (SAC): TD3+BC's ``alpha`` with the prior as the behaviour policy: the actor's loss
-    also pulls the correction toward zero, weighted by ``mean|Q| / alpha`` (``ResidualSAC.hold_to_prior``;
-    None, the default, is plain SAC; TD3+BC uses 2.5).
+    ``prior_bc``: TD3+BC's ``alpha`` with the prior as the behaviour policy: the actor's loss also
+    pulls the correction toward zero, weighted by ``mean|Q| / alpha`` (SAC, ``ResidualSAC.hold_to_prior``)
+    or ``mean|A| / alpha`` (PPO, ``ResidualPPO.hold_to_prior``); None, the default, leaves the
+    algorithm's own loss; TD3+BC uses 2.5.
     """
-    from stable_baselines3 import PPO
-
     algo = _check_algo(algo)
     space = env.action_space
     if not isinstance(space, spaces.Box):
@@ -367,9 +423,6 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
                             "one optimizer: lower learning_rate or target_kl instead")
     if prior_bc is not None:
         prior_bc = check_number("prior_bc", prior_bc, low=0, low_open=True, error=_ResidualArgError)
-        if algo == "PPO":
-            raise ResidualError("prior_bc is for SAC (an extra term in its actor loss); PPO's clipped objective and "
-                                "target_kl already bound each update")
     if (bound is not None or penalty is not None) and not isinstance(env, gym.Env):
         raise ResidualError("bound= and penalty= wrap a gymnasium env (BoundedCorrection, CorrectionPenalty); with a "
                             "VecEnv, wrap each env yourself")
@@ -382,12 +435,13 @@ def make_residual_model(env: Any, algo: str = "PPO", *, log_std_init: float = LO
     algo_kwargs.setdefault("device", "cpu")
     if algo == "PPO":
         policy = ResidualMultiInputActorCriticPolicy if dict_obs else ResidualActorCriticPolicy
-        return PPO(policy, env, policy_kwargs=kwargs, **algo_kwargs)
-    algo_kwargs.setdefault("learning_starts", 0)
-    algo_kwargs.setdefault("ent_coef", "auto_0.1")
-    policy = ResidualMultiInputSACPolicy if dict_obs else ResidualSACPolicy
-    model = _residual_sac_class()(policy, env, policy_kwargs=kwargs, **algo_kwargs)
-    model.actor_lr_scale = actor_lr_scale
+        model = _residual_ppo_class()(policy, env, policy_kwargs=kwargs, **algo_kwargs)
+    else:
+        algo_kwargs.setdefault("learning_starts", 0)
+        algo_kwargs.setdefault("ent_coef", "auto_0.1")
+        policy = ResidualMultiInputSACPolicy if dict_obs else ResidualSACPolicy
+        model = _residual_sac_class()(policy, env, policy_kwargs=kwargs, **algo_kwargs)
+        model.actor_lr_scale = actor_lr_scale
     if prior_bc is not None:
         model.hold_to_prior(prior_bc)
     return model

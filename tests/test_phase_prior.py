@@ -411,7 +411,7 @@ def test_sac_actor_learns_at_its_own_rate(trained):
 
 
 def test_sac_prior_bc_holds_the_correction_near_the_prior():
-    """prior_bc: TD3+BC's term toward a zero correction; the same SAC run moves far less with it. PPO refuses it."""
+    """prior_bc: TD3+BC's term toward a zero correction; the same SAC run moves far less with it."""
     from vlapro_envs.policies.residual import CriticWarmup, ResidualError, make_residual_model
 
     obs = np.stack([gym.make("Pendulum-v1").reset(seed=s)[0] for s in range(64)])
@@ -425,11 +425,47 @@ def test_sac_prior_bc_holds_the_correction_near_the_prior():
     held = make_residual_model(gym.make("Pendulum-v1"), "SAC", prior_bc=0.05, **kw)
     held.learn(120, callback=CriticWarmup(60))  # the hook skips while the actor is frozen
     assert held.num_timesteps == 120
-    with pytest.raises(ResidualError, match="prior_bc is for SAC"):
-        make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=2.5)
     for bad in (0, -1.0, float("nan")):
         with pytest.raises(ResidualError, match="prior_bc must be a finite number > 0"):
             make_residual_model(gym.make("Pendulum-v1"), "SAC", prior_bc=bad)
+
+
+def test_ppo_prior_bc_holds_the_correction_near_the_prior():
+    """prior_bc for PPO: TD3+BC's term toward a zero correction inside PPO's loss; the same seeded run moves far less."""
+    import torch
+
+    from vlapro_envs.policies.residual import CriticWarmup, ResidualError, make_residual_model
+
+    obs = np.stack([gym.make("Pendulum-v1").reset(seed=s)[0] for s in range(64)])
+    kw = dict(seed=0, learning_rate=3e-3, n_steps=128, batch_size=32, n_epochs=4, policy_kwargs=dict(net_arch=[16, 16]))
+    moved = {}
+    for bc in (None, 0.05):
+        rl = make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=bc, **kw)
+        rl.learn(512)
+        moved[bc] = float(np.abs(rl.predict(obs, deterministic=True)[0]).mean())
+    assert moved[None] > 0.02 and moved[0.05] < 0.25 * moved[None], moved
+    again = make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=0.05, **kw)
+    again.learn(512)  # seeded: the same run again
+    assert np.array_equal(again.predict(obs, deterministic=True)[0], rl.predict(obs, deterministic=True)[0])
+    # the term joins PPO's own backward pass (so its gradient-norm clip covers both): grad of the
+    # policy's log-prob with the term = grad of the log-prob + grad of mean(mu^2) / alpha
+    pol, o = rl.policy, torch.as_tensor(obs[:8])
+    act = torch.full((8, 1), 0.3)
+    grads = []
+    for bc in (0.05, None):
+        pol.prior_bc = bc
+        pol.optimizer.zero_grad()
+        loss = pol.evaluate_actions(o, act)[1].sum()
+        if bc is None:
+            loss = loss + pol.get_distribution(o).distribution.mean.pow(2).mean() / 0.05
+        loss.backward()
+        grads.append(torch.cat([q.grad.flatten() for q in pol.action_net.parameters()]))
+    assert torch.allclose(grads[0], grads[1], atol=1e-6)
+    with pytest.raises(ResidualError, match="normalize_advantage"):
+        make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=1.0, normalize_advantage=False)
+    held = make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=0.05, **kw)
+    held.learn(256, callback=CriticWarmup(128))  # the hook skips while the actor is frozen
+    assert held.num_timesteps == 256
 
 
 def test_residual_docstring_examples_run():
