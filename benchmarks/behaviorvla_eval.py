@@ -479,6 +479,16 @@ def format_markdown(result: dict) -> str:
                   markdown_table(["config", "VBE", "PBD", *tasks, "mean [95% CI]", "minus flow [95% CI]"], rows),
                   "", "Minus flow: the mean paired difference over (training seed, task), rliable's stratified "
                   "bootstrap 95 % CI.", ""]
+    if result.get("versus_per_task_statistics"):
+        vs = result["versus_per_task_statistics"]
+        rows = [[name, *(f"{vs[sp][name]['diff']:+.2f} [{vs[sp][name]['diff_ci95'][0]:+.2f}, "
+                         f"{vs[sp][name]['diff_ci95'][1]:+.2f}]" for sp in ("seen", "unseen"))]
+                for name in vs["seen"]]
+        lines += ["## Normalisation of the VBE's inputs, against the paper's per-task statistics", "",
+                  "`behaviorvla` normalises with pooled statistics (its VBE trained so); the other two rows share "
+                  "a VBE trained on per-task statistics and differ only at inference. Mean paired difference "
+                  "over (training seed, task) [95 % CI].", "",
+                  markdown_table(["row", "seen minus per-task", "unseen minus per-task"], rows), ""]
     for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"), ("k_sweep", "K")):
         sweep = result.get(name)
         if not sweep:
@@ -602,6 +612,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
             result.setdefault("normalization_rows", {})[name] = {"folder": folder, "normalization": mode}
     result["versus_flow"] = {split: _versus_flow(result["ablation"][split], tasks[split], seeds)
                              for split in ("seen", "unseen")}
+    if "normalization_rows" in result:  # fix 1: pooled and the earlier rule, each against the paper's per-task rule
+        per_task, rows = list(NORMALIZATION_ROWS)[0], ["behaviorvla", list(NORMALIZATION_ROWS)[1]]
+        result["versus_per_task_statistics"] = {
+            split: {k: v for k, v in _versus_flow(result["ablation"][split], tasks[split], seeds, baseline=per_task).items()
+                    if k in rows} for split in ("seen", "unseen")}
     if "residual" not in skip:  # residual PPO / SAC on the full model's prior (benchmarks/residual_rl.py)
         import residual_rl
 
