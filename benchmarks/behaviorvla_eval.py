@@ -80,6 +80,9 @@ models on a second stage-1 VBE per seed, ``Stage1Config(normalization="task")``;
 PRIOR_BC = 2.5
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
 EVAL_SEED0 = 1000
+EARLIER_BUILD = "docs/results/previous_build/behaviorvla_ablation.json"
+"""The earlier build's results (retrieved-task normalisation, the paper's mask; the same sweep tasks
+and episode seeds): its lambda sweep is drawn beside this build's."""
 _CACHE: dict[str, Any] = {}
 
 
@@ -418,6 +421,8 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
         curves = [(sweep, "prior strength drawn in training", "-")]
         if name == "lambda" and result.get("lambda_sweep_paper_mask"):
             curves.append((result["lambda_sweep_paper_mask"], "paper mask", "--"))
+        if name == "lambda" and result.get("lambda_sweep_earlier_build"):
+            curves.append((result["lambda_sweep_earlier_build"], "earlier build", ":"))
         for sw, label, ls in curves:
             for split in ("seen", "unseen"):
                 xs = sorted(sw[split], key=float)
@@ -489,11 +494,13 @@ def format_markdown(result: dict) -> str:
                   "a VBE trained on per-task statistics and differ only at inference. Mean paired difference "
                   "over (training seed, task) [95 % CI].", "",
                   markdown_table(["row", "seen minus per-task", "unseen minus per-task"], rows), ""]
-    for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"), ("k_sweep", "K")):
+    for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"),
+                        ("lambda_sweep_earlier_build", "lambda"), ("k_sweep", "K")):
         sweep = result.get(name)
         if not sweep:
             continue
-        model = PAPER_MASK if name.endswith("paper_mask") else "full model"
+        model = {"lambda_sweep_paper_mask": PAPER_MASK,
+                 "lambda_sweep_earlier_build": f"the earlier build, from {EARLIER_BUILD}"}.get(name, "full model")
         rows = []
         for split in ("seen", "unseen"):
             for x in sorted(sweep[split], key=float):
@@ -586,6 +593,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
         if name not in jobs:
             continue
         result[f"{name}_sweep"] = _sweep_table(jobs[name], got[name], by, sweep_tasks, tasks, seeds)
+    if "lambda" in jobs and (ROOT / EARLIER_BUILD).is_file():
+        import json
+
+        earlier = json.loads((ROOT / EARLIER_BUILD).read_text())["lambda_sweep"]
+        same = all(set(earlier[sp]) == set(result["lambda_sweep"][sp])
+                   and all(t in sweep_tasks for c in earlier[sp].values() for t in c if t not in ("mean", "ci95"))
+                   for sp in ("seen", "unseen"))
+        if same:  # the same lambdas on the same sweep tasks
+            result["lambda_sweep_earlier_build"] = earlier
     if "lambda" in jobs:
         _chosen_lambda_row(a, result, got, "behaviorvla", "behaviorvla", result["lambda_sweep"], tasks, seeds)
     if "variants" not in skip:
