@@ -154,7 +154,9 @@ def variant_job(args: dict) -> dict:
     Each variant is cached on its own (``<run>/<folder>.variant.json``: the training settings and
     that variant's fields), so adding a variant trains only the new one."""
     _threads()
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
+    from dataclasses import replace
+
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, behavior_preset
     from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
 
     run = Path(args["run"])
@@ -173,7 +175,8 @@ def variant_job(args: dict) -> dict:
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
     base = {"use_vbe": True, "use_pbd": True, "steps": args["stage2_steps"], "lr": 1e-3,
             "prior_scale_max": args["prior_scale_max"]}
-    cfgs = {folder: BehaviorVLAConfig(**{**base, **over}) for folder, (over, _, _) in todo.items()}
+    start = BehaviorVLAConfig() if args.get("preset") is None else behavior_preset(args["preset"])[1]
+    cfgs = {folder: replace(start, **{**base, **over}) for folder, (over, _, _) in todo.items()}
     t0 = time.perf_counter()
     r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), configs=cfgs, progress=False,
                        stage1_from=run / "behaviorvla")
@@ -529,7 +532,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
     p.add_argument("--preset", default="small", choices=["small", "paper"],
                    help="model size (policies.behavior_vla.BEHAVIOR_PRESETS): small (L=2, D=64, default) or paper "
-                        "(L=8, D=256); only the table-3 rows and the sweeps, not the variants or residual RL")
+                        "(L=8, D=256): the table-3 rows, the sweeps and the paper-mask variants, not the other "
+                        "variants, the normalisation rows, residual RL or the pixel models")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
     p.add_argument("--prior-scale-max", type=lambda v: None if v.lower() == "none" else float(v), default=4.0,
@@ -550,9 +554,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
         a.skip = "lambda,k,variants,normalization,residual,residual_bc,visual,prior_fit"
-    if a.preset != "small":  # the variants, normalisation rows and residual priors are trained at the small size
-        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | {"variants", "normalization", "residual",
-                                                                           "residual_bc", "visual"}))
+    variants = VARIANTS
+    if a.preset != "small":  # the normalisation rows, residual priors and pixel models are trained at the small size
+        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | {"normalization", "residual", "residual_bc",
+                                                                           "visual"}))
+        variants = {k: v for k, v in VARIANTS.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -605,12 +611,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if "lambda" in jobs:
         _chosen_lambda_row(a, result, got, "behaviorvla", "behaviorvla", result["lambda_sweep"], tasks, seeds)
     if "variants" not in skip:
-        vargs = [{**_train_args(a, a.out, s), "variants": VARIANTS, "train": digest(_train_args(a, a.out, s)),
+        vargs = [{**_train_args(a, a.out, s), "variants": variants, "train": digest(_train_args(a, a.out, s)),
                   "earlier": EARLIER_VARIANTS} for s in seeds]
         result["variants_train"] = pool_map(variant_job, vargs, a.workers, "train (variants)")
-        got["variants"] = _extra_rows(a, result, {n: (f, over.get("use_vbe", True)) for n, (f, over) in VARIANTS.items()},
+        got["variants"] = _extra_rows(a, result, {n: (f, over.get("use_vbe", True)) for n, (f, over) in variants.items()},
                                       tasks, seeds, "variant cells")
-        for name, (folder, over) in VARIANTS.items():
+        for name, (folder, over) in variants.items():
             result.setdefault("variants", {})[name] = {"folder": folder, "config": over}
     if "variants" not in skip and "lambda" not in skip:  # the paper's mask gets its lambda chosen on seen tasks too
         folder = VARIANTS[PAPER_MASK][0]

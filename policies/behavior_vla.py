@@ -256,9 +256,9 @@ def _presets() -> dict[str, BehaviorPreset]:
             BehaviorVLAConfig(steps=3000, lr=1e-3, pbd_hidden=256, context_hidden=256, context_dim=256,
                               preset="paper"),
             "L=8, D=256 (appendix B.1.2; the paper's 30,000 stage-2 steps on 8 GPUs cut to 3,000 and its 40 "
-            "stage-1 epochs to 200 steps): about 2 CPU-hours per training seed on one loaded core (measured "
-            "here: ~29 s per stage-1 step at batch 16, ~0.3 s per stage-2 step at batch 256, ~90 s of VBE "
-            "feature extraction per 32 demonstrations of 120 steps)"),
+            "stage-1 epochs to 200 steps): measured here, 200 stage-1 steps took 1,048 s (5.2 s a step at batch "
+            "16) and the four table-3 rows 71-216 s each at 2,000 stage-2 steps, 27.5 min per training seed on "
+            "one core with two seeds sharing 2 cores; a table-3 evaluation cell of 30 episodes 13-17 s"),
     }
 
 
