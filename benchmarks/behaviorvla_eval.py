@@ -104,20 +104,50 @@ def _embed() -> Any:
 # -- jobs (run in worker processes) --------------------------------------------------------------
 
 
+def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
+    """``(Stage1Config, BehaviorVLAConfig)`` to start from for a job's model size: the small size
+    (config defaults, as every state table before the presets) or ``args["preset"]``'s VBE and widths;
+    this script's stage-1 steps and rates either way."""
+    from dataclasses import replace
+
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, behavior_preset
+    from vlapro_envs.policies.stage1 import Stage1Config
+    from vlapro_envs.policies.vbe import VBEConfig
+
+    if args.get("preset") is None:
+        return (Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(vision=vision)),
+                BehaviorVLAConfig())
+    s1, base = behavior_preset(args["preset"])
+    return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1.vbe, vision=vision)), base
+
+
+def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> dict:
+    """Train stage 1 and ``cfgs`` into ``args["run"]`` (:func:`build_behavior`) and cache the record at ``done``."""
+    from vlapro_envs.experiments.behavior import build_behavior
+
+    t0 = time.perf_counter()
+    r = build_behavior(demos, Path(args["run"]), seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs,
+                       progress=False)
+    out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
+           "stage1_last": None if r["stage1"] is None else r["stage1"].log[-1],
+           "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
+    write_json(done, out)
+    return out
+
+
 def train_job(args: dict) -> dict:
     """Stage 1 + the table-3 rows for one training seed; writes ``<run>/<config>/``.
 
     Optional keys (absent from the state table's fingerprints): ``configs`` (the rows to train,
     default all four; a job without a VBE row trains no stage 1), ``vision`` (the VBE's stream),
-    ``flow_obs`` (what the flow reads) and ``frame_size`` (the demos' frame side) for the pixel models.
+    ``flow_obs`` (what the flow reads) and ``frame_size`` (the demos' frame side) for the pixel models,
+    ``preset`` (the model size, :func:`_size`).
     """
     _threads()
     from dataclasses import replace
 
-    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, behavior_preset
-    from vlapro_envs.policies.stage1 import Stage1Config
-    from vlapro_envs.policies.vbe import VBEConfig
-    from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
+    from vlapro_envs.policies.behavior_vla import ABLATIONS
+    from vlapro_envs.experiments.behavior import load_training_demos
 
     run = Path(args["run"])
     names = args.get("configs", list(ABLATIONS))
@@ -130,22 +160,11 @@ def train_job(args: dict) -> dict:
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], pixels=pixels,
                                 frame_size=args.get("frame_size"), progress=False)
     scale = args.get("prior_scale_max")  # fix 2 (docs/behaviorvla.md): the prior strength drawn over [0, max] in training
-    over = dict(steps=args["stage2_steps"], lr=1e-3, flow_obs=flow_obs)
-    if args.get("preset") is None:  # today's small size, as every state table before the presets was trained
-        s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(vision=vision))
-        base = BehaviorVLAConfig()
-    else:  # a named size (behavior_preset): its VBE and widths, this script's steps and rates
-        s1p, base = behavior_preset(args["preset"])
-        s1 = replace(s1p, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1p.vbe, vision=vision))
-    cfgs = {n: replace(base, use_vbe=v, use_pbd=p, prior_scale_max=scale if p else None, **over)
+    s1, base = _size(args, vision)
+    cfgs = {n: replace(base, use_vbe=v, use_pbd=p, prior_scale_max=scale if p else None, steps=args["stage2_steps"],
+                       lr=1e-3, flow_obs=flow_obs)
             for n, (v, p) in ABLATIONS.items() if n in names}
-    t0 = time.perf_counter()
-    r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs, progress=False)
-    out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
-           "stage1_last": None if r["stage1"] is None else r["stage1"].log[-1],
-           "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
-    write_json(done, out)
-    return out
+    return _build_record(done, args, demos, s1, cfgs)
 
 
 def variant_job(args: dict) -> dict:
@@ -156,7 +175,6 @@ def variant_job(args: dict) -> dict:
     _threads()
     from dataclasses import replace
 
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, behavior_preset
     from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
 
     run = Path(args["run"])
@@ -175,7 +193,7 @@ def variant_job(args: dict) -> dict:
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
     base = {"use_vbe": True, "use_pbd": True, "steps": args["stage2_steps"], "lr": 1e-3,
             "prior_scale_max": args["prior_scale_max"]}
-    start = BehaviorVLAConfig() if args.get("preset") is None else behavior_preset(args["preset"])[1]
+    start = _size(args)[1]
     cfgs = {folder: replace(start, **{**base, **over}) for folder, (over, _, _) in todo.items()}
     t0 = time.perf_counter()
     r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), configs=cfgs, progress=False,
@@ -191,27 +209,20 @@ def normalization_job(args: dict) -> dict:
     statistics, then a full model per row on it (the same settings as the table's ``behaviorvla``
     row but ``normalization``). Cached in ``<run>/normalization.json``."""
     _threads()
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
-    from vlapro_envs.policies.stage1 import Stage1Config
-    from vlapro_envs.policies.vbe import VBEConfig
-    from vlapro_envs.experiments.behavior import build_behavior, load_training_demos
+    from dataclasses import replace
 
-    run = Path(args["run"])
-    done = run / "normalization.json"
+    from vlapro_envs.experiments.behavior import load_training_demos
+
+    done = Path(args["run"]) / "normalization.json"
     c = cached_json(done, args, args["fresh"])
     if c is not None:
         return c
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
-    s1 = Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(), normalization="task")
-    cfgs = {folder: BehaviorVLAConfig(use_vbe=True, use_pbd=True, steps=args["stage2_steps"], lr=1e-3,
-                                      prior_scale_max=args["prior_scale_max"], normalization=mode)
+    s1, base = _size(args)
+    cfgs = {folder: replace(base, use_vbe=True, use_pbd=True, steps=args["stage2_steps"], lr=1e-3,
+                            prior_scale_max=args["prior_scale_max"], normalization=mode)
             for folder, mode in args["rows"].values()}
-    t0 = time.perf_counter()
-    r = build_behavior(demos, run, seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs, progress=False)
-    out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
-           "stage1_last": r["stage1"].log[-1], "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
-    write_json(done, out)
-    return out
+    return _build_record(done, args, demos, replace(s1, normalization="task"), cfgs)
 
 
 def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, demo_seed: int = 500) -> dict:
@@ -302,7 +313,7 @@ def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
     return {"run": str(out / f"seed_{s}"), "seed": s, "tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root),
             "demos": a.demos, "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh,
             "prior_scale_max": a.prior_scale_max,
-            **({} if getattr(a, "preset", "small") == "small" else {"preset": a.preset})}
+            **({} if a.preset == "small" else {"preset": a.preset})}
 
 
 def _extra_rows(a: argparse.Namespace, result: dict, rows: dict, tasks: dict, seeds: Sequence[int],

@@ -322,7 +322,10 @@ def _residual_ppo_class() -> type:
     class ResidualPPO(PPO):
         """SB3 PPO that may be held near the prior (``prior_bc``, :meth:`hold_to_prior`)."""
 
-        prior_bc: float | None = None
+        @property
+        def prior_bc(self) -> float | None:
+            """The term's alpha, held by the policy whose ``evaluate_actions`` adds it (None: PPO's own loss)."""
+            return self.policy.prior_bc
 
         def hold_to_prior(self, alpha: float) -> None:
             """TD3+BC's behaviour-cloning term (Fujimoto & Gu 2021) with the prior as the behaviour policy, for PPO.
@@ -340,8 +343,7 @@ def _residual_ppo_class() -> type:
             if not self.normalize_advantage:
                 raise ResidualError("prior_bc for PPO weighs the term against normalised advantages: keep "
                                     "normalize_advantage=True")
-            self.prior_bc = float(alpha)
-            self.policy.prior_bc = self.prior_bc
+            self.policy.prior_bc = float(alpha)
 
     return ResidualPPO
 
