@@ -107,7 +107,9 @@ def _embed() -> Any:
 def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     """``(Stage1Config, BehaviorVLAConfig)`` to start from for a job's model size: the small size
     (config defaults, as every state table before the presets) or ``args["preset"]``'s VBE and widths;
-    this script's stage-1 steps and rates either way."""
+    this script's stage-1 steps and rates either way. ``args["image_encoder"]``, where given, is the
+    frame encoder of the VBE and of the flow (:data:`vlapro_envs.policies.vision.IMAGE_ENCODERS`) and
+    ``args["image_shift"]`` the flow's training shift in pixels."""
     from dataclasses import replace
 
     from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, behavior_preset
@@ -115,10 +117,14 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     from vlapro_envs.policies.vbe import VBEConfig
 
     if args.get("preset") is None:
-        return (Stage1Config(steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=VBEConfig(vision=vision)),
-                BehaviorVLAConfig())
-    s1, base = behavior_preset(args["preset"])
-    return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1.vbe, vision=vision)), base
+        s1, base = Stage1Config(), BehaviorVLAConfig()
+    else:
+        s1, base = behavior_preset(args["preset"])
+    vbe = {"vision": vision}
+    if "image_encoder" in args:  # absent from every fingerprint before the option: those builds stay as they were
+        vbe["image_encoder"] = args["image_encoder"]
+        base = replace(base, flow_image_encoder=args["image_encoder"], flow_image_shift=args.get("image_shift", 0))
+    return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1.vbe, **vbe)), base
 
 
 def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> dict:
@@ -140,8 +146,9 @@ def train_job(args: dict) -> dict:
 
     Optional keys (absent from the state table's fingerprints): ``configs`` (the rows to train,
     default all four; a job without a VBE row trains no stage 1), ``vision`` (the VBE's stream),
-    ``flow_obs`` (what the flow reads) and ``frame_size`` (the demos' frame side) for the pixel models,
-    ``preset`` (the model size, :func:`_size`).
+    ``flow_obs`` (what the flow reads), ``frame_size`` (the demos' frame side) and ``camera`` (their
+    camera) for the pixel models, ``preset`` (the model size), ``image_encoder`` and ``image_shift``
+    (:func:`_size`).
     """
     _threads()
     from dataclasses import replace
@@ -158,7 +165,7 @@ def train_job(args: dict) -> dict:
     vision, flow_obs = args.get("vision", "state"), args.get("flow_obs", "state")
     pixels = vision == "pixels" or flow_obs != "state"
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], pixels=pixels,
-                                frame_size=args.get("frame_size"), progress=False)
+                                frame_size=args.get("frame_size"), camera=args.get("camera"), progress=False)
     scale = args.get("prior_scale_max")  # fix 2 (docs/behaviorvla.md): the prior strength drawn over [0, max] in training
     s1, base = _size(args, vision)
     cfgs = {n: replace(base, use_vbe=v, use_pbd=p, prior_scale_max=scale if p else None, steps=args["stage2_steps"],

@@ -53,6 +53,10 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
     base = {"tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root), "demos": a.demos,
             "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh,
             "prior_scale_max": None, "vision": "pixels", "flow_obs": "pixels", "frame_size": a.frame_size}
+    if (a.image_encoder, a.image_shift) != ("light_cnn", 0):  # keys absent before the option: old caches hold
+        base.update(image_encoder=a.image_encoder, image_shift=a.image_shift)
+    if a.camera is not None:
+        base["camera"] = a.camera
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
     return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": g} for g in groups for s in seeds]
 
@@ -68,7 +72,10 @@ def _fmt(d: dict | None) -> str:
 
 def format_markdown(result: dict) -> str:
     lines = [f"# BehaviorVLA under visual shift ({result['run_line']})", "",
-             f"Pixel models ({result['frame_size']}x{result['frame_size']} frames) trained on clean scenes, "
+             f"Pixel models ({result['frame_size']}x{result['frame_size']} frames, image encoder "
+             f"`{result.get('image_encoder', 'light_cnn')}`, training shift {result.get('image_shift', 0)} px, camera "
+             f"`{result.get('camera', 'corner2')}`) "
+             "trained on clean scenes, "
              f"{len(result['seeds'])} training seeds x {result['episodes']} episodes per cell of at most "
              f"{result['max_steps']} steps, lambda = 1, K = 5. "
              "Differences: mean paired difference over (training seed, task), rliable stratified bootstrap 95 % CI.", ""]
@@ -119,7 +126,8 @@ def _plot(result: dict, path: Path) -> str:
         ax.set_ylim(0, 1)
     axes[0].set_ylabel("success rate (95% CI)")
     axes[1].legend(fontsize=8)
-    fig.suptitle(f"BehaviorVLA, pixel models ({result['frame_size']} px), trained on clean scenes")
+    fig.suptitle(f"BehaviorVLA, pixel models ({result['frame_size']} px, {result.get('image_encoder', 'light_cnn')}), "
+                 "trained on clean scenes")
     fig.tight_layout()
     return write_png(fig, path)
 
@@ -130,6 +138,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30)")
     p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
     p.add_argument("--frame-size", type=int, default=64, help="frames' side in pixels (default 64; the paper's 224)")
+    p.add_argument("--image-encoder", default="light_cnn", choices=["light_cnn", "keypoints"],
+                   help="frame encoder of the VBE and the flow (default light_cnn, global-pooled; keypoints: "
+                        "spatial soft-argmax, policies/vision.py)")
+    p.add_argument("--image-shift", type=int, default=0,
+                   help="random shift of the flow's training frames, in pixels (DrQ; default 0: none)")
+    p.add_argument("--camera", default=None, help="frames' camera, of training demos and evaluation (default the "
+                   "env's, corner2; e.g. corner, closer to the table)")
+    p.add_argument("--name", default="behaviorvla_visual", help="results file stem (default behaviorvla_visual)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
     p.add_argument("--tasks", default="pick-place,block-place-behind",
@@ -159,7 +175,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 f"tasks {list(BEHAVIOR_UNSEEN)}; got {chosen}")
     tasks = {"seen": [t for t in EVAL_SEEN if t in chosen], "unseen": [t for t in BEHAVIOR_UNSEEN if t in chosen]}
     t0 = time.perf_counter()
-    load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size)  # once, here
+    load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
+                        camera=a.camera)  # once, here
     train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
     if a.train_only:
         return {"train": train}
@@ -167,7 +184,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     # seed by seed, both scenes of a seed together: a run stopped early has whole seeds checkpointed
     per = [(lv, c) for s in seeds for lv in LEVELS
            for c in _cell_jobs(a, a.out, [s], rows, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes,
-                               env_kwargs={} if lv == "clean" else {"visual": lv}, max_steps=a.max_steps)]
+                               env_kwargs={**({} if lv == "clean" else {"visual": lv}),
+                                           **({} if a.camera is None else {"camera_name": a.camera})},
+                               max_steps=a.max_steps)]
     res = _run_cells(a, [c for _, c in per], "rollout cells (clean + randomised)")
     cells = {lv: [c for l2, c in per if l2 == lv] for lv in LEVELS}
     got = {lv: [r for (l2, _), r in zip(per, res) if l2 == lv] for lv in LEVELS}
@@ -177,6 +196,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                   for split in ("seen", "unseen")} for lv in LEVELS}
     result: dict[str, Any] = {
         "tasks": tasks, "rows": rows, "seeds": seeds, "episodes": a.episodes, "frame_size": a.frame_size,
+        "image_encoder": a.image_encoder, "image_shift": a.image_shift, "camera": a.camera or "corner2",
         "max_steps": a.max_steps,
         "levels": list(LEVELS), "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
@@ -192,9 +212,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     result["run_line"] = f"`python benchmarks/behaviorvla_visual.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
     result["environment"] = environment()
     a.results.mkdir(parents=True, exist_ok=True)
-    write_json(a.results / "behaviorvla_visual.json", result)
-    write_text(a.results / "behaviorvla_visual.md", format_markdown(result))
-    _plot(result, a.results / "behaviorvla_visual.png")
+    write_json(a.results / f"{a.name}.json", result)
+    write_text(a.results / f"{a.name}.md", format_markdown(result))
+    _plot(result, a.results / f"{a.name}.png")
     print(format_markdown(result))
     return result
 

@@ -60,6 +60,7 @@ from .behavior_data import BehaviorSequences, NormStats
 from .flow import FlowConfig, FlowPolicy, FrameShapeError
 from .pbd import GaussianPrior, PBDConfig, PhaseBehaviorDecoder, prior_nll
 from .stage1 import Stage1Result, load_stage1, save_stage1, vision_inputs
+from .vision import IMAGE_ENCODERS, random_shift
 
 __all__ = [
     "BehaviorVLAConfig",
@@ -139,6 +140,11 @@ class BehaviorVLAConfig:
     proprioceptive state slots (:data:`PROPRIO_DIMS`, 39-dim states only), the paper's images +
     proprioception. ``"pixels+state"``: the frame plus the whole state. Frame-reading rows train on
     demos with frames (``BehaviorSequences(pixels=True)``) and act from ``act(obs, pixels=...)``.
+    ``flow_image_encoder`` (:data:`~vlapro_envs.policies.vision.IMAGE_ENCODERS`) picks the flow's
+    frame encoder: ``"light_cnn"`` (default, global-pooled) or ``"keypoints"`` (spatial
+    soft-argmax, ours: it stands in for pi0.5's pretrained backbone); ``flow_image_shift`` > 0
+    trains the flow on frames randomly shifted by up to that many pixels (DrQ's augmentation,
+    :func:`~vlapro_envs.policies.vision.random_shift`; 0, default: none).
 
     ``preset``: the named size this config was made for (:data:`BEHAVIOR_PRESETS`, ``"small"``
     or ``"paper"``; None: a custom size). A model checks that its VBE has the preset's ``L`` and
@@ -175,10 +181,18 @@ class BehaviorVLAConfig:
     flow_obs: str = "state"
     flow_cnn_width: int = 16
     flow_image_dim: int = 64
+    flow_image_encoder: str = "light_cnn"
+    flow_image_shift: int = 0
 
     def __post_init__(self) -> None:
         if self.flow_obs not in FLOW_OBS:
             raise BehaviorVLAConfigError("flow_obs", self.flow_obs, f"must be one of {FLOW_OBS}")
+        if self.flow_image_encoder not in IMAGE_ENCODERS:
+            raise BehaviorVLAConfigError("flow_image_encoder", self.flow_image_encoder,
+                                         f"must be one of {IMAGE_ENCODERS}")
+        v = self.flow_image_shift
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise BehaviorVLAConfigError("flow_image_shift", v, "must be an int >= 0 (pixels; 0: no augmentation)")
         if self.preset is not None and self.preset not in ("small", "paper"):
             raise BehaviorVLAConfigError("preset", self.preset, "must be None, 'small' or 'paper'")
         v = self.prior_scale_max
@@ -396,7 +410,8 @@ class BehaviorVLA(nn.Module):
         if config.flow_obs == "state":
             return {}
         return dict(vision="pixels", state_dims=PROPRIO_DIMS if config.flow_obs == "pixels" else None,
-                    cnn_width=config.flow_cnn_width, image_dim=config.flow_image_dim)
+                    cnn_width=config.flow_cnn_width, image_dim=config.flow_image_dim,
+                    image_encoder=config.flow_image_encoder)
 
     @property
     def flow_reads_pixels(self) -> bool:
@@ -590,6 +605,8 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
         frames = feats["pixels"]
         pixels = torch.stack([frames[e][t] for e, t in zip(ep.tolist(), feats["step"][idx].tolist())])
         pixels = pixels.permute(0, 3, 1, 2)  # (B, H, W, 3) -> (B, 3, H, W), uint8
+        if model.config.flow_image_shift and model.training:  # no draw at 0: earlier builds keep their stream
+            pixels = random_shift(pixels, model.config.flow_image_shift, gen)
     flow = model.flow.loss(chunk, obs, instr, z_proto=z_proto if model.config.use_vbe else None,
                            prior_mean=mu, action_mask=mask, generator=gen, pixels=pixels)
     out = {"flow": flow}

@@ -60,6 +60,7 @@ from torch import nn
 from vlapro_envs.errors import ConfigError, VLAProError
 
 from ._seeded import seeded_build
+from .vision import IMAGE_ENCODERS, make_image_encoder
 
 __all__ = [
     "FlowConfig",
@@ -114,8 +115,10 @@ class FlowConfig:
     ``time_dim`` (even) size of the sinusoidal embedding of s; ``prior_scale_max`` None (the
     paper's ``m`` in {0, 1}) or the top of the prior scale drawn in training (:func:`prior_mask`);
     ``vision`` (:data:`FLOW_VISIONS`) ``"state"`` (default: ``Phi`` reads the state) or
-    ``"pixels"`` (``Phi`` also reads a frame through a :class:`~vlapro_envs.policies.vbe.LightCNN`
-    of ``image_channels`` inputs, first width ``cnn_width``, ``image_dim`` outputs);
+    ``"pixels"`` (``Phi`` also reads a frame through an image encoder of ``image_channels``
+    inputs, first width ``cnn_width``, ``image_dim`` outputs; ``image_encoder`` names it,
+    :data:`~vlapro_envs.policies.vision.IMAGE_ENCODERS`: ``"light_cnn"``, default, or
+    ``"keypoints"``, a spatial soft-argmax CNN that keeps where things are in the frame);
     ``state_dims`` None (every state slot) or the indices of the normalised state kept in
     ``Phi`` (a tuple; may be empty with ``vision="pixels"``: the frame alone).
 
@@ -148,10 +151,13 @@ class FlowConfig:
     image_channels: int = 3
     cnn_width: int = 16
     image_dim: int = 64
+    image_encoder: str = "light_cnn"
 
     def __post_init__(self) -> None:
         if self.vision not in FLOW_VISIONS:
             raise FlowConfigError("vision", self.vision, f"must be one of {FLOW_VISIONS}")
+        if self.image_encoder not in IMAGE_ENCODERS:
+            raise FlowConfigError("image_encoder", self.image_encoder, f"must be one of {IMAGE_ENCODERS}")
         v = self.prior_scale_max
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
                               or v <= 0):
@@ -310,9 +316,8 @@ class FlowPolicy(nn.Module):
         self.out_norm = nn.LayerNorm(h)
         self.out = nn.Linear(h, ha)
         if cfg.vision == "pixels":  # built last: the state-only flow's parameters are drawn as before
-            from .vbe import LightCNN
-
-            self.image_encoder = LightCNN(cfg.image_channels, cfg.image_dim, cfg.cnn_width)
+            self.image_encoder = make_image_encoder(cfg.image_encoder, cfg.image_channels, cfg.image_dim,
+                                                    cfg.cnn_width)
 
     # --------------------------------------------------------------- checks
     def _ref(self) -> torch.Tensor:

@@ -41,6 +41,7 @@ from torch import nn
 from vlapro_envs.errors import ConfigError
 
 from ._seeded import seeded_build
+from .vision import IMAGE_ENCODERS, LightCNN, make_image_encoder
 
 __all__ = [
     "VBEConfig",
@@ -80,7 +81,9 @@ class VBEConfig:
     ``d_model`` D; ``n_layers`` L, the number of three-stream blocks; ``d_state``, ``d_conv``,
     ``expand`` the Mamba layers' SSM sizes; ``n_heads`` heads of eq. 5's attention (divides D);
     ``vision`` ``"state"`` (linear embedding of the state) or ``"pixels"`` (:class:`LightCNN`);
-    ``image_channels``, ``cnn_width`` the CNN's input channels and first width.
+    ``image_channels``, ``cnn_width`` the CNN's input channels and first width; ``image_encoder``
+    (:data:`~vlapro_envs.policies.vision.IMAGE_ENCODERS`) ``"light_cnn"`` (default, the paper's
+    "LightweightCNN" as we build it) or ``"keypoints"`` (spatial soft-argmax, ours).
     """
 
     obs_dim: int = 39
@@ -94,6 +97,7 @@ class VBEConfig:
     vision: str = "state"
     image_channels: int = 3
     cnn_width: int = 16
+    image_encoder: str = "light_cnn"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -101,6 +105,10 @@ class VBEConfig:
             if f.name == "vision":
                 if v not in ("state", "pixels"):
                     raise VBEConfigError("vision", v, "must be 'state' or 'pixels'")
+                continue
+            if f.name == "image_encoder":
+                if v not in IMAGE_ENCODERS:
+                    raise VBEConfigError("image_encoder", v, f"must be one of {IMAGE_ENCODERS}")
                 continue
             if isinstance(v, bool) or not isinstance(v, int):
                 raise VBEConfigError(f.name, v, "must be an int")
@@ -124,29 +132,6 @@ class VBEConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-class LightCNN(nn.Module):
-    """Light CNN for pixel observations (BehaviorVLA appendix B.1.2, "LightweightCNN"), -> D.
-
-    Three stride-2 3x3 convolutions (width w, 2w, 4w), ReLU, global average pool, linear to D.
-    Input (N, C, H, W), float in [0, 1] or uint8 (divided by 255).
-    """
-
-    def __init__(self, channels: int, d_model: int, width: int = 16):
-        super().__init__()
-        w = width
-        self.net = nn.Sequential(
-            nn.Conv2d(channels, w, 3, 2, 1), nn.ReLU(),
-            nn.Conv2d(w, 2 * w, 3, 2, 1), nn.ReLU(),
-            nn.Conv2d(2 * w, 4 * w, 3, 2, 1), nn.ReLU(),
-            nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(4 * w, d_model),
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype == torch.uint8:
-            x = x.float() / 255.0
-        return self.net(x)
 
 
 class MutualAttention(nn.Module):
@@ -313,7 +298,7 @@ class VBE(nn.Module):
         if cfg.vision == "state":
             self.vision_embed = nn.Linear(cfg.obs_dim, D)
         else:
-            self.vision_embed = LightCNN(cfg.image_channels, D, cfg.cnn_width)
+            self.vision_embed = make_image_encoder(cfg.image_encoder, cfg.image_channels, D, cfg.cnn_width)
         self.action_embed = nn.Linear(cfg.action_dim, D)
         self.behavior_token = nn.Parameter(torch.randn(D) * 0.02)
         self.blocks = nn.ModuleList([CausalThreeStreamBlock(cfg) for _ in range(cfg.n_layers)])

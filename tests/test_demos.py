@@ -285,6 +285,31 @@ def test_pixels_at_a_chosen_frame_size(tmp_path):
         record_demos("reach", 1, tmp_path / "x", pixels=True, frame_size=4, progress=False)
 
 
+def test_pixels_from_a_chosen_camera(tmp_path):
+    from vlapro_envs.experiments.behavior import BehaviorBuildError, load_training_demos
+
+    s = record_demos("reach", 1, tmp_path, pixels=True, frame_size=32, camera="corner", progress=False)
+    ep = load_demos("reach", root=tmp_path)[0]
+    ref = _replay("reach", s.seeds[0], obs_mode="state+pixels", height=32, width=32, camera_name="corner")
+    np.testing.assert_array_equal(ep.observations["pixels"], np.stack([o["pixels"] for o in ref["obs"]]))
+    default = _replay("reach", s.seeds[0], obs_mode="state+pixels", height=32, width=32)
+    assert not np.array_equal(ep.observations["pixels"][0], default["obs"][0]["pixels"])
+    meta = json.loads((demos.dataset_path("reach", tmp_path) / "data" / "metadata.json").read_text())
+    assert meta["vlapro"]["recording"]["camera"] == "corner"
+    assert record_split(tasks=["reach"], n_episodes=1, root=tmp_path, pixels=True, frame_size=32, camera="corner",
+                        progress=False)[0].skipped_existing
+    with pytest.raises(DatasetExistsError):  # another camera is another recording
+        record_split(tasks=["reach"], n_episodes=1, root=tmp_path, pixels=True, frame_size=32, progress=False)
+    assert len(load_training_demos(["reach"], tmp_path, 1, pixels=True, frame_size=32, camera="corner",
+                                   progress=False)) == 1
+    with pytest.raises(BehaviorBuildError, match="camera 'corner', 'corner2' was asked"):
+        load_training_demos(["reach"], tmp_path, 1, pixels=True, frame_size=32, progress=False)
+    with pytest.raises(DemosArgumentError, match="pass pixels=True"):
+        record_demos("reach", 1, tmp_path / "x", camera="corner", progress=False)
+    with pytest.raises(DemosArgumentError, match="camera must be one of"):
+        record_demos("reach", 1, tmp_path / "x", pixels=True, camera="front", progress=False)
+
+
 def test_cli(tmp_path, capsys):
     from vlapro_envs.experiments.cli import main
 

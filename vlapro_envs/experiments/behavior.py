@@ -16,6 +16,7 @@ unseen tasks.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -45,13 +46,16 @@ class BehaviorBuildError(VLAProError, ValueError):
 
 
 def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *, seed: int = 0,
-                        pixels: bool = False, frame_size: int | None = None, progress: bool = True) -> list[Any]:
+                        pixels: bool = False, frame_size: int | None = None, camera: str | None = None,
+                        progress: bool = True) -> list[Any]:
     """The tasks' expert demonstrations under ``root`` (recorded first where missing), ``episodes`` each.
 
-    ``pixels``: record missing datasets with frames (``frame_size`` square, default 224) and refuse
-    state-only ones, or ones whose frames are of another size.
+    ``pixels``: record missing datasets with frames (``frame_size`` square, default 224; from
+    ``camera``, default the env's) and refuse state-only ones, or ones whose frames are of another
+    size or from another camera.
     """
     from ..catalog import get_task
+    from ..rendering import DEFAULT_CAMERA
     from .demos import DEFAULT_FRAME_SIZE, dataset_path, load_demos, record_demos
 
     out = []
@@ -59,7 +63,7 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
         name = get_task(t).name
         if not (dataset_path(name, root) / "data" / "metadata.json").is_file():
             record_demos(name, n_episodes=episodes, root=root, seed=seed, pixels=pixels, progress=progress,
-                         frame_size=frame_size if pixels else None)
+                         frame_size=frame_size if pixels else None, camera=camera if pixels else None)
         eps = load_demos(name, root=root)
         if pixels and not isinstance(eps[0].observations, Mapping):
             raise BehaviorBuildError(f"{dataset_path(name, root)} has no frames; a pixel VBE needs demos recorded with "
@@ -71,6 +75,14 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
                 raise BehaviorBuildError(f"{dataset_path(name, root)} holds {got[0]}x{got[1]} frames, {side}x{side} were "
                                          f"asked for; record them with `vlapro demos --tasks {name} --pixels "
                                          f"--frame-size {side} --overwrite` or ask for frame_size={got[0]}")
+        if pixels:
+            meta = json.loads((dataset_path(name, root) / "data" / "metadata.json").read_text(encoding="utf-8"))
+            got_cam = meta.get("vlapro", {}).get("recording", {}).get("camera") or DEFAULT_CAMERA
+            want_cam = camera or DEFAULT_CAMERA
+            if got_cam != want_cam:
+                raise BehaviorBuildError(f"{dataset_path(name, root)} holds frames from camera {got_cam!r}, {want_cam!r} "
+                                         f"was asked for; record them with `vlapro demos --tasks {name} --pixels "
+                                         f"--camera {want_cam} --overwrite` or use another demos root")
         if len(eps) < episodes:
             raise BehaviorBuildError(f"{dataset_path(name, root)} holds {len(eps)} episodes, {episodes} were asked "
                                      f"for; record more with `vlapro demos --tasks {name} --episodes {episodes} "

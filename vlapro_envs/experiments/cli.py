@@ -118,6 +118,7 @@ def _cmd_demos(args: argparse.Namespace) -> int:
         summaries = record_split(
             args.split, args.episodes, root, seed=args.seed, keep_failures=args.keep_failures,
             pixels=args.pixels, overwrite=args.overwrite, tasks=tasks, jpeg=args.jpeg, frame_size=args.frame_size,
+            camera=args.camera,
         )
     except KeyboardInterrupt:
         print("vlapro: interrupted; rerun the same command to continue from the finished episodes", file=sys.stderr)
@@ -259,6 +260,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--root", help="datasets folder (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets)")
     p.add_argument("--pixels", action="store_true", help="also record frames (obs_mode=state+pixels; 224x224 unless --frame-size)")
     p.add_argument("--frame-size", type=pos_int, default=None, help="frames' side in pixels with --pixels (default 224)")
+    p.add_argument("--camera", default=None, help="frames' camera with --pixels (default corner2; any of "
+                   "vlapro_envs.rendering.CAMERAS)")
     p.add_argument("--jpeg", action="store_true", help="store frames JPEG-encoded (lossy, smaller)")
     p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
     p.add_argument("--keep-failures", action="store_true", help="also keep failed episodes (success=False)")

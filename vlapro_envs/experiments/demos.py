@@ -82,6 +82,7 @@ from ..catalog import SPLITS, TaskSpec, list_tasks
 from ..bimanual.catalog import resolve_task as get_task  # single-arm and VLAPro/bimanual-* ids
 from vlapro_envs.errors import VLAProError, short_repr
 from vlapro_envs.memory.storage import fsync_dir as _fsync_dir
+from ..rendering import CAMERAS, DEFAULT_CAMERA
 
 __all__ = [
     "NAMESPACE",
@@ -206,12 +207,15 @@ class _Config:
     post_success_steps: int
     max_episode_steps: int
     frame_size: int | None = None  # frames' side with pixels (None: state only); 224 is recorded as before
+    camera: str | None = None  # the frames' camera with pixels (None: the env's default)
     format: str = FORMAT_VERSION
 
     def to_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
         if d["frame_size"] in (None, DEFAULT_FRAME_SIZE):  # recordings made before the option carry no key
             del d["frame_size"]
+        if d["camera"] in (None, DEFAULT_CAMERA):  # likewise
+            del d["camera"]
         return d
 
 
@@ -224,6 +228,8 @@ def _make_env(cfg: _Config) -> Any:
     kwargs: dict[str, Any] = {"max_episode_steps": cfg.max_episode_steps}
     if cfg.pixels:
         kwargs.update(obs_mode="state+pixels", height=cfg.frame_size, width=cfg.frame_size)
+        if cfg.camera is not None:
+            kwargs["camera_name"] = cfg.camera
     return gym.make(get_task(cfg.task).env_id, **kwargs)
 
 
@@ -588,9 +594,14 @@ def _size(path: Path) -> int:
 
 
 def _config(task: str, seed: Any, keep_failures: bool, pixels: bool, jpeg: bool,
-            post_success_steps: Any, max_episode_steps: Any, frame_size: Any = None) -> _Config:
+            post_success_steps: Any, max_episode_steps: Any, frame_size: Any = None, camera: Any = None) -> _Config:
     if frame_size is not None and not pixels:
         raise DemosArgumentError(f"frame_size={short_repr(frame_size)} is for frames; pass pixels=True with it")
+    if camera is not None:
+        if not pixels:
+            raise DemosArgumentError(f"camera={short_repr(camera)} is for frames; pass pixels=True with it")
+        if camera not in CAMERAS:
+            raise DemosArgumentError(f"camera must be one of {list(CAMERAS)}, got {short_repr(camera)}")
     return _Config(
         task=get_task(task).name,
         seed=_check_int("seed", seed, 0),
@@ -601,6 +612,7 @@ def _config(task: str, seed: Any, keep_failures: bool, pixels: bool, jpeg: bool,
         max_episode_steps=_check_int("max_episode_steps", max_episode_steps, 1),
         frame_size=(None if not pixels else DEFAULT_FRAME_SIZE if frame_size is None
                     else _check_int("frame_size", frame_size, MIN_FRAME_SIZE)),
+        camera=None if camera in (None, DEFAULT_CAMERA) else camera,
     )
 
 
@@ -646,6 +658,7 @@ def record_demos(
     max_episode_steps: int = MAX_EPISODE_STEPS,
     max_attempts: int | None = None,
     frame_size: int | None = None,
+    camera: str | None = None,
     _bar: Any = None,
 ) -> RecordSummary:
     """Record ``n_episodes`` successful scripted-expert episodes of ``task`` as a Minari dataset.
@@ -667,6 +680,8 @@ def record_demos(
         max_attempts: seeds tried at most (default ``2 * n_episodes + 10``).
         frame_size: the frames' side in pixels with ``pixels=True`` (default 224; e.g. 64 for a
             CPU-sized pixel policy), rendered at that size, not resized.
+        camera: the frames' camera with ``pixels=True``, one of
+            :data:`vlapro_envs.rendering.CAMERAS` (default the env's, ``"corner2"``).
 
     Returns:
         a :class:`RecordSummary`.
@@ -674,7 +689,8 @@ def record_demos(
     t0 = time.perf_counter()
     spec = get_task(task)
     n = _check_int("n_episodes", n_episodes, 1)
-    cfg = _config(spec.name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps, frame_size)
+    cfg = _config(spec.name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps, frame_size,
+                  camera)
     cap = 2 * n + 10 if max_attempts is None else _check_int("max_attempts", max_attempts, n)
     root_p = _root(root)
     final = root_p / dataset_id(spec.name)
@@ -776,6 +792,7 @@ def record_split(
     max_episode_steps: int = MAX_EPISODE_STEPS,
     max_attempts: int | None = None,
     frame_size: int | None = None,
+    camera: str | None = None,
 ) -> list[RecordSummary]:
     """:func:`record_demos` for every task of ``split`` (or exactly ``tasks``, any split), one bar over all.
 
@@ -798,7 +815,8 @@ def record_split(
     root_p = _root(root)
     todo, done = [], []
     for name in names:
-        cfg = _config(name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps, frame_size)
+        cfg = _config(name, seed, keep_failures, pixels, jpeg, post_success_steps, max_episode_steps, frame_size,
+                      camera)
         path = root_p / dataset_id(name)
         if path.exists() and not overwrite:
             if not _matches(path, cfg, n):
@@ -828,7 +846,7 @@ def record_split(
             summaries[name] = record_demos(
                 name, n, root_p, seed, keep_failures, pixels, overwrite, progress=False, jpeg=jpeg,
                 post_success_steps=post_success_steps, max_episode_steps=max_episode_steps,
-                max_attempts=max_attempts, frame_size=frame_size, _bar=bar,
+                max_attempts=max_attempts, frame_size=frame_size, camera=camera, _bar=bar,
             )
     return [summaries[name] for name in names]
 
