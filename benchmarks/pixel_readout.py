@@ -10,7 +10,8 @@ training mean gives, 0 is exact.
 
 One row per setting ``camera:frame size:encoder`` (``--settings``); the demos of a (camera, frame
 size) are recorded under ``<out>/demos_<camera>_<size>`` where missing (about 4 min for 240 demos
-at 64 px). Writes ``<results>/pixel_readout.{json,md,png}``.
+at 64 px). Writes ``<results>/<name>.{json,md,png}`` (``--name``, default ``pixel_readout``); the
+held-out error every 500 steps is in the JSON and, past 1,500 steps, in the figure.
 
     python benchmarks/pixel_readout.py --out artifacts/pixel-readout --results docs/results
 """
@@ -101,21 +102,28 @@ def readout_job(args: dict) -> dict:
 def format_markdown(result: dict) -> str:
     rows = [[f"{r['camera']}, {r['frame_size']} px, {r['encoder']}", *(f"{v:.2f}" for v in r["held_out"]),
              f"{r['wall_s']:.0f}"] for r in result["rows"]]
-    return "\n".join([
+    lines = [
         f"# Pixel readout probe ({result['run_line']})", "",
         f"Held-out mean squared error of standardised positions read from single frames (1.00: the training "
         f"mean; 0: exact), after {result['steps']} Adam steps (batch 128) on {result['frames']} frames of "
         f"{result['demos']} demos x 8 seen tasks; every tenth demo held out. Seed {result['seed']}.", "",
-        markdown_table(["camera, frame, encoder", *TARGETS, "s"], rows), ""])
+        markdown_table(["camera, frame, encoder", *TARGETS, "s"], rows), ""]
+    for r in result["rows"]:
+        if len(r["curve"]) > 4:  # a long run: how the error fell
+            curve = [[c["step"], *(f"{v:.2f}" for v in c["held_out"])] for c in r["curve"] if c["step"] % 1000 == 0]
+            lines += [f"Held-out error during training ({r['camera']}, {r['frame_size']} px, {r['encoder']}):", "",
+                      markdown_table(["step", *TARGETS], curve), ""]
+    return "\n".join(lines)
 
 
-def _plot(result: dict, path: Path) -> str:
+def _plot(result: dict, path: Path, curves: bool = False) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 3.8))
+    fig, axes = plt.subplots(1, 2 if curves else 1, figsize=(14 if curves else 9, 3.8), squeeze=False)
+    ax = axes[0, 0]
     w = 0.8 / len(result["rows"])
     for i, r in enumerate(result["rows"]):
         ax.bar(np.arange(len(TARGETS)) + (i - (len(result["rows"]) - 1) / 2) * w, r["held_out"], w,
@@ -123,8 +131,19 @@ def _plot(result: dict, path: Path) -> str:
     ax.axhline(1.0, color="k", lw=0.8, ls=":")
     ax.set_xticks(np.arange(len(TARGETS)), TARGETS)
     ax.set_ylabel("held-out MSE (standardised)")
-    ax.set_title("What a frame encoder trained from scratch reads from the frames")
+    ax.set_title(f"What a frame encoder trained from scratch reads ({result['steps']} steps)")
     ax.legend(fontsize=8)
+    if curves:
+        ax = axes[0, 1]
+        for r in result["rows"]:
+            steps = [c["step"] for c in r["curve"]]
+            for j, t in enumerate(TARGETS):
+                ax.plot(steps, [c["held_out"][j] for c in r["curve"]], label=f"{t} ({r['camera']}, {r['frame_size']} px)")
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set_xlabel("Adam steps")
+        ax.set_ylabel("held-out MSE (standardised)")
+        ax.set_title("held-out error during training")
+        ax.legend(fontsize=7)
     fig.tight_layout()
     return write_png(fig, path)
 
@@ -139,6 +158,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "pixel-readout")
     p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--name", default="pixel_readout", help="results file stem (default pixel_readout)")
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     a = p.parse_args(argv)
     settings = [_parse(s) for s in a.settings.split(",") if s.strip()]
@@ -150,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                             camera=cam)
     jobs = [{"camera": c, "frame_size": s, "encoder": e, "demos": a.demos, "steps": a.steps, "seed": a.seed,
              "demos_root": str(a.out / f"demos_{c}_{s}"), "fresh": a.fresh,
-             "cache": str(a.out / f"readout_{c}_{s}_{e}_{a.seed}.json")} for c, s, e in settings]
+             "cache": str(a.out / f"readout_{c}_{s}_{e}_{a.steps}_{a.seed}.json")} for c, s, e in settings]
     got = pool_map(readout_job, jobs, a.workers, "readout probes")
     result: dict[str, Any] = {
         "targets": list(TARGETS), "steps": a.steps, "demos": a.demos, "seed": a.seed, "frames": got[0]["frames"],
@@ -161,9 +181,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "environment": environment(),
     }
     a.results.mkdir(parents=True, exist_ok=True)
-    write_json(a.results / "pixel_readout.json", result)
-    write_text(a.results / "pixel_readout.md", format_markdown(result))
-    _plot(result, a.results / "pixel_readout.png")
+    write_json(a.results / f"{a.name}.json", result)
+    write_text(a.results / f"{a.name}.md", format_markdown(result))
+    _plot(result, a.results / f"{a.name}.png", curves=a.steps > 1500)
     print(format_markdown(result))
     return result
 

@@ -1,0 +1,128 @@
+"""Does the frame-reading flow learn the tasks? One training seed, the flow row alone, per frame setting.
+
+A cheap check before the visual-shift table (:mod:`behaviorvla_visual`, hours per seed here): per
+setting ``camera:frame size:encoder:shift:stage-2 steps`` (``--settings``) it trains the table-3
+``flow`` row with ``flow_obs="pixels"`` (the frame, the robot's own state slots and the
+instruction; object and goal only in the frame) on the 8 seen tasks' expert demos (30 each, as
+the pixel table), training seed 0, and runs it on the rollout engine on pick-place (seen) and
+block-place-behind (unseen), ``--episodes`` fixed env seeds (1000, ...), episodes of at most 200
+steps, clean scenes. Demos of a (camera, size) are recorded under ``<out>/demos_<camera>_<size>``
+where missing; models and cells are cached under ``<out>``. Writes
+``<results>/pixel_flow_probe.{json,md}``.
+
+    python benchmarks/pixel_flow_probe.py --out artifacts/pixel-readout --results docs/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Sequence
+
+from _common import RESULTS, ROOT, cached_json, environment, markdown_table, write_json, write_text
+
+TASKS = ("pick-place", "block-place-behind")
+DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
+                    "corner:64:keypoints:4:2000,corner:128:keypoints:4:2000,corner:64:keypoints:4:8000")
+
+
+def _parse(spec: str) -> dict:
+    from vlapro_envs.policies.vision import IMAGE_ENCODERS
+    from vlapro_envs.rendering import CAMERAS
+
+    parts = spec.split(":")
+    ok = (len(parts) == 5 and parts[0] in CAMERAS and parts[2] in IMAGE_ENCODERS
+          and all(p.isdigit() for p in (parts[1], parts[3], parts[4])))
+    if not ok:
+        raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps with camera in "
+                         f"{list(CAMERAS)} and encoder in {list(IMAGE_ENCODERS)}; got {spec!r}")
+    return {"camera": parts[0], "frame_size": int(parts[1]), "encoder": parts[2], "shift": int(parts[3]),
+            "steps": int(parts[4])}
+
+
+def _folder(s: dict) -> str:
+    return f"flow_{s['camera']}_{s['frame_size']}_{s['encoder']}_{s['shift']}_{s['steps']}"
+
+
+def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
+    """Train (or load) the setting's flow row; ``<out>/<folder>/flow/`` and its record ``<folder>.json``."""
+    from behaviorvla_eval import _embed, _threads
+
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
+
+    fp = {**s, "demos": demos, "seed": 0}
+    marker = out / f"{_folder(s)}.json"
+    hit = cached_json(marker, fp, fresh)
+    if hit is not None:
+        return hit
+    _threads()
+    data = load_training_demos(list(BEHAVIOR_SEEN), out / f"demos_{s['camera']}_{s['frame_size']}", demos,
+                               pixels=True, frame_size=s["frame_size"], camera=s["camera"], progress=False)
+    cfg = replace(BehaviorVLAConfig(), use_vbe=False, use_pbd=False, steps=s["steps"], lr=1e-3, flow_obs="pixels",
+                  flow_image_encoder=s["encoder"], flow_image_shift=s["shift"], progress=False)
+    t0 = time.perf_counter()
+    r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False)
+    rec = {"fingerprint": fp, "wall_s": time.perf_counter() - t0, "stage2_last": r["models"]["flow"].log[-1]}
+    write_json(marker, rec)
+    return rec
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--settings", default=DEFAULT_SETTINGS,
+                   help=f"comma list of camera:frame_size:encoder:shift:steps (default {DEFAULT_SETTINGS})")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per task (default 20)")
+    p.add_argument("--demos", type=int, default=30)
+    p.add_argument("--workers", type=int, default=2, help="rollout workers")
+    p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "pixel-readout")
+    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--fresh", action="store_true", help="ignore cached units")
+    a = p.parse_args(argv)
+    settings = [_parse(x) for x in a.settings.split(",") if x.strip()]
+    from vlapro_envs.experiments.engine import Job, Method, make_backend, run_jobs
+
+    t0 = time.perf_counter()
+    trained = [train(s, a.out, a.demos, a.fresh) for s in settings]  # one at a time: each uses one thread
+    jobs = [Job(Method("behaviorvla", params=(("config", "flow"), ("guidance", 1.0), ("K", 5))), t,
+                tuple(range(1000, 1000 + a.episodes)), 0, str((a.out / _folder(s) / "flow").resolve()), 200,
+                env_kwargs={"camera_name": s["camera"]}) for s in settings for t in TASKS]
+    recs = run_jobs(jobs, backend=make_backend("local", workers=a.workers), checkpoint_dir=a.out / "cells",
+                    fresh=a.fresh)
+    by_job, i = {}, 0
+    for j in jobs:  # run_jobs returns each job's episodes in job order, seeds in order
+        by_job[(j.run, j.task)] = [bool(r.success) for r in recs[i:i + len(j.seeds)]]
+        assert all(r.task == j.task for r in recs[i:i + len(j.seeds)])
+        i += len(j.seeds)
+    rows = []
+    for s, t in zip(settings, trained):
+        run = str((a.out / _folder(s) / "flow").resolve())
+        rows.append({**s, "train_s": t["wall_s"], "final_flow_loss": t["stage2_last"]["flow"],
+                     "successes": {task: sum(by_job[(run, task)]) for task in TASKS},
+                     "trials": {task: len(by_job[(run, task)]) for task in TASKS}})
+    result: dict[str, Any] = {"tasks": list(TASKS), "episodes": a.episodes, "rows": rows,
+                              "wall_s": time.perf_counter() - t0,
+                              "run_line": f"`python benchmarks/pixel_flow_probe.py "
+                                          f"{' '.join(argv if argv is not None else sys.argv[1:])}`",
+                              "environment": environment()}
+    md = "\n".join([
+        f"# Pixel flow probe ({result['run_line']})", "",
+        "The table-3 `flow` row reading frames (`flow_obs=\"pixels\"`), training seed 0, 8 seen tasks x "
+        f"{a.demos} demos, lambda = 1; {a.episodes} fixed episodes per task of at most 200 steps, clean scenes.", "",
+        markdown_table(["camera", "frame", "encoder", "shift (px)", "stage-2 steps", "final flow loss", "train s",
+                        *(f"{t} (successes)" for t in TASKS)],
+                       [[r["camera"], r["frame_size"], r["encoder"], r["shift"], r["steps"],
+                         f"{r['final_flow_loss']:.3f}", f"{r['train_s']:.0f}",
+                         *(f"{r['successes'][t]}/{r['trials'][t]}" for t in TASKS)] for r in rows]), ""])
+    a.results.mkdir(parents=True, exist_ok=True)
+    write_json(a.results / "pixel_flow_probe.json", result)
+    write_text(a.results / "pixel_flow_probe.md", md)
+    print(md)
+    return result
+
+
+if __name__ == "__main__":
+    main()
