@@ -1,9 +1,10 @@
 """Does the frame-reading flow learn the tasks? One training seed, the flow row alone, per frame setting.
 
 A cheap check before the visual-shift table (:mod:`behaviorvla_visual`, hours per seed here): per
-setting ``camera:frame size:encoder:shift:stage-2 steps`` (``--settings``) it trains the table-3
-``flow`` row with ``flow_obs="pixels"`` (the frame, the robot's own state slots and the
-instruction; object and goal only in the frame) on the 8 seen tasks' expert demos (30 each, as
+setting ``camera:frame size:encoder:shift:stage-2 steps[:obs]`` (``--settings``) it trains the
+table-3 ``flow`` row with ``flow_obs="pixels"`` (the frame, the robot's own state slots and the
+instruction; object and goal only in the frame; ``obs`` ``pixels+state``: the frame and the whole
+state, a check that the frame pipeline leaves a working flow working) on the 8 seen tasks' expert demos (30 each, as
 the pixel table), training seed 0, and runs it on the rollout engine on pick-place (seen) and
 block-place-behind (unseen), ``--episodes`` fixed env seeds (1000, ...), episodes of at most 200
 steps, clean scenes. Demos of a (camera, size) are recorded under ``<out>/demos_<camera>_<size>``
@@ -26,7 +27,8 @@ from _common import RESULTS, ROOT, cached_json, environment, markdown_table, wri
 
 TASKS = ("pick-place", "block-place-behind")
 DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
-                    "corner:64:keypoints:4:2000,corner:128:keypoints:4:2000,corner:64:keypoints:4:8000")
+                    "corner:64:keypoints:4:2000,corner:128:keypoints:4:2000,corner:64:keypoints:4:8000,"
+                    "corner2:64:light_cnn:0:2000:pixels+state")
 
 
 def _parse(spec: str) -> dict:
@@ -34,17 +36,22 @@ def _parse(spec: str) -> dict:
     from vlapro_envs.rendering import CAMERAS
 
     parts = spec.split(":")
-    ok = (len(parts) == 5 and parts[0] in CAMERAS and parts[2] in IMAGE_ENCODERS
-          and all(p.isdigit() for p in (parts[1], parts[3], parts[4])))
+    ok = (len(parts) in (5, 6) and parts[0] in CAMERAS and parts[2] in IMAGE_ENCODERS
+          and all(p.isdigit() for p in (parts[1], parts[3], parts[4])) and parts[5:] in ([], ["pixels"], ["pixels+state"]))
     if not ok:
-        raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps with camera in "
-                         f"{list(CAMERAS)} and encoder in {list(IMAGE_ENCODERS)}; got {spec!r}")
-    return {"camera": parts[0], "frame_size": int(parts[1]), "encoder": parts[2], "shift": int(parts[3]),
-            "steps": int(parts[4])}
+        raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps[:obs] with camera in "
+                         f"{list(CAMERAS)}, encoder in {list(IMAGE_ENCODERS)} and obs pixels (default) or "
+                         f"pixels+state; got {spec!r}")
+    out = {"camera": parts[0], "frame_size": int(parts[1]), "encoder": parts[2], "shift": int(parts[3]),
+           "steps": int(parts[4])}
+    if parts[5:] == ["pixels+state"]:  # the frame plus the whole state: a check of the frame pipeline
+        out["flow_obs"] = "pixels+state"
+    return out
 
 
 def _folder(s: dict) -> str:
-    return f"flow_{s['camera']}_{s['frame_size']}_{s['encoder']}_{s['shift']}_{s['steps']}"
+    tail = "" if "flow_obs" not in s else "_with_state"
+    return f"flow_{s['camera']}_{s['frame_size']}_{s['encoder']}_{s['shift']}_{s['steps']}{tail}"
 
 
 def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
@@ -62,7 +69,8 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
     _threads()
     data = load_training_demos(list(BEHAVIOR_SEEN), out / f"demos_{s['camera']}_{s['frame_size']}", demos,
                                pixels=True, frame_size=s["frame_size"], camera=s["camera"], progress=False)
-    cfg = replace(BehaviorVLAConfig(), use_vbe=False, use_pbd=False, steps=s["steps"], lr=1e-3, flow_obs="pixels",
+    cfg = replace(BehaviorVLAConfig(), use_vbe=False, use_pbd=False, steps=s["steps"], lr=1e-3,
+                  flow_obs=s.get("flow_obs", "pixels"),
                   flow_image_encoder=s["encoder"], flow_image_shift=s["shift"], progress=False)
     t0 = time.perf_counter()
     r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False)
@@ -112,9 +120,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         f"# Pixel flow probe ({result['run_line']})", "",
         "The table-3 `flow` row reading frames (`flow_obs=\"pixels\"`), training seed 0, 8 seen tasks x "
         f"{a.demos} demos, lambda = 1; {a.episodes} fixed episodes per task of at most 200 steps, clean scenes.", "",
-        markdown_table(["camera", "frame", "encoder", "shift (px)", "stage-2 steps", "final flow loss", "train s",
-                        *(f"{t} (successes)" for t in TASKS)],
-                       [[r["camera"], r["frame_size"], r["encoder"], r["shift"], r["steps"],
+        markdown_table(["flow reads", "camera", "frame", "encoder", "shift (px)", "stage-2 steps", "final flow loss",
+                        "train s", *(f"{t} (successes)" for t in TASKS)],
+                       [[r.get("flow_obs", "pixels"), r["camera"], r["frame_size"], r["encoder"], r["shift"], r["steps"],
                          f"{r['final_flow_loss']:.3f}", f"{r['train_s']:.0f}",
                          *(f"{r['successes'][t]}/{r['trials'][t]}" for t in TASKS)] for r in rows]), ""])
     a.results.mkdir(parents=True, exist_ok=True)
