@@ -186,11 +186,12 @@ def write_png(fig: Any, path: Path, dpi: int = 120) -> str:
     return save_figure(fig, path, dpi=dpi)
 
 
-def publish(name: str, result: dict[str, Any], md: str) -> dict[str, Any]:
-    """Write ``results/<name>.json`` and ``results/<name>.md`` atomically, print the Markdown, return ``result``."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    write_json(RESULTS / f"{name}.json", result)
-    write_text(RESULTS / f"{name}.md", md)
+def publish(name: str, result: dict[str, Any], md: str, results: Path = RESULTS) -> dict[str, Any]:
+    """Write ``<results>/<name>.json`` and ``<results>/<name>.md`` atomically (default ``docs/results``),
+    print the Markdown, return ``result``."""
+    results.mkdir(parents=True, exist_ok=True)
+    write_json(results / f"{name}.json", result)
+    write_text(results / f"{name}.md", md)
     print(md)
     return result
 

@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
 
-from _common import RESULTS, ROOT, cached_json, environment, markdown_table, write_json, write_text
+from _common import RESULTS, ROOT, cached_json, environment, markdown_table, publish, write_json
 
 TASKS = ("pick-place", "block-place-behind")
 DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
@@ -125,11 +125,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                        [[r.get("flow_obs", "pixels"), r["camera"], r["frame_size"], r["encoder"], r["shift"], r["steps"],
                          f"{r['final_flow_loss']:.3f}", f"{r['train_s']:.0f}",
                          *(f"{r['successes'][t]}/{r['trials'][t]}" for t in TASKS)] for r in rows]), ""])
-    a.results.mkdir(parents=True, exist_ok=True)
-    write_json(a.results / "pixel_flow_probe.json", result)
-    write_text(a.results / "pixel_flow_probe.md", md)
-    print(md)
-    return result
+    return publish("pixel_flow_probe", result, md, a.results)
 
 
 if __name__ == "__main__":
