@@ -9,7 +9,7 @@ the pixel table), training seed 0, and runs it on the rollout engine on pick-pla
 block-place-behind (unseen), ``--episodes`` fixed env seeds (1000, ...), episodes of at most 200
 steps, clean scenes. Demos of a (camera, size) are recorded under ``<out>/demos_<camera>_<size>``
 where missing; models and cells are cached under ``<out>``. Writes
-``<results>/pixel_flow_probe.{json,md}``.
+``<results>/<name>.{json,md}`` (``--name``, default ``pixel_flow_probe``).
 
     python benchmarks/pixel_flow_probe.py --out artifacts/pixel-readout --results docs/results
 """
@@ -88,6 +88,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--workers", type=int, default=2, help="rollout workers")
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "pixel-readout")
     p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--name", default="pixel_flow_probe", help="results file stem (default pixel_flow_probe)")
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     a = p.parse_args(argv)
     settings = [_parse(x) for x in a.settings.split(",") if x.strip()]
@@ -125,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                        [[r.get("flow_obs", "pixels"), r["camera"], r["frame_size"], r["encoder"], r["shift"], r["steps"],
                          f"{r['final_flow_loss']:.3f}", f"{r['train_s']:.0f}",
                          *(f"{r['successes'][t]}/{r['trials'][t]}" for t in TASKS)] for r in rows]), ""])
-    return publish("pixel_flow_probe", result, md, a.results)
+    return publish(a.name, result, md, a.results)
 
 
 if __name__ == "__main__":
