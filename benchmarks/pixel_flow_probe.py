@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from _common import RESULTS, ROOT, cached_json, environment, markdown_table, publish, write_json
+from pixel_readout import _parse as parse_frames
 
 TASKS = ("pick-place", "block-place-behind")
 DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
@@ -32,18 +33,14 @@ DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,cor
 
 
 def _parse(spec: str) -> dict:
-    from vlapro_envs.policies.vision import IMAGE_ENCODERS
-    from vlapro_envs.rendering import CAMERAS
-
     parts = spec.split(":")
-    ok = (len(parts) in (5, 6) and parts[0] in CAMERAS and parts[2] in IMAGE_ENCODERS
-          and all(p.isdigit() for p in (parts[1], parts[3], parts[4])) and parts[5:] in ([], ["pixels"], ["pixels+state"]))
+    ok = (len(parts) in (5, 6) and all(p.isdigit() for p in parts[3:5])
+          and parts[5:] in ([], ["pixels"], ["pixels+state"]))
     if not ok:
-        raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps[:obs] with camera in "
-                         f"{list(CAMERAS)}, encoder in {list(IMAGE_ENCODERS)} and obs pixels (default) or "
-                         f"pixels+state; got {spec!r}")
-    out = {"camera": parts[0], "frame_size": int(parts[1]), "encoder": parts[2], "shift": int(parts[3]),
-           "steps": int(parts[4])}
+        raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps[:obs] with obs pixels "
+                         f"(default) or pixels+state; got {spec!r}")
+    camera, size, encoder = parse_frames(":".join(parts[:3]))  # camera, frame size and encoder, checked
+    out = {"camera": camera, "frame_size": size, "encoder": encoder, "shift": int(parts[3]), "steps": int(parts[4])}
     if parts[5:] == ["pixels+state"]:  # the frame plus the whole state: a check of the frame pipeline
         out["flow_obs"] = "pixels+state"
     return out

@@ -16,7 +16,6 @@ unseen tasks.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -56,7 +55,7 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
     """
     from ..catalog import get_task
     from ..rendering import DEFAULT_CAMERA
-    from .demos import DEFAULT_FRAME_SIZE, dataset_path, load_demos, record_demos
+    from .demos import DEFAULT_FRAME_SIZE, dataset_path, load_demos, record_demos, recording_camera
 
     out = []
     for t in tasks:
@@ -76,9 +75,7 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
                                          f"asked for; record them with `vlapro demos --tasks {name} --pixels "
                                          f"--frame-size {side} --overwrite` or ask for frame_size={got[0]}")
         if pixels:
-            meta = json.loads((dataset_path(name, root) / "data" / "metadata.json").read_text(encoding="utf-8"))
-            got_cam = meta.get("vlapro", {}).get("recording", {}).get("camera") or DEFAULT_CAMERA
-            want_cam = camera or DEFAULT_CAMERA
+            got_cam, want_cam = recording_camera(name, root), camera or DEFAULT_CAMERA
             if got_cam != want_cam:
                 raise BehaviorBuildError(f"{dataset_path(name, root)} holds frames from camera {got_cam!r}, {want_cam!r} "
                                          f"was asked for; record them with `vlapro demos --tasks {name} --pixels "

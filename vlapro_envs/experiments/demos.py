@@ -100,6 +100,7 @@ __all__ = [
     "dataset_id",
     "dataset_path",
     "default_root",
+    "recording_camera",
     "record_demos",
     "record_split",
     "open_dataset",
@@ -177,6 +178,17 @@ def _root(root: str | os.PathLike | None) -> Path:
 def dataset_path(task: str, root: str | os.PathLike | None = None) -> Path:
     """The dataset's folder (its Minari ``data/`` folder lies inside)."""
     return _root(root) / dataset_id(task)
+
+
+def _metadata(path: Path) -> dict[str, Any]:
+    """The Minari ``data/metadata.json`` of the dataset folder ``path``."""
+    return json.loads((path / "data" / "metadata.json").read_text(encoding="utf-8"))
+
+
+def recording_camera(task: str, root: str | os.PathLike | None = None) -> str:
+    """The camera the recorded frames of ``task`` under ``root`` come from (recordings that name none:
+    the env's default, :data:`vlapro_envs.rendering.DEFAULT_CAMERA`)."""
+    return _metadata(dataset_path(task, root)).get("vlapro", {}).get("recording", {}).get("camera") or DEFAULT_CAMERA
 
 
 def _staging_path(task: str, root: Path) -> Path:
@@ -770,7 +782,7 @@ def record_demos(
 def _matches(path: Path, cfg: _Config, n: int) -> bool:
     """Whether the dataset at ``path`` was recorded with exactly these parameters."""
     try:
-        meta = json.loads((path / "data" / "metadata.json").read_text(encoding="utf-8"))
+        meta = _metadata(path)
     except (OSError, ValueError):
         return False
     return meta.get("vlapro", {}).get("recording") == cfg.to_dict() | {"n_episodes": n}
@@ -827,7 +839,7 @@ def record_split(
     summaries: dict[str, RecordSummary] = {}
     for name in done:
         path = root_p / dataset_id(name)
-        meta = json.loads((path / "data" / "metadata.json").read_text(encoding="utf-8"))["vlapro"]
+        meta = _metadata(path)["vlapro"]
         summaries[name] = RecordSummary(
             task=name, dataset_id=dataset_id(name), path=path, episodes=len(meta["seeds"]),
             successes=meta["n_successes"], seeds=meta["seeds"], failed_seeds=meta["failed_seeds"],
