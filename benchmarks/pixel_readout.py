@@ -49,7 +49,7 @@ def readout_job(args: dict) -> dict:
     import torch
 
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, load_training_demos
-    from vlapro_envs.policies.vision import make_image_encoder
+    from vlapro_envs.policies.vision import fit_readout, make_image_encoder
 
     cache = Path(args["cache"])
     fp = {k: v for k, v in args.items() if k != "cache"}
@@ -73,26 +73,16 @@ def readout_job(args: dict) -> dict:
     train, test = torch.nonzero(~held).squeeze(1), torch.nonzero(held).squeeze(1)
     torch.manual_seed(args["seed"])
     enc = make_image_encoder(args["encoder"], 3, len(SLOTS), 16)
-    opt = torch.optim.Adam(enc.parameters(), 1e-3)
-    gen = torch.Generator().manual_seed(args["seed"])
     curve = []
     t0 = time.perf_counter()
 
-    def held_out() -> list[float]:
+    def held_out(step: int) -> None:
         with torch.no_grad():
             err = torch.cat([(enc(x[test[i:i + 512]]) - y[test[i:i + 512]]).pow(2) for i in range(0, len(test), 512)])
-        return [float(v) for v in err.mean(0)]
+        curve.append({"step": step, "held_out": [float(v) for v in err.mean(0)]})
 
-    for step in range(args["steps"] + 1):
-        if step % 500 == 0:
-            curve.append({"step": step, "held_out": held_out()})
-        if step == args["steps"]:
-            break
-        idx = train[torch.randint(0, len(train), (128,), generator=gen)]
-        loss = (enc(x[idx]) - y[idx]).pow(2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+    fit_readout(enc, lambda i: (x[train[i]], y[train[i]]), len(train), args["steps"], seed=args["seed"], every=500,
+                callback=held_out)
     out = {"fingerprint": fp, "held_out": curve[-1]["held_out"], "curve": curve, "frames": len(x),
            "held_out_frames": len(test), "wall_s": time.perf_counter() - t0}
     write_json(cache, out)

@@ -60,7 +60,7 @@ from .behavior_data import BehaviorSequences, NormStats
 from .flow import FlowConfig, FlowPolicy, FrameShapeError
 from .pbd import GaussianPrior, PBDConfig, PhaseBehaviorDecoder, prior_nll
 from .stage1 import Stage1Result, load_stage1, save_stage1, vision_inputs
-from .vision import IMAGE_ENCODERS, random_shift
+from .vision import IMAGE_ENCODERS, fit_readout, random_shift
 
 __all__ = [
     "BehaviorVLAConfig",
@@ -145,6 +145,13 @@ class BehaviorVLAConfig:
     soft-argmax, ours: it stands in for pi0.5's pretrained backbone); ``flow_image_shift`` > 0
     trains the flow on frames randomly shifted by up to that many pixels (DrQ's augmentation,
     :func:`~vlapro_envs.policies.vision.random_shift`; 0, default: none).
+    ``flow_image_pretrain`` > 0 (ours; 0, default: none) first trains the flow's frame encoder
+    alone for that many steps to regress the demo states' ``flow_image_targets`` slots
+    (standardised; default the object's and the goal's xyz) from single frames, through a linear
+    head that is then dropped (:func:`pretrain_frame_encoder`): a stand-in for pi0.5's pretrained
+    vision backbone, trained on the suite's own demos since none can be downloaded here, and
+    privileged only in training (the policy still acts from frames). ``flow_image_frozen`` keeps
+    that encoder fixed in stage 2.
 
     ``preset``: the named size this config was made for (:data:`BEHAVIOR_PRESETS`, ``"small"``
     or ``"paper"``; None: a custom size). A model checks that its VBE has the preset's ``L`` and
@@ -183,8 +190,27 @@ class BehaviorVLAConfig:
     flow_image_dim: int = 64
     flow_image_encoder: str = "light_cnn"
     flow_image_shift: int = 0
+    flow_image_pretrain: int = 0
+    flow_image_targets: tuple[int, ...] = (4, 5, 6, 36, 37, 38)
+    flow_image_frozen: bool = False
 
     def __post_init__(self) -> None:
+        if isinstance(self.flow_image_targets, list):  # from JSON
+            object.__setattr__(self, "flow_image_targets", tuple(self.flow_image_targets))
+        t = self.flow_image_targets
+        if (not isinstance(t, tuple) or not t
+                or any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in t) or len(set(t)) != len(t)):
+            raise BehaviorVLAConfigError("flow_image_targets", t, "must be a non-empty tuple of distinct state "
+                                                                  "indices >= 0")
+        v = self.flow_image_pretrain
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise BehaviorVLAConfigError("flow_image_pretrain", v, "must be an int >= 0 (steps; 0: no pretraining)")
+        if self.flow_image_frozen and not v:
+            raise BehaviorVLAConfigError("flow_image_frozen", True, "needs flow_image_pretrain > 0: a frozen "
+                                                                    "encoder that was never trained reads nothing")
+        if (v or self.flow_image_frozen) and self.flow_obs == "state":
+            raise BehaviorVLAConfigError("flow_image_pretrain", v, "pretrains the flow's frame encoder: set "
+                                                                   "flow_obs='pixels' or 'pixels+state'")
         if self.flow_obs not in FLOW_OBS:
             raise BehaviorVLAConfigError("flow_obs", self.flow_obs, f"must be one of {FLOW_OBS}")
         if self.flow_image_encoder not in IMAGE_ENCODERS:
@@ -201,7 +227,7 @@ class BehaviorVLAConfig:
             raise BehaviorVLAConfigError("prior_scale_max", v, "must be None or a finite number > 0")
         if self.normalization not in VBE_NORMALIZATIONS:
             raise BehaviorVLAConfigError("normalization", self.normalization, f"must be one of {VBE_NORMALIZATIONS}")
-        for name in ("use_vbe", "use_pbd", "progress", "detach_prior"):
+        for name in ("use_vbe", "use_pbd", "progress", "detach_prior", "flow_image_frozen"):
             if not isinstance(getattr(self, name), bool):
                 raise BehaviorVLAConfigError(name, getattr(self, name), "must be a bool")
         for name in ("horizon", "K", "euler_steps", "flow_hidden", "flow_layers", "pbd_hidden", "context_hidden",
@@ -467,8 +493,13 @@ class BehaviorVLA(nn.Module):
         return self.stage1.stats_for(task)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
+        """Stage 2's parameters: the frame context, the PBD and the flow (less its frame encoder when
+        ``config.flow_image_frozen``)."""
         mods = [m for m in (self.context, self.pbd, self.flow) if m is not None]
-        return [p for m in mods for p in m.parameters() if p.requires_grad]
+        fixed = set()
+        if self.config.flow_image_frozen and self.flow_reads_pixels:
+            fixed = {id(p) for p in self.flow.image_encoder.parameters()}
+        return [p for m in mods for p in m.parameters() if p.requires_grad and id(p) not in fixed]
 
     def prior(self, z_proto: torch.Tensor | None, z_phase: torch.Tensor | None) -> GaussianPrior | None:
         """BehaviorVLA eq. 8-10 (None without the PBD)."""
@@ -602,9 +633,7 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
     mu = None if prior is None else (prior.mean.detach() if model.config.detach_prior else prior.mean)
     pixels = None
     if model.flow_reads_pixels:
-        frames = feats["pixels"]
-        pixels = torch.stack([frames[e][t] for e, t in zip(ep.tolist(), feats["step"][idx].tolist())])
-        pixels = pixels.permute(0, 3, 1, 2)  # (B, H, W, 3) -> (B, 3, H, W), uint8
+        pixels = _frame_batch(feats, idx)  # (B, 3, H, W), uint8
         if model.config.flow_image_shift and model.training:  # no draw at 0: earlier builds keep their stream
             pixels = random_shift(pixels, model.config.flow_image_shift, gen)
     flow = model.flow.loss(chunk, obs, instr, z_proto=z_proto if model.config.use_vbe else None,
@@ -617,6 +646,42 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
         total = total + model.config.lambda_prior * nll
     out["loss"] = total
     return out
+
+
+def _frame_batch(feats: Mapping[str, Any], idx: torch.Tensor) -> torch.Tensor:
+    """The (B, 3, H, W) uint8 frames at ``O_t`` of training rows ``idx`` (:func:`stage2_features`)."""
+    frames, ep, t = feats["pixels"], feats["episode"][idx].tolist(), feats["step"][idx].tolist()
+    return torch.stack([frames[e][s] for e, s in zip(ep, t)]).permute(0, 3, 1, 2)
+
+
+def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list[float]:
+    """Pretrain the flow's frame encoder (ours, ``config.flow_image_pretrain`` steps; not in the paper).
+
+    The encoder plus a linear head regresses the demo states' ``config.flow_image_targets`` slots,
+    standardised over the training rows, from each row's frame
+    (:func:`~vlapro_envs.policies.vision.fit_readout`: Adam at 1e-3, batch 128, the config's
+    seed, DrQ's shift if ``flow_image_shift``); the head is dropped. It stands in for a pretrained
+    vision backbone (pi0.5's SigLIP), which cannot be downloaded here. Returns the loss per step.
+    """
+    cfg = model.config
+    obs = feats["obs"]
+    bad = [i for i in cfg.flow_image_targets if i >= obs.shape[1]]
+    if bad:
+        raise BehaviorVLAConfigError("flow_image_targets", cfg.flow_image_targets,
+                                     f"indices {bad} are outside the {obs.shape[1]}-dim state")
+    y = obs[:, list(cfg.flow_image_targets)]
+    y = (y - y.mean(0)) / y.std(0).clamp_min(1e-6)
+    enc = model.flow.image_encoder
+    head = nn.Linear(cfg.flow_image_dim, y.shape[1])
+    gen = torch.Generator().manual_seed(cfg.seed)
+
+    def sample(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        px = _frame_batch(feats, idx)
+        if cfg.flow_image_shift:
+            px = random_shift(px, cfg.flow_image_shift, gen)
+        return px, y[idx]
+
+    return fit_readout(nn.Sequential(enc, head), sample, len(obs), cfg.flow_image_pretrain, seed=cfg.seed)
 
 
 def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> list[dict[str, float]]:
@@ -634,6 +699,11 @@ def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> lis
         if model.flow.image_shape is None:
             model.flow.set_image_shape(*data.image_shape)
     feats = stage2_features(model, data, embed)
+    if model.flow_reads_pixels and cfg.flow_image_pretrain:
+        losses = pretrain_frame_encoder(model, feats)
+        model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses) if i % 25 == 0 or i == len(losses) - 1]
+        if cfg.flow_image_frozen:
+            model.flow.image_encoder.requires_grad_(False)
     n = len(feats["obs"])
     gen = torch.Generator().manual_seed(cfg.seed)
     params = model.trainable_parameters()
@@ -870,6 +940,8 @@ def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
     meta = {"config": model.config.to_dict(), "obs_dim": model.obs_dim,
             "action_dim": model.action_dim, "instruction_dim": model.instruction_dim,
             "pooled": model.pooled.to_dict(), "log": getattr(model, "log", [])}
+    if getattr(model, "readout_log", None):  # only models with a pretrained frame encoder
+        meta["readout_log"] = model.readout_log
 
     def nested(tmp: Path) -> None:
         if model.stage1 is not None:
@@ -902,6 +974,7 @@ def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     except RuntimeError as exc:
         raise BehaviorVLAConfigError("weights", str(path), f"do not fit the config: {exc}") from None
     model.log = meta.get("log", [])
+    model.readout_log = meta.get("readout_log", [])
     return model.eval()
 
 

@@ -14,9 +14,15 @@ Two encoders map (N, C, H, W) frames (float in [0, 1] or uint8) to D features:
 
 :func:`random_shift` is DrQ's augmentation (Kostrikov et al. 2020): pad by ``pad`` pixels
 (replicating the border) and crop back at a random offset per frame.
+
+:func:`fit_readout` trains an encoder (with a head) to regress targets from single frames: the
+readout probe of ``benchmarks/pixel_readout.py`` and the flow's optional encoder pretraining
+(``BehaviorVLAConfig.flow_image_pretrain``).
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import torch
 from torch import nn
@@ -24,7 +30,8 @@ from torch import nn
 IMAGE_ENCODERS = ("light_cnn", "keypoints")
 """Names accepted by :func:`make_image_encoder` (and the configs' ``image_encoder`` fields)."""
 
-__all__ = ["IMAGE_ENCODERS", "KeypointCNN", "LightCNN", "SpatialSoftmax", "make_image_encoder", "random_shift"]
+__all__ = ["IMAGE_ENCODERS", "KeypointCNN", "LightCNN", "SpatialSoftmax", "fit_readout", "make_image_encoder",
+           "random_shift"]
 
 
 def _convs(channels: int, layers: tuple[tuple[int, int], ...]) -> list[nn.Module]:
@@ -128,3 +135,32 @@ def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator | No
     b = torch.arange(n, device=frames.device)[:, None, None]
     out = padded.permute(0, 2, 3, 1)[b, rows[:, :, None], cols[:, None, :]]  # (N, H, W, C)
     return out.permute(0, 3, 1, 2).contiguous()
+
+
+def fit_readout(model: nn.Module, sample: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]], n: int,
+                steps: int, *, batch: int = 128, lr: float = 1e-3, seed: int = 0, every: int = 0,
+                callback: Callable[[int], None] | None = None) -> list[float]:
+    """Regress targets from frames: ``steps`` Adam steps (rate ``lr``) on the mean squared error of
+    ``model(x)`` against ``y``, where ``sample(idx)`` gives the ``(x, y)`` of rows ``idx`` of ``n``
+    (``batch`` drawn uniformly per step from a generator seeded with ``seed``). ``callback(step)``
+    runs every ``every`` steps (0: never) and after the last. Returns the training loss per step.
+    """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+    if n < 1:
+        raise ValueError(f"n (the rows to sample from) must be >= 1, got {n!r}")
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr)
+    gen = torch.Generator().manual_seed(seed)
+    losses: list[float] = []
+    for step in range(steps + 1):
+        if callback is not None and ((every and step % every == 0) or step == steps):
+            callback(step)
+        if step == steps:
+            break
+        x, y = sample(torch.randint(0, n, (batch,), generator=gen))
+        loss = (model(x) - y).pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses

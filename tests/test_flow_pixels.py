@@ -116,14 +116,16 @@ def test_actions_follow_the_frame_only_when_the_flow_reads_pixels(demos, name):
     frames = [clean["pixels"], shifted["pixels"]]
     px = _model(demos, name, "pixels")
     assert px.flow_reads_pixels and px.needs_pixels and px.image_shape == (HW, HW)
-    a = _chunk(px, clean["state"], frames, scene["instruction"])
+    # each frame in a batch of its own: the same computation for both, so only the frame can differ
+    # (rows of one batch need not agree bitwise: a CPU's matmul kernels may sum rows in different orders)
+    a = [_chunk(px, clean["state"], [f], scene["instruction"]) for f in frames]
     # same state, same noise, another frame: other actions (a small change after 12 steps, but far above
-    # float32 rounding, and the state flow below gives bitwise equal rows)
-    assert np.abs(a[:, 0] - a[:, 1]).max() > 1e-6
+    # float32 rounding, and the state flow below gives bitwise equal actions)
+    assert np.abs(a[0] - a[1]).max() > 1e-6
     st = _model(demos, name, "state")
     assert not st.flow_reads_pixels and not st.needs_pixels
-    b = _chunk(st, clean["state"], frames, scene["instruction"])
-    np.testing.assert_array_equal(b[:, 0], b[:, 1])  # the state flow (and the state VBE) never read the frame
+    b = [_chunk(st, clean["state"], [f], scene["instruction"]) for f in frames]
+    np.testing.assert_array_equal(b[0], b[1])  # the state flow (and the state VBE) never read the frame
 
 
 def test_pixels_mode_keeps_proprioception_and_drops_object_positions():
@@ -301,3 +303,60 @@ def test_the_engine_runs_a_pixel_flow_row_on_frame_envs(demos, tmp_path):
     assert [r.steps for r in recs] == [8, 8] and all(np.isfinite(r.reward) for r in recs)
     again = run_job(Job(Method("behaviorvla"), "reach", (3, 4), 0, str(path), max_steps=8, options=(("embedder", "hash"),)))
     assert [r.to_dict() for r in again] == [r.to_dict() for r in recs]  # seeded: same episodes
+
+
+# -- (e) the frame encoder pretrained on the demo states (flow_image_pretrain) ------------------------
+
+
+def _encoder_state(m):
+    return {k: v.clone() for k, v in m.flow.image_encoder.state_dict().items()}
+
+
+def _seeded(demos, name, **kw):
+    torch.manual_seed(0)  # the same initial weights
+    return _model(demos, name, **kw)
+
+
+def test_pretrained_frame_encoder_learns_the_targets_and_a_frozen_one_stays_fixed(demos, tmp_path):
+    data, _, _, scene = demos
+    pre = dict(flow_image_pretrain=150, flow_image_targets=(0, 1, 2), flow_cnn_width=8, flow_image_dim=16)  # the hand
+    torch.manual_seed(0)
+    untrained = BehaviorVLA(_cfg("flow", **pre), obs_dim=39, action_dim=4, instruction_dim=384,
+                            pooled=data.pooled)
+    m = _seeded(demos, "flow", **pre, flow_image_frozen=True)
+    losses = [r["readout"] for r in m.readout_log]
+    assert m.readout_log[-1]["step"] == 149 and np.mean(losses[-2:]) < 0.8 * losses[0]
+    # the frozen encoder is the one pretraining left: stage 2 changed the flow, not the encoder
+    again = _seeded(demos, "flow", **pre, flow_image_frozen=True, steps=1)
+    for k, v in _encoder_state(m).items():
+        torch.testing.assert_close(v, again.flow.image_encoder.state_dict()[k], rtol=0, atol=0)
+    head = {k: v for k, v in m.flow.state_dict().items() if not k.startswith("image_encoder.")}
+    assert any(not torch.equal(v, again.flow.state_dict()[k]) for k, v in head.items())
+    assert not any(torch.equal(v, untrained.flow.image_encoder.state_dict()[k]) for k, v in _encoder_state(m).items()
+                   if v.numel() > 1)
+    # not frozen: stage 2 goes on training the encoder
+    free = _seeded(demos, "flow", flow_image_pretrain=5, steps=6)
+    once = _seeded(demos, "flow", flow_image_pretrain=5, steps=1)
+    assert any(not torch.equal(v, once.flow.image_encoder.state_dict()[k]) for k, v in _encoder_state(free).items())
+    save_behavior_vla(m, tmp_path / "m")
+    back = load_behavior_vla(tmp_path / "m")
+    assert back.config == m.config and back.readout_log == m.readout_log
+    frames = [scene["clean"]["pixels"], scene["shifted"]["pixels"]]
+    np.testing.assert_array_equal(_chunk(back, scene["clean"]["state"], frames, scene["instruction"]),
+                                  _chunk(m, scene["clean"]["state"], frames, scene["instruction"]))
+
+
+def test_pretraining_options_refuse_bad_input(demos):
+    for kw, field in ((dict(flow_image_frozen=True), "flow_image_frozen"),
+                      (dict(flow_image_pretrain=-1), "flow_image_pretrain"),
+                      (dict(flow_image_pretrain=5, flow_obs="state"), "flow_image_pretrain"),
+                      (dict(flow_image_targets=()), "flow_image_targets"),
+                      (dict(flow_image_targets=(4, 4)), "flow_image_targets")):
+        with pytest.raises(BehaviorVLAConfigError) as ei:
+            _cfg("flow", **kw)
+        assert ei.value.field == field
+    cfg = _cfg("flow", flow_image_pretrain=5, flow_image_targets=[4, 5])  # JSON lists read back as tuples
+    assert cfg.flow_image_targets == (4, 5)
+    assert BehaviorVLAConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(BehaviorVLAConfigError, match=r"indices \[39\] are outside the 39-dim state"):
+        _model(demos, "flow", flow_image_pretrain=5, flow_image_targets=(4, 39))
