@@ -109,7 +109,9 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     (config defaults, as every state table before the presets) or ``args["preset"]``'s VBE and widths;
     this script's stage-1 steps and rates either way. ``args["image_encoder"]``, where given, is the
     frame encoder of the VBE and of the flow (:data:`vlapro_envs.policies.vision.IMAGE_ENCODERS`) and
-    ``args["image_shift"]`` the flow's training shift in pixels."""
+    ``args["image_shift"]`` the flow's training shift in pixels; ``args["image_pretrain"]`` (steps) and
+    ``args["image_frozen"]`` pretrain the flow's frame encoder on the demo states
+    (``BehaviorVLAConfig.flow_image_pretrain``, ``flow_image_frozen``)."""
     from dataclasses import replace
 
     from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, behavior_preset
@@ -124,6 +126,8 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     if "image_encoder" in args:  # absent from every fingerprint before the option: those builds stay as they were
         vbe["image_encoder"] = args["image_encoder"]
         base = replace(base, flow_image_encoder=args["image_encoder"], flow_image_shift=args.get("image_shift", 0))
+    if args.get("image_pretrain"):  # the flow's frame encoder pretrained on the demo states, optionally frozen
+        base = replace(base, flow_image_pretrain=args["image_pretrain"], flow_image_frozen=args.get("image_frozen", False))
     return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1.vbe, **vbe)), base
 
 

@@ -57,6 +57,8 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
         base.update(image_encoder=a.image_encoder, image_shift=a.image_shift)
     if a.camera is not None:
         base["camera"] = a.camera
+    if a.image_pretrain:
+        base.update(image_pretrain=a.image_pretrain, image_frozen=a.image_frozen)
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
     return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": g} for g in groups for s in seeds]
 
@@ -70,11 +72,19 @@ def _fmt(d: dict | None) -> str:
     return "" if d is None else f"{d['diff']:+.2f} [{d['diff_ci95'][0]:+.2f}, {d['diff_ci95'][1]:+.2f}]"
 
 
+def _pretrain_text(result: dict) -> str:
+    n = result.get("image_pretrain", 0)
+    if not n:
+        return ""
+    return (f", the flow's encoder pretrained {n:,} steps on the object and goal xyz"
+            f"{' and frozen' if result.get('image_frozen') else ''}")
+
+
 def format_markdown(result: dict) -> str:
     lines = [f"# BehaviorVLA under visual shift ({result['run_line']})", "",
              f"Pixel models ({result['frame_size']}x{result['frame_size']} frames, image encoder "
              f"`{result.get('image_encoder', 'light_cnn')}`, training shift {result.get('image_shift', 0)} px, camera "
-             f"`{result.get('camera', 'corner2')}`) "
+             f"`{result.get('camera', 'corner2')}`{_pretrain_text(result)}) "
              "trained on clean scenes, "
              f"{len(result['seeds'])} training seeds x {result['episodes']} episodes per cell of at most "
              f"{result['max_steps']} steps, lambda = 1, K = 5. "
@@ -145,6 +155,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="random shift of the flow's training frames, in pixels (DrQ; default 0: none)")
     p.add_argument("--camera", default=None, help="frames' camera, of training demos and evaluation (default the "
                    "env's, corner2; e.g. corner, closer to the table)")
+    p.add_argument("--image-pretrain", type=int, default=0,
+                   help="steps pretraining the flow's frame encoder to regress the object and goal xyz from the "
+                        "training frames (BehaviorVLAConfig.flow_image_pretrain; default 0: none)")
+    p.add_argument("--image-frozen", action="store_true", help="keep the pretrained frame encoder fixed in stage 2")
     p.add_argument("--name", default="behaviorvla_visual", help="results file stem (default behaviorvla_visual)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
@@ -197,7 +211,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     result: dict[str, Any] = {
         "tasks": tasks, "rows": rows, "seeds": seeds, "episodes": a.episodes, "frame_size": a.frame_size,
         "image_encoder": a.image_encoder, "image_shift": a.image_shift, "camera": a.camera or "corner2",
-        "max_steps": a.max_steps,
+        "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "max_steps": a.max_steps,
         "levels": list(LEVELS), "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
         "vbe_vs_twin": {lv: {sp: {v: _paired(table[lv][sp], v, b, tasks[sp], seeds) for v, b in VBE_TWINS.items()}

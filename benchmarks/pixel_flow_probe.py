@@ -1,11 +1,13 @@
 """Does the frame-reading flow learn the tasks? One training seed, the flow row alone, per frame setting.
 
 A cheap check before the visual-shift table (:mod:`behaviorvla_visual`, hours per seed here): per
-setting ``camera:frame size:encoder:shift:stage-2 steps[:obs]`` (``--settings``) it trains the
+setting ``camera:frame size:encoder:shift:stage-2 steps[:options]`` (``--settings``) it trains the
 table-3 ``flow`` row with ``flow_obs="pixels"`` (the frame, the robot's own state slots and the
 instruction; object and goal only in the frame; ``obs`` ``pixels+state``: the frame and the whole
-state, a check that the frame pipeline leaves a working flow working) on the 8 seen tasks' expert demos (30 each, as
-the pixel table), training seed 0, and runs it on the rollout engine on pick-place (seen) and
+state, a check that the frame pipeline leaves a working flow working; ``pretrain=N``: the frame
+encoder first regresses the object's and the goal's xyz from the training frames for N steps,
+``BehaviorVLAConfig.flow_image_pretrain``; ``frozen``: it then stays fixed) on the 8 seen tasks'
+expert demos (30 each, as the pixel table), training seed 0, and runs it on the rollout engine on pick-place (seen) and
 block-place-behind (unseen), ``--episodes`` fixed env seeds (1000, ...), episodes of at most 200
 steps, clean scenes. Demos of a (camera, size) are recorded under ``<out>/demos_<camera>_<size>``
 where missing; models and cells are cached under ``<out>``. Writes
@@ -34,20 +36,30 @@ DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,cor
 
 def _parse(spec: str) -> dict:
     parts = spec.split(":")
-    ok = (len(parts) in (5, 6) and all(p.isdigit() for p in parts[3:5])
-          and parts[5:] in ([], ["pixels"], ["pixels+state"]))
-    if not ok:
-        raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps[:obs] with obs pixels "
-                         f"(default) or pixels+state; got {spec!r}")
+    extra = parts[5:]
+    ok = (len(parts) >= 5 and all(p.isdigit() for p in parts[3:5]) and len(set(extra)) == len(extra)
+          and all(x in ("pixels", "pixels+state", "frozen") or (x.startswith("pretrain=") and x[9:].isdigit()
+                                                                and int(x[9:]) > 0) for x in extra)
+          and not {"pixels", "pixels+state"} <= set(extra))
+    pretrain = next((int(x[9:]) for x in extra if x.startswith("pretrain=")), 0)
+    if not ok or ("frozen" in extra and not pretrain):
+        raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps[:options] with options "
+                         f"pixels (default) or pixels+state, pretrain=N (N > 0 steps of encoder pretraining) and "
+                         f"frozen (needs pretrain=N); got {spec!r}")
     camera, size, encoder = parse_frames(":".join(parts[:3]))  # camera, frame size and encoder, checked
     out = {"camera": camera, "frame_size": size, "encoder": encoder, "shift": int(parts[3]), "steps": int(parts[4])}
-    if parts[5:] == ["pixels+state"]:  # the frame plus the whole state: a check of the frame pipeline
+    if "pixels+state" in extra:  # the frame plus the whole state: a check of the frame pipeline
         out["flow_obs"] = "pixels+state"
+    if pretrain:  # the frame encoder first regresses the object and goal xyz (BehaviorVLAConfig.flow_image_pretrain)
+        out["pretrain"] = pretrain
+        out["frozen"] = "frozen" in extra
     return out
 
 
 def _folder(s: dict) -> str:
     tail = "" if "flow_obs" not in s else "_with_state"
+    if s.get("pretrain"):
+        tail += f"_pre{s['pretrain']}" + ("_frozen" if s["frozen"] else "")
     return f"flow_{s['camera']}_{s['frame_size']}_{s['encoder']}_{s['shift']}_{s['steps']}{tail}"
 
 
@@ -68,18 +80,27 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
                                pixels=True, frame_size=s["frame_size"], camera=s["camera"], progress=False)
     cfg = replace(BehaviorVLAConfig(), use_vbe=False, use_pbd=False, steps=s["steps"], lr=1e-3,
                   flow_obs=s.get("flow_obs", "pixels"),
-                  flow_image_encoder=s["encoder"], flow_image_shift=s["shift"], progress=False)
+                  flow_image_encoder=s["encoder"], flow_image_shift=s["shift"],
+                  flow_image_pretrain=s.get("pretrain", 0), flow_image_frozen=s.get("frozen", False), progress=False)
     t0 = time.perf_counter()
     r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False)
-    rec = {"fingerprint": fp, "wall_s": time.perf_counter() - t0, "stage2_last": r["models"]["flow"].log[-1]}
+    m = r["models"]["flow"]
+    rec = {"fingerprint": fp, "wall_s": time.perf_counter() - t0, "stage2_last": m.log[-1],
+           **({"readout_last": m.readout_log[-1]} if m.readout_log else {})}
     write_json(marker, rec)
     return rec
+
+
+def _pretraining(r: dict) -> str:
+    if not r.get("pretrain"):
+        return "none"
+    return f"{r['pretrain']:,} steps{', frozen' if r['frozen'] else ''} (readout loss {r['readout_loss']:.2f})"
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--settings", default=DEFAULT_SETTINGS,
-                   help=f"comma list of camera:frame_size:encoder:shift:steps (default {DEFAULT_SETTINGS})")
+                   help=f"comma list of camera:frame_size:encoder:shift:steps[:options] (default {DEFAULT_SETTINGS})")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task (default 20)")
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--workers", type=int, default=2, help="rollout workers")
@@ -107,6 +128,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for s, t in zip(settings, trained):
         run = str((a.out / _folder(s) / "flow").resolve())
         rows.append({**s, "train_s": t["wall_s"], "final_flow_loss": t["stage2_last"]["flow"],
+                     **({"readout_loss": t["readout_last"]["readout"]} if "readout_last" in t else {}),
                      "successes": {task: sum(by_job[(run, task)]) for task in TASKS},
                      "trials": {task: len(by_job[(run, task)]) for task in TASKS}})
     result: dict[str, Any] = {"tasks": list(TASKS), "episodes": a.episodes, "rows": rows,
@@ -118,9 +140,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         f"# Pixel flow probe ({result['run_line']})", "",
         "The table-3 `flow` row reading frames (`flow_obs=\"pixels\"`), training seed 0, 8 seen tasks x "
         f"{a.demos} demos, lambda = 1; {a.episodes} fixed episodes per task of at most 200 steps, clean scenes.", "",
-        markdown_table(["flow reads", "camera", "frame", "encoder", "shift (px)", "stage-2 steps", "final flow loss",
+        markdown_table(["flow reads", "camera", "frame", "encoder", "shift (px)", "encoder pretraining", "stage-2 steps",
+                        "final flow loss",
                         "train s", *(f"{t} (successes)" for t in TASKS)],
-                       [[r.get("flow_obs", "pixels"), r["camera"], r["frame_size"], r["encoder"], r["shift"], r["steps"],
+                       [[r.get("flow_obs", "pixels"), r["camera"], r["frame_size"], r["encoder"], r["shift"],
+                         _pretraining(r), r["steps"],
                          f"{r['final_flow_loss']:.3f}", f"{r['train_s']:.0f}",
                          *(f"{r['successes'][t]}/{r['trials'][t]}" for t in TASKS)] for r in rows]), ""])
     return publish(a.name, result, md, a.results)
