@@ -278,6 +278,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="largest correction (BoundedCorrection); 'none' leaves it free in [-1, 1]")
     p.add_argument("--penalty", type=lambda v: None if v.lower() == "none" else float(v), default=Recipe.penalty,
                    help="L2 cost on the correction in the reward (CorrectionPenalty); 'none' for no cost")
+    p.add_argument("--ppo-learning-rate", type=float, default=Recipe().ppo["learning_rate"],
+                   help="PPO's learning rate (default 1e-4)")
     p.add_argument("--actor-lr-scale", type=float, default=Recipe.actor_lr_scale, help="SAC actor lr / critic lr")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "residual")
@@ -291,7 +293,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     tasks, algos = a.tasks.split(","), [x.upper() for x in a.algos.split(",")]
     seeds = [int(s) for s in a.seeds.split(",")]
-    recipe = Recipe(bound=a.bound, penalty=a.penalty, log_std_init=a.log_std_init, warmup=a.warmup,
+    ppo = {**Recipe().ppo, "learning_rate": a.ppo_learning_rate}
+    recipe = Recipe(bound=a.bound, penalty=a.penalty, log_std_init=a.log_std_init, warmup=a.warmup, ppo=ppo,
                     actor_lr_scale=a.actor_lr_scale, prior_bc=a.prior_bc).fingerprint()
     priors = {s: a.priors / f"seed_{s}" / a.prior_config for s in seeds}
     for s, pr in priors.items():
