@@ -672,7 +672,9 @@ def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list
     y = obs[:, list(cfg.flow_image_targets)]
     y = (y - y.mean(0)) / y.std(0).clamp_min(1e-6)
     enc = model.flow.image_encoder
-    head = nn.Linear(cfg.flow_image_dim, y.shape[1])
+    with torch.random.fork_rng(devices=[]):  # the head's draw depends on the seed alone, not on the global stream
+        torch.manual_seed(cfg.seed + 2)
+        head = nn.Linear(cfg.flow_image_dim, y.shape[1])
     gen = torch.Generator().manual_seed(cfg.seed)
 
     def sample(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -334,6 +334,11 @@ def test_pretrained_frame_encoder_learns_the_targets_and_a_frozen_one_stays_fixe
     assert any(not torch.equal(v, again.flow.state_dict()[k]) for k, v in head.items())
     assert not any(torch.equal(v, untrained.flow.image_encoder.state_dict()[k]) for k, v in _encoder_state(m).items()
                    if v.numel() > 1)
+    # the seed alone decides the pretraining: another global random stream gives the same encoder
+    torch.manual_seed(123)
+    other = _model(demos, "flow", **pre, flow_image_frozen=True, steps=1)
+    for k, v in _encoder_state(m).items():
+        torch.testing.assert_close(v, other.flow.image_encoder.state_dict()[k], rtol=0, atol=0)
     # not frozen: stage 2 goes on training the encoder
     free = _seeded(demos, "flow", flow_image_pretrain=5, steps=6)
     once = _seeded(demos, "flow", flow_image_pretrain=5, steps=1)
