@@ -208,7 +208,7 @@ class BehaviorVLAConfig:
         if self.flow_image_frozen and not v:
             raise BehaviorVLAConfigError("flow_image_frozen", True, "needs flow_image_pretrain > 0: a frozen "
                                                                     "encoder that was never trained reads nothing")
-        if (v or self.flow_image_frozen) and self.flow_obs == "state":
+        if v and self.flow_obs == "state":
             raise BehaviorVLAConfigError("flow_image_pretrain", v, "pretrains the flow's frame encoder: set "
                                                                    "flow_obs='pixels' or 'pixels+state'")
         if self.flow_obs not in FLOW_OBS:
@@ -493,13 +493,10 @@ class BehaviorVLA(nn.Module):
         return self.stage1.stats_for(task)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
-        """Stage 2's parameters: the frame context, the PBD and the flow (less its frame encoder when
-        ``config.flow_image_frozen``)."""
+        """Stage 2's parameters: those of the frame context, the PBD and the flow that require grad
+        (a frozen frame encoder does not: :func:`train_stage2`)."""
         mods = [m for m in (self.context, self.pbd, self.flow) if m is not None]
-        fixed = set()
-        if self.config.flow_image_frozen and self.flow_reads_pixels:
-            fixed = {id(p) for p in self.flow.image_encoder.parameters()}
-        return [p for m in mods for p in m.parameters() if p.requires_grad and id(p) not in fixed]
+        return [p for m in mods for p in m.parameters() if p.requires_grad]
 
     def prior(self, z_proto: torch.Tensor | None, z_phase: torch.Tensor | None) -> GaussianPrior | None:
         """BehaviorVLA eq. 8-10 (None without the PBD)."""

@@ -312,22 +312,16 @@ def _encoder_state(m):
     return {k: v.clone() for k, v in m.flow.image_encoder.state_dict().items()}
 
 
-def _seeded(demos, name, **kw):
-    torch.manual_seed(0)  # the same initial weights
-    return _model(demos, name, **kw)
-
-
 def test_pretrained_frame_encoder_learns_the_targets_and_a_frozen_one_stays_fixed(demos, tmp_path):
     data, _, _, scene = demos
     pre = dict(flow_image_pretrain=150, flow_image_targets=(0, 1, 2), flow_cnn_width=8, flow_image_dim=16)  # the hand
-    torch.manual_seed(0)
     untrained = BehaviorVLA(_cfg("flow", **pre), obs_dim=39, action_dim=4, instruction_dim=384,
                             pooled=data.pooled)
-    m = _seeded(demos, "flow", **pre, flow_image_frozen=True)
+    m = _model(demos, "flow", **pre, flow_image_frozen=True)
     losses = [r["readout"] for r in m.readout_log]
     assert m.readout_log[-1]["step"] == 149 and np.mean(losses[-2:]) < 0.8 * losses[0]
     # the frozen encoder is the one pretraining left: stage 2 changed the flow, not the encoder
-    again = _seeded(demos, "flow", **pre, flow_image_frozen=True, steps=1)
+    again = _model(demos, "flow", **pre, flow_image_frozen=True, steps=1)
     for k, v in _encoder_state(m).items():
         torch.testing.assert_close(v, again.flow.image_encoder.state_dict()[k], rtol=0, atol=0)
     head = {k: v for k, v in m.flow.state_dict().items() if not k.startswith("image_encoder.")}
@@ -340,8 +334,8 @@ def test_pretrained_frame_encoder_learns_the_targets_and_a_frozen_one_stays_fixe
     for k, v in _encoder_state(m).items():
         torch.testing.assert_close(v, other.flow.image_encoder.state_dict()[k], rtol=0, atol=0)
     # not frozen: stage 2 goes on training the encoder
-    free = _seeded(demos, "flow", flow_image_pretrain=5, steps=6)
-    once = _seeded(demos, "flow", flow_image_pretrain=5, steps=1)
+    free = _model(demos, "flow", flow_image_pretrain=5, steps=6)
+    once = _model(demos, "flow", flow_image_pretrain=5, steps=1)
     assert any(not torch.equal(v, once.flow.image_encoder.state_dict()[k]) for k, v in _encoder_state(free).items())
     save_behavior_vla(m, tmp_path / "m")
     back = load_behavior_vla(tmp_path / "m")
