@@ -9,7 +9,10 @@ encoder first regresses the object's and the goal's xyz from the training frames
 ``BehaviorVLAConfig.flow_image_pretrain``; ``frozen``: it then stays fixed) on the 8 seen tasks'
 expert demos (30 each, as the pixel table), training seed 0, and runs it on the rollout engine on pick-place (seen) and
 block-place-behind (unseen), ``--episodes`` fixed env seeds (1000, ...), episodes of at most 200
-steps, clean scenes. Demos of a (camera, size) are recorded under ``<out>/demos_<camera>_<size>``
+steps, clean scenes. ``--state-rows`` adds the state flow on the same demos, on true positions and, for
+each pretrained setting, on the object's and the goal's xyz read from the frame by that setting's
+kept readout (``BehaviorVLA.read_targets`` through ``PerceivedStateWrapper``): it tells whether the
+frames, as the encoder reads them, carry the positions the tasks need. Demos of a (camera, size) are recorded under ``<out>/demos_<camera>_<size>``
 where missing; models and cells are cached under ``<out>``. Writes
 ``<results>/<name>.{json,md}`` (``--name``, default ``pixel_flow_probe``).
 
@@ -57,6 +60,8 @@ def _parse(spec: str) -> dict:
 
 
 def _folder(s: dict) -> str:
+    if s.get("flow_obs") == "state":
+        return f"flow_{s['camera']}_{s['frame_size']}_state_{s['steps']}"
     tail = "" if "flow_obs" not in s else "_with_state"
     if s.get("pretrain"):
         tail += f"_pre{s['pretrain']}" + ("_frozen" if s["frozen"] else "")
@@ -70,7 +75,7 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
     from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
 
-    fp = {**s, "demos": demos, "seed": 0}
+    fp = {**s, "demos": demos, "seed": 0, **({"readout_kept": True} if s.get("pretrain") else {})}
     marker = out / f"{_folder(s)}.json"
     hit = cached_json(marker, fp, fresh)
     if hit is not None:
@@ -78,10 +83,11 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
     _threads()
     data = load_training_demos(list(BEHAVIOR_SEEN), out / f"demos_{s['camera']}_{s['frame_size']}", demos,
                                pixels=True, frame_size=s["frame_size"], camera=s["camera"], progress=False)
+    vision = {} if s.get("flow_obs") == "state" else dict(
+        flow_image_encoder=s["encoder"], flow_image_shift=s["shift"], flow_image_pretrain=s.get("pretrain", 0),
+        flow_image_frozen=s.get("frozen", False))
     cfg = replace(BehaviorVLAConfig(), use_vbe=False, use_pbd=False, steps=s["steps"], lr=1e-3,
-                  flow_obs=s.get("flow_obs", "pixels"),
-                  flow_image_encoder=s["encoder"], flow_image_shift=s["shift"],
-                  flow_image_pretrain=s.get("pretrain", 0), flow_image_frozen=s.get("frozen", False), progress=False)
+                  flow_obs=s.get("flow_obs", "pixels"), progress=False, **vision)
     t0 = time.perf_counter()
     r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False)
     m = r["models"]["flow"]
@@ -89,6 +95,12 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
            **({"readout_last": m.readout_log[-1]} if m.readout_log else {})}
     write_json(marker, rec)
     return rec
+
+
+def _reads(r: dict) -> str:
+    if "positions_read_by" in r:
+        return f"state, object and goal xyz read from the frame by `{r['positions_read_by']}`"
+    return r.get("flow_obs", "pixels")
 
 
 def _pretraining(r: dict) -> str:
@@ -107,30 +119,50 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "pixel-readout")
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--name", default="pixel_flow_probe", help="results file stem (default pixel_flow_probe)")
+    p.add_argument("--state-rows", action="store_true",
+                   help="also the state flow on the same demos (same camera, frame size and steps), on true positions "
+                        "and, for each pretrained setting, on the object and goal positions its frame readout reads "
+                        "(PerceivedStateWrapper)")
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     a = p.parse_args(argv)
     settings = [_parse(x) for x in a.settings.split(",") if x.strip()]
     from vlapro_envs.experiments.engine import Job, Method, make_backend, run_jobs
 
     t0 = time.perf_counter()
-    trained = [train(s, a.out, a.demos, a.fresh) for s in settings]  # one at a time: each uses one thread
+    # (setting trained, positions read by: None or the pretrained setting whose readout feeds it)
+    units: list[tuple[dict, dict | None]] = [(s, None) for s in settings]
+    if a.state_rows:
+        for s in settings:
+            st = {k: s[k] for k in ("camera", "frame_size", "steps")} | {"encoder": "-", "shift": 0, "flow_obs": "state"}
+            if (st, None) not in units:
+                units.append((st, None))
+            if s.get("pretrain"):
+                units.append((st, s))
+    trained = {_folder(s): train(s, a.out, a.demos, a.fresh) for s, _ in units}  # one at a time: one thread each
+
+    def run_of(s: dict) -> str:
+        return str((a.out / _folder(s) / "flow").resolve())
+
     jobs = [Job(Method("behaviorvla", params=(("config", "flow"), ("guidance", 1.0), ("K", 5))), t,
-                tuple(range(1000, 1000 + a.episodes)), 0, str((a.out / _folder(s) / "flow").resolve()), 200,
-                env_kwargs={"camera_name": s["camera"]}) for s in settings for t in TASKS]
+                tuple(range(1000, 1000 + a.episodes)), 0, run_of(s), 200, env_kwargs={"camera_name": s["camera"]},
+                options=() if fed is None else (("positions_from", run_of(fed)),))
+            for s, fed in units for t in TASKS]
     recs = run_jobs(jobs, backend=make_backend("local", workers=a.workers), checkpoint_dir=a.out / "cells",
                     fresh=a.fresh)
     by_job, i = {}, 0
     for j in jobs:  # run_jobs returns each job's episodes in job order, seeds in order
-        by_job[(j.run, j.task)] = [bool(r.success) for r in recs[i:i + len(j.seeds)]]
+        by_job[(j.run, j.option("positions_from"), j.task)] = [bool(r.success) for r in recs[i:i + len(j.seeds)]]
         assert all(r.task == j.task for r in recs[i:i + len(j.seeds)])
         i += len(j.seeds)
     rows = []
-    for s, t in zip(settings, trained):
-        run = str((a.out / _folder(s) / "flow").resolve())
+    for s, fed in units:
+        t = trained[_folder(s)]
+        key = (run_of(s), None if fed is None else run_of(fed))
         rows.append({**s, "train_s": t["wall_s"], "final_flow_loss": t["stage2_last"]["flow"],
                      **({"readout_loss": t["readout_last"]["readout"]} if "readout_last" in t else {}),
-                     "successes": {task: sum(by_job[(run, task)]) for task in TASKS},
-                     "trials": {task: len(by_job[(run, task)]) for task in TASKS}})
+                     **({"positions_read_by": _folder(fed)} if fed is not None else {}),
+                     "successes": {task: sum(by_job[(*key, task)]) for task in TASKS},
+                     "trials": {task: len(by_job[(*key, task)]) for task in TASKS}})
     result: dict[str, Any] = {"tasks": list(TASKS), "episodes": a.episodes, "rows": rows,
                               "wall_s": time.perf_counter() - t0,
                               "run_line": f"`python benchmarks/pixel_flow_probe.py "
@@ -143,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         markdown_table(["flow reads", "camera", "frame", "encoder", "shift (px)", "encoder pretraining", "stage-2 steps",
                         "final flow loss",
                         "train s", *(f"{t} (successes)" for t in TASKS)],
-                       [[r.get("flow_obs", "pixels"), r["camera"], r["frame_size"], r["encoder"], r["shift"],
+                       [[_reads(r), r["camera"], r["frame_size"], r["encoder"], r["shift"],
                          _pretraining(r), r["steps"],
                          f"{r['final_flow_loss']:.3f}", f"{r['train_s']:.0f}",
                          *(f"{r['successes'][t]}/{r['trials'][t]}" for t in TASKS)] for r in rows]), ""])

@@ -148,7 +148,8 @@ class BehaviorVLAConfig:
     ``flow_image_pretrain`` > 0 (ours; 0, default: none) first trains the flow's frame encoder
     alone for that many steps to regress the demo states' ``flow_image_targets`` slots
     (standardised; default the object's and the goal's xyz) from single frames, through a linear
-    head that is then dropped (:func:`pretrain_frame_encoder`): a stand-in for pi0.5's pretrained
+    head that the flow does not read (:func:`pretrain_frame_encoder`; the model keeps it,
+    :meth:`BehaviorVLA.read_targets`): a stand-in for pi0.5's pretrained
     vision backbone, trained on the suite's own demos since none can be downloaded here, and
     privileged only in training (the policy still acts from frames). ``flow_image_frozen`` keeps
     that encoder fixed in stage 2.
@@ -421,6 +422,14 @@ class BehaviorVLA(nn.Module):
                 use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
                 euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max, **self._flow_vision(config)),
                 seed=config.seed + 2)
+        self.readout_head = None
+        if config.flow_image_pretrain:  # the pretraining's linear head (pretrain_frame_encoder), kept to read positions
+            with torch.random.fork_rng(devices=[]):  # its draw depends on the seed alone
+                torch.manual_seed(config.seed + 2)
+                self.readout_head = nn.Linear(config.flow_image_dim, len(config.flow_image_targets))
+            n = len(config.flow_image_targets)
+            self.register_buffer("readout_mean", torch.zeros(n))
+            self.register_buffer("readout_std", torch.ones(n))
         self.flow.set_normalizer(torch.from_numpy(pooled.obs_mean), torch.from_numpy(pooled.obs_std))
         if image_shape is None and self.flow.reads_pixels and self.stage1 is not None:
             image_shape = self.stage1.image_shape
@@ -443,6 +452,27 @@ class BehaviorVLA(nn.Module):
     def flow_reads_pixels(self) -> bool:
         """True when the flow's ``Phi(O_t, L)`` reads frames (:attr:`BehaviorVLAConfig.flow_obs`)."""
         return self.flow.reads_pixels
+
+    @property
+    def has_frame_readout(self) -> bool:
+        """True when the model keeps a frame readout (:meth:`read_targets`): trained with ``flow_image_pretrain``."""
+        return self.readout_head is not None
+
+    @torch.no_grad()
+    def read_targets(self, pixels: Any) -> np.ndarray:
+        """The ``config.flow_image_targets`` state slots read from frames (B, H, W, 3) uint8, in state units.
+
+        The pretrained frame encoder and its linear head (:func:`pretrain_frame_encoder`), mapped back
+        from the standardised targets it was trained on. It reads what the flow's encoder conveys;
+        with ``flow_image_frozen`` that is the encoder the flow acts through.
+        """
+        if self.readout_head is None:
+            raise BehaviorVLAConfigError("flow_image_pretrain", self.config.flow_image_pretrain,
+                                         "this model keeps no frame readout: train it with flow_image_pretrain > 0")
+        px = np.asarray(pixels)
+        frames = _frames(px, px.shape[0] if px.ndim == 4 else -1, self.flow.image_shape)
+        out = self.readout_head(self.flow.image_encoder(frames)) * self.readout_std + self.readout_mean
+        return out.numpy()
 
     @property
     def needs_pixels(self) -> bool:
@@ -657,7 +687,8 @@ def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list
     The encoder plus a linear head regresses the demo states' ``config.flow_image_targets`` slots,
     standardised over the training rows, from each row's frame
     (:func:`~vlapro_envs.policies.vision.fit_readout`: Adam at 1e-3, batch 128, the config's
-    seed, DrQ's shift if ``flow_image_shift``); the head is dropped. It stands in for a pretrained
+    seed, DrQ's shift if ``flow_image_shift``). The flow does not read the head; the model keeps it
+    and the targets' statistics for :meth:`BehaviorVLA.read_targets`. It stands in for a pretrained
     vision backbone (pi0.5's SigLIP), which cannot be downloaded here. Returns the loss per step.
     """
     cfg = model.config
@@ -667,11 +698,11 @@ def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list
         raise BehaviorVLAConfigError("flow_image_targets", cfg.flow_image_targets,
                                      f"indices {bad} are outside the {obs.shape[1]}-dim state")
     y = obs[:, list(cfg.flow_image_targets)]
-    y = (y - y.mean(0)) / y.std(0).clamp_min(1e-6)
-    enc = model.flow.image_encoder
-    with torch.random.fork_rng(devices=[]):  # the head's draw depends on the seed alone, not on the global stream
-        torch.manual_seed(cfg.seed + 2)
-        head = nn.Linear(cfg.flow_image_dim, y.shape[1])
+    mean, std = y.mean(0), y.std(0).clamp_min(1e-6)
+    model.readout_mean.copy_(mean)
+    model.readout_std.copy_(std)
+    y = (y - mean) / std
+    enc, head = model.flow.image_encoder, model.readout_head  # the head is drawn from the seed alone (BehaviorVLA)
     gen = torch.Generator().manual_seed(cfg.seed)
 
     def sample(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -680,7 +711,9 @@ def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list
             px = random_shift(px, cfg.flow_image_shift, gen)
         return px, y[idx]
 
-    return fit_readout(nn.Sequential(enc, head), sample, len(obs), cfg.flow_image_pretrain, seed=cfg.seed)
+    losses = fit_readout(nn.Sequential(enc, head), sample, len(obs), cfg.flow_image_pretrain, seed=cfg.seed)
+    head.requires_grad_(False)
+    return losses
 
 
 def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> list[dict[str, float]]:
@@ -968,6 +1001,10 @@ def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     model = BehaviorVLA(cfg, obs_dim=meta["obs_dim"], action_dim=meta["action_dim"],
                         instruction_dim=meta["instruction_dim"], pooled=NormStats.from_dict(meta["pooled"]),
                         stage1=stage1, bank=bank)
+    readout = {k for k in model.state_dict() if k.split(".")[0] in ("readout_head", "readout_mean", "readout_std")}
+    if readout and not readout & set(tensors):  # a pretrained model saved before the readout was kept
+        model.readout_head = None
+        del model.readout_mean, model.readout_std
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

@@ -359,3 +359,118 @@ def test_pretraining_options_refuse_bad_input(demos):
     assert BehaviorVLAConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(BehaviorVLAConfigError, match=r"indices \[39\] are outside the 39-dim state"):
         _model(demos, "flow", flow_image_pretrain=5, flow_image_targets=(4, 39))
+
+
+# -- (f) the pretraining's readout kept: a state policy acting on positions read from frames --------
+
+
+@pytest.fixture(scope="module")
+def readout_model(demos):
+    """A flow whose frozen frame encoder was pretrained to read the hand's xyz (slots 0-2) from frames."""
+    return _model(demos, "flow", flow_image_pretrain=150, flow_image_targets=(0, 1, 2), flow_cnn_width=8,
+                  flow_image_dim=16, flow_image_frozen=True, steps=1)
+
+
+def test_the_kept_readout_reads_the_targets_in_state_units(demos, readout_model, tmp_path):
+    data = demos[0]
+    m = readout_model
+    frames = np.concatenate(data.pixels)
+    truth = np.concatenate(data.obs)[:, :3]
+    std = truth.std(0)
+    err = (((m.read_targets(frames) - truth) / std) ** 2).mean()
+    assert err < 0.8 * m.readout_log[0]["readout"]  # in state units: mean and scale restored
+    save_behavior_vla(m, tmp_path / "m")
+    back = load_behavior_vla(tmp_path / "m")
+    assert back.has_frame_readout
+    np.testing.assert_array_equal(back.read_targets(frames[:5]), m.read_targets(frames[:5]))
+    plain = _model(demos, "flow", steps=1)
+    assert not plain.has_frame_readout
+    with pytest.raises(BehaviorVLAConfigError, match="keeps no frame readout"):
+        plain.read_targets(frames[:2])
+
+
+def test_a_pretrained_checkpoint_without_the_readout_still_loads(readout_model, tmp_path):
+    import copy
+
+    old = copy.deepcopy(readout_model)  # saved as the build before the readout was kept saved it
+    old.readout_head = None
+    del old.readout_mean, old.readout_std
+    path = save_behavior_vla(old, tmp_path / "m")
+    back = load_behavior_vla(path)
+    assert back.config.flow_image_pretrain == 150 and not back.has_frame_readout
+    for k, v in readout_model.flow.state_dict().items():
+        torch.testing.assert_close(back.flow.state_dict()[k], v, rtol=0, atol=0)
+
+
+def test_perceived_state_replaces_the_read_slots_and_their_previous_frame_copies(readout_model):
+    from vlapro_envs.wrappers import PerceivedStateWrapper
+
+    m = readout_model
+    base = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=HW, width=HW, max_episode_steps=5)
+    env = PerceivedStateWrapper(base, m)
+    assert env.observation_space == base.observation_space["state"] and env.spec is None
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # wrapped-env advice, not failures
+        check_env(env, skip_render_check=True)
+    sb3_check_env(env)  # a flat Box: any SB3 state policy runs on it
+    obs, _ = env.reset(seed=3)
+    prev = env.last_reading.copy()
+    assert obs.shape == (39,) and env.observation_space.contains(obs)
+    np.testing.assert_array_equal(obs[:3], prev)
+    np.testing.assert_array_equal(obs[18:21], prev)  # at reset the previous frame is the current one
+    ref = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=HW, width=HW, max_episode_steps=5)
+    true, _ = ref.reset(seed=3)
+    keep = [i for i in range(39) if i not in (0, 1, 2, 18, 19, 20)]
+    np.testing.assert_array_equal(obs[keep], true["state"][keep])
+    np.testing.assert_array_equal(prev, m.read_targets(true["pixels"][None])[0])
+    a = np.array([0.5, -0.5, 0.2, 0.0], np.float32)
+    obs, *_ = env.step(a)
+    true, *_ = ref.step(a)
+    np.testing.assert_array_equal(obs[:3], m.read_targets(true["pixels"][None])[0])
+    np.testing.assert_array_equal(obs[18:21], prev)  # the previous step's reading
+    np.testing.assert_array_equal(obs[keep], true["state"][keep])
+    env.close()
+    ref.close()
+
+
+def test_perceived_state_refuses_envs_and_models_it_cannot_read(demos, readout_model):
+    from vlapro_envs.wrappers import PerceivedStateWrapper
+
+    state_env = gym.make("VLAPro/reach-v0")
+    with pytest.raises(TypeError, match="obs_mode='state\\+pixels'"):
+        PerceivedStateWrapper(state_env, readout_model)
+    px = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=HW, width=HW)
+    with pytest.raises(TypeError, match="flow_image_pretrain > 0"):
+        PerceivedStateWrapper(px, _model(demos, "flow", steps=1))
+    big = gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=2 * HW, width=2 * HW)
+    with pytest.raises(ValueError, match=f"height={HW}, width={HW}"):
+        PerceivedStateWrapper(big, readout_model)
+    for e in (state_env, px, big):
+        e.close()
+
+
+def test_the_engine_runs_a_state_model_on_positions_read_from_frames(demos, readout_model, tmp_path):
+    from vlapro_envs.experiments.behavior import BehaviorBuildError
+    from vlapro_envs.experiments.engine import Job, Method, run_job
+
+    state = save_behavior_vla(_model(demos, "flow", "state"), tmp_path / "state")
+    reader = save_behavior_vla(readout_model, tmp_path / "reader")
+    opts = (("embedder", "hash"),)
+
+    def job(run, **extra):
+        return Job(Method("behaviorvla"), "reach", (3, 4), 0, str(run), max_steps=8, options=opts + tuple(extra.items()))
+
+    plain = run_job(job(state))
+    fed = run_job(job(state, positions_from=str(reader)))
+    assert [r.steps for r in fed] == [8, 8]
+    assert [r.reward for r in fed] != [r.reward for r in plain]  # the read hand position reaches the actions
+    assert [r.to_dict() for r in run_job(job(state, positions_from=str(reader)))] == [r.to_dict() for r in fed]
+    with pytest.raises(BehaviorBuildError, match="keeps no frame readout"):
+        run_job(job(state, positions_from=str(state)))
+    with pytest.raises(BehaviorBuildError, match="reads frames itself"):
+        run_job(job(reader, positions_from=str(reader)))

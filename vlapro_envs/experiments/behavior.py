@@ -193,8 +193,13 @@ def _model_and_encoder(job: Any, cache: dict, missing_run: str) -> tuple[Any, An
 def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
     """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
     :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
-    prototypes retrieved (default the config's; ignored without a VBE)."""
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy
+    prototypes retrieved (default the config's; ignored without a VBE).
+
+    Job option ``positions_from`` (a model folder whose flow was trained with a frame readout,
+    ``flow_image_pretrain`` > 0): a state model then acts on the state with the readout's
+    slots read from the frame (:class:`~wrappers.PerceivedStateWrapper`), the envs rendering at
+    that model's frame size."""
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
 
     from ..catalog import get_task
 
@@ -206,13 +211,34 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     shape = None
     if model.needs_pixels:  # the VBE's vision stream or the flow (BehaviorVLAConfig.flow_obs) reads frames
         shape = model.image_shape or (224, 224)
-    kw = {} if shape is None else {"obs_mode": "state+pixels", "height": int(shape[0]), "width": int(shape[1])}
+    reader, source = None, job.option("positions_from")
+    if source is not None:
+        if model.needs_pixels:
+            raise BehaviorBuildError(f"option positions_from={source!r} feeds a state model; the model at {job.run} "
+                                     f"reads frames itself")
+        rkey = ("behaviorvla", str(source))
+        if rkey not in cache:
+            cache[rkey] = load_behavior_vla(source)
+        reader = cache[rkey]
+        if not reader.has_frame_readout:
+            raise BehaviorBuildError(f"option positions_from={source!r}: that model keeps no frame readout (train it "
+                                     f"with flow_image_pretrain > 0)")
+    frames = shape or (reader.image_shape if reader is not None else None)
+    kw = {} if frames is None else {"obs_mode": "state+pixels", "height": int(frames[0]), "width": int(frames[1])}
     kw.update(dict(job.env_kwargs))
     env_id = get_task(job.task).env_id
     from .engine import pooled_env
 
     def make(i: int) -> Any:
-        return pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
+        if reader is None:
+            return pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
+        from vlapro_envs.wrappers import PerceivedStateWrapper
+
+        base = pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
+        wkey = ("perceived-env", str(source), env_id, job.max_steps, tuple(sorted(kw.items())), i)
+        if wkey not in cache or cache[wkey].env is not base:  # the pool may have remade its env
+            cache[wkey] = PerceivedStateWrapper(base, reader)
+        return cache[wkey]
 
     make.pooled = True
     return BehaviorController(policy, job.seeds, shape is not None), make
