@@ -423,6 +423,7 @@ class BehaviorVLA(nn.Module):
                 euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max, **self._flow_vision(config)),
                 seed=config.seed + 2)
         self.readout_head = None
+        self.readout_log: list[dict[str, float]] = []  # the pretraining's loss per 25 steps (train_stage2)
         if config.flow_image_pretrain:  # the pretraining's linear head (pretrain_frame_encoder), kept to read positions
             with torch.random.fork_rng(devices=[]):  # its draw depends on the seed alone
                 torch.manual_seed(config.seed + 2)
@@ -972,7 +973,7 @@ def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
     meta = {"config": model.config.to_dict(), "obs_dim": model.obs_dim,
             "action_dim": model.action_dim, "instruction_dim": model.instruction_dim,
             "pooled": model.pooled.to_dict(), "log": getattr(model, "log", [])}
-    if getattr(model, "readout_log", None):  # only models with a pretrained frame encoder
+    if model.readout_log:  # only models with a pretrained frame encoder
         meta["readout_log"] = model.readout_log
 
     def nested(tmp: Path) -> None:
