@@ -28,10 +28,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
+
 from _common import RESULTS, ROOT, cached_json, environment, markdown_table, publish, write_json
 from pixel_readout import _parse as parse_frames
 
 TASKS = ("pick-place", "block-place-behind")
+OBJECT, GOAL = (4, 5, 6), (36, 37, 38)
+"""The object's and the goal's xyz in the 39-dim Meta-World state (the default ``flow_image_targets``)."""
 DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
                     "corner:64:keypoints:4:2000,corner:128:keypoints:4:2000,corner:64:keypoints:4:8000,"
                     "corner2:64:light_cnn:0:2000:pixels+state")
@@ -99,7 +103,9 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
 
 def _reads(r: dict) -> str:
     if "positions_read_by" in r:
-        return f"state, object and goal xyz read from the frame by `{r['positions_read_by']}`"
+        what = {tuple(OBJECT): "object xyz", tuple(GOAL): "goal xyz"}.get(tuple(r["slots_read"]), "object and goal xyz")
+        err = ", ".join(f"{100 * e:.1f}" for e in r["rollout_abs_error_m"])
+        return f"state; {what} read from the frame by `{r['positions_read_by']}`'s readout (mean error on the rollouts, cm: {err})"
     return r.get("flow_obs", "pixels")
 
 
@@ -129,40 +135,47 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from vlapro_envs.experiments.engine import Job, Method, make_backend, run_jobs
 
     t0 = time.perf_counter()
-    # (setting trained, positions read by: None or the pretrained setting whose readout feeds it)
-    units: list[tuple[dict, dict | None]] = [(s, None) for s in settings]
+    # (setting trained, the pretrained setting whose readout feeds it or None, the slots it replaces or None: all)
+    units: list[tuple[dict, dict | None, tuple[int, ...] | None]] = [(s, None, None) for s in settings]
     if a.state_rows:
         for s in settings:
             st = {k: s[k] for k in ("camera", "frame_size", "steps")} | {"encoder": "-", "shift": 0, "flow_obs": "state"}
-            if (st, None) not in units:
-                units.append((st, None))
-            if s.get("pretrain"):
-                units.append((st, s))
-    trained = {_folder(s): train(s, a.out, a.demos, a.fresh) for s, _ in units}  # one at a time: one thread each
+            if (st, None, None) not in units:
+                units.append((st, None, None))
+            if s.get("pretrain"):  # all the readout's slots, then the object's and the goal's alone
+                units += [(st, s, None), (st, s, OBJECT), (st, s, GOAL)]
+    trained = {_folder(s): train(s, a.out, a.demos, a.fresh) for s, _, _ in units}  # one at a time: one thread each
 
     def run_of(s: dict) -> str:
         return str((a.out / _folder(s) / "flow").resolve())
 
     jobs = [Job(Method("behaviorvla", params=(("config", "flow"), ("guidance", 1.0), ("K", 5))), t,
                 tuple(range(1000, 1000 + a.episodes)), 0, run_of(s), 200, env_kwargs={"camera_name": s["camera"]},
-                options=() if fed is None else (("positions_from", run_of(fed)),))
-            for s, fed in units for t in TASKS]
+                options=(() if fed is None else (("positions_from", run_of(fed)),))
+                + (() if slots is None else (("positions_slots", slots),)))
+            for s, fed, slots in units for t in TASKS]
     recs = run_jobs(jobs, backend=make_backend("local", workers=a.workers), checkpoint_dir=a.out / "cells",
                     fresh=a.fresh)
     by_job, i = {}, 0
     for j in jobs:  # run_jobs returns each job's episodes in job order, seeds in order
-        by_job[(j.run, j.option("positions_from"), j.task)] = [bool(r.success) for r in recs[i:i + len(j.seeds)]]
+        by_job[(j.run, j.option("positions_from"), j.option("positions_slots"), j.task)] = recs[i:i + len(j.seeds)]
         assert all(r.task == j.task for r in recs[i:i + len(j.seeds)])
         i += len(j.seeds)
     rows = []
-    for s, fed in units:
+    for s, fed, slots in units:
         t = trained[_folder(s)]
-        key = (run_of(s), None if fed is None else run_of(fed))
-        rows.append({**s, "train_s": t["wall_s"], "final_flow_loss": t["stage2_last"]["flow"],
-                     **({"readout_loss": t["readout_last"]["readout"]} if "readout_last" in t else {}),
-                     **({"positions_read_by": _folder(fed)} if fed is not None else {}),
-                     "successes": {task: sum(by_job[(*key, task)]) for task in TASKS},
-                     "trials": {task: len(by_job[(*key, task)]) for task in TASKS}})
+        key = (run_of(s), None if fed is None else run_of(fed), slots)
+        row = {**s, "train_s": t["wall_s"], "final_flow_loss": t["stage2_last"]["flow"],
+               **({"readout_loss": t["readout_last"]["readout"]} if "readout_last" in t else {}),
+               "successes": {task: sum(r.success for r in by_job[(*key, task)]) for task in TASKS},
+               "trials": {task: len(by_job[(*key, task)]) for task in TASKS}}
+        if fed is not None:  # the readings' mean absolute error over all rollout steps, per slot, in metres
+            recs_fed = [r for task in TASKS for r in by_job[(*key, task)]]
+            w = np.array([r.steps + 1 for r in recs_fed], float)  # reads per episode: reset and every step
+            err = np.array([r.extra["perceived_mean_abs_error"] for r in recs_fed])
+            row |= {"positions_read_by": _folder(fed), "slots_read": list(recs_fed[0].extra["perceived_slots"]),
+                    "rollout_abs_error_m": (w @ err / w.sum()).tolist()}
+        rows.append(row)
     result: dict[str, Any] = {"tasks": list(TASKS), "episodes": a.episodes, "rows": rows,
                               "wall_s": time.perf_counter() - t0,
                               "run_line": f"`python benchmarks/pixel_flow_probe.py "

@@ -428,14 +428,32 @@ def test_perceived_state_replaces_the_read_slots_and_their_previous_frame_copies
     keep = [i for i in range(39) if i not in (0, 1, 2, 18, 19, 20)]
     np.testing.assert_array_equal(obs[keep], true["state"][keep])
     np.testing.assert_array_equal(prev, m.read_targets(true["pixels"][None])[0])
+    first_true = true["state"][:3].copy()
     a = np.array([0.5, -0.5, 0.2, 0.0], np.float32)
-    obs, *_ = env.step(a)
+    obs, _, _, _, info = env.step(a)
     true, *_ = ref.step(a)
     np.testing.assert_array_equal(obs[:3], m.read_targets(true["pixels"][None])[0])
     np.testing.assert_array_equal(obs[18:21], prev)  # the previous step's reading
     np.testing.assert_array_equal(obs[keep], true["state"][keep])
-    env.close()
-    ref.close()
+    seen = info["perceived_state"]
+    np.testing.assert_array_equal(seen["read"], obs[:3])
+    np.testing.assert_array_equal(seen["true"], true["state"][:3])
+    first = np.abs(prev - first_true)
+    np.testing.assert_allclose(seen["mean_abs_error"], (first + np.abs(obs[:3] - true["state"][:3])) / 2, rtol=1e-6)
+    # a subset of the readout's slots: the others keep the simulator's values
+    part = PerceivedStateWrapper(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=HW, width=HW), m, slots=(1,))
+    obs, info = part.reset(seed=3)
+    true, _ = ref.reset(seed=3)
+    np.testing.assert_array_equal(obs[1], m.read_targets(true["pixels"][None])[0][1])
+    np.testing.assert_array_equal(obs[19], obs[1])
+    keep = [i for i in range(39) if i not in (1, 19)]
+    np.testing.assert_array_equal(obs[keep], true["state"][keep])
+    assert info["perceived_state"]["slots"] == [1]
+    for bad in ((), (4,), (1, 1)):
+        with pytest.raises(ValueError, match=r"distinct slots the readout reads, \[0, 1, 2\]"):
+            PerceivedStateWrapper(part.env, m, slots=bad)
+    for e in (env, ref, part):
+        e.close()
 
 
 def test_perceived_state_refuses_envs_and_models_it_cannot_read(demos, readout_model):
@@ -468,6 +486,10 @@ def test_the_engine_runs_a_state_model_on_positions_read_from_frames(demos, read
     plain = run_job(job(state))
     fed = run_job(job(state, positions_from=str(reader)))
     assert [r.steps for r in fed] == [8, 8]
+    assert all(r.extra["perceived_slots"] == [0, 1, 2] and len(r.extra["perceived_mean_abs_error"]) == 3 for r in fed)
+    assert all(0 < e < 1 for r in fed for e in r.extra["perceived_mean_abs_error"])  # metres
+    only_y = run_job(job(state, positions_from=str(reader), positions_slots=(1,)))
+    assert [r.extra["perceived_slots"] for r in only_y] == [[1], [1]]
     assert [r.reward for r in fed] != [r.reward for r in plain]  # the read hand position reaches the actions
     assert [r.to_dict() for r in run_job(job(state, positions_from=str(reader)))] == [r.to_dict() for r in fed]
     with pytest.raises(BehaviorBuildError, match="keeps no frame readout"):

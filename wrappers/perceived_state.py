@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Sequence, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -29,7 +29,10 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
     current one, as Meta-World's own reset does). The other slots are the env's.
 
     So a policy trained on true states acts on what the frames convey: the readout's error reaches
-    it, and nothing else changes. ``last_reading`` holds the current step's readings.
+    it, and nothing else changes. ``slots`` picks a subset of the readout's slots to replace (the
+    others keep the simulator's values), to tell which reading hurts. ``info["perceived_state"]``
+    holds the slots, this step's readings and true values, and the mean absolute error of the
+    readings over the episode so far (state units; metres for positions).
     """
 
     @property
@@ -37,8 +40,8 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         """``None``: the model is a live object a spec cannot hold (as for :class:`PhasePriorWrapper`)."""
         return None
 
-    def __init__(self, env: gym.Env, model: BehaviorVLA) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self)
+    def __init__(self, env: gym.Env, model: BehaviorVLA, slots: Sequence[int] | None = None) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, slots=None if slots is None else tuple(slots))
         super().__init__(env)
         space = env.observation_space
         if not isinstance(space, spaces.Dict) or not {"state", "pixels"} <= set(space.spaces):
@@ -53,7 +56,12 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         if want is not None and got != tuple(want):
             raise ValueError(f"PerceivedStateWrapper: the env renders {got[0]}x{got[1]} frames, the model's readout "
                              f"reads {want[0]}x{want[1]} (make the env with height={want[0]}, width={want[1]})")
-        self.slots = [int(i) for i in model.config.flow_image_targets]
+        targets = [int(i) for i in model.config.flow_image_targets]
+        if slots is not None and (not len(slots) or not set(slots) <= set(targets) or len(set(slots)) != len(slots)):
+            raise ValueError(f"PerceivedStateWrapper: slots must be distinct slots the readout reads, {targets}; "
+                             f"got {slots!r}")
+        self.slots = targets if slots is None else [int(i) for i in slots]
+        self._cols = [targets.index(i) for i in self.slots]  # the readout's outputs for these slots
         if max(self.slots) >= state.shape[0]:
             raise ValueError(f"PerceivedStateWrapper: the readout writes state slots {self.slots}, the env's state has "
                              f"{state.shape[0]}")
@@ -62,14 +70,29 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         self.observation_space = state
         self.last_reading: np.ndarray | None = None
         self._prev: np.ndarray | None = None
+        self._true: np.ndarray | None = None
+        self._abs_error = np.zeros(len(self.slots))
+        self._reads = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-        self._prev = None
-        return super().reset(seed=seed, options=options)
+        self._prev, self._abs_error, self._reads = None, np.zeros(len(self.slots)), 0
+        obs, info = super().reset(seed=seed, options=options)
+        return obs, self._info(info)
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, reward, terminated, truncated, self._info(info)
+
+    def _info(self, info: dict[str, Any]) -> dict[str, Any]:
+        return {**info, "perceived_state": {"slots": list(self.slots), "read": self.last_reading.copy(),
+                                            "true": self._true.copy(), "mean_abs_error": self._abs_error / self._reads}}
 
     def observation(self, observation: Any) -> np.ndarray:
         state = np.array(observation["state"], copy=True)
-        reading = self.model.read_targets(np.asarray(observation["pixels"])[None])[0].astype(state.dtype)
+        reading = self.model.read_targets(np.asarray(observation["pixels"])[None])[0][self._cols].astype(state.dtype)
+        self._true = state[self.slots].copy()
+        self._abs_error += np.abs(reading - self._true)
+        self._reads += 1
         state[self.slots] = reading
         if self.previous:
             prev = reading if self._prev is None else self._prev

@@ -168,7 +168,11 @@ class BehaviorController:
         return self.policy.act(np.asarray(obs))
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
-        return {}
+        seen = info.get("perceived_state")  # PerceivedStateWrapper (option positions_from)
+        if seen is None:
+            return {}
+        return {"perceived_slots": list(seen["slots"]),
+                "perceived_mean_abs_error": [float(x) for x in seen["mean_abs_error"]]}
 
 
 def _model_and_encoder(job: Any, cache: dict, missing_run: str) -> tuple[Any, Any]:
@@ -198,7 +202,8 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     Job option ``positions_from`` (a model folder whose flow was trained with a frame readout,
     ``flow_image_pretrain`` > 0): a state model then acts on the state with the readout's
     slots read from the frame (:class:`~wrappers.PerceivedStateWrapper`), the envs rendering at
-    that model's frame size."""
+    that model's frame size; option ``positions_slots`` (a subset of its readout's slots) replaces
+    only those. Each record's ``extra`` then holds the readings' mean absolute error per slot."""
     from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
 
     from ..catalog import get_task
@@ -223,6 +228,10 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
         if not reader.has_frame_readout:
             raise BehaviorBuildError(f"option positions_from={source!r}: that model keeps no frame readout (train it "
                                      f"with flow_image_pretrain > 0)")
+    slots = job.option("positions_slots")
+    slots = None if slots is None else tuple(int(x) for x in slots)
+    if slots is not None and reader is None:
+        raise BehaviorBuildError("option positions_slots needs option positions_from (the model whose readout reads them)")
     frames = shape or (reader.image_shape if reader is not None else None)
     kw = {} if frames is None else {"obs_mode": "state+pixels", "height": int(frames[0]), "width": int(frames[1])}
     kw.update(dict(job.env_kwargs))
@@ -235,9 +244,9 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
         from vlapro_envs.wrappers import PerceivedStateWrapper
 
         base = pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
-        wkey = ("perceived-env", str(source), env_id, job.max_steps, tuple(sorted(kw.items())), i)
+        wkey = ("perceived-env", str(source), slots, env_id, job.max_steps, tuple(sorted(kw.items())), i)
         if wkey not in cache or cache[wkey].env is not base:  # the pool may have remade its env
-            cache[wkey] = PerceivedStateWrapper(base, reader)
+            cache[wkey] = PerceivedStateWrapper(base, reader, slots)
         return cache[wkey]
 
     make.pooled = True
