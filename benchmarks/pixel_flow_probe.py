@@ -6,7 +6,8 @@ table-3 ``flow`` row with ``flow_obs="pixels"`` (the frame, the robot's own stat
 instruction; object and goal only in the frame; ``obs`` ``pixels+state``: the frame and the whole
 state, a check that the frame pipeline leaves a working flow working; ``pretrain=N``: the frame
 encoder first regresses the object's and the goal's xyz from the training frames for N steps,
-``BehaviorVLAConfig.flow_image_pretrain``; ``frozen``: it then stays fixed) on the 8 seen tasks'
+``BehaviorVLAConfig.flow_image_pretrain``; ``frozen``: it then stays fixed; ``wander=M``: M episodes per
+seen task of ``wandering_frames``, the hand driven away from the objects, join the pretraining) on the 8 seen tasks'
 expert demos (30 each, as the pixel table), training seed 0, and runs it on the rollout engine on pick-place (seen) and
 block-place-behind (unseen), ``--episodes`` fixed env seeds (1000, ...), episodes of at most 200
 steps, clean scenes. ``--state-rows`` adds the state flow on the same demos, on true positions and, for
@@ -34,6 +35,7 @@ from _common import RESULTS, ROOT, cached_json, environment, markdown_table, pub
 from pixel_readout import _parse as parse_frames
 
 TASKS = ("pick-place", "block-place-behind")
+WANDER_SEED = 5000
 OBJECT, GOAL = (4, 5, 6), (36, 37, 38)
 """The object's and the goal's xyz in the 39-dim Meta-World state (the default ``flow_image_targets``)."""
 DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
@@ -45,14 +47,16 @@ def _parse(spec: str) -> dict:
     parts = spec.split(":")
     extra = parts[5:]
     ok = (len(parts) >= 5 and all(p.isdigit() for p in parts[3:5]) and len(set(extra)) == len(extra)
-          and all(x in ("pixels", "pixels+state", "frozen") or (x.startswith("pretrain=") and x[9:].isdigit()
-                                                                and int(x[9:]) > 0) for x in extra)
+          and all(x in ("pixels", "pixels+state", "frozen") or any(x.startswith(k) and x[len(k):].isdigit()
+                                                                   and int(x[len(k):]) > 0 for k in ("pretrain=", "wander="))
+                  for x in extra)
           and not {"pixels", "pixels+state"} <= set(extra))
     pretrain = next((int(x[9:]) for x in extra if x.startswith("pretrain=")), 0)
-    if not ok or ("frozen" in extra and not pretrain):
+    wander = next((int(x[7:]) for x in extra if x.startswith("wander=")), 0)
+    if not ok or ((("frozen" in extra) or wander) and not pretrain):
         raise SystemExit(f"pixel_flow_probe: a setting is camera:frame_size:encoder:shift:steps[:options] with options "
                          f"pixels (default) or pixels+state, pretrain=N (N > 0 steps of encoder pretraining) and "
-                         f"frozen (needs pretrain=N); got {spec!r}")
+                         f"frozen (needs pretrain=N), wander=M (M episodes per seen task of wandering_frames added to the pretraining; needs pretrain=N); got {spec!r}")
     camera, size, encoder = parse_frames(":".join(parts[:3]))  # camera, frame size and encoder, checked
     out = {"camera": camera, "frame_size": size, "encoder": encoder, "shift": int(parts[3]), "steps": int(parts[4])}
     if "pixels+state" in extra:  # the frame plus the whole state: a check of the frame pipeline
@@ -60,6 +64,8 @@ def _parse(spec: str) -> dict:
     if pretrain:  # the frame encoder first regresses the object and goal xyz (BehaviorVLAConfig.flow_image_pretrain)
         out["pretrain"] = pretrain
         out["frozen"] = "frozen" in extra
+        if wander:  # frames where the hand is away from the objects join the pretraining
+            out["wander"] = wander
     return out
 
 
@@ -68,7 +74,8 @@ def _folder(s: dict) -> str:
         return f"flow_{s['camera']}_{s['frame_size']}_state_{s['steps']}"
     tail = "" if "flow_obs" not in s else "_with_state"
     if s.get("pretrain"):
-        tail += f"_pre{s['pretrain']}" + ("_frozen" if s["frozen"] else "")
+        tail += f"_pre{s['pretrain']}" + ("_frozen" if s["frozen"] else "") + (f"_wander{s['wander']}" if s.get("wander")
+                                                                                else "")
     return f"flow_{s['camera']}_{s['frame_size']}_{s['encoder']}_{s['shift']}_{s['steps']}{tail}"
 
 
@@ -76,7 +83,7 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
     """Train (or load) the setting's flow row; ``<out>/<folder>/flow/`` and its record ``<folder>.json``."""
     from behaviorvla_eval import _embed, _threads
 
-    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, wandering_frames
     from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
 
     fp = {**s, "demos": demos, "seed": 0, **({"readout_kept": True} if s.get("pretrain") else {})}
@@ -93,7 +100,12 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
     cfg = replace(BehaviorVLAConfig(), use_vbe=False, use_pbd=False, steps=s["steps"], lr=1e-3,
                   flow_obs=s.get("flow_obs", "pixels"), progress=False, **vision)
     t0 = time.perf_counter()
-    r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False)
+    extra = None
+    if s.get("wander"):  # seeds 5000, ...: apart from the demos' (0, ...) and the probe episodes' (1000, ...)
+        extra = wandering_frames(list(BEHAVIOR_SEEN), s["wander"], frame_size=s["frame_size"], camera=s["camera"],
+                                 seed=WANDER_SEED)
+    r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False,
+                       pretrain_frames=extra)
     m = r["models"]["flow"]
     rec = {"fingerprint": fp, "wall_s": time.perf_counter() - t0, "stage2_last": m.log[-1],
            **({"readout_last": m.readout_log[-1]} if m.readout_log else {})}
@@ -112,7 +124,8 @@ def _reads(r: dict) -> str:
 def _pretraining(r: dict) -> str:
     if not r.get("pretrain"):
         return "none"
-    return f"{r['pretrain']:,} steps{', frozen' if r['frozen'] else ''} (readout loss {r['readout_loss']:.2f})"
+    wander = f", + wandering frames ({r['wander']} episodes per task)" if r.get("wander") else ""
+    return f"{r['pretrain']:,} steps{', frozen' if r['frozen'] else ''}{wander} (readout loss {r['readout_loss']:.2f})"
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

@@ -682,14 +682,18 @@ def _frame_batch(feats: Mapping[str, Any], idx: torch.Tensor) -> torch.Tensor:
     return torch.stack([frames[e][s] for e, s in zip(ep, t)]).permute(0, 3, 1, 2)
 
 
-def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list[float]:
+def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any],
+                           extra: tuple[Any, Any] | None = None) -> list[float]:
     """Pretrain the flow's frame encoder (ours, ``config.flow_image_pretrain`` steps; not in the paper).
 
     The encoder plus a linear head regresses the demo states' ``config.flow_image_targets`` slots,
     standardised over the training rows, from each row's frame
     (:func:`~vlapro_envs.policies.vision.fit_readout`: Adam at 1e-3, batch 128, the config's
     seed, DrQ's shift if ``flow_image_shift``). The flow does not read the head; the model keeps it
-    and the targets' statistics for :meth:`BehaviorVLA.read_targets`. It stands in for a pretrained
+    and the targets' statistics for :meth:`BehaviorVLA.read_targets`. ``extra``: more labelled
+    frames for the pretraining alone, ``(frames (N, H, W, 3) uint8, states (N, obs_dim))``, sampled
+    with the demos' rows (in the demos the hand is at the object most of the time, so a readout
+    can follow the hand; frames where the two are apart break that shortcut). It stands in for a pretrained
     vision backbone (pi0.5's SigLIP), which cannot be downloaded here. Returns the loss per step.
     """
     cfg = model.config
@@ -699,6 +703,16 @@ def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list
         raise BehaviorVLAConfigError("flow_image_targets", cfg.flow_image_targets,
                                      f"indices {bad} are outside the {obs.shape[1]}-dim state")
     y = obs[:, list(cfg.flow_image_targets)]
+    n_demo = len(y)
+    more = None
+    if extra is not None:
+        frames, states = extra
+        states = torch.as_tensor(np.asarray(states), dtype=y.dtype)
+        if states.ndim != 2 or states.shape[1] != obs.shape[1] or len(states) != len(frames):
+            raise ValueError(f"extra pretraining frames: states must be (N, {obs.shape[1]}) for N = {len(frames)} "
+                             f"frames, got {tuple(states.shape)}")
+        more = _frames(frames, len(frames), model.flow.image_shape, "extra pretraining frames")
+        y = torch.cat([y, states[:, list(cfg.flow_image_targets)]])
     mean, std = y.mean(0), y.std(0).clamp_min(1e-6)
     model.readout_mean.copy_(mean)
     model.readout_std.copy_(std)
@@ -707,22 +721,32 @@ def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any]) -> list
     gen = torch.Generator().manual_seed(cfg.seed)
 
     def sample(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        px = _frame_batch(feats, idx)
+        if more is None:
+            px = _frame_batch(feats, idx)
+        else:  # demo rows first, then the extra frames, in the batch's own order
+            px = torch.empty((len(idx), *more.shape[1:]), dtype=more.dtype)
+            demo = idx < n_demo
+            if demo.any():
+                px[demo] = _frame_batch(feats, idx[demo])
+            if (~demo).any():
+                px[~demo] = more[idx[~demo] - n_demo]
         if cfg.flow_image_shift:
             px = random_shift(px, cfg.flow_image_shift, gen)
         return px, y[idx]
 
-    losses = fit_readout(nn.Sequential(enc, head), sample, len(obs), cfg.flow_image_pretrain, seed=cfg.seed)
+    losses = fit_readout(nn.Sequential(enc, head), sample, len(y), cfg.flow_image_pretrain, seed=cfg.seed)
     head.requires_grad_(False)
     return losses
 
 
-def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> list[dict[str, float]]:
+def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any, *,
+                 pretrain_frames: tuple[Any, Any] | None = None) -> list[dict[str, float]]:
     """Train the flow policy and the PBD (and the frame context) by eq. 17; returns the loss log.
 
     AdamW at a constant rate (appendix B.2.2), gradient clip, a progress bar; deterministic for a
     given ``config.seed``. A frame-reading flow's frame size is fixed here to the demos' (where not
-    fixed already).
+    fixed already). ``pretrain_frames``: extra labelled frames for the frame encoder's pretraining
+    (:func:`pretrain_frame_encoder`'s ``extra``; only with ``flow_image_pretrain``).
     """
     from tqdm.auto import tqdm
 
@@ -731,9 +755,12 @@ def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> lis
         _check_frame_data(model, data)
         if model.flow.image_shape is None:
             model.flow.set_image_shape(*data.image_shape)
+    if pretrain_frames is not None and not (model.flow_reads_pixels and cfg.flow_image_pretrain):
+        raise BehaviorVLAConfigError("flow_image_pretrain", cfg.flow_image_pretrain,
+                                     "pretrain_frames were given, but this model pretrains no frame encoder")
     feats = stage2_features(model, data, embed)
     if model.flow_reads_pixels and cfg.flow_image_pretrain:
-        losses = pretrain_frame_encoder(model, feats)
+        losses = pretrain_frame_encoder(model, feats, pretrain_frames)
         model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses) if i % 25 == 0 or i == len(losses) - 1]
         if cfg.flow_image_frozen:
             model.flow.image_encoder.requires_grad_(False)

@@ -496,3 +496,41 @@ def test_the_engine_runs_a_state_model_on_positions_read_from_frames(demos, read
         run_job(job(state, positions_from=str(state)))
     with pytest.raises(BehaviorBuildError, match="reads frames itself"):
         run_job(job(reader, positions_from=str(reader)))
+
+
+def test_wandering_frames_show_the_hand_away_from_its_start_and_are_seeded():
+    from vlapro_envs.experiments.behavior import wandering_frames
+
+    frames, states = wandering_frames(["reach"], 2, frame_size=HW, waypoints=1, steps=6, seed=9)
+    assert frames.shape == (2 * 7, HW, HW, 3) and frames.dtype == np.uint8 and states.shape == (14, 39)
+    assert np.linalg.norm(states[6, :3] - states[0, :3]) > 0.02  # the hand went somewhere
+    again, again_states = wandering_frames(["reach"], 2, frame_size=HW, waypoints=1, steps=6, seed=9)
+    np.testing.assert_array_equal(again, frames)
+    np.testing.assert_array_equal(again_states, states)
+    other, _ = wandering_frames(["reach"], 2, frame_size=HW, waypoints=1, steps=6, seed=10)
+    assert not np.array_equal(other, frames)
+
+
+def test_extra_pretraining_frames_join_the_readout_and_bad_ones_are_refused(demos):
+    data = demos[0]
+    pre = dict(flow_image_pretrain=20, flow_image_targets=(0, 1, 2), flow_image_frozen=True, steps=1)
+    frames, states = np.concatenate(data.pixels)[:6], np.concatenate(data.obs)[:6].copy()
+    states[:, :3] += 1.0  # labels far from the demos': the statistics and the encoder must see them
+    plain = _model(demos, "flow", **pre)
+    cfg = _cfg("flow", **pre)
+
+    def build():
+        return BehaviorVLA(cfg, obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
+
+    m = build()
+    train_stage2(m, data, EMBED, pretrain_frames=(frames, states))
+    extra_mean = torch.from_numpy(states[:, :3].mean(0))
+    assert bool(((m.readout_mean > plain.readout_mean) & (m.readout_mean < extra_mean)).all())  # the pooled rows
+    assert any(not torch.equal(v, plain.flow.image_encoder.state_dict()[k]) for k, v in _encoder_state(m).items())
+    with pytest.raises(ValueError, match=r"states must be \(N, 39\) for N = 6"):
+        train_stage2(build(), data, EMBED, pretrain_frames=(frames, states[:, :5]))
+    with pytest.raises(FrameShapeError):
+        train_stage2(build(), data, EMBED, pretrain_frames=(frames[:, :16, :16], states))
+    with pytest.raises(BehaviorVLAConfigError, match="pretrains no frame encoder"):
+        bare = BehaviorVLA(_cfg("flow", steps=1), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
+        train_stage2(bare, data, EMBED, pretrain_frames=(frames, states))

@@ -90,7 +90,8 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
 
 def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: Any,
                    stage1: Any = None, configs: Mapping[str, Any] | None = None,
-                   progress: bool = True, stage1_from: str | Path | None = None) -> dict[str, Any]:
+                   progress: bool = True, stage1_from: str | Path | None = None,
+                   pretrain_frames: tuple[Any, Any] | None = None) -> dict[str, Any]:
     """Train stage 1 and every configuration in ``configs`` (name -> BehaviorVLAConfig) for one seed.
 
     Writes ``<out>/<name>/`` checkpoints (:func:`vlapro_envs.policies.behavior_vla.save_behavior_vla`) and
@@ -101,6 +102,9 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     ``stage1_from``: a saved model folder with a VBE from an earlier build (e.g. ``<out>/behaviorvla``);
     its stage 1 and prototype bank are reused instead of trained, so more configurations (the mask
     sweep, a detached prior) share the table's VBE; ``stage1`` is then ignored.
+
+    ``pretrain_frames``: extra labelled ``(frames, states)`` for the configurations that pretrain
+    their frame encoder (``flow_image_pretrain``), e.g. :func:`wandering_frames`.
     """
     from vlapro_envs.memory.prototypes import PrototypeConfig
     from vlapro_envs.policies.behavior_data import BehaviorSequences
@@ -139,11 +143,51 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
         model = BehaviorVLA(cfg, obs_dim=data.obs_dim, action_dim=data.action_dim,
                             instruction_dim=s1cfg.instruction_dim, pooled=data.pooled,
                             stage1=s1 if cfg.use_vbe else None, bank=bank if cfg.use_vbe else None)
-        train_stage2(model, data, embed)
+        train_stage2(model, data, embed, pretrain_frames=pretrain_frames if cfg.flow_image_pretrain else None)
         secs[name] = time.perf_counter() - t0
         save_behavior_vla(model, out / name)
         models[name] = model
     return {"models": models, "stage1": s1, "bank": bank, "data": data, "seconds": secs}
+
+
+def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camera: str | None = None,
+                     seed: int = 0, waypoints: int = 2, steps: int = 30, progress: bool = False
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Labelled frames where the hand is away from the objects: ``(frames (N, H, W, 3) uint8, states (N, 39))``.
+
+    Per task, ``episodes`` episodes from ``reset(seed=seed + i)``: the hand is driven to
+    ``waypoints`` points drawn uniformly in the workspace (a proportional controller, gripper
+    open), ``steps`` env steps each; every frame and its state are kept. In expert demos the hand
+    is at the object most of the time, so a frame readout trained on them alone can follow the
+    hand; these frames show the scene's objects where the hand is not
+    (:func:`vlapro_envs.policies.behavior_vla.pretrain_frame_encoder`'s ``extra``). Seeded: the same
+    arguments give the same frames.
+    """
+    import gymnasium as gym
+    from tqdm.auto import tqdm
+
+    from ..catalog import get_task
+
+    lo, hi = np.array([-0.3, 0.45, 0.05]), np.array([0.3, 0.85, 0.3])  # the hand's reach over the table
+    rng = np.random.default_rng(seed)
+    frames, states = [], []
+    kw = {"camera_name": camera} if camera is not None else {}
+    for task in tqdm(tasks, desc="wandering frames", disable=not progress):
+        env = gym.make(get_task(task).env_id, obs_mode="state+pixels", height=frame_size, width=frame_size,
+                       max_episode_steps=waypoints * steps + 1, **kw)
+        for i in range(episodes):
+            obs, _ = env.reset(seed=seed + i)
+            frames.append(obs["pixels"])
+            states.append(obs["state"])
+            for _ in range(waypoints):
+                goal = rng.uniform(lo, hi)
+                for _ in range(steps):
+                    a = np.append(np.clip(10.0 * (goal - obs["state"][:3]), -1, 1), -1.0).astype(np.float32)
+                    obs = env.step(a)[0]
+                    frames.append(obs["pixels"])
+                    states.append(obs["state"])
+        env.close()
+    return np.stack(frames), np.stack(states).astype(np.float32)
 
 
 class BehaviorController:
