@@ -6,7 +6,8 @@ training seed and, on it, every requested ablation of the paper's table 3
 (:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`); the engine's ``behaviorvla`` method
 kind (:func:`build_behavior_method`) runs a saved model's
 :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` over a job's episodes (one batched
-policy call per step); :func:`rollout_success` is a one-job shortcut.
+policy call per step); :func:`rollout_success` is a one-job shortcut; :func:`wandering_frames` records labelled frames
+with the hand away from the objects for a frame encoder's pretraining.
 
 The default task set (:data:`BEHAVIOR_SEEN`) is the pick-place / push family with its
 marker-relative variants (the same 8 seen tasks as VLA-Pro's quick pipeline), so both methods
@@ -31,6 +32,7 @@ __all__ = [
     "load_training_demos",
     "build_behavior",
     "rollout_success",
+    "wandering_frames",
     "build_behavior_method",
     "BehaviorController",
 ]
