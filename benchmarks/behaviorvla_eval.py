@@ -111,7 +111,8 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     frame encoder of the VBE and of the flow (:data:`vlapro_envs.policies.vision.IMAGE_ENCODERS`) and
     ``args["image_shift"]`` the flow's training shift in pixels; ``args["image_pretrain"]`` (steps) and
     ``args["image_frozen"]`` pretrain the flow's frame encoder on the demo states
-    (``BehaviorVLAConfig.flow_image_pretrain``, ``flow_image_frozen``)."""
+    (``BehaviorVLAConfig.flow_image_pretrain``, ``flow_image_frozen``); ``args["image_wander"]``
+    episodes per training task of ``wandering_frames`` join that pretraining (:func:`_build_record`)."""
     from dataclasses import replace
 
     from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, behavior_preset
@@ -127,7 +128,8 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
         vbe["image_encoder"] = args["image_encoder"]
         base = replace(base, flow_image_encoder=args["image_encoder"], flow_image_shift=args.get("image_shift", 0))
     if args.get("image_pretrain"):  # the flow's frame encoder pretrained on the demo states, optionally frozen
-        base = replace(base, flow_image_pretrain=args["image_pretrain"], flow_image_frozen=args.get("image_frozen", False))
+        base = replace(base, flow_obs=args.get("flow_obs", "pixels"), flow_image_pretrain=args["image_pretrain"],
+                       flow_image_frozen=args.get("image_frozen", False))  # a frame-reading flow: the check needs it
     return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1.vbe, **vbe)), base
 
 
@@ -136,8 +138,14 @@ def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> di
     from vlapro_envs.experiments.behavior import build_behavior
 
     t0 = time.perf_counter()
+    extra = None
+    if args.get("image_wander"):  # frames with the hand away from the objects join the encoder's pretraining
+        from vlapro_envs.experiments.behavior import wandering_frames
+
+        extra = wandering_frames(args["tasks"], args["image_wander"], frame_size=args["frame_size"],
+                                 camera=args.get("camera"))
     r = build_behavior(demos, Path(args["run"]), seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs,
-                       progress=False)
+                       progress=False, pretrain_frames=extra)
     out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
            "stage1_last": None if r["stage1"] is None else r["stage1"].log[-1],
            "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}

@@ -59,6 +59,8 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
         base["camera"] = a.camera
     if a.image_pretrain:
         base.update(image_pretrain=a.image_pretrain, image_frozen=a.image_frozen)
+        if a.image_wander:  # absent before the option: old caches hold
+            base["image_wander"] = a.image_wander
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
     return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": g} for g in groups for s in seeds]
 
@@ -76,7 +78,9 @@ def _pretrain_text(result: dict) -> str:
     n = result.get("image_pretrain", 0)
     if not n:
         return ""
+    wander = result.get("image_wander", 0)
     return (f", the flow's encoder pretrained {n:,} steps on the object and goal xyz"
+            f"{f' (demo frames + {wander} wandering episodes per task)' if wander else ''}"
             f"{' and frozen' if result.get('image_frozen') else ''}")
 
 
@@ -159,6 +163,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="steps pretraining the flow's frame encoder to regress the object and goal xyz from the "
                         "training frames (BehaviorVLAConfig.flow_image_pretrain; default 0: none)")
     p.add_argument("--image-frozen", action="store_true", help="keep the pretrained frame encoder fixed in stage 2")
+    p.add_argument("--image-wander", type=int, default=0,
+                   help="episodes per training task of wandering_frames (the hand driven away from the objects) added "
+                        "to the encoder's pretraining (default 0: the demos' frames alone; needs --image-pretrain)")
     p.add_argument("--name", default="behaviorvla_visual", help="results file stem (default behaviorvla_visual)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
@@ -187,6 +194,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if bad or not any(t in EVAL_SEEN for t in chosen) or not any(t in BEHAVIOR_UNSEEN for t in chosen):
         p.error(f"--tasks must name at least one of the table's seen tasks {list(EVAL_SEEN)} and one of its unseen "
                 f"tasks {list(BEHAVIOR_UNSEEN)}; got {chosen}")
+    if (a.image_wander or a.image_frozen) and not a.image_pretrain:
+        p.error("--image-wander and --image-frozen act on the encoder's pretraining: give --image-pretrain N (N > 0)")
+    if a.image_wander < 0:
+        p.error(f"--image-wander must be >= 0 episodes per task, got {a.image_wander}")
     tasks = {"seen": [t for t in EVAL_SEEN if t in chosen], "unseen": [t for t in BEHAVIOR_UNSEEN if t in chosen]}
     t0 = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
@@ -211,7 +222,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     result: dict[str, Any] = {
         "tasks": tasks, "rows": rows, "seeds": seeds, "episodes": a.episodes, "frame_size": a.frame_size,
         "image_encoder": a.image_encoder, "image_shift": a.image_shift, "camera": a.camera or "corner2",
-        "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "max_steps": a.max_steps,
+        "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "image_wander": a.image_wander,
+        "max_steps": a.max_steps,
         "levels": list(LEVELS), "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
         "vbe_vs_twin": {lv: {sp: {v: _paired(table[lv][sp], v, b, tasks[sp], seeds) for v, b in VBE_TWINS.items()}

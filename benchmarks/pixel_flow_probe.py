@@ -35,7 +35,6 @@ from _common import RESULTS, ROOT, cached_json, environment, markdown_table, pub
 from pixel_readout import _parse as parse_frames
 
 TASKS = ("pick-place", "block-place-behind")
-WANDER_SEED = 5000
 OBJECT, GOAL = (4, 5, 6), (36, 37, 38)
 """The object's and the goal's xyz in the 39-dim Meta-World state (the default ``flow_image_targets``)."""
 DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
@@ -101,9 +100,8 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
                   flow_obs=s.get("flow_obs", "pixels"), progress=False, **vision)
     t0 = time.perf_counter()
     extra = None
-    if s.get("wander"):  # seeds 5000, ...: apart from the demos' (0, ...) and the probe episodes' (1000, ...)
-        extra = wandering_frames(list(BEHAVIOR_SEEN), s["wander"], frame_size=s["frame_size"], camera=s["camera"],
-                                 seed=WANDER_SEED)
+    if s.get("wander"):  # seeds 5000, ... (the default): apart from the demos' and the probe episodes' (1000, ...)
+        extra = wandering_frames(list(BEHAVIOR_SEEN), s["wander"], frame_size=s["frame_size"], camera=s["camera"])
     r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False,
                        pretrain_frames=extra)
     m = r["models"]["flow"]

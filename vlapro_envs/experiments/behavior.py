@@ -153,7 +153,7 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
 
 
 def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camera: str | None = None,
-                     seed: int = 0, waypoints: int = 2, steps: int = 30, progress: bool = False
+                     seed: int = 5000, waypoints: int = 2, steps: int = 30, progress: bool = False
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Labelled frames where the hand is away from the objects: ``(frames (N, H, W, 3) uint8, states (N, 39))``.
 
@@ -162,8 +162,9 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
     open), ``steps`` env steps each; every frame and its state are kept. In expert demos the hand
     is at the object most of the time, so a frame readout trained on them alone can follow the
     hand; these frames show the scene's objects where the hand is not
-    (:func:`vlapro_envs.policies.behavior_vla.pretrain_frame_encoder`'s ``extra``). Seeded: the same
-    arguments give the same frames.
+    (:func:`vlapro_envs.policies.behavior_vla.pretrain_frame_encoder`'s ``extra``). The default
+    first seed, 5000, keeps them apart from the demos' seeds (0, ...) and the benchmarks' episodes
+    (1000, ...). Seeded: the same arguments give the same frames.
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
