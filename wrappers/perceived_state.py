@@ -65,7 +65,9 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         if max(self.slots) >= state.shape[0]:
             raise ValueError(f"PerceivedStateWrapper: the readout writes state slots {self.slots}, the env's state has "
                              f"{state.shape[0]}")
-        self.previous = ([s + 18 for s in self.slots if s < 18] if state.shape[0] == META_WORLD_STATE else [])
+        # in the Meta-World state, slot s < 18 has its previous-frame copy at s + 18
+        self._now = [k for k, s in enumerate(self.slots) if s < 18] if state.shape[0] == META_WORLD_STATE else []
+        self.previous = [self.slots[k] + 18 for k in self._now]
         self.model = model
         self.observation_space = state
         self.last_reading: np.ndarray | None = None
@@ -96,7 +98,6 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         state[self.slots] = reading
         if self.previous:
             prev = reading if self._prev is None else self._prev
-            now = [k for k, s in enumerate(self.slots) if s < 18]
-            state[self.previous] = prev[now]
+            state[self.previous] = prev[self._now]
         self._prev, self.last_reading = reading, reading
         return state

@@ -170,6 +170,7 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
     from tqdm.auto import tqdm
 
     from ..catalog import get_task
+    from ..experts import _action, _toward  # the scripted experts' proportional move
 
     lo, hi = np.array([-0.3, 0.45, 0.05]), np.array([0.3, 0.85, 0.3])  # the hand's reach over the table
     rng = np.random.default_rng(seed)
@@ -185,7 +186,7 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
             for _ in range(waypoints):
                 goal = rng.uniform(lo, hi)
                 for _ in range(steps):
-                    a = np.append(np.clip(10.0 * (goal - obs["state"][:3]), -1, 1), -1.0).astype(np.float32)
+                    a = _action(_toward(obs["state"][:3], goal, p=10.0), -1.0).astype(np.float32)  # gripper open
                     obs = env.step(a)[0]
                     frames.append(obs["pixels"])
                     states.append(obs["state"])
@@ -224,21 +225,27 @@ class BehaviorController:
 
 def _model_and_encoder(job: Any, cache: dict, missing_run: str) -> tuple[Any, Any]:
     """The BehaviorVLA model at ``job.run`` and the instruction encoder of option ``embedder``, once per worker."""
-    from vlapro_envs.policies.behavior_vla import load_behavior_vla
-
     from .embedders import resolve_embedder
 
     if job.run is None:
         raise BehaviorBuildError(missing_run)
-    key = ("behaviorvla", job.run)
-    if key not in cache:
-        cache[key] = load_behavior_vla(job.run)
+    model = _cached_model(cache, job.run)
     ekey = ("instruction-encoder", job.option("embedder", "minilm"))
     if ekey not in cache:
         from vlapro_envs.policies.base import InstructionEncoder
 
         cache[ekey] = InstructionEncoder(resolve_embedder(ekey[1]))
-    return cache[key], cache[ekey]
+    return model, cache[ekey]
+
+
+def _cached_model(cache: dict, run: str) -> Any:
+    """The BehaviorVLA model saved at ``run``, loaded once per worker."""
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
+
+    key = ("behaviorvla", str(run))
+    if key not in cache:
+        cache[key] = load_behavior_vla(run)
+    return cache[key]
 
 
 def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
@@ -251,7 +258,7 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     slots read from the frame (:class:`~wrappers.PerceivedStateWrapper`), the envs rendering at
     that model's frame size; option ``positions_slots`` (a subset of its readout's slots) replaces
     only those. Each record's ``extra`` then holds the readings' mean absolute error per slot."""
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
+    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy
 
     from ..catalog import get_task
 
@@ -268,10 +275,7 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
         if model.needs_pixels:
             raise BehaviorBuildError(f"option positions_from={source!r} feeds a state model; the model at {job.run} "
                                      f"reads frames itself")
-        rkey = ("behaviorvla", str(source))
-        if rkey not in cache:
-            cache[rkey] = load_behavior_vla(source)
-        reader = cache[rkey]
+        reader = _cached_model(cache, source)
         if not reader.has_frame_readout:
             raise BehaviorBuildError(f"option positions_from={source!r}: that model keeps no frame readout (train it "
                                      f"with flow_image_pretrain > 0)")
@@ -286,11 +290,11 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     from .engine import pooled_env
 
     def make(i: int) -> Any:
+        base = pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
         if reader is None:
-            return pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
+            return base
         from vlapro_envs.wrappers import PerceivedStateWrapper
 
-        base = pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
         wkey = ("perceived-env", str(source), slots, env_id, job.max_steps, tuple(sorted(kw.items())), i)
         if wkey not in cache or cache[wkey].env is not base:  # the pool may have remade its env
             cache[wkey] = PerceivedStateWrapper(base, reader, slots)
