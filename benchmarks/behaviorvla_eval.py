@@ -133,19 +133,28 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1.vbe, **vbe)), base
 
 
+def _wander(args: dict) -> tuple[Any, Any] | None:
+    """``args["image_wander"]`` episodes per training task of ``wandering_frames`` (None without the option):
+    frames with the hand away from the objects, for the frame encoder's pretraining."""
+    if not args.get("image_wander"):
+        return None
+    from vlapro_envs.experiments.behavior import wandering_frames
+
+    return wandering_frames(args["tasks"], args["image_wander"], frame_size=args["frame_size"],
+                            camera=args.get("camera"))
+
+
 def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> dict:
-    """Train stage 1 and ``cfgs`` into ``args["run"]`` (:func:`build_behavior`) and cache the record at ``done``."""
+    """Train stage 1 and ``cfgs`` into ``args["run"]`` (:func:`build_behavior`) and cache the record at ``done``.
+
+    ``args["frame_encoder"]``, where given, is an :func:`encoder_job` folder whose pretrained frame
+    encoder the pretraining rows copy (the wandering frames are in it already)."""
     from vlapro_envs.experiments.behavior import build_behavior
 
     t0 = time.perf_counter()
-    extra = None
-    if args.get("image_wander"):  # frames with the hand away from the objects join the encoder's pretraining
-        from vlapro_envs.experiments.behavior import wandering_frames
-
-        extra = wandering_frames(args["tasks"], args["image_wander"], frame_size=args["frame_size"],
-                                 camera=args.get("camera"))
+    shared = args.get("frame_encoder")
     r = build_behavior(demos, Path(args["run"]), seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs,
-                       progress=False, pretrain_frames=extra)
+                       progress=False, pretrain_frames=None if shared else _wander(args), frame_encoder=shared)
     out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
            "stage1_last": None if r["stage1"] is None else r["stage1"].log[-1],
            "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
@@ -184,6 +193,39 @@ def train_job(args: dict) -> dict:
                        lr=1e-3, flow_obs=flow_obs)
             for n, (v, p) in ABLATIONS.items() if n in names}
     return _build_record(done, args, demos, s1, cfgs)
+
+
+def encoder_job(args: dict) -> dict:
+    """The flow's frame encoder pretrained once for one training seed, into ``<run>/frame_encoder/``.
+
+    The job's keys are :func:`train_job`'s (``image_pretrain`` > 0, a frame-reading ``flow_obs``),
+    plus ``threads`` (torch threads, default 1). The encoder is the plain flow row's own pretraining
+    (:func:`vlapro_envs.experiments.behavior.build_frame_encoder`); train jobs given
+    ``frame_encoder=<run>/frame_encoder`` copy it into every row.
+    """
+    _threads()
+    import torch
+    from dataclasses import replace
+
+    from vlapro_envs.experiments.behavior import build_frame_encoder, load_training_demos
+
+    torch.set_num_threads(int(args.get("threads", 1)))
+    run = Path(args["run"])
+    done = run / "frame_encoder.json"
+    c = cached_json(done, args, args["fresh"])
+    if c is not None and (run / "frame_encoder").is_dir():
+        return c
+    t0 = time.perf_counter()
+    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], pixels=True,
+                                frame_size=args.get("frame_size"), camera=args.get("camera"), progress=False)
+    s1, base = _size(args, args.get("vision", "state"))
+    cfg = replace(base, steps=args["stage2_steps"], lr=1e-3, flow_obs=args["flow_obs"])
+    enc = build_frame_encoder(demos, run / "frame_encoder", cfg, seed=args["seed"], embed=_embed(), stage1=s1,
+                              pretrain_frames=_wander(args))
+    out = {"fingerprint": args, "wall_s": time.perf_counter() - t0, "extra_frames": enc.extra_frames,
+           "readout_first": enc.readout_log[0]["readout"], "readout_last": enc.readout_log[-1]["readout"]}
+    write_json(done, out)
+    return out
 
 
 def variant_job(args: dict) -> dict:

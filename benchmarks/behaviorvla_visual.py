@@ -39,7 +39,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from _common import RESULTS, ROOT, environment, markdown_table, pool_map, write_json, write_png, write_text
-from behaviorvla_eval import EVAL_SEEN, _cell_jobs, _rate_table, _run_cells, _versus_flow, train_job
+from behaviorvla_eval import EVAL_SEEN, _cell_jobs, _rate_table, _run_cells, _versus_flow, encoder_job, train_job
 
 LEVELS = ("clean", "randomized")
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
@@ -62,7 +62,17 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
         if a.image_wander:  # absent before the option: old caches hold
             base["image_wander"] = a.image_wander
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
-    return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": g} for g in groups for s in seeds]
+    shared = {s: {"frame_encoder": str(a.out / f"seed_{s}" / "frame_encoder")} if a.shared_encoder else {}
+              for s in seeds}
+    return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": g, **shared[s]}
+            for g in groups for s in seeds]
+
+
+def _encoder_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
+    """Per seed the shared frame encoder's pretraining (:func:`behaviorvla_eval.encoder_job`), the cores split."""
+    base = {k: v for k, v in _train_jobs(a, seeds[:1])[0].items() if k not in ("configs", "run", "seed")}
+    threads = max(1, a.workers // len(seeds))
+    return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "threads": threads} for s in seeds]
 
 
 def _paired(rows: dict, a: str, b: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
@@ -81,7 +91,8 @@ def _pretrain_text(result: dict) -> str:
     wander = result.get("image_wander", 0)
     return (f", the flow's encoder pretrained {n:,} steps on the object and goal xyz"
             f"{f' (demo frames + {wander} wandering episodes per task)' if wander else ''}"
-            f"{' and frozen' if result.get('image_frozen') else ''}")
+            f"{' and frozen' if result.get('image_frozen') else ''}"
+            f"{', once per training seed and shared by the four rows' if result.get('shared_encoder') else ''}")
 
 
 def format_markdown(result: dict) -> str:
@@ -166,6 +177,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--image-wander", type=int, default=0,
                    help="episodes per training task of wandering_frames (the hand driven away from the objects) added "
                         "to the encoder's pretraining (default 0: the demos' frames alone; needs --image-pretrain)")
+    p.add_argument("--shared-encoder", action="store_true",
+                   help="pretrain the flow's frame encoder once per training seed (as the flow row's own) and give "
+                        "every row a copy: the rows then read frames through one encoder and differ only by the VBE "
+                        "and the PBD, for a quarter of the pretraining (needs --image-pretrain)")
     p.add_argument("--name", default="behaviorvla_visual", help="results file stem (default behaviorvla_visual)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
@@ -194,14 +209,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if bad or not any(t in EVAL_SEEN for t in chosen) or not any(t in BEHAVIOR_UNSEEN for t in chosen):
         p.error(f"--tasks must name at least one of the table's seen tasks {list(EVAL_SEEN)} and one of its unseen "
                 f"tasks {list(BEHAVIOR_UNSEEN)}; got {chosen}")
-    if (a.image_wander or a.image_frozen) and not a.image_pretrain:
-        p.error("--image-wander and --image-frozen act on the encoder's pretraining: give --image-pretrain N (N > 0)")
+    if (a.image_wander or a.image_frozen or a.shared_encoder) and not a.image_pretrain:
+        p.error("--image-wander, --image-frozen and --shared-encoder act on the encoder's pretraining: give "
+                "--image-pretrain N (N > 0)")
     if a.image_wander < 0:
         p.error(f"--image-wander must be >= 0 episodes per task, got {a.image_wander}")
     tasks = {"seen": [t for t in EVAL_SEEN if t in chosen], "unseen": [t for t in BEHAVIOR_UNSEEN if t in chosen]}
     t0 = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
                         camera=a.camera)  # once, here
+    if a.shared_encoder:
+        pool_map(encoder_job, _encoder_jobs(a, seeds), min(a.workers, len(seeds)), "pretrain (shared frame encoders)")
     train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
     if a.train_only:
         return {"train": train}
@@ -223,6 +241,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "tasks": tasks, "rows": rows, "seeds": seeds, "episodes": a.episodes, "frame_size": a.frame_size,
         "image_encoder": a.image_encoder, "image_shift": a.image_shift, "camera": a.camera or "corner2",
         "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "image_wander": a.image_wander,
+        "shared_encoder": a.shared_encoder,
         "max_steps": a.max_steps,
         "levels": list(LEVELS), "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},

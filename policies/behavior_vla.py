@@ -74,6 +74,10 @@ __all__ = [
     "train_stage2",
     "save_behavior_vla",
     "load_behavior_vla",
+    "PretrainedFrameEncoder",
+    "pretrain_shared_frame_encoder",
+    "save_frame_encoder",
+    "load_frame_encoder",
     "ABLATIONS",
     "VBE_NORMALIZATIONS",
     "FLOW_OBS",
@@ -739,29 +743,153 @@ def pretrain_frame_encoder(model: BehaviorVLA, feats: Mapping[str, Any],
     return losses
 
 
+FRAME_ENCODER_FORMAT = "behaviorvla-frame-encoder/1"
+FRAME_ENCODER_RECIPE = ("seed", "flow_obs", "flow_image_encoder", "flow_cnn_width", "flow_image_dim",
+                        "flow_image_targets", "flow_image_pretrain", "flow_image_shift")
+"""The :class:`BehaviorVLAConfig` fields that fix what :func:`pretrain_frame_encoder` produces from given frames."""
+
+
+@dataclass
+class PretrainedFrameEncoder:
+    """A flow frame encoder and its readout after :func:`pretrain_frame_encoder`, to share between models (ours).
+
+    :func:`train_stage2` ``(frame_encoder=...)`` copies it into a model in place of that model's own
+    pretraining, so several rows of a table (with and without the VBE or the PBD) read frames through
+    one and the same encoder, and it is pretrained once. ``recipe``: the :data:`FRAME_ENCODER_RECIPE`
+    fields of the config it was pretrained under (a model must match them); ``image_shape`` (H, W);
+    ``tensors``: ``encoder.*`` (the flow's ``image_encoder``), ``head.*``, ``mean``, ``std`` (the
+    readout, :meth:`BehaviorVLA.read_targets`); ``readout_log``: the pretraining's loss per 25 steps;
+    ``extra_frames``: how many frames besides the demos' the pretraining pooled.
+    """
+
+    recipe: dict[str, Any]
+    image_shape: tuple[int, int]
+    tensors: dict[str, torch.Tensor]
+    readout_log: list[dict[str, float]]
+    extra_frames: int = 0
+
+    @staticmethod
+    def recipe_of(config: BehaviorVLAConfig) -> dict[str, Any]:
+        d = config.to_dict()
+        return {k: list(d[k]) if isinstance(d[k], tuple) else d[k] for k in FRAME_ENCODER_RECIPE}
+
+    @classmethod
+    def from_model(cls, model: BehaviorVLA, extra_frames: int = 0) -> "PretrainedFrameEncoder":
+        """The pretrained encoder and readout of ``model`` (one with :attr:`BehaviorVLA.has_frame_readout`)."""
+        if not model.has_frame_readout or not model.readout_log:
+            raise BehaviorVLAConfigError("flow_image_pretrain", model.config.flow_image_pretrain,
+                                         "this model holds no pretrained frame encoder: pretrain one first "
+                                         "(pretrain_frame_encoder / train_stage2 with flow_image_pretrain > 0)")
+        t = {f"encoder.{k}": v.detach().clone() for k, v in model.flow.image_encoder.state_dict().items()}
+        t.update({f"head.{k}": v.detach().clone() for k, v in model.readout_head.state_dict().items()})
+        t.update(mean=model.readout_mean.detach().clone(), std=model.readout_std.detach().clone())
+        return cls(cls.recipe_of(model.config), tuple(model.flow.image_shape), t, list(model.readout_log),
+                   int(extra_frames))
+
+    def load_into(self, model: BehaviorVLA) -> None:
+        """Copy the encoder and readout into ``model``; :class:`BehaviorVLAConfigError` if it was pretrained otherwise."""
+        want = self.recipe_of(model.config)
+        diff = {k: (self.recipe[k], want[k]) for k in FRAME_ENCODER_RECIPE if self.recipe.get(k) != want[k]}
+        if diff:
+            raise BehaviorVLAConfigError("frame_encoder", sorted(diff), "this shared frame encoder was pretrained "
+                                         "under other settings (shared, model): " + ", ".join(
+                                             f"{k} {a!r} vs {b!r}" for k, (a, b) in diff.items()))
+        if tuple(model.flow.image_shape) != tuple(self.image_shape):
+            raise BehaviorVLAConfigError("frame_encoder", tuple(self.image_shape),
+                                         f"was pretrained on {self.image_shape} frames; the model reads "
+                                         f"{tuple(model.flow.image_shape)}")
+        part = lambda p: {k[len(p):]: v for k, v in self.tensors.items() if k.startswith(p)}  # noqa: E731
+        model.flow.image_encoder.load_state_dict(part("encoder."), strict=True)
+        model.readout_head.load_state_dict(part("head."), strict=True)
+        model.readout_head.requires_grad_(False)
+        model.readout_mean.copy_(self.tensors["mean"])
+        model.readout_std.copy_(self.tensors["std"])
+        model.readout_log = list(self.readout_log)
+
+
+def save_frame_encoder(encoder: PretrainedFrameEncoder, path: str | Path) -> Path:
+    """Write a :class:`PretrainedFrameEncoder` to directory ``path`` atomically (safetensors + JSON)."""
+    from vlapro_envs.memory.checkpoint import save_checkpoint
+
+    meta = {"recipe": encoder.recipe, "image_shape": list(encoder.image_shape), "readout_log": encoder.readout_log,
+            "extra_frames": encoder.extra_frames}
+    return save_checkpoint(path, format=FRAME_ENCODER_FORMAT, meta=meta, tensors=encoder.tensors,
+                           meta_file="frame_encoder.json", weights_file="frame_encoder.safetensors")
+
+
+def load_frame_encoder(path: str | Path) -> PretrainedFrameEncoder:
+    """Read a :func:`save_frame_encoder` directory back."""
+    from vlapro_envs.memory.checkpoint import load_checkpoint
+
+    meta, tensors = load_checkpoint(path, format=FRAME_ENCODER_FORMAT, meta_file="frame_encoder.json",
+                                    weights_file="frame_encoder.safetensors",
+                                    error=lambda msg: BehaviorVLAConfigError("frame_encoder", str(path), msg))
+    return PretrainedFrameEncoder(meta["recipe"], tuple(meta["image_shape"]), dict(tensors), meta["readout_log"],
+                                  int(meta.get("extra_frames", 0)))
+
+
+def _fix_frame_shape(model: BehaviorVLA, data: BehaviorSequences) -> None:
+    """Check a frame-reading flow's demos and fix its frame size to theirs (where not fixed already)."""
+    if model.flow_reads_pixels:
+        _check_frame_data(model, data)
+        if model.flow.image_shape is None:
+            model.flow.set_image_shape(*data.image_shape)
+
+
+def pretrain_shared_frame_encoder(model: BehaviorVLA, data: BehaviorSequences, embed: Any, *,
+                                  pretrain_frames: tuple[Any, Any] | None = None) -> PretrainedFrameEncoder:
+    """Pretrain ``model``'s frame encoder alone (:func:`pretrain_frame_encoder`), to share (ours).
+
+    ``model``: a frame-reading configuration with ``flow_image_pretrain`` > 0; its flow is left
+    untrained, so only the returned :class:`PretrainedFrameEncoder` is meant to be kept. Built as the
+    table's plain ``flow`` row (no VBE, no PBD), it is exactly that row's own pretraining, so the
+    ``flow`` row trained on a copy equals the one that pretrained itself.
+    """
+    cfg = model.config
+    if not (model.flow_reads_pixels and cfg.flow_image_pretrain):
+        raise BehaviorVLAConfigError("flow_image_pretrain", cfg.flow_image_pretrain,
+                                     "a shared frame encoder needs a frame-reading flow (flow_obs='pixels' or "
+                                     "'pixels+state') with flow_image_pretrain > 0")
+    _fix_frame_shape(model, data)
+    losses = pretrain_frame_encoder(model, stage2_features(model, data, embed), pretrain_frames)
+    model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses) if i % 25 == 0 or i == len(losses) - 1]
+    return PretrainedFrameEncoder.from_model(model, 0 if pretrain_frames is None else len(pretrain_frames[0]))
+
+
 def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any, *,
-                 pretrain_frames: tuple[Any, Any] | None = None) -> list[dict[str, float]]:
+                 pretrain_frames: tuple[Any, Any] | None = None,
+                 frame_encoder: PretrainedFrameEncoder | None = None) -> list[dict[str, float]]:
     """Train the flow policy and the PBD (and the frame context) by eq. 17; returns the loss log.
 
     AdamW at a constant rate (appendix B.2.2), gradient clip, a progress bar; deterministic for a
     given ``config.seed``. A frame-reading flow's frame size is fixed here to the demos' (where not
     fixed already). ``pretrain_frames``: extra labelled frames for the frame encoder's pretraining
     (:func:`pretrain_frame_encoder`'s ``extra``; only with ``flow_image_pretrain``).
+    ``frame_encoder``: a :class:`PretrainedFrameEncoder` pretrained under this config's
+    :data:`FRAME_ENCODER_RECIPE`, copied in place of the pretraining (``pretrain_frames`` then unused).
     """
     from tqdm.auto import tqdm
 
     cfg = model.config
-    if model.flow_reads_pixels:
-        _check_frame_data(model, data)
-        if model.flow.image_shape is None:
-            model.flow.set_image_shape(*data.image_shape)
-    if pretrain_frames is not None and not (model.flow_reads_pixels and cfg.flow_image_pretrain):
+    _fix_frame_shape(model, data)
+    pretrains = model.flow_reads_pixels and cfg.flow_image_pretrain
+    if pretrain_frames is not None and not pretrains:
         raise BehaviorVLAConfigError("flow_image_pretrain", cfg.flow_image_pretrain,
                                      "pretrain_frames were given, but this model pretrains no frame encoder")
+    if frame_encoder is not None and not pretrains:
+        raise BehaviorVLAConfigError("flow_image_pretrain", cfg.flow_image_pretrain,
+                                     "a shared frame_encoder was given, but this model pretrains no frame encoder")
+    if frame_encoder is not None and pretrain_frames is not None:
+        raise ValueError("give frame_encoder (a pretrained encoder to copy) or pretrain_frames (frames to pretrain "
+                         "on), not both")
+    if frame_encoder is not None:
+        frame_encoder.load_into(model)  # checked before the features are built: a mismatch costs nothing
     feats = stage2_features(model, data, embed)
-    if model.flow_reads_pixels and cfg.flow_image_pretrain:
-        losses = pretrain_frame_encoder(model, feats, pretrain_frames)
-        model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses) if i % 25 == 0 or i == len(losses) - 1]
+    if pretrains:
+        if frame_encoder is None:
+            losses = pretrain_frame_encoder(model, feats, pretrain_frames)
+            model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses)
+                                 if i % 25 == 0 or i == len(losses) - 1]
         if cfg.flow_image_frozen:
             model.flow.image_encoder.requires_grad_(False)
     n = len(feats["obs"])

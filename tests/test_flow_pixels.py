@@ -534,3 +534,80 @@ def test_extra_pretraining_frames_join_the_readout_and_bad_ones_are_refused(demo
     with pytest.raises(BehaviorVLAConfigError, match="pretrains no frame encoder"):
         bare = BehaviorVLA(_cfg("flow", steps=1), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
         train_stage2(bare, data, EMBED, pretrain_frames=(frames, states))
+
+
+# -- (g) one pretrained frame encoder shared by a table's rows -------------------------------------
+
+
+def test_a_shared_frame_encoder_equals_the_flow_rows_own_and_is_copied_into_every_row(demos, tmp_path):
+    from vlapro_envs.policies.behavior_vla import (PretrainedFrameEncoder, load_frame_encoder,
+                                                   pretrain_shared_frame_encoder, save_frame_encoder)
+
+    data = demos[0]
+    pre = dict(flow_image_pretrain=20, flow_image_targets=(0, 1, 2), flow_image_frozen=True, steps=3)
+    frames, states = np.concatenate(data.pixels)[:6], np.concatenate(data.obs)[:6]
+
+    def bare(name, **kw):
+        c = _cfg(name, **{**pre, **kw})
+        return BehaviorVLA(c, obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled,
+                           stage1=demos[1] if c.use_vbe else None, bank=demos[2] if c.use_vbe else None)
+
+    enc = pretrain_shared_frame_encoder(bare("flow"), data, EMBED, pretrain_frames=(frames, states))
+    assert enc.extra_frames == 6 and enc.readout_log[-1]["step"] == 19
+    save_frame_encoder(enc, tmp_path / "enc")
+    back = load_frame_encoder(tmp_path / "enc")
+    assert back.recipe == enc.recipe and back.image_shape == enc.image_shape and back.readout_log == enc.readout_log
+    for k, v in enc.tensors.items():
+        assert torch.equal(v, back.tensors[k])
+    # the plain flow row on the copy is the flow row that pretrained itself, weight for weight
+    own = bare("flow")
+    train_stage2(own, data, EMBED, pretrain_frames=(frames, states))
+    shared = bare("flow")
+    train_stage2(shared, data, EMBED, frame_encoder=back)
+    for k, v in own.state_dict().items():
+        assert torch.equal(v, shared.state_dict()[k]), k
+    assert shared.readout_log == own.readout_log
+    # a PBD row pretraining itself draws another encoder; on the copy it reads frames as the flow row does
+    pbd_own = bare("flow+pbd")
+    train_stage2(pbd_own, data, EMBED, pretrain_frames=(frames, states))
+    pbd = bare("flow+pbd")
+    train_stage2(pbd, data, EMBED, frame_encoder=back)
+    assert any(not torch.equal(v, pbd_own.flow.image_encoder.state_dict()[k]) for k, v in _encoder_state(own).items())
+    for k, v in _encoder_state(own).items():
+        assert torch.equal(v, pbd.flow.image_encoder.state_dict()[k])
+    torch.testing.assert_close(pbd.read_targets(frames), own.read_targets(frames), rtol=0, atol=0)
+    # refused: another recipe, another frame size, a model that pretrains nothing, both sources at once
+    with pytest.raises(BehaviorVLAConfigError, match="flow_image_pretrain 20 vs 21"):
+        train_stage2(bare("flow", flow_image_pretrain=21), data, EMBED, frame_encoder=back)
+    with pytest.raises(BehaviorVLAConfigError, match="other settings"):
+        train_stage2(bare("flow", seed=1), data, EMBED, frame_encoder=back)
+    small = PretrainedFrameEncoder(back.recipe, (16, 16), back.tensors, back.readout_log)
+    with pytest.raises(BehaviorVLAConfigError, match=r"pretrained on \(16, 16\) frames"):
+        train_stage2(bare("flow"), data, EMBED, frame_encoder=small)
+    with pytest.raises(BehaviorVLAConfigError, match="pretrains no frame encoder"):
+        plain = BehaviorVLA(_cfg("flow", steps=1), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
+        train_stage2(plain, data, EMBED, frame_encoder=back)
+    with pytest.raises(ValueError, match="not both"):
+        train_stage2(bare("flow"), data, EMBED, frame_encoder=back, pretrain_frames=(frames, states))
+    with pytest.raises(BehaviorVLAConfigError, match="no pretrained frame encoder"):
+        PretrainedFrameEncoder.from_model(bare("flow"))
+
+
+def test_build_behavior_gives_every_pretraining_row_the_built_frame_encoder(demos, tmp_path):
+    from vlapro_envs.experiments.behavior import BehaviorBuildError, build_behavior, build_frame_encoder
+
+    eps = [_record(t, 0) for t in ("reach", "push")]
+    pre = dict(flow_image_pretrain=10, flow_image_targets=(0, 1, 2), flow_image_frozen=True, steps=2)
+    build_frame_encoder(eps, tmp_path / "enc", _cfg("flow", **pre), seed=3, embed=EMBED, stage1=_s1_cfg())
+    cfgs = {n: _cfg(n, **pre) for n in ("flow", "flow+pbd")}
+    r = build_behavior(eps, tmp_path / "rows", seed=3, embed=EMBED, configs=cfgs, progress=False,
+                       frame_encoder=tmp_path / "enc")
+    own = build_behavior(eps, tmp_path / "own", seed=3, embed=EMBED, configs={"flow": cfgs["flow"]}, progress=False)
+    for k, v in own["models"]["flow"].state_dict().items():
+        assert torch.equal(v, r["models"]["flow"].state_dict()[k]), k
+    for k, v in _encoder_state(r["models"]["flow"]).items():
+        assert torch.equal(v, r["models"]["flow+pbd"].flow.image_encoder.state_dict()[k])
+    with pytest.raises(BehaviorBuildError, match="pretrain_frames must be None"):
+        build_behavior(eps, tmp_path / "x", seed=3, embed=EMBED, configs=cfgs, progress=False,
+                       frame_encoder=tmp_path / "enc", pretrain_frames=(eps[0]["observations"]["pixels"],
+                                                                        eps[0]["observations"]["state"]))

@@ -93,7 +93,8 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
 def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: Any,
                    stage1: Any = None, configs: Mapping[str, Any] | None = None,
                    progress: bool = True, stage1_from: str | Path | None = None,
-                   pretrain_frames: tuple[Any, Any] | None = None) -> dict[str, Any]:
+                   pretrain_frames: tuple[Any, Any] | None = None,
+                   frame_encoder: str | Path | None = None) -> dict[str, Any]:
     """Train stage 1 and every configuration in ``configs`` (name -> BehaviorVLAConfig) for one seed.
 
     Writes ``<out>/<name>/`` checkpoints (:func:`vlapro_envs.policies.behavior_vla.save_behavior_vla`) and
@@ -107,12 +108,21 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
 
     ``pretrain_frames``: extra labelled ``(frames, states)`` for the configurations that pretrain
     their frame encoder (``flow_image_pretrain``), e.g. :func:`wandering_frames`.
+
+    ``frame_encoder``: a :func:`build_frame_encoder` folder; the configurations that pretrain their
+    frame encoder get a copy of it instead (:class:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder`),
+    so they all read frames through one encoder; ``pretrain_frames`` must then be None.
     """
     from vlapro_envs.memory.prototypes import PrototypeConfig
     from vlapro_envs.policies.behavior_data import BehaviorSequences
     from vlapro_envs.policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, build_prototype_bank,
-                                       save_behavior_vla, train_stage2)
+                                       load_frame_encoder, save_behavior_vla, train_stage2)
     from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
+
+    if frame_encoder is not None and pretrain_frames is not None:
+        raise BehaviorBuildError("frame_encoder is an encoder pretrained already (with its own frames); "
+                                 "pretrain_frames must be None with it")
+    shared = None if frame_encoder is None else load_frame_encoder(frame_encoder)
 
     s1cfg = replace(stage1 or Stage1Config(), seed=seed, progress=progress)
     if configs is None:
@@ -145,11 +155,42 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
         model = BehaviorVLA(cfg, obs_dim=data.obs_dim, action_dim=data.action_dim,
                             instruction_dim=s1cfg.instruction_dim, pooled=data.pooled,
                             stage1=s1 if cfg.use_vbe else None, bank=bank if cfg.use_vbe else None)
-        train_stage2(model, data, embed, pretrain_frames=pretrain_frames if cfg.flow_image_pretrain else None)
+        pre = cfg.flow_image_pretrain > 0
+        train_stage2(model, data, embed, pretrain_frames=pretrain_frames if pre else None,
+                     frame_encoder=shared if pre else None)
         secs[name] = time.perf_counter() - t0
         save_behavior_vla(model, out / name)
         models[name] = model
     return {"models": models, "stage1": s1, "bank": bank, "data": data, "seconds": secs}
+
+
+def build_frame_encoder(demos: Sequence[Any], out: str | Path, config: Any, *, seed: int, embed: Any,
+                        stage1: Any = None, pretrain_frames: tuple[Any, Any] | None = None) -> Any:
+    """Pretrain one flow frame encoder for several table rows; writes ``out`` and returns it.
+
+    ``config``: a :class:`~vlapro_envs.policies.behavior_vla.BehaviorVLAConfig` with a frame-reading
+    flow and ``flow_image_pretrain`` > 0. The encoder is pretrained as the plain ``flow`` row's
+    (``use_vbe=False, use_pbd=False`` at ``seed``), on the demos' frames plus ``pretrain_frames``
+    (:func:`wandering_frames`), and saved by
+    :func:`~vlapro_envs.policies.behavior_vla.save_frame_encoder`; :func:`build_behavior`
+    ``(frame_encoder=out)`` gives every pretraining row a copy. ``stage1``: the
+    :class:`~vlapro_envs.policies.stage1.Stage1Config` the rows are built with (its frame skip and
+    instruction width; default the config's defaults), as :func:`build_behavior` takes it.
+    """
+    from dataclasses import replace
+
+    from vlapro_envs.policies.behavior_data import BehaviorSequences
+    from vlapro_envs.policies.behavior_vla import BehaviorVLA, pretrain_shared_frame_encoder, save_frame_encoder
+    from vlapro_envs.policies.stage1 import Stage1Config
+
+    s1cfg = stage1 or Stage1Config()
+    cfg = replace(config, use_vbe=False, use_pbd=False, prior_scale_max=None, seed=seed, progress=False)
+    data = BehaviorSequences(demos, frame_skip=s1cfg.frame_skip, pixels=True)
+    model = BehaviorVLA(cfg, obs_dim=data.obs_dim, action_dim=data.action_dim, instruction_dim=s1cfg.instruction_dim,
+                        pooled=data.pooled)
+    enc = pretrain_shared_frame_encoder(model, data, embed, pretrain_frames=pretrain_frames)
+    save_frame_encoder(enc, out)
+    return enc
 
 
 def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camera: str | None = None,
