@@ -25,7 +25,10 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone; then
    both again with TD3+BC's term toward the prior (``prior_bc``).
 7. **Visual shift** (:mod:`behaviorvla_visual`): table 3 with pixel models trained on clean scenes,
-   evaluated on clean and ``visual="randomized"`` scenes.
+   evaluated on clean and ``visual="randomized"`` scenes; once with frame encoders trained from
+   scratch (part ``visual``), once with the flow's frame encoder pretrained on positions, wandering
+   frames included, and shared by the four rows (part ``visual_pretrained``,
+   :data:`behaviorvla_visual.PRETRAINED_ENCODER`).
 
 Every table row also has its paired difference to the plain flow (rliable, over training seed x task).
 
@@ -621,15 +624,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
-                   help="comma list of parts to skip: lambda,k,variants,normalization,residual,residual_bc,visual,prior_fit")
+                   help="comma list of parts to skip: lambda,k,variants,normalization,residual,residual_bc,visual,"
+                        "visual_pretrained,prior_fit")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = "lambda,k,variants,normalization,residual,residual_bc,visual,prior_fit"
+        a.skip = "lambda,k,variants,normalization,residual,residual_bc,visual,visual_pretrained,prior_fit"
     variants = VARIANTS
     if a.preset != "small":  # the normalisation rows, residual priors and pixel models are trained at the small size
         a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | {"normalization", "residual", "residual_bc",
-                                                                           "visual"}))
+                                                                           "visual", "visual_pretrained"}))
         variants = {k: v for k, v in VARIANTS.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
@@ -726,14 +730,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
                  str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
         result["residual_bc"] = {"results": "behaviorvla_residual_bc.{json,md,png}",
                                  "summary": residual_rl.main(rargs)["summary"]}
-    if "visual" not in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
+    for part, folder, extra in (("visual", "visual", []), ("visual_pretrained", "visual-pretrained", None)):
+        if part in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
+            continue
         import behaviorvla_visual
 
-        vres = behaviorvla_visual.main(["--out", str(a.out / "visual"), "--seeds", a.seeds, "--workers", str(a.workers),
-                                        "--episodes", str(a.episodes), "--results", str(a.results)]
+        extra = list(behaviorvla_visual.PRETRAINED_ENCODER) if extra is None else extra
+        vres = behaviorvla_visual.main(["--out", str(a.out / folder), "--seeds", a.seeds, "--workers", str(a.workers),
+                                        "--episodes", str(a.episodes), "--results", str(a.results), *extra]
                                        + (["--fresh"] if a.fresh else []))
-        result["visual"] = {"results": "behaviorvla_visual.{json,md,png}",
-                            "vbe_vs_twin": vres["vbe_vs_twin"], "shift": vres["shift"]}
+        name = behaviorvla_visual.PRETRAINED_NAME if extra else "behaviorvla_visual"
+        result[part] = {"results": f"{name}.{{json,md,png}}", "vbe_vs_twin": vres["vbe_vs_twin"],
+                        "shift": vres["shift"]}
     if "prior_fit" not in skip:
         result["prior_fit"] = prior_fit(a.out, seeds[0], sweep_tasks)
     wall = time.perf_counter() - t_start

@@ -42,6 +42,13 @@ from _common import RESULTS, ROOT, environment, markdown_table, pool_map, write_
 from behaviorvla_eval import EVAL_SEEN, _cell_jobs, _rate_table, _run_cells, _versus_flow, encoder_job, train_job
 
 LEVELS = ("clean", "randomized")
+PRETRAINED_NAME = "behaviorvla_visual_wander"
+PRETRAINED_ENCODER = ("--camera", "corner", "--image-encoder", "keypoints", "--image-shift", "4",
+                      "--image-pretrain", "12000", "--image-frozen", "--image-wander", "40", "--shared-encoder",
+                      "--name", PRETRAINED_NAME)
+"""The frame settings under which the pixel flow learns the probe tasks (``docs/behaviorvla.md``): the corner
+camera, the keypoint encoder with DrQ's 4 px shift, pretrained 12,000 steps on the object and goal xyz of the
+demos' frames plus 40 wandering episodes per task, frozen, and shared by the four rows."""
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
 """Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
 

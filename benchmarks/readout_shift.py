@@ -1,0 +1,153 @@
+"""What each axis of the visual randomisation does to a frozen frame encoder's position readout.
+
+A pixel model's frame encoder pretrained on clean scenes (``BehaviorVLAConfig.flow_image_pretrain``)
+keeps a linear readout of the object's and the goal's xyz (:meth:`BehaviorVLA.read_targets`). This
+replays the scripted expert on ``--tasks`` from ``--episodes`` fixed env seeds (1000, ...), renders
+every ``--every``-th step's frame under each scene below (the same seed gives the same physics in
+every scene, so the true positions are the clean run's), and reports the readout's mean absolute
+error in cm for the object and the goal:
+
+* ``clean``; ``randomized`` (the suite's medium level, every axis together);
+* each axis alone at the medium level's strength: ``textures``, ``colors``, ``lighting``
+  (intensities and light poses), ``camera`` (pose jitter: a few cm and degrees), ``distractors``;
+* ``randomized, fixed camera``: every axis but the camera (RoboTwin 2.0's *Hard* setting has
+  clutter, textures, lighting and table height, not a moved camera).
+
+    python benchmarks/readout_shift.py --model artifacts/behaviorvla-visual-wander/seed_0/flow
+
+Writes ``<results>/<name>.{json,md,png}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from _common import RESULTS, environment, markdown_table, write_json, write_png, write_text
+
+_CLEAN = {"level": "clean"}
+_MEDIUM = {"textures": True, "colors": 0.3, "lighting": 0.4, "light_shift": 0.3, "camera_shift": 0.02,
+           "camera_tilt": 3.0, "distractors": 3}  # vlapro_envs.visual.LEVELS["medium"]
+SCENES: dict[str, Any] = {
+    "clean": None,
+    "randomized": "randomized",
+    "textures": {**_CLEAN, "textures": True},
+    "colors": {**_CLEAN, "colors": _MEDIUM["colors"]},
+    "lighting": {**_CLEAN, "lighting": _MEDIUM["lighting"], "light_shift": _MEDIUM["light_shift"]},
+    "camera": {**_CLEAN, "camera_shift": _MEDIUM["camera_shift"], "camera_tilt": _MEDIUM["camera_tilt"]},
+    "distractors": {**_CLEAN, "distractors": _MEDIUM["distractors"]},
+    "randomized, fixed camera": {"level": "medium", "camera_shift": 0.0, "camera_tilt": 0.0},
+}
+"""Scene name -> ``gym.make(visual=...)``."""
+
+
+def _frames(task: str, seeds: Sequence[int], visual: Any, size: int, camera: str | None, every: int,
+            max_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and states of the scripted expert's rollouts (every ``every``-th step) in one scene."""
+    import gymnasium as gym
+
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.experts import make_expert
+
+    kw = {} if camera is None else {"camera_name": camera}
+    if visual is not None:
+        kw["visual"] = visual
+    env = gym.make(get_task(task).env_id, obs_mode="state+pixels", height=size, width=size,
+                   max_episode_steps=max_steps, **kw)
+    frames, states = [], []
+    for s in seeds:
+        expert = make_expert(task)
+        obs, _ = env.reset(seed=s)
+        for t in range(max_steps):
+            if t % every == 0:
+                frames.append(obs["pixels"])
+                states.append(obs["state"])
+            obs, _, term, trunc, _ = env.step(expert(obs["state"]))
+            if term or trunc:
+                break
+    env.close()
+    return np.stack(frames), np.stack(states)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", type=Path, action="append", required=True,
+                   help="a saved BehaviorVLA with a frame readout (repeat for several training seeds)")
+    p.add_argument("--tasks", default="pick-place,block-place-behind")
+    p.add_argument("--episodes", type=int, default=10, help="expert episodes per task (seeds 1000, ...)")
+    p.add_argument("--every", type=int, default=5, help="keep every n-th step's frame (default 5)")
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--camera", default="corner")
+    p.add_argument("--name", default="readout_shift")
+    p.add_argument("--results", type=Path, default=RESULTS)
+    a = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    models = [load_behavior_vla(m) for m in a.model]
+    for path, m in zip(a.model, models):
+        if not m.has_frame_readout:
+            p.error(f"--model {path} keeps no frame readout (train it with flow_image_pretrain > 0)")
+    targets = list(models[0].config.flow_image_targets)
+    size = models[0].flow.image_shape[0]
+    tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
+    seeds = list(range(1000, 1000 + a.episodes))
+    groups = {"object": [i for i, s in enumerate(targets) if s < 18], "goal": [i for i, s in enumerate(targets) if s >= 18]}
+    table: dict[str, dict[str, dict[str, float]]] = {}
+    for scene, visual in SCENES.items():
+        table[scene] = {}
+        for task in tasks:
+            frames, states = _frames(task, seeds, visual, size, a.camera, a.every, a.max_steps)
+            true = states[:, targets]
+            errs = [np.abs(np.asarray(m.read_targets(frames)) - true) * 100 for m in models]  # cm
+            e = np.mean(errs, axis=0)
+            table[scene][task] = {g: float(e[:, idx].mean()) for g, idx in groups.items()}
+            table[scene][task]["frames"] = int(len(frames))
+    result = {"models": [str(m) for m in a.model], "tasks": tasks, "episodes": a.episodes, "every": a.every,
+              "camera": a.camera, "scenes": {k: v for k, v in SCENES.items()}, "table": table,
+              "wall_s": time.perf_counter() - t0, "environment": environment(),
+              "run_line": f"`python benchmarks/readout_shift.py {' '.join(argv if argv is not None else sys.argv[1:])}`"}
+    lines = [f"# A frozen frame readout under each axis of the visual randomisation ({result['run_line']})", "",
+             f"Mean absolute error of the readout, cm, over {a.episodes} scripted-expert episodes per task (every "
+             f"{a.every}th frame, seeds 1000-{999 + a.episodes}), averaged over {len(models)} training seed(s); "
+             "the encoders were pretrained on clean scenes only.", ""]
+    rows = [[scene, *(f"{table[scene][t][g]:.1f}" for t in tasks for g in groups)] for scene in SCENES]
+    lines.append(markdown_table(["scene", *(f"{t}: {g}" for t in tasks for g in groups)], rows))
+    md = "\n".join(lines) + "\n"
+    a.results.mkdir(parents=True, exist_ok=True)
+    write_json(a.results / f"{a.name}.json", result)
+    write_text(a.results / f"{a.name}.md", md)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    names = list(SCENES)
+    cols = [(t, g) for t in tasks for g in groups]
+    w = 0.8 / len(cols)
+    for i, (t, g) in enumerate(cols):
+        x = np.arange(len(names)) + (i - (len(cols) - 1) / 2) * w
+        ax.bar(x, [table[n][t][g] for n in names], w, label=f"{t}: {g}")
+    ax.set_xticks(np.arange(len(names)), names, rotation=20, ha="right")
+    ax.set_ylabel("readout error, cm")
+    ax.legend(fontsize=8)
+    ax.set_title("Frozen frame readout (pretrained on clean scenes) under each randomisation axis")
+    fig.tight_layout()
+    write_png(fig, a.results / f"{a.name}.png")
+    print(md)
+    return result
+
+
+if __name__ == "__main__":
+    main()
