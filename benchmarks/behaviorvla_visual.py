@@ -225,8 +225,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     t0 = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
                         camera=a.camera)  # once, here
-    if a.shared_encoder:
-        pool_map(encoder_job, _encoder_jobs(a, seeds), min(a.workers, len(seeds)), "pretrain (shared frame encoders)")
+    encoders = (pool_map(encoder_job, _encoder_jobs(a, seeds), min(a.workers, len(seeds)),
+                         "pretrain (shared frame encoders)") if a.shared_encoder else [])
     train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
     if a.train_only:
         return {"train": train}
@@ -250,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "image_wander": a.image_wander,
         "shared_encoder": a.shared_encoder,
         "max_steps": a.max_steps,
-        "levels": list(LEVELS), "train": train, "table": table,
+        "levels": list(LEVELS), "frame_encoders": encoders, "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
         "vbe_vs_twin": {lv: {sp: {v: _paired(table[lv][sp], v, b, tasks[sp], seeds) for v, b in VBE_TWINS.items()}
                              for sp in tasks} for lv in LEVELS},
@@ -258,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                        for n in rows}
                   for sp in tasks},
     }
-    units = [r["wall_s"] for r in train] + [r["wall_s"] for lv in LEVELS for r in got[lv]]
+    units = [r["wall_s"] for r in encoders + train] + [r["wall_s"] for lv in LEVELS for r in got[lv]]
     result["unit_seconds"] = float(sum(units))
     result["wall_s"] = time.perf_counter() - t0
     result["run_line"] = f"`python benchmarks/behaviorvla_visual.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
