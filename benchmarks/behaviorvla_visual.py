@@ -77,7 +77,8 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
 
 def _encoder_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
     """Per seed the shared frame encoder's pretraining (:func:`behaviorvla_eval.encoder_job`), the cores split."""
-    base = {k: v for k, v in _train_jobs(a, seeds[:1])[0].items() if k not in ("configs", "run", "seed")}
+    base = {k: v for k, v in _train_jobs(a, seeds[:1])[0].items()
+            if k not in ("configs", "run", "seed", "frame_encoder")}  # what the rows read, not an input here
     threads = max(1, a.workers // len(seeds))
     return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "threads": threads} for s in seeds]
 
