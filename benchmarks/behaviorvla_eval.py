@@ -730,16 +730,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
                  str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
         result["residual_bc"] = {"results": "behaviorvla_residual_bc.{json,md,png}",
                                  "summary": residual_rl.main(rargs)["summary"]}
-    for part, folder, extra in (("visual", "visual", []), ("visual_pretrained", "visual-pretrained", None)):
+    for part, folder in (("visual", "visual"), ("visual_pretrained", "visual-pretrained")):
         if part in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
             continue
-        import behaviorvla_visual
+        import behaviorvla_visual as visual
 
-        extra = list(behaviorvla_visual.PRETRAINED_ENCODER) if extra is None else extra
-        vres = behaviorvla_visual.main(["--out", str(a.out / folder), "--seeds", a.seeds, "--workers", str(a.workers),
-                                        "--episodes", str(a.episodes), "--results", str(a.results), *extra]
-                                       + (["--fresh"] if a.fresh else []))
-        name = behaviorvla_visual.PRETRAINED_NAME if extra else "behaviorvla_visual"
+        extra, name = ((visual.PRETRAINED_ENCODER, visual.PRETRAINED_NAME) if part == "visual_pretrained"
+                       else ((), "behaviorvla_visual"))
+        vres = visual.main(["--out", str(a.out / folder), "--seeds", a.seeds, "--workers", str(a.workers),
+                            "--episodes", str(a.episodes), "--results", str(a.results), *extra]
+                           + (["--fresh"] if a.fresh else []))
         result[part] = {"results": f"{name}.{{json,md,png}}", "vbe_vs_twin": vres["vbe_vs_twin"],
                         "shift": vres["shift"]}
     if "prior_fit" not in skip:

@@ -29,22 +29,26 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, environment, markdown_table, write_json, write_png, write_text
+from _common import RESULTS, environment, markdown_table, publish, write_png
 
-_CLEAN = {"level": "clean"}
-_MEDIUM = {"textures": True, "colors": 0.3, "lighting": 0.4, "light_shift": 0.3, "camera_shift": 0.02,
-           "camera_tilt": 3.0, "distractors": 3}  # vlapro_envs.visual.LEVELS["medium"]
-SCENES: dict[str, Any] = {
-    "clean": None,
-    "randomized": "randomized",
-    "textures": {**_CLEAN, "textures": True},
-    "colors": {**_CLEAN, "colors": _MEDIUM["colors"]},
-    "lighting": {**_CLEAN, "lighting": _MEDIUM["lighting"], "light_shift": _MEDIUM["light_shift"]},
-    "camera": {**_CLEAN, "camera_shift": _MEDIUM["camera_shift"], "camera_tilt": _MEDIUM["camera_tilt"]},
-    "distractors": {**_CLEAN, "distractors": _MEDIUM["distractors"]},
-    "randomized, fixed camera": {"level": "medium", "camera_shift": 0.0, "camera_tilt": 0.0},
-}
-"""Scene name -> ``gym.make(visual=...)``."""
+def _scenes() -> dict[str, Any]:
+    """Scene name -> ``gym.make(visual=...)``: each axis alone at the medium level's strength."""
+    from vlapro_envs.visual import LEVELS
+
+    medium, clean = LEVELS["medium"], {"level": "clean"}
+    return {
+        "clean": None,
+        "randomized": "randomized",
+        "textures": {**clean, "textures": medium.textures},
+        "colors": {**clean, "colors": medium.colors},
+        "lighting": {**clean, "lighting": medium.lighting, "light_shift": medium.light_shift},
+        "camera": {**clean, "camera_shift": medium.camera_shift, "camera_tilt": medium.camera_tilt},
+        "distractors": {**clean, "distractors": medium.distractors},
+        "randomized, fixed camera": {"level": "medium", "camera_shift": 0.0, "camera_tilt": 0.0},
+    }
+
+
+SCENES = _scenes()
 
 
 def _frames(task: str, seeds: Sequence[int], visual: Any, size: int, camera: str | None, every: int,
@@ -123,10 +127,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
              "the encoders were pretrained on clean scenes only.", ""]
     rows = [[scene, *(f"{table[scene][t][g]:.1f}" for t in tasks for g in groups)] for scene in SCENES]
     lines.append(markdown_table(["scene", *(f"{t}: {g}" for t in tasks for g in groups)], rows))
-    md = "\n".join(lines) + "\n"
-    a.results.mkdir(parents=True, exist_ok=True)
-    write_json(a.results / f"{a.name}.json", result)
-    write_text(a.results / f"{a.name}.md", md)
+    publish(a.name, result, "\n".join(lines) + "\n", a.results)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -145,7 +146,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ax.set_title("Frozen frame readout (pretrained on clean scenes) under each randomisation axis")
     fig.tight_layout()
     write_png(fig, a.results / f"{a.name}.png")
-    print(md)
     return result
 
 

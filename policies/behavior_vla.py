@@ -828,6 +828,12 @@ def load_frame_encoder(path: str | Path) -> PretrainedFrameEncoder:
                                   int(meta.get("extra_frames", 0)))
 
 
+def _pretrain_logged(model: BehaviorVLA, feats: Mapping[str, Any], extra: tuple[Any, Any] | None) -> None:
+    """:func:`pretrain_frame_encoder`, its loss kept every 25 steps (and the last) in ``model.readout_log``."""
+    losses = pretrain_frame_encoder(model, feats, extra)
+    model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses) if i % 25 == 0 or i == len(losses) - 1]
+
+
 def _fix_frame_shape(model: BehaviorVLA, data: BehaviorSequences) -> None:
     """Check a frame-reading flow's demos and fix its frame size to theirs (where not fixed already)."""
     if model.flow_reads_pixels:
@@ -851,8 +857,7 @@ def pretrain_shared_frame_encoder(model: BehaviorVLA, data: BehaviorSequences, e
                                      "a shared frame encoder needs a frame-reading flow (flow_obs='pixels' or "
                                      "'pixels+state') with flow_image_pretrain > 0")
     _fix_frame_shape(model, data)
-    losses = pretrain_frame_encoder(model, stage2_features(model, data, embed), pretrain_frames)
-    model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses) if i % 25 == 0 or i == len(losses) - 1]
+    _pretrain_logged(model, stage2_features(model, data, embed), pretrain_frames)
     return PretrainedFrameEncoder.from_model(model, 0 if pretrain_frames is None else len(pretrain_frames[0]))
 
 
@@ -887,9 +892,7 @@ def train_stage2(model: BehaviorVLA, data: BehaviorSequences, embed: Any, *,
     feats = stage2_features(model, data, embed)
     if pretrains:
         if frame_encoder is None:
-            losses = pretrain_frame_encoder(model, feats, pretrain_frames)
-            model.readout_log = [{"step": i, "readout": v} for i, v in enumerate(losses)
-                                 if i % 25 == 0 or i == len(losses) - 1]
+            _pretrain_logged(model, feats, pretrain_frames)
         if cfg.flow_image_frozen:
             model.flow.image_encoder.requires_grad_(False)
     n = len(feats["obs"])
