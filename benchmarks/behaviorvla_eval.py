@@ -28,7 +28,8 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    evaluated on clean and ``visual="randomized"`` scenes; once with frame encoders trained from
    scratch (part ``visual``), once with the flow's frame encoder pretrained on positions, wandering
    frames included, and shared by the four rows (part ``visual_pretrained``,
-   :data:`behaviorvla_visual.PRETRAINED_ENCODER`).
+   :data:`behaviorvla_visual.PRETRAINED_ENCODER`), and once more with those wandering frames in
+   randomised scenes (part ``visual_varied``, :data:`behaviorvla_visual.VARIED_ENCODER`).
 
 Every table row also has its paired difference to the plain flow (rliable, over training seed x task).
 
@@ -138,13 +139,14 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
 
 def _wander(args: dict) -> tuple[Any, Any] | None:
     """``args["image_wander"]`` episodes per training task of ``wandering_frames`` (None without the option):
-    frames with the hand away from the objects, for the frame encoder's pretraining."""
+    frames with the hand away from the objects, for the frame encoder's pretraining, in scenes of look
+    ``args["image_wander_visual"]`` (``gym.make(visual=...)``; clean where absent)."""
     if not args.get("image_wander"):
         return None
     from vlapro_envs.experiments.behavior import wandering_frames
 
     return wandering_frames(args["tasks"], args["image_wander"], frame_size=args["frame_size"],
-                            camera=args.get("camera"))
+                            camera=args.get("camera"), visual=args.get("image_wander_visual"))
 
 
 def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> dict:
@@ -625,15 +627,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
                    help="comma list of parts to skip: lambda,k,variants,normalization,residual,residual_bc,visual,"
-                        "visual_pretrained,prior_fit")
+                        "visual_pretrained,visual_varied,prior_fit")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = "lambda,k,variants,normalization,residual,residual_bc,visual,visual_pretrained,prior_fit"
+        a.skip = "lambda,k,variants,normalization,residual,residual_bc,visual,visual_pretrained,visual_varied,prior_fit"
     variants = VARIANTS
     if a.preset != "small":  # the normalisation rows, residual priors and pixel models are trained at the small size
         a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | {"normalization", "residual", "residual_bc",
-                                                                           "visual", "visual_pretrained"}))
+                                                                           "visual", "visual_pretrained",
+                                                                           "visual_varied"}))
         variants = {k: v for k, v in VARIANTS.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
@@ -730,13 +733,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
                  str(a.out / "residual"), "--results", str(a.results)] + (["--fresh"] if a.fresh else [])
         result["residual_bc"] = {"results": "behaviorvla_residual_bc.{json,md,png}",
                                  "summary": residual_rl.main(rargs)["summary"]}
-    for part, folder in (("visual", "visual"), ("visual_pretrained", "visual-pretrained")):
+    import behaviorvla_visual as visual
+
+    for part, folder, extra, name in (("visual", "visual", (), "behaviorvla_visual"),
+                                      ("visual_pretrained", "visual-pretrained", visual.PRETRAINED_ENCODER,
+                                       visual.PRETRAINED_NAME),
+                                      ("visual_varied", "visual-varied", visual.VARIED_ENCODER, visual.VARIED_NAME)):
         if part in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
             continue
-        import behaviorvla_visual as visual
-
-        extra, name = ((visual.PRETRAINED_ENCODER, visual.PRETRAINED_NAME) if part == "visual_pretrained"
-                       else ((), "behaviorvla_visual"))
         vres = visual.main(["--out", str(a.out / folder), "--seeds", a.seeds, "--workers", str(a.workers),
                             "--episodes", str(a.episodes), "--results", str(a.results), *extra]
                            + (["--fresh"] if a.fresh else []))

@@ -49,6 +49,10 @@ PRETRAINED_ENCODER = ("--camera", "corner", "--image-encoder", "keypoints", "--i
 """The frame settings under which the pixel flow learns the probe tasks (``docs/behaviorvla.md``): the corner
 camera, the keypoint encoder with DrQ's 4 px shift, pretrained 12,000 steps on the object and goal xyz of the
 demos' frames plus 40 wandering episodes per task, frozen, and shared by the four rows."""
+VARIED_NAME = "behaviorvla_visual_varied"
+VARIED_ENCODER = (*PRETRAINED_ENCODER[:-2], "--image-wander-visual", "randomized", "--name", VARIED_NAME)
+""":data:`PRETRAINED_ENCODER` with the wandering episodes in randomised scenes (their own seeds, 5000, ...): the
+encoder has seen varied looks, the policies are trained on the clean demos alone."""
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
 """Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
 
@@ -68,6 +72,8 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
         base.update(image_pretrain=a.image_pretrain, image_frozen=a.image_frozen)
         if a.image_wander:  # absent before the option: old caches hold
             base["image_wander"] = a.image_wander
+        if a.image_wander_visual is not None:
+            base["image_wander_visual"] = a.image_wander_visual
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
     shared = {s: {"frame_encoder": str(a.out / f"seed_{s}" / "frame_encoder")} if a.shared_encoder else {}
               for s in seeds}
@@ -96,9 +102,10 @@ def _pretrain_text(result: dict) -> str:
     n = result.get("image_pretrain", 0)
     if not n:
         return ""
-    wander = result.get("image_wander", 0)
+    wander, look = result.get("image_wander", 0), result.get("image_wander_visual", "clean")
+    scenes = "" if look == "clean" else f" in {look} scenes"
     return (f", the flow's encoder pretrained {n:,} steps on the object and goal xyz"
-            f"{f' (demo frames + {wander} wandering episodes per task)' if wander else ''}"
+            f"{f' (clean demo frames + {wander} wandering episodes per task{scenes})' if wander else ''}"
             f"{' and frozen' if result.get('image_frozen') else ''}"
             f"{', once per training seed and shared by the four rows' if result.get('shared_encoder') else ''}")
 
@@ -185,6 +192,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--image-wander", type=int, default=0,
                    help="episodes per training task of wandering_frames (the hand driven away from the objects) added "
                         "to the encoder's pretraining (default 0: the demos' frames alone; needs --image-pretrain)")
+    p.add_argument("--image-wander-visual", default=None, metavar="LEVEL",
+                   help="the wandering episodes' scenes: a level of vlapro_envs.visual (e.g. randomized), drawn from "
+                        "their own reset seeds (5000, ...), which the evaluation's episodes never show; the demos stay "
+                        "clean (default: clean; needs --image-wander)")
     p.add_argument("--shared-encoder", action="store_true",
                    help="pretrain the flow's frame encoder once per training seed (as the flow row's own) and give "
                         "every row a copy: the rows then read frames through one encoder and differ only by the VBE "
@@ -220,6 +231,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if (a.image_wander or a.image_frozen or a.shared_encoder) and not a.image_pretrain:
         p.error("--image-wander, --image-frozen and --shared-encoder act on the encoder's pretraining: give "
                 "--image-pretrain N (N > 0)")
+    if a.image_wander_visual is not None and not a.image_wander:
+        p.error("--image-wander-visual sets the wandering episodes' scenes: give --image-wander N (N > 0)")
+    if a.image_wander_visual is not None:
+        from vlapro_envs.errors import ConfigError
+        from vlapro_envs.visual import resolve_visual
+
+        try:
+            resolve_visual(a.image_wander_visual)
+        except ConfigError as e:
+            p.error(f"--image-wander-visual: {e}")
     if a.image_wander < 0:
         p.error(f"--image-wander must be >= 0 episodes per task, got {a.image_wander}")
     tasks = {"seen": [t for t in EVAL_SEEN if t in chosen], "unseen": [t for t in BEHAVIOR_UNSEEN if t in chosen]}
@@ -249,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "tasks": tasks, "rows": rows, "seeds": seeds, "episodes": a.episodes, "frame_size": a.frame_size,
         "image_encoder": a.image_encoder, "image_shift": a.image_shift, "camera": a.camera or "corner2",
         "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "image_wander": a.image_wander,
-        "shared_encoder": a.shared_encoder,
+        "image_wander_visual": a.image_wander_visual or "clean", "shared_encoder": a.shared_encoder,
         "max_steps": a.max_steps,
         "levels": list(LEVELS), "frame_encoders": encoders, "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},

@@ -509,6 +509,12 @@ def test_wandering_frames_show_the_hand_away_from_its_start_and_are_seeded():
     np.testing.assert_array_equal(again_states, states)
     other, _ = wandering_frames(["reach"], 2, frame_size=HW, waypoints=1, steps=6, seed=10)
     assert not np.array_equal(other, frames)
+    varied, varied_states = wandering_frames(["reach"], 2, frame_size=HW, waypoints=1, steps=6, seed=9,
+                                             visual="randomized")
+    np.testing.assert_array_equal(varied_states, states)  # the look changes the frames, not the scene's physics
+    assert np.abs(varied.astype(int) - frames).mean() > 5.0
+    np.testing.assert_array_equal(wandering_frames(["reach"], 2, frame_size=HW, waypoints=1, steps=6, seed=9,
+                                                   visual="randomized")[0], varied)
 
 
 def test_extra_pretraining_frames_join_the_readout_and_bad_ones_are_refused(demos):

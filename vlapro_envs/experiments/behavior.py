@@ -194,8 +194,8 @@ def build_frame_encoder(demos: Sequence[Any], out: str | Path, config: Any, *, s
 
 
 def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camera: str | None = None,
-                     seed: int = 5000, waypoints: int = 2, steps: int = 30, progress: bool = False
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     seed: int = 5000, waypoints: int = 2, steps: int = 30, visual: Any = None,
+                     progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Labelled frames where the hand is away from the objects: ``(frames (N, H, W, 3) uint8, states (N, 39))``.
 
     Per task, ``episodes`` episodes from ``reset(seed=seed + i)``: the hand is driven to
@@ -205,7 +205,9 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
     hand; these frames show the scene's objects where the hand is not
     (:func:`vlapro_envs.policies.behavior_vla.pretrain_frame_encoder`'s ``extra``). The default
     first seed, 5000, keeps them apart from the demos' seeds (0, ...) and the benchmarks' episodes
-    (1000, ...). Seeded: the same arguments give the same frames.
+    (1000, ...). ``visual`` is the scenes' look (``gym.make(visual=...)``, e.g. ``"randomized"``;
+    default clean): each episode's scene is drawn from its reset seed, so 5000, ... are looks the
+    benchmarks' episodes never show. Seeded: the same arguments give the same frames.
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
@@ -216,7 +218,9 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
     lo, hi = np.array([-0.3, 0.45, 0.05]), np.array([0.3, 0.85, 0.3])  # the hand's reach over the table
     rng = np.random.default_rng(seed)
     frames, states = [], []
-    kw = {"camera_name": camera} if camera is not None else {}
+    kw: dict[str, Any] = {"camera_name": camera} if camera is not None else {}
+    if visual is not None:
+        kw["visual"] = visual
     for task in tqdm(tasks, desc="wandering frames", disable=not progress):
         env = gym.make(get_task(task).env_id, obs_mode="state+pixels", height=frame_size, width=frame_size,
                        max_episode_steps=waypoints * steps + 1, **kw)
