@@ -79,10 +79,24 @@ def _frames(task: str, seeds: Sequence[int], visual: Any, size: int, camera: str
     return np.stack(frames), np.stack(states)
 
 
+def _reader(p: argparse.ArgumentParser, path: Path) -> tuple[Any, tuple[int, ...], int]:
+    """``(reader with read_targets, target slots, frame side)`` of a saved model or frame-encoder folder."""
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla, load_frame_encoder
+
+    if (path / "frame_encoder.json").is_file():
+        enc = load_frame_encoder(path)
+        return enc, tuple(enc.recipe["flow_image_targets"]), enc.image_shape[0]
+    m = load_behavior_vla(path)
+    if not m.has_frame_readout:
+        p.error(f"--model {path} keeps no frame readout (train it with flow_image_pretrain > 0)")
+    return m, tuple(m.config.flow_image_targets), m.flow.image_shape[0]
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", type=Path, action="append", required=True,
-                   help="a saved BehaviorVLA with a frame readout (repeat for several training seeds)")
+                   help="a saved BehaviorVLA with a frame readout, or a shared frame encoder's folder "
+                        "(save_frame_encoder); repeat for several training seeds")
     p.add_argument("--tasks", default="pick-place,block-place-behind")
     p.add_argument("--episodes", type=int, default=10, help="expert episodes per task (seeds 1000, ...)")
     p.add_argument("--every", type=int, default=5, help="keep every n-th step's frame (default 5)")
@@ -94,16 +108,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
-    from vlapro_envs.policies.behavior_vla import load_behavior_vla
-
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    models = [load_behavior_vla(m) for m in a.model]
-    for path, m in zip(a.model, models):
-        if not m.has_frame_readout:
-            p.error(f"--model {path} keeps no frame readout (train it with flow_image_pretrain > 0)")
-    targets = list(models[0].config.flow_image_targets)
-    size = models[0].flow.image_shape[0]
+    models, targets, size = zip(*[_reader(p, m) for m in a.model])
+    if len(set(targets)) > 1 or len(set(size)) > 1:
+        p.error(f"the --model readouts read other slots or frame sizes: {sorted(set(targets))}, {sorted(set(size))}")
+    targets, size = list(targets[0]), size[0]
     tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
     seeds = list(range(1000, 1000 + a.episodes))
     groups = {"object": [i for i, s in enumerate(targets) if s < 18], "goal": [i for i, s in enumerate(targets) if s >= 18]}

@@ -807,6 +807,25 @@ class PretrainedFrameEncoder:
         model.readout_log = list(self.readout_log)
 
 
+    @torch.no_grad()
+    def read_targets(self, pixels: Any) -> np.ndarray:
+        """The recipe's ``flow_image_targets`` state slots read from frames (B, H, W, 3) uint8, in state units.
+
+        What :meth:`BehaviorVLA.read_targets` gives on a model this encoder was copied into, without
+        building one: the encoder and its linear head rebuilt from the recipe and the tensors."""
+        from .vision import make_image_encoder
+
+        r = self.recipe
+        part = lambda p: {k[len(p):]: v for k, v in self.tensors.items() if k.startswith(p)}  # noqa: E731
+        encoder = make_image_encoder(r["flow_image_encoder"], 3, r["flow_image_dim"], r["flow_cnn_width"])
+        encoder.load_state_dict(part("encoder."), strict=True)
+        head = nn.Linear(r["flow_image_dim"], len(r["flow_image_targets"]))
+        head.load_state_dict(part("head."), strict=True)
+        px = np.asarray(pixels)
+        frames = _frames(px, px.shape[0] if px.ndim == 4 else -1, self.image_shape)
+        return (head(encoder.eval()(frames)) * self.tensors["std"] + self.tensors["mean"]).numpy()
+
+
 def save_frame_encoder(encoder: PretrainedFrameEncoder, path: str | Path) -> Path:
     """Write a :class:`PretrainedFrameEncoder` to directory ``path`` atomically (safetensors + JSON)."""
     from vlapro_envs.memory.checkpoint import save_checkpoint

@@ -565,6 +565,8 @@ def test_a_shared_frame_encoder_equals_the_flow_rows_own_and_is_copied_into_ever
     assert back.recipe == enc.recipe and back.image_shape == enc.image_shape and back.readout_log == enc.readout_log
     for k, v in enc.tensors.items():
         assert torch.equal(v, back.tensors[k])
+    with pytest.raises(FrameShapeError):
+        back.read_targets(frames[:, :8])
     # the plain flow row on the copy is the flow row that pretrained itself, weight for weight
     own = bare("flow")
     train_stage2(own, data, EMBED, pretrain_frames=(frames, states))
@@ -582,6 +584,7 @@ def test_a_shared_frame_encoder_equals_the_flow_rows_own_and_is_copied_into_ever
     for k, v in _encoder_state(own).items():
         assert torch.equal(v, pbd.flow.image_encoder.state_dict()[k])
     torch.testing.assert_close(pbd.read_targets(frames), own.read_targets(frames), rtol=0, atol=0)
+    np.testing.assert_allclose(back.read_targets(frames), own.read_targets(frames), rtol=0, atol=1e-6)  # no model needed
     # refused: another recipe, another frame size, a model that pretrains nothing, both sources at once
     with pytest.raises(BehaviorVLAConfigError, match="flow_image_pretrain 20 vs 21"):
         train_stage2(bare("flow", flow_image_pretrain=21), data, EMBED, frame_encoder=back)
