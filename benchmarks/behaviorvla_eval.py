@@ -54,7 +54,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -134,7 +134,8 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     if args.get("image_pretrain"):  # the flow's frame encoder pretrained on the demo states, optionally frozen
         base = replace(base, flow_obs=args.get("flow_obs", "pixels"), flow_image_pretrain=args["image_pretrain"],
                        flow_image_frozen=args.get("image_frozen", False))  # a frame-reading flow: the check needs it
-    return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=1e-3, vbe=replace(s1.vbe, **vbe)), base
+    vision_lr = Stage1Config.vision_lr if args.get("vbe_encoder") else 1e-3  # a pretrained start: the paper's 1e-5
+    return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=vision_lr, vbe=replace(s1.vbe, **vbe)), base
 
 
 def _wander(args: dict) -> tuple[Any, Any] | None:
@@ -153,13 +154,15 @@ def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> di
     """Train stage 1 and ``cfgs`` into ``args["run"]`` (:func:`build_behavior`) and cache the record at ``done``.
 
     ``args["frame_encoder"]``, where given, is an :func:`encoder_job` folder whose pretrained frame
-    encoder the pretraining rows copy (the wandering frames are in it already)."""
+    encoder the pretraining rows copy (the wandering frames are in it already); with
+    ``args["vbe_encoder"]`` the pixel VBE's vision stream starts from it too (:func:`_size`)."""
     from vlapro_envs.experiments.behavior import build_behavior
 
     t0 = time.perf_counter()
     shared = args.get("frame_encoder")
     r = build_behavior(demos, Path(args["run"]), seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs,
-                       progress=False, pretrain_frames=None if shared else _wander(args), frame_encoder=shared)
+                       progress=False, pretrain_frames=None if shared else _wander(args), frame_encoder=shared,
+                       vbe_encoder=bool(args.get("vbe_encoder")))
     out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
            "stage1_last": None if r["stage1"] is None else r["stage1"].log[-1],
            "stage2_last": {n: m.log[-1] for n, m in r["models"].items()}}
@@ -332,11 +335,12 @@ def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, dem
 
 def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
                guidances: Sequence[float], ks: Sequence[int], episodes: int, env_kwargs: Any = (),
-               max_steps: int = 500) -> list[dict]:
+               max_steps: int = 500, subdir: Mapping[str, str] | None = None) -> list[dict]:
     """One rollout-engine job per cell (model, task, lambda, K) over ``episodes`` fixed env seeds.
 
     ``env_kwargs``: extra ``gym.make`` arguments of every cell's envs (e.g. ``{"visual": "randomized"}``);
-    ``max_steps``: the episode limit (Meta-World's 500)."""
+    ``max_steps``: the episode limit (Meta-World's 500); ``subdir``: config -> the folder under
+    ``<out>/seed_<s>`` that holds its model (default: ``<out>/seed_<s>/<config>``)."""
     from vlapro_envs.experiments.engine import Job, Method
 
     env_seeds = tuple(range(EVAL_SEED0, EVAL_SEED0 + episodes))
@@ -347,7 +351,8 @@ def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: 
                 for g in guidances:
                     for k in ks:
                         job = Job(Method("behaviorvla", params=(("config", c), ("guidance", float(g)), ("K", int(k)))),
-                                  t, env_seeds, s, str((out / f"seed_{s}" / c).resolve()), max_steps,
+                                  t, env_seeds, s, str((out / f"seed_{s}" / (subdir or {}).get(c, "") / c).resolve()),
+                                  max_steps,
                                   env_kwargs=env_kwargs)
                         cells.append({"job": job, "task": t, "guidance": g, "K": k, "seed": s, "config": c,
                                       "env_kwargs": dict(job.env_kwargs)})

@@ -53,6 +53,7 @@ VARIED_NAME = "behaviorvla_visual_varied"
 VARIED_ENCODER = (*PRETRAINED_ENCODER[:-2], "--image-wander-visual", "randomized", "--name", VARIED_NAME)
 """:data:`PRETRAINED_ENCODER` with the wandering episodes in randomised scenes (their own seeds, 5000, ...): the
 encoder has seen varied looks, the policies are trained on the clean demos alone."""
+VBE_ENCODER_DIR = "vbe-encoder"
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
 """Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
 
@@ -77,14 +78,22 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
     shared = {s: {"frame_encoder": str(a.out / f"seed_{s}" / "frame_encoder")} if a.shared_encoder else {}
               for s in seeds}
-    return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": g, **shared[s]}
+    vbe = {"vbe_encoder": True} if a.vbe_encoder else {}
+    return [{**base, "run": str(a.out / f"seed_{s}" / _subdir(a, g[0])), "seed": s, "configs": g, **shared[s],
+             **(vbe if "vbe" in g[0] else {})}
             for g in groups for s in seeds]
+
+
+def _subdir(a: argparse.Namespace, row: str) -> str:
+    """Where a row's models sit under ``<out>/seed_<s>``: the VBE rows whose VBE starts from the shared encoder in
+    ``vbe-encoder/`` (the other rows, the encoder and their cells are then those of the run without the option)."""
+    return VBE_ENCODER_DIR if a.vbe_encoder and "vbe" in row else ""
 
 
 def _encoder_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
     """Per seed the shared frame encoder's pretraining (:func:`behaviorvla_eval.encoder_job`), the cores split."""
     base = {k: v for k, v in _train_jobs(a, seeds[:1])[0].items()
-            if k not in ("configs", "run", "seed", "frame_encoder")}  # what the rows read, not an input here
+            if k not in ("configs", "run", "seed", "frame_encoder", "vbe_encoder")}  # what the rows read
     threads = max(1, a.workers // len(seeds))
     return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "threads": threads} for s in seeds]
 
@@ -107,7 +116,8 @@ def _pretrain_text(result: dict) -> str:
     return (f", the flow's encoder pretrained {n:,} steps on the object and goal xyz"
             f"{f' (clean demo frames + {wander} wandering episodes per task{scenes})' if wander else ''}"
             f"{' and frozen' if result.get('image_frozen') else ''}"
-            f"{', once per training seed and shared by the four rows' if result.get('shared_encoder') else ''}")
+            f"{', once per training seed and shared by the four rows' if result.get('shared_encoder') else ''}"
+            f"{'; the VBE rows start their VBE vision stream from it too (stage-1 vision lr 1e-5, appendix B.1.3)' if result.get('vbe_encoder') else ''}")
 
 
 def format_markdown(result: dict) -> str:
@@ -200,6 +210,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="pretrain the flow's frame encoder once per training seed (as the flow row's own) and give "
                         "every row a copy: the rows then read frames through one encoder and differ only by the VBE "
                         "and the PBD, for a quarter of the pretraining (needs --image-pretrain)")
+    p.add_argument("--vbe-encoder", action="store_true",
+                   help="also start the pixel VBE's vision stream from the shared encoder, trained at the paper's "
+                        "vision rate 1e-5 (appendix B.1.3: a pretrained CNN); the VBE rows train into "
+                        f"seed_<s>/{VBE_ENCODER_DIR}/, the other rows are reused (needs --shared-encoder; the VBE's "
+                        "kind and widths must be the flow encoder's)")
     p.add_argument("--name", default="behaviorvla_visual", help="results file stem (default behaviorvla_visual)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
@@ -231,6 +246,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if (a.image_wander or a.image_frozen or a.shared_encoder) and not a.image_pretrain:
         p.error("--image-wander, --image-frozen and --shared-encoder act on the encoder's pretraining: give "
                 "--image-pretrain N (N > 0)")
+    if a.vbe_encoder and not a.shared_encoder:
+        p.error("--vbe-encoder starts the VBE from the shared frame encoder: give --shared-encoder")
     if a.image_wander_visual is not None and not a.image_wander:
         p.error("--image-wander-visual sets the wandering episodes' scenes: give --image-wander N (N > 0)")
     if a.image_wander_visual is not None:
@@ -258,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
            for c in _cell_jobs(a, a.out, [s], rows, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes,
                                env_kwargs={**({} if lv == "clean" else {"visual": lv}),
                                            **({} if a.camera is None else {"camera_name": a.camera})},
-                               max_steps=a.max_steps)]
+                               max_steps=a.max_steps, subdir={r: _subdir(a, r) for r in rows})]
     res = _run_cells(a, [c for _, c in per], "rollout cells (clean + randomised)")
     cells = {lv: [c for l2, c in per if l2 == lv] for lv in LEVELS}
     got = {lv: [r for (l2, _), r in zip(per, res) if l2 == lv] for lv in LEVELS}
@@ -271,6 +288,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "image_encoder": a.image_encoder, "image_shift": a.image_shift, "camera": a.camera or "corner2",
         "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "image_wander": a.image_wander,
         "image_wander_visual": a.image_wander_visual or "clean", "shared_encoder": a.shared_encoder,
+        "vbe_encoder": a.vbe_encoder,
         "max_steps": a.max_steps,
         "levels": list(LEVELS), "frame_encoders": encoders, "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},

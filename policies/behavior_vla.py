@@ -798,14 +798,22 @@ class PretrainedFrameEncoder:
             raise BehaviorVLAConfigError("frame_encoder", tuple(self.image_shape),
                                          f"was pretrained on {self.image_shape} frames; the model reads "
                                          f"{tuple(model.flow.image_shape)}")
-        part = lambda p: {k[len(p):]: v for k, v in self.tensors.items() if k.startswith(p)}  # noqa: E731
-        model.flow.image_encoder.load_state_dict(part("encoder."), strict=True)
-        model.readout_head.load_state_dict(part("head."), strict=True)
+        model.flow.image_encoder.load_state_dict(self.encoder_state(), strict=True)
+        model.readout_head.load_state_dict(self._part("head."), strict=True)
         model.readout_head.requires_grad_(False)
         model.readout_mean.copy_(self.tensors["mean"])
         model.readout_std.copy_(self.tensors["std"])
         model.readout_log = list(self.readout_log)
 
+
+    def _part(self, prefix: str) -> dict[str, torch.Tensor]:
+        return {k[len(prefix):]: v for k, v in self.tensors.items() if k.startswith(prefix)}
+
+    def encoder_state(self) -> dict[str, torch.Tensor]:
+        """The frame encoder's state dict (no readout): for the flow's ``image_encoder``, or for a pixel
+        VBE's vision stream of the same kind and widths (:func:`~vlapro_envs.policies.stage1.train_stage1`
+        ``vision_init``)."""
+        return self._part("encoder.")
 
     @torch.no_grad()
     def read_targets(self, pixels: Any) -> np.ndarray:
@@ -816,11 +824,10 @@ class PretrainedFrameEncoder:
         from .vision import make_image_encoder
 
         r = self.recipe
-        part = lambda p: {k[len(p):]: v for k, v in self.tensors.items() if k.startswith(p)}  # noqa: E731
         encoder = make_image_encoder(r["flow_image_encoder"], 3, r["flow_image_dim"], r["flow_cnn_width"])
-        encoder.load_state_dict(part("encoder."), strict=True)
+        encoder.load_state_dict(self.encoder_state(), strict=True)
         head = nn.Linear(r["flow_image_dim"], len(r["flow_image_targets"]))
-        head.load_state_dict(part("head."), strict=True)
+        head.load_state_dict(self._part("head."), strict=True)
         px = np.asarray(pixels)
         frames = _frames(px, px.shape[0] if px.ndim == 4 else -1, self.image_shape)
         return (head(encoder.eval()(frames)) * self.tensors["std"] + self.tensors["mean"]).numpy()

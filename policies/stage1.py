@@ -357,11 +357,16 @@ def _to_torch(b: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.asarray(v)) for k, v in b.items() if k != "instructions"}
 
 
-def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | None = None) -> Stage1Result:
+def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | None = None,
+                 vision_init: Mapping[str, torch.Tensor] | None = None) -> Stage1Result:
     """Train the VBE (eq. 13-16) and the retrieval query on ``data``.
 
     ``embed``: callable ``list[str] -> (n, instruction_dim) tensor`` (e.g.
     :class:`vlapro_envs.policies.base.InstructionEncoder`). Deterministic for a given ``config.seed``.
+
+    ``vision_init``: a pretrained state dict for the pixel VBE's vision encoder (and its EMA target),
+    e.g. :meth:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder.encoder_state`; it then trains
+    at ``config.vision_lr``, as appendix B.1.3 trains its pretrained CNN (1e-5). Default: from scratch.
     """
     from tqdm.auto import tqdm
 
@@ -381,6 +386,8 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = Stage1Model(cfg)
+    if vision_init is not None:
+        _init_vision(model, vision_init)
     instr_all = embed(sorted(set(data.instructions)))
     if instr_all.shape[-1] != cfg.instruction_dim:
         raise Stage1ConfigError("instruction_dim", cfg.instruction_dim, f"the embedder gives {instr_all.shape[-1]}")
@@ -416,6 +423,24 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
     model.eval()
     return Stage1Result(model, list(data.tasks), dict(data.stats), data.pooled, log, data.frame_skip,
                         data.image_shape if cfg.vbe.vision == "pixels" else None)
+
+
+def _init_vision(model: Stage1Model, state: Mapping[str, torch.Tensor]) -> None:
+    """Load a pretrained pixel encoder into the VBE's vision stream and its EMA target (typed errors)."""
+    vbe = model.vbe.config
+    if vbe.vision != "pixels":
+        raise Stage1ConfigError("vbe", vbe.vision, "vision_init is a pretrained frame encoder: the VBE must read "
+                                "pixels (VBEConfig(vision='pixels'))")
+    want = {k: tuple(v.shape) for k, v in model.vbe.vision_embed.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state.items()}
+    if want != got:
+        bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
+        raise Stage1ConfigError("vbe", (vbe.image_encoder, vbe.d_model, vbe.cnn_width),
+                                f"vision_init does not fit the VBE's {vbe.image_encoder} encoder (d_model "
+                                f"{vbe.d_model}, cnn_width {vbe.cnn_width}): {len(bad)} tensors differ, e.g. "
+                                f"{bad[0]} {got.get(bad[0])} vs the VBE's {want.get(bad[0])}")
+    model.vbe.vision_embed.load_state_dict(state, strict=True)
+    model.target_vision.load_state_dict(state, strict=True)
 
 
 def save_stage1(result: Stage1Result, path: str | Path) -> Path:

@@ -620,3 +620,30 @@ def test_build_behavior_gives_every_pretraining_row_the_built_frame_encoder(demo
         build_behavior(eps, tmp_path / "x", seed=3, embed=EMBED, configs=cfgs, progress=False,
                        frame_encoder=tmp_path / "enc", pretrain_frames=(eps[0]["observations"]["pixels"],
                                                                         eps[0]["observations"]["state"]))
+
+
+def test_the_pixel_vbe_can_start_from_the_shared_frame_encoder(demos, tmp_path):
+    from vlapro_envs.experiments.behavior import BehaviorBuildError, build_behavior
+    from vlapro_envs.policies.behavior_vla import pretrain_shared_frame_encoder, save_frame_encoder
+    from vlapro_envs.policies.stage1 import Stage1ConfigError
+
+    data = demos[0]
+    cfg = _cfg("flow", flow_image_pretrain=10, flow_image_targets=(0, 1, 2), flow_image_frozen=True,
+               flow_image_dim=16, flow_image_encoder="light_cnn")  # the VBE's kind and widths (_s1_cfg)
+    model = BehaviorVLA(cfg, obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
+    enc = pretrain_shared_frame_encoder(model, data, EMBED)
+    init = enc.encoder_state()
+    s1 = train_stage1(data, EMBED, replace(_s1_cfg("pixels"), vision_lr=1e-9), vision_init=init)
+    for net in (s1.model.vbe.vision_embed, s1.model.target_vision):  # started there, and the paper's small rate keeps it
+        for k, v in net.state_dict().items():
+            torch.testing.assert_close(v, init[k], rtol=0, atol=1e-6)
+    scratch = train_stage1(data, EMBED, replace(_s1_cfg("pixels"), vision_lr=1e-9))
+    assert any(not torch.allclose(v, init[k], atol=1e-3) for k, v in scratch.model.vbe.vision_embed.state_dict().items())
+    with pytest.raises(Stage1ConfigError, match="must read pixels"):
+        train_stage1(data, EMBED, _s1_cfg("state"), vision_init=init)
+    wide = replace(_s1_cfg("pixels"), vbe=replace(_s1_cfg("pixels").vbe, d_model=32, n_heads=2))
+    with pytest.raises(Stage1ConfigError, match="does not fit"):
+        train_stage1(data, EMBED, wide, vision_init=init)
+    save_frame_encoder(enc, tmp_path / "enc")
+    with pytest.raises(BehaviorBuildError, match="vbe_encoder"):
+        build_behavior([], tmp_path / "run", seed=0, embed=EMBED, vbe_encoder=True)

@@ -94,7 +94,7 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
                    stage1: Any = None, configs: Mapping[str, Any] | None = None,
                    progress: bool = True, stage1_from: str | Path | None = None,
                    pretrain_frames: tuple[Any, Any] | None = None,
-                   frame_encoder: str | Path | None = None) -> dict[str, Any]:
+                   frame_encoder: str | Path | None = None, vbe_encoder: bool = False) -> dict[str, Any]:
     """Train stage 1 and every configuration in ``configs`` (name -> BehaviorVLAConfig) for one seed.
 
     Writes ``<out>/<name>/`` checkpoints (:func:`vlapro_envs.policies.behavior_vla.save_behavior_vla`) and
@@ -112,6 +112,9 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     ``frame_encoder``: a :func:`build_frame_encoder` folder; the configurations that pretrain their
     frame encoder get a copy of it instead (:class:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder`),
     so they all read frames through one encoder; ``pretrain_frames`` must then be None.
+    ``vbe_encoder=True`` also starts the pixel VBE's vision stream from that encoder
+    (:func:`~vlapro_envs.policies.stage1.train_stage1` ``vision_init``, trained at the stage-1
+    config's ``vision_lr``): the paper's VBE reads frames through a pretrained encoder too.
     """
     from vlapro_envs.memory.prototypes import PrototypeConfig
     from vlapro_envs.policies.behavior_data import BehaviorSequences
@@ -123,6 +126,9 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
         raise BehaviorBuildError("frame_encoder is an encoder pretrained already (with its own frames); "
                                  "pretrain_frames must be None with it")
     shared = None if frame_encoder is None else load_frame_encoder(frame_encoder)
+    if vbe_encoder and (shared is None or stage1_from is not None):
+        raise BehaviorBuildError("vbe_encoder=True starts the VBE being trained here from the shared encoder: give "
+                                 "frame_encoder=<folder> and no stage1_from")
 
     s1cfg = replace(stage1 or Stage1Config(), seed=seed, progress=progress)
     if configs is None:
@@ -143,7 +149,8 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     secs: dict[str, float] = {}
     t0 = time.perf_counter()
     needs_vbe = any(c.use_vbe for c in configs.values())  # the flow and flow+pbd rows need no stage 1
-    s1 = source.stage1 if source is not None else train_stage1(data, embed, s1cfg) if needs_vbe else None
+    init = shared.encoder_state() if vbe_encoder else None
+    s1 = source.stage1 if source is not None else train_stage1(data, embed, s1cfg, init) if needs_vbe else None
     secs["stage1"] = time.perf_counter() - t0
     bank = None if source is None else source.bank
     models = {}
