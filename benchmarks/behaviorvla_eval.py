@@ -29,7 +29,8 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    scratch (part ``visual``), once with the flow's frame encoder pretrained on positions, wandering
    frames included, and shared by the four rows (part ``visual_pretrained``,
    :data:`behaviorvla_visual.PRETRAINED_ENCODER`), and once more with those wandering frames in
-   randomised scenes (part ``visual_varied``, :data:`behaviorvla_visual.VARIED_ENCODER`).
+   randomised scenes and the VBE's vision stream started from that encoder (part ``visual_varied``,
+   :data:`behaviorvla_visual.VARIED_ENCODER`).
 
 Every table row also has its paired difference to the plain flow (rliable, over training seed x task).
 

@@ -50,9 +50,11 @@ PRETRAINED_ENCODER = ("--camera", "corner", "--image-encoder", "keypoints", "--i
 camera, the keypoint encoder with DrQ's 4 px shift, pretrained 12,000 steps on the object and goal xyz of the
 demos' frames plus 40 wandering episodes per task, frozen, and shared by the four rows."""
 VARIED_NAME = "behaviorvla_visual_varied"
-VARIED_ENCODER = (*PRETRAINED_ENCODER[:-2], "--image-wander-visual", "randomized", "--name", VARIED_NAME)
-""":data:`PRETRAINED_ENCODER` with the wandering episodes in randomised scenes (their own seeds, 5000, ...): the
-encoder has seen varied looks, the policies are trained on the clean demos alone."""
+VARIED_ENCODER = (*PRETRAINED_ENCODER[:-2], "--image-wander-visual", "randomized", "--vbe-encoder",
+                  "--name", VARIED_NAME)
+""":data:`PRETRAINED_ENCODER` with the wandering episodes in randomised scenes (their own seeds, 5000, ...), so the
+encoder has seen varied looks, and the pixel VBE's vision stream starting from it at the paper's vision rate (as the
+paper's VBE starts from a pretrained CNN); the policies are trained on the clean demos alone."""
 VBE_ENCODER_DIR = "vbe-encoder"
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
 """Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
