@@ -102,6 +102,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--every", type=int, default=5, help="keep every n-th step's frame (default 5)")
     p.add_argument("--max-steps", type=int, default=200)
     p.add_argument("--camera", default="corner")
+    p.add_argument("--pretrained-on", default="clean scenes only",
+                   help="what the encoders were pretrained on, for the table's caption (default: clean scenes only)")
     p.add_argument("--name", default="readout_shift")
     p.add_argument("--results", type=Path, default=RESULTS)
     a = p.parse_args(argv)
@@ -134,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     lines = [f"# A frozen frame readout under each axis of the visual randomisation ({result['run_line']})", "",
              f"Mean absolute error of the readout, cm, over {a.episodes} scripted-expert episodes per task (every "
              f"{a.every}th frame, seeds 1000-{999 + a.episodes}), averaged over {len(models)} training seed(s); "
-             "the encoders were pretrained on clean scenes only.", ""]
+             f"the encoders were pretrained on {a.pretrained_on}.", ""]
     rows = [[scene, *(f"{table[scene][t][g]:.1f}" for t in tasks for g in groups)] for scene in SCENES]
     lines.append(markdown_table(["scene", *(f"{t}: {g}" for t in tasks for g in groups)], rows))
     publish(a.name, result, "\n".join(lines) + "\n", a.results)
