@@ -82,14 +82,16 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
               for s in seeds}
     vbe = {"vbe_encoder": True} if a.vbe_encoder else {}
     return [{**base, "run": str(a.out / f"seed_{s}" / _subdir(a, g[0])), "seed": s, "configs": g, **shared[s],
-             **(vbe if "vbe" in g[0] else {})}
+             **(vbe if _subdir(a, g[0]) else {})}
             for g in groups for s in seeds]
 
 
 def _subdir(a: argparse.Namespace, row: str) -> str:
     """Where a row's models sit under ``<out>/seed_<s>``: the VBE rows whose VBE starts from the shared encoder in
     ``vbe-encoder/`` (the other rows, the encoder and their cells are then those of the run without the option)."""
-    return VBE_ENCODER_DIR if a.vbe_encoder and "vbe" in row else ""
+    from vlapro_envs.policies.behavior_vla import ABLATIONS
+
+    return VBE_ENCODER_DIR if a.vbe_encoder and ABLATIONS[row][0] else ""  # (use_vbe, use_pbd)
 
 
 def _encoder_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
