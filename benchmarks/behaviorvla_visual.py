@@ -80,9 +80,9 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
     shared = {s: {"frame_encoder": str(a.out / f"seed_{s}" / "frame_encoder")} if a.shared_encoder else {}
               for s in seeds}
-    vbe = {"vbe_encoder": True} if a.vbe_encoder else {}
-    return [{**base, "run": str(a.out / f"seed_{s}" / _subdir(a, g[0])), "seed": s, "configs": g, **shared[s],
-             **(vbe if _subdir(a, g[0]) else {})}
+    sub = {g[0]: _subdir(a, g[0]) for g in groups}
+    return [{**base, "run": str(a.out / f"seed_{s}" / sub[g[0]]), "seed": s, "configs": g, **shared[s],
+             **({"vbe_encoder": True} if sub[g[0]] else {})}
             for g in groups for s in seeds]
 
 

@@ -1,7 +1,7 @@
 """What each axis of the visual randomisation does to a frozen frame encoder's position readout.
 
-A pixel model's frame encoder pretrained on clean scenes (``BehaviorVLAConfig.flow_image_pretrain``)
-keeps a linear readout of the object's and the goal's xyz (:meth:`BehaviorVLA.read_targets`). This
+A pixel model's pretrained frame encoder (``BehaviorVLAConfig.flow_image_pretrain``), or a shared one
+(:class:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder`), keeps a linear readout of the object's and the goal's xyz (:meth:`BehaviorVLA.read_targets`). This
 replays the scripted expert on ``--tasks`` from ``--episodes`` fixed env seeds (1000, ...), renders
 every ``--every``-th step's frame under each scene below (the same seed gives the same physics in
 every scene, so the true positions are the clean run's), and reports the readout's mean absolute
@@ -131,7 +131,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             table[scene][task]["frames"] = int(len(frames))
     result = {"models": [str(m) for m in a.model], "tasks": tasks, "episodes": a.episodes, "every": a.every,
               "camera": a.camera, "scenes": {k: v for k, v in SCENES.items()}, "table": table,
-              "wall_s": time.perf_counter() - t0, "environment": environment(),
+              "pretrained_on": a.pretrained_on, "wall_s": time.perf_counter() - t0, "environment": environment(),
               "run_line": f"`python benchmarks/readout_shift.py {' '.join(argv if argv is not None else sys.argv[1:])}`"}
     lines = [f"# A frozen frame readout under each axis of the visual randomisation ({result['run_line']})", "",
              f"Mean absolute error of the readout, cm, over {a.episodes} scripted-expert episodes per task (every "
@@ -140,14 +140,21 @@ def main(argv: Sequence[str] | None = None) -> dict:
     rows = [[scene, *(f"{table[scene][t][g]:.1f}" for t in tasks for g in groups)] for scene in SCENES]
     lines.append(markdown_table(["scene", *(f"{t}: {g}" for t in tasks for g in groups)], rows))
     publish(a.name, result, "\n".join(lines) + "\n", a.results)
+    plot(result, a.results / f"{a.name}.png")
+    return result
+
+
+def plot(result: dict, path: Path) -> None:
+    """The table of a result as bars: readout error per scene, one bar per (task, target)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    table = result["table"]
+    names = list(table)
+    cols = [(t, g) for t in result["tasks"] for g in ("object", "goal")]
     fig, ax = plt.subplots(figsize=(10, 4))
-    names = list(SCENES)
-    cols = [(t, g) for t in tasks for g in groups]
     w = 0.8 / len(cols)
     for i, (t, g) in enumerate(cols):
         x = np.arange(len(names)) + (i - (len(cols) - 1) / 2) * w
@@ -155,10 +162,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ax.set_xticks(np.arange(len(names)), names, rotation=20, ha="right")
     ax.set_ylabel("readout error, cm")
     ax.legend(fontsize=8)
-    ax.set_title("Frozen frame readout (pretrained on clean scenes) under each randomisation axis")
+    ax.set_title(f"Frozen frame readout (pretrained on {result.get('pretrained_on', 'clean scenes only')}) "
+                 "under each randomisation axis", fontsize=10)
     fig.tight_layout()
-    write_png(fig, a.results / f"{a.name}.png")
-    return result
+    write_png(fig, path)
 
 
 if __name__ == "__main__":

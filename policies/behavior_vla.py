@@ -43,6 +43,7 @@ it in ``stage1/``. No pickle.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -815,12 +816,9 @@ class PretrainedFrameEncoder:
         ``vision_init``)."""
         return self._part("encoder.")
 
-    @torch.no_grad()
-    def read_targets(self, pixels: Any) -> np.ndarray:
-        """The recipe's ``flow_image_targets`` state slots read from frames (B, H, W, 3) uint8, in state units.
-
-        What :meth:`BehaviorVLA.read_targets` gives on a model this encoder was copied into, without
-        building one: the encoder and its linear head rebuilt from the recipe and the tensors."""
+    @functools.cached_property
+    def _readout(self) -> nn.Module:
+        """The encoder and its linear head, rebuilt once from the recipe and the tensors."""
         from .vision import make_image_encoder
 
         r = self.recipe
@@ -828,9 +826,17 @@ class PretrainedFrameEncoder:
         encoder.load_state_dict(self.encoder_state(), strict=True)
         head = nn.Linear(r["flow_image_dim"], len(r["flow_image_targets"]))
         head.load_state_dict(self._part("head."), strict=True)
+        return nn.Sequential(encoder, head).eval()
+
+    @torch.no_grad()
+    def read_targets(self, pixels: Any) -> np.ndarray:
+        """The recipe's ``flow_image_targets`` state slots read from frames (B, H, W, 3) uint8, in state units.
+
+        What :meth:`BehaviorVLA.read_targets` gives on a model this encoder was copied into, without
+        building one."""
         px = np.asarray(pixels)
         frames = _frames(px, px.shape[0] if px.ndim == 4 else -1, self.image_shape)
-        return (head(encoder.eval()(frames)) * self.tensors["std"] + self.tensors["mean"]).numpy()
+        return (self._readout(frames) * self.tensors["std"] + self.tensors["mean"]).numpy()
 
 
 def save_frame_encoder(encoder: PretrainedFrameEncoder, path: str | Path) -> Path:
