@@ -140,15 +140,18 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
 
 
 def _wander(args: dict) -> tuple[Any, Any] | None:
-    """``args["image_wander"]`` episodes per training task of ``wandering_frames`` (None without the option):
-    frames with the hand away from the objects, for the frame encoder's pretraining, in scenes of look
+    """The frame encoder's extra pretraining frames (None without them): ``args["image_wander"]`` episodes per
+    training task of ``wandering_frames`` (the hand away from the objects) and ``args["image_expert"]`` of
+    ``expert_frames`` (the scripted expert at work, every 2nd step), in scenes of look
     ``args["image_wander_visual"]`` (``gym.make(visual=...)``; clean where absent)."""
-    if not args.get("image_wander"):
+    if not (args.get("image_wander") or args.get("image_expert")):
         return None
-    from vlapro_envs.experiments.behavior import wandering_frames
+    from vlapro_envs.experiments.behavior import expert_frames, wandering_frames
 
-    return wandering_frames(args["tasks"], args["image_wander"], frame_size=args["frame_size"],
-                            camera=args.get("camera"), visual=args.get("image_wander_visual"))
+    kw = {"frame_size": args["frame_size"], "camera": args.get("camera"), "visual": args.get("image_wander_visual")}
+    parts = ([wandering_frames(args["tasks"], args["image_wander"], **kw)] if args.get("image_wander") else []) + (
+        [expert_frames(args["tasks"], args["image_expert"], every=2, **kw)] if args.get("image_expert") else [])
+    return np.concatenate([f for f, _ in parts]), np.concatenate([st for _, st in parts])
 
 
 def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> dict:

@@ -75,6 +75,8 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
         base.update(image_pretrain=a.image_pretrain, image_frozen=a.image_frozen)
         if a.image_wander:  # absent before the option: old caches hold
             base["image_wander"] = a.image_wander
+        if a.image_expert:  # absent before the option: old caches hold
+            base["image_expert"] = a.image_expert
         if a.image_wander_visual is not None:
             base["image_wander_visual"] = a.image_wander_visual
     groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
@@ -115,10 +117,12 @@ def _pretrain_text(result: dict) -> str:
     n = result.get("image_pretrain", 0)
     if not n:
         return ""
-    wander, look = result.get("image_wander", 0), result.get("image_wander_visual", "clean")
+    wander, expert = result.get("image_wander", 0), result.get("image_expert", 0)
+    look = result.get("image_wander_visual", "clean")
     scenes = "" if look == "clean" else f" in {look} scenes"
+    extra = " + ".join([*([f"{wander} wandering"] if wander else []), *([f"{expert} expert"] if expert else [])])
     return (f", the flow's encoder pretrained {n:,} steps on the object and goal xyz"
-            f"{f' (clean demo frames + {wander} wandering episodes per task{scenes})' if wander else ''}"
+            f"{f' (clean demo frames + {extra} episodes per task{scenes})' if extra else ''}"
             f"{' and frozen' if result.get('image_frozen') else ''}"
             f"{', once per training seed and shared by the four rows' if result.get('shared_encoder') else ''}"
             f"{'; the VBE rows start their VBE vision stream from it too (stage-1 vision lr 1e-5, appendix B.1.3)' if result.get('vbe_encoder') else ''}")
@@ -206,10 +210,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--image-wander", type=int, default=0,
                    help="episodes per training task of wandering_frames (the hand driven away from the objects) added "
                         "to the encoder's pretraining (default 0: the demos' frames alone; needs --image-pretrain)")
+    p.add_argument("--image-expert", type=int, default=0,
+                   help="episodes per training task of expert_frames (the scripted expert at work, from seeds 6000, "
+                        "..., every 2nd step) added to the encoder's pretraining, in the --image-wander-visual look "
+                        "(default 0; needs --image-pretrain)")
     p.add_argument("--image-wander-visual", default=None, metavar="LEVEL",
-                   help="the wandering episodes' scenes: a level of vlapro_envs.visual (e.g. randomized), drawn from "
-                        "their own reset seeds (5000, ...), which the evaluation's episodes never show; the demos stay "
-                        "clean (default: clean; needs --image-wander)")
+                   help="the scenes of the extra pretraining episodes (wandering and expert): a level of "
+                        "vlapro_envs.visual (e.g. randomized), drawn from their own reset seeds (5000, ... and "
+                        "6000, ...), which the evaluation's episodes never show; the demos stay clean (default: "
+                        "clean; needs --image-wander or --image-expert)")
     p.add_argument("--shared-encoder", action="store_true",
                    help="pretrain the flow's frame encoder once per training seed (as the flow row's own) and give "
                         "every row a copy: the rows then read frames through one encoder and differ only by the VBE "
@@ -236,6 +245,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--train-only", action="store_true", help="train (or load) the models and stop")
+    p.add_argument("--encoders-only", action="store_true",
+                   help="pretrain (or load) the shared frame encoders and stop, e.g. to read them with "
+                        "readout_shift.py (needs --shared-encoder)")
     a = p.parse_args(argv)
     a.demos_root = a.demos_root or a.out / "demos"
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -247,13 +259,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if bad or not any(t in EVAL_SEEN for t in chosen) or not any(t in BEHAVIOR_UNSEEN for t in chosen):
         p.error(f"--tasks must name at least one of the table's seen tasks {list(EVAL_SEEN)} and one of its unseen "
                 f"tasks {list(BEHAVIOR_UNSEEN)}; got {chosen}")
-    if (a.image_wander or a.image_frozen or a.shared_encoder) and not a.image_pretrain:
-        p.error("--image-wander, --image-frozen and --shared-encoder act on the encoder's pretraining: give "
-                "--image-pretrain N (N > 0)")
+    if (a.image_wander or a.image_expert or a.image_frozen or a.shared_encoder) and not a.image_pretrain:
+        p.error("--image-wander, --image-expert, --image-frozen and --shared-encoder act on the encoder's "
+                "pretraining: give --image-pretrain N (N > 0)")
+    if a.encoders_only and not a.shared_encoder:
+        p.error("--encoders-only stops after the shared frame encoders: give --shared-encoder")
     if a.vbe_encoder and not a.shared_encoder:
         p.error("--vbe-encoder starts the VBE from the shared frame encoder: give --shared-encoder")
-    if a.image_wander_visual is not None and not a.image_wander:
-        p.error("--image-wander-visual sets the wandering episodes' scenes: give --image-wander N (N > 0)")
+    if a.image_wander_visual is not None and not (a.image_wander or a.image_expert):
+        p.error("--image-wander-visual sets the extra pretraining episodes' scenes: give --image-wander N or "
+                "--image-expert N (N > 0)")
     if a.image_wander_visual is not None:
         from vlapro_envs.errors import ConfigError
         from vlapro_envs.visual import resolve_visual
@@ -262,14 +277,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
             resolve_visual(a.image_wander_visual)
         except ConfigError as e:
             p.error(f"--image-wander-visual: {e}")
-    if a.image_wander < 0:
-        p.error(f"--image-wander must be >= 0 episodes per task, got {a.image_wander}")
+    for flag, n in (("--image-wander", a.image_wander), ("--image-expert", a.image_expert)):
+        if n < 0:
+            p.error(f"{flag} must be >= 0 episodes per task, got {n}")
     tasks = {"seen": [t for t in EVAL_SEEN if t in chosen], "unseen": [t for t in BEHAVIOR_UNSEEN if t in chosen]}
     t0 = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
                         camera=a.camera)  # once, here
     encoders = (pool_map(encoder_job, _encoder_jobs(a, seeds), min(a.workers, len(seeds)),
                          "pretrain (shared frame encoders)") if a.shared_encoder else [])
+    if a.encoders_only:
+        return {"frame_encoders": encoders}
     train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
     if a.train_only:
         return {"train": train}
@@ -291,6 +309,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "tasks": tasks, "rows": rows, "seeds": seeds, "episodes": a.episodes, "frame_size": a.frame_size,
         "image_encoder": a.image_encoder, "image_shift": a.image_shift, "camera": a.camera or "corner2",
         "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "image_wander": a.image_wander,
+        "image_expert": a.image_expert,
         "image_wander_visual": a.image_wander_visual or "clean", "shared_encoder": a.shared_encoder,
         "vbe_encoder": a.vbe_encoder,
         "max_steps": a.max_steps,

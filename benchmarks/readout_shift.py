@@ -2,7 +2,8 @@
 
 A pixel model's pretrained frame encoder (``BehaviorVLAConfig.flow_image_pretrain``), or a shared one
 (:class:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder`), keeps a linear readout of the object's and the goal's xyz (:meth:`BehaviorVLA.read_targets`). This
-replays the scripted expert on ``--tasks`` from ``--episodes`` fixed env seeds (1000, ...), renders
+replays the scripted expert on ``--tasks`` from ``--episodes`` fixed env seeds (``--first-seed``, default 1000,
+...; :func:`vlapro_envs.experiments.behavior.expert_frames`), renders
 every ``--every``-th step's frame under each scene below (the same seed gives the same physics in
 every scene, so the true positions are the clean run's), and reports the readout's mean absolute
 error in cm for the object and the goal:
@@ -51,34 +52,6 @@ def _scenes() -> dict[str, Any]:
 SCENES = _scenes()
 
 
-def _frames(task: str, seeds: Sequence[int], visual: Any, size: int, camera: str | None, every: int,
-            max_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Frames and states of the scripted expert's rollouts (every ``every``-th step) in one scene."""
-    import gymnasium as gym
-
-    from vlapro_envs.catalog import get_task
-    from vlapro_envs.experts import make_expert
-
-    kw = {} if camera is None else {"camera_name": camera}
-    if visual is not None:
-        kw["visual"] = visual
-    env = gym.make(get_task(task).env_id, obs_mode="state+pixels", height=size, width=size,
-                   max_episode_steps=max_steps, **kw)
-    frames, states = [], []
-    for s in seeds:
-        expert = make_expert(task)
-        obs, _ = env.reset(seed=s)
-        for t in range(max_steps):
-            if t % every == 0:
-                frames.append(obs["pixels"])
-                states.append(obs["state"])
-            obs, _, term, trunc, _ = env.step(expert(obs["state"]))
-            if term or trunc:
-                break
-    env.close()
-    return np.stack(frames), np.stack(states)
-
-
 def _reader(p: argparse.ArgumentParser, path: Path) -> tuple[Any, tuple[int, ...], int]:
     """``(reader with read_targets, target slots, frame side)`` of a saved model or frame-encoder folder."""
     from vlapro_envs.policies.behavior_vla import load_behavior_vla, load_frame_encoder
@@ -98,7 +71,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="a saved BehaviorVLA with a frame readout, or a shared frame encoder's folder "
                         "(save_frame_encoder); repeat for several training seeds")
     p.add_argument("--tasks", default="pick-place,block-place-behind")
-    p.add_argument("--episodes", type=int, default=10, help="expert episodes per task (seeds 1000, ...)")
+    p.add_argument("--episodes", type=int, default=10, help="expert episodes per task (default 10)")
+    p.add_argument("--first-seed", type=int, default=1000,
+                   help="their first env seed (default 1000, the benchmarks' episodes; e.g. 5000 or 6000 for the "
+                        "looks of the pretraining's own wandering or expert episodes)")
     p.add_argument("--every", type=int, default=5, help="keep every n-th step's frame (default 5)")
     p.add_argument("--max-steps", type=int, default=200)
     p.add_argument("--camera", default="corner")
@@ -110,6 +86,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
+    from vlapro_envs.experiments.behavior import expert_frames
+
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     models, targets, size = zip(*[_reader(p, m) for m in a.model])
@@ -117,25 +95,29 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.error(f"the --model readouts read other slots or frame sizes: {sorted(set(targets))}, {sorted(set(size))}")
     targets, size = list(targets[0]), size[0]
     tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
-    seeds = list(range(1000, 1000 + a.episodes))
+    if a.episodes < 1 or a.first_seed < 0:
+        p.error(f"--episodes must be >= 1 and --first-seed >= 0, got {a.episodes} and {a.first_seed}")
+    seeds = list(range(a.first_seed, a.first_seed + a.episodes))
     groups = {"object": [i for i, s in enumerate(targets) if s < 18], "goal": [i for i, s in enumerate(targets) if s >= 18]}
     table: dict[str, dict[str, dict[str, float]]] = {}
     for scene, visual in SCENES.items():
         table[scene] = {}
         for task in tasks:
-            frames, states = _frames(task, seeds, visual, size, a.camera, a.every, a.max_steps)
+            frames, states = expert_frames([task], a.episodes, frame_size=size, camera=a.camera, seed=seeds[0],
+                                           every=a.every, max_steps=a.max_steps, visual=visual)
             true = states[:, targets]
             errs = [np.abs(np.asarray(m.read_targets(frames)) - true) * 100 for m in models]  # cm
             e = np.mean(errs, axis=0)
             table[scene][task] = {g: float(e[:, idx].mean()) for g, idx in groups.items()}
             table[scene][task]["frames"] = int(len(frames))
-    result = {"models": [str(m) for m in a.model], "tasks": tasks, "episodes": a.episodes, "every": a.every,
+    result = {"models": [str(m) for m in a.model], "tasks": tasks, "episodes": a.episodes, "first_seed": a.first_seed,
+              "every": a.every,
               "camera": a.camera, "scenes": {k: v for k, v in SCENES.items()}, "table": table,
               "pretrained_on": a.pretrained_on, "wall_s": time.perf_counter() - t0, "environment": environment(),
               "run_line": f"`python benchmarks/readout_shift.py {' '.join(argv if argv is not None else sys.argv[1:])}`"}
     lines = [f"# A frozen frame readout under each axis of the visual randomisation ({result['run_line']})", "",
              f"Mean absolute error of the readout, cm, over {a.episodes} scripted-expert episodes per task (every "
-             f"{a.every}th frame, seeds 1000-{999 + a.episodes}), averaged over {len(models)} training seed(s); "
+             f"{a.every}th frame, seeds {seeds[0]}-{seeds[-1]}), averaged over {len(models)} training seed(s); "
              f"the encoders were pretrained on {a.pretrained_on}.", ""]
     rows = [[scene, *(f"{table[scene][t][g]:.1f}" for t in tasks for g in groups)] for scene in SCENES]
     lines.append(markdown_table(["scene", *(f"{t}: {g}" for t in tasks for g in groups)], rows))

@@ -517,6 +517,28 @@ def test_wandering_frames_show_the_hand_away_from_its_start_and_are_seeded():
                                                    visual="randomized")[0], varied)
 
 
+def test_expert_frames_follow_the_scripted_expert_in_any_look_and_are_seeded():
+    from vlapro_envs.experiments.behavior import BehaviorBuildError, expert_frames
+
+    frames, states = expert_frames(["reach"], 2, frame_size=HW, seed=9, every=3, max_steps=12)
+    assert frames.shape == (2 * 4, HW, HW, 3) and frames.dtype == np.uint8 and states.shape == (8, 39)
+    env = gym.make("VLAPro/reach-v0", max_episode_steps=12)
+    obs, _ = env.reset(seed=9)
+    expert, want = make_expert("reach"), []
+    for t in range(12):  # the expert's own episode, every 3rd step
+        if t % 3 == 0:
+            want.append(obs)
+        obs = env.step(expert(obs))[0]
+    np.testing.assert_allclose(states[:4], np.stack(want), atol=1e-6)
+    np.testing.assert_array_equal(expert_frames(["reach"], 2, frame_size=HW, seed=9, every=3, max_steps=12)[0], frames)
+    varied, varied_states = expert_frames(["reach"], 2, frame_size=HW, seed=9, every=3, max_steps=12,
+                                          visual="randomized")
+    np.testing.assert_array_equal(varied_states, states)  # the look changes the frames, not the physics
+    assert np.abs(varied.astype(int) - frames).mean() > 5.0
+    with pytest.raises(BehaviorBuildError, match="every must be an int >= 1"):
+        expert_frames(["reach"], 1, frame_size=HW, every=0)
+
+
 def test_extra_pretraining_frames_join_the_readout_and_bad_ones_are_refused(demos):
     data = demos[0]
     pre = dict(flow_image_pretrain=20, flow_image_targets=(0, 1, 2), flow_image_frozen=True, steps=1)

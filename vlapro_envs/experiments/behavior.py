@@ -7,7 +7,8 @@ training seed and, on it, every requested ablation of the paper's table 3
 kind (:func:`build_behavior_method`) runs a saved model's
 :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` over a job's episodes (one batched
 policy call per step); :func:`rollout_success` is a one-job shortcut; :func:`wandering_frames` records labelled frames
-with the hand away from the objects for a frame encoder's pretraining.
+with the hand away from the objects, and :func:`expert_frames` the scripted experts' own, for a frame encoder's
+pretraining (in any scene look).
 
 The default task set (:data:`BEHAVIOR_SEEN`) is the pick-place / push family with its
 marker-relative variants (the same 8 seen tasks as VLA-Pro's quick pipeline), so both methods
@@ -33,6 +34,7 @@ __all__ = [
     "build_behavior",
     "rollout_success",
     "wandering_frames",
+    "expert_frames",
     "build_behavior_method",
     "BehaviorController",
 ]
@@ -200,6 +202,19 @@ def build_frame_encoder(demos: Sequence[Any], out: str | Path, config: Any, *, s
     return enc
 
 
+def _frame_env(task: str, frame_size: int, camera: str | None, visual: Any, max_steps: int) -> Any:
+    """A ``state+pixels`` env of ``task`` with square ``frame_size`` frames, ``camera`` and look ``visual``."""
+    import gymnasium as gym
+
+    from ..catalog import get_task
+
+    kw: dict[str, Any] = {"camera_name": camera} if camera is not None else {}
+    if visual is not None:
+        kw["visual"] = visual
+    return gym.make(get_task(task).env_id, obs_mode="state+pixels", height=frame_size, width=frame_size,
+                    max_episode_steps=max_steps, **kw)
+
+
 def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camera: str | None = None,
                      seed: int = 5000, waypoints: int = 2, steps: int = 30, visual: Any = None,
                      progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -216,21 +231,15 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
     default clean): each episode's scene is drawn from its reset seed, so 5000, ... are looks the
     benchmarks' episodes never show. Seeded: the same arguments give the same frames.
     """
-    import gymnasium as gym
     from tqdm.auto import tqdm
 
-    from ..catalog import get_task
     from ..experts import _action, _toward  # the scripted experts' proportional move
 
     lo, hi = np.array([-0.3, 0.45, 0.05]), np.array([0.3, 0.85, 0.3])  # the hand's reach over the table
     rng = np.random.default_rng(seed)
     frames, states = [], []
-    kw: dict[str, Any] = {"camera_name": camera} if camera is not None else {}
-    if visual is not None:
-        kw["visual"] = visual
     for task in tqdm(tasks, desc="wandering frames", disable=not progress):
-        env = gym.make(get_task(task).env_id, obs_mode="state+pixels", height=frame_size, width=frame_size,
-                       max_episode_steps=waypoints * steps + 1, **kw)
+        env = _frame_env(task, frame_size, camera, visual, waypoints * steps + 1)
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
             frames.append(obs["pixels"])
@@ -242,6 +251,44 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
                     obs = env.step(a)[0]
                     frames.append(obs["pixels"])
                     states.append(obs["state"])
+        env.close()
+    return np.stack(frames), np.stack(states).astype(np.float32)
+
+
+def expert_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camera: str | None = None,
+                  seed: int = 6000, every: int = 1, max_steps: int = 200, visual: Any = None,
+                  progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Labelled frames of the scripted experts at work: ``(frames (N, H, W, 3) uint8, states (N, 39))``.
+
+    Per task, ``episodes`` expert episodes from ``reset(seed=seed + i)`` of at most ``max_steps``
+    steps; every ``every``-th step's frame and state are kept (the first is the reset's). Beside
+    :func:`wandering_frames` (the hand away from the objects) these show the hand at the object and
+    the object carried, which is what a policy's frames show. ``visual``: the scenes' look
+    (``gym.make(visual=...)``), drawn from each episode's seed; since a look changes no physics, the
+    states are those of the clean scene with the same seed. The default first seed, 6000, keeps them
+    apart from the demos' seeds (0, ...), the benchmarks' episodes (1000, ...) and
+    :func:`wandering_frames`' (5000, ...). Seeded: the same arguments give the same frames.
+    """
+    from tqdm.auto import tqdm
+
+    from ..experts import make_expert
+
+    for name, v in (("episodes", episodes), ("every", every), ("max_steps", max_steps)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise BehaviorBuildError(f"expert_frames: {name} must be an int >= 1, got {v!r}")
+    frames, states = [], []
+    for task in tqdm(tasks, desc="expert frames", disable=not progress):
+        env = _frame_env(task, frame_size, camera, visual, max_steps)
+        for i in range(episodes):
+            expert = make_expert(task)
+            obs, _ = env.reset(seed=seed + i)
+            for t in range(max_steps):
+                if t % every == 0:
+                    frames.append(obs["pixels"])
+                    states.append(obs["state"])
+                obs, _, term, trunc, _ = env.step(expert(obs["state"]))
+                if term or trunc:
+                    break
         env.close()
     return np.stack(frames), np.stack(states).astype(np.float32)
 
