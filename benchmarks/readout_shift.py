@@ -76,6 +76,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="their first env seed (default 1000, the benchmarks' episodes; e.g. 5000 or 6000 for the "
                         "looks of the pretraining's own wandering or expert episodes)")
     p.add_argument("--every", type=int, default=5, help="keep every n-th step's frame (default 5)")
+    p.add_argument("--hand", default="expert", choices=["expert", "wander"],
+                   help="whose episodes: the scripted expert's (default) or wandering_frames' (the hand driven away "
+                        "from the objects, all frames kept; with --first-seed 5000 the pretraining's own)")
     p.add_argument("--max-steps", type=int, default=200)
     p.add_argument("--camera", default="corner")
     p.add_argument("--pretrained-on", default="clean scenes only",
@@ -86,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
-    from vlapro_envs.experiments.behavior import expert_frames
+    from vlapro_envs.experiments.behavior import expert_frames, wandering_frames
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
@@ -103,21 +106,27 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for scene, visual in SCENES.items():
         table[scene] = {}
         for task in tasks:
-            frames, states = expert_frames([task], a.episodes, frame_size=size, camera=a.camera, seed=seeds[0],
-                                           every=a.every, max_steps=a.max_steps, visual=visual)
+            if a.hand == "expert":
+                frames, states = expert_frames([task], a.episodes, frame_size=size, camera=a.camera, seed=seeds[0],
+                                               every=a.every, max_steps=a.max_steps, visual=visual)
+            else:
+                frames, states = wandering_frames([task], a.episodes, frame_size=size, camera=a.camera,
+                                                  seed=seeds[0], visual=visual)
             true = states[:, targets]
             errs = [np.abs(np.asarray(m.read_targets(frames)) - true) * 100 for m in models]  # cm
             e = np.mean(errs, axis=0)
             table[scene][task] = {g: float(e[:, idx].mean()) for g, idx in groups.items()}
             table[scene][task]["frames"] = int(len(frames))
     result = {"models": [str(m) for m in a.model], "tasks": tasks, "episodes": a.episodes, "first_seed": a.first_seed,
-              "every": a.every,
+              "hand": a.hand, "every": a.every,
               "camera": a.camera, "scenes": {k: v for k, v in SCENES.items()}, "table": table,
               "pretrained_on": a.pretrained_on, "wall_s": time.perf_counter() - t0, "environment": environment(),
               "run_line": f"`python benchmarks/readout_shift.py {' '.join(argv if argv is not None else sys.argv[1:])}`"}
+    episodes, kept = (("scripted-expert", f"every {a.every}th frame") if a.hand == "expert"
+                      else ("wandering", "every frame"))
     lines = [f"# A frozen frame readout under each axis of the visual randomisation ({result['run_line']})", "",
-             f"Mean absolute error of the readout, cm, over {a.episodes} scripted-expert episodes per task (every "
-             f"{a.every}th frame, seeds {seeds[0]}-{seeds[-1]}), averaged over {len(models)} training seed(s); "
+             f"Mean absolute error of the readout, cm, over {a.episodes} {episodes} episodes per task ({kept}"
+             f", seeds {seeds[0]}-{seeds[-1]}), averaged over {len(models)} training seed(s); "
              f"the encoders were pretrained on {a.pretrained_on}.", ""]
     rows = [[scene, *(f"{table[scene][t][g]:.1f}" for t in tasks for g in groups)] for scene in SCENES]
     lines.append(markdown_table(["scene", *(f"{t}: {g}" for t in tasks for g in groups)], rows))
