@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import platform
+import shlex
 import sys
 import time
 import warnings
@@ -194,6 +195,13 @@ def publish(name: str, result: dict[str, Any], md: str, results: Path = RESULTS)
     write_text(results / f"{name}.md", md)
     print(md)
     return result
+
+
+def run_line(script: str, argv: Sequence[str] | None = None) -> str:
+    """The command that produced a result, in backticks: ``python benchmarks/<script> <args>`` (``argv``, default
+    ``sys.argv[1:]``), each argument shell-quoted so the line can be pasted back."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    return f"`{shlex.join(['python', f'benchmarks/{script}', *args])}`"
 
 
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:

@@ -52,15 +52,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from _common import (RESULTS, ROOT, cached_json, digest, environment, markdown_table, pool_map, write_json,
-                     write_png, write_text)
+from _common import (RESULTS, ROOT, cached_json, digest, environment, markdown_table, pool_map, run_line,
+                     write_json, write_png, write_text)
 
 EVAL_SEEN = ("pick-place", "pick-place-behind", "push", "block-place")
 VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the full model's); trained on its VBE
@@ -763,7 +762,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     units = ([r["wall_s"] for r in train + result.get("normalization_train", [])]
              + [r["wall_s"] for rs in got.values() for r in rs])
     result["unit_seconds"] = float(sum(units))
-    result["run_line"] = (f"`python benchmarks/behaviorvla_eval.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+    result["run_line"] = (f"{run_line('behaviorvla_eval.py', argv)}"
                           f"; {len(seeds)} training seeds x {a.episodes} episodes; {sum(units):.0f} s of training "
                           f"and rollout units on {a.workers} worker processes (this invocation: {wall:.0f} s wall, "
                           f"cached units reused)")

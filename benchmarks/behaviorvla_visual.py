@@ -31,14 +31,14 @@ uses 224), a light CNN trained from scratch, stage-1 / stage-2 steps as in the s
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, ROOT, environment, markdown_table, pool_map, write_json, write_png, write_text
+from _common import (RESULTS, ROOT, environment, markdown_table, pool_map, run_line, write_json, write_png,
+                     write_text)
 from behaviorvla_eval import EVAL_SEEN, _cell_jobs, _rate_table, _run_cells, _versus_flow, encoder_job, train_job
 
 LEVELS = ("clean", "randomized")
@@ -324,7 +324,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     units = [r["wall_s"] for r in encoders + train] + [r["wall_s"] for lv in LEVELS for r in got[lv]]
     result["unit_seconds"] = float(sum(units))
     result["wall_s"] = time.perf_counter() - t0
-    result["run_line"] = f"`python benchmarks/behaviorvla_visual.py {' '.join(argv if argv is not None else sys.argv[1:])}`"
+    result["run_line"] = run_line("behaviorvla_visual.py", argv)
     result["environment"] = environment()
     a.results.mkdir(parents=True, exist_ok=True)
     write_json(a.results / f"{a.name}.json", result)

@@ -23,7 +23,6 @@ where missing; models and cells are cached under ``<out>``. Writes
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -31,7 +30,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, ROOT, cached_json, environment, markdown_table, publish, write_json
+from _common import RESULTS, ROOT, cached_json, environment, markdown_table, publish, run_line, write_json
 from pixel_readout import _parse as parse_frames
 
 TASKS = ("pick-place", "block-place-behind")
@@ -189,8 +188,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         rows.append(row)
     result: dict[str, Any] = {"tasks": list(TASKS), "episodes": a.episodes, "rows": rows,
                               "wall_s": time.perf_counter() - t0,
-                              "run_line": f"`python benchmarks/pixel_flow_probe.py "
-                                          f"{' '.join(argv if argv is not None else sys.argv[1:])}`",
+                              "run_line": run_line("pixel_flow_probe.py", argv),
                               "environment": environment()}
     md = "\n".join([
         f"# Pixel flow probe ({result['run_line']})", "",

@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, environment, markdown_table, publish
+from _common import RESULTS, environment, markdown_table, publish, run_line
 
 
 def _errors(models: dict, task: str, seeds: Sequence[int], camera: str, size: int, max_steps: int) -> dict:
@@ -87,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     result: dict[str, Any] = {
         "pixel_model": a.pixel_model.name if a.pixel_model.name != "flow" else a.pixel_model.parent.name,
         "camera": a.camera, "frame_size": size, "rows": rows, "wall_s": time.perf_counter() - t0,
-        "run_line": f"`python benchmarks/pixel_openloop.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
+        "run_line": run_line("pixel_openloop.py", argv),
         "environment": environment()}
     md = "\n".join([
         f"# Open-loop action error ({result['run_line']})", "",

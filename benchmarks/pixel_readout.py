@@ -19,14 +19,14 @@ held-out error every 500 steps is in the JSON and, past 1,500 steps, in the figu
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, ROOT, cached_json, environment, markdown_table, pool_map, write_json, write_png, write_text
+from _common import (RESULTS, ROOT, cached_json, environment, markdown_table, pool_map, run_line, write_json,
+                     write_png, write_text)
 
 TARGETS = ("object x", "object y", "object z", "goal x", "goal y", "goal z")
 SLOTS = (4, 5, 6, 36, 37, 38)
@@ -167,7 +167,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "rows": [{"camera": j["camera"], "frame_size": j["frame_size"], "encoder": j["encoder"],
                   "held_out": g["held_out"], "curve": g["curve"], "wall_s": g["wall_s"]} for j, g in zip(jobs, got)],
         "wall_s": time.perf_counter() - t0,
-        "run_line": f"`python benchmarks/pixel_readout.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
+        "run_line": run_line("pixel_readout.py", argv),
         "environment": environment(),
     }
     a.results.mkdir(parents=True, exist_ok=True)

@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, environment, markdown_table, publish, write_png
+from _common import RESULTS, environment, markdown_table, publish, run_line, write_png
 
 def _scenes() -> dict[str, Any]:
     """Scene name -> ``gym.make(visual=...)``: each axis alone at the medium level's strength."""
@@ -121,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
               "hand": a.hand, "every": a.every,
               "camera": a.camera, "scenes": {k: v for k, v in SCENES.items()}, "table": table,
               "pretrained_on": a.pretrained_on, "wall_s": time.perf_counter() - t0, "environment": environment(),
-              "run_line": f"`python benchmarks/readout_shift.py {' '.join(argv if argv is not None else sys.argv[1:])}`"}
+              "run_line": run_line("readout_shift.py", argv)}
     episodes, kept = (("scripted-expert", f"every {a.every}th frame") if a.hand == "expert"
                       else ("wandering", "every frame"))
     lines = [f"# A frozen frame readout under each axis of the visual randomisation ({result['run_line']})", "",

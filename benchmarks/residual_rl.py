@@ -39,8 +39,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import (RESULTS, ROOT, cached_json, digest, environment, markdown_table, pool_map, write_json,
-                     write_png, write_text)
+from _common import (RESULTS, ROOT, cached_json, digest, environment, markdown_table, pool_map, run_line,
+                     write_json, write_png, write_text)
 
 EVAL_SEED0 = 1000
 PRIOR = "prior alone"
@@ -322,13 +322,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     runs = _collect(jobs) if a.report_only else pool_map(train_run, jobs, a.workers, "residual runs")
     missing = [j["fingerprint"] for j, r in zip(jobs, runs) if r is None or not r.get("complete", True)]
     runs = [r for r in runs if r is not None]
-    args = sys.argv[1:] if argv is None else list(argv)
     result = {"tasks": tasks, "algos": algos, "seeds": seeds, "steps": a.steps, "eval_every": a.eval_every,
               "eval_episodes": a.eval_episodes, "max_steps": a.max_steps, "guidance": a.guidance, "recipe": recipe,
               "summary": summarize(runs, prior_flags, tasks, algos, seeds),
               "incomplete_runs": [{k: f[k] for k in ("task", "algo", "seed")} for f in missing],
               "run_seconds": [r["wall_s"] for r in runs if "wall_s" in r], "wall_s": time.perf_counter() - t0,
-              "run_line": f"`python benchmarks/residual_rl.py {' '.join(args)}`".replace(" `", "`"),
+              "run_line": run_line("residual_rl.py", argv),
               "environment": environment()}
     a.results.mkdir(parents=True, exist_ok=True)
     result["prior_config"] = a.prior_config
