@@ -116,7 +116,7 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     ``args["image_shift"]`` the flow's training shift in pixels; ``args["image_pretrain"]`` (steps) and
     ``args["image_frozen"]`` pretrain the flow's frame encoder on the demo states
     (``BehaviorVLAConfig.flow_image_pretrain``, ``flow_image_frozen``); ``args["image_wander"]``
-    episodes per training task of ``wandering_frames`` join that pretraining (:func:`_build_record`)."""
+    and ``args["image_expert"]`` episodes per training task join that pretraining (:func:`_extra_frames`)."""
     from dataclasses import replace
 
     from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, behavior_preset
@@ -138,7 +138,7 @@ def _size(args: dict, vision: str = "state") -> tuple[Any, Any]:
     return replace(s1, steps=args["stage1_steps"], lr=1e-3, vision_lr=vision_lr, vbe=replace(s1.vbe, **vbe)), base
 
 
-def _wander(args: dict) -> tuple[Any, Any] | None:
+def _extra_frames(args: dict) -> tuple[Any, Any] | None:
     """The frame encoder's extra pretraining frames (None without them): ``args["image_wander"]`` episodes per
     training task of ``wandering_frames`` (the hand away from the objects) and ``args["image_expert"]`` of
     ``expert_frames`` (the scripted expert at work, every 2nd step), in scenes of look
@@ -157,14 +157,14 @@ def _build_record(done: Path, args: dict, demos: Any, s1: Any, cfgs: dict) -> di
     """Train stage 1 and ``cfgs`` into ``args["run"]`` (:func:`build_behavior`) and cache the record at ``done``.
 
     ``args["frame_encoder"]``, where given, is an :func:`encoder_job` folder whose pretrained frame
-    encoder the pretraining rows copy (the wandering frames are in it already); with
+    encoder the pretraining rows copy (its extra frames are in it already); with
     ``args["vbe_encoder"]`` the pixel VBE's vision stream starts from it too (:func:`_size`)."""
     from vlapro_envs.experiments.behavior import build_behavior
 
     t0 = time.perf_counter()
     shared = args.get("frame_encoder")
     r = build_behavior(demos, Path(args["run"]), seed=args["seed"], embed=_embed(), stage1=s1, configs=cfgs,
-                       progress=False, pretrain_frames=None if shared else _wander(args), frame_encoder=shared,
+                       progress=False, pretrain_frames=None if shared else _extra_frames(args), frame_encoder=shared,
                        vbe_encoder=bool(args.get("vbe_encoder")))
     out = {"fingerprint": args, "seconds": r["seconds"], "wall_s": time.perf_counter() - t0,
            "stage1_last": None if r["stage1"] is None else r["stage1"].log[-1],
@@ -232,7 +232,7 @@ def encoder_job(args: dict) -> dict:
     s1, base = _size(args, args.get("vision", "state"))
     cfg = replace(base, steps=args["stage2_steps"], lr=1e-3, flow_obs=args["flow_obs"])
     enc = build_frame_encoder(demos, run / "frame_encoder", cfg, seed=args["seed"], embed=_embed(), stage1=s1,
-                              pretrain_frames=_wander(args))
+                              pretrain_frames=_extra_frames(args))
     out = {"fingerprint": args, "wall_s": time.perf_counter() - t0, "extra_frames": enc.extra_frames,
            "readout_first": enc.readout_log[0]["readout"], "readout_last": enc.readout_log[-1]["readout"]}
     write_json(done, out)
