@@ -64,7 +64,7 @@ def load_extension(verbose: bool = False):
             build_dir = build_directory(flags)
             try:
                 build_dir.mkdir(parents=True, exist_ok=True)
-                with _ninja_on_path():
+                with _build_lock(build_dir), _ninja_on_path():
                     _EXT = cpp_extension.load(name=name, sources=[str(_SOURCE)], extra_cflags=flags,
                                               build_directory=str(build_dir), verbose=verbose)
                 return _EXT
@@ -80,6 +80,30 @@ def build_directory(flags: list[str]) -> Path:
     """Where the build for ``flags`` on this CPU, torch, Python and source lives (see the module doc)."""
     key = build_key(_SOURCE.read_bytes(), flags, torch.__version__, os.environ.get("CXX", ""))
     return cache_dir("native", f"phase_step-{key}")
+
+
+@contextlib.contextmanager
+def _build_lock(build_dir: Path):
+    """Hold an OS file lock on ``<build_dir>/.build.flock`` while torch builds or loads the extension.
+
+    torch's own guard is a ``lock`` file it creates and removes around a build; a build killed
+    midway (Ctrl-C, a killed test run) leaves it behind, and every later ``cpp_extension.load`` then
+    waits on it forever. This lock is released by the OS when its holder dies, and every build of
+    this extension takes it first, so under it a ``lock`` file can only be such a leftover, and it
+    is removed. Without ``fcntl`` (Windows) only torch's guard applies.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(build_dir / ".build.flock", "a") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            (build_dir / "lock").unlink(missing_ok=True)  # a killed build's leftover: nobody else holds it now
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 @contextlib.contextmanager

@@ -134,3 +134,17 @@ def test_state_of_another_size_is_refused():
     obs, prev = _seq(1, 1, small.config)
     with torch.no_grad(), pytest.raises(RuntimeError, match="does not match this VBE's sizes"):
         small.step(big.init_state(1), obs[:, 0], prev[:, 0], engine="native")
+
+
+def test_a_killed_builds_leftover_lock_is_cleared_and_the_build_is_serialised(tmp_path):
+    import fcntl
+
+    from vlapro_envs.policies.phase_kernel import _build_lock
+
+    (tmp_path / "lock").write_text("")  # torch's baton, left by a build killed midway
+    with _build_lock(tmp_path):
+        assert not (tmp_path / "lock").exists()  # else cpp_extension.load would wait on it forever
+        with open(tmp_path / ".build.flock") as other, pytest.raises(BlockingIOError):
+            fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # a second builder waits for this one
+    with open(tmp_path / ".build.flock") as other:
+        fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # released on exit
