@@ -203,7 +203,8 @@ def build_frame_encoder(demos: Sequence[Any], out: str | Path, config: Any, *, s
 
 
 def _frame_env(task: str, frame_size: int, camera: str | None, visual: Any, max_steps: int) -> Any:
-    """A ``state+pixels`` env of ``task`` with square ``frame_size`` frames, ``camera`` and look ``visual``."""
+    """A state env of ``task`` whose ``render()`` gives its square ``frame_size`` frame (``camera``, look ``visual``):
+    the frame ``obs_mode="state+pixels"`` would observe, drawn only for the steps a caller keeps."""
     import gymnasium as gym
 
     from ..catalog import get_task
@@ -211,7 +212,7 @@ def _frame_env(task: str, frame_size: int, camera: str | None, visual: Any, max_
     kw: dict[str, Any] = {"camera_name": camera} if camera is not None else {}
     if visual is not None:
         kw["visual"] = visual
-    return gym.make(get_task(task).env_id, obs_mode="state+pixels", height=frame_size, width=frame_size,
+    return gym.make(get_task(task).env_id, render_mode="rgb_array", height=frame_size, width=frame_size,
                     max_episode_steps=max_steps, **kw)
 
 
@@ -242,15 +243,15 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
         env = _frame_env(task, frame_size, camera, visual, waypoints * steps + 1)
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
-            frames.append(obs["pixels"])
-            states.append(obs["state"])
+            frames.append(env.render())
+            states.append(obs)
             for _ in range(waypoints):
                 goal = rng.uniform(lo, hi)
                 for _ in range(steps):
-                    a = _action(_toward(obs["state"][:3], goal, p=10.0), -1.0).astype(np.float32)  # gripper open
+                    a = _action(_toward(obs[:3], goal, p=10.0), -1.0).astype(np.float32)  # gripper open
                     obs = env.step(a)[0]
-                    frames.append(obs["pixels"])
-                    states.append(obs["state"])
+                    frames.append(env.render())
+                    states.append(obs)
         env.close()
     return np.stack(frames), np.stack(states).astype(np.float32)
 
@@ -284,9 +285,9 @@ def expert_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camer
             obs, _ = env.reset(seed=seed + i)
             for t in range(max_steps):
                 if t % every == 0:
-                    frames.append(obs["pixels"])
-                    states.append(obs["state"])
-                obs, _, term, trunc, _ = env.step(expert(obs["state"]))
+                    frames.append(env.render())
+                    states.append(obs)
+                obs, _, term, trunc, _ = env.step(expert(obs))
                 if term or trunc:
                     break
         env.close()
