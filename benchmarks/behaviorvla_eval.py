@@ -30,7 +30,8 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    frames included, and shared by the four rows (part ``visual_pretrained``,
    :data:`behaviorvla_visual.PRETRAINED_ENCODER`), and once more with those wandering frames in
    randomised scenes and the VBE's vision stream started from that encoder (part ``visual_varied``,
-   :data:`behaviorvla_visual.VARIED_ENCODER`).
+   :data:`behaviorvla_visual.VARIED_ENCODER`), and once with the experts' episodes in randomised scenes added to
+   that pretraining (part ``visual_expert``, :data:`behaviorvla_visual.EXPERT_ENCODER`).
 
 Every table row also has its paired difference to the plain flow (rliable, over training seed x task).
 
@@ -83,6 +84,9 @@ models on a second stage-1 VBE per seed, ``Stage1Config(normalization="task")``;
 ``behaviorvla`` row is the pooled one."""
 PRIOR_BC = 2.5
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
+VISUAL_PARTS = ("visual", "visual_pretrained", "visual_varied", "visual_expert")
+"""The pixel table-3 parts (:mod:`behaviorvla_visual`), from frame encoders trained from scratch to one pretrained on
+varied scenes with the experts' episodes."""
 EVAL_SEED0 = 1000
 EARLIER_BUILD = "docs/results/previous_build/behaviorvla_ablation.json"
 """The earlier build's results (retrieved-task normalisation, the paper's mask; the same sweep tasks
@@ -634,17 +638,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
-                   help="comma list of parts to skip: lambda,k,variants,normalization,residual,residual_bc,visual,"
-                        "visual_pretrained,visual_varied,prior_fit")
+                   help=f"comma list of parts to skip: lambda,k,variants,normalization,residual,residual_bc,"
+                        f"{','.join(VISUAL_PARTS)},prior_fit")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = "lambda,k,variants,normalization,residual,residual_bc,visual,visual_pretrained,visual_varied,prior_fit"
+        a.skip = ",".join(("lambda", "k", "variants", "normalization", "residual", "residual_bc", *VISUAL_PARTS,
+                           "prior_fit"))
     variants = VARIANTS
     if a.preset != "small":  # the normalisation rows, residual priors and pixel models are trained at the small size
         a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | {"normalization", "residual", "residual_bc",
-                                                                           "visual", "visual_pretrained",
-                                                                           "visual_varied"}))
+                                                                           *VISUAL_PARTS}))
         variants = {k: v for k, v in VARIANTS.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
@@ -746,7 +750,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for part, folder, extra, name in (("visual", "visual", (), "behaviorvla_visual"),
                                       ("visual_pretrained", "visual-pretrained", visual.PRETRAINED_ENCODER,
                                        visual.PRETRAINED_NAME),
-                                      ("visual_varied", "visual-varied", visual.VARIED_ENCODER, visual.VARIED_NAME)):
+                                      ("visual_varied", "visual-varied", visual.VARIED_ENCODER, visual.VARIED_NAME),
+                                      ("visual_expert", "visual-expert", visual.EXPERT_ENCODER, visual.EXPERT_NAME)):
         if part in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
             continue
         vres = visual.main(["--out", str(a.out / folder), "--seeds", a.seeds, "--workers", str(a.workers),

@@ -55,6 +55,10 @@ VARIED_ENCODER = (*PRETRAINED_ENCODER[:-2], "--image-wander-visual", "randomized
 """:data:`PRETRAINED_ENCODER` with the wandering episodes in randomised scenes (their own seeds, 5000, ...), so the
 encoder has seen varied looks, and the pixel VBE's vision stream starting from it at the paper's vision rate (as the
 paper's VBE starts from a pretrained CNN); the policies are trained on the clean demos alone."""
+EXPERT_NAME = "behaviorvla_visual_expert"
+EXPERT_ENCODER = (*VARIED_ENCODER[:-2], "--image-expert", "40", "--name", EXPERT_NAME)
+""":data:`VARIED_ENCODER` with 40 scripted-expert episodes per task (their own seeds, 6000, ..., every 2nd step) in
+randomised scenes added to the encoder's pretraining, so it has seen the hand at the object in varied looks."""
 VBE_ENCODER_DIR = "vbe-encoder"
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
 """Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
