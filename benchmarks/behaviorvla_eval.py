@@ -183,7 +183,8 @@ def train_job(args: dict) -> dict:
     Optional keys (absent from the state table's fingerprints): ``configs`` (the rows to train,
     default all four; a job without a VBE row trains no stage 1), ``vision`` (the VBE's stream),
     ``flow_obs`` (what the flow reads), ``frame_size`` (the demos' frame side) and ``camera`` (their
-    camera) for the pixel models, ``preset`` (the model size), ``image_encoder`` and ``image_shift``
+    camera) for the pixel models, ``context_obs`` (what the frame context reads,
+    ``BehaviorVLAConfig.context_obs``), ``preset`` (the model size), ``image_encoder`` and ``image_shift``
     (:func:`_size`).
     """
     _threads()
@@ -205,7 +206,7 @@ def train_job(args: dict) -> dict:
     scale = args.get("prior_scale_max")  # fix 2 (docs/behaviorvla.md): the prior strength drawn over [0, max] in training
     s1, base = _size(args, vision)
     cfgs = {n: replace(base, use_vbe=v, use_pbd=p, prior_scale_max=scale if p else None, steps=args["stage2_steps"],
-                       lr=1e-3, flow_obs=flow_obs)
+                       lr=1e-3, flow_obs=flow_obs, context_obs=args.get("context_obs", "state"))
             for n, (v, p) in ABLATIONS.items() if n in names}
     return _build_record(done, args, demos, s1, cfgs)
 

@@ -60,6 +60,10 @@ EXPERT_ENCODER = (*VARIED_ENCODER[:-2], "--image-expert", "40", "--name", EXPERT
 """:data:`VARIED_ENCODER` with 40 scripted-expert episodes per task (their own seeds, 6000, ..., every 2nd step) in
 randomised scenes added to the encoder's pretraining, so it has seen the hand at the object in varied looks."""
 VBE_ENCODER_DIR = "vbe-encoder"
+FRAME_CONTEXT_DIR = "frame-context"
+STATE_CONTEXT_ROW = "flow+pbd (state context)"
+"""With ``--frame-context`` the flow+pbd row's frame context reads frames (``BehaviorVLAConfig.context_obs="frame"``,
+its models in ``seed_<s>/frame-context/``); the earlier flow+pbd, whose context reads states, stays as this row."""
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
 """Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
 
@@ -83,20 +87,26 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
             base["image_expert"] = a.image_expert
         if a.image_wander_visual is not None:
             base["image_wander_visual"] = a.image_wander_visual
-    groups = (["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"])
+    groups = [["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"]]  # the second keeps flow+pbd: its cached models
+    if a.frame_context:                                               # are the state-context row
+        groups.append(["flow+pbd"])
     shared = {s: {"frame_encoder": str(a.out / f"seed_{s}" / "frame_encoder")} if a.shared_encoder else {}
               for s in seeds}
-    sub = {g[0]: _subdir(a, g[0]) for g in groups}
-    return [{**base, "run": str(a.out / f"seed_{s}" / sub[g[0]]), "seed": s, "configs": g, **shared[s],
-             **({"vbe_encoder": True} if sub[g[0]] else {})}
-            for g in groups for s in seeds]
+    sub = [_subdir(a, g[0]) if i != 1 else "" for i, g in enumerate(groups)]
+    return [{**base, "run": str(a.out / f"seed_{s}" / sub[i]), "seed": s, "configs": g, **shared[s],
+             **({"vbe_encoder": True} if sub[i] == VBE_ENCODER_DIR else {}),
+             **({"context_obs": "frame"} if sub[i] == FRAME_CONTEXT_DIR else {})}
+            for i, g in enumerate(groups) for s in seeds]
 
 
 def _subdir(a: argparse.Namespace, row: str) -> str:
     """Where a row's models sit under ``<out>/seed_<s>``: the VBE rows whose VBE starts from the shared encoder in
-    ``vbe-encoder/`` (the other rows, the encoder and their cells are then those of the run without the option)."""
+    ``vbe-encoder/``, the flow+pbd row whose frame context reads frames in ``frame-context/`` (the other rows, the
+    encoder and their cells are then those of the run without the option)."""
     from vlapro_envs.policies.behavior_vla import ABLATIONS
 
+    if a.frame_context and row == "flow+pbd":
+        return FRAME_CONTEXT_DIR
     return VBE_ENCODER_DIR if a.vbe_encoder and ABLATIONS[row][0] else ""  # (use_vbe, use_pbd)
 
 
@@ -132,11 +142,19 @@ def _pretrain_text(result: dict) -> str:
             f"{'; the VBE rows start their VBE vision stream from it too (stage-1 vision lr 1e-5, appendix B.1.3)' if result.get('vbe_encoder') else ''}")
 
 
+def _context_text(result: dict) -> str:
+    if not result.get("frame_context"):
+        return ""
+    return (f"; the flow+pbd row's frame context reads the frames and the robot's state slots "
+            f"(`context_obs=\"frame\"`), the earlier one, on the whole state, is the row `{STATE_CONTEXT_ROW}`")
+
+
 def format_markdown(result: dict) -> str:
     lines = [f"# BehaviorVLA under visual shift ({result['run_line']})", "",
              f"Pixel models ({result['frame_size']}x{result['frame_size']} frames, image encoder "
              f"`{result.get('image_encoder', 'light_cnn')}`, training shift {result.get('image_shift', 0)} px, camera "
-             f"`{result.get('camera', 'corner2')}`{_pretrain_text(result)}) "
+             f"`{result.get('camera', 'corner2')}`{_pretrain_text(result)}"
+             f"{_context_text(result)}) "
              "trained on clean scenes, "
              f"{len(result['seeds'])} training seeds x {result['episodes']} episodes per cell of at most "
              f"{result['max_steps']} steps, lambda = 1, K = 5. "
@@ -232,6 +250,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "vision rate 1e-5 (appendix B.1.3: a pretrained CNN); the VBE rows train into "
                         f"seed_<s>/{VBE_ENCODER_DIR}/, the other rows are reused (needs --shared-encoder; the VBE's "
                         "kind and widths must be the flow encoder's)")
+    p.add_argument("--frame-context", action="store_true",
+                   help="the flow+pbd row's frame context (its stand-in for the VBE's z_proto and z_phase) reads what "
+                        "the flow reads of O_0 and O_t, the frame and the robot's state slots, instead of the whole "
+                        "state (BehaviorVLAConfig.context_obs='frame'; models in "
+                        f"seed_<s>/{FRAME_CONTEXT_DIR}/); the earlier row stays as '{STATE_CONTEXT_ROW}'")
     p.add_argument("--name", default="behaviorvla_visual", help="results file stem (default behaviorvla_visual)")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
@@ -295,13 +318,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
     train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
     if a.train_only:
         return {"train": train}
-    rows = list(ABLATIONS)
-    # seed by seed, both scenes of a seed together: a run stopped early has whole seeds checkpointed
-    per = [(lv, c) for s in seeds for lv in LEVELS
-           for c in _cell_jobs(a, a.out, [s], rows, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes,
-                               env_kwargs={**({} if lv == "clean" else {"visual": lv}),
-                                           **({} if a.camera is None else {"camera_name": a.camera})},
-                               max_steps=a.max_steps, subdir={r: _subdir(a, r) for r in rows})]
+    rows = list(ABLATIONS) + ([STATE_CONTEXT_ROW] if a.frame_context else [])
+    per = []
+    for s in seeds:  # seed by seed, both scenes of a seed together: a run stopped early has whole seeds checkpointed
+        for lv in LEVELS:
+            kw = dict(env_kwargs={**({} if lv == "clean" else {"visual": lv}),
+                                  **({} if a.camera is None else {"camera_name": a.camera})}, max_steps=a.max_steps)
+            per += [(lv, c) for c in _cell_jobs(a, a.out, [s], list(ABLATIONS), tasks["seen"] + tasks["unseen"], [1.0],
+                                                [5], a.episodes, subdir={r: _subdir(a, r) for r in ABLATIONS}, **kw)]
+            if a.frame_context:  # the earlier flow+pbd: the same jobs (and cached cells) as without the option
+                per += [(lv, {**c, "config": STATE_CONTEXT_ROW})
+                        for c in _cell_jobs(a, a.out, [s], ["flow+pbd"], tasks["seen"] + tasks["unseen"], [1.0], [5],
+                                            a.episodes, **kw)]
     res = _run_cells(a, [c for _, c in per], "rollout cells (clean + randomised)")
     cells = {lv: [c for l2, c in per if l2 == lv] for lv in LEVELS}
     got = {lv: [r for (l2, _), r in zip(per, res) if l2 == lv] for lv in LEVELS}
@@ -315,7 +343,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "image_pretrain": a.image_pretrain, "image_frozen": a.image_frozen, "image_wander": a.image_wander,
         "image_expert": a.image_expert,
         "image_wander_visual": a.image_wander_visual or "clean", "shared_encoder": a.shared_encoder,
-        "vbe_encoder": a.vbe_encoder,
+        "vbe_encoder": a.vbe_encoder, "frame_context": a.frame_context,
         "max_steps": a.max_steps,
         "levels": list(LEVELS), "frame_encoders": encoders, "train": train, "table": table,
         "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},

@@ -31,7 +31,8 @@ BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`vlapro_envs.policies.vbe`
   the robot's proprioceptive state slots :data:`PROPRIO_DIMS` + instruction; object and goal
   positions dropped, as the paper's pi0.5 reads images and proprioception) or
   ``"pixels+state"`` (frame + the whole state). Any table-3 row can read frames this way,
-  with or without a pixel VBE; the frame context of the rows without the VBE stays on states.
+  with or without a pixel VBE. The frame context of the rows without the VBE reads states, or, with
+  :attr:`BehaviorVLAConfig.context_obs` ``"frame"``, what the frame-reading flow reads of ``O_0`` and ``O_t``.
 * :class:`BehaviorVLAPolicy`: batched run-time policy, an action chunk of ``H`` from the flow
   every ``replan`` steps, of which the first ``replan`` actions are executed.
 
@@ -82,6 +83,7 @@ __all__ = [
     "ABLATIONS",
     "VBE_NORMALIZATIONS",
     "FLOW_OBS",
+    "CONTEXT_OBS",
     "PROPRIO_DIMS",
     "FrameShapeError",
     "BehaviorPreset",
@@ -96,6 +98,8 @@ VBE_NORMALIZATIONS = ("pooled", "task", "retrieved")
 """How the VBE's inputs are normalised at inference (:attr:`BehaviorVLAConfig.normalization`)."""
 FLOW_OBS = ("state", "pixels", "pixels+state")
 """What the flow's ``Phi(O_t, L)`` reads besides the instruction (:attr:`BehaviorVLAConfig.flow_obs`)."""
+CONTEXT_OBS = ("state", "frame")
+"""What the frame context of the rows without the VBE reads (:attr:`BehaviorVLAConfig.context_obs`)."""
 PROPRIO_DIMS = (0, 1, 2, 3, 18, 19, 20, 21)
 """The robot's own slots of the 39-dim Meta-World state: hand xyz and gripper opening, now (0-3) and at the
 previous frame (18-21). Object poses (4-17, 22-35) and the goal (36-38) are left out; in the frames they are seen."""
@@ -159,6 +163,15 @@ class BehaviorVLAConfig:
     privileged only in training (the policy still acts from frames). ``flow_image_frozen`` keeps
     that encoder fixed in stage 2.
 
+    ``context_obs`` (:data:`CONTEXT_OBS`): what the frame context (:class:`FrameContext`, the stand-in
+    for ``z_proto`` / ``z_phase`` of the rows without the VBE; the paper does not say what "without
+    the VBE" reads) reads besides the instruction. ``"state"`` (default, every row before this field):
+    the pooled-normalised state of ``O_0`` and ``O_t``. ``"frame"`` (needs a frame-reading flow): what
+    the flow's ``Phi`` reads of ``O_0`` and ``O_t``, the frame through the flow's own encoder plus its
+    state slots (:meth:`FlowPolicy.frame_features`), so that a pixel flow+pbd row sees the scene only
+    in the frames, as every row of the paper does; acting then needs the first frame too
+    (:meth:`OnlinePrior.begin` ``pixels=``). Read only by rows with the PBD and without the VBE.
+
     ``preset``: the named size this config was made for (:data:`BEHAVIOR_PRESETS`, ``"small"``
     or ``"paper"``; None: a custom size). A model checks that its VBE has the preset's ``L`` and
     ``D``, so a result that names the preset names the size that produced it
@@ -199,6 +212,7 @@ class BehaviorVLAConfig:
     flow_image_pretrain: int = 0
     flow_image_targets: tuple[int, ...] = (4, 5, 6, 36, 37, 38)
     flow_image_frozen: bool = False
+    context_obs: str = "state"
 
     def __post_init__(self) -> None:
         if isinstance(self.flow_image_targets, list):  # from JSON
@@ -219,6 +233,11 @@ class BehaviorVLAConfig:
                                                                    "flow_obs='pixels' or 'pixels+state'")
         if self.flow_obs not in FLOW_OBS:
             raise BehaviorVLAConfigError("flow_obs", self.flow_obs, f"must be one of {FLOW_OBS}")
+        if self.context_obs not in CONTEXT_OBS:
+            raise BehaviorVLAConfigError("context_obs", self.context_obs, f"must be one of {CONTEXT_OBS}")
+        if self.context_obs == "frame" and self.flow_obs == "state":
+            raise BehaviorVLAConfigError("context_obs", "frame", "reads frames through the flow's encoder: set "
+                                                                 "flow_obs='pixels' or 'pixels+state'")
         if self.flow_image_encoder not in IMAGE_ENCODERS:
             raise BehaviorVLAConfigError("flow_image_encoder", self.flow_image_encoder,
                                          f"must be one of {IMAGE_ENCODERS}")
@@ -357,7 +376,10 @@ def build_prototype_bank(stage1: Stage1Result, data: BehaviorSequences, embed: A
 
 
 class FrameContext(nn.Module):
-    """Frame-level stand-ins for ``z_proto``/``z_phase`` when the VBE is ablated (table 3, "PBD only")."""
+    """Frame-level stand-ins for ``z_proto``/``z_phase`` when the VBE is ablated (table 3, "PBD only").
+
+    ``obs_dim`` is the width of what it reads of an observation (:attr:`BehaviorVLAConfig.context_obs`): the
+    normalised state, or the flow's :meth:`~FlowPolicy.frame_features`."""
 
     def __init__(self, obs_dim: int, instruction_dim: int, hidden: int, d: int) -> None:
         super().__init__()
@@ -417,7 +439,10 @@ class BehaviorVLA(nn.Module):
         self.d = d
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            self.context = None if config.use_vbe else FrameContext(obs_dim, instruction_dim, config.context_hidden, d)
+            width = obs_dim
+            if config.context_obs == "frame":  # the flow's frame_features: its state slots and frame features
+                width = (len(PROPRIO_DIMS) if config.flow_obs == "pixels" else obs_dim) + config.flow_image_dim
+            self.context = None if config.use_vbe else FrameContext(width, instruction_dim, config.context_hidden, d)
             self.pbd = (PhaseBehaviorDecoder(PBDConfig(d_model=d, horizon=config.horizon, action_dim=action_dim,
                                                        hidden=config.pbd_hidden), seed=config.seed + 1)
                         if config.use_pbd else None)
@@ -483,8 +508,18 @@ class BehaviorVLA(nn.Module):
     @property
     def needs_pixels(self) -> bool:
         """True when the VBE or the flow reads frames: :meth:`BehaviorVLAPolicy.act` then needs ``pixels``."""
+        return self.prior_reads_pixels or self.flow_reads_pixels
+
+    @property
+    def context_reads_frames(self) -> bool:
+        """True when the frame context reads frames (:attr:`BehaviorVLAConfig.context_obs` ``"frame"``)."""
+        return self.context is not None and self.pbd is not None and self.config.context_obs == "frame"
+
+    @property
+    def prior_reads_pixels(self) -> bool:
+        """True when the prior (:class:`OnlinePrior`) reads frames: a pixel VBE, or a frame context that reads them."""
         vbe_px = self.stage1 is not None and self.stage1.model.config.vbe.vision == "pixels"
-        return vbe_px or self.flow_reads_pixels
+        return vbe_px or self.context_reads_frames
 
     @property
     def image_shape(self) -> tuple[int, int] | None:
@@ -568,7 +603,9 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
     with the VBE the frozen features: leave-one-out ``z_hat_proto`` of the episode and ``z_phase`` at
     ``t`` (the token at ``t`` of the frame-skipped sequence with offset ``t mod k``). With a
     frame-reading flow also ``step`` (the row's ``t``) and ``pixels``, the episodes' own uint8 frame
-    arrays (T+1, H, W, 3) (not copied; :func:`stage2_loss` gathers each batch's frames from them)."""
+    arrays (T+1, H, W, 3) (not copied; :func:`stage2_loss` gathers each batch's frames from them); with a frame
+    context that reads frames (:attr:`BehaviorVLAConfig.context_obs`) also ``obs0_state``, each episode's raw
+    first state."""
     H = model.config.horizon
     if model.flow_reads_pixels:
         _check_frame_data(model, data)
@@ -617,6 +654,8 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
     if model.flow_reads_pixels:
         feats["step"] = torch.from_numpy(np.concatenate(steps))
         feats["pixels"] = [torch.from_numpy(np.ascontiguousarray(px)) for px in data.pixels]
+    if model.context_reads_frames:  # the frame context reads O_0 as the flow reads O_t: raw state and frame
+        feats["obs0_state"] = torch.from_numpy(np.stack([o[0] for o in data.obs]).astype(np.float32))
     return feats
 
 
@@ -650,25 +689,33 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
 
     With ``config.detach_prior`` the flow reads ``mu_prior`` detached, so ``L_flow`` trains the flow
     (and its ``Proj``) but not the PBD, which then learns from ``L_prior`` alone. A frame-reading
-    flow (``flow_obs``) reads each row's frame at ``O_t``.
+    flow (``flow_obs``) reads each row's frame at ``O_t``, and a frame context that reads frames
+    (``context_obs="frame"``) reads the flow's features of ``O_0`` and ``O_t``.
     """
     obs = feats["obs"][idx]
     ep = feats["episode"][idx]
     instr = feats["instructions"][feats["instruction_ids"][idx]]
     chunk, mask = feats["chunks"][idx], feats["chunk_mask"][idx]
+    shift = model.config.flow_image_shift if model.training else 0
+    pixels = None
+    if model.flow_reads_pixels:
+        pixels = _frame_batch(feats, idx)  # (B, 3, H, W), uint8
+        if shift:  # no draw at 0: earlier builds keep their stream
+            pixels = random_shift(pixels, shift, gen)
     z_proto = z_phase = None
     if model.config.use_vbe:
         z_proto, z_phase = feats["z_proto"][ep], feats["z_phase"][idx]
+    elif model.context_reads_frames:
+        first = _frame_batch(feats, idx, first=True)
+        if shift:
+            first = random_shift(first, shift, gen)
+        z_proto, z_phase = model.context(model.flow.frame_features(feats["obs0_state"][ep], first), instr,
+                                         model.flow.frame_features(obs, pixels))
     elif model.context is not None and model.pbd is not None:
         obs_n = (obs - model.flow.obs_mean) / model.flow.obs_std
         z_proto, z_phase = model.context(feats["obs0"][ep], instr, obs_n)
     prior = model.prior(z_proto, z_phase)
     mu = None if prior is None else (prior.mean.detach() if model.config.detach_prior else prior.mean)
-    pixels = None
-    if model.flow_reads_pixels:
-        pixels = _frame_batch(feats, idx)  # (B, 3, H, W), uint8
-        if model.config.flow_image_shift and model.training:  # no draw at 0: earlier builds keep their stream
-            pixels = random_shift(pixels, model.config.flow_image_shift, gen)
     flow = model.flow.loss(chunk, obs, instr, z_proto=z_proto if model.config.use_vbe else None,
                            prior_mean=mu, action_mask=mask, generator=gen, pixels=pixels)
     out = {"flow": flow}
@@ -681,9 +728,11 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
     return out
 
 
-def _frame_batch(feats: Mapping[str, Any], idx: torch.Tensor) -> torch.Tensor:
-    """The (B, 3, H, W) uint8 frames at ``O_t`` of training rows ``idx`` (:func:`stage2_features`)."""
-    frames, ep, t = feats["pixels"], feats["episode"][idx].tolist(), feats["step"][idx].tolist()
+def _frame_batch(feats: Mapping[str, Any], idx: torch.Tensor, first: bool = False) -> torch.Tensor:
+    """The (B, 3, H, W) uint8 frames at ``O_t`` (``first``: at ``O_0``) of training rows ``idx``
+    (:func:`stage2_features`)."""
+    frames, ep = feats["pixels"], feats["episode"][idx].tolist()
+    t = [0] * len(ep) if first else feats["step"][idx].tolist()
     return torch.stack([frames[e][s] for e, s in zip(ep, t)]).permute(0, 3, 1, 2)
 
 
@@ -1001,11 +1050,14 @@ class OnlinePrior:
         return 0 if self.instruction is None else int(self.instruction.shape[0])
 
     @torch.no_grad()
-    def begin(self, obs0: Any, instructions: Sequence[str], tasks: Sequence[str | None] | None = None) -> None:
+    def begin(self, obs0: Any, instructions: Sequence[str], tasks: Sequence[str | None] | None = None,
+              pixels: Any = None) -> None:
         """Eq. 6 once per episode: retrieve ``z_hat_proto`` from ``(O_0, L)``; reset the phase state.
 
         ``tasks`` (one per env, ``None`` where unknown) are read only with
-        ``normalization="task"``, to pick the episode's own statistics (appendix B.1.1).
+        ``normalization="task"``, to pick the episode's own statistics (appendix B.1.1). ``pixels``
+        (B, H, W, 3) uint8, the first frames: needed (only) by a frame context that reads frames
+        (:attr:`BehaviorVLA.context_reads_frames`).
         """
         m = self.model
         obs0 = np.asarray(obs0, dtype=np.float32)
@@ -1030,20 +1082,29 @@ class OnlinePrior:
             by = {id(st): name for name, st in m.stage1.stats.items()}
             self.normalized_by = ["pooled" if st is m.stage1.pooled else by[id(st)] for st in self._stats]
             self._state = m.stage1.model.vbe.init_state(len(obs0))
+        elif m.context_reads_frames:
+            feats = m.flow.frame_features(torch.from_numpy(obs0), self._context_frames(pixels, len(obs0)))
+            self._ctx_proto = m.context.proto(torch.cat([feats, m_instr], -1))
         elif m.context is not None:
             self._ctx_proto = m.context.proto(torch.cat([obs0_n, m_instr], -1))
 
     @property
     def needs_pixels(self) -> bool:
-        """True when the VBE's vision stream reads frames (``observe`` then needs ``pixels``)."""
-        m = self.model
-        return m.stage1 is not None and m.stage1.model.config.vbe.vision == "pixels"
+        """True when the VBE's vision stream or the frame context reads frames (``observe`` then needs ``pixels``,
+        and with the frame context ``begin`` too): :attr:`BehaviorVLA.prior_reads_pixels`."""
+        return self.model.prior_reads_pixels
+
+    def _context_frames(self, pixels: Any, B: int) -> torch.Tensor:
+        if pixels is None:
+            raise ValueError(f"this model's frame context reads frames (context_obs='frame'): pass pixels=(B, H, W, 3) "
+                             f"uint8 frames to begin() and observe(), e.g. from an obs_mode='state+pixels' env")
+        return _frames(pixels, B, self.model.flow.image_shape)
 
     @torch.no_grad()
     def observe(self, obs: Any, a_prev: Any | None, pixels: Any = None) -> tuple[torch.Tensor | None, GaussianPrior | None]:
         """Eq. 7 (O(1) phase step from ``(O_t, a_{t-1})``, raw units; ``a_prev`` None at the first step)
         then eq. 8-10. Returns ``(z_phase (B, D), prior)``. ``pixels`` (B, H, W, 3) uint8 frames, needed
-        (only) when the VBE reads pixels."""
+        (only) when the VBE or the frame context reads pixels (:attr:`needs_pixels`)."""
         m = self.model
         if self.instruction is None:
             raise RuntimeError("call begin(obs0, instructions) before observe()")
@@ -1077,6 +1138,9 @@ class OnlinePrior:
             z_phase, self._state = m.stage1.model.vbe.step(self._state, vis, torch.from_numpy(a),
                                                            engine=self.phase_engine)
             prior = m.prior(self.z_proto, z_phase)
+        elif m.context_reads_frames:
+            z_phase = m.context.phase(m.flow.frame_features(torch.from_numpy(obs), self._context_frames(pixels, B)))
+            prior = m.prior(self._ctx_proto, z_phase)
         elif m.context is not None:
             z_phase = m.context.phase(torch.from_numpy(m.pooled.norm_obs(obs)))
             prior = m.prior(self._ctx_proto, z_phase)
@@ -1110,11 +1174,12 @@ class BehaviorVLAPolicy:
         self._gens: list[torch.Generator] = []
 
     def reset(self, obs0: Any, instructions: Sequence[str], seeds: Sequence[int] | None = None,
-              tasks: Sequence[str | None] | None = None) -> None:
+              tasks: Sequence[str | None] | None = None, pixels: Any = None) -> None:
         """Start ``B`` episodes; ``seeds`` (one per env, default 0..B-1) seed each env's flow noise,
-        so an episode does not depend on which others share its batch; ``tasks`` as in
-        :meth:`OnlinePrior.begin` (read only with ``normalization="task"``)."""
-        self.online.begin(obs0, instructions, tasks)
+        so an episode does not depend on which others share its batch; ``tasks`` and ``pixels`` (the first
+        frames) as in :meth:`OnlinePrior.begin` (read only with ``normalization="task"``, and by a frame context
+        that reads frames)."""
+        self.online.begin(obs0, instructions, tasks, pixels=pixels)
         seeds = list(range(len(instructions))) if seeds is None else [int(s) for s in seeds]
         if len(seeds) != len(instructions):
             raise ValueError(f"{len(instructions)} instructions but {len(seeds)} seeds")

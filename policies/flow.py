@@ -417,14 +417,9 @@ class FlowPolicy(nn.Module):
         self._check("obs", obs, (None, cfg.obs_dim))
         B = obs.shape[0]
         self._check("instruction", instruction, (B, cfg.instruction_dim))
-        state = (obs - self.obs_mean) / self.obs_std
-        if cfg.state_dims is not None:
-            state = state.index_select(-1, self.state_index)
-        parts = [state, instruction]
+        parts = [self._state_part(obs), instruction]
         if cfg.vision == "pixels":
-            if pixels is None:
-                raise ValueError(f"pixels (B, {cfg.image_channels}, H, W) are required: FlowConfig.vision='pixels'")
-            parts.append(self.image_encoder(self._check_pixels(pixels, B).to(self._ref().device)))
+            parts.append(self._image_part(pixels, B))
         elif pixels is not None:
             raise ValueError("pixels given but FlowConfig.vision='state' (Phi reads no frames); build with "
                              "vision='pixels' to use them")
@@ -439,6 +434,29 @@ class FlowPolicy(nn.Module):
             self._check("z_proto", z_proto, (B, cfg.proto_dim))
             parts.append(z_proto)
         return self.cond_net(torch.cat(parts, dim=-1))
+
+    def _state_part(self, obs: torch.Tensor) -> torch.Tensor:
+        state = (obs - self.obs_mean) / self.obs_std
+        return state if self.config.state_dims is None else state.index_select(-1, self.state_index)
+
+    def _image_part(self, pixels: torch.Tensor | None, B: int) -> torch.Tensor:
+        if pixels is None:
+            raise ValueError(f"pixels (B, {self.config.image_channels}, H, W) are required: FlowConfig.vision='pixels'")
+        return self.image_encoder(self._check_pixels(pixels, B).to(self._ref().device))
+
+    @property
+    def frame_feature_dim(self) -> int:
+        """Width of :meth:`frame_features`: the kept state slots plus the frame encoder's features."""
+        return self.config.state_width + self.config.image_dim
+
+    def frame_features(self, obs: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        """What ``Phi(O_t, L)`` reads of an observation, without the instruction: the kept slots of the normalised
+        state ``obs`` (B, obs_dim) and the frame encoder's features of ``pixels`` (B, C, H, W); -> (B,
+        :attr:`frame_feature_dim`). Needs ``vision="pixels"``."""
+        if self.config.vision != "pixels":
+            raise ValueError("frame_features needs FlowConfig(vision='pixels'); this flow reads states")
+        self._check("obs", obs, (None, self.config.obs_dim))
+        return torch.cat([self._state_part(obs), self._image_part(pixels, obs.shape[0])], dim=-1)
 
     # ---------------------------------------------------------------- eq. 11
     def embed(self, a_s: torch.Tensor, prior_mean: torch.Tensor | None = None,

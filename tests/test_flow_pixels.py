@@ -100,7 +100,7 @@ def _chunk(model, state, frames, instruction, steps=4):
     """A whole chunk of actions for B envs that share one state and flow-noise seed but see ``frames``."""
     B = len(frames)
     pol = BehaviorVLAPolicy(model, EMBED)
-    pol.reset(np.repeat(state[None], B, 0), [instruction] * B, seeds=[0] * B)
+    pol.reset(np.repeat(state[None], B, 0), [instruction] * B, seeds=[0] * B, pixels=np.stack(frames))
     return np.stack([pol.act(np.repeat(state[None], B, 0), np.stack(frames)) for _ in range(steps)])
 
 
@@ -669,3 +669,74 @@ def test_the_pixel_vbe_can_start_from_the_shared_frame_encoder(demos, tmp_path):
     save_frame_encoder(enc, tmp_path / "enc")
     with pytest.raises(BehaviorBuildError, match="vbe_encoder"):
         build_behavior([], tmp_path / "run", seed=0, embed=EMBED, vbe_encoder=True)
+
+
+# -- (h) the frame context of the rows without the VBE reads frames (context_obs="frame") -----------------
+
+
+def _prior_means(model, state, frame0, frames, instruction):
+    """The prior's mean for one env that starts on ``frame0`` and then sees each of ``frames`` at the same state."""
+    from vlapro_envs.policies.behavior_vla import OnlinePrior
+
+    online = OnlinePrior(model, EMBED)
+    pix = model.prior_reads_pixels
+    out = []
+    for f in frames:
+        online.begin(state[None], [instruction], pixels=frame0[None] if pix else None)
+        out.append(online.observe(state[None], None, f[None] if pix else None)[1].mean.numpy())
+    return out
+
+
+def test_a_frame_context_reads_the_scene_in_the_frames_and_a_state_context_does_not(demos, tmp_path):
+    _, _, _, scene = demos
+    clean, shifted, instr = scene["clean"], scene["shifted"], scene["instruction"]
+    frames = [clean["pixels"], shifted["pixels"]]
+    fc = _model(demos, "flow+pbd", "pixels", context_obs="frame")
+    assert fc.context_reads_frames and fc.prior_reads_pixels and fc.needs_pixels
+    # its context reads the flow's own features: the kept state slots plus the frame encoder's
+    assert fc.context.phase[0].in_features == fc.flow.frame_feature_dim == len(PROPRIO_DIMS) + 8
+    a, b = _prior_means(fc, clean["state"], clean["pixels"], frames, instr)
+    assert np.abs(a - b).max() > 1e-6  # same state, another frame at O_t: another prior
+    from vlapro_envs.policies.behavior_vla import OnlinePrior
+
+    stand_in = []
+    for f0 in frames:  # another first frame: another z_proto stand-in
+        online = OnlinePrior(fc, EMBED)
+        online.begin(clean["state"][None], [instr], pixels=f0[None])
+        stand_in.append(online._ctx_proto.numpy())
+        with torch.no_grad():  # exactly the context's proto head on the flow's features of (O_0, frame_0) and L
+            feats = fc.flow.frame_features(torch.from_numpy(clean["state"][None].astype(np.float32)),
+                                           torch.from_numpy(f0[None].transpose(0, 3, 1, 2).copy()))
+            want = fc.context.proto(torch.cat([feats, online.instruction], -1)).numpy()
+        np.testing.assert_array_equal(stand_in[-1], want)
+    assert not np.array_equal(stand_in[0], stand_in[1])  # deterministic, so any difference is the frame's
+    sc = _model(demos, "flow+pbd", "pixels")  # the default: the frame context reads states
+    assert not sc.context_reads_frames and not sc.prior_reads_pixels and sc.needs_pixels
+    a, b = _prior_means(sc, clean["state"], clean["pixels"], frames, instr)
+    np.testing.assert_array_equal(a, b)
+    # checkpoints keep the field, and acting needs the first frame as well
+    back = load_behavior_vla(save_behavior_vla(fc, tmp_path / "fc"))
+    assert back.config.context_obs == "frame"
+    np.testing.assert_array_equal(_prior_means(back, clean["state"], clean["pixels"], frames, instr),
+                                  _prior_means(fc, clean["state"], clean["pixels"], frames, instr))
+    np.testing.assert_array_equal(_chunk(back, clean["state"], frames[:1], instr), _chunk(fc, clean["state"], frames[:1], instr))
+    with pytest.raises(ValueError, match="frame context reads frames"):
+        OnlinePrior(fc, EMBED).begin(clean["state"][None], [instr])
+
+
+def test_context_obs_refuses_bad_values():
+    with pytest.raises(BehaviorVLAConfigError, match="context_obs"):
+        _cfg("flow+pbd", "state", context_obs="frame")  # a state flow has no frame encoder to read with
+    with pytest.raises(BehaviorVLAConfigError, match="must be one of"):
+        _cfg("flow+pbd", "pixels", context_obs="pixels")
+    assert BehaviorVLAConfig().context_obs == "state"
+
+
+def test_the_engine_runs_a_frame_context_row(demos, tmp_path):
+    from vlapro_envs.experiments.engine import Job, Method, run_job
+
+    path = save_behavior_vla(_model(demos, "flow+pbd", "pixels", context_obs="frame"), tmp_path / "fc")
+    job = Job(Method("behaviorvla"), "reach", (3, 4), 0, str(path), max_steps=8, options=(("embedder", "hash"),))
+    recs = run_job(job)
+    assert [r.steps for r in recs] == [8, 8] and all(np.isfinite(r.reward) for r in recs)
+    assert [r.to_dict() for r in run_job(job)] == [r.to_dict() for r in recs]

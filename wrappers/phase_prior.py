@@ -181,9 +181,9 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         if not isinstance(state_space, spaces.Box) or state_space.shape != (model.obs_dim,):
             raise ValueError(f"the env's observation space must be a Box of shape ({model.obs_dim},) (the model's "
                              f"obs_dim), or a Dict with such a 'state' entry (obs_mode='state+pixels'), got {inner_obs}")
-        needs_pixels = model.stage1 is not None and model.stage1.model.config.vbe.vision == "pixels"
-        if needs_pixels and not (self._dict_obs and "pixels" in inner_obs.spaces):
-            raise ValueError(f"this model's VBE reads pixels: wrap an env made with obs_mode='state+pixels' "
+        if model.prior_reads_pixels and not (self._dict_obs and "pixels" in inner_obs.spaces):
+            raise ValueError(f"this model's prior reads pixels (a pixel VBE, or context_obs='frame'): wrap an env "
+                             f"made with obs_mode='state+pixels' "
                              f"(a Dict observation with 'state' and 'pixels'), got {inner_obs}")
         if not isinstance(inner_act, spaces.Box) or inner_act.shape != (model.action_dim,):
             raise ValueError(f"the env's action space must be a Box of shape ({model.action_dim},) (the model's "
@@ -292,7 +292,8 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         if not isinstance(instruction, str) or not instruction.strip():
             raise TypeError(f"info['instruction'] must be a non-empty str, got {instruction!r}")
         task = info.get("task")  # read only by a model normalising per task (BehaviorVLAConfig.normalization)
-        self.online.begin(self._state(obs)[None], [instruction], [task if isinstance(task, str) else None])
+        self.online.begin(self._state(obs)[None], [instruction], [task if isinstance(task, str) else None],
+                          pixels=np.asarray(obs["pixels"])[None] if self.online.needs_pixels else None)
         self._t = 0
         self._phase_step(obs, None)
         self._needs_reset = False

@@ -308,7 +308,8 @@ class BehaviorController:
     def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None:
         state = obs["state"] if self.pixels else obs
         self.policy.reset(np.asarray(state), [str(i["instruction"]) for i in infos], seeds=self.seeds,
-                          tasks=[i.get("task") for i in infos])  # "task" normalisation reads the episode's task
+                          tasks=[i.get("task") for i in infos],  # "task" normalisation reads the episode's task
+                          pixels=np.asarray(obs["pixels"]) if self.pixels else None)  # a frame context reads O_0
 
     def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
         if self.pixels:
