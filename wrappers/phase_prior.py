@@ -50,8 +50,9 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
     prior_scale)`` in that order (for ``MlpPolicy``).
 
     An env with ``obs_mode="state+pixels"`` (Dict ``state``, ``pixels``) works too, and is required
-    when the model's VBE reads pixels: the Dict then holds the env's own entries at the top level
-    (``state``, ``pixels``, ``z_phase``, ...; SB3's ``MultiInputPolicy`` puts a CNN on the image),
+    when the model's prior reads pixels (a pixel VBE, or ``context_obs="frame"``): the Dict then
+    holds the env's own entries at the top level (``state``, ``pixels``, ``z_phase``, ...; SB3's
+    ``MultiInputPolicy`` puts a CNN on the image),
     and ``flat=True`` concatenates ``state`` (not the frame) with the prior's entries.
 
     With ``residual=True`` the action is a *correction*: the wrapped env executes
