@@ -740,3 +740,20 @@ def test_the_engine_runs_a_frame_context_row(demos, tmp_path):
     recs = run_job(job)
     assert [r.steps for r in recs] == [8, 8] and all(np.isfinite(r.reward) for r in recs)
     assert [r.to_dict() for r in run_job(job)] == [r.to_dict() for r in recs]
+
+
+def test_phase_prior_wrapper_runs_a_frame_context_model_on_frame_envs_only(demos):
+    from vlapro_envs.wrappers import PhasePriorWrapper
+
+    model = _model(demos, "flow+pbd", "pixels", context_obs="frame")
+    with pytest.raises(ValueError, match="context_obs='frame'"):
+        PhasePriorWrapper(gym.make("VLAPro/reach-v0"), model, EMBED)
+    env = PhasePriorWrapper(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", height=HW, width=HW,
+                                     max_episode_steps=10), model, EMBED)
+    obs, _ = env.reset(seed=0)
+    again, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs["prior_mean"], again["prior_mean"])  # seeded
+    for _ in range(4):
+        obs, *_ = env.step(np.zeros(4, np.float32))
+    assert np.isfinite(obs["prior_mean"]).all() and not np.array_equal(obs["z_phase"], again["z_phase"])
+    env.close()
