@@ -31,7 +31,8 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    :data:`behaviorvla_visual.PRETRAINED_ENCODER`), and once more with those wandering frames in
    randomised scenes and the VBE's vision stream started from that encoder (part ``visual_varied``,
    :data:`behaviorvla_visual.VARIED_ENCODER`), and once with the experts' episodes in randomised scenes added to
-   that pretraining (part ``visual_expert``, :data:`behaviorvla_visual.EXPERT_ENCODER`).
+   that pretraining (part ``visual_expert``, :data:`behaviorvla_visual.EXPERT_ENCODER`); the last again with the
+   flow+pbd row's frame context reading frames (part ``visual_frame_context``, the same models and cells otherwise).
 
 Every table row also has its paired difference to the plain flow (rliable, over training seed x task).
 
@@ -84,7 +85,7 @@ models on a second stage-1 VBE per seed, ``Stage1Config(normalization="task")``;
 ``behaviorvla`` row is the pooled one."""
 PRIOR_BC = 2.5
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
-VISUAL_PARTS = ("visual", "visual_pretrained", "visual_varied", "visual_expert")
+VISUAL_PARTS = ("visual", "visual_pretrained", "visual_varied", "visual_expert", "visual_frame_context")
 """The pixel table-3 parts (:mod:`behaviorvla_visual`), from frame encoders trained from scratch to one pretrained on
 varied scenes with the experts' episodes."""
 EVAL_SEED0 = 1000
@@ -752,7 +753,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                                       ("visual_pretrained", "visual-pretrained", visual.PRETRAINED_ENCODER,
                                        visual.PRETRAINED_NAME),
                                       ("visual_varied", "visual-varied", visual.VARIED_ENCODER, visual.VARIED_NAME),
-                                      ("visual_expert", "visual-expert", visual.EXPERT_ENCODER, visual.EXPERT_NAME)):
+                                      ("visual_expert", "visual-expert", visual.EXPERT_ENCODER, visual.EXPERT_NAME),
+                                      ("visual_frame_context", "visual-expert", visual.FRAME_CONTEXT,
+                                       visual.FRAME_CONTEXT_NAME)):
         if part in skip:  # table 3 with pixel models, clean and randomised scenes (benchmarks/behaviorvla_visual.py)
             continue
         vres = visual.main(["--out", str(a.out / folder), "--seeds", a.seeds, "--workers", str(a.workers),

@@ -59,6 +59,10 @@ EXPERT_NAME = "behaviorvla_visual_expert"
 EXPERT_ENCODER = (*VARIED_ENCODER[:-2], "--image-expert", "40", "--name", EXPERT_NAME)
 """:data:`VARIED_ENCODER` with 40 scripted-expert episodes per task (their own seeds, 6000, ..., every 2nd step) in
 randomised scenes added to the encoder's pretraining, so it has seen the hand at the object in varied looks."""
+FRAME_CONTEXT_NAME = "behaviorvla_visual_frame_context"
+FRAME_CONTEXT = (*EXPERT_ENCODER[:-2], "--frame-context", "--name", FRAME_CONTEXT_NAME)
+""":data:`EXPERT_ENCODER` with the flow+pbd row's frame context reading frames (``--frame-context``), so that no row
+reads the scene from the state; the earlier flow+pbd stays beside it."""
 VBE_ENCODER_DIR = "vbe-encoder"
 FRAME_CONTEXT_DIR = "frame-context"
 STATE_CONTEXT_ROW = "flow+pbd (state context)"
