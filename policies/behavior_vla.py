@@ -437,21 +437,20 @@ class BehaviorVLA(nn.Module):
                         f"L={got.n_layers}, D={got.d_model}; set preset=None for a custom size")
         d = self.stage1.model.config.vbe.d_model if config.use_vbe else config.context_dim
         self.d = d
+        flow_cfg = FlowConfig(
+            obs_dim=obs_dim, instruction_dim=instruction_dim, action_dim=action_dim, horizon=config.horizon,
+            hidden=config.flow_hidden, n_layers=config.flow_layers, proto_dim=d if config.use_vbe else 0,
+            use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
+            euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max, **self._flow_vision(config))
+        # the frame context reads the state, or the flow's frame_features (FlowPolicy.frame_feature_dim wide)
+        width = flow_cfg.state_width + flow_cfg.image_dim if config.context_obs == "frame" else obs_dim
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            width = obs_dim
-            if config.context_obs == "frame":  # the flow's frame_features: its state slots and frame features
-                width = (len(PROPRIO_DIMS) if config.flow_obs == "pixels" else obs_dim) + config.flow_image_dim
             self.context = None if config.use_vbe else FrameContext(width, instruction_dim, config.context_hidden, d)
             self.pbd = (PhaseBehaviorDecoder(PBDConfig(d_model=d, horizon=config.horizon, action_dim=action_dim,
                                                        hidden=config.pbd_hidden), seed=config.seed + 1)
                         if config.use_pbd else None)
-            self.flow = FlowPolicy(FlowConfig(
-                obs_dim=obs_dim, instruction_dim=instruction_dim, action_dim=action_dim, horizon=config.horizon,
-                hidden=config.flow_hidden, n_layers=config.flow_layers, proto_dim=d if config.use_vbe else 0,
-                use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
-                euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max, **self._flow_vision(config)),
-                seed=config.seed + 2)
+            self.flow = FlowPolicy(flow_cfg, seed=config.seed + 2)
         self.readout_head = None
         self.readout_log: list[dict[str, float]] = []  # the pretraining's loss per 25 steps (train_stage2)
         if config.flow_image_pretrain:  # the pretraining's linear head (pretrain_frame_encoder), kept to read positions
