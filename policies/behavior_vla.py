@@ -701,22 +701,24 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
         pixels = _frame_batch(feats, idx)  # (B, 3, H, W), uint8
         if shift:  # no draw at 0: earlier builds keep their stream
             pixels = random_shift(pixels, shift, gen)
-    z_proto = z_phase = None
+    z_proto = z_phase = image_t = None
     if model.config.use_vbe:
         z_proto, z_phase = feats["z_proto"][ep], feats["z_phase"][idx]
     elif model.context_reads_frames:
         first = _frame_batch(feats, idx, first=True)
         if shift:
             first = random_shift(first, shift, gen)
+        image_t = model.flow.image_features(pixels)  # encoded once: the context and Phi read the same frame
         z_proto, z_phase = model.context(model.flow.frame_features(feats["obs0_state"][ep], first), instr,
-                                         model.flow.frame_features(obs, pixels))
+                                         model.flow.frame_features(obs, image_features=image_t))
+        pixels = None
     elif model.context is not None and model.pbd is not None:
         obs_n = (obs - model.flow.obs_mean) / model.flow.obs_std
         z_proto, z_phase = model.context(feats["obs0"][ep], instr, obs_n)
     prior = model.prior(z_proto, z_phase)
     mu = None if prior is None else (prior.mean.detach() if model.config.detach_prior else prior.mean)
     flow = model.flow.loss(chunk, obs, instr, z_proto=z_proto if model.config.use_vbe else None,
-                           prior_mean=mu, action_mask=mask, generator=gen, pixels=pixels)
+                           prior_mean=mu, action_mask=mask, generator=gen, pixels=pixels, image_features=image_t)
     out = {"flow": flow}
     total = flow
     if prior is not None:
@@ -1100,10 +1102,13 @@ class OnlinePrior:
         return _frames(pixels, B, self.model.flow.image_shape)
 
     @torch.no_grad()
-    def observe(self, obs: Any, a_prev: Any | None, pixels: Any = None) -> tuple[torch.Tensor | None, GaussianPrior | None]:
+    def observe(self, obs: Any, a_prev: Any | None, pixels: Any = None, *,
+                image_features: torch.Tensor | None = None) -> tuple[torch.Tensor | None, GaussianPrior | None]:
         """Eq. 7 (O(1) phase step from ``(O_t, a_{t-1})``, raw units; ``a_prev`` None at the first step)
         then eq. 8-10. Returns ``(z_phase (B, D), prior)``. ``pixels`` (B, H, W, 3) uint8 frames, needed
-        (only) when the VBE or the frame context reads pixels (:attr:`needs_pixels`)."""
+        (only) when the VBE or the frame context reads pixels (:attr:`needs_pixels`). A frame context that
+        reads frames may be given their flow features instead (``image_features`` (B, image_dim), from
+        :meth:`FlowPolicy.image_features`), so that a caller that also runs the flow encodes each frame once."""
         m = self.model
         if self.instruction is None:
             raise RuntimeError("call begin(obs0, instructions) before observe()")
@@ -1111,6 +1116,9 @@ class OnlinePrior:
         B = self.batch
         if obs.shape != (B, m.obs_dim):
             raise ValueError(f"obs must be ({B}, {m.obs_dim}), got {obs.shape}")
+        if image_features is not None and not m.context_reads_frames:
+            raise ValueError("image_features are read only by a frame context that reads frames "
+                             "(context_obs='frame', no VBE); pass pixels to this model")
         z_phase = None
         if m.config.use_vbe:
             o = np.stack([st.norm_obs(obs[b]) for b, st in enumerate(self._stats)])
@@ -1138,7 +1146,10 @@ class OnlinePrior:
                                                            engine=self.phase_engine)
             prior = m.prior(self.z_proto, z_phase)
         elif m.context_reads_frames:
-            z_phase = m.context.phase(m.flow.frame_features(torch.from_numpy(obs), self._context_frames(pixels, B)))
+            o = torch.from_numpy(obs)
+            feats = (m.flow.frame_features(o, self._context_frames(pixels, B)) if image_features is None
+                     else m.flow.frame_features(o, image_features=image_features))
+            z_phase = m.context.phase(feats)
             prior = m.prior(self._ctx_proto, z_phase)
         elif m.context is not None:
             z_phase = m.context.phase(torch.from_numpy(m.pooled.norm_obs(obs)))
@@ -1198,13 +1209,16 @@ class BehaviorVLAPolicy:
                                      f"act(obs, pixels=(B, H, W, 3) uint8 frames), e.g. from an "
                                      f"obs_mode='state+pixels' env")
                 frames = _frames(pixels, self.online.batch, m.flow.image_shape)
-            _, prior = self.online.observe(obs, self._a_prev, pixels)
+            image = None
+            if m.context_reads_frames and frames is not None:  # the frame context and Phi read one encoding
+                image, frames = m.flow.image_features(frames), None
+            _, prior = self.online.observe(obs, self._a_prev, pixels, image_features=image)
             o = torch.from_numpy(np.asarray(obs, dtype=np.float32))
             shape = (m.config.horizon, m.action_dim)
             noise = torch.stack([torch.randn(shape, generator=g) for g in self._gens])
             chunk = m.flow.sample(o, self.online.instruction, z_proto=self.online.z_proto,
                                   prior_mean=None if prior is None else prior.mean, guidance=self.guidance,
-                                  noise=noise, pixels=frames)
+                                  noise=noise, pixels=frames, image_features=image)
             self._chunk = chunk.numpy()
         a = np.clip(self._chunk[:, self._t % m.replan], -1.0, 1.0).astype(np.float32)
         self._t += 1

@@ -405,13 +405,16 @@ class FlowPolicy(nn.Module):
 
     # ---------------------------------------------------------------- eq. 12
     def condition(self, obs: torch.Tensor, instruction: torch.Tensor,
-                  z_proto: torch.Tensor | None = None, pixels: torch.Tensor | None = None) -> torch.Tensor:
+                  z_proto: torch.Tensor | None = None, pixels: torch.Tensor | None = None,
+                  image_features: torch.Tensor | None = None) -> torch.Tensor:
         """BehaviorVLA eq. 12's conditioning ``Phi(O_t, L)`` and ``z_hat_proto``; -> (B, hidden).
 
         ``obs`` (B, obs_dim) raw state (normalised here; only ``state_dims`` of it are read),
         ``instruction`` (B, instruction_dim), ``z_proto`` (B, proto_dim), required when
         ``proto_dim`` > 0 and refused when it is 0; ``pixels`` (B, C, H, W) the current frame,
         required with ``vision="pixels"`` (its CNN features join ``Phi``) and refused otherwise.
+        ``image_features`` (B, image_dim), :meth:`image_features` of that frame, may stand in for
+        ``pixels`` (one or the other) when a caller has already encoded it.
         """
         cfg = self.config
         self._check("obs", obs, (None, cfg.obs_dim))
@@ -419,8 +422,8 @@ class FlowPolicy(nn.Module):
         self._check("instruction", instruction, (B, cfg.instruction_dim))
         parts = [self._state_part(obs), instruction]
         if cfg.vision == "pixels":
-            parts.append(self._image_part(pixels, B))
-        elif pixels is not None:
+            parts.append(self._image_input(pixels, image_features, B))
+        elif pixels is not None or image_features is not None:
             raise ValueError("pixels given but FlowConfig.vision='state' (Phi reads no frames); build with "
                              "vision='pixels' to use them")
         if cfg.proto_dim == 0:
@@ -444,19 +447,39 @@ class FlowPolicy(nn.Module):
             raise ValueError(f"pixels (B, {self.config.image_channels}, H, W) are required: FlowConfig.vision='pixels'")
         return self.image_encoder(self._check_pixels(pixels, B).to(self._ref().device))
 
+    def _image_input(self, pixels: torch.Tensor | None, image_features: torch.Tensor | None, B: int) -> torch.Tensor:
+        """The frame's features: encoded from ``pixels``, or ``image_features`` as given (not both)."""
+        if image_features is None:
+            return self._image_part(pixels, B)
+        if pixels is not None:
+            raise ValueError("pass pixels or image_features, not both")
+        self._check("image_features", image_features, (B, self.config.image_dim))
+        return image_features
+
+    def image_features(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The frame encoder's features of ``pixels`` (B, C, H, W) -> (B, ``image_dim``): what ``Phi`` reads of a
+        frame. Pass them back as ``image_features=`` to :meth:`condition`, :meth:`sample`, :meth:`loss` or
+        :meth:`frame_features` to encode a frame once for several readers. Needs ``vision="pixels"``."""
+        if self.config.vision != "pixels":
+            raise ValueError("image_features needs FlowConfig(vision='pixels'); this flow reads states")
+        B = pixels.shape[0] if isinstance(pixels, torch.Tensor) and pixels.dim() == 4 else "B"
+        return self._image_part(pixels, B)  # type: ignore[arg-type]  # "B" only names the batch in the error
+
     @property
     def frame_feature_dim(self) -> int:
         """Width of :meth:`frame_features`: the kept state slots plus the frame encoder's features."""
         return self.config.state_width + self.config.image_dim
 
-    def frame_features(self, obs: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+    def frame_features(self, obs: torch.Tensor, pixels: torch.Tensor | None = None,
+                       image_features: torch.Tensor | None = None) -> torch.Tensor:
         """What ``Phi(O_t, L)`` reads of an observation, without the instruction: the kept slots of the normalised
-        state ``obs`` (B, obs_dim) and the frame encoder's features of ``pixels`` (B, C, H, W); -> (B,
+        state ``obs`` (B, obs_dim) and the frame encoder's features of ``pixels`` (B, C, H, W), or those features
+        as given (``image_features`` (B, image_dim), from :meth:`image_features`); -> (B,
         :attr:`frame_feature_dim`). Needs ``vision="pixels"``."""
         if self.config.vision != "pixels":
             raise ValueError("frame_features needs FlowConfig(vision='pixels'); this flow reads states")
         self._check("obs", obs, (None, self.config.obs_dim))
-        return torch.cat([self._state_part(obs), self._image_part(pixels, obs.shape[0])], dim=-1)
+        return torch.cat([self._state_part(obs), self._image_input(pixels, image_features, obs.shape[0])], dim=-1)
 
     # ---------------------------------------------------------------- eq. 11
     def embed(self, a_s: torch.Tensor, prior_mean: torch.Tensor | None = None,
@@ -504,14 +527,15 @@ class FlowPolicy(nn.Module):
     def loss(self, actions: torch.Tensor, obs: torch.Tensor, instruction: torch.Tensor,
              z_proto: torch.Tensor | None = None, prior_mean: torch.Tensor | None = None,
              action_mask: torch.Tensor | None = None,
-             generator: torch.Generator | None = None, pixels: torch.Tensor | None = None) -> torch.Tensor:
+             generator: torch.Generator | None = None, pixels: torch.Tensor | None = None,
+             image_features: torch.Tensor | None = None) -> torch.Tensor:
         """BehaviorVLA eq. 18-19: the conditional flow-matching loss, a scalar.
 
         ``a_1 ~ N(0, I)``, ``s ~ U(0, 1)``, ``a_s = s*a_1 + (1-s)*a_0`` (eq. 18) with ``a_0`` =
         ``actions`` (B, H, A); ``h_s = e(a_s) + m * Proj(mu_prior)``, ``m`` from :func:`prior_mask`
         per sample (``Bernoulli(prior_keep)``, times ``U(0, prior_scale_max)`` when set); the MSE of ``v_theta`` against ``u = a_1 - a_0`` over the steps where
         ``action_mask`` (B, H) is True (None: all). ``generator`` draws a_1, s and m. ``pixels``
-        (B, C, H, W) frames at ``O_t``, as in :meth:`condition` (``vision="pixels"`` only).
+        (B, C, H, W) frames at ``O_t``, or their ``image_features``, as in :meth:`condition` (``vision="pixels"`` only).
         """
         cfg = self.config
         self._check("actions", actions, self._chunk_shape(None))
@@ -523,7 +547,7 @@ class FlowPolicy(nn.Module):
             self._check("action_mask", action_mask, (B, cfg.horizon))
             mask = action_mask.to(torch.bool)
             a0 = a0.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
-        cond = self.condition(obs, instruction, z_proto, pixels)
+        cond = self.condition(obs, instruction, z_proto, pixels, image_features)
         kw = dict(generator=generator, device=ref.device, dtype=ref.dtype)
         a1 = torch.randn(a0.shape, **kw)
         s = torch.rand(B, **kw)
@@ -550,20 +574,21 @@ class FlowPolicy(nn.Module):
                z_proto: torch.Tensor | None = None, prior_mean: torch.Tensor | None = None,
                guidance: float | torch.Tensor | None = None, steps: int | None = None,
                generator: torch.Generator | None = None,
-               noise: torch.Tensor | None = None, pixels: torch.Tensor | None = None) -> torch.Tensor:
+               noise: torch.Tensor | None = None, pixels: torch.Tensor | None = None,
+               image_features: torch.Tensor | None = None) -> torch.Tensor:
         """BehaviorVLA eq. 12: integrate ``da = v_theta ds`` from s=1 to s=0; -> (B, H, A).
 
         Starts from ``noise`` (B, H, A) if given, else ``a_1 ~ N(0, I)`` drawn with
         ``generator``; ``steps`` Euler steps (None: ``euler_steps``); ``guidance`` lambda of
-        eq. 11 (None: the config's); ``pixels`` the current frames (``vision="pixels"`` only, see
-        :meth:`condition`). The result is not clipped.
+        eq. 11 (None: the config's); ``pixels`` the current frames, or their ``image_features``
+        (``vision="pixels"`` only, see :meth:`condition`). The result is not clipped.
         """
         cfg = self.config
         steps = cfg.euler_steps if steps is None else steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"steps must be an int >= 1, got {steps!r}")
         lam = cfg.guidance if guidance is None else guidance
-        cond = self.condition(obs, instruction, z_proto, pixels)
+        cond = self.condition(obs, instruction, z_proto, pixels, image_features)
         B = cond.shape[0]
         ref = self._ref()
         if noise is None:

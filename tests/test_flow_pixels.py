@@ -724,6 +724,90 @@ def test_a_frame_context_reads_the_scene_in_the_frames_and_a_state_context_does_
         OnlinePrior(fc, EMBED).begin(clean["state"][None], [instr])
 
 
+def _count_encodings(model):
+    """A forward hook on the flow's frame encoder; the list holds the batch size of each call."""
+    calls = []
+    handle = model.flow.image_encoder.register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
+    return calls, handle
+
+
+def test_a_frame_context_and_the_flow_encode_each_frame_once_with_the_same_result(demos):
+    from vlapro_envs.policies.behavior_vla import OnlinePrior, _frame_batch, stage2_features, stage2_loss
+
+    data, _, _, scene = demos
+    clean, shifted, instr = scene["clean"], scene["shifted"], scene["instruction"]
+    fc = _model(demos, "flow+pbd", "pixels", context_obs="frame")
+    states = np.stack([clean["state"], shifted["state"]])
+    frames = np.stack([clean["pixels"], shifted["pixels"]])
+    B, steps = 2, 2 * fc.replan + 1  # three chunks
+    calls, handle = _count_encodings(fc)
+    pol = BehaviorVLAPolicy(fc, EMBED)
+    pol.reset(states, [instr] * B, seeds=[3, 4], pixels=frames)
+    got = np.stack([pol.act(states, frames) for _ in range(steps)])
+    handle.remove()
+    assert calls == [B] * 4  # the first frames, then one encoding per chunk for the context and Phi together
+    # the same actions as the context and the flow each encoding the frame themselves
+    online = OnlinePrior(fc, EMBED)
+    online.begin(states, [instr] * B, pixels=frames)
+    px = torch.from_numpy(np.ascontiguousarray(frames.transpose(0, 3, 1, 2)))
+    gens = [torch.Generator().manual_seed(s) for s in (3, 4)]
+    want, a_prev = [], None
+    for t in range(steps):
+        if t % fc.replan == 0:
+            _, prior = online.observe(states, a_prev, frames)
+            noise = torch.stack([torch.randn((fc.config.horizon, 4), generator=g) for g in gens])
+            chunk = fc.flow.sample(torch.from_numpy(states.astype(np.float32)), online.instruction,
+                                   prior_mean=prior.mean, guidance=fc.config.guidance, noise=noise, pixels=px).numpy()
+        a_prev = np.clip(chunk[:, t % fc.replan], -1, 1).astype(np.float32)
+        want.append(a_prev)
+    np.testing.assert_array_equal(got, np.stack(want))
+    # stage 2 reads the frame at O_t once too, and its loss is the two-encoding one
+    feats = stage2_features(fc, data, EMBED)
+    idx = torch.arange(8)
+    fc.eval()
+    calls, handle = _count_encodings(fc)
+    with torch.no_grad():
+        loss = stage2_loss(fc, feats, idx, torch.Generator().manual_seed(0))["flow"]
+    handle.remove()
+    assert calls == [8, 8]  # O_0's frames, then O_t's for the context and the flow
+    ep = feats["episode"][idx]
+    instr_t = feats["instructions"][feats["instruction_ids"][idx]]
+    at_t = _frame_batch(feats, idx)
+    with torch.no_grad():
+        z_proto, z_phase = fc.context(fc.flow.frame_features(feats["obs0_state"][ep], _frame_batch(feats, idx, first=True)),
+                                      instr_t, fc.flow.frame_features(feats["obs"][idx], at_t))
+        ref = fc.flow.loss(feats["chunks"][idx], feats["obs"][idx], instr_t, prior_mean=fc.prior(z_proto, z_phase).mean,
+                           action_mask=feats["chunk_mask"][idx], generator=torch.Generator().manual_seed(0), pixels=at_t)
+    assert torch.equal(loss, ref)
+
+
+def test_precomputed_frame_features_are_checked(demos):
+    from vlapro_envs.policies.behavior_vla import OnlinePrior
+
+    _, _, _, scene = demos
+    clean, instr = scene["clean"], scene["instruction"]
+    fc = _model(demos, "flow+pbd", "pixels", context_obs="frame")
+    px = torch.from_numpy(np.ascontiguousarray(clean["pixels"][None].transpose(0, 3, 1, 2)))
+    feats = fc.flow.image_features(px)
+    assert feats.shape == (1, fc.flow.config.image_dim)
+    obs = torch.from_numpy(clean["state"][None].astype(np.float32))
+    torch.testing.assert_close(fc.flow.frame_features(obs, image_features=feats), fc.flow.frame_features(obs, px),
+                               rtol=0, atol=0)
+    with pytest.raises(ValueError, match="not both"):
+        fc.flow.frame_features(obs, px, image_features=feats)
+    with pytest.raises(ValueError, match="image_features must have shape"):
+        fc.flow.frame_features(obs, image_features=feats[:, :3])
+    with pytest.raises(FrameShapeError):
+        fc.flow.image_features(px[0])
+    sc = _model(demos, "flow+pbd", "pixels")  # its context reads states: it has no use for frame features
+    online = OnlinePrior(sc, EMBED)
+    online.begin(clean["state"][None], [instr])
+    with pytest.raises(ValueError, match="read only by a frame context"):
+        online.observe(clean["state"][None], None, image_features=feats)
+    with pytest.raises(ValueError, match="needs FlowConfig"):
+        _model(demos, "flow", "state").flow.image_features(px)
+
+
 def test_context_obs_refuses_bad_values():
     with pytest.raises(BehaviorVLAConfigError, match="context_obs"):
         _cfg("flow+pbd", "state", context_obs="frame")  # a state flow has no frame encoder to read with

@@ -65,6 +65,7 @@ SECTIONS = {
     "memory_bench": ("benchmarks.md", lambda: body("memory_bench.md")),
     "demos_bench": ("benchmarks.md", lambda: body("demos_bench.md")),
     "phase_bench": ("benchmarks.md", lambda: body("phase_bench.md")),
+    "frame_context_bench": ("benchmarks.md", lambda: body("frame_context_bench.md")),
     "engine_bench": ("benchmarks.md", lambda: body("engine_bench.md")),
 }
 
