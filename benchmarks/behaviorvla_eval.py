@@ -83,6 +83,12 @@ NORMALIZATION_ROWS = {  # table row -> (model folder, BehaviorVLAConfig.normaliz
 where it has none) and the earlier build's rule (the top-1 retrieved prototype's task), both full
 models on a second stage-1 VBE per seed, ``Stage1Config(normalization="task")``; the table's
 ``behaviorvla`` row is the pooled one."""
+NORMALIZATION_PAPER_MASK_ROWS = {  # the same two rows with the paper's mask m in {0, 1} (prior_scale_max None)
+    "behaviorvla (per-task statistics, paper mask)": ("norm-task-paper-mask", "task"),
+    "behaviorvla (retrieved task's statistics, paper mask)": ("norm-retrieved-paper-mask", "retrieved"),
+}
+"""Fix 1's ablation under the paper's recipe (eq. 19's mask, no fix 2): compared with the pooled
+:data:`PAPER_MASK` row, the table's best full model."""
 PRIOR_BC = 2.5
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
 VISUAL_PARTS = ("visual", "visual_pretrained", "visual_varied", "visual_expert", "visual_frame_context")
@@ -285,13 +291,14 @@ def variant_job(args: dict) -> dict:
 def normalization_job(args: dict) -> dict:
     """The :data:`NORMALIZATION_ROWS` for one training seed: a stage-1 VBE trained on per-task
     statistics, then a full model per row on it (the same settings as the table's ``behaviorvla``
-    row but ``normalization``). Cached in ``<run>/normalization.json``."""
+    row but ``normalization``). Cached in ``<run>/normalization.json`` (or ``args["cache"]``, for
+    :data:`NORMALIZATION_PAPER_MASK_ROWS`, whose ``prior_scale_max`` is None)."""
     _threads()
     from dataclasses import replace
 
     from vlapro_envs.experiments.behavior import load_training_demos
 
-    done = Path(args["run"]) / "normalization.json"
+    done = Path(args["run"]) / args.get("cache", "normalization.json")
     c = cached_json(done, args, args["fresh"])
     if c is not None:
         return c
@@ -578,14 +585,17 @@ def format_markdown(result: dict) -> str:
                   markdown_table(["config", "VBE", "PBD", *tasks, "mean [95% CI]", "minus flow [95% CI]"], rows),
                   "", "Minus flow: the mean paired difference over (training seed, task), rliable's stratified "
                   "bootstrap 95 % CI.", ""]
-    if result.get("versus_per_task_statistics"):
-        vs = result["versus_per_task_statistics"]
+    for key, pooled, title in (("versus_per_task_statistics", "behaviorvla", ""),
+                               ("versus_per_task_statistics_paper_mask", PAPER_MASK, " (the paper's mask m in {0, 1})")):
+        if not result.get(key):
+            continue
+        vs = result[key]
         rows = [[name, *(f"{vs[sp][name]['diff']:+.2f} [{vs[sp][name]['diff_ci95'][0]:+.2f}, "
                          f"{vs[sp][name]['diff_ci95'][1]:+.2f}]" for sp in ("seen", "unseen"))]
                 for name in vs["seen"]]
-        lines += ["## Normalisation of the VBE's inputs, against the paper's per-task statistics", "",
-                  "`behaviorvla` normalises with pooled statistics (its VBE trained so); the other two rows share "
-                  "a VBE trained on per-task statistics and differ only at inference. Mean paired difference "
+        lines += [f"## Normalisation of the VBE's inputs, against the paper's per-task statistics{title}", "",
+                  f"`{pooled}` normalises with pooled statistics (its VBE trained so); the per-task and retrieved rows "
+                  "share a VBE trained on per-task statistics and differ only at inference. Mean paired difference "
                   "over (training seed, task) [95 % CI].", "",
                   markdown_table(["row", "seen minus per-task", "unseen minus per-task"], rows), ""]
     for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"),
@@ -640,18 +650,27 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
-                   help=f"comma list of parts to skip: lambda,k,variants,normalization,residual,residual_bc,"
-                        f"{','.join(VISUAL_PARTS)},prior_fit")
+                   help=f"comma list of parts to skip: lambda,k,variants,normalization,normalization_paper_mask,"
+                        f"residual,residual_bc,{','.join(VISUAL_PARTS)},prior_fit")
+    p.add_argument("--variants", default=None,
+                   help=f"comma list of the variant rows' model folders to train and run (default all: "
+                        f"{','.join(f for f, _ in VARIANTS.values())})")
     a = p.parse_args(argv)
+    small_only = ("normalization", "normalization_paper_mask", "residual", "residual_bc", *VISUAL_PARTS)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = ",".join(("lambda", "k", "variants", "normalization", "residual", "residual_bc", *VISUAL_PARTS,
-                           "prior_fit"))
+        a.skip = ",".join(("lambda", "k", "variants", *small_only, "prior_fit"))
     variants = VARIANTS
+    if a.variants is not None:
+        want = [f for f in a.variants.split(",") if f]
+        folders = {f: n for n, (f, _) in VARIANTS.items()}
+        unknown = [f for f in want if f not in folders]
+        if unknown or not want:
+            p.error(f"--variants: unknown folder(s) {unknown or a.variants!r}; choose from {', '.join(folders)}")
+        variants = {folders[f]: VARIANTS[folders[f]] for f in want}
     if a.preset != "small":  # the normalisation rows, residual priors and pixel models are trained at the small size
-        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | {"normalization", "residual", "residual_bc",
-                                                                           *VISUAL_PARTS}))
-        variants = {k: v for k, v in VARIANTS.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
+        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | set(small_only)))
+        variants = {k: v for k, v in variants.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -711,7 +730,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                                       tasks, seeds, "variant cells")
         for name, (folder, over) in variants.items():
             result.setdefault("variants", {})[name] = {"folder": folder, "config": over}
-    if "variants" not in skip and "lambda" not in skip:  # the paper's mask gets its lambda chosen on seen tasks too
+    if "variants" not in skip and "lambda" not in skip and PAPER_MASK in variants:  # its lambda chosen on seen too
         folder = VARIANTS[PAPER_MASK][0]
         pj = _cell_jobs(a, a.out, seeds, [folder], sweep_tasks, [float(x) for x in a.lambdas.split(",")], [5],
                         a.sweep_episodes)
@@ -725,11 +744,27 @@ def main(argv: Sequence[str] | None = None) -> dict:
                                            tasks, seeds, "normalisation cells")
         for name, (folder, mode) in NORMALIZATION_ROWS.items():
             result.setdefault("normalization_rows", {})[name] = {"folder": folder, "normalization": mode}
+    if "normalization_paper_mask" not in skip:  # fix 1's ablation again, under the paper's mask
+        nargs = [{**_train_args(a, a.out, s), "prior_scale_max": None, "rows": NORMALIZATION_PAPER_MASK_ROWS,
+                  "cache": "normalization-paper-mask.json"} for s in seeds]
+        result["normalization_paper_mask_train"] = pool_map(normalization_job, nargs, a.workers,
+                                                            "train (normalisation rows, paper mask)")
+        got["normalization_paper_mask"] = _extra_rows(
+            a, result, {n: (f, True) for n, (f, _) in NORMALIZATION_PAPER_MASK_ROWS.items()}, tasks, seeds,
+            "normalisation cells (paper mask)")
+        for name, (folder, mode) in NORMALIZATION_PAPER_MASK_ROWS.items():
+            result.setdefault("normalization_paper_mask_rows", {})[name] = {"folder": folder, "normalization": mode}
     result["versus_flow"] = {split: _versus_flow(result["ablation"][split], tasks[split], seeds)
                              for split in ("seen", "unseen")}
-    if "normalization_rows" in result:  # fix 1: pooled and the earlier rule, each against the paper's per-task rule
-        per_task, rows = list(NORMALIZATION_ROWS)[0], ["behaviorvla", list(NORMALIZATION_ROWS)[1]]
-        result["versus_per_task_statistics"] = {
+    for key, trained, rows_of, pooled in (  # fix 1: pooled and the earlier rule, each against the per-task rule
+            ("versus_per_task_statistics", "normalization_rows", NORMALIZATION_ROWS, "behaviorvla"),
+            ("versus_per_task_statistics_paper_mask", "normalization_paper_mask_rows", NORMALIZATION_PAPER_MASK_ROWS,
+             PAPER_MASK)):
+        if trained not in result:
+            continue
+        per_task = list(rows_of)[0]
+        rows = [n for n in (pooled, list(rows_of)[1]) if n in result["ablation"]["seen"]]
+        result[key] = {
             split: {k: v for k, v in _versus_flow(result["ablation"][split], tasks[split], seeds, baseline=per_task).items()
                     if k in rows} for split in ("seen", "unseen")}
     if "residual" not in skip:  # residual PPO / SAC on the full model's prior (benchmarks/residual_rl.py)
@@ -768,7 +803,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     wall = time.perf_counter() - t_start
     result["wall_s"] = wall
     # every unit's own time, whether it ran now or was loaded from the cache of an earlier invocation
-    units = ([r["wall_s"] for r in train + result.get("normalization_train", [])]
+    units = ([r["wall_s"] for r in train + result.get("normalization_train", [])
+              + result.get("normalization_paper_mask_train", [])]
              + [r["wall_s"] for rs in got.values() for r in rs])
     result["unit_seconds"] = float(sum(units))
     result["run_line"] = (f"{run_line('behaviorvla_eval.py', argv)}"
