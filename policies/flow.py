@@ -424,8 +424,8 @@ class FlowPolicy(nn.Module):
         if cfg.vision == "pixels":
             parts.append(self._image_input(pixels, image_features, B))
         elif pixels is not None or image_features is not None:
-            raise ValueError("pixels given but FlowConfig.vision='state' (Phi reads no frames); build with "
-                             "vision='pixels' to use them")
+            raise ValueError(f"{'pixels' if pixels is not None else 'image_features'} given but "
+                             "FlowConfig.vision='state' (Phi reads no frames); build with vision='pixels' to use them")
         if cfg.proto_dim == 0:
             if z_proto is not None:
                 raise ValueError("z_proto given but FlowConfig.proto_dim=0 (no prototype "
