@@ -100,7 +100,6 @@ def main(argv=None) -> dict:
         online = OnlinePrior(fc, embed)
         px = torch.from_numpy(np.ascontiguousarray(frames.transpose(0, 3, 1, 2)))
         o = torch.from_numpy(states)
-        noise = torch.zeros(B, fc.config.horizon, 4)
 
         pol.reset(states, instr, seeds=list(range(B)), pixels=frames)
         online.begin(states, instr, pixels=frames)
@@ -115,7 +114,7 @@ def main(argv=None) -> dict:
 
         def baseline():  # the same chunk, with the context and the flow each encoding the frame
             _, prior = online.observe(states, None, frames)
-            nz = torch.stack([torch.randn(noise.shape[1:], generator=g) for g in gens])
+            nz = torch.stack([torch.randn((fc.config.horizon, 4), generator=g) for g in gens])
             chunk = fc.flow.sample(o, online.instruction, prior_mean=prior.mean, guidance=fc.config.guidance,
                                    noise=nz, pixels=px)
             return np.clip(chunk[:, 0].numpy(), -1, 1)
@@ -129,10 +128,9 @@ def main(argv=None) -> dict:
 
     # 2. training: one stage-2 step (forward + backward)
     for frozen in (False, True):
-        m = model(flow_image_pretrain=1, flow_image_frozen=True) if frozen else model()
-        if frozen:
-            for p in m.flow.image_encoder.parameters():
-                p.requires_grad_(False)
+        m = model()
+        if frozen:  # as train_stage2 leaves it with flow_image_frozen
+            m.flow.image_encoder.requires_grad_(False)
         m.train()
         feats = stage2_features(m, data, embed)
         idx = torch.from_numpy(rng.integers(0, len(feats["obs"]), m.config.batch_size))

@@ -442,8 +442,7 @@ class BehaviorVLA(nn.Module):
             hidden=config.flow_hidden, n_layers=config.flow_layers, proto_dim=d if config.use_vbe else 0,
             use_prior=config.use_pbd, prior_keep=config.prior_keep, guidance=config.guidance,
             euler_steps=config.euler_steps, prior_scale_max=config.prior_scale_max, **self._flow_vision(config))
-        # the frame context reads the state, or the flow's frame_features (FlowPolicy.frame_feature_dim wide)
-        width = flow_cfg.state_width + flow_cfg.image_dim if config.context_obs == "frame" else obs_dim
+        width = flow_cfg.frame_feature_dim if config.context_obs == "frame" else obs_dim  # what the context reads
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
             self.context = None if config.use_vbe else FrameContext(width, instruction_dim, config.context_hidden, d)

@@ -200,6 +200,11 @@ class FlowConfig:
         """How many state slots ``Phi(O_t, L)`` reads."""
         return self.obs_dim if self.state_dims is None else len(self.state_dims)
 
+    @property
+    def frame_feature_dim(self) -> int:
+        """Width of :meth:`FlowPolicy.frame_features`: the kept state slots plus the frame encoder's features."""
+        return self.state_width + self.image_dim
+
     def to_dict(self) -> dict:
         """JSON-ready dict of the fields (for checkpoints)."""
         return asdict(self)
@@ -467,8 +472,8 @@ class FlowPolicy(nn.Module):
 
     @property
     def frame_feature_dim(self) -> int:
-        """Width of :meth:`frame_features`: the kept state slots plus the frame encoder's features."""
-        return self.config.state_width + self.config.image_dim
+        """Width of :meth:`frame_features` (:attr:`FlowConfig.frame_feature_dim`)."""
+        return self.config.frame_feature_dim
 
     def frame_features(self, obs: torch.Tensor, pixels: torch.Tensor | None = None,
                        image_features: torch.Tensor | None = None) -> torch.Tensor:
