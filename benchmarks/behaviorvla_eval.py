@@ -20,7 +20,11 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
 5. **Variants** (:data:`VARIANTS`): the mask sweep p = 0.2 / 0.8 (0.5 is the table's row), the
    detached prior and the paper's mask m in {0, 1}, each a full model trained on the same seed's
    VBE, on every task at lambda = 1. And the normalisation rows (:data:`NORMALIZATION_ROWS`):
-   per-task statistics and the earlier retrieved-task rule, on a VBE trained per task.
+   per-task statistics and the earlier retrieved-task rule, on a VBE trained per task. Part
+   ``phase_action``: the paper-mask model again with its phase step (eq. 7) fed the scripted expert's
+   action at the same state, or no action, instead of its own executed ``a_{t-1}``
+   (:data:`PHASE_DIAGNOSTICS`): how much the prior leans on the previous action. Part
+   ``prev_action_dropout`` (:data:`PREV_DROPOUT_ROWS`): that model on a VBE trained with ``a_{t-1}`` dropped.
 6. **Residual RL** (:mod:`residual_rl`): SB3 PPO and SAC corrections of the full model's prior on
    two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone; then
    both again with TD3+BC's term toward the prior (``prior_bc``).
@@ -89,7 +93,14 @@ NORMALIZATION_PAPER_MASK_ROWS = {  # the same two rows with the paper's mask m i
 }
 """Fix 1's ablation under the paper's recipe (eq. 19's mask, no fix 2): compared with the pooled
 :data:`PAPER_MASK` row, the table's best full model."""
+PREV_DROPOUT_ROWS = {  # table row -> (model folder, Stage1Config.prev_action_dropout); the paper's mask otherwise
+    "behaviorvla (paper mask, a_(t-1) dropout 0.5)": ("aprev-dropout0.5-paper-mask", 0.5),
+    "behaviorvla (paper mask, a_(t-1) dropout 0.8)": ("aprev-dropout0.8-paper-mask", 0.8),
+}
+"""The :data:`PAPER_MASK` model on a stage-1 VBE trained with ``a_{t-1}`` dropped at that rate (ours, not the
+paper's: against the copycat shortcut through eq. 7's action input), one VBE per row and training seed."""
 PRIOR_BC = 2.5
+PHASE_DIAGNOSTICS = ("expert", "none")  # the phase_action part's rows besides eq. 7's executed a_(t-1)
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
 VISUAL_PARTS = ("visual", "visual_pretrained", "visual_varied", "visual_expert", "visual_frame_context")
 """The pixel table-3 parts (:mod:`behaviorvla_visual`), from frame encoders trained from scratch to one pretrained on
@@ -310,6 +321,25 @@ def normalization_job(args: dict) -> dict:
     return _build_record(done, args, demos, replace(s1, normalization="task"), cfgs)
 
 
+def prev_dropout_job(args: dict) -> dict:
+    """One :data:`PREV_DROPOUT_ROWS` row for one training seed: a stage-1 VBE trained with ``a_{t-1}`` dropout
+    ``args["dropout"]``, then the paper-mask full model on it (the :data:`PAPER_MASK` row's settings otherwise).
+    Cached in ``<run>/<folder>.json``."""
+    _threads()
+    from dataclasses import replace
+
+    from vlapro_envs.experiments.behavior import load_training_demos
+
+    done = Path(args["run"]) / f"{args['folder']}.json"
+    c = cached_json(done, args, args["fresh"])
+    if c is not None:
+        return c
+    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
+    s1, base = _size(args)
+    cfg = replace(base, use_vbe=True, use_pbd=True, steps=args["stage2_steps"], lr=1e-3, prior_scale_max=None)
+    return _build_record(done, args, demos, replace(s1, prev_action_dropout=args["dropout"]), {args["folder"]: cfg})
+
+
 def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, demo_seed: int = 500) -> dict:
     """Open-loop check of the PBD prior along held-out expert demos (seeds ``demo_seed``..): at every
     phase step (each ``replan`` steps, the online path of eq. 6-10 fed the expert's own states and
@@ -349,14 +379,47 @@ def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, dem
 # -- orchestration ---------------------------------------------------------------------------------
 
 
+def _phase_action_part(a: argparse.Namespace, got: dict, models: Mapping[str, str], tasks: dict,
+                       seeds: Sequence[int]) -> dict:
+    """Each model (``{row name: folder}``) with its phase step (eq. 7) fed the executed ``a_{t-1}`` (its table
+    row), the scripted expert's action at the same state, or none
+    (:data:`~vlapro_envs.experiments.behavior.PHASE_ACTIONS`), on every task: per training seed and pooled,
+    with the paired difference to the executed action's row."""
+    every = tasks["seen"] + tasks["unseen"]
+    out: dict[str, Any] = {}
+    for name, folder in models.items():
+        own = _cell_jobs(a, a.out, seeds, [folder], every, [1.0], [5], a.episodes)
+        cells = [{**c, "phase_action": "executed"} for c in own]
+        for pa in PHASE_DIAGNOSTICS:
+            cells += _cell_jobs(a, a.out, seeds, [folder], every, [1.0], [5], a.episodes,
+                                params=(("phase_action", pa),))
+        res = _run_cells(a, cells, f"phase-action cells ({folder})")  # the executed rows: the table row's own cells
+        got[f"phase_action:{folder}"] = res[len(own):]
+        rec: dict[str, Any] = {"folder": folder}
+        for split in ("seen", "unseen"):
+            pick = [(j, r) for j, r in zip(cells, res) if j["task"] in tasks[split]]
+            rows = _rate_table([j for j, _ in pick], [r for _, r in pick], "phase_action", tasks[split], seeds)
+            for row in rows.values():
+                row["per_seed"] = {str(sd): float(np.mean([np.mean(row[t]["flags"][sd]) for t in tasks[split]]))
+                                   for sd in seeds}
+            rec[split] = rows
+            rec[f"{split}_versus_executed"] = _versus_flow(rows, tasks[split], seeds, baseline="executed")
+        out[name] = rec
+    return out
+
+
+
+
 def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
                guidances: Sequence[float], ks: Sequence[int], episodes: int, env_kwargs: Any = (),
-               max_steps: int = 500, subdir: Mapping[str, str] | None = None) -> list[dict]:
+               max_steps: int = 500, subdir: Mapping[str, str] | None = None,
+               params: Sequence[tuple[str, Any]] = ()) -> list[dict]:
     """One rollout-engine job per cell (model, task, lambda, K) over ``episodes`` fixed env seeds.
 
     ``env_kwargs``: extra ``gym.make`` arguments of every cell's envs (e.g. ``{"visual": "randomized"}``);
     ``max_steps``: the episode limit (Meta-World's 500); ``subdir``: config -> the folder under
-    ``<out>/seed_<s>`` that holds its model (default: ``<out>/seed_<s>/<config>``)."""
+    ``<out>/seed_<s>`` that holds its model (default: ``<out>/seed_<s>/<config>``); ``params``: more method
+    parameters of every cell (e.g. ``(("phase_action", "expert"),)``)."""
     from vlapro_envs.experiments.engine import Job, Method
 
     env_seeds = tuple(range(EVAL_SEED0, EVAL_SEED0 + episodes))
@@ -366,12 +429,13 @@ def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: 
             for t in tasks:
                 for g in guidances:
                     for k in ks:
-                        job = Job(Method("behaviorvla", params=(("config", c), ("guidance", float(g)), ("K", int(k)))),
+                        job = Job(Method("behaviorvla", params=(("config", c), ("guidance", float(g)), ("K", int(k)),
+                                                                *params)),
                                   t, env_seeds, s, str((out / f"seed_{s}" / (subdir or {}).get(c, "") / c).resolve()),
                                   max_steps,
                                   env_kwargs=env_kwargs)
                         cells.append({"job": job, "task": t, "guidance": g, "K": k, "seed": s, "config": c,
-                                      "env_kwargs": dict(job.env_kwargs)})
+                                      "env_kwargs": dict(job.env_kwargs), **dict(params)})
     return cells
 
 
@@ -611,6 +675,35 @@ def format_markdown(result: dict) -> str:
                 c = sweep[split][x]
                 rows.append([split, x, f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"])
         lines += [f"## Sweep over {label} ({model})", "", markdown_table(["split", label, "mean [95% CI]"], rows), ""]
+    if result.get("versus_paper_mask"):
+        vs = result["versus_paper_mask"]
+        rows = [[name, *(f"{vs[sp][name]['diff']:+.2f} [{vs[sp][name]['diff_ci95'][0]:+.2f}, "
+                         f"{vs[sp][name]['diff_ci95'][1]:+.2f}]" for sp in ("seen", "unseen"))]
+                for name in vs["seen"]]
+        lines += [f"## The VBE trained with a_(t-1) dropped, against `{PAPER_MASK}`", "",
+                  "The same full model (the paper's mask) on a stage-1 VBE trained with each step's previous action "
+                  "zeroed at the row's rate (ours; `Stage1Config.prev_action_dropout`). Mean paired difference over "
+                  "(training seed, task) [95 % CI].", "",
+                  markdown_table(["row", "seen minus paper mask", "unseen minus paper mask"], rows), ""]
+    if result.get("phase_action"):
+        seeds = result["seeds"]
+        rows = []
+        for model, pa in result["phase_action"].items():
+            for split in ("seen", "unseen"):
+                for name, row in pa[split].items():
+                    vs = pa[f"{split}_versus_executed"].get(name)
+                    diff = ("" if vs is None else
+                            f"{vs['diff']:+.2f} [{vs['diff_ci95'][0]:+.2f}, {vs['diff_ci95'][1]:+.2f}]")
+                    rows.append([model, split, name, *(f"{row['per_seed'][str(sd)]:.2f}" for sd in seeds),
+                                 f"{row['mean']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]", diff])
+        lines += ["## Which a_(t-1) the phase step reads", "",
+                  "Eq. 7 updates the phase state from (O_t, a_(t-1)): `executed` is the paper's (the policy's own "
+                  "last action, the table row); `expert` feeds the scripted expert's action at the same state, "
+                  "`none` feeds no action (zeros in the VBE's normalised units, as at an episode's first step). "
+                  "Mean success per training seed, pooled mean [95 % CI], and the mean paired difference to "
+                  "`executed` over (training seed, task) [95 % CI].", "",
+                  markdown_table(["model", "split", "a_(t-1)", *(f"seed {sd}" for sd in seeds), "mean [95% CI]",
+                                  "minus executed [95% CI]"], rows), ""]
     if result.get("prior_fit"):
         rows = []
         for name, per in result["prior_fit"].items():
@@ -634,7 +727,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--preset", default="small", choices=["small", "paper"],
                    help="model size (policies.behavior_vla.BEHAVIOR_PRESETS): small (L=2, D=64, default) or paper "
                         "(L=8, D=256): the table-3 rows, the sweeps and the paper-mask variants, not the other "
-                        "variants, the normalisation rows, residual RL or the pixel models")
+                        "variants, the normalisation rows, the a_(t-1) dropout row, residual RL or the pixel models")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
     p.add_argument("--prior-scale-max", type=lambda v: None if v.lower() == "none" else float(v), default=4.0,
@@ -650,16 +743,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
-                   help=f"comma list of parts to skip: lambda,k,variants,normalization,normalization_paper_mask,"
+                   help=f"comma list of parts to skip: lambda,k,variants,prev_action_dropout,phase_action,normalization,normalization_paper_mask,"
                         f"residual,residual_bc,{','.join(VISUAL_PARTS)},prior_fit")
     p.add_argument("--variants", default=None,
                    help=f"comma list of the variant rows' model folders to train and run (default all: "
                         f"{','.join(f for f, _ in VARIANTS.values())})")
     a = p.parse_args(argv)
-    small_only = ("normalization", "normalization_paper_mask", "residual", "residual_bc", *VISUAL_PARTS)
+    small_only = ("normalization", "normalization_paper_mask", "prev_action_dropout", "residual", "residual_bc",
+                  *VISUAL_PARTS)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = ",".join(("lambda", "k", "variants", *small_only, "prior_fit"))
+        a.skip = ",".join(("lambda", "k", "variants", "phase_action", *small_only, "prior_fit"))
     variants = VARIANTS
     if a.variants is not None:
         want = [f for f in a.variants.split(",") if f]
@@ -737,6 +831,27 @@ def main(argv: Sequence[str] | None = None) -> dict:
         pr = _run_cells(a, pj, "lambda sweep (paper mask)")
         result["lambda_sweep_paper_mask"] = _sweep_table(pj, pr, "guidance", sweep_tasks, tasks, seeds)
         _chosen_lambda_row(a, result, got, folder, PAPER_MASK, result["lambda_sweep_paper_mask"], tasks, seeds)
+    if "prev_action_dropout" not in skip:  # the paper-mask model on a VBE trained with a_(t-1) dropped
+        for name, (folder, p_drop) in PREV_DROPOUT_ROWS.items():
+            dargs = [{**_train_args(a, a.out, s), "prior_scale_max": None, "folder": folder, "dropout": p_drop}
+                     for s in seeds]
+            result.setdefault("prev_action_dropout_train", []).extend(
+                pool_map(prev_dropout_job, dargs, a.workers, f"train ({folder})"))
+            result.setdefault("prev_action_dropout_rows", {})[name] = {"folder": folder, "dropout": p_drop}
+        got["prev_action_dropout"] = _extra_rows(a, result, {n: (f, True) for n, (f, _) in PREV_DROPOUT_ROWS.items()},
+                                                 tasks, seeds, "a_(t-1) dropout cells")
+        if PAPER_MASK in result["ablation"]["seen"]:
+            result["versus_paper_mask"] = {
+                split: {k: v for k, v in _versus_flow(result["ablation"][split], tasks[split], seeds,
+                                                      baseline=PAPER_MASK).items() if k in PREV_DROPOUT_ROWS}
+                for split in ("seen", "unseen")}
+    if "phase_action" not in skip:  # which a_(t-1) the phase step reads: the paper-mask models
+        models = {n: f for n, (f, _) in VARIANTS.items() if n == PAPER_MASK and "variants" not in skip
+                  and n in variants}
+        if "prev_action_dropout" not in skip:
+            models.update({n: f for n, (f, _) in PREV_DROPOUT_ROWS.items()})
+        if models:
+            result["phase_action"] = _phase_action_part(a, got, models, tasks, seeds)
     if "normalization" not in skip:  # fix 1's ablation: per-task statistics and the earlier retrieved-task rule
         nargs = [{**_train_args(a, a.out, s), "rows": NORMALIZATION_ROWS} for s in seeds]
         result["normalization_train"] = pool_map(normalization_job, nargs, a.workers, "train (normalisation rows)")
@@ -804,7 +919,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     result["wall_s"] = wall
     # every unit's own time, whether it ran now or was loaded from the cache of an earlier invocation
     units = ([r["wall_s"] for r in train + result.get("normalization_train", [])
-              + result.get("normalization_paper_mask_train", [])]
+              + result.get("normalization_paper_mask_train", []) + result.get("prev_action_dropout_train", [])]
              + [r["wall_s"] for rs in got.values() for r in rs])
     result["unit_seconds"] = float(sum(units))
     result["run_line"] = (f"{run_line('behaviorvla_eval.py', argv)}"

@@ -1224,6 +1224,30 @@ class BehaviorVLAPolicy:
         self._a_prev = a
         return a
 
+    @property
+    def previous_action(self) -> np.ndarray | None:
+        """The ``a_{t-1}`` (B, A), raw units, that the next phase step (eq. 7) reads; None: none yet (zeros in the
+        VBE's normalised units, as at an episode's first step).
+
+        :meth:`act` sets it to the action it returns, as the paper's online phase update reads the
+        executed action. Setting it feeds the phase state another action until the next :meth:`act`:
+        a diagnostic (``benchmarks/behaviorvla_eval.py``'s ``phase_action`` part feeds the scripted
+        expert's action at the same state, or None) that tells how much the prior leans on ``a_{t-1}``.
+        """
+        return self._a_prev
+
+    @previous_action.setter
+    def previous_action(self, value: Any) -> None:
+        if value is None:
+            self._a_prev = None
+            return
+        a = np.asarray(value, dtype=np.float32)
+        want = (self.online.batch, self.model.action_dim)
+        if a.shape != want or not np.all(np.isfinite(a)):
+            raise ValueError(f"previous_action must be None or finite {want} actions (raw units), got "
+                             f"{a.dtype} {a.shape}")
+        self._a_prev = a.copy()
+
 
 # -- checkpoints ------------------------------------------------------------------------------------
 

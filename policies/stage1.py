@@ -65,6 +65,7 @@ __all__ = [
     "query_loss",
     "ema_update",
     "vision_inputs",
+    "drop_prev_actions",
     "train_stage1",
     "save_stage1",
     "load_stage1",
@@ -94,6 +95,13 @@ class Stage1Config:
     training sequences are normalised. ``"task"`` is appendix B.1.1 (each demo by its task's
     statistics); ``"pooled"`` (our default) uses one set of statistics over all training tasks, so
     at inference the VBE's inputs need neither the task's identity nor the retrieved prototype's.
+
+    ``prev_action_dropout`` (ours; 0.0, default, is the paper's): the probability that a step's
+    ``a_{t-1}`` input (eq. 2's action stream, read again by eq. 7's phase update) is zeroed in
+    training, each step of each sequence on its own draw. The expert's actions change slowly, so a
+    VBE that reads ``a_{t-1}`` can predict ``a_t`` from it alone (the copycat shortcut of behaviour
+    cloning with action history); in closed loop the prior then echoes the policy's own last action.
+    Dropping it makes the tokens carry what the observations say. Inference always reads the action.
     """
 
     vbe: VBEConfig = field(default_factory=VBEConfig)
@@ -118,8 +126,12 @@ class Stage1Config:
     seed: int = 0
     progress: bool = True
     normalization: str = "pooled"
+    prev_action_dropout: float = 0.0
 
     def __post_init__(self) -> None:
+        v = self.prev_action_dropout
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
+            raise Stage1ConfigError("prev_action_dropout", v, "must be a number in [0, 1) (0: the paper's, no dropout)")
         if self.normalization not in NORMALIZATIONS:
             raise Stage1ConfigError("normalization", self.normalization, f"must be one of {NORMALIZATIONS}")
         if not isinstance(self.vbe, VBEConfig):
@@ -353,6 +365,13 @@ def stage1_losses(model: Stage1Model, batch: Mapping[str, torch.Tensor], instr: 
     return {"loss": total, "action": act, "latent": lat, "global": glob, "local": loc, "query": ql}
 
 
+def drop_prev_actions(prev_actions: torch.Tensor, p: float, rng: np.random.Generator) -> torch.Tensor:
+    """``prev_actions`` (B, T, A) with each step's ``a_{t-1}`` zeroed with probability ``p``
+    (:attr:`Stage1Config.prev_action_dropout`; ours, not the paper's), one draw per (sequence, step)."""
+    drop = torch.from_numpy(rng.random(prev_actions.shape[:2]) < p)
+    return prev_actions.masked_fill(drop[..., None], 0.0)
+
+
 def _to_torch(b: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.asarray(v)) for k, v in b.items() if k != "instructions"}
 
@@ -407,6 +426,8 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
         offs = rng.integers(0, cfg.frame_skip, size=len(idx))
         nb = data.batch(idx, offs, normalization=cfg.normalization)
         b = _to_torch(nb)
+        if cfg.prev_action_dropout > 0:  # no extra draw at 0: the paper's setting trains as before
+            b["prev_actions"] = drop_prev_actions(b["prev_actions"], cfg.prev_action_dropout, rng)
         instr = embed(nb["instructions"])
         losses = stage1_losses(model, b, instr)
         opt.zero_grad(set_to_none=True)

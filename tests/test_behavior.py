@@ -170,6 +170,26 @@ def test_stage1_learns_is_deterministic_and_round_trips(trained, tmp_path):
         train_stage1(BehaviorSequences(_episodes(), frame_skip=2), EMBED, _stage1_cfg())
 
 
+def test_prev_action_dropout_zeroes_whole_steps_and_trains_seeded(trained):
+    from vlapro_envs.policies.stage1 import drop_prev_actions
+
+    prev = torch.randn(64, 50, 4)
+    out = drop_prev_actions(prev, 0.3, np.random.default_rng(0))
+    dropped = (out == 0).all(-1)
+    assert torch.equal(out[~dropped], prev[~dropped])  # kept steps are untouched, dropped ones zeroed whole
+    assert 0.25 < dropped.float().mean() < 0.35
+    assert torch.equal(out, drop_prev_actions(prev, 0.3, np.random.default_rng(0)))
+    data, s1, _ = trained
+    cfg = _stage1_cfg(prev_action_dropout=0.5)
+    a, b = train_stage1(data, EMBED, cfg), train_stage1(data, EMBED, cfg)
+    assert all(torch.equal(v, b.model.state_dict()[k]) for k, v in a.model.state_dict().items())  # seeded
+    assert not all(torch.equal(v, s1.model.state_dict()[k]) for k, v in a.model.state_dict().items())
+    assert Stage1Config.from_dict(cfg.to_dict()) == cfg
+    for bad in (1.0, -0.1, True, "0.5"):
+        with pytest.raises(Stage1ConfigError, match="prev_action_dropout"):
+            _stage1_cfg(prev_action_dropout=bad)
+
+
 def test_bank_holds_one_unit_key_per_demo(trained):
     data, s1, bank = trained
     assert len(bank) == len(data) and bank.tasks == data.task_names

@@ -281,3 +281,46 @@ def test_more_configurations_reuse_a_builds_vbe_and_bank(built):
     with pytest.raises(BehaviorBuildError, match="without a VBE"):
         build_behavior(demos, root / "run", seed=3, embed=EMBED, configs={"x": cfg}, progress=False,
                        stage1_from=root / "run" / "flow")
+
+
+def test_phase_action_feeds_the_phase_step_the_chosen_action(built):
+    from vlapro_envs.experiments.behavior import build_behavior_method
+    from vlapro_envs.experts import make_expert
+
+    root, _, _ = built
+    run = str(root / "run" / "behaviorvla")
+    job = lambda pa, seeds=(0, 1): Job(Method("behaviorvla", params=(("phase_action", pa),)), "reach", seeds, 3,  # noqa: E731
+                                       run, 12, options=(("embedder", "hash"),))
+    default = Job(Method("behaviorvla"), "reach", (0, 1), 3, run, 12, options=(("embedder", "hash"),))
+    assert [(r.success, r.steps, r.reward) for r in run_job(job("executed"))] == \
+        [(r.success, r.steps, r.reward) for r in run_job(default)]  # eq. 7's executed action is the default
+    seen = {}
+    for pa in ("executed", "expert", "none"):
+        ctrl, make = build_behavior_method(job(pa, (0,)), {})
+        env = make(0)
+        obs, info = env.reset(seed=0)
+        ctrl.reset(obs[None], [info])
+        a = ctrl.act(obs[None], [info], np.ones(1, bool))
+        seen[pa] = (a, ctrl.policy.previous_action)
+    a, prev = seen["executed"]
+    np.testing.assert_array_equal(prev, a)
+    a, prev = seen["expert"]
+    np.testing.assert_allclose(prev[0], make_expert("reach")(obs))  # the expert's action at the same state
+    assert not np.allclose(prev, a)
+    assert seen["none"][1] is None
+
+
+def test_phase_action_is_checked(built):
+    root, _, _ = built
+    with pytest.raises(BehaviorBuildError, match="phase_action must be one of"):
+        run_job(Job(Method("behaviorvla", params=(("phase_action", "oracle"),)), "reach", (0,), 3,
+                    str(root / "run" / "behaviorvla"), 4, options=(("embedder", "hash"),)))
+    with pytest.raises(BehaviorBuildError, match="no prior that reads"):
+        run_job(Job(Method("behaviorvla", params=(("phase_action", "expert"),)), "reach", (0,), 3,
+                    str(root / "run" / "flow+pbd"), 4, options=(("embedder", "hash"),)))
+    policy = BehaviorVLAPolicy(load_behavior_vla(root / "run" / "behaviorvla"), EMBED)
+    policy.reset(np.zeros((2, 39), np.float32), ["reach the goal"] * 2)
+    with pytest.raises(ValueError, match=r"previous_action must be None or finite \(2, 4\)"):
+        policy.previous_action = np.zeros((1, 4))
+    with pytest.raises(ValueError, match="previous_action"):
+        policy.previous_action = np.full((2, 4), np.nan)

@@ -37,11 +37,14 @@ __all__ = [
     "expert_frames",
     "build_behavior_method",
     "BehaviorController",
+    "PHASE_ACTIONS",
 ]
 
 BEHAVIOR_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
                  "block-place", "push", "push-behind", "block-push")
 BEHAVIOR_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
+PHASE_ACTIONS = ("executed", "expert", "none")
+"""Which ``a_{t-1}`` a behaviorvla job's phase step reads (:class:`BehaviorController`): eq. 7's, and two diagnostics."""
 
 
 class BehaviorBuildError(VLAProError, ValueError):
@@ -300,21 +303,43 @@ class BehaviorController:
     The instruction is each env's own paraphrase (``info["instruction"]``); the flow noise of an
     episode is seeded by its env seed, so a seed gives the same episode in any batch. A model
     whose VBE or flow reads pixels runs on ``obs_mode="state+pixels"`` envs at its training frame size.
+
+    ``phase_action`` (:data:`PHASE_ACTIONS`): the ``a_{t-1}`` the prior's phase step reads.
+    ``"executed"`` (default, eq. 7) the action the policy executed; ``"expert"`` the scripted expert's
+    action at the same state (``task`` names the expert), so that the phase state reads expert-like
+    actions wherever the policy has drifted; ``"none"`` no action (zeros in the VBE's normalised units,
+    as at an episode's first step). The last two are diagnostics of how the prior leans on ``a_{t-1}``
+    (:attr:`~vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy.previous_action`).
     """
 
-    def __init__(self, policy: Any, seeds: Sequence[int], pixels: bool) -> None:
+    def __init__(self, policy: Any, seeds: Sequence[int], pixels: bool, phase_action: str = "executed",
+                 task: str | None = None) -> None:
+        if phase_action not in PHASE_ACTIONS:
+            raise BehaviorBuildError(f"phase_action must be one of {PHASE_ACTIONS}, got {phase_action!r}")
+        if phase_action == "expert" and task is None:
+            raise BehaviorBuildError("phase_action='expert' needs the task whose scripted expert to query")
         self.policy, self.seeds, self.pixels = policy, list(seeds), pixels
+        self.phase_action, self.task = phase_action, task
+        self._experts: list[Any] = []
 
     def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None:
         state = obs["state"] if self.pixels else obs
+        if self.phase_action == "expert":
+            from ..experts import make_expert
+
+            self._experts = [make_expert(self.task) for _ in infos]
         self.policy.reset(np.asarray(state), [str(i["instruction"]) for i in infos], seeds=self.seeds,
                           tasks=[i.get("task") for i in infos],  # "task" normalisation reads the episode's task
                           pixels=np.asarray(obs["pixels"]) if self.pixels else None)  # a frame context reads O_0
 
     def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
-        if self.pixels:
-            return self.policy.act(np.asarray(obs["state"]), np.asarray(obs["pixels"]))
-        return self.policy.act(np.asarray(obs))
+        state = np.asarray(obs["state"] if self.pixels else obs)
+        a = self.policy.act(state, np.asarray(obs["pixels"])) if self.pixels else self.policy.act(state)
+        if self.phase_action == "expert":
+            self.policy.previous_action = np.stack([e(s) for e, s in zip(self._experts, state)])
+        elif self.phase_action == "none":
+            self.policy.previous_action = None
+        return a
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
         seen = info.get("perceived_state")  # PerceivedStateWrapper (option positions_from)
@@ -352,7 +377,8 @@ def _cached_model(cache: dict, run: str) -> Any:
 def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
     """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
     :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
-    prototypes retrieved (default the config's; ignored without a VBE).
+    prototypes retrieved (default the config's; ignored without a VBE), ``params["phase_action"]`` the
+    ``a_{t-1}`` its phase step reads (:class:`BehaviorController`; default ``"executed"``, eq. 7).
 
     Job option ``positions_from`` (a model folder whose flow was trained with a frame readout,
     ``flow_image_pretrain`` > 0): a state model then acts on the state with the readout's
@@ -366,6 +392,10 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     model, encoder = _model_and_encoder(job, cache, "a behaviorvla job needs run=<model folder>")
     guidance = job.method.param("guidance")
     K = job.method.param("K") if model.config.use_vbe else None
+    phase_action = job.method.param("phase_action", "executed")
+    if phase_action != "executed" and not (model.config.use_vbe and model.config.use_pbd):
+        raise BehaviorBuildError(f"param phase_action={phase_action!r}: the model at {job.run} ({model.config.name}) "
+                                 f"has no prior that reads a_(t-1); only behaviorvla models (VBE + PBD) do")
     policy = BehaviorVLAPolicy(model, encoder, guidance=guidance, K=K,
                                **({"phase_engine": job.option("phase_engine")} if job.option("phase_engine") else {}))
     shape = None
@@ -402,7 +432,7 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
         return cache[wkey]
 
     make.pooled = True
-    return BehaviorController(policy, job.seeds, shape is not None), make
+    return BehaviorController(policy, job.seeds, shape is not None, phase_action, job.task), make
 
 
 class ResidualController:
