@@ -24,7 +24,8 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    ``phase_action``: the paper-mask model again with its phase step (eq. 7) fed the scripted expert's
    action at the same state, or no action, instead of its own executed ``a_{t-1}``
    (:data:`PHASE_DIAGNOSTICS`): how much the prior leans on the previous action. Part
-   ``prev_action_dropout`` (:data:`PREV_DROPOUT_ROWS`): that model on a VBE trained with ``a_{t-1}`` dropped.
+   ``prev_action_dropout`` (:data:`PREV_DROPOUT_ROWS`): that model on a VBE trained with ``a_{t-1}`` dropped;
+   part ``prev_action_dropout_lambda``: those rows' lambda sweeps, and each row at the lambda chosen on seen tasks.
 6. **Residual RL** (:mod:`residual_rl`): SB3 PPO and SAC corrections of the full model's prior on
    two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone; then
    both again with TD3+BC's term toward the prior (``prior_bc``).
@@ -662,13 +663,15 @@ def format_markdown(result: dict) -> str:
                   "share a VBE trained on per-task statistics and differ only at inference. Mean paired difference "
                   "over (training seed, task) [95 % CI].", "",
                   markdown_table(["row", "seen minus per-task", "unseen minus per-task"], rows), ""]
-    for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"),
-                        ("lambda_sweep_earlier_build", "lambda"), ("k_sweep", "K")):
-        sweep = result.get(name)
+    sweeps = [(name, label, result.get(name), {"lambda_sweep_paper_mask": PAPER_MASK,
+                                                "lambda_sweep_earlier_build": f"the earlier build, from {EARLIER_BUILD}"
+                                                }.get(name, "full model"))
+              for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"),
+                                  ("lambda_sweep_earlier_build", "lambda"), ("k_sweep", "K"))]
+    sweeps += [("", "lambda", sw, row) for row, sw in result.get("lambda_sweep_prev_action_dropout", {}).items()]
+    for name, label, sweep, model in sweeps:
         if not sweep:
             continue
-        model = {"lambda_sweep_paper_mask": PAPER_MASK,
-                 "lambda_sweep_earlier_build": f"the earlier build, from {EARLIER_BUILD}"}.get(name, "full model")
         rows = []
         for split in ("seen", "unseen"):
             for x in sorted(sweep[split], key=float):
@@ -743,17 +746,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
-                   help=f"comma list of parts to skip: lambda,k,variants,prev_action_dropout,phase_action,normalization,normalization_paper_mask,"
+                   help=f"comma list of parts to skip: lambda,k,variants,prev_action_dropout,prev_action_dropout_lambda,"
+                        f"phase_action,normalization,normalization_paper_mask,"
                         f"residual,residual_bc,{','.join(VISUAL_PARTS)},prior_fit")
     p.add_argument("--variants", default=None,
                    help=f"comma list of the variant rows' model folders to train and run (default all: "
                         f"{','.join(f for f, _ in VARIANTS.values())})")
     a = p.parse_args(argv)
-    small_only = ("normalization", "normalization_paper_mask", "prev_action_dropout", "residual", "residual_bc",
-                  *VISUAL_PARTS)
+    small_only = ("normalization", "normalization_paper_mask", "prev_action_dropout", "prev_action_dropout_lambda",
+                  "residual", "residual_bc", *VISUAL_PARTS)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = ",".join(("lambda", "k", "variants", "phase_action", *small_only, "prior_fit"))
+        a.skip = ",".join(("lambda", "k", "variants", "phase_action", "prev_action_dropout_lambda", *small_only,
+                           "prior_fit"))
     variants = VARIANTS
     if a.variants is not None:
         want = [f for f in a.variants.split(",") if f]
@@ -840,6 +845,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
             result.setdefault("prev_action_dropout_rows", {})[name] = {"folder": folder, "dropout": p_drop}
         got["prev_action_dropout"] = _extra_rows(a, result, {n: (f, True) for n, (f, _) in PREV_DROPOUT_ROWS.items()},
                                                  tasks, seeds, "a_(t-1) dropout cells")
+        if "prev_action_dropout_lambda" not in skip:  # each row's lambda swept, then chosen on seen tasks only
+            for name, (folder, _) in PREV_DROPOUT_ROWS.items():
+                pj = _cell_jobs(a, a.out, seeds, [folder], sweep_tasks, [float(x) for x in a.lambdas.split(",")], [5],
+                                a.sweep_episodes)
+                pr = _run_cells(a, pj, f"lambda sweep ({folder})")
+                sweep = _sweep_table(pj, pr, "guidance", sweep_tasks, tasks, seeds)
+                result.setdefault("lambda_sweep_prev_action_dropout", {})[name] = sweep
+                _chosen_lambda_row(a, result, got, folder, name, sweep, tasks, seeds)
         if PAPER_MASK in result["ablation"]["seen"]:
             result["versus_paper_mask"] = {
                 split: {k: v for k, v in _versus_flow(result["ablation"][split], tasks[split], seeds,
