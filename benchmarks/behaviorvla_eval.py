@@ -663,13 +663,12 @@ def format_markdown(result: dict) -> str:
                   "share a VBE trained on per-task statistics and differ only at inference. Mean paired difference "
                   "over (training seed, task) [95 % CI].", "",
                   markdown_table(["row", "seen minus per-task", "unseen minus per-task"], rows), ""]
-    sweeps = [(name, label, result.get(name), {"lambda_sweep_paper_mask": PAPER_MASK,
-                                                "lambda_sweep_earlier_build": f"the earlier build, from {EARLIER_BUILD}"
-                                                }.get(name, "full model"))
-              for name, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"),
-                                  ("lambda_sweep_earlier_build", "lambda"), ("k_sweep", "K"))]
-    sweeps += [("", "lambda", sw, row) for row, sw in result.get("lambda_sweep_prev_action_dropout", {}).items()]
-    for name, label, sweep, model in sweeps:
+    owner = {"lambda_sweep_paper_mask": PAPER_MASK, "lambda_sweep_earlier_build": f"the earlier build, from {EARLIER_BUILD}"}
+    sweeps = [(label, result.get(key), owner.get(key, "full model"))
+              for key, label in (("lambda_sweep", "lambda"), ("lambda_sweep_paper_mask", "lambda"),
+                                 ("lambda_sweep_earlier_build", "lambda"), ("k_sweep", "K"))]
+    sweeps += [("lambda", sw, row) for row, sw in result.get("lambda_sweep_prev_action_dropout", {}).items()]
+    for label, sweep, model in sweeps:
         if not sweep:
             continue
         rows = []
