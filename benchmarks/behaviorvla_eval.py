@@ -101,8 +101,8 @@ PREV_DROPOUT_ROWS = {  # table row -> (model folder, Stage1Config.prev_action_dr
 """The :data:`PAPER_MASK` model on a stage-1 VBE trained with ``a_{t-1}`` dropped at that rate (ours, not the
 paper's: against the copycat shortcut through eq. 7's action input), one VBE per row and training seed."""
 PRIOR_BC = 2.5
-PHASE_DIAGNOSTICS = ("expert", "none")  # the phase_action part's rows besides eq. 7's executed a_(t-1)
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
+PHASE_DIAGNOSTICS = ("expert", "none")  # the phase_action part's rows besides eq. 7's executed a_(t-1)
 VISUAL_PARTS = ("visual", "visual_pretrained", "visual_varied", "visual_expert", "visual_frame_context")
 """The pixel table-3 parts (:mod:`behaviorvla_visual`), from frame encoders trained from scratch to one pretrained on
 varied scenes with the experts' episodes."""
@@ -306,20 +306,27 @@ def normalization_job(args: dict) -> dict:
     row but ``normalization``). Cached in ``<run>/normalization.json`` (or ``args["cache"]``, for
     :data:`NORMALIZATION_PAPER_MASK_ROWS`, whose ``prior_scale_max`` is None)."""
     _threads()
+    return _own_vbe_job(Path(args["run"]) / args.get("cache", "normalization.json"), args, {"normalization": "task"},
+                        {folder: {"prior_scale_max": args["prior_scale_max"], "normalization": mode}
+                         for folder, mode in args["rows"].values()})
+
+
+def _own_vbe_job(done: Path, args: dict, stage1: dict, rows: dict) -> dict:
+    """A stage-1 VBE of the job's own (the table's settings with ``stage1``'s Stage1Config fields), then one full
+    model per ``rows`` folder (the table's stage-2 settings with that row's BehaviorVLAConfig fields); cached at
+    ``done`` under the job's ``args``."""
     from dataclasses import replace
 
     from vlapro_envs.experiments.behavior import load_training_demos
 
-    done = Path(args["run"]) / args.get("cache", "normalization.json")
     c = cached_json(done, args, args["fresh"])
     if c is not None:
         return c
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
     s1, base = _size(args)
-    cfgs = {folder: replace(base, use_vbe=True, use_pbd=True, steps=args["stage2_steps"], lr=1e-3,
-                            prior_scale_max=args["prior_scale_max"], normalization=mode)
-            for folder, mode in args["rows"].values()}
-    return _build_record(done, args, demos, replace(s1, normalization="task"), cfgs)
+    cfgs = {folder: replace(base, use_vbe=True, use_pbd=True, steps=args["stage2_steps"], lr=1e-3, **over)
+            for folder, over in rows.items()}
+    return _build_record(done, args, demos, replace(s1, **stage1), cfgs)
 
 
 def prev_dropout_job(args: dict) -> dict:
@@ -327,18 +334,8 @@ def prev_dropout_job(args: dict) -> dict:
     ``args["dropout"]``, then the paper-mask full model on it (the :data:`PAPER_MASK` row's settings otherwise).
     Cached in ``<run>/<folder>.json``."""
     _threads()
-    from dataclasses import replace
-
-    from vlapro_envs.experiments.behavior import load_training_demos
-
-    done = Path(args["run"]) / f"{args['folder']}.json"
-    c = cached_json(done, args, args["fresh"])
-    if c is not None:
-        return c
-    demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], progress=False)
-    s1, base = _size(args)
-    cfg = replace(base, use_vbe=True, use_pbd=True, steps=args["stage2_steps"], lr=1e-3, prior_scale_max=None)
-    return _build_record(done, args, demos, replace(s1, prev_action_dropout=args["dropout"]), {args["folder"]: cfg})
+    return _own_vbe_job(Path(args["run"]) / f"{args['folder']}.json", args, {"prev_action_dropout": args["dropout"]},
+                        {args["folder"]: {"prior_scale_max": None}})
 
 
 def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, demo_seed: int = 500) -> dict:
@@ -407,8 +404,6 @@ def _phase_action_part(a: argparse.Namespace, got: dict, models: Mapping[str, st
             rec[f"{split}_versus_executed"] = _versus_flow(rows, tasks[split], seeds, baseline="executed")
         out[name] = rec
     return out
-
-
 
 
 def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
@@ -536,6 +531,17 @@ def _chosen_lambda_row(a: argparse.Namespace, result: dict, got: dict, folder: s
         pick = [(j, r) for j, r in zip(sel, res) if j["task"] in tasks[split]]
         row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
         result["ablation"][split][row_name] = row[folder]
+
+
+def _lambda_choice(a: argparse.Namespace, result: dict, got: dict, folder: str, name: str,
+                   sweep_tasks: Sequence[str], tasks: dict, seeds: Sequence[int]) -> dict:
+    """A full model's lambda sweep (``--lambdas`` on the sweep tasks), then its row at the lambda chosen on seen
+    tasks (:func:`_chosen_lambda_row`); returns the sweep table."""
+    pj = _cell_jobs(a, a.out, seeds, [folder], sweep_tasks, [float(x) for x in a.lambdas.split(",")], [5],
+                    a.sweep_episodes)
+    sweep = _sweep_table(pj, _run_cells(a, pj, f"lambda sweep ({folder})"), "guidance", sweep_tasks, tasks, seeds)
+    _chosen_lambda_row(a, result, got, folder, name, sweep, tasks, seeds)
+    return sweep
 
 
 def _versus_flow(rows: dict, tasks: Sequence[str], seeds: Sequence[int], baseline: str = "flow") -> dict:
@@ -829,37 +835,26 @@ def main(argv: Sequence[str] | None = None) -> dict:
         for name, (folder, over) in variants.items():
             result.setdefault("variants", {})[name] = {"folder": folder, "config": over}
     if "variants" not in skip and "lambda" not in skip and PAPER_MASK in variants:  # its lambda chosen on seen too
-        folder = VARIANTS[PAPER_MASK][0]
-        pj = _cell_jobs(a, a.out, seeds, [folder], sweep_tasks, [float(x) for x in a.lambdas.split(",")], [5],
-                        a.sweep_episodes)
-        pr = _run_cells(a, pj, "lambda sweep (paper mask)")
-        result["lambda_sweep_paper_mask"] = _sweep_table(pj, pr, "guidance", sweep_tasks, tasks, seeds)
-        _chosen_lambda_row(a, result, got, folder, PAPER_MASK, result["lambda_sweep_paper_mask"], tasks, seeds)
+        result["lambda_sweep_paper_mask"] = _lambda_choice(a, result, got, VARIANTS[PAPER_MASK][0], PAPER_MASK,
+                                                           sweep_tasks, tasks, seeds)
     if "prev_action_dropout" not in skip:  # the paper-mask model on a VBE trained with a_(t-1) dropped
-        for name, (folder, p_drop) in PREV_DROPOUT_ROWS.items():
-            dargs = [{**_train_args(a, a.out, s), "prior_scale_max": None, "folder": folder, "dropout": p_drop}
-                     for s in seeds]
-            result.setdefault("prev_action_dropout_train", []).extend(
-                pool_map(prev_dropout_job, dargs, a.workers, f"train ({folder})"))
-            result.setdefault("prev_action_dropout_rows", {})[name] = {"folder": folder, "dropout": p_drop}
+        dargs = [{**_train_args(a, a.out, s), "prior_scale_max": None, "folder": folder, "dropout": p_drop}
+                 for folder, p_drop in PREV_DROPOUT_ROWS.values() for s in seeds]  # one pool: no core idles between rows
+        result["prev_action_dropout_train"] = pool_map(prev_dropout_job, dargs, a.workers, "train (a_(t-1) dropout)")
+        result["prev_action_dropout_rows"] = {n: {"folder": f, "dropout": d} for n, (f, d) in PREV_DROPOUT_ROWS.items()}
         got["prev_action_dropout"] = _extra_rows(a, result, {n: (f, True) for n, (f, _) in PREV_DROPOUT_ROWS.items()},
                                                  tasks, seeds, "a_(t-1) dropout cells")
         if "prev_action_dropout_lambda" not in skip:  # each row's lambda swept, then chosen on seen tasks only
-            for name, (folder, _) in PREV_DROPOUT_ROWS.items():
-                pj = _cell_jobs(a, a.out, seeds, [folder], sweep_tasks, [float(x) for x in a.lambdas.split(",")], [5],
-                                a.sweep_episodes)
-                pr = _run_cells(a, pj, f"lambda sweep ({folder})")
-                sweep = _sweep_table(pj, pr, "guidance", sweep_tasks, tasks, seeds)
-                result.setdefault("lambda_sweep_prev_action_dropout", {})[name] = sweep
-                _chosen_lambda_row(a, result, got, folder, name, sweep, tasks, seeds)
+            result["lambda_sweep_prev_action_dropout"] = {
+                name: _lambda_choice(a, result, got, folder, name, sweep_tasks, tasks, seeds)
+                for name, (folder, _) in PREV_DROPOUT_ROWS.items()}
         if PAPER_MASK in result["ablation"]["seen"]:
             result["versus_paper_mask"] = {
                 split: {k: v for k, v in _versus_flow(result["ablation"][split], tasks[split], seeds,
                                                       baseline=PAPER_MASK).items() if k in PREV_DROPOUT_ROWS}
                 for split in ("seen", "unseen")}
     if "phase_action" not in skip:  # which a_(t-1) the phase step reads: the paper-mask models
-        models = {n: f for n, (f, _) in VARIANTS.items() if n == PAPER_MASK and "variants" not in skip
-                  and n in variants}
+        models = {PAPER_MASK: VARIANTS[PAPER_MASK][0]} if "variants" not in skip and PAPER_MASK in variants else {}
         if "prev_action_dropout" not in skip:
             models.update({n: f for n, (f, _) in PREV_DROPOUT_ROWS.items()})
         if models:
