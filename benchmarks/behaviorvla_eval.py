@@ -26,6 +26,8 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    (:data:`PHASE_DIAGNOSTICS`): how much the prior leans on the previous action. Part
    ``prev_action_dropout`` (:data:`PREV_DROPOUT_ROWS`): that model on a VBE trained with ``a_{t-1}`` dropped;
    part ``prev_action_dropout_lambda``: those rows' lambda sweeps, and each row at the lambda chosen on seen tasks.
+   Part ``task_memory``: the paper-mask and dropout models on the unseen tasks with a few of each task's own
+   demos added to the prototype bank (:data:`MEMORY_DEMOS`), against their training bank.
 6. **Residual RL** (:mod:`residual_rl`): SB3 PPO and SAC corrections of the full model's prior on
    two unseen tasks, 3 seeds x 50k env steps, evaluated on the engine against the prior alone; then
    both again with TD3+BC's term toward the prior (``prior_bc``).
@@ -103,6 +105,13 @@ paper's: against the copycat shortcut through eq. 7's action input), one VBE per
 PRIOR_BC = 2.5
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
 PHASE_DIAGNOSTICS = ("expert", "none")  # the phase_action part's rows besides eq. 7's executed a_(t-1)
+MEMORY_DEMOS = 5
+"""Part ``task_memory``: how many of an unseen task's own held-out demos (:data:`HELDOUT_SEED0`..) join the bank."""
+HELDOUT_SEED0 = 500
+"""First seed of the held-out demos (:func:`prior_fit`, part ``task_memory``): neither a training demo's seed
+(0..) nor an evaluation episode's (:data:`EVAL_SEED0`..)."""
+MEMORY_LAMBDAS = (0.5, 1.0)
+"""Part ``task_memory``'s guidance strengths: the lambdas chosen on seen tasks for the models it runs."""
 VISUAL_PARTS = ("visual", "visual_pretrained", "visual_varied", "visual_expert", "visual_frame_context")
 """The pixel table-3 parts (:mod:`behaviorvla_visual`), from frame encoders trained from scratch to one pretrained on
 varied scenes with the experts' episodes."""
@@ -338,18 +347,27 @@ def prev_dropout_job(args: dict) -> dict:
                         {args["folder"]: {"prior_scale_max": None}})
 
 
-def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, demo_seed: int = 500) -> dict:
-    """Open-loop check of the PBD prior along held-out expert demos (seeds ``demo_seed``..): at every
-    phase step (each ``replan`` steps, the online path of eq. 6-10 fed the expert's own states and
-    actions) the prior mean's squared error against the expert's next ``H`` actions, next to that of
-    the demo's mean action; and how often the top-1 retrieved prototype is the task's own."""
-    from vlapro_envs.policies.behavior_vla import OnlinePrior, load_behavior_vla
-    from vlapro_envs.experiments.demos import dataset_path, load_demos, record_demos
+def _heldout_demos(out: Path, tasks: Sequence[str], episodes: int) -> Path:
+    """``<out>/heldout_demos``, with ``episodes`` expert demos of each task from seed :data:`HELDOUT_SEED0` (recorded
+    where missing)."""
+    from vlapro_envs.experiments.demos import dataset_path, record_demos
 
     root = out / "heldout_demos"
     for t in tasks:
         if not (dataset_path(t, root) / "data" / "metadata.json").is_file():
-            record_demos(t, n_episodes=episodes, root=root, seed=demo_seed, progress=False)
+            record_demos(t, n_episodes=episodes, root=root, seed=HELDOUT_SEED0, progress=False)
+    return root
+
+
+def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5) -> dict:
+    """Open-loop check of the PBD prior along held-out expert demos (seeds :data:`HELDOUT_SEED0`..): at every
+    phase step (each ``replan`` steps, the online path of eq. 6-10 fed the expert's own states and
+    actions) the prior mean's squared error against the expert's next ``H`` actions, next to that of
+    the demo's mean action; and how often the top-1 retrieved prototype is the task's own."""
+    from vlapro_envs.policies.behavior_vla import OnlinePrior, load_behavior_vla
+    from vlapro_envs.experiments.demos import load_demos
+
+    root = _heldout_demos(out, tasks, episodes)
     result: dict[str, dict] = {}
     for name in ("flow+pbd", "behaviorvla"):
         model = load_behavior_vla(out / f"seed_{seed}" / name)
@@ -370,7 +388,7 @@ def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5, dem
             result.setdefault(name, {})[t] = {
                 "prior_mse": float(np.mean(prior_err)), "mean_action_mse": float(np.mean(mean_err)),
                 "top1_own_task": None if not own else float(np.mean(own)), "episodes": episodes,
-                "demo_seeds": [demo_seed, demo_seed + episodes - 1]}
+                "demo_seeds": [HELDOUT_SEED0, HELDOUT_SEED0 + episodes - 1]}
     return result
 
 
@@ -406,16 +424,62 @@ def _phase_action_part(a: argparse.Namespace, got: dict, models: Mapping[str, st
     return out
 
 
+def _task_memory_part(a: argparse.Namespace, got: dict, models: Mapping[str, str], tasks: dict,
+                      seeds: Sequence[int]) -> dict:
+    """Each model (``{row name: folder}``) on the unseen tasks with :data:`MEMORY_DEMOS` of the task's own
+    held-out demos added to its prototype bank, or alone in it (an oracle of retrieval; engine params
+    ``memory_demos`` and ``memory``, :func:`~vlapro_envs.policies.behavior_vla.with_memory`), at each of
+    :data:`MEMORY_LAMBDAS`, beside the same model with its training bank (the table's cells) and the plain flow.
+    Paired differences over (training seed, task); and how often eq. 6's top-1 prototype, and how many of the K
+    fused, are the task's own."""
+    unseen = tasks["unseen"]
+    root = _heldout_demos(a.out, unseen, MEMORY_DEMOS).resolve()
+    banks = {f"+ {MEMORY_DEMOS} own demos": "add", f"only {MEMORY_DEMOS} own demos": "replace"}  # row -> memory mode
+    out: dict[str, Any] = {"demos": MEMORY_DEMOS, "demo_seeds": [HELDOUT_SEED0, HELDOUT_SEED0 + MEMORY_DEMOS - 1],
+                           "lambdas": list(MEMORY_LAMBDAS), "models": {}}
+    flow = [{**c, "row": "flow"} for c in _cell_jobs(a, a.out, seeds, ["flow"], unseen, [1.0], [5], a.episodes)]
+    for name, folder in models.items():
+        cells = list(flow)
+        for g in MEMORY_LAMBDAS:
+            cells += [{**c, "row": f"training bank, lambda={g:g}"}
+                      for c in _cell_jobs(a, a.out, seeds, [folder], unseen, [g], [5], a.episodes)]
+            for bank, mode in banks.items():
+                cells += [{**c, "row": f"{bank}, lambda={g:g}"}
+                          for c in _cell_jobs(a, a.out, seeds, [folder], unseen, [g], [5], a.episodes,
+                                              params=(("memory_demos", MEMORY_DEMOS),
+                                                      *((("memory", mode),) if mode != "add" else ())),  # add: default
+                                              options=(("memory_root", str(root)),))]
+        res = _run_cells(a, cells, f"task-memory cells ({folder})")
+        got[f"task_memory:{folder}"] = res[len(flow):]
+        rows = _rate_table(cells, res, "row", unseen, seeds)
+        rec: dict[str, Any] = {"folder": folder, "rows": rows, "versus_flow": _versus_flow(rows, unseen, seeds)}
+        rec["memory_versus_training_bank"] = {}
+        for g in MEMORY_LAMBDAS:
+            same = {k: rows[k] for k in (f"training bank, lambda={g:g}", *(f"{b}, lambda={g:g}" for b in banks))}
+            rec["memory_versus_training_bank"][f"{g:g}"] = _versus_flow(same, unseen, seeds, baseline=next(iter(same)))
+        own = {}
+        for c, r in zip(cells, res):
+            if "own demos" in c["row"] and r.get("retrieved"):
+                o = own.setdefault(c["row"], {"top1": [], "fused": []})
+                o["top1"] += [float(x[0] == c["task"]) for x in r["retrieved"]]
+                o["fused"] += [float(np.mean([t == c["task"] for t in x])) for x in r["retrieved"]]
+        rec["own_prototypes"] = {k: {"top1": float(np.mean(v["top1"])), "fused": float(np.mean(v["fused"]))}
+                                 for k, v in own.items()}
+        out["models"][name] = rec
+    return out
+
+
 def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
                guidances: Sequence[float], ks: Sequence[int], episodes: int, env_kwargs: Any = (),
                max_steps: int = 500, subdir: Mapping[str, str] | None = None,
-               params: Sequence[tuple[str, Any]] = ()) -> list[dict]:
+               params: Sequence[tuple[str, Any]] = (), options: Sequence[tuple[str, Any]] = ()) -> list[dict]:
     """One rollout-engine job per cell (model, task, lambda, K) over ``episodes`` fixed env seeds.
 
     ``env_kwargs``: extra ``gym.make`` arguments of every cell's envs (e.g. ``{"visual": "randomized"}``);
     ``max_steps``: the episode limit (Meta-World's 500); ``subdir``: config -> the folder under
     ``<out>/seed_<s>`` that holds its model (default: ``<out>/seed_<s>/<config>``); ``params``: more method
-    parameters of every cell (e.g. ``(("phase_action", "expert"),)``)."""
+    parameters of every cell (e.g. ``(("phase_action", "expert"),)``); ``options``: job options of every cell (not
+    part of its identity, e.g. ``(("memory_root", ...),)``)."""
     from vlapro_envs.experiments.engine import Job, Method
 
     env_seeds = tuple(range(EVAL_SEED0, EVAL_SEED0 + episodes))
@@ -429,7 +493,7 @@ def _cell_jobs(a: argparse.Namespace, out: Path, seeds: Sequence[int], configs: 
                                                                 *params)),
                                   t, env_seeds, s, str((out / f"seed_{s}" / (subdir or {}).get(c, "") / c).resolve()),
                                   max_steps,
-                                  env_kwargs=env_kwargs)
+                                  env_kwargs=env_kwargs, options=options)
                         cells.append({"job": job, "task": t, "guidance": g, "K": k, "seed": s, "config": c,
                                       "env_kwargs": dict(job.env_kwargs), **dict(params)})
     return cells
@@ -448,8 +512,10 @@ def _run_cells(a: argparse.Namespace, cells: Sequence[dict], desc: str) -> list[
     wall = (time.perf_counter() - t0) / len(jobs)
     by_job, i = {}, 0
     for j in jobs:
-        by_job[j] = {"successes": [bool(r.success) for r in records[i:i + len(j.seeds)]], "seeds": list(j.seeds),
-                     "wall_s": wall}
+        recs = records[i:i + len(j.seeds)]
+        by_job[j] = {"successes": [bool(r.success) for r in recs], "seeds": list(j.seeds), "wall_s": wall}
+        if all("retrieved" in r.extra for r in recs):  # eq. 6's fused prototypes' tasks, per episode
+            by_job[j]["retrieved"] = [list(r.extra["retrieved"]) for r in recs]
         i += len(j.seeds)
     return [by_job[c["job"]] for c in cells]
 
@@ -712,6 +778,31 @@ def format_markdown(result: dict) -> str:
                   "`executed` over (training seed, task) [95 % CI].", "",
                   markdown_table(["model", "split", "a_(t-1)", *(f"seed {sd}" for sd in seeds), "mean [95% CI]",
                                   "minus executed [95% CI]"], rows), ""]
+    if result.get("task_memory"):
+        tm = result["task_memory"]
+        rows = []
+        for model, rec in tm["models"].items():
+            for name, row in rec["rows"].items():
+                vs = rec["versus_flow"].get(name)
+                g = name.rsplit("lambda=", 1)[-1] if "lambda=" in name else None
+                pair = rec["memory_versus_training_bank"].get(g, {}).get(name)
+                own = rec["own_prototypes"].get(name)
+                rows.append([model, name, f"{row['mean']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]",
+                             "" if vs is None else f"{vs['diff']:+.2f} [{vs['diff_ci95'][0]:+.2f}, {vs['diff_ci95'][1]:+.2f}]",
+                             "" if pair is None else
+                             f"{pair['diff']:+.2f} [{pair['diff_ci95'][0]:+.2f}, {pair['diff_ci95'][1]:+.2f}]",
+                             "" if own is None else f"{own['top1']:.2f} / {own['fused']:.2f}"])
+        lines += ["## Unseen tasks with their own demos in the bank", "",
+                  f"The bank (eq. 6) holds the training tasks' demos; here {tm['demos']} expert demos of the evaluated "
+                  f"unseen task itself (seeds {tm['demo_seeds'][0]}-{tm['demo_seeds'][1]}, neither training nor "
+                  "evaluation seeds) are added to it (`+`), or replace it (`only`: retrieval can fuse nothing "
+                  "else, an oracle of retrieval), encoded by the frozen VBE; nothing is retrained "
+                  "(`with_memory`, engine params `memory_demos`, `memory`). Unseen tasks, pooled mean [95 % CI]; mean paired "
+                  "differences over (training seed, task) [95 % CI]; the share of episodes whose top-1 prototype is "
+                  "the task's own / the share of the K fused prototypes that are.", "",
+                  markdown_table(["model", "row", "unseen mean [95% CI]", "minus flow [95% CI]",
+                                  "minus training bank, same lambda [95% CI]", "own prototypes: top-1 / fused"],
+                                 rows), ""]
     if result.get("prior_fit"):
         rows = []
         for name, per in result["prior_fit"].items():
@@ -752,7 +843,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--skip", default="",
                    help=f"comma list of parts to skip: lambda,k,variants,prev_action_dropout,prev_action_dropout_lambda,"
-                        f"phase_action,normalization,normalization_paper_mask,"
+                        f"phase_action,task_memory,normalization,normalization_paper_mask,"
                         f"residual,residual_bc,{','.join(VISUAL_PARTS)},prior_fit")
     p.add_argument("--variants", default=None,
                    help=f"comma list of the variant rows' model folders to train and run (default all: "
@@ -762,7 +853,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                   "residual", "residual_bc", *VISUAL_PARTS)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = ",".join(("lambda", "k", "variants", "phase_action", "prev_action_dropout_lambda", *small_only,
+        a.skip = ",".join(("lambda", "k", "variants", "phase_action", "task_memory", "prev_action_dropout_lambda",
+                           *small_only,
                            "prior_fit"))
     variants = VARIANTS
     if a.variants is not None:
@@ -859,6 +951,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
             models.update({n: f for n, (f, _) in PREV_DROPOUT_ROWS.items()})
         if models:
             result["phase_action"] = _phase_action_part(a, got, models, tasks, seeds)
+    if "task_memory" not in skip:  # the unseen tasks' own demos in the bank: does the retrieved prototype limit them?
+        models = {PAPER_MASK: VARIANTS[PAPER_MASK][0]} if "variants" not in skip and PAPER_MASK in variants else {}
+        if "prev_action_dropout" not in skip:
+            top = max(d for _, d in PREV_DROPOUT_ROWS.values())  # the highest rate, the best dropout row on seen
+            models.update({n: f for n, (f, d) in PREV_DROPOUT_ROWS.items() if d == top})
+        if models:
+            result["task_memory"] = _task_memory_part(a, got, models, tasks, seeds)
     if "normalization" not in skip:  # fix 1's ablation: per-task statistics and the earlier retrieved-task rule
         nargs = [{**_train_args(a, a.out, s), "rows": NORMALIZATION_ROWS} for s in seeds]
         result["normalization_train"] = pool_map(normalization_job, nargs, a.workers, "train (normalisation rows)")

@@ -6,6 +6,7 @@ BehaviorVLA sec. 3 (eq. 1) on top of the pieces: :mod:`vlapro_envs.policies.vbe`
 
 * :func:`build_prototype_bank`: one row per demonstration, key ``q = MLP(Phi(O_0, L))``,
   prototype ``z_proto`` (mean behavior token of the frame-skipped, task-normalised demo).
+* :func:`with_memory`: the same model with demonstrations of other tasks added to its bank.
 * :class:`BehaviorVLA` holds the four ablation configurations of the paper's table 3 with one
   code path: ``use_vbe`` (the flow is conditioned on the retrieved ``z_hat_proto``, eq. 12, and
   the prior reads the VBE's ``z_proto``/``z_phase``) and ``use_pbd`` (the Gaussian prior is
@@ -44,6 +45,7 @@ it in ``stage1/``. No pickle.
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from dataclasses import asdict, dataclass, fields
@@ -72,6 +74,7 @@ __all__ = [
     "OnlinePrior",
     "BehaviorVLAPolicy",
     "build_prototype_bank",
+    "with_memory",
     "stage2_features",
     "train_stage2",
     "save_behavior_vla",
@@ -370,6 +373,39 @@ def build_prototype_bank(stage1: Stage1Result, data: BehaviorSequences, embed: A
     bank = PrototypeBank(config or PrototypeConfig())
     bank.add(torch.stack(keys), torch.stack(protos), list(data.task_names))
     return bank
+
+
+def with_memory(model: "BehaviorVLA", episodes: Sequence[Any], embed: Any, *, replace: bool = False) -> "BehaviorVLA":
+    """A copy of ``model`` whose prototype bank also holds one row per demonstration in ``episodes``.
+
+    The rows are built as the training rows are (:func:`build_prototype_bank`, BehaviorVLA
+    sec. 3.2.2: the frozen stage-1 VBE's mean behavior token and the query key of ``(O_0, L)``);
+    nothing is trained. This is the paper's "online manifold expansion" (sec. 6, future work) in
+    its simplest form: demonstrations of a task the model was not trained on enter the memory that
+    eq. 6 retrieves from. ``model`` itself is not changed (the copy shares its weights and gets a
+    new bank); the episodes' observations must be what the VBE reads (with frames for a pixel VBE).
+    ``replace=True`` keeps only the new rows: retrieval can then fuse nothing but these demonstrations'
+    prototypes (an oracle of retrieval when they are the evaluated task's own).
+    """
+    if not isinstance(model, BehaviorVLA):
+        raise TypeError(f"model must be a BehaviorVLA, got {type(model).__name__}")
+    if not model.config.use_vbe:
+        raise BehaviorVLAConfigError("use_vbe", False, "with_memory needs a model with a VBE and a prototype bank")
+    if not isinstance(replace, bool):
+        raise TypeError(f"replace must be a bool, got {replace!r}")
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("with_memory needs at least one demonstration")
+    data = BehaviorSequences(episodes, frame_skip=model.stage1.frame_skip,
+                             pixels=model.stage1.model.config.vbe.vision == "pixels")
+    rows = build_prototype_bank(model.stage1, data, embed)
+    bank = PrototypeBank(model.bank.config)
+    if not replace:
+        bank.add(model.bank.keys, model.bank.prototypes, list(model.bank.tasks))
+    bank.add(rows.keys, rows.prototypes, list(rows.tasks))
+    out = copy.copy(model)  # shares the modules (weights); only the bank attribute differs
+    out.bank = bank
+    return out
 
 
 # -- the model ------------------------------------------------------------------------------------

@@ -324,3 +324,58 @@ def test_phase_action_is_checked(built):
         policy.previous_action = np.zeros((1, 4))
     with pytest.raises(ValueError, match="previous_action"):
         policy.previous_action = np.full((2, 4), np.nan)
+
+
+def test_with_memory_adds_rows_built_as_the_training_rows(built):
+    from vlapro_envs.policies.behavior_vla import with_memory
+
+    root, demos, _ = built
+    model = load_behavior_vla(root / "run" / "behaviorvla")
+    n = len(model.bank)
+    bigger = with_memory(model, demos[:1], EMBED)
+    assert len(model.bank) == n and len(bigger.bank) == n + 1  # the model itself keeps its bank
+    assert bigger.bank.tasks[-1] == demos[0].task and bigger.flow is model.flow  # weights shared
+    # demos[0] is also the bank's first training row: the added row is built exactly as that one was
+    torch.testing.assert_close(bigger.bank.prototypes[-1], model.bank.prototypes[0])
+    torch.testing.assert_close(bigger.bank.keys[-1], model.bank.keys[0])
+    only = with_memory(model, demos[:2], EMBED, replace=True)  # the bank holds these two rows and nothing else
+    assert only.bank.tasks == [d.task for d in demos[:2]] and len(model.bank) == n
+    torch.testing.assert_close(only.bank.prototypes, model.bank.prototypes[:2])
+    with pytest.raises(TypeError, match="replace must be a bool"):
+        with_memory(model, demos[:1], EMBED, replace="yes")
+    with pytest.raises(Exception, match="needs a model with a VBE"):
+        with_memory(load_behavior_vla(root / "run" / "flow+pbd"), demos[:1], EMBED)
+    with pytest.raises(ValueError, match="at least one"):
+        with_memory(model, [], EMBED)
+
+
+def test_memory_demos_join_the_bank_on_the_engine(built):
+    from vlapro_envs.experiments.behavior import build_behavior_method
+
+    root, _, _ = built
+    run = str(root / "run" / "behaviorvla")
+    opts = (("embedder", "hash"), ("memory_root", str(root / "demos")))
+    job = lambda n, run=run, opts=opts, more=(): Job(Method("behaviorvla", params=(("memory_demos", n), *more)),  # noqa: E731
+                                                     "reach", (0, 1), 3, run, 6, options=opts)
+    n = len(load_behavior_vla(run).bank)
+    ctrl, _ = build_behavior_method(job(2), {})
+    assert len(ctrl.policy.model.bank) == n + 2 and ctrl.policy.model.bank.tasks[-2:] == ["reach", "reach"]
+    recs = run_job(job(2))
+    assert all(len(r.extra["retrieved"]) == 2 for r in recs)  # K = 2 fused prototypes' tasks, logged per episode
+    ctrl, _ = build_behavior_method(job(1, more=(("memory", "replace"),)), {})
+    assert ctrl.policy.model.bank.tasks == ["reach"]  # alone: retrieval can only fuse the task's own demo
+    assert all(r.extra["retrieved"] == ["reach"] for r in run_job(job(1, more=(("memory", "replace"),))))
+    with pytest.raises(BehaviorBuildError, match="memory must be one of"):
+        run_job(job(1, more=(("memory", "swap"),)))
+    with pytest.raises(BehaviorBuildError, match="needs param memory_demos >= 1"):
+        run_job(job(0, more=(("memory", "replace"),)))
+    assert run_job(job(0))[0].extra["retrieved"] == run_job(Job(Method("behaviorvla"), "reach", (0, 1), 3, run, 6,
+                                                                  options=opts))[0].extra["retrieved"]
+    with pytest.raises(BehaviorBuildError, match="holds 2 episodes"):
+        run_job(job(3))
+    with pytest.raises(BehaviorBuildError, match="int >= 0"):
+        run_job(job(-1))
+    with pytest.raises(BehaviorBuildError, match="needs option memory_root"):
+        run_job(job(1, opts=(("embedder", "hash"),)))
+    with pytest.raises(BehaviorBuildError, match="no prototype bank"):
+        run_job(job(1, run=str(root / "run" / "flow+pbd")))

@@ -38,6 +38,7 @@ __all__ = [
     "build_behavior_method",
     "BehaviorController",
     "PHASE_ACTIONS",
+    "MEMORY_MODES",
 ]
 
 BEHAVIOR_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
@@ -45,6 +46,8 @@ BEHAVIOR_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-pla
 BEHAVIOR_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
 PHASE_ACTIONS = ("executed", "expert", "none")
 """Which ``a_{t-1}`` a behaviorvla job's phase step reads (:class:`BehaviorController`): eq. 7's, and two diagnostics."""
+MEMORY_MODES = ("add", "replace")
+"""How a behaviorvla job's ``memory_demos`` enter the bank: beside the training rows, or alone (an oracle of retrieval)."""
 
 
 class BehaviorBuildError(VLAProError, ValueError):
@@ -342,11 +345,15 @@ class BehaviorController:
         return a
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        online = self.policy.online
+        if online.retrieved and online.retrieved[i]:  # the tasks of the prototypes eq. 6 fused, best first
+            out["retrieved"] = list(online.retrieved[i])
         seen = info.get("perceived_state")  # PerceivedStateWrapper (option positions_from)
-        if seen is None:
-            return {}
-        return {"perceived_slots": list(seen["slots"]),
-                "perceived_mean_abs_error": [float(x) for x in seen["mean_abs_error"]]}
+        if seen is not None:
+            out.update({"perceived_slots": list(seen["slots"]),
+                        "perceived_mean_abs_error": [float(x) for x in seen["mean_abs_error"]]})
+        return out
 
 
 def _model_and_encoder(job: Any, cache: dict, missing_run: str) -> tuple[Any, Any]:
@@ -374,11 +381,51 @@ def _cached_model(cache: dict, run: str) -> Any:
     return cache[key]
 
 
+def _model_with_memory(job: Any, cache: dict, model: Any, encoder: Any, n: Any) -> Any:
+    """The job's model with ``n`` of ``job.task``'s demonstrations (under option ``memory_root``) in its bank,
+    beside its training rows or alone (param ``memory``, :data:`MEMORY_MODES`)."""
+    from vlapro_envs.policies.behavior_vla import with_memory
+
+    from ..catalog import get_task
+    from .demos import dataset_path, load_demos
+
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise BehaviorBuildError(f"param memory_demos must be an int >= 0, got {n!r}")
+    mode = job.method.param("memory", "add")
+    if mode not in MEMORY_MODES:
+        raise BehaviorBuildError(f"param memory must be one of {MEMORY_MODES}, got {mode!r}")
+    if n == 0:
+        raise BehaviorBuildError(f"param memory={mode!r} needs param memory_demos >= 1")
+    if not model.config.use_vbe:
+        raise BehaviorBuildError(f"param memory_demos={n}: the model at {job.run} ({model.config.name}) has no "
+                                 f"prototype bank; only models with the VBE retrieve")
+    root, name = job.option("memory_root"), get_task(job.task).name
+    if root is None:
+        raise BehaviorBuildError(f"param memory_demos={n} needs option memory_root, a demos root holding {name}'s "
+                                 f"demonstrations (`vlapro demos --tasks {name} --episodes {n} --seed 500 --root R`)")
+    key = ("memory-model", str(job.run), name, n, mode, str(root))
+    if key not in cache:
+        if not (dataset_path(name, root) / "data" / "metadata.json").is_file():
+            raise BehaviorBuildError(f"option memory_root={root}: no dataset of {name} there; record one with "
+                                     f"`vlapro demos --tasks {name} --episodes {n} --seed 500 --root {root}`")
+        eps = load_demos(name, root=root)
+        if len(eps) < n:
+            raise BehaviorBuildError(f"{dataset_path(name, root)} holds {len(eps)} episodes, memory_demos={n} were "
+                                     f"asked for")
+        cache[key] = with_memory(model, eps[:n], encoder, replace=mode == "replace")
+    return cache[key]
+
+
 def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
     """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
     :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
     prototypes retrieved (default the config's; ignored without a VBE), ``params["phase_action"]`` the
-    ``a_{t-1}`` its phase step reads (:class:`BehaviorController`; default ``"executed"``, eq. 7).
+    ``a_{t-1}`` its phase step reads (:class:`BehaviorController`; default ``"executed"``, eq. 7),
+    ``params["memory_demos"]`` (default 0) how many of the evaluated task's own demonstrations, read from
+    the demos root given as option ``memory_root``, join the prototype bank
+    (:func:`~vlapro_envs.policies.behavior_vla.with_memory`; a VBE model only), ``params["memory"]`` how
+    (:data:`MEMORY_MODES`: ``"add"``, the default, beside the training rows; ``"replace"``, alone: an oracle of
+    retrieval).
 
     Job option ``positions_from`` (a model folder whose flow was trained with a frame readout,
     ``flow_image_pretrain`` > 0): a state model then acts on the state with the readout's
@@ -396,6 +443,9 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     if phase_action != "executed" and not (model.config.use_vbe and model.config.use_pbd):
         raise BehaviorBuildError(f"param phase_action={phase_action!r}: the model at {job.run} ({model.config.name}) "
                                  f"has no prior that reads a_(t-1); only behaviorvla models (VBE + PBD) do")
+    memory = job.method.param("memory_demos", 0)
+    if memory or job.method.param("memory") is not None:
+        model = _model_with_memory(job, cache, model, encoder, memory)
     policy = BehaviorVLAPolicy(model, encoder, guidance=guidance, K=K,
                                **({"phase_engine": job.option("phase_engine")} if job.option("phase_engine") else {}))
     shape = None
