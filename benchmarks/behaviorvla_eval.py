@@ -349,13 +349,11 @@ def prev_dropout_job(args: dict) -> dict:
 
 def _heldout_demos(out: Path, tasks: Sequence[str], episodes: int) -> Path:
     """``<out>/heldout_demos``, with ``episodes`` expert demos of each task from seed :data:`HELDOUT_SEED0` (recorded
-    where missing)."""
-    from vlapro_envs.experiments.demos import dataset_path, record_demos
+    where missing, and checked to hold that many)."""
+    from vlapro_envs.experiments.behavior import load_training_demos
 
     root = out / "heldout_demos"
-    for t in tasks:
-        if not (dataset_path(t, root) / "data" / "metadata.json").is_file():
-            record_demos(t, n_episodes=episodes, root=root, seed=HELDOUT_SEED0, progress=False)
+    load_training_demos(tasks, root, episodes, seed=HELDOUT_SEED0, progress=False)
     return root
 
 
