@@ -19,7 +19,8 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    And an open-loop check of the prior (:func:`prior_fit`) along held-out expert demos.
 5. **Variants** (:data:`VARIANTS`): the mask sweep p = 0.2 / 0.8 (0.5 is the table's row), the
    detached prior and the paper's mask m in {0, 1}, each a full model trained on the same seed's
-   VBE, on every task at lambda = 1. And the normalisation rows (:data:`NORMALIZATION_ROWS`):
+   VBE, on every task at lambda = 1; and flow+vbe and the paper-mask model with half their stage-2 rows
+   reading a prototype retrieved without the episode's own task (``proto_task_out``), against their twins. And the normalisation rows (:data:`NORMALIZATION_ROWS`):
    per-task statistics and the earlier retrieved-task rule, on a VBE trained per task. Part
    ``phase_action``: the paper-mask model again with its phase step (eq. 7) fed the scripted expert's
    action at the same state, or no action, instead of its own executed ``a_{t-1}``
@@ -77,9 +78,18 @@ VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the fu
     "behaviorvla (detached prior)": ("variant-detached", {"detach_prior": True}),
     "behaviorvla (paper mask m in {0,1})": ("variant-paper-mask", {"prior_scale_max": None}),
     "flow+pbd (paper mask m in {0,1})": ("variant-pbd-paper-mask", {"use_vbe": False, "prior_scale_max": None}),
+    "flow+vbe (leave-task-out 0.5)": ("variant-vbe-task-out0.5",
+                                      {"use_pbd": False, "prior_scale_max": None, "proto_task_out": 0.5}),
+    "behaviorvla (paper mask, leave-task-out 0.5)": ("variant-paper-mask-task-out0.5",
+                                                     {"prior_scale_max": None, "proto_task_out": 0.5}),
 }
 """The mask sweep (p = 0.2 / 0.5 / 0.8; 0.5 is the table's row), the detached prior and the paper's
-mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank."""
+mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank; and two rows whose
+readers of ``z_proto`` also train on prototypes retrieved without the episode's own task
+(``BehaviorVLAConfig.proto_task_out``, ours), against their twins in :data:`TASK_OUT_TWINS`."""
+TASK_OUT_TWINS = {"flow+vbe (leave-task-out 0.5)": "flow+vbe",
+                  "behaviorvla (paper mask, leave-task-out 0.5)": "behaviorvla (paper mask m in {0,1})"}
+"""Each leave-task-out row -> the row trained the same way but on leave-one-out prototypes only."""
 EARLIER_VARIANTS = {k: VARIANTS[k] for k in list(VARIANTS)[:4]}  # trained together before per-variant caching
 PAPER_MASK = "behaviorvla (paper mask m in {0,1})"
 NORMALIZATION_ROWS = {  # table row -> (model folder, BehaviorVLAConfig.normalization); on a VBE trained per task
@@ -529,13 +539,14 @@ def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
 
 def _extra_rows(a: argparse.Namespace, result: dict, rows: dict, tasks: dict, seeds: Sequence[int],
                 desc: str) -> list[dict]:
-    """Table-3 rows of extra full models (``{row name: (model folder, uses the VBE)}``), every task at
-    lambda = 1, K = 5: run their cells and add the rows to ``result["ablation"]``; returns the cells' results."""
+    """Table-3 rows of extra models (``{row name: (model folder, uses the VBE[, uses the PBD])}``, the PBD on
+    where not given), every task at lambda = 1, K = 5: run their cells and add the rows to ``result["ablation"]``;
+    returns the cells' results."""
     folders = [f for f, _ in rows.values()]
     cells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
     res = _run_cells(a, cells, desc)
-    for name, (folder, vbe) in rows.items():
-        result["ablations"][name] = [vbe, True]
+    for name, (folder, vbe, *pbd) in rows.items():
+        result["ablations"][name] = [vbe, pbd[0] if pbd else True]
         for split in ("seen", "unseen"):
             pick = [(j, r) for j, r in zip(cells, res) if j["task"] in tasks[split] and j["config"] == folder]
             row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
@@ -757,6 +768,17 @@ def format_markdown(result: dict) -> str:
                   "zeroed at the row's rate (ours; `Stage1Config.prev_action_dropout`). Mean paired difference over "
                   "(training seed, task) [95 % CI].", "",
                   markdown_table(["row", "seen minus paper mask", "unseen minus paper mask"], rows), ""]
+    if result.get("versus_task_out_twin"):
+        vs = result["versus_task_out_twin"]
+        rows = [[name, TASK_OUT_TWINS[name], *(f"{vs[sp][name]['diff']:+.2f} [{vs[sp][name]['diff_ci95'][0]:+.2f}, "
+                                               f"{vs[sp][name]['diff_ci95'][1]:+.2f}]" for sp in ("seen", "unseen"))]
+                for name in vs["seen"]]
+        lines += ["## The readers of z_proto trained on other tasks' prototypes too", "",
+                  "Each row is its twin trained on the same VBE and bank, except that half of its stage-2 rows read "
+                  "the prototype retrieved with the episode's own task left out of the bank (ours, "
+                  "`BehaviorVLAConfig.proto_task_out` = 0.5), as an unseen task's always is. Mean paired difference "
+                  "over (training seed, task) [95 % CI].", "",
+                  markdown_table(["row", "twin", "seen minus twin", "unseen minus twin"], rows), ""]
     if result.get("phase_action"):
         seeds = result["seeds"]
         rows = []
@@ -920,10 +942,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
         vargs = [{**_train_args(a, a.out, s), "variants": variants, "train": digest(_train_args(a, a.out, s)),
                   "earlier": EARLIER_VARIANTS} for s in seeds]
         result["variants_train"] = pool_map(variant_job, vargs, a.workers, "train (variants)")
-        got["variants"] = _extra_rows(a, result, {n: (f, over.get("use_vbe", True)) for n, (f, over) in variants.items()},
-                                      tasks, seeds, "variant cells")
+        got["variants"] = _extra_rows(a, result, {n: (f, over.get("use_vbe", True), over.get("use_pbd", True))
+                                                  for n, (f, over) in variants.items()}, tasks, seeds, "variant cells")
         for name, (folder, over) in variants.items():
             result.setdefault("variants", {})[name] = {"folder": folder, "config": over}
+        twins = {n: t for n, t in TASK_OUT_TWINS.items() if n in variants and t in result["ablation"]["seen"]}
+        if twins:  # the readers of z_proto trained on other tasks' prototypes too, each against its twin
+            result["versus_task_out_twin"] = {
+                split: {n: _versus_flow({n: result["ablation"][split][n], t: result["ablation"][split][t]},
+                                        tasks[split], seeds, baseline=t)[n] for n, t in twins.items()}
+                for split in ("seen", "unseen")}
     if "variants" not in skip and "lambda" not in skip and PAPER_MASK in variants:  # its lambda chosen on seen too
         result["lambda_sweep_paper_mask"] = _lambda_choice(a, result, got, VARIANTS[PAPER_MASK][0], PAPER_MASK,
                                                            sweep_tasks, tasks, seeds)

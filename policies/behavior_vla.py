@@ -175,6 +175,13 @@ class BehaviorVLAConfig:
     in the frames, as every row of the paper does; acting then needs the first frame too
     (:meth:`OnlinePrior.begin` ``pixels=``). Read only by rows with the PBD and without the VBE.
 
+    ``proto_task_out`` (ours, 0.0 default: the paper's training, every row reads its episode's leave-one-out
+    ``z_hat_proto``): the probability that a stage-2 training row reads instead the prototype retrieved with
+    every bank row of the episode's own task left out (:func:`stage2_features`, ``"z_proto_task_out"``), so that
+    the readers of ``z_proto`` (the flow's ``Proj``, eq. 12, and the PBD, eq. 8-10) also train on prototypes fused
+    from related tasks, which is all that eq. 6 can give an unseen task. The paper evaluates only trained tasks
+    and says nothing of this.
+
     ``preset``: the named size this config was made for (:data:`BEHAVIOR_PRESETS`, ``"small"``
     or ``"paper"``; None: a custom size). A model checks that its VBE has the preset's ``L`` and
     ``D``, so a result that names the preset names the size that produced it
@@ -216,6 +223,7 @@ class BehaviorVLAConfig:
     flow_image_targets: tuple[int, ...] = (4, 5, 6, 36, 37, 38)
     flow_image_frozen: bool = False
     context_obs: str = "state"
+    proto_task_out: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.flow_image_targets, list):  # from JSON
@@ -274,8 +282,13 @@ class BehaviorVLAConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                 raise BehaviorVLAConfigError(name, v, "must be a finite number >= 0")
-        if not (isinstance(self.prior_keep, (int, float)) and 0 <= self.prior_keep <= 1):
-            raise BehaviorVLAConfigError("prior_keep", self.prior_keep, "must be in [0, 1]")
+        for name in ("prior_keep", "proto_task_out"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+                raise BehaviorVLAConfigError(name, v, "must be a number in [0, 1] (a probability)")
+        if self.proto_task_out and not self.use_vbe:
+            raise BehaviorVLAConfigError("proto_task_out", self.proto_task_out, "draws retrieved prototypes: it needs "
+                                                                              "use_vbe=True")
 
     @property
     def name(self) -> str:
@@ -611,24 +624,54 @@ class BehaviorVLA(nn.Module):
                  exclude: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Eq. 6 for a batch: (z_hat_proto (B, D), row indices (B, K), weights (B, K)).
 
-        ``exclude`` (B,) drops one bank row per query (leave-one-out, for stage-2 training).
+        ``exclude`` drops bank rows per query, for stage-2 training: a (B,) tensor of one row index each
+        (leave-one-out) or a (B, N) bool mask, True where a row is left out (leave-task-out). ``K`` is then
+        capped by the rows each query keeps.
         """
         bank = self.bank
-        K = min(K or self.config.K, len(bank) - (exclude is not None))
         q = self.stage1.model.query(obs0_pooled, instruction)
         if exclude is None:
+            K = min(K or self.config.K, len(bank))
             pooled, idx, w, _ = prototype_pooling(q, bank.keys, bank.prototypes, K, float(self.config.kappa))
             return pooled, idx, w
+        if exclude.dtype != torch.bool:
+            exclude = torch.nn.functional.one_hot(exclude.long(), len(bank)).bool()
+        if exclude.shape != (len(q), len(bank)):
+            raise ValueError(f"exclude must be (B,) row indices or a (B, {len(bank)}) bool mask for B={len(q)} "
+                             f"queries, got shape {tuple(exclude.shape)}")
         outs = []
         all_rows = torch.arange(len(bank))
         for b in range(len(q)):
-            rows = all_rows[all_rows != int(exclude[b])]
-            p, i, w, _ = prototype_pooling(q[b:b + 1], bank.keys[rows], bank.prototypes[rows], K, float(self.config.kappa))
+            rows = all_rows[~exclude[b]]
+            if not len(rows):
+                raise ValueError(f"exclude leaves query {b} no bank row to retrieve")
+            k = min(K or self.config.K, len(rows))
+            p, i, w, _ = prototype_pooling(q[b:b + 1], bank.keys[rows], bank.prototypes[rows], k, float(self.config.kappa))
             outs.append((p[0], rows[i[0]], w[0]))
+        if len({len(o[1]) for o in outs}) > 1:
+            raise ValueError("exclude leaves the queries different numbers of rows below K: give each query at "
+                             "least K rows")
         return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs]), torch.stack([o[2] for o in outs])
 
 
 # -- stage 2 ----------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def leave_task_out_prototypes(model: BehaviorVLA, obs0_pooled: torch.Tensor, instruction: torch.Tensor,
+                              tasks: Sequence[str]) -> torch.Tensor:
+    """Eq. 6 for each episode with every bank row of its own task left out: (B, D) ``z_hat_proto``.
+
+    What retrieval gives a task the bank does not hold, for the training rows of
+    :attr:`BehaviorVLAConfig.proto_task_out` (ours, not the paper's).
+    """
+    own = torch.tensor([[t == r for r in model.bank.tasks] for t in tasks], dtype=torch.bool)
+    if bool(own.all(1).any()):
+        raise BehaviorVLAConfigError("proto_task_out", model.config.proto_task_out,
+                                     "needs a bank with rows of more than one task: leaving out an episode's own "
+                                     "task leaves it nothing to retrieve")
+    K = min(model.config.K, int((~own).sum(1).min()))
+    return model.retrieve(obs0_pooled, instruction, K=K, exclude=own)[0]
 
 
 @torch.no_grad()
@@ -649,9 +692,12 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
     instr_table = embed(texts).float()
     obs0 = torch.from_numpy(data.pooled.norm_obs(np.stack([o[0] for o in data.obs])))
     z_proto = None
+    z_other = None
     if model.config.use_vbe:
-        z_proto, _, _ = model.retrieve(obs0, instr_table[[tid[t] for t in data.instructions]],
-                                       exclude=torch.arange(len(data)))
+        instr0 = instr_table[[tid[t] for t in data.instructions]]
+        z_proto, _, _ = model.retrieve(obs0, instr0, exclude=torch.arange(len(data)))
+        if model.config.proto_task_out:
+            z_other = leave_task_out_prototypes(model, obs0, instr0, data.task_names)
     vbe = model.stage1.model.vbe if model.config.use_vbe else None
     for i in range(len(data)):
         act = data.actions[i]
@@ -685,6 +731,8 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
     if vbe is not None:
         feats["z_phase"] = torch.from_numpy(np.concatenate(z_phase))
         feats["z_proto"] = z_proto
+    if z_other is not None:
+        feats["z_proto_task_out"] = z_other
     if model.flow_reads_pixels:
         feats["step"] = torch.from_numpy(np.concatenate(steps))
         feats["pixels"] = [torch.from_numpy(np.ascontiguousarray(px)) for px in data.pixels]
@@ -724,7 +772,8 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
     With ``config.detach_prior`` the flow reads ``mu_prior`` detached, so ``L_flow`` trains the flow
     (and its ``Proj``) but not the PBD, which then learns from ``L_prior`` alone. A frame-reading
     flow (``flow_obs``) reads each row's frame at ``O_t``, and a frame context that reads frames
-    (``context_obs="frame"``) reads the flow's features of ``O_0`` and ``O_t``.
+    (``context_obs="frame"``) reads the flow's features of ``O_0`` and ``O_t``. In training, with
+    ``config.proto_task_out`` = q > 0, each row reads its episode's leave-task-out prototype with probability q.
     """
     obs = feats["obs"][idx]
     ep = feats["episode"][idx]
@@ -739,6 +788,10 @@ def stage2_loss(model: BehaviorVLA, feats: Mapping[str, torch.Tensor], idx: torc
     z_proto = z_phase = image_t = None
     if model.config.use_vbe:
         z_proto, z_phase = feats["z_proto"][ep], feats["z_phase"][idx]
+        q = model.config.proto_task_out
+        if q and model.training:  # no draw at 0: earlier builds keep their stream
+            other = torch.rand(len(idx), generator=gen) < q
+            z_proto = torch.where(other[:, None], feats["z_proto_task_out"][ep], z_proto)
     elif model.context_reads_frames:
         first = _frame_batch(feats, idx, first=True)
         if shift:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -218,6 +220,60 @@ def test_leave_one_out_retrieval_never_returns_the_demo_itself(trained):
     assert torch.allclose(w.sum(1), torch.ones(len(data)))
 
 
+def test_leave_task_out_prototypes_fuse_only_other_tasks(trained):
+    from vlapro_envs.policies.behavior_vla import leave_task_out_prototypes
+
+    data, _, bank = trained
+    m = _model(trained, train=False, proto_task_out=0.5)
+    instr = EMBED(data.instructions)
+    obs0 = torch.from_numpy(data.pooled.norm_obs(np.stack([o[0] for o in data.obs])))
+    own = torch.tensor([[t == r for r in bank.tasks] for t in data.task_names])
+    z, idx, w = m.retrieve(obs0, instr, exclude=own)
+    assert all(bank.tasks[j] != t for row, t in zip(idx.tolist(), data.task_names) for j in row)
+    assert torch.allclose(w.sum(1), torch.ones(len(data)))
+    for b in (0, len(data) - 1):  # eq. 6 over the other task's rows alone, one query at a time
+        rows = torch.nonzero(~own[b]).flatten()
+        sub = copy.copy(m)
+        sub.bank = type(bank)(bank.config)
+        sub.bank.add(bank.keys[rows], bank.prototypes[rows], [bank.tasks[int(r)] for r in rows])
+        alone, _, _ = sub.retrieve(obs0[b:b + 1], instr[b:b + 1], K=3)
+        assert torch.allclose(alone[0], z[b], atol=1e-6)
+    assert torch.allclose(leave_task_out_prototypes(m, obs0, instr, data.task_names), z)
+    feats = stage2_features(m, data, EMBED)
+    assert torch.allclose(feats["z_proto_task_out"], z)
+    assert "z_proto_task_out" not in stage2_features(_model(trained, train=False), data, EMBED)
+    with pytest.raises(ValueError, match="bool mask"):
+        m.retrieve(obs0, instr, exclude=own[:, :2])
+
+
+def test_task_out_rows_read_the_other_tasks_prototypes(trained):
+    from vlapro_envs.policies.behavior_vla import stage2_loss
+
+    data, _, _ = trained
+    idx = torch.arange(64)
+    every = _model(trained, train=False, proto_task_out=1.0)  # q = 1: every row reads the leave-task-out prototype
+    plain = _model(trained, train=False)
+    plain.load_state_dict(every.state_dict())
+    every.train(), plain.train()
+    feats = stage2_features(every, data, EMBED)
+    gen = torch.Generator().manual_seed(0)
+    got = stage2_loss(every, feats, idx, gen)["loss"].detach()
+    gen = torch.Generator().manual_seed(0)
+    torch.rand(len(idx), generator=gen)  # the row draw q > 0 takes first
+    want = stage2_loss(plain, {**feats, "z_proto": feats["z_proto_task_out"]}, idx, gen)["loss"].detach()
+    assert float(got) == pytest.approx(float(want), rel=1e-6)
+    gen = torch.Generator().manual_seed(0)
+    torch.rand(len(idx), generator=gen)
+    assert float(stage2_loss(plain, feats, idx, gen)["loss"].detach()) != pytest.approx(float(want), rel=1e-6)
+    m = _model(trained, steps=20, proto_task_out=0.5)  # trains, and seeded: the same log twice
+    assert m.log == _model(trained, steps=20, proto_task_out=0.5).log
+    assert m.log != _model(trained, steps=20).log
+    with pytest.raises(BehaviorVLAConfigError, match="proto_task_out"):
+        BehaviorVLAConfig(proto_task_out=1.5)
+    with pytest.raises(BehaviorVLAConfigError, match="proto_task_out"):
+        BehaviorVLAConfig(use_vbe=False, proto_task_out=0.5)
+
+
 @pytest.fixture(scope="module")
 def trained_per_task():
     """The same data with a stage-1 VBE trained on per-task statistics (appendix B.1.1)."""
@@ -383,7 +439,7 @@ def test_detached_prior_keeps_the_flow_loss_out_of_the_pbd(trained, name):
 
 def test_new_training_options_round_trip(trained, trained_per_task, tmp_path):
     m = _model(trained_per_task, steps=3, normalization="task", prior_scale_max=4.0, prior_keep=0.2,
-               detach_prior=True)
+               detach_prior=True, proto_task_out=0.5)
     back = load_behavior_vla(save_behavior_vla(m, tmp_path / "m"))
     assert back.config == m.config and back.flow.config.prior_scale_max == 4.0
     with pytest.raises(BehaviorVLAConfigError, match="prior_scale_max"):
