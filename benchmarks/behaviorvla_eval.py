@@ -542,7 +542,7 @@ def _extra_rows(a: argparse.Namespace, result: dict, rows: dict, tasks: dict, se
     """Table-3 rows of extra models (``{row name: (model folder, uses the VBE[, uses the PBD])}``, the PBD on
     where not given), every task at lambda = 1, K = 5: run their cells and add the rows to ``result["ablation"]``;
     returns the cells' results."""
-    folders = [f for f, _ in rows.values()]
+    folders = [spec[0] for spec in rows.values()]
     cells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
     res = _run_cells(a, cells, desc)
     for name, (folder, vbe, *pbd) in rows.items():
