@@ -82,12 +82,14 @@ VARIANTS = {  # table row -> (model folder, BehaviorVLAConfig fields over the fu
                                       {"use_pbd": False, "prior_scale_max": None, "proto_task_out": 0.5}),
     "behaviorvla (paper mask, leave-task-out 0.5)": ("variant-paper-mask-task-out0.5",
                                                      {"prior_scale_max": None, "proto_task_out": 0.5}),
+    "flow+vbe (leave-task-out 1.0)": ("variant-vbe-task-out1.0",
+                                      {"use_pbd": False, "prior_scale_max": None, "proto_task_out": 1.0}),
 }
 """The mask sweep (p = 0.2 / 0.5 / 0.8; 0.5 is the table's row), the detached prior and the paper's
-mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank; and two rows whose
+mask, each a full model trained by eq. 17 on the same seed's stage-1 VBE and bank; and three rows whose
 readers of ``z_proto`` also train on prototypes retrieved without the episode's own task
 (``BehaviorVLAConfig.proto_task_out``, ours), against their twins in :data:`TASK_OUT_TWINS`."""
-TASK_OUT_TWINS = {"flow+vbe (leave-task-out 0.5)": "flow+vbe",
+TASK_OUT_TWINS = {"flow+vbe (leave-task-out 0.5)": "flow+vbe", "flow+vbe (leave-task-out 1.0)": "flow+vbe",
                   "behaviorvla (paper mask, leave-task-out 0.5)": "behaviorvla (paper mask m in {0,1})"}
 """Each leave-task-out row -> the row trained the same way but on leave-one-out prototypes only."""
 EARLIER_VARIANTS = {k: VARIANTS[k] for k in list(VARIANTS)[:4]}  # trained together before per-variant caching
@@ -774,9 +776,10 @@ def format_markdown(result: dict) -> str:
                                                f"{vs[sp][name]['diff_ci95'][1]:+.2f}]" for sp in ("seen", "unseen"))]
                 for name in vs["seen"]]
         lines += ["## The readers of z_proto trained on other tasks' prototypes too", "",
-                  "Each row is its twin trained on the same VBE and bank, except that half of its stage-2 rows read "
-                  "the prototype retrieved with the episode's own task left out of the bank (ours, "
-                  "`BehaviorVLAConfig.proto_task_out` = 0.5), as an unseen task's always is. Mean paired difference "
+                  "Each row is its twin trained on the same VBE and bank, except that a share of its stage-2 rows (the "
+                  "row's number, `BehaviorVLAConfig.proto_task_out`, ours) read "
+                  "the prototype retrieved with the episode's own task left out of the bank, as an unseen task's "
+                  "always is. Mean paired difference "
                   "over (training seed, task) [95 % CI].", "",
                   markdown_table(["row", "twin", "seen minus twin", "unseen minus twin"], rows), ""]
     if result.get("phase_action"):
