@@ -19,8 +19,9 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    And an open-loop check of the prior (:func:`prior_fit`) along held-out expert demos.
 5. **Variants** (:data:`VARIANTS`): the mask sweep p = 0.2 / 0.8 (0.5 is the table's row), the
    detached prior and the paper's mask m in {0, 1}, each a full model trained on the same seed's
-   VBE, on every task at lambda = 1; and flow+vbe and the paper-mask model with half their stage-2 rows
-   reading a prototype retrieved without the episode's own task (``proto_task_out``), against their twins. And the normalisation rows (:data:`NORMALIZATION_ROWS`):
+   VBE, on every task at lambda = 1; and flow+vbe and the paper-mask model with a share of their
+   stage-2 rows reading a prototype retrieved without the episode's own task (``proto_task_out``),
+   against their twins. And the normalisation rows (:data:`NORMALIZATION_ROWS`):
    per-task statistics and the earlier retrieved-task rule, on a VBE trained per task. Part
    ``phase_action``: the paper-mask model again with its phase step (eq. 7) fed the scripted expert's
    action at the same state, or no action, instead of its own executed ``a_{t-1}``
@@ -541,14 +542,13 @@ def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
 
 def _extra_rows(a: argparse.Namespace, result: dict, rows: dict, tasks: dict, seeds: Sequence[int],
                 desc: str) -> list[dict]:
-    """Table-3 rows of extra models (``{row name: (model folder, uses the VBE[, uses the PBD])}``, the PBD on
-    where not given), every task at lambda = 1, K = 5: run their cells and add the rows to ``result["ablation"]``;
-    returns the cells' results."""
-    folders = [spec[0] for spec in rows.values()]
+    """Table-3 rows of extra models (``{row name: (model folder, uses the VBE, uses the PBD)}``), every task at
+    lambda = 1, K = 5: run their cells and add the rows to ``result["ablation"]``; returns the cells' results."""
+    folders = [f for f, _, _ in rows.values()]
     cells = _cell_jobs(a, a.out, seeds, folders, tasks["seen"] + tasks["unseen"], [1.0], [5], a.episodes)
     res = _run_cells(a, cells, desc)
-    for name, (folder, vbe, *pbd) in rows.items():
-        result["ablations"][name] = [vbe, pbd[0] if pbd else True]
+    for name, (folder, vbe, pbd) in rows.items():
+        result["ablations"][name] = [vbe, pbd]
         for split in ("seen", "unseen"):
             pick = [(j, r) for j, r in zip(cells, res) if j["task"] in tasks[split] and j["config"] == folder]
             row = _rate_table([j for j, _ in pick], [r for _, r in pick], "config", tasks[split], seeds)
@@ -963,7 +963,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                  for folder, p_drop in PREV_DROPOUT_ROWS.values() for s in seeds]  # one pool: no core idles between rows
         result["prev_action_dropout_train"] = pool_map(prev_dropout_job, dargs, a.workers, "train (a_(t-1) dropout)")
         result["prev_action_dropout_rows"] = {n: {"folder": f, "dropout": d} for n, (f, d) in PREV_DROPOUT_ROWS.items()}
-        got["prev_action_dropout"] = _extra_rows(a, result, {n: (f, True) for n, (f, _) in PREV_DROPOUT_ROWS.items()},
+        got["prev_action_dropout"] = _extra_rows(a, result, {n: (f, True, True) for n, (f, _) in PREV_DROPOUT_ROWS.items()},
                                                  tasks, seeds, "a_(t-1) dropout cells")
         if "prev_action_dropout_lambda" not in skip:  # each row's lambda swept, then chosen on seen tasks only
             result["lambda_sweep_prev_action_dropout"] = {
@@ -990,7 +990,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if "normalization" not in skip:  # fix 1's ablation: per-task statistics and the earlier retrieved-task rule
         nargs = [{**_train_args(a, a.out, s), "rows": NORMALIZATION_ROWS} for s in seeds]
         result["normalization_train"] = pool_map(normalization_job, nargs, a.workers, "train (normalisation rows)")
-        got["normalization"] = _extra_rows(a, result, {n: (f, True) for n, (f, _) in NORMALIZATION_ROWS.items()},
+        got["normalization"] = _extra_rows(a, result, {n: (f, True, True) for n, (f, _) in NORMALIZATION_ROWS.items()},
                                            tasks, seeds, "normalisation cells")
         for name, (folder, mode) in NORMALIZATION_ROWS.items():
             result.setdefault("normalization_rows", {})[name] = {"folder": folder, "normalization": mode}
@@ -1000,7 +1000,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         result["normalization_paper_mask_train"] = pool_map(normalization_job, nargs, a.workers,
                                                             "train (normalisation rows, paper mask)")
         got["normalization_paper_mask"] = _extra_rows(
-            a, result, {n: (f, True) for n, (f, _) in NORMALIZATION_PAPER_MASK_ROWS.items()}, tasks, seeds,
+            a, result, {n: (f, True, True) for n, (f, _) in NORMALIZATION_PAPER_MASK_ROWS.items()}, tasks, seeds,
             "normalisation cells (paper mask)")
         for name, (folder, mode) in NORMALIZATION_PAPER_MASK_ROWS.items():
             result.setdefault("normalization_paper_mask_rows", {})[name] = {"folder": folder, "normalization": mode}

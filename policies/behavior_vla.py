@@ -626,7 +626,7 @@ class BehaviorVLA(nn.Module):
 
         ``exclude`` drops bank rows per query, for stage-2 training: a (B,) tensor of one row index each
         (leave-one-out) or a (B, N) bool mask, True where a row is left out (leave-task-out). ``K`` is then
-        capped by the rows each query keeps.
+        capped by the fewest rows a query keeps.
         """
         bank = self.bank
         q = self.stage1.model.query(obs0_pooled, instruction)
@@ -639,18 +639,16 @@ class BehaviorVLA(nn.Module):
         if exclude.shape != (len(q), len(bank)):
             raise ValueError(f"exclude must be (B,) row indices or a (B, {len(bank)}) bool mask for B={len(q)} "
                              f"queries, got shape {tuple(exclude.shape)}")
+        kept = (~exclude).sum(1)
+        if bool((kept == 0).any()):
+            raise ValueError(f"exclude leaves query {int(torch.nonzero(kept == 0)[0])} no bank row to retrieve")
+        K = min(K or self.config.K, int(kept.min()))
         outs = []
         all_rows = torch.arange(len(bank))
         for b in range(len(q)):
             rows = all_rows[~exclude[b]]
-            if not len(rows):
-                raise ValueError(f"exclude leaves query {b} no bank row to retrieve")
-            k = min(K or self.config.K, len(rows))
-            p, i, w, _ = prototype_pooling(q[b:b + 1], bank.keys[rows], bank.prototypes[rows], k, float(self.config.kappa))
+            p, i, w, _ = prototype_pooling(q[b:b + 1], bank.keys[rows], bank.prototypes[rows], K, float(self.config.kappa))
             outs.append((p[0], rows[i[0]], w[0]))
-        if len({len(o[1]) for o in outs}) > 1:
-            raise ValueError("exclude leaves the queries different numbers of rows below K: give each query at "
-                             "least K rows")
         return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs]), torch.stack([o[2] for o in outs])
 
 
@@ -670,8 +668,7 @@ def leave_task_out_prototypes(model: BehaviorVLA, obs0_pooled: torch.Tensor, ins
         raise BehaviorVLAConfigError("proto_task_out", model.config.proto_task_out,
                                      "needs a bank with rows of more than one task: leaving out an episode's own "
                                      "task leaves it nothing to retrieve")
-    K = min(model.config.K, int((~own).sum(1).min()))
-    return model.retrieve(obs0_pooled, instruction, K=K, exclude=own)[0]
+    return model.retrieve(obs0_pooled, instruction, exclude=own)[0]
 
 
 @torch.no_grad()
