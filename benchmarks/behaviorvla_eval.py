@@ -3,7 +3,9 @@
 For each training seed: record (or reuse) expert demonstrations of the 8 seen tasks of the
 pick-place / push family (:data:`vlapro_envs.experiments.behavior.BEHAVIOR_SEEN`), train stage 1 (the VBE,
 eq. 13-16), build the prototype bank, and train the four rows of the paper's table 3 by eq. 17:
-the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`). Then:
+the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`).
+``--train-tasks wide`` trains every state model on a bank of 21 tasks instead
+(:data:`vlapro_envs.experiments.behavior.BEHAVIOR_SEEN_WIDE`); the evaluation tasks stay. Then:
 
 1. **Ablation** (table 3): success of every configuration on 4 seen tasks (in distribution) and
    the family's 4 unseen tasks, ``--episodes`` fixed env seeds each (1000, 1001, ...), pooled
@@ -532,9 +534,7 @@ def _run_cells(a: argparse.Namespace, cells: Sequence[dict], desc: str) -> list[
 
 
 def _train_args(a: argparse.Namespace, out: Path, s: int) -> dict:
-    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN
-
-    return {"run": str(out / f"seed_{s}"), "seed": s, "tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.demos_root),
+    return {"run": str(out / f"seed_{s}"), "seed": s, "tasks": list(a.train_tasks), "demos_root": str(a.demos_root),
             "demos": a.demos, "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh,
             "prior_scale_max": a.prior_scale_max,
             **({} if a.preset == "small" else {"preset": a.preset})}
@@ -718,6 +718,8 @@ def format_markdown(result: dict) -> str:
         z = result["size"]
         lines += [f"Model size: preset `{z['preset']}` (VBE L = {z['vbe_layers']}, D = {z['d_model']}); "
                   f"{z['stage1_steps']} stage-1 and {z['stage2_steps']} stage-2 steps.", ""]
+    if result.get("train_tasks"):
+        lines += [f"Training tasks ({len(result['train_tasks'])}): {', '.join(result['train_tasks'])}.", ""]
     for split in ("seen", "unseen"):
         tasks = result["tasks"][split]
         rows = []
@@ -846,6 +848,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30, the paper's table count)")
     p.add_argument("--sweep-episodes", type=int, default=30, help="episodes per sweep cell (default 30)")
     p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
+    p.add_argument("--train-tasks", default="relational",
+                   help="the training tasks: a bank of vlapro_envs.experiments.behavior.BEHAVIOR_BANKS (relational, the "
+                        "default 8; wide, 21) or a comma list that holds the 4 seen evaluation tasks and none of the "
+                        "unseen ones; the pixel models (visual parts) train on the default 8 and are skipped otherwise")
     p.add_argument("--preset", default="small", choices=["small", "paper"],
                    help="model size (policies.behavior_vla.BEHAVIOR_PRESETS): small (L=2, D=64, default) or paper "
                         "(L=8, D=256): the table-3 rows, the sweeps and the paper-mask variants, not the other "
@@ -872,6 +878,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help=f"comma list of the variant rows' model folders to train and run (default all: "
                         f"{','.join(f for f, _ in VARIANTS.values())})")
     a = p.parse_args(argv)
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, BehaviorBuildError, load_training_demos
+    from vlapro_envs.experiments.behavior import training_tasks
+
+    try:
+        a.train_tasks = training_tasks(a.train_tasks, must_include=EVAL_SEEN)
+    except BehaviorBuildError as e:
+        p.error(f"--train-tasks: {e}")
     small_only = ("normalization", "normalization_paper_mask", "prev_action_dropout", "prev_action_dropout_lambda",
                   "residual", "residual_bc", *VISUAL_PARTS)
     if a.quick:
@@ -890,18 +903,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if a.preset != "small":  # the normalisation rows, residual priors and pixel models are trained at the small size
         a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | set(small_only)))
         variants = {k: v for k, v in variants.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
+    if a.train_tasks != BEHAVIOR_SEEN:  # the pixel models train on the default bank (behaviorvla_visual.py)
+        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | set(VISUAL_PARTS)))
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
     from vlapro_envs.policies.behavior_vla import ABLATIONS
-    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
 
     t_start = time.perf_counter()
-    load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos)  # record once, in this process
+    load_training_demos(a.train_tasks, a.demos_root, a.demos)  # record once, in this process
     train = pool_map(train_job, [_train_args(a, a.out, s) for s in seeds], a.workers, "train (seeds)")
     tasks = {"seen": list(EVAL_SEEN), "unseen": list(BEHAVIOR_UNSEEN)}
     result: dict[str, Any] = {"tasks": tasks, "ablations": {k: list(v) for k, v in ABLATIONS.items()},
-                              "seeds": seeds, "episodes": a.episodes, "train": train}
+                              "seeds": seeds, "episodes": a.episodes, "train_tasks": list(a.train_tasks),
+                              "train": train}
     from vlapro_envs.policies.behavior_vla import BEHAVIOR_PRESETS
 
     vbe = BEHAVIOR_PRESETS[a.preset].stage1.vbe
@@ -930,7 +945,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         if name not in jobs:
             continue
         result[f"{name}_sweep"] = _sweep_table(jobs[name], got[name], by, sweep_tasks, tasks, seeds)
-    if "lambda" in jobs and (ROOT / EARLIER_BUILD).is_file():
+    if "lambda" in jobs and (ROOT / EARLIER_BUILD).is_file() and a.train_tasks == BEHAVIOR_SEEN:
         import json
 
         earlier = json.loads((ROOT / EARLIER_BUILD).read_text())["lambda_sweep"]

@@ -12,7 +12,9 @@ from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, Beha
 from vlapro_envs.policies.stage1 import Stage1Config
 from vlapro_envs.policies.vbe import VBEConfig
 from vlapro_envs.errors import VLAProError
-from vlapro_envs.experiments.behavior import BehaviorBuildError, build_behavior, load_training_demos, rollout_success
+from vlapro_envs.experiments.behavior import (BEHAVIOR_BANKS, BEHAVIOR_SEEN, BEHAVIOR_SEEN_WIDE, BEHAVIOR_UNSEEN,
+                                              BehaviorBuildError, build_behavior, load_training_demos, rollout_success,
+                                              training_tasks)
 from vlapro_envs.experiments.engine import Job, Method, run_job
 
 EMBED = InstructionEncoder(HASH)
@@ -30,6 +32,29 @@ def built(tmp_path_factory):
             for n, (v, p) in ABLATIONS.items()}
     out = build_behavior(demos, root / "run", seed=3, embed=EMBED, stage1=s1, configs=cfgs, progress=False)
     return root, demos, out
+
+
+def test_training_banks_resolve_and_keep_the_unseen_tasks_out():
+    from vlapro_envs.catalog import list_families
+
+    assert training_tasks("relational") == BEHAVIOR_SEEN and training_tasks("wide") == BEHAVIOR_SEEN_WIDE
+    assert len(BEHAVIOR_SEEN_WIDE) == len(set(BEHAVIOR_SEEN_WIDE)) == 21
+    fam = list_families()  # the wide bank: the 8, then every seen / pretraining task of three families
+    extra = {t for f in ("pick_place", "push", "reach") for split in ("seen", "pretrain") for t in fam[f].get(split, [])}
+    assert set(BEHAVIOR_SEEN_WIDE) == set(BEHAVIOR_SEEN) | extra
+    for bank in BEHAVIOR_BANKS.values():
+        assert not set(bank) & set(BEHAVIOR_UNSEEN)
+    assert training_tasks(" push, reach ") == ("push", "reach") == training_tasks(["push", "reach"])
+    with pytest.raises(BehaviorBuildError, match="unknown task 'pushh'.*give a bank: relational, wide"):
+        training_tasks("push,pushh")
+    with pytest.raises(BehaviorBuildError, match="name push more than once"):
+        training_tasks("push,reach,push")
+    with pytest.raises(BehaviorBuildError, match="block-place-left are the unseen tasks"):
+        training_tasks(["push", "block-place-left"])
+    with pytest.raises(BehaviorBuildError, match="give a bank"):
+        training_tasks(" , ")
+    with pytest.raises(BehaviorBuildError, match="lack pick-place, which the evaluation reads"):
+        training_tasks("push", must_include=["push", "pick-place"])
 
 
 def test_demos_are_recorded_once_and_counted(built, tmp_path):

@@ -13,7 +13,9 @@ pretraining (in any scene look).
 The default task set (:data:`BEHAVIOR_SEEN`) is the pick-place / push family with its
 marker-relative variants (the same 8 seen tasks as VLA-Pro's quick pipeline), so both methods
 are measured on the same demonstrations; :data:`BEHAVIOR_UNSEEN` are the family's 4 biased
-unseen tasks.
+unseen tasks. :data:`BEHAVIOR_BANKS` names the training banks a build can take:
+``relational`` (those 8) and ``wide`` (:data:`BEHAVIOR_SEEN_WIDE`, 21 tasks, the paper's 20-40),
+resolved and checked by :func:`training_tasks`.
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ from vlapro_envs.errors import VLAProError
 __all__ = [
     "BEHAVIOR_SEEN",
     "BEHAVIOR_UNSEEN",
+    "BEHAVIOR_SEEN_WIDE",
+    "BEHAVIOR_BANKS",
+    "training_tasks",
     "BehaviorBuildError",
     "load_training_demos",
     "build_behavior",
@@ -44,6 +49,15 @@ __all__ = [
 BEHAVIOR_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
                  "block-place", "push", "push-behind", "block-push")
 BEHAVIOR_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
+BEHAVIOR_SEEN_WIDE = BEHAVIOR_SEEN + (
+    "assembly", "basketball", "bin-picking", "box-close", "peg-insert-side", "shelf-place",  # pick_place: seen
+    "coffee-push", "plate-slide", "plate-slide-side", "sweep-into", "plate-slide-back", "push-back",  # push: seen, pretrain
+    "reach")
+"""A bank of 21 training tasks: :data:`BEHAVIOR_SEEN` plus every seen and pretraining task of the suite's
+``pick_place``, ``push`` and ``reach`` families (``vlapro_envs.catalog.list_families``), none of
+:data:`BEHAVIOR_UNSEEN`: more goals and objects for the readers of ``z_proto`` to generalise from."""
+BEHAVIOR_BANKS = {"relational": BEHAVIOR_SEEN, "wide": BEHAVIOR_SEEN_WIDE}
+"""Named training banks (:func:`training_tasks`)."""
 PHASE_ACTIONS = ("executed", "expert", "none")
 """Which ``a_{t-1}`` a behaviorvla job's phase step reads (:class:`BehaviorController`): eq. 7's, and two diagnostics."""
 MEMORY_MODES = ("add", "replace")
@@ -52,6 +66,40 @@ MEMORY_MODES = ("add", "replace")
 
 class BehaviorBuildError(VLAProError, ValueError):
     """A BehaviorVLA build or rollout argument that cannot be used (the message says what is allowed)."""
+
+
+def training_tasks(spec: str | Sequence[str], *, must_include: Sequence[str] = ()) -> tuple[str, ...]:
+    """The training tasks a bank name (:data:`BEHAVIOR_BANKS`) or a comma list / sequence of task names means.
+
+    Raises :class:`BehaviorBuildError` for an unknown bank or task, a repeated task, one of
+    :data:`BEHAVIOR_UNSEEN` (they would no longer be unseen), or a task of ``must_include``
+    (the seen tasks an evaluation reads) that is missing.
+    """
+    from ..catalog import UnknownTaskError, get_task
+
+    if isinstance(spec, str):
+        names = BEHAVIOR_BANKS[spec] if spec in BEHAVIOR_BANKS else tuple(t.strip() for t in spec.split(",") if t.strip())
+    else:
+        names = tuple(spec)
+    if not names:
+        raise BehaviorBuildError(f"training tasks {spec!r}: give a bank ({', '.join(BEHAVIOR_BANKS)}) or task names")
+    out = []
+    for t in names:
+        try:
+            out.append(get_task(t).name)
+        except UnknownTaskError as e:
+            raise BehaviorBuildError(f"training tasks: {e} (or give a bank: {', '.join(BEHAVIOR_BANKS)})") from None
+    twice = sorted({t for t in out if out.count(t) > 1})
+    unseen = [t for t in out if t in BEHAVIOR_UNSEEN]
+    missing = [t for t in must_include if t not in out]
+    if twice:
+        raise BehaviorBuildError(f"training tasks name {', '.join(twice)} more than once")
+    if unseen:
+        raise BehaviorBuildError(f"training tasks {', '.join(unseen)} are the unseen tasks ({', '.join(BEHAVIOR_UNSEEN)}); "
+                                 "train on other tasks")
+    if missing:
+        raise BehaviorBuildError(f"training tasks lack {', '.join(missing)}, which the evaluation reads as seen tasks")
+    return tuple(out)
 
 
 def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *, seed: int = 0,
