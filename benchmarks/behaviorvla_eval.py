@@ -646,21 +646,20 @@ def _plots(result: dict, out_dir: Path, bank_path: Path | None) -> list[str]:
 
     files = []
     abl = result["ablation"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
+    names = list(abl["seen"])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2 + 0.2 * -(-len(names) // 2)), sharey=True, layout="constrained")
+    w = 0.8 / len(names)
     for ax, split in zip(axes, ("seen", "unseen")):
         tasks = result["tasks"][split]
-        names = list(abl[split])
-        w = 0.8 / len(names)
         for i, n in enumerate(names):
             rates = [abl[split][n][t]["successes"] / abl[split][n][t]["trials"] for t in tasks]
-            ax.bar(np.arange(len(tasks)) + i * w, rates, w, label=f"{n} ({abl[split][n]['mean']:.2f})")
+            ax.bar(np.arange(len(tasks)) + i * w, rates, w, color=f"C{i}",
+                   label=f"{n} (seen {abl['seen'][n]['mean']:.2f}, unseen {abl['unseen'][n]['mean']:.2f})")
         ax.set_xticks(np.arange(len(tasks)) + 0.4 - w / 2, tasks, rotation=20, ha="right", fontsize=8)
         ax.set_title(f"{split} tasks")
-        ax.set_ylim(0, 1.3)
-        ax.set_yticks(np.linspace(0, 1, 6))
-        ax.legend(fontsize=7, loc="upper center", ncol=3)
+        ax.set_ylim(0, 1.0)
     axes[0].set_ylabel("success rate")
-    fig.tight_layout()
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=8)
     files.append(_save(fig, out_dir / "behaviorvla_ablation.png"))
     for name, xlabel in (("lambda", "guidance strength lambda"), ("k", "retrieved prototypes K")):
         sweep = result.get(f"{name}_sweep")
