@@ -877,8 +877,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help=f"comma list of the variant rows' model folders to train and run (default all: "
                         f"{','.join(f for f, _ in VARIANTS.values())})")
     a = p.parse_args(argv)
-    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, BehaviorBuildError, load_training_demos
-    from vlapro_envs.experiments.behavior import training_tasks
+    from vlapro_envs.experiments.behavior import (BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, BehaviorBuildError,
+                                                  load_training_demos, training_tasks)
 
     try:
         a.train_tasks = training_tasks(a.train_tasks, must_include=EVAL_SEEN)
@@ -900,10 +900,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
             p.error(f"--variants: unknown folder(s) {unknown or a.variants!r}; choose from {', '.join(folders)}")
         variants = {folders[f]: VARIANTS[folders[f]] for f in want}
     if a.preset != "small":  # the normalisation rows, residual priors and pixel models are trained at the small size
-        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | set(small_only)))
+        a.skip += "," + ",".join(small_only)
         variants = {k: v for k, v in variants.items() if v[1].get("prior_scale_max", 0) is None}  # the paper's mask
     if a.train_tasks != BEHAVIOR_SEEN:  # the pixel models train on the default bank (behaviorvla_visual.py)
-        a.skip = ",".join(sorted(set(filter(None, a.skip.split(","))) | set(VISUAL_PARTS)))
+        a.skip += "," + ",".join(VISUAL_PARTS)
     a.demos_root = a.demos_root or a.out / "demos"
     skip = set(filter(None, a.skip.split(",")))
     seeds = [int(s) for s in a.seeds.split(",")]
