@@ -45,6 +45,8 @@ def test_training_banks_resolve_and_keep_the_unseen_tasks_out():
     for bank in BEHAVIOR_BANKS.values():
         assert not set(bank) & set(BEHAVIOR_UNSEEN)
     assert training_tasks(" push, reach ") == ("push", "reach") == training_tasks(["push", "reach"])
+    assert training_tasks(["wide"]) == BEHAVIOR_SEEN_WIDE  # the CLI's --tasks wide
+    assert training_tasks(["push", "block-place-left"], allow_unseen=True) == ("push", "block-place-left")
     with pytest.raises(BehaviorBuildError, match="unknown task 'pushh'.*give a bank: relational, wide"):
         training_tasks("push,pushh")
     with pytest.raises(BehaviorBuildError, match="name push more than once"):
@@ -107,6 +109,8 @@ def test_cli_trains_saves_and_evaluates(tmp_path, capsys):
     assert load_behavior_vla(tmp_path / "seed_0" / "behaviorvla").config.use_vbe
     assert main(args + ["--configs", "nope"]) == 2
     assert "--configs must be among" in capsys.readouterr().err
+    bad = ["behavior", "--root", str(tmp_path), "--tasks", "widee"]
+    assert main(bad) == 2 and "give a bank: relational, wide" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")

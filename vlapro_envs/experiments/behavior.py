@@ -68,12 +68,14 @@ class BehaviorBuildError(VLAProError, ValueError):
     """A BehaviorVLA build or rollout argument that cannot be used (the message says what is allowed)."""
 
 
-def training_tasks(spec: str | Sequence[str], *, must_include: Sequence[str] = ()) -> tuple[str, ...]:
+def training_tasks(spec: str | Sequence[str], *, must_include: Sequence[str] = (),
+                   allow_unseen: bool = False) -> tuple[str, ...]:
     """The training tasks a bank name (:data:`BEHAVIOR_BANKS`) or a comma list / sequence of task names means.
 
-    Raises :class:`BehaviorBuildError` for an unknown bank or task, a repeated task, one of
-    :data:`BEHAVIOR_UNSEEN` (they would no longer be unseen), or a task of ``must_include``
-    (the seen tasks an evaluation reads) that is missing.
+    A sequence of one bank name means that bank. Raises :class:`BehaviorBuildError` for an unknown
+    bank or task, a repeated task, one of :data:`BEHAVIOR_UNSEEN` (they would no longer be unseen;
+    ``allow_unseen=True`` admits them, for a build that is evaluated on its own training tasks), or
+    a task of ``must_include`` (the seen tasks an evaluation reads) that is missing.
     """
     from ..catalog import UnknownTaskError, get_task
 
@@ -81,6 +83,8 @@ def training_tasks(spec: str | Sequence[str], *, must_include: Sequence[str] = (
         names = BEHAVIOR_BANKS[spec] if spec in BEHAVIOR_BANKS else tuple(t.strip() for t in spec.split(",") if t.strip())
     else:
         names = tuple(spec)
+        if len(names) == 1 and names[0] in BEHAVIOR_BANKS:
+            names = BEHAVIOR_BANKS[names[0]]
     if not names:
         raise BehaviorBuildError(f"training tasks {spec!r}: give a bank ({', '.join(BEHAVIOR_BANKS)}) or task names")
     out = []
@@ -90,7 +94,7 @@ def training_tasks(spec: str | Sequence[str], *, must_include: Sequence[str] = (
         except UnknownTaskError as e:
             raise BehaviorBuildError(f"training tasks: {e} (or give a bank: {', '.join(BEHAVIOR_BANKS)})") from None
     twice = sorted({t for t in out if out.count(t) > 1})
-    unseen = [t for t in out if t in BEHAVIOR_UNSEEN]
+    unseen = [] if allow_unseen else [t for t in out if t in BEHAVIOR_UNSEEN]
     missing = [t for t in must_include if t not in out]
     if twice:
         raise BehaviorBuildError(f"training tasks name {', '.join(twice)} more than once")

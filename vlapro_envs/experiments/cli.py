@@ -157,13 +157,13 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
+    from vlapro_envs.experiments.behavior import build_behavior, load_training_demos, training_tasks
     from vlapro_envs.experiments.engine import Job, Method, run_jobs
     from vlapro_envs.policies.base import InstructionEncoder
     from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
     from vlapro_envs.policies.stage1 import Stage1Config
 
-    tasks = list(args.tasks) if args.tasks else list(BEHAVIOR_SEEN)
+    tasks = list(training_tasks(args.tasks or "relational", allow_unseen=True))
     names = list(args.configs)
     bad = [c for c in names if c not in ABLATIONS]
     if bad:
@@ -277,7 +277,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.set_defaults(fn=_cmd_train)
     p = sub.add_parser("behavior", help="BehaviorVLA: stage 1 (VBE), prototype bank, stage 2 for table 3's configurations")
     p.add_argument("--root", required=True, help="output folder (demos/, seed_<s>/<config>/ checkpoints)")
-    p.add_argument("--tasks", type=name_list, help="comma-separated training tasks (default: the pick-place/push family's 8 seen tasks)")
+    p.add_argument("--tasks", type=name_list,
+                   help="comma-separated training tasks, or a bank: relational (default; the pick-place/push family's "
+                        "8 seen tasks) or wide (21 tasks)")
     p.add_argument("--demos", type=pos_int, default=30, help="demonstrations per task (default 30)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
     p.add_argument("--configs", type=name_list, default=("behaviorvla",), help="comma-separated: flow, flow+vbe, flow+pbd, behaviorvla")
