@@ -79,12 +79,9 @@ def training_tasks(spec: str | Sequence[str], *, must_include: Sequence[str] = (
     """
     from ..catalog import UnknownTaskError, get_task
 
-    if isinstance(spec, str):
-        names = BEHAVIOR_BANKS[spec] if spec in BEHAVIOR_BANKS else tuple(t.strip() for t in spec.split(",") if t.strip())
-    else:
-        names = tuple(spec)
-        if len(names) == 1 and names[0] in BEHAVIOR_BANKS:
-            names = BEHAVIOR_BANKS[names[0]]
+    names = tuple(t.strip() for t in spec.split(",") if t.strip()) if isinstance(spec, str) else tuple(spec)
+    if len(names) == 1 and names[0] in BEHAVIOR_BANKS:  # one bank name, as a string or a CLI list
+        names = BEHAVIOR_BANKS[names[0]]
     if not names:
         raise BehaviorBuildError(f"training tasks {spec!r}: give a bank ({', '.join(BEHAVIOR_BANKS)}) or task names")
     out = []
