@@ -169,13 +169,13 @@ def pool_map(fn: Any, jobs: Sequence[dict], workers: int, desc: str) -> list[Any
 
 
 def write_json(path: Path, obj: Any) -> None:
-    from vlapro_envs.memory.storage import atomic_write_text
+    from vlapro_envs.storage import atomic_write_text
 
     atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 def write_text(path: Path, text: str) -> None:
-    from vlapro_envs.memory.storage import atomic_write_text
+    from vlapro_envs.storage import atomic_write_text
 
     atomic_write_text(path, text if text.endswith("\n") else text + "\n")
 

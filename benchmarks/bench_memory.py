@@ -30,8 +30,8 @@ from tqdm import tqdm  # noqa: E402
 
 from vlapro_envs.memory import FunctionEmbedder, LoRAAdapter, MiniLMEmbedder, ProceduralMemoryBank, ProceduralState, attach  # noqa: E402
 from vlapro_envs.memory.embedders import schema_texts  # noqa: E402
-from vlapro_envs.memory.schema import SCHEMA  # noqa: E402
-from vlapro_envs.memory.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
+from vlapro_envs.schema import SCHEMA  # noqa: E402
+from vlapro_envs.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
 
 torch.set_num_threads(1)
 RESULTS = ROOT / "docs" / "results"

@@ -40,7 +40,7 @@ MAX_STEPS = 500
 
 
 def _write(path: Path, text: str | bytes) -> None:
-    from vlapro_envs.memory.storage import atomic_write_bytes
+    from vlapro_envs.storage import atomic_write_bytes
 
     atomic_write_bytes(path, text.encode() if isinstance(text, str) else text)
 

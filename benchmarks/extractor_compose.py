@@ -32,7 +32,7 @@ FIELDS = ("action", "entity_shape", "ee_orientation", "target_point", "all")
 
 def agreement(ex, episodes, memories, chunk: int) -> float:
     """Share of chunk boundaries where the prediction's eq. 4 top-1 memory is the oracle state's."""
-    from vlapro_envs.memory.schema import ProceduralState
+    from vlapro_envs.schema import ProceduralState
     from vlapro_envs.policies.extractors import append_dedup
     from vlapro_envs.tracks import exact_similarity
 

@@ -289,7 +289,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="train nothing: write the tables from the runs finished so far (and the curves of unfinished ones)")
     a = p.parse_args(argv)
     from vlapro_envs.experiments.engine import make_backend, run_jobs
-    from vlapro_envs.memory.storage import sha256_file
+    from vlapro_envs.storage import sha256_file
 
     tasks, algos = a.tasks.split(","), [x.upper() for x in a.algos.split(",")]
     seeds = [int(s) for s in a.seeds.split(",")]

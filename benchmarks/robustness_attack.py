@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 
 import vlapro_envs  # noqa: E402
 from vlapro_envs.errors import VLAProError  # noqa: E402
-from vlapro_envs.memory.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
+from vlapro_envs.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
 
 MAX_MESSAGE = 600
 TMP = Path(tempfile.mkdtemp(prefix="vlapro-attack-"))  # bank folders of the cases; removed at the end

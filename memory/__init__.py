@@ -1,11 +1,14 @@
 """Procedural memory (VLA-Pro) and behavior prototypes (BehaviorVLA): schema, embedders, retrieval, fused LoRA.
 
-``import memory`` is light: only the schema is imported eagerly (the env suite reads it at
+``import vlapro_envs.memory`` is light: only the schema is imported eagerly (the env suite reads it at
 import); the bank, fusion and embedders, and with them torch, peft and
 sentence-transformers, are imported on first attribute access (PEP 562).
 """
 
-from .schema import SCHEMA, SCHEMA_VERSION, ProceduralState, ProceduralStateError
+if __name__ != "vlapro_envs.memory":  # e.g. `import memory` from the repository root
+    raise ImportError(f"this folder is the package vlapro_envs.memory; `import vlapro_envs.memory` instead of `import {__name__}`")
+
+from vlapro_envs.schema import SCHEMA, SCHEMA_VERSION, ProceduralState, ProceduralStateError
 
 _LAZY = {
     "ProceduralMemoryBank": "bank",
@@ -43,7 +46,7 @@ _LAZY = {
 def __getattr__(name: str):
     module = _LAZY.get(name)
     if module is None:
-        raise AttributeError(f"module 'memory' has no attribute {name!r}")
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     import importlib
 
     value = getattr(importlib.import_module(f".{module}", __name__), name)

@@ -1,6 +1,6 @@
 """VLA-Pro's procedural memory bank ``M = {(D_i, dtheta_i)}``: states, adapters, retrieval, storage.
 
-On disk a bank is one directory (saved atomically, see :mod:`vlapro_envs.memory.storage`)::
+On disk a bank is one directory (saved atomically, see :mod:`vlapro_envs.storage`)::
 
     bank.json                  format and schema versions, embedder id, retrieval config,
                                entries (task, D_i, adapter path, sha256 of its files),
@@ -44,10 +44,10 @@ from .retrieval import (
     fusion_weights,
     validate_method,
 )
-from .schema import SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
+from vlapro_envs.schema import SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
 from vlapro_envs.errors import short_repr
 
-from .storage import (
+from vlapro_envs.storage import (
     as_path,
     atomic_directory,
     dumps_json,
@@ -218,7 +218,7 @@ class ProceduralMemoryBank:
         Example:
             >>> import torch
             >>> from vlapro_envs.memory.embedders import ExactMatchEmbedder
-            >>> from vlapro_envs.memory.schema import ProceduralState
+            >>> from vlapro_envs.schema import ProceduralState
             >>> bank = ProceduralMemoryBank(ExactMatchEmbedder())
             >>> lora = {"0.lora_A.weight": torch.zeros(1, 3), "0.lora_B.weight": torch.zeros(2, 1)}
             >>> z = ProceduralState("", "push", "cuboid", "vertical", "back")
@@ -297,14 +297,14 @@ class ProceduralMemoryBank:
     def save(self, path: str | Path) -> Path:
         """Write the bank to directory ``path`` atomically (old content kept if this fails or is killed).
 
-        Refuses (:class:`~vlapro_envs.memory.storage.SaveTargetError`) a regular file, a symlink
+        Refuses (:class:`~vlapro_envs.storage.SaveTargetError`) a regular file, a symlink
         or a non-empty folder that holds no bank; a second process saving to the same path gets
-        :class:`~vlapro_envs.memory.storage.SaveLockedError`. Leftovers of killed saves are
-        cleaned first (see :mod:`vlapro_envs.memory.storage`).
+        :class:`~vlapro_envs.storage.SaveLockedError`. Leftovers of killed saves are
+        cleaned first (see :mod:`vlapro_envs.storage`).
         """
         from safetensors.numpy import save as st_save
 
-        path = as_path(path, "save(path)")
+        path = as_path(path, "save(path)", error=BankFormatError)
         self._cache.ensure(schema_texts())
         with path_lock(path, "a memory bank"):
             prepare_save(path, bank_is_complete, marker="bank.json", what="memory bank")
@@ -356,9 +356,9 @@ class ProceduralMemoryBank:
         from safetensors import SafetensorError
         from safetensors.numpy import load as st_load
 
-        asked, path = open_saved(path, bank_is_complete, "memory bank")  # read-only: the next save() repairs the disk
-        meta_path = inside(path, "bank.json", path)
-        meta = read_json(meta_path, "bank.json")
+        asked, path = open_saved(path, bank_is_complete, "memory bank", error=BankFormatError)  # read-only: the next save() repairs the disk
+        meta_path = inside(path, "bank.json", path, error=BankFormatError)
+        meta = read_json(meta_path, "bank.json", error=BankFormatError)
         if not isinstance(meta, dict):
             raise BankFormatError(f"{meta_path}: must be a JSON object, got {type(meta).__name__}")
         need = ("format", "schema_version", "embedder_id", "embedding_dim", "embeddings", "retrieval_config", "entries")
@@ -393,8 +393,8 @@ class ProceduralMemoryBank:
             raise BankFormatError(f"{meta_path}: 'embeddings' must give file, sha256, texts_file, texts_sha256")
         blobs = {}
         for fkey, skey in (("file", "sha256"), ("texts_file", "texts_sha256")):
-            fpath = inside(path, emb_meta[fkey], meta_path)
-            data = read_bytes(fpath, "embedding cache file")
+            fpath = inside(path, emb_meta[fkey], meta_path, error=BankFormatError)
+            data = read_bytes(fpath, "embedding cache file", error=BankFormatError)
             if sha256_bytes(data) != emb_meta[skey]:
                 raise ChecksumError(
                     f"{fpath}: sha256 is {sha256_bytes(data)}, bank.json records {emb_meta[skey]}; "
@@ -407,7 +407,7 @@ class ProceduralMemoryBank:
         except (SafetensorError, KeyError, ValueError, OSError) as exc:
             raise BankFormatError(f"{fpath}: not a safetensors file with an 'embeddings' tensor: {exc!r}") from None
         tpath, tdata = blobs["texts_file"]
-        texts = read_json(tpath, "embedding texts", tdata)
+        texts = read_json(tpath, "embedding texts", tdata, error=BankFormatError)
         if not isinstance(texts, list) or not all(isinstance(t, str) for t in texts):
             raise BankFormatError(f"{tpath}: must be a JSON list of strings")
         if matrix.ndim != 2 or matrix.shape != (len(texts), meta["embedding_dim"]):
@@ -436,7 +436,7 @@ class ProceduralMemoryBank:
                 raise BankFormatError(f"{where} (task {short_repr(entry['task'])}): {exc}") from None
             if not isinstance(entry["sha256"], dict):
                 raise BankFormatError(f"{where}: 'sha256' must map file names to digests")
-            ad = LoRAAdapter.from_dir(inside(path, entry["adapter"], meta_path), expected_sha256=entry["sha256"], within=path)
+            ad = LoRAAdapter.from_dir(inside(path, entry["adapter"], meta_path, error=BankFormatError), expected_sha256=entry["sha256"], within=path)
             if ad.shapes() != entry["shapes"]:
                 raise BankFormatError(
                     f"{where}: 'shapes' records {short_repr(entry['shapes'])}, the adapter files hold "
@@ -455,7 +455,7 @@ def bank_is_complete(path: Path) -> bool:
     """Whether the folder holds a whole saved bank: ``bank.json`` parses and every file it names is
     present, inside the folder, with its recorded sha256 (what recovery checks before picking a copy)."""
     try:
-        meta = read_json(inside(path, "bank.json", path), "bank.json")
+        meta = read_json(inside(path, "bank.json", path, error=BankFormatError), "bank.json", error=BankFormatError)
         emb = meta["embeddings"]
         files = [(emb["file"], emb["sha256"]), (emb["texts_file"], emb["texts_sha256"])]
         for entry in meta["entries"]:
@@ -463,7 +463,7 @@ def bank_is_complete(path: Path) -> bool:
             if set(digests) != {"adapter_config.json", "adapter_model.safetensors"}:
                 return False
             files += [(f"{entry['adapter']}/{name}", sha) for name, sha in digests.items()]
-        return all(sha256_file(inside(path, rel, path)) == sha for rel, sha in files)
+        return all(sha256_file(inside(path, rel, path, error=BankFormatError)) == sha for rel, sha in files)
     except (OSError, MemoryBankError, KeyError, TypeError, ValueError, AttributeError):
         return False
 

@@ -19,7 +19,7 @@ from typing import Callable, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from .errors import EmbeddingError
-from .schema import SCHEMA, SCORED_FIELDS
+from vlapro_envs.schema import SCHEMA, SCORED_FIELDS
 
 __all__ = [
     "Embedder",

@@ -6,7 +6,7 @@ short list, what would have been accepted.
 
 from __future__ import annotations
 
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import ArtifactFormatError, VLAProError
 
 __all__ = [
     "MemoryBankError",
@@ -27,7 +27,7 @@ class MemoryBankError(VLAProError, ValueError):
     """Base class of every error raised by :mod:`memory` (other than the schema's own)."""
 
 
-class BankFormatError(MemoryBankError):
+class BankFormatError(MemoryBankError, ArtifactFormatError):
     """A bank directory, ``bank.json``, an adapter or a safetensors file is missing or malformed."""
 
 

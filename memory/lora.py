@@ -23,7 +23,7 @@ from torch import nn
 from .errors import AdapterShapeError, BankFormatError
 from vlapro_envs.errors import short_repr
 
-from .storage import atomic_directory, dumps_json, inside, is_finite_number, read_bytes, read_json, sha256_bytes
+from vlapro_envs.storage import atomic_directory, dumps_json, inside, is_finite_number, read_bytes, read_json, sha256_bytes
 
 __all__ = ["LoRALayer", "LoRAAdapter", "make_lora", "save_adapter", "linear_names", "CONFIG_FILE", "WEIGHTS_FILE"]
 
@@ -171,8 +171,8 @@ class LoRAAdapter:
             fpath = path / fname
             if within is not None:
                 root = Path(within)
-                fpath = inside(root, str(fpath.relative_to(root)), path)
-            data = read_bytes(fpath, f"adapter file {fname}")
+                fpath = inside(root, str(fpath.relative_to(root)), path, error=BankFormatError)
+            data = read_bytes(fpath, f"adapter file {fname}", error=BankFormatError)
             if expected_sha256 is not None:
                 want = expected_sha256.get(fname)
                 got = sha256_bytes(data)
@@ -181,7 +181,7 @@ class LoRAAdapter:
                         f"{path / fname}: sha256 is {got}, bank.json records {want}; the file is corrupt or was changed"
                     )
             blobs[fname] = data
-        config = read_json(path / CONFIG_FILE, "adapter config", blobs[CONFIG_FILE])
+        config = read_json(path / CONFIG_FILE, "adapter config", blobs[CONFIG_FILE], error=BankFormatError)
         try:
             tensors = st_load(blobs[WEIGHTS_FILE])
         except (SafetensorError, ValueError, OSError) as exc:

@@ -1,6 +1,6 @@
 """BehaviorVLA's prototype bank: (key, prototype, task) rows, top-K softmax pooling (BehaviorVLA eq. 6).
 
-Stored as one directory (atomic, see :mod:`vlapro_envs.memory.storage`): ``prototypes.safetensors`` with
+Stored as one directory (atomic, see :mod:`vlapro_envs.storage`): ``prototypes.safetensors`` with
 ``keys`` (n, d_k) and ``prototypes`` (n, d_p), and ``prototypes.json`` with the format version,
 the task of each row, the config and the sha256 of the tensor file. No pickle.
 """
@@ -18,7 +18,7 @@ from .errors import BankFormatError, ChecksumError, EmptyBankError, MemoryBankEr
 from .retrieval import check_k
 from vlapro_envs.errors import short_repr
 
-from .storage import (
+from vlapro_envs.storage import (
     as_path,
     atomic_directory,
     dumps_json,
@@ -179,7 +179,7 @@ class PrototypeBank:
         locked, refuses a file, a symlink or a folder that is no prototype bank, cleans leftovers)."""
         from safetensors.torch import save as st_save
 
-        path = as_path(path, "save(path)")
+        path = as_path(path, "save(path)", error=BankFormatError)
         blob = st_save({"keys": self.keys.contiguous(), "prototypes": self.prototypes.contiguous()})
         meta = {
             "format": PROTOTYPE_FORMAT,
@@ -200,16 +200,16 @@ class PrototypeBank:
         from safetensors import SafetensorError
         from safetensors.torch import load as st_load
 
-        asked, path = open_saved(path, prototypes_complete, "prototype bank")  # read-only: the next save() repairs the disk
-        meta_path = inside(path, _META, path)
-        meta = read_json(meta_path, _META)
+        asked, path = open_saved(path, prototypes_complete, "prototype bank", error=BankFormatError)  # read-only: the next save() repairs the disk
+        meta_path = inside(path, _META, path, error=BankFormatError)
+        meta = read_json(meta_path, _META, error=BankFormatError)
         if not isinstance(meta, dict) or not {"format", "config", "tasks", "sha256"} <= set(meta):
             raise BankFormatError(f"{meta_path}: must be an object with format, config, tasks, sha256")
         if meta["format"] != PROTOTYPE_FORMAT:
             raise SchemaVersionError(f"{meta_path}: format {short_repr(meta['format'])} is not supported; this code reads {PROTOTYPE_FORMAT!r}")
         if not isinstance(meta["tasks"], list):
             raise BankFormatError(f"{meta_path}: 'tasks' must be a list of task names, got {short_repr(meta['tasks'])}")
-        data = read_bytes(inside(path, _TENSORS, meta_path), "prototype tensors")
+        data = read_bytes(inside(path, _TENSORS, meta_path, error=BankFormatError), "prototype tensors", error=BankFormatError)
         want = meta["sha256"].get(_TENSORS) if isinstance(meta["sha256"], dict) else None
         if sha256_bytes(data) != want:
             raise ChecksumError(f"{path / _TENSORS}: sha256 is {sha256_bytes(data)}, {_META} records {short_repr(want)}")
@@ -238,7 +238,7 @@ def prototypes_complete(path: Path) -> bool:
     """Whether the folder holds a whole saved prototype bank (its index parses and the tensor file has
     its recorded sha256): what recovery checks before it picks a copy."""
     try:
-        meta = read_json(inside(path, _META, path), _META)
-        return sha256_file(inside(path, _TENSORS, path)) == meta["sha256"][_TENSORS]
+        meta = read_json(inside(path, _META, path, error=BankFormatError), _META, error=BankFormatError)
+        return sha256_file(inside(path, _TENSORS, path, error=BankFormatError)) == meta["sha256"][_TENSORS]
     except (OSError, MemoryBankError, KeyError, TypeError, ValueError):
         return False

@@ -47,7 +47,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .errors import EmptyBankError, RetrievalError
-from .schema import PAPER_ACTION_WEIGHTS, PAPER_DEFAULT_WEIGHTS, SCHEMA, SCORED_FIELDS, ProceduralState
+from vlapro_envs.schema import PAPER_ACTION_WEIGHTS, PAPER_DEFAULT_WEIGHTS, SCHEMA, SCORED_FIELDS, ProceduralState
 
 __all__ = [
     "RetrievalConfig",

@@ -11,8 +11,11 @@ base policy (state + instruction embedding -> action chunk), its checkpoints and
 the guided flow-matching policy (eq. 11-12, 18-19); :mod:`vlapro_envs.policies.behavior_vla`: the assembled
 model, stage 2 (eq. 17), the online prior and the run-time policy; :mod:`vlapro_envs.policies.residual`:
 SB3 PPO/SAC whose residual correction of a prior starts at zero (for ``PhasePriorWrapper(residual=True)``).
-Their names are exported lazily (PEP 562), so ``import policies`` does not import torch.
+Their names are exported lazily (PEP 562), so ``import vlapro_envs.policies`` does not import torch.
 """
+
+if __name__ != "vlapro_envs.policies":  # e.g. `import policies` from the repository root
+    raise ImportError(f"this folder is the package vlapro_envs.policies; `import vlapro_envs.policies` instead of `import {__name__}`")
 
 from .data import DemoWindows, load_minari_episodes, make_windows
 
@@ -85,7 +88,7 @@ _LAZY = {
 def __getattr__(name: str):
     module = _LAZY.get(name)
     if module is None:
-        raise AttributeError(f"module 'policies' has no attribute {name!r}")
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     import importlib
 
     value = getattr(importlib.import_module(f".{module}", __name__), name)

@@ -263,9 +263,9 @@ class BasePolicy(nn.Module):
 def save_policy(policy: BasePolicy, path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
     """Write ``config.json`` and ``model.safetensors`` to directory ``path`` atomically (no pickle).
 
-    The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`).
+    The project's one checkpoint format (:func:`vlapro_envs.checkpoint.save_checkpoint`).
     """
-    from vlapro_envs.memory.checkpoint import save_checkpoint
+    from vlapro_envs.checkpoint import save_checkpoint
 
     if not isinstance(policy, BasePolicy):
         raise PolicyConfigError(f"save_policy takes a BasePolicy, got {type(policy).__name__}")
@@ -275,7 +275,7 @@ def save_policy(policy: BasePolicy, path: str | Path, extra: Mapping[str, Any] |
 
 def load_policy(path: str | Path) -> BasePolicy:
     """Read a :func:`save_policy` directory back exactly (strict: every tensor, no extra key)."""
-    from vlapro_envs.memory.checkpoint import load_checkpoint
+    from vlapro_envs.checkpoint import load_checkpoint
 
     meta, tensors = load_checkpoint(path, format=CHECKPOINT_FORMAT, meta_file=CONFIG_FILE, weights_file=WEIGHTS_FILE,
                                     error=PolicyConfigError)

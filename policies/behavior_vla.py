@@ -976,7 +976,7 @@ class PretrainedFrameEncoder:
 
 def save_frame_encoder(encoder: PretrainedFrameEncoder, path: str | Path) -> Path:
     """Write a :class:`PretrainedFrameEncoder` to directory ``path`` atomically (safetensors + JSON)."""
-    from vlapro_envs.memory.checkpoint import save_checkpoint
+    from vlapro_envs.checkpoint import save_checkpoint
 
     meta = {"recipe": encoder.recipe, "image_shape": list(encoder.image_shape), "readout_log": encoder.readout_log,
             "extra_frames": encoder.extra_frames}
@@ -986,7 +986,7 @@ def save_frame_encoder(encoder: PretrainedFrameEncoder, path: str | Path) -> Pat
 
 def load_frame_encoder(path: str | Path) -> PretrainedFrameEncoder:
     """Read a :func:`save_frame_encoder` directory back."""
-    from vlapro_envs.memory.checkpoint import load_checkpoint
+    from vlapro_envs.checkpoint import load_checkpoint
 
     meta, tensors = load_checkpoint(path, format=FRAME_ENCODER_FORMAT, meta_file="frame_encoder.json",
                                     weights_file="frame_encoder.safetensors",
@@ -1341,10 +1341,10 @@ class BehaviorVLAPolicy:
 def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
     """Write the model (and its stage-1 VBE and prototype bank) to directory ``path`` atomically.
 
-    The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`), with
+    The project's one checkpoint format (:func:`vlapro_envs.checkpoint.save_checkpoint`), with
     the frozen stage-1 checkpoint and the prototype bank written inside the same atomic directory.
     """
-    from vlapro_envs.memory.checkpoint import save_checkpoint
+    from vlapro_envs.checkpoint import save_checkpoint
 
     # the frozen stage-1 model is not a submodule: its tensors are saved by save_stage1 below
     meta = {"config": model.config.to_dict(), "obs_dim": model.obs_dim,
@@ -1364,7 +1364,7 @@ def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
 
 def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     """Read a :func:`save_behavior_vla` directory back (strict)."""
-    from vlapro_envs.memory.checkpoint import load_checkpoint
+    from vlapro_envs.checkpoint import load_checkpoint
 
     path = Path(path)
     meta, tensors = load_checkpoint(path, format=FORMAT, meta_file="behavior_vla.json", weights_file="model.safetensors",

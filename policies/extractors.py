@@ -23,7 +23,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence, runtime
 
 import numpy as np
 
-from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
+from vlapro_envs.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
 from vlapro_envs.errors import VLAProError, short_repr
 
 __all__ = [
@@ -178,7 +178,7 @@ FIELD_CONSTRAINTS: Mapping[str, str] = {
     ),
 }
 """The "(constraints)" lines of the appendix A.1 prompt, which the paper leaves to the schema:
-this suite's meaning of each field (see :mod:`vlapro_envs.memory.schema`)."""
+this suite's meaning of each field (see :mod:`vlapro_envs.schema`)."""
 
 _SYSTEM_PROMPT = """\
 Role: Embodied AI subtask target-point predictor with vision-language input.
@@ -204,8 +204,8 @@ Hard constraints:
 def build_prompt(instruction: str, history: Sequence[Any]) -> str:
     """The extraction prompt of VLA-Pro appendix A.1, filled from the schema, the instruction and ``H_<t``.
 
-    The system part is the paper's, with the JSON template's keys in :data:`~vlapro_envs.memory.schema.FIELDS`
-    order, each scored field's allowed values from :data:`~vlapro_envs.memory.schema.SCHEMA` and its
+    The system part is the paper's, with the JSON template's keys in :data:`~vlapro_envs.schema.FIELDS`
+    order, each scored field's allowed values from :data:`~vlapro_envs.schema.SCHEMA` and its
     constraint from :data:`FIELD_CONSTRAINTS`. Then the full instruction, and the history as
     one JSON object per line, oldest first (the paper also shows the earlier images; this prompt
     carries their states only, the current image goes with the call).
@@ -246,7 +246,7 @@ class VLMExtractor:
             (:meth:`ProceduralState.from_json`); values are never guessed or corrected.
         retries: how many times a rejected answer is asked again; each retry appends the
             rejection reason to the prompt. After the last, :class:`ExtractionError` (a
-            :class:`~vlapro_envs.memory.schema.ProceduralStateError`) names the last rejection and the first, bounded.
+            :class:`~vlapro_envs.schema.ProceduralStateError`) names the last rejection and the first, bounded.
 
     A client for an OpenAI-compatible endpoint, for example (not part of this package)::
 
@@ -335,7 +335,7 @@ HISTORY_DIM = 2 * sum(_SIZES) + 1
 
 
 def state_codes(state: ProceduralState) -> tuple[int, int, int, int]:
-    """Index of each scored field's value in :data:`~vlapro_envs.memory.schema.SCHEMA`."""
+    """Index of each scored field's value in :data:`~vlapro_envs.schema.SCHEMA`."""
     return tuple(SCHEMA[f].index(getattr(state, f)) for f in SCORED_FIELDS)  # type: ignore[return-value]
 
 
@@ -343,7 +343,7 @@ def history_features(history: Sequence[ProceduralState]) -> np.ndarray:
     """The learned extractor's view of ``H_<t``: a bag and the last state, per field, one-hot.
 
     ``[multi-hot of every value in the history | one-hot of the last state | history empty]``,
-    each field's block in :data:`~vlapro_envs.memory.schema.SCHEMA` order; :data:`HISTORY_DIM` floats.
+    each field's block in :data:`~vlapro_envs.schema.SCHEMA` order; :data:`HISTORY_DIM` floats.
     """
     out = np.zeros(HISTORY_DIM, dtype=np.float32)
     if not history:
@@ -498,7 +498,7 @@ class LearnedExtractor:
     ``std_floor``, as constant slots need), the instruction's embedding (any
     :class:`vlapro_envs.memory.Embedder`; :class:`vlapro_envs.memory.MiniLMEmbedder` in real use) and
     :func:`history_features` of ``H_<t``. One softmax output per scored field, over that field's
-    values in :data:`~vlapro_envs.memory.schema.SCHEMA`; the prediction is each output's argmax.
+    values in :data:`~vlapro_envs.schema.SCHEMA`; the prediction is each output's argmax.
 
     ``architecture="factored"`` (default): one two-layer GELU network per field, each reading
     only its view of the input (:data:`DEFAULT_VIEWS`: the entity from the instruction alone,
@@ -770,11 +770,11 @@ class LearnedExtractor:
     def save(self, path: str | Path) -> Path:
         """Write ``extractor.json`` and ``model.safetensors`` into directory ``path`` atomically.
 
-        The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`).
+        The project's one checkpoint format (:func:`vlapro_envs.checkpoint.save_checkpoint`).
         """
         import torch
 
-        from vlapro_envs.memory.checkpoint import save_checkpoint
+        from vlapro_envs.checkpoint import save_checkpoint
 
         tensors = {f"net.{k}": v for k, v in self.net.state_dict().items()}
         tensors["obs_mean"] = torch.from_numpy(self.obs_mean.copy())
@@ -797,7 +797,7 @@ class LearnedExtractor:
         Raises :class:`ExtractorFormatError` naming the file and the problem (missing, not JSON,
         other format or schema version, wrong tensors, another embedder).
         """
-        from vlapro_envs.memory.checkpoint import CheckpointNotFoundError, load_checkpoint
+        from vlapro_envs.checkpoint import CheckpointNotFoundError, load_checkpoint
 
         path = Path(path)
         cfg_path, w_path = path / _CONFIG_FILE, path / _WEIGHTS_FILE

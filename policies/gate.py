@@ -177,7 +177,7 @@ class RetrievalGate:
 
     def save(self, path: str | Path) -> Path:
         """Write the gate as JSON, atomically (temp file + rename)."""
-        from vlapro_envs.memory.storage import atomic_write_text
+        from vlapro_envs.storage import atomic_write_text
 
         path = Path(path)
         atomic_write_text(path, json.dumps(self.to_dict(), indent=1, sort_keys=True) + "\n")

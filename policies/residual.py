@@ -475,7 +475,7 @@ def save_correction(model: Any, path: Any) -> Path:
     """
     import json
 
-    from vlapro_envs.memory.checkpoint import save_checkpoint
+    from vlapro_envs.checkpoint import save_checkpoint
 
     algo = _algo_of(model)
     obs, act = model.observation_space, model.action_space
@@ -525,7 +525,7 @@ class ResidualCorrection:
     @classmethod
     def load(cls, path: Any) -> "ResidualCorrection":
         """The correction saved at ``path`` by :func:`save_correction` (typed errors for a wrong folder)."""
-        from vlapro_envs.memory.checkpoint import load_checkpoint
+        from vlapro_envs.checkpoint import load_checkpoint
 
         meta, tensors = load_checkpoint(path, format=CORRECTION_FORMAT, error=ResidualError)
         algo = _check_algo(meta.get("algo"))

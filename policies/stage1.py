@@ -467,9 +467,9 @@ def _init_vision(model: Stage1Model, state: Mapping[str, torch.Tensor]) -> None:
 def save_stage1(result: Stage1Result, path: str | Path) -> Path:
     """Write ``stage1.json`` and ``stage1.safetensors`` to directory ``path`` atomically.
 
-    The project's one checkpoint format (:func:`vlapro_envs.memory.checkpoint.save_checkpoint`).
+    The project's one checkpoint format (:func:`vlapro_envs.checkpoint.save_checkpoint`).
     """
-    from vlapro_envs.memory.checkpoint import save_checkpoint
+    from vlapro_envs.checkpoint import save_checkpoint
 
     meta = {k: v for k, v in result.to_meta().items() if k != "format"}
     return save_checkpoint(path, format=FORMAT, meta=meta, tensors=result.model.state_dict(), meta_file=_META,
@@ -478,7 +478,7 @@ def save_stage1(result: Stage1Result, path: str | Path) -> Path:
 
 def load_stage1(path: str | Path) -> Stage1Result:
     """Read a :func:`save_stage1` directory (strict: every tensor, no extra key)."""
-    from vlapro_envs.memory.checkpoint import load_checkpoint
+    from vlapro_envs.checkpoint import load_checkpoint
 
     path = Path(path)
     meta, tensors = load_checkpoint(path, format=FORMAT, meta_file=_META, weights_file=_WEIGHTS,

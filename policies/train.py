@@ -43,7 +43,7 @@ import torch
 from torch import nn
 
 from vlapro_envs.memory.lora import LoRAAdapter, make_lora, save_adapter
-from vlapro_envs.memory.storage import atomic_write_text, dumps_json
+from vlapro_envs.storage import atomic_write_text, dumps_json
 
 from .base import BasePolicy, InstructionEncoder, PolicyConfig, PolicyConfigError, load_policy, save_policy
 from .data import DemoWindows

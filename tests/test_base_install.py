@@ -25,11 +25,9 @@ SCRIPT = textwrap.dedent("""
     import gymnasium as gym                                  # registers the ids (the .pth hook)
     import memory                                            # the user's own memory.py, beside this script
     assert memory.MINE == 1, "a user's memory.py must stay theirs"
-    with warnings.catch_warnings(record=True) as old_name:
-        warnings.simplefilter("always")
-        import wrappers                                      # the old top-level name, kept for one release
-    assert wrappers is sys.modules["vlapro_envs.wrappers"], "the old name must alias the new package"
-    assert any("deprecated" in str(w.message) for w in old_name), "the old name must warn"
+    for old in ("wrappers", "policies", "experiments"):     # the old top-level names resolve to nothing of ours
+        assert importlib.util.find_spec(old) is None, f"`import {old}` must not resolve: {importlib.util.find_spec(old)}"
+    assert not [type(f).__name__ for f in sys.meta_path if "vlapro" in type(f).__module__.lower() and type(f).__name__ != "_AfterGymnasium"], sys.meta_path
     from vlapro_envs.registration import registered_ids
     from vlapro_envs.testing import check_suite_env
     absent = [m for m in ("torch", "peft", "minari", "stable_baselines3") if importlib.util.find_spec(m)]

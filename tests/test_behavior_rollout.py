@@ -256,7 +256,7 @@ def test_the_residual_engine_job_at_step_zero_is_the_prior_alone(built, tmp_path
 
 
 def test_residual_corrections_refuse_bad_input(built, tmp_path):
-    from vlapro_envs.memory.checkpoint import CheckpointNotFoundError
+    from vlapro_envs.checkpoint import CheckpointNotFoundError
     from vlapro_envs.policies.residual import ResidualCorrection, ResidualError, save_correction
 
     root, _, out = built

@@ -26,7 +26,7 @@ from vlapro_envs.bimanual import (
 from vlapro_envs.bimanual.catalog import arm_view
 from vlapro_envs.bimanual.core import BimanualActionError, BimanualCore
 from vlapro_envs.errors import VLAProError
-from vlapro_envs.memory.schema import SCHEMA
+from vlapro_envs.schema import SCHEMA
 
 TASKS = [t.name for t in list_bimanual_tasks()]
 

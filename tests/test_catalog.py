@@ -5,7 +5,7 @@ import re
 import pytest
 
 import vlapro_envs
-from vlapro_envs.memory.schema import ROBOTWIN_VALUES, SCHEMA, SCHEMA_VERSION
+from vlapro_envs.schema import ROBOTWIN_VALUES, SCHEMA, SCHEMA_VERSION
 from vlapro_envs import get_task, list_families, list_tasks
 from vlapro_envs.catalog import CatalogError, _parse_task, _validate
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import vlapro_envs
-from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS
+from vlapro_envs.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS
 from vlapro_envs.policies import DemoWindows, load_minari_episodes
 from vlapro_envs.experiments import demos
 from vlapro_envs.experiments.demos import (
@@ -413,8 +413,8 @@ def test_windows_bad_input():
 
 def test_import_policies_is_light():
     code = (
-        "import sys, policies; from policies import DemoWindows; "
-        "print(sorted(m for m in ('torch', 'minari', 'vlapro_envs', 'gymnasium', 'mujoco') if m in sys.modules))"
+        "import sys, vlapro_envs.policies; from vlapro_envs.policies import DemoWindows; "
+        "print(sorted(m for m in ('torch', 'minari', 'mujoco', 'stable_baselines3') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -13,7 +13,7 @@ import torch
 
 import vlapro_envs
 from vlapro_envs.memory import FunctionEmbedder, ProceduralState, ProceduralStateError
-from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCORED_FIELDS
+from vlapro_envs.schema import FIELDS, SCHEMA, SCORED_FIELDS
 from vlapro_envs.policies import load_minari_episodes
 from vlapro_envs.policies.extractors import (
     FIELD_CONSTRAINTS,

@@ -371,6 +371,6 @@ def test_instruction_encoder_caches_and_checks():
 
 
 def test_import_policies_stays_light():
-    code = "import sys, policies; print(sorted(m for m in ('torch', 'peft', 'minari') if m in sys.modules))"
+    code = "import sys, vlapro_envs.policies; print(sorted(m for m in ('torch', 'peft', 'minari') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -162,7 +162,7 @@ def test_pixels_option():
 
 
 def test_import_policies_stays_light():
-    code = ("import sys, policies; assert 'torch' not in sys.modules; "
+    code = ("import sys, vlapro_envs.policies as policies; assert 'torch' not in sys.modules; "
             "assert 'VBE' in dir(policies)")
     subprocess.run([sys.executable, "-c", code], check=True)
     import vlapro_envs.policies

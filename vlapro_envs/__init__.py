@@ -10,12 +10,6 @@ Example:
     'pick'
 """
 
-from pathlib import Path as _Path
-
-from . import _source_layout
-
-_source_layout.install(_Path(__file__).resolve().parent)  # only acts when imported from a source checkout
-
 # Importing changes no environment variable: the renderer picks its OpenGL backend at the first
 # frame (MUJOCO_GL if set, else headless EGL where no display exists; see vlapro_envs/rendering.py).
 from .catalog import SPLITS, TaskSpec, get_task, list_families, list_tasks

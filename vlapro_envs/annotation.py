@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
-from vlapro_envs.memory.schema import ProceduralState
+from vlapro_envs.schema import ProceduralState
 
 from .predicates import SimView
 

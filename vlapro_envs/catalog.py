@@ -21,7 +21,7 @@ from functools import lru_cache
 from importlib import resources
 from typing import Any
 
-from vlapro_envs.memory.schema import SCHEMA_VERSION, ProceduralState
+from vlapro_envs.schema import SCHEMA_VERSION, ProceduralState
 
 from .predicates import Predicate, parse_predicate
 from vlapro_envs.errors import ConfigError, VLAProError, check_choice, short_repr

@@ -26,6 +26,7 @@ from typing import Any, Iterable
 __all__ = [
     "VLAProError",
     "ConfigError",
+    "ArtifactFormatError",
     "short_repr",
     "check_int",
     "check_number",
@@ -40,6 +41,10 @@ REPR_LIMIT = 200
 
 class VLAProError(Exception):
     """Root of every error vlapro-envs raises."""
+
+
+class ArtifactFormatError(VLAProError, ValueError):
+    """A saved artifact (a JSON file, a safetensors file, a folder of them) is missing, malformed or unsafe to read."""
 
 
 def short_repr(value: Any, limit: int = REPR_LIMIT) -> str:

@@ -43,7 +43,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
-from vlapro_envs.memory.schema import (
+from vlapro_envs.schema import (
     PAPER_ACTION_WEIGHTS,
     PAPER_DEFAULT_WEIGHTS,
     SCORED_FIELDS,

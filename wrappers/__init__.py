@@ -1,11 +1,14 @@
 """Gymnasium wrappers: VLA-Pro's per-chunk procedural memory, BehaviorVLA's phase prior, the instruction's embedding,
 a state whose positions are read from the frame.
 
-Wrappers import :mod:`policies` and :mod:`memory` and read the suite only through ``info``
+Wrappers import :mod:`vlapro_envs.policies` and :mod:`vlapro_envs.memory` and read the suite only through ``info``
 (``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``), so they wrap any env
-that keeps that contract. ``import wrappers`` loads Gymnasium, numpy and the torch-free parts of
-:mod:`policies`; torch loads when a wrapper is given a module or a model.
+that keeps that contract. ``import vlapro_envs.wrappers`` loads Gymnasium, numpy and the torch-free parts of
+:mod:`vlapro_envs.policies`; torch loads when a wrapper is given a module or a model.
 """
+
+if __name__ != "vlapro_envs.wrappers":  # e.g. `import wrappers` from the repository root
+    raise ImportError(f"this folder is the package vlapro_envs.wrappers; `import vlapro_envs.wrappers` instead of `import {__name__}`")
 
 from .instruction import InstructionEmbeddingWrapper
 from .memory import ProceduralMemoryWrapper, retrieve_memories

@@ -9,7 +9,7 @@ import gymnasium as gym
 from gymnasium.core import ActType, ObsType
 from gymnasium.error import ResetNeeded
 
-from vlapro_envs.memory.schema import ProceduralState
+from vlapro_envs.schema import ProceduralState
 from vlapro_envs.policies.extractors import append_dedup
 
 if TYPE_CHECKING:  # torch is imported only when a module is given

@@ -9,7 +9,7 @@ from torch import nn
 
 from vlapro_envs.memory import ExactMatchEmbedder, FunctionEmbedder, ProceduralMemoryBank, ProceduralState
 from vlapro_envs.memory.embedders import schema_texts
-from vlapro_envs.memory.schema import SCHEMA
+from vlapro_envs.schema import SCHEMA
 
 torch.set_num_threads(1)
 

@@ -24,8 +24,9 @@ def test_memory_imports_no_upper_floor():
         for line in text.splitlines():
             line = line.strip()
             if line.startswith(("import vlapro_envs", "from vlapro_envs")):
-                # the ground floor: only itself and the stdlib-only error root
-                assert line.startswith(("from vlapro_envs.memory", "import vlapro_envs.memory", "from vlapro_envs.errors")), (path, line)
+                # memory reads only itself and the core below it (errors, schema, storage, checkpoint)
+                assert line.startswith(("from vlapro_envs.memory", "import vlapro_envs.memory", "from vlapro_envs.errors",
+                                        "from vlapro_envs.schema", "from vlapro_envs.storage", "from vlapro_envs.checkpoint")), (path, line)
 
 
 def test_public_names():

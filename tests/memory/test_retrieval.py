@@ -18,7 +18,7 @@ from vlapro_envs.memory import (
 )
 from vlapro_envs.memory.embedders import embed_texts, field_text
 from vlapro_envs.memory.retrieval import action_weights, fusion_weights, procedural_similarity, top_k
-from vlapro_envs.memory.schema import SCHEMA, SCORED_FIELDS
+from vlapro_envs.schema import SCHEMA, SCORED_FIELDS
 
 TINY = {"0.lora_A.weight": torch.zeros(1, 2), "0.lora_B.weight": torch.zeros(2, 1)}
 

@@ -6,7 +6,7 @@ import pytest
 
 import vlapro_envs.memory
 from vlapro_envs.memory import ProceduralState, ProceduralStateError
-from vlapro_envs.memory.schema import FIELDS, ROBOTWIN_VALUES, SCHEMA, SCORED_FIELDS, decode_field, encode_field
+from vlapro_envs.schema import FIELDS, ROBOTWIN_VALUES, SCHEMA, SCORED_FIELDS, decode_field, encode_field
 
 GOOD = {"subtask": "grab the mug", "action": "pick", "entity_shape": "handle",
         "ee_orientation": "horizontal", "target_point": "rim"}

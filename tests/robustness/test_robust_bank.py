@@ -18,7 +18,7 @@ from vlapro_envs.errors import VLAProError
 from vlapro_envs.memory import ProceduralMemoryBank, ProceduralState, attach
 from vlapro_envs.memory.errors import BankFormatError, FusionError, MemoryBankError
 from vlapro_envs.memory.prototypes import PrototypeBank
-from vlapro_envs.memory.storage import SaveLockedError, SaveTargetError, path_lock
+from vlapro_envs.storage import SaveLockedError, SaveTargetError, path_lock
 
 MAX_MESSAGE = 800
 

@@ -102,7 +102,7 @@ def test_leftovers_of_killed_runs_are_cleaned(tmp_path, monkeypatch):
 
 
 def test_two_recorders_on_one_dataset(tmp_path):
-    from vlapro_envs.memory.storage import path_lock
+    from vlapro_envs.storage import path_lock
 
     final = demos.dataset_path(TASK, tmp_path)
     with path_lock(final, "another recorder"):  # what a second process holding the dataset looks like

@@ -21,7 +21,7 @@ import signal
 import pytest
 
 from robust_helpers import load, make, version_of
-from vlapro_envs.memory.storage import leftovers
+from vlapro_envs.storage import leftovers
 
 POINTS = ("write", "prepare", "swap", "clean")
 CTX = mp.get_context("fork")

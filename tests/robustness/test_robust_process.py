@@ -33,7 +33,7 @@ def all_modules() -> list[str]:
 
 def test_every_exception_class_derives_from_the_root():
     modules = all_modules()
-    assert len(modules) > 40 and "vlapro_envs.memory.storage" in modules and "vlapro_envs.env" in modules
+    assert len(modules) > 40 and "vlapro_envs.storage" in modules and "vlapro_envs.env" in modules
     checked, bad = 0, []
     for name in modules:
         mod = importlib.import_module(name)

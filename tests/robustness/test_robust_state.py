@@ -11,7 +11,7 @@ import pytest
 from vlapro_envs.errors import VLAProError
 from vlapro_envs.memory import ProceduralMemoryBank
 from vlapro_envs.memory.embedders import ExactMatchEmbedder
-from vlapro_envs.memory.schema import MAX_ANSWER_CHARS, ProceduralState, ProceduralStateError
+from vlapro_envs.schema import MAX_ANSWER_CHARS, ProceduralState, ProceduralStateError
 from vlapro_envs.policies.extractors import (
     ExtractionError,
     ExtractorArgumentError,

@@ -18,7 +18,7 @@ from importlib import resources
 from typing import Any, Mapping
 
 from vlapro_envs.errors import VLAProError, short_repr
-from vlapro_envs.memory.schema import ProceduralState
+from vlapro_envs.schema import ProceduralState
 
 from ..catalog import SPLITS, CatalogError, TaskSpec, env_id, get_task
 from ..predicates import Predicate, parse_predicate

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from vlapro_envs.memory.schema import FIELDS, ProceduralState
+from vlapro_envs.schema import FIELDS, ProceduralState
 
 __all__ = [
     "check_suite_env",

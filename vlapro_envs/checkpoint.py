@@ -3,7 +3,7 @@
 :func:`save_checkpoint` writes ``<meta_file>`` (the caller's JSON-ready metadata, with the
 ``format`` tag and the weights' sha256 added) and ``<weights_file>`` (safetensors: no pickle,
 so a checkpoint from a stranger cannot run code) into a temporary sibling directory, then
-renames it into place (:func:`vlapro_envs.memory.storage.atomic_directory`): a crash leaves the
+renames it into place (:func:`vlapro_envs.storage.atomic_directory`): a crash leaves the
 old checkpoint or the new one, never half of one. :func:`load_checkpoint` reads both back,
 checking that the files exist, the JSON parses, the ``format`` tag matches and the weights'
 bytes hash to the recorded sha256, and raises the caller's own typed error naming the file and

@@ -629,7 +629,7 @@ class _Checkpoints:
     def save(self, job: Job, records: Sequence[EpisodeRecord], wall_s: float) -> None:
         if self.folder is None:
             return
-        from vlapro_envs.memory.storage import atomic_write_text, dumps_json
+        from vlapro_envs.storage import atomic_write_text, dumps_json
 
         self.folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.folder / f"{job.key}.json", dumps_json(

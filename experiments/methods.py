@@ -90,7 +90,7 @@ class RunContext:
         """The bank's tasks (less ``exclude``) ranked by eq. 4 for a query state key (action, shape, orientation, target)."""
         r = self._rankings.get((key, exclude))
         if r is None:
-            from vlapro_envs.memory.schema import ProceduralState
+            from vlapro_envs.schema import ProceduralState
 
             bank = self.bank_without(exclude)
             res = bank.retrieve(ProceduralState("", *key), k=len(bank))

@@ -1,4 +1,4 @@
-"""Atomic writes, checksums and strict JSON reading for every artifact the memory package saves.
+"""Atomic writes, checksums and strict JSON reading for every artifact the project saves (the one writer).
 
 Nothing here uses pickle: artifacts are JSON and safetensors only, so a bank from a stranger
 cannot run code when loaded.
@@ -38,7 +38,7 @@ from typing import Any, Callable, Iterator
 
 from vlapro_envs.errors import VLAProError, short_repr
 
-from .errors import BankFormatError
+from .errors import ArtifactFormatError
 
 __all__ = [
     "sha256_bytes",
@@ -153,11 +153,11 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def as_path(path: Any, what: str = "path") -> Path:
-    """``path`` as a :class:`~pathlib.Path` if it is a ``str`` or ``os.PathLike``; else :class:`BankFormatError`."""
+def as_path(path: Any, what: str = "path", *, error: type[ArtifactFormatError] = ArtifactFormatError) -> Path:
+    """``path`` as a :class:`~pathlib.Path` if it is a ``str`` or ``os.PathLike``; else ``error``."""
     if isinstance(path, (str, os.PathLike)) and str(path):
         return Path(path)
-    raise BankFormatError(f"{what} must be a non-empty str or os.PathLike, got {short_repr(path)}")
+    raise error(f"{what} must be a non-empty str or os.PathLike, got {short_repr(path)}")
 
 
 def leftovers(target: str | os.PathLike) -> list[Path]:
@@ -181,17 +181,18 @@ def _interrupted_copies(target: Path) -> list[Path]:
     return [p for _, tmp, old in pairs for p in (tmp, old)]
 
 
-def open_saved(path: Any, is_complete: Callable[[Path], bool], what: str) -> tuple[Path, Path]:
+def open_saved(path: Any, is_complete: Callable[[Path], bool], what: str, *,
+               error: type[ArtifactFormatError] = ArtifactFormatError) -> tuple[Path, Path]:
     """``(asked, found)``: the folder a bank's ``load(path)`` reads, located read-only, or a typed error.
 
     ``what`` names the artifact in the message ("memory bank", "prototype bank"). Leftovers of
     earlier saves are never resurrected: they are only named.
     """
-    asked = as_path(path, "load(path)")
+    asked = as_path(path, "load(path)", error=error)
     found = locate_saved(asked, is_complete)  # read-only: the next save() repairs the disk
     if found is None or not found.is_dir():
         stale = [p.name for p in leftovers(asked)]
-        raise BankFormatError(
+        raise error(
             f"{asked}: no {what} directory here"
             + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else "")
         )
@@ -315,44 +316,45 @@ def path_lock(target: str | os.PathLike, what: str = "this folder") -> Iterator[
             os.close(fd)
 
 
-def inside(root: Path, rel: Any, where: Any) -> Path:
+def inside(root: Path, rel: Any, where: Any, *, error: type[ArtifactFormatError] = ArtifactFormatError) -> Path:
     """``root / rel`` for a relative path that stays inside ``root`` once symlinks are resolved.
 
-    Raises :class:`BankFormatError` for an absolute path, ``..``, or a symlink that leaves ``root``.
+    Raises ``error`` for an absolute path, ``..``, or a symlink that leaves ``root``.
     """
     if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
-        raise BankFormatError(f"{where}: path {short_repr(rel)} must be relative and inside the bank directory")
+        raise error(f"{where}: path {short_repr(rel)} must be relative and inside the bank directory")
     path = root / rel
     real_root = root.resolve()
     real = path.resolve()
     if real != real_root and real_root not in real.parents:
-        raise BankFormatError(f"{where}: {rel} leads outside the bank directory (a symlink to {real}); refused")
+        raise error(f"{where}: {rel} leads outside the bank directory (a symlink to {real}); refused")
     return path
 
 
-def read_bytes(path: Path, what: str) -> bytes:
+def read_bytes(path: Path, what: str, *, error: type[ArtifactFormatError] = ArtifactFormatError) -> bytes:
     try:
         return path.read_bytes()
     except FileNotFoundError:
-        raise BankFormatError(f"{path}: {what} is missing") from None
+        raise error(f"{path}: {what} is missing") from None
     except OSError as exc:
-        raise BankFormatError(f"{path}: cannot read {what}: {exc}") from None
+        raise error(f"{path}: cannot read {what}: {exc}") from None
 
 
 def _reject_constant(name: str) -> Any:
-    raise ValueError(f"non-finite number {name} is not allowed")
+    raise ArtifactFormatError(f"non-finite number {name} is not allowed")
 
 
-def read_json(path: Path, what: str, data: bytes | None = None) -> Any:
+def read_json(path: Path, what: str, data: bytes | None = None, *,
+              error: type[ArtifactFormatError] = ArtifactFormatError) -> Any:
     """Parse ``path`` (or ``data`` read from it) as strict JSON (no NaN/Infinity)."""
     if data is None:
-        data = read_bytes(path, what)
+        data = read_bytes(path, what, error=error)
     try:
         return json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError) as exc:
-        raise BankFormatError(f"{path}: {what} is not valid JSON: {short_repr(str(exc), 200)}") from None
+        raise error(f"{path}: {what} is not valid JSON: {short_repr(str(exc), 200)}") from None
     except RecursionError:
-        raise BankFormatError(f"{path}: {what} is not valid JSON for this format: it nests too deeply") from None
+        raise error(f"{path}: {what} is not valid JSON for this format: it nests too deeply") from None
 
 
 def dumps_json(obj: Any) -> str:

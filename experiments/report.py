@@ -72,7 +72,7 @@ def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> str:
     """Render ``fig`` to PNG bytes, then write them atomically (temporary name, then rename)."""
     import matplotlib.pyplot as plt
 
-    from vlapro_envs.memory.storage import atomic_write_bytes
+    from vlapro_envs.storage import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
@@ -146,7 +146,7 @@ def write_report(summary: Mapping[str, Any], out: str | Path, name: str, *, titl
     The Markdown is :func:`format_markdown` with ``notes`` then ``extra_markdown``, or ``markdown``
     verbatim (after the title) when given.
     """
-    from vlapro_envs.memory.storage import atomic_write_text, dumps_json
+    from vlapro_envs.storage import atomic_write_text, dumps_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,7 @@ first from ``reset``):
   ``actions`` (the expert's float32 actions), ``rewards``, ``terminations``, ``truncations``;
 * ``infos["stage"]`` (int16, the tracker's stage index), ``infos["success"]`` (bool), and
   ``infos["procedural_state"]``: one int16 code per field. The four scored fields are coded by
-  :func:`vlapro_envs.memory.schema.encode_field` (the index in :data:`vlapro_envs.memory.schema.SCHEMA`); ``subtask``
+  :func:`vlapro_envs.schema.encode_field` (the index in :data:`vlapro_envs.schema.SCHEMA`); ``subtask``
   (free text) is an index into the dataset metadata's ``subtasks`` list;
 * episode metadata: Minari's ``seed`` (``env.reset(seed=seed)`` replays it), ``instruction``
   (the drawn paraphrase, as text) and ``instruction_index`` (its index in the metadata's
@@ -76,12 +76,12 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from vlapro_envs.memory.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, encode_field
+from vlapro_envs.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, encode_field
 
 from ..catalog import SPLITS, TaskSpec, list_tasks
 from ..bimanual.catalog import resolve_task as get_task  # single-arm and VLAPro/bimanual-* ids
 from vlapro_envs.errors import VLAProError, short_repr
-from vlapro_envs.memory.storage import fsync_dir as _fsync_dir
+from vlapro_envs.storage import fsync_dir as _fsync_dir
 from ..rendering import CAMERAS, DEFAULT_CAMERA
 
 __all__ = [
@@ -631,7 +631,7 @@ def _config(task: str, seed: Any, keep_failures: bool, pixels: bool, jpeg: bool,
 @contextmanager
 def _recorder_lock(final: Path, task: str) -> Iterator[None]:
     """One recorder per dataset: :class:`RecorderBusyError` for a second one (see the module doc)."""
-    from vlapro_envs.memory.storage import SaveLockedError, path_lock
+    from vlapro_envs.storage import SaveLockedError, path_lock
 
     try:
         with path_lock(final, f"the demonstrations of task {task!r}"):

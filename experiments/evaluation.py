@@ -398,7 +398,7 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                          f"{'required' if d['require_action_agreement'] else 'no'} | {r.get('loto_gain', float('nan')):.1f} | "
                          f"{r.get('always_open_gain', float('nan')):.1f} | {r.get('samples', 0)} |\n")
     if s.get("extraction"):
-        from vlapro_envs.memory.schema import SCORED_FIELDS
+        from vlapro_envs.schema import SCORED_FIELDS
 
         text += ("\nLearned extractor on the unseen tasks (per-field accuracy at chunk boundaries along the task's own "
                  "expert demos, never trained on; mean over training seeds).\n\n| task | "

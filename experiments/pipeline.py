@@ -284,7 +284,7 @@ def build(
         train_base_lora,
         train_task_lora,
     )
-    from vlapro_envs.memory.storage import atomic_write_text, dumps_json
+    from vlapro_envs.storage import atomic_write_text, dumps_json
 
     from ..catalog import get_task
     from .demos import record_split

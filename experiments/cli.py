@@ -139,7 +139,7 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     """VLA-Pro Algorithm 1: demos (if missing), backbone, base LoRA, task LoRAs, memory bank; optional evaluation."""
     from vlapro_envs.experiments.pipeline import build, evaluate, format_table
-    from vlapro_envs.memory.storage import atomic_write_text, dumps_json
+    from vlapro_envs.storage import atomic_write_text, dumps_json
 
     result = build(args.root, seeds=list(args.seeds), quick=args.quick)
     print(f"built {len(result.runs)} run(s) under {result.root} in {result.summary['wall_s']:.0f} s; summary: {result.summary_path}")

@@ -5,3 +5,7 @@ the suite); nothing of the suite imports it. Needs the ``[eval]`` extra (``[ray]
 backend). :mod:`.engine` runs every experiment's episodes; :mod:`.stats` and :mod:`.report`
 turn its records into the tables and figures in ``docs/``.
 """
+
+if __name__ != "vlapro_envs.experiments":  # e.g. `import experiments` from the repository root
+    raise ImportError(f"this folder is the package vlapro_envs.experiments; `import vlapro_envs.experiments` instead of `import {__name__}`")
+
