@@ -4,7 +4,7 @@ Each Python file of the repository is parsed (no import is run) and each ``vlapr
 import it makes, at any depth, is given the floor it lands on. A floor may import itself and
 the floors below it, never one above:
 
-    core (errors, schema, storage, checkpoint) < suite (the rest of vlapro_envs/) < memory
+    core (errors, schema, storage, checkpoint, config) < suite (the rest of vlapro_envs/) < memory
     < policies < wrappers < experiments < benchmarks, tools
 
 Benchmarks and tools import only public names (no ``_private`` module or name), no tests, and
@@ -23,7 +23,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 FLOORS = ["core", "suite", "memory", "policies", "wrappers", "experiments", "top"]
-CORE = {"errors", "schema", "storage", "checkpoint"}
+CORE = {"errors", "schema", "storage", "checkpoint", "config"}
 UPPER = {"memory", "policies", "wrappers", "experiments"}
 
 
