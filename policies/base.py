@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -41,7 +41,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.config import from_dict
+from vlapro_envs.errors import ConfigError
 
 __all__ = [
     "PolicyConfig",
@@ -63,8 +64,19 @@ QUATERNION_SLOTS = (7, 8, 9, 10, 25, 26, 27, 28)
 """Object-1 quaternion in the current (7:11) and previous (25:29) frame of Meta-World's state."""
 
 
-class PolicyConfigError(VLAProError, ValueError):
-    """A policy configuration, checkpoint or input that cannot be used (the message says why)."""
+class PolicyConfigError(ConfigError):
+    """A policy configuration, checkpoint or input that cannot be used (the message says why).
+
+    A :class:`~vlapro_envs.errors.ConfigError` raised with one message: ``field`` is what was
+    wrong where the raise names it (default ``"PolicyConfig"``), ``why`` the message.
+    """
+
+    def __init__(self, message: str, field: str = "PolicyConfig", value: Any = None, why: str | None = None) -> None:
+        self.field, self.value, self.why = field, value, message if why is None else why
+        ValueError.__init__(self, message)
+
+    def __reduce__(self):  # picklable across process pools
+        return (type(self), (str(self), self.field, self.value, self.why))
 
 
 def _pos_int(name: str, v: Any) -> int:
@@ -146,13 +158,11 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "PolicyConfig":
-        if not isinstance(d, Mapping):
-            raise PolicyConfigError(f"policy config must be a JSON object, got {type(d).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise PolicyConfigError(f"policy config has unknown keys {unknown}; allowed: {sorted(known)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        """Inverse of :meth:`to_dict` by the project's one rule (:func:`vlapro_envs.config.from_dict`); JSON lists
+        come back as tuples."""
+        if isinstance(d, Mapping):
+            d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return from_dict(cls, d)
 
 
 class BasePolicy(nn.Module):

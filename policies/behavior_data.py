@@ -12,7 +12,7 @@ episodes, or any mapping with ``observations`` (T+1, obs_dim), ``actions`` (T, A
   downstream depends on task identity (the retrieval query of eq. 6 always reads pooled
   states). Which one the VBE was trained with, and what inference then looks up, is
   :attr:`vlapro_envs.policies.stage1.Stage1Config.normalization` and
-  :attr:`vlapro_envs.policies.behavior_vla.BehaviorVLAConfig.normalization`.
+  :attr:`vlapro_envs.policies.behavior_config.BehaviorVLAConfig.normalization`.
 * **Frame skip** ``k`` (paper: 4): a sequence keeps frames ``o, o + k, o + 2k, ...`` of one
   episode (offset ``o`` in ``0..k-1``, so every step belongs to one offset's sequence). At kept
   frame ``f``: the observation ``O_f``; the previous action ``a_{f-1}`` (the action executed just

@@ -1,8 +1,9 @@
 """Training windows (action chunks) from demonstration datasets: obs history -> the next H actions.
 
-Reads Minari datasets directly (``minari`` is imported only when a dataset is read, ``torch``
-only by :meth:`DemoWindows.torch_dataset`), so it works on any Minari dataset and on the
-suite's ``vlapro/<task>/expert-v0`` datasets without importing the suite.
+Reads Minari datasets through the project's one Minari reader, :mod:`vlapro_envs.datasets`
+(``minari`` is imported only when a dataset is read, ``torch`` only by
+:meth:`DemoWindows.torch_dataset`), so it works on any Minari dataset and on the suite's
+``vlapro/<task>/expert-v0`` datasets.
 
 One window per action step ``t`` of every episode (``T`` actions, ``T + 1`` observations):
 
@@ -26,14 +27,38 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["DemoWindows", "load_minari_episodes", "make_windows"]
+from vlapro_envs.datasets import iter_episodes, open_minari, read_metadata
+from vlapro_envs.errors import VLAProError, short_repr
+
+__all__ = [
+    "DemoWindows",
+    "load_minari_episodes",
+    "make_windows",
+    "DemoWindowsError",
+    "WindowsArgumentError",
+    "WindowIndexError",
+]
+
+
+class DemoWindowsError(VLAProError, ValueError):
+    """Episodes that cannot be cut into windows (none, no actions, mismatched lengths or keys, a vocabulary that lacks a name)."""
+
+
+class WindowsArgumentError(VLAProError, TypeError, ValueError):
+    """A bad argument: ``horizon`` / ``history`` not an int >= 1, or a window index that is not an int."""
+
+
+class WindowIndexError(VLAProError, IndexError):
+    """A window index outside ``[-len, len)``."""
+
+
+class _NoSuchAttribute(VLAProError, AttributeError):
+    """The module has no attribute of that name (the module ``__getattr__``'s answer)."""
 
 
 def _get(ep: Any, *names: str, default: Any = None) -> Any:
@@ -46,45 +71,22 @@ def _get(ep: Any, *names: str, default: Any = None) -> Any:
     return default
 
 
-def _open_minari(source: Any, root: str | os.PathLike | None) -> Any:
-    from minari import MinariDataset
-
-    if isinstance(source, MinariDataset):
-        return source
-    if not isinstance(source, (str, os.PathLike)):
-        raise TypeError(f"expected a MinariDataset, a dataset id or a path, got {type(source).__name__}")
-    path = Path(source).expanduser()
-    candidates = [path, path / "data"]
-    if root is not None or not path.exists():
-        base = Path(root).expanduser() if root is not None else Path(
-            os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets"
-        )
-        candidates += [base / str(source) / "data"]
-    for c in candidates:
-        if (c / "metadata.json").is_file():
-            return MinariDataset(c)
-    raise FileNotFoundError(
-        f"no Minari dataset at {source!r} (looked in {[str(c) for c in candidates]}); give a dataset id "
-        f"with root=, a dataset folder, or a MinariDataset"
-    )
-
-
 def load_minari_episodes(source: Any, root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
     """The episodes of one Minari dataset as dicts of arrays, ready for :class:`DemoWindows`.
 
     ``source``: a ``minari.MinariDataset``, a dataset id (``"vlapro/pick-place/expert-v0"``,
-    looked up under ``root`` or Minari's default folder) or a dataset's folder. Each dict has
-    ``observations``, ``actions``, ``stages`` (``infos["stage"]``, or ``-1`` when absent),
-    ``task`` (the suite's ``metadata["vlapro"]["task"]``, else the dataset id), ``instruction``
-    and ``seed`` (episode metadata; ``""`` / ``None`` when absent) and ``success``.
+    looked up under ``root`` or Minari's default folder) or a dataset's folder, read through the
+    project's one Minari reader (:mod:`vlapro_envs.datasets`). Each dict has ``observations``,
+    ``actions``, ``stages`` (``infos["stage"]``, or ``-1`` when absent), ``task`` (the suite's
+    ``metadata["vlapro"]["task"]``, else the dataset id), ``instruction`` and ``seed`` (episode
+    metadata; ``""`` / ``None`` when absent) and ``success``.
     """
-    ds = _open_minari(source, root)
-    meta = json.loads((Path(ds.storage.data_path) / "metadata.json").read_text(encoding="utf-8"))
+    ds = open_minari(source, root)
+    meta = read_metadata(ds)
     vl = meta.get("vlapro") if isinstance(meta.get("vlapro"), dict) else {}
     task = vl.get("task", ds.id)
     out = []
-    ep_metas = ds.storage.get_episode_metadata(ds.episode_indices)
-    for ep, em in zip(ds.iterate_episodes(), ep_metas):
+    for ep, em in iter_episodes(ds):
         infos = ep.infos or {}
         stages = np.asarray(infos["stage"]) if "stage" in infos else np.full(len(ep.rewards) + 1, -1)
         out.append({
@@ -120,11 +122,11 @@ class DemoWindows:
                  instructions: Sequence[str] | None = None, root: str | os.PathLike | None = None) -> None:
         for name, value in (("horizon", horizon), ("history", history)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+                raise WindowsArgumentError(f"{name} must be an int >= 1, got {short_repr(value)}")
         self.horizon, self.history = int(horizon), int(history)
         eps = self._episodes(episodes, root)
         if not eps:
-            raise ValueError("no episodes given; windows need at least one episode with one action")
+            raise DemoWindowsError("no episodes given; windows need at least one episode with one action")
 
         obs_parts: dict[str | None, list[np.ndarray]] = {}
         acts, stages, lengths, task_names, instr = [], [], [], [], []
@@ -132,21 +134,21 @@ class DemoWindows:
             obs = _get(ep, "observations")
             act = np.asarray(_get(ep, "actions"))
             if obs is None or act.ndim < 1 or len(act) == 0:
-                raise ValueError(f"episode {i} needs 'observations' and at least one action, got {len(act)} actions")
+                raise DemoWindowsError(f"episode {i} needs 'observations' and at least one action, got {len(act)} actions")
             n = len(act)
             obs_d = obs if isinstance(obs, Mapping) else {None: obs}
             if i and set(obs_d) != set(obs_parts):
-                raise ValueError(f"episode {i} has observation keys {sorted(map(str, obs_d))}, "
-                                 f"episode 0 has {sorted(map(str, obs_parts))}")
+                raise DemoWindowsError(f"episode {i} has observation keys {sorted(map(str, obs_d))}, "
+                                       f"episode 0 has {sorted(map(str, obs_parts))}; all episodes need the same keys")
             for k, v in obs_d.items():
                 v = np.asarray(v)
                 if len(v) not in (n, n + 1):
-                    raise ValueError(f"episode {i}: {len(v)} observations for {n} actions (need {n} or {n + 1})")
+                    raise DemoWindowsError(f"episode {i}: {len(v)} observations for {n} actions (need {n} or {n + 1})")
                 obs_parts.setdefault(k, []).append(v[:n])
             st = _get(ep, "stages", "stage")
             st = np.full(n, -1, dtype=np.int64) if st is None else np.asarray(st, dtype=np.int64)[:n]
             if len(st) != n:
-                raise ValueError(f"episode {i}: {len(st)} stages for {n} actions")
+                raise DemoWindowsError(f"episode {i}: {len(st)} stages for {n} actions (need one per action, or one more)")
             acts.append(act)
             stages.append(st)
             lengths.append(n)
@@ -162,7 +164,7 @@ class DemoWindows:
         for name, vocab, arg in ((task_names, t_index, "tasks"), (instr, i_index, "instructions")):
             missing = sorted(set(name) - set(vocab))
             if missing:
-                raise ValueError(f"{arg} vocabulary lacks {missing}; it has {list(vocab)}")
+                raise DemoWindowsError(f"{arg} vocabulary lacks {missing}; it has {list(vocab)}")
 
         self._obs = {k: np.concatenate(v) for k, v in obs_parts.items()}
         self._actions = np.concatenate(acts)
@@ -234,9 +236,9 @@ class DemoWindows:
         """One window as numpy arrays (the batch dimension dropped), plus its ``instruction`` text."""
         n = len(self)
         if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
-            raise TypeError(f"index must be an int, got {type(i).__name__}")
+            raise WindowsArgumentError(f"window index must be an int, got {type(i).__name__}")
         if not -n <= i < n:
-            raise IndexError(f"window {i} out of range for {n} windows")
+            raise WindowIndexError(f"window {i} out of range for {n} windows (allowed: {-n} .. {n - 1})")
         batch = self._gather(np.asarray([int(i) % n]))
         item = {k: ({kk: vv[0] for kk, vv in v.items()} if isinstance(v, dict) else v[0]) for k, v in batch.items()}
         item["instruction"] = self.instructions[int(item["instruction_id"])]
@@ -310,4 +312,4 @@ def _torch_windows_class() -> Any:
 def __getattr__(name: str) -> Any:
     if name == "TorchWindows":  # importable (and picklable) once asked for
         return _torch_windows_class()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    raise _NoSuchAttribute(f"module {__name__!r} has no attribute {name!r}; it has {__all__ + ['TorchWindows']}")

@@ -37,7 +37,7 @@ Choices the paper leaves open (ours, documented):
   (:class:`vlapro_envs.policies.vbe.LightCNN`, a separate copy trained with the flow), and
   ``state_dims`` picks which slots of the normalised state are kept (``None``: all; the
   BehaviorVLA model keeps the robot's proprioceptive slots only, see
-  :data:`vlapro_envs.policies.behavior_vla.PROPRIO_DIMS`). Frames are (B, C, H, W), uint8 (divided
+  :data:`vlapro_envs.policies.behavior_config.PROPRIO_DIMS`). Frames are (B, C, H, W), uint8 (divided
   by 255) or float in [0, 1]; once :meth:`FlowPolicy.set_image_shape` has fixed ``(H, W)`` (the
   training frames' size), any other size raises :class:`FrameShapeError`. ``vision="state"``
   (default) builds exactly the state-only flow, parameter for parameter.
@@ -48,23 +48,24 @@ Choices the paper leaves open (ours, documented):
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Mapping
 
 import math
 import numbers
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
 
+from vlapro_envs.config import from_dict
 from vlapro_envs.errors import ConfigError, VLAProError
 
 from ._seeded import seeded_build
+from .errors import PolicyInputError
 from .vision import IMAGE_ENCODERS, make_image_encoder
 
 __all__ = [
     "FlowConfig",
-    "FlowConfigError",
     "FlowPolicy",
     "FrameShapeError",
     "FLOW_VISIONS",
@@ -73,12 +74,6 @@ __all__ = [
 ]
 
 
-class FlowConfigError(ConfigError):
-    """A :class:`FlowConfig` field has a bad value (``field``, ``value``, ``why``)."""
-
-    def __init__(self, field_name: str, value: Any, why: str) -> None:
-        super().__init__(f"FlowConfig.{field_name}", value, why)
-        self.field = field_name
 
 
 class FrameShapeError(VLAProError, ValueError):
@@ -128,9 +123,9 @@ class FlowConfig:
         True
         >>> try:
         ...     FlowConfig(prior_keep=1.5)
-        ... except FlowConfigError as e:
+        ... except ConfigError as e:
         ...     print(e.field)
-        prior_keep
+        FlowConfig.prior_keep
     """
 
     obs_dim: int = 39
@@ -155,44 +150,44 @@ class FlowConfig:
 
     def __post_init__(self) -> None:
         if self.vision not in FLOW_VISIONS:
-            raise FlowConfigError("vision", self.vision, f"must be one of {FLOW_VISIONS}")
+            raise ConfigError("FlowConfig.vision", self.vision, f"must be one of {FLOW_VISIONS}")
         if self.image_encoder not in IMAGE_ENCODERS:
-            raise FlowConfigError("image_encoder", self.image_encoder, f"must be one of {IMAGE_ENCODERS}")
+            raise ConfigError("FlowConfig.image_encoder", self.image_encoder, f"must be one of {IMAGE_ENCODERS}")
         v = self.prior_scale_max
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
                               or v <= 0):
-            raise FlowConfigError("prior_scale_max", v, "must be None or a finite number > 0")
+            raise ConfigError("FlowConfig.prior_scale_max", v, "must be None or a finite number > 0")
         for name in _POSITIVE_INTS + ("proto_dim",):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
-                raise FlowConfigError(name, v, "must be an int")
+                raise ConfigError(f"FlowConfig.{name}", v, "must be an int")
             if v < (0 if name == "proto_dim" else 1):
-                raise FlowConfigError(name, v, f"must be >= {0 if name == 'proto_dim' else 1}")
+                raise ConfigError(f"FlowConfig.{name}", v, f"must be >= {0 if name == 'proto_dim' else 1}")
         if not isinstance(self.use_prior, bool):
-            raise FlowConfigError("use_prior", self.use_prior, "must be a bool")
+            raise ConfigError("FlowConfig.use_prior", self.use_prior, "must be a bool")
         for name in ("prior_keep", "guidance"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise FlowConfigError(name, v, "must be a finite float")
+                raise ConfigError(f"FlowConfig.{name}", v, "must be a finite float")
             if v < 0:
-                raise FlowConfigError(name, v, "must be >= 0")
+                raise ConfigError(f"FlowConfig.{name}", v, "must be >= 0")
         if self.prior_keep > 1:
-            raise FlowConfigError("prior_keep", self.prior_keep, "must be in [0, 1]")
+            raise ConfigError("FlowConfig.prior_keep", self.prior_keep, "must be in [0, 1]")
         if self.time_dim % 2:
-            raise FlowConfigError("time_dim", self.time_dim, "must be even")
+            raise ConfigError("FlowConfig.time_dim", self.time_dim, "must be even")
         dims = self.state_dims
         if dims is not None:
             if isinstance(dims, (str, bytes)) or not hasattr(dims, "__iter__"):
-                raise FlowConfigError("state_dims", dims, "must be None or a sequence of state indices")
+                raise ConfigError("FlowConfig.state_dims", dims, "must be None or a sequence of state indices")
             dims = tuple(dims)
             if not all(isinstance(i, numbers.Integral) and not isinstance(i, bool) and 0 <= i < self.obs_dim
                        for i in dims):
-                raise FlowConfigError("state_dims", dims, f"must hold ints in 0..obs_dim-1={self.obs_dim - 1}")
+                raise ConfigError("FlowConfig.state_dims", dims, f"must hold ints in 0..obs_dim-1={self.obs_dim - 1}")
             dims = tuple(int(i) for i in dims)
             if len(set(dims)) != len(dims):
-                raise FlowConfigError("state_dims", dims, "must not repeat an index")
+                raise ConfigError("FlowConfig.state_dims", dims, "must not repeat an index")
             if not dims and self.vision == "state":
-                raise FlowConfigError("state_dims", dims, "is empty: with vision='state' Phi would read no observation")
+                raise ConfigError("FlowConfig.state_dims", dims, "is empty: with vision='state' Phi would read no observation")
             object.__setattr__(self, "state_dims", dims)  # a JSON list comes back as the tuple
 
     @property
@@ -210,15 +205,9 @@ class FlowConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FlowConfig":
-        """Inverse of :meth:`to_dict`; an unknown key raises :class:`FlowConfigError`."""
-        if not isinstance(d, dict):
-            raise TypeError(f"expected a dict, got {type(d).__name__}")
-        known = {f.name for f in fields(cls)}
-        for k in d:
-            if k not in known:
-                raise FlowConfigError(str(k), d[k], "unknown field")
-        return cls(**d)
+    def from_dict(cls, d: Mapping[str, Any]) -> "FlowConfig":
+        """Inverse of :meth:`to_dict` by the project's one rule (:func:`vlapro_envs.config.from_dict`)."""
+        return from_dict(cls, d)
 
 
 def time_embedding(s: torch.Tensor, dim: int) -> torch.Tensor:
@@ -295,7 +284,7 @@ class FlowPolicy(nn.Module):
         super().__init__()
         cfg = config if config is not None else FlowConfig()
         if not isinstance(cfg, FlowConfig):
-            raise TypeError(f"config must be a FlowConfig, got {type(cfg).__name__}")
+            raise PolicyInputError(f"config must be a FlowConfig, got {type(cfg).__name__}")
         self.config = cfg
         seeded_build(self._build, seed)
         self.register_buffer("obs_mean", torch.zeros(cfg.obs_dim))
@@ -330,11 +319,11 @@ class FlowPolicy(nn.Module):
 
     def _check(self, name: str, x, shape: tuple) -> None:
         if not isinstance(x, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+            raise PolicyInputError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
         if x.dim() != len(shape) or any(s is not None and x.shape[i] != s
                                         for i, s in enumerate(shape)):
             want = tuple("B" if s is None else s for s in shape)
-            raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+            raise PolicyInputError(f"{name} must have shape {want}, got {tuple(x.shape)}")
 
     def _chunk_shape(self, B: int | None) -> tuple:
         return (B, self.config.horizon, self.config.action_dim)
@@ -345,13 +334,13 @@ class FlowPolicy(nn.Module):
             if guidance.dim() == 0:
                 guidance = guidance.expand(B)
             if guidance.shape != (B,):
-                raise ValueError(f"guidance must be a float or have shape ({B},), "
+                raise PolicyInputError(f"guidance must be a float or have shape ({B},), "
                                  f"got {tuple(guidance.shape)}")
             return guidance.to(self._ref().dtype).unsqueeze(-1)
         if isinstance(guidance, bool) or not isinstance(guidance, (int, float)):
-            raise TypeError(f"guidance must be a float or a tensor, got {type(guidance).__name__}")
+            raise PolicyInputError(f"guidance must be a float or a tensor, got {type(guidance).__name__}")
         if not math.isfinite(guidance):
-            raise ValueError(f"guidance must be finite, got {guidance!r}")
+            raise PolicyInputError(f"guidance must be finite, got {guidance!r}")
         return float(guidance)
 
     # ------------------------------------------------------------ normaliser
@@ -362,11 +351,11 @@ class FlowPolicy(nn.Module):
         std = torch.as_tensor(std, dtype=self.obs_std.dtype)
         for name, x in (("mean", mean), ("std", std)):
             if x.shape != (d,):
-                raise ValueError(f"{name} must have shape ({d},), got {tuple(x.shape)}")
+                raise PolicyInputError(f"{name} must have shape ({d},), got {tuple(x.shape)}")
             if not torch.isfinite(x).all():
-                raise ValueError(f"{name} has non-finite entries")
+                raise PolicyInputError(f"{name} has non-finite entries")
         if not std_floor > 0:
-            raise ValueError(f"std_floor must be > 0, got {std_floor!r}")
+            raise PolicyInputError(f"std_floor must be > 0, got {std_floor!r}")
         self.obs_mean.copy_(mean)
         self.obs_std.copy_(std.clamp_min(std_floor))
 
@@ -387,16 +376,16 @@ class FlowPolicy(nn.Module):
     def set_image_shape(self, height: int, width: int) -> None:
         """Fix the frame size (the training frames'): later frames of another size raise :class:`FrameShapeError`."""
         if not self.reads_pixels:
-            raise ValueError("set_image_shape needs FlowConfig(vision='pixels'); this flow reads states")
+            raise PolicyInputError("set_image_shape needs FlowConfig(vision='pixels'); this flow reads states")
         for name, v in (("height", height), ("width", width)):
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+                raise PolicyInputError(f"{name} must be an int >= 1, got {v!r}")
         self.image_hw.copy_(torch.tensor([int(height), int(width)], dtype=torch.int64))
 
     def _check_pixels(self, pixels, B: int) -> torch.Tensor:
         cfg = self.config
         if not isinstance(pixels, torch.Tensor):
-            raise TypeError(f"pixels must be a torch.Tensor (B, C, H, W), got {type(pixels).__name__}")
+            raise PolicyInputError(f"pixels must be a torch.Tensor (B, C, H, W), got {type(pixels).__name__}")
         hw = self.image_shape
         want = (B, cfg.image_channels, *(hw if hw is not None else ("H", "W")))
         got = tuple(pixels.shape)
@@ -405,7 +394,7 @@ class FlowPolicy(nn.Module):
                 f"this flow was trained on {hw[0]}x{hw[1]} frames: render the env at height={hw[0]}, width={hw[1]}")
             raise FrameShapeError("pixels", want, got, hint)
         if pixels.dtype != torch.uint8 and not pixels.is_floating_point():
-            raise TypeError(f"pixels must be uint8 or float, got {pixels.dtype}")
+            raise PolicyInputError(f"pixels must be uint8 or float, got {pixels.dtype}")
         return pixels
 
     # ---------------------------------------------------------------- eq. 12
@@ -429,15 +418,15 @@ class FlowPolicy(nn.Module):
         if cfg.vision == "pixels":
             parts.append(self._image_input(pixels, image_features, B))
         elif pixels is not None or image_features is not None:
-            raise ValueError(f"{'pixels' if pixels is not None else 'image_features'} given but "
+            raise PolicyInputError(f"{'pixels' if pixels is not None else 'image_features'} given but "
                              "FlowConfig.vision='state' (Phi reads no frames); build with vision='pixels' to use them")
         if cfg.proto_dim == 0:
             if z_proto is not None:
-                raise ValueError("z_proto given but FlowConfig.proto_dim=0 (no prototype "
+                raise PolicyInputError("z_proto given but FlowConfig.proto_dim=0 (no prototype "
                                  "conditioning); build with proto_dim=D to use it")
         else:
             if z_proto is None:
-                raise ValueError(f"z_proto (B, {cfg.proto_dim}) is required: "
+                raise PolicyInputError(f"z_proto (B, {cfg.proto_dim}) is required: "
                                  f"FlowConfig.proto_dim={cfg.proto_dim}")
             self._check("z_proto", z_proto, (B, cfg.proto_dim))
             parts.append(z_proto)
@@ -449,7 +438,7 @@ class FlowPolicy(nn.Module):
 
     def _image_part(self, pixels: torch.Tensor | None, B: int) -> torch.Tensor:
         if pixels is None:
-            raise ValueError(f"pixels (B, {self.config.image_channels}, H, W) are required: FlowConfig.vision='pixels'")
+            raise PolicyInputError(f"pixels (B, {self.config.image_channels}, H, W) are required: FlowConfig.vision='pixels'")
         return self.image_encoder(self._check_pixels(pixels, B).to(self._ref().device))
 
     def _image_input(self, pixels: torch.Tensor | None, image_features: torch.Tensor | None, B: int) -> torch.Tensor:
@@ -457,7 +446,7 @@ class FlowPolicy(nn.Module):
         if image_features is None:
             return self._image_part(pixels, B)
         if pixels is not None:
-            raise ValueError("pass pixels or image_features, not both")
+            raise PolicyInputError("pass pixels or image_features, not both")
         self._check("image_features", image_features, (B, self.config.image_dim))
         return image_features
 
@@ -466,7 +455,7 @@ class FlowPolicy(nn.Module):
         frame. Pass them back as ``image_features=`` to :meth:`condition`, :meth:`sample`, :meth:`loss` or
         :meth:`frame_features` to encode a frame once for several readers. Needs ``vision="pixels"``."""
         if self.config.vision != "pixels":
-            raise ValueError("image_features needs FlowConfig(vision='pixels'); this flow reads states")
+            raise PolicyInputError("image_features needs FlowConfig(vision='pixels'); this flow reads states")
         B = pixels.shape[0] if isinstance(pixels, torch.Tensor) and pixels.dim() == 4 else "B"
         return self._image_part(pixels, B)  # type: ignore[arg-type]  # "B" only names the batch in the error
 
@@ -482,7 +471,7 @@ class FlowPolicy(nn.Module):
         as given (``image_features`` (B, image_dim), from :meth:`image_features`); -> (B,
         :attr:`frame_feature_dim`). Needs ``vision="pixels"``."""
         if self.config.vision != "pixels":
-            raise ValueError("frame_features needs FlowConfig(vision='pixels'); this flow reads states")
+            raise PolicyInputError("frame_features needs FlowConfig(vision='pixels'); this flow reads states")
         self._check("obs", obs, (None, self.config.obs_dim))
         return torch.cat([self._state_part(obs), self._image_input(pixels, image_features, obs.shape[0])], dim=-1)
 
@@ -503,7 +492,7 @@ class FlowPolicy(nn.Module):
         if prior_mean is None:
             return e
         if self.prior_proj is None:
-            raise ValueError("prior_mean given but FlowConfig.use_prior=False (no Proj of "
+            raise PolicyInputError("prior_mean given but FlowConfig.use_prior=False (no Proj of "
                              "eq. 11); build with use_prior=True to inject the prior")
         self._check("prior_mean", prior_mean, self._chunk_shape(B))
         lam = self._guidance(guidance, B)
@@ -559,7 +548,7 @@ class FlowPolicy(nn.Module):
         m = None
         if prior_mean is not None:
             if self.prior_proj is None:
-                raise ValueError("prior_mean given but FlowConfig.use_prior=False (no Proj of "
+                raise PolicyInputError("prior_mean given but FlowConfig.use_prior=False (no Proj of "
                                  "eq. 11); build with use_prior=True to inject the prior")
             m = prior_mask(B, cfg.prior_keep, cfg.prior_scale_max, **kw)  # eq. 19's m
         st = s.view(B, 1, 1)
@@ -591,7 +580,7 @@ class FlowPolicy(nn.Module):
         cfg = self.config
         steps = cfg.euler_steps if steps is None else steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+            raise PolicyInputError(f"steps must be an int >= 1, got {steps!r}")
         lam = cfg.guidance if guidance is None else guidance
         cond = self.condition(obs, instruction, z_proto, pixels, image_features)
         B = cond.shape[0]

@@ -30,18 +30,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any, NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import torch
 from torch import nn
 
+from vlapro_envs.config import from_dict
 from vlapro_envs.errors import ConfigError
 
 from ._seeded import seeded_build
+from .errors import PolicyInputError
 
 __all__ = [
     "PBDConfig",
-    "PBDConfigError",
     "GaussianPrior",
     "PhaseBehaviorDecoder",
     "prior_nll",
@@ -50,12 +51,6 @@ __all__ = [
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-class PBDConfigError(ConfigError):
-    """A :class:`PBDConfig` field has a bad value (``field``, ``value``, ``why``)."""
-
-    def __init__(self, field_name: str, value: Any, why: str) -> None:
-        super().__init__(f"PBDConfig.{field_name}", value, why)
-        self.field = field_name
 
 
 @dataclass(frozen=True)
@@ -72,9 +67,9 @@ class PBDConfig:
         4
         >>> try:
         ...     PBDConfig(n_heads=3)
-        ... except PBDConfigError as e:
+        ... except ConfigError as e:
         ...     print(e.field)
-        n_heads
+        PBDConfig.n_heads
     """
 
     d_model: int = 64
@@ -90,29 +85,25 @@ class PBDConfig:
             v = getattr(self, f.name)
             if f.name.startswith("log_var"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise PBDConfigError(f.name, v, "must be a finite float")
+                    raise ConfigError(f"PBDConfig.{f.name}", v, "must be a finite float")
                 continue
             if isinstance(v, bool) or not isinstance(v, int):
-                raise PBDConfigError(f.name, v, "must be an int")
+                raise ConfigError(f"PBDConfig.{f.name}", v, "must be an int")
             if v < 1:
-                raise PBDConfigError(f.name, v, "must be >= 1")
+                raise ConfigError(f"PBDConfig.{f.name}", v, "must be >= 1")
         if self.d_model % self.n_heads:
-            raise PBDConfigError("n_heads", self.n_heads, f"must divide d_model={self.d_model}")
+            raise ConfigError("PBDConfig.n_heads", self.n_heads, f"must divide d_model={self.d_model}")
         if not self.log_var_min < self.log_var_max:
-            raise PBDConfigError("log_var_max", self.log_var_max,
+            raise ConfigError("PBDConfig.log_var_max", self.log_var_max,
                                  f"must be > log_var_min={self.log_var_min}")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PBDConfig":
-        """Inverse of :meth:`to_dict`; an unknown key raises :class:`PBDConfigError`."""
-        known = {f.name for f in fields(cls)}
-        for k in d:
-            if k not in known:
-                raise PBDConfigError(str(k), d[k], "unknown field")
-        return cls(**d)
+    def from_dict(cls, d: Mapping[str, Any]) -> "PBDConfig":
+        """Inverse of :meth:`to_dict` by the project's one rule (:func:`vlapro_envs.config.from_dict`)."""
+        return from_dict(cls, d)
 
 
 class GaussianPrior(NamedTuple):
@@ -154,7 +145,7 @@ class PhaseBehaviorDecoder(nn.Module):
         super().__init__()
         cfg = config if config is not None else PBDConfig()
         if not isinstance(cfg, PBDConfig):
-            raise TypeError(f"config must be a PBDConfig, got {type(cfg).__name__}")
+            raise PolicyInputError(f"config must be a PBDConfig, got {type(cfg).__name__}")
         self.config = cfg
         seeded_build(self._build, seed)
 
@@ -171,11 +162,11 @@ class PhaseBehaviorDecoder(nn.Module):
 
     def _check(self, name: str, x: torch.Tensor, shape: tuple) -> None:
         if not isinstance(x, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+            raise PolicyInputError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
         if x.dim() != len(shape) or any(s is not None and x.shape[i] != s
                                         for i, s in enumerate(shape)):
             want = tuple("B" if s is None else s for s in shape)
-            raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+            raise PolicyInputError(f"{name} must have shape {want}, got {tuple(x.shape)}")
 
     def anchors(self, z_proto: torch.Tensor) -> torch.Tensor:
         """BehaviorVLA eq. 8: ``M = G(z_proto) (+) P_pos``; (B, D) -> (B, H, D)."""
@@ -237,17 +228,17 @@ def prior_nll(prior: GaussianPrior, actions: torch.Tensor,
         1.8379
     """
     if not isinstance(prior, tuple) or len(prior) != 2:
-        raise TypeError(f"prior must be a GaussianPrior, got {type(prior).__name__}")
+        raise PolicyInputError(f"prior must be a GaussianPrior, got {type(prior).__name__}")
     mean, log_var = prior
     if mean.dim() != 3 or log_var.shape != mean.shape:
-        raise ValueError(f"prior mean and log_var must both be (B, H, A); got "
+        raise PolicyInputError(f"prior mean and log_var must both be (B, H, A); got "
                          f"{tuple(mean.shape)} and {tuple(log_var.shape)}")
     if actions.shape != mean.shape:
-        raise ValueError(f"actions must have shape {tuple(mean.shape)} (B, H, A) like the "
+        raise PolicyInputError(f"actions must have shape {tuple(mean.shape)} (B, H, A) like the "
                          f"prior, got {tuple(actions.shape)}")
     if mask is not None:
         if mask.shape != mean.shape[:2]:
-            raise ValueError(f"mask must have shape {tuple(mean.shape[:2])} (B, H), "
+            raise PolicyInputError(f"mask must have shape {tuple(mean.shape[:2])} (B, H), "
                              f"got {tuple(mask.shape)}")
         mask = mask.to(torch.bool)
         # padded steps may hold anything (NaN included): zero them before the density

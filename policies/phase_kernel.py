@@ -32,6 +32,8 @@ import torch
 from vlapro_envs.cache import build_key, cache_dir
 from vlapro_envs.errors import VLAProError
 
+from .errors import PolicyInputError
+
 __all__ = ["NativePhaseStep", "PhaseKernelUnavailable", "load_extension", "WEIGHTS"]
 
 WEIGHTS = ("fp32", "int8")
@@ -151,9 +153,9 @@ class NativePhaseStep:
 
     def __init__(self, fused, weights: str = "fp32"):
         if weights not in WEIGHTS:
-            raise ValueError(f"weights must be one of {WEIGHTS}, got {weights!r}")
+            raise PolicyInputError(f"weights must be one of {WEIGHTS}, got {weights!r}")
         if fused.layers and fused.layers[0]["in_w"].device.type != "cpu":
-            raise ValueError("the native phase step runs on the CPU; move the VBE to the CPU or use engine='fused'")
+            raise PolicyInputError("the native phase step runs on the CPU; move the VBE to the CPU or use engine='fused'")
         self.ext = load_extension(verbose=bool(os.environ.get("VLAPRO_VERBOSE_BUILD")))
         self.weights = weights
         self.N, self.R, self.H = fused.N, fused.R, fused.H

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -48,14 +48,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vlapro_envs.config import from_dict
 from vlapro_envs.errors import ConfigError
 
+from .errors import PolicyInputError
 from .behavior_data import NORMALIZATIONS, BehaviorSequences, NormStats
 from .vbe import VBE, VBEConfig
 
 __all__ = [
     "Stage1Config",
-    "Stage1ConfigError",
     "Stage1Model",
     "Stage1Result",
     "QueryNet",
@@ -75,12 +76,6 @@ FORMAT = "behaviorvla-stage1/1"
 _META, _WEIGHTS = "stage1.json", "stage1.safetensors"
 
 
-class Stage1ConfigError(ConfigError):
-    """A :class:`Stage1Config` field has a bad value (``field``, ``value``, ``why``)."""
-
-    def __init__(self, field_name: str, value: Any, why: str) -> None:
-        super().__init__(f"Stage1Config.{field_name}", value, why)
-        self.field = field_name
 
 
 @dataclass(frozen=True)
@@ -131,31 +126,31 @@ class Stage1Config:
     def __post_init__(self) -> None:
         v = self.prev_action_dropout
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
-            raise Stage1ConfigError("prev_action_dropout", v, "must be a number in [0, 1) (0: the paper's, no dropout)")
+            raise ConfigError("Stage1Config.prev_action_dropout", v, "must be a number in [0, 1) (0: the paper's, no dropout)")
         if self.normalization not in NORMALIZATIONS:
-            raise Stage1ConfigError("normalization", self.normalization, f"must be one of {NORMALIZATIONS}")
+            raise ConfigError("Stage1Config.normalization", self.normalization, f"must be one of {NORMALIZATIONS}")
         if not isinstance(self.vbe, VBEConfig):
-            raise Stage1ConfigError("vbe", self.vbe, "must be a VBEConfig")
+            raise ConfigError("Stage1Config.vbe", self.vbe, "must be a VBEConfig")
         for name in ("frame_skip", "head_hidden", "head_out", "query_hidden", "instruction_dim", "batch_size", "epochs"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise Stage1ConfigError(name, v, "must be an int >= 1")
+                raise ConfigError(f"Stage1Config.{name}", v, "must be an int >= 1")
         if self.batch_size < 2:
-            raise Stage1ConfigError("batch_size", self.batch_size, "must be >= 2 (eq. 15 needs positives)")
+            raise ConfigError("Stage1Config.batch_size", self.batch_size, "must be >= 2 (eq. 15 needs positives)")
         if self.steps is not None and (isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1):
-            raise Stage1ConfigError("steps", self.steps, "must be None or an int >= 1")
+            raise ConfigError("Stage1Config.steps", self.steps, "must be None or an int >= 1")
         for name in ("alpha", "beta"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
-                raise Stage1ConfigError(name, v, "must be a finite number >= 0")
+                raise ConfigError(f"Stage1Config.{name}", v, "must be a finite number >= 0")
         for name in ("gamma", "tau", "lr", "vision_lr", "query_lr", "grad_clip"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise Stage1ConfigError(name, v, "must be a finite number > 0")
+                raise ConfigError(f"Stage1Config.{name}", v, "must be a finite number > 0")
         if not (isinstance(self.weight_decay, (int, float)) and self.weight_decay >= 0):
-            raise Stage1ConfigError("weight_decay", self.weight_decay, "must be >= 0")
+            raise ConfigError("Stage1Config.weight_decay", self.weight_decay, "must be >= 0")
         if not (isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1):
-            raise Stage1ConfigError("ema_decay", self.ema_decay, "must be in [0, 1)")
+            raise ConfigError("Stage1Config.ema_decay", self.ema_decay, "must be in [0, 1)")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -164,14 +159,8 @@ class Stage1Config:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Stage1Config":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise Stage1ConfigError(sorted(unknown)[0], d[sorted(unknown)[0]], f"unknown field (known: {sorted(known)})")
-        kw = dict(d)
-        if "vbe" in kw:
-            kw["vbe"] = VBEConfig(**kw["vbe"])
-        return cls(**kw)
+        """Inverse of :meth:`to_dict` by the project's one rule (:func:`vlapro_envs.config.from_dict`); ``vbe`` nested."""
+        return from_dict(cls, d, convert={"vbe": VBEConfig.from_dict})
 
 
 def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
@@ -335,7 +324,7 @@ def vision_inputs(config: VBEConfig, batch: Mapping[str, Any], key: str = "obs")
     if config.vision == "pixels":
         name = key.replace("obs", "pixels")
         if name not in batch:
-            raise Stage1ConfigError("vbe", config.vision, "the VBE reads pixels but the data has none; build "
+            raise ConfigError("Stage1Config.vbe", config.vision, "the VBE reads pixels but the data has none; build "
                                     "BehaviorSequences(..., pixels=True) from pixel demonstrations")
         return batch[name]
     return batch[key]
@@ -384,23 +373,23 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
     :class:`vlapro_envs.policies.base.InstructionEncoder`). Deterministic for a given ``config.seed``.
 
     ``vision_init``: a pretrained state dict for the pixel VBE's vision encoder (and its EMA target),
-    e.g. :meth:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder.encoder_state`; it then trains
+    e.g. :meth:`~vlapro_envs.policies.frame_encoder.PretrainedFrameEncoder.encoder_state`; it then trains
     at ``config.vision_lr``, as appendix B.1.3 trains its pretrained CNN (1e-5). Default: from scratch.
     """
     from tqdm.auto import tqdm
 
     cfg = config if config is not None else Stage1Config()
     if not isinstance(cfg, Stage1Config):
-        raise TypeError(f"config must be a Stage1Config, got {type(cfg).__name__}")
+        raise PolicyInputError(f"config must be a Stage1Config, got {type(cfg).__name__}")
     if not isinstance(data, BehaviorSequences):
-        raise TypeError(f"data must be BehaviorSequences, got {type(data).__name__}")
+        raise PolicyInputError(f"data must be BehaviorSequences, got {type(data).__name__}")
     if data.frame_skip != cfg.frame_skip:
-        raise Stage1ConfigError("frame_skip", cfg.frame_skip, f"the data was built with frame_skip={data.frame_skip}")
+        raise ConfigError("Stage1Config.frame_skip", cfg.frame_skip, f"the data was built with frame_skip={data.frame_skip}")
     if cfg.vbe.vision == "pixels" and not data.has_pixels:
-        raise Stage1ConfigError("vbe", cfg.vbe.vision, "the VBE reads pixels but the data has none; build "
+        raise ConfigError("Stage1Config.vbe", cfg.vbe.vision, "the VBE reads pixels but the data has none; build "
                                 "BehaviorSequences(..., pixels=True) from pixel demonstrations")
     if data.obs_dim != cfg.vbe.obs_dim or data.action_dim != cfg.vbe.action_dim:
-        raise Stage1ConfigError("vbe", (cfg.vbe.obs_dim, cfg.vbe.action_dim),
+        raise ConfigError("Stage1Config.vbe", (cfg.vbe.obs_dim, cfg.vbe.action_dim),
                                 f"the data has obs_dim={data.obs_dim}, action_dim={data.action_dim}")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -409,7 +398,7 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
         _init_vision(model, vision_init)
     instr_all = embed(sorted(set(data.instructions)))
     if instr_all.shape[-1] != cfg.instruction_dim:
-        raise Stage1ConfigError("instruction_dim", cfg.instruction_dim, f"the embedder gives {instr_all.shape[-1]}")
+        raise ConfigError("Stage1Config.instruction_dim", cfg.instruction_dim, f"the embedder gives {instr_all.shape[-1]}")
     vision = list(model.vbe.vision_embed.parameters())
     vision_ids = {id(p) for p in vision}
     rest = [p for n, p in model.named_parameters() if p.requires_grad and id(p) not in vision_ids
@@ -450,13 +439,13 @@ def _init_vision(model: Stage1Model, state: Mapping[str, torch.Tensor]) -> None:
     """Load a pretrained pixel encoder into the VBE's vision stream and its EMA target (typed errors)."""
     vbe = model.vbe.config
     if vbe.vision != "pixels":
-        raise Stage1ConfigError("vbe", vbe.vision, "vision_init is a pretrained frame encoder: the VBE must read "
+        raise ConfigError("Stage1Config.vbe", vbe.vision, "vision_init is a pretrained frame encoder: the VBE must read "
                                 "pixels (VBEConfig(vision='pixels'))")
     want = {k: tuple(v.shape) for k, v in model.vbe.vision_embed.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in state.items()}
     if want != got:
         bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
-        raise Stage1ConfigError("vbe", (vbe.image_encoder, vbe.d_model, vbe.cnn_width),
+        raise ConfigError("Stage1Config.vbe", (vbe.image_encoder, vbe.d_model, vbe.cnn_width),
                                 f"vision_init does not fit the VBE's {vbe.image_encoder} encoder (d_model "
                                 f"{vbe.d_model}, cnn_width {vbe.cnn_width}): {len(bad)} tensors differ, e.g. "
                                 f"{bad[0]} {got.get(bad[0])} vs the VBE's {want.get(bad[0])}")
@@ -482,7 +471,7 @@ def load_stage1(path: str | Path) -> Stage1Result:
 
     path = Path(path)
     meta, tensors = load_checkpoint(path, format=FORMAT, meta_file=_META, weights_file=_WEIGHTS,
-                                    error=lambda msg: Stage1ConfigError("checkpoint", str(path), msg))
+                                    error=lambda msg: ConfigError("Stage1Config.checkpoint", str(path), msg))
     conf = dict(meta["config"])
     conf.setdefault("normalization", "task")  # checkpoints from before the field were trained per task
     cfg = Stage1Config.from_dict(conf)
@@ -490,7 +479,7 @@ def load_stage1(path: str | Path) -> Stage1Result:
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:
-        raise Stage1ConfigError("checkpoint", str(path), f"weights do not fit the config: {exc}") from None
+        raise ConfigError("Stage1Config.checkpoint", str(path), f"weights do not fit the config: {exc}") from None
     model.eval()
     stats = {t: NormStats.from_dict(s) for t, s in meta["stats"].items()}
     shape = meta.get("image_shape")

@@ -47,6 +47,7 @@ from vlapro_envs.storage import atomic_write_text, dumps_json
 
 from .base import BasePolicy, InstructionEncoder, PolicyConfig, PolicyConfigError, load_policy, save_policy
 from .data import DemoWindows
+from vlapro_envs.config import from_dict
 from vlapro_envs.errors import VLAProError
 
 __all__ = [
@@ -141,6 +142,11 @@ class TrainConfig:
         d["betas"] = list(self.betas)
         return d
 
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
+        """Inverse of :meth:`to_dict` by the project's one rule (:func:`vlapro_envs.config.from_dict`)."""
+        return from_dict(cls, d, convert={"betas": tuple})
+
 
 @dataclass(frozen=True)
 class LoRATrainConfig:
@@ -177,6 +183,11 @@ class LoRATrainConfig:
         return {"r": self.r, "alpha": self.alpha, "dropout": self.dropout,
                 "target_modules": None if self.target_modules is None else list(self.target_modules),
                 "train": self.train.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "LoRATrainConfig":
+        """Inverse of :meth:`to_dict` by the project's one rule (:func:`vlapro_envs.config.from_dict`); ``train`` nested."""
+        return from_dict(cls, d, convert={"train": TrainConfig.from_dict})
 
 
 @dataclass

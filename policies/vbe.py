@@ -31,21 +31,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from mambapy.mamba import MambaConfig, ResidualBlock
 from torch import nn
 
+from vlapro_envs.config import from_dict
 from vlapro_envs.errors import ConfigError
 
 from ._seeded import seeded_build
+from .errors import PolicyInputError, UnsupportedModelError
 from .vision import IMAGE_ENCODERS, LightCNN, make_image_encoder
 
 __all__ = [
     "VBEConfig",
-    "VBEConfigError",
     "VBE",
     "VBEOutput",
     "PhaseState",
@@ -62,12 +63,6 @@ STREAMS = ("vision", "action", "behavior")
 PHASE_ENGINES = ("mambapy", "fused", "native", "native-int8")
 
 
-class VBEConfigError(ConfigError):
-    """A :class:`VBEConfig` field has a bad value (``field``, ``value``, ``why``)."""
-
-    def __init__(self, field_name: str, value: Any, why: str) -> None:
-        super().__init__(f"VBEConfig.{field_name}", value, why)
-        self.field = field_name
 
 
 @dataclass(frozen=True)
@@ -104,20 +99,20 @@ class VBEConfig:
             v = getattr(self, f.name)
             if f.name == "vision":
                 if v not in ("state", "pixels"):
-                    raise VBEConfigError("vision", v, "must be 'state' or 'pixels'")
+                    raise ConfigError("VBEConfig.vision", v, "must be 'state' or 'pixels'")
                 continue
             if f.name == "image_encoder":
                 if v not in IMAGE_ENCODERS:
-                    raise VBEConfigError("image_encoder", v, f"must be one of {IMAGE_ENCODERS}")
+                    raise ConfigError("VBEConfig.image_encoder", v, f"must be one of {IMAGE_ENCODERS}")
                 continue
             if isinstance(v, bool) or not isinstance(v, int):
-                raise VBEConfigError(f.name, v, "must be an int")
+                raise ConfigError(f"VBEConfig.{f.name}", v, "must be an int")
             if v < 1:
-                raise VBEConfigError(f.name, v, "must be >= 1")
+                raise ConfigError(f"VBEConfig.{f.name}", v, "must be >= 1")
         if self.d_conv < 2:
-            raise VBEConfigError("d_conv", self.d_conv, "must be >= 2")
+            raise ConfigError("VBEConfig.d_conv", self.d_conv, "must be >= 2")
         if self.d_model % self.n_heads:
-            raise VBEConfigError("n_heads", self.n_heads, f"must divide d_model={self.d_model}")
+            raise ConfigError("VBEConfig.n_heads", self.n_heads, f"must divide d_model={self.d_model}")
 
     @classmethod
     def paper(cls, **overrides) -> "VBEConfig":
@@ -132,6 +127,11 @@ class VBEConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "VBEConfig":
+        """Inverse of :meth:`to_dict` by the project's one rule (:func:`vlapro_envs.config.from_dict`)."""
+        return from_dict(cls, d)
 
 
 class MutualAttention(nn.Module):
@@ -278,7 +278,7 @@ class VBE(nn.Module):
         super().__init__()
         cfg = config if config is not None else VBEConfig()
         if not isinstance(cfg, VBEConfig):
-            raise TypeError(f"config must be a VBEConfig, got {type(cfg).__name__}")
+            raise PolicyInputError(f"config must be a VBEConfig, got {type(cfg).__name__}")
         self.config = cfg
         seeded_build(self._build, seed)
         self._fused = None
@@ -309,18 +309,18 @@ class VBE(nn.Module):
         cfg = self.config
         if cfg.vision == "state":
             if obs.shape[-1] != cfg.obs_dim or obs.dim() != lead + 1:
-                raise ValueError(f"obs must be (*, {cfg.obs_dim}) with {lead} leading dims, "
+                raise PolicyInputError(f"obs must be (*, {cfg.obs_dim}) with {lead} leading dims, "
                                  f"got {tuple(obs.shape)}")
             return self.vision_embed(obs)
         if obs.dim() != lead + 3 or obs.shape[-3] != cfg.image_channels:
-            raise ValueError(f"pixel obs must be (*, {cfg.image_channels}, H, W) with {lead} "
+            raise PolicyInputError(f"pixel obs must be (*, {cfg.image_channels}, H, W) with {lead} "
                              f"leading dims, got {tuple(obs.shape)}")
         shape = obs.shape[:lead]
         return self.vision_embed(obs.reshape(-1, *obs.shape[lead:])).reshape(*shape, -1)
 
     def _embed_act(self, a: torch.Tensor, lead: int) -> torch.Tensor:
         if a.dim() != lead + 1 or a.shape[-1] != self.config.action_dim:
-            raise ValueError(f"prev_actions must be (*, {self.config.action_dim}) with {lead} "
+            raise PolicyInputError(f"prev_actions must be (*, {self.config.action_dim}) with {lead} "
                              f"leading dims, got {tuple(a.shape)}")
         return self.action_embed(a)
 
@@ -336,7 +336,7 @@ class VBE(nn.Module):
         a = self._embed_act(prev_actions, 2)
         B, T = v.shape[:2]
         if a.shape[:2] != (B, T):
-            raise ValueError(f"obs has (B, T)={(B, T)}, prev_actions {tuple(a.shape[:2])}")
+            raise PolicyInputError(f"obs has (B, T)={(B, T)}, prev_actions {tuple(a.shape[:2])}")
         z = self.behavior_token.expand(B, T, -1)
         for blk in self.blocks:
             v, a, z = blk(v, a, z)
@@ -345,12 +345,12 @@ class VBE(nn.Module):
             return VBEOutput(tokens, tokens.mean(dim=1), tokens[:, -1])
         mask = mask.to(torch.bool)
         if mask.shape != (B, T):
-            raise ValueError(f"mask must be (B, T)={(B, T)}, got {tuple(mask.shape)}")
+            raise PolicyInputError(f"mask must be (B, T)={(B, T)}, got {tuple(mask.shape)}")
         if (mask[:, 1:] & ~mask[:, :-1]).any():
-            raise ValueError("mask must be True on a prefix of each sequence (pad at the end)")
+            raise PolicyInputError("mask must be True on a prefix of each sequence (pad at the end)")
         n = mask.sum(dim=1)
         if (n == 0).any():
-            raise ValueError("every sequence needs at least one valid step")
+            raise PolicyInputError("every sequence needs at least one valid step")
         z_phase = tokens[torch.arange(B, device=tokens.device), n - 1]
         return VBEOutput(tokens, prototype_mean(tokens, mask), z_phase)
 
@@ -359,7 +359,7 @@ class VBE(nn.Module):
         """Empty phase state for ``batch`` envs (zeros == mambapy's fresh cache)."""
         cfg = self.config
         if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-            raise ValueError(f"batch must be an int >= 1, got {batch!r}")
+            raise PolicyInputError(f"batch must be an int >= 1, got {batch!r}")
         ed = cfg.expand * cfg.d_model
         if device is None:
             device = self.behavior_token.device
@@ -386,22 +386,22 @@ class VBE(nn.Module):
         run under ``torch.no_grad``.
         """
         if not isinstance(state, PhaseState):
-            raise TypeError(f"state must be a PhaseState, got {type(state).__name__}")
+            raise PolicyInputError(f"state must be a PhaseState, got {type(state).__name__}")
         if engine is None:
             if fused is None:
                 fused = not torch.is_grad_enabled()
             engine = "fused" if fused else "mambapy"
         elif engine not in PHASE_ENGINES:
-            raise ValueError(f"engine must be one of {PHASE_ENGINES}, got {engine!r}")
+            raise PolicyInputError(f"engine must be one of {PHASE_ENGINES}, got {engine!r}")
         v = self._embed_obs(obs_t, 1)
         a = self._embed_act(a_prev, 1)
         if v.shape[0] != state.h[0].shape[1] or a.shape[0] != v.shape[0]:
-            raise ValueError(f"batch mismatch: state {state.h[0].shape[1]}, obs {v.shape[0]}, "
+            raise PolicyInputError(f"batch mismatch: state {state.h[0].shape[1]}, obs {v.shape[0]}, "
                              f"a_prev {a.shape[0]}")
         z = self.behavior_token.expand(v.shape[0], -1)
         if engine != "mambapy":
             with torch.no_grad():
-                z, hs, ins = self._engine(engine).step(v, a, z, state.h, state.inputs)
+                z, hs, ins = self.step_engine(engine).step(v, a, z, state.h, state.inputs)
         else:
             hs, ins = [], []
             for l, blk in enumerate(self.blocks):
@@ -417,7 +417,8 @@ class VBE(nn.Module):
         self._fused, self._step_params = None, None
         return super()._apply(fn, *args, **kwargs)
 
-    def _fused_engine(self) -> "_FusedStep":
+    def fused_engine(self) -> "_FusedStep":
+        """The fused eq. 2-5 step of all layers (weights packed once; rebuilt when a parameter changed)."""
         # The key is every parameter's in-place version counter (optimiser steps and
         # load_state_dict bump it), read from a cached parameter list: walking the module tree
         # each env step would cost ~0.5 ms at the paper's size.
@@ -430,9 +431,9 @@ class VBE(nn.Module):
             self._native = {}
         return self._fused
 
-    def _engine(self, engine: str):
+    def step_engine(self, engine: str):
         """The step engine (rebuilt from the current parameters whenever one has changed)."""
-        fused = self._fused_engine()
+        fused = self.fused_engine()
         if engine == "fused":
             return fused
         weights = "int8" if engine == "native-int8" else "fp32"
@@ -449,7 +450,7 @@ class _FusedStep:
     Same parameters as the mambapy layers and attention modules, copied and pre-folded (RMSNorm
     and LayerNorm gains into the next projection, ``W_o W_v`` of eq. 4 into one matrix, the
     1/sqrt(d_head) scale into the query); equality with the whole-sequence forward is tested.
-    Rebuilt by :meth:`VBE._fused_engine` whenever a parameter changes.
+    Rebuilt by :meth:`VBE.fused_engine` whenever a parameter changes.
     """
 
     def __init__(self, vbe: VBE):
@@ -463,7 +464,7 @@ class _FusedStep:
                 ms = [rb.mixer for rb in blk.mamba]
                 norms = [rb.norm for rb in blk.mamba]
                 if any(m.config.bias for m in ms) or ms[0].dt_layernorm is not None:
-                    raise NotImplementedError("fused step supports mambapy's default layers")
+                    raise UnsupportedModelError("fused step supports mambapy's default layers")
                 self.R = ms[0].config.dt_rank
                 # eq. 4: fold LayerNorm gains of the key stream and W_o W_v into one matrix;
                 # slot 0 = vision queries action (reads norm_a(a)), slot 1 = action queries vision

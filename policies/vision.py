@@ -16,7 +16,7 @@ Two encoders map (N, C, H, W) frames (float in [0, 1] or uint8) to D features:
 (replicating the border) and crop back at a random offset per frame.
 
 :func:`fit_readout` trains an encoder (with a head) to regress targets from single frames: the
-readout probe of ``benchmarks/pixel_readout.py`` and the flow's optional encoder pretraining
+readout probe of ``benchmarks/studies/pixel_readout.py`` and the flow's optional encoder pretraining
 (``BehaviorVLAConfig.flow_image_pretrain``).
 """
 
@@ -26,6 +26,8 @@ from typing import Callable
 
 import torch
 from torch import nn
+
+from .errors import PolicyInputError
 
 IMAGE_ENCODERS = ("light_cnn", "keypoints")
 """Names accepted by :func:`make_image_encoder` (and the configs' ``image_encoder`` fields)."""
@@ -112,7 +114,7 @@ def make_image_encoder(kind: str, channels: int, d_model: int, width: int) -> nn
         return LightCNN(channels, d_model, width)
     if kind == "keypoints":
         return KeypointCNN(channels, d_model, width)
-    raise ValueError(f"image encoder {kind!r} is not one of {IMAGE_ENCODERS}")
+    raise PolicyInputError(f"image encoder {kind!r} is not one of {IMAGE_ENCODERS}")
 
 
 def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -121,9 +123,9 @@ def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator | No
     in ``0..2*pad`` per axis. ``pad`` 0 returns ``frames`` itself. Keeps the dtype (uint8 too).
     """
     if isinstance(pad, bool) or not isinstance(pad, int) or pad < 0:
-        raise ValueError(f"pad must be an int >= 0, got {pad!r}")
+        raise PolicyInputError(f"pad must be an int >= 0, got {pad!r}")
     if frames.dim() != 4:
-        raise ValueError(f"frames must have shape (N, C, H, W), got {tuple(frames.shape)}")
+        raise PolicyInputError(f"frames must have shape (N, C, H, W), got {tuple(frames.shape)}")
     if pad == 0:
         return frames
     n, _, h, w = frames.shape
@@ -146,9 +148,9 @@ def fit_readout(model: nn.Module, sample: Callable[[torch.Tensor], tuple[torch.T
     runs every ``every`` steps (0: never) and after the last. Returns the training loss per step.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+        raise PolicyInputError(f"steps must be an int >= 0, got {steps!r}")
     if n < 1:
-        raise ValueError(f"n (the rows to sample from) must be >= 1, got {n!r}")
+        raise PolicyInputError(f"n (the rows to sample from) must be >= 1, got {n!r}")
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr)
     gen = torch.Generator().manual_seed(seed)
     losses: list[float] = []
