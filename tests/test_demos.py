@@ -13,7 +13,7 @@ import pytest
 import vlapro_envs
 from vlapro_envs.schema import FIELDS, SCHEMA, SCHEMA_VERSION, SCORED_FIELDS
 from vlapro_envs.policies import DemoWindows, load_minari_episodes
-from vlapro_envs.experiments import demos
+from vlapro_envs.experiments import demo_record, demo_staging, demos
 from vlapro_envs.experiments.demos import (
     DatasetExistsError,
     DemosArgumentError,
@@ -119,7 +119,7 @@ def test_metadata_holds_schema_instructions_and_seeds(recorded):
 
 def test_resume_after_interruption_equals_uninterrupted(tmp_path, monkeypatch, recorded):
     calls = {"n": 0}
-    real = demos._run_episode
+    real = demo_record._run_episode
 
     def flaky(*args, **kwargs):
         if calls["n"] == 2:
@@ -127,17 +127,17 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path, monkeypatch, r
         calls["n"] += 1
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(demos, "_run_episode", flaky)
+    monkeypatch.setattr(demo_record, "_run_episode", flaky)
     with pytest.raises(RuntimeError, match="injected"):
         record_demos(TASK, n_episodes=3, root=tmp_path, progress=False)
     assert not demos.dataset_path(TASK, tmp_path).exists()
-    staged = sorted(p.name for p in demos._staging_path(TASK, tmp_path).glob("seed_*.npz"))
+    staged = sorted(p.name for p in demo_staging.staging_path(TASK, tmp_path).glob("seed_*.npz"))
     assert staged == ["seed_000000000.npz", "seed_000000001.npz"]
-    monkeypatch.setattr(demos, "_run_episode", real)
+    monkeypatch.setattr(demo_record, "_run_episode", real)
 
     summary = record_demos(TASK, n_episodes=3, root=tmp_path, progress=False)
     assert summary.resumed_episodes == 2 and summary.seeds == [0, 1, 2]
-    assert not demos._staging_path(TASK, tmp_path).exists()
+    assert not demo_staging.staging_path(TASK, tmp_path).exists()
     a, b = load_demos(TASK, root=tmp_path), load_demos(TASK, root=recorded[0])
     for x, y in zip(a, b, strict=True):
         for name in ("observations", "actions", "rewards", "terminations", "truncations", "stages", "successes"):
@@ -147,7 +147,7 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path, monkeypatch, r
 
 def test_torn_staging_file_is_rerun(tmp_path, monkeypatch, recorded):
     calls = {"n": 0}
-    real = demos._run_episode
+    real = demo_record._run_episode
 
     def counting(*args, **kwargs):
         calls["n"] += 1
@@ -155,11 +155,11 @@ def test_torn_staging_file_is_rerun(tmp_path, monkeypatch, recorded):
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(demos, "_run_episode", counting)
+    monkeypatch.setattr(demo_record, "_run_episode", counting)
     with pytest.raises(KeyboardInterrupt):
         record_demos(TASK, n_episodes=3, root=tmp_path, progress=False)
-    monkeypatch.setattr(demos, "_run_episode", real)
-    staging = demos._staging_path(TASK, tmp_path)
+    monkeypatch.setattr(demo_record, "_run_episode", real)
+    staging = demo_staging.staging_path(TASK, tmp_path)
     (staging / "seed_000000001.npz").write_bytes(b"not a zip file")  # e.g. a power cut mid-write
     s = record_demos(TASK, n_episodes=3, root=tmp_path, progress=False)
     assert s.resumed_episodes == 1
@@ -171,7 +171,7 @@ def test_staging_with_other_parameters_is_refused(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(demos, "_run_episode", boom)
+    monkeypatch.setattr(demo_record, "_run_episode", boom)
     with pytest.raises(KeyboardInterrupt):
         record_demos("reach", n_episodes=1, root=tmp_path, progress=False)
     monkeypatch.undo()
@@ -426,3 +426,54 @@ def test_relative_root_is_resolved(tmp_path, monkeypatch):
     record_demos(TASK, n_episodes=1, root="rel/demos", progress=False)
     assert len(load_demos(TASK, root="rel/demos")) == 1
     assert demos.dataset_path(TASK, "rel/demos").is_absolute()
+
+
+def test_one_minari_reader_for_windows_and_demos(recorded):
+    """policies.data and experiments.demos read a dataset through vlapro_envs.datasets, with the same result."""
+    from vlapro_envs import datasets
+
+    root, _ = recorded
+    eps = load_demos(TASK, root=root)
+    raw = load_minari_episodes(demos.dataset_path(TASK, root))
+    assert len(raw) == len(eps) == 3
+    for r, e in zip(raw, eps, strict=True):
+        np.testing.assert_array_equal(r["observations"], e.observations)
+        np.testing.assert_array_equal(r["actions"], e.actions)
+        np.testing.assert_array_equal(r["stages"], e.stages)
+        assert (r["task"], r["seed"], r["instruction"], r["success"]) == (e.task, e.seed, e.instruction, e.success)
+    ds = datasets.open_minari(demos.dataset_id(TASK), root=root)
+    assert datasets.read_metadata(ds)["vlapro"]["seeds"] == [0, 1, 2]
+    assert [int(m["seed"]) for _, m in datasets.iter_episodes(ds)] == [0, 1, 2]
+    # one not-found error for both readers (and still a FileNotFoundError)
+    with pytest.raises(datasets.DatasetNotFoundError, match="no Minari dataset"):
+        load_minari_episodes("vlapro/reach/expert-v0", root=root)
+    with pytest.raises(datasets.DatasetNotFoundError, match="record it with"):
+        load_demos("reach", root=root)
+    with pytest.raises(TypeError, match="expected a MinariDataset"):
+        load_minari_episodes(5)
+
+
+def test_errors_are_project_errors_and_builtins():
+    from vlapro_envs.errors import VLAProError
+    from vlapro_envs.policies import data
+
+    for cls, base in ((demos.DatasetExistsError, FileExistsError), (demos.ExpertFailureError, RuntimeError),
+                      (demos.StagingMismatchError, ValueError), (demos.RecorderBusyError, BlockingIOError),
+                      (demos.DatasetNotFoundError, FileNotFoundError), (demos.DemosArgumentError, TypeError),
+                      (demos.DemosArgumentError, ValueError), (demos.DemosRootError, NotADirectoryError),
+                      (data.DemoWindowsError, ValueError), (data.WindowsArgumentError, TypeError),
+                      (data.WindowsArgumentError, ValueError), (data.WindowIndexError, IndexError)):
+        assert issubclass(cls, VLAProError) and issubclass(cls, base), cls
+    w = DemoWindows([_episode(3)], horizon=2)
+    with pytest.raises(data.WindowIndexError, match=r"allowed: -3 \.\. 2"):
+        w[3]
+    with pytest.raises(data.WindowsArgumentError, match="must be an int"):
+        w["0"]
+    with pytest.raises(AttributeError, match="has no attribute 'nope'"):
+        data.nope
+
+
+def test_suite_reader_imports_without_minari():
+    code = "import sys, vlapro_envs.datasets; print('minari' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -34,7 +34,7 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, BinaryIO, Callable, Iterator
 
 from vlapro_envs.errors import VLAProError, short_repr
 
@@ -45,6 +45,7 @@ __all__ = [
     "sha256_file",
     "atomic_write_bytes",
     "atomic_write_text",
+    "atomic_write_with",
     "atomic_directory",
     "locate_saved",
     "open_saved",
@@ -100,12 +101,18 @@ _fsync_dir = fsync_dir
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` through a fsynced temporary file in the same folder + rename."""
+    atomic_write_with(path, lambda f: f.write(data))
+
+
+def atomic_write_with(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> None:
+    """:func:`atomic_write_bytes` for content produced by ``write(f)`` on the open binary file
+    (e.g. ``lambda f: np.savez(f, **arrays)``), so a large payload is never held twice in memory."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

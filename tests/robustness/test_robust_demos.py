@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vlapro_envs.errors import VLAProError
-from vlapro_envs.experiments import demos
+from vlapro_envs.experiments import demo_record, demo_staging, demos
 from vlapro_envs.experiments.demos import RecorderBusyError, load_demos, record_demos
 
 TASK = "reach"
@@ -18,7 +18,7 @@ TASK = "reach"
 
 def interrupted(tmp_path, monkeypatch, n_before: int = 2):
     """Record until ``n_before`` episodes are staged, then stop as a Ctrl-C would."""
-    real = demos._run_episode
+    real = demo_record._run_episode
     calls = {"n": 0}
 
     def counting(*args, **kwargs):
@@ -27,11 +27,11 @@ def interrupted(tmp_path, monkeypatch, n_before: int = 2):
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(demos, "_run_episode", counting)
+    monkeypatch.setattr(demo_record, "_run_episode", counting)
     with pytest.raises(KeyboardInterrupt):
         record_demos(TASK, n_episodes=3, root=tmp_path, progress=False)
-    monkeypatch.setattr(demos, "_run_episode", real)
-    return demos._staging_path(TASK, tmp_path)
+    monkeypatch.setattr(demo_record, "_run_episode", real)
+    return demo_staging.staging_path(TASK, tmp_path)
 
 
 def staged_actions(path) -> np.ndarray:
@@ -143,3 +143,44 @@ def test_split_resume_after_a_truncated_staged_file(tmp_path, monkeypatch):
     with pytest.warns(RuntimeWarning, match="unusable"):
         (s,) = demos.record_split("seen", 3, tmp_path, tasks=[TASK], progress=False)
     assert s.seeds == [0, 1, 2] and s.resumed_episodes == 1
+
+
+def test_staged_write_that_fails_leaves_no_file(tmp_path, monkeypatch):
+    """A staged file is written by the one atomic writer: a write that fails midway leaves neither
+    the file nor its temporary, and the next run records that seed."""
+    real = np.savez
+
+    def half(f, **arrays):
+        f.write(b"PK\x03\x04half")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", half)
+    with pytest.raises(OSError, match="disk full"):
+        record_demos(TASK, n_episodes=1, root=tmp_path, progress=False)
+    staging = demo_staging.staging_path(TASK, tmp_path)
+    assert sorted(p.name for p in staging.iterdir()) == ["config.json"]
+    monkeypatch.setattr(np, "savez", real)
+    s = record_demos(TASK, n_episodes=1, root=tmp_path, progress=False)
+    assert s.seeds == [0] and s.resumed_episodes == 0
+
+
+def test_dataset_build_leftovers_of_the_writer_are_cleaned(tmp_path, monkeypatch):
+    """The dataset is built by vlapro_envs.storage.atomic_directory: its ``.tmp-``/``.old-`` folders
+    left by a killed build go at the next run, and a failed build leaves no dataset."""
+    from vlapro_envs.experiments import minari_format
+
+    real = minari_format._episode_buffer
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("injected build failure")
+
+    monkeypatch.setattr(minari_format, "_episode_buffer", broken)
+    with pytest.raises(RuntimeError, match="injected build failure"):
+        record_demos(TASK, n_episodes=1, root=tmp_path, progress=False)
+    final = demos.dataset_path(TASK, tmp_path)
+    assert not final.exists() and not [p for p in final.parent.iterdir() if ".tmp-" in p.name]
+    monkeypatch.setattr(minari_format, "_episode_buffer", real)
+    (final.parent / ".expert-v0.tmp-deadbeef" / "data").mkdir(parents=True)
+    s = record_demos(TASK, n_episodes=1, root=tmp_path, progress=False)
+    assert s.resumed_episodes == 1
+    assert sorted(p.name for p in final.parent.iterdir() if p.name.startswith(".")) == []
