@@ -1,11 +1,11 @@
 """BehaviorVLA on the suite: demonstrations -> stage 1 (VBE) -> prototype bank -> stage 2 -> rollouts.
 
-The top floor for BehaviorVLA (it imports ``policies``, ``memory`` and the suite), as
+The top floor for BehaviorVLA (it imports ``vlapro_envs.policies``, ``vlapro_envs.memory`` and the suite), as
 :mod:`vlapro_envs.experiments.pipeline` is for VLA-Pro. :func:`build_behavior` trains one stage-1 VBE per
 training seed and, on it, every requested ablation of the paper's table 3
-(:data:`vlapro_envs.policies.behavior_vla.ABLATIONS`); the engine's ``behaviorvla`` method
+(:data:`vlapro_envs.policies.behavior_config.ABLATIONS`); the engine's ``behaviorvla`` method
 kind (:func:`build_behavior_method`) runs a saved model's
-:class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` over a job's episodes (one batched
+:class:`vlapro_envs.policies.behavior_policy.BehaviorVLAPolicy` over a job's episodes (one batched
 policy call per step); :func:`rollout_success` is a one-job shortcut; :func:`wandering_frames` records labelled frames
 with the hand away from the objects, and :func:`expert_frames` the scripted experts' own, for a frame encoder's
 pretraining (in any scene look).
@@ -26,7 +26,9 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+
 from vlapro_envs.errors import VLAProError
+from vlapro_envs.tracks import task_set
 
 __all__ = [
     "BEHAVIOR_SEEN",
@@ -42,24 +44,19 @@ __all__ = [
     "expert_frames",
     "build_behavior_method",
     "BehaviorController",
-    "PHASE_ACTIONS",
     "MEMORY_MODES",
 ]
 
-BEHAVIOR_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
-                 "block-place", "push", "push-behind", "block-push")
-BEHAVIOR_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
-BEHAVIOR_SEEN_WIDE = BEHAVIOR_SEEN + (
-    "assembly", "basketball", "bin-picking", "box-close", "peg-insert-side", "shelf-place",  # pick_place: seen
-    "coffee-push", "plate-slide", "plate-slide-side", "sweep-into", "plate-slide-back", "push-back",  # push: seen, pretrain
-    "reach")
-"""A bank of 21 training tasks: :data:`BEHAVIOR_SEEN` plus every seen and pretraining task of the suite's
-``pick_place``, ``push`` and ``reach`` families (``vlapro_envs.catalog.list_families``), none of
-:data:`BEHAVIOR_UNSEEN`: more goals and objects for the readers of ``z_proto`` to generalise from."""
+BEHAVIOR_SEEN = task_set("relational-seen")
+"""The default bank: ``data/tracks.json``'s ``relational-seen`` set (VLA-Pro's quick seen tasks)."""
+BEHAVIOR_UNSEEN = task_set("relational-unseen")
+"""The family's 4 biased unseen tasks: the ``relational-unseen`` set."""
+BEHAVIOR_SEEN_WIDE = task_set("wide-seen")
+"""A bank of 21 training tasks (the ``wide-seen`` set): :data:`BEHAVIOR_SEEN` plus every seen and pretraining
+task of the suite's ``pick_place``, ``push`` and ``reach`` families (``vlapro_envs.catalog.list_families``), none
+of :data:`BEHAVIOR_UNSEEN`: more goals and objects for the readers of ``z_proto`` to generalise from."""
 BEHAVIOR_BANKS = {"relational": BEHAVIOR_SEEN, "wide": BEHAVIOR_SEEN_WIDE}
 """Named training banks (:func:`training_tasks`)."""
-PHASE_ACTIONS = ("executed", "expert", "none")
-"""Which ``a_{t-1}`` a behaviorvla job's phase step reads (:class:`BehaviorController`): eq. 7's, and two diagnostics."""
 MEMORY_MODES = ("add", "replace")
 """How a behaviorvla job's ``memory_demos`` enter the bank: beside the training rows, or alone (an oracle of retrieval)."""
 
@@ -167,7 +164,7 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     their frame encoder (``flow_image_pretrain``), e.g. :func:`wandering_frames`.
 
     ``frame_encoder``: a :func:`build_frame_encoder` folder; the configurations that pretrain their
-    frame encoder get a copy of it instead (:class:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder`),
+    frame encoder get a copy of it instead (:class:`~vlapro_envs.policies.frame_encoder.PretrainedFrameEncoder`),
     so they all read frames through one encoder; ``pretrain_frames`` must then be None.
     ``vbe_encoder=True`` also starts the pixel VBE's vision stream from that encoder
     (:func:`~vlapro_envs.policies.stage1.train_stage1` ``vision_init``, trained at the stage-1
@@ -175,8 +172,10 @@ def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: A
     """
     from vlapro_envs.memory.prototypes import PrototypeConfig
     from vlapro_envs.policies.behavior_data import BehaviorSequences
-    from vlapro_envs.policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, build_prototype_bank,
-                                       load_frame_encoder, save_behavior_vla, train_stage2)
+    from vlapro_envs.policies.behavior_config import ABLATIONS, BehaviorVLAConfig
+    from vlapro_envs.policies.behavior_vla import BehaviorVLA, build_prototype_bank, save_behavior_vla
+    from vlapro_envs.policies.frame_encoder import load_frame_encoder
+    from vlapro_envs.policies.stage2 import train_stage2
     from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
 
     if frame_encoder is not None and pretrain_frames is not None:
@@ -232,11 +231,11 @@ def build_frame_encoder(demos: Sequence[Any], out: str | Path, config: Any, *, s
                         stage1: Any = None, pretrain_frames: tuple[Any, Any] | None = None) -> Any:
     """Pretrain one flow frame encoder for several table rows; writes ``out`` and returns it.
 
-    ``config``: a :class:`~vlapro_envs.policies.behavior_vla.BehaviorVLAConfig` with a frame-reading
+    ``config``: a :class:`~vlapro_envs.policies.behavior_config.BehaviorVLAConfig` with a frame-reading
     flow and ``flow_image_pretrain`` > 0. The encoder is pretrained as the plain ``flow`` row's
     (``use_vbe=False, use_pbd=False`` at ``seed``), on the demos' frames plus ``pretrain_frames``
     (:func:`wandering_frames`), and saved by
-    :func:`~vlapro_envs.policies.behavior_vla.save_frame_encoder`; :func:`build_behavior`
+    :func:`~vlapro_envs.policies.frame_encoder.save_frame_encoder`; :func:`build_behavior`
     ``(frame_encoder=out)`` gives every pretraining row a copy. ``stage1``: the
     :class:`~vlapro_envs.policies.stage1.Stage1Config` the rows are built with (its frame skip and
     instruction width; default the config's defaults), as :func:`build_behavior` takes it.
@@ -244,7 +243,9 @@ def build_frame_encoder(demos: Sequence[Any], out: str | Path, config: Any, *, s
     from dataclasses import replace
 
     from vlapro_envs.policies.behavior_data import BehaviorSequences
-    from vlapro_envs.policies.behavior_vla import BehaviorVLA, pretrain_shared_frame_encoder, save_frame_encoder
+    from vlapro_envs.policies.behavior_vla import BehaviorVLA
+    from vlapro_envs.policies.stage2 import pretrain_shared_frame_encoder
+    from vlapro_envs.policies.frame_encoder import save_frame_encoder
     from vlapro_envs.policies.stage1 import Stage1Config
 
     s1cfg = stage1 or Stage1Config()
@@ -281,7 +282,7 @@ def wandering_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, ca
     open), ``steps`` env steps each; every frame and its state are kept. In expert demos the hand
     is at the object most of the time, so a frame readout trained on them alone can follow the
     hand; these frames show the scene's objects where the hand is not
-    (:func:`vlapro_envs.policies.behavior_vla.pretrain_frame_encoder`'s ``extra``). The default
+    (:func:`vlapro_envs.policies.frame_encoder.pretrain_frame_encoder`'s ``extra``). The default
     first seed, 5000, keeps them apart from the demos' seeds (0, ...) and the benchmarks' episodes
     (1000, ...). ``visual`` is the scenes' look (``gym.make(visual=...)``, e.g. ``"randomized"``;
     default clean): each episode's scene is drawn from its reset seed, so 5000, ... are looks the
@@ -350,48 +351,26 @@ def expert_frames(tasks: Sequence[str], episodes: int, *, frame_size: int, camer
 
 
 class BehaviorController:
-    """A :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy` over a job's episodes: one batched call per step.
+    """A :class:`vlapro_envs.policies.behavior_policy.BehaviorVLAPolicy` over a job's episodes: one batched call per step.
 
     The instruction is each env's own paraphrase (``info["instruction"]``); the flow noise of an
     episode is seeded by its env seed, so a seed gives the same episode in any batch. A model
     whose VBE or flow reads pixels runs on ``obs_mode="state+pixels"`` envs at its training frame size.
-
-    ``phase_action`` (:data:`PHASE_ACTIONS`): the ``a_{t-1}`` the prior's phase step reads.
-    ``"executed"`` (default, eq. 7) the action the policy executed; ``"expert"`` the scripted expert's
-    action at the same state (``task`` names the expert), so that the phase state reads expert-like
-    actions wherever the policy has drifted; ``"none"`` no action (zeros in the VBE's normalised units,
-    as at an episode's first step). The last two are diagnostics of how the prior leans on ``a_{t-1}``
-    (:attr:`~vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy.previous_action`).
+    The prior's phase step reads the action the policy executed (eq. 7).
     """
 
-    def __init__(self, policy: Any, seeds: Sequence[int], pixels: bool, phase_action: str = "executed",
-                 task: str | None = None) -> None:
-        if phase_action not in PHASE_ACTIONS:
-            raise BehaviorBuildError(f"phase_action must be one of {PHASE_ACTIONS}, got {phase_action!r}")
-        if phase_action == "expert" and task is None:
-            raise BehaviorBuildError("phase_action='expert' needs the task whose scripted expert to query")
+    def __init__(self, policy: Any, seeds: Sequence[int], pixels: bool) -> None:
         self.policy, self.seeds, self.pixels = policy, list(seeds), pixels
-        self.phase_action, self.task = phase_action, task
-        self._experts: list[Any] = []
 
     def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None:
         state = obs["state"] if self.pixels else obs
-        if self.phase_action == "expert":
-            from ..experts import make_expert
-
-            self._experts = [make_expert(self.task) for _ in infos]
         self.policy.reset(np.asarray(state), [str(i["instruction"]) for i in infos], seeds=self.seeds,
                           tasks=[i.get("task") for i in infos],  # "task" normalisation reads the episode's task
                           pixels=np.asarray(obs["pixels"]) if self.pixels else None)  # a frame context reads O_0
 
     def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
         state = np.asarray(obs["state"] if self.pixels else obs)
-        a = self.policy.act(state, np.asarray(obs["pixels"])) if self.pixels else self.policy.act(state)
-        if self.phase_action == "expert":
-            self.policy.previous_action = np.stack([e(s) for e, s in zip(self._experts, state)])
-        elif self.phase_action == "none":
-            self.policy.previous_action = None
-        return a
+        return self.policy.act(state, np.asarray(obs["pixels"])) if self.pixels else self.policy.act(state)
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -468,8 +447,7 @@ def _model_with_memory(job: Any, cache: dict, model: Any, encoder: Any, n: Any) 
 def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
     """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
     :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
-    prototypes retrieved (default the config's; ignored without a VBE), ``params["phase_action"]`` the
-    ``a_{t-1}`` its phase step reads (:class:`BehaviorController`; default ``"executed"``, eq. 7),
+    prototypes retrieved (default the config's; ignored without a VBE),
     ``params["memory_demos"]`` (default 0) how many of the evaluated task's own demonstrations, read from
     the demos root given as option ``memory_root``, join the prototype bank
     (:func:`~vlapro_envs.policies.behavior_vla.with_memory`; a VBE model only), ``params["memory"]`` how
@@ -481,17 +459,16 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     slots read from the frame (:class:`~wrappers.PerceivedStateWrapper`), the envs rendering at
     that model's frame size; option ``positions_slots`` (a subset of its readout's slots) replaces
     only those. Each record's ``extra`` then holds the readings' mean absolute error per slot."""
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy
+    from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
 
     from ..catalog import get_task
 
     model, encoder = _model_and_encoder(job, cache, "a behaviorvla job needs run=<model folder>")
     guidance = job.method.param("guidance")
     K = job.method.param("K") if model.config.use_vbe else None
-    phase_action = job.method.param("phase_action", "executed")
-    if phase_action != "executed" and not (model.config.use_vbe and model.config.use_pbd):
-        raise BehaviorBuildError(f"param phase_action={phase_action!r}: the model at {job.run} ({model.config.name}) "
-                                 f"has no prior that reads a_(t-1); only behaviorvla models (VBE + PBD) do")
+    if job.method.param("phase_action") is not None:
+        raise BehaviorBuildError("param phase_action is no longer taken: the phase step (eq. 7) reads the action the "
+                                 "policy executed; the expert/none diagnostic is a study (benchmarks/studies/)")
     memory = job.method.param("memory_demos", 0)
     if memory or job.method.param("memory") is not None:
         model = _model_with_memory(job, cache, model, encoder, memory)
@@ -531,7 +508,7 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
         return cache[wkey]
 
     make.pooled = True
-    return BehaviorController(policy, job.seeds, shape is not None, phase_action, job.task), make
+    return BehaviorController(policy, job.seeds, shape is not None), make
 
 
 class ResidualController:

@@ -11,14 +11,18 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from vlapro_envs.errors import ConfigError, VLAProError
 
 from .cliargs import int_list, name_list, nonneg_int, pos_float, pos_int
 from .engine import make_backend
 
-__all__ = ["main"]
+__all__ = ["main", "eval_config", "CLIError"]
+
+
+class CLIError(ConfigError):
+    """A ``vlapro`` flag whose value cannot be used (``field`` is the flag; the message says what is allowed)."""
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
@@ -57,11 +61,16 @@ def _cmd_design(args: argparse.Namespace) -> int:
     from vlapro_envs import list_families, get_task
 
     ceilings: dict[str, str] = {}
-    path = Path(args.ceiling)
-    if path.is_file():
+    if args.ceiling is not None:
+        path = Path(args.ceiling)
+        if not path.is_file():
+            raise CLIError("--ceiling", str(path), "must be a results file of `python benchmarks/transfer_ceiling.py`")
         for name, row in json.loads(path.read_text()).get("tasks", {}).items():
             best = "" if row.get("declared_is_best", True) else f" (best: {row['best_source']} {row['best_ceiling']:.0%})"
             ceilings[name] = f"{row['successes']}/{row['trials']}{best}"
+    else:
+        print("vlapro design: the transfer-ceiling column reads n/a; run `python benchmarks/transfer_ceiling.py` "
+              "and pass its results file as --ceiling FILE to fill it", file=sys.stderr)
     stage = lambda t: " → ".join("/".join(s.key()) for s in t.procedural_states)  # noqa: E731
     print("| family | split | task | D_i (action/entity_shape/ee_orientation/target_point per stage) | source | transfer ceiling | why |")
     print("|---|---|---|---|---|---|---|")
@@ -160,7 +169,7 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
     from vlapro_envs.experiments.behavior import build_behavior, load_training_demos, training_tasks
     from vlapro_envs.experiments.engine import Job, Method, run_jobs
     from vlapro_envs.policies.base import InstructionEncoder
-    from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig
+    from vlapro_envs.policies.behavior_config import ABLATIONS, BehaviorVLAConfig
     from vlapro_envs.policies.stage1 import Stage1Config
 
     tasks = list(training_tasks(args.tasks or "relational", allow_unseen=True))
@@ -192,34 +201,32 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_eval(args: argparse.Namespace) -> int:
-    """VLA-Pro table 1 on unseen tasks on the rollout engine (vlapro_envs.experiments.evaluation)."""
+def eval_config(args: argparse.Namespace) -> Any:
+    """``vlapro eval``'s flags as the one :class:`~.eval_config.EvalConfig` (validated there, once).
+
+    A flag left out is ``None`` and takes the preset's value (``--quick`` or not): the CLI decides nothing.
+    """
     import shlex
 
-    from vlapro_envs.experiments.engine import DEFAULT_K
-    from vlapro_envs.experiments.evaluation import (
-        FULL_TASKS, QUICK_TASKS, ROW_KINDS, TABLE1_KINDS, EvalConfig, format_markdown, run_eval, table1_methods)
+    from vlapro_envs.experiments.eval_config import EvalConfig
 
-    if args.track == "open":
-        tasks = tuple(args.tasks) if args.tasks else (QUICK_TASKS if args.quick else FULL_TASKS)
-    else:
-        from vlapro_envs.tracks import get_track
-
-        tasks = tuple(args.tasks) if args.tasks else get_track(args.track).unseen_tasks
-    kinds = tuple(args.methods) if args.methods else (TABLE1_KINDS if args.quick else ROW_KINDS)
-    ks = tuple(args.k) if args.k else ((DEFAULT_K,) if args.quick else (1, 2, 3))
-    methods = table1_methods(kinds, extractors=tuple(args.extractors), ks=ks)
-    trials = args.trials if args.trials is not None else (10 if args.quick else 30)
-    config = EvalConfig(tasks=tasks, methods=methods, track=args.track, trials=trials, eval_seed=args.eval_seed,
-                        max_steps=args.max_steps, gate_trials=args.gate_trials)
     argv = sys.argv[1:] if args.argv is None else args.argv
-    result = run_eval(args.root, seeds=list(args.seeds), quick=args.quick, config=config, reuse=not args.rebuild,
-                      backend=args.backend, workers=args.workers, address=args.address,
-                      out=args.out, name=f"vlapro_{args.track}{'_quick' if args.quick else ''}_table1", plots=not args.no_plots,
-                      progress=not args.no_progress, fresh=args.fresh,
-                      command="vlapro " + " ".join(shlex.quote(a) for a in argv))
+    return EvalConfig(
+        track=args.track, quick=args.quick, tasks=args.tasks, kinds=args.methods, extractors=tuple(args.extractors),
+        ks=args.k, trials=args.trials, eval_seed=args.eval_seed, max_steps=args.max_steps, gate_trials=args.gate_trials,
+        train_seeds=tuple(args.seeds), reuse=not args.rebuild, fresh=args.fresh, backend=args.backend,
+        workers=args.workers, address=args.address, out=args.out, name=None, plots=not args.no_plots,
+        progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv))
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    """VLA-Pro table 1 on unseen tasks on the rollout engine (vlapro_envs.experiments.evaluation)."""
+    from vlapro_envs.experiments.evaluation import format_markdown, run_eval
+
+    config = eval_config(args)
+    result = run_eval(args.root, config)
     print(format_markdown(result))
-    print(f"written to {args.out or Path(args.root) / 'eval'}: {', '.join(result['written'])}")
+    print(f"written to {config.out or Path(args.root) / 'eval'}: {', '.join(result['written'])}")
     return 0
 
 
@@ -242,8 +249,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=_cmd_families)
     p = sub.add_parser("design", help="Markdown table of families, D_i, sources and transfer ceilings")
-    p.add_argument("--ceiling", default="docs/results/transfer_ceiling.json",
-                   help="results of benchmarks/transfer_ceiling.py (optional)")
+    p.add_argument("--ceiling", default=None, metavar="FILE",
+                   help="fill the transfer-ceiling column from this results file of benchmarks/transfer_ceiling.py "
+                        "(run `python benchmarks/transfer_ceiling.py` to write one; default: the column reads n/a)")
     p.set_defaults(fn=_cmd_design)
     p = sub.add_parser("rollout", help="run one episode and print its stage trace")
     p.add_argument("--task", required=True)

@@ -9,7 +9,7 @@ Example:
     >>> nonneg_int("-1")
     Traceback (most recent call last):
     ...
-    argparse.ArgumentTypeError: -1 is not an int >= 0
+    vlapro_envs.experiments.cliargs.FlagValueError: -1 is not an int >= 0
 """
 
 from __future__ import annotations
@@ -17,18 +17,22 @@ from __future__ import annotations
 import argparse
 import math
 
-from vlapro_envs.errors import short_repr
+from vlapro_envs.errors import VLAProError, short_repr
 
-__all__ = ["int_list", "name_list", "nonneg_int", "pos_int", "pos_float"]
+__all__ = ["FlagValueError", "int_list", "name_list", "nonneg_int", "pos_int", "pos_float"]
+
+
+class FlagValueError(VLAProError, argparse.ArgumentTypeError):
+    """A flag's text that is not of its type; argparse shows the message after ``argument --flag:``."""
 
 
 def _int(text: str, low: int, what: str) -> int:
     try:
         v = int(text.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{short_repr(text)} is not an int ({what})") from None
+        raise FlagValueError(f"{short_repr(text)} is not an int ({what})") from None
     if v < low:
-        raise argparse.ArgumentTypeError(f"{v} is not an int >= {low}")
+        raise FlagValueError(f"{v} is not an int >= {low}")
     return v
 
 
@@ -47,9 +51,9 @@ def pos_float(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{short_repr(text)} is not a number (a finite number > 0)") from None
+        raise FlagValueError(f"{short_repr(text)} is not a number (a finite number > 0)") from None
     if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"{short_repr(text)} is not a finite number > 0")
+        raise FlagValueError(f"{short_repr(text)} is not a finite number > 0")
     return v
 
 
@@ -57,7 +61,7 @@ def int_list(text: str) -> tuple[int, ...]:
     """A non-empty comma-separated list of ints >= 0 (``0,1,2``)."""
     parts = [p for p in text.split(",") if p.strip()]
     if not parts:
-        raise argparse.ArgumentTypeError("is empty (a comma-separated list of ints >= 0, e.g. 0,1,2)")
+        raise FlagValueError("is empty (a comma-separated list of ints >= 0, e.g. 0,1,2)")
     return tuple(_int(p, 0, "a comma-separated list of ints >= 0, e.g. 0,1,2") for p in parts)
 
 
@@ -65,5 +69,5 @@ def name_list(text: str) -> tuple[str, ...]:
     """A non-empty comma-separated list of names (``pick-place,push``)."""
     parts = tuple(p.strip() for p in text.split(",") if p.strip())
     if not parts:
-        raise argparse.ArgumentTypeError("is empty (a comma-separated list of names)")
+        raise FlagValueError("is empty (a comma-separated list of names)")
     return parts

@@ -1,10 +1,12 @@
 """VLA-Pro's table 1 on the suite: every method on unseen tasks, on the one rollout engine.
 
-``vlapro eval`` calls :func:`run_eval`: it builds (or reuses) one run of
-:func:`vlapro_envs.experiments.pipeline.build` per training seed, fits the learned extractor of
-each run if a learned row is asked for, turns :class:`EvalConfig` into one engine
-:class:`~vlapro_envs.experiments.engine.Job` per (method, task, training seed) over the fixed
-evaluation seeds ``eval_seed .. eval_seed + trials - 1``, runs them on the chosen backend
+``vlapro eval`` parses its flags into one :class:`~.eval_config.EvalConfig` (every setting, the
+``quick`` preset resolved there once) and calls :func:`run_eval`, which reads only that config:
+it builds (or reuses) one run of :func:`vlapro_envs.experiments.pipeline.build` per training seed
+(``config.train_seeds``), fits the learned extractor of each run if a learned row is asked for,
+turns the config into one engine :class:`~vlapro_envs.experiments.engine.Job` per (method, task,
+training seed) over the fixed episode seeds (``config.episode_seeds``: ``eval_seed .. eval_seed +
+trials - 1``), runs them on the chosen backend
 (local processes or Ray; checkpointed under ``<root>/eval/checkpoint`` so an interrupted run resumes),
 and reports with rliable (:mod:`.stats`, :mod:`.report`). The rows
 (:mod:`vlapro_envs.experiments.methods` says what each one runs) are typed
@@ -24,19 +26,31 @@ import json
 import os
 import time
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from vlapro_envs.errors import ConfigError, VLAProError, check_int
-
-from .engine import DEFAULT_K, EpisodeRecord, Job, Method, make_backend, run_jobs
+from .engine import EpisodeRecord, Job, Method, make_backend, run_jobs
+from .eval_config import (
+    ABLATION_BUILD,
+    FULL_TASKS,
+    PRESETS,
+    QUICK_METHODS,
+    QUICK_TASKS,
+    ROW_KINDS,
+    TABLE1_KINDS,
+    EvalConfig,
+    EvalError,
+    EvalPreset,
+    table1_methods,
+)
 
 __all__ = [
     "EvalError",
     "EvalConfig",
+    "EvalPreset",
+    "PRESETS",
     "TABLE1_KINDS",
     "ROW_KINDS",
     "ABLATION_BUILD",
@@ -53,19 +67,6 @@ __all__ = [
     "run_eval",
     "extractor_accuracy",
 ]
-
-TABLE1_KINDS = ("base", "vlapro", "source_lora", "reconditioned", "source_expert")
-"""The engine method kinds of table 1's rows."""
-ROW_KINDS = ("base", "vlapro", "gated", "dropout", "source_lora", "reconditioned", "source_expert")
-"""What ``--methods`` names: the kinds, plus ``gated`` (``vlapro`` at k=2 with the gate fitted leave
-one task out on seen tasks, :mod:`.gating`, per extractor) and ``dropout`` (oracle ``vlapro`` at
-k=2 on a second build whose LoRAs were trained with instruction dropout, the ablation row)."""
-ABLATION_BUILD = "dropout"
-"""``Method.params`` ``build`` value of the dropout-ablation row; its runs live in ``<root>/dropout/``."""
-FULL_TASKS = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind",
-              "pick-out-of-hole", "pick-place-wall", "push-wall", "soccer", "plate-slide-back-side")
-"""The 4 biased relational unseen tasks and the 5 unseen tasks whose source is in the quick seen set."""
-QUICK_TASKS = FULL_TASKS[:4]
 
 LABELS = {
     "base": "the base policy (backbone + base LoRA) on the task's instruction",
@@ -84,164 +85,26 @@ def label(m: Method) -> str:
     return LABELS.get(m.kind, m.kind)
 
 
-class EvalError(ConfigError):
-    """An evaluation argument that cannot be used (``field``, ``value``, what is allowed)."""
-
-
-def table1_methods(kinds: Sequence[str] = ROW_KINDS, *, extractors: Sequence[str] = ("oracle", "learned"),
-                   ks: Sequence[int] = (1, 2, 3), gates: Sequence[str | None] = (None,),
-                   k: int = DEFAULT_K) -> tuple[Method, ...]:
-    """The rows for ``kinds`` (:data:`ROW_KINDS`); ``vlapro`` expands to every (extractor, k in
-    ``ks``, gate), ``gated`` to each extractor at ``k`` with its leave-one-task-out gate and
-    ``dropout`` to the oracle at ``k`` on the dropout-ablation build.
-
-    Example:
-        >>> [m.name for m in table1_methods(("base", "vlapro", "gated", "dropout"), extractors=("oracle",), ks=(1, 2))]
-        ['base', 'vlapro[oracle,k=1]', 'vlapro[oracle,k=2]', 'vlapro[oracle,k=2,gate=loto-oracle-k2]', 'vlapro[oracle,k=2,build=dropout]']
-    """
-    from .gating import gate_name
-
-    out: list[Method] = []
-    for kind in kinds:
-        if kind not in ROW_KINDS:
-            raise EvalError("methods", kind, f"must be among {list(ROW_KINDS)}")
-        if kind == "vlapro":
-            out += [Method("vlapro", extractor=e, k=int(kk), gate=g) for e in extractors for kk in ks for g in gates]
-        elif kind == "gated":
-            out += [Method("vlapro", extractor=e, k=int(k), gate=gate_name(e, k)) for e in extractors]
-        elif kind == "dropout":
-            out.append(Method("vlapro", extractor="oracle", k=int(k), params=(("build", ABLATION_BUILD),)))
-        else:
-            out.append(Method(kind))
-    return tuple(out)
-
-
-QUICK_METHODS = table1_methods(TABLE1_KINDS, ks=(DEFAULT_K,))
-"""The quick preset's rows: every kind at k=2, without the gated and dropout rows (they need
-seen-task rollouts and a second build; add them with ``--methods``)."""
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """What :func:`run_eval` measures.
-
-    Args:
-        tasks: unseen tasks with a declared source in the bank.
-        methods: the rows (:class:`Method` values; :func:`table1_methods`).
-        track: ``"open"`` (every catalog family; sources from the catalog) or a track of
-            :mod:`vlapro_envs.tracks` (``"paper"``: VLA-Pro's protocol; sources from the track).
-            Tracks are reported side by side, never pooled.
-        trials: episodes per task, method and training seed (paper table 1: 30).
-        eval_seed: first evaluation seed; seeds are ``eval_seed .. eval_seed + trials - 1``.
-        max_steps: episode limit (Meta-World: 500).
-        learned_epochs: epochs of the learned extractor.
-        bootstrap: bootstrap draws for the CIs.
-        gate_trials: episodes per seen task of the gate-fitting rollouts (gated rows only, :mod:`.gating`).
-        gate_seed: their first episode seed (disjoint from the demos' and the evaluation's).
-    """
-
-    tasks: tuple[str, ...] = FULL_TASKS
-    methods: tuple[Method, ...] = table1_methods()
-    track: str = "open"
-    trials: int = 30
-    eval_seed: int = 1000
-    max_steps: int = 500
-    learned_epochs: int = 30
-    bootstrap: int = 2000
-    gate_trials: int = 10
-    gate_seed: int = 2000
-
-    def __post_init__(self) -> None:
-        from ..catalog import get_task
-
-        for name in ("tasks", "methods"):
-            v = getattr(self, name)
-            if isinstance(v, str) or not v:
-                raise EvalError(f"EvalConfig.{name}", v, "must be a non-empty list")
-            object.__setattr__(self, name, tuple(v))
-        for m in self.methods:
-            if not isinstance(m, Method) or m.kind not in TABLE1_KINDS:
-                raise EvalError("EvalConfig.methods", m, f"must be Method values of kinds {list(TABLE1_KINDS)} "
-                                "(see table1_methods)")
-        names = [m.name for m in self.methods]
-        if len(set(names)) != len(names):
-            raise EvalError("EvalConfig.methods", names, "must not repeat a row")
-        if self.track != "open":
-            from ..tracks import list_tracks
-
-            tracks = list_tracks()
-            if self.track not in tracks:
-                raise EvalError("EvalConfig.track", self.track, f"must be 'open' or one of {sorted(tracks)}")
-        for t in self.tasks:
-            try:
-                spec = get_task(t)
-            except (KeyError, VLAProError):
-                raise EvalError("EvalConfig.tasks", t, "must be catalog task names (see `vlapro tasks --split unseen`)") from None
-            if self.track == "open" and (spec.split != "unseen" or not spec.source_task):
-                raise EvalError("EvalConfig.tasks", t, f"is a {spec.split} task; evaluation runs unseen tasks with a declared source")
-            if self.track != "open" and t not in tracks[self.track].unseen_tasks:
-                raise EvalError("EvalConfig.tasks", t, f"is not an unseen task of track {self.track!r} "
-                                f"({list(tracks[self.track].unseen_tasks)})")
-        for name, low in (("trials", 1), ("max_steps", 1), ("learned_epochs", 1), ("bootstrap", 10), ("eval_seed", 0),
-                          ("gate_trials", 1), ("gate_seed", 0)):
-            check_int(f"EvalConfig.{name}", getattr(self, name), low=low, error=EvalError)
-
-    @property
-    def seeds(self) -> tuple[int, ...]:
-        return tuple(range(self.eval_seed, self.eval_seed + self.trials))
-
-    @property
-    def sources(self) -> dict[str, str]:
-        """Each task's declared source memory on this config's track."""
-        if self.track == "open":
-            from ..catalog import get_task
-
-            return {t: get_task(t).source_task for t in self.tasks}
-        from ..tracks import get_track
-
-        tr = get_track(self.track)
-        return {t: tr.source_of(t) for t in self.tasks}
-
-    @property
-    def needs_learned(self) -> bool:
-        return any(m.kind == "vlapro" and m.extractor == "learned" for m in self.methods)
-
-    @property
-    def fitted_gates(self) -> tuple[tuple[str, int], ...]:
-        """``(extractor, k)`` of each row whose gate :func:`run_eval` fits (named by :func:`.gating.gate_name`)."""
-        from .gating import gate_name
-
-        return tuple(dict.fromkeys((m.extractor, m.k) for m in self.methods
-                                   if m.kind == "vlapro" and m.gate == gate_name(m.extractor, m.k)))
-
-    @property
-    def needs_ablation(self) -> bool:
-        return any(m.param("build") == ABLATION_BUILD for m in self.methods)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["tasks"], d["methods"], d["eval_seeds"] = list(self.tasks), [m.name for m in self.methods], list(self.seeds)
-        return d
-
-
-def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *, embedder: str = "minilm",
+def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *,
                 ablation_runs: Sequence[tuple[int, str | Path]] = ()) -> list[Job]:
     """One job per (method, task, training seed); ``source_expert`` once per task (it does not train).
 
-    The dropout-ablation rows read ``ablation_runs`` (the same training seeds, built with
-    instruction dropout) instead of ``runs``.
+    Every job runs ``config.episode_seeds`` with ``config.instruction_embedder``. The
+    dropout-ablation rows read ``ablation_runs`` (the same training seeds, built with instruction
+    dropout) instead of ``runs``.
     """
     jobs = []
+    embedder = config.instruction_embedder
     sources = config.sources
     if config.needs_ablation and not ablation_runs:
         raise EvalError("ablation_runs", [], "the dropout-ablation rows need the runs of the dropout build")
     for t in config.tasks:
         for m in config.methods:
             if m.kind == "source_expert":
-                jobs.append(Job(m, t, config.seeds, None, None, config.max_steps, options=(("source", sources[t]),)))
+                jobs.append(Job(m, t, config.episode_seeds, None, None, config.max_steps, options=(("source", sources[t]),)))
                 continue
             for seed, run in (ablation_runs if m.param("build") == ABLATION_BUILD else runs):
-                jobs.append(Job(m, t, config.seeds, seed, str(Path(run).resolve()), config.max_steps,
+                jobs.append(Job(m, t, config.episode_seeds, seed, str(Path(run).resolve()), config.max_steps,
                                 options=(("embedder", embedder), ("source", sources[t]))))
     return jobs
 
@@ -271,7 +134,8 @@ def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str |
     a saved one is reused when its epochs and seed match.
     """
     from vlapro_envs.memory.bank import ProceduralMemoryBank
-    from vlapro_envs.policies.extractors import ExtractorFormatError, LearnedExtractor
+    from vlapro_envs.policies.extractors import ExtractorFormatError
+    from vlapro_envs.policies.learned_extractor import LearnedExtractor
 
     from .embedders import resolve_embedder
 
@@ -426,103 +290,73 @@ def _complete(run: Path) -> bool:
     return (run / "policy").is_dir() and (run / "bank" / "bank.json").is_file()
 
 
-def run_eval(
-    root: str | Path,
-    *,
-    seeds: Sequence[int] = (0,),
-    quick: bool = False,
-    config: EvalConfig | None = None,
-    build_config: Any = None,
-    embedder: Any = None,
-    instruction_embedder: str = "minilm",
-    backend: str = "local",
-    workers: int | None = None,
-    address: str | None = None,
-    reuse: bool = True,
-    out: str | Path | None = None,
-    name: str = "vlapro_table1",
-    plots: bool = True,
-    progress: bool = True,
-    command: str = "",
-    fresh: bool = False,
-    full_records: bool = False,
-) -> dict[str, Any]:
-    """Build the runs of ``seeds`` under ``root`` (reusing complete ``seed_<s>`` folders with
-    ``reuse``), evaluate them with ``config`` on ``backend`` and write ``<name>.{json,md}`` and the
-    PNGs to ``out`` (default ``root/eval``). Returns the JSON-ready result.
+def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, Any]:
+    """Build the runs of ``config.train_seeds`` under ``root`` (reusing complete ``seed_<s>``
+    folders with ``config.reuse``), evaluate them on ``config.backend`` and write
+    ``<config.name>.{json,md}`` and the PNGs to ``config.out`` (default ``root/eval``). Returns the
+    JSON-ready result.
 
-    ``instruction_embedder`` is a name (``"minilm"``, ``"hash"`` or ``"module:attribute"``, see
-    :mod:`.embedders`) so every worker builds the same one. Resumable: each finished job is
-    checkpointed under ``<root>/eval/checkpoint/`` (whatever ``out`` is); ``fresh`` re-runs all.
-    The written JSON holds every episode's outcome; ``full_records`` keeps their per-chunk
-    retrieval logs too (the returned result always has them).
+    ``config`` (default ``EvalConfig()``, the full preset on the open track) holds every setting;
+    nothing here decides one. Resumable: each finished job is checkpointed under
+    ``<root>/eval/checkpoint/`` (whatever ``out`` is); ``config.fresh`` re-runs all. The written
+    JSON holds every episode's outcome; ``config.full_records`` keeps their per-chunk retrieval
+    logs too (the returned result always has them).
     """
     from .embedders import resolve_embedder
     from .pipeline import build
 
-    if config is None:
-        config = EvalConfig(tasks=QUICK_TASKS, methods=QUICK_METHODS, trials=10) if quick else EvalConfig()
-    if build_config is None and config.track != "open":
-        from .pipeline import PipelineConfig
-
-        build_config = PipelineConfig.for_track(config.track, quick=quick)
+    config = EvalConfig() if config is None else config
     if not isinstance(config, EvalConfig):
         raise EvalError("config", config, "must be an EvalConfig")
-    if isinstance(seeds, (int, str)) or not seeds:
-        raise EvalError("seeds", seeds, "must be a non-empty list of ints >= 0")
-    for s in seeds:
-        check_int("seeds", s, low=0, error=EvalError)
-    backend_obj = make_backend(backend, workers=workers, address=address)
+    c = config
+    backend_obj = make_backend(c.backend, workers=c.workers, address=c.address)
     root = Path(root).expanduser()
     t0 = time.perf_counter()
-    todo = [s for s in seeds if not (reuse and _complete(root / f"seed_{s}"))]
+    todo = [s for s in c.train_seeds if not (c.reuse and _complete(root / f"seed_{s}"))]
     build_wall = None
     if todo:
-        r = build(root, seeds=todo, quick=quick, config=build_config, embedder=embedder,
-                  instruction_embedder=resolve_embedder(instruction_embedder), progress=progress)
+        r = build(root, seeds=todo, quick=c.quick, config=c.build_config, embedder=c.embedder,
+                  instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress)
         build_wall = r.summary["wall_s"]
-    runs = [(s, root / f"seed_{s}") for s in seeds]
+    runs = [(s, root / f"seed_{s}") for s in c.train_seeds]
     import torch
 
     torch.set_num_threads(1)  # as in every engine worker: small nets, and the cores go to the rollouts
-    learned = (prepare_learned_extractors(root, runs, epochs=config.learned_epochs, embedder=instruction_embedder,
-                                          progress=progress) if config.needs_learned else {})
+    learned = (prepare_learned_extractors(root, runs, epochs=c.learned_epochs, embedder=c.instruction_embedder,
+                                          progress=c.progress) if c.needs_learned else {})
     ablation_runs: list[tuple[int, Path]] = []
     ablation_wall = None
-    if config.needs_ablation:
-        ablation_runs, ablation_wall = _ablation_runs(root, seeds, quick=quick, build_config=build_config, embedder=embedder,
-                                                      instruction_embedder=instruction_embedder, reuse=reuse,
-                                                      progress=progress)
+    if c.needs_ablation:
+        ablation_runs, ablation_wall = _ablation_runs(root, c)
     t_gates = time.perf_counter()
-    gates = _fit_gates(root, runs, config, backend_obj, embedder=instruction_embedder, reuse=reuse and not fresh,
-                       progress=progress) if config.fitted_gates else {}
-    gates_wall = time.perf_counter() - t_gates if config.fitted_gates else None
-    out = Path(out).expanduser() if out is not None else root / "eval"
-    jobs = table1_jobs(config, runs, embedder=instruction_embedder, ablation_runs=ablation_runs)
+    gates = _fit_gates(root, runs, c, backend_obj) if c.fitted_gates else {}
+    gates_wall = time.perf_counter() - t_gates if c.fitted_gates else None
+    out = Path(c.out).expanduser() if c.out is not None else root / "eval"
+    jobs = table1_jobs(c, runs, ablation_runs=ablation_runs)
     t_eval = time.perf_counter()
     engine_stats: dict[str, Any] = {}
-    records = run_jobs(jobs, backend_obj, checkpoint_dir=root / "eval" / "checkpoint", fresh=fresh, progress=progress,
-                       desc="eval episodes", stats=engine_stats)
+    records = run_jobs(jobs, backend_obj, checkpoint_dir=root / "eval" / "checkpoint", fresh=c.fresh,
+                       progress=c.progress, desc="eval episodes", stats=engine_stats)
     eval_wall = time.perf_counter() - t_eval
-    summary = summarize(records, config)
-    if config.needs_learned:
-        summary["extraction"] = extractor_accuracy(root, runs, config.tasks, embedder=instruction_embedder,
-                                                   progress=progress)
+    summary = summarize(records, c)
+    if c.needs_learned:
+        summary["extraction"] = extractor_accuracy(root, runs, c.tasks, embedder=c.instruction_embedder,
+                                                   progress=c.progress)
     result = {
         "description": "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)",
-        "command": command,
-        "quick": bool(quick),
-        "config": config.to_dict(),
-        "training_seeds": list(seeds),
+        "command": c.command,
+        "quick": c.quick,
+        "config": c.to_dict(),
+        "training_seeds": list(c.train_seeds),
         "built_seeds": todo,
-        "track": config.track,
-        "sources": config.sources,
+        "track": c.track,
+        "sources": c.sources,
         "ci": "rliable stratified bootstrap (runs = training seeds) for aggregates; two-level percentile "
               "bootstrap (training seeds, then episodes) per task",
         "wall_s": {"total": time.perf_counter() - t0, "build": build_wall, "ablation_build": ablation_wall,
                    "gates": gates_wall, "eval": eval_wall},
         "gates": gates,
-        "workers": getattr(backend_obj, "workers", workers),
+        "workers": getattr(backend_obj, "workers", c.workers),
         "engine": engine_stats,
         "learned_extractor": {str(k): v for k, v in learned.items()},
         "records": [r.to_dict() for r in records],
@@ -532,31 +366,30 @@ def run_eval(
     from .report import write_report
 
     extra = {k: v for k, v in result.items() if k != "summary"}
-    if not full_records:  # the per-chunk retrieval logs stay in the checkpoints; the summary holds their analysis
+    if not c.full_records:  # the per-chunk retrieval logs stay in the checkpoints; the summary holds their analysis
         extra["records"] = [{**r, "extra": {k: v for k, v in r["extra"].items() if k != "queries"}} for r in extra["records"]]
         extra["records_note"] = "per-episode outcomes; the per-chunk retrieval logs are in <root>/eval/checkpoint"
-    result["written"] = write_report(summary, out, name, title=f"VLA-Pro table 1 on vlapro-envs, {config.track} track",
-                                     markdown=f"Command: `{command}`\n\n" + format_markdown(result),
-                                     extra=extra, plots=plots)
+    result["written"] = write_report(summary, out, c.name, title=f"VLA-Pro table 1 on vlapro-envs, {c.track} track",
+                                     markdown=f"Command: `{c.command}`\n\n" + format_markdown(result),
+                                     extra=extra, plots=c.plots)
     return result
 
 
-def _ablation_runs(root: Path, seeds: Sequence[int], *, quick: bool, build_config: Any, embedder: Any,
-                   instruction_embedder: str, reuse: bool, progress: bool) -> tuple[list[tuple[int, Path]], float | None]:
+def _ablation_runs(root: Path, config: EvalConfig) -> tuple[list[tuple[int, Path]], float | None]:
     """The dropout-ablation build under ``<root>/dropout`` (same seeds, same demos, instruction dropout on)."""
     from .embedders import resolve_embedder
-    from .pipeline import DROPOUT_ABLATION, PipelineConfig, build, datasets_dir
+    from .pipeline import DROPOUT_ABLATION, build, datasets_dir
 
+    c = config
     abl = root / ABLATION_BUILD
-    todo = [s for s in seeds if not (reuse and _complete(abl / f"seed_{s}"))]
+    todo = [s for s in c.train_seeds if not (c.reuse and _complete(abl / f"seed_{s}"))]
     wall = None
     if todo:
-        base = build_config if build_config is not None else (PipelineConfig.quick() if quick else PipelineConfig())
-        cfg = dataclasses.replace(base, instruction_dropout=DROPOUT_ABLATION)
-        r = build(abl, seeds=todo, quick=quick, config=cfg, embedder=embedder, datasets=datasets_dir(root, quick),
-                  instruction_embedder=resolve_embedder(instruction_embedder), progress=progress)
+        cfg = dataclasses.replace(c.build_config, instruction_dropout=DROPOUT_ABLATION)
+        r = build(abl, seeds=todo, quick=c.quick, config=cfg, embedder=c.embedder, datasets=datasets_dir(root, c.quick),
+                  instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress)
         wall = r.summary["wall_s"]
-    return [(s, abl / f"seed_{s}") for s in seeds], wall
+    return [(s, abl / f"seed_{s}") for s in c.train_seeds], wall
 
 
 def _memory_tasks(run: Path) -> list[str]:
@@ -564,14 +397,14 @@ def _memory_tasks(run: Path) -> list[str]:
     return [e["task"] for e in json.loads((run / "bank" / "bank.json").read_text(encoding="utf-8"))["entries"]]
 
 
-def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig, backend: Any, *, embedder: str,
-               reuse: bool, progress: bool) -> dict[str, Any]:
+def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig, backend: Any) -> dict[str, Any]:
     """Fit (or reuse) the leave-one-task-out gate of each gated row's (extractor, k), before any unseen episode."""
     from .engine import gate_path
     from .gating import fit_gates, gate_name
 
     from vlapro_envs.policies.gate import RetrievalGate
 
+    reuse = config.reuse and not config.fresh
     out: dict[str, Any] = {}
     todo: dict[int, list[str]] = {}  # k -> extractors to fit: one rollout set per k, the base runs shared
     for extractor, k in config.fitted_gates:
@@ -584,8 +417,8 @@ def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig,
     tasks = _memory_tasks(Path(runs[0][1])) if todo else []
     for k, extractors in todo.items():
         rep = fit_gates(runs, tasks, extractors=extractors, k=k, trials=config.gate_trials, seed=config.gate_seed,
-                        max_steps=config.max_steps, embedder=embedder, backend=backend,
-                        checkpoint_dir=root / "eval" / "gate-checkpoint", progress=progress)
+                        max_steps=config.max_steps, embedder=config.instruction_embedder, backend=backend,
+                        checkpoint_dir=root / "eval" / "gate-checkpoint", progress=config.progress)
         for extractor in extractors:
             name = gate_name(extractor, k)
             out[name] = {"reused": False, "tasks": rep["tasks"], "seeds": rep["seeds"], "wall_s": rep["wall_s"],
@@ -602,7 +435,7 @@ def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]],
     are used for this measurement only, never for training; one query per ``chunk_len`` steps,
     history from the extractor's own predictions. Returns ``{task: {field: mean accuracy}}``.
     """
-    from vlapro_envs.policies.extractors import LearnedExtractor
+    from vlapro_envs.policies.learned_extractor import LearnedExtractor
 
     from .demos import dataset_path, load_demos, record_demos
     from .embedders import resolve_embedder

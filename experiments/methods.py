@@ -37,9 +37,15 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from vlapro_envs.errors import VLAProError
+
 from .engine import Job
 
-__all__ = ["build_policy_method", "build_expert_method", "load_run_context", "RunContext"]
+__all__ = ["build_policy_method", "build_expert_method", "load_run_context", "RunContext", "RetrievalCadenceError"]
+
+
+class RetrievalCadenceError(VLAProError, RuntimeError):
+    """The memory wrapper did not retrieve at a chunk boundary: its ``chunk_len`` must equal the policy's horizon ``H``."""
 
 
 class RunContext:
@@ -49,7 +55,7 @@ class RunContext:
         from vlapro_envs.memory.bank import ProceduralMemoryBank
         from vlapro_envs.memory.fusion import attach
         from vlapro_envs.policies.base import InstructionEncoder, load_policy
-        from vlapro_envs.policies.extractors import OracleExtractor
+        from vlapro_envs.policies.oracle_extractor import OracleExtractor
 
         from .embedders import resolve_embedder
 
@@ -68,7 +74,7 @@ class RunContext:
 
     def extractor(self, name: str) -> Any:
         if name not in self.extractors:
-            from vlapro_envs.policies.extractors import LearnedExtractor
+            from vlapro_envs.policies.learned_extractor import LearnedExtractor
 
             if not self._learned_path.is_dir():
                 from .engine import EngineError
@@ -154,7 +160,8 @@ class PolicyController:
             return {self.source: 1.0}, self.instructions[i]
         mem = info["memory"]
         if not mem["retrieved_this_step"]:
-            raise RuntimeError(f"the memory wrapper did not retrieve at step {self.t}, a chunk boundary (chunk_len != H?)")
+            raise RetrievalCadenceError(f"the memory wrapper did not retrieve at step {self.t}, a chunk boundary; its "
+                                        "chunk_len must equal the policy's horizon H (retrieval once per chunk)")
         if self.kind == "reconditioned":
             if not mem["tasks"]:
                 return {}, self.instructions[i]

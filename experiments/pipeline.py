@@ -1,6 +1,6 @@
 """VLA-Pro's Algorithm 1 end to end on the suite: demos -> backbone -> base LoRA -> task LoRAs -> bank.
 
-The top floor (it imports ``memory``, ``policies`` and the suite, lazily). :func:`build` does:
+The top floor (it imports ``vlapro_envs.memory``, ``vlapro_envs.policies`` and the suite, lazily). :func:`build` does:
 
 1. record scripted-expert demonstrations (:func:`vlapro_envs.experiments.demos.record_split`) of the
    pretrain and seen tasks, if missing (paper: 50 per seen task);
@@ -43,7 +43,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
+
 from vlapro_envs.errors import VLAProError
+from vlapro_envs.tracks import task_set
 
 __all__ = [
     "PipelineConfig",
@@ -60,11 +62,14 @@ __all__ = [
     "datasets_dir",
 ]
 
-QUICK_SEEN = ("pick-place", "pick-place-behind", "pick-place-left", "pick-place-right",
-              "block-place", "push", "push-behind", "block-push")
-QUICK_PRETRAIN = ("push-back", "plate-slide-back", "coffee-button")
-EVAL_SEEN = ("pick-place", "block-place", "pick-place-behind", "push-behind")
-EVAL_UNSEEN = ("block-place-behind", "block-place-left", "block-place-right", "block-push-behind")
+QUICK_SEEN = task_set("relational-seen")
+"""The quick preset's seen tasks: ``data/tracks.json``'s ``relational-seen`` set."""
+QUICK_PRETRAIN = task_set("quick-pretrain")
+"""The quick preset's pretrain tasks: the ``quick-pretrain`` set."""
+EVAL_SEEN = task_set("pipeline-check-seen")
+""":func:`evaluate`'s seen tasks: the ``pipeline-check-seen`` set (not BehaviorVLA's table-3 set, ``behaviorvla-eval-seen``)."""
+EVAL_UNSEEN = task_set("relational-unseen")
+""":func:`evaluate`'s unseen tasks: the ``relational-unseen`` set."""
 DROPOUT_ABLATION = (0.3, 0.5)
 """``PipelineConfig.instruction_dropout`` of the ablation row: this build's former (base LoRA, task LoRA) recipe."""
 

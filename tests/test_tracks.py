@@ -77,3 +77,28 @@ def test_rule_holds_under_the_minilm_bank():
         z = vlapro_envs.get_task(p.task).procedural_states[p.stage]
         top, second = bank.retrieve(z, k=2)[:2]
         assert top.task == p.source and top.score - second.score > 1e-6, (p.task, top, second)
+
+
+def test_task_sets_are_named_once_as_data():
+    """Every fixed task set of the experiments is read from data/tracks.json; the catalog checks them."""
+    from vlapro_envs.experiments import behavior, behavior_cells, eval_config, pipeline
+    from vlapro_envs.tracks import UnknownTrackError, _check_task_sets, list_task_sets, task_set
+
+    sets = list_task_sets()
+    assert pipeline.QUICK_SEEN == behavior.BEHAVIOR_SEEN == sets["relational-seen"]
+    assert pipeline.EVAL_UNSEEN == behavior.BEHAVIOR_UNSEEN == eval_config.QUICK_TASKS == sets["relational-unseen"]
+    assert eval_config.FULL_TASKS[:4] == eval_config.QUICK_TASKS and len(eval_config.FULL_TASKS) == 9
+    assert pipeline.QUICK_PRETRAIN == sets["quick-pretrain"] and behavior.BEHAVIOR_SEEN_WIDE == sets["wide-seen"]
+    # the two former EVAL_SEENs: distinct sets under distinct names
+    assert pipeline.EVAL_SEEN == sets["pipeline-check-seen"] != behavior_cells.BEHAVIOR_EVAL_SEEN == sets["behaviorvla-eval-seen"]
+    for name, tasks in sets.items():
+        assert len(set(tasks)) == len(tasks) and all(vlapro_envs.get_task(t).name == t for t in tasks), name
+    with pytest.raises(KeyError, match="unknown task set 'nope'"):
+        task_set("nope")
+    with pytest.raises(UnknownTrackError):
+        get_track("nope")
+    tasks = _catalog()
+    with pytest.raises(CatalogError, match="'reach' is a seen task, the set takes \\['unseen'\\]"):
+        _check_task_sets({"x": {"splits": ["unseen"], "tasks": ["reach"]}}, tasks)
+    with pytest.raises(CatalogError, match="unknown task 'nope'.*lists a task twice|lists a task twice.*unknown task 'nope'"):
+        _check_task_sets({"x": {"splits": ["seen"], "tasks": ["nope", "reach", "reach"]}}, tasks)

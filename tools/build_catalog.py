@@ -12,6 +12,8 @@ stage's). A ``reach`` stage survives only where reaching is the procedure itself
 """
 import json, pathlib
 
+from vlapro_envs.storage import atomic_write_text  # the one atomic writer
+
 V, H = "vertical", "horizontal"
 SUCC = [["success"]]
 def near(a, b, r, axes="xyz"): return ["near", a, b, r, axes]
@@ -238,7 +240,7 @@ for t in T.values():
 
 out = pathlib.Path(__file__).resolve().parents[1] / "vlapro_envs" / "data" / "tasks.json"
 tasks = [T[name] for name in sorted(T)]
-out.write_text(json.dumps({"catalog_version": CATALOG_VERSION, "tasks": tasks}, indent=1) + "\n")
+atomic_write_text(out, json.dumps({"catalog_version": CATALOG_VERSION, "tasks": tasks}, indent=1) + "\n")
 
 # --- tracks (vlapro_envs/tracks.py checks the table-4 rule on load) ------------------------------
 PAPER_SEEN = ("pick-place", "block-place", "shelf-place", "pick-place-behind", "pick-place-left", "pick-place-right",
@@ -267,5 +269,7 @@ TRACKS = [{
     "seen": list(PAPER_SEEN), "memories": list(PAPER_SEEN),
     "unseen": [dict(task=t, source=s, stage=m, rationale=r) for t, s, m, r in PAPER_UNSEEN],
 }]
-(out.parent / "tracks.json").write_text(json.dumps({"tracks_version": 1, "tracks": TRACKS}, indent=1) + "\n")
+TASK_SETS = json.loads((out.parent / "tracks.json").read_text()).get("task_sets", {})  # named task sets: kept as written
+atomic_write_text(out.parent / "tracks.json",
+                  json.dumps({"tracks_version": 1, "tracks": TRACKS, "task_sets": TASK_SETS}, indent=1) + "\n")
 print(len(tasks), "tasks;", {s: sum(t["split"] == s for t in tasks) for s in ("seen", "unseen", "pretrain")})

@@ -28,6 +28,14 @@ torch, no embedder). For every unseen task ``U`` with defining stage ``z``:
 
 The same check with the real MiniLM embedder runs in the tests (it needs torch).
 
+**Task sets.** ``data/tracks.json`` also names, once, every fixed task set the experiments use
+(``task_sets``: a description, the splits its tasks come from, the tasks in order), read by
+:func:`task_set`: ``relational-seen`` (VLA-Pro's quick pipeline, BehaviorVLA's default bank),
+``relational-unseen`` (the 4 biased unseen tasks), ``quick-pretrain``, ``open-unseen`` (the open
+track's evaluation), ``wide-seen`` (BehaviorVLA's 21-task bank), ``pipeline-check-seen``
+(``vlapro train --eval``) and ``behaviorvla-eval-seen`` (BehaviorVLA's table 3). The catalog checks
+them as it loads (known tasks of the declared splits, none twice).
+
 Example:
     >>> from vlapro_envs.tracks import get_track
     >>> t = get_track("paper")
@@ -35,14 +43,18 @@ Example:
     True
     >>> t.source_of("block-place-behind")
     'pick-place-behind'
+    >>> task_set("relational-unseen")
+    ('block-place-behind', 'block-place-left', 'block-place-right', 'block-push-behind')
 """
 
 from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
+from vlapro_envs.errors import VLAProError
 from vlapro_envs.schema import (
     PAPER_ACTION_WEIGHTS,
     PAPER_DEFAULT_WEIGHTS,
@@ -58,6 +70,7 @@ __all__ = [
     "TRACKS_VERSION",
     "MIN_MEMORIES",
     "MIN_UNSEEN",
+    "UnknownTrackError",
     "TrackPair",
     "TrackSpec",
     "PairCheck",
@@ -67,6 +80,8 @@ __all__ = [
     "list_tracks",
     "get_track",
     "track_families",
+    "task_set",
+    "list_task_sets",
 ]
 
 TRACKS_VERSION = 1
@@ -74,6 +89,13 @@ TRACKS_VERSION = 1
 MIN_MEMORIES = 8
 """VLA-Pro stores 8 memories on RoboTwin and 8 of 18 seen tasks on RLBench."""
 MIN_UNSEEN = 10
+
+
+class UnknownTrackError(VLAProError, KeyError):
+    """A track, a track's unseen task or a task set that ``data/tracks.json`` does not hold (a ``KeyError``)."""
+
+    def __str__(self) -> str:  # the message as written, not KeyError's repr of it
+        return str(self.args[0]) if self.args else ""
 
 
 @dataclass(frozen=True)
@@ -107,13 +129,13 @@ class TrackSpec:
         for p in self.unseen:
             if p.task == task:
                 return p.source
-        raise KeyError(f"{task!r} is not an unseen task of track {self.name!r}; it has {list(self.unseen_tasks)}")
+        raise UnknownTrackError(f"{task!r} is not an unseen task of track {self.name!r}; it has {list(self.unseen_tasks)}")
 
     def pair(self, task: str) -> TrackPair:
         for p in self.unseen:
             if p.task == task:
                 return p
-        raise KeyError(f"{task!r} is not an unseen task of track {self.name!r}; it has {list(self.unseen_tasks)}")
+        raise UnknownTrackError(f"{task!r} is not an unseen task of track {self.name!r}; it has {list(self.unseen_tasks)}")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -304,7 +326,57 @@ def load_tracks(data: Mapping[str, Any] | None, tasks: Mapping[str, "TaskSpec"])
             raise CatalogError(f"track {track.name!r}: its name or family {track.family!r} is already taken")
         check_track(track, tasks)
         out[track.name] = track
+    _check_task_sets(data.get("task_sets", {}), tasks)
     return out
+
+
+def _check_task_sets(sets: Any, tasks: Mapping[str, "TaskSpec"]) -> None:
+    """Every task set: a known task of its declared splits, none twice (raises ``CatalogError``)."""
+    from .catalog import CatalogError
+
+    if not isinstance(sets, Mapping):
+        raise CatalogError(f"data/tracks.json: task_sets must map a name to a set, got {type(sets).__name__}")
+    errors = []
+    for name, raw in sets.items():
+        names = raw.get("tasks") if isinstance(raw, Mapping) else None
+        splits = raw.get("splits", ()) if isinstance(raw, Mapping) else ()
+        if not isinstance(names, list) or not names or not all(isinstance(t, str) for t in names):
+            errors.append(f"{name}: tasks must be a non-empty list of task names")
+            continue
+        if len(set(names)) != len(names):
+            errors.append(f"{name} lists a task twice")
+        for t in names:
+            if t not in tasks:
+                errors.append(f"{name}: unknown task {t!r}")
+            elif tasks[t].split not in splits:
+                errors.append(f"{name}: {t!r} is a {tasks[t].split} task, the set takes {list(splits)}")
+    if errors:
+        raise CatalogError("data/tracks.json task_sets: " + "; ".join(errors))
+
+
+@lru_cache(maxsize=1)
+def _task_sets() -> dict[str, tuple[str, ...]]:
+    from .catalog import _read_json
+
+    data = _read_json("tracks.json") or {}
+    return {name: tuple(raw["tasks"]) for name, raw in data.get("task_sets", {}).items()}
+
+
+def list_task_sets() -> dict[str, tuple[str, ...]]:
+    """Every named task set of ``data/tracks.json``: ``name -> task names`` (module docstring)."""
+    return dict(_task_sets())
+
+
+def task_set(name: str) -> tuple[str, ...]:
+    """The task names of one named set of ``data/tracks.json`` (e.g. ``"relational-seen"``), in order.
+
+    Read without loading the catalog (a module may name its sets at import); the catalog checks
+    every set as it loads. Raises :class:`UnknownTrackError` for a name it does not hold.
+    """
+    sets = _task_sets()
+    if name not in sets:
+        raise UnknownTrackError(f"unknown task set {name!r}; data/tracks.json names {sorted(sets)}")
+    return sets[name]
 
 
 def list_tracks() -> dict[str, TrackSpec]:
@@ -317,7 +389,7 @@ def list_tracks() -> dict[str, TrackSpec]:
 def get_track(name: str) -> TrackSpec:
     tracks = list_tracks()
     if name not in tracks:
-        raise KeyError(f"unknown track {name!r}; tracks are {sorted(tracks)} (the open track is the catalog's families)")
+        raise UnknownTrackError(f"unknown track {name!r}; tracks are {sorted(tracks)} (the open track is the catalog's families)")
     return tracks[name]
 
 
