@@ -6,6 +6,7 @@ backend). :mod:`.engine` runs every experiment's episodes; :mod:`.stats` and :mo
 turn its records into the tables and figures in ``docs/``.
 """
 
-if __name__ != "vlapro_envs.experiments":  # e.g. `import experiments` from the repository root
-    raise ImportError(f"this folder is the package vlapro_envs.experiments; `import vlapro_envs.experiments` instead of `import {__name__}`")
+from vlapro_envs.errors import check_import_name
+
+check_import_name(__name__, "experiments")  # `import experiments` from the repository root is refused
 

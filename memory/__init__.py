@@ -1,12 +1,15 @@
 """Procedural memory (VLA-Pro) and behavior prototypes (BehaviorVLA): schema, embedders, retrieval, fused LoRA.
 
-``import vlapro_envs.memory`` is light: only the schema is imported eagerly (the env suite reads it at
-import); the bank, fusion and embedders, and with them torch, peft and
-sentence-transformers, are imported on first attribute access (PEP 562).
+This folder installs as ``vlapro_envs.memory``. ``import vlapro_envs.memory`` is light: only the
+procedural-state schema is imported eagerly, re-exported from the core (:mod:`vlapro_envs.schema`,
+which the env suite reads too); the bank, fusion and embedders, and with them torch, peft and
+sentence-transformers, are imported on first attribute access (PEP 562). ``UnknownTaskError`` is
+the project's one (:class:`vlapro_envs.errors.UnknownTaskError`, also ``vlapro_envs.catalog.UnknownTaskError``).
 """
 
-if __name__ != "vlapro_envs.memory":  # e.g. `import memory` from the repository root
-    raise ImportError(f"this folder is the package vlapro_envs.memory; `import vlapro_envs.memory` instead of `import {__name__}`")
+from vlapro_envs.errors import check_import_name
+
+check_import_name(__name__, "memory")  # `import memory` from the repository root is refused
 
 from vlapro_envs.schema import SCHEMA, SCHEMA_VERSION, ProceduralState, ProceduralStateError
 

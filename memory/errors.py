@@ -1,12 +1,15 @@
-"""Typed errors of the memory package: every one is a :class:`MemoryBankError` (a ``ValueError``).
+"""Typed errors of :mod:`vlapro_envs.memory`: each is a :class:`MemoryBankError` (a ``ValueError``), but one.
 
-Each message names the thing that is wrong (file, key, task, value) and, where there is a
-short list, what would have been accepted.
+The exception is :class:`UnknownTaskError`, a task name the bank or the fused handle does not hold:
+it is the project's one unknown-task error (:class:`vlapro_envs.errors.UnknownTaskError`, a
+``KeyError`` and a ``ValueError``), re-exported here, so ``except UnknownTaskError`` catches an
+unknown task wherever it was looked up. Each message names the thing that is wrong (file, key,
+task, value) and, where there is a short list, what would have been accepted.
 """
 
 from __future__ import annotations
 
-from vlapro_envs.errors import ArtifactFormatError, VLAProError
+from vlapro_envs.errors import ArtifactFormatError, UnknownTaskError, VLAProError
 
 __all__ = [
     "MemoryBankError",
@@ -24,7 +27,7 @@ __all__ = [
 
 
 class MemoryBankError(VLAProError, ValueError):
-    """Base class of every error raised by :mod:`memory` (other than the schema's own)."""
+    """Base class of the errors raised by :mod:`vlapro_envs.memory` (other than the schema's and :class:`UnknownTaskError`)."""
 
 
 class BankFormatError(MemoryBankError, ArtifactFormatError):
@@ -45,10 +48,6 @@ class AdapterShapeError(MemoryBankError):
 
 class DuplicateTaskError(MemoryBankError):
     """A task name is added to a bank twice."""
-
-
-class UnknownTaskError(MemoryBankError):
-    """A task name that the bank does not hold (e.g. in ``activate``)."""
 
 
 class EmbeddingError(MemoryBankError):

@@ -128,7 +128,7 @@ def test_each_floor_installs_under_the_one_root_by_its_path(floor):
     spec = importlib.util.find_spec(f"vlapro_envs.{floor}")
     assert Path(spec.origin).resolve() == (ROOT / floor / "__init__.py").resolve()
     text = (ROOT / floor / "__init__.py").read_text()
-    assert f'__name__ != "vlapro_envs.{floor}"' in text  # `import memory` from the checkout is refused
+    assert f'check_import_name(__name__, "{floor}")' in text  # `import memory` from the checkout is refused
 
 
 def test_no_module_renaming_finder_is_installed():

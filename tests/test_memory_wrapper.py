@@ -34,7 +34,8 @@ from vlapro_envs.memory import (
     save_adapter,
 )
 from vlapro_envs.memory.retrieval import fusion_weights
-from vlapro_envs.policies.extractors import OracleExtractor, dedup_states
+from vlapro_envs.policies.oracle_extractor import OracleExtractor
+from vlapro_envs.policies.extractors import dedup_states
 from vlapro_envs.wrappers import InstructionEmbeddingWrapper, ProceduralMemoryWrapper
 
 torch.set_num_threads(1)

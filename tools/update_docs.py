@@ -5,7 +5,9 @@
 Each section sits between ``<!-- BEGIN name -->`` and ``<!-- END name -->`` in the file
 :data:`SECTIONS` names; everything else is left alone. Run it after a benchmark script has
 rewritten its results. It also writes ``docs/equations.md`` (:func:`equation_map`), the map from
-each paper equation to the function whose docstring cites it.
+each paper equation to the function whose docstring cites it. Every file goes through the
+project's one atomic writer (:func:`vlapro_envs.storage.atomic_write_text`: temporary file,
+fsync, rename, directory fsync).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import re
 import sys
 from pathlib import Path
 
+from vlapro_envs.storage import atomic_write_text
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 
@@ -27,7 +31,7 @@ def design() -> str:
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        main(["design", "--ceiling", str(RESULTS / "transfer_ceiling.json")])
+        main(["design", "--ceiling", str(RESULTS / "transfer_ceiling" / "transfer_ceiling.json")])
     return buf.getvalue().strip()
 
 
@@ -42,7 +46,7 @@ def body(name: str) -> str:
 
 
 def experts_summary() -> str:
-    path = RESULTS / "experts.json"
+    path = RESULTS / "experts" / "experts.json"
     if not path.is_file():
         return "_experts.json not generated yet._"
     doc = json.loads(path.read_text())
@@ -54,19 +58,19 @@ def experts_summary() -> str:
         f"{len(rates)} tasks, every one at >= {min(rates.values()):.0%}; "
         f"{sum(v == 1.0 for v in rates.values())} at 100 %. Lowest: "
         + ", ".join(f"{n} {v:.0%}" for n, v in worst)
-        + ". Per-task table: [results/experts.md](results/experts.md)."
+        + ". Per-task table: [results/experts/experts.md](results/experts/experts.md)."
     )
 
 
 SECTIONS = {
     "design": ("families.md", design),
     "experts": ("benchmarks.md", experts_summary),
-    "env_bench": ("benchmarks.md", lambda: body("env_bench.md")),
-    "memory_bench": ("benchmarks.md", lambda: body("memory_bench.md")),
-    "demos_bench": ("benchmarks.md", lambda: body("demos_bench.md")),
-    "phase_bench": ("benchmarks.md", lambda: body("phase_bench.md")),
-    "frame_context_bench": ("benchmarks.md", lambda: body("frame_context_bench.md")),
-    "engine_bench": ("benchmarks.md", lambda: body("engine_bench.md")),
+    "env_bench": ("benchmarks.md", lambda: body("speed/env_bench.md")),
+    "memory_bench": ("benchmarks.md", lambda: body("speed/memory_bench.md")),
+    "demos_bench": ("benchmarks.md", lambda: body("speed/demos_bench.md")),
+    "phase_bench": ("benchmarks.md", lambda: body("speed/phase_bench.md")),
+    "frame_context_bench": ("benchmarks.md", lambda: body("speed/frame_context_bench.md")),
+    "engine_bench": ("benchmarks.md", lambda: body("speed/engine_bench.md")),
 }
 
 CITATION = re.compile(r"(VLA-Pro|BehaviorVLA)(?: Algorithm 1,)? (eq\.|eqs\.|sec\.|Algorithm) ?([0-9][0-9.\-, ]*[0-9]|[0-9])")
@@ -77,7 +81,7 @@ def equation_map() -> str:
     import ast
 
     rows: dict[tuple[str, str], set[str]] = {}
-    for folder in ("memory", "policies", "wrappers", "vlapro_envs"):
+    for folder in ("memory", "policies", "wrappers", "experiments", "vlapro_envs"):
         for path in sorted((ROOT / folder).rglob("*.py")):
             mod = ".".join(("vlapro_envs",) + path.relative_to(ROOT).with_suffix("").parts
                            if folder != "vlapro_envs" else path.relative_to(ROOT).with_suffix("").parts)
@@ -115,15 +119,9 @@ def main() -> int:
                 print(f"{fname} has no section {name!r}", file=sys.stderr)
                 continue
             text = pattern.sub(lambda m: m.group(1) + fn() + "\n" + m.group(2), text)
-        _write(path, text)
-    _write(docs / "equations.md", equation_map())
+        atomic_write_text(path, text)
+    atomic_write_text(docs / "equations.md", equation_map())
     return 0
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

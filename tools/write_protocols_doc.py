@@ -4,16 +4,16 @@
 
 Each table sits between ``<!-- BEGIN name -->`` and ``<!-- END name -->``; the prose around them
 is left alone. Counts come from the registry (what ``gym.make`` sees), not from hand-written text.
-The file is written atomically (temp file, then rename).
+The file is written through the project's one atomic writer (:func:`vlapro_envs.storage.atomic_write_text`:
+temporary file, fsync, rename, directory fsync).
 """
 
 from __future__ import annotations
 
-import os
 import re
-import sys
-import tempfile
 from pathlib import Path
+
+from vlapro_envs.storage import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "protocols.md"
@@ -122,15 +122,9 @@ def render(text: str) -> str:
 
 
 def main() -> None:
-    text = render(DOC.read_text(encoding="utf-8"))
-    fd, tmp = tempfile.mkstemp(prefix=".protocols.", suffix=".md", dir=DOC.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, DOC)
+    atomic_write_text(DOC, render(DOC.read_text(encoding="utf-8")))
     print(summary())
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(ROOT))
     main()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
+from vlapro_envs.errors import CatalogError
 from vlapro_envs.schema import ProceduralState
 
 from .predicates import SimView
@@ -28,7 +29,7 @@ class StageTracker:
         tests: Sequence[Sequence[Callable[[SimView], bool]]],
     ) -> None:
         if len(states) != len(tests) or not states:
-            raise ValueError("a task needs at least one stage and one test list per stage")
+            raise CatalogError(f"a task needs at least one stage and one test list per stage; got {len(states)} stages and {len(tests)} test lists")
         self.states = tuple(states)
         self._tests = tuple(tuple(t) for t in tests)
         self._dicts = tuple(s.to_dict() for s in self.states)

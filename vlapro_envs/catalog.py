@@ -24,7 +24,7 @@ from typing import Any
 from vlapro_envs.schema import SCHEMA_VERSION, ProceduralState
 
 from .predicates import Predicate, parse_predicate
-from vlapro_envs.errors import ConfigError, VLAProError, check_choice, short_repr
+from vlapro_envs.errors import CatalogError, ConfigError, UnknownTaskError, check_choice, short_repr
 
 __all__ = [
     "SPLITS",
@@ -44,16 +44,6 @@ SPLITS = ("seen", "unseen", "pretrain")
 CATALOG_VERSION = 2
 """Version of ``data/tasks.json`` this code reads (1: separate approach stages; 2: folded in)."""
 NAMESPACE = "VLAPro"
-
-
-class CatalogError(VLAProError, ValueError):
-    """The catalog data breaks one of its rules (names the task and the rule)."""
-
-
-class UnknownTaskError(CatalogError, KeyError):
-    """A task name (or env id) that the catalog does not hold; a ``KeyError`` and a ``ValueError``."""
-
-    __str__ = Exception.__str__  # KeyError's str() would quote the whole message
 
 
 def env_id(task: str) -> str:
@@ -259,7 +249,7 @@ def get_task(name: str) -> TaskSpec:
         >>> get_task(None)
         Traceback (most recent call last):
         ...
-        vlapro_envs.catalog.UnknownTaskError: unknown task None: a task is named by a string such as 'pick-place' or its env id 'VLAPro/pick-place-v0'
+        vlapro_envs.errors.UnknownTaskError: unknown task None: a task is named by a string such as 'pick-place' or its env id 'VLAPro/pick-place-v0'
     """
     catalog = _catalog()
     if not isinstance(name, str):

@@ -5,7 +5,10 @@ catches all of them (each also keeps the builtin base its callers expect: ``Valu
 ``TypeError``, ``FileExistsError``...). A bad field of a configuration dataclass raises
 :class:`ConfigError` with ``field``, ``value`` and ``why``. Messages stay short: a value is shown
 through :func:`short_repr`, elided past a few hundred characters, so a 5 MB string gives a
-one-line error. This module imports only the standard library; every floor may import it.
+one-line error. The errors that several floors raise live here too: :class:`ArtifactFormatError`
+and the one :class:`UnknownTaskError` (a :class:`CatalogError`; the catalog, the memory bank and
+the bimanual catalog all raise it). This module imports only the standard library; every floor
+may import it.
 
 Example:
     >>> try:
@@ -14,7 +17,7 @@ Example:
     ...     print(e)
     PolicyConfig.horizon must be an int >= 1; got 0
     >>> short_repr("x" * 1000, limit=20)
-    "'xxxxxxxxx...(1002 chars)"
+    "'xxxxxxx...xxxxxxxx'"
 """
 
 from __future__ import annotations
@@ -27,12 +30,16 @@ __all__ = [
     "VLAProError",
     "ConfigError",
     "ArtifactFormatError",
+    "ImportNameError",
+    "CatalogError",
+    "UnknownTaskError",
     "short_repr",
     "check_int",
     "check_number",
     "check_bool",
     "check_choice",
     "check_seeds",
+    "check_import_name",
 ]
 
 REPR_LIMIT = 200
@@ -43,8 +50,35 @@ class VLAProError(Exception):
     """Root of every error vlapro-envs raises."""
 
 
+class ImportNameError(VLAProError, ImportError):
+    """A floor of the package imported under a name other than its installed one (``import memory``)."""
+
+
+def check_import_name(name: str, floor: str) -> None:
+    """Refuse a top-level folder imported as ``floor`` instead of ``vlapro_envs.<floor>`` (from the checkout's root)."""
+    if name != f"vlapro_envs.{floor}":
+        raise ImportNameError(f"this folder is the package vlapro_envs.{floor}; `import vlapro_envs.{floor}` "
+                              f"instead of `import {name}`")
+
+
 class ArtifactFormatError(VLAProError, ValueError):
     """A saved artifact (a JSON file, a safetensors file, a folder of them) is missing, malformed or unsafe to read."""
+
+
+class CatalogError(VLAProError, ValueError):
+    """The catalog data breaks one of its rules (names the task and the rule); :mod:`vlapro_envs.catalog` re-exports it."""
+
+
+class UnknownTaskError(CatalogError, KeyError):
+    """A task name (or env id) that is not held where it was looked up; a ``KeyError`` and a ``ValueError``.
+
+    The project's one unknown-task error, here in the core so every floor raises the same class:
+    the catalog (``vlapro_envs.catalog.UnknownTaskError``), a memory bank and a fused-LoRA handle
+    (``vlapro_envs.memory.UnknownTaskError``) and, through its subclass
+    :class:`~vlapro_envs.bimanual.UnknownBimanualTaskError`, the bimanual catalog.
+    """
+
+    __str__ = Exception.__str__  # KeyError's str() would quote the whole message
 
 
 def short_repr(value: Any, limit: int = REPR_LIMIT) -> str:

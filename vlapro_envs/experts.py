@@ -18,7 +18,7 @@ where that policy falls under 95 % success over seeds 0..49 get a policy of thei
   env at a time.
 
 Per-task success over 50 seeds is measured by ``benchmarks/bench_experts.py`` and written to
-``docs/results/experts.md``.
+``docs/results/experts/experts.md``.
 """
 
 from __future__ import annotations
@@ -27,9 +27,17 @@ from typing import Any, Callable
 
 import numpy as np
 
+from vlapro_envs.errors import VLAProError
+
 from .catalog import get_task
 
-__all__ = ["make_expert", "Expert", "MetaWorldExpert", "RelativeTargetExpert", "IMPROVED"]
+__all__ = ["make_expert", "Expert", "MetaWorldExpert", "RelativeTargetExpert", "IMPROVED", "NoExpertError"]
+
+
+class NoExpertError(VLAProError, KeyError):
+    """A catalog task with no scripted expert (Meta-World has no policy for its env); a ``KeyError``."""
+
+    __str__ = Exception.__str__  # KeyError's str() would quote the whole message
 
 _OPEN, _CLOSE = -1.0, 1.0
 
@@ -86,7 +94,7 @@ class MetaWorldExpert(Expert):
         from metaworld.policies import ENV_POLICY_MAP
 
         if metaworld_env not in ENV_POLICY_MAP:
-            raise KeyError(f"no scripted expert for task {task!r}: Meta-World has no policy for {metaworld_env!r}")
+            raise NoExpertError(f"no scripted expert for task {task!r}: Meta-World has no policy for {metaworld_env!r}")
         self._policy = ENV_POLICY_MAP[metaworld_env]()
         super().__init__(task)
 

@@ -26,7 +26,13 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-__all__ = ["Predicate", "SimView", "PREDICATE_KINDS", "POINTS", "parse_predicate"]
+from vlapro_envs.errors import VLAProError
+
+__all__ = ["Predicate", "SimView", "PREDICATE_KINDS", "POINTS", "parse_predicate", "PredicateError"]
+
+
+class PredicateError(VLAProError, ValueError):
+    """A predicate spec breaks the predicate language: unknown kind or point, bad axes or arguments."""
 
 POINTS = ("hand", "obj", "obj2", "goal", "hand_init", "obj_init", "obj2_init")
 _EMPTY = np.zeros(0, dtype=np.int32)
@@ -131,13 +137,13 @@ class SimView:
 def _axes(axes: str) -> np.ndarray:
     """A 0/1 mask over x, y, z: distances over a subset of axes without fancy indexing."""
     if not isinstance(axes, str) or not axes or any(a not in _AXES for a in axes):
-        raise ValueError(f"axes must be letters of 'xyz', got {axes!r}")
+        raise PredicateError(f"axes must be letters of 'xyz', got {axes!r}")
     return np.array([float(a in axes) for a in "xyz"])
 
 
 def _point(name: str) -> str:
     if name not in POINTS:
-        raise ValueError(f"unknown point {name!r}; points are {list(POINTS)}")
+        raise PredicateError(f"unknown point {name!r}; points are {list(POINTS)}")
     return name
 
 
@@ -156,7 +162,7 @@ def _moved(point: str, dist: float, axes: str = "xyz") -> Callable[[SimView], bo
     point, mask = _point(point), _axes(axes)
     init = point + "_init"
     if init not in POINTS:
-        raise ValueError(f"point {point!r} has no reset value to move from")
+        raise PredicateError(f"point {point!r} has no reset value to move from; points with one are {[q[:-5] for q in POINTS if q.endswith('_init')]}")
     d2 = float(dist) ** 2
 
     def test(v: SimView) -> bool:
@@ -208,15 +214,15 @@ class Predicate:
 
 
 def parse_predicate(spec: Sequence[Any]) -> Predicate:
-    """Parse and check one catalog predicate; raises ``ValueError`` saying what is wrong."""
+    """Parse and check one catalog predicate; raises :class:`PredicateError` (a ``ValueError``) saying what is wrong."""
     if not isinstance(spec, (list, tuple)) or not spec or not isinstance(spec[0], str):
-        raise ValueError(f"a predicate is a list [kind, *args], got {spec!r}")
+        raise PredicateError(f"a predicate is a list [kind, *args], got {spec!r}")
     kind, args = spec[0], tuple(spec[1:])
     if kind not in PREDICATE_KINDS:
-        raise ValueError(f"unknown predicate {kind!r}; kinds are {sorted(PREDICATE_KINDS)}")
+        raise PredicateError(f"unknown predicate {kind!r}; kinds are {sorted(PREDICATE_KINDS)}")
     pred = Predicate(kind, args)
     try:
         pred.compile()
     except TypeError as exc:
-        raise ValueError(f"bad arguments for predicate {spec!r}: {exc}") from None
+        raise PredicateError(f"bad arguments for predicate {spec!r}: {exc}") from None
     return pred

@@ -42,7 +42,9 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import ConfigError, VLAProError
+
+from .envstate import EnvCopyError
 
 __all__ = [
     "FastRenderer",
@@ -171,10 +173,10 @@ class FastRenderer:
         decorate: Callable[[Any], None] | None = None,
     ) -> None:
         if camera_name not in CAMERAS:
-            raise ValueError(f"camera_name must be one of {list(CAMERAS)}, got {camera_name!r}")
+            raise ConfigError("camera_name", camera_name, f"must be one of {list(CAMERAS)}")
         for label, value in (("width", width), ("height", height)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 16 or value > 2048:
-                raise ValueError(f"{label} must be an int in [16, 2048], got {value!r}")
+                raise ConfigError(label, value, "must be an int in [16, 2048]")
         model.vis.quality.offsamples = 0
         model.vis.quality.shadowsize = 0
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
@@ -252,4 +254,4 @@ class FastRenderer:
         _LIVE.discard(self)
 
     def __getstate__(self) -> dict[str, Any]:
-        raise TypeError("FastRenderer holds a GL context and does not pickle; envs rebuild theirs lazily")
+        raise EnvCopyError("FastRenderer holds a GL context and does not pickle or copy; pickle the env, which rebuilds its renderer lazily")

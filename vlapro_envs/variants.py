@@ -29,7 +29,14 @@ import mujoco
 import numpy as np
 from gymnasium.spaces import Box
 
-__all__ = ["Variant", "VARIANTS", "VARIANT_ENVS", "OFFSETS", "TARGET_OFFSET", "MARKER_RANGES"]
+from vlapro_envs.errors import VLAProError
+
+__all__ = ["Variant", "VARIANTS", "VARIANT_ENVS", "OFFSETS", "TARGET_OFFSET", "MARKER_RANGES", "VariantBuildError"]
+
+
+class VariantBuildError(VLAProError, RuntimeError):
+    """A variant's scene could not be built: its Meta-World asset lacks what the variant edits, or
+    no episode start keeps the object far enough from every target; a ``RuntimeError``."""
 
 TARGET_OFFSET = 0.12
 """Metres between the marker and the true target: beyond every success radius (<= 0.07 m), so
@@ -109,7 +116,8 @@ class _MarkerOffset:
                 vec = np.concatenate([obj, marker + self._offset])
                 self._last_rand_vec = vec
                 return vec
-        raise RuntimeError("could not draw an object start far enough from every target")
+        raise VariantBuildError(f"could not draw, in 1000 tries, an object start at least {MIN_SEPARATION} m from every target "
+                                f"(marker range {self._marker_range}); widen the object's or the marker's range")
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -143,7 +151,7 @@ class _BlockObject:
         spec = mujoco.MjSpec.from_file(self.fullpath)
         geoms = [g for g in spec.geoms if g.name == "objGeom"]
         if len(geoms) != 1:
-            raise RuntimeError(f"{self.fullpath} has {len(geoms)} geoms named objGeom, expected 1")
+            raise VariantBuildError(f"{self.fullpath} has {len(geoms)} geoms named objGeom; a block variant needs exactly 1")
         geoms[0].type = mujoco.mjtGeom.mjGEOM_BOX
         geoms[0].size = [0.02, 0.02, 0.02]
         model = spec.compile()

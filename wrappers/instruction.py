@@ -10,6 +10,10 @@ from gymnasium import spaces
 from gymnasium.core import ActType, ObsType
 from gymnasium.error import ResetNeeded
 
+from vlapro_envs.memory.errors import EmbeddingError
+
+from .errors import InfoContractError, SpaceMismatchError, WrapperArgumentError
+
 __all__ = ["InstructionEmbeddingWrapper"]
 
 
@@ -50,13 +54,13 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
         from vlapro_envs.memory.embedders import embed_texts
 
         if not (callable(embedder) and isinstance(getattr(embedder, "id", None), str)):
-            raise TypeError(f"embedder must be callable as embedder(list[str]) -> (n, d) with a string `id`, got {embedder!r}")
+            raise WrapperArgumentError(f"embedder must be callable as embedder(list[str]) -> (n, d) with a string `id`, got {embedder!r}")
         if not isinstance(flatten, bool):
-            raise TypeError(f"flatten must be a bool, got {flatten!r}")
+            raise WrapperArgumentError(f"flatten must be a bool, got {flatten!r}")
         if dim is None:
             dim = int(embed_texts(embedder, ["instruction"]).shape[1])
         elif isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim < 1:
-            raise ValueError(f"dim must be an int >= 1 or None, got {dim!r}")
+            raise WrapperArgumentError(f"dim must be an int >= 1 or None, got {dim!r}")
         gym.utils.RecordConstructorArgs.__init__(self, flatten=flatten, dim=dim)
         gym.ObservationWrapper.__init__(self, env)
 
@@ -64,7 +68,7 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
         emb_space = spaces.Box(-1.0, 1.0, (int(dim),), dtype=np.float32)
         if flatten:
             if not isinstance(inner, spaces.Box) or len(inner.shape) != 1:
-                raise ValueError(f"flatten=True needs a 1-D Box observation space, got {inner}")
+                raise SpaceMismatchError(f"flatten=True needs a 1-D Box observation space, got {inner}")
             dtype = np.result_type(inner.dtype, np.float32)
             self.observation_space = spaces.Box(
                 np.concatenate([inner.low, emb_space.low]).astype(dtype),
@@ -73,7 +77,7 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
             )
         elif isinstance(inner, spaces.Dict):
             if "instruction" in inner.spaces:
-                raise ValueError(f"the observation Dict already has an 'instruction' key: {inner}")
+                raise SpaceMismatchError(f"the observation Dict already has an 'instruction' key: {inner}")
             self.observation_space = spaces.Dict({**inner.spaces, "instruction": emb_space})
         else:
             self.observation_space = spaces.Dict({"state": inner, "instruction": emb_space})
@@ -91,7 +95,7 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
         if vec is None:
             vec = self._embed(self.embedder, [instruction])[0]
             if vec.shape != (self.dim,):
-                raise ValueError(f"embedder {self.embedder.id!r} gave dimension {vec.shape[0]}, this wrapper has dim={self.dim}")
+                raise EmbeddingError(f"embedder {self.embedder.id!r} gave dimension {vec.shape[0]}, this wrapper has dim={self.dim}")
             vec.setflags(write=False)
             self._cache[instruction] = vec
         return vec
@@ -100,7 +104,7 @@ class InstructionEmbeddingWrapper(gym.ObservationWrapper[Any, ActType, ObsType],
         """Reset the env and embed the episode's instruction."""
         obs, info = self.env.reset(seed=seed, options=options)
         if "instruction" not in info:
-            raise KeyError(f"InstructionEmbeddingWrapper needs info['instruction'] at reset; this env's info has {sorted(info)}")
+            raise InfoContractError(f"InstructionEmbeddingWrapper needs info['instruction'] at reset; this env's info has {sorted(info)}")
         self._current = self.embedding(info["instruction"])
         return self.observation(obs), info
 

@@ -12,6 +12,8 @@ from gymnasium.error import ResetNeeded
 from vlapro_envs.schema import ProceduralState
 from vlapro_envs.policies.extractors import append_dedup
 
+from .errors import InfoContractError, WrapperArgumentError
+
 if TYPE_CHECKING:  # torch is imported only when a module is given
     from torch import nn
 
@@ -63,7 +65,7 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
       gate read, a dict; ``None`` without a gate).
 
     The env must keep the suite's ``info`` contract (``instruction``; ``procedural_state`` for
-    an :class:`~vlapro_envs.policies.extractors.OracleExtractor`); the wrapper imports nothing of the suite.
+    an :class:`~vlapro_envs.policies.OracleExtractor`); the wrapper imports nothing of the suite.
 
     Args:
         env: the env to wrap.
@@ -91,7 +93,7 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         >>> import tempfile, gymnasium as gym, torch
         >>> from torch import nn
         >>> from vlapro_envs.memory import ExactMatchEmbedder, ProceduralMemoryBank, ProceduralState, make_lora, save_adapter
-        >>> from vlapro_envs.policies.extractors import OracleExtractor
+        >>> from vlapro_envs.policies import OracleExtractor
         >>> _ = torch.manual_seed(0)
         >>> policy = nn.Sequential(nn.Linear(39, 16), nn.Tanh(), nn.Linear(16, 4))
         >>> bank, tmp = ProceduralMemoryBank(ExactMatchEmbedder()), tempfile.TemporaryDirectory()
@@ -136,21 +138,21 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         from vlapro_envs.memory.errors import EmptyBankError
 
         if not isinstance(bank, ProceduralMemoryBank):
-            raise TypeError(f"bank must be a vlapro_envs.memory.ProceduralMemoryBank, got {type(bank).__name__}: {bank!r}")
+            raise WrapperArgumentError(f"bank must be a vlapro_envs.memory.ProceduralMemoryBank, got {type(bank).__name__}: {bank!r}")
         if len(bank) == 0:
             raise EmptyBankError("the bank holds no memories; add seen tasks before wrapping")
         if not (callable(extractor) and callable(getattr(extractor, "reset", None))):
-            raise TypeError(
+            raise WrapperArgumentError(
                 "extractor must have reset(instruction) and __call__(obs, info, history) -> ProceduralState "
                 f"(vlapro_envs.policies.extractors.ProceduralStateExtractor), got {extractor!r}"
             )
         if isinstance(chunk_len, bool) or not isinstance(chunk_len, int) or chunk_len < 1:
-            raise ValueError(f"chunk_len must be an int >= 1 (env steps per action chunk), got {chunk_len!r}")
+            raise WrapperArgumentError(f"chunk_len must be an int >= 1 (env steps per action chunk), got {chunk_len!r}")
         if gate is not None:
             from vlapro_envs.policies.gate import RetrievalGate
 
             if not isinstance(gate, RetrievalGate):
-                raise TypeError(f"gate must be a vlapro_envs.policies.gate.RetrievalGate or None, got {type(gate).__name__}: {gate!r}")
+                raise WrapperArgumentError(f"gate must be a vlapro_envs.policies.gate.RetrievalGate or None, got {type(gate).__name__}: {gate!r}")
         # RetrievalConfig checks k >= 1, temperature > 0 and a finite min_score (RetrievalError).
         config = dataclasses.replace(bank.config, k=k, temperature=temperature, min_score=min_score)
 
@@ -203,7 +205,7 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         """Algorithm 1 lines 9-13: extract ``z_hat_t`` (eq. 3), retrieve (eq. 4, 5), weigh (eq. 6), load."""
         query = self.extractor(obs, info, tuple(self._history))
         if not isinstance(query, ProceduralState):
-            raise TypeError(f"the extractor must return a ProceduralState, got {type(query).__name__}: {query!r}")
+            raise WrapperArgumentError(f"the extractor must return a ProceduralState, got {type(query).__name__}: {query!r}")
         self._query = query
         self._retrieved = retrieve_memories(self.bank, query, self.config)
         self._chunk += 1
@@ -244,7 +246,7 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         self._end_chunk()
         obs, info = self.env.reset(seed=seed, options=options)
         if "instruction" not in info:
-            raise KeyError(
+            raise InfoContractError(
                 f"ProceduralMemoryWrapper needs info['instruction'] at reset (the suite's info contract); "
                 f"this env's info has {sorted(info)}"
             )

@@ -8,6 +8,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .errors import SpaceMismatchError, WrapperArgumentError
+
 if TYPE_CHECKING:  # torch and the policies load only when a wrapper is built
     from vlapro_envs.policies.behavior_vla import BehaviorVLA
 
@@ -45,26 +47,26 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         super().__init__(env)
         space = env.observation_space
         if not isinstance(space, spaces.Dict) or not {"state", "pixels"} <= set(space.spaces):
-            raise TypeError(f"PerceivedStateWrapper needs a Dict observation with 'state' and 'pixels' "
-                            f"(make the env with obs_mode='state+pixels'), got {space}")
+            raise SpaceMismatchError(f"PerceivedStateWrapper needs a Dict observation with 'state' and 'pixels' "
+                                     f"(make the env with obs_mode='state+pixels'), got {space}")
         if not getattr(model, "has_frame_readout", False):
-            raise TypeError(f"PerceivedStateWrapper needs a model with a frame readout (BehaviorVLA trained with "
-                            f"flow_image_pretrain > 0), got {type(model).__name__}")
+            raise WrapperArgumentError(f"PerceivedStateWrapper needs a model with a frame readout (BehaviorVLA trained with "
+                                       f"flow_image_pretrain > 0), got {type(model).__name__}")
         state = space["state"]
         want = model.image_shape
         got = tuple(space["pixels"].shape[:2])
         if want is not None and got != tuple(want):
-            raise ValueError(f"PerceivedStateWrapper: the env renders {got[0]}x{got[1]} frames, the model's readout "
-                             f"reads {want[0]}x{want[1]} (make the env with height={want[0]}, width={want[1]})")
+            raise SpaceMismatchError(f"PerceivedStateWrapper: the env renders {got[0]}x{got[1]} frames, the model's readout "
+                                     f"reads {want[0]}x{want[1]} (make the env with height={want[0]}, width={want[1]})")
         targets = [int(i) for i in model.config.flow_image_targets]
         if slots is not None and (not len(slots) or not set(slots) <= set(targets) or len(set(slots)) != len(slots)):
-            raise ValueError(f"PerceivedStateWrapper: slots must be distinct slots the readout reads, {targets}; "
-                             f"got {slots!r}")
+            raise WrapperArgumentError(f"PerceivedStateWrapper: slots must be distinct slots the readout reads, {targets}; "
+                                       f"got {slots!r}")
         self.slots = targets if slots is None else [int(i) for i in slots]
         self._cols = [targets.index(i) for i in self.slots]  # the readout's outputs for these slots
         if max(self.slots) >= state.shape[0]:
-            raise ValueError(f"PerceivedStateWrapper: the readout writes state slots {self.slots}, the env's state has "
-                             f"{state.shape[0]}")
+            raise SpaceMismatchError(f"PerceivedStateWrapper: the readout writes state slots {self.slots}, the env's state has "
+                                     f"{state.shape[0]}")
         # in the Meta-World state, slot s < 18 has its previous-frame copy at s + 18
         self._now = [k for k, s in enumerate(self.slots) if s < 18] if state.shape[0] == META_WORLD_STATE else []
         self.previous = [self.slots[k] + 18 for k in self._now]

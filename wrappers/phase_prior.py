@@ -11,6 +11,8 @@ from gymnasium import spaces
 from gymnasium.core import ActType, ObsType
 from gymnasium.error import ResetNeeded
 
+from .errors import InfoContractError, SpaceMismatchError, WrapperArgumentError
+
 if TYPE_CHECKING:  # torch and the policies load only when a wrapper is built
     from vlapro_envs.policies.behavior_vla import BehaviorVLA
 
@@ -101,7 +103,7 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         >>> from vlapro_envs.memory.prototypes import PrototypeConfig
         >>> from vlapro_envs.policies.base import InstructionEncoder
         >>> from vlapro_envs.policies.behavior_data import BehaviorSequences
-        >>> from vlapro_envs.policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, build_prototype_bank, train_stage2
+        >>> from vlapro_envs.policies import BehaviorVLA, BehaviorVLAConfig, build_prototype_bank, train_stage2
         >>> from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
         >>> from vlapro_envs.policies.vbe import VBEConfig
         >>> rng = np.random.default_rng(0)  # four made-up 30-step demos of two tasks
@@ -150,45 +152,46 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         K: int | None = None,
         phase_engine: str = "fused",
     ) -> None:
-        from vlapro_envs.policies.behavior_vla import BehaviorVLA, OnlinePrior
+        from vlapro_envs.policies.behavior_vla import BehaviorVLA
+        from vlapro_envs.policies.online_prior import OnlinePrior
 
         if not isinstance(model, BehaviorVLA):
-            raise TypeError(f"model must be a vlapro_envs.policies.behavior_vla.BehaviorVLA, got {type(model).__name__}: {model!r:.200}")
+            raise WrapperArgumentError(f"model must be a vlapro_envs.policies.behavior_vla.BehaviorVLA, got {type(model).__name__}: {model!r:.200}")
         if not model.config.use_pbd or model.pbd is None:
-            raise ValueError(
+            raise WrapperArgumentError(
                 f"a phase prior needs the PBD: this model's config has use_pbd={model.config.use_pbd!r} "
                 f"(ablation {model.config.name!r}); train one with BehaviorVLAConfig(use_pbd=True)"
             )
         if embed is not None and not callable(embed):
-            raise TypeError(f"embed must be a callable list[str] -> (n, d) tensor, or None, got {embed!r}")
+            raise WrapperArgumentError(f"embed must be a callable list[str] -> (n, d) tensor, or None, got {embed!r}")
         if isinstance(guidance, bool) or not isinstance(guidance, (int, float, np.integer, np.floating)) \
                 or not math.isfinite(guidance) or guidance < 0:
-            raise ValueError(f"guidance (lambda) must be a finite number >= 0, got {guidance!r}")
+            raise WrapperArgumentError(f"guidance (lambda) must be a finite number >= 0, got {guidance!r}")
         for name, v in (("residual", residual), ("flat", flat)):
             if not isinstance(v, bool):
-                raise TypeError(f"{name} must be a bool, got {v!r}")
+                raise WrapperArgumentError(f"{name} must be a bool, got {v!r}")
         if K is not None:
             if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
-                raise ValueError(f"K must be None or an int >= 1 (prototypes pooled by eq. 6), got {K!r}")
+                raise WrapperArgumentError(f"K must be None or an int >= 1 (prototypes pooled by eq. 6), got {K!r}")
             if model.bank is None:
-                raise ValueError(f"K={K!r} sets the prototypes retrieved, but this model has no VBE and no bank "
-                                 f"(ablation {model.config.name!r}); leave K=None")
+                raise WrapperArgumentError(f"K={K!r} sets the prototypes retrieved, but this model has no VBE and no bank "
+                                           f"(ablation {model.config.name!r}); leave K=None")
             if K > len(model.bank):
-                raise ValueError(f"K={K!r} exceeds the prototype bank's {len(model.bank)} rows")
+                raise WrapperArgumentError(f"K={K!r} exceeds the prototype bank's {len(model.bank)} rows")
             K = int(K)
         inner_obs, inner_act = env.observation_space, env.action_space
         self._dict_obs = isinstance(inner_obs, spaces.Dict)
         state_space = inner_obs["state"] if self._dict_obs and "state" in inner_obs.spaces else inner_obs
         if not isinstance(state_space, spaces.Box) or state_space.shape != (model.obs_dim,):
-            raise ValueError(f"the env's observation space must be a Box of shape ({model.obs_dim},) (the model's "
-                             f"obs_dim), or a Dict with such a 'state' entry (obs_mode='state+pixels'), got {inner_obs}")
+            raise SpaceMismatchError(f"the env's observation space must be a Box of shape ({model.obs_dim},) (the model's "
+                                     f"obs_dim), or a Dict with such a 'state' entry (obs_mode='state+pixels'), got {inner_obs}")
         if model.prior_reads_pixels and not (self._dict_obs and "pixels" in inner_obs.spaces):
-            raise ValueError(f"this model's prior reads pixels (a pixel VBE, or context_obs='frame'): wrap an env "
-                             f"made with obs_mode='state+pixels' "
-                             f"(a Dict observation with 'state' and 'pixels'), got {inner_obs}")
+            raise SpaceMismatchError(f"this model's prior reads pixels (a pixel VBE, or context_obs='frame'): wrap an env "
+                                     f"made with obs_mode='state+pixels' "
+                                     f"(a Dict observation with 'state' and 'pixels'), got {inner_obs}")
         if not isinstance(inner_act, spaces.Box) or inner_act.shape != (model.action_dim,):
-            raise ValueError(f"the env's action space must be a Box of shape ({model.action_dim},) (the model's "
-                             f"action_dim), got {inner_act}")
+            raise SpaceMismatchError(f"the env's action space must be a Box of shape ({model.action_dim},) (the model's "
+                                     f"action_dim), got {inner_act}")
 
         gym.utils.RecordConstructorArgs.__init__(self, guidance=guidance, residual=residual, flat=flat, K=K,
                                                  phase_engine=phase_engine)
@@ -288,10 +291,10 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         obs, info = self.env.reset(seed=seed, options=options)
         instruction = info.get("instruction")
         if instruction is None:
-            raise KeyError(f"PhasePriorWrapper needs info['instruction'] at reset (the suite's info contract); "
-                           f"this env's info has {sorted(info)}")
+            raise InfoContractError(f"PhasePriorWrapper needs info['instruction'] at reset (the suite's info contract); "
+                                    f"this env's info has {sorted(info)}")
         if not isinstance(instruction, str) or not instruction.strip():
-            raise TypeError(f"info['instruction'] must be a non-empty str, got {instruction!r}")
+            raise InfoContractError(f"info['instruction'] must be a non-empty str, got {instruction!r}")
         task = info.get("task")  # read only by a model normalising per task (BehaviorVLAConfig.normalization)
         self.online.begin(self._state(obs)[None], [instruction], [task if isinstance(task, str) else None],
                           pixels=np.asarray(obs["pixels"])[None] if self.online.needs_pixels else None)
@@ -307,7 +310,9 @@ class PhasePriorWrapper(gym.Wrapper[Any, ActType, ObsType, ActType], gym.utils.R
         if self.residual:
             a = np.asarray(action, dtype=np.float64)
             if a.shape != self._low.shape:
-                raise ValueError(f"action must have shape {self._low.shape}, got {a.shape}: {action!r}")
+                from vlapro_envs.env import ActionError
+
+                raise ActionError(f"action must have shape {self._low.shape}, got {a.shape}: {action!r}")
             mu, _ = self.prior_action
             executed = np.clip(self.guidance * mu.astype(np.float64) + a, self._low, self._high)
             executed = executed.astype(self.action_space.dtype)

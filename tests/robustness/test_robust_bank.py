@@ -16,7 +16,7 @@ from safetensors.torch import load_file, save_file
 from robust_helpers import lora, memory_bank, mlp, prototype_bank, version_of
 from vlapro_envs.errors import VLAProError
 from vlapro_envs.memory import ProceduralMemoryBank, ProceduralState, attach
-from vlapro_envs.memory.errors import BankFormatError, FusionError, MemoryBankError
+from vlapro_envs.memory.errors import BankFormatError, FusionError, MemoryBankError, UnknownTaskError
 from vlapro_envs.memory.prototypes import PrototypeBank
 from vlapro_envs.storage import SaveLockedError, SaveTargetError, path_lock
 
@@ -201,7 +201,7 @@ def test_bad_fusion_alphas(alpha):
 @pytest.mark.parametrize("alphas", [None, 5, "t0", [1, 2], {"x" * 10**6: 1.0}, {("t0",): 1.0}])
 def test_bad_fusion_sets(alphas):
     handle = attach(mlp(), memory_bank(1))
-    with pytest.raises(MemoryBankError) as info:
+    with pytest.raises((MemoryBankError, UnknownTaskError)) as info:  # an unknown task is the suite's one error
         handle.activate(alphas)
     assert len(str(info.value)) <= MAX_MESSAGE
 

@@ -12,14 +12,9 @@ from vlapro_envs.errors import VLAProError
 from vlapro_envs.memory import ProceduralMemoryBank
 from vlapro_envs.memory.embedders import ExactMatchEmbedder
 from vlapro_envs.schema import MAX_ANSWER_CHARS, ProceduralState, ProceduralStateError
-from vlapro_envs.policies.extractors import (
-    ExtractionError,
-    ExtractorArgumentError,
-    ExtractorStateError,
-    OracleExtractor,
-    VLMExtractor,
-    build_prompt,
-)
+from vlapro_envs.policies.extractors import ExtractionError, ExtractorArgumentError, ExtractorStateError
+from vlapro_envs.policies.oracle_extractor import OracleExtractor
+from vlapro_envs.policies.vlm_extractor import VLMExtractor, build_prompt
 
 GOOD = {"subtask": "press the button", "action": "press", "entity_shape": "button",
         "ee_orientation": "horizontal", "target_point": "front"}

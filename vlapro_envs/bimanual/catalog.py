@@ -17,10 +17,10 @@ from functools import lru_cache
 from importlib import resources
 from typing import Any, Mapping
 
-from vlapro_envs.errors import VLAProError, short_repr
+from vlapro_envs.errors import short_repr
 from vlapro_envs.schema import ProceduralState
 
-from ..catalog import SPLITS, CatalogError, TaskSpec, env_id, get_task
+from ..catalog import SPLITS, CatalogError, TaskSpec, UnknownTaskError, env_id, get_task
 from ..predicates import Predicate, parse_predicate
 
 __all__ = [
@@ -47,8 +47,8 @@ AGENTS = ("left", "right")
 FAMILY = "bimanual"
 
 
-class UnknownBimanualTaskError(VLAProError, KeyError):
-    """No bimanual task has this name."""
+class UnknownBimanualTaskError(UnknownTaskError):
+    """No bimanual task has this name; an :class:`~vlapro_envs.catalog.UnknownTaskError` (``KeyError``, ``ValueError``)."""
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0])

@@ -24,6 +24,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from vlapro_envs.errors import ArtifactFormatError
+
 from ..predicates import SimView
 from .catalog import AGENTS, BimanualTaskSpec, arm_layout, object_types
 
@@ -79,7 +81,7 @@ def _read_stl(path: str) -> tuple[np.ndarray, np.ndarray]:
         raw = f.read()
     n = int.from_bytes(raw[80:84], "little")
     if len(raw) != 84 + 50 * n:
-        raise ValueError(f"{path} is not a binary STL file")
+        raise ArtifactFormatError(f"{path} is not a binary STL file: {len(raw)} bytes, a binary STL of {n} triangles has {84 + 50 * n}")
     record = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
     tri = np.frombuffer(raw, dtype=record, count=n, offset=84)["v"].reshape(-1, 3).astype(np.float64)
     vert, inv = np.unique(tri, axis=0, return_inverse=True)

@@ -7,7 +7,7 @@ the time limit, and (optionally) the suite's action rules. It works on any env, 
 actions come from the env's own ``action_space`` (Box of any shape, Discrete, ...) and
 observations are compared whatever their space (Box, Dict, ...). Wrappers and policies rely
 only on this contract, so an env that passes can be used with them. Every failed check raises
-``AssertionError`` with a message saying what was expected and what came. The pytest fixture
+``AssertionError`` (:class:`ConformanceError` where the check raises it itself) with a message saying what was expected and what came. The pytest fixture
 ``suite_env_check`` (installed with the package) returns :func:`check_suite_env`.
 """
 
@@ -22,9 +22,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from vlapro_envs.errors import VLAProError
 from vlapro_envs.schema import FIELDS, ProceduralState
 
 __all__ = [
+    "ConformanceError",
     "check_suite_env",
     "check_annotation",
     "check_determinism",
@@ -35,6 +37,12 @@ __all__ = [
     "is_suite_env",
     "ANNOTATION_KEYS",
 ]
+
+
+
+class ConformanceError(VLAProError, AssertionError):
+    """An env fails one of the suite's conformance checks (an ``AssertionError``, as pytest reports it)."""
+
 
 ANNOTATION_KEYS = ("task", "instruction", "stage", "procedural_state", "success")
 
@@ -51,9 +59,11 @@ def _make(env_or_id: Any, **kwargs: Any) -> tuple[gym.Env, Callable[..., gym.Env
     env = env_or_id
     spec = getattr(env, "spec", None)
     if spec is None:
-        raise ValueError(
-            "check_suite_env needs an env id or an env made by gym.make (it rebuilds the env from env.spec); "
-            f"got {type(env).__name__} with env.spec=None"
+        from vlapro_envs.errors import ConfigError
+
+        raise ConfigError(
+            "check_suite_env(env_or_id)", env,
+            "must be an env id or an env made by gym.make (it rebuilds the env from env.spec; this one's spec is None)",
         )
     return env, lambda **kw: gym.make(spec, **kw)
 
@@ -89,7 +99,7 @@ def _assert_same(a: Any, b: Any, what: str) -> None:
         assert a.shape == b.shape, f"{what}: expected shape {a.shape} as in the first run, got {b.shape}"
         if not np.array_equal(a, b, equal_nan=a.dtype.kind == "f" and b.dtype.kind == "f"):
             diff = np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))) if a.dtype.kind in "biuf" else "?"
-            raise AssertionError(f"{what}: expected the same array in both runs, max abs difference {diff}")
+            raise ConformanceError(f"{what}: expected the same array in both runs, max abs difference {diff}")
     else:
         same = a == b or (isinstance(a, float) and isinstance(b, float) and a != a and b != b)
         assert same, f"{what}: expected {_short(a)} (first run), got {_short(b)}"
@@ -119,7 +129,7 @@ def check_observation(space: spaces.Space, obs: Any, what: str = "observation") 
         high_bad = arr > space.high
         if np.any(low_bad) or np.any(high_bad):
             i = np.unravel_index(int(np.argmax(low_bad | high_bad)), arr.shape) if arr.shape else ()
-            raise AssertionError(
+            raise ConformanceError(
                 f"{what}: expected values in [low, high], got {arr[i]!r} at index {tuple(map(int, i))} "
                 f"outside [{space.low[i]!r}, {space.high[i]!r}]"
             )
@@ -146,7 +156,7 @@ def check_annotation(info: dict[str, Any], task_spec: Any | None = None) -> None
     try:
         state = ProceduralState.from_dict(ps)
     except Exception as exc:  # ProceduralStateError names the field and its allowed values
-        raise AssertionError(f"info['procedural_state']: expected schema values, got {_short(ps)}: {exc}") from None
+        raise ConformanceError(f"info['procedural_state']: expected schema values, got {_short(ps)}: {exc}") from None
     success = info["success"]
     assert isinstance(success, (bool, np.bool_)), f"info['success']: expected a bool (or np.bool_), got {_describe(success)}"
     if "is_success" in info:
@@ -252,8 +262,8 @@ def check_bad_actions(env: gym.Env, *, seed: int = 0) -> None:
         except ValueError:
             continue
         except Exception as exc:
-            raise AssertionError(f"action ({label}): expected ValueError, got {type(exc).__name__}: {exc}") from None
-        raise AssertionError(f"action ({label}): expected ValueError, got no error")
+            raise ConformanceError(f"action ({label}): expected ValueError, got {type(exc).__name__}: {exc}") from None
+        raise ConformanceError(f"action ({label}): expected ValueError, got no error")
 
 
 def check_clipping(make: Callable[..., gym.Env], *, seed: int = 0) -> None:
