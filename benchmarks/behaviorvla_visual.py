@@ -25,21 +25,28 @@ Every unit (a seed's models, a cell) is cached under ``--out`` and reused on a r
 settings, so an interrupted run resumes. CPU departures from the paper: 64x64 frames (the paper
 uses 224), a light CNN trained from scratch, stage-1 / stage-2 steps as in the state table.
 
-    python benchmarks/behaviorvla_visual.py --out artifacts/behaviorvla-visual --results docs/results
+    python benchmarks/behaviorvla_visual.py --out artifacts/behaviorvla-visual --results docs/results/behaviorvla_visual
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from _common import (RESULTS, ROOT, environment, markdown_table, pool_map, run_line, write_json, write_png,
-                     write_text)
-from behaviorvla_eval import EVAL_SEEN, _cell_jobs, _rate_table, _run_cells, _versus_flow, encoder_job, train_job
+from vlapro_envs.experiments.behavior_cells import BEHAVIOR_EVAL_SEEN as EVAL_SEEN
+from vlapro_envs.experiments.behavior_cells import cell_jobs, rate_table, run_cells, versus
+from vlapro_envs.experiments.behavior_units import encoder_job, train_job
+from vlapro_envs.experiments.engine import make_backend
+from vlapro_envs.experiments.results import environment, markdown_table, run_line, write_json, write_png, write_text
+from vlapro_envs.experiments.units import map_units
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
 
 LEVELS = ("clean", "randomized")
 PRETRAINED_NAME = "behaviorvla_visual_wander"
@@ -63,6 +70,10 @@ FRAME_CONTEXT_NAME = "behaviorvla_visual_frame_context"
 FRAME_CONTEXT = (*EXPERT_ENCODER[:-2], "--frame-context", "--name", FRAME_CONTEXT_NAME)
 """:data:`EXPERT_ENCODER` with the flow+pbd row's frame context reading frames (``--frame-context``), so that no row
 reads the scene from the state; the earlier flow+pbd stays beside it."""
+PRESETS = {"pretrained": PRETRAINED_ENCODER, "varied": VARIED_ENCODER, "expert": EXPERT_ENCODER,
+           "frame_context": FRAME_CONTEXT}
+"""``--preset NAME``: the frame settings of one of the runs above, its arguments put where the flag stands (so the
+recorded command is the one written out)."""
 VBE_ENCODER_DIR = "vbe-encoder"
 FRAME_CONTEXT_DIR = "frame-context"
 STATE_CONTEXT_ROW = "flow+pbd (state context)"
@@ -107,7 +118,7 @@ def _subdir(a: argparse.Namespace, row: str) -> str:
     """Where a row's models sit under ``<out>/seed_<s>``: the VBE rows whose VBE starts from the shared encoder in
     ``vbe-encoder/``, the flow+pbd row whose frame context reads frames in ``frame-context/`` (the other rows, the
     encoder and their cells are then those of the run without the option)."""
-    from vlapro_envs.policies.behavior_vla import ABLATIONS
+    from vlapro_envs.policies.behavior_config import ABLATIONS
 
     if a.frame_context and row == "flow+pbd":
         return FRAME_CONTEXT_DIR
@@ -115,7 +126,7 @@ def _subdir(a: argparse.Namespace, row: str) -> str:
 
 
 def _encoder_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
-    """Per seed the shared frame encoder's pretraining (:func:`behaviorvla_eval.encoder_job`), the cores split."""
+    """Per seed the shared frame encoder's pretraining (:func:`vlapro_envs.experiments.behavior_units.encoder_job`), the cores split."""
     base = {k: v for k, v in _train_jobs(a, seeds[:1])[0].items()
             if k not in ("configs", "run", "seed", "frame_encoder", "vbe_encoder")}  # what the rows read
     threads = max(1, a.workers // len(seeds))
@@ -124,7 +135,7 @@ def _encoder_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
 
 def _paired(rows: dict, a: str, b: str, tasks: Sequence[str], seeds: Sequence[int]) -> dict:
     """Mean paired difference ``a - b`` over (training seed, task), rliable stratified-bootstrap 95 % CI."""
-    return _versus_flow({a: rows[a], b: rows[b]}, tasks, seeds, baseline=b)[a]
+    return versus({a: rows[a], b: rows[b]}, tasks, seeds, baseline=b)[a]
 
 
 def _fmt(d: dict | None) -> str:
@@ -216,8 +227,25 @@ def _plot(result: dict, path: Path) -> str:
     return write_png(fig, path)
 
 
+def expand_preset(argv: Sequence[str]) -> list[str]:
+    """``argv`` with each ``--preset NAME`` replaced, in place, by that preset's arguments (:data:`PRESETS`)."""
+    out, it = [], iter(argv)
+    for x in it:
+        if x == "--preset" or x.startswith("--preset="):
+            name = x.split("=", 1)[1] if "=" in x else next(it, None)
+            if name not in PRESETS:
+                raise SystemExit(f"--preset must be one of {', '.join(PRESETS)}; got {name!r}")
+            out += PRESETS[name]
+        else:
+            out.append(x)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
+    argv = expand_preset(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", choices=list(PRESETS), default=None,
+                   help="the frame settings of a documented run (PRESETS), its arguments put in place of this flag")
     p.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
     p.add_argument("--episodes", type=int, default=30, help="episodes per cell (default 30)")
     p.add_argument("--demos", type=int, default=30, help="demonstrations per seen task (default 30)")
@@ -273,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local instance)")
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "behaviorvla-visual")
     p.add_argument("--demos-root", type=Path, default=None, help="frame demos (default <out>/demos)")
-    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--results", type=Path, default=RESULTS / "behaviorvla_visual")
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--train-only", action="store_true", help="train (or load) the models and stop")
     p.add_argument("--encoders-only", action="store_true",
@@ -282,7 +310,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     a = p.parse_args(argv)
     a.demos_root = a.demos_root or a.out / "demos"
     seeds = [int(s) for s in a.seeds.split(",")]
-    from vlapro_envs.policies.behavior_vla import ABLATIONS
+    from vlapro_envs.policies.behavior_config import ABLATIONS
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
 
     chosen = [t.strip() for t in a.tasks.split(",") if t.strip()]
@@ -315,11 +343,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     t0 = time.perf_counter()
     load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
                         camera=a.camera)  # once, here
-    encoders = (pool_map(encoder_job, _encoder_jobs(a, seeds), min(a.workers, len(seeds)),
+    encoders = (map_units(encoder_job, _encoder_jobs(a, seeds), min(a.workers, len(seeds)),
                          "pretrain (shared frame encoders)") if a.shared_encoder else [])
     if a.encoders_only:
         return {"frame_encoders": encoders}
-    train = pool_map(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
+    train = map_units(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
     if a.train_only:
         return {"train": train}
     rows = list(ABLATIONS) + ([STATE_CONTEXT_ROW] if a.frame_context else [])
@@ -328,16 +356,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
         for lv in LEVELS:
             kw = dict(env_kwargs={**({} if lv == "clean" else {"visual": lv}),
                                   **({} if a.camera is None else {"camera_name": a.camera})}, max_steps=a.max_steps)
-            per += [(lv, c) for c in _cell_jobs(a, a.out, [s], list(ABLATIONS), tasks["seen"] + tasks["unseen"], [1.0],
+            per += [(lv, c) for c in cell_jobs(a.out, [s], list(ABLATIONS), tasks["seen"] + tasks["unseen"], [1.0],
                                                 [5], a.episodes, subdir={r: _subdir(a, r) for r in ABLATIONS}, **kw)]
             if a.frame_context:  # the earlier flow+pbd: the same jobs (and cached cells) as without the option
                 per += [(lv, {**c, "config": STATE_CONTEXT_ROW})
-                        for c in _cell_jobs(a, a.out, [s], ["flow+pbd"], tasks["seen"] + tasks["unseen"], [1.0], [5],
+                        for c in cell_jobs(a.out, [s], ["flow+pbd"], tasks["seen"] + tasks["unseen"], [1.0], [5],
                                             a.episodes, **kw)]
-    res = _run_cells(a, [c for _, c in per], "rollout cells (clean + randomised)")
+    res = run_cells([c for _, c in per], make_backend(a.backend, workers=a.workers, address=a.address), a.out / "cells",
+                    fresh=a.fresh, desc="rollout cells (clean + randomised)")
     cells = {lv: [c for l2, c in per if l2 == lv] for lv in LEVELS}
     got = {lv: [r for (l2, _), r in zip(per, res) if l2 == lv] for lv in LEVELS}
-    table = {lv: {split: _rate_table([c for c in cells[lv] if c["task"] in tasks[split]],
+    table = {lv: {split: rate_table([c for c in cells[lv] if c["task"] in tasks[split]],
                                      [r for c, r in zip(cells[lv], got[lv]) if c["task"] in tasks[split]],
                                      "config", tasks[split], seeds)
                   for split in ("seen", "unseen")} for lv in LEVELS}
@@ -350,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "vbe_encoder": a.vbe_encoder, "frame_context": a.frame_context,
         "max_steps": a.max_steps,
         "levels": list(LEVELS), "frame_encoders": encoders, "train": train, "table": table,
-        "versus_flow": {lv: {sp: _versus_flow(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
+        "versus_flow": {lv: {sp: versus(table[lv][sp], tasks[sp], seeds) for sp in tasks} for lv in LEVELS},
         "vbe_vs_twin": {lv: {sp: {v: _paired(table[lv][sp], v, b, tasks[sp], seeds) for v, b in VBE_TWINS.items()}
                              for sp in tasks} for lv in LEVELS},
         "shift": {sp: {n: _paired({lv: table[lv][sp][n] for lv in LEVELS}, "randomized", "clean", tasks[sp], seeds)

@@ -11,8 +11,8 @@ Measures, in one run on one machine:
 * frames/s of ``render()`` at 224x224 (the bimanual scene and, for reference, one arm);
 * SuperSuit -> SB3 PPO with one policy shared by both arms: the episode return over training.
 
-Writes ``docs/results/bimanual.json``, the tables into ``docs/bimanual.md`` (between its
-``bench`` markers) and ``docs/bimanual.png``; every file is written to a temporary name, then
+Writes ``docs/results/bimanual/bimanual.json``, the tables into ``docs/bimanual.md`` (between its
+``bench`` markers) and ``docs/results/bimanual/bimanual.png``; every file is written to a temporary name, then
 renamed.
 
 Usage: ``python benchmarks/bench_bimanual.py [--seeds 50] [--steps 400] [--repeats 5] [--frames 300] [--ppo-steps 20000]``
@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks._common import RESULTS, write_json, write_text  # noqa: E402
+from vlapro_envs.experiments.results import write_json, write_text  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 import gymnasium as gym  # noqa: E402
 
@@ -330,11 +331,11 @@ def main(argv: list[str] | None = None) -> int:
     ppo = bench_ppo(args.ppo_task, args.ppo_steps) if args.ppo_steps > 0 else None
     tables = _tables(experts, steps, pix, command, ppo)
     print(tables)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    write_json(RESULTS / "bimanual.json", {"command": command, "experts": experts, "steps": steps, "pixels": pix, "ppo": ppo})
+    (RESULTS / "bimanual").mkdir(parents=True, exist_ok=True)
+    write_json(RESULTS / "bimanual" / "bimanual.json", {"command": command, "experts": experts, "steps": steps, "pixels": pix, "ppo": ppo})
     DOCS.mkdir(parents=True, exist_ok=True)
     _write_doc(tables)
-    _figure(experts, steps, DOCS / "bimanual.png", ppo)
+    _figure(experts, steps, RESULTS / "bimanual" / "bimanual.png", ppo)
     return 0
 
 

@@ -10,7 +10,7 @@ For each (task, observation mode) it runs, side by side in one process and on th
 and reports episodes/s and env steps/s of both, the recording overhead (record / rollout
 time), the load speed, and the dataset's size on disk per episode and per step. Modes:
 ``state`` (39 floats), ``pixels`` (224x224 frames, lossless) and ``pixels+jpeg`` (Minari's
-JPEG option). Prints a Markdown table and writes ``docs/results/demos_bench.{json,md}``
+JPEG option). Prints a Markdown table and writes ``docs/results/speed/demos_bench.{json,md}``
 (each to a temp file, then renamed).
 
     python benchmarks/bench_demos.py                  # about a minute on 2 cores
@@ -30,11 +30,9 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "docs" / "results"
-if str(ROOT) not in sys.path:  # run as `python benchmarks/bench_demos.py` from a checkout
-    sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_json, write_text  # noqa: E402
+RESULTS = ROOT / "docs" / "results" / "speed"
+
+from vlapro_envs.experiments.results import write_json, write_text  # noqa: E402
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 

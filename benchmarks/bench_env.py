@@ -9,7 +9,7 @@ in short blocks of ``--block`` steps, interleaved (a, b, c, a, b, c, ...) ``--re
 one thread; each gets its best block. Interleaving short blocks and keeping the best makes the
 ratio robust to other load on the machine. Pixel frames/s at
 224x224 compares Meta-World's ``render()`` (Gymnasium's MujocoRenderer) with ours.
-Writes docs/results/env_bench.{json,md,png}.
+Writes docs/results/speed/env_bench.{json,md,png}.
 """
 
 from __future__ import annotations
@@ -30,11 +30,10 @@ from tqdm import tqdm  # noqa: E402
 import gymnasium as gym  # noqa: E402
 import vlapro_envs  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_json, write_png, write_text  # noqa: E402
 from vlapro_envs.env import VLAProTaskEnv  # noqa: E402
+from vlapro_envs.experiments.results import write_json, write_png, write_text  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "speed"
 DEFAULT_TASKS = "reach,pick-place,drawer-open,button-press,door-open,assembly"
 
 

@@ -21,7 +21,7 @@ Measured in one run, on this machine:
    job's batch: how many outcomes (success, steps) differ.
 
 Needs a trained run (``--root``: the main job's ``vlapro eval --quick --root artifacts/quick``
-folder; built with the quick preset if missing). Writes ``docs/results/engine_bench.{json,md,png}``.
+folder; built with the quick preset if missing). Writes ``docs/results/speed/engine_bench.{json,md,png}``.
 """
 
 from __future__ import annotations
@@ -35,17 +35,25 @@ import warnings
 from pathlib import Path
 
 warnings.filterwarnings("ignore")
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
-from _common import RESULTS, ROOT, environment, markdown_table, write_json, write_text  # noqa: E402
+from vlapro_envs.experiments.results import environment, markdown_table, write_json, write_text  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
+
+
+def time_steps(env, actions: np.ndarray) -> float:
+    """Seconds per ``env.step`` over ``actions`` (the measure of ``bench_env.py``)."""
+    t0 = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return (time.perf_counter() - t0) / len(actions)
 
 
 def raw_steps_per_s(task: str, steps: int = 1000, block: int = 250) -> float:
     """Raw Meta-World ``step`` of the task's own Meta-World class (a stock task, or the variant subclass)."""
-    from bench_env import time_steps
-
     from vlapro_envs.env import VLAProTaskEnv
 
     env = VLAProTaskEnv(task).unwrapped_metaworld  # the Meta-World env itself, set up as bench_env's stock_env
@@ -122,7 +130,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-ray", action="store_true")
-    ap.add_argument("--out", type=Path, default=RESULTS / "engine_bench")
+    ap.add_argument("--out", type=Path, default=RESULTS / "speed" / "engine_bench")
     a = ap.parse_args(argv)
     import torch
 

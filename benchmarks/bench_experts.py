@@ -10,7 +10,7 @@ For the tasks with an expert of their own (``vlapro_envs.experts.IMPROVED``) it 
 Meta-World's scripted policy on the same seeds, as the before/after baseline (``--no-baseline``
 skips it).
 
-Writes ``docs/results/experts.json`` (per task: expert kind, successes, trials, seeds,
+Writes ``docs/results/experts/experts.json`` (per task: expert kind, successes, trials, seeds,
 mean steps to success, failed seeds, stage-trace violations, Meta-World's policy's score) and
 ``experts.md``, atomically. With ``--tasks``
 the named tasks' entries replace theirs in an existing JSON and the others are kept (each entry
@@ -25,12 +25,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vlapro_envs.experiments.expert_runs import MAX_STEPS, expert_job, run_expert_jobs
+from vlapro_envs.experiments.results import (environment, markdown_table, parse_seeds, pct, seed_spec, write_json,
+                                             write_text)
 
-from _common import (  # noqa: E402
-    MAX_STEPS, PASS_RATE, RESULTS, Job, environment, markdown_table, parse_seeds, pct, run_jobs,
-    seed_spec, write_json, write_text,
-)
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+PASS_RATE = 0.95
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", default=None, help="comma-separated task names (default: all)")
     ap.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
-    ap.add_argument("--out", type=Path, default=RESULTS / "experts", help="output path without suffix")
+    ap.add_argument("--out", type=Path, default=RESULTS / "experts" / "experts", help="output path without suffix")
     ap.add_argument("--no-baseline", action="store_true",
                     help="skip running Meta-World's own policy on the tasks that have an expert of their own")
     ap.add_argument("--no-save", action="store_true", help="print only")
@@ -56,25 +56,23 @@ def main(argv: list[str] | None = None) -> int:
     seeds = parse_seeds(args.seeds, args.seed_list)
 
     t0 = time.perf_counter()
-    jobs = [Job(n, n, seeds, args.max_steps) for n in names]
+    jobs = [expert_job(n, n, seeds, args.max_steps) for n in names]
     if not args.no_baseline:
-        jobs += [Job(n, n, seeds, args.max_steps, metaworld=True) for n in names if n in IMPROVED]
-    results = run_jobs(jobs, workers=args.workers, desc="experts")
+        jobs += [expert_job(n, n, seeds, args.max_steps, metaworld=True) for n in names if n in IMPROVED]
+    results = list(zip(jobs, run_expert_jobs(jobs, workers=args.workers, desc="experts")))
     wall = time.perf_counter() - t0
 
     per_task: dict[str, dict] = {}
-    for r in results:
-        if r.job.metaworld:
+    for job, s in results:
+        if job.method.param("policy") == "metaworld":
             continue
-        s = r.summary()
-        per_task[r.job.env_task] = {"expert": _kind(r.job.env_task)}
-        per_task[r.job.env_task].update({k: s[k] for k in (
+        per_task[job.task] = {"expert": _kind(job.task)}
+        per_task[job.task].update({k: s[k] for k in (
             "successes", "trials", "success_rate", "seeds", "mean_steps_to_success", "failed_seeds",
             "stage_trace_violations", "wall_s")})
-    for r in results:
-        if r.job.metaworld:
-            s = r.summary()
-            per_task[r.job.env_task]["metaworld_policy"] = {k: s[k] for k in (
+    for job, s in results:
+        if job.method.param("policy") == "metaworld":
+            per_task[job.task]["metaworld_policy"] = {k: s[k] for k in (
                 "successes", "trials", "success_rate", "mean_steps_to_success", "failed_seeds")}
 
     json_path, md_path = args.out.with_suffix(".json"), args.out.with_suffix(".md")

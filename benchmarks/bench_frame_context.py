@@ -16,7 +16,7 @@ preset's widths, the ``keypoints`` encoder by default, DrQ's 4 px shift in train
 2. Training: one stage-2 step (eq. 17 forward and backward) at the config's batch size, the frame encoder
    trained (the default) or frozen (``flow_image_frozen``: no gradient through the encoder).
 
-Writes ``docs/results/frame_context_bench.{json,md}`` atomically and prints the Markdown table.
+Writes ``docs/results/speed/frame_context_bench.{json,md}`` atomically and prints the Markdown table.
 
     python benchmarks/bench_frame_context.py            # ~2 min
     python benchmarks/bench_frame_context.py --quick    # fewer repetitions
@@ -28,8 +28,11 @@ import argparse
 import os
 import statistics
 import time
+from pathlib import Path
 
-from _common import environment, markdown_table, publish
+from vlapro_envs.experiments.results import environment, markdown_table, publish
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 HW = 64
 
@@ -69,8 +72,12 @@ def main(argv=None) -> dict:
     from vlapro_envs.experiments.embedders import resolve_embedder
     from vlapro_envs.policies.base import InstructionEncoder
     from vlapro_envs.policies.behavior_data import BehaviorSequences
-    from vlapro_envs.policies.behavior_vla import (BehaviorVLA, BehaviorVLAConfig, BehaviorVLAPolicy, OnlinePrior,
-                                                   _frame_batch, stage2_features, stage2_loss)
+    from vlapro_envs.policies.behavior_vla import BehaviorVLA
+    from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
+    from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
+    from vlapro_envs.policies.online_prior import OnlinePrior
+    from vlapro_envs.policies.behavior_frames import frame_batch
+    from vlapro_envs.policies.stage2 import stage2_features, stage2_loss
     from vlapro_envs.policies.pbd import prior_nll
     from vlapro_envs.policies.vision import random_shift
 
@@ -148,7 +155,7 @@ def main(argv=None) -> dict:
             obs, ep = feats["obs"][idx], feats["episode"][idx]
             instr_t = feats["instructions"][feats["instruction_ids"][idx]]
             shift = m.config.flow_image_shift
-            pixels, first = _frame_batch(feats, idx), _frame_batch(feats, idx, first=True)
+            pixels, first = frame_batch(feats, idx), frame_batch(feats, idx, first=True)
             if shift:
                 pixels, first = random_shift(pixels, shift, gen), random_shift(first, shift, gen)
             z_proto, z_phase = m.context(m.flow.frame_features(feats["obs0_state"][ep], first), instr_t,
@@ -188,7 +195,7 @@ def main(argv=None) -> dict:
           f"{act_table}\n\n{train_table}\n")
     out = {"threads": args.threads, "quick": args.quick, "image_encoder": args.image_encoder, "frame_size": HW,
            **results, "torch": torch.__version__, "loadavg": load, "environment": environment()}
-    return publish("frame_context_bench", out, md)
+    return publish("frame_context_bench", out, md, RESULTS / "speed")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@
 Everything is measured side by side in one run, on one thread (``torch.set_num_threads(1)``);
 ratios are against the baseline of the same run. Each figure is the best, over many short
 rounds that interleave the variants, of the mean time per call in a round, in a shuffled order (as ``timeit``
-advises: on a shared machine the minimum is the figure least disturbed by other processes). Writes docs/results/memory_bench.{json,md} and memory_retrieval.png.
+advises: on a shared machine the minimum is the figure least disturbed by other processes). Writes docs/results/speed/memory_bench.{json,md} and memory_retrieval.png.
 """
 
 from __future__ import annotations
@@ -15,12 +15,10 @@ import copy
 import json
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
@@ -34,7 +32,7 @@ from vlapro_envs.schema import SCHEMA  # noqa: E402
 from vlapro_envs.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
 
 torch.set_num_threads(1)
-RESULTS = ROOT / "docs" / "results"
+RESULTS = ROOT / "docs" / "results" / "speed"
 
 
 def timed(fns: dict, calls: int, rounds: int) -> dict:

@@ -13,7 +13,7 @@ Measures, on one core (``torch.set_num_threads(1)``), batch 1, under ``torch.no_
    and the fused step's matrix products alone (the fp32 weight-traffic floor).
 3. Vectorised envs: B = 1, 4, 16 envs stepped in one call, per env step, ours vs the baseline.
 
-Writes ``docs/results/phase_bench.{json,md}`` atomically and prints the Markdown table.
+Writes ``docs/results/speed/phase_bench.{json,md}`` atomically and prints the Markdown table.
 
     python benchmarks/bench_phase.py            # full run (~1-2 min)
     python benchmarks/bench_phase.py --quick    # fewer repetitions
@@ -25,8 +25,11 @@ import argparse
 import os
 import statistics
 import time
+from pathlib import Path
 
-from _common import environment, markdown_table, publish
+from vlapro_envs.experiments.results import environment, markdown_table, publish
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 
 def _time_steps(fn, n: int) -> float:
@@ -114,7 +117,7 @@ def main(argv=None) -> dict:
                 s = st[kind]
 
         # the floor: only the fused step's matrix products (its ~55 MB of fp32 weights read once)
-        eng = vbe._fused_engine()
+        eng = vbe.fused_engine()
         xs = (torch.randn(3, 1, cfg.d_model), torch.randn(3, 1, ed), torch.randn(2, 1, cfg.d_model),
               torch.randn(1, cfg.d_model))
 
@@ -129,7 +132,7 @@ def main(argv=None) -> dict:
 
         weight_mb = sum(t.numel() * t.element_size() for L in eng.layers for t in L.values()
                         if isinstance(t, torch.Tensor)) / 1e6
-        int8_mb = vbe._engine("native-int8").weight_bytes / 1e6
+        int8_mb = vbe.step_engine("native-int8").weight_bytes / 1e6
 
         # 2. paper size, side by side, interleaved rounds
         rows = {"mambapy Mamba.step x3 streams (baseline)": base_step, "mambapy Mamba.step, one stream": base_one,
@@ -215,7 +218,7 @@ def main(argv=None) -> dict:
            "fused_weight_mb": weight_mb, "int8_weight_mb": int8_mb, "accuracy": accuracy,
            "extension_load_s": ext_load_s, "flat_in_t": flat, "batched": batched, "torch": torch.__version__,
            "loadavg": load, "environment": environment()}
-    return publish("phase_bench", out, md)
+    return publish("phase_bench", out, md, RESULTS / "speed")
 
 
 if __name__ == "__main__":

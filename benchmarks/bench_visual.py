@@ -12,9 +12,9 @@
 * **Frames/s**: ``obs_mode="pixels"`` at 224x224, clean and randomised envs stepped in interleaved
   blocks on one thread; each keeps its best block (robust to other load on a shared machine), and
   the ratio is measured in the same run. The 1-minute load average is recorded beside it.
-* **Grid**: clean and randomised first frames of a few tasks, ``docs/visual_grid.png``.
+* **Grid**: clean and randomised first frames of a few tasks, ``docs/results/visual/visual_grid.png``.
 
-Writes ``docs/results/visual.json`` and ``docs/visual.md`` (atomically, after every task, so an
+Writes ``docs/results/visual/visual.json`` and ``docs/visual.md`` (atomically, after every task, so an
 interrupted run leaves its partial results), and the PNG. Exits 1 if a task's expert is under
 95 % randomised or a seed's two runs differ.
 """
@@ -150,7 +150,7 @@ def grid(level: str, path: Path) -> None:
 def markdown(out: dict) -> str:
     lines = ["# Visual randomisation: experts, frames/s, look", "",
              f"Produced by `{out['command']}`. Option: `visual={out['level']!r}` "
-             f"({out['config']}). Grid: [visual_grid.png](visual_grid.png).", ""]
+             f"({out['config']}). Grid: [visual_grid.png](results/visual/visual_grid.png).", ""]
     fps = out.get("fps")
     if fps:
         lines += ["## Frames/s at 224x224 (`obs_mode=\"pixels\"`, env step + frame, one thread)", "",
@@ -185,21 +185,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-grid", action="store_true")
     args = p.parse_args(argv)
     warnings.filterwarnings("ignore")
-    sys.path.insert(0, str(ROOT))
     import vlapro_envs
     from vlapro_envs.visual import describe
 
     tasks = args.tasks.split(",") if args.tasks else [t.name for t in vlapro_envs.list_tasks()]
     out = {"command": "python benchmarks/bench_visual.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "level": args.level, "config": describe(args.level), "seeds": f"0..{args.seeds - 1}", "tasks": {}}
-    json_path, md_path = RESULTS / "visual.json", DOCS / "visual.md"
+    json_path, md_path = RESULTS / "visual" / "visual.json", DOCS / "visual.md"
 
     def save() -> None:
         _write(json_path, json.dumps(out, indent=1))
         _write(md_path, markdown(out))
 
     if not args.skip_grid:
-        grid(args.level, DOCS / "visual_grid.png")
+        grid(args.level, RESULTS / "visual" / "visual_grid.png")
     if not args.skip_fps:
         out["fps"] = bench_fps(args.level, args.fps_steps, block=25)
         print(json.dumps(out["fps"]))

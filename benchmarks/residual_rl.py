@@ -39,8 +39,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import (RESULTS, ROOT, cached_json, digest, environment, markdown_table, pool_map, run_line,
-                     write_json, write_png, write_text)
+from vlapro_envs.experiments.results import (cached_json, digest, environment, markdown_table, run_line, write_json,
+                                             write_png, write_text)
+from vlapro_envs.experiments.units import map_units
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
 
 EVAL_SEED0 = 1000
 PRIOR = "prior alone"
@@ -283,7 +287,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--actor-lr-scale", type=float, default=Recipe.actor_lr_scale, help="SAC actor lr / critic lr")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "residual")
-    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--results", type=Path, default=RESULTS / "residual_rl")
     p.add_argument("--fresh", action="store_true", help="ignore cached runs")
     p.add_argument("--report-only", action="store_true",
                    help="train nothing: write the tables from the runs finished so far (and the curves of unfinished ones)")
@@ -319,7 +323,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                       "prior_digest": sha256_file(priors[s] / "model.safetensors")}
                 jobs.append({"dir": str(a.out / "runs" / f"{t}.{algo}.seed{s}.{digest(fp, 12)}"), "fingerprint": fp,
                              "cells": str(a.out / "cells"), "fresh": a.fresh})
-    runs = _collect(jobs) if a.report_only else pool_map(train_run, jobs, a.workers, "residual runs")
+    runs = _collect(jobs) if a.report_only else map_units(train_run, jobs, a.workers, "residual runs")
     missing = [j["fingerprint"] for j, r in zip(jobs, runs) if r is None or not r.get("complete", True)]
     runs = [r for r in runs if r is not None]
     result = {"tasks": tasks, "algos": algos, "seeds": seeds, "steps": a.steps, "eval_every": a.eval_every,

@@ -4,7 +4,7 @@ Each case is classified as *typed* (a ``VLAProError`` whose message is at most 6
 says what the table expects), *unclear* (a ``VLAProError`` without that), *silent* (accepted) or
 *crash* (any other exception). The kill sequences SIGKILL forked bank saves at injected points and
 count the kills after which a complete bank loaded, ``load()`` left the disk unchanged, and the
-next save left no leftover. Writes ``docs/robustness_attack.json``, ``docs/robustness_attack.png``
+next save left no leftover. Writes ``docs/results/robustness/robustness_attack.{json,png}``
 and the table between the markers of ``docs/robustness.md`` (atomic writes).
 
 Run: ``.venv/bin/python benchmarks/robustness_attack.py`` (about 30 s).
@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests" / "robustness"))
+TABLES = ROOT / "tests" / "robustness"
+"""Where the malformed-input tables live: the robustness tests' own modules, read here as data files by path."""
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -31,6 +32,22 @@ import numpy as np  # noqa: E402
 import vlapro_envs  # noqa: E402
 from vlapro_envs.errors import VLAProError  # noqa: E402
 from vlapro_envs.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
+
+def table(name: str) -> Any:
+    """The module ``tests/robustness/<name>.py``, executed from its file (its own ``robust_helpers`` import resolves
+    to the file beside it); the tests stay the one place the tables are written."""
+    import importlib.util
+
+    if name in sys.modules:
+        return sys.modules[name]
+    if name != "robust_helpers":
+        table("robust_helpers")
+    spec = importlib.util.spec_from_file_location(name, TABLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
 
 MAX_MESSAGE = 600
 TMP = Path(tempfile.mkdtemp(prefix="vlapro-attack-"))  # bank folders of the cases; removed at the end
@@ -50,15 +67,12 @@ def classify(thunk: Callable[[], Any], needle: str) -> tuple[str, str]:
 
 
 def cases() -> list[tuple[str, str, Callable[[], Any], str]]:
-    import test_robust_bank as tb
-    import test_robust_cli as tc
-    import test_robust_env as te
-    import test_robust_state as ts
-    from robust_helpers import memory_bank, prototype_bank
+    tb, tc, te, ts = (table(f"test_robust_{n}") for n in ("bank", "cli", "env", "state"))
+    memory_bank, prototype_bank = table("robust_helpers").memory_bank, table("robust_helpers").prototype_bank
     from vlapro_envs.env import VLAProTaskEnv
     from vlapro_envs.memory import ProceduralMemoryBank, ProceduralState, attach
     from vlapro_envs.memory.prototypes import PrototypeBank
-    from vlapro_envs.policies.extractors import VLMExtractor
+    from vlapro_envs.policies.vlm_extractor import VLMExtractor
 
     out: list[tuple[str, str, Callable[[], Any], str]] = []
     env = gym.make("VLAPro/reach-v0")
@@ -103,7 +117,7 @@ def cases() -> list[tuple[str, str, Callable[[], Any], str]]:
         kw = dict(kw)
         out.append(("VLM answers", f"ctor{i}", lambda kw=kw: VLMExtractor(kw.pop("client"), **kw), "must be"))
     for i, info in enumerate(ts.ORACLE_INFO):
-        from vlapro_envs.policies.extractors import OracleExtractor
+        from vlapro_envs.policies.oracle_extractor import OracleExtractor
 
         out.append(("VLM answers", f"oracle{i}", lambda info=info: OracleExtractor()(None, info, []), "procedural|is not allowed"))
     for i, answer in enumerate(ts.BAD_ANSWERS):
@@ -155,7 +169,7 @@ def cases() -> list[tuple[str, str, Callable[[], Any], str]]:
 
 
 def kill_sequences() -> dict[str, Any]:
-    import test_robust_kill as tk
+    tk = table("test_robust_kill")
 
     runs, kills = 0, 0
     t0 = time.perf_counter()
@@ -198,7 +212,7 @@ def main() -> None:
     for d in bad:
         print("NOT TYPED:", d)
     docs = ROOT / "docs"
-    atomic_write_text(docs / "robustness_attack.json", json.dumps(
+    atomic_write_text(docs / "results" / "robustness" / "robustness_attack.json", json.dumps(
         {"by_entry_point": {e: dict(c) for e, c in rows.items()}, "total": dict(total), "kills": kills,
          "cases": details}, indent=1) + "\n")
     md = docs / "robustness.md"
@@ -206,7 +220,7 @@ def main() -> None:
     start, end = "<!-- robustness-table:start -->", "<!-- robustness-table:end -->"
     head, rest = text.split(start, 1)
     _, tail = rest.split(end, 1)
-    atomic_write_text(md, f"{head}{start}\n{table}\n\n![outcomes](robustness_attack.png)\n{end}{tail}")
+    atomic_write_text(md, f"{head}{start}\n{table}\n\n![outcomes](results/robustness/robustness_attack.png)\n{end}{tail}")
 
     import matplotlib
 
@@ -229,7 +243,7 @@ def main() -> None:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
-    atomic_write_bytes(docs / "robustness_attack.png", buf.getvalue())
+    atomic_write_bytes(docs / "results" / "robustness" / "robustness_attack.png", buf.getvalue())
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ success = ``info["success"]`` at any step): its success rate is U's transfer cei
 policy that only replays the source skill reaches. The same is measured for every seen task of
 U's family (``by_source``), to show whether the declared source is the best one.
 
-Writes ``docs/results/transfer_ceiling.json`` (with the seeds used) and
+Writes ``docs/results/transfer_ceiling/transfer_ceiling.json`` (with the seeds used) and
 ``transfer_ceiling.md``, atomically, and prints both tables. With ``--tasks`` the named unseen
 tasks' entries replace theirs in an existing JSON; the others are kept (each records its seeds).
 
@@ -17,7 +17,7 @@ tasks' entries replace theirs in an existing JSON; the others are kept (each rec
 A track's unseen tasks instead (:mod:`vlapro_envs.tracks`): for each, the expert of its declared
 source, of the two next memories by eq. 4 score at its defining stage (the runners-up a
 retrieval error would pick) and of the seen tasks holding the base's habit; written to
-``docs/transfer_ceiling_<track>.{json,md,png}`` with each source's eq. 4 score.
+``docs/results/transfer_ceiling/transfer_ceiling_<track>.{json,md,png}`` with each source's eq. 4 score.
 """
 
 from __future__ import annotations
@@ -28,12 +28,11 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vlapro_envs.experiments.expert_runs import MAX_STEPS, expert_job, run_expert_jobs
+from vlapro_envs.experiments.results import (environment, markdown_table, parse_seeds, pct, seed_spec, write_json,
+                                             write_png, write_text)
 
-from _common import (  # noqa: E402
-    MAX_STEPS, RESULTS, Job, environment, markdown_table, parse_seeds, pct, run_jobs, seed_spec,
-    write_json, write_png, write_text,
-)
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 
 def sources_for(task) -> list[str]:
@@ -49,10 +48,10 @@ DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 def track_sources(track, task: str) -> tuple[list[str], dict]:
     """Declared source, the two best other memories (eq. 4, exact-match fields), the habit holders."""
-    from vlapro_envs.catalog import _catalog
+    import vlapro_envs
     from vlapro_envs.tracks import pair_check
 
-    tasks = _catalog()
+    tasks = {t.name: t for t in vlapro_envs.list_tasks()}
     p = track.pair(task)
     c = pair_check(tasks[task], p.stage, [tasks[m] for m in track.memories], [tasks[s] for s in track.seen],
                    source=p.source)
@@ -69,14 +68,14 @@ def run_track(args) -> int:
     track = get_track(args.track)
     seeds = parse_seeds(args.seeds, args.seed_list)
     plan = {t: track_sources(track, t) for t in track.unseen_tasks}
-    jobs = [Job(t, s, seeds, args.max_steps) for t, (srcs, _) in plan.items() for s in srcs]
+    jobs = [expert_job(t, s, seeds, args.max_steps) for t, (srcs, _) in plan.items() for s in srcs]
     t0 = time.perf_counter()
-    results = run_jobs(jobs, workers=args.workers, desc=f"transfer ({track.name} track)")
+    results = run_expert_jobs(jobs, workers=args.workers, desc=f"transfer ({track.name} track)")
     wall = time.perf_counter() - t0
     per_task = {}
     for t, (srcs, info) in plan.items():
         c, role = info["check"], info["role"]
-        rows = {r.job.policy_task: r.summary() for r in results if r.job.env_task == t}
+        rows = {r["policy_task"]: r for r in results if r["env_task"] == t}
         per_task[t] = {
             "source": track.source_of(t), "stage": c.stage, "query": c.query.to_dict(), "margin": c.margin,
             "habit": list(c.habit) if c.habit else None,
@@ -93,7 +92,7 @@ def run_track(args) -> int:
           f"mean declared-source ceiling {mean:.2f}")
     if args.no_save:
         return 0
-    out = DOCS / f"transfer_ceiling_{track.name}"
+    out = DOCS / "results" / "transfer_ceiling" / f"transfer_ceiling_{track.name}"
     doc = {"description": f"Transfer ceilings of the {track.name} track's unseen tasks: each source's scripted "
                           "expert, unchanged, on the unseen task (success = info['success'] at any step).",
            "track": track.to_dict(), "seeds": seed_spec(seeds), "max_steps": args.max_steps,
@@ -156,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--declared-only", action="store_true", help="skip the other family sources")
     ap.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
-    ap.add_argument("--out", type=Path, default=RESULTS / "transfer_ceiling", help="output path without suffix")
+    ap.add_argument("--out", type=Path, default=RESULTS / "transfer_ceiling" / "transfer_ceiling", help="output path without suffix")
     ap.add_argument("--no-save", action="store_true", help="print only")
     ap.add_argument("--track", default=None, help="a track of data/tracks.json (e.g. paper): its unseen tasks, to docs/")
     args = ap.parse_args(argv)
@@ -177,14 +176,14 @@ def main(argv: list[str] | None = None) -> int:
     jobs = []
     for t in unseen:
         srcs = [t.source_task] if args.declared_only else sources_for(t)
-        jobs += [Job(t.name, s, seeds, args.max_steps) for s in srcs]
+        jobs += [expert_job(t.name, s, seeds, args.max_steps) for s in srcs]
     t0 = time.perf_counter()
-    results = run_jobs(jobs, workers=args.workers, desc="transfer")
+    results = run_expert_jobs(jobs, workers=args.workers, desc="transfer")
     wall = time.perf_counter() - t0
 
     per_task: dict[str, dict] = {}
     for t in unseen:
-        rows = {r.job.policy_task: r.summary() for r in results if r.job.env_task == t.name}
+        rows = {r["policy_task"]: r for r in results if r["env_task"] == t.name}
         by_source = {s: {k: v[k] for k in ("successes", "trials", "success_rate", "mean_steps_to_success",
                                             "stage_trace_violations")}
                      for s, v in rows.items()}

@@ -2,14 +2,14 @@
 
 For each trained full model (``<root>/seed_<s>/behaviorvla``, as built by
 ``benchmarks/behaviorvla_eval.py``), each task of that script's table 3 (4 seen, 4 unseen) and
-each env seed, the same episode is run twice through :class:`vlapro_envs.policies.behavior_vla.BehaviorVLAPolicy`
+each env seed, the same episode is run twice through :class:`vlapro_envs.policies.behavior_policy.BehaviorVLAPolicy`
 (lambda 1, K 5): once with the exact eager ``phase_engine="fused"`` and once with
 ``"native-int8"`` (:mod:`vlapro_envs.policies.phase_kernel`). Reports success per engine, the fraction of
 episodes whose outcome agrees, and the wall time per episode. Writes
-``docs/results/phase_engine_check.{json,md}`` atomically.
+``docs/results/phase_engine_check/phase_engine_check.{json,md}`` atomically.
 
-    python benchmarks/phase_engine_check.py                      # seed 0, 30 episodes per task
-    python benchmarks/phase_engine_check.py --seeds 0,1,2 --episodes 10
+    python benchmarks/studies/phase_engine_check.py                      # seed 0, 30 episodes per task
+    python benchmarks/studies/phase_engine_check.py --seeds 0,1,2 --episodes 10
 """
 
 from __future__ import annotations
@@ -18,8 +18,13 @@ import argparse
 import time
 from pathlib import Path
 
-from _common import environment, markdown_table, publish
-from behaviorvla_eval import EVAL_SEED0, EVAL_SEEN, _embed
+from vlapro_envs.experiments.behavior_cells import BEHAVIOR_EVAL_SEEN as EVAL_SEEN
+from vlapro_envs.experiments.behavior_cells import EVAL_SEED0
+from vlapro_envs.experiments.behavior_units import instruction_encoder
+from vlapro_envs.experiments.results import environment, markdown_table, publish
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = ROOT / "docs" / "results"
 
 ENGINES = ("fused", "native-int8")
 
@@ -35,7 +40,8 @@ def main(argv=None) -> dict:
     import torch
     from tqdm import tqdm
 
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy, load_behavior_vla
+    from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
     from vlapro_envs.experiments.behavior import BEHAVIOR_UNSEEN, rollout_success
 
     torch.set_num_threads(1)
@@ -53,7 +59,7 @@ def main(argv=None) -> dict:
             for task in ts:
                 got, wall = {}, {}
                 for engine in ENGINES:
-                    pol = BehaviorVLAPolicy(model, _embed(), guidance=1.0, K=5, phase_engine=engine)
+                    pol = BehaviorVLAPolicy(model, instruction_encoder(), guidance=1.0, K=5, phase_engine=engine)
                     t0 = time.perf_counter()
                     got[engine] = [bool(f) for f in rollout_success(pol, task, ep_seeds, n_envs=10)]
                     wall[engine] = (time.perf_counter() - t0) / len(ep_seeds)
@@ -74,12 +80,12 @@ def main(argv=None) -> dict:
                               [[c["seed"], c["task"], sum(c["successes"]["fused"]),
                                 sum(c["successes"]["native-int8"]), f"{c['agreement']:.2f}"] for c in cells])
     md = (f"# Phase engine check: fused (exact) vs native-int8 on trained BehaviorVLA models\n\n"
-          f"`python benchmarks/phase_engine_check.py --seeds {a.seeds} --episodes {a.episodes}`; full model "
+          f"`python benchmarks/studies/phase_engine_check.py --seeds {a.seeds} --episodes {a.episodes}`; full model "
           f"(lambda 1, K 5), env seeds {ep_seeds[0]}..{ep_seeds[-1]}, the same episodes under both engines.\n\n"
           f"{table}\n\nPer task (successes out of {a.episodes}):\n\n{per_task}\n")
     out = {"root": str(a.root), "seeds": seeds, "episodes": a.episodes, "engines": list(ENGINES), "cells": cells,
            "environment": environment()}
-    return publish("phase_engine_check", out, md)
+    return publish("phase_engine_check", out, md, RESULTS / "phase_engine_check")
 
 
 if __name__ == "__main__":

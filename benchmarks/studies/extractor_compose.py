@@ -1,6 +1,6 @@
 """Learned extractor on a track's unseen tasks: shared trunk vs factored (one network per field).
 
-    python benchmarks/extractor_compose.py [--track paper] [--train-eps 5] [--test-eps 3] [--seeds 0,1] [--epochs 30]
+    python benchmarks/studies/extractor_compose.py [--track paper] [--train-eps 5] [--test-eps 3] [--seeds 0,1] [--epochs 30]
 
 Both architectures of :class:`vlapro_envs.policies.extractors.LearnedExtractor` are trained on the
 track's seen tasks' scripted demonstrations (MiniLM instruction embeddings, the evaluation's
@@ -9,7 +9,7 @@ history made of their own predictions) on demonstrations of the track's unseen t
 each field's accuracy, all four right, and *retrieval agreement*: the share of chunks where the
 predicted state's top-1 memory under eq. 4 (exact-match fields, the track's memories) is the
 one the oracle state retrieves. Demonstrations go to a temporary folder. Writes
-``docs/extractor_compose_<track>.{json,md,png}``.
+``docs/results/extractor/extractor_compose_<track>.{json,md,png}``.
 """
 
 from __future__ import annotations
@@ -22,11 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vlapro_envs.experiments.results import environment, markdown_table, write_json, write_text
 
-from _common import environment, markdown_table, write_json, write_text  # noqa: E402
-
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+DOCS = Path(__file__).resolve().parents[2] / "docs"
 FIELDS = ("action", "entity_shape", "ee_orientation", "target_point", "all")
 
 
@@ -69,7 +67,7 @@ def main(argv=None) -> int:
     import vlapro_envs
     from vlapro_envs.experiments.demos import load_demos, record_demos
     from vlapro_envs.experiments.embedders import resolve_embedder
-    from vlapro_envs.policies.extractors import LearnedExtractor
+    from vlapro_envs.policies.learned_extractor import LearnedExtractor
     from vlapro_envs.tracks import get_track
 
     torch.set_num_threads(1)
@@ -121,7 +119,7 @@ def main(argv=None) -> int:
     print(f"\nwall {wall:.0f} s (demos {rec_wall:.0f} s); seeds {seeds}, {args.epochs} epochs, chunk {args.chunk}")
     if args.no_save:
         return 0
-    out = DOCS / f"extractor_compose_{track.name}"
+    out = DOCS / "results" / "extractor" / f"extractor_compose_{track.name}"
     write_json(out.with_suffix(".json"), {
         "description": "Learned extractor, shared trunk vs factored, trained on the track's seen demos, "
                        "run on its unseen tasks' demos with its own predictions as history; means over seeds.",
@@ -135,7 +133,7 @@ def main(argv=None) -> int:
                f"the wrapper runs it (a query every {args.chunk} steps, its own predictions as history); means over "
                f"training seeds {seeds}. *retrieval agreement*: share of queries whose eq. 4 top-1 memory "
                "(exact-match fields) is the oracle state's. Produced by "
-               f"`python benchmarks/extractor_compose.py --track {track.name}`.\n\n" + table
+               f"`python benchmarks/studies/extractor_compose.py --track {track.name}`.\n\n" + table
                + f"\n\nPer-field accuracies of every task: `{out.with_suffix('.json').name}`.\n\n"
                f"![accuracy]({out.with_suffix('.png').name})\n")
     _plot(results, [*track.unseen_tasks], out.with_suffix(".png"))

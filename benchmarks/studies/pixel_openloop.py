@@ -7,8 +7,8 @@ record seeds 0, 1, ... in order) and for new ones (``--new-seeds``). A model tha
 worse on new episodes than on its training ones has memorised them. ``zero`` is the error of
 always answering 0. Writes ``<results>/pixel_openloop.{json,md}``.
 
-    python benchmarks/pixel_openloop.py --pixel-model artifacts/pixel-readout/flow_corner_64_keypoints_4_8000/flow \\
-        --state-model artifacts/behaviorvla-fixed/seed_0/flow --camera corner --results docs/results
+    python benchmarks/studies/pixel_openloop.py --pixel-model artifacts/pixel-readout/flow_corner_64_keypoints_4_8000/flow \\
+        --state-model artifacts/behaviorvla-fixed/seed_0/flow --camera corner --results docs/results/pixel_flow
 """
 
 from __future__ import annotations
@@ -21,7 +21,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, environment, markdown_table, publish, run_line
+from vlapro_envs.experiments.results import environment, markdown_table, publish, run_line
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = ROOT / "docs" / "results"
 
 
 def _errors(models: dict, task: str, seeds: Sequence[int], camera: str, size: int, max_steps: int) -> dict:
@@ -30,7 +33,7 @@ def _errors(models: dict, task: str, seeds: Sequence[int], camera: str, size: in
     import vlapro_envs  # noqa: F401  (registers the envs)
     from vlapro_envs.experts import make_expert
     from vlapro_envs.policies.base import InstructionEncoder
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAPolicy
+    from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
 
     embed = InstructionEncoder()
     err: dict[str, list[float]] = {k: [] for k in (*models, "zero")}
@@ -64,7 +67,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--train-seeds", default="0,1,2", help="episode seeds of training demos (default 0,1,2)")
     p.add_argument("--new-seeds", default="1000,1001,1002", help="new episode seeds (default 1000,1001,1002)")
     p.add_argument("--max-steps", type=int, default=200)
-    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--results", type=Path, default=RESULTS / "pixel_flow")
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -86,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     result: dict[str, Any] = {
         "pixel_model": a.pixel_model.name if a.pixel_model.name != "flow" else a.pixel_model.parent.name,
         "camera": a.camera, "frame_size": size, "rows": rows, "wall_s": time.perf_counter() - t0,
-        "run_line": run_line("pixel_openloop.py", argv),
+        "run_line": run_line("studies/pixel_openloop.py", argv),
         "environment": environment()}
     md = "\n".join([
         f"# Open-loop action error ({result['run_line']})", "",

@@ -1,7 +1,7 @@
 """What each axis of the visual randomisation does to a frozen frame encoder's position readout.
 
 A pixel model's pretrained frame encoder (``BehaviorVLAConfig.flow_image_pretrain``), or a shared one
-(:class:`~vlapro_envs.policies.behavior_vla.PretrainedFrameEncoder`), keeps a linear readout of the object's and the goal's xyz (:meth:`BehaviorVLA.read_targets`). This
+(:class:`~vlapro_envs.policies.frame_encoder.PretrainedFrameEncoder`), keeps a linear readout of the object's and the goal's xyz (:meth:`BehaviorVLA.read_targets`). This
 replays the scripted expert on ``--tasks`` from ``--episodes`` fixed env seeds (``--first-seed``, default 1000,
 ...; :func:`vlapro_envs.experiments.behavior.expert_frames`), renders
 every ``--every``-th step's frame under each scene below (the same seed gives the same physics in
@@ -14,7 +14,7 @@ error in cm for the object and the goal:
 * ``randomized, fixed camera``: every axis but the camera (RoboTwin 2.0's *Hard* setting has
   clutter, textures, lighting and table height, not a moved camera).
 
-    python benchmarks/readout_shift.py --model artifacts/behaviorvla-visual-wander/seed_0/flow
+    python benchmarks/studies/readout_shift.py --model artifacts/behaviorvla-visual-wander/seed_0/flow
 
 Writes ``<results>/<name>.{json,md,png}``.
 """
@@ -29,7 +29,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, environment, markdown_table, publish, run_line, write_png
+from vlapro_envs.experiments.results import environment, markdown_table, publish, run_line, write_png
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = ROOT / "docs" / "results"
 
 def _scenes() -> dict[str, Any]:
     """Scene name -> ``gym.make(visual=...)``: each axis alone at the medium level's strength."""
@@ -53,7 +56,8 @@ SCENES = _scenes()
 
 def _reader(p: argparse.ArgumentParser, path: Path) -> tuple[Any, tuple[int, ...], int]:
     """``(reader with read_targets, target slots, frame side)`` of a saved model or frame-encoder folder."""
-    from vlapro_envs.policies.behavior_vla import load_behavior_vla, load_frame_encoder
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
+    from vlapro_envs.policies.frame_encoder import load_frame_encoder
 
     if (path / "frame_encoder.json").is_file():
         enc = load_frame_encoder(path)
@@ -83,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--pretrained-on", default="clean scenes only",
                    help="what the encoders were pretrained on, for the table's caption (default: clean scenes only)")
     p.add_argument("--name", default="readout_shift")
-    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--results", type=Path, default=RESULTS / "readout_shift")
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -120,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
               "hand": a.hand, "every": a.every,
               "camera": a.camera, "scenes": {k: v for k, v in SCENES.items()}, "table": table,
               "pretrained_on": a.pretrained_on, "wall_s": time.perf_counter() - t0, "environment": environment(),
-              "run_line": run_line("readout_shift.py", argv)}
+              "run_line": run_line("studies/readout_shift.py", argv)}
     episodes, kept = (("scripted-expert", f"every {a.every}th frame") if a.hand == "expert"
                       else ("wandering", "every frame"))
     lines = [f"# A frozen frame readout under each axis of the visual randomisation ({result['run_line']})", "",

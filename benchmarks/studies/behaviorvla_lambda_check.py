@@ -11,9 +11,9 @@ of the 8 seen tasks with the same seed, then run at each ``--lambdas`` strength 
 
 This is one training seed and few episodes: a check that the monotone collapse of success with
 lambda is gone, not a result table (the evaluation engine runs those). Output:
-``docs/behaviorvla_lambda_check.{json,md,png}``.
+``docs/results/behaviorvla_lambda_check/behaviorvla_lambda_check.{json,md,png}``.
 
-    python benchmarks/behaviorvla_lambda_check.py            # about 30-40 min on 2 busy cores
+    python benchmarks/studies/behaviorvla_lambda_check.py            # about 30-40 min on 2 busy cores
 """
 
 from __future__ import annotations
@@ -25,9 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import ROOT, environment, markdown_table, write_json, write_text
+from vlapro_envs.experiments.results import environment, markdown_table, write_json, write_text
 
-DOCS = ROOT / "docs"
+ROOT = Path(__file__).resolve().parents[2]
+
+DOCS = ROOT / "docs" / "results" / "behaviorvla_lambda_check"
 VARIANTS = {  # name -> (stage-1 normalization, BehaviorVLAConfig overrides)
     "old": ("task", dict(normalization="retrieved")),
     "pooled": ("pooled", dict(normalization="pooled")),
@@ -55,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)  # one core: on a shared machine more threads only wait for each other
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos
     from vlapro_envs.policies.base import InstructionEncoder
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, load_behavior_vla
+    from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
     from vlapro_envs.policies.stage1 import Stage1Config
 
     variants = a.variants.split(",")
@@ -97,12 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     import sys
 
     args = sys.argv[1:] if argv is None else list(argv)
-    cmd = "python benchmarks/behaviorvla_lambda_check.py" + "".join(f" {x}" for x in args)
+    cmd = "python benchmarks/studies/behaviorvla_lambda_check.py" + "".join(f" {x}" for x in args)
     result = {"command": cmd, "variants": {v: VARIANTS[v] for v in variants}, "tasks": tasks, "lambdas": lambdas,
               "episodes": a.episodes, "seed": a.seed, "demos": a.demos, "stage1_steps": a.stage1_steps,
               "stage2_steps": a.stage2_steps, "rates": rates, "train_s": train_s, "reused": sorted(reused),
               "wall_s": time.perf_counter() - t0, "environment": environment()}
-    DOCS.mkdir(exist_ok=True)
+    DOCS.mkdir(parents=True, exist_ok=True)
     write_json(DOCS / "behaviorvla_lambda_check.json", result)
     rows = [[v, *(f"{np.mean(list(rates[v][str(l)].values())):.2f}" for l in lambdas)] for v in variants]
     md = [f"# BehaviorVLA lambda check (`{cmd}`)", "",
@@ -117,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from vlapro_envs.experiments.report import save_figure
+
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for v in variants:
         ax.plot(lambdas, [np.mean(list(rates[v][str(l)].values())) for l in lambdas], marker="o", label=v)
@@ -125,9 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     ax.set_ylim(0, 1)
     ax.legend()
     fig.tight_layout()
-    tmp = DOCS / ".behaviorvla_lambda_check.tmp.png"
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, DOCS / "behaviorvla_lambda_check.png")
+    save_figure(fig, DOCS / "behaviorvla_lambda_check.png", dpi=110)  # the one figure writer (atomic)
     print("\n".join(md))
     return 0
 

@@ -17,7 +17,7 @@ frames, as the encoder reads them, carry the positions the tasks need. Demos of 
 where missing; models and cells are cached under ``<out>``. Writes
 ``<results>/<name>.{json,md}`` (``--name``, default ``pixel_flow_probe``).
 
-    python benchmarks/pixel_flow_probe.py --out artifacts/pixel-readout --results docs/results
+    python benchmarks/studies/pixel_flow_probe.py --out artifacts/pixel-readout --results docs/results/pixel_flow
 """
 
 from __future__ import annotations
@@ -30,8 +30,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import RESULTS, ROOT, cached_json, environment, markdown_table, publish, run_line, write_json
-from pixel_readout import _parse as parse_frames
+from vlapro_envs.experiments.results import cached_json, environment, markdown_table, publish, run_line, write_json
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = ROOT / "docs" / "results"
 
 TASKS = ("pick-place", "block-place-behind")
 OBJECT, GOAL = (4, 5, 6), (36, 37, 38)
@@ -39,6 +41,18 @@ OBJECT, GOAL = (4, 5, 6), (36, 37, 38)
 DEFAULT_SETTINGS = ("corner2:64:light_cnn:0:2000,corner2:64:keypoints:0:2000,corner2:64:keypoints:4:2000,"
                     "corner:64:keypoints:4:2000,corner:128:keypoints:4:2000,corner:64:keypoints:4:8000,"
                     "corner2:64:light_cnn:0:2000:pixels+state")
+
+
+def parse_frames(spec: str) -> tuple[str, int, str]:
+    """``camera:frame_size:encoder``, checked (the frame part of a setting, as ``pixel_readout.py`` reads it)."""
+    from vlapro_envs.policies.vision import IMAGE_ENCODERS
+    from vlapro_envs.rendering import CAMERAS
+
+    parts = spec.split(":")
+    if len(parts) != 3 or parts[0] not in CAMERAS or not parts[1].isdigit() or parts[2] not in IMAGE_ENCODERS:
+        raise SystemExit(f"pixel_flow_probe: frames are camera:frame_size:encoder with camera in {list(CAMERAS)} "
+                         f"and encoder in {list(IMAGE_ENCODERS)}; got {spec!r}")
+    return parts[0], int(parts[1]), parts[2]
 
 
 def _parse(spec: str) -> dict:
@@ -79,17 +93,16 @@ def _folder(s: dict) -> str:
 
 def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
     """Train (or load) the setting's flow row; ``<out>/<folder>/flow/`` and its record ``<folder>.json``."""
-    from behaviorvla_eval import _embed, _threads
-
+    from vlapro_envs.experiments.behavior_units import instruction_encoder, worker_threads
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, build_behavior, load_training_demos, wandering_frames
-    from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig
+    from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
 
     fp = {**s, "demos": demos, "seed": 0, **({"readout_kept": True} if s.get("pretrain") else {})}
     marker = out / f"{_folder(s)}.json"
     hit = cached_json(marker, fp, fresh)
     if hit is not None:
         return hit
-    _threads()
+    worker_threads()
     data = load_training_demos(list(BEHAVIOR_SEEN), out / f"demos_{s['camera']}_{s['frame_size']}", demos,
                                pixels=True, frame_size=s["frame_size"], camera=s["camera"], progress=False)
     vision = {} if s.get("flow_obs") == "state" else dict(
@@ -101,7 +114,7 @@ def train(s: dict, out: Path, demos: int, fresh: bool) -> dict:
     extra = None
     if s.get("wander"):  # seeds 5000, ... (the default): apart from the demos' and the probe episodes' (1000, ...)
         extra = wandering_frames(list(BEHAVIOR_SEEN), s["wander"], frame_size=s["frame_size"], camera=s["camera"])
-    r = build_behavior(data, out / _folder(s), seed=0, embed=_embed(), configs={"flow": cfg}, progress=False,
+    r = build_behavior(data, out / _folder(s), seed=0, embed=instruction_encoder(), configs={"flow": cfg}, progress=False,
                        pretrain_frames=extra)
     m = r["models"]["flow"]
     rec = {"fingerprint": fp, "wall_s": time.perf_counter() - t0, "stage2_last": m.log[-1],
@@ -133,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--workers", type=int, default=2, help="rollout workers")
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "pixel-readout")
-    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--results", type=Path, default=RESULTS / "pixel_flow")
     p.add_argument("--name", default="pixel_flow_probe", help="results file stem (default pixel_flow_probe)")
     p.add_argument("--state-rows", action="store_true",
                    help="also the state flow on the same demos (same camera, frame size and steps), on true positions "
@@ -188,7 +201,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         rows.append(row)
     result: dict[str, Any] = {"tasks": list(TASKS), "episodes": a.episodes, "rows": rows,
                               "wall_s": time.perf_counter() - t0,
-                              "run_line": run_line("pixel_flow_probe.py", argv),
+                              "run_line": run_line("studies/pixel_flow_probe.py", argv),
                               "environment": environment()}
     md = "\n".join([
         f"# Pixel flow probe ({result['run_line']})", "",

@@ -13,7 +13,7 @@ size) are recorded under ``<out>/demos_<camera>_<size>`` where missing (about 4 
 at 64 px). Writes ``<results>/<name>.{json,md,png}`` (``--name``, default ``pixel_readout``); the
 held-out error every 500 steps is in the JSON and, past 1,500 steps, in the figure.
 
-    python benchmarks/pixel_readout.py --out artifacts/pixel-readout --results docs/results
+    python benchmarks/studies/pixel_readout.py --out artifacts/pixel-readout --results docs/results/pixel_readout
 """
 
 from __future__ import annotations
@@ -25,8 +25,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from _common import (RESULTS, ROOT, cached_json, environment, markdown_table, pool_map, run_line, write_json,
-                     write_png, write_text)
+from vlapro_envs.experiments.results import (cached_json, environment, markdown_table, run_line, write_json, write_png,
+                                             write_text)
+from vlapro_envs.experiments.units import map_units
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = ROOT / "docs" / "results"
 
 TARGETS = ("object x", "object y", "object z", "goal x", "goal y", "goal z")
 SLOTS = (4, 5, 6, 36, 37, 38)
@@ -147,7 +151,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "pixel-readout")
-    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--results", type=Path, default=RESULTS / "pixel_readout")
     p.add_argument("--name", default="pixel_readout", help="results file stem (default pixel_readout)")
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     a = p.parse_args(argv)
@@ -161,13 +165,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
     jobs = [{"camera": c, "frame_size": s, "encoder": e, "demos": a.demos, "steps": a.steps, "seed": a.seed,
              "demos_root": str(a.out / f"demos_{c}_{s}"), "fresh": a.fresh,
              "cache": str(a.out / f"readout_{c}_{s}_{e}_{a.steps}_{a.seed}.json")} for c, s, e in settings]
-    got = pool_map(readout_job, jobs, a.workers, "readout probes")
+    got = map_units(readout_job, jobs, a.workers, "readout probes")
     result: dict[str, Any] = {
         "targets": list(TARGETS), "steps": a.steps, "demos": a.demos, "seed": a.seed, "frames": got[0]["frames"],
         "rows": [{"camera": j["camera"], "frame_size": j["frame_size"], "encoder": j["encoder"],
                   "held_out": g["held_out"], "curve": g["curve"], "wall_s": g["wall_s"]} for j, g in zip(jobs, got)],
         "wall_s": time.perf_counter() - t0,
-        "run_line": run_line("pixel_readout.py", argv),
+        "run_line": run_line("studies/pixel_readout.py", argv),
         "environment": environment(),
     }
     a.results.mkdir(parents=True, exist_ok=True)
