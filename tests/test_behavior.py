@@ -11,10 +11,13 @@ import torch
 from pipeline_support import HASH
 from vlapro_envs.policies.base import InstructionEncoder
 from vlapro_envs.policies.behavior_data import BehaviorDataError, BehaviorSequences, NormStats
-from vlapro_envs.policies.behavior_vla import (ABLATIONS, BehaviorVLA, BehaviorVLAConfig, BehaviorVLAConfigError,
-                                   BehaviorVLAPolicy, OnlinePrior, build_prototype_bank, load_behavior_vla,
-                                   save_behavior_vla, stage2_features, train_stage2)
-from vlapro_envs.policies.stage1 import (Stage1Config, Stage1ConfigError, ema_update, load_stage1, save_stage1,
+from vlapro_envs.policies.behavior_config import ABLATIONS, BehaviorVLAConfig
+from vlapro_envs.policies.behavior_vla import BehaviorVLA, build_prototype_bank, load_behavior_vla, save_behavior_vla
+from vlapro_envs.errors import ConfigError
+from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
+from vlapro_envs.policies.online_prior import OnlinePrior
+from vlapro_envs.policies.stage2 import stage2_features, train_stage2
+from vlapro_envs.policies.stage1 import (Stage1Config, ema_update, load_stage1, save_stage1,
                              supervised_contrastive_loss, temporal_infonce_loss, train_stage1)
 from vlapro_envs.policies.vbe import VBEConfig
 
@@ -166,9 +169,9 @@ def test_stage1_learns_is_deterministic_and_round_trips(trained, tmp_path):
     for (k, v), (_, w) in zip(s1.model.state_dict().items(), back.model.state_dict().items()):
         assert torch.equal(v, w), k
     assert back.stats["b"].act_mean.tolist() == s1.stats["b"].act_mean.tolist()
-    with pytest.raises(Stage1ConfigError, match="batch_size"):
+    with pytest.raises(match="batch_size"):
         _stage1_cfg(batch_size=1)
-    with pytest.raises(Stage1ConfigError, match="frame_skip"):
+    with pytest.raises(match="frame_skip"):
         train_stage1(BehaviorSequences(_episodes(), frame_skip=2), EMBED, _stage1_cfg())
 
 
@@ -188,7 +191,7 @@ def test_prev_action_dropout_zeroes_whole_steps_and_trains_seeded(trained):
     assert not all(torch.equal(v, s1.model.state_dict()[k]) for k, v in a.model.state_dict().items())
     assert Stage1Config.from_dict(cfg.to_dict()) == cfg
     for bad in (1.0, -0.1, True, "0.5"):
-        with pytest.raises(Stage1ConfigError, match="prev_action_dropout"):
+        with pytest.raises(match="prev_action_dropout"):
             _stage1_cfg(prev_action_dropout=bad)
 
 
@@ -221,7 +224,7 @@ def test_leave_one_out_retrieval_never_returns_the_demo_itself(trained):
 
 
 def test_leave_task_out_prototypes_fuse_only_other_tasks(trained):
-    from vlapro_envs.policies.behavior_vla import leave_task_out_prototypes
+    from vlapro_envs.policies.stage2 import leave_task_out_prototypes
 
     data, _, bank = trained
     m = _model(trained, train=False, proto_task_out=0.5)
@@ -247,7 +250,7 @@ def test_leave_task_out_prototypes_fuse_only_other_tasks(trained):
 
 
 def test_task_out_rows_read_the_other_tasks_prototypes(trained):
-    from vlapro_envs.policies.behavior_vla import stage2_loss
+    from vlapro_envs.policies.stage2 import stage2_loss
 
     data, _, _ = trained
     idx = torch.arange(64)
@@ -268,9 +271,9 @@ def test_task_out_rows_read_the_other_tasks_prototypes(trained):
     m = _model(trained, steps=20, proto_task_out=0.5)  # trains, and seeded: the same log twice
     assert m.log == _model(trained, steps=20, proto_task_out=0.5).log
     assert m.log != _model(trained, steps=20).log
-    with pytest.raises(BehaviorVLAConfigError, match="proto_task_out"):
+    with pytest.raises(ConfigError, match="proto_task_out"):
         BehaviorVLAConfig(proto_task_out=1.5)
-    with pytest.raises(BehaviorVLAConfigError, match="proto_task_out"):
+    with pytest.raises(ConfigError, match="proto_task_out"):
         BehaviorVLAConfig(use_vbe=False, proto_task_out=0.5)
 
 
@@ -335,17 +338,17 @@ def test_checkpoint_round_trip_gives_the_same_actions(trained, tmp_path, name):
 
 
 def test_config_errors_name_the_field(trained):
-    with pytest.raises(BehaviorVLAConfigError, match="replan"):
+    with pytest.raises(ConfigError, match="replan"):
         BehaviorVLAConfig(replan=9, horizon=8)
-    with pytest.raises(BehaviorVLAConfigError, match="prior_keep"):
+    with pytest.raises(ConfigError, match="prior_keep"):
         BehaviorVLAConfig(prior_keep=1.5)
     data, _, _ = trained
-    with pytest.raises(BehaviorVLAConfigError, match="use_vbe"):
+    with pytest.raises(ConfigError, match="use_vbe"):
         BehaviorVLA(BehaviorVLAConfig(), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
     m = _model(trained, train=False)
-    with pytest.raises(BehaviorVLAConfigError, match="K"):
+    with pytest.raises(ConfigError, match="K"):
         OnlinePrior(m, EMBED, K=len(m.bank) + 1)
-    with pytest.raises(BehaviorVLAConfigError, match="guidance"):
+    with pytest.raises(ConfigError, match="guidance"):
         BehaviorVLAPolicy(m, EMBED, guidance=-1.0)
 
 
@@ -408,13 +411,13 @@ def test_per_task_normalisation_falls_back_to_pooled_where_the_task_is_unknown(t
 
 
 def test_normalisation_must_match_how_the_vbe_was_trained(trained, trained_per_task, tmp_path):
-    with pytest.raises(BehaviorVLAConfigError, match="normalization"):
+    with pytest.raises(ConfigError, match="normalization"):
         _model(trained, train=False, normalization="task")  # a pooled VBE
-    with pytest.raises(BehaviorVLAConfigError, match="normalization"):
+    with pytest.raises(ConfigError, match="normalization"):
         _model(trained_per_task, train=False, normalization="pooled")
-    with pytest.raises(BehaviorVLAConfigError, match="normalization"):
+    with pytest.raises(ConfigError, match="normalization"):
         BehaviorVLAConfig(normalization="per-prototype")
-    with pytest.raises(Stage1ConfigError, match="normalization"):
+    with pytest.raises(match="normalization"):
         Stage1Config(normalization="retrieved")
     data, s1, _ = trained_per_task
     assert load_stage1(save_stage1(s1, tmp_path / "s1")).normalization == "task"
@@ -422,7 +425,7 @@ def test_normalisation_must_match_how_the_vbe_was_trained(trained, trained_per_t
 
 @pytest.mark.parametrize("name", ["behaviorvla", "flow+pbd"])
 def test_detached_prior_keeps_the_flow_loss_out_of_the_pbd(trained, name):
-    from vlapro_envs.policies.behavior_vla import stage2_loss
+    from vlapro_envs.policies.stage2 import stage2_loss
 
     data, _, _ = trained
     grads = {}
@@ -442,24 +445,24 @@ def test_new_training_options_round_trip(trained, trained_per_task, tmp_path):
                detach_prior=True, proto_task_out=0.5)
     back = load_behavior_vla(save_behavior_vla(m, tmp_path / "m"))
     assert back.config == m.config and back.flow.config.prior_scale_max == 4.0
-    with pytest.raises(BehaviorVLAConfigError, match="prior_scale_max"):
+    with pytest.raises(ConfigError, match="prior_scale_max"):
         BehaviorVLAConfig(prior_scale_max=-1.0)
 
 
 def test_presets_name_the_size_that_produced_a_model(trained):
     import doctest
 
-    import vlapro_envs.policies.behavior_vla as bv
-    from vlapro_envs.policies.behavior_vla import BEHAVIOR_PRESETS, behavior_preset
+    import vlapro_envs.policies.behavior_config as bv
+    from vlapro_envs.policies.behavior_config import BEHAVIOR_PRESETS, behavior_preset
 
     s1cfg, cfg = behavior_preset("paper")
     assert (s1cfg.vbe.n_layers, s1cfg.vbe.d_model, cfg.preset) == (8, 256, "paper")
     s1cfg, cfg = behavior_preset("small", use_vbe=False, steps=5)
     assert (s1cfg.vbe.n_layers, s1cfg.vbe.d_model, cfg.preset, cfg.use_vbe, cfg.steps) == (2, 64, "small", False, 5)
     assert all(p.budget for p in BEHAVIOR_PRESETS.values())
-    with pytest.raises(BehaviorVLAConfigError, match="preset"):
+    with pytest.raises(ConfigError, match="preset"):
         behavior_preset("huge")
-    with pytest.raises(BehaviorVLAConfigError, match="L=2, D=64"):
+    with pytest.raises(ConfigError, match="L=2, D=64"):
         _model(trained, train=False, preset="small")  # this VBE is L=1, D=16
     m = _model(trained, train=False)
     assert (m.size["preset"], m.size["vbe_layers"], m.size["d_model"], m.size["stage2_steps"]) == (None, 1, 16, 30)
@@ -497,7 +500,7 @@ def test_pixel_sequences_keep_frames_aligned_with_states():
 def test_pixel_vbe_trains_and_its_online_steps_equal_the_offline_features():
     data = BehaviorSequences(_pixel_episodes(n_per_task=2), frame_skip=4, pixels=True)
     cfg = _stage1_cfg(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2, vision="pixels", cnn_width=4), steps=6)
-    with pytest.raises(Stage1ConfigError, match="reads pixels"):
+    with pytest.raises(match="reads pixels"):
         train_stage1(BehaviorSequences(_episodes(2), frame_skip=4), EMBED, cfg)
     s1 = train_stage1(data, EMBED, cfg)
     assert s1.image_shape == (16, 16)

@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from behavior_support import hand_rollout
 from pipeline_support import HASH
 from vlapro_envs.policies.base import InstructionEncoder
-from vlapro_envs.policies.behavior_vla import ABLATIONS, BehaviorVLAConfig, BehaviorVLAPolicy, load_behavior_vla
+from vlapro_envs.policies.behavior_config import ABLATIONS, BehaviorVLAConfig
+from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
+from vlapro_envs.policies.behavior_vla import load_behavior_vla
 from vlapro_envs.policies.stage1 import Stage1Config
 from vlapro_envs.policies.vbe import VBEConfig
 from vlapro_envs.errors import VLAProError
@@ -132,8 +135,17 @@ def test_pixel_vbe_runs_on_state_pixel_envs(pixel_model):
     load_training_demos(["push"], root / "state_demos", 1, progress=False)  # recorded without frames
     with pytest.raises(BehaviorBuildError, match="has no frames"):
         load_training_demos(["push"], root / "state_demos", 1, pixels=True, progress=False)
-    flags = rollout_success(root / "run" / "behaviorvla", "reach", [0], max_steps=6, embedder="hash")
-    assert flags == [False] or flags == [True]
+    run = root / "run" / "behaviorvla"
+    flags = rollout_success(run, "reach", [0], max_steps=6, embedder="hash")
+    (rec,) = run_job(Job(Method("behaviorvla"), "reach", (0,), 0, str(run.resolve()), 6, options=(("embedder", "hash"),)))
+    # the engine's episode is the model stepped by hand on a 224x224 state+pixels env from the same seed
+    hand = hand_rollout(model, EMBED, "reach", 0, 6, obs_mode="state+pixels", height=224, width=224)
+    assert flags == [rec.success] == [hand["success"]]
+    assert rec.steps == hand["steps"] and rec.reward == pytest.approx(hand["reward"], rel=1e-6)
+    # and it reads the frame: the same seed in a randomised scene (same state, other pixels) acts otherwise
+    shifted = hand_rollout(model, EMBED, "reach", 0, 6, obs_mode="state+pixels", height=224, width=224,
+                           visual="randomized")
+    assert np.abs(shifted["actions"] - hand["actions"]).max() > 1e-6
     back = load_behavior_vla(root / "run" / "behaviorvla")
     assert back.stage1.image_shape == (224, 224)
     with pytest.raises(BehaviorBuildError, match="holds 224x224 frames, 32x32 were asked"):
@@ -312,48 +324,46 @@ def test_more_configurations_reuse_a_builds_vbe_and_bank(built):
                        stage1_from=root / "run" / "flow")
 
 
-def test_phase_action_feeds_the_phase_step_the_chosen_action(built):
-    from vlapro_envs.experiments.behavior import build_behavior_method
-    from vlapro_envs.experts import make_expert
+def test_phase_step_reads_the_executed_action(built):
+    # eq. 7: every `replan` steps the policy's phase state advances on (O_t, a_{t-1}) with a_{t-1} the action it
+    # executed; an OnlinePrior stepped by hand on the same observations and executed actions ends in the same state
+    import gymnasium as gym
+
+    from vlapro_envs.policies.online_prior import OnlinePrior
 
     root, _, _ = built
-    run = str(root / "run" / "behaviorvla")
-    job = lambda pa, seeds=(0, 1): Job(Method("behaviorvla", params=(("phase_action", pa),)), "reach", seeds, 3,  # noqa: E731
-                                       run, 12, options=(("embedder", "hash"),))
-    default = Job(Method("behaviorvla"), "reach", (0, 1), 3, run, 12, options=(("embedder", "hash"),))
-    assert [(r.success, r.steps, r.reward) for r in run_job(job("executed"))] == \
-        [(r.success, r.steps, r.reward) for r in run_job(default)]  # eq. 7's executed action is the default
-    seen = {}
-    for pa in ("executed", "expert", "none"):
-        ctrl, make = build_behavior_method(job(pa, (0,)), {})
-        env = make(0)
-        obs, info = env.reset(seed=0)
-        ctrl.reset(obs[None], [info])
-        a = ctrl.act(obs[None], [info], np.ones(1, bool))
-        seen[pa] = (a, ctrl.policy.previous_action)
-    a, prev = seen["executed"]
-    np.testing.assert_array_equal(prev, a)
-    a, prev = seen["expert"]
-    np.testing.assert_allclose(prev[0], make_expert("reach")(obs))  # the expert's action at the same state
-    assert not np.allclose(prev, a)
-    assert seen["none"][1] is None
+    model = load_behavior_vla(root / "run" / "behaviorvla")
+    policy = BehaviorVLAPolicy(model, EMBED)
+    env = gym.make("VLAPro/reach-v0", max_episode_steps=12)
+    obs, info = env.reset(seed=0)
+    instr = [info["instruction"]]
+    policy.reset(obs[None], instr, seeds=[0])
+    seen, steps = [], 3 * model.replan
+    for t in range(steps):
+        a = policy.act(obs[None])
+        seen.append((obs[None], a))
+        obs, *_ = env.step(a[0])
+    env.close()
+
+    def replay(feed):  # an OnlinePrior stepped by hand every `replan` steps, fed feed(t) as a_{t-1}
+        ref = OnlinePrior(model, EMBED)
+        ref.begin(seen[0][0], instr)
+        for t in range(0, steps, model.replan):
+            ref.observe(seen[t][0], None if t == 0 else feed(t))
+        return ref._state.h + ref._state.inputs
+
+    mine = policy.online._state.h + policy.online._state.inputs
+    assert policy.online._state.t == steps // model.replan
+    assert all(torch.equal(x, y) for x, y in zip(replay(lambda t: seen[t - 1][1]), mine))  # the executed action
+    assert not all(torch.equal(x, y) for x, y in zip(replay(lambda t: np.zeros_like(seen[t - 1][1])), mine))
 
 
-def test_phase_action_is_checked(built):
+def test_phase_action_param_is_refused(built):
     root, _, _ = built
-    with pytest.raises(BehaviorBuildError, match="phase_action must be one of"):
-        run_job(Job(Method("behaviorvla", params=(("phase_action", "oracle"),)), "reach", (0,), 3,
-                    str(root / "run" / "behaviorvla"), 4, options=(("embedder", "hash"),)))
-    with pytest.raises(BehaviorBuildError, match="no prior that reads"):
+    with pytest.raises(BehaviorBuildError, match="phase_action is no longer taken"):
         run_job(Job(Method("behaviorvla", params=(("phase_action", "expert"),)), "reach", (0,), 3,
-                    str(root / "run" / "flow+pbd"), 4, options=(("embedder", "hash"),)))
-    policy = BehaviorVLAPolicy(load_behavior_vla(root / "run" / "behaviorvla"), EMBED)
-    policy.reset(np.zeros((2, 39), np.float32), ["reach the goal"] * 2)
-    with pytest.raises(ValueError, match=r"previous_action must be None or finite \(2, 4\)"):
-        policy.previous_action = np.zeros((1, 4))
-    with pytest.raises(ValueError, match="previous_action"):
-        policy.previous_action = np.full((2, 4), np.nan)
-
+                    str(root / "run" / "behaviorvla"), 4, options=(("embedder", "hash"),)))
+    assert not hasattr(BehaviorVLAPolicy, "previous_action")
 
 def test_with_memory_adds_rows_built_as_the_training_rows(built):
     from vlapro_envs.policies.behavior_vla import with_memory

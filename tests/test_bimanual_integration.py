@@ -50,7 +50,7 @@ def _tiny_policy(seed):
 
 def test_procedural_memory_wrapper_on_the_gym_view(tmp_path):
     from vlapro_envs.memory import ExactMatchEmbedder, ProceduralMemoryBank, make_lora, save_adapter
-    from vlapro_envs.policies.extractors import OracleExtractor
+    from vlapro_envs.policies.oracle_extractor import OracleExtractor
     from vlapro_envs.wrappers import ProceduralMemoryWrapper
 
     bank = ProceduralMemoryBank(ExactMatchEmbedder())
@@ -81,7 +81,9 @@ def test_phase_prior_wrapper_on_the_gym_view(demos):
     from vlapro_envs.memory.prototypes import PrototypeConfig
     from vlapro_envs.policies.base import InstructionEncoder
     from vlapro_envs.policies.behavior_data import BehaviorSequences
-    from vlapro_envs.policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, build_prototype_bank, train_stage2
+    from vlapro_envs.policies.behavior_vla import BehaviorVLA, build_prototype_bank
+    from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
+    from vlapro_envs.policies.stage2 import train_stage2
     from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
     from vlapro_envs.policies.vbe import VBEConfig
     from vlapro_envs.wrappers import PhasePriorWrapper

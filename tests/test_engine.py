@@ -109,6 +109,48 @@ def test_batched_forward_matches_one_episode_at_a_time(run_dir):
         assert abs(a.reward - b.reward) < 1e-3 * max(1.0, abs(b.reward))
 
 
+def test_activate_batch_runs_distinct_queries_as_each_sample_alone(run_dir, monkeypatch):
+    """Episodes that retrieve different memories share one forward (activate_batch, eq. 6 per sample);
+    each row equals that sample run alone through the plain fused path (activate)."""
+    import torch
+
+    from vlapro_envs.experiments.methods import build_policy_method
+
+    opts = (("embedder", "hash"),)
+    m = Method("vlapro", extractor="oracle", k=2)
+    cache: dict = {}
+    controller, make_push = build_policy_method(Job(m, "push-wall", SEEDS, 0, run_dir, max_steps=24, options=opts), cache)
+    _, make_reach = build_policy_method(Job(m, "reach-wall", SEEDS, 0, run_dir, max_steps=24, options=opts), cache)
+    # one batch, three episodes: push-wall, reach-wall, push-wall: the oracle reads two different procedural states
+    envs = [make_push(0), make_reach(1), make_push(2)]
+    first = [env.reset(seed=s) for env, s in zip(envs, SEEDS)]
+    obs = np.stack([o for o, _ in first])
+    infos = [info for _, info in first]
+    weights = [dict(zip(i["memory"]["tasks"], i["memory"]["weights"])) for i in infos]
+    assert weights[0] != weights[1] and all(weights), weights  # distinct, non-empty fused sets
+    ctx = controller.ctx
+    calls = []
+    real = ctx.handle.activate_batch
+    monkeypatch.setattr(ctx.handle, "activate_batch", lambda alphas: (calls.append(alphas), real(alphas))[1])
+    controller.reset(obs, infos)
+    controller.act(obs, infos, np.ones(3, dtype=bool))
+    assert len(calls) == 1 and [dict(a) for a in calls[0]] == weights  # the batched path ran, once, with these sets
+    assert ctx.handle.active_batch is None and ctx.handle.active == {}  # and was switched off after the forward
+    emb = ctx.encoder([i["instruction"] for i in infos])
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    with torch.no_grad():
+        base = ctx.policy(x, emb).numpy()
+        alone = []
+        for i, w in enumerate(weights):
+            with ctx.handle.fused(w):
+                alone.append(ctx.policy(x[i : i + 1], emb[i : i + 1])[0].numpy())
+    alone = np.stack(alone)
+    np.testing.assert_allclose(controller.chunks, alone, rtol=1e-5, atol=1e-6)
+    assert np.abs(alone - base).max() > 1e-4  # the memories do change the chunk: the comparison can fail
+    for env in envs:
+        env.close()
+
+
 def test_same_records_whatever_the_workers(run_dir):
     jobs = _jobs(run_dir)
     one = run_jobs(jobs, LocalBackend(1), progress=False)

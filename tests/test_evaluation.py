@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -32,8 +33,8 @@ def _config(**kw) -> EvalConfig:
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
-    res = run_eval(root, seeds=[0], config=_config(), build_config=_tiny(), embedder=ExactMatchEmbedder(),
-                   instruction_embedder="hash", workers=1, progress=False, command="test")
+    res = run_eval(root, _config(train_seeds=(0,), build_config=_tiny(), embedder=ExactMatchEmbedder(),
+                                 instruction_embedder="hash", workers=1, progress=False, command="test"))
     return root, res
 
 
@@ -44,8 +45,11 @@ def test_table_and_json_structure(result):
     assert s["methods"] == names and s["baseline"] == "base"
     for m in names:
         a = s["aggregates"][m]
-        assert a["mean_ci95"][0] <= a["mean"] <= a["mean_ci95"][1] and a["tasks"] == 2
-        assert a["runs"] == 1
+        assert a["tasks"] == 2 and a["runs"] == 1
+        # one training seed: rliable's stratified bootstrap resamples runs, so the interval is the point itself
+        # (the multi-run intervals are checked in test_aggregate_cis_over_training_seeds_are_rliables)
+        assert a["mean_ci95"] == [a["mean"], a["mean"]] and a["iqm_ci95"] == [a["iqm"], a["iqm"]]
+        assert a["mean"] == pytest.approx(np.mean(s["scores"][m]))
         for t in TASKS:
             c = s["cells"][m][t]
             assert c["trials"] == 3 and 0 <= c["successes"] <= 3
@@ -109,9 +113,48 @@ def test_gated_and_dropout_rows_read_their_own_gate_and_build(result):
 
 def test_rerun_resumes_from_checkpoints_with_the_same_numbers(result):
     root, res = result
-    again = run_eval(root, seeds=[0], config=_config(), instruction_embedder="hash", workers=1, progress=False)
+    again = run_eval(root, _config(train_seeds=(0,), instruction_embedder="hash", workers=1, progress=False))
     assert again["engine"]["resumed"] == again["engine"]["jobs"] and again["engine"]["run"] == 0
     assert again["summary"] == res["summary"] and again["records"] == res["records"]
+
+
+def _records(successes):
+    """Episode records from ``{(method, train_seed, task): [flags]}``, eval seeds 1000, 1001, ..."""
+    return [EpisodeRecord(m, t, s, 1000 + i, bool(f), 8, 0.0, None, {})
+            for (m, s, t), flags in successes.items() for i, f in enumerate(flags)]
+
+
+def test_aggregate_cis_over_training_seeds_are_rliables():
+    """Three training seeds with different success rates: the summary's CIs are rliable's stratified bootstrap of
+    the (runs, tasks) matrix computed here by hand, and they strictly contain the point."""
+    import rliable.library as rly
+    import rliable.metrics as metrics
+
+    from vlapro_envs.experiments.report import summarize_records
+
+    rng = np.random.default_rng(3)
+    rates = {"base": (0.2, 0.5, 0.3), "vlapro[oracle,k=2]": (0.5, 0.9, 0.6)}
+    flags = {(m, s, t): list(rng.random(10) < rates[m][s] + 0.1 * ti)
+             for m in rates for s in (0, 1, 2) for ti, t in enumerate(TASKS)}
+    summary = summarize_records(_records(flags), list(rates), list(TASKS), baseline="base", reps=500)
+    scores = {m: np.array([[np.mean(flags[m, s, t]) for t in TASKS] for s in (0, 1, 2)]) for m in rates}  # (runs, tasks)
+    np.random.seed(0)  # rliable draws from numpy's global generator too; aggregate seeds both with 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        _, cis = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]),
+                                            reps=500, random_state=np.random.RandomState(0))
+    for m in rates:
+        assert len({tuple(r) for r in scores[m]}) == 3  # the runs differ: the interval cannot collapse
+        assert summary["scores"][m] == scores[m].tolist()
+        a = summary["aggregates"][m]
+        assert a["runs"] == 3 and a["mean"] == pytest.approx(scores[m].mean())
+        assert a["mean_ci95"] == pytest.approx(cis[m][:, 0].tolist()) and a["iqm_ci95"] == pytest.approx(cis[m][:, 1].tolist())
+        assert a["mean_ci95"][0] < a["mean"] < a["mean_ci95"][1]
+        assert a["iqm_ci95"][0] < a["iqm"] < a["iqm_ci95"][1]
+        for t in TASKS:  # per task: two-level bootstrap over training seeds, then episodes
+            c = summary["cells"][m][t]
+            assert c["successes"] == sum(sum(flags[m, s, t]) for s in (0, 1, 2)) and c["trials"] == 30
+            assert c["ci95"][0] < c["mean"] < c["ci95"][1]
 
 
 def test_aggregates_follow_rliable():

@@ -8,7 +8,8 @@ import torch
 
 from vlapro_envs.experiments.demos import load_demos, record_demos
 from vlapro_envs.memory import FunctionEmbedder
-from vlapro_envs.policies.extractors import DEFAULT_VIEWS, ExtractorArgumentError, LearnedExtractor
+from vlapro_envs.policies.learned_extractor import DEFAULT_VIEWS, LearnedExtractor
+from vlapro_envs.policies.extractors import ExtractorArgumentError
 
 torch.set_num_threads(1)
 

@@ -15,19 +15,10 @@ import vlapro_envs
 from vlapro_envs.memory import FunctionEmbedder, ProceduralState, ProceduralStateError
 from vlapro_envs.schema import FIELDS, SCHEMA, SCORED_FIELDS
 from vlapro_envs.policies import load_minari_episodes
-from vlapro_envs.policies.extractors import (
-    FIELD_CONSTRAINTS,
-    ExtractionError,
-    ExtractorFormatError,
-    LearnedExtractor,
-    OracleExtractor,
-    ProceduralStateExtractor,
-    VLMExtractor,
-    append_dedup,
-    build_prompt,
-    dedup_states,
-    image_of,
-)
+from vlapro_envs.policies.vlm_extractor import FIELD_CONSTRAINTS, VLMExtractor, build_prompt
+from vlapro_envs.policies.extractors import ExtractionError, ExtractorFormatError, ProceduralStateExtractor, append_dedup, dedup_states, image_of
+from vlapro_envs.policies.learned_extractor import LearnedExtractor
+from vlapro_envs.policies.oracle_extractor import OracleExtractor
 from vlapro_envs.experiments.demos import dataset_id, load_demos, record_demos
 
 torch.set_num_threads(1)

@@ -15,14 +15,17 @@ import numpy as np
 import pytest
 import torch
 
+from behavior_support import hand_rollout
 from pipeline_support import HASH
 from vlapro_envs.experts import make_expert
 from vlapro_envs.policies.base import InstructionEncoder
 from vlapro_envs.policies.behavior_data import BehaviorSequences
-from vlapro_envs.policies.behavior_vla import (ABLATIONS, PROPRIO_DIMS, BehaviorVLA, BehaviorVLAConfig,
-                                               BehaviorVLAConfigError, BehaviorVLAPolicy, build_prototype_bank,
-                                               load_behavior_vla, save_behavior_vla, train_stage2)
-from vlapro_envs.policies.flow import FlowConfig, FlowConfigError, FlowPolicy, FrameShapeError
+from vlapro_envs.policies.behavior_config import ABLATIONS, PROPRIO_DIMS, BehaviorVLAConfig
+from vlapro_envs.policies.behavior_vla import BehaviorVLA, build_prototype_bank, load_behavior_vla, save_behavior_vla
+from vlapro_envs.errors import ConfigError
+from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
+from vlapro_envs.policies.stage2 import train_stage2
+from vlapro_envs.policies.flow import FlowConfig, FlowPolicy, FrameShapeError
 from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
 from vlapro_envs.policies.vbe import VBEConfig
 
@@ -173,11 +176,11 @@ def test_flow_config_round_trips_the_new_fields():
     for kw, field in ((dict(vision="rgb"), "vision"), (dict(state_dims=(0, 39)), "state_dims"),
                       (dict(state_dims=(1, 1)), "state_dims"), (dict(state_dims=()), "state_dims"),
                       (dict(image_dim=0), "image_dim")):
-        with pytest.raises(FlowConfigError) as ei:
+        with pytest.raises(ConfigError) as ei:
             FlowConfig(**kw)
-        assert ei.value.field == field
+        assert ei.value.field == f"FlowConfig.{field}"
     assert FlowConfig(vision="pixels", state_dims=()).state_width == 0  # the frame alone
-    with pytest.raises(BehaviorVLAConfigError, match="flow_obs"):
+    with pytest.raises(ConfigError, match="flow_obs"):
         BehaviorVLAConfig(flow_obs="rgb")
 
 
@@ -209,7 +212,7 @@ def test_wrong_frames_raise_a_typed_error_naming_the_expected_shape(demos):
            for s, p, a, t, i in zip(data.obs, data.pixels, data.actions, data.task_names, data.instructions)]
     with pytest.raises(FrameShapeError, match="32x32"):
         train_stage2(m, BehaviorSequences(eps, frame_skip=4, pixels=True), EMBED)
-    with pytest.raises(BehaviorVLAConfigError, match="pixels=True"):
+    with pytest.raises(ConfigError, match="pixels=True"):
         train_stage2(m, BehaviorSequences([{**e, "observations": e["observations"]["state"]} for e in eps]), EMBED)
 
 
@@ -298,11 +301,31 @@ def test_the_engine_runs_a_pixel_flow_row_on_frame_envs(demos, tmp_path):
     """A behaviorvla job whose flow (not its VBE) reads frames gets state+pixels envs at the training frame size."""
     from vlapro_envs.experiments.engine import Job, Method, run_job
 
-    path = save_behavior_vla(_model(demos, "flow", "pixels"), tmp_path / "flow-px")
+    model = _model(demos, "flow", "pixels")
+    path = save_behavior_vla(model, tmp_path / "flow-px")
     recs = run_job(Job(Method("behaviorvla"), "reach", (3, 4), 0, str(path), max_steps=8, options=(("embedder", "hash"),)))
-    assert [r.steps for r in recs] == [8, 8] and all(np.isfinite(r.reward) for r in recs)
+    _same_as_by_hand(recs, model, path, (3, 4), 8)
     again = run_job(Job(Method("behaviorvla"), "reach", (3, 4), 0, str(path), max_steps=8, options=(("embedder", "hash"),)))
     assert [r.to_dict() for r in again] == [r.to_dict() for r in recs]  # seeded: same episodes
+    # the frames reach the actions: the same seeds in randomised scenes (same states, other pixels) act otherwise
+    shifted = [hand_rollout(model, EMBED, "reach", s, 8, obs_mode="state+pixels", height=HW, width=HW,
+                            visual="randomized") for s in (3, 4)]
+    clean = [hand_rollout(model, EMBED, "reach", s, 8, obs_mode="state+pixels", height=HW, width=HW) for s in (3, 4)]
+    assert all(np.abs(a["actions"] - b["actions"]).max() > 1e-6 for a, b in zip(shifted, clean))
+
+
+def _same_as_by_hand(recs, model, path, seeds, max_steps):
+    """The engine's records equal the model stepped by hand on 32x32 state+pixels envs: bit for bit for a
+    one-episode job (the same computation), to rounding for the batched one."""
+    from vlapro_envs.experiments.engine import Job, Method, run_job
+
+    for r, s in zip(recs, seeds):
+        hand = hand_rollout(model, EMBED, "reach", s, max_steps, obs_mode="state+pixels", height=HW, width=HW)
+        (alone,) = run_job(Job(Method("behaviorvla"), "reach", (s,), 0, str(path), max_steps=max_steps,
+                               options=(("embedder", "hash"),)))
+        assert (alone.seed, alone.success, alone.steps, alone.reward) == (s, hand["success"], hand["steps"], hand["reward"])
+        assert (r.seed, r.success, r.steps) == (s, hand["success"], hand["steps"])
+        assert abs(r.reward - hand["reward"]) < 1e-3 * max(1.0, abs(hand["reward"]))  # batched matmuls may round differently
 
 
 # -- (e) the frame encoder pretrained on the demo states (flow_image_pretrain) ------------------------
@@ -351,13 +374,13 @@ def test_pretraining_options_refuse_bad_input(demos):
                       (dict(flow_image_pretrain=5, flow_obs="state"), "flow_image_pretrain"),
                       (dict(flow_image_targets=()), "flow_image_targets"),
                       (dict(flow_image_targets=(4, 4)), "flow_image_targets")):
-        with pytest.raises(BehaviorVLAConfigError) as ei:
+        with pytest.raises(ConfigError) as ei:
             _cfg("flow", **kw)
-        assert ei.value.field == field
+        assert ei.value.field == f"BehaviorVLAConfig.{field}"
     cfg = _cfg("flow", flow_image_pretrain=5, flow_image_targets=[4, 5])  # JSON lists read back as tuples
     assert cfg.flow_image_targets == (4, 5)
     assert BehaviorVLAConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    with pytest.raises(BehaviorVLAConfigError, match=r"indices \[39\] are outside the 39-dim state"):
+    with pytest.raises(ConfigError, match=r"indices \[39\] are outside the 39-dim state"):
         _model(demos, "flow", flow_image_pretrain=5, flow_image_targets=(4, 39))
 
 
@@ -385,7 +408,7 @@ def test_the_kept_readout_reads_the_targets_in_state_units(demos, readout_model,
     np.testing.assert_array_equal(back.read_targets(frames[:5]), m.read_targets(frames[:5]))
     plain = _model(demos, "flow", steps=1)
     assert not plain.has_frame_readout
-    with pytest.raises(BehaviorVLAConfigError, match="keeps no frame readout"):
+    with pytest.raises(ConfigError, match="keeps no frame readout"):
         plain.read_targets(frames[:2])
 
 
@@ -559,7 +582,7 @@ def test_extra_pretraining_frames_join_the_readout_and_bad_ones_are_refused(demo
         train_stage2(build(), data, EMBED, pretrain_frames=(frames, states[:, :5]))
     with pytest.raises(FrameShapeError):
         train_stage2(build(), data, EMBED, pretrain_frames=(frames[:, :16, :16], states))
-    with pytest.raises(BehaviorVLAConfigError, match="pretrains no frame encoder"):
+    with pytest.raises(ConfigError, match="pretrains no frame encoder"):
         bare = BehaviorVLA(_cfg("flow", steps=1), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
         train_stage2(bare, data, EMBED, pretrain_frames=(frames, states))
 
@@ -568,8 +591,8 @@ def test_extra_pretraining_frames_join_the_readout_and_bad_ones_are_refused(demo
 
 
 def test_a_shared_frame_encoder_equals_the_flow_rows_own_and_is_copied_into_every_row(demos, tmp_path):
-    from vlapro_envs.policies.behavior_vla import (PretrainedFrameEncoder, load_frame_encoder,
-                                                   pretrain_shared_frame_encoder, save_frame_encoder)
+    from vlapro_envs.policies.frame_encoder import PretrainedFrameEncoder, load_frame_encoder, save_frame_encoder
+    from vlapro_envs.policies.stage2 import pretrain_shared_frame_encoder
 
     data = demos[0]
     pre = dict(flow_image_pretrain=20, flow_image_targets=(0, 1, 2), flow_image_frozen=True, steps=3)
@@ -608,19 +631,19 @@ def test_a_shared_frame_encoder_equals_the_flow_rows_own_and_is_copied_into_ever
     torch.testing.assert_close(pbd.read_targets(frames), own.read_targets(frames), rtol=0, atol=0)
     np.testing.assert_allclose(back.read_targets(frames), own.read_targets(frames), rtol=0, atol=1e-6)  # no model needed
     # refused: another recipe, another frame size, a model that pretrains nothing, both sources at once
-    with pytest.raises(BehaviorVLAConfigError, match="flow_image_pretrain 20 vs 21"):
+    with pytest.raises(ConfigError, match="flow_image_pretrain 20 vs 21"):
         train_stage2(bare("flow", flow_image_pretrain=21), data, EMBED, frame_encoder=back)
-    with pytest.raises(BehaviorVLAConfigError, match="other settings"):
+    with pytest.raises(ConfigError, match="other settings"):
         train_stage2(bare("flow", seed=1), data, EMBED, frame_encoder=back)
     small = PretrainedFrameEncoder(back.recipe, (16, 16), back.tensors, back.readout_log)
-    with pytest.raises(BehaviorVLAConfigError, match=r"pretrained on \(16, 16\) frames"):
+    with pytest.raises(ConfigError, match=r"pretrained on \(16, 16\) frames"):
         train_stage2(bare("flow"), data, EMBED, frame_encoder=small)
-    with pytest.raises(BehaviorVLAConfigError, match="pretrains no frame encoder"):
+    with pytest.raises(ConfigError, match="pretrains no frame encoder"):
         plain = BehaviorVLA(_cfg("flow", steps=1), obs_dim=39, action_dim=4, instruction_dim=384, pooled=data.pooled)
         train_stage2(plain, data, EMBED, frame_encoder=back)
     with pytest.raises(ValueError, match="not both"):
         train_stage2(bare("flow"), data, EMBED, frame_encoder=back, pretrain_frames=(frames, states))
-    with pytest.raises(BehaviorVLAConfigError, match="no pretrained frame encoder"):
+    with pytest.raises(ConfigError, match="no pretrained frame encoder"):
         PretrainedFrameEncoder.from_model(bare("flow"))
 
 
@@ -646,8 +669,8 @@ def test_build_behavior_gives_every_pretraining_row_the_built_frame_encoder(demo
 
 def test_the_pixel_vbe_can_start_from_the_shared_frame_encoder(demos, tmp_path):
     from vlapro_envs.experiments.behavior import BehaviorBuildError, build_behavior
-    from vlapro_envs.policies.behavior_vla import pretrain_shared_frame_encoder, save_frame_encoder
-    from vlapro_envs.policies.stage1 import Stage1ConfigError
+    from vlapro_envs.policies.stage2 import pretrain_shared_frame_encoder
+    from vlapro_envs.policies.frame_encoder import save_frame_encoder
 
     data = demos[0]
     cfg = _cfg("flow", flow_image_pretrain=10, flow_image_targets=(0, 1, 2), flow_image_frozen=True,
@@ -661,10 +684,10 @@ def test_the_pixel_vbe_can_start_from_the_shared_frame_encoder(demos, tmp_path):
             torch.testing.assert_close(v, init[k], rtol=0, atol=1e-6)
     scratch = train_stage1(data, EMBED, replace(_s1_cfg("pixels"), vision_lr=1e-9))
     assert any(not torch.allclose(v, init[k], atol=1e-3) for k, v in scratch.model.vbe.vision_embed.state_dict().items())
-    with pytest.raises(Stage1ConfigError, match="must read pixels"):
+    with pytest.raises(ConfigError, match="must read pixels"):
         train_stage1(data, EMBED, _s1_cfg("state"), vision_init=init)
     wide = replace(_s1_cfg("pixels"), vbe=replace(_s1_cfg("pixels").vbe, d_model=32, n_heads=2))
-    with pytest.raises(Stage1ConfigError, match="does not fit"):
+    with pytest.raises(ConfigError, match="does not fit"):
         train_stage1(data, EMBED, wide, vision_init=init)
     save_frame_encoder(enc, tmp_path / "enc")
     with pytest.raises(BehaviorBuildError, match="vbe_encoder"):
@@ -676,7 +699,7 @@ def test_the_pixel_vbe_can_start_from_the_shared_frame_encoder(demos, tmp_path):
 
 def _prior_means(model, state, frame0, frames, instruction):
     """The prior's mean for one env that starts on ``frame0`` and then sees each of ``frames`` at the same state."""
-    from vlapro_envs.policies.behavior_vla import OnlinePrior
+    from vlapro_envs.policies.online_prior import OnlinePrior
 
     online = OnlinePrior(model, EMBED)
     pix = model.prior_reads_pixels
@@ -697,7 +720,7 @@ def test_a_frame_context_reads_the_scene_in_the_frames_and_a_state_context_does_
     assert fc.context.phase[0].in_features == fc.flow.frame_feature_dim == len(PROPRIO_DIMS) + 8
     a, b = _prior_means(fc, clean["state"], clean["pixels"], frames, instr)
     assert np.abs(a - b).max() > 1e-6  # same state, another frame at O_t: another prior
-    from vlapro_envs.policies.behavior_vla import OnlinePrior
+    from vlapro_envs.policies.online_prior import OnlinePrior
 
     stand_in = []
     for f0 in frames:  # another first frame: another z_proto stand-in
@@ -732,7 +755,9 @@ def _count_encodings(model):
 
 
 def test_a_frame_context_and_the_flow_encode_each_frame_once_with_the_same_result(demos):
-    from vlapro_envs.policies.behavior_vla import OnlinePrior, _frame_batch, stage2_features, stage2_loss
+    from vlapro_envs.policies.online_prior import OnlinePrior
+    from vlapro_envs.policies.behavior_frames import frame_batch
+    from vlapro_envs.policies.stage2 import stage2_features, stage2_loss
 
     data, _, _, scene = demos
     clean, shifted, instr = scene["clean"], scene["shifted"], scene["instruction"]
@@ -772,9 +797,9 @@ def test_a_frame_context_and_the_flow_encode_each_frame_once_with_the_same_resul
     assert calls == [8, 8]  # O_0's frames, then O_t's for the context and the flow
     ep = feats["episode"][idx]
     instr_t = feats["instructions"][feats["instruction_ids"][idx]]
-    at_t = _frame_batch(feats, idx)
+    at_t = frame_batch(feats, idx)
     with torch.no_grad():
-        z_proto, z_phase = fc.context(fc.flow.frame_features(feats["obs0_state"][ep], _frame_batch(feats, idx, first=True)),
+        z_proto, z_phase = fc.context(fc.flow.frame_features(feats["obs0_state"][ep], frame_batch(feats, idx, first=True)),
                                       instr_t, fc.flow.frame_features(feats["obs"][idx], at_t))
         ref = fc.flow.loss(feats["chunks"][idx], feats["obs"][idx], instr_t, prior_mean=fc.prior(z_proto, z_phase).mean,
                            action_mask=feats["chunk_mask"][idx], generator=torch.Generator().manual_seed(0), pixels=at_t)
@@ -782,7 +807,7 @@ def test_a_frame_context_and_the_flow_encode_each_frame_once_with_the_same_resul
 
 
 def test_precomputed_frame_features_are_checked(demos):
-    from vlapro_envs.policies.behavior_vla import OnlinePrior
+    from vlapro_envs.policies.online_prior import OnlinePrior
 
     _, _, _, scene = demos
     clean, instr = scene["clean"], scene["instruction"]
@@ -809,9 +834,9 @@ def test_precomputed_frame_features_are_checked(demos):
 
 
 def test_context_obs_refuses_bad_values():
-    with pytest.raises(BehaviorVLAConfigError, match="context_obs"):
+    with pytest.raises(ConfigError, match="context_obs"):
         _cfg("flow+pbd", "state", context_obs="frame")  # a state flow has no frame encoder to read with
-    with pytest.raises(BehaviorVLAConfigError, match="must be one of"):
+    with pytest.raises(ConfigError, match="must be one of"):
         _cfg("flow+pbd", "pixels", context_obs="pixels")
     assert BehaviorVLAConfig().context_obs == "state"
 
@@ -819,10 +844,11 @@ def test_context_obs_refuses_bad_values():
 def test_the_engine_runs_a_frame_context_row(demos, tmp_path):
     from vlapro_envs.experiments.engine import Job, Method, run_job
 
-    path = save_behavior_vla(_model(demos, "flow+pbd", "pixels", context_obs="frame"), tmp_path / "fc")
+    model = _model(demos, "flow+pbd", "pixels", context_obs="frame")
+    path = save_behavior_vla(model, tmp_path / "fc")
     job = Job(Method("behaviorvla"), "reach", (3, 4), 0, str(path), max_steps=8, options=(("embedder", "hash"),))
     recs = run_job(job)
-    assert [r.steps for r in recs] == [8, 8] and all(np.isfinite(r.reward) for r in recs)
+    _same_as_by_hand(recs, model, path, (3, 4), 8)  # the engine feeds the first frame to the context, as the hand loop does
     assert [r.to_dict() for r in run_job(job)] == [r.to_dict() for r in recs]
 
 

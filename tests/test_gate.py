@@ -11,7 +11,7 @@ from torch import nn
 
 import vlapro_envs
 from vlapro_envs.memory import ExactMatchEmbedder, ProceduralMemoryBank, ProceduralState, make_lora, save_adapter
-from vlapro_envs.policies.extractors import OracleExtractor
+from vlapro_envs.policies.oracle_extractor import OracleExtractor
 from vlapro_envs.policies.gate import GateError, GateFeatures, GateSample, RetrievalGate, fit_gate, gate_features
 from vlapro_envs.wrappers.memory import ProceduralMemoryWrapper
 

@@ -6,8 +6,9 @@ import math
 import pytest
 import torch
 
-from vlapro_envs.policies.flow import FlowConfig, FlowConfigError, FlowPolicy, prior_mask, time_embedding
-from vlapro_envs.policies.pbd import (GaussianPrior, PBDConfig, PBDConfigError, PhaseBehaviorDecoder,
+from vlapro_envs.errors import ConfigError
+from vlapro_envs.policies.flow import FlowConfig, FlowPolicy, prior_mask, time_embedding
+from vlapro_envs.policies.pbd import (GaussianPrior, PBDConfig, PhaseBehaviorDecoder,
                           prior_nll)
 
 
@@ -102,9 +103,9 @@ def test_pbd_shape_errors():
     (dict(log_var_min=1.0, log_var_max=0.0), "log_var_max"), (dict(action_dim=-1), "action_dim"),
 ])
 def test_pbd_config_errors_name_field(kw, name):
-    with pytest.raises(PBDConfigError) as ei:
+    with pytest.raises(ConfigError) as ei:
         PBDConfig(**kw)
-    assert ei.value.field == name
+    assert ei.value.field == f"PBDConfig.{name}"
     assert isinstance(ei.value, ValueError)
     assert name in str(ei.value)
     assert ei.value.value == kw.get(name, ei.value.value) or math.isnan(ei.value.value)
@@ -113,9 +114,9 @@ def test_pbd_config_errors_name_field(kw, name):
 def test_pbd_config_roundtrip():
     cfg = PBDConfig(d_model=32, horizon=6)
     assert PBDConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    with pytest.raises(PBDConfigError) as ei:
+    with pytest.raises(ConfigError) as ei:
         PBDConfig.from_dict({"bogus": 1})
-    assert ei.value.field == "bogus"
+    assert ei.value.value == ["bogus"] and "allowed" in str(ei.value)
 
 
 def test_prior_nll_matches_torch_normal_and_ignores_masked_steps():
@@ -202,18 +203,18 @@ def test_pbd_nll_training_fits_phase_dependent_chunks():
     (dict(prior_scale_max=float("nan")), "prior_scale_max"), (dict(prior_scale_max=True), "prior_scale_max"),
 ])
 def test_flow_config_errors_name_field(kw, name):
-    with pytest.raises(FlowConfigError) as ei:
+    with pytest.raises(ConfigError) as ei:
         FlowConfig(**kw)
     assert isinstance(ei.value, ValueError)
-    assert ei.value.field == name and name in str(ei.value)
+    assert ei.value.field == f"FlowConfig.{name}" and name in str(ei.value)
 
 
 def test_flow_config_json_roundtrip():
     cfg = FlowConfig(horizon=6, proto_dim=32, use_prior=True, prior_keep=0.3, guidance=0.7)
     assert FlowConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    with pytest.raises(FlowConfigError) as ei:
+    with pytest.raises(ConfigError) as ei:
         FlowConfig.from_dict({"horizn": 8})
-    assert ei.value.field == "horizn"
+    assert ei.value.value == ["horizn"] and "allowed" in str(ei.value)
 
 
 def test_flow_shapes():

@@ -66,8 +66,8 @@ def test_native_int8_stays_close_at_paper_size():
     # measured here: max |diff| 0.03-0.04 on unit-variance tokens, cosine > 0.9999
     assert err < 0.1 and cos > 0.999, (err, cos)
     assert err > 1e-5  # it really runs the int8 weights
-    eng = vbe._engine("native-int8")
-    assert eng.weight_bytes < 0.35 * vbe._engine("native").weight_bytes
+    eng = vbe.step_engine("native-int8")
+    assert eng.weight_bytes < 0.35 * vbe.step_engine("native").weight_bytes
 
 
 def test_quantize_rows_error_is_half_a_step():
@@ -123,7 +123,7 @@ def test_bad_engine_and_weights_raise_clear_errors():
         vbe.step(vbe.init_state(1), obs[:, 0], prev[:, 0], engine="cuda")
     assert PHASE_ENGINES == ("mambapy", "fused", "native", "native-int8")
     with pytest.raises(ValueError, match="weights must be one of"):
-        NativePhaseStep(vbe._fused_engine(), weights="int4")
+        NativePhaseStep(vbe.fused_engine(), weights="int4")
     with pytest.raises(ValueError, match="batch mismatch"):
         with torch.no_grad():
             vbe.step(vbe.init_state(2), obs[:, 0], prev[:, 0], engine="native")

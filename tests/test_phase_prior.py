@@ -15,7 +15,10 @@ from vlapro_envs.memory.embedders import FunctionEmbedder
 from vlapro_envs.memory.prototypes import PrototypeConfig
 from vlapro_envs.policies.base import InstructionEncoder
 from vlapro_envs.policies.behavior_data import BehaviorSequences
-from vlapro_envs.policies.behavior_vla import BehaviorVLA, BehaviorVLAConfig, OnlinePrior, build_prototype_bank, train_stage2
+from vlapro_envs.policies.behavior_vla import BehaviorVLA, build_prototype_bank
+from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
+from vlapro_envs.policies.online_prior import OnlinePrior
+from vlapro_envs.policies.stage2 import train_stage2
 from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
 from vlapro_envs.policies.vbe import VBEConfig
 from vlapro_envs.experiments.demos import load_demos, record_demos
@@ -282,9 +285,10 @@ def test_docstring_example_runs():
 
 # ------------------------------------------------------------------------------- SB3
 @pytest.mark.parametrize("flat,policy", [(True, "MlpPolicy"), (False, "MultiInputPolicy")])
-def test_sb3_ppo_learns_a_residual_under_the_wrapper(trained, tmp_path, flat, policy):
+def test_sb3_ppo_trains_a_seeded_correction_under_the_wrapper(trained, tmp_path, flat, policy):
+    """SB3 PPO trains on the wrapper's flat and dict observations: its correction leaves zero, a rerun of
+    the same seed gives the same weights, and the trained correction is what the env then executes."""
     from stable_baselines3 import PPO
-    from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
     model, _ = trained
@@ -293,16 +297,58 @@ def test_sb3_ppo_learns_a_residual_under_the_wrapper(trained, tmp_path, flat, po
         return Monitor(PhasePriorWrapper(gym.make(TASK, max_episode_steps=50), model, EMBED, residual=True,
                                          guidance=1.0, flat=flat), str(tmp_path / f"monitor_{flat}"))
 
-    ppo = PPO(policy, make_env(), n_steps=64, batch_size=32, n_epochs=2, seed=0, device="cpu", verbose=0,
-              tensorboard_log=None, policy_kwargs=dict(net_arch=[32, 32]))
-    before = [p.detach().clone() for p in ppo.policy.parameters()]
-    ppo.learn(total_timesteps=192)
-    assert ppo.num_timesteps >= 192
-    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.policy.parameters()))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        mean, _ = evaluate_policy(ppo, make_env(), n_eval_episodes=1, deterministic=True)
-    assert np.isfinite(mean)
+    def train():
+        ppo = PPO(policy, make_env(), n_steps=64, batch_size=32, n_epochs=2, seed=0, device="cpu", verbose=0,
+                  tensorboard_log=None, policy_kwargs=dict(net_arch=[32, 32]))
+        ppo.learn(total_timesteps=128)
+        return ppo
+
+    ppo, again = train(), train()
+    assert ppo.num_timesteps == 128
+    for (name, p), q in zip(ppo.policy.named_parameters(), again.policy.parameters()):
+        assert torch.equal(p, q), name  # seeded through the wrapper: the same run
+    env = make_env()
+    obs, _ = env.reset(seed=2)
+    correction, _ = ppo.predict(obs, deterministic=True)
+    assert correction.shape == (4,) and np.abs(correction).max() > 0  # PPO's action head moved off zero
+    mu = env.env.prior_action[0].astype(np.float64)  # the wrapper below Monitor executes clip(1.0 * mu + correction)
+    _, _, _, _, info = env.step(correction)
+    np.testing.assert_allclose(info["phase_prior"]["executed_action"], np.clip(mu + correction, -1, 1), atol=1e-6)
+    env.close()
+
+
+class _Bandit(gym.Env):
+    """One-step episodes, a constant observation, reward ``-|a - 0.6|`` per action dimension: the best
+    correction is +0.6 everywhere, which a zero correction (reward -1.2) and a random one (about -1.36) miss."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(2, np.float32), -float(np.abs(np.asarray(action) - 0.6).sum()), True, False, {}
+
+
+def test_ppo_learns_a_residual_correction_a_zero_or_random_one_misses():
+    from stable_baselines3.common.evaluation import evaluate_policy as evaluate
+    from stable_baselines3.common.monitor import Monitor
+
+    from vlapro_envs.policies.residual import make_residual_model
+
+    def evaluate_policy(model, env, n_eval_episodes):
+        return evaluate(model, Monitor(env), n_eval_episodes=n_eval_episodes)
+
+    rl = make_residual_model(_Bandit(), "PPO", seed=0, learning_rate=1e-2, n_steps=64, batch_size=64, n_epochs=10,
+                             policy_kwargs=dict(net_arch=[8]))
+    assert evaluate_policy(rl, _Bandit(), n_eval_episodes=2)[0] == pytest.approx(-1.2)  # zero-initialised
+    rl.learn(640)
+    learned, _ = evaluate_policy(rl, _Bandit(), n_eval_episodes=2)
+    rng = np.random.default_rng(0)
+    random = np.mean([-np.abs(rng.uniform(-1, 1, 2) - 0.6).sum() for _ in range(200)])
+    assert learned > -0.3 and max(-1.2, random) < -1.0, (learned, random)  # about -0.09 after 640 steps
 
 
 def test_native_phase_engines_give_the_same_observations(trained):
@@ -410,9 +456,45 @@ def test_sac_actor_learns_at_its_own_rate(trained):
             make_residual_model(_residual_env(model, True), "SAC", actor_lr_scale=bad, **_rl_kwargs("SAC"))
 
 
+def _warmup_trace(rl, total, warmup, critic):
+    """Parameters after each update: ``[(num_timesteps, actor, critic)]``, learning ``total`` steps under CriticWarmup."""
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+    from vlapro_envs.policies.residual import CriticWarmup, _actor_parameters
+
+    trace = []
+
+    class Snap(BaseCallback):
+        def _snap(self):
+            trace.append((self.model.num_timesteps, [p.detach().clone() for p in _actor_parameters(self.model)],
+                          [p.detach().clone() for p in critic(self.model)]))
+
+        def _on_rollout_start(self):  # after the previous update
+            self._snap()
+
+        def _on_training_end(self):
+            self._snap()
+
+        def _on_step(self):
+            return True
+
+    rl.learn(total, callback=CallbackList([CriticWarmup(warmup), Snap()]))
+    return trace
+
+
+def _check_warmup(trace, warmup):
+    """Before ``warmup`` steps the actor is as initialised while the critic learns; after it the actor learns."""
+    same = lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b))  # noqa: E731
+    _, actor0, critic0 = trace[0]
+    during = [(t, a, c) for t, a, c in trace[1:] if t < warmup]
+    assert during and all(same(a, actor0) for _, a, _ in during)  # the hook skipped while the actor was frozen
+    assert not same(during[-1][2], critic0)  # the critic trained meanwhile
+    assert trace[-1][0] > warmup and not same(trace[-1][1], actor0)  # after the warm-up the correction trains
+
+
 def test_sac_prior_bc_holds_the_correction_near_the_prior():
     """prior_bc: TD3+BC's term toward a zero correction; the same SAC run moves far less with it."""
-    from vlapro_envs.policies.residual import CriticWarmup, ResidualError, make_residual_model
+    from vlapro_envs.policies.residual import ResidualError, make_residual_model
 
     obs = np.stack([gym.make("Pendulum-v1").reset(seed=s)[0] for s in range(64)])
     kw = dict(seed=0, learning_rate=3e-3, batch_size=32, buffer_size=1000, policy_kwargs=dict(net_arch=[16, 16]))
@@ -423,8 +505,7 @@ def test_sac_prior_bc_holds_the_correction_near_the_prior():
         moved[bc] = float(np.abs(rl.predict(obs, deterministic=True)[0]).mean())
     assert moved[None] > 0.05 and moved[0.05] < 0.1 * moved[None], moved
     held = make_residual_model(gym.make("Pendulum-v1"), "SAC", prior_bc=0.05, **kw)
-    held.learn(120, callback=CriticWarmup(60))  # the hook skips while the actor is frozen
-    assert held.num_timesteps == 120
+    _check_warmup(_warmup_trace(held, 120, 60, lambda m: m.critic.parameters()), 60)
     for bad in (0, -1.0, float("nan")):
         with pytest.raises(ResidualError, match="prior_bc must be a finite number > 0"):
             make_residual_model(gym.make("Pendulum-v1"), "SAC", prior_bc=bad)
@@ -434,7 +515,7 @@ def test_ppo_prior_bc_holds_the_correction_near_the_prior():
     """prior_bc for PPO: TD3+BC's term toward a zero correction inside PPO's loss; the same seeded run moves far less."""
     import torch
 
-    from vlapro_envs.policies.residual import CriticWarmup, ResidualError, make_residual_model
+    from vlapro_envs.policies.residual import ResidualError, make_residual_model
 
     obs = np.stack([gym.make("Pendulum-v1").reset(seed=s)[0] for s in range(64)])
     kw = dict(seed=0, learning_rate=3e-3, n_steps=128, batch_size=32, n_epochs=4, policy_kwargs=dict(net_arch=[16, 16]))
@@ -464,8 +545,9 @@ def test_ppo_prior_bc_holds_the_correction_near_the_prior():
     with pytest.raises(ResidualError, match="normalize_advantage"):
         make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=1.0, normalize_advantage=False)
     held = make_residual_model(gym.make("Pendulum-v1"), "PPO", prior_bc=0.05, **kw)
-    held.learn(256, callback=CriticWarmup(128))  # the hook skips while the actor is frozen
-    assert held.num_timesteps == 256
+    # updates after 128 (frozen), 256 and 384 steps (unfrozen at 200)
+    value = lambda m: [*m.policy.value_net.parameters(), *m.policy.mlp_extractor.value_net.parameters()]  # noqa: E731
+    _check_warmup(_warmup_trace(held, 384, 200, value), 200)
 
 
 def test_residual_docstring_examples_run():

@@ -11,7 +11,7 @@ from vlapro_envs.memory import LoRAAdapter, ProceduralMemoryBank, attach
 from vlapro_envs.memory.embedders import ExactMatchEmbedder
 from vlapro_envs.policies.base import InstructionEncoder, PolicyRunner, load_policy
 from vlapro_envs import get_task
-from vlapro_envs.experiments.engine import EngineError, LocalBackend
+from vlapro_envs.experiments.engine import EngineError, Job, LocalBackend, Method, run_job
 from vlapro_envs.experiments.pipeline import PipelineConfig, PipelineError, build, evaluate
 
 from pipeline_support import HASH, tiny_pipeline as _tiny
@@ -63,12 +63,59 @@ def test_bank_loads_and_attaches_to_the_policy(built):
     handle.detach(), ref.detach()
 
 
-def test_rebuild_reuses_datasets_and_is_seeded(built, tmp_path):
-    again = build(built.root, seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH, progress=False)
-    assert not any(r["recorded"] for r in again.summary["stages"]["demos"]["tasks"])
-    a = LoRAAdapter.from_dir(again.runs[0]["task_loras"] / "reach").state_dict()
-    b = {k: v for k, v in LoRAAdapter.from_dir(built.runs[0]["task_loras"] / "reach").state_dict().items()}
-    assert all(torch.equal(a[k], b[k]) for k in a)
+def _artifacts(root):
+    """Every file a build wrote under ``root``, by relative path (train logs and the summary hold wall times)."""
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name not in ("train_log.json", "summary.json")}
+
+
+def _losses(root):
+    return {p.relative_to(root).as_posix(): json.loads(p.read_text())["log"] for p in sorted(root.rglob("train_log.json"))}
+
+
+def test_two_builds_into_two_roots_are_bit_for_bit(built, tmp_path):
+    """A second, independent build (its own demos, its own root) writes the same bytes; another seed does not."""
+    again = build(tmp_path / "again", seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH,
+                  progress=False)
+    assert all(r["recorded"] for r in again.summary["stages"]["demos"]["tasks"])  # nothing shared with `built`
+    a, b = _artifacts(built.root), _artifacts(again.root)
+    assert len(a) > 20 and any(k.endswith(".hdf5") for k in a) and any(k.endswith(".safetensors") for k in a)
+    assert sorted(a) == sorted(b)
+    assert [k for k in a if a[k] != b[k]] == []  # demos, backbone, LoRAs, policy, bank: the same bytes
+    assert _losses(built.root) == _losses(again.root)
+
+
+def test_rebuild_reuses_datasets_and_the_training_seed_changes_the_weights(built, tmp_path):
+    other = build(tmp_path / "other", seeds=[1], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH,
+                  progress=False, datasets=built.datasets)
+    assert not any(r["recorded"] for r in other.summary["stages"]["demos"]["tasks"])
+    assert not (other.root / "datasets").exists()
+    for part in ("backbone/model.safetensors", "task_loras/reach/adapter_model.safetensors"):
+        assert (built.runs[0]["run"] / part).read_bytes() != (other.runs[0]["run"] / part).read_bytes(), part
+
+
+def _hand_rollout(run, task, seed, fused=None, max_steps=500):
+    """``(success, steps, reward)`` of the baseline policy (with ``fused`` memories from the bank) from
+    reset(seed), stepped by hand outside the engine."""
+    import gymnasium as gym
+
+    policy = load_policy(run / "policy").eval()
+    handle = attach(policy, ProceduralMemoryBank.load(run / "bank", module=policy))
+    runner = PolicyRunner(policy, InstructionEncoder(HASH))
+    env = gym.make(get_task(task).env_id, max_episode_steps=max_steps, terminate_on_success=True)
+    obs, info = env.reset(seed=seed)
+    success, steps, reward = False, 0, 0.0
+    try:
+        with handle.fused(fused or {}):
+            for _ in range(max_steps):
+                obs, r, term, trunc, info = env.step(runner.act(obs, info["instruction"]))
+                success, steps, reward = success or bool(info.get("success")), steps + 1, reward + float(r)
+                if term or trunc:
+                    break
+    finally:
+        env.close()
+        handle.detach()
+    return success, steps, reward
 
 
 def test_evaluate_runs_base_and_memory_on_the_engine(built):
@@ -78,7 +125,17 @@ def test_evaluate_runs_base_and_memory_on_the_engine(built):
     res = evaluate(run["run"], seen=["push"], unseen=["soccer"], seeds=[0, 1], ceiling=True, embedder="hash",
                    backend=LocalBackend(1), progress=False)
     assert [r["memory"] for r in res["rows"]] == ["push", "push"]
-    assert all(r["n"] == 2 and 0 <= r["base"] <= 2 and 0 <= r["memory_fused"] <= 2 for r in res["rows"])
+    assert all(r["n"] == 2 for r in res["rows"])
+    push = res["rows"][0]  # the engine's episodes equal the same seeds stepped by hand, one at a time
+    opts = (("embedder", "hash"),)
+    for kind, fused, flags in (("base", None, push["base_flags"]), ("source_lora", {"push": 1.0}, push["memory_flags"])):
+        recs = run_job(Job(Method(kind), "push", (0, 1), 0, str(run["run"].resolve()), options=opts))
+        assert flags == [r.success for r in recs]
+        for r, s in zip(recs, (0, 1)):
+            success, steps, reward = _hand_rollout(run["run"], "push", s, fused=fused)
+            assert (r.success, r.steps) == (success, steps)
+            assert abs(r.reward - reward) < 1e-3 * max(1.0, abs(reward))  # batched matmuls may round differently
+    assert push["base"] == sum(push["base_flags"]) and push["memory_fused"] == sum(push["memory_flags"])
     assert res["rows"][0]["expert_of_memory"] == 2  # push's own expert solves push
     assert set(res["means"]) == {"seen", "unseen"}
     assert all(torch.equal(before[k], v) for k, v in load_policy(run["policy"]).state_dict().items())

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from vlapro_envs.errors import ConfigError
 from vlapro_envs.memory import LoRAAdapter, attach
 from vlapro_envs.memory.embedders import FunctionEmbedder
 from vlapro_envs.policies.base import (
@@ -110,8 +111,9 @@ def test_bad_inputs_are_typed_errors():
                     ({"dropout": 1.0}, "dropout"), ({"obs_std_floor": 0}, "obs_std_floor")):
         with pytest.raises(PolicyConfigError, match=msg):
             PolicyConfig(**kw)
-    with pytest.raises(PolicyConfigError, match="unknown keys"):
+    with pytest.raises(ConfigError, match="unknown keys"):
         PolicyConfig.from_dict({"horizon": 4, "width": 3})
+    assert issubclass(PolicyConfigError, ConfigError)
 
 
 def test_body_is_linear_layers_lora_adapts():

@@ -8,7 +8,8 @@ import sys
 import pytest
 import torch
 
-from vlapro_envs.policies.vbe import VBE, PhaseState, VBEConfig, VBEConfigError, prototype_mean, shift_actions
+from vlapro_envs.errors import ConfigError
+from vlapro_envs.policies.vbe import VBE, PhaseState, VBEConfig, prototype_mean, shift_actions
 
 torch.set_num_threads(1)
 
@@ -133,9 +134,9 @@ def test_seeded_init_is_deterministic():
                                          ("vision", "lidar"), ("n_heads", 5), ("d_conv", 1),
                                          ("expand", True)])
 def test_bad_config_names_field(field, value):
-    with pytest.raises(VBEConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         VBEConfig(**{field: value})
-    assert e.value.field == field and field in str(e.value)
+    assert e.value.field == f"VBEConfig.{field}" and field in str(e.value)
     assert isinstance(e.value, ValueError)
 
 

@@ -8,8 +8,9 @@ import json
 import pytest
 import torch
 
-from vlapro_envs.policies.behavior_vla import BehaviorVLAConfig, BehaviorVLAConfigError
-from vlapro_envs.policies.flow import FlowConfig, FlowConfigError, FlowPolicy
+from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
+from vlapro_envs.errors import ConfigError
+from vlapro_envs.policies.flow import FlowConfig, FlowPolicy
 from vlapro_envs.policies.vbe import LightCNN
 from vlapro_envs.policies.vision import KeypointCNN, SpatialSoftmax, make_image_encoder, random_shift
 
@@ -89,12 +90,12 @@ def test_flow_and_behaviorvla_configs_pick_the_encoder():
     assert FlowConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     assert isinstance(FlowPolicy(cfg, seed=0).image_encoder, KeypointCNN)
     assert FlowConfig().image_encoder == "light_cnn"  # the default builds the flow of before
-    with pytest.raises(FlowConfigError) as ei:
+    with pytest.raises(ConfigError) as ei:
         FlowConfig(image_encoder="vit")
-    assert ei.value.field == "image_encoder"
+    assert ei.value.field == "FlowConfig.image_encoder"
     for kw, field in ((dict(flow_image_encoder="vit"), "flow_image_encoder"),
                       (dict(flow_image_shift=-1), "flow_image_shift"),
                       (dict(flow_image_shift=2.0), "flow_image_shift")):
-        with pytest.raises(BehaviorVLAConfigError) as ei:
+        with pytest.raises(ConfigError) as ei:
             BehaviorVLAConfig(**kw)
-        assert ei.value.field == field
+        assert ei.value.field == f"BehaviorVLAConfig.{field}"

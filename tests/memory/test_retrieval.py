@@ -17,8 +17,8 @@ from vlapro_envs.memory import (
     RetrievalError,
 )
 from vlapro_envs.memory.embedders import embed_texts, field_text
-from vlapro_envs.memory.retrieval import action_weights, fusion_weights, procedural_similarity, top_k
-from vlapro_envs.schema import SCHEMA, SCORED_FIELDS
+from vlapro_envs.memory.retrieval import action_weights, fusion_weights, top_k
+from vlapro_envs.schema import SCHEMA
 
 TINY = {"0.lora_A.weight": torch.zeros(1, 2), "0.lora_B.weight": torch.zeros(2, 1)}
 
@@ -35,23 +35,57 @@ def test_paper_weight_table_and_sums():
     assert all(math.isclose(sum(action_weights(a, norm)), 1.0) for a in SCHEMA["action"])
 
 
-def test_bank_scores_match_equations_4_and_5(small_bank):
-    emb = ExactMatchEmbedder()
+# appendix A.2's table (w_a, w_o, w_e, w_p), typed out here as the independent reference: pick
+# stresses the object shape, place the target point, push the end-effector orientation; every
+# other action takes the default row, which the paper prints as summing to 0.8
+PAPER_TABLE = {"pick": (0.35, 0.35, 0.15, 0.15), "place": (0.35, 0.15, 0.15, 0.35), "push": (0.35, 0.15, 0.35, 0.15)}
+PAPER_DEFAULT = (0.35, 0.15, 0.15, 0.15)
+FIELDS4 = ("action", "entity_shape", "ee_orientation", "target_point")
+
+
+def _reference_retrieve(query, memories, vectors, k):
+    """Eq. 4-6 in plain numpy: per-field cosine, w_f(a_hat), max over states, top-k, softmax."""
+    w = np.array(PAPER_TABLE.get(query.action, PAPER_DEFAULT))
+    cos = lambda a, b: float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))  # noqa: E731
+    scores = {}
+    for task, states in memories.items():
+        per_state = [sum(w[j] * cos(vectors[f, getattr(query, f)], vectors[f, getattr(z, f)]) for j, f in enumerate(FIELDS4))
+                     for z in states]  # eq. 5 for each of the memory's states
+        scores[task] = max(per_state)  # eq. 4
+    ranked = sorted(scores, key=lambda t: -scores[t])[:k]  # stable: ties keep insertion order
+    s = np.array([scores[t] for t in ranked])
+    e = np.exp(s - s.max())
+    return ranked, s, e / e.sum()  # eq. 6's softmax over the k scores
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_bank_scores_match_equations_4_and_5(seed):
+    rng = np.random.default_rng(seed)
+    vectors = {(f, v): rng.normal(size=16) for f in FIELDS4 for v in SCHEMA[f]}
+    by_text = {f"{f.replace('_', ' ')}: {v.replace('_', ' ')}": x for (f, v), x in vectors.items()}
+    bank = ProceduralMemoryBank(FunctionEmbedder(lambda texts: [by_text[t] for t in texts], id=f"ref-{seed}"))
+    memories = {f"task{i}": random_states(rng, int(rng.integers(1, 6))) for i in range(7)}
+    for task, states in memories.items():
+        bank.add(task, states, TINY, lora_alpha=1)
+    queries = random_states(rng, 20) + [state(a) for a in ("pick", "place", "push", "press")]
+    for q in queries:
+        want_tasks, want_scores, want_weights = _reference_retrieve(q, memories, vectors, k=3)
+        for method in ("exact", "index"):
+            got = bank.retrieve(q, k=3, method=method)
+            assert [r.task for r in got] == want_tasks, (q, method)
+            np.testing.assert_allclose([r.score for r in got], want_scores, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose([r.weight for r in got], want_weights, rtol=1e-5, atol=1e-6)
+            for r in got:
+                assert r.state in memories[r.task]
+
+
+def test_exact_match_scores_are_the_matching_fields_weights(small_bank):
+    """With one-hot embeddings eq. 5 is the sum of w_f(a_hat) over the fields that match."""
     q = state("pick", "upright_cylindrical", point="top")
     res = small_bank.retrieve(q, k=3, method="exact")
-    qv = embed_texts(emb, [field_text(f, getattr(q, f)) for f in SCORED_FIELDS])
-    w = action_weights("pick")
-    for r in res:
-        per_state = [
-            procedural_similarity(qv, embed_texts(emb, [field_text(f, getattr(z, f)) for f in SCORED_FIELDS]), w)
-            for z in small_bank.states(r.task)
-        ]
-        assert r.score == pytest.approx(max(per_state))  # eq. 4 over eq. 5
-        assert r.state in small_bank.states(r.task)
     assert [r.task for r in res][0] == "pick-puck"
     assert res[0].score == pytest.approx(0.35 + 0.35 + 0.15)  # a, o, e match; p does not
     assert sum(r.weight for r in res) == pytest.approx(1.0)
-    assert np.allclose([r.weight for r in res], fusion_weights(np.array([r.score for r in res])))
 
 
 def test_subtask_is_never_scored(small_bank):
@@ -178,5 +212,18 @@ def test_exact_match_vocabulary_is_checked():
     with pytest.raises(EmbeddingError, match="no entry for 'colour: red'"):
         ExactMatchEmbedder()(["colour: red"])
     assert ExactMatchEmbedder().id == ExactMatchEmbedder().id
-    net = mlp()
-    assert random_lora(net)  # fixture sanity
+
+
+def test_random_lora_fixture_covers_every_linear_with_nonzero_factors():
+    net = mlp(width=16, depth=3)
+    sd = random_lora(net, r=4, seed=0)
+    linears = [n for n, m in net.named_modules() if isinstance(m, torch.nn.Linear)]
+    assert sorted(sd) == sorted(f"base_model.model.{n}.lora_{x}.weight" for n in linears for x in "AB")
+    for n in linears:
+        a, b = sd[f"base_model.model.{n}.lora_A.weight"], sd[f"base_model.model.{n}.lora_B.weight"]
+        assert a.shape == (4, 16) and b.shape == (16, 4)
+        assert (b @ a).abs().sum() > 0  # a real residual, not peft's zero-initialised B
+    assert all(torch.equal(sd[k], v) for k, v in random_lora(net, r=4, seed=0).items())
+    assert not torch.equal(sd[f"base_model.model.{linears[0]}.lora_A.weight"],
+                           random_lora(net, r=4, seed=1)[f"base_model.model.{linears[0]}.lora_A.weight"])
+    assert list(random_lora(net, names={linears[1]})) == [f"base_model.model.{linears[1]}.lora_{x}.weight" for x in "AB"]

@@ -1,0 +1,51 @@
+"""Shared by the BehaviorVLA tests: one episode of a BehaviorVLA model stepped by hand, outside the engine.
+
+The engine's ``behaviorvla`` rows (:mod:`vlapro_envs.experiments.behavior`) must give what this
+plain loop gives for the same model, task and seed: the tests compare the two.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["hand_rollout"]
+
+
+def hand_rollout(model: Any, encoder: Any, task: str, seed: int, max_steps: int, **env_kwargs: Any) -> dict[str, Any]:
+    """``{"success", "steps", "reward", "actions"}`` of ``model`` on ``task`` from ``reset(seed=seed)``.
+
+    ``env_kwargs`` go to ``gym.make`` (e.g. ``obs_mode="state+pixels", height=32, width=32`` for a
+    model that reads frames). The flow noise is seeded by the env seed, as the engine does.
+    """
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
+
+    pixels = env_kwargs.get("obs_mode") == "state+pixels"
+    env = gym.make(get_task(task).env_id, max_episode_steps=max_steps, terminate_on_success=True, **env_kwargs)
+    obs, info = env.reset(seed=seed)
+    policy = BehaviorVLAPolicy(model, encoder)
+
+    def split(o: Any) -> tuple[np.ndarray, Any]:
+        return (np.asarray(o["state"])[None], np.asarray(o["pixels"])[None]) if pixels else (np.asarray(o)[None], None)
+
+    state, frame = split(obs)
+    policy.reset(state, [str(info["instruction"])], seeds=[seed], tasks=[info.get("task")], pixels=frame)
+    out: dict[str, Any] = {"success": False, "steps": 0, "reward": 0.0, "actions": []}
+    try:
+        for _ in range(max_steps):
+            a = policy.act(state, frame) if pixels else policy.act(state)
+            obs, r, term, trunc, info = env.step(a[0])
+            out["actions"].append(np.array(a[0], copy=True))
+            out["steps"] += 1
+            out["reward"] += float(r)
+            out["success"] = out["success"] or bool(info.get("success"))
+            state, frame = split(obs)
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    out["actions"] = np.stack(out["actions"])
+    return out
