@@ -24,10 +24,9 @@ the flow policy alone, +VBE, +PBD, and both (:data:`vlapro_envs.policies.behavio
    VBE, on every task at lambda = 1; and flow+vbe and the paper-mask model with a share of their
    stage-2 rows reading a prototype retrieved without the episode's own task (``proto_task_out``),
    against their twins. And the normalisation rows (:data:`NORMALIZATION_ROWS`):
-   per-task statistics and the earlier retrieved-task rule, on a VBE trained per task. Part
-   ``phase_action``: the paper-mask model again with its phase step (eq. 7) fed the scripted expert's
-   action at the same state, or no action, instead of its own executed ``a_{t-1}``
-   (:data:`PHASE_DIAGNOSTICS`): how much the prior leans on the previous action. Part
+   per-task statistics and the earlier retrieved-task rule, on a VBE trained per task. (The former
+   part ``phase_action``, the phase step fed another action than the executed one, was removed with
+   its diagnostic API; its committed results stay in ``docs/results/behaviorvla_ablation/``.) Part
    ``prev_action_dropout`` (:data:`PREV_DROPOUT_ROWS`): that model on a VBE trained with ``a_{t-1}`` dropped;
    part ``prev_action_dropout_lambda``: those rows' lambda sweeps, and each row at the lambda chosen on seen tasks.
    Part ``task_memory``: the paper-mask and dropout models on the unseen tasks with a few of each task's own
@@ -130,7 +129,6 @@ PREV_DROPOUT_ROWS = {  # table row -> (model folder, Stage1Config.prev_action_dr
 paper's: against the copycat shortcut through eq. 7's action input), one VBE per row and training seed."""
 PRIOR_BC = 2.5
 """PPO and SAC held to the prior: TD3+BC's alpha toward a zero correction (TD3+BC's published default)."""
-PHASE_DIAGNOSTICS = ("expert", "none")  # the phase_action part's rows besides eq. 7's executed a_(t-1)
 MEMORY_DEMOS = 5
 """Part ``task_memory``: how many of an unseen task's own held-out demos (:data:`HELDOUT_SEED0`..) join the bank."""
 HELDOUT_SEED0 = 500
@@ -201,35 +199,6 @@ def prior_fit(out: Path, seed: int, tasks: Sequence[str], episodes: int = 5) -> 
 
 
 # -- orchestration ---------------------------------------------------------------------------------
-
-
-def _phase_action_part(a: argparse.Namespace, got: dict, models: Mapping[str, str], tasks: dict,
-                       seeds: Sequence[int]) -> dict:
-    """Each model (``{row name: folder}``) with its phase step (eq. 7) fed the executed ``a_{t-1}`` (its table
-    row), the scripted expert's action at the same state, or none
-    (:data:`~vlapro_envs.experiments.behavior.PHASE_ACTIONS`), on every task: per training seed and pooled,
-    with the paired difference to the executed action's row."""
-    every = tasks["seen"] + tasks["unseen"]
-    out: dict[str, Any] = {}
-    for name, folder in models.items():
-        own = cell_jobs(a.out, seeds, [folder], every, [1.0], [5], a.episodes)
-        cells = [{**c, "phase_action": "executed"} for c in own]
-        for pa in PHASE_DIAGNOSTICS:
-            cells += cell_jobs(a.out, seeds, [folder], every, [1.0], [5], a.episodes,
-                                params=(("phase_action", pa),))
-        res = _run_cells(a, cells, f"phase-action cells ({folder})")  # the executed rows: the table row's own cells
-        got[f"phase_action:{folder}"] = res[len(own):]
-        rec: dict[str, Any] = {"folder": folder}
-        for split in ("seen", "unseen"):
-            pick = [(j, r) for j, r in zip(cells, res) if j["task"] in tasks[split]]
-            rows = rate_table([j for j, _ in pick], [r for _, r in pick], "phase_action", tasks[split], seeds)
-            for row in rows.values():
-                row["per_seed"] = {str(sd): float(np.mean([np.mean(row[t]["flags"][sd]) for t in tasks[split]]))
-                                   for sd in seeds}
-            rec[split] = rows
-            rec[f"{split}_versus_executed"] = versus(rows, tasks[split], seeds, baseline="executed")
-        out[name] = rec
-    return out
 
 
 def _task_memory_part(a: argparse.Namespace, got: dict, models: Mapping[str, str], tasks: dict,
@@ -392,7 +361,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                   "residual", "residual_bc", *VISUAL_PARTS)
     if a.quick:
         a.seeds, a.episodes, a.sweep_episodes, a.stage1_steps, a.stage2_steps = "0", 10, 10, 150, 600
-        a.skip = ",".join(("lambda", "k", "variants", "phase_action", "task_memory", "prev_action_dropout_lambda",
+        a.skip = ",".join(("lambda", "k", "variants", "task_memory", "prev_action_dropout_lambda",
                            *small_only,
                            "prior_fit"))
     variants = VARIANTS
@@ -490,8 +459,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 split: {k: v for k, v in versus(result["ablation"][split], tasks[split], seeds,
                                                       baseline=PAPER_MASK).items() if k in PREV_DROPOUT_ROWS}
                 for split in ("seen", "unseen")}
-    if "phase_action" not in skip:  # the product no longer feeds the phase step another a_(t-1) (eq. 7 only)
-        print("part phase_action moved to a study (its committed results stay in docs/results); skipped")
     if "task_memory" not in skip:  # the unseen tasks' own demos in the bank: does the retrieved prototype limit them?
         models = {PAPER_MASK: VARIANTS[PAPER_MASK][0]} if "variants" not in skip and PAPER_MASK in variants else {}
         if "prev_action_dropout" not in skip:

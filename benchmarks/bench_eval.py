@@ -142,7 +142,7 @@ def main(argv=None) -> dict:
         from vlapro_envs.experiments.pipeline import build
 
         print(f"no run under {a.root}; building the quick pipeline there", file=sys.stderr)
-        build(a.root, seeds=[0], quick=True)
+        build(a.root, train_seeds=[0], quick=True)
     tasks = [t for t in a.tasks.split(",") if t]
     seeds = tuple(range(1000, 1000 + a.episodes))
     rows = []

@@ -150,11 +150,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from vlapro_envs.experiments.pipeline import build, evaluate, format_table
     from vlapro_envs.storage import atomic_write_text, dumps_json
 
-    result = build(args.root, seeds=list(args.seeds), quick=args.quick)
+    result = build(args.root, train_seeds=list(args.seeds), quick=args.quick)
     print(f"built {len(result.runs)} run(s) under {result.root} in {result.summary['wall_s']:.0f} s; summary: {result.summary_path}")
     if args.eval:
         for run in result.runs:
-            res = evaluate(run["run"], seeds=range(args.eval_seed, args.eval_seed + args.eval_episodes))
+            res = evaluate(run["run"], episode_seeds=range(args.eval_seed, args.eval_seed + args.eval_episodes))
             atomic_write_text(run["run"] / "eval.json", dumps_json(res))
             print(f"\nseed {run['seed']}:\n{format_table(res)}")
     return 0

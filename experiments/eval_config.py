@@ -105,6 +105,7 @@ class EvalPreset:
         ks: memories fused per chunk of the ``vlapro`` rows.
         trials: episodes per task, row and training seed.
         tag: the report name's preset tag (``vlapro_<track><tag>_table1``).
+        demos: the folder of the root that holds this preset's demonstrations (its demo counts differ).
     """
 
     name: str
@@ -113,6 +114,7 @@ class EvalPreset:
     ks: tuple[int, ...]
     trials: int
     tag: str
+    demos: str
 
     def build_config(self, track: str) -> Any:
         """The pipeline build of this preset on ``track``: :class:`.pipeline.PipelineConfig`'s own preset."""
@@ -125,8 +127,8 @@ class EvalPreset:
 
 
 PRESETS = {
-    "full": EvalPreset("full", FULL_TASKS, ROW_KINDS, (1, 2, 3), 30, ""),
-    "quick": EvalPreset("quick", QUICK_TASKS, TABLE1_KINDS, (DEFAULT_K,), 10, "_quick"),
+    "full": EvalPreset("full", FULL_TASKS, ROW_KINDS, (1, 2, 3), 30, "", "datasets"),
+    "quick": EvalPreset("quick", QUICK_TASKS, TABLE1_KINDS, (DEFAULT_K,), 10, "_quick", "datasets-quick"),
 }
 """``vlapro eval``'s two presets: the paper's table 1 (30 trials, k = 1, 2, 3, every row) and the quick one
 (10 trials, k = 2, no gated or dropout rows, the quick pipeline build)."""

@@ -315,7 +315,7 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     todo = [s for s in c.train_seeds if not (c.reuse and _complete(root / f"seed_{s}"))]
     build_wall = None
     if todo:
-        r = build(root, seeds=todo, quick=c.quick, config=c.build_config, embedder=c.embedder,
+        r = build(root, train_seeds=todo, config=c.build_config, datasets=root / c.preset.demos, embedder=c.embedder,
                   instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress)
         build_wall = r.summary["wall_s"]
     runs = [(s, root / f"seed_{s}") for s in c.train_seeds]
@@ -378,7 +378,7 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
 def _ablation_runs(root: Path, config: EvalConfig) -> tuple[list[tuple[int, Path]], float | None]:
     """The dropout-ablation build under ``<root>/dropout`` (same seeds, same demos, instruction dropout on)."""
     from .embedders import resolve_embedder
-    from .pipeline import DROPOUT_ABLATION, build, datasets_dir
+    from .pipeline import DROPOUT_ABLATION, build
 
     c = config
     abl = root / ABLATION_BUILD
@@ -386,7 +386,7 @@ def _ablation_runs(root: Path, config: EvalConfig) -> tuple[list[tuple[int, Path
     wall = None
     if todo:
         cfg = dataclasses.replace(c.build_config, instruction_dropout=DROPOUT_ABLATION)
-        r = build(abl, seeds=todo, quick=c.quick, config=cfg, embedder=c.embedder, datasets=datasets_dir(root, c.quick),
+        r = build(abl, train_seeds=todo, config=cfg, embedder=c.embedder, datasets=root / c.preset.demos,
                   instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress)
         wall = r.summary["wall_s"]
     return [(s, abl / f"seed_{s}") for s in c.train_seeds], wall

@@ -251,7 +251,7 @@ def _instructions(tasks: Iterable[str]) -> dict[str, list[str]]:
 def build(
     root: str | Path,
     *,
-    seeds: Sequence[int] = (0,),
+    train_seeds: Sequence[int] = (0,),
     quick: bool = False,
     config: PipelineConfig | None = None,
     embedder: Any = None,
@@ -265,7 +265,7 @@ def build(
         root: output folder: ``datasets/`` (``datasets-quick/`` in quick mode; Minari datasets),
             ``seed_<s>/{backbone, base_lora, policy, task_loras/<task>, bank}`` per training seed,
             and ``summary.json``.
-        seeds: training seeds (one full set of models each; use several for confidence intervals).
+        train_seeds: training seeds (one full set of models each; use several for confidence intervals).
         quick: the quick preset (:meth:`PipelineConfig.quick`) unless ``config`` is given.
         config: a :class:`PipelineConfig` (overrides ``quick``'s preset).
         embedder: field-text embedder of the bank (default :class:`vlapro_envs.memory.MiniLMEmbedder`).
@@ -294,10 +294,11 @@ def build(
     from ..catalog import get_task
     from .demos import record_split
 
+    seeds = train_seeds
     if isinstance(seeds, (int, str)) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
-        raise PipelineError(f"seeds must be a non-empty list of ints, got {seeds!r}")
+        raise PipelineError(f"train_seeds must be a non-empty list of ints, got {seeds!r}")
     if len(set(seeds)) != len(seeds):
-        raise PipelineError(f"seeds must be distinct, got {list(seeds)}")
+        raise PipelineError(f"train_seeds must be distinct, got {list(seeds)}")
     if config is None:
         config = PipelineConfig.quick() if quick else PipelineConfig()
     if not isinstance(config, PipelineConfig):
@@ -404,7 +405,7 @@ def evaluate(
     *,
     seen: Sequence[str] = EVAL_SEEN,
     unseen: Sequence[str] = EVAL_UNSEEN,
-    seeds: Sequence[int] = tuple(range(1000, 1010)),
+    episode_seeds: Sequence[int] = tuple(range(1000, 1010)),
     ceiling: bool = True,
     embedder: str = "minilm",
     backend: Any = None,
@@ -412,7 +413,7 @@ def evaluate(
 ) -> dict[str, Any]:
     """Base vs. base + memory on seen tasks (their own memory) and unseen tasks (their source's), on the engine.
 
-    Seeds default to 1000-1009, disjoint from the demonstrations' (0, 1, ...). Each row: task,
+    Episode seeds (the envs' reset seeds) default to 1000-1009, disjoint from the demonstrations' (0, 1, ...). Each row: task,
     split, memory used, successes of the base (``base``), of the base with that memory fused with
     weight 1 (``source_lora``; a seen task's source is itself) and, with ``ceiling``, of the
     memory task's scripted expert on the same seeds (for an unseen task, the transfer ceiling).
@@ -420,7 +421,7 @@ def evaluate(
     """
     from .engine import Job, Method, run_jobs
 
-    seeds = tuple(_seeds(seeds))
+    seeds = tuple(_seeds(episode_seeds))
     run = str(Path(run).resolve())
     opts = (("embedder", embedder),)
     plan = [(t, "seen") for t in seen] + [(t, "unseen") for t in unseen]
@@ -470,10 +471,10 @@ def _spec(task: Any) -> Any:
 
 def _seeds(seeds: Any) -> list[int]:
     if isinstance(seeds, (int, str)) or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
-        raise PipelineError(f"seeds must be a list of ints, got {seeds!r}")
+        raise PipelineError(f"episode_seeds must be a list of ints, got {seeds!r}")
     out = list(seeds)
     if not out:
-        raise PipelineError("seeds is empty; give at least one seed")
+        raise PipelineError("episode_seeds is empty; give at least one seed")
     return out
 
 

@@ -14,6 +14,7 @@ no sibling script; nothing edits ``sys.path``.
 from __future__ import annotations
 
 import ast
+import re
 import importlib.util
 import os
 from pathlib import Path
@@ -139,3 +140,32 @@ def test_no_module_renaming_finder_is_installed():
 
     ours = [f for f in sys.meta_path if "vlapro" in (getattr(type(f), "__module__", "") or "").lower()]
     assert [type(f).__name__ for f in ours] in ([], ["_AfterGymnasium"])  # the registration hook renames nothing
+
+
+PRODUCT = [f for f in FILES if floor_of_file(f) != "top"]
+BUILTIN_RAISE = re.compile(r"^\s*raise (ValueError|TypeError|KeyError|IndexError|LookupError|RuntimeError|OSError|"
+                           r"FileNotFoundError|FileExistsError|PermissionError|AssertionError|ImportError|"
+                           r"AttributeError|NotImplementedError)\b")
+
+
+def test_one_idea_per_module_no_module_over_700_lines():
+    long = {str(f.relative_to(ROOT)): n for f in FILES if (n := len(f.read_text().splitlines())) > 700}
+    assert not long, long
+
+
+def test_product_code_raises_project_errors():
+    """At most 10 raises of a builtin exception in product code: the module ``__getattr__``'s AttributeError
+    and the abstract methods' NotImplementedError; everything else is a VLAProError subclass of the builtin."""
+    found = [f"{f.relative_to(ROOT)}:{i}: {line.strip()}" for f in PRODUCT
+             for i, line in enumerate(f.read_text().splitlines(), 1) if BUILTIN_RAISE.match(line)]
+    assert len(found) <= 10, "\n".join(found)
+    assert all("AttributeError" in x or "NotImplementedError" in x for x in found), "\n".join(found)
+
+
+def test_one_atomic_writer():
+    """Only vlapro_envs/storage.py renames files into place (``os.replace``/``os.rename``); every other writer calls it
+    (a rename inside the temporary folder that ``storage.atomic_directory`` commits is not a second writer)."""
+    renames = [f"{f.relative_to(ROOT)}:{i}" for f in FILES if f.name != "storage.py"
+               for i, line in enumerate(f.read_text().splitlines(), 1)
+               if re.search(r"\bos\.(replace|rename)\(|\bshutil\.move\(", line)]
+    assert not renames, renames

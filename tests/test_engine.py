@@ -33,7 +33,7 @@ def run_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("engine")
     from vlapro_envs.experiments.embedders import resolve_embedder
 
-    build(root, seeds=[0], config=tiny_pipeline(), embedder=ExactMatchEmbedder(), instruction_embedder=resolve_embedder("hash"),
+    build(root, train_seeds=[0], config=tiny_pipeline(), embedder=ExactMatchEmbedder(), instruction_embedder=resolve_embedder("hash"),
           progress=False)
     return str(root / "seed_0")
 

@@ -20,7 +20,7 @@ from pipeline_support import HASH, tiny_pipeline as _tiny
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipeline")
-    return build(root, seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH, progress=False)
+    return build(root, train_seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH, progress=False)
 
 
 def test_build_writes_every_artifact(built):
@@ -75,7 +75,7 @@ def _losses(root):
 
 def test_two_builds_into_two_roots_are_bit_for_bit(built, tmp_path):
     """A second, independent build (its own demos, its own root) writes the same bytes; another seed does not."""
-    again = build(tmp_path / "again", seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH,
+    again = build(tmp_path / "again", train_seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH,
                   progress=False)
     assert all(r["recorded"] for r in again.summary["stages"]["demos"]["tasks"])  # nothing shared with `built`
     a, b = _artifacts(built.root), _artifacts(again.root)
@@ -86,7 +86,7 @@ def test_two_builds_into_two_roots_are_bit_for_bit(built, tmp_path):
 
 
 def test_rebuild_reuses_datasets_and_the_training_seed_changes_the_weights(built, tmp_path):
-    other = build(tmp_path / "other", seeds=[1], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH,
+    other = build(tmp_path / "other", train_seeds=[1], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH,
                   progress=False, datasets=built.datasets)
     assert not any(r["recorded"] for r in other.summary["stages"]["demos"]["tasks"])
     assert not (other.root / "datasets").exists()
@@ -122,7 +122,7 @@ def test_evaluate_runs_base_and_memory_on_the_engine(built):
     run = built.runs[0]
     policy = load_policy(run["policy"])
     before = {k: v.clone() for k, v in policy.state_dict().items()}
-    res = evaluate(run["run"], seen=["push"], unseen=["soccer"], seeds=[0, 1], ceiling=True, embedder="hash",
+    res = evaluate(run["run"], seen=["push"], unseen=["soccer"], episode_seeds=[0, 1], ceiling=True, embedder="hash",
                    backend=LocalBackend(1), progress=False)
     assert [r["memory"] for r in res["rows"]] == ["push", "push"]
     assert all(r["n"] == 2 for r in res["rows"])
@@ -140,10 +140,10 @@ def test_evaluate_runs_base_and_memory_on_the_engine(built):
     assert set(res["means"]) == {"seen", "unseen"}
     assert all(torch.equal(before[k], v) for k, v in load_policy(run["policy"]).state_dict().items())
     with pytest.raises(EngineError, match="not in the bank"):
-        evaluate(run["run"], seen=[], unseen=["door-close"], seeds=[0], embedder="hash", backend=LocalBackend(1),
+        evaluate(run["run"], seen=[], unseen=["door-close"], episode_seeds=[0], embedder="hash", backend=LocalBackend(1),
                  progress=False)
     with pytest.raises(PipelineError, match="seeds"):
-        evaluate(run["run"], seeds=3)
+        evaluate(run["run"], episode_seeds=3)
 
 
 def test_config_errors_name_the_problem(tmp_path):
@@ -154,7 +154,7 @@ def test_config_errors_name_the_problem(tmp_path):
     with pytest.raises(PipelineError, match="not among seen_tasks"):
         PipelineConfig(seen_tasks=("push",), memory_tasks=("reach",)).resolved()
     with pytest.raises(PipelineError, match="seeds"):
-        build(tmp_path, seeds=[], config=_tiny())
+        build(tmp_path, train_seeds=[], config=_tiny())
     assert PipelineConfig.quick().resolved()[0][0] == "pick-place"
 
 

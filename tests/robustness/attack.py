@@ -7,7 +7,7 @@ count the kills after which a complete bank loaded, ``load()`` left the disk unc
 next save left no leftover. Writes ``docs/results/robustness/robustness_attack.{json,png}``
 and the table between the markers of ``docs/robustness.md`` (atomic writes).
 
-Run: ``.venv/bin/python benchmarks/robustness_attack.py`` (about 30 s).
+Run: ``.venv/bin/python tests/robustness/attack.py`` (about 30 s).
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, Callable
 
-ROOT = Path(__file__).resolve().parents[1]
-TABLES = ROOT / "tests" / "robustness"
-"""Where the malformed-input tables live: the robustness tests' own modules, read here as data files by path."""
+ROOT = Path(__file__).resolve().parents[2]
+"""The repository: the outcome goes to ``docs/``. The tables are the robustness tests' own modules beside this
+script (Python puts a script's folder first on ``sys.path``), so the tests stay the one place they are written."""
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -34,19 +34,10 @@ from vlapro_envs.errors import VLAProError  # noqa: E402
 from vlapro_envs.storage import atomic_write_bytes, atomic_write_text  # noqa: E402
 
 def table(name: str) -> Any:
-    """The module ``tests/robustness/<name>.py``, executed from its file (its own ``robust_helpers`` import resolves
-    to the file beside it); the tests stay the one place the tables are written."""
-    import importlib.util
+    """The test module ``tests/robustness/<name>.py`` (a table of malformed inputs and the words their error must hold)."""
+    import importlib
 
-    if name in sys.modules:
-        return sys.modules[name]
-    if name != "robust_helpers":
-        table("robust_helpers")
-    spec = importlib.util.spec_from_file_location(name, TABLES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module(name)
 
 
 MAX_MESSAGE = 600
@@ -205,7 +196,7 @@ def main() -> None:
         f"\n\nKill sequences: {kills['sequences']} sequences, {kills['kills']} SIGKILLs; a complete bank loaded "
         f"after {kills['complete_bank_loaded']}/{kills['kills']}, `load()` changed the disk {kills['load_changed_disk']} "
         f"times, leftovers after the next save: {kills['leftovers_after_next_save']}.\n\n"
-        f"Command: `.venv/bin/python benchmarks/robustness_attack.py` ({time.perf_counter() - t0:.0f} s)."
+        f"Command: `.venv/bin/python tests/robustness/attack.py` ({time.perf_counter() - t0:.0f} s)."
     )
     print(table)
     bad = [d for d in details if d["outcome"] != "typed"]
