@@ -52,11 +52,11 @@ from vlapro_envs.storage import (
     atomic_directory,
     dumps_json,
     inside,
-    open_saved,
     path_lock,
     prepare_save,
     read_bytes,
     read_json,
+    read_saved,
     sha256_bytes,
     sha256_file,
 )
@@ -352,11 +352,18 @@ class ProceduralMemoryBank:
         match the recorded one. ``config`` overrides the saved retrieval config. Raises
         :class:`BankFormatError`, :class:`ChecksumError`, :class:`SchemaVersionError`,
         :class:`AdapterShapeError` or :class:`EmbeddingError`, naming the file and the problem.
+        Only regular files are read (a FIFO is refused, never waited on); a load during another
+        process's save reads the old bank or the new one (:func:`vlapro_envs.storage.read_saved`).
         """
+        return read_saved(path, bank_is_complete,  # read-only: the next save() repairs the disk
+                          lambda asked, found: cls._read(found, embedder, module, config), "memory bank",
+                          error=BankFormatError)
+
+    @classmethod
+    def _read(cls, path: Path, embedder: Embedder | None, module: Any, config: RetrievalConfig | None) -> "ProceduralMemoryBank":
         from safetensors import SafetensorError
         from safetensors.numpy import load as st_load
 
-        asked, path = open_saved(path, bank_is_complete, "memory bank", error=BankFormatError)  # read-only: the next save() repairs the disk
         meta_path = inside(path, "bank.json", path, error=BankFormatError)
         meta = read_json(meta_path, "bank.json", error=BankFormatError)
         if not isinstance(meta, dict):
@@ -410,6 +417,9 @@ class ProceduralMemoryBank:
         texts = read_json(tpath, "embedding texts", tdata, error=BankFormatError)
         if not isinstance(texts, list) or not all(isinstance(t, str) for t in texts):
             raise BankFormatError(f"{tpath}: must be a JSON list of strings")
+        if matrix.dtype.kind != "f":
+            raise BankFormatError(f"{fpath}: tensor 'embeddings' has dtype {matrix.dtype}; embeddings are unit "
+                                  "vectors of floating-point numbers (float16, float32 or float64)")
         if matrix.ndim != 2 or matrix.shape != (len(texts), meta["embedding_dim"]):
             raise BankFormatError(
                 f"{fpath}: embeddings have shape {matrix.shape}, expected ({len(texts)}, {meta['embedding_dim']})"

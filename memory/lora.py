@@ -110,6 +110,9 @@ class LoRAAdapter:
                 )
             if not isinstance(tensor, torch.Tensor) or tensor.ndim != 2:
                 raise BankFormatError(f"{where}: {short_repr(key)} must be a 2-D tensor, got {short_repr(getattr(tensor, 'shape', tensor))}")
+            if not tensor.dtype.is_floating_point:
+                raise BankFormatError(f"{where}: tensor {short_repr(key)} has dtype {tensor.dtype}; LoRA weights are "
+                                      "floating point (float16, bfloat16, float32 or float64), never cast from another type")
             if not torch.isfinite(tensor).all():
                 raise BankFormatError(f"{where}: {key!r} holds NaN or inf")
             pairs.setdefault(m["name"], {})[m["ab"]] = tensor.detach()
@@ -186,6 +189,10 @@ class LoRAAdapter:
             tensors = st_load(blobs[WEIGHTS_FILE])
         except (SafetensorError, ValueError, OSError) as exc:
             raise BankFormatError(f"{path / WEIGHTS_FILE}: not a readable safetensors file: {exc}") from None
+        for key, t in tensors.items():
+            if not t.dtype.is_floating_point:
+                raise BankFormatError(f"{path / WEIGHTS_FILE}: tensor {short_repr(key)} has dtype {t.dtype}; LoRA weights "
+                                      "are floating point (float16, bfloat16, float32 or float64), never cast from another type")
         return cls.from_state_dict(tensors, config=config, where=str(path))
 
     @classmethod

@@ -23,11 +23,11 @@ from vlapro_envs.storage import (
     atomic_directory,
     dumps_json,
     inside,
-    open_saved,
     path_lock,
     prepare_save,
     read_bytes,
     read_json,
+    read_saved,
     sha256_bytes,
     sha256_file,
 )
@@ -196,11 +196,18 @@ class PrototypeBank:
 
     @classmethod
     def load(cls, path: str | Path, config: PrototypeConfig | None = None) -> "PrototypeBank":
-        """Load a bank written by :meth:`save`; typed errors name the file and the problem."""
+        """Load a bank written by :meth:`save`; typed errors name the file and the problem.
+
+        Same read rules as :meth:`ProceduralMemoryBank.load` (regular files only, coordinated with saves).
+        """
+        return read_saved(path, prototypes_complete, lambda asked, found: cls._read(found, config),  # read-only
+                          "prototype bank", error=BankFormatError)
+
+    @classmethod
+    def _read(cls, path: Path, config: PrototypeConfig | None) -> "PrototypeBank":
         from safetensors import SafetensorError
         from safetensors.torch import load as st_load
 
-        asked, path = open_saved(path, prototypes_complete, "prototype bank", error=BankFormatError)  # read-only: the next save() repairs the disk
         meta_path = inside(path, _META, path, error=BankFormatError)
         meta = read_json(meta_path, _META, error=BankFormatError)
         if not isinstance(meta, dict) or not {"format", "config", "tasks", "sha256"} <= set(meta):
@@ -218,6 +225,10 @@ class PrototypeBank:
             keys, protos = t["keys"], t["prototypes"]
         except (SafetensorError, KeyError, ValueError) as exc:
             raise BankFormatError(f"{path / _TENSORS}: not a safetensors file with keys and prototypes: {exc!r}") from None
+        for name, t in (("keys", keys), ("prototypes", protos)):
+            if not t.dtype.is_floating_point:
+                raise BankFormatError(f"{path / _TENSORS}: tensor {name!r} has dtype {t.dtype}; keys and prototypes "
+                                      "are floating-point vectors (float16, bfloat16, float32 or float64)")
         try:
             cfg = config or PrototypeConfig(**meta["config"])
         except (TypeError, MemoryBankError) as exc:

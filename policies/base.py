@@ -285,11 +285,12 @@ def save_policy(policy: BasePolicy, path: str | Path, extra: Mapping[str, Any] |
 
 def load_policy(path: str | Path) -> BasePolicy:
     """Read a :func:`save_policy` directory back exactly (strict: every tensor, no extra key)."""
-    from vlapro_envs.checkpoint import load_checkpoint
+    from vlapro_envs.checkpoint import check_tensors, load_checkpoint
 
     meta, tensors = load_checkpoint(path, format=CHECKPOINT_FORMAT, meta_file=CONFIG_FILE, weights_file=WEIGHTS_FILE,
                                     error=PolicyConfigError)
     policy = BasePolicy(PolicyConfig.from_dict(meta.get("config", {})))
+    check_tensors(tensors, policy.state_dict(), file=Path(path) / WEIGHTS_FILE, error=PolicyConfigError)
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

@@ -378,7 +378,7 @@ def save_behavior_vla(model: BehaviorVLA, path: str | Path) -> Path:
 
 def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     """Read a :func:`save_behavior_vla` directory back (strict)."""
-    from vlapro_envs.checkpoint import load_checkpoint
+    from vlapro_envs.checkpoint import check_tensors, load_checkpoint
 
     path = Path(path)
     meta, tensors = load_checkpoint(path, format=FORMAT, meta_file="behavior_vla.json", weights_file="model.safetensors",
@@ -397,6 +397,8 @@ def load_behavior_vla(path: str | Path) -> BehaviorVLA:
     if readout and not readout & set(tensors):  # a pretrained model saved before the readout was kept
         model.readout_head = None
         del model.readout_mean, model.readout_std
+    check_tensors(tensors, model.state_dict(), file=path / "model.safetensors",
+                  error=lambda msg: ConfigError("BehaviorVLAConfig.weights", str(path), msg))
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

@@ -506,7 +506,7 @@ class LearnedExtractor:
         Raises :class:`ExtractorFormatError` naming the file and the problem (missing, not JSON,
         other format or schema version, wrong tensors, another embedder).
         """
-        from vlapro_envs.checkpoint import CheckpointNotFoundError, load_checkpoint
+        from vlapro_envs.checkpoint import CheckpointNotFoundError, check_tensors, load_checkpoint
 
         path = Path(path)
         cfg_path, w_path = path / _CONFIG_FILE, path / _WEIGHTS_FILE
@@ -537,7 +537,9 @@ class LearnedExtractor:
             views = _check_views(meta.get("views")) if arch == "factored" else _check_views(None)
             net = _build_net(int(meta["obs_dim"]) + int(meta["embedding_dim"]) + HISTORY_DIM, int(meta["hidden"]), arch,
                              _segment_index(views, int(meta["obs_dim"]), int(meta["embedding_dim"])))
-            net.load_state_dict({k[len("net."):]: v for k, v in tensors.items() if k.startswith("net.")}, strict=True)
+            own = {k[len("net."):]: v for k, v in tensors.items() if k.startswith("net.")}
+            check_tensors(own, net.state_dict(), file=w_path, error=ExtractorFormatError)
+            net.load_state_dict(own, strict=True)
             subtasks = {tuple(row[:4]): str(row[4]) for row in meta["subtasks"]}
         except (KeyError, RuntimeError, TypeError, ValueError, IndexError, ExtractorArgumentError) as exc:
             raise ExtractorFormatError(f"{w_path}: tensors do not fit the recorded config: {exc}") from None

@@ -525,7 +525,7 @@ class ResidualCorrection:
     @classmethod
     def load(cls, path: Any) -> "ResidualCorrection":
         """The correction saved at ``path`` by :func:`save_correction` (typed errors for a wrong folder)."""
-        from vlapro_envs.checkpoint import load_checkpoint
+        from vlapro_envs.checkpoint import check_tensors, load_checkpoint
 
         meta, tensors = load_checkpoint(path, format=CORRECTION_FORMAT, error=ResidualError)
         algo = _check_algo(meta.get("algo"))
@@ -533,6 +533,7 @@ class ResidualCorrection:
         act = spaces.Box(np.asarray(meta["action_low"], np.float32), np.asarray(meta["action_high"], np.float32),
                          dtype=np.float32)
         policy = _policy_class(algo)(obs, act, lambda _: 0.0, **meta["policy_kwargs"])
+        check_tensors(tensors, policy.state_dict(), file=Path(path) / "model.safetensors", error=ResidualError)
         try:
             policy.load_state_dict(tensors)
         except RuntimeError as exc:

@@ -467,7 +467,7 @@ def save_stage1(result: Stage1Result, path: str | Path) -> Path:
 
 def load_stage1(path: str | Path) -> Stage1Result:
     """Read a :func:`save_stage1` directory (strict: every tensor, no extra key)."""
-    from vlapro_envs.checkpoint import load_checkpoint
+    from vlapro_envs.checkpoint import check_tensors, load_checkpoint
 
     path = Path(path)
     meta, tensors = load_checkpoint(path, format=FORMAT, meta_file=_META, weights_file=_WEIGHTS,
@@ -476,6 +476,8 @@ def load_stage1(path: str | Path) -> Stage1Result:
     conf.setdefault("normalization", "task")  # checkpoints from before the field were trained per task
     cfg = Stage1Config.from_dict(conf)
     model = Stage1Model(cfg)
+    check_tensors(tensors, model.state_dict(), file=path / _WEIGHTS,
+                  error=lambda msg: ConfigError("Stage1Config.checkpoint", str(path), msg))
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

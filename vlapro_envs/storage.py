@@ -20,8 +20,22 @@ Recovery after a crash (SIGKILL, power loss) at any point, one routine for every
   bank its user deleted stays deleted;
 * :meth:`load` never changes the disk; the next save first puts the complete copy back in place
   (one rename), then removes every leftover ``.tmp-``/``.old-`` folder and stale lock;
-* a save holds ``.<name>.lock`` (``fcntl.flock``; a second writer gets :class:`SaveLockedError`),
-  refuses to replace a regular file, a symlink or a folder that is not a bank of its kind.
+* a save holds ``.<name>.lock`` (``fcntl.flock``; a second writer gets :class:`SaveLockedError`
+  at once, or after a bounded wait where the caller asks for one: checkpoints wait), refuses to
+  replace a regular file, a symlink or a folder that is not a bank of its kind.
+
+Reads (:func:`read_saved`) are coordinated with saves without blocking them: a read that fails
+while a concurrent save swapped the folder under it (the folder at the path is another one than
+the read started on, or the copy it read is gone) locates the artifact again and reads once more
+(a few times at most), so a load during a save gets the old copy or the new one, never a false
+checksum error; a failure on a folder nobody changed is reported at once. Every file is opened
+with ``O_NONBLOCK`` and refused unless ``fstat`` says it is a regular file (a FIFO or a device
+named ``bank.json`` cannot block a load); symlinks are followed under the rules of :func:`inside`.
+
+Names: the temporary, old and lock siblings of ``<name>`` use ``<name>`` itself when it fits
+the file system's 255-byte limit with the suffix, else a prefix of it and 16 hex digits of its
+sha256 (:func:`sibling`), so any name that is legal can be saved and recovery finds its copies.
+A path holding a NUL character is refused with a typed error (:func:`as_path`).
 """
 
 from __future__ import annotations
@@ -31,7 +45,10 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
+import stat
+import time
 import uuid
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
@@ -52,7 +69,10 @@ __all__ = [
     "prepare_save",
     "recover_interrupted_save",
     "leftovers",
+    "sibling",
+    "read_saved",
     "as_path",
+    "check_path",
     "path_lock",
     "SaveLockedError",
     "SaveTargetError",
@@ -75,11 +95,33 @@ def sha256_bytes(data: bytes) -> str:
 
 
 def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
+    """The sha256 of a regular file (a FIFO or device is refused with :class:`ArtifactFormatError`, never read)."""
+    with _open_regular(Path(path), "file") as f:
+        h = hashlib.sha256()
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+_KIND = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO (named pipe)", stat.S_IFCHR: "a character device",
+         stat.S_IFBLK: "a block device", stat.S_IFSOCK: "a socket"}
+
+
+def _open_regular(path: Path, what: str, error: type[ArtifactFormatError] = ArtifactFormatError) -> BinaryIO:
+    """``path`` opened for reading once ``fstat`` says it is a regular file (``O_NONBLOCK``: a FIFO
+    cannot block the open); anything else is ``error``. Missing: ``FileNotFoundError``."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise error(f"{path}: {what} is {_KIND.get(stat.S_IFMT(mode), 'not a regular file')}, not a regular "
+                        "file; refused without reading (it could block or never end)")
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 def fsync_dir(path: Path) -> None:
@@ -107,9 +149,9 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def atomic_write_with(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> None:
     """:func:`atomic_write_bytes` for content produced by ``write(f)`` on the open binary file
     (e.g. ``lambda f: np.savez(f, **arrays)``), so a large payload is never held twice in memory."""
-    path = Path(path)
+    path = check_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp = sibling(path, "tmp", _token())
     try:
         with open(tmp, "wb") as f:
             write(f)
@@ -141,10 +183,10 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     On an exception inside the ``with`` block the temporary directory is removed and ``target``
     is left exactly as it was.
     """
-    target = Path(target)
+    target = check_path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    token = uuid.uuid4().hex[:8]
-    tmp = target.with_name(f".{target.name}.tmp-{token}")
+    token = _token()
+    tmp = sibling(target, "tmp", token)
     tmp.mkdir()
     try:
         yield tmp
@@ -152,7 +194,7 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    old = target.with_name(f".{target.name}.old-{token}")
+    old = sibling(target, "old", token)
     if target.exists():
         os.rename(target, old)
     os.rename(tmp, target)
@@ -161,29 +203,81 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
 
 
 def as_path(path: Any, what: str = "path", *, error: type[ArtifactFormatError] = ArtifactFormatError) -> Path:
-    """``path`` as a :class:`~pathlib.Path` if it is a ``str`` or ``os.PathLike``; else ``error``."""
+    """``path`` as a :class:`~pathlib.Path` if it is a non-empty ``str`` or ``os.PathLike`` without
+    a NUL character; else ``error``."""
     if isinstance(path, (str, os.PathLike)) and str(path):
-        return Path(path)
+        return check_path(path, what, error=error)
     raise error(f"{what} must be a non-empty str or os.PathLike, got {short_repr(path)}")
+
+
+def check_path(path: Any, what: str = "path", *, error: type[ArtifactFormatError] = ArtifactFormatError) -> Path:
+    """``Path(path)``, refusing a NUL character (which no file system allows) with ``error``."""
+    raw = os.fspath(path)
+    if ("\0" if isinstance(raw, str) else b"\0") in raw:
+        raise error(f"{what} {short_repr(raw)} holds a NUL character (\\x00), which no file system allows in a path")
+    return Path(raw if isinstance(raw, str) else os.fsdecode(raw))
+
+
+NAME_MAX = 255
+"""Bytes of one file name on the usual file systems (ext4, XFS, btrfs, tmpfs, APFS, NTFS)."""
+_SUFFIX_MAX = len(".") + len(".old-") + 8  # the leading dot and the longest suffix, ".old-<8 hex>"
+
+
+def _token() -> str:
+    return uuid.uuid4().hex[:8]
+
+
+def _stem(name: str) -> str:
+    """The name part of ``name``'s siblings: ``name`` when the siblings' names fit :data:`NAME_MAX`,
+    else a prefix of it, ``~`` and 16 hex digits of its sha256 (one name, one stem)."""
+    raw = os.fsencode(name)
+    if len(raw) + _SUFFIX_MAX <= NAME_MAX:
+        return name
+    keep = NAME_MAX - _SUFFIX_MAX - 17
+    return f"{os.fsdecode(raw[:keep])}~{hashlib.sha256(raw).hexdigest()[:16]}"
+
+
+def sibling(target: str | os.PathLike, kind: str, token: str = "") -> Path:
+    """The ``tmp``/``old`` copy (of save ``token``) or the ``lock`` file beside ``target``:
+    ``.<name>.tmp-<token>``, ``.<name>.old-<token>``, ``.<name>.lock`` (``<name>`` bounded, see :func:`_stem`)."""
+    target = Path(target)
+    stem = _stem(target.name)
+    return target.with_name(f".{stem}.lock" if kind == "lock" else f".{stem}.{kind}-{token}")
+
+
+def _siblings(target: Path, kind: str) -> dict[str, Path]:
+    """``{token: path}`` of ``target``'s ``kind`` copies (exact names: ``[``, ``*`` in a name are no
+    pattern, and ``.b.tmp-1.tmp-<id>``, a copy of ``b.tmp-1``, is not ``b``'s: a token holds no dot)."""
+    if not target.parent.is_dir():
+        return {}
+    pattern = re.compile(rf"\.{re.escape(_stem(target.name))}\.{kind}-([^.]+)")  # tokens hold no dot
+    out = {}
+    with os.scandir(target.parent) as entries:
+        for entry in entries:
+            m = pattern.fullmatch(entry.name)
+            if m:
+                out[m[1]] = target.parent / entry.name
+    return out
 
 
 def leftovers(target: str | os.PathLike) -> list[Path]:
     """The ``.<name>.tmp-*`` and ``.<name>.old-*`` siblings of ``target`` (killed or unfinished saves)."""
     target = Path(target)
-    if not target.parent.is_dir():
-        return []
-    return sorted(p for kind in ("tmp", "old") for p in target.parent.glob(f".{target.name}.{kind}-*"))
+    return sorted(p for kind in ("tmp", "old") for p in _siblings(target, kind).values())
 
 
 def _interrupted_copies(target: Path) -> list[Path]:
     """Copies of a save killed between its renames: for each ``old-<id>`` with a ``tmp-<id>`` of the
     same id, the new copy then the old one; newest save first."""
     pairs = []
-    for old in target.parent.glob(f".{target.name}.old-*"):
-        token = old.name.rsplit(".old-", 1)[1]
-        tmp = target.with_name(f".{target.name}.tmp-{token}")
-        if tmp.is_dir() and not tmp.is_symlink() and old.is_dir() and not old.is_symlink():
-            pairs.append((tmp.stat().st_mtime, tmp, old))
+    tmps = _siblings(target, "tmp")
+    for token, old in _siblings(target, "old").items():
+        tmp = tmps.get(token)
+        if tmp is not None and tmp.is_dir() and not tmp.is_symlink() and old.is_dir() and not old.is_symlink():
+            try:
+                pairs.append((tmp.stat().st_mtime, tmp, old))
+            except OSError:  # removed by a concurrent save since it was listed
+                continue
     pairs.sort(key=lambda p: p[0], reverse=True)
     return [p for _, tmp, old in pairs for p in (tmp, old)]
 
@@ -198,12 +292,58 @@ def open_saved(path: Any, is_complete: Callable[[Path], bool], what: str, *,
     asked = as_path(path, "load(path)", error=error)
     found = locate_saved(asked, is_complete)  # read-only: the next save() repairs the disk
     if found is None or not found.is_dir():
-        stale = [p.name for p in leftovers(asked)]
-        raise error(
-            f"{asked}: no {what} directory here"
-            + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else "")
-        )
+        raise error(_nothing_here(asked, what))
     return asked, found
+
+
+def _nothing_here(asked: Path, what: str) -> str:
+    stale = [p.name for p in leftovers(asked)]
+    return (f"{asked}: no {what} directory here"
+            + (f" (leftovers of earlier saves are never resurrected: {short_repr(stale)})" if stale else ""))
+
+
+READ_ATTEMPTS = 5
+"""Reads of one load at most: a read is repeated only when a concurrent save swapped the folder under it."""
+
+
+def _identity(path: Path) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_ctime_ns
+
+
+def read_saved(path: Any, is_complete: Callable[[Path], bool], read: Callable[[Path, Path], Any], what: str, *,
+               error: type[ArtifactFormatError] = ArtifactFormatError,
+               missing: Callable[[str], Exception] | None = None) -> Any:
+    """``read(asked, found)`` on the folder :func:`open_saved` locates, coordinated with concurrent saves.
+
+    A read that fails (a project error or an ``OSError``) while the folder was swapped by a save
+    (the path now names another folder, or the copy read is gone) is repeated on the copy located
+    anew, up to :data:`READ_ATTEMPTS` reads; a failure on a folder that nobody changed is raised at
+    once. Nothing found: ``missing(message)`` (default ``error``), after a short wait while a save
+    holds the lock (between its two renames the path is briefly empty). Never changes the disk.
+    """
+    asked = as_path(path, "load(path)", error=error)
+    lock = sibling(asked, "lock")
+    attempt = 0
+    while True:
+        attempt += 1
+        last = attempt >= READ_ATTEMPTS
+        found = locate_saved(asked, is_complete)
+        if found is None or not found.is_dir():
+            if not last and lock.exists():  # a save is under way (or was killed): look again shortly
+                time.sleep(0.01 * attempt)
+                continue
+            raise (missing or error)(_nothing_here(asked, what))
+        before = _identity(found)
+        try:
+            return read(asked, found)
+        except (VLAProError, OSError):
+            swapped = _identity(found) != before or (found != asked and _identity(asked) is not None)
+            if last or not swapped:
+                raise
 
 
 def locate_saved(target: str | os.PathLike, is_complete: Callable[[Path], bool]) -> Path | None:
@@ -276,33 +416,51 @@ def prepare_save(target: str | os.PathLike, is_complete: Callable[[Path], bool],
 
 
 @contextlib.contextmanager
-def path_lock(target: str | os.PathLike, what: str = "this folder") -> Iterator[Path]:
-    """Hold ``.<name>.lock`` beside ``target`` (exclusive, non-blocking ``flock``) while writing it.
+def path_lock(target: str | os.PathLike, what: str = "this folder", *, timeout: float = 0.0) -> Iterator[Path]:
+    """Hold ``.<name>.lock`` beside ``target`` (exclusive ``flock``) while writing it.
 
-    A second writer gets :class:`SaveLockedError` at once. The lock of a killed process is freed
-    by the kernel; its file is reused and removed by the next holder. Where ``fcntl`` is missing
-    (Windows) no lock is taken.
+    A second writer waits up to ``timeout`` seconds (default 0: not at all) for the first to
+    finish, then gets :class:`SaveLockedError`. The lock of a killed process is freed by the
+    kernel; its file is reused and removed by the next holder. A lock path that is a symlink, a
+    FIFO or anything but a regular file is refused (:class:`SaveTargetError`), never followed or
+    waited on. Where ``fcntl`` is missing (Windows) no lock is taken.
     """
-    target = Path(target)
+    target = check_path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    lock = target.with_name(f".{target.name}.lock")
+    lock = sibling(target, "lock")
     try:
         import fcntl
     except ImportError:  # pragma: no cover - Windows
         yield lock
         return
+    deadline = time.monotonic() + max(0.0, float(timeout))
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    pause = 0.001
     while True:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(lock, flags, 0o644)
+        except OSError as exc:
+            raise SaveTargetError(f"{lock}: the lock of {target} cannot be opened as a regular file ({exc.strerror}); "
+                                  "remove it if it is no lock of ours") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise SaveTargetError(f"{lock}: the lock of {target} is not a regular file; remove it")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             os.close(fd)
+            if time.monotonic() < deadline:  # poll, from 1 ms up to 50 ms between tries
+                time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+                pause = min(0.05, pause * 2)
+                continue
             try:
-                holder = lock.read_text().strip() or "?"
-            except OSError:
+                with _open_regular(lock, "lock") as f:
+                    holder = f.read(64).decode("ascii", "replace").strip() or "?"
+            except (OSError, VLAProError):
                 holder = "?"
+            waited = f" (waited {timeout:g} s)" if timeout > 0 else ""
             raise SaveLockedError(
-                f"{target}: another process (pid {holder[:20]}) is writing {what} now "
+                f"{target}: another process (pid {holder[:20]}) is writing {what} now{waited} "
                 f"(lock {lock.name}); wait for it to finish, or write to another path"
             ) from None
         try:
@@ -328,7 +486,7 @@ def inside(root: Path, rel: Any, where: Any, *, error: type[ArtifactFormatError]
 
     Raises ``error`` for an absolute path, ``..``, or a symlink that leaves ``root``.
     """
-    if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
+    if not isinstance(rel, str) or not rel or "\0" in rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
         raise error(f"{where}: path {short_repr(rel)} must be relative and inside the bank directory")
     path = root / rel
     real_root = root.resolve()
@@ -339,8 +497,10 @@ def inside(root: Path, rel: Any, where: Any, *, error: type[ArtifactFormatError]
 
 
 def read_bytes(path: Path, what: str, *, error: type[ArtifactFormatError] = ArtifactFormatError) -> bytes:
+    """The bytes of ``path`` if it is a regular file (symlinks followed); ``error`` naming the file otherwise."""
     try:
-        return path.read_bytes()
+        with _open_regular(Path(path), what, error) as f:
+            return f.read()
     except FileNotFoundError:
         raise error(f"{path}: {what} is missing") from None
     except OSError as exc:

@@ -43,13 +43,41 @@ def prototype_bank(version: int) -> PrototypeBank:
     return bank
 
 
+class Checkpoint:
+    """A model checkpoint (:func:`vlapro_envs.checkpoint.save_checkpoint`) told apart like the banks: version v
+    holds tasks ``t0`` .. ``t<v>`` in its JSON and ``v + 1`` in every weight, so a mixed copy is caught."""
+
+    FORMAT = "robust-checkpoint/1"
+
+    def __init__(self, tasks: list) -> None:
+        self.tasks = list(tasks)
+
+    def save(self, path):
+        from vlapro_envs.checkpoint import save_checkpoint
+
+        return save_checkpoint(path, format=self.FORMAT, meta={"tasks": self.tasks},
+                               tensors={"w": torch.full((16, 16), float(len(self.tasks)))})
+
+    @classmethod
+    def load(cls, path) -> "Checkpoint":
+        from vlapro_envs.checkpoint import load_checkpoint
+
+        meta, tensors = load_checkpoint(path, format=cls.FORMAT)
+        assert torch.equal(tensors["w"], torch.full((16, 16), float(len(meta["tasks"])))), "JSON and weights of two saves"
+        return cls(meta["tasks"])
+
+
 def load(kind: str, path):
     if kind == "memory":
         return ProceduralMemoryBank.load(path)
+    if kind == "checkpoint":
+        return Checkpoint.load(path)
     return PrototypeBank.load(path)
 
 
 def make(kind: str, version: int):
+    if kind == "checkpoint":
+        return Checkpoint([f"t{i}" for i in range(version + 1)])
     return memory_bank(version) if kind == "memory" else prototype_bank(version)
 
 

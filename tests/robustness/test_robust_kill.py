@@ -1,4 +1,4 @@
-"""SIGKILL during a bank save, at injected points, one or several times in a row: afterwards a
+"""SIGKILL during a bank or checkpoint save, at injected points, one or several times in a row: afterwards a
 complete bank (the old or the new) always loads, load() changes nothing on disk, nothing saved is
 lost, and the next save cleans every leftover.
 
@@ -126,7 +126,7 @@ SEQUENCES = [
 ]
 
 
-@pytest.mark.parametrize("kind", ["memory", "prototype"])
+@pytest.mark.parametrize("kind", ["memory", "prototype", "checkpoint"])
 @pytest.mark.parametrize("points", SEQUENCES, ids=["-".join(s) for s in SEQUENCES])
 def test_kills_in_a_row_always_leave_a_complete_bank(tmp_path, kind, points):
     run_sequence(kind, tmp_path, points)
@@ -161,3 +161,16 @@ def test_a_deleted_bank_stays_deleted(tmp_path):
         load("memory", path)
     make("memory", 2).save(path)
     assert version_of(load("memory", path)) == 2 and leftovers(path) == []
+
+
+@pytest.mark.parametrize("kind", ["memory", "checkpoint"])
+def test_a_kill_between_renames_of_a_longest_name_is_recovered(tmp_path, kind):
+    """A 255-byte name (the file system's limit) gets bounded temp/old names that recovery still finds."""
+    path = tmp_path / ("n" * 255)
+    make(kind, 0).save(path)
+    assert killed_save(kind, path, 1, "swap")
+    assert not path.exists() and len(leftovers(path)) == 2  # the old and the new copy, beside the name
+    assert all(len(p.name.encode()) <= 255 for p in leftovers(path))
+    assert version_of(load(kind, path)) == 1
+    make(kind, 2).save(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name] and version_of(load(kind, path)) == 2
