@@ -75,6 +75,16 @@ def test_methods_are_typed_values():
         make_backend("slurm")
 
 
+def test_local_backend_settings_are_checked():
+    with pytest.raises(ConfigError, match="job_timeout must be"):
+        LocalBackend(2, job_timeout=0)
+    with pytest.raises(ConfigError, match="in_process applies to workers=1 only"):
+        LocalBackend(2, in_process=True)
+    assert LocalBackend(1).in_process and not LocalBackend(1, in_process=False).in_process
+    assert LocalBackend(2).job_timeout == 3600.0  # generous by default
+    assert make_backend("local", workers=2, job_timeout=None).job_timeout is None
+
+
 def test_episodes_step_together_and_end_at_first_success():
     recs = run_job(Job(Method("expert"), "reach", (0, 1, 2), max_steps=200))
     assert [r.seed for r in recs] == [0, 1, 2]
@@ -287,7 +297,7 @@ def test_fit_gates_saves_a_frozen_gate_from_seen_tasks_that_a_gated_row_then_rea
 
 def test_env_pools_are_bounded_by_count_and_cost(monkeypatch):
     """Pools of the most recent keys are kept; fewer when they would hold more than POOL_COST_KEPT."""
-    from vlapro_envs.experiments import engine
+    from vlapro_envs.experiments import engine_episodes as engine
 
     assert engine._env_cost({"obs_mode": "state+pixels"}) == engine.PIXEL_ENV_COST > engine._env_cost({}) == 1
     monkeypatch.setattr(engine, "POOL_COST_KEPT", 5)
