@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import mujoco
@@ -161,7 +162,7 @@ def test_gym_view_reports_both_arms():
     assert obs.shape == (86,) and env.action_space.shape == (8,)
     assert info["procedural_state"] == info["arms"]["right"]["procedural_state"]  # stack's primary arm
     assert info["arms"]["left"]["procedural_state"]["subtask"] == "pick up the red block"
-    with pytest.raises(ValueError, match=r"shape \(8,\)"):
+    with pytest.raises(ValueError, match=r"shape must be \(8,\), not \(4,\)"):
         env.step(np.zeros(4))
     env.close()
 
@@ -234,7 +235,7 @@ def test_readme_example_runs_as_written():
 
 
 @pytest.mark.parametrize("module", ["vlapro_envs.bimanual", "vlapro_envs.bimanual.catalog", "vlapro_envs.bimanual.gym_env",
-                                    "vlapro_envs.bimanual.pettingzoo_env", "vlapro_envs.bimanual.experts",
+                                    "vlapro_envs.bimanual.pettingzoo_env", "vlapro_envs.bimanual.experts", "vlapro_envs.bimanual.inputs",
                                     "vlapro_envs.testing.multiagent"])
 def test_docstring_examples_run(module):
     import doctest
@@ -328,3 +329,91 @@ def test_bad_constructor_arguments_get_the_suites_typed_error(kw, match):
 
     with pytest.raises(ConfigError, match=match):
         BimanualGymEnv("bimanual-handover", **kw)
+
+
+# -- success as SB3 reads it, and the first frame (issue 39 item 3) ---------------------------
+def test_is_success_in_info_of_both_views():
+    env = gym.make("VLAPro/bimanual-dual-place-v0")
+    _, info = env.reset(seed=3)
+    assert info["is_success"] is False
+    par, expert = parallel_env("bimanual-dual-place"), make_expert("bimanual-dual-place")
+    obs, infos = par.reset(seed=3)
+    assert all(infos[a]["is_success"] is False for a in AGENTS)
+    while par.agents and not infos["left"]["success"]:
+        obs, _, _, _, infos = par.step(expert(obs))
+    assert all(infos[a]["is_success"] is True for a in AGENTS)
+    env.close()
+    par.close()
+
+
+def test_sb3_counts_a_bimanual_success():
+    """SB3 takes the success rate from info["is_success"] of each finished episode (Monitor, rollout/success_rate)."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(gym.make("VLAPro/bimanual-dual-place-v0", terminate_on_success=True))
+    model = PPO("MlpPolicy", env, n_steps=8, batch_size=8, device="cpu")
+    expert = make_expert("bimanual-dual-place")
+    obs, info = env.reset(seed=3)
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(expert(obs))
+        done = terminated or truncated
+    model._setup_learn(total_timesteps=1)  # what learn() does first: makes the episode buffers
+    model._update_info_buffer([info], np.array([done]))  # what collect_rollouts calls at every step
+    assert list(model.ep_success_buffer) == [1.0]
+    env.close()
+
+
+def test_check_env_passes_on_pixel_observations():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("VLAPro/bimanual-handover-v0", obs_mode="pixels")  # 224 px, as the issue's report
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_a_frame_is_a_function_of_the_state(task):
+    """The goal markers are placed before the frame is drawn: reset(seed=s) gives one first frame
+    whatever came before, and a frame after a step shows this step's goals."""
+    env = gym.make(f"VLAPro/{task}-v0", obs_mode="pixels", width=48, height=48)
+    core = env.unwrapped.core
+    first, _ = env.reset(seed=123)
+    env.reset(seed=7)
+    again, _ = env.reset(seed=123)
+    assert np.array_equal(first, again)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        frame = env.step(rng.uniform(-1, 1, 8))[0]
+        mujoco.mj_forward(core.sim.model, core.sim.data)  # recompute everything, then draw the same state again
+        assert np.array_equal(frame, env.unwrapped._frame())
+    env.close()
+
+
+def test_check_bad_agent_actions_catches_lax_and_leaky_envs():
+    from vlapro_envs.bimanual.pettingzoo_env import BimanualParallelEnv
+    from vlapro_envs.testing import ConformanceError
+    from vlapro_envs.testing.multiagent import check_bad_agent_actions
+
+    class Lax(BimanualParallelEnv):  # the old behaviour: extra keys ignored
+        def step(self, actions):
+            if isinstance(actions, dict):
+                actions = {a: actions[a] for a in self.agents if a in actions}
+            return super().step(actions)
+
+    class Leaky(BimanualParallelEnv):  # refuses, but only after moving the arms
+        def step(self, actions):
+            if not isinstance(actions, dict) or set(actions) != set(self.agents) or any(
+                    not np.all(np.isfinite(np.asarray(v, dtype=float))) or np.shape(v) != (4,) for v in actions.values()):
+                self.core.step(np.ones((2, 4)))
+                raise ValueError("bad action")
+            return super().step(actions)
+
+    with pytest.raises(ConformanceError, match="an unknown agent key.*got no error"):
+        check_bad_agent_actions(lambda: Lax("bimanual-lift"))
+    with pytest.raises(AssertionError, match="refused actions"):
+        check_bad_agent_actions(lambda: Leaky("bimanual-lift"))
+    check_bad_agent_actions(lambda: parallel_env("bimanual-lift"))

@@ -20,9 +20,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy._core.umath import clip as _clip
 
-from vlapro_envs.errors import VLAProError, short_repr
-
 from ..annotation import StageTracker
+from ..env import ActionError
 from .catalog import AGENTS, BimanualTaskSpec, get_bimanual_task
 from .scene import BimanualSim
 
@@ -36,8 +35,9 @@ SUCCESS_BONUS = 10.0
 _POS = 3.0
 
 
-class BimanualActionError(VLAProError, ValueError):
-    """An action that is not the right shape or not finite."""
+BimanualActionError = ActionError
+"""The suite's :class:`~vlapro_envs.env.ActionError`: both views check actions with the single-arm
+env's :func:`~vlapro_envs.env.check_action` (see :mod:`vlapro_envs.bimanual.inputs`)."""
 
 
 def agent_observation_space() -> spaces.Box:
@@ -90,25 +90,12 @@ class BimanualCore:
             self.trackers[side].reset(self.sim.views[side])
 
     def step(self, actions: np.ndarray) -> None:
-        """``actions``: (2, 4), rows in :data:`AGENTS` order; checked and clipped here."""
+        """``actions``: (2, 4) float64, rows in :data:`AGENTS` order, already checked and clipped
+        (:func:`~vlapro_envs.bimanual.inputs.check_joint_action`, :func:`~vlapro_envs.bimanual.inputs.check_agent_actions`)."""
         self.sim.step(actions)
         self._observe(reset=False)
         for side in AGENTS:
             self.trackers[side].update(self.sim.views[side])
-
-    @staticmethod
-    def check_action(action: Any, shape: tuple[int, ...], who: str) -> np.ndarray:
-        """A float64 copy of ``action`` clipped to [-1, 1]; a wrong shape or NaN/inf raises."""
-        a = np.array(action, dtype=np.float64)
-        if a.shape != shape:
-            raise BimanualActionError(f"{who} action must have shape {shape}, got shape {a.shape}: {short_repr(action)}")
-        for x in a.ravel().tolist():
-            if not -1.0 <= x <= 1.0:
-                if not math.isfinite(x):
-                    raise BimanualActionError(f"{who} action must be finite, got {short_repr(a.tolist())}")
-                _clip(a, -1.0, 1.0, out=a)
-                break
-        return a
 
     # -- observation ---------------------------------------------------------------------
     def _observe(self, *, reset: bool) -> None:
@@ -185,7 +172,9 @@ class BimanualCore:
         return 0.5 * (self.progress(AGENTS[0]) + self.progress(AGENTS[1]))
 
     def arm_info(self, side: str) -> dict[str, Any]:
-        """``side``'s annotation: ``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``."""
+        """``side``'s annotation: ``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``,
+        and ``is_success`` (the same value: where SB3's ``Monitor``, ``EvalCallback`` and
+        ``rollout/success_rate`` look, as in the single-arm env's info)."""
         tracker = self.trackers[side]
         return {
             "task": self.task.name,
@@ -193,4 +182,5 @@ class BimanualCore:
             "stage": tracker.stage,
             "procedural_state": tracker.state_dict(),
             "success": self.success,
+            "is_success": self.success,
         }

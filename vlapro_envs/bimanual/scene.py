@@ -29,15 +29,16 @@ from vlapro_envs.errors import ArtifactFormatError
 from ..predicates import SimView
 from .catalog import AGENTS, BimanualTaskSpec, arm_layout, object_types
 
-__all__ = ["BimanualSim", "ArmView", "ACTION_SCALE", "FRAME_SKIP", "MESH_CELL", "metaworld_assets", "build_spec",
-           "cluster_vertices"]
+__all__ = ["BimanualSim", "ArmView", "ACTION_SCALE", "FRAME_SKIP", "MESH_CELL", "WORLD_CAMERAS", "metaworld_assets",
+           "build_spec", "cluster_vertices"]
 
 ACTION_SCALE = 1.0 / 100  # Meta-World's SawyerXYZEnv.action_scale
 FRAME_SKIP = 5  # Meta-World's frame_skip
 _MOCAP_QUAT = np.array([1.0, 0.0, 1.0, 0.0])  # Meta-World's mocap orientation (gripper down)
 _WELD_DATA = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])  # reset_mocap_welds
 _SETTLE_STEPS = 50  # Meta-World's _reset_hand
-_WORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4")
+WORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4")
+"""The scene's cameras (Meta-World's world cameras, one copy; the arms' own cameras carry a prefix)."""
 MESH_CELL = 0.01
 """Metres: cell of the arms' simplified visual meshes. A 224-px frame from the corner cameras
 spans about 8 mm per pixel at the arms, so the simplification is about one pixel there: the
@@ -146,7 +147,7 @@ def build_spec(task: BimanualTaskSpec, *, light_meshes: bool = True) -> mujoco.M
         if light_meshes:
             _light_visual_meshes(arm, assets)
         for cam in list(arm.cameras):
-            if cam.name in _WORLD_CAMERAS:  # scene cameras: keep one world copy, unprefixed
+            if cam.name in WORLD_CAMERAS:  # scene cameras: keep one world copy, unprefixed
                 if side == AGENTS[0]:
                     copy = world.worldbody.add_camera(name=cam.name, pos=cam.pos, quat=cam.quat, fovy=cam.fovy, mode=cam.mode)
                     copy.alt = cam.alt  # euler / xyaxes as written
@@ -378,8 +379,13 @@ class BimanualSim:
                 p[g.name][:] = self._goal_values[g.name]
             else:
                 p[g.name][:] = p[g.point] + g.offset
-        for g in self.task.goals:  # the markers show the goals
-            self.model.site_pos[self._goal_site[g.name]] = p[g.name]
+        for g in self.task.goals:  # the markers show the goals, in this frame
+            sid = self._goal_site[g.name]
+            self.model.site_pos[sid] = p[g.name]
+            # a world-body site's world position is its model position; written now, not at the next
+            # mj_forward, so a frame drawn after reset or step shows this episode's goal (the first frame
+            # after reset showed the previous episode's marker, so reset(seed=s) twice gave two frames)
+            d.site_xpos[sid] = p[g.name]
 
     def hand(self, side: str) -> np.ndarray:
         return self.data.xpos[self.arms[side].hand]

@@ -5,8 +5,9 @@
 AEC form made by PettingZoo's ``parallel_to_aec``), then this suite's rules: every agent has the
 same action and observation space (RLlib's ``ParallelPettingZooEnv`` requires it), the reward is
 shared, and every agent's ``info`` carries the annotation keys valid against the schema, and
-against that agent's ``D_i`` when the env's task is known (:func:`check_agent_annotation`).
-Needs the ``pettingzoo`` extra.
+against that agent's ``D_i`` when the env's task is known (:func:`check_agent_annotation`), and,
+for this suite's envs, the strict input rules (:func:`check_bad_agent_actions`: a malformed action
+dict or agent action raises ``ValueError`` before the physics moves). Needs the ``pettingzoo`` extra.
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from . import _assert_same, check_annotation
+from . import ConformanceError, _assert_same, check_annotation
 
-__all__ = ["check_multiagent_env", "check_agent_annotation", "check_shared_reward"]
+__all__ = ["check_multiagent_env", "check_agent_annotation", "check_shared_reward", "check_bad_agent_actions"]
 
 
 def _arm_specs(env: Any) -> dict[str, Any] | None:
@@ -54,12 +55,51 @@ def check_shared_reward(rewards: Mapping[str, float]) -> None:
     assert len({float(r) for r in rewards.values()}) <= 1, f"rewards: expected one shared value, got {dict(rewards)}"
 
 
+def check_bad_agent_actions(parallel_env_fn: Callable[..., Any], *, seed: int = 0) -> None:
+    """Malformed actions raise ``ValueError`` and leave the episode as it was (Box action spaces).
+
+    Tried after ``reset(seed=seed)``: ``None``, a list, an unknown agent key, a missing agent, and
+    one agent's action all NaN or of a wrong shape. Then a valid step must give the observations
+    of a fresh env (same seed) that never saw the bad actions.
+    """
+    env, ref = parallel_env_fn(), parallel_env_fn()
+    try:
+        agents = list(env.possible_agents)
+        space = env.action_space(agents[0])
+        if getattr(space, "dtype", None) is None or space.dtype.kind != "f":
+            return
+        zero = {a: np.zeros(env.action_space(a).shape, dtype=np.float32) for a in agents}
+        bads = {
+            "None": None,
+            "a list": [zero[a] for a in agents],
+            "an unknown agent key": {**zero, "no-such-agent": zero[agents[0]]},
+            "a missing agent": {a: zero[a] for a in agents[1:]},
+            f"all NaN for {agents[0]!r}": {**zero, agents[0]: np.full(space.shape, np.nan)},
+            f"a wrong shape for {agents[-1]!r}": {**zero, agents[-1]: np.zeros(int(np.prod(space.shape)) + 1)},
+        }
+        env.reset(seed=seed)
+        ref.reset(seed=seed)
+        for label, bad in bads.items():
+            try:
+                env.step(bad)
+            except ValueError:
+                continue
+            except Exception as exc:
+                raise ConformanceError(f"actions ({label}): expected ValueError, got {type(exc).__name__}: {exc}") from None
+            raise ConformanceError(f"actions ({label}): expected ValueError, got no error")
+        _assert_same(env.step(zero)[0], ref.step(zero)[0], "observations after refused actions vs a fresh env's")
+    finally:
+        env.close()
+        ref.close()
+
+
 def check_multiagent_env(
     parallel_env_fn: Callable[..., Any],
     *,
     num_cycles: int = 50,
     seed: int = 0,
     specs: Mapping[str, Any] | None = None,
+    strict_actions: bool | None = None,
 ) -> None:
     """Run PettingZoo's conformance tests and the suite's annotation checks on a parallel env.
 
@@ -70,8 +110,10 @@ def check_multiagent_env(
         seed: the seed of the annotation rollout.
         specs: per agent, the :class:`~vlapro_envs.catalog.TaskSpec` whose ``D_i`` its info must
             follow; ``None``: derived from the env's bimanual task when it has one.
+        strict_actions: run :func:`check_bad_agent_actions`; ``None``: on for this suite's envs.
 
-    Raises ``AssertionError`` (or PettingZoo's own error) describing the first failure.
+    Raises ``AssertionError`` (:class:`~vlapro_envs.testing.ConformanceError` from the action
+    checks, or PettingZoo's own error) describing the first failure.
 
     Example:
         >>> from vlapro_envs.bimanual import parallel_env
@@ -111,6 +153,10 @@ def check_multiagent_env(
 
     env = parallel_env_fn()
     try:
+        if strict_actions is None:
+            strict_actions = type(env).__module__.startswith("vlapro_envs.")
+        if strict_actions:
+            check_bad_agent_actions(parallel_env_fn, seed=seed)
         agents = list(env.possible_agents)
         first = agents[0]
         for agent in agents[1:]:
