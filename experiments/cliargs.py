@@ -1,7 +1,11 @@
-"""``argparse`` value types for the ``vlapro`` flags: each refusal names what is wrong and what is allowed.
+"""``argparse`` value types and the parser of the ``vlapro`` flags: each refusal names what is wrong and what is allowed.
 
 argparse prefixes the flag (``argument --seeds: ...``), so ``--seeds a,b`` reads
 ``argument --seeds: 'a' is not an int (a comma-separated list of ints >= 0, e.g. 0,1,2)``.
+Task and family flags take catalog names (families in either spelling, ``pick-place`` or
+``pick_place``) and point at ``vlapro tasks`` / ``vlapro families`` when a name is unknown.
+:class:`SuggestingParser` adds the closest flag, subcommand or choice to argparse's errors
+(``--sed 3`` -> ``did you mean --seed?``), with the usage of the subcommand that was typed.
 
 Example:
     >>> int_list("0, 1,2")
@@ -15,11 +19,15 @@ Example:
 from __future__ import annotations
 
 import argparse
+import difflib
 import math
+import re
+from typing import Any, Sequence
 
 from vlapro_envs.errors import VLAProError, short_repr
 
-__all__ = ["FlagValueError", "int_list", "name_list", "nonneg_int", "pos_int", "pos_float"]
+__all__ = ["FlagValueError", "SuggestingParser", "family", "int_list", "name_list", "nonneg_int", "pos_int",
+           "pos_float", "task_name", "task_names"]
 
 
 class FlagValueError(VLAProError, argparse.ArgumentTypeError):
@@ -71,3 +79,99 @@ def name_list(text: str) -> tuple[str, ...]:
     if not parts:
         raise FlagValueError("is empty (a comma-separated list of names)")
     return parts
+
+
+def task_name(text: str) -> str:
+    """A catalog task's name (or env id ``VLAPro/<task>-v0``), as the catalog spells it."""
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.errors import UnknownTaskError
+
+    try:
+        return get_task(text.strip()).name
+    except UnknownTaskError:
+        from vlapro_envs.catalog import list_tasks
+
+        names = [t.name for t in list_tasks()]
+        close = difflib.get_close_matches(text.strip(), names, n=3)
+        hint = f"did you mean {', '.join(close)}? " if close else ""
+        raise FlagValueError(f"{short_repr(text)} is not a task; {hint}`vlapro tasks` lists the {len(names)} tasks") from None
+
+
+def task_names(text: str) -> tuple[str, ...]:
+    """A non-empty comma-separated list of catalog task names (``pick-place,push``)."""
+    return tuple(task_name(t) for t in name_list(text))
+
+
+def family(text: str) -> str:
+    """A family name in either spelling (``pick-place`` or ``pick_place``), as the catalog spells it."""
+    from vlapro_envs.catalog import family_name
+    from vlapro_envs.errors import ConfigError
+
+    try:
+        return family_name(text)
+    except ConfigError as exc:
+        raise FlagValueError(f"{short_repr(text)} {exc.why}; `vlapro families` lists them") from None
+
+
+def _close(word: str, candidates: Sequence[str]) -> str | None:
+    found = difflib.get_close_matches(word, sorted(set(candidates)), n=1, cutoff=0.6)
+    return found[0] if found else None
+
+
+class SuggestingParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors name the closest flag, subcommand or choice, and whose
+    unknown-flag error shows the usage of the subcommand it was typed after (not the top level).
+
+    argparse's own ``suggest_on_error`` (Python 3.14+) covers choices only; this covers misspelt
+    flags too, on every Python this package supports. Subparsers made by
+    ``add_subparsers`` are of this class as well.
+
+    Example:
+        >>> p = SuggestingParser(prog="demo", exit_on_error=False)
+        >>> _ = p.add_argument("--seed")
+        >>> p.suggestion("unrecognized arguments: --sed 3")
+        'unrecognized arguments: --sed 3 (did you mean --seed?)'
+    """
+
+    def _owner(self, namespace: argparse.Namespace) -> "argparse.ArgumentParser":
+        """The parser of the deepest subcommand named in ``namespace`` (``self`` if none)."""
+        owner: argparse.ArgumentParser = self
+        while True:
+            subs = [a for a in owner._actions if isinstance(a, argparse._SubParsersAction)]
+            name = getattr(namespace, subs[0].dest, None) if subs else None
+            if not subs or name not in subs[0].choices:
+                return owner
+            owner = subs[0].choices[name]
+
+    def suggestion(self, message: str) -> str:
+        """``message`` with the closest flag or choice of this parser added, where one is close."""
+        if "maybe you meant" in message or "did you mean" in message:
+            return message  # argparse's own suggest_on_error (3.14+) said it already
+        found = re.match(r"unrecognized arguments: (.*)", message)
+        if found:
+            flags = [o for a in self._actions for o in a.option_strings]
+            hints = []
+            for word in found.group(1).split():
+                flag = word.split("=", 1)[0]
+                best = _close(flag, flags) if flag.startswith("-") else None
+                if best:
+                    hints.append(f"{best}" if len(hints) else f"did you mean {best}")
+            return f"{message} ({', '.join(hints)}?)" if hints else message
+        found = re.search(r"invalid choice: '?([^'()]*?)'? \(choose from", message)
+        if found:
+            choices = [str(c) for a in self._actions if a.choices is not None for c in a.choices]
+            best = _close(found.group(1), choices)
+            if best:
+                return f"{message}; did you mean {best!r}?"
+        return message
+
+    def error(self, message: str) -> Any:
+        super().error(self.suggestion(message))
+
+    def parse_args(self, args: Sequence[str] | None = None, namespace: Any = None) -> argparse.Namespace:  # type: ignore[override]
+        parsed, extras = self.parse_known_args(args, namespace)
+        if extras:
+            owner = self._owner(parsed)
+            message = "unrecognized arguments: " + " ".join(extras)
+            owner.error(owner.suggestion(message) if not isinstance(owner, SuggestingParser) else message)
+        return parsed

@@ -318,8 +318,11 @@ def test_cli(tmp_path, capsys):
     assert main(["demos", "--tasks", "reach", "--episodes", "2", "--root", str(tmp_path)]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert main(["demos", "--tasks", "reach", "--episodes", "2", "--root", str(tmp_path), "--overwrite"]) == 0
-    assert main(["demos", "--tasks", "nope", "--root", str(tmp_path)]) == 2
-    assert "unknown task" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # refused while parsing, before anything is recorded
+        main(["demos", "--tasks", "nope", "--root", str(tmp_path)])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "'nope' is not a task" in err and "`vlapro tasks`" in err
     assert main(["demos", "--tasks", "reach", "--root", str(tmp_path / "f"), "--frame-size", "32"]) == 2
     assert "pass pixels=True" in capsys.readouterr().err
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import textwrap
@@ -183,3 +184,120 @@ def test_record_video_with_the_video_extra(tmp_path):
     env.close()
     videos = list(tmp_path.glob("*.mp4"))
     assert videos and videos[0].stat().st_size > 1000
+
+
+def _gl_library(backend: str) -> bool:
+    import ctypes.util
+
+    return ctypes.util.find_library({"egl": "EGL", "osmesa": "OSMesa"}[backend]) is not None
+
+
+@pytest.mark.parametrize("backend", ["egl", "osmesa"])
+def test_async_pixel_vector_envs_fork_after_the_parent_rendered(backend):
+    """The parent renders, then forks AsyncVectorEnv workers: each makes its own display/screen and
+    draws the parent's frames bit for bit; the parent still renders. A fork of a fork that rendered
+    (EGL: no fresh display left) raises RenderBackendError instead of hanging; OSMesa forks at any depth."""
+    if not _gl_library(backend):
+        pytest.skip(f"lib{'EGL' if backend == 'egl' else 'OSMesa'} is not installed")
+    code = """
+        import os, signal
+        import gymnasium as gym, numpy as np, vlapro_envs
+        from vlapro_envs.rendering import RenderBackendError
+        kw = dict(obs_mode="pixels", width=32, height=32)
+        env = gym.make("VLAPro/reach-v0", **kw)
+        frames = [env.reset(seed=s)[0] for s in (1, 2)]
+        envs = gym.make_vec("VLAPro/reach-v0", num_envs=2, vectorization_mode="async",
+                            vector_kwargs={"context": "fork"}, **kw)
+        obs, _ = envs.reset(seed=1)
+        assert (obs == np.stack(frames)).all(), "the workers' frames differ from the parent's"
+        envs.step(envs.action_space.sample())
+        envs.close()
+        assert (env.reset(seed=1)[0] == frames[0]).all(), "the parent no longer renders its frame"
+        print("vector ok")
+        pid = os.fork()
+        if pid == 0:
+            signal.alarm(60)
+            child = gym.make("VLAPro/reach-v0", **kw)
+            assert (child.reset(seed=2)[0] == frames[1]).all()
+            grand = os.fork()
+            if grand == 0:
+                signal.alarm(60)
+                try:
+                    ok = (gym.make("VLAPro/reach-v0", **kw).reset(seed=1)[0] == frames[0]).all()
+                    os._exit(0 if ok else 3)
+                except RenderBackendError as exc:
+                    os._exit(4 if "spawn" in str(exc) else 5)
+            os._exit(os.waitstatus_to_exitcode(os.waitpid(grand, 0)[1]))
+        print("grandchild", os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]))
+        env.close()
+    """
+    env = {**CLEAN_ENV, "MUJOCO_GL": backend}
+    # its own process group: on a hang the forked workers are killed with it, not left behind
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=os.path.dirname(__file__),
+                            start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, _ = proc.communicate()
+        pytest.fail(f"fork after render hangs with MUJOCO_GL={backend}; printed {stdout!r}")
+    assert proc.returncode == 0, stderr[-3000:]
+    expected_grandchild = {"egl": "4", "osmesa": "0"}[backend]
+    assert stdout.split() == ["vector", "ok", "grandchild", expected_grandchild], (stdout, stderr[-2000:])
+
+
+def _succeed_then_drift(success_mode: str) -> tuple[list[dict], dict]:
+    """Reach with the expert until success, then drive the hand away until the TimeLimit ends it."""
+    from vlapro_envs.experts import make_expert
+
+    env = gym.make("VLAPro/reach-v0", max_episode_steps=120, success_mode=success_mode)
+    expert = make_expert("reach")
+    obs, info = env.reset(seed=0)
+    infos, succeeded = [info], False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        while True:
+            action = np.array([0.0, 0.0, 1.0, 0.0]) if succeeded else expert(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            infos.append(info)
+            succeeded = succeeded or info["success"]
+            if terminated or truncated:
+                break
+    copied = copy.deepcopy(env.unwrapped)
+    env.close()
+    return infos, {"copy_is_success": copied.step(np.zeros(4))[4]["is_success"]}
+
+
+def test_sb3_success_rate_counts_an_episode_that_succeeded_then_drifted_off():
+    """SB3 reads info['is_success'] at the episode's last step (its rollout/success_rate buffer): with
+    success_mode='ever' (default) an episode that succeeded at step ~40 and ended off the goal counts;
+    with 'final' it does not; info['success'] stays the current step's in both."""
+    from collections import deque
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import safe_mean
+
+    from vlapro_envs.testing import check_annotation
+
+    rates = {}
+    for mode in ("ever", "final"):
+        infos, extra = _succeed_then_drift(mode)
+        assert any(i["success"] for i in infos) and not infos[-1]["success"], "the episode must succeed, then drift off"
+        for info in infos:
+            check_annotation(info)  # the suite's info contract holds in both modes
+        first = next(k for k, i in enumerate(infos) if i["success"])
+        flags = [i["is_success"] for i in infos]
+        if mode == "ever":
+            assert flags == [False] * first + [True] * (len(infos) - first) and extra["copy_is_success"] is True
+        else:
+            assert flags == [i["success"] for i in infos]
+        model = PPO("MlpPolicy", gym.make("VLAPro/reach-v0"), n_steps=16, batch_size=16, device="cpu")
+        model.ep_info_buffer, model.ep_success_buffer = deque(maxlen=100), deque(maxlen=100)  # as learn() sets them
+        model._update_info_buffer([infos[-1]], np.array([True]))  # what SB3 does at every finished episode
+        rates[mode] = safe_mean(model.ep_success_buffer)
+    assert rates == {"ever": 1.0, "final": 0.0}
+    _, info = gym.make("VLAPro/reach-v0").reset(seed=0)
+    assert info["is_success"] is False  # and the flag starts over at every reset
+    with pytest.raises(ValueError, match="success_mode"):
+        gym.make("VLAPro/reach-v0", success_mode="any")

@@ -34,6 +34,7 @@ __all__ = [
     "list_tasks",
     "get_task",
     "list_families",
+    "family_name",
     "env_id",
     "family_env_id",
     "CATALOG_VERSION",
@@ -229,8 +230,8 @@ def list_tasks(family: str | None = None, split: str | None = None) -> list[Task
     """All tasks, optionally only one family and/or split, sorted by name."""
     if split is not None:
         check_choice("split", split, SPLITS)
-    if family is not None and (not isinstance(family, str) or family not in list_families()):
-        raise ConfigError("family", family, f"is an unknown family; families are {sorted(list_families())}")
+    if family is not None:
+        family = family_name(family)
     return [
         t
         for t in _catalog().values()
@@ -277,6 +278,35 @@ def list_families() -> dict[str, dict[str, list[str]]]:
     for t in _catalog().values():
         out.setdefault(t.family, {}).setdefault(t.split, []).append(t.name)
     return out
+
+
+def family_name(family: Any, families: Any = None) -> str:
+    """The catalog's spelling of ``family``, which may be written with hyphens or underscores.
+
+    Families are spelled ``pick_place`` in the catalog and ``pick-place`` in env ids; every
+    function that takes a family name accepts both through this one rule. ``families`` are the
+    names to match (default: :func:`list_families`); anything else raises
+    :class:`~vlapro_envs.errors.ConfigError` naming the families (and the closest, if any).
+
+    Example:
+        >>> family_name("pick-place"), family_name("pick_place")
+        ('pick_place', 'pick_place')
+        >>> family_name("pick-plce")
+        Traceback (most recent call last):
+        ...
+        vlapro_envs.errors.ConfigError: family is an unknown family; did you mean 'pick_place'? families are ['articulated', 'pick_place', 'press', 'pull', 'push', 'reach', 'relational', 'tool'] (hyphens or underscores); got 'pick-plce'
+    """
+    known = sorted(list_families() if families is None else families)
+    if isinstance(family, str):
+        key = family.strip().replace("-", "_")
+        for name in known:
+            if name.replace("-", "_") == key:
+                return name
+        close = difflib.get_close_matches(key, known, n=1) if len(key) <= 100 else []
+    else:
+        close = []
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    raise ConfigError("family", family, f"is an unknown family; {hint}families are {known} (hyphens or underscores)")
 
 
 def schema_version() -> str:

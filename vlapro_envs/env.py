@@ -14,7 +14,11 @@ What it changes on top of stock Meta-World 3.1.1 (each measured there):
 * MuJoCo's warnings go to the ``vlapro_envs.mujoco`` logger, never to ``MUJOCO_LOG.TXT``;
 * no exception at step 500: the registered ``TimeLimit`` truncates (``max_episode_steps``);
 * ``info`` carries the ground-truth annotation at reset and every step: ``task``,
-  ``instruction``, ``stage``, ``procedural_state`` and ``success``.
+  ``instruction``, ``stage``, ``procedural_state`` and ``success``;
+* ``info["is_success"]``, which SB3 reads at an episode's last step, says whether the episode has
+  succeeded at any step so far (``success_mode="ever"``, Meta-World's success-rate convention), so
+  SB3's success rate counts episodes that succeeded and then drifted off; ``success_mode="final"``
+  makes it the current step's ``success``.
 """
 
 from __future__ import annotations
@@ -48,10 +52,17 @@ __all__ = [
     "check_action",
     "check_env_kwargs",
     "check_seed",
+    "SUCCESS_MODES",
+    "check_reset_options",
+    "PASS_THROUGH_RESET_OPTIONS",
     "FRAME_SIZE_RANGE",
 ]
 
 OBS_MODES = ("state", "pixels", "state+pixels")
+SUCCESS_MODES = ("ever", "final")
+"""What ``info["is_success"]`` reports: ``"ever"`` (default), whether the episode has succeeded at any
+step so far (SB3's success rate then counts episodes that succeeded at any step, as Meta-World reports
+success); ``"final"``, the current step's ``success`` (SB3's rate is then success at the last step)."""
 STATE_DIM = 39
 _HAND_LOW = np.array([-0.525, 0.348, -0.0525])
 _HAND_HIGH = np.array([0.525, 1.025, 0.7])
@@ -72,15 +83,35 @@ class EnvClosedError(VLAProError, RuntimeError):
 _ACTION_RULE = "must be 4 finite real numbers (dx, dy, dz, grip); values outside [-1, 1] are clipped"
 
 
-def _action_error(why: str, action: Any) -> ActionError:
-    return ActionError(f"action {why}; got {short_repr(action)}")
+def _action_error(why: str, action: Any, who: str = "action") -> ActionError:
+    return ActionError(f"{who} {why}; got {short_repr(action)}")
 
 
-def check_action(action: Any) -> np.ndarray:
-    """``action`` as a new float64 array of shape (4,), clipped to ``[-1, 1]``; else :class:`ActionError`.
+def _not_an_array(action: Any, exc: BaseException, rule: str) -> str:
+    """Why ``np.asarray(action)`` failed, in words: the real cause first, then the rule."""
+    try:
+        needs_grad = getattr(action, "requires_grad", False) is True
+        device = str(getattr(action, "device", "cpu"))
+    except Exception:  # a broken __getattr__ must not hide the real error
+        needs_grad, device = False, "cpu"
+    if needs_grad:  # the policy ran outside torch.no_grad(): refused, not detached (see check_action)
+        fix = ".detach()" + ("" if device == "cpu" else ".cpu()")
+        return (f"is a torch tensor that requires grad; pass action{fix} (or run the policy under "
+                f"torch.no_grad()); an action {rule}")
+    cause = " ".join(str(exc).split())[:160] or type(exc).__name__
+    return f"{rule} (it does not convert to a numpy array: {cause})"
+
+
+def check_action(action: Any, size: int = 4, *, who: str = "action", rule: str = _ACTION_RULE) -> np.ndarray:
+    """``action`` as a new float64 array of shape ``(size,)``, clipped to ``[-1, 1]``; else :class:`ActionError`.
 
     Refused: NaN or infinity anywhere (not only in the first out-of-range entry), other shapes,
-    bool, complex, string and object arrays, mappings, ``None``.
+    bool, complex, string and object arrays, mappings, ``None``, and objects numpy cannot read,
+    with the cause named: a torch tensor that requires grad is refused (not silently detached:
+    it means the policy's forward ran outside ``torch.no_grad()`` and builds an autograd graph at
+    every step; the message says to pass ``action.detach()``), a CUDA tensor names ``.cpu()``.
+    ``size``, ``who`` and ``rule`` let the bimanual family check its 8-number joint action and
+    each agent's 4 numbers with the same rule (``who`` names the action in the message).
 
     Example:
         >>> check_action([2, 0, 0, 0.5]).tolist()
@@ -94,21 +125,21 @@ def check_action(action: Any) -> np.ndarray:
         a = action.astype(np.float64)  # a copy: clipping below must not touch the caller's
     else:
         if action is None or isinstance(action, (str, bytes, dict, set, frozenset)) or hasattr(action, "keys"):
-            raise _action_error(_ACTION_RULE, action)
+            raise _action_error(rule, action, who)
         try:
             raw = np.asarray(action)
-        except Exception:  # ragged lists, tensors that need grad, broken __array__
-            raise _action_error(_ACTION_RULE, action) from None
+        except Exception as exc:  # ragged lists, tensors that need grad or live on a GPU, broken __array__
+            raise _action_error(_not_an_array(action, exc, rule), action, who) from None
         if raw.dtype.kind not in "iuf":
-            raise _action_error(f"{_ACTION_RULE} (dtype {raw.dtype} is refused)", action)
+            raise _action_error(f"{rule} (dtype {raw.dtype} is refused)", action, who)
         a = raw.astype(np.float64)
-    if a.shape != (4,):
-        raise _action_error(f"{_ACTION_RULE}; shape must be (4,), not {a.shape}", action)
+    if a.shape != (size,):
+        raise _action_error(f"{rule}; shape must be ({size},), not {a.shape}", action, who)
     vals = a.tolist()
     for x in vals:
         if not -1.0 <= x <= 1.0:  # rare path: NaN fails both comparisons
             if not all(map(math.isfinite, vals)):
-                raise _action_error(_ACTION_RULE, a)
+                raise _action_error(rule, a, who)
             _clip(a, -1.0, 1.0, out=a)
             break
     return a
@@ -124,6 +155,45 @@ def check_seed(seed: Any) -> int | None:
         raise ConfigError("reset(seed=...)", seed, "must be None or an int >= 0 (not a bool)") from None
 
 
+PASS_THROUGH_RESET_OPTIONS = frozenset({"lerobot_new_rollout"})
+"""``reset`` option keys that other frameworks' wrappers pass down, accepted and ignored.
+
+The one rule for reset options: ``task`` is the suite's own key (checked: a wrong value is a
+:class:`ConfigError`); a key of this set is accepted and ignored (LeRobot's ``lerobot-eval``
+passes ``{"lerobot_new_rollout": True}`` to every ``reset``, for its own
+``FreezeAfterEpisodeEnd`` wrapper); every other key is a :class:`ConfigError` naming the allowed
+keys, so a misspelt ``{"tsak": ...}`` never silently draws another task.
+"""
+
+
+def check_reset_options(options: Any, where: str) -> dict[str, Any]:
+    """``options`` of ``reset`` as a dict holding only the suite's own keys (``task``), by the one rule.
+
+    ``None`` -> ``{}``; a key of :data:`PASS_THROUGH_RESET_OPTIONS` is dropped; a non-dict or
+    any other key raises :class:`ConfigError` naming ``where`` (the env id) and the allowed keys.
+
+    Example:
+        >>> check_reset_options({"lerobot_new_rollout": True}, "VLAPro/reach-v0")
+        {}
+        >>> check_reset_options({"tsak": "reach"}, "VLAPro/reach-v0")
+        Traceback (most recent call last):
+        ...
+        vlapro_envs.errors.ConfigError: options has unknown keys ['tsak']; VLAPro/reach-v0 accepts 'task' and the pass-through keys ['lerobot_new_rollout']; got {'tsak': 'reach'}
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise ConfigError("options", options, f"must be None or a dict such as {{'task': name}} ({where})")
+    unknown = sorted(str(k) for k in options if k != "task" and k not in PASS_THROUGH_RESET_OPTIONS)
+    if unknown:
+        raise ConfigError(
+            "options", options,
+            f"has unknown keys {unknown}; {where} accepts 'task' and the pass-through keys "
+            f"{sorted(PASS_THROUGH_RESET_OPTIONS)}",
+        )
+    return {k: v for k, v in options.items() if k == "task"}
+
+
 def check_env_kwargs(
     *,
     obs_mode: Any = "state",
@@ -132,6 +202,7 @@ def check_env_kwargs(
     width: Any = 224,
     height: Any = 224,
     terminate_on_success: Any = False,
+    success_mode: Any = "ever",
 ) -> dict[str, Any]:
     """The constructor arguments of :class:`VLAProTaskEnv`, checked (the one place they are).
 
@@ -153,6 +224,7 @@ def check_env_kwargs(
         "width": check_int("width", width, low=lo, high=hi),
         "height": check_int("height", height, low=lo, high=hi),
         "terminate_on_success": check_bool("terminate_on_success", terminate_on_success),
+        "success_mode": check_choice("success_mode", success_mode, SUCCESS_MODES),
     }
 
 
@@ -192,6 +264,10 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         width, height: frame size for pixels and ``rgb_array`` (default 224x224).
         terminate_on_success: end the episode (``terminated=True``) on success. Meta-World's
             convention, the default, never terminates.
+        success_mode: what ``info["is_success"]`` (SB3's success rate) reports, one of
+            :data:`SUCCESS_MODES`: ``"ever"`` (default), True from the episode's first successful
+            step to its end; ``"final"``, the current step's ``success``. ``info["success"]`` is
+            always the current step's (what the wrappers and the engine read).
         visual: seeded visual randomisation of every episode (:mod:`vlapro_envs.visual`):
             ``None`` (clean, default), ``"randomized"``, a level (``"low"``, ``"medium"``,
             ``"high"``), or a dict of per-axis overrides such as ``{"level": "high",
@@ -208,7 +284,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 80}
-    _COPIED = ("_np_random", "_np_random_seed", "_instruction", "_needs_reset", "_last_frame")
+    _COPIED = ("_np_random", "_np_random_seed", "_instruction", "_needs_reset", "_last_frame", "_succeeded")
     """Attributes of the episode that pickle and ``copy.deepcopy`` carry (see :mod:`vlapro_envs.envstate`)."""
 
     def __init__(
@@ -221,6 +297,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         width: int = 224,
         height: int = 224,
         terminate_on_success: bool = False,
+        success_mode: str = "ever",
         visual: Any = None,
     ) -> None:
         from metaworld.env_dict import ENV_CLS_MAP
@@ -231,13 +308,16 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         self._renderer: FastRenderer | None = None
         self.task = get_task(task)
         kw = check_env_kwargs(obs_mode=obs_mode, render_mode=render_mode, camera_name=camera_name,
-                              width=width, height=height, terminate_on_success=terminate_on_success)
+                              width=width, height=height, terminate_on_success=terminate_on_success,
+                              success_mode=success_mode)
         obs_mode, render_mode, camera_name = kw["obs_mode"], kw["render_mode"], kw["camera_name"]
         width, height = kw["width"], kw["height"]
         self.observation_space = make_observation_space(obs_mode, width, height)
         self.obs_mode = obs_mode
         self.render_mode = render_mode
         self.terminate_on_success = kw["terminate_on_success"]
+        self.success_mode = kw["success_mode"]
+        self._succeeded = False  # the episode has succeeded at some step (info["is_success"] in "ever" mode)
         self._ctor: dict[str, Any] = {"task": self.task.name, **kw}  # what pickle rebuilds from
         self._ctor["visual"] = visual_config = resolve_visual(visual)  # ConfigError before anything is built
 
@@ -281,16 +361,13 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         self._check_open("reset")
         seed = check_seed(seed)
-        if options is not None:
-            ok = isinstance(options, dict) and set(options) <= {"task"} and (
-                "task" not in options or (isinstance(options["task"], str) and options["task"] == self.task.name)
+        options = check_reset_options(options, self.task.env_id)
+        if "task" in options and not (isinstance(options["task"], str) and options["task"] == self.task.name):
+            raise ConfigError(
+                "options", options,
+                f"must be None, {{}} or {{'task': {self.task.name!r}}} ({self.task.env_id} accepts options "
+                f"{{'task': {self.task.name!r}}} only, plus the pass-through keys {sorted(PASS_THROUGH_RESET_OPTIONS)})",
             )
-            if not ok:
-                raise ConfigError(
-                    "options", options,
-                    f"must be None, {{}} or {{'task': {self.task.name!r}}} ({self.task.env_id} accepts options "
-                    f"{{'task': {self.task.name!r}}} only)",
-                )
         super().reset(seed=seed)
         mw = self.unwrapped_metaworld
         episode_seed = int(self.np_random.integers(2**63 - 1))
@@ -307,6 +384,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
             self._apply_visual(episode_seed)
         self._tracker.reset(self._view)
         self._needs_reset = False
+        self._succeeded = False
         return self._observe(state), self._info(mw_info)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -399,5 +477,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
             procedural_state=self._tracker.state_dict(),
             success=bool(mw_info.get("success", False)),
         )
-        info["is_success"] = info["success"]  # where SB3's Monitor, EvalCallback and rollout/success_rate look
+        # where SB3's Monitor, EvalCallback and rollout/success_rate look, at the episode's last step
+        self._succeeded = self._succeeded or info["success"]
+        info["is_success"] = self._succeeded if self.success_mode == "ever" else info["success"]
         return info

@@ -9,8 +9,8 @@ import numpy as np
 
 from vlapro_envs.errors import ConfigError, check_choice
 
-from .catalog import list_families
-from .env import VLAProTaskEnv, check_seed
+from .catalog import family_name, list_families
+from .env import VLAProTaskEnv, check_reset_options, check_seed
 from .tracks import track_families
 
 __all__ = ["MultiTaskEnv", "VLAProFamilyEnv"]
@@ -47,11 +47,7 @@ class MultiTaskEnv(gym.Env[Any, np.ndarray]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         seed = check_seed(seed)
-        if options is not None and not isinstance(options, dict):
-            raise ConfigError("options", options, "must be None or a dict such as {'task': name}")
-        options = dict(options or {})
-        if set(options) - {"task"}:
-            raise ConfigError("options", options, "has unknown keys; the only option is 'task'")
+        options = check_reset_options(options, self.label)  # the suite's one rule (vlapro_envs.env)
         if "task" in options:
             task = options["task"]
             if not isinstance(task, str) or task not in self.tasks:
@@ -98,8 +94,7 @@ class VLAProFamilyEnv(MultiTaskEnv):
 
     def __init__(self, family: str, split: str, **task_kwargs: Any) -> None:
         families = {**list_families(), **track_families()}  # the open track's families, then each track's
-        if not isinstance(family, str) or family not in families:
-            raise ConfigError("family", family, f"is an unknown family; families are {sorted(families)}")
+        family = family_name(family, families)  # pick-place or pick_place
         check_choice(f"split of family {family!r}", split, sorted(families[family]))
         self.family, self.split = family, split
         super().__init__(f"{family}/{split}", tuple(families[family][split]), VLAProTaskEnv, **task_kwargs)

@@ -47,7 +47,7 @@ from gymnasium import spaces
 
 from vlapro_envs.errors import ConfigError, check_bool, check_choice
 
-from .catalog import NAMESPACE, env_id, list_families, list_tasks
+from .catalog import NAMESPACE, env_id, family_name, list_families, list_tasks
 
 __all__ = [
     "OneHotTaskWrapper",
@@ -178,9 +178,8 @@ def make_family_vec(
         True
         >>> envs.close()
     """
-    families = list_families()
-    if family is not None and family not in families:
-        raise ConfigError("family", family, f"must be one of {sorted(families)}")
+    if family is not None:
+        family = family_name(family)  # pick-place or pick_place
     split = check_choice("split", split, ("seen", "unseen", "pretrain"))
     what = f"{family or 'the suite'}/{split}"
     return _vector(task_names(family, split), use_one_hot=use_one_hot, vector_strategy=vector_strategy,

@@ -11,6 +11,20 @@ again if that process is a fork of the one that made it (a GL context does not s
 ``fork``). So an env built in a parent and stepped in ``AsyncVectorEnv`` workers works under
 every start method (fork, spawn, forkserver), as Gymnasium's own MuJoCo envs do.
 
+**Fork after a render.** With EGL, a GL context lives on an EGL display, and the display's
+driver state (Mesa's llvmpipe rasterizer threads, for one) does not survive ``fork``: a child
+that draws on the display its parent initialised waits forever for threads it does not have
+(stock Meta-World and Gymnasium's renderer hang there). So a forked child never draws on an
+inherited display: an ``os.register_at_fork`` hook records the displays initialised before the
+fork, and the child's first context is made on a display it initialises itself (the surfaceless
+platform, else another EGL device). The parent's display and contexts are left alone
+(nothing inherited is freed or terminated in the child). A fork of a fork that has rendered
+finds no fresh display and raises :class:`RenderBackendError` (use ``spawn``/``forkserver``)
+instead of hanging. OSMesa has one screen per process and no display to choose, so its screen
+is made without rasterizer threads (``LP_NUM_THREADS=0`` while the first context is made, unless
+the user set it; no slower at 224 px here) and then forks at any depth. Both are tested in
+``tests/test_interop.py``; GLFW (a window system) was not.
+
 **Backend, without touching the environment.** Importing this module changes no environment
 variable. The backend is chosen at the first render: ``MUJOCO_GL`` if the user set it
 (``egl``, ``osmesa`` or ``glfw``); otherwise ``glfw`` where a display exists (``DISPLAY`` or
@@ -35,7 +49,9 @@ Example:
 from __future__ import annotations
 
 import atexit
+import ctypes
 import os
+import sys
 import weakref
 from typing import Any, Callable
 
@@ -120,13 +136,102 @@ def _context_class(backend: str) -> type:
     return GLContext
 
 
+_INHERITED_EGL: set[int] = set()  # addresses of EGL displays initialised before this process forked
+
+
+def _address(display: Any) -> int:
+    return int(ctypes.cast(display, ctypes.c_void_p).value or 0)
+
+
+def _mark_inherited_displays() -> None:
+    """``os.register_at_fork(after_in_child=...)``: the EGL displays initialised so far are the parent's."""
+    egl = sys.modules.get("mujoco.egl")
+    if egl is None:
+        return
+    if egl.EGL_DISPLAY is not None:
+        _INHERITED_EGL.add(_address(egl.EGL_DISPLAY))
+        # mujoco.egl's exit handler would eglTerminate the parent's display here, which waits on
+        # driver threads the child does not have; the child's own display registers its own
+        atexit.unregister(egl.EGL.eglTerminate)
+
+
+os.register_at_fork(after_in_child=_mark_inherited_displays)
+
+
+def _egl_candidates(EGL: Any) -> list[tuple[str, Any]]:
+    """Every EGL display a process could initialise: the surfaceless platform where the library offers
+    it (the default GPU, or llvmpipe), then each device (``MUJOCO_EGL_DEVICE_ID``'s only, if set)."""
+    out = []
+    extensions = EGL.eglQueryString(EGL.EGL_NO_DISPLAY, EGL.EGL_EXTENSIONS) or b""
+    if b"EGL_MESA_platform_surfaceless" in extensions:
+        out.append(("surfaceless", EGL.eglGetPlatformDisplayEXT(0x31DD, None, None)))  # EGL_PLATFORM_SURFACELESS_MESA
+    devices = list(EGL.eglQueryDevicesEXT())
+    chosen = os.environ.get("MUJOCO_EGL_DEVICE_ID")
+    if chosen is not None and chosen.strip().isdigit() and int(chosen) < len(devices):
+        devices = [devices[int(chosen)]]
+    out += [(f"EGL device {i}", EGL.eglGetPlatformDisplayEXT(EGL.EGL_PLATFORM_DEVICE_EXT, d, None))
+            for i, d in enumerate(devices)]
+    return out
+
+
+def _own_egl_display() -> None:
+    """Point ``mujoco.egl`` at an EGL display this process initialised, if it inherited one through fork."""
+    import mujoco.egl as megl
+
+    current = megl.EGL_DISPLAY
+    if current is None or _address(current) not in _INHERITED_EGL:
+        return  # none yet (mujoco.egl initialises one) or one of this process
+    EGL = megl.EGL
+    tried = []
+    for name, display in _egl_candidates(EGL):
+        if display == EGL.EGL_NO_DISPLAY or _address(display) in _INHERITED_EGL:
+            tried.append(name)
+            continue
+        try:
+            initialised = EGL.eglInitialize(display, None, None) == EGL.EGL_TRUE
+        except Exception:  # PyOpenGL raises GLError on some drivers instead of returning EGL_FALSE
+            initialised = False
+        if initialised:
+            megl.EGL_DISPLAY = display
+            atexit.register(EGL.eglTerminate, display)
+            return
+        tried.append(name)
+    raise RenderBackendError(
+        f"process {os.getpid()} is a fork of a process that rendered with EGL, and every EGL display it could use "
+        f"({', '.join(tried)}) was initialised before the fork (its driver threads do not survive fork, so drawing "
+        "there would wait forever); start the worker processes with the 'spawn' or 'forkserver' method "
+        "(e.g. gym.make_vec(..., vectorization_mode='async', vector_kwargs={'context': 'spawn'})), or render first "
+        "in the children only"
+    )
+
+
+def _fork_safe_osmesa(cls: type, width: int, height: int) -> Any:
+    """An OSMesa context whose llvmpipe rasterizes on the calling thread (``LP_NUM_THREADS=0``).
+
+    libOSMesa keeps one screen per process, made with its first context, and a fork inherits it
+    without its rasterizer threads: a child's draw would wait for them forever. Made with no
+    threads, the screen has none to lose, so a forked child draws. ``LP_NUM_THREADS`` is set only
+    while the context is made, and only if the user did not set it (then theirs is kept).
+    """
+    if "LP_NUM_THREADS" in os.environ:
+        return cls(width, height)
+    os.environ["LP_NUM_THREADS"] = "0"
+    try:
+        return cls(width, height)
+    finally:
+        os.environ.pop("LP_NUM_THREADS", None)
+
+
 def _open_context(width: int, height: int) -> Any:
     backend = gl_backend()
     tried = [backend] if os.environ.get("MUJOCO_GL") else [backend, *(["osmesa"] if backend == "egl" else [])]
     errors = []
     for name in tried:
         try:
-            ctx = _context_class(name)(width, height)
+            cls = _context_class(name)
+            if name == "egl":
+                _own_egl_display()
+            ctx = _fork_safe_osmesa(cls, width, height) if name == "osmesa" else cls(width, height)
             ctx.make_current()
             return ctx
         except RenderBackendError:
@@ -235,6 +340,19 @@ class FastRenderer:
         mujoco.mjr_readPixels(self._buf, None, self._rect, self._con)
         # OpenGL's rows run bottom-up: flip vertically, or rotate by 180 degrees for the corner cameras
         return np.ascontiguousarray(self._buf[:, ::-1] if self.rotate180 else self._buf[::-1])
+
+    def render_rgbd(self, data: Any) -> tuple[np.ndarray, np.ndarray]:
+        """One upright frame and its depth from one draw: ``(rgb uint8 (H, W, 3), depth float32 (H, W))``,
+        the depth in metres along the camera's axis (MuJoCo's depth buffer, linearised by the model's
+        ``znear``/``zfar``; the far plane where nothing is drawn)."""
+        rgb = self.render(data)
+        height, width, _ = self.shape
+        buf = np.empty((height, width), dtype=np.float32)
+        mujoco.mjr_readPixels(None, buf, self._rect, self._con)
+        extent = float(self.model.stat.extent)
+        near, far = float(self.model.vis.map.znear) * extent, float(self.model.vis.map.zfar) * extent
+        depth = near / (1.0 - buf.astype(np.float64) * (1.0 - near / far))
+        return rgb, np.ascontiguousarray((depth[:, ::-1] if self.rotate180 else depth[::-1]).astype(np.float32))
 
     def upload_texture(self, texid: int) -> None:
         """Send ``model.tex_data`` of texture ``texid`` to the GPU (no-op before the first render)."""

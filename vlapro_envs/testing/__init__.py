@@ -141,7 +141,9 @@ def check_annotation(info: dict[str, Any], task_spec: Any | None = None) -> None
     """``info`` carries the five annotation keys, valid against the schema (and against ``D_i`` if known).
 
     Numpy scalars are accepted where a Python one is (``np.bool_`` for ``success``, ``np.int64``
-    for ``stage``). ``is_success``, where present, must equal ``success``.
+    for ``stage``). ``is_success``, where present, must be True where ``success`` is: it is either
+    the current step's success or success so far (the suite's ``success_mode="ever"`` default,
+    which stays True after the episode succeeded, so SB3 counts the episode).
     """
     assert isinstance(info, dict), f"info: expected a dict, got {_describe(info)}"
     missing = [k for k in ANNOTATION_KEYS if k not in info]
@@ -160,8 +162,9 @@ def check_annotation(info: dict[str, Any], task_spec: Any | None = None) -> None
     success = info["success"]
     assert isinstance(success, (bool, np.bool_)), f"info['success']: expected a bool (or np.bool_), got {_describe(success)}"
     if "is_success" in info:
-        assert bool(info["is_success"]) == bool(success), (
-            f"info['is_success']: expected the same as info['success'] ({bool(success)}), got {_short(info['is_success'])}"
+        assert bool(info["is_success"]) or not success, (
+            f"info['is_success']: expected the same as info['success'] ({bool(success)}) (or True once the episode "
+            f"has succeeded), got {_short(info['is_success'])}"
         )
     stage = info["stage"]
     assert isinstance(stage, numbers.Integral) and not isinstance(stage, (bool, np.bool_)) and stage >= 0, (
