@@ -1,0 +1,28 @@
+"""The LeRobot bridge: LeRobot's evaluation, datasets and policies on the suite.
+
+* :mod:`.envconfig`: the ``vlapro`` env type of ``lerobot-eval`` / ``lerobot-train``
+  (``--env.discover_packages_path=vlapro_envs.experiments.lerobot_bridge --env.type=vlapro``),
+  defined when LeRobot imports;
+* :mod:`.observations`: a suite env in LeRobot's observation, info and feature conventions;
+* :mod:`.names`: what ``--env.task`` names (tasks, families, splits, tracks, task sets);
+* :mod:`.dataset`: our demonstrations as a LeRobotDataset (``vlapro demos --format lerobot``),
+  the stage and procedural-state codes as extra features;
+* :mod:`.policy`: a LeRobot ``PreTrainedPolicy`` (ACT, Diffusion...) as a method of the rollout
+  engine (``Method("lerobot")``), batched, optionally under procedural memory.
+
+Everything except the LeRobot calls themselves is plain code that imports without LeRobot
+(LeRobot 0.6.1 needs Python >= 3.12 and torch < 2.12: a venv of its own, ``tools/lerobot_lane.sh``).
+"""
+
+from __future__ import annotations
+
+from . import envconfig  # registers --env.type=vlapro when LeRobot imports
+from .names import TaskSpecError, resolve_task_groups
+from .observations import OBS_TYPES, LeRobotObservation, observation_features
+
+__all__ = ["OBS_TYPES", "LeRobotObservation", "observation_features", "resolve_task_groups", "TaskSpecError",
+           "lerobot_available"]
+
+def lerobot_available() -> bool:
+    """Whether LeRobot imports here (the ``vlapro`` env type is then registered)."""
+    return envconfig.VLAProEnvConfig is not None

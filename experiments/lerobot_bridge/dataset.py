@@ -1,0 +1,158 @@
+"""Our demonstrations as a LeRobotDataset, written through LeRobot's own API.
+
+``vlapro demos --format lerobot --tasks reach,push --out DIR`` (or :func:`export_lerobot`) reads
+the Minari demos of each task (:func:`vlapro_envs.experiments.demos.load_demos`; record them
+first with ``vlapro demos``) and writes one LeRobotDataset with
+``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize``. It loads back with
+``LeRobotDataset(repo_id, root=DIR)`` and trains with ``lerobot-train --dataset.root=DIR``.
+
+One frame per action: frame ``t`` of a ``T``-step episode holds observation ``t`` and action
+``t`` (LeRobot's convention), so an episode gives ``T`` frames. Features (LeRobot's keys):
+
+* ``action`` (4,), ``observation.state`` (``agent_pos``: hand xyz + gripper, 4),
+  ``observation.environment_state`` (the 39-dim Meta-World state), and for pixel demos
+  ``observation.image`` (the recorded camera's frames);
+* ``next.reward``, ``next.success``, ``next.done`` (as ``lerobot-eval``'s recordings);
+* the suite's annotation as extra features: ``stage`` (int64, the stage index) and
+  ``procedural_state.<field>`` for the five fields (int64 codes; the table of each field's values
+  is in ``meta/vlapro.json``: the schema's values for the four scored fields, the sorted
+  subtasks for ``subtask``);
+* the frame's ``task`` is the episode's instruction (LeRobot's language input).
+
+The folder appears whole or not at all: it is written in a temporary sibling and renamed into
+place by :mod:`vlapro_envs.storage`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from vlapro_envs.errors import ConfigError
+from vlapro_envs.schema import FIELDS, SCHEMA_VERSION, SCORED_FIELDS, allowed_values
+
+from .observations import AGENT_POS_DIM
+
+__all__ = ["FPS", "dataset_features", "code_tables", "episode_frames", "export_lerobot", "LeRobotExportError"]
+
+FPS = 80
+"""Frames per second of the datasets (Meta-World's ``render_fps``, as LeRobot's Meta-World env)."""
+
+
+class LeRobotExportError(ConfigError):
+    """An export that cannot be written (no demos, mixed frame sizes, an existing folder without ``overwrite``)."""
+
+
+def dataset_features(image_shape: tuple[int, int, int] | None, *, video: bool = False) -> dict[str, dict[str, Any]]:
+    """The ``features`` argument of ``LeRobotDataset.create`` for our demos (``image_shape``: ``None`` for state demos).
+
+    Example:
+        >>> f = dataset_features((64, 64, 3))
+        >>> f["observation.image"]["dtype"], f["stage"], f["procedural_state.action"]["dtype"]
+        ('image', {'dtype': 'int64', 'shape': (1,), 'names': None}, 'int64')
+    """
+    scalar = lambda dtype: {"dtype": dtype, "shape": (1,), "names": None}  # noqa: E731
+    f: dict[str, dict[str, Any]] = {
+        "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]},
+        "observation.state": {"dtype": "float32", "shape": (AGENT_POS_DIM,), "names": ["x", "y", "z", "gripper"]},
+        "observation.environment_state": {"dtype": "float32", "shape": (39,), "names": None},
+    }
+    if image_shape is not None:
+        f["observation.image"] = {"dtype": "video" if video else "image", "shape": tuple(image_shape),
+                                  "names": ["height", "width", "channel"]}
+    f["next.reward"] = scalar("float32")
+    f["next.success"] = scalar("bool")
+    f["next.done"] = scalar("bool")
+    f["stage"] = scalar("int64")
+    for field in FIELDS:
+        f[f"procedural_state.{field}"] = scalar("int64")
+    return f
+
+
+def code_tables(episodes: Sequence[Any]) -> dict[str, list[str]]:
+    """Each procedural-state field's values, in code order: the schema's for the scored fields,
+    the sorted subtasks of ``episodes`` for ``subtask`` (one table for every task of the dataset)."""
+    tables = {f: list(allowed_values(f)) for f in SCORED_FIELDS}
+    tables["subtask"] = sorted({s["subtask"] for ep in episodes for s in ep.procedural_states})
+    return tables
+
+
+def _split_obs(observations: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    if isinstance(observations, dict):
+        return np.asarray(observations["state"]), np.asarray(observations["pixels"])
+    return np.asarray(observations), None
+
+
+def episode_frames(episode: Any, tables: dict[str, list[str]]) -> Iterator[dict[str, Any]]:
+    """The LeRobot frames of one :class:`~vlapro_envs.experiments.demo_load.DemoEpisode` (``T`` frames; see the module docstring)."""
+    state, pixels = _split_obs(episode.observations)
+    n = len(episode.actions)
+    index = {f: {v: i for i, v in enumerate(tables[f])} for f in FIELDS}
+    for t in range(n):
+        frame: dict[str, Any] = {
+            "action": np.asarray(episode.actions[t], dtype=np.float32),
+            "observation.state": state[t, :AGENT_POS_DIM].astype(np.float32),
+            "observation.environment_state": state[t].astype(np.float32),
+            "next.reward": np.array([episode.rewards[t]], dtype=np.float32),
+            "next.success": np.array([bool(episode.successes[t + 1])]),
+            "next.done": np.array([t == n - 1]),
+            "stage": np.array([int(episode.stages[t])], dtype=np.int64),
+            "task": str(episode.instruction),
+        }
+        ps = episode.procedural_states[t]
+        for f in FIELDS:
+            frame[f"procedural_state.{f}"] = np.array([index[f][ps[f]]], dtype=np.int64)
+        if pixels is not None:
+            frame["observation.image"] = pixels[t]
+        yield frame
+
+
+def export_lerobot(tasks: Sequence[str], out: str | os.PathLike, *, root: str | os.PathLike | None = None,
+                   repo_id: str = "vlapro/demos", video: bool = False, overwrite: bool = False,
+                   max_episodes: int | None = None) -> dict[str, Any]:
+    """Write the demos of ``tasks`` (Minari datasets under ``root``) as one LeRobotDataset at ``out``.
+
+    Needs LeRobot (``pip install "lerobot[dataset]"``, Python >= 3.12). Returns a summary:
+    ``{"root", "repo_id", "episodes", "frames", "tasks"}``. Raises :class:`LeRobotExportError`
+    when ``out`` exists and ``overwrite`` is false, or when a task has no episodes.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from vlapro_envs.experiments.demos import load_demos
+    from vlapro_envs.storage import atomic_directory, atomic_write_text, dumps_json
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise LeRobotExportError("--out", str(out), "exists; pass overwrite=True (--overwrite) to replace it")
+    episodes = []
+    for task in tasks:
+        eps = load_demos(task, root)[: max_episodes]
+        if not eps:
+            raise LeRobotExportError("tasks", task, f"has no recorded episodes under {root}; record them with `vlapro demos --tasks {task}`")
+        episodes += eps
+    shapes = {None if _split_obs(ep.observations)[1] is None else _split_obs(ep.observations)[1].shape[1:] for ep in episodes}
+    if len(shapes) != 1:
+        raise LeRobotExportError("tasks", list(tasks), f"mix frame shapes {sorted(map(str, shapes))}; record them alike")
+    shape = shapes.pop()
+    tables = code_tables(episodes)
+    frames = 0
+    with atomic_directory(out) as tmp:
+        tmp.rmdir()  # LeRobotDataset.create makes its root itself
+        ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=dataset_features(shape, video=video),
+                                   root=tmp, robot_type="sawyer", use_videos=video)
+        try:
+            for ep in episodes:
+                for frame in episode_frames(ep, tables):
+                    ds.add_frame(frame)
+                    frames += 1
+                ds.save_episode()
+        finally:
+            ds.finalize()
+        atomic_write_text(tmp / "meta" / "vlapro.json", dumps_json({
+            "schema_version": SCHEMA_VERSION, "fields": list(FIELDS), "codes": tables,
+            "episodes": [{"task": ep.task, "seed": ep.seed, "success": ep.success} for ep in episodes],
+        }))
+    return {"root": str(out), "repo_id": repo_id, "episodes": len(episodes), "frames": frames, "tasks": list(tasks)}

@@ -1,0 +1,198 @@
+"""A suite env in LeRobot's conventions: observation keys, task description, success, features.
+
+LeRobot's evaluation (``lerobot-eval``) and its datasets read an env through a few names, the
+ones its own Meta-World env (``lerobot.envs.metaworld``) uses:
+
+* the observation is a dict: ``pixels`` (an ``(H, W, 3)`` uint8 frame, which LeRobot feeds to a
+  policy as ``observation.image``; with several cameras a dict ``{camera: frame}``, fed as
+  ``observation.images.<camera>``), ``agent_pos`` (the hand's xyz and the gripper opening,
+  ``obs[:4]`` of Meta-World's state: ``observation.state``) and, with
+  ``obs_type="environment_state_agent_pos"``, ``environment_state`` (the 39-dim state,
+  ``observation.environment_state``) instead of frames;
+* ``task_description`` (the episode's instruction: LeRobot gives it to language-conditioned
+  policies such as SmolVLA and pi0) and ``task`` (the task's name) are attributes, read with
+  ``env.call``;
+* ``info["is_success"]`` at every step; with ``terminate_on_success`` the episode ends at the
+  first success, and Gymnasium's vector env puts that step's info under ``final_info``, where
+  ``lerobot-eval`` reads success from.
+
+:class:`LeRobotObservation` makes that view of any suite env (task, family split, visual
+randomisation) and keeps the suite's own info (``stage``, ``procedural_state``...).
+:func:`observation_features` gives the same observation as LeRobot's feature spec
+(``features`` / ``features_map`` of an ``EnvConfig``), as plain data.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from vlapro_envs.errors import ConfigError, check_choice
+
+__all__ = ["OBS_TYPES", "AGENT_POS_DIM", "LeRobotObservation", "observation_features", "agent_pos"]
+
+OBS_TYPES = ("pixels", "pixels_agent_pos", "environment_state_agent_pos")
+"""LeRobot's ``obs_type`` values this bridge serves (the first two are its Meta-World env's)."""
+AGENT_POS_DIM = 4
+"""``agent_pos``: hand x, y, z and gripper opening (LeRobot's Meta-World ``OBS_DIM``)."""
+_STATE_DIM = 39
+
+
+def agent_pos(state: np.ndarray) -> np.ndarray:
+    """``agent_pos`` of a Meta-World state (or a batch of them): its first 4 values, as float64."""
+    return np.asarray(state, dtype=np.float64)[..., :AGENT_POS_DIM].copy()
+
+
+def _pixels_key(cameras: tuple[str, ...]) -> list[str]:
+    return ["pixels"] if len(cameras) == 1 else [f"pixels/{c}" for c in cameras]
+
+
+def observation_features(obs_type: str, cameras: tuple[str, ...] | list[str], height: int, width: int,
+                         action_dim: int = 4) -> tuple[dict[str, tuple[str, tuple[int, ...]]], dict[str, str]]:
+    """LeRobot's ``(features, features_map)`` of this observation, as plain data.
+
+    ``features``: env key -> ``(feature type name, shape)`` with LeRobot's ``FeatureType`` names
+    (``ACTION``, ``STATE``, ``VISUAL``, ``ENV``; frames channel-last, as the env returns them);
+    ``features_map``: env key -> policy key (``observation.image``, ``observation.images.<cam>``,
+    ``observation.state``, ``observation.environment_state``, ``action``).
+
+    Example:
+        >>> f, m = observation_features("pixels_agent_pos", ("corner2",), 96, 96)
+        >>> f["pixels"], m["pixels"], m["agent_pos"]
+        (('VISUAL', (96, 96, 3)), 'observation.image', 'observation.state')
+    """
+    check_choice("obs_type", obs_type, OBS_TYPES)
+    cameras = tuple(cameras)
+    if not cameras and obs_type != "environment_state_agent_pos":
+        raise ConfigError("cameras", cameras, "must name at least one camera for a pixel obs_type")
+    features: dict[str, tuple[str, tuple[int, ...]]] = {"action": ("ACTION", (action_dim,))}
+    fmap: dict[str, str] = {"action": "action"}
+    if obs_type != "environment_state_agent_pos":
+        for key in _pixels_key(cameras):
+            features[key] = ("VISUAL", (height, width, 3))
+            fmap[key] = "observation.image" if key == "pixels" else f"observation.images.{key.split('/', 1)[1]}"
+    else:
+        features["environment_state"] = ("ENV", (_STATE_DIM,))
+        fmap["environment_state"] = "observation.environment_state"
+    if obs_type != "pixels":
+        features["agent_pos"] = ("STATE", (AGENT_POS_DIM,))
+        fmap["agent_pos"] = "observation.state"
+    return features, fmap
+
+
+class LeRobotObservation(gym.Wrapper):
+    """A suite env seen as LeRobot sees its own Meta-World env (see the module docstring).
+
+    Args:
+        env: a suite env made with ``obs_mode="state+pixels"`` (pixel obs types) or ``"state"``
+            (``environment_state_agent_pos``); a family env works too (``task`` follows the
+            drawn task).
+        obs_type: one of :data:`OBS_TYPES`.
+        cameras: the cameras of the frames; the first must be the env's own ``camera_name``,
+            the others are rendered here from the same simulation state.
+
+    Example:
+        >>> import gymnasium as gym, vlapro_envs
+        >>> env = LeRobotObservation(gym.make("VLAPro/reach-v0", obs_mode="state+pixels", width=32, height=32))
+        >>> obs, info = env.reset(seed=0, options={"lerobot_new_rollout": True})
+        >>> sorted(obs), obs["pixels"].shape, obs["agent_pos"].shape, info["is_success"]
+        (['agent_pos', 'pixels'], (32, 32, 3), (4,), False)
+        >>> env.get_wrapper_attr("task"), env.get_wrapper_attr("task_description") == info["instruction"]
+        ('reach', True)
+        >>> env.close()
+    """
+
+    def __init__(self, env: gym.Env, obs_type: str = "pixels_agent_pos", cameras: tuple[str, ...] | None = None) -> None:
+        super().__init__(env)
+        self.obs_type = check_choice("obs_type", obs_type, OBS_TYPES)
+        inner = env.observation_space
+        wants_pixels = obs_type != "environment_state_agent_pos"
+        if wants_pixels and not (isinstance(inner, spaces.Dict) and "pixels" in inner.spaces):
+            raise ConfigError("env", env, f"must be made with obs_mode='state+pixels' for obs_type={obs_type!r}")
+        if not wants_pixels and not isinstance(inner, spaces.Box):
+            raise ConfigError("env", env, "must be made with obs_mode='state' for obs_type='environment_state_agent_pos'")
+        base = env.unwrapped
+        own = getattr(base, "_ctor", {}).get("camera_name") or getattr(base, "_kwargs", {}).get("camera_name", "corner2")
+        self.cameras = tuple(cameras) if cameras else ((own,) if wants_pixels else ())
+        if wants_pixels and self.cameras[0] != own:
+            raise ConfigError("cameras", self.cameras, f"must start with the env's own camera_name {own!r}")
+        self._extra: dict[str, Any] = {}  # camera -> FastRenderer, made at the first frame
+        space: dict[str, spaces.Space] = {}
+        if wants_pixels:
+            frame = inner.spaces["pixels"]
+            keys = _pixels_key(self.cameras)
+            if keys == ["pixels"]:
+                space["pixels"] = frame
+            else:
+                space["pixels"] = spaces.Dict({c: frame for c in self.cameras})
+            self._size = frame.shape[:2]
+        else:
+            space["environment_state"] = spaces.Box(-np.inf, np.inf, (_STATE_DIM,), np.float64)
+        if obs_type != "pixels":
+            space["agent_pos"] = spaces.Box(-1000.0, 1000.0, (AGENT_POS_DIM,), np.float64)
+        self.observation_space = spaces.Dict(space)
+        self._task = ""
+        self._instruction = ""
+
+    # -- what lerobot-eval reads with env.call ----------------------------------------------
+    @property
+    def task(self) -> str:
+        """The current episode's task name."""
+        return self._task
+
+    @property
+    def task_description(self) -> str:
+        """The current episode's instruction (LeRobot's language input)."""
+        return self._instruction
+
+    # -- gymnasium API ------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)  # the suite's rule takes lerobot_new_rollout
+        return self._observation(obs), self._info(info)
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float64).reshape(-1))
+        return self._observation(obs), reward, terminated, truncated, self._info(info)
+
+    def close(self) -> None:
+        for r in self._extra.values():
+            r.close()
+        self._extra.clear()
+        super().close()
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _info(self, info: dict[str, Any]) -> dict[str, Any]:
+        self._task = str(info.get("task", self._task))
+        self._instruction = str(info.get("instruction", self._instruction))
+        info["is_success"] = bool(info.get("success", False))
+        return info
+
+    def _frame(self, camera: str) -> np.ndarray:
+        from vlapro_envs.rendering import FastRenderer
+
+        mw = self._metaworld()
+        key = (camera, id(mw.model))  # a family env switches models with its task
+        if key not in self._extra:
+            self._extra[key] = FastRenderer(mw.model, width=self._size[1], height=self._size[0], camera_name=camera)
+        return self._extra[key].render(mw.data)
+
+    def _metaworld(self) -> Any:
+        base = self.env.unwrapped
+        cur = getattr(base, "_current", base)  # a family env's current task env
+        return cur.unwrapped_metaworld
+
+    def _observation(self, obs: Any) -> dict[str, Any]:
+        if self.obs_type == "environment_state_agent_pos":
+            state = np.asarray(obs, dtype=np.float64)
+            return {"environment_state": state.copy(), "agent_pos": agent_pos(state)}
+        state, frame = obs["state"], obs["pixels"]
+        if len(self.cameras) == 1:
+            out: dict[str, Any] = {"pixels": frame}
+        else:
+            out = {"pixels": {self.cameras[0]: frame, **{c: self._frame(c) for c in self.cameras[1:]}}}
+        if self.obs_type == "pixels_agent_pos":
+            out["agent_pos"] = agent_pos(state)
+        return out

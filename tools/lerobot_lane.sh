@@ -1,0 +1,89 @@
+#!/usr/bin/env bash
+# The opt-in LeRobot lane (not part of CI): LeRobot's own tools on VLAPro envs.
+#
+# Size and time (measured 2026-12 on a shared 2-core CPU machine, see docs/ecosystem.md "LeRobot"):
+#   the venv is 5.8 GB (torch 2.11 from PyPI is its CUDA build: most of it is nvidia-* wheels);
+#   install 97 s with a warm download cache (allow 10-15 min cold); eval on a task 36 s and on a
+#   3-task family 89 s, demos + LeRobotDataset export 20 s, 20 ACT training steps 234 s.
+#
+# Why a venv of its own: LeRobot 0.6.1 needs Python >= 3.12 and torch < 2.12; its [metaworld]
+# extra pins metaworld 3.0.0 (we need 3.1.1). Our package's base install has no torch at all (torch
+# is only in our [memory] extra, whose range >=2.4,<=2.13 overlaps LeRobot's), so ONE resolver
+# call installs LeRobot with our base package and [demos] extra (Minari, no torch): pip picks the
+# torch LeRobot wants and nothing of ours conflicts. We never install lerobot[metaworld].
+#
+# Usage: tools/lerobot_lane.sh [install] [eval] [dataset] [train]   (no argument: all four)
+# Environment: VLAPRO_LEROBOT_VENV (default ~/.cache/vlapro/lerobot-venv),
+#              VLAPRO_LEROBOT_OUT (default /tmp/vlapro-lerobot), PYTHON312 (a Python 3.12 interpreter).
+set -euo pipefail
+
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="${VLAPRO_LEROBOT_VENV:-$HOME/.cache/vlapro/lerobot-venv}"
+OUT="${VLAPRO_LEROBOT_OUT:-/tmp/vlapro-lerobot}"
+PYTHON312="${PYTHON312:-/root/.pyenv/versions/3.12.1/bin/python}"
+STAGES=("$@")
+[ ${#STAGES[@]} -eq 0 ] && STAGES=(install eval dataset train)
+export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled TOKENIZERS_PARALLELISM=false
+
+stamp() { echo "[lerobot-lane $(date +%H:%M:%S)] $*"; }
+timed() { local t0=$SECONDS; "$@"; stamp "done in $((SECONDS - t0)) s: $*"; }
+
+do_install() {
+    if [ -x "$VENV/bin/lerobot-eval" ] && "$VENV/bin/python" -c "import lerobot, vlapro_envs" 2>/dev/null; then
+        stamp "venv $VENV already has lerobot and vlapro_envs: kept"
+        return
+    fi
+    "$PYTHON312" -c 'import sys; assert sys.version_info >= (3, 12), sys.version' \
+        || { echo "lerobot_lane: PYTHON312=$PYTHON312 is not Python >= 3.12 (LeRobot 0.6.1 needs it)" >&2; exit 2; }
+    mkdir -p "$(dirname "$VENV")"
+    timed "$PYTHON312" -m venv "$VENV"
+    timed "$VENV/bin/pip" install -q --upgrade pip
+    # one resolver call: LeRobot (with its dataset and training extras) and our package, editable
+    timed "$VENV/bin/pip" install "lerobot[dataset,training]==0.6.1" -e "$REPO[demos]"
+    stamp "venv size: $(du -sh "$VENV" | cut -f1)"
+    "$VENV/bin/python" -c "import lerobot, torch, vlapro_envs; print('lerobot', lerobot.__version__, 'torch', torch.__version__)"
+}
+
+BRIDGE=vlapro_envs.experiments.lerobot_bridge
+FRESH_ACT=(--policy.type=act --policy.pretrained_backbone_weights=null --policy.device=cpu --policy.push_to_hub=false
+           --policy.chunk_size=20 --policy.n_action_steps=20)
+SMALL_ENV=(--env.observation_height=64 --env.observation_width=64 --env.episode_length=60)
+
+do_eval() {
+    # LeRobot's own lerobot-eval, unchanged, on a task and on a family split (fresh ACT: random weights)
+    for spec in reach press/unseen; do
+        local out="$OUT/eval_${spec//\//_}"
+        rm -rf "$out"
+        timed "$VENV/bin/lerobot-eval" --env.discover_packages_path=$BRIDGE --env.type=vlapro --env.task="$spec" \
+            "${SMALL_ENV[@]}" "${FRESH_ACT[@]}" --eval.n_episodes=2 --eval.batch_size=2 --output_dir="$out"
+        "$VENV/bin/python" -c "import json,sys; d=json.load(open(sys.argv[1])); print('per_task', [(t['task_group'], t['task_id'], t['metrics']['successes']) for t in d['per_task']]); print('per_group', {g: v['pc_success'] for g, v in d['per_group'].items()}); print('overall', d['overall']['pc_success'], d['overall']['n_episodes'])" "$out/eval_info.json"
+    done
+}
+
+do_dataset() {
+    # our scripted-expert demos (Minari), then the same demos as a LeRobotDataset through LeRobot's API
+    rm -rf "$OUT/lerobot_dataset"
+    timed "$VENV/bin/vlapro" demos --format lerobot --tasks reach,button-press --episodes 3 --pixels --frame-size 64 \
+        --root "$OUT/minari" --out "$OUT/lerobot_dataset" --repo-id vlapro/lane
+    "$VENV/bin/python" -c "from lerobot.datasets.lerobot_dataset import LeRobotDataset as D; d=D('vlapro/lane', root='$OUT/lerobot_dataset'); f=d[0]; print('loaded', d.num_episodes, 'episodes', d.num_frames, 'frames; frame 0 keys', sorted(f)); print('stage', f['stage'], 'procedural_state.action', f['procedural_state.action'], 'task', f['task'])"
+}
+
+do_train() {
+    rm -rf "$OUT/train"
+    timed "$VENV/bin/lerobot-train" --dataset.repo_id=vlapro/lane --dataset.root="$OUT/lerobot_dataset" \
+        "${FRESH_ACT[@]}" --steps=20 --batch_size=4 --log_freq=5 --save_freq=20 --num_workers=0 \
+        --wandb.enable=false --output_dir="$OUT/train"
+    ls "$OUT/train/checkpoints/last/pretrained_model"
+}
+
+mkdir -p "$OUT"
+for stage in "${STAGES[@]}"; do
+    case "$stage" in
+        install) do_install ;;
+        eval) do_eval ;;
+        dataset) do_dataset ;;
+        train) do_train ;;
+        *) echo "lerobot_lane: unknown stage $stage (stages: install eval dataset train)" >&2; exit 2 ;;
+    esac
+done
+stamp "lane finished: ${STAGES[*]}"
