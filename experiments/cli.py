@@ -3,19 +3,26 @@
 ``vlapro tasks`` lists tasks (``--family``, ``--split``, ``--json``); ``vlapro families`` prints
 the family table; ``vlapro rollout --task T --expert`` runs one episode and prints each stage
 change with the step it happened at, then the success.
+
+Families are taken in either spelling (``--family pick-place`` or ``pick_place``); an unknown
+task or family names the closest and points at ``vlapro tasks`` / ``vlapro families``; a
+misspelt flag or subcommand gets the closest one suggested (``--sed 3``: did you mean
+``--seed``?) under the usage of the subcommand typed; output into a pipe that closes early
+(``vlapro tasks --json | head -1``) ends quietly with status 141, as ``yes | head`` does.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from vlapro_envs.errors import ConfigError, VLAProError
+from vlapro_envs.errors import ConfigError, UnknownTaskError, VLAProError
 
-from .cliargs import int_list, name_list, nonneg_int, pos_float, pos_int
+from .cliargs import SuggestingParser, family, int_list, name_list, nonneg_int, pos_float, pos_int, task_name, task_names
 from .engine import make_backend
 
 __all__ = ["main", "eval_config", "CLIError"]
@@ -120,6 +127,8 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
     from vlapro_envs.experiments.demos import DemosError, default_root, record_split
 
+    if args.format == "lerobot":
+        _check_lerobot_export(args)  # before recording anything
     tasks = list(args.tasks) if args.tasks else None
     root = args.root if args.root is not None else default_root()
     t0 = time.perf_counter()
@@ -142,6 +151,32 @@ def _cmd_demos(args: argparse.Namespace) -> int:
               f"| {s.size_bytes / 1e6:.2f} | {s.wall_s:.1f} |")
     total = sum(s.size_bytes for s in summaries) / 1e6
     print(f"\n{len(summaries)} datasets under {root} ({total:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+    if args.format == "lerobot":
+        return _export_lerobot(args, [s.task for s in summaries], root)
+    return 0
+
+
+def _check_lerobot_export(args: argparse.Namespace) -> None:
+    from vlapro_envs.experiments.lerobot_bridge import lerobot_available
+
+    if args.out is None:
+        raise CLIError("--out", None, "is required with --format lerobot (the LeRobotDataset folder)")
+    if not lerobot_available():
+        raise CLIError("--format", "lerobot", "needs LeRobot (pip install 'lerobot[dataset]', Python >= 3.12; "
+                       "tools/lerobot_lane.sh builds such a venv)")
+
+
+def _export_lerobot(args: argparse.Namespace, tasks: list[str], root: Any) -> int:
+    """``vlapro demos --format lerobot``: the recorded demos as one LeRobotDataset (needs LeRobot)."""
+    import time
+
+    from vlapro_envs.experiments.lerobot_bridge.dataset import export_lerobot
+
+    t0 = time.perf_counter()
+    s = export_lerobot(tasks, args.out, root=root, repo_id=args.repo_id, video=args.video, overwrite=args.overwrite,
+                       max_episodes=args.episodes)
+    print(f"LeRobotDataset {s['repo_id']} at {s['root']}: {s['episodes']} episodes, {s['frames']} frames "
+          f"({', '.join(s['tasks'])}) in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -230,6 +265,64 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_frames(args: argparse.Namespace) -> int:
+    """The labelled frame dataset for perception (vlapro_envs.experiments.frames)."""
+    from vlapro_envs.experiments.frames import FramesConfig, generate_frames
+
+    kw: dict[str, Any] = dict(tasks=tuple(args.tasks or ()), bimanual=not args.no_bimanual, episodes=args.episodes,
+                              steps=args.steps, every=args.every, size=args.size, depth=not args.no_depth,
+                              seed=args.seed, episodes_per_shard=args.episodes_per_shard)
+    if args.visuals:
+        kw["visuals"] = tuple(args.visuals)
+    if args.camera:
+        kw["camera"] = args.camera
+    out = generate_frames(FramesConfig(**kw), args.out, overwrite=args.overwrite, progress=not args.no_progress)
+    index = json.loads((out / "index.json").read_text())
+    frames = {r: sum(s["frames"] for s in index["shards"] if s["role"] == r) for r in ("train", "test")}
+    print(f"{len(index['tasks'])} tasks, {frames['train']} train frames, {frames['test']} held-out test frames "
+          f"(unseen tasks) in {len(index['shards'])} shards under {out}")
+    return 0
+
+
+def _cmd_perception(args: argparse.Namespace) -> int:
+    """Train the perception backbone on a frame dataset; report held-out errors against the training mean."""
+    import time
+
+    import torch
+
+    from vlapro_envs.policies.frame_shards import load_frames
+    from vlapro_envs.policies.perception import (PerceptionConfig, evaluate_perception, inference_ms, save_perception,
+                                                 train_perception)
+    from vlapro_envs.storage import atomic_write_text, dumps_json
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = PerceptionConfig(inputs=args.inputs, targets=tuple(args.targets), steps=args.steps, batch=args.batch,
+                           lr=args.lr, shift=args.shift, width=args.width, seed=args.seed)
+    train = load_frames(args.data, role="train")
+    test = load_frames(args.data, role="test")
+    t0 = time.perf_counter()
+    log = (lambda step, loss: print(f"  step {step:5d}  loss {loss:.4f}", file=sys.stderr)) if not args.no_progress else None
+    model = train_perception(train, cfg, callback=log)
+    size = int(train["rgb"].shape[1])
+    result = {"command": "vlapro " + " ".join(sys.argv[1:]), "data": str(args.data), "config": cfg.to_dict(),
+              "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": model.info["cpu_s"],
+              "train": {"frames": int(len(train["rgb"])), "tasks": sorted(set(train["task_names"][i] for i in set(train["task"].tolist())))},
+              "test": evaluate_perception(model, test), "inference_ms_one_core": round(inference_ms(model, size), 2)}
+    result["test"]["tasks"] = sorted(set(test["task_names"][i] for i in set(test["task"].tolist())))
+    model.info.update(data=str(args.data), test=result["test"], inference_ms_one_core=result["inference_ms_one_core"])
+    save_perception(model, args.out)
+    atomic_write_text(Path(args.out).with_name(Path(args.out).name + "_eval.json"), dumps_json(result))
+    print(f"trained on {result['train']['frames']} frames in {result['wall_s']} s (cpu {result['cpu_s']} s); "
+          f"held-out unseen tasks {result['test']['tasks']} ({result['test']['frames']} frames); "
+          f"{result['inference_ms_one_core']} ms a frame on one core")
+    print("| target | median error (cm) | training-mean baseline (cm) |\n|---|---|---|")
+    for t, row in result["test"]["targets"].items():
+        print(f"| {t} | {row['median']:.2f} | {row['baseline']:.2f} |")
+    print(f"saved to {args.out}")
+    return 0
+
+
 def _add_backend(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="local", choices=["local", "ray"],
                    help="local worker processes (default) or a Ray cluster")
@@ -238,10 +331,30 @@ def _add_backend(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="vlapro", description=__doc__.splitlines()[0])
+    """The ``vlapro`` entry point: the exit status of the command (2: a refused flag or value).
+
+    A closed standard output (``vlapro tasks --json | head -1``) ends the command quietly with
+    status 141 (128 + SIGPIPE, what the shell reports for ``yes | head``): Python's recipe, the
+    rest of the output sent to ``os.devnull`` so nothing fails again at exit.
+    """
+    try:
+        code = _main(argv)
+        sys.stdout.flush()  # a closed pipe raises here, inside the handler, rather than at exit
+        return code
+    except BrokenPipeError:
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):  # stdout is not a file (replaced by a caller): nothing to redirect
+            pass
+        return 141
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    parser = SuggestingParser(prog="vlapro", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("tasks", help="list the task catalog")
-    p.add_argument("--family")
+    p.add_argument("--family", type=family, help="a family, e.g. pick-place (or pick_place); `vlapro families` lists them")
     p.add_argument("--split", choices=["seen", "unseen", "pretrain"])
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=_cmd_tasks)
@@ -254,9 +367,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "(run `python benchmarks/transfer_ceiling.py` to write one; default: the column reads n/a)")
     p.set_defaults(fn=_cmd_design)
     p = sub.add_parser("rollout", help="run one episode and print its stage trace")
-    p.add_argument("--task", required=True)
+    p.add_argument("--task", required=True, type=task_name, help="a task (`vlapro tasks` lists them)")
     p.add_argument("--expert", action="store_true", help="act with the task's scripted expert (else random)")
-    p.add_argument("--policy-of", help="use this task's expert instead (e.g. a source task on an unseen task)")
+    p.add_argument("--policy-of", type=task_name,
+                   help="use this task's expert instead (e.g. a source task on an unseen task)")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--max-steps", type=pos_int, default=500)
     p.add_argument("--continue-after-success", action="store_true")
@@ -264,7 +378,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = sub.add_parser("demos", help="record scripted-expert demonstrations as Minari datasets (resumable)")
     p.add_argument("--split", default="seen", choices=["seen", "unseen", "pretrain"])
     p.add_argument("--episodes", type=pos_int, default=50, help="successful episodes per task (default 50)")
-    p.add_argument("--tasks", type=name_list, help="comma-separated task names (default: every task of --split)")
+    p.add_argument("--tasks", type=task_names, help="comma-separated task names (default: every task of --split; "
+                   "`vlapro tasks` lists them)")
     p.add_argument("--root", help="datasets folder (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets)")
     p.add_argument("--pixels", action="store_true", help="also record frames (obs_mode=state+pixels; 224x224 unless --frame-size)")
     p.add_argument("--frame-size", type=pos_int, default=None, help="frames' side in pixels with --pixels (default 224)")
@@ -274,6 +389,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
     p.add_argument("--keep-failures", action="store_true", help="also keep failed episodes (success=False)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="first seed (default 0)")
+    p.add_argument("--format", default="minari", choices=["minari", "lerobot"],
+                   help="minari (default), or lerobot: also write them as one LeRobotDataset at --out (needs LeRobot)")
+    p.add_argument("--out", help="with --format lerobot: the LeRobotDataset folder")
+    p.add_argument("--repo-id", default="vlapro/demos", help="with --format lerobot: the dataset's repo id (default vlapro/demos)")
+    p.add_argument("--video", action="store_true", help="with --format lerobot: store frames as MP4 videos (default: images)")
     p.set_defaults(fn=_cmd_demos)
     p = sub.add_parser("train", help="VLA-Pro Algorithm 1: backbone, base LoRA, task LoRAs and the memory bank")
     p.add_argument("--root", required=True, help="output folder (datasets, runs, summary.json)")
@@ -329,6 +449,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=_cmd_eval, argv=None if argv is None else list(argv))
+    p = sub.add_parser("frames", help="labelled frames for perception: every task, clean and randomised, "
+                       "the arm decorrelated from the objects (unseen tasks held out)")
+    p.add_argument("--out", required=True, help="dataset folder (index.json + shards/; rerun to resume)")
+    p.add_argument("--tasks", type=name_list, help="comma-separated tasks (default: every catalog and bimanual task)")
+    p.add_argument("--no-bimanual", action="store_true", help="without --tasks, leave the bimanual family out")
+    p.add_argument("--episodes", type=pos_int, default=36, help="episodes per task (default 36)")
+    p.add_argument("--steps", type=pos_int, default=150, help="env steps per episode (default 150)")
+    p.add_argument("--every", type=pos_int, default=10, help="a frame every this many steps (default 10)")
+    p.add_argument("--size", type=pos_int, default=64, help="frame side in pixels (default 64)")
+    p.add_argument("--camera", default=None, help="camera (default corner2)")
+    p.add_argument("--visuals", type=name_list, help="visual conditions (default: all of experiments.frames.VISUALS)")
+    p.add_argument("--no-depth", action="store_true", help="do not store depth")
+    p.add_argument("--episodes-per-shard", type=pos_int, default=12)
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset of another config")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=_cmd_frames)
+    p = sub.add_parser("perception", help="the perception backbone (train)")
+    psub = p.add_subparsers(dest="perception_command", required=True)
+    p = psub.add_parser("train", help="train the backbone on a `vlapro frames` dataset; held-out error vs the mean")
+    p.add_argument("--data", required=True, help="a `vlapro frames` folder")
+    p.add_argument("--out", required=True, help="checkpoint folder (perception.json + perception.safetensors)")
+    p.add_argument("--inputs", default="rgbd", choices=["rgb", "depth", "rgbd"])
+    p.add_argument("--targets", type=name_list, default=("obj", "goal", "hand", "grip"))
+    p.add_argument("--steps", type=pos_int, default=3000)
+    p.add_argument("--batch", type=pos_int, default=64)
+    p.add_argument("--lr", type=pos_float, default=1e-3)
+    p.add_argument("--shift", type=nonneg_int, default=4, help="DrQ random-shift padding in pixels (default 4)")
+    p.add_argument("--width", type=pos_int, default=32)
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--threads", type=nonneg_int, default=0, help="torch threads (default: torch's)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=_cmd_perception)
     args = parser.parse_args(argv)
     import warnings
 
@@ -336,7 +489,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return args.fn(args)
     except (VLAProError, KeyError, ValueError) as exc:
-        print(f"vlapro: error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+        hint = " (`vlapro tasks` lists every task)" if isinstance(exc, UnknownTaskError) else ""
+        print(f"vlapro: error: {exc.args[0] if exc.args else exc}{hint}", file=sys.stderr)
         return 2
 
 

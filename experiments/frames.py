@@ -1,0 +1,452 @@
+"""The labelled frame dataset generator for perception: every task, clean and randomised, the arm decorrelated from the objects.
+
+A frame encoder trained on expert frames learns the hand, which sits at the object in them
+(``../shared/DESIGN.md``, "Perception facts"). So each episode here moves the arm by one of
+:data:`MODES`, cycled over a task's episodes:
+
+* ``reach``: to random points of the workspace, the gripper opened or closed at random;
+* ``wander``: a smooth random walk of the action (an Ornstein-Uhlenbeck process);
+* ``expert_noise``: the task's scripted expert with Gaussian action noise (frames near the
+  objects, with the objects moved, grasped and placed);
+* ``off_path``: the expert, broken off by random reaches and resumed (the states a policy visits
+  when it strays from the expert's path).
+
+and draws one of :data:`VISUALS`: clean, the suite's ``low`` / ``medium`` (``"randomized"``) /
+``high`` levels, and each axis of :mod:`vlapro_envs.visual` alone, drawn by the suite's own
+:class:`~vlapro_envs.visual.VisualRandomizer` from the episode's seed. Each recorded frame is an
+RGB image and (``depth=True``) its depth from the same draw
+(:meth:`~vlapro_envs.rendering.FastRenderer.render_rgbd`), labelled from the simulator: hand,
+object, second object and goal xyz, gripper opening, gripper-object contact, stage (the
+annotation's procedural state) and success (:data:`vlapro_envs.policies.frame_shards.LABELS`).
+
+Tasks of the ``unseen`` split (the catalog's and the bimanual family's) are written with role
+``"test"``: held out. Shards are ``safetensors`` written atomically through
+:mod:`vlapro_envs.storage`, then ``index.json``; every episode's seed derives from the config's
+seed and the task's name alone, so the same seed gives the same shard bytes, whatever other tasks
+are generated, and a rerun reuses the finished shards of the same config (resumable).
+
+Example:
+    >>> import tempfile
+    >>> cfg = FramesConfig(tasks=("reach",), bimanual=False, episodes=2, steps=12, every=6, size=32)
+    >>> root = generate_frames(cfg, tempfile.mkdtemp() + "/frames", progress=False)
+    >>> from vlapro_envs.policies.frame_shards import load_frames
+    >>> load_frames(root)["rgb"].shape
+    (4, 32, 32, 3)
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from vlapro_envs.config import from_dict
+from vlapro_envs.errors import ConfigError, VLAProError, check_bool, check_int, check_number
+from vlapro_envs.policies.frame_shards import DEPTH_SCALE, FRAMES_FORMAT, read_index
+from vlapro_envs.rendering import CAMERAS, FastRenderer
+from vlapro_envs.storage import atomic_write_bytes, atomic_write_text, dumps_json, path_lock, sha256_bytes
+from vlapro_envs.visual import LEVELS, VisualConfig, VisualRandomizer
+
+__all__ = ["FramesConfig", "MODES", "VISUALS", "FramesExistError", "generate_frames", "iter_episode", "frame_tasks"]
+
+MODES = ("reach", "wander", "expert_noise", "off_path")
+_CLEAN = asdict(LEVELS["clean"])
+VISUALS: dict[str, VisualConfig] = {
+    "clean": LEVELS["clean"],
+    "low": LEVELS["low"],
+    "medium": LEVELS["medium"],  # visual="randomized"
+    "high": LEVELS["high"],
+    "textures": VisualConfig(**{**_CLEAN, "textures": True}),
+    "colors": VisualConfig(**{**_CLEAN, "colors": LEVELS["medium"].colors}),
+    "lighting": VisualConfig(**{**_CLEAN, "lighting": LEVELS["medium"].lighting, "light_shift": LEVELS["medium"].light_shift}),
+    "camera": VisualConfig(**{**_CLEAN, "camera_shift": LEVELS["medium"].camera_shift, "camera_tilt": LEVELS["medium"].camera_tilt}),
+    "distractors": VisualConfig(**{**_CLEAN, "distractors": LEVELS["medium"].distractors}),
+}
+"""The visual conditions, in the order the ``visual`` column indexes: the levels, then each axis alone (medium strength)."""
+_WORKSPACE = (np.array([-0.4, 0.4, 0.05]), np.array([0.4, 0.9, 0.3]))
+_DEPTH_MAX_MM = 65535
+
+
+class FramesExistError(VLAProError, FileExistsError):
+    """The output folder holds a frame dataset of another config (or something else); pass overwrite=True / --overwrite."""
+
+
+@dataclass(frozen=True)
+class FramesConfig:
+    """What :func:`generate_frames` writes.
+
+    Attributes:
+        tasks: catalog or bimanual task names (empty: every catalog task, plus the bimanual family
+            if ``bimanual``).
+        bimanual: with empty ``tasks``, also every bimanual task.
+        episodes: episodes per task (modes and visual conditions cycle over them).
+        steps: env steps per episode.
+        every: a frame every this many steps (``steps // every`` frames per episode; the reset pose is not recorded).
+        size: frame side in pixels.
+        camera: one of :data:`vlapro_envs.rendering.CAMERAS`.
+        depth: also store depth.
+        visuals: names of :data:`VISUALS` to draw from (cycled over a task's episodes).
+        modes: names of :data:`MODES` (cycled over a task's episodes).
+        noise: the action noise's standard deviation in ``expert_noise`` / ``off_path``.
+        test_split: tasks of this catalog split are held out (role ``"test"``).
+        episodes_per_shard: episodes in one shard file.
+        seed: the root of every episode's seed.
+    """
+
+    tasks: tuple[str, ...] = ()
+    bimanual: bool = True
+    episodes: int = 36
+    steps: int = 150
+    every: int = 10
+    size: int = 64
+    camera: str = "corner2"
+    depth: bool = True
+    visuals: tuple[str, ...] = tuple(VISUALS)
+    modes: tuple[str, ...] = MODES
+    noise: float = 0.3
+    test_split: str = "unseen"
+    episodes_per_shard: int = 12
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tasks", tuple(self.tasks))
+        object.__setattr__(self, "visuals", tuple(self.visuals))
+        object.__setattr__(self, "modes", tuple(self.modes))
+        check_bool("FramesConfig.bimanual", self.bimanual)
+        check_bool("FramesConfig.depth", self.depth)
+        check_int("FramesConfig.episodes", self.episodes, low=1)
+        check_int("FramesConfig.steps", self.steps, low=1, high=499)
+        check_int("FramesConfig.every", self.every, low=1, high=self.steps)
+        check_int("FramesConfig.size", self.size, low=16, high=512)
+        check_int("FramesConfig.episodes_per_shard", self.episodes_per_shard, low=1)
+        check_int("FramesConfig.seed", self.seed, low=0)
+        check_number("FramesConfig.noise", self.noise, low=0.0, high=2.0)
+        if self.camera not in CAMERAS:
+            raise ConfigError("FramesConfig.camera", self.camera, f"must be one of {list(CAMERAS)}")
+        for field, value, allowed in (("visuals", self.visuals, tuple(VISUALS)), ("modes", self.modes, MODES)):
+            bad = [v for v in value if v not in allowed]
+            if bad or not value or len(set(value)) != len(value):
+                raise ConfigError(f"FramesConfig.{field}", list(value), f"must be distinct names among {list(allowed)}")
+        if self.test_split not in ("seen", "unseen", "pretrain"):
+            raise ConfigError("FramesConfig.test_split", self.test_split, "must be one of ['seen', 'unseen', 'pretrain']")
+        frame_tasks(self)  # unknown task names fail here, once
+
+    @classmethod
+    def from_dict(cls, data: Any) -> "FramesConfig":
+        return from_dict(cls, data, convert={k: tuple for k in ("tasks", "visuals", "modes")})
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def frame_tasks(config: FramesConfig) -> list[tuple[str, bool, str]]:
+    """``(name, is_bimanual, split)`` of every task ``config`` covers, in order."""
+    from vlapro_envs import get_task, list_tasks
+    from vlapro_envs.bimanual import get_bimanual_task, list_bimanual_tasks
+    from vlapro_envs.errors import UnknownTaskError
+
+    if not config.tasks:
+        out = [(t.name, False, t.split) for t in list_tasks()]
+        if config.bimanual:
+            out += [(t.name, True, t.split) for t in list_bimanual_tasks()]
+        return out
+    out = []
+    for name in config.tasks:
+        if name.startswith("bimanual-"):
+            out.append((name, True, get_bimanual_task(name).split))
+        else:
+            try:
+                out.append((name, False, get_task(name).split))
+            except UnknownTaskError:
+                raise ConfigError("FramesConfig.tasks", name, "must be catalog task names (vlapro tasks) or "
+                                  "bimanual ones (bimanual-handover, ...)") from None
+    return out
+
+
+# -- one episode ---------------------------------------------------------------------------------------
+
+
+class _Scene:
+    """One task's env, its renderer and one :class:`VisualRandomizer` per visual condition."""
+
+    def __init__(self, task: str, bimanual: bool, config: FramesConfig) -> None:
+        import gymnasium as gym
+
+        import vlapro_envs  # noqa: F401  (registers the ids)
+
+        self.bimanual = bimanual
+        if bimanual:
+            from vlapro_envs.bimanual import AGENTS, get_bimanual_task, make_expert
+
+            spec = get_bimanual_task(task)
+            self.env = gym.make(spec.env_id, max_episode_steps=None)
+            sim = self.env.unwrapped.core.sim
+            self.model, self.data = sim.model, sim.data
+            self.primary = AGENTS.index(spec.primary)
+            self.procedural_states = [s.to_dict() for s in spec.arms[spec.primary].procedural_states]
+        else:
+            from vlapro_envs import get_task
+            from vlapro_envs.experts import make_expert
+
+            spec = get_task(task)
+            self.env = gym.make(spec.env_id, max_episode_steps=None)
+            mw = self.env.unwrapped.unwrapped_metaworld
+            self.model, self.data = mw.model, mw.data
+            self.primary = 0
+            self.procedural_states = [s.to_dict() for s in spec.procedural_states]
+        self.expert = make_expert(task)
+        self.renderer = FastRenderer(self.model, width=config.size, height=config.size, camera_name=config.camera)
+        self.visuals = [VisualRandomizer(self.model, VISUALS[v], config.camera) for v in config.visuals]
+        self._gripper, self._objects = _contact_sets(self.model)
+
+    def apply_visual(self, which: int, seed: int, labels: dict[str, np.ndarray]) -> None:
+        rz = self.visuals[which]
+        rz.apply(seed, self.data, {"hand": labels["hand"], "obj": labels["obj"], "obj2": labels["obj2"],
+                                   "goal": labels["goal"]})
+        for texid in rz.uploads:
+            self.renderer.upload_texture(texid)
+        rz.uploads.clear()
+        self.renderer.decorate = rz.decorate
+
+    def labels(self, obs: np.ndarray, info: dict[str, Any]) -> dict[str, np.ndarray]:
+        o = obs
+        other = None
+        if self.bimanual:
+            o, other = (obs[:43], obs[43:]) if self.primary == 0 else (obs[43:], obs[:43])
+        d = self.data
+        contact = any((int(d.contact.geom1[i]) in self._gripper and int(d.contact.geom2[i]) in self._objects)
+                      or (int(d.contact.geom2[i]) in self._gripper and int(d.contact.geom1[i]) in self._objects)
+                      for i in range(d.ncon))
+        return {
+            "hand": o[0:3], "grip": o[3:4], "obj": o[4:7], "obj_quat": o[7:11], "obj2": o[11:14], "goal": o[36:39],
+            "hand2": other[0:3] if other is not None else np.zeros(3), "grip2": other[3:4] if other is not None else np.zeros(1),
+            "arms": np.array([2 if self.bimanual else 1]), "contact": np.array([int(contact)]),
+            "stage": np.array([int(info["stage"])]), "success": np.array([int(bool(info["success"]))]),
+        }
+
+    def hands(self, obs: np.ndarray) -> list[np.ndarray]:
+        return [obs[0:3], obs[43:46]] if self.bimanual else [obs[0:3]]
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
+
+
+def _contact_sets(model: Any) -> tuple[set[int], set[int]]:
+    """Geoms of the grippers (the subtrees of every ``hand`` body) and of the task's objects
+    (bodies under neither the world, the table, the wall, a robot nor a mocap)."""
+    hands = [b for b in range(model.nbody) if model.body(b).name.split("/")[-1] == "hand"]
+    robots = {int(model.body_rootid[b]) for b in hands}
+    static = {0} | {b for b in range(model.nbody) if model.body(b).name.split("/")[-1] in ("tablelink", "RetainingWall", "mocap")}
+
+    def under(body: int, tops: list[int]) -> bool:
+        while body > 0:
+            if body in tops:
+                return True
+            body = int(model.body_parentid[body])
+        return False
+
+    gripper = {g for g in range(model.ngeom) if under(int(model.geom_bodyid[g]), hands)}
+    objects = {g for g in range(model.ngeom)
+               if int(model.body_rootid[model.geom_bodyid[g]]) not in robots | static and int(model.geom_bodyid[g]) not in static}
+    return gripper, objects
+
+
+class _Driver:
+    """The arm motion of one episode (one of :data:`MODES`), from its own generator."""
+
+    def __init__(self, mode: str, scene: _Scene, rng: np.random.Generator, noise: float) -> None:
+        self.mode, self.scene, self.rng, self.noise = mode, scene, rng, noise
+        self.arms = 2 if scene.bimanual else 1
+        self.targets = [self._target() for _ in range(self.arms)]
+        self.grips = list(rng.choice([-1.0, 1.0], self.arms))
+        self.timers = [0] * self.arms
+        self.walk = np.zeros(4 * self.arms)
+        self.phase, self.left = "expert", int(rng.integers(10, 40))
+        scene.expert.reset()
+
+    def _target(self) -> np.ndarray:
+        return self.rng.uniform(*_WORKSPACE)
+
+    def _reach(self, obs: np.ndarray) -> np.ndarray:
+        out = []
+        for i, hand in enumerate(self.scene.hands(obs)):
+            self.timers[i] += 1
+            if np.linalg.norm(hand - self.targets[i]) < 0.02 or self.timers[i] > 40:
+                self.targets[i], self.timers[i] = self._target(), 0
+                self.grips[i] = float(self.rng.choice([-1.0, 1.0]))
+            out += [*np.clip(10.0 * (self.targets[i] - hand), -1, 1), self.grips[i]]
+        return np.array(out)
+
+    def _noisy_expert(self, obs: np.ndarray) -> np.ndarray:
+        a = np.asarray(self.scene.expert(obs), dtype=np.float64) + self.rng.normal(0, self.noise, 4 * self.arms)
+        return a
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if self.mode == "reach":
+            a = self._reach(obs)
+        elif self.mode == "wander":
+            self.walk = 0.8 * self.walk + 0.45 * self.rng.normal(size=self.walk.shape)
+            a = self.walk
+        elif self.mode == "expert_noise":
+            a = self._noisy_expert(obs)
+        else:  # off_path: the expert, broken off by random reaches; it restarts from where the arm is
+            self.left -= 1
+            if self.left <= 0:
+                self.phase = "reach" if self.phase == "expert" else "expert"
+                self.left = int(self.rng.integers(10, 30)) if self.phase == "reach" else int(self.rng.integers(10, 40))
+                self.targets = [self._target() for _ in range(self.arms)]
+            a = self._reach(obs) if self.phase == "reach" else self._noisy_expert(obs)
+        return np.clip(a, -1.0, 1.0)
+
+
+def _episode_seed(config: FramesConfig, task: str, episode: int) -> int:
+    seq = np.random.SeedSequence([config.seed, zlib.crc32(task.encode()), episode])
+    return int(seq.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def iter_episode(scene: _Scene, config: FramesConfig, task: str, episode: int) -> Iterator[dict[str, np.ndarray]]:
+    """The recorded frames of one episode: dicts of :data:`~vlapro_envs.policies.frame_shards.LABELS`
+    arrays (one row each). The scene's env is at the frame's state when it is yielded."""
+    seed = _episode_seed(config, task, episode)
+    rng = np.random.default_rng(seed)
+    mode, visual = episode % len(config.modes), episode % len(config.visuals)
+    obs, info = scene.env.reset(seed=seed % (2**31))
+    labels = scene.labels(obs, info)
+    scene.apply_visual(visual, seed, labels)
+    driver = _Driver(config.modes[mode], scene, rng, config.noise)
+    for t in range(1, config.steps + 1):
+        obs, _, _, _, info = scene.env.step(driver(obs).astype(np.float32))
+        if t % config.every:
+            continue
+        row = scene.labels(obs, info)
+        if config.depth:
+            rgb, depth = scene.renderer.render_rgbd(scene.data)
+            row["depth"] = np.minimum(np.round(depth * DEPTH_SCALE), _DEPTH_MAX_MM).astype(np.uint16)
+        else:
+            rgb = scene.renderer.render(scene.data)
+        row.update(rgb=rgb, episode=np.array([episode]), step=np.array([t]), mode=np.array([mode]),
+                   visual=np.array([visual]))
+        yield row
+
+
+_DTYPES = {"rgb": np.uint8, "depth": np.uint16, "arms": np.uint8, "contact": np.uint8, "stage": np.int16,
+           "success": np.uint8, "episode": np.int32, "step": np.int16, "mode": np.uint8, "visual": np.uint8}
+_SCALARS = ("grip", "grip2", "arms", "contact", "stage", "success", "episode", "step", "mode", "visual")
+
+
+def _stack(rows: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    out = {}
+    for key in rows[0]:
+        arr = np.stack([r[key] for r in rows]).astype(_DTYPES.get(key, np.float32))
+        out[key] = np.ascontiguousarray(arr.reshape(len(rows)) if key in _SCALARS else arr)
+    return out
+
+
+# -- the dataset -----------------------------------------------------------------------------------------
+
+
+def _fingerprint(config: FramesConfig, task: str) -> str:
+    d = config.to_dict()
+    d.pop("tasks")
+    d.pop("bimanual")
+    return sha256_bytes(json.dumps({"format": FRAMES_FORMAT, "task": task, **d}, sort_keys=True).encode())[:16]
+
+
+def _existing_shard(path: Path, fingerprint: str) -> dict[str, Any] | None:
+    """The index entry of a finished shard at ``path`` written by the same config, else None."""
+    from safetensors import safe_open
+
+    if not path.is_file():
+        return None
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = json.loads((f.metadata() or {}).get("vlapro", "{}"))
+            frames = int(f.get_slice("rgb").get_shape()[0])
+    except Exception:  # a foreign or damaged file: regenerate it
+        return None
+    if meta.get("fingerprint") != fingerprint:
+        return None
+    return {"frames": frames, "sha256": sha256_bytes(path.read_bytes())}
+
+
+def generate_frames(config: FramesConfig, out: str | Path, *, overwrite: bool = False, progress: bool = True) -> Path:
+    """Write the dataset of ``config`` to folder ``out`` (shards, then ``index.json``); returns ``out``.
+
+    Resumable: a rerun with the same config keeps every finished shard. A folder holding a dataset
+    of another config, or files that are not a dataset, raises :class:`FramesExistError` unless
+    ``overwrite`` (then its shards are rewritten).
+    """
+    from safetensors.numpy import save
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise FramesExistError(f"{out}: is a file, not a frame dataset folder; choose another --out")
+    if out.is_dir() and not overwrite:
+        if (out / "index.json").is_file():
+            old = read_index(out)["config"]
+            if old != config.to_dict():
+                raise FramesExistError(f"{out}: holds a frame dataset of another config; pass --overwrite to replace "
+                                       "it, or choose another --out")
+        elif any(p.name not in ("shards",) and not p.name.startswith(".") for p in out.iterdir()):
+            raise FramesExistError(f"{out}: is a folder that holds no frame dataset (no index.json); refusing to "
+                                   "write into it: choose an empty or new --out")
+    tasks = frame_tasks(config)
+    per_ep = config.steps // config.every
+    index: dict[str, Any] = {"format": FRAMES_FORMAT, "config": config.to_dict(), "labels": None,
+                             "visuals": {k: VISUALS[k].to_dict() for k in config.visuals}, "modes": list(config.modes),
+                             "frames_per_episode": per_ep, "depth_scale": DEPTH_SCALE, "tasks": {}, "shards": []}
+    from vlapro_envs.policies.frame_shards import LABELS
+
+    index["labels"] = {k: v for k, v in LABELS.items() if k != "depth" or config.depth}
+    bar = tqdm(total=len(tasks) * config.episodes, desc="frames", unit="ep", disable=not progress)
+    with path_lock(out, "a frame dataset"), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # Meta-World's experts
+        (out / "shards").mkdir(parents=True, exist_ok=True)
+        for name, bimanual, split in tasks:
+            role = "test" if split == config.test_split else "train"
+            fingerprint = _fingerprint(config, name)
+            scene = None
+            entry = {"bimanual": bimanual, "split": split, "role": role, "procedural_states": None}
+            try:
+                for first in range(0, config.episodes, config.episodes_per_shard):
+                    eps = list(range(first, min(first + config.episodes_per_shard, config.episodes)))
+                    rel = f"shards/{name}-{first // config.episodes_per_shard:04d}.safetensors"
+                    done = None if overwrite else _existing_shard(out / rel, fingerprint)
+                    if done is None:
+                        scene = scene or _Scene(name, bimanual, config)
+                        rows = [row for ep in eps for row in iter_episode(scene, config, name, ep)]
+                        # one metadata key: safetensors writes several in a random order (same seed, same bytes)
+                        meta = json.dumps({"format": FRAMES_FORMAT, "fingerprint": fingerprint, "task": name}, sort_keys=True)
+                        data = save(_stack(rows), metadata={"vlapro": meta})
+                        atomic_write_bytes(out / rel, data)
+                        done = {"frames": len(rows), "sha256": sha256_bytes(data)}
+                    index["shards"].append({"file": rel, "task": name, "role": role, "episodes": [eps[0], eps[-1] + 1],
+                                            "seeds": [_episode_seed(config, name, e) for e in eps], **done})
+                    bar.update(len(eps))
+                if entry["procedural_states"] is None:
+                    entry["procedural_states"] = _procedural_states(name, bimanual)
+            finally:
+                if scene is not None:
+                    scene.close()
+            index["tasks"][name] = entry
+        atomic_write_text(out / "index.json", dumps_json(index))
+    bar.close()
+    return out
+
+
+def _procedural_states(task: str, bimanual: bool) -> list[dict[str, Any]]:
+    if bimanual:
+        from vlapro_envs.bimanual import get_bimanual_task
+
+        spec = get_bimanual_task(task)
+        return [s.to_dict() for s in spec.arms[spec.primary].procedural_states]
+    from vlapro_envs import get_task
+
+    return [s.to_dict() for s in get_task(task).procedural_states]
