@@ -226,7 +226,8 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
         seeds = tuple(range(args.eval_seed, args.eval_seed + args.eval_episodes))
         jobs = [Job(Method("behaviorvla", params=(("config", n),)), t, seeds, args.seed, str((run / n).resolve()))
                 for n in out["models"] for t in tasks]
-        recs = run_jobs(jobs, make_backend(args.backend, workers=args.workers, address=args.address))
+        recs = run_jobs(jobs, make_backend(args.backend, workers=args.workers, address=args.address,
+                                           **_timeout(args)))
         print("| config | " + " | ".join(tasks) + " |")
         print("|---|" + "---|" * len(tasks))
         for n in out["models"]:
@@ -250,7 +251,7 @@ def eval_config(args: argparse.Namespace) -> Any:
         track=args.track, quick=args.quick, tasks=args.tasks, kinds=args.methods, extractors=tuple(args.extractors),
         ks=args.k, trials=args.trials, eval_seed=args.eval_seed, max_steps=args.max_steps, gate_trials=args.gate_trials,
         train_seeds=tuple(args.seeds), reuse=not args.rebuild, fresh=args.fresh, backend=args.backend,
-        workers=args.workers, address=args.address, out=args.out, name=None, plots=not args.no_plots,
+        workers=args.workers, address=args.address, job_timeout=args.job_timeout, out=args.out, name=None, plots=not args.no_plots,
         progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv))
 
 
@@ -323,11 +324,19 @@ def _cmd_perception(args: argparse.Namespace) -> int:
     return 0
 
 
+def _timeout(args: argparse.Namespace) -> dict[str, float]:
+    """``job_timeout`` for :func:`make_backend` when ``--job-timeout`` was given (else its default)."""
+    return {} if args.job_timeout is None else {"job_timeout": args.job_timeout}
+
+
 def _add_backend(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="local", choices=["local", "ray"],
                    help="local worker processes (default) or a Ray cluster")
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
     p.add_argument("--workers", type=pos_int, help="local worker processes / local Ray CPUs (default: all cores)")
+    p.add_argument("--job-timeout", type=pos_float, default=None, metavar="SECONDS",
+                   help="local backend: a job still running after this long has its worker killed and is rerun once, "
+                        "then reported (default: 3600)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

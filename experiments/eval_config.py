@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from vlapro_envs.errors import ConfigError, VLAProError, check_bool, check_choice, check_int, check_seeds
+from vlapro_envs.errors import ConfigError, VLAProError, check_bool, check_choice, check_int, check_number, check_seeds
 from vlapro_envs.tracks import task_set
 
 from .engine import BACKENDS, DEFAULT_K, Method
@@ -165,6 +165,8 @@ class EvalConfig:
             ``"module:attribute"``, :mod:`.embedders`), so every worker builds the same one.
         backend / workers / address: the engine backend (``local`` processes or ``ray``), its worker
             count (``None``: all cores) and the Ray address.
+        job_timeout: local backend: seconds a job may run before its worker is killed and the job rerun
+            once, then reported (``None``: the engine's default, an hour).
         reuse: reuse complete ``seed_<s>`` folders; fresh: re-run every job, ignoring the checkpoints.
         out: report folder (``None``: ``<root>/eval``).
         name: report file stem (``None``: ``vlapro_<track>[_quick]_table1``, the CLI's).
@@ -194,6 +196,7 @@ class EvalConfig:
     backend: str = "local"
     workers: int | None = None
     address: str | None = None
+    job_timeout: float | None = None
     reuse: bool = True
     fresh: bool = False
     out: str | Path | None = None
@@ -263,6 +266,11 @@ class EvalConfig:
         check_choice("EvalConfig.backend", self.backend, BACKENDS, error=EvalError)
         if self.workers is not None:
             check_int("EvalConfig.workers", self.workers, low=1, error=EvalError)
+        if self.job_timeout is not None:
+            check_number("EvalConfig.job_timeout", self.job_timeout, low=0, error=EvalError)
+            if self.job_timeout == 0 or self.backend != "local":
+                raise EvalError("EvalConfig.job_timeout", self.job_timeout, "must be > 0 seconds and applies to backend "
+                                "'local' only")
         if self.address is not None and self.backend != "ray":
             raise EvalError("EvalConfig.address", self.address, "applies to backend 'ray' only")
         for name in ("reuse", "fresh", "plots", "progress", "full_records"):

@@ -309,7 +309,8 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     if not isinstance(config, EvalConfig):
         raise EvalError("config", config, "must be an EvalConfig")
     c = config
-    backend_obj = make_backend(c.backend, workers=c.workers, address=c.address)
+    backend_obj = make_backend(c.backend, workers=c.workers, address=c.address,
+                               **({} if c.job_timeout is None else {"job_timeout": c.job_timeout}))
     root = Path(root).expanduser()
     t0 = time.perf_counter()
     todo = [s for s in c.train_seeds if not (c.reuse and _complete(root / f"seed_{s}"))]

@@ -83,3 +83,26 @@ def test_cli_refuses_a_bad_track_and_a_missing_ceiling(capsys, tmp_path):
     assert main(["design"]) == 0  # no results file by default: the column reads n/a, and the command says how to fill it
     out = capsys.readouterr()
     assert "| n/a |" in out.out and "benchmarks/transfer_ceiling.py" in out.err
+
+
+def test_job_timeout_is_parsed_once_and_checked(monkeypatch):
+    from vlapro_envs.experiments import evaluation
+    from vlapro_envs.experiments.eval_config import EvalConfig, EvalError
+
+    assert eval_config(_args("--quick", "--job-timeout", "5")).job_timeout == 5.0
+    assert eval_config(_args("--quick")).job_timeout is None  # the engine's own default then
+    for bad in (0, -1.0, "5", True):
+        with pytest.raises(EvalError, match="job_timeout"):
+            EvalConfig(job_timeout=bad)
+    with pytest.raises(EvalError, match="backend 'local' only"):
+        EvalConfig(job_timeout=5.0, backend="ray")
+    seen = {}
+
+    def fake_backend(name, **kw):
+        seen.update(kw)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(evaluation, "make_backend", fake_backend)
+    with pytest.raises(RuntimeError, match="stop here"):
+        evaluation.run_eval("unused-root", EvalConfig(quick=True, job_timeout=7.5))
+    assert seen["job_timeout"] == 7.5
