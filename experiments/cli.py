@@ -164,6 +164,9 @@ def _check_lerobot_export(args: argparse.Namespace) -> None:
     if not lerobot_available():
         raise CLIError("--format", "lerobot", "needs LeRobot (pip install 'lerobot[dataset]', Python >= 3.12; "
                        "tools/lerobot_lane.sh builds such a venv)")
+    from vlapro_envs.experiments.lerobot_bridge.dataset import export_obs_type
+
+    export_obs_type(args.state, args.pixels)  # a --state no observation type serves fails before recording
 
 
 def _export_lerobot(args: argparse.Namespace, tasks: list[str], root: Any) -> int:
@@ -174,9 +177,9 @@ def _export_lerobot(args: argparse.Namespace, tasks: list[str], root: Any) -> in
 
     t0 = time.perf_counter()
     s = export_lerobot(tasks, args.out, root=root, repo_id=args.repo_id, video=args.video, overwrite=args.overwrite,
-                       max_episodes=args.episodes)
+                       max_episodes=args.episodes, state=args.state)
     print(f"LeRobotDataset {s['repo_id']} at {s['root']}: {s['episodes']} episodes, {s['frames']} frames "
-          f"({', '.join(s['tasks'])}) in {time.perf_counter() - t0:.1f} s")
+          f"({', '.join(s['tasks'])}; state {s['state']}, obs_type {s['obs_type']}) in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -403,6 +406,9 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--out", help="with --format lerobot: the LeRobotDataset folder")
     p.add_argument("--repo-id", default="vlapro/demos", help="with --format lerobot: the dataset's repo id (default vlapro/demos)")
     p.add_argument("--video", action="store_true", help="with --format lerobot: store frames as MP4 videos (default: images)")
+    p.add_argument("--state", choices=["none", "agent_pos", "full"], default=None,
+                   help="with --format lerobot: the state features: none, agent_pos (hand + gripper; default with --pixels) "
+                        "or full (agent_pos + the 39-dim state; default without --pixels, refused with it)")
     p.set_defaults(fn=_cmd_demos)
     p = sub.add_parser("train", help="VLA-Pro Algorithm 1: backbone, base LoRA, task LoRAs and the memory bank")
     p.add_argument("--root", required=True, help="output folder (datasets, runs, summary.json)")

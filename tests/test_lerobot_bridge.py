@@ -12,7 +12,9 @@ import vlapro_envs
 from vlapro_envs.env import PASS_THROUGH_RESET_OPTIONS, check_reset_options
 from vlapro_envs.errors import ConfigError
 from vlapro_envs.experiments.lerobot_bridge import LeRobotObservation, lerobot_available, observation_features
-from vlapro_envs.experiments.lerobot_bridge.dataset import code_tables, dataset_features, episode_frames
+from vlapro_envs.experiments.lerobot_bridge.dataset import (LeRobotExportError, code_tables, dataset_features,
+                                                            episode_frames, export_obs_type)
+from vlapro_envs.experiments.lerobot_bridge.observations import PolicyFeaturesError, policy_observation
 from vlapro_envs.experiments.lerobot_bridge.names import TaskSpecError, resolve_task_groups
 from vlapro_envs.schema import FIELDS
 
@@ -141,25 +143,80 @@ def fake_episode(T=5, pixels=True):
                            task="push", seed=0, success=True)
 
 
-@pytest.mark.parametrize("pixels", [True, False])
-def test_episode_frames_follow_lerobot_alignment_and_the_feature_spec(pixels):
+@pytest.mark.parametrize("pixels, state", [(True, None), (True, "none"), (False, None)])
+def test_episode_frames_follow_lerobot_alignment_and_the_feature_spec(pixels, state):
     ep = fake_episode(pixels=pixels)
     tables = code_tables([ep])
-    feats = dataset_features((8, 8, 3) if pixels else None)
-    frames = list(episode_frames(ep, tables))
+    feats = dataset_features((8, 8, 3) if pixels else None, state=state)
+    frames = list(episode_frames(ep, tables, state))
     assert len(frames) == len(ep.actions)
     for t, f in enumerate(frames):
         assert set(f) == set(feats) | {"task"} and f["task"] == "push the puck"
         for k, spec in feats.items():  # what LeRobotDataset.add_frame validates
             assert tuple(np.shape(f[k])) == tuple(spec["shape"]), k
         np.testing.assert_array_equal(f["action"], ep.actions[t])
-        np.testing.assert_allclose(f["observation.state"], ep.observations["state"][t, :4] if pixels else ep.observations[t, :4],
-                                   rtol=1e-6)
+        if state != "none":
+            np.testing.assert_allclose(f["observation.state"], ep.observations["state"][t, :4] if pixels else ep.observations[t, :4],
+                                       rtol=1e-6)
+        if not pixels:
+            np.testing.assert_allclose(f["observation.environment_state"], ep.observations[t], rtol=1e-6)
         assert f["stage"][0] == ep.stages[t] and f["next.done"][0] == (t == len(frames) - 1)
         assert f["next.success"][0] == ep.successes[t + 1]
         assert {fld: tables[fld][int(f[f"procedural_state.{fld}"][0])] for fld in FIELDS} == ep.procedural_states[t]
     if pixels:
         np.testing.assert_array_equal(frames[2]["observation.image"], ep.observations["pixels"][2])
+
+
+# -- the export's features are the engine observation's, and nothing privileged with frames ------------
+
+def _policy_features(dataset_feats):
+    """A policy config's input_features as lerobot-train makes them from a dataset: images channel-first."""
+    out = {}
+    for k, spec in dataset_feats.items():
+        if k.startswith("observation."):
+            shape = tuple(spec["shape"])
+            out[k] = (shape[2], shape[0], shape[1]) if spec["dtype"] in ("image", "video") else shape
+    return out
+
+
+@pytest.mark.parametrize("pixels, state, obs_type", [(True, None, "pixels_agent_pos"), (True, "agent_pos", "pixels_agent_pos"),
+                                                     (True, "none", "pixels"), (False, None, "environment_state_agent_pos"),
+                                                     (False, "full", "environment_state_agent_pos")])
+def test_every_export_is_exactly_what_one_engine_observation_feeds(pixels, state, obs_type):
+    feats = dataset_features((24, 32, 3) if pixels else None, state=state)
+    assert export_obs_type(state, pixels)[1] == obs_type
+    _, fmap = observation_features(obs_type, ("corner2",) if pixels else (), 24, 32)
+    assert set(fmap.values()) - {"action"} == {k for k in feats if k.startswith("observation.")}
+    view = policy_observation(_policy_features(feats))
+    assert view.obs_type == obs_type and (view.height, view.width) == ((24, 32) if pixels else (None, None))
+    # and the env of that obs_type gives every key the policy reads
+    mode = {"obs_mode": "state+pixels", "width": 32, "height": 24} if pixels else {}
+    env = LeRobotObservation(gym.make("VLAPro/reach-v0", **mode), obs_type)
+    obs, _ = env.reset(seed=0)
+    env.close()
+    assert {fmap[k] for k in obs} == set(fmap.values()) - {"action"}
+
+
+def test_pixel_exports_leave_the_full_state_out_by_default_and_refuse_it():
+    assert "observation.environment_state" not in dataset_features((8, 8, 3))
+    assert "observation.environment_state" in dataset_features(None)
+    with pytest.raises(LeRobotExportError, match="cannot read at inference"):
+        dataset_features((8, 8, 3), state="full")
+    with pytest.raises(LeRobotExportError, match="nothing to see"):
+        export_obs_type("agent_pos", False)
+    with pytest.raises(LeRobotExportError, match="must be one of"):
+        export_obs_type("ful", True)
+
+
+def test_a_policy_trained_on_frames_and_the_full_state_is_refused_with_the_fix():
+    feats = {"observation.image": (3, 64, 64), "observation.state": (4,), "observation.environment_state": (39,)}
+    with pytest.raises(PolicyFeaturesError, match="--state agent_pos") as info:
+        policy_observation(feats)
+    assert isinstance(info.value, ValueError)
+    with pytest.raises(PolicyFeaturesError, match="observation.velocity"):
+        policy_observation({"observation.image": (3, 8, 8), "observation.velocity": (3,)})
+    cams = policy_observation({"observation.images.corner2": (3, 16, 16), "observation.images.topview": (3, 16, 16)})
+    assert cams.obs_type == "pixels" and cams.cameras == ("corner2", "topview")
 
 
 def test_code_tables_are_one_table_for_every_task():
@@ -229,29 +286,81 @@ def test_lerobot_policy_runs_batched_in_the_engine_with_its_queue_reset_per_job(
     assert policy.resets == 3 and [r.reward for r in recs2] == [r.reward for r in recs]
 
 
-def test_memory_activates_each_rows_fused_lora_at_chunk_boundaries_only():
+class ChunkStandIn(StandInPolicy):
+    """A chunking policy (ACT's predict_action_chunk) whose output shows the fused set active when it ran."""
+
+    offset = 0.0
+
+    def predict_action_chunk(self, batch):
+        import torch
+
+        self.calls.append({"rows": int(batch["observation.state"].shape[0]), "offset": self.offset,
+                           "task": list(batch["task"])})
+        x = batch["observation.state"]
+        return torch.stack([x * 0 + self.offset + 0.01 * j for j in range(self.config.n_action_steps + 1)], 1)
+
+
+class OffsetHandle:
+    """A FusedLoRAHandle stand-in: activate(w) shifts the policy's output by sum(w[t] * code(t))."""
+
+    codes = {"reach": 0.1, "push": 0.5}
+
+    def __init__(self, policy):
+        self.policy, self.log = policy, []
+
+    def activate(self, weights):
+        self.log.append(dict(weights))
+        self.policy.offset = sum(a * self.codes[t] for t, a in weights.items())
+
+    def deactivate(self):
+        self.policy.offset = 0.0
+
+
+def test_memory_runs_each_group_of_rows_under_its_own_fused_set_once_per_chunk():
     from vlapro_envs.experiments.lerobot_bridge.policy import LeRobotController
 
-    class SpyHandle:
-        def __init__(self):
-            self.log = []
-
-        def activate_batch(self, weights):
-            self.log.append(("batch", weights))
-
-        def deactivate(self):
-            self.log.append(("off",))
-
-    policy, handle = StandInPolicy(n_action_steps=2), SpyHandle()
-    c = LeRobotController(policy, handle=handle, chunk_len=2)
-    obs = {"agent_pos": np.zeros((2, 4))}
-    infos = [{"instruction": "a", "memory": {"tasks": ["reach", "push"], "weights": [0.75, 0.25]}},
-             {"instruction": "b", "memory": {"tasks": ["push"], "weights": [1.0]}}]
+    policy = ChunkStandIn(n_action_steps=2)
+    handle = OffsetHandle(policy)
+    c = LeRobotController(policy, handle=handle)
+    obs = {"agent_pos": np.zeros((4, 4))}
+    mem = lambda tasks, w: {"memory": {"tasks": tasks, "weights": w}}  # noqa: E731
+    infos = [{"instruction": "a", **mem(["reach", "push"], [0.5, 0.5])}, {"instruction": "b", **mem(["push"], [1.0])},
+             {"instruction": "c", **mem(["push", "reach"], [0.5, 0.5])}, {"instruction": "d", **mem(["push"], [1.0])}]
+    active = np.array([True, True, True, False])
     c.reset(obs, infos)
-    for _ in range(4):
-        c.act(obs, infos, np.array([True, False]))
-    assert handle.log == [("batch", [{"reach": 0.75, "push": 0.25}, {}]), ("off",)] * 2
-    assert c.extra(0, infos[0]) == {"retrievals": [[0, ["push", "reach"]], [2, ["push", "reach"]]]}
+    acts = [c.act(obs, infos, active) for _ in range(4)]
+    # two groups (rows 0+2 share {reach: .5, push: .5}; row 1 {push: 1}); the finished row 3 is not run
+    assert handle.log == [{"push": 0.5, "reach": 0.5}, {"push": 1.0}] * 2
+    assert [k["rows"] for k in policy.calls] == [2, 1, 2, 1] and policy.calls[0]["task"] == ["a", "c"]
+    for t, a in enumerate(acts):
+        np.testing.assert_allclose(a[:, 0], [0.3 + 0.01 * (t % 2), 0.5 + 0.01 * (t % 2), 0.3 + 0.01 * (t % 2), 0.0])
+    assert policy.offset == 0.0 and c.forwards == 4  # the base is restored after every chunk
+    assert c.extra(1, infos[1]) == {"retrievals": [[0, ["push"]], [2, ["push"]]]}
+
+
+def test_memory_refuses_policies_that_keep_their_own_observation_history():
+    from vlapro_envs.experiments.lerobot_bridge.policy import LeRobotController, check_chunk_policy
+
+    policy = ChunkStandIn(n_action_steps=4)
+    assert check_chunk_policy(policy) == 4
+    policy.config.n_obs_steps = 2  # Diffusion
+    with pytest.raises(ConfigError, match="n_obs_steps=2"):
+        LeRobotController(policy, handle=OffsetHandle(policy))
+    with pytest.raises(ConfigError, match="predict_action_chunk"):
+        check_chunk_policy(StandInPolicy())
+
+
+def test_obs_type_follows_the_policys_features_and_a_wrong_one_is_refused():
+    from vlapro_envs.experiments.lerobot_bridge.policy import resolve_observation
+
+    policy = StandInPolicy()
+    policy.config.input_features = {"observation.image": (3, 64, 64), "observation.state": (4,)}
+    assert resolve_observation(policy).obs_type == "pixels_agent_pos" and resolve_observation(policy).height == 64
+    assert resolve_observation(policy, size=32).width == 32
+    with pytest.raises(PolicyFeaturesError, match="need 'pixels_agent_pos'"):
+        resolve_observation(policy, "environment_state_agent_pos")
+    with pytest.raises(ConfigError, match="cannot be 'auto'"):
+        resolve_observation(StandInPolicy())
 
 
 def test_policy_adapter_refuses_what_is_not_a_lerobot_policy():
@@ -265,3 +374,26 @@ def test_bridge_imports_without_lerobot_and_says_so():
     from vlapro_envs.experiments.lerobot_bridge import envconfig
 
     assert lerobot_available() is (envconfig.VLAProEnvConfig is not None)
+
+
+def test_bank_states_decode_the_exports_codes_and_lora_skips_what_attention_bypasses():
+    import torch
+
+    from vlapro_envs.experiments.lerobot_bridge.bank import decode_states, lora_targets
+
+    ep = fake_episode()
+    tables = code_tables([ep])
+    frames = list(episode_frames(ep, tables))
+    codes = {f"procedural_state.{f}": [fr[f"procedural_state.{f}"] for fr in frames] for f in FIELDS}
+    states = decode_states(codes, tables)
+    assert states == [ep.procedural_states[0], ep.procedural_states[3]]  # each distinct state once, in order
+    with pytest.raises(ConfigError, match="code tables"):
+        decode_states(codes, {**tables, "action": ["push"]})
+
+    class Block(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.attn = torch.nn.MultiheadAttention(8, 2)
+            self.linear1 = torch.nn.Linear(8, 8)
+
+    assert lora_targets(torch.nn.Sequential(Block(), torch.nn.Linear(8, 2))) == ["0.linear1", "1"]

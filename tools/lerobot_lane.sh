@@ -2,9 +2,10 @@
 # The opt-in LeRobot lane (not part of CI): LeRobot's own tools on VLAPro envs.
 #
 # Size and time (measured 2026-12 on a shared 2-core CPU machine, see docs/ecosystem.md "LeRobot"):
-#   the venv is 5.8 GB (torch 2.11 from PyPI is its CUDA build: most of it is nvidia-* wheels);
-#   install 97 s with a warm download cache (allow 10-15 min cold); eval on a task 36 s and on a
-#   3-task family 89 s, demos + LeRobotDataset export 20 s, 20 ACT training steps 234 s.
+#   the venv is 6.1 GB (torch 2.11 from PyPI is its CUDA build: most of it is nvidia-* wheels);
+#   install 97 s with a warm download cache (allow 10-15 min cold); on a quiet machine (a busy one: x2-10)
+#   eval on a task 17 s and on a 3-task family 25 s, demos + LeRobotDataset export 5 s, 20 ACT training
+#   steps 18 s, engine stage 15 s; the five stages with the venv kept: 87 s.
 #
 # Why a venv of its own: LeRobot 0.6.1 needs Python >= 3.12 and torch < 2.12; its [metaworld]
 # extra pins metaworld 3.0.0 (we need 3.1.1). Our package's base install has no torch at all (torch
@@ -12,7 +13,11 @@
 # call installs LeRobot with our base package and [demos] extra (Minari, no torch): pip picks the
 # torch LeRobot wants and nothing of ours conflicts. We never install lerobot[metaworld].
 #
-# Usage: tools/lerobot_lane.sh [install] [eval] [dataset] [train]   (no argument: all four)
+# After training, the `engine` stage runs that trained ACT through OUR rollout engine (Method("lerobot") via
+# run_jobs, batched, policy.reset() per job) on two VLAPro tasks, then trains one peft LoRA per seen task
+# on the policy's own loss (lerobot_bridge.bank) and runs it again under ProceduralMemoryWrapper.
+#
+# Usage: tools/lerobot_lane.sh [install] [eval] [dataset] [train] [engine]   (no argument: all five)
 # Environment: VLAPRO_LEROBOT_VENV (default ~/.cache/vlapro/lerobot-venv),
 #              VLAPRO_LEROBOT_OUT (default /tmp/vlapro-lerobot), PYTHON312 (a Python 3.12 interpreter).
 set -euo pipefail
@@ -22,14 +27,14 @@ VENV="${VLAPRO_LEROBOT_VENV:-$HOME/.cache/vlapro/lerobot-venv}"
 OUT="${VLAPRO_LEROBOT_OUT:-/tmp/vlapro-lerobot}"
 PYTHON312="${PYTHON312:-/root/.pyenv/versions/3.12.1/bin/python}"
 STAGES=("$@")
-[ ${#STAGES[@]} -eq 0 ] && STAGES=(install eval dataset train)
+[ ${#STAGES[@]} -eq 0 ] && STAGES=(install eval dataset train engine)
 export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled TOKENIZERS_PARALLELISM=false
 
 stamp() { echo "[lerobot-lane $(date +%H:%M:%S)] $*"; }
 timed() { local t0=$SECONDS; "$@"; stamp "done in $((SECONDS - t0)) s: $*"; }
 
 do_install() {
-    if [ -x "$VENV/bin/lerobot-eval" ] && "$VENV/bin/python" -c "import lerobot, vlapro_envs" 2>/dev/null; then
+    if [ -x "$VENV/bin/lerobot-eval" ] && "$VENV/bin/python" -c "import lerobot, peft, vlapro_envs" 2>/dev/null; then
         stamp "venv $VENV already has lerobot and vlapro_envs: kept"
         return
     fi
@@ -38,8 +43,9 @@ do_install() {
     mkdir -p "$(dirname "$VENV")"
     timed "$PYTHON312" -m venv "$VENV"
     timed "$VENV/bin/pip" install -q --upgrade pip
-    # one resolver call: LeRobot (with its dataset and training extras) and our package, editable
-    timed "$VENV/bin/pip" install "lerobot[dataset,training]==0.6.1" -e "$REPO[demos]"
+    # one resolver call: LeRobot (with its dataset and training extras) and our package, editable, with
+    # [memory] (peft, for the LoRA of the engine stage; its torch range overlaps LeRobot's)
+    timed "$VENV/bin/pip" install "lerobot[dataset,training]==0.6.1" -e "$REPO[demos,memory]"
     stamp "venv size: $(du -sh "$VENV" | cut -f1)"
     "$VENV/bin/python" -c "import lerobot, torch, vlapro_envs; print('lerobot', lerobot.__version__, 'torch', torch.__version__)"
 }
@@ -61,10 +67,11 @@ do_eval() {
 }
 
 do_dataset() {
-    # our scripted-expert demos (Minari), then the same demos as a LeRobotDataset through LeRobot's API
+    # our scripted-expert demos (Minari), then the same demos as a LeRobotDataset through LeRobot's API:
+    # frames + agent_pos (--state agent_pos, the default with --pixels), as LeRobot's Meta-World setup
     rm -rf "$OUT/lerobot_dataset"
     timed "$VENV/bin/vlapro" demos --format lerobot --tasks reach,button-press --episodes 3 --pixels --frame-size 64 \
-        --root "$OUT/minari" --out "$OUT/lerobot_dataset" --repo-id vlapro/lane
+        --state agent_pos --root "$OUT/minari" --out "$OUT/lerobot_dataset" --repo-id vlapro/lane
     "$VENV/bin/python" -c "from lerobot.datasets.lerobot_dataset import LeRobotDataset as D; d=D('vlapro/lane', root='$OUT/lerobot_dataset'); f=d[0]; print('loaded', d.num_episodes, 'episodes', d.num_frames, 'frames; frame 0 keys', sorted(f)); print('stage', f['stage'], 'procedural_state.action', f['procedural_state.action'], 'task', f['task'])"
 }
 
@@ -74,6 +81,42 @@ do_train() {
         "${FRESH_ACT[@]}" --steps=20 --batch_size=4 --log_freq=5 --save_freq=20 --num_workers=0 \
         --wandb.enable=false --output_dir="$OUT/train"
     ls "$OUT/train/checkpoints/last/pretrained_model"
+    "$VENV/bin/python" -c "import json,sys; print('input_features', sorted(json.load(open(sys.argv[1]))['input_features']))" \
+        "$OUT/train/checkpoints/last/pretrained_model/config.json"
+}
+
+do_engine() {
+    # the ACT trained above, through our engine: base, then a LoRA bank (peft) under ProceduralMemoryWrapper
+    local run="$OUT/train/checkpoints/last/pretrained_model"
+    rm -rf "$run/bank" "$OUT/engine_records.json"
+    timed "$VENV/bin/python" - "$run" "$OUT" <<'PY'
+import sys, time
+from vlapro_envs.storage import atomic_write_text, dumps_json
+from vlapro_envs.experiments.engine import Job, LocalBackend, Method, run_jobs
+from vlapro_envs.experiments.lerobot_bridge.bank import train_policy_bank
+
+run, out = sys.argv[1], sys.argv[2]
+seeds, steps = (0, 1, 2), 60
+def go(label, method, tasks):
+    jobs = [Job(method, t, seeds, run=run, max_steps=steps) for t in tasks]
+    t0 = time.perf_counter()
+    recs = run_jobs(jobs, LocalBackend(workers=1), progress=False)
+    n = sum(r.steps for r in recs)
+    print(f"{label}: {len(recs)} episodes, {n} env steps in {time.perf_counter() - t0:.1f} s")
+    for r in recs:
+        print(f"  {r.task:13s} seed {r.seed}  success {r.success!s:5s}  steps {r.steps:3d}  reward {r.reward:7.3f}"
+              + (f"  retrievals {r.extra['retrievals'][:2]}..." if r.extra.get("retrievals") else ""))
+    return [r.to_dict() for r in recs]
+base = go("base ACT (auto obs_type)", Method("lerobot"), ["reach", "button-press"])
+t0 = time.perf_counter()
+s = train_policy_bank(run, f"{out}/lerobot_dataset", repo_id="vlapro/lane", steps=3, batch_size=4)
+print(f"bank: tasks {s['tasks']}, states {s['states']}, LoRA on {s['layers']} linear layers, "
+      f"losses {s['losses']}, in {time.perf_counter() - t0:.1f} s")
+mem = go("ACT under ProceduralMemoryWrapper (k=2)", Method("lerobot", params=(("memory", True),)), ["reach", "push"])
+same = [a["reward"] == b["reward"] for a, b in zip(base[:3], mem[:3])]
+print("reach rewards identical with and without memory:", same)
+atomic_write_text(f"{out}/engine_records.json", dumps_json({"base": base, "memory": mem, "bank": s}))
+PY
 }
 
 mkdir -p "$OUT"
@@ -83,7 +126,8 @@ for stage in "${STAGES[@]}"; do
         eval) do_eval ;;
         dataset) do_dataset ;;
         train) do_train ;;
-        *) echo "lerobot_lane: unknown stage $stage (stages: install eval dataset train)" >&2; exit 2 ;;
+        engine) do_engine ;;
+        *) echo "lerobot_lane: unknown stage $stage (stages: install eval dataset train engine)" >&2; exit 2 ;;
     esac
 done
 stamp "lane finished: ${STAGES[*]}"

@@ -8,7 +8,15 @@
 * :mod:`.dataset`: our demonstrations as a LeRobotDataset (``vlapro demos --format lerobot``),
   the stage and procedural-state codes as extra features;
 * :mod:`.policy`: a LeRobot ``PreTrainedPolicy`` (ACT, Diffusion...) as a method of the rollout
-  engine (``Method("lerobot")``), batched, optionally under procedural memory.
+  engine (``Method("lerobot")``), fed the observation its ``input_features`` name, batched,
+  optionally under procedural memory;
+* :mod:`.bank`: that memory for a LeRobot policy, one peft LoRA per seen task trained with the
+  policy's own loss on an exported dataset, and the task's procedural states from its codes.
+
+An export and the engine agree by construction: ``--state`` (``none``, ``agent_pos``: the default
+with frames, ``full``: the default without) picks the dataset's state features, each export maps
+to one observation type, and frames are never paired with the full simulator state, so a policy
+trained on pixels reads nothing privileged at inference (LeRobot's Meta-World setup).
 
 Everything except the LeRobot calls themselves is plain code that imports without LeRobot
 (LeRobot 0.6.1 needs Python >= 3.12 and torch < 2.12: a venv of its own, ``tools/lerobot_lane.sh``).
@@ -18,10 +26,10 @@ from __future__ import annotations
 
 from . import envconfig  # registers --env.type=vlapro when LeRobot imports
 from .names import TaskSpecError, resolve_task_groups
-from .observations import OBS_TYPES, LeRobotObservation, observation_features
+from .observations import OBS_TYPES, LeRobotObservation, PolicyFeaturesError, observation_features, policy_observation
 
-__all__ = ["OBS_TYPES", "LeRobotObservation", "observation_features", "resolve_task_groups", "TaskSpecError",
-           "lerobot_available"]
+__all__ = ["OBS_TYPES", "LeRobotObservation", "observation_features", "policy_observation", "PolicyFeaturesError",
+           "resolve_task_groups", "TaskSpecError", "lerobot_available"]
 
 def lerobot_available() -> bool:
     """Whether LeRobot imports here (the ``vlapro`` env type is then registered)."""

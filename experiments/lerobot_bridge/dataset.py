@@ -9,9 +9,15 @@ first with ``vlapro demos``) and writes one LeRobotDataset with
 One frame per action: frame ``t`` of a ``T``-step episode holds observation ``t`` and action
 ``t`` (LeRobot's convention), so an episode gives ``T`` frames. Features (LeRobot's keys):
 
-* ``action`` (4,), ``observation.state`` (``agent_pos``: hand xyz + gripper, 4),
-  ``observation.environment_state`` (the 39-dim Meta-World state), and for pixel demos
-  ``observation.image`` (the recorded camera's frames);
+* ``action`` (4,), and for pixel demos ``observation.image`` (the recorded camera's frames);
+* the state the policy may read, chosen by ``state`` (``--state``, :data:`STATE_OPTIONS`):
+  ``none`` (frames only), ``agent_pos`` (``observation.state``: hand xyz + gripper, 4; the
+  default with frames, LeRobot's Meta-World setup) or ``full`` (``observation.state`` and
+  ``observation.environment_state``, the 39-dim Meta-World state; the default without frames).
+  Frames with ``full`` are refused: a policy trained on them reads the simulator's object poses
+  at inference, which no camera gives it, and no observation type of the engine serves it. Each
+  export maps to one ``obs_type`` of :mod:`.observations` (:func:`export_obs_type`, recorded in
+  ``meta/vlapro.json``), the one ``Method("lerobot")`` picks for a policy trained on it;
 * ``next.reward``, ``next.success``, ``next.done`` (as ``lerobot-eval``'s recordings);
 * the suite's annotation as extra features: ``stage`` (int64, the stage index) and
   ``procedural_state.<field>`` for the five fields (int64 codes; the table of each field's values
@@ -36,30 +42,64 @@ from vlapro_envs.schema import FIELDS, SCHEMA_VERSION, SCORED_FIELDS, allowed_va
 
 from .observations import AGENT_POS_DIM
 
-__all__ = ["FPS", "dataset_features", "code_tables", "episode_frames", "export_lerobot", "LeRobotExportError"]
+__all__ = ["FPS", "STATE_OPTIONS", "export_obs_type", "dataset_features", "code_tables", "episode_frames",
+           "export_lerobot", "LeRobotExportError"]
 
 FPS = 80
 """Frames per second of the datasets (Meta-World's ``render_fps``, as LeRobot's Meta-World env)."""
 
 
+STATE_OPTIONS = ("none", "agent_pos", "full")
+"""What state an export gives the policy (``--state``; see the module docstring)."""
+
+
 class LeRobotExportError(ConfigError):
-    """An export that cannot be written (no demos, mixed frame sizes, an existing folder without ``overwrite``)."""
+    """An export that cannot be written (no demos, mixed frame sizes, an existing folder without
+    ``overwrite``, a ``state`` that no observation type serves)."""
 
 
-def dataset_features(image_shape: tuple[int, int, int] | None, *, video: bool = False) -> dict[str, dict[str, Any]]:
-    """The ``features`` argument of ``LeRobotDataset.create`` for our demos (``image_shape``: ``None`` for state demos).
+def export_obs_type(state: str | None, pixels: bool) -> tuple[str, str]:
+    """``(state, obs_type)``: ``state`` resolved (``None``: ``agent_pos`` with frames, ``full`` without)
+    and the engine observation type whose features are the export's.
+
+    Example:
+        >>> export_obs_type(None, True), export_obs_type(None, False)
+        (('agent_pos', 'pixels_agent_pos'), ('full', 'environment_state_agent_pos'))
+    """
+    if state is None:
+        state = "agent_pos" if pixels else "full"
+    if state not in STATE_OPTIONS:
+        raise LeRobotExportError("--state", state, f"must be one of {list(STATE_OPTIONS)}")
+    if pixels:
+        if state == "full":
+            raise LeRobotExportError(
+                "--state", state, "with --pixels would train a policy on frames and the simulator's full state, which it "
+                "cannot read at inference (no camera gives object poses); use --state agent_pos (LeRobot's Meta-World "
+                "setup) or none, or record without --pixels for a state policy")
+        return state, "pixels_agent_pos" if state == "agent_pos" else "pixels"
+    if state != "full":
+        raise LeRobotExportError("--state", state, "without --pixels leaves the policy nothing to see of the scene; "
+                                 "use --state full (the default for state demos) or record with --pixels")
+    return state, "environment_state_agent_pos"
+
+
+def dataset_features(image_shape: tuple[int, int, int] | None, *, video: bool = False,
+                     state: str | None = None) -> dict[str, dict[str, Any]]:
+    """The ``features`` argument of ``LeRobotDataset.create`` for our demos (``image_shape``: ``None`` for
+    state demos; ``state``: one of :data:`STATE_OPTIONS`, ``None`` for the default of :func:`export_obs_type`).
 
     Example:
         >>> f = dataset_features((64, 64, 3))
-        >>> f["observation.image"]["dtype"], f["stage"], f["procedural_state.action"]["dtype"]
-        ('image', {'dtype': 'int64', 'shape': (1,), 'names': None}, 'int64')
+        >>> f["observation.image"]["dtype"], f["stage"], "observation.environment_state" in f
+        ('image', {'dtype': 'int64', 'shape': (1,), 'names': None}, False)
     """
+    state, _ = export_obs_type(state, image_shape is not None)
     scalar = lambda dtype: {"dtype": dtype, "shape": (1,), "names": None}  # noqa: E731
-    f: dict[str, dict[str, Any]] = {
-        "action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]},
-        "observation.state": {"dtype": "float32", "shape": (AGENT_POS_DIM,), "names": ["x", "y", "z", "gripper"]},
-        "observation.environment_state": {"dtype": "float32", "shape": (39,), "names": None},
-    }
+    f: dict[str, dict[str, Any]] = {"action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]}}
+    if state != "none":
+        f["observation.state"] = {"dtype": "float32", "shape": (AGENT_POS_DIM,), "names": ["x", "y", "z", "gripper"]}
+    if state == "full":
+        f["observation.environment_state"] = {"dtype": "float32", "shape": (39,), "names": None}
     if image_shape is not None:
         f["observation.image"] = {"dtype": "video" if video else "image", "shape": tuple(image_shape),
                                   "names": ["height", "width", "channel"]}
@@ -86,22 +126,26 @@ def _split_obs(observations: Any) -> tuple[np.ndarray, np.ndarray | None]:
     return np.asarray(observations), None
 
 
-def episode_frames(episode: Any, tables: dict[str, list[str]]) -> Iterator[dict[str, Any]]:
-    """The LeRobot frames of one :class:`~vlapro_envs.experiments.demo_load.DemoEpisode` (``T`` frames; see the module docstring)."""
+def episode_frames(episode: Any, tables: dict[str, list[str]], state_option: str | None = None) -> Iterator[dict[str, Any]]:
+    """The LeRobot frames of one :class:`~vlapro_envs.experiments.demo_load.DemoEpisode` (``T`` frames; see the
+    module docstring), with the features of :func:`dataset_features` for the same ``state_option``."""
     state, pixels = _split_obs(episode.observations)
+    state_option, _ = export_obs_type(state_option, pixels is not None)
     n = len(episode.actions)
     index = {f: {v: i for i, v in enumerate(tables[f])} for f in FIELDS}
     for t in range(n):
-        frame: dict[str, Any] = {
-            "action": np.asarray(episode.actions[t], dtype=np.float32),
-            "observation.state": state[t, :AGENT_POS_DIM].astype(np.float32),
-            "observation.environment_state": state[t].astype(np.float32),
+        frame: dict[str, Any] = {"action": np.asarray(episode.actions[t], dtype=np.float32)}
+        if state_option != "none":
+            frame["observation.state"] = state[t, :AGENT_POS_DIM].astype(np.float32)
+        if state_option == "full":
+            frame["observation.environment_state"] = state[t].astype(np.float32)
+        frame.update({
             "next.reward": np.array([episode.rewards[t]], dtype=np.float32),
             "next.success": np.array([bool(episode.successes[t + 1])]),
             "next.done": np.array([t == n - 1]),
             "stage": np.array([int(episode.stages[t])], dtype=np.int64),
             "task": str(episode.instruction),
-        }
+        })
         ps = episode.procedural_states[t]
         for f in FIELDS:
             frame[f"procedural_state.{f}"] = np.array([index[f][ps[f]]], dtype=np.int64)
@@ -112,12 +156,14 @@ def episode_frames(episode: Any, tables: dict[str, list[str]]) -> Iterator[dict[
 
 def export_lerobot(tasks: Sequence[str], out: str | os.PathLike, *, root: str | os.PathLike | None = None,
                    repo_id: str = "vlapro/demos", video: bool = False, overwrite: bool = False,
-                   max_episodes: int | None = None) -> dict[str, Any]:
+                   max_episodes: int | None = None, state: str | None = None) -> dict[str, Any]:
     """Write the demos of ``tasks`` (Minari datasets under ``root``) as one LeRobotDataset at ``out``.
 
-    Needs LeRobot (``pip install "lerobot[dataset]"``, Python >= 3.12). Returns a summary:
-    ``{"root", "repo_id", "episodes", "frames", "tasks"}``. Raises :class:`LeRobotExportError`
-    when ``out`` exists and ``overwrite`` is false, or when a task has no episodes.
+    Needs LeRobot (``pip install "lerobot[dataset]"``, Python >= 3.12). ``state``: one of
+    :data:`STATE_OPTIONS` (``None``: ``agent_pos`` for pixel demos, ``full`` for state demos).
+    Returns a summary: ``{"root", "repo_id", "episodes", "frames", "tasks", "state", "obs_type"}``.
+    Raises :class:`LeRobotExportError` when ``out`` exists and ``overwrite`` is false, when a task
+    has no episodes, or for a ``state`` no observation type serves (frames with ``full``).
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -137,22 +183,24 @@ def export_lerobot(tasks: Sequence[str], out: str | os.PathLike, *, root: str | 
     if len(shapes) != 1:
         raise LeRobotExportError("tasks", list(tasks), f"mix frame shapes {sorted(map(str, shapes))}; record them alike")
     shape = shapes.pop()
+    state, obs_type = export_obs_type(state, shape is not None)
     tables = code_tables(episodes)
     frames = 0
     with atomic_directory(out) as tmp:
         tmp.rmdir()  # LeRobotDataset.create makes its root itself
-        ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=dataset_features(shape, video=video),
+        ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=dataset_features(shape, video=video, state=state),
                                    root=tmp, robot_type="sawyer", use_videos=video)
         try:
             for ep in episodes:
-                for frame in episode_frames(ep, tables):
+                for frame in episode_frames(ep, tables, state):
                     ds.add_frame(frame)
                     frames += 1
                 ds.save_episode()
         finally:
             ds.finalize()
         atomic_write_text(tmp / "meta" / "vlapro.json", dumps_json({
-            "schema_version": SCHEMA_VERSION, "fields": list(FIELDS), "codes": tables,
+            "schema_version": SCHEMA_VERSION, "fields": list(FIELDS), "codes": tables, "state": state, "obs_type": obs_type,
             "episodes": [{"task": ep.task, "seed": ep.seed, "success": ep.success} for ep in episodes],
         }))
-    return {"root": str(out), "repo_id": repo_id, "episodes": len(episodes), "frames": frames, "tasks": list(tasks)}
+    return {"root": str(out), "repo_id": repo_id, "episodes": len(episodes), "frames": frames, "tasks": list(tasks),
+            "state": state, "obs_type": obs_type}

@@ -24,7 +24,8 @@ randomisation) and keeps the suite's own info (``stage``, ``procedural_state``..
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -32,7 +33,8 @@ from gymnasium import spaces
 
 from vlapro_envs.errors import ConfigError, check_choice
 
-__all__ = ["OBS_TYPES", "AGENT_POS_DIM", "LeRobotObservation", "observation_features", "agent_pos"]
+__all__ = ["OBS_TYPES", "AGENT_POS_DIM", "LeRobotObservation", "observation_features", "agent_pos",
+           "PolicyObservation", "policy_observation", "PolicyFeaturesError"]
 
 OBS_TYPES = ("pixels", "pixels_agent_pos", "environment_state_agent_pos")
 """LeRobot's ``obs_type`` values this bridge serves (the first two are its Meta-World env's)."""
@@ -81,6 +83,76 @@ def observation_features(obs_type: str, cameras: tuple[str, ...] | list[str], he
         features["agent_pos"] = ("STATE", (AGENT_POS_DIM,))
         fmap["agent_pos"] = "observation.state"
     return features, fmap
+
+
+class PolicyFeaturesError(ConfigError):
+    """A policy whose input features no observation type of the engine gives (the message says which would)."""
+
+
+@dataclass(frozen=True)
+class PolicyObservation:
+    """What a trained policy reads, as this bridge's observation: ``obs_type``, cameras and frame size.
+
+    ``cameras`` is ``()`` for one ``observation.image`` (the env's own camera) and the camera
+    names of ``observation.images.<camera>`` otherwise; ``height``/``width`` are ``None`` without frames.
+    """
+
+    obs_type: str
+    cameras: tuple[str, ...] = ()
+    height: int | None = None
+    width: int | None = None
+
+
+def _shape(feature: Any) -> tuple[int, ...]:
+    shape = feature.get("shape") if isinstance(feature, Mapping) else getattr(feature, "shape", feature)
+    return tuple(int(n) for n in shape)
+
+
+def policy_observation(input_features: Mapping[str, Any]) -> PolicyObservation:
+    """The observation type that feeds a policy with these ``input_features`` (its config's, LeRobot keys).
+
+    ``observation.image`` / ``observation.images.<cam>`` (``(3, H, W)``) and ``observation.state``
+    give ``pixels_agent_pos``; frames alone ``pixels``; ``observation.environment_state`` (with or
+    without ``observation.state``) ``environment_state_agent_pos``. Frames together with
+    ``observation.environment_state`` are refused (:class:`PolicyFeaturesError`): such a policy
+    needs the simulator's full state at inference, which a camera-based policy has no business
+    reading; train it on an export with ``--state agent_pos`` (LeRobot's Meta-World convention).
+
+    Example:
+        >>> policy_observation({"observation.image": (3, 64, 64), "observation.state": (4,)})
+        PolicyObservation(obs_type='pixels_agent_pos', cameras=(), height=64, width=64)
+    """
+    keys = [k for k in input_features if k.startswith("observation.")]
+    single = "observation.image" in input_features
+    multi = [k for k in keys if k.startswith("observation.images.")]
+    known = {"observation.image", "observation.state", "observation.environment_state", *multi}
+    unknown = sorted(set(keys) - known)
+    if unknown:
+        raise PolicyFeaturesError("policy input_features", sorted(input_features),
+                                  f"hold {unknown}, which no obs_type gives (it gives observation.image(s), "
+                                  "observation.state, observation.environment_state)")
+    if single and multi:
+        raise PolicyFeaturesError("policy input_features", sorted(input_features),
+                                  "hold both observation.image and observation.images.<camera>; name one camera scheme")
+    has_env = "observation.environment_state" in input_features
+    frames = ["observation.image"] if single else multi
+    if frames and has_env:
+        raise PolicyFeaturesError(
+            "policy input_features", sorted(input_features),
+            "read frames and observation.environment_state (the full simulator state); no obs_type gives both, "
+            "since nothing privileged is read at inference: export the dataset with --state agent_pos "
+            "(frames + agent_pos, LeRobot's Meta-World setup) and train again, or drop the frames (--state full, no --pixels)")
+    if has_env:
+        return PolicyObservation("environment_state_agent_pos")
+    if not frames:
+        raise PolicyFeaturesError("policy input_features", sorted(input_features),
+                                  "must read frames (observation.image) or observation.environment_state")
+    sizes = {_shape(input_features[k]) for k in frames}
+    if len(sizes) != 1 or len(next(iter(sizes))) != 3 or next(iter(sizes))[0] != 3:
+        raise PolicyFeaturesError("policy image features", sorted(map(str, sizes)), "must be one (3, H, W) shape for every camera")
+    _, h, w = sizes.pop()
+    cams = tuple(k[len("observation.images."):] for k in multi)
+    return PolicyObservation("pixels_agent_pos" if "observation.state" in input_features else "pixels", cams, h, w)
 
 
 class LeRobotObservation(gym.Wrapper):
