@@ -5,18 +5,24 @@
 
 Measured in one run, on this machine:
 
-1. **Evaluation steps/s vs raw Meta-World steps/s, one core.** Per task: the stock Meta-World
-   env stepped with random actions (best of interleaved blocks), against one engine job of
+1. **Evaluation steps/s vs raw Meta-World steps/s, one core.** Per task, one engine job of
    ``--episodes`` episodes run in-process (``LocalBackend(1)``): the base policy, and VLA-Pro
-   with the oracle extractor at k=2 (retrieval, annotation, a batched fused forward per chunk).
+   with the oracle extractor at k=2 (retrieval, annotation, a batched fused forward per chunk),
+   against two raw Meta-World figures: (a) *the same episodes*: the task's Meta-World env itself
+   reset from each episode's seed and stepped with the actions the engine's base job sent it
+   (recorded in an untimed run), resets included, which is the work the engine cannot avoid; and
+   (b) *random steps*: ``step`` alone with uniform random actions, no resets (``bench_env.py``'s
+   measure; random actions rarely touch an object, so they are cheaper than a policy's).
    Ratio = engine env-steps per second / raw steps per second (the goal is >= 0.8 for the base).
-   Jobs and raw blocks alternate ``--repeats`` times and each keeps its best, so other load on
-   the machine biases both alike.
+   The engine jobs and both raw measures alternate ``--repeats`` rounds and each reports its
+   median, so other load on the machine biases all alike.
 2. **Backends.** Wall time of one fixed job list on ``local`` with 1 and 2 workers and on
    ``ray`` (a local instance, 2 CPUs; the records must be identical to the local ones).
-3. **Fused forward.** The base policy's forward at batch 1 and 32: plain, factored k=2 (two
-   extra matmuls a layer), per-sample k=2 (``activate_batch``) and merged k=2 (the fused weight
-   written at activation); best of 300 interleaved trials.
+3. **Fused forward.** The base policy's forward at batch 1 and 32: plain, factored k=2,
+   per-sample k=2 (``activate_batch`` with one pair for every sample), per-sample with two
+   pairs that share a task (what a job's episodes retrieve: a union of 3 tasks; batch 32 only)
+   and merged k=2 (every fused weight written at activation); median of 300 interleaved trials,
+   and the activation (switch) cost beside it, since the engine activates once per forward.
 4. **Batching and rounding.** Each episode of the job list run alone (batch 1) against in its
    job's batch: how many outcomes (success, steps) differ.
 
@@ -65,13 +71,48 @@ def raw_steps_per_s(task: str, steps: int = 1000, block: int = 250) -> float:
     return 1.0 / best
 
 
-def engine_steps_per_s(job) -> tuple[float, list]:
+def engine_steps_per_s(job, cache: dict) -> tuple[float, list]:
     from vlapro_envs.experiments.engine import run_job
 
     t0 = time.perf_counter()
-    recs = run_job(job)
+    recs = run_job(job, cache)
     wall = time.perf_counter() - t0
     return sum(r.steps for r in recs) / wall, recs
+
+
+def record_episodes(job, cache: dict) -> list[tuple[int, list]]:
+    """Each episode's seed and the actions its Meta-World env received, from one untimed run of ``job``."""
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.experiments.engine import pooled_env, run_job
+
+    env_id = get_task(job.task).env_id
+    logs: list[list] = []
+    mws = []
+    for i in range(len(job.seeds)):
+        mw = pooled_env(cache, env_id, i, max_steps=job.max_steps, **dict(job.env_kwargs)).unwrapped.unwrapped_metaworld
+        log: list = []
+        logs.append(log)
+        mws.append(mw)
+        mw.step = (lambda step, log: lambda a: (log.append(np.array(a, copy=True)), step(a))[1])(mw.step, log)
+    try:
+        run_job(job, cache)
+    finally:
+        for mw in mws:
+            del mw.step  # the class's step again
+    return list(zip(job.seeds, logs))
+
+
+def raw_episodes_steps_per_s(mw, episodes: list[tuple[int, list]]) -> float:
+    """Raw Meta-World on the same episodes: reset from each episode's seed (as the suite seeds it), then its actions."""
+    t0 = time.perf_counter()
+    n = 0
+    for seed, actions in episodes:
+        mw.np_random = np.random.default_rng(int(np.random.default_rng(seed).integers(2**63 - 1)))
+        mw.reset()
+        for a in actions:
+            mw.step(a)
+        n += len(actions)
+    return n / (time.perf_counter() - t0)
 
 
 def forward_ratios(run: Path, trials: int = 300) -> dict:
@@ -85,39 +126,44 @@ def forward_ratios(run: Path, trials: int = 300) -> dict:
     pol = load_policy(run / "policy").eval()
     merged_pol = copy.deepcopy(pol)  # before anything is attached: a copy would carry the patched layers
     bank = ProceduralMemoryBank.load(run / "bank", module=pol)
-    two = {t: w for t, w in zip(bank.tasks[:2], (0.6, 0.4))}
+    a, b, c = bank.tasks[:3]
+    two = {a: 0.6, b: 0.4}
     merged = attach(merged_pol, bank, mode="merged")
     fact = attach(pol, bank)
     out = {}
     for B in (1, 32):
         x, e = torch.randn(B, 39), torch.randn(B, 384)
-        best = {"base": np.inf, "factored_k2": np.inf, "per_sample_k2": np.inf, "merged_k2": np.inf}
+        mixed = [two if i % 2 else {a: 0.5, c: 0.5} for i in range(B)]  # two pairs sharing a task, as episodes retrieve
+        switch = {"factored_k2": lambda: fact.activate(two), "per_sample_k2": lambda: fact.activate_batch([two] * B),
+                  "per_sample_mixed_k2": lambda: fact.activate_batch(mixed), "merged_k2": lambda: merged.activate(two)}
+        names = ["base", "factored_k2", "per_sample_k2"] + (["per_sample_mixed_k2"] if B > 1 else []) + ["merged_k2"]
+        times: dict[str, list] = {k: [] for k in names}
+        switches: dict[str, list] = {k: [] for k in names if k != "base"}
 
-        def once(name: str, n: int = 20) -> float:
+        def once(name: str, n: int = 20) -> None:
             net = merged_pol if name == "merged_k2" else pol
-            if name == "base":
-                fact.deactivate()
-            elif name == "factored_k2":
-                fact.activate(two)
-            elif name == "per_sample_k2":
-                fact.activate_batch([two] * B)
-            else:
-                merged.activate(two)
             with torch.no_grad():
+                if name == "base":
+                    fact.deactivate()
+                else:
+                    t0 = time.perf_counter()
+                    switch[name]()
+                    switches[name].append(time.perf_counter() - t0)
                 net(x, e)
                 t0 = time.perf_counter()
                 for _ in range(n):
                     net(x, e)
-                dt = (time.perf_counter() - t0) / n
+                times[name].append((time.perf_counter() - t0) / n)
             fact.deactivate()
             merged.deactivate()
-            return dt
 
         for _ in range(trials):
-            for name in best:
-                best[name] = min(best[name], once(name))
-        out[str(B)] = {k: v * 1e6 for k, v in best.items()}
-        out[str(B)].update({f"{k}_ratio": v / best["base"] for k, v in best.items() if k != "base"})
+            for name in names:
+                once(name)
+        med = {k: float(np.median(v)) for k, v in times.items()}
+        out[str(B)] = {k: v * 1e6 for k, v in med.items()}
+        out[str(B)].update({f"{k}_ratio": v / med["base"] for k, v in med.items() if k != "base"})
+        out[str(B)].update({f"{k}_switch": float(np.median(v)) * 1e6 for k, v in switches.items()})
     fact.detach()
     merged.detach()
     return out
@@ -146,18 +192,30 @@ def main(argv=None) -> dict:
     tasks = [t for t in a.tasks.split(",") if t]
     seeds = tuple(range(1000, 1000 + a.episodes))
     rows = []
+    cache: dict = {}
     for task in tasks:
+        from vlapro_envs.env import VLAProTaskEnv
+
         jobs = {"base": Job(Method("base"), task, seeds, 0, str(run.resolve())),
                 "vlapro[oracle,k=2]": Job(Method("vlapro", extractor="oracle", k=2), task, seeds, 0, str(run.resolve()))}
-        run_job(jobs["base"])  # load models and embedder once (the per-process cache)
-        best_raw, best = 0.0, {k: 0.0 for k in jobs}
+        for job in jobs.values():
+            run_job(job, cache)  # load models and embedder once (the per-process cache), make the pooled envs
+        episodes = record_episodes(jobs["base"], cache)
+        mw = VLAProTaskEnv(task).unwrapped_metaworld
+        got: dict[str, list] = {"raw_episodes": [], "raw_random": [], **{k: [] for k in jobs}}
         for _ in range(a.repeats):
-            best_raw = max(best_raw, raw_steps_per_s(task))
+            got["raw_episodes"].append(raw_episodes_steps_per_s(mw, episodes))
+            got["raw_random"].append(raw_steps_per_s(task))
             for name, job in jobs.items():
-                best[name] = max(best[name], engine_steps_per_s(job)[0])
-        rows.append({"task": task, "raw_steps_per_s": best_raw,
-                     **{f"{k}_steps_per_s": v for k, v in best.items()},
-                     **{f"{k}_ratio": v / best_raw for k, v in best.items()}})
+                got[name].append(engine_steps_per_s(job, cache)[0])
+        mw.close()
+        med = {k: float(np.median(v)) for k, v in got.items()}
+        rows.append({"task": task, "episodes": len(seeds), "base_env_steps": sum(len(x) for _, x in episodes),
+                     "raw_episodes_steps_per_s": med["raw_episodes"], "raw_steps_per_s": med["raw_random"],
+                     **{f"{k}_steps_per_s": med[k] for k in jobs},
+                     **{f"{k}_ratio": med[k] / med["raw_episodes"] for k in jobs},
+                     **{f"{k}_ratio_random": med[k] / med["raw_random"] for k in jobs},
+                     "rounds": {k: v for k, v in got.items()}})
     # backends and rounding
     jl = [Job(Method(m, **kw), t, seeds[:10], 0, str(run.resolve()))
           for t in tasks for m, kw in (("base", {}), ("vlapro", {"extractor": "oracle", "k": 2}), ("source_lora", {}))]
@@ -184,19 +242,28 @@ def main(argv=None) -> dict:
               "rounding": {"episodes": total, "outcome_differs": diffs}, "forward_us": fwd,
               "load_average": os.getloadavg(), "environment": environment()}
     md = ["# Rollout engine benchmark", "", f"`{result['command']}`; load average at the end "
-          f"{', '.join(f'{x:.1f}' for x in result['load_average'])} (2 cores).", "",
+          f"{', '.join(f'{x:.1f}' for x in result['load_average'])} (2 cores, shared with other work: ratios, not absolute times).", "",
           "## Evaluation steps/s against raw Meta-World (one core)", "",
-          markdown_table(["task", "raw Meta-World steps/s", "base eval steps/s", "ratio", "VLA-Pro k=2 steps/s", "ratio"],
-                         [[r["task"], f"{r['raw_steps_per_s']:.0f}", f"{r['base_steps_per_s']:.0f}", f"{r['base_ratio']:.2f}",
-                           f"{r['vlapro[oracle,k=2]_steps_per_s']:.0f}", f"{r['vlapro[oracle,k=2]_ratio']:.2f}"] for r in rows]),
+          f"Medians of {a.repeats} interleaved rounds. Raw, same episodes: the task's Meta-World env reset from each "
+          "episode's seed and stepped with the actions the base job sent it (resets included); raw, random steps: "
+          "`step` alone with random actions (`bench_env.py`'s measure). Ratios are eval steps/s over raw steps/s.", "",
+          markdown_table(["task", "env steps (episodes)", "raw, same episodes", "raw, random steps", "base eval",
+                          "ratio (same episodes)", "ratio (random steps)", "VLA-Pro k=2 eval", "ratio (same episodes)",
+                          "ratio (random steps)"],
+                         [[r["task"], f"{r['base_env_steps']} ({r['episodes']})", f"{r['raw_episodes_steps_per_s']:.0f}",
+                           f"{r['raw_steps_per_s']:.0f}", f"{r['base_steps_per_s']:.0f}", f"{r['base_ratio']:.2f}",
+                           f"{r['base_ratio_random']:.2f}", f"{r['vlapro[oracle,k=2]_steps_per_s']:.0f}",
+                           f"{r['vlapro[oracle,k=2]_ratio']:.2f}", f"{r['vlapro[oracle,k=2]_ratio_random']:.2f}"]
+                          for r in rows]),
           "", f"## Backends ({len(jl)} jobs, {result['backends']['episodes']} episodes)", "",
           markdown_table(["backend", "wall s", "records identical to local, 1 worker"],
                          [[k, f"{v['wall_s']:.1f}", v["identical_to_local_1"]] for k, v in backends.items()]),
-          "", "## Fused forward of the base policy (us, best of 300 interleaved trials)", "",
-          markdown_table(["batch", "base", "factored k=2", "per-sample k=2", "merged k=2"],
-                         [[b, f"{v['base']:.1f}", f"{v['factored_k2']:.1f} ({v['factored_k2_ratio']:.2f}x)",
-                           f"{v['per_sample_k2']:.1f} ({v['per_sample_k2_ratio']:.2f}x)",
-                           f"{v['merged_k2']:.1f} ({v['merged_k2_ratio']:.2f}x)"] for b, v in fwd.items()]),
+          "", "## Fused forward of the base policy (us, median of 300 interleaved trials; switch cost in brackets)", "",
+          markdown_table(["batch", "base", "factored k=2", "per-sample k=2", "per-sample, two pairs (union 3)", "merged k=2"],
+                         [[bt, f"{v['base']:.1f}"] + [
+                             f"{v[k]:.1f} ({v[k + '_ratio']:.2f}x) [{v[k + '_switch']:.0f}]" if k in v else "n/a (one sample)"
+                             for k in ("factored_k2", "per_sample_k2", "per_sample_mixed_k2", "merged_k2")]
+                          for bt, v in fwd.items()]),
           "", "## Batching and rounding", "",
           f"{diffs} of {total} episodes end differently (success or step count) run alone than in their job's batch."]
     a.out.parent.mkdir(parents=True, exist_ok=True)
@@ -215,7 +282,7 @@ def main(argv=None) -> dict:
     ax.bar(x + 0.2, [r["vlapro[oracle,k=2]_ratio"] for r in rows], 0.4, label="VLA-Pro oracle k=2")
     ax.axhline(0.8, ls="--", color="grey", lw=0.8)
     ax.set_xticks(x, [r["task"] for r in rows])
-    ax.set_ylabel("eval steps/s / raw Meta-World steps/s")
+    ax.set_ylabel("eval / raw Meta-World steps/s\n(same episodes)")
     ax.legend(fontsize=7)
     save_figure(fig, a.out.with_suffix(".png"))
     print("\n".join(md))

@@ -150,6 +150,7 @@ class PolicyController:
         n = len(infos)
         self.instructions = [str(info["instruction"]) for info in infos]
         self.chunks = np.zeros((n, self.H, self.action_dim))
+        self.actions = np.zeros_like(self.chunks)
         self.t = 0
         self.queries: list[list[Any]] = [[] for _ in range(n)]
 
@@ -198,10 +199,11 @@ class PolicyController:
                     out = self.ctx.policy(x, emb)
                 finally:
                     self.ctx.handle.deactivate()
-            self.chunks[idx] = out.numpy().astype(np.float64)
-        a = self.chunks[:, self.t % self.H]
+            self.chunks[idx] = out.numpy()
+            self.actions[idx] = np.clip(self.chunks[idx], -1.0, 1.0)  # clipped once per chunk, not once per step
+        a = self.actions[:, self.t % self.H]
         self.t += 1
-        return np.clip(a, -1.0, 1.0)
+        return a
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
         return {"queries": self.queries[i]} if self.log else {}

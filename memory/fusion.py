@@ -11,8 +11,13 @@ is copied. Each layer then computes
     y = W x + b + (x A_act^T) (alpha * s * B^T)_act
 
 which is exactly the weighted sum of the *deltas* ``sum_j alpha_j s_j B_j A_j`` (eq. 6 for LoRA;
-summing A's and B's separately, as LoraHub does, adds cross terms and is not eq. 6). With no
-active set a layer runs ``F.linear(x, W, b)``, bit-identical to ``nn.Linear``.
+summing A's and B's separately, as LoraHub does, adds cross terms and is not eq. 6). A *narrow*
+layer (its delta at most twice the size of its factors: an input or output projection, never a
+square hidden layer) keeps every task's delta ``s B A`` and gets its fused weight
+``W + sum_j alpha_j D_j`` written once at activation (:func:`_is_narrow`), a forward of one
+``F.linear``; it falls back to the factored path while gradients are needed or after its weight
+changed in place. With no active set a layer
+runs ``F.linear(x, W, b)``, bit-identical to ``nn.Linear``.
 
 ``mode="merged"`` instead writes ``W + sum_j alpha_j s_j B_j A_j`` into one preallocated buffer
 per layer at activation (a rank-k*r update; no allocation) and runs a plain ``F.linear``: a
@@ -44,33 +49,48 @@ thousand, fused outputs overflow to inf/NaN for ordinary adapters."""
 
 
 class _Slot:
-    __slots__ = ("A", "B", "W", "buf", "scale")
+    __slots__ = ("A", "B", "W", "buf", "scale", "version", "rows")
 
     def __init__(self) -> None:
-        self.A = self.B = self.W = self.buf = self.scale = None
+        self.A = self.B = self.W = self.buf = self.scale = self.version = self.rows = None
 
 
 def _factored_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
-    y = F.linear(x, self.weight, self.bias)
     s = self._memory_fused_slot
     A = s.A
     if A is None:
-        return y
+        return F.linear(x, self.weight, self.bias)
+    if s.rows is not None and x.shape[:-1] != s.rows:  # activate_batch: one row per sample
+        _batch_error(s.rows[0], x)
+    W = s.W
+    if W is not None and s.version == self.weight._version and not (self.weight.requires_grad and torch.is_grad_enabled()):
+        return F.linear(x, W, self.bias)  # a narrow layer, merged at activation (_is_narrow)
+    y = F.linear(x, self.weight, self.bias)
     h = F.linear(x, A)
     if s.scale is not None:  # per-sample weights (activate_batch): row i of h scaled by sample i's alphas
-        _check_batch(h, s.scale, x)
         h = h.mul_(s.scale)
     if x.dim() == 2:  # in place on the fresh output: saves an allocation (linear's backward keeps no output)
         return y.addmm_(h, s.B)
     return y + h @ s.B
 
 
-def _check_batch(h: torch.Tensor, scale: torch.Tensor, x: torch.Tensor) -> None:
-    if h.shape[:-1] != scale.shape[:-1]:
-        raise FusionError(
-            f"activate_batch was given {scale.shape[0]} samples' weights, but the layer got input "
-            f"{tuple(x.shape)}; the batch must be (n_samples, in_features)"
-        )
+def _is_narrow(lin: nn.Linear, rank: int) -> bool:
+    """Whether factored mode keeps each task's delta ``s B A`` of this layer and merges it at activation.
+
+    A layer is *narrow* when its delta is at most twice the size of its rank-``rank`` factors,
+    ``in * out <= 2 rank (in + out)``: an input or output projection a few times wider than the
+    rank on one side, never a square hidden layer. Its fused weight ``W + sum_j alpha_j D_j`` is
+    then ``k * in * out`` multiply-adds once per activation, no more than two samples' factored
+    path (``k rank (in + out)`` each), and its forward is one ``F.linear`` instead of three ops.
+    """
+    return lin.in_features * lin.out_features <= 2 * rank * (lin.in_features + lin.out_features)
+
+
+def _batch_error(n: int, x: torch.Tensor) -> None:
+    raise FusionError(
+        f"activate_batch was given {n} samples' weights, but the layer got input "
+        f"{tuple(x.shape)}; the batch must be (n_samples, in_features)"
+    )
 
 
 def _merged_forward(self: nn.Linear, x: torch.Tensor) -> torch.Tensor:
@@ -186,6 +206,17 @@ class FusedLoRAHandle:
         self._n_in = n_in
         self._sizes = [lin.in_features for lin in self._linears] + [lin.out_features for lin in self._linears]
         self._index_cache: dict[tuple, torch.Tensor] = {}
+        # Narrow layers (_is_narrow): every task's delta s B A, (n_tasks, out, in) each.
+        self._narrow = [i for i, lin in enumerate(self._linears) if mode == "factored" and _is_narrow(lin, rank)]
+        self._deltas = []
+        for i in self._narrow:
+            lin = self._linears[i]
+            d = torch.zeros(len(self.tasks), *lin.weight.shape, **kw)
+            for t, task in enumerate(self.tasks):
+                layer = adapters[task].layers.get(self.layer_names[i])
+                if layer is not None:
+                    d[t] = layer.delta().to(**kw)
+            self._deltas.append(d.unbind(0))  # views, one per task
         self._active: dict[str, float] = {}
         self._batch: list[dict[str, float]] | None = None
         self._attached = True
@@ -241,7 +272,16 @@ class FusedLoRAHandle:
             n = len(self._slots)
             if self.mode == "factored":
                 for s, a, b in zip(self._slots, parts[:n], parts[n:]):
-                    s.A, s.B, s.scale = a, b, None
+                    s.A, s.B, s.scale, s.rows, s.W = a, b, None, None, None
+                weights = list(alphas.values())
+                for i, deltas in zip(self._narrow, self._deltas):  # narrow layers: W + sum_j alpha_j D_j
+                    lin, s = self._linears[i], self._slots[i]
+                    if s.buf is None:
+                        s.buf = torch.empty_like(lin.weight, requires_grad=False)
+                    torch.add(lin.weight, deltas[idx[0]], alpha=weights[0], out=s.buf)
+                    for j, w in zip(idx[1:], weights[1:]):
+                        s.buf.add_(deltas[j], alpha=w)
+                    s.W, s.version = s.buf, lin.weight._version
             else:
                 for lin, s, a, b in zip(self._linears, self._slots, parts[:n], parts[n:]):
                     torch.addmm(lin.weight, b.t(), a, out=s.buf)
@@ -254,7 +294,8 @@ class FusedLoRAHandle:
 
         VLA-Pro eq. 6 for a batch of episodes that each retrieved their own memories: row ``i``
         of a ``(len(alphas), in_features)`` input gets ``W x_i + sum_j alpha_ij s_j B_j A_j x_i``.
-        The union of the tasks named in the batch is gathered once; each layer then adds two
+        A batch whose samples all share one set runs the single-set forward (:meth:`activate`).
+        Otherwise the union of the tasks named in the batch is gathered once; each layer then adds two
         matmuls whatever the batch or ``k`` (``x A_u^T``, scaled per row by that row's alphas, times
         ``s B_u^T``), so a batch of episodes runs one forward. A sample with an empty set runs
         the base (its alphas are all zero). Factored mode only; replaces any set active before.
@@ -266,36 +307,43 @@ class FusedLoRAHandle:
         if isinstance(alphas, Mapping) or not isinstance(alphas, Sequence) or not alphas:
             raise FusionError(f"alphas must be a non-empty list with one {{task: alpha}} per sample, got {short_repr(alphas)}")
         per = [_check_alphas(a) for a in alphas]
-        union: dict[str, int] = {}
-        for a in per:
-            for t in a:
-                union.setdefault(t, len(union))
-        if not union:
-            self.deactivate()
+        rows = torch.Size([len(per)])
+        if all(a == per[0] for a in per):  # one set for the whole batch: the single-set forward, rows still checked
+            self.activate(per[0])
+            if per[0]:
+                for s in self._slots:
+                    s.rows = rows
+                self._active, self._batch = {}, per
             return
+        union: dict[str, int] = {}
+        at, cols, vals = [], [], []
+        for i, a in enumerate(per):
+            for t, w in a.items():
+                at.append(i)
+                cols.append(union.setdefault(t, len(union)))
+                vals.append(w)
         try:
             idx = [self._task_index[t] for t in union]
         except KeyError as exc:
             raise UnknownTaskError(f"task {exc.args[0]!r} is not in the attached bank; it holds {short_repr(self.tasks)}") from None
         u, r = len(idx), self._rank
         with torch.no_grad():
-            coef = torch.zeros(len(per), u, dtype=self._AB.dtype, device=self._AB.device)
-            for i, a in enumerate(per):
-                for t, w in a.items():
-                    coef[i, union[t]] = w
-            rows = self._AB.index_select(0, torch.tensor(idx, device=self._AB.device))
-            parts = rows.view(u * r, -1).split(self._sizes, 1)
+            kw = dict(dtype=self._AB.dtype, device=self._AB.device)
+            coef = torch.zeros(len(per), u, **kw)
+            coef[torch.tensor(at), torch.tensor(cols)] = torch.tensor(vals, **kw)  # one write, not one per alpha
+            stacked = self._AB.index_select(0, torch.tensor(idx, device=self._AB.device))
+            parts = stacked.view(u * r, -1).split(self._sizes, 1)
             scale = coef.repeat_interleave(r, dim=1)  # (n_samples, u * r): sample i's alpha on task j's r rows
             n = len(self._slots)
             for s, a, b in zip(self._slots, parts[:n], parts[n:]):
-                s.A, s.B, s.scale = a, b, scale
+                s.A, s.B, s.scale, s.rows, s.W = a, b, scale, rows, None
         self._active = {}
         self._batch = per
 
     def deactivate(self) -> None:
         """Restore the base model exactly (every layer runs its plain ``F.linear`` again)."""
         for s in self._slots:
-            s.A = s.B = s.W = s.scale = None
+            s.A = s.B = s.W = s.scale = s.rows = None
         self._active = {}
         self._batch = None
 

@@ -207,3 +207,46 @@ def test_gradients_flow_through_the_fused_forward():
     with handle.fused({"t0": 0.5, "t1": 0.5}):
         net(x).sum().backward()
     assert x.grad is not None and net[0].weight.grad.abs().sum() > 0
+
+
+def test_narrow_layers_merge_at_activation_and_square_layers_stay_factored():
+    """A narrow layer (delta at most twice its factors) runs its fused weight W + sum_j alpha_j D_j,
+    a square one the factored path; both equal the explicit weight sum, per sample too, and a
+    narrow layer follows its weight when it changes in place or needs gradients."""
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 2))  # square, then narrow (r=4)
+    ads = adapters_for(net)
+    plain = copy.deepcopy(net)
+    handle = attach(net, ads)
+    alphas = {"t1": 0.6, "t3": 0.4}
+    x = torch.randn(5, 64)
+    with torch.no_grad():
+        handle.activate(alphas)
+        square, narrow = handle._slots
+        assert square.W is None and narrow.W is not None  # which path each layer takes
+        ref = with_weights(plain, reference_merged_weights(plain, ads, alphas))
+        assert (net(x) - ref(x)).abs().max().item() < 1e-5
+        per = [alphas, {"t0": 1.0}, {}, alphas, {"t2": 0.3, "t1": 0.7}]
+        handle.activate_batch(per)
+        assert narrow.W is None  # per-sample sets: factored with per-row scales
+        for i, a in enumerate(per):
+            ref_i = with_weights(plain, reference_merged_weights(plain, ads, a)) if a else plain
+            assert (net(x)[i] - ref_i(x[i])).abs().max().item() < 1e-5
+        handle.activate_batch([alphas] * 5)  # one set for all: the single-set forward, batch still checked
+        assert narrow.W is not None and (net(x) - ref(x)).abs().max().item() < 1e-5
+        with pytest.raises(FusionError, match="5 samples' weights"):
+            net(x[:3])
+        handle.activate(alphas)
+        net[2].weight.mul_(2.0)  # changed in place after activation: the merged weight is stale
+        plain[2].weight.mul_(2.0)
+        ref = with_weights(plain, reference_merged_weights(plain, ads, alphas))
+        assert (net(x) - ref(x)).abs().max().item() < 1e-5
+        handle.activate(alphas)  # merged again for the new weight
+        assert narrow.W is not None
+    out = net(x)  # gradients needed: the factored path, so the narrow layer's weight gets its gradient
+    out.sum().backward()
+    assert net[2].weight.grad is not None and net[2].weight.grad.abs().sum() > 0
+    assert (out.detach() - ref(x)).abs().max().item() < 1e-5
+    handle.deactivate()
+    with torch.no_grad():
+        assert torch.equal(net(x), plain(x))
