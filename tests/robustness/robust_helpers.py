@@ -85,3 +85,18 @@ def version_of(bank) -> int:
     tasks = bank.tasks
     assert tasks == [f"t{i}" for i in range(len(tasks))]
     return len(tasks) - 1
+
+
+MAX_MESSAGE = 600
+"""The longest error message the robustness tests accept as clear."""
+
+
+def assert_clear(exc: BaseException, *needles: str, max_message: int = MAX_MESSAGE) -> None:
+    """Typed (a project error), short, and naming the problem (every needle in the message)."""
+    from vlapro_envs.errors import VLAProError
+
+    assert isinstance(exc, VLAProError), f"{type(exc).__name__}: {exc}"
+    msg = str(exc)
+    assert 0 < len(msg) <= max_message, len(msg)
+    for n in needles:
+        assert n in msg, (n, msg)

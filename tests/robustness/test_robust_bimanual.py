@@ -20,16 +20,7 @@ from vlapro_envs.env import ActionError, EnvClosedError, VLAProTaskEnv
 from vlapro_envs.errors import ConfigError, VLAProError
 
 TASK = "bimanual-lift"
-MAX_MESSAGE = 600
-
-
-def assert_clear(exc: BaseException, *needles: str) -> None:
-    """Typed (a project error), short, and naming the problem."""
-    assert isinstance(exc, VLAProError), f"{type(exc).__name__}: {exc}"
-    msg = str(exc)
-    assert 0 < len(msg) <= MAX_MESSAGE, len(msg)
-    for n in needles:
-        assert n in msg, (n, msg)
+from robust_helpers import assert_clear  # noqa: E402
 
 
 @pytest.fixture(scope="module")

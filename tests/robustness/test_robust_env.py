@@ -16,16 +16,7 @@ from vlapro_envs.catalog import UnknownTaskError
 from vlapro_envs.env import ActionError, EnvClosedError, VLAProTaskEnv, check_action, make_observation_space
 from vlapro_envs.errors import ConfigError, VLAProError
 
-MAX_MESSAGE = 600
-
-
-def assert_clear(exc: BaseException, *needles: str) -> None:
-    """Typed, short, and naming the problem."""
-    assert isinstance(exc, VLAProError), f"{type(exc).__name__}: {exc}"
-    msg = str(exc)
-    assert 0 < len(msg) <= MAX_MESSAGE, len(msg)
-    for n in needles:
-        assert n in msg, (n, msg)
+from robust_helpers import assert_clear  # noqa: E402
 
 
 class Weird:

@@ -31,6 +31,7 @@ __all__ = [
     "check_annotation",
     "check_determinism",
     "check_bad_actions",
+    "expect_value_errors",
     "check_clipping",
     "check_truncation",
     "check_observation",
@@ -259,14 +260,19 @@ def check_bad_actions(env: gym.Env, *, seed: int = 0) -> None:
         f"shape {(int(np.prod(shape)) + 1,)}": np.zeros(int(np.prod(shape)) + 1),
         f"shape {(2, *shape)}": np.zeros((2, *shape)),
     }
+    expect_value_errors(env.step, bads, "action")
+
+
+def expect_value_errors(step: Callable[[Any], Any], bads: dict[str, Any], what: str) -> None:
+    """``step(bad)`` raises ``ValueError`` for every ``{label: bad}``; else :class:`ConformanceError` naming the case."""
     for label, bad in bads.items():
         try:
-            env.step(bad)
+            step(bad)
         except ValueError:
             continue
         except Exception as exc:
-            raise ConformanceError(f"action ({label}): expected ValueError, got {type(exc).__name__}: {exc}") from None
-        raise ConformanceError(f"action ({label}): expected ValueError, got no error")
+            raise ConformanceError(f"{what} ({label}): expected ValueError, got {type(exc).__name__}: {exc}") from None
+        raise ConformanceError(f"{what} ({label}): expected ValueError, got no error")
 
 
 def check_clipping(make: Callable[..., gym.Env], *, seed: int = 0) -> None:

@@ -20,7 +20,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from . import ConformanceError, _assert_same, check_annotation
+from . import _assert_same, check_annotation, expect_value_errors
 
 __all__ = ["check_multiagent_env", "check_agent_annotation", "check_shared_reward", "check_bad_agent_actions"]
 
@@ -79,14 +79,7 @@ def check_bad_agent_actions(parallel_env_fn: Callable[..., Any], *, seed: int = 
         }
         env.reset(seed=seed)
         ref.reset(seed=seed)
-        for label, bad in bads.items():
-            try:
-                env.step(bad)
-            except ValueError:
-                continue
-            except Exception as exc:
-                raise ConformanceError(f"actions ({label}): expected ValueError, got {type(exc).__name__}: {exc}") from None
-            raise ConformanceError(f"actions ({label}): expected ValueError, got no error")
+        expect_value_errors(env.step, bads, "actions")
         _assert_same(env.step(zero)[0], ref.step(zero)[0], "observations after refused actions vs a fresh env's")
     finally:
         env.close()
