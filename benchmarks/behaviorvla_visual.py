@@ -15,8 +15,10 @@ domain randomisation, LIBERO variants). This measures it on the suite:
   K = 5, ``--episodes`` fixed env seeds
   (1000, ...), once on clean scenes and once on ``visual="randomized"`` (the suite's seeded
   randomisation of textures, colours, lighting, camera and distractors; same physics, so the
-  scripted experts' outcomes are identical). Retrieval keys and normalisation read states, so
-  the shift reaches the models through their frames: the VBE's vision stream and the flow's.
+  scripted experts' outcomes are identical). Normalisation reads states; a pixel VBE's retrieval
+  query reads the first frame and proprioception (``Stage1Config.query_input="frame"``, the default;
+  checkpoints from before it read the state), so the shift reaches the models through their frames:
+  the VBE's vision stream, its retrieval query and the flow's.
 * **Results**: table 3 under both conditions with rliable paired differences (each row minus
   the flow; the VBE rows minus their VBE-free twins; randomised minus clean), written to
   ``<results>/behaviorvla_visual.{json,md,png}``.

@@ -366,7 +366,7 @@ class BehaviorController:
         state = obs["state"] if self.pixels else obs
         self.policy.reset(np.asarray(state), [str(i["instruction"]) for i in infos], seeds=self.seeds,
                           tasks=[i.get("task") for i in infos],  # "task" normalisation reads the episode's task
-                          pixels=np.asarray(obs["pixels"]) if self.pixels else None)  # a frame context reads O_0
+                          pixels=np.asarray(obs["pixels"]) if self.pixels else None)  # O_0's frame: pixel-VBE retrieval, frame context
 
     def act(self, obs: Any, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
         state = np.asarray(obs["state"] if self.pixels else obs)

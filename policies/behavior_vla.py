@@ -13,8 +13,10 @@ BehaviorVLA sec. 3 on top of the pieces: :mod:`vlapro_envs.policies.vbe` (eq. 2-
   injected, eq. 11). Without the VBE, PBD reads frame-level features instead (:class:`FrameContext`,
   our reading of "removing the VBE": ``z_proto`` from an MLP of ``(O_0, L)`` and ``z_phase`` from
   an MLP of ``O_t``, trained in stage 2; no Mamba, no bank).
-* Vision: the VBE reads states, or frames with a pixel VBE (``VBEConfig(vision="pixels")``); the
-  retrieval query reads states in both cases. The flow's ``Phi(O_t, L)`` is
+* Vision: the VBE reads states, or frames with a pixel VBE (``VBEConfig(vision="pixels")``). The
+  retrieval query reads what the VBE reads (:attr:`~vlapro_envs.policies.stage1.Stage1Config.query_input`):
+  a state VBE's the first state (privileged: object and goal positions), a pixel VBE's the first frame
+  and proprioception, never the object or goal slots (:attr:`BehaviorVLA.retrieval_reads_frames`). The flow's ``Phi(O_t, L)`` is
   :attr:`~vlapro_envs.policies.behavior_config.BehaviorVLAConfig.flow_obs` (states, frames +
   proprioception, or frames + state).
 
@@ -47,9 +49,9 @@ from .behavior_config import BEHAVIOR_PRESETS, PROPRIO_DIMS, BehaviorVLAConfig
 from .behavior_data import BehaviorSequences, NormStats
 from .behavior_frames import frames_to_tensor
 from .errors import PolicyInputError
-from .flow import FlowConfig, FlowPolicy
+from .flow import FlowConfig, FlowPolicy, FrameShapeError
 from .pbd import GaussianPrior, PBDConfig, PhaseBehaviorDecoder
-from .stage1 import Stage1Result, load_stage1, save_stage1, vision_inputs
+from .stage1 import Stage1Result, first_frames, load_stage1, save_stage1, vision_inputs
 
 __all__ = [
     "BehaviorVLA",
@@ -70,8 +72,13 @@ def build_prototype_bank(stage1: Stage1Result, data: BehaviorSequences, embed: A
 
     ``z_proto`` is the mean behavior token over the demo's offset-0 frame-skipped sequence,
     normalised as the VBE was trained (:meth:`~vlapro_envs.policies.stage1.Stage1Result.stats_for`).
+    The key reads what the query reads (:meth:`~vlapro_envs.policies.stage1.Stage1Model.query_features`):
+    with a frame query, the demo's first frame and proprioception.
     """
     model = stage1.model.eval()
+    if model.query_reads_frames and not data.has_pixels:
+        raise ConfigError("Stage1Config.query_input", "frame", "the retrieval query reads the first frame but the "
+                          "demonstrations have none; build BehaviorSequences(..., pixels=True)")
     keys, protos = [], []
     for i in range(len(data)):
         seq = data.sequence(i, 0, stats=stage1.stats_for(data.task_names[i]))
@@ -79,7 +86,8 @@ def build_prototype_bank(stage1: Stage1Result, data: BehaviorSequences, embed: A
         out = model.vbe(vis, torch.from_numpy(seq["prev_actions"])[None])
         protos.append(out.z_proto[0])
         obs0 = torch.from_numpy(stage1.pooled.norm_obs(data.obs[i][0]))[None]
-        keys.append(model.query(obs0, embed([data.instructions[i]]))[0])
+        frame0 = first_frames(data, [i]) if model.query_reads_frames else None
+        keys.append(model.retrieval_query(obs0, embed([data.instructions[i]]), frame0)[0])
     bank = PrototypeBank(config or PrototypeConfig())
     bank.add(torch.stack(keys), torch.stack(protos), list(data.task_names))
     return bank
@@ -266,6 +274,33 @@ class BehaviorVLA(nn.Module):
         return vbe_px or self.context_reads_frames
 
     @property
+    def retrieval_reads_frames(self) -> bool:
+        """True when eq. 6's query reads the first frame (a pixel VBE's, :attr:`Stage1Config.query_input`):
+        :meth:`retrieve` and :meth:`OnlinePrior.begin` then need the first frames, and no object or goal
+        slot of the state reaches retrieval. False for a state VBE (its query reads the true state)."""
+        return self.stage1 is not None and self.stage1.model.query_reads_frames
+
+    @property
+    def privileged_inputs(self) -> tuple[str, ...]:
+        """The parts of this model that read the state's true object or goal slots at inference, ``()`` for none:
+        ``"vbe"`` (a state VBE's vision stream), ``"retrieval"`` (a state query, :attr:`retrieval_reads_frames`),
+        ``"context"`` (a frame context on the state or on a ``"pixels+state"`` flow's features), ``"flow"``
+        (:attr:`BehaviorVLAConfig.flow_obs` ``"state"`` or ``"pixels+state"``). A model with ``()`` acts from
+        frames, proprioception and the instruction alone."""
+        out = []
+        if self.stage1 is not None:
+            if self.stage1.model.config.vbe.vision != "pixels":
+                out.append("vbe")
+            if not self.retrieval_reads_frames:
+                out.append("retrieval")
+        if self.context is not None and self.pbd is not None and (
+                self.config.context_obs != "frame" or self.config.flow_obs != "pixels"):
+            out.append("context")
+        if self.config.flow_obs != "pixels":
+            out.append("flow")
+        return tuple(out)
+
+    @property
     def image_shape(self) -> tuple[int, int] | None:
         """(H, W) the frames must have: the frame-reading flow's, else a pixel VBE's; None without either."""
         if self.flow_reads_pixels and self.flow.image_shape is not None:
@@ -318,15 +353,23 @@ class BehaviorVLA(nn.Module):
         return None if self.pbd is None else self.pbd(z_proto, z_phase)
 
     def retrieve(self, obs0_pooled: torch.Tensor, instruction: torch.Tensor, K: int | None = None,
-                 exclude: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                 exclude: torch.Tensor | None = None, frames0: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Eq. 6 for a batch: (z_hat_proto (B, D), row indices (B, K), weights (B, K)).
+
+        ``frames0`` (B, 3, H, W) uint8, the first frames: read (and needed) only when
+        :attr:`retrieval_reads_frames`; the state then gives the query its proprioceptive slots alone.
 
         ``exclude`` drops bank rows per query, for stage-2 training: a (B,) tensor of one row index each
         (leave-one-out) or a (B, N) bool mask, True where a row is left out (leave-task-out). ``K`` is then
         capped by the fewest rows a query keeps.
         """
         bank = self.bank
-        q = self.stage1.model.query(obs0_pooled, instruction)
+        if frames0 is not None and self.stage1.image_shape is not None \
+                and tuple(frames0.shape[-2:]) != tuple(self.stage1.image_shape):
+            raise FrameShapeError("frames0", (len(obs0_pooled), 3, *self.stage1.image_shape), tuple(frames0.shape),
+                                  f"the VBE was trained on {tuple(self.stage1.image_shape)} frames")
+        q = self.stage1.model.retrieval_query(obs0_pooled, instruction, frames0)
         if exclude is None:
             K = min(K or self.config.K, len(bank))
             pooled, idx, w, _ = prototype_pooling(q, bank.keys, bank.prototypes, K, float(self.config.kappa))

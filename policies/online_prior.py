@@ -80,7 +80,9 @@ class OnlinePrior:
 
         ``tasks`` (one per env, ``None`` where unknown) are read only with
         ``normalization="task"``, to pick the episode's own statistics (appendix B.1.1). ``pixels``
-        (B, H, W, 3) uint8, the first frames: needed (only) by a frame context that reads frames
+        (B, H, W, 3) uint8, the first frames: needed (only) by a pixel VBE's retrieval query
+        (:attr:`BehaviorVLA.retrieval_reads_frames`: it then reads the frame and the proprioceptive slots
+        of ``obs0``, never its object or goal positions) and by a frame context that reads frames
         (:attr:`BehaviorVLA.context_reads_frames`).
         """
         m = self.model
@@ -100,7 +102,14 @@ class OnlinePrior:
         obs0_n = torch.from_numpy(m.pooled.norm_obs(obs0))
         self.z_proto, self.weights, self.retrieved = None, None, [[] for _ in instructions]
         if m.config.use_vbe:
-            self.z_proto, idx, self.weights = m.retrieve(obs0_n, m_instr, K=self.K)
+            frames0 = None
+            if m.retrieval_reads_frames:
+                if pixels is None:
+                    raise PolicyInputError("this model's retrieval query reads the first frame (a pixel VBE, "
+                                           "query_input='frame'): pass begin(obs0, instructions, pixels=(B, H, W, 3) "
+                                           "uint8 frames), e.g. from an obs_mode='state+pixels' env")
+                frames0 = self._vbe_frames(pixels, len(obs0))
+            self.z_proto, idx, self.weights = m.retrieve(obs0_n, m_instr, K=self.K, frames0=frames0)
             self.retrieved = [[m.bank.tasks[j] for j in row] for row in idx.tolist()]
             self._stats = [m.vbe_stats(t, r[0]) for t, r in zip(tasks, self.retrieved)]
             by = {id(st): name for name, st in m.stage1.stats.items()}
@@ -117,6 +126,19 @@ class OnlinePrior:
         """True when the VBE's vision stream or the frame context reads frames (``observe`` then needs ``pixels``,
         and with the frame context ``begin`` too): :attr:`BehaviorVLA.prior_reads_pixels`."""
         return self.model.prior_reads_pixels
+
+    def _vbe_frames(self, pixels: Any, B: int) -> torch.Tensor:
+        """Frames (B, H, W, 3) uint8 for the pixel VBE (its vision stream, its retrieval query) -> (B, 3, H, W)."""
+        px = np.asarray(pixels)
+        if px.dtype != np.uint8 or px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3:
+            raise PolicyInputError(f"pixels must be uint8 ({B}, H, W, 3), got {px.dtype} {px.shape}")
+        want = self.model.stage1.image_shape
+        if want is not None and tuple(px.shape[1:3]) != tuple(want):
+            raise FrameShapeError("pixels", (B, *want, 3), px.shape,
+                                  f"the VBE was trained on {tuple(want)} frames, these are "
+                                  f"{tuple(px.shape[1:3])}; render the env at that size "
+                                  f"(height={want[0]}, width={want[1]})")
+        return torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
 
     def _context_frames(self, pixels: Any, B: int) -> torch.Tensor:
         if pixels is None:
@@ -155,16 +177,7 @@ class OnlinePrior:
                 if pixels is None:
                     raise PolicyInputError("this model's VBE reads pixels: pass observe(obs, a_prev, pixels=(B, H, W, 3) "
                                      "uint8 frames), e.g. from an obs_mode='state+pixels' env")
-                px = np.asarray(pixels)
-                if px.dtype != np.uint8 or px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3:
-                    raise PolicyInputError(f"pixels must be uint8 ({B}, H, W, 3), got {px.dtype} {px.shape}")
-                want = m.stage1.image_shape
-                if want is not None and tuple(px.shape[1:3]) != tuple(want):
-                    raise FrameShapeError("pixels", (B, *want, 3), px.shape,
-                                          f"the VBE was trained on {tuple(want)} frames, these are "
-                                          f"{tuple(px.shape[1:3])}; render the env at that size "
-                                          f"(height={want[0]}, width={want[1]})")
-                vis = torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
+                vis = self._vbe_frames(pixels, B)
             z_phase, self._state = m.stage1.model.vbe.step(self._state, vis, torch.from_numpy(a),
                                                            engine=self.phase_engine)
             prior = m.prior(self.z_proto, z_phase)

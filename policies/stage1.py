@@ -15,8 +15,11 @@ BehaviorVLA sec. 3.4.1 (eq. 13-16) and appendix B.1. ``L = L_rec + alpha L_globa
 * :func:`ema_update` (decay 0.99, appendix B.1.2) of the target vision encoder ``Phi_ema``.
 
 The retrieval query of eq. 6, ``q = MLP(Phi(O_0, L))``, is trained here too (the paper does not
-say how): :class:`QueryNet` reads the pooled-normalised first observation and the instruction
-embedding, and is trained to point at its own demonstration's (detached) ``z_proto`` by an
+say how): :class:`QueryNet` reads ``Phi(O_0)`` (:attr:`Stage1Config.query_input`) and the instruction
+embedding. A state VBE's ``Phi(O_0)`` is the pooled-normalised first state, true object and goal
+positions included (a privileged model). A pixel VBE's is the first *frame* through the VBE's own
+vision encoder (detached) plus proprioception (hand xyz and gripper, :data:`QUERY_PROPRIO_DIMS`):
+no object or goal slot of the state reaches its retrieval. The query is trained to point at its own demonstration's (detached) ``z_proto`` by an
 in-batch InfoNCE (:func:`query_loss`); its output is unit-norm, and a bank row's key is the
 query of that demonstration, so ``<q, k_i>`` is a cosine. It does not change the VBE.
 
@@ -60,6 +63,9 @@ __all__ = [
     "Stage1Model",
     "Stage1Result",
     "QueryNet",
+    "QUERY_INPUTS",
+    "QUERY_PROPRIO_DIMS",
+    "first_frames",
     "reconstruction_loss",
     "supervised_contrastive_loss",
     "temporal_infonce_loss",
@@ -75,6 +81,11 @@ __all__ = [
 FORMAT = "behaviorvla-stage1/1"
 _META, _WEIGHTS = "stage1.json", "stage1.safetensors"
 
+QUERY_INPUTS = ("state", "frame")
+"""What the retrieval query reads of ``O_0`` (:attr:`Stage1Config.query_input`)."""
+
+QUERY_PROPRIO_DIMS = (0, 1, 2, 3)
+"""The state slots a frame query reads beside the frame: hand xyz and gripper opening (Meta-World's ``obs[0:4]``)."""
 
 
 
@@ -97,6 +108,12 @@ class Stage1Config:
     VBE that reads ``a_{t-1}`` can predict ``a_t`` from it alone (the copycat shortcut of behaviour
     cloning with action history); in closed loop the prior then echoes the policy's own last action.
     Dropping it makes the tokens carry what the observations say. Inference always reads the action.
+
+    ``query_input`` (:data:`QUERY_INPUTS`; ours): what eq. 6's query reads of ``O_0``. ``"state"``: the
+    whole first state (object and goal positions included: privileged). ``"frame"``: the first frame
+    through the VBE's vision encoder plus proprioception (:data:`QUERY_PROPRIO_DIMS`), nothing
+    privileged; needs a pixel VBE. ``None`` (default): ``"frame"`` for a pixel VBE, ``"state"`` for a
+    state VBE (:attr:`query_reads`). Checkpoints saved before the field load as ``"state"``.
     """
 
     vbe: VBEConfig = field(default_factory=VBEConfig)
@@ -122,8 +139,19 @@ class Stage1Config:
     progress: bool = True
     normalization: str = "pooled"
     prev_action_dropout: float = 0.0
+    query_input: str | None = None
 
     def __post_init__(self) -> None:
+        if self.query_input is not None and self.query_input not in QUERY_INPUTS:
+            raise ConfigError("Stage1Config.query_input", self.query_input, f"must be None (by the VBE's vision) or one "
+                              f"of {QUERY_INPUTS}")
+        if isinstance(self.vbe, VBEConfig) and self.query_input == "frame" and self.vbe.vision != "pixels":
+            raise ConfigError("Stage1Config.query_input", self.query_input, "'frame' reads the first frame through the "
+                              "VBE's vision encoder: it needs a pixel VBE (VBEConfig(vision='pixels')); a state VBE's "
+                              "query reads the state ('state' or None)")
+        if isinstance(self.vbe, VBEConfig) and self.query_reads == "frame" and self.vbe.obs_dim < len(QUERY_PROPRIO_DIMS):
+            raise ConfigError("Stage1Config.query_input", "frame", f"reads the proprioceptive state slots "
+                              f"{QUERY_PROPRIO_DIMS}; the VBE's obs_dim is {self.vbe.obs_dim}")
         v = self.prev_action_dropout
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
             raise ConfigError("Stage1Config.prev_action_dropout", v, "must be a number in [0, 1) (0: the paper's, no dropout)")
@@ -152,6 +180,13 @@ class Stage1Config:
         if not (isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1):
             raise ConfigError("Stage1Config.ema_decay", self.ema_decay, "must be in [0, 1)")
 
+    @property
+    def query_reads(self) -> str:
+        """What the retrieval query reads of ``O_0``: :attr:`query_input`, or by the VBE's vision when None."""
+        if self.query_input is not None:
+            return self.query_input
+        return "frame" if self.vbe.vision == "pixels" else "state"
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["vbe"] = self.vbe.to_dict()
@@ -168,11 +203,14 @@ def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
 
 
 class QueryNet(nn.Module):
-    """``q = MLP(Phi(O_0, L))`` of BehaviorVLA sec. 3.2.2 / eq. 6, unit-norm output of size D."""
+    """``q = MLP(Phi(O_0, L))`` of BehaviorVLA sec. 3.2.2 / eq. 6, unit-norm output of size D.
 
-    def __init__(self, obs_dim: int, instruction_dim: int, hidden: int, d_out: int) -> None:
+    ``in_dim`` is the width of ``Phi(O_0)`` (:meth:`Stage1Model.query_features`): the state's, or the
+    vision embedding's plus the proprioceptive slots'."""
+
+    def __init__(self, in_dim: int, instruction_dim: int, hidden: int, d_out: int) -> None:
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim + instruction_dim, hidden), nn.GELU(),
+        self.net = nn.Sequential(nn.Linear(in_dim + instruction_dim, hidden), nn.GELU(),
                                  nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, d_out))
 
     def forward(self, obs0: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
@@ -193,7 +231,35 @@ class Stage1Model(nn.Module):
         self.latent_head = _mlp(D, config.head_hidden, D)
         self.task_head = _mlp(D, config.head_hidden, config.head_out)
         self.progress_head = _mlp(D, config.head_hidden, config.head_out)
-        self.query = QueryNet(v.obs_dim, config.instruction_dim, config.query_hidden, D)
+        q_in = v.obs_dim if config.query_reads == "state" else D + len(QUERY_PROPRIO_DIMS)
+        self.query = QueryNet(q_in, config.instruction_dim, config.query_hidden, D)
+
+    @property
+    def query_reads_frames(self) -> bool:
+        """True when the retrieval query reads the first frame (:attr:`Stage1Config.query_reads` ``"frame"``)."""
+        return self.config.query_reads == "frame"
+
+    def query_features(self, obs0: torch.Tensor, frames0: torch.Tensor | None = None) -> torch.Tensor:
+        """``Phi(O_0)`` of eq. 6's query: ``obs0`` (B, obs_dim) pooled-normalised first states, ``frames0``
+        (B, 3, H, W) uint8 first frames (read, and needed, only when :attr:`query_reads_frames`).
+
+        A frame query reads the VBE's vision embedding of the frame (no gradient: the query does not train
+        the VBE) and the proprioceptive slots :data:`QUERY_PROPRIO_DIMS` of the state, nothing else of it."""
+        if not self.query_reads_frames:
+            return obs0
+        if frames0 is None:
+            raise PolicyInputError("this stage-1 model's retrieval query reads the first frame (query_input='frame'): "
+                                   "pass the first frames (B, 3, H, W) uint8, e.g. from an obs_mode='state+pixels' env")
+        if frames0.dim() != 4 or frames0.shape[0] != obs0.shape[0]:
+            raise PolicyInputError(f"first frames must be ({obs0.shape[0]}, 3, H, W), got {tuple(frames0.shape)}")
+        with torch.no_grad():
+            v = self.vbe.vision_embed(frames0)
+        return torch.cat([v, obs0[:, list(QUERY_PROPRIO_DIMS)]], dim=-1)
+
+    def retrieval_query(self, obs0: torch.Tensor, instruction: torch.Tensor,
+                        frames0: torch.Tensor | None = None) -> torch.Tensor:
+        """Eq. 6's unit-norm query ``q = MLP(Phi(O_0), L)`` (:meth:`query_features`)."""
+        return self.query(self.query_features(obs0, frames0), instruction)
 
 
 def ema_update(target: nn.Module, online: nn.Module, decay: float) -> None:
@@ -348,7 +414,7 @@ def stage1_losses(model: Stage1Model, batch: Mapping[str, torch.Tensor], instr: 
                                    target, batch["mask"], batch["next_mask"] & batch["mask"])
     glob = supervised_contrastive_loss(model.task_head(out.z_proto), batch["task_ids"], cfg.gamma)
     loc = temporal_infonce_loss(model.progress_head(out.tokens), batch["mask"], cfg.tau)
-    q = model.query(batch["obs0"], instr)
+    q = model.retrieval_query(batch["obs0"], instr, batch.get("pixels0"))
     ql = query_loss(q, out.z_proto, batch["task_ids"])
     total = act + lat + cfg.alpha * glob + cfg.beta * loc
     return {"loss": total, "action": act, "latent": lat, "global": glob, "local": loc, "query": ql}
@@ -359,6 +425,14 @@ def drop_prev_actions(prev_actions: torch.Tensor, p: float, rng: np.random.Gener
     (:attr:`Stage1Config.prev_action_dropout`; ours, not the paper's), one draw per (sequence, step)."""
     drop = torch.from_numpy(rng.random(prev_actions.shape[:2]) < p)
     return prev_actions.masked_fill(drop[..., None], 0.0)
+
+
+def first_frames(data: BehaviorSequences, indices: Any = None) -> torch.Tensor | None:
+    """The first frames ``O_0`` (B, 3, H, W) uint8 of demos ``indices`` (default all); None without pixels."""
+    if not data.has_pixels:
+        return None
+    idx = range(len(data)) if indices is None else indices
+    return torch.from_numpy(np.ascontiguousarray(np.stack([data.pixels[int(i)][0] for i in idx]).transpose(0, 3, 1, 2)))
 
 
 def _to_torch(b: Mapping[str, Any]) -> dict[str, torch.Tensor]:
@@ -415,6 +489,8 @@ def train_stage1(data: BehaviorSequences, embed: Any, config: Stage1Config | Non
         offs = rng.integers(0, cfg.frame_skip, size=len(idx))
         nb = data.batch(idx, offs, normalization=cfg.normalization)
         b = _to_torch(nb)
+        if model.query_reads_frames:
+            b["pixels0"] = first_frames(data, idx)
         if cfg.prev_action_dropout > 0:  # no extra draw at 0: the paper's setting trains as before
             b["prev_actions"] = drop_prev_actions(b["prev_actions"], cfg.prev_action_dropout, rng)
         instr = embed(nb["instructions"])
@@ -474,6 +550,7 @@ def load_stage1(path: str | Path) -> Stage1Result:
                                     error=lambda msg: ConfigError("Stage1Config.checkpoint", str(path), msg))
     conf = dict(meta["config"])
     conf.setdefault("normalization", "task")  # checkpoints from before the field were trained per task
+    conf.setdefault("query_input", "state")  # checkpoints from before the field: the query read the state
     cfg = Stage1Config.from_dict(conf)
     model = Stage1Model(cfg)
     check_tensors(tensors, model.state_dict(), file=path / _WEIGHTS,

@@ -23,7 +23,7 @@ from .behavior_vla import BehaviorVLA
 from .errors import PolicyInputError
 from .frame_encoder import PretrainedFrameEncoder, pretrain_frame_encoder
 from .pbd import prior_nll
-from .stage1 import vision_inputs
+from .stage1 import first_frames, vision_inputs
 from .vision import random_shift
 
 __all__ = [
@@ -37,18 +37,18 @@ __all__ = [
 
 @torch.no_grad()
 def leave_task_out_prototypes(model: BehaviorVLA, obs0_pooled: torch.Tensor, instruction: torch.Tensor,
-                              tasks: Sequence[str]) -> torch.Tensor:
+                              tasks: Sequence[str], frames0: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 6 for each episode with every bank row of its own task left out: (B, D) ``z_hat_proto``.
 
     What retrieval gives a task the bank does not hold, for the training rows of
-    :attr:`BehaviorVLAConfig.proto_task_out` (ours, not the paper's).
+    :attr:`BehaviorVLAConfig.proto_task_out` (ours, not the paper's). ``frames0`` as in :meth:`BehaviorVLA.retrieve`.
     """
     own = torch.tensor([[t == r for r in model.bank.tasks] for t in tasks], dtype=torch.bool)
     if bool(own.all(1).any()):
         raise ConfigError("BehaviorVLAConfig.proto_task_out", model.config.proto_task_out,
                                      "needs a bank with rows of more than one task: leaving out an episode's own "
                                      "task leaves it nothing to retrieve")
-    return model.retrieve(obs0_pooled, instruction, exclude=own)[0]
+    return model.retrieve(obs0_pooled, instruction, exclude=own, frames0=frames0)[0]
 
 
 @torch.no_grad()
@@ -72,9 +72,10 @@ def stage2_features(model: BehaviorVLA, data: BehaviorSequences, embed: Any) -> 
     z_other = None
     if model.config.use_vbe:
         instr0 = instr_table[[tid[t] for t in data.instructions]]
-        z_proto, _, _ = model.retrieve(obs0, instr0, exclude=torch.arange(len(data)))
+        frames0 = first_frames(data) if model.retrieval_reads_frames else None  # a pixel VBE's query reads O_0's frame
+        z_proto, _, _ = model.retrieve(obs0, instr0, exclude=torch.arange(len(data)), frames0=frames0)
         if model.config.proto_task_out:
-            z_other = leave_task_out_prototypes(model, obs0, instr0, data.task_names)
+            z_other = leave_task_out_prototypes(model, obs0, instr0, data.task_names, frames0)
     vbe = model.stage1.model.vbe if model.config.use_vbe else None
     for i in range(len(data)):
         act = data.actions[i]

@@ -49,3 +49,25 @@ def hand_rollout(model: Any, encoder: Any, task: str, seed: int, max_steps: int,
         env.close()
     out["actions"] = np.stack(out["actions"])
     return out
+
+
+def record_pixel_episode(task: str, seed: int, *, steps: int, size: int, **visual: Any) -> dict[str, Any]:
+    """One scripted-expert episode of ``task`` with state and ``size`` x ``size`` frames, as a training demo dict."""
+    from vlapro_envs.experts import make_expert
+
+    env = gym.make(f"VLAPro/{task}-v0", obs_mode="state+pixels", height=size, width=size, max_episode_steps=steps,
+                   **visual)
+    expert = make_expert(task)
+    obs, info = env.reset(seed=seed)
+    states, frames, acts = [obs["state"]], [obs["pixels"]], []
+    for _ in range(steps):
+        a = expert(obs)
+        obs, _, term, trunc, _ = env.step(a)
+        states.append(obs["state"])
+        frames.append(obs["pixels"])
+        acts.append(a)
+        if term or trunc:
+            break
+    env.close()
+    return {"observations": {"state": np.stack(states), "pixels": np.stack(frames)}, "actions": np.stack(acts),
+            "task": task, "instruction": info["instruction"]}

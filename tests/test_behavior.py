@@ -512,7 +512,9 @@ def test_pixel_vbe_trains_and_its_online_steps_equal_the_offline_features():
     assert online.needs_pixels
     i = 1
     obs, act, px = data.obs[i], data.actions[i], data.pixels[i]
-    online.begin(obs[:1], [data.instructions[i]])
+    with pytest.raises(ValueError, match="retrieval query reads the first frame"):  # a pixel VBE's query reads O_0's frame
+        online.begin(obs[:1], [data.instructions[i]])
+    online.begin(obs[:1], [data.instructions[i]], pixels=px[:1])
     assert online.normalized_by == ["pooled"]
     with pytest.raises(ValueError, match="reads pixels"):
         online.observe(obs[:1], None)

@@ -180,8 +180,9 @@ def test_phase_prior_wrapper_reads_frames_for_a_pixel_vbe(pixel_model):
 
 
 def test_pixel_prior_runs_under_seeded_visual_randomisation(pixel_model):
-    """Nothing assumes clean scenes: the suite's randomised visuals change the phase state the VBE reads, but
-    not retrieval or normalisation (both read states), and the same seed gives the same episode."""
+    """Nothing assumes clean scenes: the suite's randomised visuals change the phase state the VBE reads and the
+    retrieval (a pixel VBE's query reads the first frame, not the state), not the normalisation (pooled), and
+    the same seed gives the same episode."""
     import gymnasium as gym
 
     from vlapro_envs.wrappers import PhasePriorWrapper
@@ -203,7 +204,8 @@ def test_pixel_prior_runs_under_seeded_visual_randomisation(pixel_model):
     for (a, ia), (b, ib), (c, _) in zip(clean, shifted, again):
         np.testing.assert_array_equal(b["z_phase"], c["z_phase"])  # same seed, same randomised episode
         np.testing.assert_array_equal(a["state"], b["state"])
-        assert ia["tasks"] == ib["tasks"] and ia["weights"] == ib["weights"]  # retrieval reads states
+        assert ia["tasks"] == ib["tasks"]  # both bank rows are reach demos
+        assert ia["weights"] != ib["weights"]  # retrieval reads the first frame (issue 37: no state in the query)
         assert ia["normalized_by"] == ib["normalized_by"] == "pooled"
         assert not np.array_equal(a["pixels"], b["pixels"])
     assert not np.allclose(clean[-1][0]["z_phase"], shifted[-1][0]["z_phase"])  # the VBE reads the frames

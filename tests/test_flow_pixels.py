@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from behavior_support import hand_rollout
+from behavior_support import hand_rollout, record_pixel_episode
 from pipeline_support import HASH
 from vlapro_envs.experts import make_expert
 from vlapro_envs.policies.base import InstructionEncoder
@@ -37,22 +37,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _record(task, seed, steps=20, **visual):
-    env = gym.make(f"VLAPro/{task}-v0", obs_mode="state+pixels", height=HW, width=HW, max_episode_steps=steps,
-                   **visual)
-    expert = make_expert(task)
-    obs, info = env.reset(seed=seed)
-    states, frames, acts = [obs["state"]], [obs["pixels"]], []
-    for _ in range(steps):
-        a = expert(obs)
-        obs, _, term, trunc, _ = env.step(a)
-        states.append(obs["state"])
-        frames.append(obs["pixels"])
-        acts.append(a)
-        if term or trunc:
-            break
-    env.close()
-    return {"observations": {"state": np.stack(states), "pixels": np.stack(frames)}, "actions": np.stack(acts),
-            "task": task, "instruction": info["instruction"]}
+    return record_pixel_episode(task, seed, steps=steps, size=HW, **visual)
 
 
 def _s1_cfg(vision="state"):
