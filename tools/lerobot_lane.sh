@@ -18,14 +18,16 @@
 # on the policy's own loss (lerobot_bridge.bank) and runs it again under ProceduralMemoryWrapper.
 #
 # Usage: tools/lerobot_lane.sh [install] [eval] [dataset] [train] [engine]   (no argument: all five)
-# Environment: VLAPRO_LEROBOT_VENV (default ~/.cache/vlapro/lerobot-venv),
-#              VLAPRO_LEROBOT_OUT (default /tmp/vlapro-lerobot), PYTHON312 (a Python 3.12 interpreter).
+# Environment: VLAPRO_LEROBOT_VENV (default <repo>/artifacts/lerobot-venv),
+#              VLAPRO_LEROBOT_OUT (default <repo>/artifacts/lerobot: datasets, checkpoints, records),
+#              PYTHON312 (a Python 3.12 interpreter; default `python3.12` on PATH).
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-VENV="${VLAPRO_LEROBOT_VENV:-$HOME/.cache/vlapro/lerobot-venv}"
-OUT="${VLAPRO_LEROBOT_OUT:-/tmp/vlapro-lerobot}"
-PYTHON312="${PYTHON312:-/root/.pyenv/versions/3.12.1/bin/python}"
+VENV="${VLAPRO_LEROBOT_VENV:-$REPO/artifacts/lerobot-venv}"
+OUT="${VLAPRO_LEROBOT_OUT:-$REPO/artifacts/lerobot}"
+PYTHON312="${PYTHON312:-$(command -v python3.12 || true)}"
+[ -n "$PYTHON312" ] || { echo "lerobot-lane: no Python 3.12 found; set PYTHON312=/path/to/python3.12" >&2; exit 2; }
 STAGES=("$@")
 [ ${#STAGES[@]} -eq 0 ] && STAGES=(install eval dataset train engine)
 export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled TOKENIZERS_PARALLELISM=false
