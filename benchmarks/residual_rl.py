@@ -292,7 +292,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--report-only", action="store_true",
                    help="train nothing: write the tables from the runs finished so far (and the curves of unfinished ones)")
     a = p.parse_args(argv)
-    from vlapro_envs.experiments.engine import make_backend, run_jobs
+    from vlapro_envs.experiments.engine import make_backend, records_by_job, run_jobs
     from vlapro_envs.storage import sha256_file
 
     tasks, algos = a.tasks.split(","), [x.upper() for x in a.algos.split(",")]
@@ -309,10 +309,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                   for t in tasks for s in seeds}
     recs = run_jobs(list(prior_jobs.values()), make_backend("local", workers=a.workers), checkpoint_dir=a.out / "cells",
                     fresh=a.fresh, desc="prior alone")
-    prior_flags, i = {}, 0
-    for k, j in prior_jobs.items():
-        prior_flags[k] = [bool(r.success) for r in recs[i:i + len(j.seeds)]]
-        i += len(j.seeds)
+    prior_flags = {k: [bool(r.success) for r in part]
+                   for k, part in zip(prior_jobs, records_by_job(list(prior_jobs.values()), recs))}
     jobs = []
     for t in tasks:
         for algo in algos:

@@ -43,7 +43,7 @@ def sources_for(task) -> list[str]:
     return [task.source_task] + sorted(n for n in family if n != task.source_task)
 
 
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+
 
 
 def track_sources(track, task: str) -> tuple[list[str], dict]:
@@ -92,7 +92,7 @@ def run_track(args) -> int:
           f"mean declared-source ceiling {mean:.2f}")
     if args.no_save:
         return 0
-    out = DOCS / "results" / "transfer_ceiling" / f"transfer_ceiling_{track.name}"
+    out = RESULTS / "transfer_ceiling" / f"transfer_ceiling_{track.name}"
     doc = {"description": f"Transfer ceilings of the {track.name} track's unseen tasks: each source's scripted "
                           "expert, unchanged, on the unseen task (success = info['success'] at any step).",
            "track": track.to_dict(), "seeds": seed_spec(seeds), "max_steps": args.max_steps,

@@ -68,7 +68,7 @@ def run_cells(cells: Sequence[dict], backend: Any, checkpoint_dir: str | Path, *
     """Run cells on the rollout engine (``backend``; each job checkpointed under ``checkpoint_dir``);
     ``{"successes": [...], "seeds", "wall_s"}`` per cell (and ``"retrieved"``: eq. 6's fused prototypes' tasks
     per episode, where the method logs them)."""
-    from vlapro_envs.experiments.engine import run_jobs
+    from vlapro_envs.experiments.engine import records_by_job, run_jobs
 
     if not cells:
         return []
@@ -76,13 +76,11 @@ def run_cells(cells: Sequence[dict], backend: Any, checkpoint_dir: str | Path, *
     t0 = time.perf_counter()
     records = run_jobs(jobs, backend, checkpoint_dir=checkpoint_dir, fresh=fresh, desc=desc)
     wall = (time.perf_counter() - t0) / len(jobs)
-    by_job, i = {}, 0
-    for j in jobs:
-        recs = records[i:i + len(j.seeds)]
+    by_job = {}
+    for j, recs in zip(jobs, records_by_job(jobs, records)):
         by_job[j] = {"successes": [bool(r.success) for r in recs], "seeds": list(j.seeds), "wall_s": wall}
         if all("retrieved" in r.extra for r in recs):  # eq. 6's fused prototypes' tasks, per episode
             by_job[j]["retrieved"] = [list(r.extra["retrieved"]) for r in recs]
-        i += len(j.seeds)
     return [by_job[c["job"]] for c in cells]
 
 

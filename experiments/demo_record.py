@@ -348,7 +348,7 @@ def record_demos(
             seeds = [m["seed"] for m in kept]
             skipped = [] if cfg.keep_failures else failed
             metadata = dataset_metadata(spec, cfg.to_dict(), n, seeds, failed, skipped, attempts, steps,
-                                        algorithm=type(_expert(spec.name)).__name__)
+                                        algorithm=type(expert or _expert(spec.name)).__name__)
             if env is None:  # every episode came from staging: an env only for its spec and spaces
                 env = _make_env(cfg)
                 env.close()

@@ -31,7 +31,7 @@ Example:
     >>> [(r.seed, r.success) for r in run_jobs(jobs, progress=False)]
     [(0, True), (1, True)]
 
-The engine is six modules, one idea each, all re-exported here: what to run
+The engine is this module (:func:`run_jobs`) over five modules, one idea each, all re-exported here: what to run
 (:mod:`~vlapro_envs.experiments.engine_jobs`), running one job
 (:mod:`~vlapro_envs.experiments.engine_episodes`), the local worker processes
 (:mod:`~vlapro_envs.experiments.engine_workers`), the backends
@@ -72,6 +72,7 @@ from vlapro_envs.experiments.engine_jobs import (
     EpisodeRecord,
     Job,
     Method,
+    records_by_job,
     records_from_json,
     records_to_json,
     register_method_kind,
@@ -104,6 +105,7 @@ __all__ = [
     "JOB_TIMEOUT_S",
     "records_to_json",
     "records_from_json",
+    "records_by_job",
     "CHECKPOINT_FORMAT",
     "GATES_DIR",
     "gate_path",

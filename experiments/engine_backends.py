@@ -123,5 +123,7 @@ def make_backend(name: str = "local", *, workers: int | None = None, address: st
         if address is not None:
             raise _MethodError("address", address, "applies to backend 'ray' only")
         return LocalBackend(workers, job_timeout=job_timeout)
+    if job_timeout not in (None, JOB_TIMEOUT_S):  # Ray keeps its own retries; a timeout asked for would be dropped
+        raise _MethodError("job_timeout", job_timeout, "applies to backend 'local' only")
     return RayBackend(address, num_cpus=workers if address is None else None)
 

@@ -28,6 +28,7 @@ __all__ = [
     "register_method_kind",
     "records_to_json",
     "records_from_json",
+    "records_by_job",
 ]
 
 
@@ -237,6 +238,25 @@ def records_to_json(records: Sequence[EpisodeRecord]) -> list[dict[str, Any]]:
 
 def records_from_json(data: Iterable[Mapping[str, Any]]) -> list[EpisodeRecord]:
     return [EpisodeRecord.from_dict(d) for d in data]
+
+
+def records_by_job(jobs: Sequence[Job], records: Sequence[EpisodeRecord]) -> list[list[EpisodeRecord]]:
+    """``run_jobs``' flat list split back per job: each job's episodes, in its seed order.
+
+    Example:
+        >>> from vlapro_envs.experiments.engine import run_jobs
+        >>> jobs = [Job(Method("expert"), "reach", seeds=(0, 1), max_steps=50), Job(Method("expert"), "reach", seeds=(2,), max_steps=50)]
+        >>> [[r.seed for r in part] for part in records_by_job(jobs, run_jobs(jobs, progress=False))]
+        [[0, 1], [2]]
+    """
+    want = sum(len(j.seeds) for j in jobs)
+    if len(records) != want:
+        raise EngineError(f"records_by_job: {len(records)} records for jobs of {want} episodes in all")
+    out, i = [], 0
+    for j in jobs:
+        out.append(list(records[i:i + len(j.seeds)]))
+        i += len(j.seeds)
+    return out
 
 
 class Controller(Protocol):

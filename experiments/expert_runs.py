@@ -22,7 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from vlapro_envs.experiments.engine import EpisodeRecord, Job, LocalBackend, Method, run_jobs
+from vlapro_envs.experiments.engine import EpisodeRecord, Job, LocalBackend, Method, records_by_job, run_jobs
 from vlapro_envs.experiments.results import seed_spec
 
 __all__ = ["MAX_STEPS", "expert_job", "summarize_expert_job", "run_expert_jobs"]
@@ -69,8 +69,5 @@ def run_expert_jobs(jobs: Sequence[Job], backend: Any = None, *, workers: int = 
     records = run_jobs(jobs, backend or LocalBackend(max(1, workers)), desc=desc, progress=progress)
     wall = time.perf_counter() - t0
     total = max(1, sum(len(j.seeds) for j in jobs))
-    out, i = [], 0
-    for j in jobs:
-        out.append(summarize_expert_job(j, records[i:i + len(j.seeds)], wall * len(j.seeds) / total))
-        i += len(j.seeds)
-    return out
+    return [summarize_expert_job(j, recs, wall * len(j.seeds) / total)
+            for j, recs in zip(jobs, records_by_job(jobs, records))]

@@ -188,7 +188,6 @@ class _Scene:
             sim = self.env.unwrapped.core.sim
             self.model, self.data = sim.model, sim.data
             self.primary = AGENTS.index(spec.primary)
-            self.procedural_states = [s.to_dict() for s in spec.arms[spec.primary].procedural_states]
         else:
             from vlapro_envs import get_task
             from vlapro_envs.experts import make_expert
@@ -198,7 +197,6 @@ class _Scene:
             mw = self.env.unwrapped.unwrapped_metaworld
             self.model, self.data = mw.model, mw.data
             self.primary = 0
-            self.procedural_states = [s.to_dict() for s in spec.procedural_states]
         self.expert = make_expert(task)
         self.renderer = FastRenderer(self.model, width=config.size, height=config.size, camera_name=config.camera)
         self.visuals = [VisualRandomizer(self.model, VISUALS[v], config.camera) for v in config.visuals]
@@ -413,7 +411,8 @@ def generate_frames(config: FramesConfig, out: str | Path, *, overwrite: bool = 
             role = "test" if split == config.test_split else "train"
             fingerprint = _fingerprint(config, name)
             scene = None
-            entry = {"bimanual": bimanual, "split": split, "role": role, "procedural_states": None}
+            entry = {"bimanual": bimanual, "split": split, "role": role,
+                     "procedural_states": _procedural_states(name, bimanual)}
             try:
                 for first in range(0, config.episodes, config.episodes_per_shard):
                     eps = list(range(first, min(first + config.episodes_per_shard, config.episodes)))
@@ -430,8 +429,6 @@ def generate_frames(config: FramesConfig, out: str | Path, *, overwrite: bool = 
                     index["shards"].append({"file": rel, "task": name, "role": role, "episodes": [eps[0], eps[-1] + 1],
                                             "seeds": [_episode_seed(config, name, e) for e in eps], **done})
                     bar.update(len(eps))
-                if entry["procedural_states"] is None:
-                    entry["procedural_states"] = _procedural_states(name, bimanual)
             finally:
                 if scene is not None:
                     scene.close()

@@ -150,7 +150,7 @@ def dataset_metadata(task: TaskSpec, recording: dict[str, Any], n_episodes: int,
         "minari_version": minari.__version__,
         "algorithm_name": f"scripted-expert ({algorithm})",
         "author": {"vlapro-envs"},
-        "code_permalink": "vlapro_envs/demos.py (vlapro-envs)",
+        "code_permalink": "vlapro_envs/experiments/minari_format.py (vlapro-envs)",
         "description": (
             f"Scripted-expert demonstrations of the VLA-Pro Meta-World task {task.name!r} "
             f"({task.env_id}): {n_episodes} successful episodes with per-step stage and procedural-state "

@@ -124,12 +124,12 @@ def _check_alphas(alphas: Any) -> dict[str, float]:
             ) from None
     out: dict[str, float] = {}
     for task, alpha in items:
-        try:
-            a = math.nan if isinstance(alpha, (bool, str)) else float(alpha)
-        except (TypeError, ValueError, RuntimeError):
-            a = None
-        if a is None or isinstance(alpha, (bool, str)):
+        if isinstance(alpha, (bool, str)):
             raise FusionError(f"alpha for task {short_repr(task)} must be a number, got {short_repr(alpha)}")
+        try:
+            a = float(alpha)
+        except (TypeError, ValueError, RuntimeError):
+            raise FusionError(f"alpha for task {short_repr(task)} must be a number, got {short_repr(alpha)}") from None
         if not math.isfinite(a):
             raise FusionError(f"alpha for task {short_repr(task)} must be finite, got {short_repr(alpha)}")
         if abs(a) > MAX_ALPHA:

@@ -26,12 +26,17 @@ if TYPE_CHECKING:
 __all__ = ["frames_to_tensor", "frame_batch", "check_frame_data"]
 
 
-def frames_to_tensor(pixels: Any, B: int, want: tuple[int, int] | None, name: str = "pixels") -> torch.Tensor:
-    """Env frames (B, H, W, 3) uint8 -> (B, 3, H, W) uint8 tensor for the flow, checked against ``want``."""
+def frames_to_tensor(pixels: Any, B: int, want: tuple[int, int] | None, name: str = "pixels", *,
+                     trained: str = "") -> torch.Tensor:
+    """Env frames (B, H, W, 3) uint8 -> (B, 3, H, W) uint8 tensor for a frame-reading model, checked against ``want``.
+
+    ``trained`` names the model whose training fixed ``want`` (said in the error: "the VBE was trained on ...")."""
     px = np.asarray(pixels)
     exp = (B, *(want if want is not None else ("H", "W")), 3)
     if px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3 or (want is not None and tuple(px.shape[1:3]) != tuple(want)):
         hint = "" if want is None else f"render the env at height={want[0]}, width={want[1]}"
+        if trained and want is not None:
+            hint = f"the {trained} was trained on {tuple(want)} frames; {hint}"
         raise FrameShapeError(name, exp, tuple(px.shape), hint)
     if px.dtype != np.uint8:
         raise PolicyInputError(f"{name} must be uint8 frames {exp}, got {px.dtype}")

@@ -24,6 +24,8 @@ import numpy as np
 from vlapro_envs.errors import VLAProError, short_repr
 from vlapro_envs.schema import FIELDS, ProceduralState, ProceduralStateError
 
+from .errors import PolicyInputError, PolicyStateError
+
 __all__ = [
     "ProceduralStateExtractor",
     "ExtractionError",
@@ -45,11 +47,11 @@ class ExtractorFormatError(VLAProError, ValueError):
     """A saved :class:`LearnedExtractor` directory is missing, malformed, or does not fit."""
 
 
-class ExtractorArgumentError(VLAProError, TypeError, ValueError):
+class ExtractorArgumentError(PolicyInputError):
     """A bad argument to an extractor (type or value); a ``TypeError`` and a ``ValueError``."""
 
 
-class ExtractorStateError(VLAProError, RuntimeError):
+class ExtractorStateError(PolicyStateError):
     """An extractor used out of order (e.g. called before ``reset(instruction)``)."""
 
 

@@ -129,16 +129,7 @@ class OnlinePrior:
 
     def _vbe_frames(self, pixels: Any, B: int) -> torch.Tensor:
         """Frames (B, H, W, 3) uint8 for the pixel VBE (its vision stream, its retrieval query) -> (B, 3, H, W)."""
-        px = np.asarray(pixels)
-        if px.dtype != np.uint8 or px.ndim != 4 or px.shape[0] != B or px.shape[-1] != 3:
-            raise PolicyInputError(f"pixels must be uint8 ({B}, H, W, 3), got {px.dtype} {px.shape}")
-        want = self.model.stage1.image_shape
-        if want is not None and tuple(px.shape[1:3]) != tuple(want):
-            raise FrameShapeError("pixels", (B, *want, 3), px.shape,
-                                  f"the VBE was trained on {tuple(want)} frames, these are "
-                                  f"{tuple(px.shape[1:3])}; render the env at that size "
-                                  f"(height={want[0]}, width={want[1]})")
-        return torch.from_numpy(np.ascontiguousarray(px.transpose(0, 3, 1, 2)))
+        return frames_to_tensor(pixels, B, self.model.stage1.image_shape, trained="VBE")
 
     def _context_frames(self, pixels: Any, B: int) -> torch.Tensor:
         if pixels is None:

@@ -82,7 +82,7 @@ class UnknownTaskError(CatalogError, KeyError):
 
 
 def short_repr(value: Any, limit: int = REPR_LIMIT) -> str:
-    """``repr(value)``, cut to ``limit`` characters with the full length said; never raises.
+    """``repr(value)``, cut to about ``limit`` characters; never raises.
 
     Containers are not walked past ``limit`` (reprlib-style), so a deeply nested or huge value
     costs little to describe.

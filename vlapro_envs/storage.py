@@ -65,7 +65,6 @@ __all__ = [
     "atomic_write_with",
     "atomic_directory",
     "locate_saved",
-    "open_saved",
     "prepare_save",
     "recover_interrupted_save",
     "leftovers",
@@ -138,7 +137,6 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-_fsync_dir = fsync_dir
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -161,7 +159,7 @@ def atomic_write_with(path: str | os.PathLike, write: Callable[[BinaryIO], Any])
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -173,7 +171,7 @@ def _fsync_tree(root: Path) -> None:
         for name in filenames:
             with open(os.path.join(dirpath, name), "rb") as f:
                 os.fsync(f.fileno())
-        _fsync_dir(Path(dirpath))
+        fsync_dir(Path(dirpath))
 
 
 @contextlib.contextmanager
@@ -198,7 +196,7 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     if target.exists():
         os.rename(target, old)
     os.rename(tmp, target)
-    _fsync_dir(target.parent)
+    fsync_dir(target.parent)
     shutil.rmtree(old, ignore_errors=True)
 
 
@@ -282,20 +280,6 @@ def _interrupted_copies(target: Path) -> list[Path]:
     return [p for _, tmp, old in pairs for p in (tmp, old)]
 
 
-def open_saved(path: Any, is_complete: Callable[[Path], bool], what: str, *,
-               error: type[ArtifactFormatError] = ArtifactFormatError) -> tuple[Path, Path]:
-    """``(asked, found)``: the folder a bank's ``load(path)`` reads, located read-only, or a typed error.
-
-    ``what`` names the artifact in the message ("memory bank", "prototype bank"). Leftovers of
-    earlier saves are never resurrected: they are only named.
-    """
-    asked = as_path(path, "load(path)", error=error)
-    found = locate_saved(asked, is_complete)  # read-only: the next save() repairs the disk
-    if found is None or not found.is_dir():
-        raise error(_nothing_here(asked, what))
-    return asked, found
-
-
 def _nothing_here(asked: Path, what: str) -> str:
     stale = [p.name for p in leftovers(asked)]
     return (f"{asked}: no {what} directory here"
@@ -317,7 +301,7 @@ def _identity(path: Path) -> tuple | None:
 def read_saved(path: Any, is_complete: Callable[[Path], bool], read: Callable[[Path, Path], Any], what: str, *,
                error: type[ArtifactFormatError] = ArtifactFormatError,
                missing: Callable[[str], Exception] | None = None) -> Any:
-    """``read(asked, found)`` on the folder :func:`open_saved` locates, coordinated with concurrent saves.
+    """``read(asked, found)`` on the folder :func:`locate_saved` locates, coordinated with concurrent saves.
 
     A read that fails (a project error or an ``OSError``) while the folder was swapped by a save
     (the path now names another folder, or the copy read is gone) is repeated on the copy located
@@ -384,7 +368,7 @@ def recover_interrupted_save(target: str | os.PathLike, is_complete: Callable[[P
     if copy is None:
         return False
     os.rename(copy, target)
-    _fsync_dir(target.parent)
+    fsync_dir(target.parent)
     return True
 
 

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import CatalogError, VLAProError
 from vlapro_envs.schema import (
     PAPER_ACTION_WEIGHTS,
     PAPER_DEFAULT_WEIGHTS,
@@ -94,8 +94,7 @@ MIN_UNSEEN = 10
 class UnknownTrackError(VLAProError, KeyError):
     """A track, a track's unseen task or a task set that ``data/tracks.json`` does not hold (a ``KeyError``)."""
 
-    def __str__(self) -> str:  # the message as written, not KeyError's repr of it
-        return str(self.args[0]) if self.args else ""
+    __str__ = Exception.__str__  # the message as written, not KeyError's repr of it
 
 
 @dataclass(frozen=True)
@@ -248,7 +247,6 @@ def pair_check(task: "TaskSpec", stage: int, memories: Sequence["TaskSpec"], see
 
 def check_track(track: TrackSpec, tasks: Mapping[str, "TaskSpec"], similarity=exact_similarity) -> list[PairCheck]:
     """Enforce the table-4 rule (module docstring) on ``track``; raises ``CatalogError`` naming every violation."""
-    from .catalog import CatalogError
 
     where = f"track {track.name!r}"
     errors: list[str] = []
@@ -292,7 +290,6 @@ def check_track(track: TrackSpec, tasks: Mapping[str, "TaskSpec"], similarity=ex
 
 
 def _parse(raw: Mapping[str, Any], tasks: Mapping[str, "TaskSpec"]) -> TrackSpec:
-    from .catalog import CatalogError
 
     try:
         name = raw["name"]
@@ -312,7 +309,6 @@ def _parse(raw: Mapping[str, Any], tasks: Mapping[str, "TaskSpec"]) -> TrackSpec
 
 def load_tracks(data: Mapping[str, Any] | None, tasks: Mapping[str, "TaskSpec"]) -> dict[str, TrackSpec]:
     """Parse and check every track of ``data/tracks.json`` (called by the catalog as it loads)."""
-    from .catalog import CatalogError
 
     if data is None:
         return {}
@@ -332,7 +328,6 @@ def load_tracks(data: Mapping[str, Any] | None, tasks: Mapping[str, "TaskSpec"])
 
 def _check_task_sets(sets: Any, tasks: Mapping[str, "TaskSpec"]) -> None:
     """Every task set: a known task of its declared splits, none twice (raises ``CatalogError``)."""
-    from .catalog import CatalogError
 
     if not isinstance(sets, Mapping):
         raise CatalogError(f"data/tracks.json: task_sets must map a name to a set, got {type(sets).__name__}")

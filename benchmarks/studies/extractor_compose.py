@@ -142,7 +142,6 @@ def main(argv=None) -> int:
 
 
 def _plot(results, tasks, path: Path) -> None:
-    import os
 
     import matplotlib
 

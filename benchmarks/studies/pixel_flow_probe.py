@@ -155,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     a = p.parse_args(argv)
     settings = [_parse(x) for x in a.settings.split(",") if x.strip()]
-    from vlapro_envs.experiments.engine import Job, Method, make_backend, run_jobs
+    from vlapro_envs.experiments.engine import Job, Method, make_backend, records_by_job, run_jobs
 
     t0 = time.perf_counter()
     # (setting trained, the pretrained setting whose readout feeds it or None, the slots it replaces or None: all)
@@ -179,11 +179,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
             for s, fed, slots in units for t in TASKS]
     recs = run_jobs(jobs, backend=make_backend("local", workers=a.workers), checkpoint_dir=a.out / "cells",
                     fresh=a.fresh)
-    by_job, i = {}, 0
-    for j in jobs:  # run_jobs returns each job's episodes in job order, seeds in order
-        by_job[(j.run, j.option("positions_from"), j.option("positions_slots"), j.task)] = recs[i:i + len(j.seeds)]
-        assert all(r.task == j.task for r in recs[i:i + len(j.seeds)])
-        i += len(j.seeds)
+    by_job = {(j.run, j.option("positions_from"), j.option("positions_slots"), j.task): part
+              for j, part in zip(jobs, records_by_job(jobs, recs))}
     rows = []
     for s, fed, slots in units:
         t = trained[_folder(s)]

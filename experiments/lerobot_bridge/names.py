@@ -22,11 +22,12 @@ from __future__ import annotations
 
 from typing import Any
 
+from vlapro_envs.catalog import SPLITS
 from vlapro_envs.errors import ConfigError
 
 __all__ = ["resolve_task_groups", "TaskSpecError", "SPLIT_ORDER"]
 
-SPLIT_ORDER = ("seen", "unseen", "pretrain")
+SPLIT_ORDER = SPLITS  # the catalog's own order
 """The order a family's splits are listed in when a part names the family alone."""
 
 

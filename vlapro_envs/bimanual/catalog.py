@@ -50,9 +50,6 @@ FAMILY = "bimanual"
 class UnknownBimanualTaskError(UnknownTaskError):
     """No bimanual task has this name; an :class:`~vlapro_envs.catalog.UnknownTaskError` (``KeyError``, ``ValueError``)."""
 
-    def __str__(self) -> str:  # KeyError would quote the message
-        return str(self.args[0])
-
 
 @dataclass(frozen=True)
 class ObjectSpec:

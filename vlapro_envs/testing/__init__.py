@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from vlapro_envs.errors import VLAProError
+from vlapro_envs.errors import ConfigError, VLAProError
 from vlapro_envs.schema import FIELDS, ProceduralState
 
 __all__ = [
@@ -60,8 +60,6 @@ def _make(env_or_id: Any, **kwargs: Any) -> tuple[gym.Env, Callable[..., gym.Env
     env = env_or_id
     spec = getattr(env, "spec", None)
     if spec is None:
-        from vlapro_envs.errors import ConfigError
-
         raise ConfigError(
             "check_suite_env(env_or_id)", env,
             "must be an env id or an env made by gym.make (it rebuilds the env from env.spec; this one's spec is None)",
