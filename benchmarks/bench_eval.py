@@ -1,7 +1,8 @@
 """The rollout engine against raw Meta-World, its backends, the fused forward, and batching's rounding.
 
     python benchmarks/bench_eval.py [--root artifacts/quick] [--tasks block-push-behind,block-place-behind]
-                                    [--episodes 30] [--repeats 3] [--no-ray]
+                                    [--episodes 30] [--repeats 3] [--no-ray] [--trials 300]
+    python benchmarks/bench_eval.py --forward-only [--trials 300]   # part 3 alone, into the committed results
 
 Measured in one run, on this machine:
 
@@ -21,8 +22,10 @@ Measured in one run, on this machine:
 3. **Fused forward.** The base policy's forward at batch 1 and 32: plain, factored k=2,
    per-sample k=2 (``activate_batch`` with one pair for every sample), per-sample with two
    pairs that share a task (what a job's episodes retrieve: a union of 3 tasks; batch 32 only)
-   and merged k=2 (every fused weight written at activation); median of 300 interleaved trials,
-   and the activation (switch) cost beside it, since the engine activates once per forward.
+   and merged k=2 (every fused weight written at activation); median of ``--trials`` interleaved
+   trials, and the activation (switch) cost beside it, since the engine activates once per forward.
+   ``--forward-only`` measures this part alone and writes it into the existing results (the
+   other parts and their command kept), printing its ratios.
 4. **Batching and rounding.** Each episode of the job list run alone (batch 1) against in its
    job's batch: how many outcomes (success, steps) differ.
 
@@ -130,6 +133,7 @@ def forward_ratios(run: Path, trials: int = 300) -> dict:
     two = {a: 0.6, b: 0.4}
     merged = attach(merged_pol, bank, mode="merged")
     fact = attach(pol, bank)
+    torch.manual_seed(0)
     out = {}
     for B in (1, 32):
         x, e = torch.randn(B, 39), torch.randn(B, 384)
@@ -169,6 +173,45 @@ def forward_ratios(run: Path, trials: int = 300) -> dict:
     return out
 
 
+def render(result: dict) -> str:
+    """The results Markdown of one ``result`` (what :func:`main` writes to JSON)."""
+    rows, fwd, bk = result["steps"], result["forward_us"], result["backends"]
+    backends = {k: v for k, v in bk.items() if isinstance(v, dict)}
+    repeats = result.get("repeats") or len(rows[0]["rounds"]["base"])
+    f = result.get("forward") or {"command": result["command"], "trials": 300, "load_average": result["load_average"]}
+    loads = lambda la: ", ".join(f"{x:.1f}" for x in la)  # noqa: E731
+    fwd_note = "" if f["command"] == result["command"] else (
+        f" Measured alone by `{f['command']}`; load average at its end {loads(f['load_average'])}.")
+    md = ["# Rollout engine benchmark", "", f"`{result['command']}`; load average at the end "
+          f"{loads(result['load_average'])} (2 cores, shared with other work: ratios, not absolute times).", "",
+          "## Evaluation steps/s against raw Meta-World (one core)", "",
+          f"Medians of {repeats} interleaved rounds. Raw, same episodes: the task's Meta-World env reset from each "
+          "episode's seed and stepped with the actions the base job sent it (resets included); raw, random steps: "
+          "`step` alone with random actions (`bench_env.py`'s measure). Ratios are eval steps/s over raw steps/s.", "",
+          markdown_table(["task", "env steps (episodes)", "raw, same episodes", "raw, random steps", "base eval",
+                          "ratio (same episodes)", "ratio (random steps)", "VLA-Pro k=2 eval", "ratio (same episodes)",
+                          "ratio (random steps)"],
+                         [[r["task"], f"{r['base_env_steps']} ({r['episodes']})", f"{r['raw_episodes_steps_per_s']:.0f}",
+                           f"{r['raw_steps_per_s']:.0f}", f"{r['base_steps_per_s']:.0f}", f"{r['base_ratio']:.2f}",
+                           f"{r['base_ratio_random']:.2f}", f"{r['vlapro[oracle,k=2]_steps_per_s']:.0f}",
+                           f"{r['vlapro[oracle,k=2]_ratio']:.2f}", f"{r['vlapro[oracle,k=2]_ratio_random']:.2f}"]
+                          for r in rows]),
+          "", f"## Backends ({bk['jobs']} jobs, {bk['episodes']} episodes)", "",
+          markdown_table(["backend", "wall s", "records identical to local, 1 worker"],
+                         [[k, f"{v['wall_s']:.1f}", v["identical_to_local_1"]] for k, v in backends.items()]),
+          "", f"## Fused forward of the base policy (us, median of {f['trials']} interleaved trials; switch cost in brackets)",
+          "", f"Ratios against the base forward timed in the same trials.{fwd_note}", "",
+          markdown_table(["batch", "base", "factored k=2", "per-sample k=2", "per-sample, two pairs (union 3)", "merged k=2"],
+                         [[bt, f"{v['base']:.1f}"] + [
+                             f"{v[k]:.1f} ({v[k + '_ratio']:.2f}x) [{v[k + '_switch']:.0f}]" if k in v else "n/a (one sample)"
+                             for k in ("factored_k2", "per_sample_k2", "per_sample_mixed_k2", "merged_k2")]
+                          for bt, v in fwd.items()]),
+          "", "## Batching and rounding", "",
+          f"{result['rounding']['outcome_differs']} of {result['rounding']['episodes']} episodes end differently "
+          "(success or step count) run alone than in their job's batch."]
+    return "\n".join(md)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=ROOT / "artifacts" / "quick")
@@ -177,6 +220,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-ray", action="store_true")
     ap.add_argument("--out", type=Path, default=RESULTS / "speed" / "engine_bench")
+    ap.add_argument("--trials", type=int, default=300, help="interleaved trials of the fused-forward timing")
+    ap.add_argument("--forward-only", action="store_true",
+                    help="measure the fused forward alone and write it into the existing results")
     a = ap.parse_args(argv)
     import torch
 
@@ -189,6 +235,21 @@ def main(argv=None) -> dict:
 
         print(f"no run under {a.root}; building the quick pipeline there", file=sys.stderr)
         build(a.root, train_seeds=[0], quick=True)
+    command = "python benchmarks/bench_eval.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    if a.forward_only:
+        import json
+
+        path = a.out.with_suffix(".json")
+        if not path.is_file():
+            raise SystemExit(f"--forward-only writes into {path}, which does not exist yet; run the whole benchmark first")
+        result = json.loads(path.read_text())
+        result["forward_us"] = forward_ratios(run, a.trials)
+        result["forward"] = {"command": command, "trials": a.trials, "load_average": os.getloadavg()}
+        write_json(path, result)
+        md = render(result)
+        write_text(a.out.with_suffix(".md"), md)
+        print(md[md.index("## Fused forward"):md.index("## Batching")].strip())
+        return result
     tasks = [t for t in a.tasks.split(",") if t]
     seeds = tuple(range(1000, 1000 + a.episodes))
     rows = []
@@ -236,39 +297,16 @@ def main(argv=None) -> dict:
             alone = run_job(Job(job.method, job.task, (r.seed,), job.train_seed, job.run))[0]
             total += 1
             diffs += (alone.success, alone.steps) != (r.success, r.steps)
-    fwd = forward_ratios(run)
-    result = {"command": "python benchmarks/bench_eval.py " + " ".join(sys.argv[1:] if argv is None else argv),
-              "steps": rows, "backends": {"jobs": len(jl), "episodes": sum(len(j.seeds) for j in jl), **backends},
+    fwd = forward_ratios(run, a.trials)
+    result = {"command": command, "steps": rows, "repeats": a.repeats,
+              "backends": {"jobs": len(jl), "episodes": sum(len(j.seeds) for j in jl), **backends},
               "rounding": {"episodes": total, "outcome_differs": diffs}, "forward_us": fwd,
+              "forward": {"command": command, "trials": a.trials, "load_average": os.getloadavg()},
               "load_average": os.getloadavg(), "environment": environment()}
-    md = ["# Rollout engine benchmark", "", f"`{result['command']}`; load average at the end "
-          f"{', '.join(f'{x:.1f}' for x in result['load_average'])} (2 cores, shared with other work: ratios, not absolute times).", "",
-          "## Evaluation steps/s against raw Meta-World (one core)", "",
-          f"Medians of {a.repeats} interleaved rounds. Raw, same episodes: the task's Meta-World env reset from each "
-          "episode's seed and stepped with the actions the base job sent it (resets included); raw, random steps: "
-          "`step` alone with random actions (`bench_env.py`'s measure). Ratios are eval steps/s over raw steps/s.", "",
-          markdown_table(["task", "env steps (episodes)", "raw, same episodes", "raw, random steps", "base eval",
-                          "ratio (same episodes)", "ratio (random steps)", "VLA-Pro k=2 eval", "ratio (same episodes)",
-                          "ratio (random steps)"],
-                         [[r["task"], f"{r['base_env_steps']} ({r['episodes']})", f"{r['raw_episodes_steps_per_s']:.0f}",
-                           f"{r['raw_steps_per_s']:.0f}", f"{r['base_steps_per_s']:.0f}", f"{r['base_ratio']:.2f}",
-                           f"{r['base_ratio_random']:.2f}", f"{r['vlapro[oracle,k=2]_steps_per_s']:.0f}",
-                           f"{r['vlapro[oracle,k=2]_ratio']:.2f}", f"{r['vlapro[oracle,k=2]_ratio_random']:.2f}"]
-                          for r in rows]),
-          "", f"## Backends ({len(jl)} jobs, {result['backends']['episodes']} episodes)", "",
-          markdown_table(["backend", "wall s", "records identical to local, 1 worker"],
-                         [[k, f"{v['wall_s']:.1f}", v["identical_to_local_1"]] for k, v in backends.items()]),
-          "", "## Fused forward of the base policy (us, median of 300 interleaved trials; switch cost in brackets)", "",
-          markdown_table(["batch", "base", "factored k=2", "per-sample k=2", "per-sample, two pairs (union 3)", "merged k=2"],
-                         [[bt, f"{v['base']:.1f}"] + [
-                             f"{v[k]:.1f} ({v[k + '_ratio']:.2f}x) [{v[k + '_switch']:.0f}]" if k in v else "n/a (one sample)"
-                             for k in ("factored_k2", "per_sample_k2", "per_sample_mixed_k2", "merged_k2")]
-                          for bt, v in fwd.items()]),
-          "", "## Batching and rounding", "",
-          f"{diffs} of {total} episodes end differently (success or step count) run alone than in their job's batch."]
+    md = render(result)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(a.out.with_suffix(".json"), result)
-    write_text(a.out.with_suffix(".md"), "\n".join(md))
+    write_text(a.out.with_suffix(".md"), md)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -285,7 +323,7 @@ def main(argv=None) -> dict:
     ax.set_ylabel("eval / raw Meta-World steps/s\n(same episodes)")
     ax.legend(fontsize=7)
     save_figure(fig, a.out.with_suffix(".png"))
-    print("\n".join(md))
+    print(md)
     return result
 
 

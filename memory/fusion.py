@@ -113,6 +113,8 @@ def _adapters_of(bank: Any) -> dict[str, LoRAAdapter]:
 
 
 def _check_alphas(alphas: Any) -> dict[str, float]:
+    if type(alphas) is dict and all(type(a) is float and -MAX_ALPHA <= a <= MAX_ALPHA for a in alphas.values()):
+        return dict(alphas)  # the common case in one pass (NaN fails the comparison and gets the full check below)
     if isinstance(alphas, Mapping):
         items = list(alphas.items())
     else:
@@ -297,8 +299,13 @@ class FusedLoRAHandle:
         A batch whose samples all share one set runs the single-set forward (:meth:`activate`).
         Otherwise the union of the tasks named in the batch is gathered once; each layer then adds two
         matmuls whatever the batch or ``k`` (``x A_u^T``, scaled per row by that row's alphas, times
-        ``s B_u^T``), so a batch of episodes runs one forward. A sample with an empty set runs
-        the base (its alphas are all zero). Factored mode only; replaces any set active before.
+        ``s B_u^T``), so a batch of episodes runs one forward. That forward costs a LoRA of the
+        union's rank on every row and on every layer (narrow ones too): more than a batch sharing
+        one set, which merges its narrow layers (``benchmarks/bench_eval.py``: 1.46x the base
+        against 1.2x at batch 32 with two pairs sharing a task), but less than one forward per
+        distinct set or per-set merged weights written at every switch. Samples with equal sets
+        share one row of weights. A sample with an empty set runs the base (its alphas are all
+        zero). Factored mode only; replaces any set active before.
         """
         if not self._attached:
             raise FusionError("this handle was detached; attach() the module again")
@@ -308,18 +315,25 @@ class FusedLoRAHandle:
             raise FusionError(f"alphas must be a non-empty list with one {{task: alpha}} per sample, got {short_repr(alphas)}")
         per = [_check_alphas(a) for a in alphas]
         rows = torch.Size([len(per)])
-        if all(a == per[0] for a in per):  # one set for the whole batch: the single-set forward, rows still checked
+        groups: dict[frozenset, int] = {}  # samples with equal sets share one row of weights
+        group, sets = [], []  # each sample's group; each group's set
+        for a in per:
+            k = groups.setdefault(frozenset(a.items()), len(sets))
+            if k == len(sets):
+                sets.append(a)
+            group.append(k)
+        if len(sets) == 1:  # one set for the whole batch: the single-set forward, rows still checked
             self.activate(per[0])
             if per[0]:
                 for s in self._slots:
                     s.rows = rows
                 self._active, self._batch = {}, per
             return
-        union: dict[str, int] = {}
+        union: dict[Any, int] = {}
         at, cols, vals = [], [], []
-        for i, a in enumerate(per):
+        for k, a in enumerate(sets):
             for t, w in a.items():
-                at.append(i)
+                at.append(k)
                 cols.append(union.setdefault(t, len(union)))
                 vals.append(w)
         try:
@@ -329,11 +343,12 @@ class FusedLoRAHandle:
         u, r = len(idx), self._rank
         with torch.no_grad():
             kw = dict(dtype=self._AB.dtype, device=self._AB.device)
-            coef = torch.zeros(len(per), u, **kw)
-            coef[torch.tensor(at), torch.tensor(cols)] = torch.tensor(vals, **kw)  # one write, not one per alpha
+            coef = torch.zeros(len(sets), u, **kw)  # (n_groups, u): each group's alphas, written in one op
+            coef[torch.tensor(at), torch.tensor(cols)] = torch.tensor(vals, **kw)
             stacked = self._AB.index_select(0, torch.tensor(idx, device=self._AB.device))
             parts = stacked.view(u * r, -1).split(self._sizes, 1)
-            scale = coef.repeat_interleave(r, dim=1)  # (n_samples, u * r): sample i's alpha on task j's r rows
+            # (n_samples, u * r): sample i's alpha on task j's r rows
+            scale = coef.repeat_interleave(r, dim=1).index_select(0, torch.tensor(group, device=self._AB.device))
             n = len(self._slots)
             for s, a, b in zip(self._slots, parts[:n], parts[n:]):
                 s.A, s.B, s.scale, s.rows, s.W = a, b, scale, rows, None

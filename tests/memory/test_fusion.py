@@ -250,3 +250,70 @@ def test_narrow_layers_merge_at_activation_and_square_layers_stay_factored():
     handle.deactivate()
     with torch.no_grad():
         assert torch.equal(net(x), plain(x))
+
+
+def test_mixed_sets_batch_equals_each_row_activated_alone():
+    """activate_batch with different sets per row (one memory, pairs, k=3, empty, the same set written in
+    another key order) gives, row by row, what activate() of that row's set gives on that row alone; in
+    eval (no_grad) and with gradients, whose input and weight gradients are the rows' summed."""
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(6, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 3))
+    ads = adapters_for(net, n=5, r=4)
+    handle = attach(net, ads)
+    handle.activate({"t0": 1.0})  # the reference takes both paths: narrow layers merged, the square one factored
+    assert [s.W is not None for s in handle._slots] == [True, False, True]
+    rng = np.random.default_rng(0)
+    tasks = list(ads)
+    for trial in range(4):
+        per = []
+        for i in range(9):
+            k = [1, 2, 3, 0, 2][(i + trial) % 5]
+            chosen = rng.choice(tasks, size=k, replace=False)
+            w = rng.dirichlet(np.ones(k)) if k else []
+            per.append({str(t): float(a) for t, a in zip(chosen, w)})
+        per[-1] = dict(reversed(list(per[0].items())))  # an equal set, other key order
+        x = torch.randn(len(per), 6)
+        with torch.no_grad():
+            want = []
+            for i, a in enumerate(per):
+                handle.activate(a)
+                want.append(net(x[i : i + 1]))
+            want = torch.cat(want)
+            handle.activate_batch(per)
+            got = net(x)
+        assert handle.active_batch == per and handle.active == {}
+        assert (got - want).abs().max().item() < 1e-5
+        # gradients: same outputs, and input / weight gradients equal the rows' own, summed
+        xg = x.clone().requires_grad_(True)
+        net.zero_grad()
+        out = net(xg)
+        assert out.requires_grad and (out.detach() - want).abs().max().item() < 1e-5
+        out.square().sum().backward()
+        grads = [p.grad.clone() for p in net.parameters()]
+        net.zero_grad()
+        xr = x.clone().requires_grad_(True)
+        for i, a in enumerate(per):
+            handle.activate(a)
+            net(xr[i : i + 1]).square().sum().backward()
+        assert (xg.grad - xr.grad).abs().max().item() < 1e-4
+        for g, p in zip(grads, net.parameters()):
+            assert (g - p.grad).abs().max().item() < 1e-4 * max(1.0, p.grad.abs().max().item())
+        handle.deactivate()
+    plain = copy.deepcopy(net)
+    handle.detach()
+    with torch.no_grad():
+        assert torch.equal(net(x), plain(x))
+
+
+def test_batch_alphas_are_checked_like_single_sets():
+    net = mlp()
+    handle = attach(net, adapters_for(net))
+    for bad, msg in [({"t0": float("nan")}, "must be finite"), ({"t0": float("inf")}, "must be finite"),
+                     ({"t0": 2e3}, r"\|alpha\| <= 1000"), ({"t0": True}, "must be a number"),
+                     ({"t0": "0.5"}, "must be a number"), ({"nope": 0.5}, "not in the attached bank")]:
+        with pytest.raises((FusionError, UnknownTaskError), match=msg):
+            handle.activate_batch([{"t1": 1.0}, bad])
+        with pytest.raises((FusionError, UnknownTaskError), match=msg):
+            handle.activate(bad)
+    handle.activate_batch([{"t1": 1}, {"t2": np.float32(0.5)}])  # ints and numpy scalars are numbers
+    assert handle.active_batch == [{"t1": 1.0}, {"t2": 0.5}]
