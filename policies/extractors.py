@@ -13,6 +13,7 @@ live beside it:
   vision-language model prompted with the appendix A.1 prompt through any ``client(prompt, image) -> str``.
 * :class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor`: a small torch classifier trained
   on seen-task demonstrations (the only one that needs torch, imported on first use).
+* :class:`~vlapro_envs.policies.zero_shot_extractor.ZeroShotExtractor`: no training; fields composed from the instruction's words by the text embedder, the stage from the suite's predicates on the state vector.
 """
 
 from __future__ import annotations
