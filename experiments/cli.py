@@ -255,7 +255,8 @@ def eval_config(args: argparse.Namespace) -> Any:
         ks=args.k, trials=args.trials, eval_seed=args.eval_seed, max_steps=args.max_steps, gate_trials=args.gate_trials,
         train_seeds=tuple(args.seeds), reuse=not args.rebuild, fresh=args.fresh, backend=args.backend,
         workers=args.workers, address=args.address, job_timeout=args.job_timeout, out=args.out, name=None, plots=not args.no_plots,
-        progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv))
+        progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv),
+        perception=args.perception, visual=args.visual)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -280,6 +281,11 @@ def _cmd_frames(args: argparse.Namespace) -> int:
         kw["visuals"] = tuple(args.visuals)
     if args.camera:
         kw["camera"] = args.camera
+    if args.crop:
+        try:
+            kw["crop"] = tuple(int(c) for c in args.crop)
+        except ValueError:
+            raise ConfigError("--crop", ",".join(args.crop), "must be four integers TOP,LEFT,HEIGHT,WIDTH") from None
     out = generate_frames(FramesConfig(**kw), args.out, overwrite=args.overwrite, progress=not args.no_progress)
     index = json.loads((out / "index.json").read_text())
     frames = {r: sum(s["frames"] for s in index["shards"] if s["role"] == r) for r in ("train", "test")}
@@ -301,15 +307,18 @@ def _cmd_perception(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = PerceptionConfig(inputs=args.inputs, targets=tuple(args.targets), steps=args.steps, batch=args.batch,
-                           lr=args.lr, shift=args.shift, width=args.width, seed=args.seed)
+    cfg = PerceptionConfig(inputs=args.inputs, readout=args.readout, targets=tuple(args.targets), steps=args.steps,
+                           batch=args.batch, lr=args.lr, shift=args.shift, heatmap=args.heatmap, width=args.width,
+                           seed=args.seed)
     train = load_frames(args.data, role="train")
     test = load_frames(args.data, role="test")
     t0 = time.perf_counter()
     log = (lambda step, loss: print(f"  step {step:5d}  loss {loss:.4f}", file=sys.stderr)) if not args.no_progress else None
-    model = train_perception(train, cfg, callback=log)
+    model = train_perception(train, cfg, callback=log, checkpoint=lambda m, step: save_perception(m, args.out),
+                             checkpoint_every=args.checkpoint_every)
     size = int(train["rgb"].shape[1])
-    result = {"command": "vlapro " + " ".join(sys.argv[1:]), "data": str(args.data), "config": cfg.to_dict(),
+    result = {"command": "vlapro " + " ".join(sys.argv[1:]), "data": str(args.data), "config": model.config.to_dict(),
+              "frames_config": (train.get("index") or {}).get("config"),
               "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": model.info["cpu_s"],
               "train": {"frames": int(len(train["rgb"])), "tasks": sorted(set(train["task_names"][i] for i in set(train["task"].tolist())))},
               "test": evaluate_perception(model, test), "inference_ms_one_core": round(inference_ms(model, size), 2)}
@@ -324,6 +333,35 @@ def _cmd_perception(args: argparse.Namespace) -> int:
     for t, row in result["test"]["targets"].items():
         print(f"| {t} | {row['median']:.2f} | {row['baseline']:.2f} |")
     print(f"saved to {args.out}")
+    return 0
+
+
+def _cmd_perception_ship(args: argparse.Namespace) -> int:
+    """Copy a trained backbone into the package (or anywhere) with its model card."""
+    from vlapro_envs.experiments.perception_card import ship_perception
+
+    out = ship_perception(args.model, args.to)
+    print(f"shipped {args.model} to {out} (perception.json, perception.safetensors, CARD.md)")
+    return 0
+
+
+def _cmd_memory_add(args: argparse.Namespace) -> int:
+    """Add a new task's memory to a trained bank; with --eval, base and VLA-Pro before and after (experiments.expand)."""
+    import shlex
+
+    from vlapro_envs.experiments.expand import add_and_evaluate, format_expansion
+
+    argv = sys.argv[1:] if args.argv is None else args.argv
+    res = add_and_evaluate(args.root, args.task, out=args.out, episodes=args.episodes, seed=args.seed, demos=args.demos,
+                           evaluate=args.eval, tasks=args.eval_tasks, trials=args.trials, eval_seed=args.eval_seed,
+                           embedder=args.embedder, workers=args.workers, results=args.results,
+                           command="vlapro " + " ".join(shlex.quote(a) for a in argv), progress=not args.no_progress)
+    e = res["expansion"]
+    print(f"added the memory of {e['task']} ({e['episodes']} demos, final loss {e['final_loss']:.4f}) to {res['out']} "
+          f"in {e['wall_s']['total']:.1f} s; the bank holds {len(e['bank_tasks'])} memories")
+    if args.eval:
+        print(format_expansion(res["eval"]))
+        print(f"written to {', '.join(res['written'])}")
     return 0
 
 
@@ -448,7 +486,13 @@ def _main(argv: Sequence[str] | None) -> int:
                         "tasks), dropout (k=2 oracle on a build with instruction dropout), source_lora, reconditioned, "
                         "source_expert (default: all; with --quick all but gated and dropout)")
     p.add_argument("--extractors", type=name_list, default=("oracle", "learned"),
-                   help="procedural-state extractors of the vlapro rows (default oracle,learned)")
+                   help="procedural-state extractors of the vlapro rows: oracle, learned, zero_shot, zero_shot_proprio "
+                   "(default oracle,learned)")
+    p.add_argument("--perception", default=None,
+                   help="read the object and goal from RGB-D frames: 'default' (the shipped backbone) or a backbone "
+                   "folder (default: the simulator's state, privileged)")
+    p.add_argument("--visual", default=None, help="the envs' visual randomisation: randomized, low, medium, high "
+                   "(default: clean scenes; it changes the frames, never the state)")
     p.add_argument("--k", type=int_list, help="memories fused per chunk, e.g. 1,2,3 (default 1,2,3; 2 with --quick)")
     p.add_argument("--trials", type=pos_int, help="episodes per task, method and training seed (default 30; 10 with --quick)")
     p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
@@ -472,7 +516,9 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--episodes", type=pos_int, default=36, help="episodes per task (default 36)")
     p.add_argument("--steps", type=pos_int, default=150, help="env steps per episode (default 150)")
     p.add_argument("--every", type=pos_int, default=10, help="a frame every this many steps (default 10)")
-    p.add_argument("--size", type=pos_int, default=64, help="frame side in pixels (default 64)")
+    p.add_argument("--size", type=pos_int, default=64, help="rendered frame side in pixels (default 64)")
+    p.add_argument("--crop", type=name_list, default=None,
+                   help="TOP,LEFT,HEIGHT,WIDTH of the rendered frame to store (default: all of it)")
     p.add_argument("--camera", default=None, help="camera (default corner2)")
     p.add_argument("--visuals", type=name_list, help="visual conditions (default: all of experiments.frames.VISUALS)")
     p.add_argument("--no-depth", action="store_true", help="do not store depth")
@@ -487,6 +533,10 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--data", required=True, help="a `vlapro frames` folder")
     p.add_argument("--out", required=True, help="checkpoint folder (perception.json + perception.safetensors)")
     p.add_argument("--inputs", default="rgbd", choices=["rgb", "depth", "rgbd"])
+    p.add_argument("--readout", default="camera", choices=["camera", "mlp"],
+                   help="camera: keypoints back-projected through the frames' camera (default); mlp: regress all")
+    p.add_argument("--heatmap", type=float, default=1.0, help="weight of the keypoint heatmap loss (default 1; 0: off)")
+    p.add_argument("--checkpoint-every", type=pos_int, default=1000, help="save the model every this many steps")
     p.add_argument("--targets", type=name_list, default=("obj", "goal", "hand", "grip"))
     p.add_argument("--steps", type=pos_int, default=3000)
     p.add_argument("--batch", type=pos_int, default=64)
@@ -497,6 +547,29 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--threads", type=nonneg_int, default=0, help="torch threads (default: torch's)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=_cmd_perception)
+    p = psub.add_parser("ship", help="copy a trained backbone with its model card (e.g. into vlapro_envs/data/perception)")
+    p.add_argument("--model", required=True, help="a `vlapro perception train` folder (its MODEL_eval.json beside it)")
+    p.add_argument("--to", required=True, help="destination folder (vlapro_envs/data/perception: the package default)")
+    p.set_defaults(fn=_cmd_perception_ship)
+    p = sub.add_parser("memory", help="the procedural memory bank of a trained run (add a new task's memory)")
+    msub = p.add_subparsers(dest="memory_command", required=True)
+    p = msub.add_parser("add", help="add a new task's memory (its LoRA from the base adapter on its demos, D_i indexed); "
+                        "with --eval, base and VLA-Pro (oracle, k=1) before and after")
+    p.add_argument("--root", required=True, help="a trained run folder (seed_<s> of `vlapro train` / `vlapro eval`)")
+    p.add_argument("--task", required=True, type=task_name, help="a catalog task the bank does not hold")
+    p.add_argument("--out", help="write a copy of the run with the new memory here (default: expand the run in place)")
+    p.add_argument("--episodes", type=pos_int, help="expert demos to record (default: the run's demos per seen task, else 50)")
+    p.add_argument("--seed", type=nonneg_int, help="training seed of the new LoRA (default: the run's)")
+    p.add_argument("--demos", help="datasets folder holding the task's demos, or to record them into (default: RUN/demos)")
+    p.add_argument("--embedder", default="minilm", help="the run's instruction embedder (default minilm)")
+    p.add_argument("--eval", action="store_true", help="evaluate base and VLA-Pro (oracle, k=1) before and after")
+    p.add_argument("--eval-tasks", type=task_names, help="comma-separated tasks to evaluate (default: --task)")
+    p.add_argument("--trials", type=pos_int, default=10, help="episodes per task, method and phase (default 10)")
+    p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
+    p.add_argument("--workers", type=pos_int, help="local worker processes (default: all cores)")
+    p.add_argument("--results", help="folder for expand_<task>.{json,md} (default: an expansion/ folder beside the run written)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=_cmd_memory_add, argv=None if argv is None else list(argv))
     args = parser.parse_args(argv)
     import warnings
 

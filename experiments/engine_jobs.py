@@ -20,6 +20,7 @@ from vlapro_envs.errors import ConfigError, VLAProError, check_choice, check_int
 __all__ = [
     "EngineError",
     "Method",
+    "EXTRACTORS",
     "Job",
     "EpisodeRecord",
     "Controller",
@@ -65,6 +66,12 @@ def register_method_kind(kind: str, builder: str) -> None:
     METHOD_KINDS[kind] = builder
 
 
+EXTRACTORS = ("oracle", "learned", "zero_shot", "zero_shot_proprio")
+"""The ``vlapro`` rows' extractors: the suite's ground truth (privileged), the classifier trained on seen
+tasks, and the zero-shot one (:mod:`vlapro_envs.policies.zero_shot_extractor`) on the instruction and the
+state (perceived under ``EvalConfig.perception``) or on the instruction and proprioception alone."""
+
+
 @dataclass(frozen=True)
 class Method:
     """One row of a results table, as a typed value.
@@ -72,7 +79,7 @@ class Method:
     Args:
         kind: a key of :data:`METHOD_KINDS` (``base``, ``vlapro``, ``source_lora``,
             ``reconditioned``, ``expert``, ``source_expert``, ``behaviorvla``).
-        extractor: ``vlapro`` only: the procedural-state extractor, ``oracle`` or ``learned``.
+        extractor: ``vlapro`` only: the procedural-state extractor, one of :data:`EXTRACTORS`.
         k: ``vlapro`` only: memories fused per chunk (VLA-Pro eq. 6; the paper's best on
             RLBench is 2, on RoboTwin 1). One default for every caller: :data:`DEFAULT_K`.
         gate: ``vlapro`` only: a gate name that falls back to the base when retrieval is unsure
@@ -96,7 +103,7 @@ class Method:
     def __post_init__(self) -> None:
         check_choice("Method.kind", self.kind, tuple(METHOD_KINDS), error=_MethodError)
         if self.kind == "vlapro":
-            check_choice("Method.extractor", self.extractor, ("oracle", "learned"), error=_MethodError)
+            check_choice("Method.extractor", self.extractor, EXTRACTORS, error=_MethodError)
             check_int("Method.k", self.k, low=1, high=64, error=_MethodError)
         else:
             for name in ("extractor", "k", "gate"):

@@ -173,6 +173,11 @@ class EvalConfig:
         plots / progress: write the PNGs; show progress bars.
         command: the command line recorded in the report.
         full_records: keep the per-chunk retrieval logs in the written JSON too.
+        perception: ``None`` (the policies read the simulator's state: privileged object and goal),
+            ``"default"`` (the object and goal read from each frame by the shipped perception
+            backbone, :class:`~vlapro_envs.wrappers.PerceivedStateWrapper`) or a backbone folder.
+        visual: the envs' ``visual=`` (``None``: clean scenes; ``"randomized"``, or a level of
+            :data:`vlapro_envs.visual.LEVELS`): it changes what frames show, never the state.
     """
 
     tasks: tuple[str, ...] | None = None
@@ -205,6 +210,8 @@ class EvalConfig:
     progress: bool = True
     command: str = ""
     full_records: bool = False
+    perception: str | None = None
+    visual: str | None = None
 
     def __post_init__(self) -> None:
         from vlapro_envs.catalog import get_task
@@ -227,7 +234,9 @@ class EvalConfig:
                                            extractors=tuple(self.extractors),
                                            ks=preset.ks if self.ks is None else tuple(self.ks)))
         if self.name is None:
-            set_("name", f"vlapro_{self.track}{preset.tag}_table1")
+            seen = "" if self.perception is None else "_perceived"
+            seen += "" if self.visual is None else f"_{self.visual}"
+            set_("name", f"vlapro_{self.track}{preset.tag}{seen}_table1")
         if self.build_config is None:
             set_("build_config", preset.build_config(self.track))
         for name in ("tasks", "methods"):
@@ -255,6 +264,15 @@ class EvalConfig:
         for name, low in (("trials", 1), ("max_steps", 1), ("learned_epochs", 1), ("bootstrap", 10), ("eval_seed", 0),
                           ("gate_trials", 1), ("gate_seed", 0)):
             check_int(f"EvalConfig.{name}", getattr(self, name), low=low, error=EvalError)
+        if self.visual is not None:
+            from vlapro_envs.visual import resolve_visual
+
+            try:
+                resolve_visual(self.visual)
+            except VLAProError as exc:
+                raise EvalError("EvalConfig.visual", self.visual, str(exc)) from None
+        if self.perception is not None and (not isinstance(self.perception, str) or not self.perception):
+            raise EvalError("EvalConfig.perception", self.perception, "must be None, 'default' or a backbone folder")
         seeds = check_seeds("EvalConfig.train_seeds", self.train_seeds, error=EvalError)
         if len(set(seeds)) != len(seeds):
             raise EvalError("EvalConfig.train_seeds", list(seeds), "must be distinct training seeds")
@@ -323,4 +341,8 @@ class EvalConfig:
         return {"tasks": list(self.tasks), "methods": [m.name for m in self.methods], "track": self.track,
                 "trials": self.trials, "eval_seed": self.eval_seed, "max_steps": self.max_steps,
                 "learned_epochs": self.learned_epochs, "bootstrap": self.bootstrap, "gate_trials": self.gate_trials,
-                "gate_seed": self.gate_seed, "eval_seeds": list(self.episode_seeds)}
+                "gate_seed": self.gate_seed, "eval_seeds": list(self.episode_seeds),
+                "observations": "simulator state (object and goal privileged)" if self.perception is None else
+                f"object and goal perceived from RGB-D frames by backbone {self.perception!r}; hand and gripper "
+                "proprioception; object quaternion and second object from the simulator",
+                "visual": self.visual or "clean"}

@@ -104,8 +104,10 @@ def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *,
                 jobs.append(Job(m, t, config.episode_seeds, None, None, config.max_steps, options=(("source", sources[t]),)))
                 continue
             for seed, run in (ablation_runs if m.param("build") == ABLATION_BUILD else runs):
+                perceive = (("perception", config.perception),) if config.perception else ()
                 jobs.append(Job(m, t, config.episode_seeds, seed, str(Path(run).resolve()), config.max_steps,
-                                options=(("embedder", embedder), ("source", sources[t]))))
+                                env_kwargs=(("visual", config.visual),) if config.visual else (),
+                                options=(("embedder", embedder), ("source", sources[t])) + perceive))
     return jobs
 
 

@@ -47,8 +47,8 @@ import numpy as np
 
 from vlapro_envs.config import from_dict
 from vlapro_envs.errors import ConfigError, VLAProError, check_bool, check_int, check_number
-from vlapro_envs.policies.frame_shards import DEPTH_SCALE, FRAMES_FORMAT, read_index
-from vlapro_envs.rendering import CAMERAS, FastRenderer
+from vlapro_envs.policies.frame_shards import DEPTH_SCALE, FRAMES_FORMAT, depth_to_mm, read_index
+from vlapro_envs.rendering import CAMERAS, CameraGeometry, FastRenderer, camera_geometry, crop_frame
 from vlapro_envs.storage import atomic_write_bytes, atomic_write_text, dumps_json, path_lock, sha256_bytes
 from vlapro_envs.visual import LEVELS, VisualConfig, VisualRandomizer
 
@@ -69,7 +69,6 @@ VISUALS: dict[str, VisualConfig] = {
 }
 """The visual conditions, in the order the ``visual`` column indexes: the levels, then each axis alone (medium strength)."""
 _WORKSPACE = (np.array([-0.4, 0.4, 0.05]), np.array([0.4, 0.9, 0.3]))
-_DEPTH_MAX_MM = 65535
 
 
 class FramesExistError(VLAProError, FileExistsError):
@@ -87,7 +86,10 @@ class FramesConfig:
         episodes: episodes per task (modes and visual conditions cycle over them).
         steps: env steps per episode.
         every: a frame every this many steps (``steps // every`` frames per episode; the reset pose is not recorded).
-        size: frame side in pixels.
+        size: the rendered frame's side in pixels.
+        crop: ``(top, left, height, width)`` of the rendered frame to store (empty: all of it); a
+            crop to the workspace keeps the resolution where the objects are (the frames'
+            :class:`~vlapro_envs.rendering.CameraGeometry`, in ``index.json``'s ``camera``, maps it back to the world).
         camera: one of :data:`vlapro_envs.rendering.CAMERAS`.
         depth: also store depth.
         visuals: names of :data:`VISUALS` to draw from (cycled over a task's episodes).
@@ -104,6 +106,7 @@ class FramesConfig:
     steps: int = 150
     every: int = 10
     size: int = 64
+    crop: tuple[int, ...] = ()
     camera: str = "corner2"
     depth: bool = True
     visuals: tuple[str, ...] = tuple(VISUALS)
@@ -117,6 +120,7 @@ class FramesConfig:
         object.__setattr__(self, "tasks", tuple(self.tasks))
         object.__setattr__(self, "visuals", tuple(self.visuals))
         object.__setattr__(self, "modes", tuple(self.modes))
+        object.__setattr__(self, "crop", tuple(self.crop))
         check_bool("FramesConfig.bimanual", self.bimanual)
         check_bool("FramesConfig.depth", self.depth)
         check_int("FramesConfig.episodes", self.episodes, low=1)
@@ -128,6 +132,13 @@ class FramesConfig:
         check_number("FramesConfig.noise", self.noise, low=0.0, high=2.0)
         if self.camera not in CAMERAS:
             raise ConfigError("FramesConfig.camera", self.camera, f"must be one of {list(CAMERAS)}")
+        if self.crop:
+            ok = (len(self.crop) == 4 and all(isinstance(c, int) and not isinstance(c, bool) for c in self.crop)
+                  and min(self.crop) >= 0 and min(self.crop[2:]) >= 16 and self.crop[0] + self.crop[2] <= self.size
+                  and self.crop[1] + self.crop[3] <= self.size)
+            if not ok:
+                raise ConfigError("FramesConfig.crop", list(self.crop), f"must be empty or (top, left, height, width) "
+                                  f"ints, each side >= 16, inside the {self.size}-px frame")
         for field, value, allowed in (("visuals", self.visuals, tuple(VISUALS)), ("modes", self.modes, MODES)):
             bad = [v for v in value if v not in allowed]
             if bad or not value or len(set(value)) != len(value):
@@ -138,7 +149,13 @@ class FramesConfig:
 
     @classmethod
     def from_dict(cls, data: Any) -> "FramesConfig":
-        return from_dict(cls, data, convert={k: tuple for k in ("tasks", "visuals", "modes")})
+        return from_dict(cls, data, convert={k: tuple for k in ("tasks", "visuals", "modes", "crop")})
+
+    def geometry(self, model: Any, data: Any) -> CameraGeometry:
+        """The stored frames' :class:`~vlapro_envs.rendering.CameraGeometry` in a scene of ``model`` at ``data``."""
+        return camera_geometry(model, data, self.camera, self.size, self.crop or None)
+
+
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -325,9 +342,10 @@ def iter_episode(scene: _Scene, config: FramesConfig, task: str, episode: int) -
         row = scene.labels(obs, info)
         if config.depth:
             rgb, depth = scene.renderer.render_rgbd(scene.data)
-            row["depth"] = np.minimum(np.round(depth * DEPTH_SCALE), _DEPTH_MAX_MM).astype(np.uint16)
+            row["depth"] = crop_frame(depth_to_mm(depth), config.crop)
         else:
             rgb = scene.renderer.render(scene.data)
+        rgb = crop_frame(rgb, config.crop)
         row.update(rgb=rgb, episode=np.array([episode]), step=np.array([t]), mode=np.array([mode]),
                    visual=np.array([visual]))
         yield row
@@ -433,9 +451,29 @@ def generate_frames(config: FramesConfig, out: str | Path, *, overwrite: bool = 
                 if scene is not None:
                     scene.close()
             index["tasks"][name] = entry
+        index["camera"] = _nominal_geometry(config, tasks)
         atomic_write_text(out / "index.json", dumps_json(index))
     bar.close()
     return out
+
+
+def _nominal_geometry(config: FramesConfig, tasks: list[tuple[str, bool, str]]) -> dict[str, Any] | None:
+    """The camera of the frames without the ``camera`` visual axis (its jitter moves it per episode):
+    the first single-arm task's, after a reset. ``None`` when every task is bimanual."""
+    name = next((n for n, bimanual, _ in tasks if not bimanual), None)
+    if name is None:
+        return None
+    import gymnasium as gym
+
+    from vlapro_envs import get_task
+
+    env = gym.make(get_task(name).env_id)
+    try:
+        env.reset(seed=0)
+        mw = env.unwrapped.unwrapped_metaworld
+        return config.geometry(mw.model, mw.data).to_dict()
+    finally:
+        env.close()
 
 
 def _procedural_states(task: str, bimanual: bool) -> list[dict[str, Any]]:

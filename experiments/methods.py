@@ -48,6 +48,10 @@ class RetrievalCadenceError(VLAProError, RuntimeError):
     """The memory wrapper did not retrieve at a chunk boundary: its ``chunk_len`` must equal the policy's horizon ``H``."""
 
 
+ZERO_SHOT_EXTRACTORS = {"zero_shot": "state", "zero_shot_proprio": "proprio"}
+"""The zero-shot extractor rows (:mod:`vlapro_envs.policies.zero_shot_extractor`): name -> what the stage is read from."""
+
+
 class RunContext:
     """One training seed's models, loaded once per worker process and shared by its jobs."""
 
@@ -73,6 +77,10 @@ class RunContext:
         self._without: dict[str, Any] = {}
 
     def extractor(self, name: str) -> Any:
+        if name not in self.extractors and name in ZERO_SHOT_EXTRACTORS:  # no training: built from the embedder
+            from vlapro_envs.policies.zero_shot_extractor import ZeroShotExtractor
+
+            self.extractors[name] = ZeroShotExtractor(self.embedder, perception=ZERO_SHOT_EXTRACTORS[name])
         if name not in self.extractors:
             from vlapro_envs.policies.learned_extractor import LearnedExtractor
 
@@ -116,6 +124,23 @@ def load_run_context(job: Job, cache: dict) -> RunContext:
     return cache[key]
 
 
+def perceived_state_wrap(job: Job, cache: dict) -> Callable[[Any], Any] | None:
+    """The job's ``perception`` option as a wrapper: the state's object and goal read from the env's
+    RGB-D sensor by that backbone (``"default"``: the shipped one; else a checkpoint folder), so
+    nothing downstream (policy, extractor, gate) sees the simulator's object or goal; ``None`` without it."""
+    which = job.option("perception")
+    if not which:
+        return None
+    key = ("perception", which)
+    if key not in cache:
+        from vlapro_envs.policies.perception import default_perception, load_perception
+
+        cache[key] = default_perception() if which == "default" else load_perception(which)
+    from vlapro_envs.wrappers.perceived_state import PerceivedStateWrapper
+
+    return lambda env: PerceivedStateWrapper(env, cache[key])
+
+
 def _make_env_fn(job: Job, cache: dict, wrap: Callable[[Any], Any] | None = None) -> Callable[[int], Any]:
     """Episode ``i``'s env: the worker's pooled suite env (:func:`.engine.pooled_env`), wrapped anew per job."""
     from vlapro_envs.catalog import get_task
@@ -124,8 +149,11 @@ def _make_env_fn(job: Job, cache: dict, wrap: Callable[[Any], Any] | None = None
 
     env_id = get_task(job.task).env_id
 
+    perceive = perceived_state_wrap(job, cache)
+
     def make(i: int) -> Any:
         env = pooled_env(cache, env_id, i, max_steps=job.max_steps, **dict(job.env_kwargs))
+        env = env if perceive is None else perceive(env)
         return env if wrap is None else wrap(env)
 
     make.pooled = True  # the engine leaves pooled envs open for the next job

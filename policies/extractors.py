@@ -4,7 +4,7 @@ Every extractor follows :class:`ProceduralStateExtractor`: ``reset(instruction)`
 episode, then ``extractor(obs, info, history) -> ProceduralState`` before each action chunk,
 where ``history`` is ``H_<t``, the episode's earlier query states with consecutive repeats
 removed (:func:`append_dedup`). This module holds what every extractor shares: the protocol, the
-history rule, :func:`as_state` and :func:`image_of`, and the extractors' errors. Three implementations
+history rule, :func:`as_state` and :func:`image_of`, and the extractors' errors. Four implementations
 live beside it:
 
 * :class:`~vlapro_envs.policies.oracle_extractor.OracleExtractor`: the suite's ground truth,

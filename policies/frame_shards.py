@@ -27,13 +27,18 @@ import numpy as np
 from vlapro_envs.errors import VLAProError, short_repr
 from vlapro_envs.storage import read_bytes, read_json, sha256_bytes
 
-__all__ = ["FRAMES_FORMAT", "LABELS", "ROLES", "DEPTH_SCALE", "FramesFormatError", "FramesNotFoundError",
+__all__ = ["FRAMES_FORMAT", "LABELS", "ROLES", "DEPTH_SCALE", "depth_to_mm", "FramesFormatError", "FramesNotFoundError",
            "read_index", "load_frames"]
 
 FRAMES_FORMAT = "vlapro-frames/1"
 ROLES = ("train", "test")
 DEPTH_SCALE = 1000.0
 """``depth`` is stored as uint16 millimetres (clipped at 65.535 m): metres = value / DEPTH_SCALE."""
+
+
+def depth_to_mm(depth: Any) -> np.ndarray:
+    """Depth in metres (float, any shape) -> the stored uint16 millimetres (rounded, clipped at 65.535 m)."""
+    return np.minimum(np.round(np.asarray(depth, dtype=np.float64) * DEPTH_SCALE), 65535).astype(np.uint16)
 LABELS: dict[str, str] = {
     "rgb": "uint8 (N, H, W, 3): the upright frame",
     "depth": "uint16 (N, H, W): depth along the camera axis in millimetres (only with depth=True)",

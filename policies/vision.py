@@ -22,7 +22,7 @@ readout probe of ``benchmarks/studies/pixel_readout.py`` and the flow's optional
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -117,17 +117,21 @@ def make_image_encoder(kind: str, channels: int, d_model: int, width: int) -> nn
     raise PolicyInputError(f"image encoder {kind!r} is not one of {IMAGE_ENCODERS}")
 
 
-def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator | None = None, *,
+                 return_shift: bool = False) -> Any:
     """DrQ's random shift: each (C, H, W) frame of ``frames`` (N, C, H, W) padded by ``pad``
     pixels (border replicated) and cropped back to H x W at an offset drawn from ``generator``
     in ``0..2*pad`` per axis. ``pad`` 0 returns ``frames`` itself. Keeps the dtype (uint8 too).
+
+    With ``return_shift``, also the (N, 2) float tensor of ``(dx, dy)``, how far each frame's
+    content moved right and down (a pixel at column ``u`` is now at ``u + dx``).
     """
     if isinstance(pad, bool) or not isinstance(pad, int) or pad < 0:
         raise PolicyInputError(f"pad must be an int >= 0, got {pad!r}")
     if frames.dim() != 4:
         raise PolicyInputError(f"frames must have shape (N, C, H, W), got {tuple(frames.shape)}")
     if pad == 0:
-        return frames
+        return (frames, torch.zeros(frames.shape[0], 2)) if return_shift else frames
     n, _, h, w = frames.shape
     dtype = frames.dtype
     padded = nn.functional.pad(frames.float(), (pad, pad, pad, pad), mode="replicate").to(dtype)
@@ -136,7 +140,10 @@ def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator | No
     cols = (torch.arange(w) + dx[:, None]).to(frames.device)  # (N, W)
     b = torch.arange(n, device=frames.device)[:, None, None]
     out = padded.permute(0, 2, 3, 1)[b, rows[:, :, None], cols[:, None, :]]  # (N, H, W, C)
-    return out.permute(0, 3, 1, 2).contiguous()
+    out = out.permute(0, 3, 1, 2).contiguous()
+    if return_shift:
+        return out, torch.stack([pad - dx, pad - dy], dim=1).float()
+    return out
 
 
 def fit_readout(model: nn.Module, sample: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]], n: int,

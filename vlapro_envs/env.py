@@ -306,6 +306,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
 
         self._closed = True  # until construction succeeds: close() and __del__ have nothing to free
         self._renderer: FastRenderer | None = None
+        self._rgbd: dict[tuple[int, int], FastRenderer] = {}  # render_rgbd's renderers, by size
         self.task = get_task(task)
         kw = check_env_kwargs(obs_mode=obs_mode, render_mode=render_mode, camera_name=camera_name,
                               width=width, height=height, terminate_on_success=terminate_on_success,
@@ -354,6 +355,7 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
         self._instruction = self.task.instruction
         self._zero_action = np.zeros(4, dtype=np.float64)
         self._last_frame: np.ndarray | None = None
+        self._camera_name = camera_name
         self._closed = False
         self._needs_reset = True
 
@@ -409,8 +411,29 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
             return self.unwrapped_metaworld.render()
         return None
 
+    def render_rgbd(self, width: int | None = None, height: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The current scene from the observation's camera as ``(rgb uint8 (H, W, 3), depth float32 (H, W))``,
+        depth in metres along the camera's axis, with this episode's visual randomisation (``width`` /
+        ``height`` default to the env's frame size). A sensor beside the observation: the perception
+        backbone (``vlapro_envs.policies.perception``) reads it; it draws no randomness."""
+        self._check_open("render_rgbd")
+        if self._needs_reset:
+            raise EnvClosedError(f"{self.task.env_id}: call reset() before render_rgbd()")
+        size = (int(width or self._ctor.get("width", 64)), int(height or self._ctor.get("height", 64)))
+        renderer = self._rgbd.get(size)
+        if renderer is None:
+            renderer = FastRenderer(self.unwrapped_metaworld.model, width=size[0], height=size[1],
+                                    camera_name=self._camera_name)
+            if self._visual is not None:
+                renderer.decorate = self._visual.decorate
+            self._rgbd[size] = renderer
+        return renderer.render_rgbd(self.unwrapped_metaworld.data)
+
     def close(self) -> None:
         """Free the renderer and Meta-World's env; idempotent. The env refuses reset/step afterwards."""
+        for renderer in self._rgbd.values():
+            renderer.close()
+        self._rgbd.clear()
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -442,9 +465,9 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
     def _apply_visual(self, episode_seed: int) -> None:
         assert self._visual is not None
         self._visual.apply(episode_seed, self.unwrapped_metaworld.data, self._view.points)
-        if self._renderer is not None:
+        for renderer in ([self._renderer] if self._renderer is not None else []) + list(self._rgbd.values()):
             for texid in self._visual.uploads:
-                self._renderer.upload_texture(texid)
+                renderer.upload_texture(texid)
         self._visual.uploads.clear()
 
     @property

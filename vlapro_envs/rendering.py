@@ -58,7 +58,7 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from vlapro_envs.errors import ConfigError, VLAProError
+from vlapro_envs.errors import ConfigError, VLAProError, short_repr
 
 from .envstate import EnvCopyError
 
@@ -71,6 +71,9 @@ __all__ = [
     "has_display",
     "gl_backend",
     "check_human_rendering",
+    "CameraGeometry",
+    "camera_geometry",
+    "crop_frame",
 ]
 
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
@@ -81,6 +84,86 @@ DEFAULT_CAMERA = "corner2"
 # against the camera poses.
 UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
 BACKENDS = ("egl", "osmesa", "glfw")
+
+
+class CameraGeometry:
+    """Where a fixed camera's frames come from: the pinhole that maps world points to pixels of an
+    upright :class:`FastRenderer` frame (square, ``size`` px), optionally cropped.
+
+    ``pos`` (3,) and ``xmat`` (3, 3, columns the camera's x, y, z axes in the world; MuJoCo looks
+    along -z) and ``fovy`` (degrees) come from the model; ``rotate180`` as :data:`UPSIDE_DOWN`;
+    ``crop`` = ``(top, left, height, width)`` of the frame kept (``None``: all of it). Pixel
+    coordinates are continuous, (0, 0) the centre of the top-left pixel of the (cropped) frame.
+    """
+
+    def __init__(self, pos: Any, xmat: Any, fovy: float, size: int, rotate180: bool,
+                 crop: tuple[int, int, int, int] | None = None) -> None:
+        self.pos = np.asarray(pos, dtype=np.float64).reshape(3)
+        self.xmat = np.asarray(xmat, dtype=np.float64).reshape(3, 3)
+        self.fovy, self.size, self.rotate180 = float(fovy), int(size), bool(rotate180)
+        self.crop = None if crop is None else tuple(int(c) for c in crop)
+        if self.crop is not None:
+            top, left, h, w = self.crop
+            if min(self.crop) < 0 or h < 1 or w < 1 or top + h > self.size or left + w > self.size:
+                raise ConfigError("crop", list(self.crop), f"must be (top, left, height, width) inside the {size}-px frame")
+
+    @property
+    def focal(self) -> float:
+        """The focal length in pixels."""
+        return 0.5 * self.size / float(np.tan(np.deg2rad(self.fovy) / 2.0))
+
+    @property
+    def offset(self) -> tuple[int, int]:
+        """``(top, left)`` of the crop in the full frame."""
+        return (0, 0) if self.crop is None else (self.crop[0], self.crop[1])
+
+    def project(self, points: Any) -> np.ndarray:
+        """World points (N, 3) -> (N, 3) of ``(u, v, depth)``: column, row (cropped frame) and metres along the axis."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        cam = (pts - self.pos) @ self.xmat  # coordinates in the camera's axes
+        depth = -cam[:, 2]
+        u = self.size / 2 + self.focal * cam[:, 0] / depth - 0.5
+        v = self.size / 2 - self.focal * cam[:, 1] / depth - 0.5
+        if self.rotate180:
+            u, v = self.size - 1 - u, self.size - 1 - v
+        top, left = self.offset
+        return np.stack([u - left, v - top, depth], axis=1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"pos": self.pos.tolist(), "xmat": self.xmat.reshape(9).tolist(), "fovy": self.fovy, "size": self.size,
+                "rotate180": self.rotate180, "crop": None if self.crop is None else list(self.crop)}
+
+    @classmethod
+    def from_dict(cls, data: Any) -> "CameraGeometry":
+        try:
+            return cls(data["pos"], data["xmat"], data["fovy"], data["size"], data["rotate180"],
+                       None if data.get("crop") is None else tuple(data["crop"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError("camera geometry", short_repr(data), f"must hold pos, xmat, fovy, size, rotate180, crop ({exc})") from None
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, CameraGeometry) and self.to_dict() == other.to_dict()
+
+    def __repr__(self) -> str:
+        return f"CameraGeometry(pos={self.pos.round(3).tolist()}, fovy={self.fovy}, size={self.size}, crop={self.crop})"
+
+
+def crop_frame(image: np.ndarray, crop: Any) -> np.ndarray:
+    """``image`` (H, W, ...) cut to ``crop`` = ``(top, left, height, width)`` (``None`` or empty: all of it)."""
+    if not crop:
+        return image
+    top, left, h, w = (int(c) for c in crop)
+    return np.ascontiguousarray(image[top:top + h, left:left + w])
+
+
+def camera_geometry(model: Any, data: Any, camera_name: str = DEFAULT_CAMERA, size: int = 64,
+                    crop: tuple[int, int, int, int] | None = None) -> CameraGeometry:
+    """The :class:`CameraGeometry` of ``camera_name`` at ``data``'s pose (after ``mj_forward``) for ``size``-px frames."""
+    if camera_name not in CAMERAS:
+        raise ConfigError("camera_name", camera_name, f"must be one of {list(CAMERAS)}")
+    cid = model.camera(camera_name).id
+    return CameraGeometry(data.cam_xpos[cid], data.cam_xmat[cid], float(model.cam_fovy[cid]), size,
+                          camera_name in UPSIDE_DOWN, crop)
 
 
 class RenderBackendError(VLAProError, RuntimeError):
