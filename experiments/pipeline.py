@@ -60,6 +60,7 @@ __all__ = [
     "EVAL_UNSEEN",
     "DROPOUT_ABLATION",
     "datasets_dir",
+    "train_task_memory",
 ]
 
 QUICK_SEEN = task_set("relational-seen")
@@ -287,7 +288,6 @@ def build(
         pretrain_backbone,
         residual_memory,
         train_base_lora,
-        train_task_lora,
     )
     from vlapro_envs.storage import atomic_write_text, dumps_json
 
@@ -347,9 +347,8 @@ def build(
         save_policy(policy, run / "policy", extra={"stage": "baseline (backbone + base LoRA merged)", "seed": seed})
         task_results = {}
         for t in mem:
-            _, r_task = train_task_lora(backbone, run / "base_lora", task_w[t], config=_with_seed(config.task_lora, seed, progress),
-                                        encoder=encoder, instructions=instr, out_dir=run / "task_loras" / t)
-            task_results[t] = _brief(r_task)
+            task_results[t] = train_task_memory(backbone, run, t, task_w[t], config=config.task_lora, seed=seed,
+                                                encoder=encoder, instructions=instr, progress=progress)
         rs["task_loras"] = task_results
         # (c) the bank ----------------------------------------------------------------------
         t0 = time.perf_counter()
@@ -368,6 +367,24 @@ def build(
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "summary.json", dumps_json(summary))
     return BuildResult(root, datasets, runs, summary, root / "summary.json")
+
+
+def train_task_memory(backbone: Any, run: str | Path, task: str, windows: Any, *, config: Any, seed: int,
+                      encoder: Any, instructions: Mapping[str, Sequence[str]], progress: bool = True) -> dict[str, Any]:
+    """Algorithm 1, lines 3-5, for one memory task: its LoRA fine-tuned from ``run/base_lora`` (``dtheta_base``).
+
+    ``backbone``: the run's backbone (a policy or its folder); ``windows``: the task's own demo
+    windows; ``config``: the :class:`~vlapro_envs.policies.train.LoRATrainConfig` of the task LoRAs,
+    trained under training seed ``seed``. Saves the LoRA as ``run/task_loras/<task>`` and returns the
+    stage's summary (losses, wall time, path). :func:`build` trains every seen memory with it, and
+    :func:`vlapro_envs.experiments.expand.expand_memory` a new task's.
+    """
+    from vlapro_envs.policies.train import train_task_lora
+
+    run = Path(run)
+    _, result = train_task_lora(backbone, run / "base_lora", windows, config=_with_seed(config, seed, progress),
+                                encoder=encoder, instructions=instructions, out_dir=run / "task_loras" / task)
+    return _brief(result)
 
 
 def datasets_dir(root: str | Path, quick: bool) -> Path:
