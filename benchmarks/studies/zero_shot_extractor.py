@@ -15,7 +15,7 @@ and is scored against the demonstration's ground truth ``procedural_state`` fiel
 * ``learned``: the trained :class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor` at
   ``--learned`` (trained on seen labels; skipped when the folder is absent).
 
-Writes ``docs/results/extractors/zero_shot_accuracy.{json,md}``.
+Writes ``docs/results/extractor/zero_shot_accuracy.{json,md}``.
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def main(argv=None) -> int:
         return 0
     cmd = "python benchmarks/studies/zero_shot_extractor.py" + "".join(
         f" --{k} {v}" for k, v in (("track", args.track), ("episodes", args.episodes), ("chunk", args.chunk), ("noise", args.noise)))
-    out = DOCS / "results" / "extractors" / "zero_shot_accuracy"
+    out = DOCS / "results" / "extractor" / "zero_shot_accuracy"
     full = {n: {t: {k: round(v, 4) for k, v in r.items()} for t, r in per.items()} for n, per in results.items()}
     write_json(out.with_suffix(".json"), {
         "description": "Per-field accuracy of the zero-shot extractor (no training) and its variants against the "
