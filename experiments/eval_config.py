@@ -233,10 +233,11 @@ class EvalConfig:
             set_("methods", table1_methods(preset.kinds if self.kinds is None else tuple(self.kinds),
                                            extractors=tuple(self.extractors),
                                            ks=preset.ks if self.ks is None else tuple(self.ks)))
+        seen = ("" if self.perception is None else "_perceived") + ("" if self.visual is None else f"_{self.visual}")
         if self.name is None:
-            seen = "" if self.perception is None else "_perceived"
-            seen += "" if self.visual is None else f"_{self.visual}"
             set_("name", f"vlapro_{self.track}{preset.tag}{seen}_table1")
+        elif self.name == "vlapro_table1" and seen:  # the default name: a perceived report never overwrites a state one
+            set_("name", f"vlapro_table1{seen}")
         if self.build_config is None:
             set_("build_config", preset.build_config(self.track))
         for name in ("tasks", "methods"):

@@ -145,3 +145,30 @@ def test_the_default_wrapper_reads_the_object_within_centimetres_on_clean_scenes
         errors.append(float(np.linalg.norm(read[:3] - true[:3])))
     env.close()
     assert np.median(errors) < 0.03, errors  # metres; the card reports ~1.4 cm on held-out block tasks
+
+
+def test_an_engine_job_with_the_perception_option_runs_on_perceived_state(tmp_path):
+    """`vlapro eval --perception PATH`: the option reaches every table-1 job and wraps its env in the backbone."""
+    from vlapro_envs.experiments.eval_config import EvalConfig
+    from vlapro_envs.experiments.evaluation import table1_jobs
+    from vlapro_envs.experiments.methods import perceived_state_wrap
+    from vlapro_envs.policies.perception import save_perception
+
+    model = _backbone(seed=3)
+    save_perception(model, tmp_path / "p")
+    config = EvalConfig(quick=True, perception=str(tmp_path / "p"), visual="randomized", trials=2)
+    assert config.name == "vlapro_table1_perceived_randomized"  # never the state report's name
+    assert "perceived" in config.to_dict()["observations"] and config.to_dict()["visual"] == "randomized"
+    jobs = table1_jobs(config, [(0, tmp_path)])
+    assert jobs and all(j.option("perception") == str(tmp_path / "p") and dict(j.env_kwargs) == {"visual": "randomized"}
+                        for j in jobs if j.method.kind != "source_expert")
+    cache: dict = {}
+    wrap = perceived_state_wrap(jobs[0], cache)
+    env = wrap(gym.make(ENV))
+    obs, info = env.reset(seed=4)
+    np.testing.assert_allclose(obs[4:7], info["perceived_state"]["read"][:3])
+    assert np.abs(obs[4:7] - info["perceived_state"]["true"][:3]).max() > 1e-4  # an untrained backbone: not the simulator's
+    env.close()
+    assert perceived_state_wrap(jobs[0].__class__(jobs[0].method, jobs[0].task, (0,)), cache) is None
+    with pytest.raises(Exception, match="visual"):
+        EvalConfig(quick=True, visual="sparkly")
