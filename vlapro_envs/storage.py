@@ -287,7 +287,10 @@ def _nothing_here(asked: Path, what: str) -> str:
 
 
 READ_ATTEMPTS = 5
-"""Reads of one load at most: a read is repeated only when a concurrent save swapped the folder under it."""
+"""Reads of one load at least before it gives up: a read is repeated only when a concurrent save swapped the folder under it."""
+SWAP_WAIT = 2.0
+"""Seconds a load keeps retrying reads that concurrent saves keep swapping (after :data:`READ_ATTEMPTS`
+reads, with a pause between them): a saver descheduled between its two renames holds the window open."""
 
 
 def _identity(path: Path) -> tuple | None:
@@ -305,13 +308,14 @@ def read_saved(path: Any, is_complete: Callable[[Path], bool], read: Callable[[P
 
     A read that fails (a project error or an ``OSError``) while the folder was swapped by a save
     (the path now names another folder, or the copy read is gone) is repeated on the copy located
-    anew, up to :data:`READ_ATTEMPTS` reads; a failure on a folder that nobody changed is raised at
-    once. Nothing found: ``missing(message)`` (default ``error``), after a short wait while a save
+    anew, after a pause, for at least :data:`READ_ATTEMPTS` reads and until :data:`SWAP_WAIT`
+    seconds have passed; a failure on a folder that nobody changed is raised at once. Nothing found: ``missing(message)`` (default ``error``), after a short wait while a save
     holds the lock (between its two renames the path is briefly empty). Never changes the disk.
     """
     asked = as_path(path, "load(path)", error=error)
     lock = sibling(asked, "lock")
     attempt = 0
+    deadline = time.monotonic() + SWAP_WAIT
     while True:
         attempt += 1
         last = attempt >= READ_ATTEMPTS
@@ -326,8 +330,10 @@ def read_saved(path: Any, is_complete: Callable[[Path], bool], read: Callable[[P
             return read(asked, found)
         except (VLAProError, OSError):
             swapped = _identity(found) != before or (found != asked and _identity(asked) is not None)
-            if last or not swapped:
+            if not swapped or (last and time.monotonic() >= deadline):
                 raise
+            # the saver may be descheduled between its renames: without a pause every retry lands in that window
+            time.sleep(0.001 * min(attempt, 10))
 
 
 def locate_saved(target: str | os.PathLike, is_complete: Callable[[Path], bool]) -> Path | None:
