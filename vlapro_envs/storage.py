@@ -329,7 +329,8 @@ def read_saved(path: Any, is_complete: Callable[[Path], bool], read: Callable[[P
         try:
             return read(asked, found)
         except (VLAProError, OSError):
-            swapped = _identity(found) != before or (found != asked and _identity(asked) is not None)
+            # before is None: the folder went between the look and the read (a save's first rename)
+            swapped = before is None or _identity(found) != before or (found != asked and _identity(asked) is not None)
             if not swapped or (last and time.monotonic() >= deadline):
                 raise
             # the saver may be descheduled between its renames: without a pause every retry lands in that window
