@@ -58,19 +58,31 @@ _WORKER_CACHE: dict[Any, Any] = {}
 
 POOLS_KEPT = 3
 """Env pools a worker keeps (one per env id and settings), least recently used closed first."""
-POOL_COST_KEPT = 200
-"""Most env cost a worker's pools hold: a state env costs 1 (about 40 MB), one that renders frames
-:data:`PIXEL_ENV_COST` (its GL context and buffers: about 120 MB at 64x64). Three pools of 30 state envs
-fit; of pixel envs two, so two workers stay within a 24 GB machine."""
-PIXEL_ENV_COST = 3
+POOL_COST_KEPT = 240
+"""Most env cost a worker's pools hold, in state envs: three pools of 30 state envs fit (90); of envs
+that render frames (:data:`PIXEL_ENV_COST` each), two (240), so two workers stay within a 24 GB machine."""
+PIXEL_ENV_COST = 4
+"""The pool cost of an env with one renderer, against 1 for a state env; each further renderer adds
+``PIXEL_ENV_COST - 1``. A renderer is its observation's (``obs_mode`` with pixels, a ``render_mode``) or
+its RGB-D sensor's (``render_rgbd``, which a perception backbone reads: ``pooled_env(sensor=True)``, or
+found once the env has rendered). Measured (pick-place, EGL on Mesa llvmpipe, RSS per env beyond the
+first of 11 in one process): state 26 MB; after ``render_rgbd(128, 128)`` 93 MB; ``obs_mode="state+pixels"``
+93 MB at 64x64 and 94 MB at 224x224 (the GL context and MuJoCo's 640x480 offscreen buffer, whatever the
+frame size); both 161 MB. So 3.6 state envs per renderer env, 6.2 with two renderers. A worker with 30
+envs under the shipped backbone (``PerceivedStateWrapper``) holds 3.2 GB (torch and the backbone 0.25 GB)."""
 
 
-def _env_cost(kwargs: Mapping[str, Any]) -> int:
-    renders = "pixels" in str(kwargs.get("obs_mode", "state")) or kwargs.get("render_mode") is not None
-    return PIXEL_ENV_COST if renders else 1
+def _env_cost(kwargs: Mapping[str, Any], *, sensor: bool = False, env: Any = None) -> int:
+    """One pooled env's cost: 1, plus ``PIXEL_ENV_COST - 1`` per renderer it holds or will hold: its
+    observation's (``kwargs``), its RGB-D sensor's when ``sensor``, or as many as ``env`` has open
+    (an env a perceived job made render keeps its sensor's context)."""
+    declared = int("pixels" in str(kwargs.get("obs_mode", "state")) or kwargs.get("render_mode") is not None)
+    declared += int(bool(sensor))
+    found = int(getattr(getattr(env, "unwrapped", None), "open_renderers", 0))
+    return 1 + (PIXEL_ENV_COST - 1) * max(declared, found)
 
 
-def pooled_env(cache: dict, env_id: str, i: int, *, max_steps: int, **kwargs: Any) -> Any:
+def pooled_env(cache: dict, env_id: str, i: int, *, max_steps: int, sensor: bool = False, **kwargs: Any) -> Any:
     """Env ``i`` of this worker's pool for ``(env_id, max_steps, kwargs)``, made once and reused by later jobs.
 
     Making a suite env parses its MuJoCo model (a few hundred ms); stepping it costs about a
@@ -79,22 +91,31 @@ def pooled_env(cache: dict, env_id: str, i: int, *, max_steps: int, **kwargs: An
     contract, checked by ``check_suite_env``), whatever the env ran before. The pool's envs are
     made with ``terminate_on_success=True``; the pools of the :data:`POOLS_KEPT` most recently
     used ``(env_id, ...)`` keys are kept (jobs come task by task), older ones closed, and fewer
-    while the pools would hold more than :data:`POOL_COST_KEPT` (frame-rendering envs are heavy).
+    while the pools would hold more than :data:`POOL_COST_KEPT` (frame-rendering envs are heavy:
+    :data:`PIXEL_ENV_COST`). ``sensor=True`` says the caller will render the env's RGB-D sensor
+    (``render_rgbd``: a job under a perception backbone), so the env about to be made is costed as
+    rendering; envs already made are costed by the renderers they hold. It is not an env setting: the
+    env is the same, and shares the pool of its settings.
     """
     import gymnasium as gym
 
     key = ("env-pool", env_id, max_steps, tuple(sorted(kwargs.items())))
     order = cache.setdefault(("env-pool-order",), [])
+    sensed = cache.setdefault(("env-pool-sensor",), set())  # pools a caller said it renders the sensor of
     if key in order:
         order.remove(key)
     order.append(key)
+    if sensor:
+        sensed.add(key)
 
     def cost() -> int:
-        held = sum(len(cache.get(k, [])) * _env_cost(dict(k[3])) for k in order)
-        return held + (_env_cost(kwargs) if len(cache.get(key, [])) <= i else 0)  # and the env about to be made
+        held = sum(_env_cost(dict(k[3]), sensor=k in sensed, env=env) for k in order for env in cache.get(k, []))
+        return held + (_env_cost(kwargs, sensor=sensor) if len(cache.get(key, [])) <= i else 0)  # and the one to make
 
     while len(order) > POOLS_KEPT or (len(order) > 1 and cost() > POOL_COST_KEPT):
-        for env in cache.pop(order.pop(0), []):
+        old = order.pop(0)
+        sensed.discard(old)
+        for env in cache.pop(old, []):
             env.close()
     pool = cache.setdefault(key, [])
     while len(pool) <= i:

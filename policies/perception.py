@@ -241,9 +241,11 @@ class PerceptionNet(nn.Module):
         feats = torch.cat(parts + [maps.mean((2, 3))], dim=-1)
         return feats, self.head(feats) * self.std + self.mean
 
-    def keypoints(self, x: torch.Tensor, shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def keypoints(self, x: torch.Tensor, shift: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The camera readout's ``(u, v, depth)`` per position target, (N, K, 3) in the unshifted frame's
-        pixels and metres, and the features the scalar head reads (N, F)."""
+        pixels and metres, the features the scalar head reads (N, F) and the keypoint maps' logits
+        (N, K, h, w), before the temperature (what :func:`heatmap_loss` reads)."""
         fine = self.fine(x)
         coarse = self.coarse(fine)
         maps = self.merge(fine + nn.functional.interpolate(self.lateral(coarse), size=fine.shape[-2:], mode="bilinear",
@@ -260,13 +262,17 @@ class PerceptionNet(nn.Module):
         uvz = torch.stack([u, v, depth], dim=-1)
         feats = torch.cat([torch.stack([u / x.shape[-1], v / x.shape[-2], depth / self.config.depth_max], -1).flatten(1),
                            coarse.mean((2, 3)), fine.mean((2, 3))], dim=-1)
-        self._logits = logits
-        return uvz, feats
+        return uvz, feats, logits
 
-    def forward(self, x: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, shift: torch.Tensor | None = None, *, with_logits: bool = False
+                ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
+        """The targets (N, out_dim); with ``with_logits``, ``(targets, logits)``: the camera readout's
+        keypoint logits (N, K, h, w) for :func:`heatmap_loss` (None with the MLP readout, which has no
+        map per target). Nothing of a batch is kept on the module."""
         if not self.points:
-            return self._mlp(x)[1]
-        uvz, feats = self.keypoints(x, shift)
+            out = self._mlp(x)[1]
+            return (out, None) if with_logits else out
+        uvz, feats, logits = self.keypoints(x, shift)
         world = backproject(uvz, self.geometry)  # (N, K, 3)
         scal = self.head(feats) if self.head is not None else None
         out, p, q, j = [], 0, 0, 0
@@ -279,7 +285,8 @@ class PerceptionNet(nn.Module):
                 out.append(scal[:, q:q + dim] * self.std[j:j + dim] + self.mean[j:j + dim])
                 q += dim
             j += dim
-        return torch.cat(out, dim=-1)
+        pred = torch.cat(out, dim=-1)
+        return (pred, logits) if with_logits else pred
 
 
 def frames_to_input(rgb: Any, depth: Any, config: PerceptionConfig) -> torch.Tensor:
@@ -445,9 +452,10 @@ def train_perception(frames: Mapping[str, Any], config: PerceptionConfig | None 
         idx = torch.randint(0, n, (cfg.batch,), generator=gen).numpy()
         x = frames_to_input(None if rgb is None else rgb[idx], None if depth is None else depth[idx], cfg)
         x, shift = random_shift(x, cfg.shift, gen, return_shift=True)
-        loss = perception_loss(model.net(x, shift), y[idx], cfg, model.std)
+        pred, logits = model.net(x, shift, with_logits=True)
+        loss = perception_loss(pred, y[idx], cfg, model.std)
         if cfg.points and cfg.heatmap > 0:
-            loss = loss + cfg.heatmap * heatmap_loss(model.net._logits, y[idx], cfg, tuple(x.shape[-2:]), shift)
+            loss = loss + cfg.heatmap * heatmap_loss(logits, y[idx], cfg, tuple(x.shape[-2:]), shift)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

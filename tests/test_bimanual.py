@@ -346,6 +346,52 @@ def test_is_success_in_info_of_both_views():
     par.close()
 
 
+def _succeed_then_leave(view, core) -> list:
+    """Both blocks put on their goals (success), then one taken back (success left) until the horizon
+    (3 steps) ends the episode: the infos of the primary arm (the Gymnasium view's) or of ``left``."""
+    goals = {name: core.sim.points[goal].copy() for name, goal in (("block_a", "goal_a"), ("block_b", "goal_b"))}
+    start = core.sim.points["block_a"].copy()
+    zeros = np.zeros(8) if isinstance(view, gym.Env) else {a: np.zeros(4) for a in AGENTS}
+    infos = []
+    for place in (goals, {"block_a": start}, {}):
+        for name, xyz in place.items():
+            _teleport(core, name, xyz)
+        out = view.step(zeros)
+        infos.append(out[4] if isinstance(view, gym.Env) else out[4]["left"])
+        done = (out[2] or out[3]) if isinstance(view, gym.Env) else not view.agents
+    assert done and [i["success"] for i in infos] == [True, False, False], [i["success"] for i in infos]
+    return infos
+
+
+@pytest.mark.parametrize("mode, counts", [("ever", True), ("final", False)])
+def test_success_mode_decides_whether_an_episode_that_left_success_counts(mode, counts):
+    """info["is_success"] at the last step (what SB3's success rate reads), as the single-arm env's success_mode:
+    'ever' (the default) counts an episode that succeeded and then left success, 'final' does not; both views."""
+    from vlapro_envs.bimanual.gym_env import BimanualGymEnv
+
+    envs = [gym.make("VLAPro/bimanual-dual-place-v0", max_episode_steps=3, success_mode=mode),
+            parallel_env("bimanual-dual-place", max_cycles=3, success_mode=mode)]
+    for view in envs:
+        _, info = view.reset(seed=0)
+        assert not (info if isinstance(view, gym.Env) else info["left"])["is_success"]
+        core = view.unwrapped.core if isinstance(view, gym.Env) else view.core
+        infos = _succeed_then_leave(view, core)
+        assert [i["is_success"] for i in infos] == [True, counts, counts]
+        _, info = view.reset(seed=0)  # the flag starts over at every reset
+        assert (info if isinstance(view, gym.Env) else info["left"])["is_success"] is False
+        view.close()
+    assert BimanualGymEnv("bimanual-lift").core.success_mode == "ever"  # the single-arm env's default
+
+
+def test_a_bad_success_mode_is_refused_naming_the_allowed_ones():
+    from vlapro_envs.bimanual.gym_env import BimanualGymEnv
+    from vlapro_envs.errors import ConfigError
+
+    for make in (BimanualGymEnv, parallel_env, lambda task, **kw: gym.make("VLAPro/bimanual-seen-v0", **kw)):
+        with pytest.raises(ConfigError, match="success_mode must be one of 'ever', 'final'; got 'any'"):
+            make("bimanual-handover", success_mode="any")
+
+
 def test_sb3_counts_a_bimanual_success():
     """SB3 takes the success rate from info["is_success"] of each finished episode (Monitor, rollout/success_rate)."""
     from stable_baselines3 import PPO

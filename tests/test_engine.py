@@ -310,3 +310,30 @@ def test_env_pools_are_bounded_by_count_and_cost(monkeypatch):
     assert cache[("env-pool-order",)] == [("env-pool", "VLAPro/reach-v0", 20, ())]
     assert engine.pooled_env(cache, "VLAPro/reach-v0", 0, max_steps=20) is b[0]
     assert engine.pooled_env(cache, "VLAPro/reach-v0", 0, max_steps=10) is not a[0]  # closed, made again
+
+
+def test_an_env_that_renders_its_rgbd_sensor_costs_as_a_pixel_env(monkeypatch):
+    """A job under a perception backbone renders each env's RGB-D sensor (render_rgbd): its pool counts the env
+    as rendering, when the caller says so (sensor=True) and once the env holds the sensor's GL context."""
+    from vlapro_envs.experiments import engine_episodes as engine
+
+    assert engine._env_cost({}, sensor=True) == engine.PIXEL_ENV_COST
+    assert engine._env_cost({"obs_mode": "state+pixels"}, sensor=True) == 2 * engine.PIXEL_ENV_COST - 1
+    monkeypatch.setattr(engine, "POOL_COST_KEPT", 2 * engine.PIXEL_ENV_COST)
+    cache: dict = {}
+    a = [engine.pooled_env(cache, "VLAPro/reach-v0", i, max_steps=10) for i in range(2)]
+    assert [env.unwrapped.open_renderers for env in a] == [0, 0]
+    for env in a:  # what PerceivedStateWrapper does at each step
+        env.reset(seed=0)
+        env.unwrapped.render_rgbd(128, 128)
+    assert [env.unwrapped.open_renderers for env in a] == [1, 1]
+    engine.pooled_env(cache, "VLAPro/reach-v0", 0, max_steps=20)  # 2 sensor envs and a state env: over the cost
+    assert cache[("env-pool-order",)] == [("env-pool", "VLAPro/reach-v0", 20, ())]
+    assert a[0].unwrapped.open_renderers == 0  # closed
+    cache = {}  # declared before any render: the sensor pool's envs count from the start
+    [engine.pooled_env(cache, "VLAPro/reach-v0", i, max_steps=10) for i in range(2)]
+    b = [engine.pooled_env(cache, "VLAPro/reach-v0", i, max_steps=20, sensor=True) for i in range(2)]
+    assert cache[("env-pool-order",)] == [("env-pool", "VLAPro/reach-v0", 20, ())]  # 2 + 4 + 4 > 8: the state pool went
+    assert not hasattr(b[0].unwrapped, "sensor") and b[0].unwrapped.open_renderers == 0  # not an env setting
+    for env in b:
+        env.close()

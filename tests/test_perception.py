@@ -3,6 +3,8 @@ its camera readout finds points through the pinhole that rendered them."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,8 +12,8 @@ torch = pytest.importorskip("torch")
 
 from vlapro_envs.errors import ConfigError  # noqa: E402
 from vlapro_envs.policies.perception import (PerceptionConfig, PerceptionNet, backproject,  # noqa: E402
-                                             evaluate_perception, frames_to_input, inference_ms, load_perception,
-                                             save_perception, train_perception)
+                                             evaluate_perception, frames_to_input, heatmap_loss, inference_ms,
+                                             load_perception, save_perception, train_perception)
 from vlapro_envs.rendering import CameraGeometry  # noqa: E402
 
 
@@ -87,6 +89,25 @@ def test_the_random_shift_moves_the_keypoints_back():
         c = net.keypoints(shifted)[0]
     # translation-equivariant up to the maps' border: the shift taken back lands nearer than ignoring it
     assert (a - b)[..., 0].abs().mean() < (a - c)[..., 0].abs().mean()
+
+
+def test_the_heatmap_logits_come_back_from_forward_and_no_batch_stays_on_the_net(one_torch_thread):
+    cfg = PerceptionConfig(width=8, hidden=32, batch=16, shift=2, targets=("obj", "grip"), steps=2)
+    data = _rendered(n=16)
+    model = train_perception(data, cfg)
+    without = train_perception(data, replace(cfg, heatmap=0.0))
+    assert model.log[-1]["loss"] != without.log[-1]["loss"]  # the heatmap term reached the training loss
+    x = frames_to_input(data["rgb"], data["depth"], model.config)
+    with torch.no_grad():
+        pred, logits = model.net(x, with_logits=True)
+        assert torch.equal(pred, model.net(x)) and logits.shape == (16, 1, 12, 12)  # one map per point, half-res
+        loss = heatmap_loss(logits, torch.as_tensor(np.c_[data["obj"], data["grip"]]), model.config, (24, 24))
+    assert torch.isfinite(loss) and float(loss) > 0
+    model.predict(data["rgb"], data["depth"])
+    mlp = PerceptionNet(PerceptionConfig(**SMALL))
+    assert mlp(x, with_logits=True)[1] is None
+    for net in (model.net, mlp):  # no per-batch tensor (nor its graph) is kept on the module
+        assert [k for k, v in vars(net).items() if isinstance(v, torch.Tensor)] == [] and not hasattr(net, "_logits")
 
 
 def test_training_lowers_the_loss_and_beats_the_mean(one_torch_thread):

@@ -429,6 +429,14 @@ class VLAProTaskEnv(gym.Env[Any, np.ndarray]):
             self._rgbd[size] = renderer
         return renderer.render_rgbd(self.unwrapped_metaworld.data)
 
+    @property
+    def open_renderers(self) -> int:
+        """How many GL contexts this env holds in this process: its frame renderer's and one per
+        :meth:`render_rgbd` size used (each costs more memory than the env's simulation; the engine's
+        env pools count them)."""
+        renderers = ([self._renderer] if self._renderer is not None else []) + list(self._rgbd.values())
+        return sum(r.is_open for r in renderers)
+
     def close(self) -> None:
         """Free the renderer and Meta-World's env; idempotent. The env refuses reset/step afterwards."""
         for renderer in self._rgbd.values():

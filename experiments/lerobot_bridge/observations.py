@@ -12,9 +12,11 @@ ones its own Meta-World env (``lerobot.envs.metaworld``) uses:
 * ``task_description`` (the episode's instruction: LeRobot gives it to language-conditioned
   policies such as SmolVLA and pi0) and ``task`` (the task's name) are attributes, read with
   ``env.call``;
-* ``info["is_success"]`` at every step; with ``terminate_on_success`` the episode ends at the
-  first success, and Gymnasium's vector env puts that step's info under ``final_info``, where
-  ``lerobot-eval`` reads success from.
+* ``info["is_success"]`` at every step: the current step's ``success``, as LeRobot's Meta-World env
+  sets it, whatever the env's ``success_mode`` (``lerobot-eval`` itself counts an episode in which
+  any step succeeded); with ``terminate_on_success`` the episode ends at the first success, and
+  Gymnasium's vector env puts that step's info under ``final_info``, where ``lerobot-eval`` reads
+  success from.
 
 :class:`LeRobotObservation` makes that view of any suite env (task, family split, visual
 randomisation) and keeps the suite's own info (``stage``, ``procedural_state``...).

@@ -21,7 +21,8 @@ from gymnasium import spaces
 from numpy._core.umath import clip as _clip
 
 from ..annotation import StageTracker
-from ..env import ActionError
+from ..env import SUCCESS_MODES, ActionError
+from ..errors import check_choice
 from .catalog import AGENTS, BimanualTaskSpec, get_bimanual_task
 from .scene import BimanualSim
 
@@ -60,8 +61,10 @@ def state_space() -> spaces.Box:
 class BimanualCore:
     """The episode logic shared by the PettingZoo and Gymnasium views of one task."""
 
-    def __init__(self, task: str | BimanualTaskSpec, *, width: int = 224, height: int = 224) -> None:  # noqa: D107
+    def __init__(self, task: str | BimanualTaskSpec, *, width: int = 224, height: int = 224,
+                 success_mode: str = "ever") -> None:  # noqa: D107
         self.task = task if isinstance(task, BimanualTaskSpec) else get_bimanual_task(task)
+        self.success_mode = check_choice("success_mode", success_mode, SUCCESS_MODES)
         self.sim = BimanualSim(self.task, width=width, height=height)
         self.trackers = {
             side: StageTracker(
@@ -77,6 +80,7 @@ class BimanualCore:
         self._prev = {side: np.zeros(18) for side in AGENTS}
         self._eval_info: dict[str, Any] = {"success": False}
         self.success = False
+        self.succeeded = False  # the episode has succeeded at some step (is_success in "ever" mode)
         self.instruction = self.task.instruction
         self._dist_scale = 10.0
 
@@ -130,6 +134,7 @@ class BimanualCore:
                 break
         info["success"] = ok
         self.success = ok
+        self.succeeded = ok if reset else self.succeeded or ok
 
     def observation(self, side: str) -> np.ndarray:
         """A fresh copy of ``side``'s observation."""
@@ -172,9 +177,11 @@ class BimanualCore:
         return 0.5 * (self.progress(AGENTS[0]) + self.progress(AGENTS[1]))
 
     def arm_info(self, side: str) -> dict[str, Any]:
-        """``side``'s annotation: ``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``,
-        and ``is_success`` (the same value: where SB3's ``Monitor``, ``EvalCallback`` and
-        ``rollout/success_rate`` look, as in the single-arm env's info)."""
+        """``side``'s annotation: ``task``, ``instruction``, ``stage``, ``procedural_state``, ``success``
+        (this step's), and ``is_success``, where SB3's ``Monitor``, ``EvalCallback`` and
+        ``rollout/success_rate`` look at an episode's last step, by :attr:`success_mode` as in the
+        single-arm env: ``"ever"`` whether the episode has succeeded at any step so far, ``"final"``
+        this step's ``success``."""
         tracker = self.trackers[side]
         return {
             "task": self.task.name,
@@ -182,5 +189,5 @@ class BimanualCore:
             "stage": tracker.stage,
             "procedural_state": tracker.state_dict(),
             "success": self.success,
-            "is_success": self.success,
+            "is_success": self.succeeded if self.success_mode == "ever" else self.success,
         }

@@ -47,9 +47,9 @@ class BimanualGymEnv(Lifecycle, gym.Env[Any, np.ndarray]):
     :mod:`vlapro_envs.bimanual.core`). ``info`` keeps the suite's annotation contract:
     ``procedural_state`` and ``stage`` are the task's primary arm's (its ``D_i`` is the one
     :func:`~vlapro_envs.bimanual.catalog.task_view` reports), ``info["arms"]`` holds both arms'
-    ``procedural_state`` and ``stage``, ``success`` is the task's and ``is_success`` the same
-    value (SB3's success rate). The time limit is the registered ``TimeLimit`` (500 steps), as for
-    the single-arm ids. ``reset(seed=s)`` fixes the episode and its first frame.
+    ``procedural_state`` and ``stage``, ``success`` is the task's at this step and ``is_success``
+    SB3's success flag, by ``success_mode``. The time limit is the registered ``TimeLimit`` (500
+    steps), as for the single-arm ids. ``reset(seed=s)`` fixes the episode and its first frame.
 
     Args:
         task: bimanual task name, e.g. ``"bimanual-handover"``.
@@ -58,6 +58,10 @@ class BimanualGymEnv(Lifecycle, gym.Env[Any, np.ndarray]):
         camera_name, width, height: the frame (default ``corner2``, 224x224; cameras:
             :data:`vlapro_envs.bimanual.inputs.CAMERAS`).
         terminate_on_success: end the episode on success (default: never terminates).
+        success_mode: what ``info["is_success"]`` (SB3's success rate) reports, as in the single-arm
+            env (:data:`~vlapro_envs.env.SUCCESS_MODES`): ``"ever"`` (default), True from the
+            episode's first successful step to its end (Meta-World's convention); ``"final"``, the
+            current step's ``success``. ``info["success"]`` is always the current step's.
 
     Example:
         >>> import gymnasium as gym, vlapro_envs
@@ -80,19 +84,21 @@ class BimanualGymEnv(Lifecycle, gym.Env[Any, np.ndarray]):
         width: int = 224,
         height: int = 224,
         terminate_on_success: bool = False,
+        success_mode: str = "ever",
     ) -> None:
         self._closed = True  # until construction succeeds: close() has nothing to free
         self._renderer: FastRenderer | None = None
         spec = get_bimanual_task(task)
         # the suite's one check of constructor arguments, before anything is built
         kw = check_bimanual_kwargs(obs_mode=obs_mode, render_mode=render_mode, camera_name=camera_name, width=width,
-                                   height=height, terminate_on_success=terminate_on_success)
+                                   height=height, terminate_on_success=terminate_on_success, success_mode=success_mode)
         obs_mode, render_mode, width, height = kw["obs_mode"], kw["render_mode"], kw["width"], kw["height"]
         self.observation_space = _observation_space(obs_mode, width, height)
         self.action_space = spaces.Box(-1.0, 1.0, (8,), dtype=np.float32)
         self.obs_mode, self.render_mode = obs_mode, render_mode
         self.terminate_on_success = kw["terminate_on_success"]
-        self.core = BimanualCore(spec, width=width, height=height)
+        self.success_mode = kw["success_mode"]
+        self.core = BimanualCore(spec, width=width, height=height, success_mode=self.success_mode)
         self.task = spec
         self._label = spec.env_id
         if obs_mode != "state" or render_mode == "rgb_array":

@@ -67,13 +67,16 @@ class IgnoredOptionWarning(VLAProError, UserWarning):
 
 
 def check_bimanual_kwargs(*, obs_mode: Any = "state", render_mode: Any = None, camera_name: Any = "corner2",
-                          width: Any = 224, height: Any = 224, terminate_on_success: Any = False) -> dict[str, Any]:
+                          width: Any = 224, height: Any = 224, terminate_on_success: Any = False,
+                          success_mode: Any = "ever") -> dict[str, Any]:
     """The constructor arguments of a bimanual env, checked by the suite's one check (:func:`~vlapro_envs.env.check_env_kwargs`).
 
     ``render_mode`` and ``camera_name`` are narrower than the single-arm env's: ``None`` or
-    ``"rgb_array"``, and one of :data:`CAMERAS`. Raises :class:`~vlapro_envs.errors.ConfigError`.
+    ``"rgb_array"``, and one of :data:`CAMERAS`; ``success_mode`` is the single-arm env's (one of
+    :data:`~vlapro_envs.env.SUCCESS_MODES`). Raises :class:`~vlapro_envs.errors.ConfigError`.
     """
-    out = check_env_kwargs(obs_mode=obs_mode, width=width, height=height, terminate_on_success=terminate_on_success)
+    out = check_env_kwargs(obs_mode=obs_mode, width=width, height=height, terminate_on_success=terminate_on_success,
+                           success_mode=success_mode)
     out["render_mode"] = check_choice("render_mode", render_mode, RENDER_MODES)
     out["camera_name"] = check_choice("camera_name", camera_name, CAMERAS)
     return out

@@ -37,9 +37,10 @@ class BimanualParallelEnv(Lifecycle, ParallelEnv):
     and the same 43-dim observation space (spaces are built once: ``observation_space(agent)``
     returns the same object every call). The reward is shared: both agents get the task's
     reward. ``infos[agent]`` holds that arm's ``procedural_state`` and ``stage`` in its own
-    ``D_i``, the task's ``success`` (and ``is_success``, the same value), ``task`` and
-    ``instruction``. Every agent is truncated after ``max_cycles`` steps; with
-    ``terminate_on_success`` both terminate on success.
+    ``D_i``, the task's ``success`` at this step, ``is_success`` (by ``success_mode``, as in the
+    Gymnasium view: ``"ever"``, the default, whether the episode has succeeded at any step so far;
+    ``"final"``, this step's ``success``), ``task`` and ``instruction``. Every agent is truncated
+    after ``max_cycles`` steps; with ``terminate_on_success`` both terminate on success.
 
     ``step(actions)`` takes a dict with one action per live agent: ``None``, a list, an unknown or
     misspelt agent key or a missing agent raise :class:`~vlapro_envs.env.ActionError`.
@@ -67,21 +68,23 @@ class BimanualParallelEnv(Lifecycle, ParallelEnv):
         width: int = 224,
         height: int = 224,
         terminate_on_success: bool = False,
+        success_mode: str = "ever",
     ) -> None:
         self._closed = True  # until construction succeeds
         self._renderer: FastRenderer | None = None
         spec = get_bimanual_task(task)
         # the suite's one check of constructor arguments, before anything is built
         kw = check_bimanual_kwargs(render_mode=render_mode, camera_name=camera_name, width=width, height=height,
-                                   terminate_on_success=terminate_on_success)
+                                   terminate_on_success=terminate_on_success, success_mode=success_mode)
         self.task = spec
         self._label = f"the parallel env of {spec.name}"
         self.max_cycles = check_int("max_cycles", max_cycles, low=1)
         self.render_mode = kw["render_mode"]
         self.terminate_on_success = kw["terminate_on_success"]
+        self.success_mode = kw["success_mode"]
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
-        self.core = BimanualCore(spec, width=kw["width"], height=kw["height"])
+        self.core = BimanualCore(spec, width=kw["width"], height=kw["height"], success_mode=self.success_mode)
         self._obs_space = agent_observation_space()
         self._act_space = spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
         self.observation_spaces = {a: self._obs_space for a in AGENTS}
