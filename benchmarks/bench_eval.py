@@ -24,10 +24,19 @@ Measured in one run, on this machine:
    pairs that share a task (what a job's episodes retrieve: a union of 3 tasks; batch 32 only)
    and merged k=2 (every fused weight written at activation); median of ``--trials`` interleaved
    trials, and the activation (switch) cost beside it, since the engine activates once per forward.
-   ``--forward-only`` measures this part alone and writes it into the existing results (the
-   other parts and their command kept), printing its ratios.
+   ``--forward-only`` measures this part (and part 5) alone and writes it into the existing
+   results (the other parts and their command kept), printing its ratios.
 4. **Batching and rounding.** Each episode of the job list run alone (batch 1) against in its
    job's batch: how many outcomes (success, steps) differ.
+5. **Extractor per chunk, beside fusion.** What a chunk boundary costs besides the forward, as
+   the engine builds it (:class:`vlapro_envs.experiments.methods.RunContext`): each extractor's
+   call (eq. 3: oracle, zero-shot on the state, zero-shot on proprioception, and the learned one
+   where the run has it fitted; nothing is trained here), eq. 4-6 retrieval at k=2, and the
+   fusion of the chunk (switch to a k=2 pair, one forward, unload), each over the chunk
+   boundaries of one expert episode of a paper-track unseen task, interleaved in every trial
+   with the baseline, the base policy's forward at batch 1; ratios against it. The extractor's
+   ``reset`` (once per episode; the zero-shot plan and the learned instruction embedding are
+   memoised per instruction) is timed apart, cold (the text model already loaded).
 
 Needs a trained run (``--root``: the main job's ``vlapro eval --quick --root artifacts/quick``
 folder; built with the quick preset if missing). Writes ``docs/results/speed/engine_bench.{json,md,png}``.
@@ -173,6 +182,118 @@ def forward_ratios(run: Path, trials: int = 300) -> dict:
     return out
 
 
+def chunk_boundaries(task: str, seed: int = 1000, horizon: int = 8, steps: int = 200) -> tuple[str, list]:
+    """The instruction and the ``(obs, info)`` of every chunk boundary of one expert episode of ``task``."""
+    from vlapro_envs.env import VLAProTaskEnv
+    from vlapro_envs.experts import make_expert
+
+    env = VLAProTaskEnv(task)
+    obs, info = env.reset(seed=seed)
+    expert = make_expert(task)
+    out = []
+    for t in range(steps):
+        if t % horizon == 0:
+            out.append((obs.copy(), dict(info)))
+        obs, _, term, trunc, info = env.step(expert(obs))
+        if term or trunc or info.get("success"):
+            break
+    env.close()
+    return str(out[0][1]["instruction"]), out
+
+
+EXTRACTOR_ROWS = ("oracle", "zero_shot", "zero_shot_proprio", "learned")
+"""The extractors part 5 times (:data:`vlapro_envs.experiments.engine.EXTRACTORS`); the learned one where fitted."""
+
+
+def extractor_latency(run: Path, task: str = "block-place-behind", trials: int = 200) -> dict:
+    """Part 5: per chunk boundary, each extractor's call, retrieval and the chunk's fusion against the base forward (us)."""
+    import torch
+
+    from vlapro_envs.experiments.engine import EngineError
+    from vlapro_envs.experiments.methods import RunContext
+    from vlapro_envs.policies.extractors import append_dedup
+
+    torch.set_num_threads(1)
+    ctx = RunContext(str(run), "minilm")
+    instruction, boundaries = chunk_boundaries(task, horizon=ctx.horizon)
+    emb = ctx.encoder([instruction])  # loads the text model: the resets below time their own work, not its load
+    exts, missing, reset_us = {}, {}, {}
+    for name in EXTRACTOR_ROWS:
+        try:
+            exts[name] = ctx.extractor(name)
+        except EngineError as exc:
+            missing[name] = str(exc)
+            continue
+        t0 = time.perf_counter()
+        exts[name].reset(instruction)  # cold: the first episode of this instruction
+        reset_us[name] = (time.perf_counter() - t0) * 1e6
+    queries = [exts["oracle"](o, i, []) for o, i in boundaries]
+    xs = [torch.as_tensor(np.asarray(o, dtype=np.float32)[None]) for o, _ in boundaries]
+    a, b = ctx.bank.tasks[:2]
+    pair = {a: 0.6, b: 0.4}
+
+    def forward() -> None:
+        for x in xs:
+            ctx.policy(x, emb)
+
+    def fused_chunk() -> None:
+        for x in xs:
+            ctx.handle.activate(pair)
+            ctx.policy(x, emb)
+            ctx.handle.deactivate()
+
+    def extract(ext):
+        def f() -> None:
+            ext.reset(instruction)
+            history: list = []
+            for o, i in boundaries:
+                append_dedup(history, ext(o, i, history))
+        return f
+
+    def retrieve() -> None:
+        for q in queries:
+            ctx.bank.retrieve(q, k=2)
+
+    fns = {"base_forward": forward, "fusion_k2": fused_chunk, "retrieval_k2": retrieve,
+           **{f"extract_{n}": extract(e) for n, e in exts.items()}}
+    times: dict[str, list] = {k: [] for k in fns}
+    order = list(fns)
+    rng = np.random.default_rng(0)
+    with torch.no_grad():
+        for f in fns.values():
+            f()  # warm-up
+        for _ in range(trials):
+            rng.shuffle(order)
+            for k in order:
+                t0 = time.perf_counter()
+                fns[k]()
+                times[k].append((time.perf_counter() - t0) / len(boundaries))
+    ctx.handle.detach()
+    med = {k: float(np.median(v)) * 1e6 for k, v in times.items()}
+    return {"task": task, "instruction": instruction, "boundaries": len(boundaries), "trials": trials,
+            "per_chunk_us": med, "ratio_to_base_forward": {k: v / med["base_forward"] for k, v in med.items()},
+            "reset_cold_us": reset_us, "not_timed": missing}
+
+
+def extractor_markdown(e: dict) -> list[str]:
+    """Part 5's section (the rows of :func:`extractor_latency`)."""
+    us, ratio, reset = e["per_chunk_us"], e["ratio_to_base_forward"], e["reset_cold_us"]
+    rows = [["base forward, batch 1 (baseline)", "base_forward", ""],
+            ["fusion: switch to a k=2 pair, forward, unload", "fusion_k2", ""],
+            ["retrieval, eq. 4-6, k=2", "retrieval_k2", ""]]
+    rows += [[f"extractor {n} (eq. 3)", f"extract_{n}", n] for n in EXTRACTOR_ROWS]
+    table = [[label, f"{us[key]:.1f}", f"{ratio[key]:.2f}x", f"{reset[n] / 1e3:.1f}" if n in reset else ""]
+             if key in us else [label, "not timed", "", e["not_timed"].get(n, "").split(";")[0]]
+             for label, key, n in rows]
+    return ["", f"## Extractor per chunk, beside fusion (us per chunk boundary, median of {e['trials']} interleaved trials)",
+            "", f"Over the {e['boundaries']} chunk boundaries of one expert episode of {e['task']} (the paper track's), "
+            "as the engine builds each piece (`RunContext`); ratios against the base forward timed in the same trials. "
+            "Reset: the extractor's once-per-episode call, cold (the first episode of the instruction, the text model "
+            "loaded; the zero-shot extractors share one process-wide cache of the schema values' description "
+            "embeddings, which the first one fills).", "",
+            markdown_table(["per chunk", "us", "/ base forward", "reset, cold (ms)"], table)]
+
+
 def render(result: dict) -> str:
     """The results Markdown of one ``result`` (what :func:`main` writes to JSON)."""
     rows, fwd, bk = result["steps"], result["forward_us"], result["backends"]
@@ -209,6 +330,8 @@ def render(result: dict) -> str:
           "", "## Batching and rounding", "",
           f"{result['rounding']['outcome_differs']} of {result['rounding']['episodes']} episodes end differently "
           "(success or step count) run alone than in their job's batch."]
+    if result.get("extractors"):
+        md += extractor_markdown(result["extractors"])
     return "\n".join(md)
 
 
@@ -244,11 +367,13 @@ def main(argv=None) -> dict:
             raise SystemExit(f"--forward-only writes into {path}, which does not exist yet; run the whole benchmark first")
         result = json.loads(path.read_text())
         result["forward_us"] = forward_ratios(run, a.trials)
+        result["extractors"] = extractor_latency(run)
         result["forward"] = {"command": command, "trials": a.trials, "load_average": os.getloadavg()}
         write_json(path, result)
         md = render(result)
         write_text(a.out.with_suffix(".md"), md)
         print(md[md.index("## Fused forward"):md.index("## Batching")].strip())
+        print(md[md.index("## Extractor per chunk"):].strip())
         return result
     tasks = [t for t in a.tasks.split(",") if t]
     seeds = tuple(range(1000, 1000 + a.episodes))
@@ -301,6 +426,7 @@ def main(argv=None) -> dict:
     result = {"command": command, "steps": rows, "repeats": a.repeats,
               "backends": {"jobs": len(jl), "episodes": sum(len(j.seeds) for j in jl), **backends},
               "rounding": {"episodes": total, "outcome_differs": diffs}, "forward_us": fwd,
+              "extractors": extractor_latency(run),
               "forward": {"command": command, "trials": a.trials, "load_average": os.getloadavg()},
               "load_average": os.getloadavg(), "environment": environment()}
     md = render(result)

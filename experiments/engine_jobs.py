@@ -15,7 +15,7 @@ from typing import Any, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from vlapro_envs.errors import ConfigError, VLAProError, check_choice, check_int, check_seeds, short_repr
+from vlapro_envs.errors import ConfigError, VLAProError, check_choice, check_int, check_number, check_seeds, short_repr
 
 __all__ = [
     "EngineError",
@@ -45,6 +45,8 @@ METHOD_KINDS: dict[str, str] = {
     "vlapro": "vlapro_envs.experiments.methods:build_policy_method",
     "source_lora": "vlapro_envs.experiments.methods:build_policy_method",
     "reconditioned": "vlapro_envs.experiments.methods:build_policy_method",
+    # fitting the retrieval gate: per-chunk credit from branched continuations (vlapro_envs.experiments.gate_fit)
+    "gate_credit": "vlapro_envs.experiments.gate_fit:build_credit_method",
     # scripted experts: the task's own (``expert``) or its declared source's (``source_expert``)
     "expert": "vlapro_envs.experiments.methods:build_expert_method",
     "source_expert": "vlapro_envs.experiments.methods:build_expert_method",
@@ -85,13 +87,16 @@ class Method:
         gate: ``vlapro`` only: a gate name that falls back to the base when retrieval is unsure
             (``None``: no gate).
         params: any further settings as ``((name, value), ...)`` (JSON scalars), e.g.
-            BehaviorVLA's ``(("config", "full"), ("guidance", 1.0))``.
+            BehaviorVLA's ``(("config", "full"), ("guidance", 1.0))``. ``vlapro`` reads
+            ``temperature``: eq. 6's softmax temperature (a number > 0; absent: 1.0, the paper's).
 
     Example:
         >>> Method("vlapro", extractor="oracle", k=2).name
         'vlapro[oracle,k=2]'
         >>> Method("behaviorvla", params=(("config", "full"), ("guidance", 2.0))).name
         'behaviorvla[config=full,guidance=2.0]'
+        >>> Method("vlapro", extractor="oracle", k=2, params=(("temperature", 0.05),)).name
+        'vlapro[oracle,k=2,temperature=0.05]'
     """
 
     kind: str
@@ -115,6 +120,12 @@ class Method:
         for k, v in params:
             if not isinstance(v, (str, int, float, bool, type(None))):
                 raise _MethodError(f"Method.params[{k!r}]", v, "must be a JSON scalar (str, int, float, bool, None)")
+        if "temperature" in dict(params):
+            if self.kind != "vlapro":
+                raise _MethodError("Method.params['temperature']", dict(params)["temperature"],
+                                   f"(eq. 6's softmax temperature) applies to kind 'vlapro' only, not {self.kind!r}")
+            check_number("Method.params['temperature']", dict(params)["temperature"], low=0, low_open=True,
+                         error=_MethodError)
         object.__setattr__(self, "params", params)
 
     @property

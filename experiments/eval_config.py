@@ -33,6 +33,7 @@ __all__ = [
     "TABLE1_KINDS",
     "ROW_KINDS",
     "ABLATION_BUILD",
+    "ABLATION_TEMPERATURE",
     "FULL_TASKS",
     "QUICK_TASKS",
     "table1_methods",
@@ -40,16 +41,33 @@ __all__ = [
     "EvalPreset",
     "PRESETS",
     "EvalConfig",
+    "TRAIN_ON",
+    "PERCEIVED_RUNS",
 ]
+
+TRAIN_ON = ("state", "perceived")
+"""What :attr:`EvalConfig.train_on` names: the observations the evaluated runs were trained on."""
+PERCEIVED_RUNS = "perceived"
+"""The folder under a root that holds the runs trained on perceived demos (``train_on="perceived"``)."""
 
 TABLE1_KINDS = ("base", "vlapro", "source_lora", "reconditioned", "source_expert")
 """The engine method kinds of table 1's rows."""
-ROW_KINDS = ("base", "vlapro", "gated", "dropout", "source_lora", "reconditioned", "source_expert")
+ROW_KINDS = ("base", "vlapro", "gated", "dropout", "temperature", "source_lora", "reconditioned", "source_expert")
 """What ``--methods`` names: the kinds, plus ``gated`` (``vlapro`` at k=2 with the gate fitted leave
-one task out on seen tasks, :mod:`.gating`, per extractor) and ``dropout`` (oracle ``vlapro`` at
-k=2 on a second build whose LoRAs were trained with instruction dropout, the ablation row)."""
+one task out on seen tasks, :mod:`.gating`, per extractor), ``dropout`` (oracle ``vlapro`` at
+k=2 on a second build whose LoRAs were trained with instruction dropout, the ablation row) and
+``temperature`` (``vlapro`` at k=2 with eq. 6's softmax at :data:`ABLATION_TEMPERATURE`, per
+extractor, the ablation row)."""
 ABLATION_BUILD = "dropout"
 """``Method.params`` ``build`` value of the dropout-ablation row; its runs live in ``<root>/dropout/``."""
+ABLATION_TEMPERATURE = 0.05
+"""Eq. 6's softmax temperature in the ``temperature`` ablation row (the paper's, and every other row's, is 1).
+
+From the score spread: MiniLM eq. 4 scores of the retrieved pair lie in 0.89-1.0 and the top-1
+minus top-2 gap at the paper track's chunk boundaries (quick run, oracle k=2, 4,114 boundaries)
+has quartiles 0.011 / 0.035 / 0.043, so at T=1 the pair is fused at 0.50-0.51 / 0.49-0.50. At
+T=0.05 the median gap weighs the top-1 2:1 (0.035 / 0.05 ~ ln 2: 0.67 / 0.33; quartiles 0.55-0.70),
+halfway between the near-uniform pair and k=1's top-1 alone; T=0.1 would give 0.59, close to uniform."""
 FULL_TASKS = task_set("open-unseen")
 """The open track's unseen tasks (``data/tracks.json``'s ``open-unseen``): the 4 biased relational
 unseen tasks and the 5 unseen tasks whose source is in the quick seen set."""
@@ -65,12 +83,15 @@ def table1_methods(kinds: Sequence[str] = ROW_KINDS, *, extractors: Sequence[str
                    ks: Sequence[int] = (1, 2, 3), gates: Sequence[str | None] = (None,),
                    k: int = DEFAULT_K) -> tuple[Method, ...]:
     """The rows for ``kinds`` (:data:`ROW_KINDS`); ``vlapro`` expands to every (extractor, k in
-    ``ks``, gate), ``gated`` to each extractor at ``k`` with its leave-one-task-out gate and
-    ``dropout`` to the oracle at ``k`` on the dropout-ablation build.
+    ``ks``, gate), ``gated`` to each extractor at ``k`` with its leave-one-task-out gate,
+    ``dropout`` to the oracle at ``k`` on the dropout-ablation build and ``temperature`` to each
+    extractor at ``k`` (>= 2: eq. 6 over one memory is 1) with eq. 6 at :data:`ABLATION_TEMPERATURE`.
 
     Example:
         >>> [m.name for m in table1_methods(("base", "vlapro", "gated", "dropout"), extractors=("oracle",), ks=(1, 2))]
         ['base', 'vlapro[oracle,k=1]', 'vlapro[oracle,k=2]', 'vlapro[oracle,k=2,gate=loto-oracle-k2]', 'vlapro[oracle,k=2,build=dropout]']
+        >>> [m.name for m in table1_methods(("temperature",), extractors=("oracle", "learned"))]
+        ['vlapro[oracle,k=2,temperature=0.05]', 'vlapro[learned,k=2,temperature=0.05]']
     """
     from .gating import gate_name
 
@@ -84,6 +105,11 @@ def table1_methods(kinds: Sequence[str] = ROW_KINDS, *, extractors: Sequence[str
             out += [Method("vlapro", extractor=e, k=int(k), gate=gate_name(e, k)) for e in extractors]
         elif kind == "dropout":
             out.append(Method("vlapro", extractor="oracle", k=int(k), params=(("build", ABLATION_BUILD),)))
+        elif kind == "temperature":
+            if int(k) < 2:
+                raise EvalError("k", k, "must be >= 2 for the temperature row (eq. 6 over one memory is 1)")
+            out += [Method("vlapro", extractor=e, k=int(k), params=(("temperature", ABLATION_TEMPERATURE),))
+                    for e in extractors]
         else:
             out.append(Method(kind))
     return tuple(out)
@@ -178,6 +204,13 @@ class EvalConfig:
             backbone, :class:`~vlapro_envs.wrappers.PerceivedStateWrapper`) or a backbone folder.
         visual: the envs' ``visual=`` (``None``: clean scenes; ``"randomized"``, or a level of
             :data:`vlapro_envs.visual.LEVELS`): it changes what frames show, never the state.
+        train_on: :data:`TRAIN_ON`. ``"state"``: the runs (``<root>/seed_<s>``) are trained on the
+            simulator's state, and with ``perception`` act on perceived object and goal (the object's
+            quaternion and the second object stay the simulator's). ``"perceived"`` (needs
+            ``perception``): the pixel rows: the runs (``<root>/perceived/seed_<s>``) are trained on
+            the demos replayed through the same backbone (:func:`.demo_perceive.perceive_demos`,
+            frames alternately clean and ``"randomized"``, those slots zeroed) and evaluated the same
+            way: no simulator state but proprioception at training or inference.
     """
 
     tasks: tuple[str, ...] | None = None
@@ -212,6 +245,7 @@ class EvalConfig:
     full_records: bool = False
     perception: str | None = None
     visual: str | None = None
+    train_on: str = "state"
 
     def __post_init__(self) -> None:
         from vlapro_envs.catalog import get_task
@@ -233,7 +267,12 @@ class EvalConfig:
             set_("methods", table1_methods(preset.kinds if self.kinds is None else tuple(self.kinds),
                                            extractors=tuple(self.extractors),
                                            ks=preset.ks if self.ks is None else tuple(self.ks)))
-        seen = ("" if self.perception is None else "_perceived") + ("" if self.visual is None else f"_{self.visual}")
+        check_choice("EvalConfig.train_on", self.train_on, TRAIN_ON, error=EvalError)
+        if self.train_on == "perceived" and self.perception is None:
+            raise EvalError("EvalConfig.train_on", self.train_on, "needs perception ('default' or a backbone folder): "
+                            "the runs train on demos that backbone perceived")
+        observed = {"state": "_perceived", "perceived": "_pixel"}[self.train_on] if self.perception else ""
+        seen = observed + ("" if self.visual is None else f"_{self.visual}")
         if self.name is None:
             set_("name", f"vlapro_{self.track}{preset.tag}{seen}_table1")
         elif self.name == "vlapro_table1" and seen:  # the default name: a perceived report never overwrites a state one
@@ -274,6 +313,9 @@ class EvalConfig:
                 raise EvalError("EvalConfig.visual", self.visual, str(exc)) from None
         if self.perception is not None and (not isinstance(self.perception, str) or not self.perception):
             raise EvalError("EvalConfig.perception", self.perception, "must be None, 'default' or a backbone folder")
+        if self.train_on == "perceived" and (self.fitted_gates or self.needs_ablation):
+            raise EvalError("EvalConfig.train_on", self.train_on, "does not fit gates or build the dropout ablation on "
+                            "perceived demos yet: leave the gated and dropout rows out (--methods), or train_on='state'")
         seeds = check_seeds("EvalConfig.train_seeds", self.train_seeds, error=EvalError)
         if len(set(seeds)) != len(seeds):
             raise EvalError("EvalConfig.train_seeds", list(seeds), "must be distinct training seeds")
@@ -334,6 +376,17 @@ class EvalConfig:
                                    if m.kind == "vlapro" and m.gate == gate_name(m.extractor, m.k)))
 
     @property
+    def observations(self) -> str:
+        """What the evaluated policies observe, in words (the report's ``config.observations``)."""
+        if self.perception is None:
+            return "simulator state (object and goal privileged)"
+        seen = f"object and goal perceived from RGB-D frames by backbone {self.perception!r}; hand and gripper proprioception"
+        if self.train_on == "perceived":
+            return (f"{seen}; object quaternion and second object zeroed (nothing privileged); the policies trained on "
+                    "demos perceived by the same backbone (clean and randomized frames)")
+        return f"{seen}; object quaternion and second object from the simulator (privileged); policies trained on state"
+
+    @property
     def needs_ablation(self) -> bool:
         return any(m.param("build") == ABLATION_BUILD for m in self.methods)
 
@@ -343,7 +396,5 @@ class EvalConfig:
                 "trials": self.trials, "eval_seed": self.eval_seed, "max_steps": self.max_steps,
                 "learned_epochs": self.learned_epochs, "bootstrap": self.bootstrap, "gate_trials": self.gate_trials,
                 "gate_seed": self.gate_seed, "eval_seeds": list(self.episode_seeds),
-                "observations": "simulator state (object and goal privileged)" if self.perception is None else
-                f"object and goal perceived from RGB-D frames by backbone {self.perception!r}; hand and gripper "
-                "proprioception; object quaternion and second object from the simulator",
+                "observations": self.observations, "train_on": self.train_on,
                 "visual": self.visual or "clean"}

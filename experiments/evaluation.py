@@ -16,7 +16,10 @@ and reports with rliable (:mod:`.stats`, :mod:`.report`). The rows
 
 Retrieval (VLA-Pro fig. 7a): over every chunk boundary of every ``vlapro`` episode, the MRR of
 the declared source in the bank's eq. 4 ranking of the query, its top-1 rate, and the most
-frequent top-1 memory per task (where retrieval goes instead).
+frequent top-1 memory per task (where retrieval goes instead). Similarity vs. gain (VLA-Pro
+fig. 7b, :func:`similarity_gain`): per ``vlapro`` row and task, the eq. 4 score of the memories it
+fused against its success gain over the base, in the JSON, the Markdown and
+``<name>_similarity_gain.png``.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import numpy as np
 from .engine import EpisodeRecord, Job, Method, make_backend, run_jobs
 from .eval_config import (
     ABLATION_BUILD,
+    ABLATION_TEMPERATURE,
     FULL_TASKS,
     PRESETS,
     QUICK_METHODS,
@@ -43,6 +47,7 @@ from .eval_config import (
     EvalConfig,
     EvalError,
     EvalPreset,
+    PERCEIVED_RUNS,
     table1_methods,
 )
 
@@ -54,6 +59,7 @@ __all__ = [
     "TABLE1_KINDS",
     "ROW_KINDS",
     "ABLATION_BUILD",
+    "ABLATION_TEMPERATURE",
     "table1_methods",
     "QUICK_METHODS",
     "FULL_TASKS",
@@ -63,6 +69,8 @@ __all__ = [
     "prepare_learned_extractors",
     "summarize",
     "retrieval_summary",
+    "similarity_gain",
+    "similarity_gain_markdown",
     "format_markdown",
     "run_eval",
     "extractor_accuracy",
@@ -81,7 +89,9 @@ def label(m: Method) -> str:
         return (f"VLA-Pro: {m.extractor} procedural state, top-{m.k} memories fused (eq. 4-6) per chunk"
                 + (f", gate {m.gate} (base where retrieval is unsure; fitted on seen tasks only)" if m.gate else "")
                 + (", memories trained with instruction dropout (0.3 base, 0.5 task; ablation)"
-                   if m.param("build") == ABLATION_BUILD else ""))
+                   if m.param("build") == ABLATION_BUILD else "")
+                + (f", eq. 6 softmax at temperature {m.param('temperature')} (ablation; the paper's is 1)"
+                   if m.param("temperature") is not None else ""))
     return LABELS.get(m.kind, m.kind)
 
 
@@ -104,7 +114,8 @@ def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *,
                 jobs.append(Job(m, t, config.episode_seeds, None, None, config.max_steps, options=(("source", sources[t]),)))
                 continue
             for seed, run in (ablation_runs if m.param("build") == ABLATION_BUILD else runs):
-                perceive = (("perception", config.perception),) if config.perception else ()
+                perceive = ((("perception", config.perception),) + ((("privileged", "zero"),)
+                            if config.train_on == "perceived" else ())) if config.perception else ()
                 jobs.append(Job(m, t, config.episode_seeds, seed, str(Path(run).resolve()), config.max_steps,
                                 env_kwargs=(("visual", config.visual),) if config.visual else (),
                                 options=(("embedder", embedder), ("source", sources[t])) + perceive))
@@ -195,6 +206,55 @@ def retrieval_summary(records: Sequence[EpisodeRecord], sources: Mapping[str, st
     return out
 
 
+def similarity_gain(records: Sequence[EpisodeRecord], summary: Mapping[str, Any]) -> dict[str, Any]:
+    """VLA-Pro fig. 7b: per ``vlapro`` row and task, the retrieval similarity of the memories it fused against its gain.
+
+    A chunk boundary's similarity is ``sum_j alpha_j s_j``: the retrieved memories' eq. 4 scores
+    weighted by their eq. 6 weights (at k=1, the top-1's score), from the retrieval log's scores
+    (:mod:`.methods`); boundaries where nothing was fused (gated, or nothing retrieved) are left
+    out. A (row, task) point is the mean over its boundaries (every training seed and episode)
+    against the gain, the row's mean success on the task minus the base's (``summary``'s
+    per-task cells). Per row, Pearson's r over its tasks (``None`` under 3 tasks or a constant).
+    Logs written before the scores were kept give no point. Returns ``{"points": [...],
+    "rows": {row: {"tasks", "pearson_r"}}}``, both empty without a ``base`` row.
+    """
+    base = summary.get("baseline")
+    cells = summary.get("cells", {})
+    sims: dict[tuple[str, str], list[float]] = {}
+    for r in records:
+        if base is None or not r.method.startswith("vlapro[") or r.method not in cells:
+            continue
+        for q in r.extra.get("queries", []):
+            if len(q) < 7 or q[4] or not q[1]:  # no scores logged, gated, or nothing retrieved
+                continue
+            sims.setdefault((r.method, r.task), []).append(float(np.dot(q[2], q[6])))
+    points = [{"method": m, "task": t, "similarity": float(np.mean(v)), "boundaries": len(v),
+               "gain": float(cells[m][t]["mean"] - cells[base][t]["mean"])}
+              for (m, t), v in sims.items() if t in cells[m] and t in cells[base]]
+    points.sort(key=lambda p: (summary["methods"].index(p["method"]), summary["tasks"].index(p["task"])))
+    rows: dict[str, Any] = {}
+    for m in dict.fromkeys(p["method"] for p in points):
+        x = np.array([p["similarity"] for p in points if p["method"] == m])
+        y = np.array([p["gain"] for p in points if p["method"] == m])
+        r_xy = float(np.corrcoef(x, y)[0, 1]) if len(x) >= 3 and x.std() > 0 and y.std() > 0 else None
+        rows[m] = {"tasks": len(x), "pearson_r": r_xy}
+    return {"points": points, "rows": rows}
+
+
+def similarity_gain_markdown(sg: Mapping[str, Any]) -> str:
+    """Fig. 7b's numbers as Markdown: one line per (row, task), then each row's correlation."""
+    text = ("\nSimilarity vs. gain (VLA-Pro fig. 7b): per row and task, the eq. 4 score of the memories fused at the "
+            "chunk boundaries (eq. 6-weighted, mean over boundaries; gated ones left out) against the row's success "
+            "minus the base's; figure `_similarity_gain.png`.\n\n| row | task | similarity | boundaries | gain |\n"
+            "|---|---|---|---|---|\n")
+    for p in sg["points"]:
+        text += f"| {p['method']} | {p['task']} | {p['similarity']:.3f} | {p['boundaries']} | {p['gain']:+.2f} |\n"
+    text += "\n| row | tasks | Pearson r (similarity, gain) |\n|---|---|---|\n"
+    for m, v in sg["rows"].items():
+        text += f"| {m} | {v['tasks']} | {'n/a' if v['pearson_r'] is None else format(v['pearson_r'], '+.2f')} |\n"
+    return text
+
+
 def summarize(records: Sequence[EpisodeRecord], config: EvalConfig) -> dict[str, Any]:
     """rliable aggregates and per-task cells (:func:`.report.summarize_records`) plus retrieval."""
     from .report import summarize_records
@@ -203,6 +263,9 @@ def summarize(records: Sequence[EpisodeRecord], config: EvalConfig) -> dict[str,
     s = summarize_records(records, names, config.tasks, baseline="base", reps=config.bootstrap,
                           labels={m.name: label(m) for m in config.methods})
     s["retrieval"] = retrieval_summary(records, config.sources)
+    sg = similarity_gain(records, s)
+    if sg["points"]:
+        s["similarity_gain"] = sg
     if "reconditioned" in names:  # fusion against retrieval as re-conditioning alone (paired, same runs and tasks)
         from .stats import aggregate
 
@@ -242,6 +305,8 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                 if c:
                     tops = ", ".join(f"{n} {share:.0%}" for n, share in c["top1_memories"])
                     text += f"| {m} | {t} | {c['source']} | {tops} |\n"
+    if s.get("similarity_gain"):
+        text += similarity_gain_markdown(s["similarity_gain"])
     if s.get("vs_reconditioned"):
         text += ("\nFusion against re-conditioning (the base on the top-1 retrieved task's instruction, no adapter): "
                  "paired difference over (training seed, task), stratified bootstrap 95 % CI.\n\n"
@@ -250,19 +315,7 @@ def format_markdown(result: Mapping[str, Any]) -> str:
             text += (f"| {m} | {v['diff_vs_base']:+.2f} [{v['diff_ci95'][0]:+.2f}, {v['diff_ci95'][1]:+.2f}] "
                      f"| {v['p_improve']:.2f} |\n")
     if result.get("gates"):
-        text += ("\nRetrieval gates, fitted on seen tasks only (each task's own memory left out of the bank) and frozen "
-                 "before the unseen episodes: the gate opens iff top-1 score >= min score and top-1/top-2 margin >= "
-                 "min margin (and, where required, the actions agree). Gain: chunk-summed success over the base on "
-                 "seen tasks; leave-one-task-out is the gain on each task under the gate fitted without it.\n\n"
-                 "| gate | training seed | min score | min margin | action agreement | LOTO gain | always-open gain "
-                 "| seen chunks |\n|---|---|---|---|---|---|---|---|\n")
-        fmt_t = lambda v: "none" if v is None else f"{v:.3f}"  # noqa: E731
-        for name, g in result["gates"].items():
-            for seed, d in g["gates"].items():
-                r = d.get("report", {})
-                text += (f"| {name} | {seed} | {fmt_t(d['min_score'])} | {fmt_t(d['min_margin'])} | "
-                         f"{'required' if d['require_action_agreement'] else 'no'} | {r.get('loto_gain', float('nan')):.1f} | "
-                         f"{r.get('always_open_gain', float('nan')):.1f} | {r.get('samples', 0)} |\n")
+        text += gates_markdown(result["gates"])
     if s.get("extraction"):
         from vlapro_envs.schema import SCORED_FIELDS
 
@@ -271,6 +324,40 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                  + " | ".join(SCORED_FIELDS) + " | all four |\n|---|" + "---|" * (len(SCORED_FIELDS) + 1) + "\n")
         for t, v in s["extraction"].items():
             text += f"| {t} | " + " | ".join(f"{v[f]:.2f}" for f in SCORED_FIELDS) + f" | {v['all']:.2f} |\n"
+    return text
+
+
+def gates_markdown(gates: Mapping[str, Any]) -> str:
+    """The fitted gates' table: rule, fit, leave-one-task-out and always-open gains, samples; and their cost."""
+    text = ("\nRetrieval gates, fitted on seen tasks only and frozen before the unseen episodes. `loto-*` "
+            "(the gated rows, vlapro_envs.experiments.gate_fit): each seen task run on a base LoRA trained without it, "
+            "its own memory left out of the bank, gain = per-chunk credit (the continuation's success from the chunk's "
+            "saved state with the memories on for that chunk minus with the base on it); `episode-*` (the former fit, "
+            "an ablation): the run's own base, each chunk credited with its episode's success minus the base's. "
+            "Leave-one-task-out is the gain on each task under the gate fitted without it.\n\n"
+            "| gate | training seed | rule | fit | LOTO gain | always-open gain | fit gain | samples (opened) |\n"
+            "|---|---|---|---|---|---|---|---|\n")
+    nan = float("nan")
+    for name, g in gates.items():
+        for seed, d in g["gates"].items():
+            r = d.get("report", {})
+            text += (f"| {name} | {seed} | {r.get('rule', '?')} | {r.get('fit', {}).get('method', 'episode-gain (old)')} "
+                     f"| {r.get('loto_gain', nan):.1f} | {r.get('always_open_gain', nan):.1f} | {r.get('fit_gain', nan):.1f} "
+                     f"| {r.get('samples', 0)} ({r.get('opened', '?')}) |\n")
+    costs = [(n, g) for n, g in gates.items() if g.get("cost")]
+    if costs:
+        text += ("\nGate-fit cost (env steps): trunk = the always-open rollouts, continuations = both branches of "
+                 "every credited chunk; chunk credits (success) above / at / below 0.\n\n| gate | training seed | episodes | "
+                 "credited chunks | trunk steps | continuation steps | per trunk step | chunk credits +/0/- | "
+                 "wall s (loto bases / rollouts) |\n|---|---|---|---|---|---|---|---|---|\n")
+        for name, g in costs:
+            w = g.get("wall_s", {})
+            for method, per in g["cost"].items():
+                for seed, c in per.items():
+                    cc = c["credit"]["chunk"]
+                    text += (f"| {name} | {seed} | {c['episodes']} | {c['chunks']} | {c['trunk_steps']} | "
+                             f"{c['branch_steps']} | {c['overhead']:.2f} | {cc['+']}/{cc['0']}/{cc['-']} | "
+                             f"{w.get('loto', nan):.0f} / {w.get('rollouts', nan):.0f} |\n")
     return text
 
 
@@ -313,14 +400,18 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     c = config
     backend_obj = make_backend(c.backend, workers=c.workers, address=c.address,
                                **({} if c.job_timeout is None else {"job_timeout": c.job_timeout}))
-    root = Path(root).expanduser()
+    top = Path(root).expanduser()
     t0 = time.perf_counter()
+    root, datasets, perceive_wall = top, top / c.preset.demos, None
+    if c.train_on == "perceived":  # the pixel rows: runs of their own, trained on the demos the backbone perceived
+        root, datasets, perceive_wall = _perceived_demos(top, c)
     todo = [s for s in c.train_seeds if not (c.reuse and _complete(root / f"seed_{s}"))]
     build_wall = None
     if todo:
-        r = build(root, train_seeds=todo, config=c.build_config, datasets=root / c.preset.demos, embedder=c.embedder,
+        r = build(root, train_seeds=todo, config=c.build_config, datasets=datasets, embedder=c.embedder,
                   instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress)
         build_wall = r.summary["wall_s"]
+    _check_observation(root, c)
     runs = [(s, root / f"seed_{s}") for s in c.train_seeds]
     import torch
 
@@ -332,13 +423,14 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     if c.needs_ablation:
         ablation_runs, ablation_wall = _ablation_runs(root, c)
     t_gates = time.perf_counter()
-    gates = _fit_gates(root, runs, c, backend_obj) if c.fitted_gates else {}
-    gates_wall = time.perf_counter() - t_gates if c.fitted_gates else None
-    out = Path(c.out).expanduser() if c.out is not None else root / "eval"
+    fits_gates = bool(c.fitted_gates or _ablation_gates(c))
+    gates = _fit_gates(root, runs, c, backend_obj) if fits_gates else {}
+    gates_wall = time.perf_counter() - t_gates if fits_gates else None
+    out = Path(c.out).expanduser() if c.out is not None else top / "eval"
     jobs = table1_jobs(c, runs, ablation_runs=ablation_runs)
     t_eval = time.perf_counter()
     engine_stats: dict[str, Any] = {}
-    records = run_jobs(jobs, backend_obj, checkpoint_dir=root / "eval" / "checkpoint", fresh=c.fresh,
+    records = run_jobs(jobs, backend_obj, checkpoint_dir=top / "eval" / "checkpoint", fresh=c.fresh,
                        progress=c.progress, desc="eval episodes", stats=engine_stats)
     eval_wall = time.perf_counter() - t_eval
     summary = summarize(records, c)
@@ -356,7 +448,7 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
         "sources": c.sources,
         "ci": "rliable stratified bootstrap (runs = training seeds) for aggregates; two-level percentile "
               "bootstrap (training seeds, then episodes) per task",
-        "wall_s": {"total": time.perf_counter() - t0, "build": build_wall, "ablation_build": ablation_wall,
+        "wall_s": {"total": time.perf_counter() - t0, "perceive_demos": perceive_wall, "build": build_wall, "ablation_build": ablation_wall,
                    "gates": gates_wall, "eval": eval_wall},
         "gates": gates,
         "workers": getattr(backend_obj, "workers", c.workers),
@@ -376,6 +468,36 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
                                      markdown=f"Command: `{c.command}`\n\n" + format_markdown(result),
                                      extra=extra, plots=c.plots)
     return result
+
+
+def _perceived_demos(top: Path, config: EvalConfig) -> tuple[Path, Path, float]:
+    """The pixel rows' run root and demos: the build's demos recorded under ``top`` (where missing), then
+    replayed through ``config.perception`` into ``<top>/perceived/<demos>`` (:func:`.demo_perceive.perceive_demos`;
+    kept when already perceived the same way). Returns ``(run root, perceived demos, wall seconds)``."""
+    from .demo_perceive import perceive_demos
+    from .pipeline import record_build_demos
+
+    t0 = time.perf_counter()
+    source = top / config.preset.demos
+    record_build_demos(config.build_config, source, progress=config.progress)
+    seen, pre, _ = config.build_config.resolved()
+    root = top / PERCEIVED_RUNS
+    datasets = root / config.preset.demos
+    perceive_demos([*pre, *seen], source, datasets, perception=config.perception, privileged="zero",
+                   progress=config.progress)
+    return root, datasets, time.perf_counter() - t0
+
+
+def _check_observation(root: Path, config: EvalConfig) -> None:
+    """Refuse runs trained on other observations than ``config.train_on`` (their ``summary.json``'s ``observation``)."""
+    summary = root / "summary.json"
+    if not summary.is_file():
+        return
+    observed = json.loads(summary.read_text(encoding="utf-8")).get("observation")
+    trained = "state" if observed is None else "perceived"
+    if trained != config.train_on or (observed is not None and observed.get("privileged") != "zero"):
+        raise EvalError("EvalConfig.train_on", config.train_on, f"the runs under {root} were trained on {trained} "
+                        f"observations ({observed}); evaluate them with train_on={trained!r}, or use another root")
 
 
 def _ablation_runs(root: Path, config: EvalConfig) -> tuple[list[tuple[int, Path]], float | None]:
@@ -400,32 +522,72 @@ def _memory_tasks(run: Path) -> list[str]:
     return [e["task"] for e in json.loads((run / "bank" / "bank.json").read_text(encoding="utf-8"))["entries"]]
 
 
-def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig, backend: Any) -> dict[str, Any]:
-    """Fit (or reuse) the leave-one-task-out gate of each gated row's (extractor, k), before any unseen episode."""
+def _saved_fit(path: Path) -> Any:
+    """``report["fit"]`` of the gate saved at ``path`` (``None`` if absent or unreadable: fit it again)."""
+    from vlapro_envs.policies.gate import GateError, RetrievalGate
+
+    try:
+        return RetrievalGate.load(path).report.get("fit") if path.is_file() else None
+    except GateError:
+        return None
+
+
+def _ablation_gates(config: EvalConfig) -> tuple[tuple[str, int], ...]:
+    """``(extractor, k)`` of each row that reads the former fit's gate (:func:`.gating.episode_gate_name`)."""
+    from .gating import episode_gate_name
+
+    return tuple(dict.fromkeys((m.extractor, m.k) for m in config.methods
+                               if m.kind == "vlapro" and m.gate == episode_gate_name(m.extractor, m.k)))
+
+
+def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig, backend: Any,
+               fit: Any = None) -> dict[str, Any]:
+    """Fit (or reuse) each gated row's gate before any unseen episode.
+
+    The gated rows (``gate=loto-<e>-k<k>``) get :func:`.gate_fit.fit_credit_gates`' gate (per-chunk
+    credit on leave-one-task-out bases, ``fit``: a :class:`.gate_fit.GateFitConfig`, default
+    settings when ``None``); rows that name the former fit's gate (``gate=episode-<e>-k<k>``, an
+    ablation) get :func:`.gating.fit_gates`'. A saved gate is reused (``config.reuse``) only
+    when its ``report["fit"]`` matches the settings asked for.
+    """
     from .engine import gate_path
-    from .gating import fit_gates, gate_name
+    from .gate_fit import GateFitConfig, credit_method, fit_credit_gates, fit_signature
+    from .gating import episode_fit_signature, episode_gate_name, fit_gates, gate_name
 
     from vlapro_envs.policies.gate import RetrievalGate
 
+    fit = GateFitConfig() if fit is None else fit
     reuse = config.reuse and not config.fresh
+    common = dict(trials=config.gate_trials, seed=config.gate_seed, max_steps=config.max_steps,
+                  embedder=config.instruction_embedder)
     out: dict[str, Any] = {}
-    todo: dict[int, list[str]] = {}  # k -> extractors to fit: one rollout set per k, the base runs shared
-    for extractor, k in config.fitted_gates:
-        name = gate_name(extractor, k)
-        if reuse and all(gate_path(run, name).is_file() for _, run in runs):
-            out[name] = {"reused": True, "gates": {str(s): RetrievalGate.load(gate_path(run, name)).to_dict()
-                                                   for s, run in runs}}
-        else:
-            todo.setdefault(k, []).append(extractor)
+    todo: dict[tuple[str, int], list[str]] = {}  # (kind, k) -> extractors to fit: one rollout set each, base runs shared
+    for kind, rows, name_of, signature in (
+            ("credit", config.fitted_gates, gate_name, lambda e, k: fit_signature(fit, extractor=e, k=k, **common)),
+            ("episode", _ablation_gates(config), episode_gate_name,
+             lambda e, k: episode_fit_signature(extractor=e, k=k, min_gap=fit.min_gap, **common))):
+        for extractor, k in rows:
+            name = name_of(extractor, k)
+            want = json.loads(json.dumps(signature(extractor, k)))
+            if reuse and all(_saved_fit(gate_path(run, name)) == want for _, run in runs):
+                out[name] = {"reused": True, "gates": {str(s): RetrievalGate.load(gate_path(run, name)).to_dict()
+                                                       for s, run in runs}}
+            else:
+                todo.setdefault((kind, k), []).append(extractor)
     tasks = _memory_tasks(Path(runs[0][1])) if todo else []
-    for k, extractors in todo.items():
-        rep = fit_gates(runs, tasks, extractors=extractors, k=k, trials=config.gate_trials, seed=config.gate_seed,
-                        max_steps=config.max_steps, embedder=config.instruction_embedder, backend=backend,
-                        checkpoint_dir=root / "eval" / "gate-checkpoint", progress=config.progress)
+    for (kind, k), extractors in todo.items():
+        kw = dict(extractors=extractors, k=k, backend=backend, checkpoint_dir=root / "eval" / "gate-checkpoint",
+                  progress=config.progress, **common)
+        if kind == "credit":
+            rep = fit_credit_gates(runs, tasks, datasets=root / config.preset.demos, config=fit, **kw)
+        else:
+            rep = fit_gates(runs, tasks, min_gap=fit.min_gap, **kw)
         for extractor in extractors:
-            name = gate_name(extractor, k)
+            name = (gate_name if kind == "credit" else episode_gate_name)(extractor, k)
             out[name] = {"reused": False, "tasks": rep["tasks"], "seeds": rep["seeds"], "wall_s": rep["wall_s"],
-                         "success": rep["success"], "gates": {s: g[name] for s, g in rep["gates"].items()}}
+                         "success": rep["success"], "gates": {s: g[name] for s, g in rep["gates"].items()},
+                         **({"cost": {m: c for m, c in rep["cost"].items() if m == credit_method(extractor, k).name},
+                             "loto": rep["loto"], "fit": rep["fit"]} if kind == "credit" else {})}
     return out
 
 

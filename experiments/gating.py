@@ -1,9 +1,10 @@
-"""Fitting the retrieval gate of the ``vlapro`` rows on seen tasks, leave one task out, on the engine.
+"""The retrieval gates' names, and the former gate fit, kept as an ablation (episode gain, the run's own base).
 
-VLA-Pro fuses its retrieved memories on every chunk; the gate
-(:mod:`vlapro_envs.policies.gate`, beyond the paper) runs the base instead where retrieval is
-unsure. It must be fitted without any unseen task, and on retrievals that look like an unseen
-task's: for each seen task ``T`` that holds a memory, :func:`fit_gates` runs
+The gated rows ``vlapro[<extractor>,k=<k>,gate=<gate_name(extractor, k)>]`` read the gate that
+:func:`vlapro_envs.experiments.gate_fit.fit_credit_gates` fits: per-chunk credit from branched
+continuations, on leave-one-task-out bases. This module keeps the former fit as the ablation row
+``vlapro[<extractor>,k=<k>,gate=<episode_gate_name(extractor, k)>]``: for each seen task ``T``
+that holds a memory, :func:`fit_gates` runs
 
 * ``base`` on ``T`` (its own instruction), and
 * ``vlapro[<extractor>,k=<k>]`` on ``T`` with ``T``'s own memory left out of the bank
@@ -11,16 +12,18 @@ task's: for each seen task ``T`` that holds a memory, :func:`fit_gates` runs
   (top-1 score, top-1/top-2 margin, action agreement),
 
 on the same episode seeds (:data:`GATE_SEED` onwards, disjoint from the demonstrations'
-``0..`` and the evaluation's ``1000..``). Every chunk of a ``vlapro`` episode is one
-:class:`~vlapro_envs.policies.gate.GateSample` whose gain is that episode's success minus the
-base's on the same seed. :func:`~vlapro_envs.policies.gate.fit_gate` picks the thresholds (with
-its own leave-one-task-out report) per training seed and extractor, and the gate is saved as
-``<run>/gates/<gate_name(extractor, k)>.json`` and frozen before any unseen evaluation reads it.
+``0..`` and the evaluation's ``1000..``), both on the run's own base, which was trained on ``T``.
+Every chunk of a ``vlapro`` episode is one :class:`~vlapro_envs.policies.gate.GateSample` whose
+gain is that episode's success minus the base's on the same seed (copied to each of its chunks,
+so a long failed episode weighs more than a short success). The threshold search is the gate
+module's (:func:`~vlapro_envs.policies.gate.fit_gate`: "always closed" included, thresholds with
+room), per training seed and extractor; the gate is saved as
+``<run>/gates/<episode_gate_name(extractor, k)>.json`` and frozen before any unseen evaluation reads it.
 
 Example (the rows of a gated evaluation):
     >>> from vlapro_envs.experiments.engine import Method
-    >>> gate_name("oracle", 2)
-    'loto-oracle-k2'
+    >>> gate_name("oracle", 2), episode_gate_name("oracle", 2)
+    ('loto-oracle-k2', 'episode-oracle-k2')
     >>> Method("vlapro", extractor="oracle", k=2, gate=gate_name("oracle", 2)).name
     'vlapro[oracle,k=2,gate=loto-oracle-k2]'
 """
@@ -32,17 +35,36 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any, Sequence
 
+from vlapro_envs.policies.gate import MIN_GAP
+
 from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
 
-__all__ = ["GATE_SEED", "gate_name", "gate_jobs", "gate_samples", "fit_gates"]
+__all__ = ["GATE_SEED", "EPISODE_FIT", "gate_name", "episode_gate_name", "gate_jobs", "gate_samples", "fit_gates"]
 
 GATE_SEED = 2000
 """First episode seed of the gate-fitting rollouts (demos use 0.., the evaluation 1000..)."""
 
 
+EPISODE_FIT = "episode-gain/1"
+"""``report["fit"]["method"]`` of a gate :func:`fit_gates` fitted (the ablation)."""
+
+
 def gate_name(extractor: str, k: int) -> str:
-    """The saved gate of the ``vlapro[<extractor>,k=<k>]`` rows: fitted on that extractor's queries at that k."""
+    """The saved gate of the gated ``vlapro[<extractor>,k=<k>]`` rows (:mod:`.gate_fit`: leave-one-task-out
+    bases and per-chunk credit), fitted on that extractor's queries at that k."""
     return f"loto-{extractor}-k{int(k)}"
+
+
+def episode_gate_name(extractor: str, k: int) -> str:
+    """The ablation's gate (:func:`fit_gates`: episode gain on the run's own base) for ``vlapro[<extractor>,k=<k>]``."""
+    return f"episode-{extractor}-k{int(k)}"
+
+
+def episode_fit_signature(*, extractor: str, k: int, trials: int, seed: int, max_steps: int, embedder: str,
+                          min_gap: float) -> dict[str, Any]:
+    """``report["fit"]`` of a gate :func:`fit_gates` fitted with these settings (reused only if it matches)."""
+    return {"method": EPISODE_FIT, "extractor": extractor, "k": int(k), "trials": int(trials), "episode_seed": int(seed),
+            "max_steps": int(max_steps), "embedder": str(embedder), "min_gap": float(min_gap)}
 
 
 def gate_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, extractors: Sequence[str], k: int,
@@ -80,8 +102,9 @@ def gate_samples(records: Sequence[EpisodeRecord], method: str) -> dict[int | No
 
 def fit_gates(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, extractors: Sequence[str], k: int,
               trials: int = 10, seed: int = GATE_SEED, max_steps: int = 500, embedder: str = "minilm",
-              backend: Any = None, checkpoint_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
-    """Fit and save one gate per (run, extractor) on ``tasks`` (seen tasks with a memory; module docstring).
+              backend: Any = None, checkpoint_dir: str | Path | None = None, progress: bool = False,
+              min_gap: float = MIN_GAP) -> dict[str, Any]:
+    """Fit and save the ablation's gate per (run, extractor) on ``tasks`` (seen tasks with a memory; module docstring).
 
     Returns ``{"tasks", "seeds", "wall_s", "gates": {train seed: {gate name: gate.to_dict()}},
     "success": {train seed: {method: mean success over tasks}}}``; the gate's own ``report``
@@ -98,10 +121,12 @@ def fit_gates(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, e
     success: dict[str, Any] = {}
     for e in extractors:
         method = Method("vlapro", extractor=e, k=int(k)).name
+        fit = episode_fit_signature(extractor=e, k=k, trials=trials, seed=seed, max_steps=max_steps, embedder=embedder,
+                                    min_gap=min_gap)
         for train_seed, samples in gate_samples(records, method).items():
-            gate = fit_gate(samples, seen_tasks=tasks)
-            gate.save(gate_path(run_of[train_seed], gate_name(e, k)))
-            gates.setdefault(str(train_seed), {})[gate_name(e, k)] = gate.to_dict()
+            gate = fit_gate(samples, seen_tasks=tasks, min_gap=min_gap, fit=fit)
+            gate.save(gate_path(run_of[train_seed], episode_gate_name(e, k)))
+            gates.setdefault(str(train_seed), {})[episode_gate_name(e, k)] = gate.to_dict()
     for r in records:
         success.setdefault(str(r.train_seed), {}).setdefault(r.method, []).append(float(r.success))
     success = {s: {m: sum(v) / len(v) for m, v in per.items()} for s, per in success.items()}

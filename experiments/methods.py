@@ -10,7 +10,9 @@ executes the chunks open loop. What each row fuses or reads:
 * ``vlapro[<extractor>,k=<k>]``: VLA-Pro, Algorithm 1 lines 8-15. Each episode's env carries a
   :class:`vlapro_envs.wrappers.ProceduralMemoryWrapper` (``module=None``, ``chunk_len=H``) that
   extracts the procedural state (eq. 3) and retrieves the top-``k`` memories with their eq. 6
-  weights once per chunk (``info["memory"]``); the chunk is planned under that fused adapter;
+  weights once per chunk (``info["memory"]``); the chunk is planned under that fused adapter.
+  ``Method.params`` ``temperature`` is eq. 6's softmax temperature (default 1.0, the paper's;
+  ``vlapro[<extractor>,k=<k>,temperature=<T>]`` is the ablation row);
 * ``source_lora``: the declared source task's memory (a seen task's own) with weight 1 for
   every chunk (adapter transfer when retrieval always finds the source). The source is the
   job's ``options["source"]`` (a track's pair, :mod:`vlapro_envs.tracks`) or else the catalog's;
@@ -22,11 +24,14 @@ executes the chunks open loop. What each row fuses or reads:
 Job options the policy rows read: ``source`` (above), ``embedder`` (the instruction embedder's
 name), ``exclude`` (a task whose memory retrieval leaves out: a seen task evaluated as an unseen
 one would find the bank, for fitting the gate leave-one-task-out, :mod:`.gating`) and
-``gate_features`` (true: report per chunk what a gate reads, with an always-open gate).
+``gate_features`` (true: report per chunk what a gate reads, with an always-open gate) and
+``policy`` (a base-merged policy folder run instead of the run's own, under the run's bank: a
+leave-one-task-out base, :mod:`.gate_fit`).
 
 Retrieval logs (``vlapro`` rows): at each boundary ``[query state, retrieved tasks, weights,
 rank of the declared source in the bank's full eq. 4 ranking of that query (memoised per
-distinct query, for VLA-Pro fig. 7a's MRR), gated, gate features or None]``.
+distinct query, for VLA-Pro fig. 7a's MRR), gated, gate features or None, the retrieved tasks'
+eq. 4 scores (for fig. 7b's similarity)]``. Logs written before the scores were kept have six entries.
 """
 
 from __future__ import annotations
@@ -55,7 +60,10 @@ ZERO_SHOT_EXTRACTORS = {"zero_shot": "state", "zero_shot_proprio": "proprio"}
 class RunContext:
     """One training seed's models, loaded once per worker process and shared by its jobs."""
 
-    def __init__(self, run: str, embedder: str) -> None:
+    def __init__(self, run: str, embedder: str, policy: str | None = None) -> None:
+        """``policy``: another base-merged policy folder (relative: inside ``run``) to run instead of
+        ``run/policy`` (job option ``policy``: a leave-one-task-out base, :mod:`.gate_fit`); the
+        bank's residuals go on it."""
         from vlapro_envs.memory.bank import ProceduralMemoryBank
         from vlapro_envs.memory.fusion import attach
         from vlapro_envs.policies.base import InstructionEncoder, load_policy
@@ -65,7 +73,7 @@ class RunContext:
 
         run_path = Path(run)
         self.run = run
-        self.policy = load_policy(run_path / "policy").eval()
+        self.policy = load_policy(run_path / (policy or "policy")).eval()  # a relative folder is the run's
         self.bank = ProceduralMemoryBank.load(run_path / "bank", module=self.policy)
         self.handle = attach(self.policy, self.bank)
         self.embedder = resolve_embedder(embedder)
@@ -118,16 +126,18 @@ def load_run_context(job: Job, cache: dict) -> RunContext:
 
         raise EngineError(f"method {job.method.name} reads trained models: the job needs run=<model folder>")
     embedder = str(job.option("embedder", "minilm"))
-    key = ("run", job.run, embedder)
+    policy = job.option("policy")  # another base-merged policy for the run's bank (a leave-one-task-out base)
+    key = ("run", job.run, embedder, policy)
     if key not in cache:
-        cache[key] = RunContext(job.run, embedder)
+        cache[key] = RunContext(job.run, embedder, policy=policy)
     return cache[key]
 
 
 def perceived_state_wrap(job: Job, cache: dict) -> Callable[[Any], Any] | None:
     """The job's ``perception`` option as a wrapper: the state's object and goal read from the env's
     RGB-D sensor by that backbone (``"default"``: the shipped one; else a checkpoint folder), so
-    nothing downstream (policy, extractor, gate) sees the simulator's object or goal; ``None`` without it."""
+    nothing downstream (policy, extractor, gate) sees the simulator's object or goal; ``None`` without it.
+    The ``privileged`` option (``"keep"`` by default, ``"zero"`` for the pixel rows) is the wrapper's."""
     which = job.option("perception")
     if not which:
         return None
@@ -138,7 +148,8 @@ def perceived_state_wrap(job: Job, cache: dict) -> Callable[[Any], Any] | None:
         cache[key] = default_perception() if which == "default" else load_perception(which)
     from vlapro_envs.wrappers.perceived_state import PerceivedStateWrapper
 
-    return lambda env: PerceivedStateWrapper(env, cache[key])
+    privileged = str(job.option("privileged", "keep"))  # "zero" for runs trained on perceived demos (the pixel rows)
+    return lambda env: PerceivedStateWrapper(env, cache[key], privileged=privileged)
 
 
 def _make_env_fn(job: Job, cache: dict, wrap: Callable[[Any], Any] | None = None) -> Callable[[int], Any]:
@@ -152,7 +163,7 @@ def _make_env_fn(job: Job, cache: dict, wrap: Callable[[Any], Any] | None = None
     perceive = perceived_state_wrap(job, cache)
 
     def make(i: int) -> Any:
-        env = pooled_env(cache, env_id, i, max_steps=job.max_steps, **dict(job.env_kwargs))
+        env = pooled_env(cache, env_id, i, max_steps=job.max_steps, sensor=perceive is not None, **dict(job.env_kwargs))
         env = env if perceive is None else perceive(env)
         return env if wrap is None else wrap(env)
 
@@ -205,7 +216,8 @@ class PolicyController:
             ranking = self.ctx.ranking(key, self.exclude)
             rank = ranking.index(self.source) + 1 if self.source in ranking else None
             self.queries[i].append([list(key), list(mem["tasks"]), [round(w, 6) for w in mem["weights"]], rank,
-                                    bool(mem.get("gated", False)), mem.get("gate_features")])
+                                    bool(mem.get("gated", False)), mem.get("gate_features"),
+                                    [round(float(s), 6) for s in mem["scores"]]])
         return weights, self.instructions[i]
 
     def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
@@ -270,10 +282,12 @@ def build_policy_method(job: Job, cache: dict) -> tuple[PolicyController, Callab
 
             gate = RetrievalGate()  # always open: the wrapper reports what a gate would read, for fitting one
         bank = ctx.bank_without(job.option("exclude"))
+        temperature = float(m.param("temperature", 1.0))  # eq. 6 (validated by Method: a number > 0)
 
         def wrap(env: Any) -> Any:
             kw = {} if gate is None else {"gate": gate}
-            return ProceduralMemoryWrapper(env, bank, copy.copy(base_ext), None, k=k, chunk_len=ctx.horizon, **kw)
+            return ProceduralMemoryWrapper(env, bank, copy.copy(base_ext), None, k=k, chunk_len=ctx.horizon,
+                                           temperature=temperature, **kw)
 
     return PolicyController(ctx, job), _make_env_fn(job, cache, wrap)
 

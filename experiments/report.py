@@ -4,7 +4,9 @@ Every experiment summarises its records into the same shape (:func:`summarize_re
 writes it with :func:`write_report`: ``<name>.json`` (everything), ``<name>.md`` (aggregate table
 with rliable's mean / IQM and their 95 % CIs and P(improvement over the base), then per-task
 cells) and PNGs (``<name>_aggregate.png``: one row per method with CIs; ``<name>_gain.png``: a
-per-task heatmap of the gain over the base; ``<name>_profiles.png``: performance profiles).
+per-task heatmap of the gain over the base; ``<name>_profiles.png``: performance profiles; and,
+where the summary holds VLA-Pro fig. 7b's points, ``<name>_similarity_gain.png``: each row's
+retrieval similarity per task against its gain over the base).
 Files are written atomically (temporary name, then rename); paths in them are relative to the
 output folder or to a root the user gave, never absolute machine paths.
 """
@@ -20,7 +22,7 @@ import numpy as np
 from .engine import EpisodeRecord
 from .stats import aggregate, per_task_cells, performance_profiles, score_matrix
 
-__all__ = ["summarize_records", "format_markdown", "write_report", "save_figure"]
+__all__ = ["summarize_records", "format_markdown", "write_report", "save_figure", "similarity_gain_figure"]
 
 
 def summarize_records(records: Sequence[EpisodeRecord], methods: Sequence[str], tasks: Sequence[str], *,
@@ -81,6 +83,34 @@ def save_figure(fig: Any, path: str | Path, dpi: int = 120) -> str:
     return str(path)
 
 
+def similarity_gain_figure(sg: Mapping[str, Any], path: str | Path, title: str = "") -> str:
+    """VLA-Pro fig. 7b as a PNG: per row, one point per task (retrieval similarity, gain over the base).
+
+    ``sg`` is :func:`vlapro_envs.experiments.evaluation.similarity_gain`'s ``{"points", "rows"}``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    markers = "os^Dv<>P*X"
+    for i, (m, v) in enumerate(sg["rows"].items()):
+        pts = [p for p in sg["points"] if p["method"] == m]
+        r = "" if v["pearson_r"] is None else f" (r = {v['pearson_r']:+.2f})"
+        ax.scatter([p["similarity"] for p in pts], [p["gain"] for p in pts], marker=markers[i % len(markers)],
+                   label=m + r, alpha=0.8)
+        for p in pts:
+            ax.annotate(p["task"], (p["similarity"], p["gain"]), fontsize=5.5, alpha=0.7)
+    ax.axhline(0, color="grey", lw=0.6)
+    ax.set_xlabel("retrieval similarity of the fused memories (eq. 4 score, eq. 6-weighted)")
+    ax.set_ylabel("success gain over the base")
+    ax.set_title(f"{title}: similarity vs. gain (fig. 7b)" if title else "similarity vs. gain (fig. 7b)")
+    ax.legend(fontsize=6)
+    ax.grid(alpha=0.3)
+    return save_figure(fig, path)
+
+
 def _plots(summary: Mapping[str, Any], out: Path, name: str, title: str) -> list[str]:
     import matplotlib
 
@@ -135,6 +165,9 @@ def _plots(summary: Mapping[str, Any], out: Path, name: str, title: str) -> list
         ax.legend(fontsize=6)
         ax.set_title("performance profiles")
         written.append(save_figure(fig, out / f"{name}_profiles.png"))
+    # 4. VLA-Pro fig. 7b: retrieval similarity vs. gain over the base
+    if summary.get("similarity_gain", {}).get("points"):
+        written.append(similarity_gain_figure(summary["similarity_gain"], out / f"{name}_similarity_gain.png", title))
     return written
 
 

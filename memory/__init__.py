@@ -30,6 +30,7 @@ _LAZY = {
     "FusionError": "errors",
     "MemoryBankError": "errors",
     "RetrievalError": "errors",
+    "RetrievalConfigError": "errors",
     "SchemaVersionError": "errors",
     "UnknownTaskError": "errors",
     "FusedLoRAHandle": "fusion",
@@ -93,6 +94,7 @@ __all__ = [
     "UnknownTaskError",
     "EmbeddingError",
     "RetrievalError",
+    "RetrievalConfigError",
     "EmptyBankError",
     "FusionError",
 ]

@@ -9,7 +9,7 @@ task, value) and, where there is a short list, what would have been accepted.
 
 from __future__ import annotations
 
-from vlapro_envs.errors import ArtifactFormatError, UnknownTaskError, VLAProError
+from vlapro_envs.errors import ArtifactFormatError, ConfigError, UnknownTaskError, VLAProError
 
 __all__ = [
     "MemoryBankError",
@@ -21,6 +21,7 @@ __all__ = [
     "UnknownTaskError",
     "EmbeddingError",
     "RetrievalError",
+    "RetrievalConfigError",
     "EmptyBankError",
     "FusionError",
 ]
@@ -56,6 +57,14 @@ class EmbeddingError(MemoryBankError):
 
 class RetrievalError(MemoryBankError):
     """A retrieval request that cannot be answered (``k`` out of range, bad query vector)."""
+
+
+class RetrievalConfigError(RetrievalError, ConfigError):
+    """A :class:`~vlapro_envs.memory.RetrievalConfig` field (or eq. 6 temperature) with a value that cannot be used.
+
+    A :class:`RetrievalError` and the project's :class:`~vlapro_envs.errors.ConfigError`
+    (``field``, ``value``, what is allowed), so both ``except`` clauses catch it.
+    """
 
 
 class EmptyBankError(RetrievalError):

@@ -16,10 +16,18 @@ Two exact paths return the same top-k:
   for a gather and a segment max. O(distinct pairs): a bank of 1M states costs what its
   distinct pairs cost. It returns the same scores as the exact path, bit for bit.
 
+Weight rows (eq. 5): :func:`vlapro_envs.schema.eq5_weights` turns appendix A.2's table into the rows,
+each divided by its sum by default (:attr:`RetrievalConfig.weight_rows` ``"normalized"``: every row
+sums to 1, the default row 0.35 / 0.15 x 3 becomes 0.4375 / 0.1875 x 3), or as printed
+(``"literal"``, the ablation; the default row then sums to 0.8). A bank saved before the choice
+existed recorded literal rows and loads with them (:meth:`RetrievalConfig.from_dict`).
+
 Fusion temperature: eq. 6 is a plain softmax (``temperature=1``). Scores are weighted sums of
-cosines with weights summing to at most 1, so they lie in [-1, 1]; at T=1 the weights of k memories
+cosines with weights summing to 1, so they lie in [-1, 1]; at T=1 the weights of k memories
 differ by at most a factor e^2 and, for typical score gaps of 0.05-0.2, are close to uniform
-(k=2, gap 0.1: 0.525 / 0.475). Lower T sharpens: alpha_j ∝ exp(s_j / T), T -> 0 is argmax.
+(k=2, gap 0.1: 0.525 / 0.475; MiniLM field cosines cluster in 0.87-1.0, so top-2 gaps are often
+0.01-0.04: 0.503-0.51 / 0.49-0.497). Lower T sharpens: alpha_j ∝ exp(s_j / T), T -> 0 is argmax (the
+``temperature`` ablation row of table 1, :data:`vlapro_envs.experiments.eval_config.ABLATION_TEMPERATURE`).
 
 Exact ties (the paper has no rule for them): with field-text embeddings, two memories whose
 best states carry the same four values score the same, and so can two different states (an
@@ -46,8 +54,17 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .errors import EmptyBankError, RetrievalError
-from vlapro_envs.schema import PAPER_ACTION_WEIGHTS, PAPER_DEFAULT_WEIGHTS, SCHEMA, SCORED_FIELDS, ProceduralState
+from .errors import EmptyBankError, RetrievalConfigError, RetrievalError
+from vlapro_envs.errors import check_choice, check_number
+from vlapro_envs.schema import (
+    PAPER_ACTION_WEIGHTS,
+    PAPER_DEFAULT_WEIGHTS,
+    SCHEMA,
+    SCORED_FIELDS,
+    WEIGHT_ROWS,
+    ProceduralState,
+    eq5_weights,
+)
 
 __all__ = [
     "RetrievalConfig",
@@ -61,6 +78,7 @@ __all__ = [
     "fusion_weights",
     "TIE_RULES",
     "TIE_TOL",
+    "WEIGHT_ROWS",
 ]
 
 TIE_RULES = ("fuse", "name")
@@ -81,21 +99,27 @@ class RetrievalConfig:
         temperature: softmax temperature of eq. 6; 1.0 is the paper's plain softmax.
         min_score: candidates scoring below it are dropped; if none is left, retrieval returns
             ``[]`` (the caller falls back to the base model). ``None``: no floor.
-        default_weights: ``(w_a, w_o, w_e, w_p)`` for actions without a row in ``action_weights``.
+        default_weights: ``(w_a, w_o, w_e, w_p)`` for actions without a row in ``action_weights``
+            (default: appendix A.2's "Default" row as printed, 0.35 / 0.15 / 0.15 / 0.15).
         action_weights: per action ``(w_a, w_o, w_e, w_p)``; defaults emphasise ``o`` for pick,
             ``p`` for place, ``e`` for push at 0.35 (the paper), action 0.35, others 0.15 (ours).
+            Both hold the table as given; ``weight_rows`` says how a row becomes eq. 5's weights.
         index_min_states: ``method="auto"`` uses the index path from this many stored states.
         ties: ``"fuse"`` (default) fuses every memory tied with the k-th score; ``"name"`` keeps
             exactly k, ties broken by task name. Neither depends on the bank's insertion order
             (module docstring).
-        normalize_weights: divide each weight row by its sum. Off by default (paper values); the
-            paper's default row sums to 0.8, so for actions without an emphasis scores lie in
-            [-0.8, 0.8]. Top-k order for a query never changes; softmax sharpness and the scale
-            of ``min_score`` do.
+        weight_rows: ``"normalized"`` (default): each row divided by its sum, so every row of
+            eq. 5 sums to 1 (the default row becomes 0.4375 / 0.1875 x 3); ``"literal"``: the rows
+            as given (the ablation; the paper's default row sums to 0.8, so for actions without
+            an emphasis scores lie in [-0.8, 0.8]). :func:`vlapro_envs.schema.eq5_weights`. Top-k
+            order for a query never changes; softmax sharpness and the scale of ``min_score`` do.
+            A config saved before this field existed loads as ``"literal"`` (what it used).
 
     Example:
-        >>> RetrievalConfig().weights_for("pick")
-        (0.35, 0.35, 0.15, 0.15)
+        >>> RetrievalConfig().weights_for("pick"), RetrievalConfig().weights_for("press")
+        ((0.35, 0.35, 0.15, 0.15), (0.4375, 0.1875, 0.1875, 0.1875))
+        >>> RetrievalConfig(weight_rows="literal").weights_for("press")
+        (0.35, 0.15, 0.15, 0.15)
         >>> RetrievalConfig(k=0)
         Traceback (most recent call last):
         ...
@@ -110,13 +134,12 @@ class RetrievalConfig:
         default_factory=lambda: dict(_PAPER_ACTION_WEIGHTS), hash=False
     )
     index_min_states: int = 4096
-    normalize_weights: bool = False
+    weight_rows: str = "normalized"
     ties: str = "fuse"
 
     def __post_init__(self) -> None:
         check_k(self.k)
-        if not _finite(self.temperature) or self.temperature <= 0:
-            raise RetrievalError(f"temperature must be a finite number > 0, got {self.temperature!r}")
+        check_temperature("RetrievalConfig.temperature", self.temperature)
         if self.min_score is not None and not _finite(self.min_score):
             raise RetrievalError(f"min_score must be a finite number or None, got {self.min_score!r}")
         object.__setattr__(self, "default_weights", _check_weights("default_weights", self.default_weights))
@@ -132,8 +155,7 @@ class RetrievalConfig:
         object.__setattr__(self, "action_weights", MappingProxyType(rows))
         if not isinstance(self.index_min_states, int) or self.index_min_states < 0:
             raise RetrievalError(f"index_min_states must be an int >= 0, got {self.index_min_states!r}")
-        if not isinstance(self.normalize_weights, bool):
-            raise RetrievalError(f"normalize_weights must be a bool, got {self.normalize_weights!r}")
+        check_choice("RetrievalConfig.weight_rows", self.weight_rows, WEIGHT_ROWS, error=RetrievalConfigError)
         if self.ties not in TIE_RULES:
             raise RetrievalError(f"ties must be one of {list(TIE_RULES)}, got {self.ties!r}")
 
@@ -148,12 +170,18 @@ class RetrievalConfig:
             "default_weights": list(self.default_weights),
             "action_weights": {a: list(w) for a, w in self.action_weights.items()},
             "index_min_states": self.index_min_states,
-            "normalize_weights": self.normalize_weights,
+            "weight_rows": self.weight_rows,
             "ties": self.ties,
         }
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "RetrievalConfig":
+        """The config of :meth:`to_dict`; a saved config keeps the weight rows it was saved with.
+
+        Before ``weight_rows`` existed a config held ``normalize_weights`` (a bool, default
+        false) or nothing: it loads as ``"normalized"`` for true and ``"literal"`` otherwise, so
+        a bank or run saved then retrieves with the rows it was built and evaluated with.
+        """
         try:
             return cls(
                 k=data["k"],
@@ -162,11 +190,24 @@ class RetrievalConfig:
                 default_weights=tuple(data["default_weights"]),
                 action_weights={a: tuple(w) for a, w in data["action_weights"].items()},
                 index_min_states=data["index_min_states"],
-                normalize_weights=data.get("normalize_weights", False),
+                weight_rows=data["weight_rows"] if "weight_rows" in data else _legacy_rows(data),
                 ties=data.get("ties", "fuse"),
             )
         except (KeyError, TypeError, AttributeError) as exc:
             raise RetrievalError(f"bad retrieval config {data!r}: {exc!r}") from None
+
+
+def _legacy_rows(data: Mapping) -> str:
+    """The ``weight_rows`` of a config saved before the field: its ``normalize_weights`` (absent: false)."""
+    flag = data.get("normalize_weights", False)
+    if not isinstance(flag, bool):
+        raise RetrievalConfigError("RetrievalConfig.normalize_weights", flag, "(a saved config's) must be True or False")
+    return "normalized" if flag else "literal"
+
+
+def check_temperature(field: str, value) -> float:
+    """Eq. 6's softmax temperature: a finite number > 0 (1.0 is the paper's plain softmax)."""
+    return check_number(field, value, low=0, low_open=True, error=RetrievalConfigError)
 
 
 def _finite(x) -> bool:
@@ -192,18 +233,16 @@ def check_k(k, n_tasks: int | None = None) -> int:
 
 
 def action_weights(action: str, config: RetrievalConfig | None = None) -> tuple[float, float, float, float]:
-    """Action-aware weights ``w_f(a_hat)`` of VLA-Pro eq. 5 (table in appendix A.2), in field order a, o, e, p.
+    """Action-aware weights ``w_f(a_hat)`` of VLA-Pro eq. 5 (appendix A.2) under ``config``, field order a, o, e, p.
+
+    ``config``'s table and rule through :func:`vlapro_envs.schema.eq5_weights`, the one place the rows are made.
 
     Example:
         >>> action_weights("press"), action_weights("push")
-        ((0.35, 0.15, 0.15, 0.15), (0.35, 0.15, 0.35, 0.15))
+        ((0.4375, 0.1875, 0.1875, 0.1875), (0.35, 0.15, 0.35, 0.15))
     """
     config = config or _DEFAULT_CONFIG
-    w = config.action_weights.get(action, config.default_weights)
-    if config.normalize_weights:
-        total = sum(w)
-        w = tuple(v / total for v in w)
-    return w
+    return eq5_weights(action, config.weight_rows, default=config.default_weights, table=config.action_weights)
 
 
 def procedural_similarity(query: np.ndarray, states: np.ndarray, weights: Sequence[float]) -> np.ndarray:
@@ -286,11 +325,13 @@ def top_k_ties(scores: np.ndarray, k: int, name_rank: np.ndarray, ties: str = "f
 def fusion_weights(scores: np.ndarray, temperature: float = 1.0) -> np.ndarray:
     """VLA-Pro eq. 6 coefficients: ``alpha_j = softmax(s_j / T)`` over the retrieved scores.
 
+    ``T = 1`` is the paper's plain softmax; ``T`` must be a finite number > 0 (:class:`RetrievalConfigError`).
+
     Example:
-        >>> fusion_weights(np.array([0.6, 0.5])).round(3)
-        array([0.525, 0.475])
+        >>> fusion_weights(np.array([0.6, 0.5])).round(3), fusion_weights(np.array([0.6, 0.5]), 0.1).round(3)
+        (array([0.525, 0.475]), array([0.731, 0.269]))
     """
-    s = np.asarray(scores, dtype=np.float64) / float(temperature)
+    s = np.asarray(scores, dtype=np.float64) / check_temperature("temperature", temperature)
     e = np.exp(s - s.max())
     return e / e.sum()
 

@@ -9,21 +9,29 @@ gate decides, per chunk and before any adapter is loaded, from three features of
   bank holds a single memory);
 * ``action_agreement``: the top-1 memory's best-matching state has the query's action.
 
-:class:`RetrievalGate` opens (the fused memory runs) iff ``score >= min_score`` and
-``margin >= min_margin`` and, when ``require_action_agreement``, the actions agree; otherwise
-the chunk runs the base. :func:`fit_gate` picks the thresholds on **seen tasks only**: each
-sample is one chunk of a leave-one-task-out rollout (the task's own memory left out of the bank,
-as an unseen task would find it) with its ``gain``, the episode's success with memories minus the
-base's on the same seed. The thresholds maximise the summed gain of the chunks the gate opens;
-a leave-one-task-out cross-validation over the tasks reports how that choice carries to a task
-it never saw. The fitted gate is saved as JSON (:meth:`RetrievalGate.save`) and frozen: fit it,
-save it, then evaluate unseen tasks with the loaded file.
+:class:`RetrievalGate` opens (the fused memory runs) iff it is not ``closed`` and ``score >=
+min_score`` and ``margin >= min_margin`` and, when ``require_action_agreement``, the actions
+agree; otherwise the chunk runs the base. :func:`fit_gate` picks the gate on **seen tasks only**
+from :class:`GateSample` chunks, each with its own ``gain``: the chunk's credit, what running the
+memories on that chunk changed (:mod:`vlapro_envs.experiments.gate_fit` measures it by rerunning
+the episode from the chunk's saved state with and without the memory). The search
+(:func:`best_gate`) maximises the summed credit of the chunks the gate opens, over "always
+closed", "always open" and every threshold pair; each threshold is a midpoint between two
+observed values at least ``min_gap`` apart (:func:`threshold_candidates`), so it never sits in
+float noise around a sample (an exact match's score is 1 +- 1e-7 in float32); equal credit goes
+to the gate that opens fewer chunks, then to the one with fewer conditions, so a gate that gains
+nothing is "always closed". A leave-one-task-out cross-validation over the tasks reports how the
+choice carries to a task it never saw. The fitted gate is saved as JSON (:meth:`RetrievalGate.save`,
+format :data:`GATE_FORMAT`; files of the first format load too) and frozen: fit it, save it, then
+evaluate unseen tasks with the loaded file.
 
 Example:
     >>> gate = RetrievalGate(min_score=0.6, min_margin=0.05)
     >>> gate.opens(GateFeatures(score=0.85, margin=0.2, action_agreement=True))
     True
     >>> gate.opens(GateFeatures(score=0.85, margin=0.0, action_agreement=True))  # a tie: unsure
+    False
+    >>> RetrievalGate(closed=True).opens(GateFeatures(score=1.0, margin=1.0, action_agreement=True))
     False
     >>> RetrievalGate.from_dict(gate.to_dict()) == gate
     True
@@ -41,16 +49,23 @@ from vlapro_envs.errors import VLAProError, short_repr
 
 __all__ = [
     "GATE_FORMAT",
+    "GATE_FORMATS_READ",
     "GateError",
     "GateFeatures",
     "GateSample",
     "RetrievalGate",
     "gate_features",
     "fit_gate",
+    "best_gate",
+    "threshold_candidates",
     "MAX_CANDIDATES",
+    "MIN_GAP",
 ]
 
-GATE_FORMAT = "vlapro-retrieval-gate/1"
+GATE_FORMAT = "vlapro-retrieval-gate/2"
+"""The saved gate's format: format 1 plus ``closed`` (a gate that never opens)."""
+GATE_FORMATS_READ = ("vlapro-retrieval-gate/1", GATE_FORMAT)
+"""Formats :meth:`RetrievalGate.from_dict` reads (a format-1 file is a gate that is not ``closed``)."""
 
 
 class GateError(VLAProError, ValueError):
@@ -107,7 +122,13 @@ def gate_features(query: Any, ranked: Sequence[Any]) -> GateFeatures:
 
 @dataclass(frozen=True)
 class GateSample:
-    """One seen-task chunk for :func:`fit_gate`: its features, its task, its gain (memory minus base success)."""
+    """One seen-task chunk for :func:`fit_gate`: its features, its task and its ``gain``.
+
+    ``gain``: the chunk's own credit, what fusing the memories on this chunk changed against the
+    base on it (:mod:`vlapro_envs.experiments.gate_fit`: success of the continuation from the
+    chunk's saved state with the memory on for the chunk minus with the base on it). The search
+    weighs each chunk by it, so a chunk counts once, however long its episode.
+    """
 
     task: str
     features: GateFeatures
@@ -129,8 +150,11 @@ class RetrievalGate:
         min_score: the top-1 eq. 4 score must reach it (``-inf``: no floor).
         min_margin: ``s_1 - s_2`` must reach it (``-inf``: no floor).
         require_action_agreement: the top-1 memory's matched state must have the query's action.
-        fitted_on: the seen tasks whose chunks chose the thresholds (empty: set by hand).
-        report: what :func:`fit_gate` measured (leave-one-task-out gains), kept with the gate.
+        closed: never open (every chunk runs the base): what :func:`fit_gate` chooses when no
+            opening gains; the thresholds are then ``-inf`` and unused.
+        fitted_on: the seen tasks whose chunks chose the gate (empty: set by hand).
+        report: what :func:`fit_gate` measured (leave-one-task-out gains) and how it was fitted,
+            kept with the gate.
     """
 
     min_score: float = -math.inf
@@ -138,12 +162,14 @@ class RetrievalGate:
     require_action_agreement: bool = False
     fitted_on: tuple[str, ...] = ()
     report: Mapping[str, Any] = field(default_factory=dict, compare=False, hash=False)
+    closed: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "min_score", _number("min_score", self.min_score, allow_inf=True))
         object.__setattr__(self, "min_margin", _number("min_margin", self.min_margin, allow_inf=True))
-        if not isinstance(self.require_action_agreement, bool):
-            raise GateError(f"require_action_agreement must be a bool, got {short_repr(self.require_action_agreement)}")
+        for name in ("require_action_agreement", "closed"):
+            if not isinstance(getattr(self, name), bool):
+                raise GateError(f"{name} must be a bool, got {short_repr(getattr(self, name))}")
         if isinstance(self.fitted_on, str) or not all(isinstance(t, str) for t in self.fitted_on):
             raise GateError(f"fitted_on must be a list of task names, got {short_repr(self.fitted_on)}")
         object.__setattr__(self, "fitted_on", tuple(self.fitted_on))
@@ -152,26 +178,37 @@ class RetrievalGate:
         """True: fuse the memories for this chunk; False: run the base."""
         if not isinstance(features, GateFeatures):
             raise GateError(f"opens() takes GateFeatures, got {short_repr(features)}")
-        return (features.score >= self.min_score and features.margin >= self.min_margin
+        return (not self.closed and features.score >= self.min_score and features.margin >= self.min_margin
                 and (features.action_agreement or not self.require_action_agreement))
+
+    def describe(self) -> str:
+        """The rule in words, e.g. ``"open iff margin >= 0.0455"`` or ``"always closed"``."""
+        if self.closed:
+            return "always closed"
+        parts = ([f"score >= {self.min_score:.4g}"] if self.min_score > -math.inf else []) + (
+            [f"margin >= {self.min_margin:.4g}"] if self.min_margin > -math.inf else []) + (
+            ["actions agree"] if self.require_action_agreement else [])
+        return "open iff " + " and ".join(parts) if parts else "always open"
 
     # ----------------------------------------------------------------- JSON
     def to_dict(self) -> dict[str, Any]:
         enc = lambda v: None if v == -math.inf else v  # noqa: E731  (JSON has no -inf)
         return {"format": GATE_FORMAT, "min_score": enc(self.min_score), "min_margin": enc(self.min_margin),
-                "require_action_agreement": self.require_action_agreement, "fitted_on": list(self.fitted_on),
-                "report": dict(self.report)}
+                "require_action_agreement": self.require_action_agreement, "closed": self.closed,
+                "fitted_on": list(self.fitted_on), "report": dict(self.report)}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "RetrievalGate":
-        if not isinstance(data, Mapping) or data.get("format") != GATE_FORMAT:
+        """A gate from :meth:`to_dict`'s form, of any format in :data:`GATE_FORMATS_READ`."""
+        if not isinstance(data, Mapping) or data.get("format") not in GATE_FORMATS_READ:
             got = data.get("format") if isinstance(data, Mapping) else type(data).__name__
-            raise GateError(f"not a retrieval gate: format {short_repr(got)}, expected {GATE_FORMAT!r}")
+            raise GateError(f"not a retrieval gate: format {short_repr(got)}, expected one of {list(GATE_FORMATS_READ)}")
         dec = lambda v: -math.inf if v is None else v  # noqa: E731
         try:
             return cls(min_score=dec(data["min_score"]), min_margin=dec(data["min_margin"]),
                        require_action_agreement=data["require_action_agreement"],
-                       fitted_on=tuple(data.get("fitted_on", ())), report=dict(data.get("report", {})))
+                       fitted_on=tuple(data.get("fitted_on", ())), report=dict(data.get("report", {})),
+                       closed=data["closed"] if data["format"] == GATE_FORMAT else False)
         except KeyError as exc:
             raise GateError(f"retrieval gate is missing key {exc.args[0]!r}") from None
 
@@ -196,46 +233,87 @@ class RetrievalGate:
 
 
 MAX_CANDIDATES = 64
-"""Thresholds tried per feature: midpoints between its distinct values (of at most this many
-quantiles), as a decision stump splits, so a threshold sits between the cases it separates."""
+"""Thresholds tried per feature (beside "no floor"): at most this many of :func:`threshold_candidates`'
+midpoints, evenly spread over them."""
+MIN_GAP = 1e-3
+"""Default least distance between two feature values for a threshold to go between them (eq. 4 score
+units): far above float32 noise around a score (~1e-7), below the smallest eq. 4 margin the paper
+track's pairs need (0.002 under MiniLM)."""
 
 
-def _candidates(values) -> list[float]:
+def threshold_candidates(values: Iterable[float], min_gap: float = MIN_GAP) -> list[float]:
+    """Thresholds on one feature: midpoints between neighbouring observed values at least ``min_gap`` apart.
+
+    The sorted values are cut into runs where each value is within ``min_gap`` of the next; a
+    threshold goes only between two runs, halfway across the gap, so it is at least
+    ``min_gap / 2`` from every sample and a gate never separates values that differ by float
+    noise. At most :data:`MAX_CANDIDATES` are kept, evenly spread over the list.
+
+    Example:
+        >>> [round(t, 6) for t in threshold_candidates([0.2, 0.2000001, 0.5, 0.9999999, 1.0, 1.0000001])]
+        [0.35, 0.75]
+    """
     import numpy as np
 
-    u = np.unique(np.asarray(values, dtype=np.float64))
-    if len(u) > MAX_CANDIDATES:
-        u = np.unique(np.quantile(u, np.linspace(0, 1, MAX_CANDIDATES), method="lower"))
-    return [-math.inf, *((u[1:] + u[:-1]) / 2).tolist()]
+    gap = _number("min_gap", min_gap)
+    if gap <= 0:
+        raise GateError(f"min_gap must be > 0, got {short_repr(min_gap)}")
+    u = np.unique(np.asarray(list(values), dtype=np.float64))
+    if len(u) < 2:
+        return []
+    cut = np.flatnonzero(np.diff(u) >= gap)
+    mids = ((u[cut] + u[cut + 1]) / 2).tolist()
+    if len(mids) > MAX_CANDIDATES:
+        mids = [mids[i] for i in np.unique(np.linspace(0, len(mids) - 1, MAX_CANDIDATES).round().astype(int))]
+    return mids
 
 
-def _best(samples: Sequence[GateSample]) -> tuple[float, float, bool, float]:
-    """Thresholds maximising the summed gain of opened chunks (ties: the most permissive gate)."""
+def best_gate(samples: Sequence[GateSample], min_gap: float = MIN_GAP) -> tuple[RetrievalGate, float]:
+    """The gate that maximises the summed ``gain`` of the chunks it opens, and that sum.
+
+    Candidates: "always closed" (sum 0), "always open", and every (action agreement required or
+    not, score floor, margin floor) with floors from :func:`threshold_candidates` or none. Sums
+    within ``1e-9`` of the best (relative to the summed absolute gain) tie, and a tie goes to the
+    gate that opens fewer of the samples, then to the one with fewer conditions: opening on chunks
+    whose credit sums to nothing is not a gain, so "always closed" wins unless an opening gains.
+    """
     import numpy as np
 
     S = np.array([s.features.score for s in samples])
     M = np.array([s.features.margin for s in samples])
-    A = np.array([s.features.action_agreement for s in samples])
-    G = np.array([s.gain for s in samples])
-    best = (-math.inf, -math.inf, False, float(G.sum()))  # always open
+    A = np.array([s.features.action_agreement for s in samples], dtype=bool)
+    G = np.array([s.gain for s in samples], dtype=np.float64)
+    tol = 1e-9 * max(1.0, float(np.abs(G).sum()))
+    mm_all = np.array([-math.inf, *threshold_candidates(M, min_gap)])
+    open_m = M[None, :] >= mm_all[:, None]  # (margin floors, samples)
+    best_key = (0.0, 0, 0)  # always closed: no gain, no chunk opened, no condition
+    best = RetrievalGate(closed=True)
     for agree in (False, True):
-        base = A if agree else np.ones_like(A)
-        for ms in _candidates(S):
-            open1 = base & (S >= ms)
-            for mm in _candidates(M):
-                total = float(G[open1 & (M >= mm)].sum())
-                if total > best[3] + 1e-12:
-                    best = (ms, mm, agree, total)
-    return best
+        for ms in [-math.inf, *threshold_candidates(S, min_gap)]:
+            open_s = (S >= ms) & (A | (not agree))
+            opened = open_m & open_s[None, :]
+            totals = opened.astype(np.float64) @ G
+            counts = opened.sum(1)
+            for j in range(len(mm_all)):
+                conditions = int(agree) + int(ms > -math.inf) + int(mm_all[j] > -math.inf)
+                key = (float(totals[j]), int(counts[j]), conditions)
+                if (key[0] > best_key[0] + tol or (abs(key[0] - best_key[0]) <= tol
+                                                   and (key[1], key[2]) < (best_key[1], best_key[2]))):
+                    best_key = key
+                    best = RetrievalGate(float(ms), float(mm_all[j]), agree)
+    return best, best_key[0]
 
 
-def fit_gate(samples: Iterable[GateSample], *, seen_tasks: Iterable[str]) -> RetrievalGate:
-    """Fit the gate's thresholds on seen-task chunks, with a leave-one-task-out report (module docstring).
+def fit_gate(samples: Iterable[GateSample], *, seen_tasks: Iterable[str], min_gap: float = MIN_GAP,
+             fit: Mapping[str, Any] | None = None) -> RetrievalGate:
+    """Fit the gate on seen-task chunks (:func:`best_gate`), with a leave-one-task-out report (module docstring).
 
     ``seen_tasks``: the tasks allowed to inform the gate (the seen split); a sample of any other
     task raises :class:`GateError`, so an unseen task cannot leak into a gate evaluated on it.
-    ``report``: ``loto_gain`` (summed gain on each held-out task under the gate fitted on the
-    others), ``always_open_gain`` (the same without a gate), per-task detail and sample counts.
+    ``fit``: how the samples were made (kept as ``report["fit"]``). ``report``: ``loto_gain``
+    (summed gain on each held-out task under the gate fitted on the others), ``always_open_gain``
+    (the same without a gate), ``fit_gain``, ``rule`` (:meth:`RetrievalGate.describe`), per-task
+    detail, sample counts and ``min_gap``.
 
     Example:
         >>> F = GateFeatures
@@ -244,6 +322,8 @@ def fit_gate(samples: Iterable[GateSample], *, seen_tasks: Iterable[str]) -> Ret
         >>> g = fit_gate(s, seen_tasks=["a", "b"])
         >>> g.opens(F(0.85, 0.25, True)), g.opens(F(0.45, 0.0, True)), g.report["loto_gain"]
         (True, False, 2.0)
+        >>> fit_gate([GateSample("a", F(0.9, 0.2, True), -1.0)], seen_tasks=["a"]).describe()
+        'always closed'
     """
     samples = list(samples)
     if not samples:
@@ -261,16 +341,14 @@ def fit_gate(samples: Iterable[GateSample], *, seen_tasks: Iterable[str]) -> Ret
     for t in tasks:
         rest = [s for s in samples if s.task != t]
         held = [s for s in samples if s.task == t]
-        if rest:
-            ms, mm, agree, _ = _best(rest)
-            g = RetrievalGate(ms, mm, agree)
-        else:
-            g = RetrievalGate()
-        gain = sum(s.gain for s in held if g.opens(s.features))
-        per_task[t] = {"gain": gain, "always_open_gain": sum(s.gain for s in held), "chunks": len(held),
-                       "opened": sum(g.opens(s.features) for s in held)}
+        g = best_gate(rest, min_gap)[0] if rest else RetrievalGate(closed=True)
+        gain = sum((s.gain for s in held if g.opens(s.features)), 0.0)
+        per_task[t] = {"gain": gain, "always_open_gain": sum((s.gain for s in held), 0.0), "chunks": len(held),
+                       "opened": sum(g.opens(s.features) for s in held), "rule": g.describe()}
         loto += gain
-    ms, mm, agree, total = _best(samples)
+    gate, total = best_gate(samples, min_gap)
     report = {"loto_gain": loto, "always_open_gain": sum(s.gain for s in samples), "fit_gain": total,
-              "samples": len(samples), "tasks": per_task}
-    return RetrievalGate(ms, mm, agree, fitted_on=tuple(tasks), report=report)
+              "samples": len(samples), "opened": sum(gate.opens(s.features) for s in samples),
+              "rule": gate.describe(), "min_gap": float(min_gap), "tasks": per_task, "fit": dict(fit or {})}
+    return RetrievalGate(gate.min_score, gate.min_margin, gate.require_action_agreement, fitted_on=tuple(tasks),
+                         report=report, closed=gate.closed)

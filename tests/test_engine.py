@@ -262,10 +262,10 @@ def test_fit_gates_saves_a_frozen_gate_from_seen_tasks_that_a_gated_row_then_rea
     from pathlib import Path
 
     from vlapro_envs.experiments.engine import gate_path
-    from vlapro_envs.experiments.gating import fit_gates, gate_name
+    from vlapro_envs.experiments.gating import episode_gate_name, fit_gates
     from vlapro_envs.policies.gate import GateError, RetrievalGate
 
-    name = gate_name("oracle", 1)
+    name = episode_gate_name("oracle", 1)  # the former fit (an ablation); the gated rows' is tests/test_gate_learns.py
     try:
         rep = fit_gates([(0, run_dir)], ["reach", "push"], extractors=["oracle"], k=1, trials=2, max_steps=24,
                         embedder="hash", backend=LocalBackend(1), checkpoint_dir=tmp_path / "ck")

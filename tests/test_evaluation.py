@@ -97,6 +97,7 @@ def test_gated_and_dropout_rows_read_their_own_gate_and_build(result):
     for g in ("loto-oracle-k2", "loto-learned-k2"):
         gate = RetrievalGate.load(gate_path(root / "seed_0", g))
         assert gate.fitted_on == ("push", "reach")  # the seen tasks with a memory, never an unseen one
+        assert gate.report["fit"]["method"] == "chunk-credit/1" and gate.report["fit"]["loto_base"]  # vlapro_envs.experiments.gate_fit
         assert res["gates"][g]["gates"]["0"] == gate.to_dict() and res["gates"][g]["seeds"] == [2000, 2001]
     # gated boundaries follow the frozen gate
     gate = RetrievalGate.load(gate_path(root / "seed_0", "loto-oracle-k2"))

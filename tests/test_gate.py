@@ -79,15 +79,16 @@ def test_wrapper_runs_the_base_on_gated_chunks(tmp_path):
         bank.add(task, vlapro_envs.get_task(task).procedural_states,
                  save_adapter(make_lora(policy, r=2, init_lora_weights=False), tmp_path / task))
     x = torch.randn(3, 39)
-    # reach's oracle state matches the reach memory exactly (score 0.8, margin 0.5 over push)
-    for gate, gated in ((RetrievalGate(min_score=0.5), False), (RetrievalGate(min_margin=0.6), True), (None, False)):
+    # reach's oracle state matches the reach memory exactly (score 1.0 under the default row over its sum,
+    # margin 0.625 over push: its action differs, weight 0.35 / 0.8)
+    for gate, gated in ((RetrievalGate(min_score=0.5), False), (RetrievalGate(min_margin=0.7), True), (None, False)):
         env = ProceduralMemoryWrapper(gym.make("VLAPro/reach-v0", max_episode_steps=6), bank, OracleExtractor(),
                                       policy, k=1, chunk_len=2, gate=gate)
         _, info = env.reset(seed=0)
         m = info["memory"]
         assert m["tasks"] == ["reach"] and m["gated"] is gated and m["active"] is (not gated)
         if gate is not None:
-            assert m["gate_features"] == {"score": pytest.approx(0.8), "margin": pytest.approx(0.5),
+            assert m["gate_features"] == {"score": pytest.approx(1.0), "margin": pytest.approx(0.625),
                                           "action_agreement": True}
         with torch.no_grad():
             assert torch.equal(policy(x), plain(x)) is gated

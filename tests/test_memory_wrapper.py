@@ -256,7 +256,7 @@ def test_bad_arguments_raise_typed_errors(adapters):
         (dict(k=1.5), RetrievalError, "got 1.5"),
         (dict(chunk_len=0), ValueError, "chunk_len must be an int >= 1 .*got 0"),
         (dict(chunk_len=2.0), ValueError, "got 2.0"),
-        (dict(temperature=0), RetrievalError, "temperature must be a finite number > 0, got 0"),
+        (dict(temperature=0), RetrievalError, "temperature must be a finite number > 0; got 0"),
         (dict(min_score=float("nan")), RetrievalError, "min_score must be a finite number or None, got nan"),
         (dict(bank={"reach": adapters["reach"]}), TypeError, "bank must be a vlapro_envs.memory.ProceduralMemoryBank, got dict"),
         (dict(bank=ProceduralMemoryBank(ExactMatchEmbedder())), EmptyBankError, "no memories"),

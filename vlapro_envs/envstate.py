@@ -10,6 +10,11 @@ bit-for-bit the saved one; if it is not, :class:`EnvCopyError` is raised, never 
 that diverges. ``copy.deepcopy`` takes the same path, so a copy steps exactly as the original.
 GL contexts are not copied: a restored env makes its own at its first frame.
 
+:func:`snapshot_episode` / :func:`restore_episode` do the same for the env ``gym.make`` returns
+(the suite env under Gymnasium's ``TimeLimit``, ``OrderEnforcing`` and ``PassiveEnvChecker``,
+whose step count and flags they carry too), into an env already made with the same arguments:
+an episode is branched from a saved step without making an env (:mod:`vlapro_envs.experiments.gate_fit`).
+
 Example:
     >>> import copy, pickle, gymnasium as gym, numpy as np, vlapro_envs
     >>> env = gym.make("VLAPro/reach-v0")
@@ -34,7 +39,7 @@ import numpy as np
 
 from vlapro_envs.errors import VLAProError
 
-__all__ = ["EnvCopyError", "snapshot", "restore", "rebuild"]
+__all__ = ["EnvCopyError", "snapshot", "restore", "rebuild", "snapshot_episode", "restore_episode", "EPISODE_WRAPPERS"]
 
 _STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 _MODEL_PREFIXES = ("body_", "jnt_", "geom_", "site_", "cam_", "light_", "mat_", "eq_", "actuator_", "dof_",
@@ -148,3 +153,46 @@ def restore(env: Any, snap: dict[str, Any]) -> None:
 def rebuild(cls: type, kwargs: dict[str, Any]) -> Any:
     """``cls(**kwargs)``: the pickle constructor of suite envs (the snapshot follows as state)."""
     return cls(**kwargs)
+
+
+EPISODE_WRAPPERS = ("TimeLimit", "OrderEnforcing", "PassiveEnvChecker")
+"""Gymnasium's wrappers that ``gym.make`` puts around a suite env: :func:`snapshot_episode` carries their
+episode state (``TimeLimit``'s step count, the order and checker flags); any other wrapper is refused."""
+_WRAPPER_SKIP = frozenset({"env", "_saved_kwargs", "_action_space", "_observation_space", "_metadata",
+                           "_cached_spec", "_reward_range"})
+
+
+def _layers(env: Any) -> list[Any]:
+    layers = [env]
+    while hasattr(layers[-1], "env") and not hasattr(layers[-1], "unwrapped_metaworld"):
+        layers.append(layers[-1].env)
+    bottom = layers[-1]
+    if not hasattr(bottom, "unwrapped_metaworld"):
+        raise EnvCopyError(f"{type(bottom).__name__} is not a suite env: snapshot_episode copies VLAPro envs only")
+    stray = [type(w).__name__ for w in layers[:-1] if type(w).__name__ not in EPISODE_WRAPPERS]
+    if stray:
+        raise EnvCopyError(f"snapshot_episode copies the suite env under {list(EPISODE_WRAPPERS)} only; this stack also "
+                           f"has {stray} (snapshot below them, or carry their state yourself)")
+    return layers
+
+
+def snapshot_episode(env: Any) -> dict[str, Any]:
+    """The episode state of ``env`` (a suite env as ``gym.make`` returns it): :func:`snapshot` of the suite
+    env plus each Gymnasium wrapper's own attributes (:data:`EPISODE_WRAPPERS`), for :func:`restore_episode`."""
+    layers = _layers(env)
+    wrappers = [(type(w).__name__, copy.deepcopy({k: v for k, v in vars(w).items() if k not in _WRAPPER_SKIP}))
+                for w in layers[:-1]]
+    return {"wrappers": wrappers, "env": snapshot(layers[-1])}
+
+
+def restore_episode(env: Any, snap: dict[str, Any]) -> None:
+    """Put :func:`snapshot_episode`'s ``snap`` into ``env``, made by ``gym.make`` with the same arguments
+    (the same wrappers, in the same order; :class:`EnvCopyError` otherwise). ``env`` then steps exactly
+    as the snapshotted episode did from the saved step (same observations, rewards, ends, step count)."""
+    layers = _layers(env)
+    names = [type(w).__name__ for w in layers[:-1]]
+    if names != [n for n, _ in snap["wrappers"]]:
+        raise EnvCopyError(f"the saved episode was under wrappers {[n for n, _ in snap['wrappers']]}, this env is under {names}")
+    restore(layers[-1], snap["env"])
+    for w, (_, attrs) in zip(layers[:-1], snap["wrappers"]):
+        w.__dict__.update(copy.deepcopy(attrs))

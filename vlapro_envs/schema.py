@@ -22,11 +22,12 @@ Meaning of the fields in this suite (the paper leaves them informal):
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import asdict, dataclass
 from types import MappingProxyType
 from typing import Any, Mapping
-from vlapro_envs.errors import VLAProError, short_repr
+from vlapro_envs.errors import ConfigError, VLAProError, short_repr
 
 __all__ = [
     "FIELDS",
@@ -42,6 +43,12 @@ __all__ = [
     "decode_field",
     "MAX_ANSWER_CHARS",
     "MAX_SUBTASK_CHARS",
+    "PAPER_DEFAULT_WEIGHTS",
+    "PAPER_ACTION_WEIGHTS",
+    "WEIGHT_ROWS",
+    "eq5_weights",
+    "EMPHASIZED_FIELD",
+    "emphasized_field",
 ]
 
 SCHEMA_VERSION = "vlapro-metaworld/2"
@@ -103,19 +110,60 @@ SCHEMA: Mapping[str, tuple[str, ...]] = MappingProxyType(
 
 
 PAPER_DEFAULT_WEIGHTS: tuple[float, float, float, float] = (0.35, 0.15, 0.15, 0.15)
-"""VLA-Pro appendix A.2, "Default" row: ``(w_a, w_o, w_e, w_p)``, action consistency emphasised."""
+"""VLA-Pro appendix A.2, "Default" row as printed: ``(w_a, w_o, w_e, w_p)``, action consistency emphasised (sums to 0.8)."""
 
 PAPER_ACTION_WEIGHTS: Mapping[str, tuple[float, float, float, float]] = MappingProxyType(
     {
         # (w_a, w_o, w_e, w_p). Appendix A.2 gives only the emphasised weight (0.35); our choice:
-        # action keeps its default 0.35, the two other fields 0.15, so these rows sum to 1.
-        # The paper's default row (0.35, 0.15, 0.15, 0.15) is kept as printed: it sums to 0.8.
+        # start from the default row and raise the emphasised field to 0.35 (action keeps its
+        # 0.35, the two other fields 0.15), so these rows sum to 1 as printed.
         "pick": (0.35, 0.35, 0.15, 0.15),
         "place": (0.35, 0.15, 0.15, 0.35),
         "push": (0.35, 0.15, 0.35, 0.15),
     }
 )
-"""VLA-Pro appendix A.2, the action-aware rows of eq. 5 (the matching-weights table)."""
+"""VLA-Pro appendix A.2, the action-aware rows of eq. 5 (the matching-weights table), as printed."""
+
+WEIGHT_ROWS: tuple[str, ...] = ("normalized", "literal")
+"""How :func:`eq5_weights` turns appendix A.2's table into eq. 5's weight rows: ``"normalized"``
+(the default: each row divided by its sum, so every row sums to 1) or ``"literal"`` (the table as
+printed, the ablation: the default row sums to 0.8)."""
+
+
+def eq5_weights(action: str, rows: str = "normalized", *,
+                default: tuple[float, ...] = PAPER_DEFAULT_WEIGHTS,
+                table: Mapping[str, tuple[float, ...]] = PAPER_ACTION_WEIGHTS) -> tuple[float, float, float, float]:
+    """The action-aware weights ``w_f(a_hat)`` of VLA-Pro eq. 5, field order a, o, e, p (appendix A.2).
+
+    ``Sim(z_hat, z) = sum_f w_f(a_hat) Sim_f(z_hat_f, z_f)`` (eq. 5): ``action``'s row of ``table``
+    (pick, place and push: :data:`PAPER_ACTION_WEIGHTS`), else the ``default`` row
+    (:data:`PAPER_DEFAULT_WEIGHTS`). ``rows`` (:data:`WEIGHT_ROWS`):
+
+    * ``"normalized"`` (default): the row divided by its sum, so every row sums to 1 and every
+      action's scores share one scale, [-1, 1], whatever its row: eq. 6's softmax is as sharp,
+      and an absolute floor (``min_score``, a gate's threshold) means the same, for every action.
+      The pick / place / push rows sum to 1 already and are unchanged; the default row
+      0.35 / 0.15 / 0.15 / 0.15 becomes 0.4375 / 0.1875 / 0.1875 / 0.1875 (7/16, 3/16 x 3).
+    * ``"literal"``: the row as given (the ablation; what this build used before: the default
+      row's scores lie in [-0.8, 0.8]).
+
+    For one query every state is scored with the same row, so the ranking (eq. 4's top-k) is the
+    same under both; the scores' scale, hence eq. 6's weights, differ for default-row actions.
+
+    Example:
+        >>> eq5_weights("press"), eq5_weights("press", "literal")
+        ((0.4375, 0.1875, 0.1875, 0.1875), (0.35, 0.15, 0.15, 0.15))
+        >>> eq5_weights("pick")
+        (0.35, 0.35, 0.15, 0.15)
+    """
+    if rows not in WEIGHT_ROWS:
+        raise ConfigError("eq5_weights.rows", rows, f"must be one of {list(WEIGHT_ROWS)}")
+    w = tuple(float(v) for v in table.get(action, default))
+    if rows == "normalized":
+        total = math.fsum(w)
+        w = tuple(v / total for v in w)
+    return w  # type: ignore[return-value]
+
 
 EMPHASIZED_FIELD: Mapping[str, str] = MappingProxyType(
     {"pick": "entity_shape", "place": "target_point", "push": "ee_orientation"}

@@ -55,13 +55,7 @@ from functools import lru_cache
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from vlapro_envs.errors import CatalogError, VLAProError
-from vlapro_envs.schema import (
-    PAPER_ACTION_WEIGHTS,
-    PAPER_DEFAULT_WEIGHTS,
-    SCORED_FIELDS,
-    ProceduralState,
-    emphasized_field,
-)
+from vlapro_envs.schema import SCORED_FIELDS, ProceduralState, emphasized_field, eq5_weights
 
 if TYPE_CHECKING:
     from .catalog import TaskSpec
@@ -191,14 +185,16 @@ class PairCheck:
 def exact_similarity(query: ProceduralState, state: ProceduralState) -> float:
     """VLA-Pro eq. 5 with an exact-match field embedding: ``sum_f w_f(a_hat) [q_f == z_f]``.
 
-    The weights are appendix A.2's (the rows :class:`~vlapro_envs.memory.RetrievalConfig` uses).
+    The weights are appendix A.2's rows as :class:`~vlapro_envs.memory.RetrievalConfig` uses them
+    by default (:func:`vlapro_envs.schema.eq5_weights`, each row summing to 1). The rule's checks
+    (top-1, margin > 0) depend on the ranking alone, which the rows' scale never changes.
 
     Example:
         >>> q = ProceduralState("", "place", "cuboid", "vertical", "back")
         >>> exact_similarity(q, ProceduralState("", "place", "upright_cylindrical", "vertical", "back"))
         0.85
     """
-    w = PAPER_ACTION_WEIGHTS.get(query.action, PAPER_DEFAULT_WEIGHTS)
+    w = eq5_weights(query.action)
     return round(sum(wf for wf, f in zip(w, SCORED_FIELDS) if getattr(query, f) == getattr(state, f)), 12)
 
 

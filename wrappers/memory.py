@@ -106,7 +106,7 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
         >>> obs, info = env.reset(seed=0)
         >>> m = info["memory"]
         >>> m["tasks"], [round(w, 3) for w in m["weights"]], m["active"]
-        (['reach', 'push'], [0.587, 0.413], True)
+        (['reach', 'push'], [0.608, 0.392], True)
         >>> for _ in range(8):
         ...     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         >>> info["memory"]["chunk_index"], info["memory"]["retrieved_this_step"]

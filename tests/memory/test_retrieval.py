@@ -24,22 +24,24 @@ TINY = {"0.lora_A.weight": torch.zeros(1, 2), "0.lora_B.weight": torch.zeros(2, 
 
 
 def test_paper_weight_table_and_sums():
-    assert action_weights("press") == (0.35, 0.15, 0.15, 0.15)
+    assert action_weights("press") == (0.4375, 0.1875, 0.1875, 0.1875)  # the default row over its sum, 0.8
     assert action_weights("pick")[1] == 0.35
     assert action_weights("place")[3] == 0.35
     assert action_weights("push")[2] == 0.35
+    assert all(math.isclose(sum(action_weights(a)), 1.0) for a in SCHEMA["action"])
+    literal = RetrievalConfig(weight_rows="literal")  # the ablation: the table as printed
+    assert action_weights("press", literal) == (0.35, 0.15, 0.15, 0.15)
+    assert math.isclose(sum(action_weights("press", literal)), 0.8)
     for a in ("pick", "place", "push"):
-        assert math.isclose(sum(action_weights(a)), 1.0)
-    assert math.isclose(sum(action_weights("press")), 0.8)  # the paper's default row, as printed
-    norm = RetrievalConfig(normalize_weights=True)
-    assert all(math.isclose(sum(action_weights(a, norm)), 1.0) for a in SCHEMA["action"])
+        assert action_weights(a, literal) == action_weights(a)  # these rows sum to 1 as printed
 
 
 # appendix A.2's table (w_a, w_o, w_e, w_p), typed out here as the independent reference: pick
 # stresses the object shape, place the target point, push the end-effector orientation; every
-# other action takes the default row, which the paper prints as summing to 0.8
+# other action takes the default row, which the paper prints as summing to 0.8 and which the
+# default config divides by its sum (tests/test_eq5_eq6.py checks every row)
 PAPER_TABLE = {"pick": (0.35, 0.35, 0.15, 0.15), "place": (0.35, 0.15, 0.15, 0.35), "push": (0.35, 0.15, 0.35, 0.15)}
-PAPER_DEFAULT = (0.35, 0.15, 0.15, 0.15)
+PAPER_DEFAULT = (0.4375, 0.1875, 0.1875, 0.1875)
 FIELDS4 = ("action", "entity_shape", "ee_orientation", "target_point")
 
 
@@ -183,7 +185,7 @@ def test_bad_user_embedder_is_refused_with_the_text(fn, needle):
 @pytest.mark.parametrize(
     "kwargs, needle",
     [
-        (dict(temperature=0.0), "temperature must be a finite number > 0, got 0.0"),
+        (dict(temperature=0.0), "temperature must be a finite number > 0; got 0.0"),
         (dict(temperature=float("nan")), "temperature"),
         (dict(default_weights=(0.5, 0.5)), "default_weights must be 4 finite numbers"),
         (dict(action_weights={"fly": (0.25,) * 4}), "unknown action 'fly'"),

@@ -1,0 +1,594 @@
+"""Fitting the retrieval gate where seen tasks resemble unseen ones: leave-one-task-out bases, per-chunk credit.
+
+The gate (:mod:`vlapro_envs.policies.gate`, beyond the paper) must learn, on seen tasks only,
+where fusing the retrieved memories helps an unseen task. :func:`fit_credit_gates` fits the
+gated rows' gates (``vlapro[<extractor>,k=<k>,gate=loto-<extractor>-k<k>]``) in three steps:
+
+1. **Leave-one-task-out bases.** For each seen task ``T`` with a memory, a base LoRA trained by
+   the run's own recipe (its ``base_lora/train_log.json``: steps, lr, seed) on the run's seen
+   tasks without ``T`` (:func:`train_loto_base`), merged into the backbone and saved under
+   ``<run>/gates/loto/<T>/``. On ``T`` this base is what the run's base is on an unseen task: it
+   never saw it. The rollouts on ``T`` run it, with ``T``'s own memory left out of the bank.
+   The memories stay the run's residuals ``dtheta_j - dtheta_base`` (each task LoRA minus the
+   base it was fine-tuned from, :func:`vlapro_envs.policies.train.residual_memory`), now added to
+   the leave-one-task-out base: ``theta_0 + dtheta_base^-T + sum_j alpha_j (dtheta_j - dtheta_base)``.
+   They are *not* recomputed against the new base: ``dtheta_j - dtheta_base^-T`` would make each
+   memory the whole task LoRA ``dtheta_j``, and every task LoRA starts from the full base, which
+   was trained on ``T``, so ``T`` would come back through every memory. The residual keeps what
+   ``j``'s own fine-tuning added and cancels the shared start. (Re-training every task LoRA from
+   each leave-one-task-out base would remove the last trace, at ``n (n - 1)`` task LoRAs a seed.)
+2. **Credit per chunk** (:func:`chunk_credit`). A ``gate_credit`` job runs ``T`` as the
+   ``vlapro`` row would with an always-open gate (the *trunk*), on the episode seeds of the gate
+   fit. At ``chunks`` chunk boundaries of each episode, drawn with a seeded generator, it saves the
+   episode (:func:`vlapro_envs.envstate.snapshot_episode`), restores it into two spare envs and
+   runs both continuations to the episode's end: the memories on for that chunk (the trunk's own
+   chunk), then the base; and the base for that chunk, then the base. The chunk's credit is the
+   first's success minus the second's. Both continuations run the base after the chunk, so they
+   need none of the memory wrapper's state; the policy runner's state at a chunk boundary is the
+   instruction alone (a chunk is planned from the observation at its start).
+3. **The fit** (:func:`vlapro_envs.policies.gate.fit_gate`): the thresholds that maximise the summed
+   credit of the chunks the gate opens, "always closed" included, thresholds with room; saved as
+   ``<run>/gates/loto-<extractor>-k<k>.json`` with the fit's settings in ``report["fit"]`` (a
+   saved gate is reused only when they match).
+
+The cost, per episode: the trunk, plus ``2 x chunks`` continuations of on average half an
+episode, plus one ``base`` episode per task and seed (the leave-one-task-out base's success, for
+the report); per training seed, one base LoRA per memory task (:class:`GateFitConfig` says more;
+docs/vlapro.md has the measured numbers).
+
+Example:
+    >>> GateFitConfig().to_dict()["credit"]
+    'chunk'
+    >>> chunk_credit({"memory": {"success": True}, "base": {"success": False}}, trunk_success=True)
+    1.0
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+import zlib
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from vlapro_envs.errors import ConfigError, check_bool, check_choice, check_int, check_number
+
+from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
+from .engine_checkpoints import GATES_DIR
+from .methods import PolicyController, load_run_context
+
+__all__ = [
+    "GATE_FIT",
+    "CREDITS",
+    "REWARD_BOUND",
+    "LOTO_DIR",
+    "GateFitConfig",
+    "GateFitError",
+    "chunk_credit",
+    "credit_method",
+    "credit_jobs",
+    "credit_samples",
+    "credit_chunk_indices",
+    "fit_signature",
+    "loto_folder",
+    "train_loto_base",
+    "build_loto_bases",
+    "build_credit_method",
+    "CreditController",
+    "fit_credit_gates",
+]
+
+GATE_FIT = "chunk-credit/1"
+"""``report["fit"]["method"]`` of a gate this module fitted."""
+CREDITS = ("chunk", "return", "switch")
+"""What a chunk's credit measures (:func:`chunk_credit`)."""
+REWARD_BOUND = 10.0
+"""Meta-World's per-step reward is at most 10: the ``return`` credit counts each step after a success at it."""
+LOTO_DIR = "loto"
+"""``<run>/gates/loto/<task>/``: the leave-one-task-out base of ``task`` (``base_lora``, ``policy``, ``loto.json``).
+Under the run's ``gates`` folder, which the engine's checkpoint fingerprints leave out of the run's digest,
+so building it leaves every finished job of the run valid."""
+
+
+class GateFitError(ConfigError):
+    """A gate-fit setting or input that cannot be used (names the field and what is allowed)."""
+
+
+@dataclass(frozen=True)
+class GateFitConfig:
+    """How :func:`fit_credit_gates` fits a gate (module docstring).
+
+    Args:
+        chunks: chunk boundaries credited per episode, drawn without replacement from the
+            episode's ``ceil(max_steps / H)`` boundaries (a boundary the episode does not reach is
+            dropped). Each costs two continuations of the rest of the episode.
+        credit: ``"chunk"`` (the default: the chunk's own effect on success, memory on for the
+            chunk then the base, minus the base throughout), ``"return"`` (the same two
+            continuations compared by their shaped return: dense where success rarely moves) or
+            ``"switch"`` (the trunk's success, memories on from the chunk on, minus the base from
+            the chunk on: the effect of opening from here on). All come from the same rollouts.
+        loto_base: run each task's rollouts on its leave-one-task-out base (False: the run's own
+            base, which was trained on the task: the former, pessimistic setting).
+        min_gap: :func:`~vlapro_envs.policies.gate.threshold_candidates`' least gap between values.
+        seed: seed of the chunk draw (with the episode seed and the task).
+        continuation: at most this many steps per continuation after its chunk's start (``None``:
+            to the episode's end, ``max_steps``). A cap makes the credit "success within that many
+            steps"; it bounds the cost.
+    """
+
+    chunks: int = 4
+    credit: str = "chunk"
+    loto_base: bool = True
+    min_gap: float = 1e-3
+    seed: int = 0
+    continuation: int | None = None
+
+    def __post_init__(self) -> None:
+        check_int("GateFitConfig.chunks", self.chunks, low=1, high=1000, error=GateFitError)
+        check_choice("GateFitConfig.credit", self.credit, CREDITS, error=GateFitError)
+        check_bool("GateFitConfig.loto_base", self.loto_base, error=GateFitError)
+        object.__setattr__(self, "min_gap", check_number("GateFitConfig.min_gap", self.min_gap, low=0, low_open=True,
+                                                         high=1.0, error=GateFitError))
+        check_int("GateFitConfig.seed", self.seed, low=0, error=GateFitError)
+        if self.continuation is not None:
+            check_int("GateFitConfig.continuation", self.continuation, low=1, error=GateFitError)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "GateFitConfig":
+        from vlapro_envs.config import from_dict
+
+        return from_dict(cls, d)
+
+
+def chunk_credit(entry: Mapping[str, Any], *, trunk_success: bool, credit: str = "chunk") -> float:
+    """A chunk's credit from its two continuations (one entry of a ``gate_credit`` record's ``credit`` log).
+
+    With ``s`` the episode's saved state at the chunk's start, ``S(.)`` a continuation's success
+    (1 or 0) by the episode's end:
+
+    * ``"chunk"``: ``S(memories on this chunk, then the base | s) - S(the base on this chunk, then the base | s)``,
+      the chunk's own effect: the advantage of opening the gate on this one chunk over the base's
+      value, the one-step policy improvement from the base;
+    * ``"return"``: the same two continuations compared by ``G / (REWARD_BOUND * L)``, ``G`` the
+      continuation's summed Meta-World reward with every step after a success counted at
+      :data:`REWARD_BOUND`, ``L`` the steps it may run (its ``limit``): the difference of the mean
+      per-step shaped reward, in ``[-1, 1]``. Meta-World's reward grows as the gripper, object and
+      target near the goal, so it tells whether the chunk left the episode nearer success where the
+      success of a one-chunk change almost never differs; a success is worth the bound from then on;
+    * ``"switch"``: ``S(memories from this chunk on | s) - S(the base from this chunk on | s)``, where
+      the first is the trunk itself (it is still running at ``s``, so it has not succeeded before).
+
+    Example:
+        >>> e = {"memory": {"success": False}, "base": {"success": False}}
+        >>> chunk_credit(e, trunk_success=True), chunk_credit(e, trunk_success=True, credit="switch")
+        (0.0, 1.0)
+    """
+    check_choice("credit", credit, CREDITS, error=GateFitError)
+    if credit == "return":
+        if "limit" not in entry:
+            raise GateFitError("credit", credit, "needs the continuations' step limit, which records of this module's "
+                               "first version lack: fit again with fresh gate-credit checkpoints")
+        limit = int(entry["limit"])
+
+        def mean_reward(o: Mapping[str, Any]) -> float:
+            return (float(o["reward"]) + REWARD_BOUND * (limit - int(o["steps"])) * bool(o["success"])) / limit
+
+        return (mean_reward(entry["memory"]) - mean_reward(entry["base"])) / REWARD_BOUND
+    base = float(bool(entry["base"]["success"]))
+    if credit == "chunk":
+        return float(bool(entry["memory"]["success"])) - base
+    return float(bool(trunk_success)) - base
+
+
+def credit_chunk_indices(chunks: int, n_boundaries: int, *, seed: int, episode_seed: int, task: str) -> tuple[int, ...]:
+    """The chunk boundaries credited in one episode: ``min(chunks, n_boundaries)`` of ``0..n_boundaries-1``,
+    drawn without replacement by a generator seeded with ``(seed, episode_seed, crc32(task))``, sorted.
+
+    Example:
+        >>> credit_chunk_indices(4, 63, seed=0, episode_seed=2000, task="push")
+        (18, 46, 47, 51)
+    """
+    rng = np.random.default_rng([int(seed), int(episode_seed), zlib.crc32(task.encode())])
+    picked = rng.choice(int(n_boundaries), size=min(int(chunks), int(n_boundaries)), replace=False)
+    return tuple(sorted(int(c) for c in picked))
+
+
+def credit_method(extractor: str, k: int) -> Method:
+    """The engine row of the credit rollouts: ``gate_credit[extractor=<e>,k=<k>]``."""
+    from .engine_jobs import EXTRACTORS
+
+    check_choice("extractor", extractor, EXTRACTORS, error=GateFitError)
+    check_int("k", k, low=1, high=64, error=GateFitError)
+    return Method("gate_credit", params=(("extractor", extractor), ("k", int(k))))
+
+
+# -- leave-one-task-out bases ------------------------------------------------------------------------
+
+
+def loto_folder(run: str | Path, task: str) -> Path:
+    """``<run>/gates/loto/<task>``: where ``task``'s leave-one-task-out base is kept."""
+    return Path(run) / GATES_DIR / LOTO_DIR / task
+
+
+def _base_recipe(run: Path) -> tuple[Any, list[str]]:
+    """The run's base LoRA config and training tasks, from its ``base_lora/train_log.json``, the tasks in
+    the build's order (its ``summary.json``'s ``seen_tasks``: the order of the demo files sets which
+    window each sampled index is)."""
+    from vlapro_envs.policies.train import LoRATrainConfig
+
+    log = run / "base_lora" / "train_log.json"
+    try:
+        d = json.loads(log.read_text(encoding="utf-8"))
+        cfg = LoRATrainConfig.from_dict(d["config"])
+        tasks = [str(t) for t in d["tasks"]]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise GateFitError("run", str(run), f"needs a readable base_lora/train_log.json (the base LoRA's recipe): {exc}") from None
+    try:
+        order = [str(t) for t in json.loads((run.parent / "summary.json").read_text(encoding="utf-8"))["config"]["seen_tasks"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        order = []
+    if sorted(order) == sorted(tasks):
+        tasks = order
+    import dataclasses
+
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, progress=False)), tasks
+
+
+def train_loto_base(run: str | Path, held_out: str | None, *, datasets: str | Path, embedder: Any,
+                    out: str | Path | None = None) -> tuple[Any, dict[str, Any]]:
+    """The base LoRA of ``run`` re-trained without ``held_out``'s demos (``None``: none left out).
+
+    The recipe is the run's own (``base_lora/train_log.json``: rank, steps, lr, training seed),
+    on ``run/backbone``, with the demos under ``datasets`` of the run's base tasks less
+    ``held_out``; ``held_out=None`` reproduces ``run/base_lora``. ``embedder``: the run's
+    instruction embedder (a name or an embedder). With ``out``, writes ``out/base_lora`` (peft's
+    format) and ``out/policy`` (the backbone with it merged, the run-time base). Returns the
+    base-merged policy and a summary (tasks, wall time, final loss).
+    """
+    from vlapro_envs.policies.base import InstructionEncoder, save_policy
+    from vlapro_envs.policies.train import merge_adapter, train_base_lora
+
+    from vlapro_envs.catalog import get_task
+
+    from .embedders import resolve_embedder
+    from .pipeline import _windows  # the pipeline's own windows of a task set (read, not changed)
+
+    run = Path(run)
+    cfg, tasks = _base_recipe(run)
+    if held_out is not None and held_out not in tasks:
+        raise GateFitError("held_out", held_out, f"is not among the tasks the run's base was trained on ({tasks})")
+    keep = [t for t in tasks if t != held_out]
+    if not keep:
+        raise GateFitError("held_out", held_out, "leaves no task to train the base on")
+    from vlapro_envs.policies.base import load_policy
+
+    t0 = time.perf_counter()
+    backbone = load_policy(run / "backbone")
+    encoder = InstructionEncoder(resolve_embedder(embedder) if isinstance(embedder, str) else embedder)
+    windows = _windows(keep, Path(datasets), backbone.config.horizon)
+    lora_out = None if out is None else Path(out) / "base_lora"
+    model, result = train_base_lora(backbone, windows, config=cfg, encoder=encoder,
+                                    instructions={t: list(get_task(t).instructions) for t in keep}, out_dir=lora_out)
+    policy = merge_adapter(backbone, lora_out if lora_out is not None else model)
+    if out is not None:
+        save_policy(policy, Path(out) / "policy", extra={"stage": f"baseline without {held_out} (leave-one-task-out)",
+                                                          "held_out": held_out, "seed": cfg.train.seed})
+    return policy, {"held_out": held_out, "tasks": keep, "wall_s": time.perf_counter() - t0,
+                    "final_loss": result.final_loss, "steps": cfg.train.steps, "encoder": encoder.id}
+
+
+def build_loto_bases(run: str | Path, tasks: Sequence[str], *, datasets: str | Path, embedder: Any,
+                     progress: bool = False) -> dict[str, Any]:
+    """Each of ``tasks``' leave-one-task-out base under :func:`loto_folder`, trained where missing or stale.
+
+    A folder is reused when its ``loto.json`` names the same held-out task, training tasks,
+    recipe and instruction embedder. Returns ``{task: summary}`` (``reused``, ``wall_s``...).
+    """
+    from vlapro_envs.storage import atomic_write_text, dumps_json
+
+    run = Path(run)
+    cfg, base_tasks = _base_recipe(run)
+    out: dict[str, Any] = {}
+    for t in tasks:
+        folder = loto_folder(run, t)
+        want = {"held_out": t, "tasks": [x for x in base_tasks if x != t], "config": cfg.to_dict(),
+                "embedder": embedder if isinstance(embedder, str) else str(getattr(embedder, "id", embedder))}
+        record = folder / "loto.json"
+        try:
+            old = json.loads(record.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            old = None
+        if isinstance(old, dict) and {k: old.get(k) for k in want} == want and (folder / "policy").is_dir():
+            out[t] = {**old, "reused": True}
+            continue
+        if progress:
+            print(f"gate fit: leave-one-task-out base without {t} ({run.name})", flush=True)
+        _, summary = train_loto_base(run, t, datasets=datasets, embedder=embedder, out=folder)
+        atomic_write_text(record, dumps_json({**want, **summary}))
+        out[t] = {**want, **summary, "reused": False}
+    return out
+
+
+def _policy_digest(folder: Path) -> str:
+    """sha256 of a saved policy's files: the credit jobs' fingerprint follows the base they run."""
+    h = hashlib.sha256()
+    for p in sorted(q for q in folder.iterdir() if q.is_file()):
+        h.update(p.name.encode() + b"\0" + hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()[:16]
+
+
+# -- the credit rollouts ---------------------------------------------------------------------------
+
+
+class CreditController(PolicyController):
+    """The ``vlapro`` row with an always-open gate (the trunk), branching at its credited chunks (module docstring).
+
+    Each credited chunk adds to the episode's log ``credit`` one entry ``{"chunk", "step", "limit",
+    "features", "memory": outcome, "base": outcome}`` (``limit``: the steps a continuation may run),
+    an outcome being the continuation's ``success``, ``steps`` (run after the chunk's start),
+    ``reward`` (summed) and last ``stage``.
+    """
+
+    def __init__(self, ctx: Any, job: Job, trunk: list[Any], spare: Callable[[int], Any]) -> None:
+        super().__init__(ctx, job)
+        self.kind, self.log = "vlapro", True  # the trunk is the vlapro row (its retrieval log too)
+        self.job = job
+        self.trunk = trunk
+        self.spare = spare
+        self.n_chunks = math.ceil(job.max_steps / self.H)
+        self.n_credit = int(job.option("credit_chunks", GateFitConfig.chunks))
+        self.seed = int(job.option("credit_seed", GateFitConfig.seed))
+        cap = job.option("credit_steps")
+        self.cap = None if cap is None else int(cap)
+
+    def reset(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
+        super().reset(obs, infos)
+        self.plan = [set(credit_chunk_indices(self.n_credit, self.n_chunks, seed=self.seed, episode_seed=s,
+                                              task=self.job.task)) for s in self.job.seeds]
+        self.credit: list[list[dict[str, Any]]] = [[] for _ in infos]
+
+    def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
+        boundary = self.t % self.H == 0
+        a = super().act(obs, infos, active)
+        if boundary:
+            c = (self.t - 1) // self.H
+            rows = [int(i) for i in np.flatnonzero(active)
+                    if c in self.plan[i] and infos[i]["memory"].get("gate_features") is not None]
+            if rows:
+                self._branch(c, rows, obs, infos)
+        return a
+
+    def _branch(self, c: int, rows: list[int], obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
+        """Both continuations of each of ``rows`` from chunk ``c``'s start, batched together."""
+        from vlapro_envs.envstate import snapshot_episode, restore_episode
+
+        envs = []
+        for j, i in enumerate(rows):
+            snap = snapshot_episode(self.trunk[i].env)  # the suite env under gym.make's wrappers, below the memory wrapper
+            for b in (0, 1):  # 0: memories on this chunk; 1: the base on it
+                env = self.spare(2 * j + b)
+                restore_episode(env, snap)
+                envs.append(env)
+        start = c * self.H
+        limit = self.job.max_steps - start if self.cap is None else min(self.cap, self.job.max_steps - start)
+        runner = PolicyController(self.ctx, self.job)
+        runner.kind, runner.log = "base", False  # after the chunk, both run the base (the engine's base row)
+        x = np.stack([np.asarray(obs[i]) for i in rows for _ in (0, 1)])
+        binfos = [{"instruction": self.instructions[i]} for i in rows for _ in (0, 1)]
+        runner.reset(x, binfos)
+        out = [{"success": False, "steps": 0, "reward": 0.0, "stage": int(infos[i]["stage"])} for i in rows for _ in (0, 1)]
+        active = np.ones(len(envs), dtype=bool)
+        while active.any():
+            u = runner.t
+            a = runner.act(x, binfos, active)
+            if u == 0:  # the memory continuation's first chunk is the trunk's own chunk, exactly
+                for j, i in enumerate(rows):
+                    runner.actions[2 * j] = self.actions[i]
+                a = runner.actions[:, 0]
+            for r in np.flatnonzero(active):
+                o, rew, term, trunc, info = envs[r].step(a[r])
+                x[r] = o
+                rec = out[r]
+                rec["steps"] += 1
+                rec["reward"] += float(rew)
+                rec["stage"] = int(info["stage"])
+                rec["success"] = rec["success"] or bool(info.get("success"))
+                if term or trunc or rec["steps"] >= limit:
+                    active[r] = False
+        for j, i in enumerate(rows):
+            self.credit[i].append({"chunk": c, "step": start, "limit": limit,
+                                   "features": dict(infos[i]["memory"]["gate_features"]),
+                                   "memory": out[2 * j], "base": out[2 * j + 1]})
+
+    def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
+        return {**super().extra(i, info), "credit": self.credit[i]}
+
+
+def build_credit_method(job: Job, cache: dict) -> tuple[CreditController, Callable[[int], Any]]:
+    """``gate_credit[extractor=<e>,k=<k>]``: the credit rollouts of one seen task (:class:`CreditController`).
+
+    Job options: ``embedder``, ``exclude`` (the task's own memory, left out), ``source``,
+    ``policy`` (the leave-one-task-out base, relative to the run), ``credit_chunks``,
+    ``credit_seed``, ``credit_steps`` (:class:`GateFitConfig`'s ``chunks``, ``seed``,
+    ``continuation``). State observations only; no perception wrapper (its state is not copied).
+    """
+    import copy
+
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.policies.gate import RetrievalGate
+    from vlapro_envs.wrappers.memory import ProceduralMemoryWrapper
+
+    from .engine import pooled_env
+    from .engine_jobs import EXTRACTORS
+
+    m = job.method
+    extractor, k = m.param("extractor"), m.param("k")
+    check_choice("gate_credit extractor", extractor, EXTRACTORS, error=GateFitError)
+    check_int("gate_credit k", k, low=1, high=64, error=GateFitError)
+    if job.option("perception") or "pixels" in str(dict(job.env_kwargs).get("obs_mode", "state")):
+        raise GateFitError("gate_credit job", job.key, "runs on state observations without a perception wrapper "
+                           "(a branched episode copies the suite env and gym.make's wrappers only)")
+    ctx = load_run_context(job, cache)
+    bank = ctx.bank_without(job.option("exclude"))
+    base_ext = ctx.extractor(extractor)
+    gate = RetrievalGate()  # always open: the wrapper reports the gate's features at every chunk
+    env_id = get_task(job.task).env_id
+    kwargs = dict(job.env_kwargs)
+    n = len(job.seeds)
+    trunk: list[Any] = []
+
+    def make(i: int) -> Any:
+        env = ProceduralMemoryWrapper(pooled_env(cache, env_id, i, max_steps=job.max_steps, **kwargs), bank,
+                                      copy.copy(base_ext), None, k=min(int(k), len(bank)), chunk_len=ctx.horizon, gate=gate)
+        trunk.append(env)
+        return env
+
+    make.pooled = True  # the engine leaves pooled envs open for the next job
+
+    def spare(j: int) -> Any:  # continuation envs: the same pool, past the job's own episodes
+        return pooled_env(cache, env_id, n + j, max_steps=job.max_steps, **kwargs)
+
+    return CreditController(ctx, job, trunk, spare), make
+
+
+# -- jobs, samples and the fit ------------------------------------------------------------------------
+
+
+def fit_signature(config: GateFitConfig, *, extractor: str, k: int, trials: int, seed: int, max_steps: int,
+                  embedder: str) -> dict[str, Any]:
+    """``report["fit"]`` of a gate fitted with these settings (a saved gate is reused only if it matches)."""
+    return {"method": GATE_FIT, **config.to_dict(), "extractor": extractor, "k": int(k), "trials": int(trials),
+            "episode_seed": int(seed), "max_steps": int(max_steps), "embedder": str(embedder)}
+
+
+def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, extractors: Sequence[str], k: int,
+                seeds: Sequence[int], config: GateFitConfig, max_steps: int = 500, embedder: str = "minilm") -> list[Job]:
+    """Per run and task: ``base`` and one ``gate_credit`` job per extractor, on the task's leave-one-task-out
+    base when ``config.loto_base`` (built first: :func:`build_loto_bases`)."""
+    jobs = []
+    for train_seed, run in runs:
+        run = Path(run).resolve()
+        for t in tasks:
+            common: tuple[tuple[str, Any], ...] = (("embedder", embedder),)
+            if config.loto_base:
+                policy = loto_folder(run, t) / "policy"
+                common += (("policy", policy.relative_to(run).as_posix()), ("policy_digest", _policy_digest(policy)))
+            jobs.append(Job(Method("base"), t, tuple(seeds), train_seed, str(run), max_steps, options=common))
+            credit = (("exclude", t), ("source", t), ("credit_chunks", config.chunks), ("credit_seed", config.seed))
+            credit += (("credit_steps", config.continuation),) if config.continuation is not None else ()
+            for e in extractors:
+                jobs.append(Job(credit_method(e, k), t, tuple(seeds), train_seed, str(run), max_steps,
+                                options=common + credit))
+    return jobs
+
+
+def credit_samples(records: Sequence[EpisodeRecord], method: str, credit: str = "chunk") -> dict[int | None, list[Any]]:
+    """``{training seed: [GateSample, ...]}``: one sample per credited chunk of ``method``'s episodes,
+    its gain that chunk's :func:`chunk_credit`."""
+    from vlapro_envs.policies.gate import GateFeatures, GateSample
+
+    out: dict[int | None, list[Any]] = defaultdict(list)
+    for r in records:
+        if r.method != method:
+            continue
+        for e in r.extra.get("credit", []):
+            f = e["features"]
+            out[r.train_seed].append(GateSample(r.task, GateFeatures(f["score"], f["margin"], f["action_agreement"]),
+                                                chunk_credit(e, trunk_success=r.success, credit=credit)))
+    return dict(out)
+
+
+def _sign(v: float) -> str:
+    return "+" if v > 0 else "-" if v < 0 else "0"
+
+
+def _credit_stats(records: Sequence[EpisodeRecord], method: str) -> dict[str, Any]:
+    """Counts of the credited chunks and the continuations' cost in env steps, per training seed."""
+    out: dict[str, Any] = {}
+    for r in records:
+        if r.method != method:
+            continue
+        s = out.setdefault(str(r.train_seed), {"episodes": 0, "trunk_steps": 0, "branch_steps": 0, "chunks": 0,
+                                               "credit": {c: {"+": 0, "0": 0, "-": 0} for c in CREDITS}})
+        s["episodes"] += 1
+        s["trunk_steps"] += r.steps
+        for e in r.extra.get("credit", []):
+            s["chunks"] += 1
+            s["branch_steps"] += e["memory"]["steps"] + e["base"]["steps"]
+            for c in CREDITS:
+                s["credit"][c][_sign(chunk_credit(e, trunk_success=r.success, credit=c))] += 1
+    for s in out.values():
+        s["branch_steps_per_episode"] = s["branch_steps"] / max(1, s["episodes"])
+        s["overhead"] = s["branch_steps"] / max(1, s["trunk_steps"])  # continuation steps per trunk step
+    return out
+
+
+def fit_credit_gates(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, extractors: Sequence[str], k: int,
+                     datasets: str | Path, config: GateFitConfig | None = None, trials: int = 10, seed: int = 2000,
+                     max_steps: int = 500, embedder: str = "minilm", backend: Any = None,
+                     checkpoint_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Fit and save the gate of each (run, extractor) on ``tasks`` (seen tasks with a memory; module docstring).
+
+    ``datasets``: the build's demonstrations (for the leave-one-task-out bases); ``trials``
+    episodes per task from episode seed ``seed``. Returns ``{"tasks", "seeds", "k", "fit", "wall_s":
+    {"loto", "rollouts", "total"}, "loto": {train seed: {task: base summary}}, "gates": {train seed:
+    {gate name: gate.to_dict()}}, "alternatives": {train seed: {gate name: {other credit: the gate it would
+    fit}}}, "success": {train seed: {method: mean success}}, "cost": {method: {train seed: counts}}}``.
+    """
+    from vlapro_envs.policies.gate import RetrievalGate, fit_gate
+
+    from .gating import gate_name
+
+    config = GateFitConfig() if config is None else config
+    if not isinstance(config, GateFitConfig):
+        raise GateFitError("config", config, "must be a GateFitConfig")
+    if not tasks:
+        raise GateFitError("tasks", tasks, "must name at least one seen task with a memory")
+    t0 = time.perf_counter()
+    loto = {str(s): build_loto_bases(run, tasks, datasets=datasets, embedder=embedder, progress=progress)
+            for s, run in runs} if config.loto_base else {}
+    t_loto = time.perf_counter() - t0
+    seeds = tuple(range(seed, seed + trials))
+    jobs = credit_jobs(runs, tasks, extractors=extractors, k=k, seeds=seeds, config=config, max_steps=max_steps,
+                       embedder=embedder)
+    t1 = time.perf_counter()
+    records = run_jobs(jobs, backend, checkpoint_dir=checkpoint_dir, progress=progress, desc="gate-credit episodes")
+    t_roll = time.perf_counter() - t1
+    run_of = {s: r for s, r in runs}
+    gates: dict[str, Any] = {}
+    alternatives: dict[str, Any] = {}
+    cost: dict[str, Any] = {}
+    for e in extractors:
+        method = credit_method(e, k).name
+        fit = fit_signature(config, extractor=e, k=k, trials=trials, seed=seed, max_steps=max_steps, embedder=embedder)
+        by_seed = credit_samples(records, method, config.credit)
+        for train_seed, _ in runs:
+            samples = by_seed.get(train_seed, [])
+            gate = (fit_gate(samples, seen_tasks=tasks, min_gap=config.min_gap, fit=fit) if samples else
+                    RetrievalGate(closed=True, fitted_on=tuple(tasks), report={"samples": 0, "fit": fit,
+                                                                             "rule": "always closed"}))
+            gate.save(gate_path(run_of[train_seed], gate_name(e, k)))
+            gates.setdefault(str(train_seed), {})[gate_name(e, k)] = gate.to_dict()
+        for c in CREDITS:  # what the other credits would fit on the same rollouts (reported, not saved)
+            if c == config.credit:
+                continue
+            for train_seed, samples in credit_samples(records, method, c).items():
+                alt = fit_gate(samples, seen_tasks=tasks, min_gap=config.min_gap, fit={**fit, "credit": c})
+                alternatives.setdefault(str(train_seed), {}).setdefault(gate_name(e, k), {})[c] = alt.to_dict()
+        cost[method] = _credit_stats(records, method)
+    success: dict[str, Any] = {}
+    for r in records:
+        success.setdefault(str(r.train_seed), {}).setdefault(r.method, []).append(float(r.success))
+    success = {s: {m: sum(v) / len(v) for m, v in per.items()} for s, per in success.items()}
+    return {"tasks": list(tasks), "seeds": list(seeds), "k": int(k), "fit": config.to_dict(),
+            "wall_s": {"loto": t_loto, "rollouts": t_roll, "total": time.perf_counter() - t0},
+            "loto": loto, "gates": gates, "alternatives": alternatives, "success": success, "cost": cost}
