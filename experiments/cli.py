@@ -256,7 +256,7 @@ def eval_config(args: argparse.Namespace) -> Any:
         train_seeds=tuple(args.seeds), reuse=not args.rebuild, fresh=args.fresh, backend=args.backend,
         workers=args.workers, address=args.address, job_timeout=args.job_timeout, out=args.out, name=None, plots=not args.no_plots,
         progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv),
-        perception=args.perception, visual=args.visual)
+        perception=args.perception, visual=args.visual, train_on=args.train_on)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -333,6 +333,19 @@ def _cmd_perception(args: argparse.Namespace) -> int:
     for t, row in result["test"]["targets"].items():
         print(f"| {t} | {row['median']:.2f} | {row['baseline']:.2f} |")
     print(f"saved to {args.out}")
+    return 0
+
+
+def _cmd_perception_demos(args: argparse.Namespace) -> int:
+    """Replay recorded demos with perceived observations (vlapro_envs.experiments.demo_perceive)."""
+    from vlapro_envs.experiments.demo_perceive import perceive_demos
+
+    visuals = [None if v == "clean" else v for v in args.visuals]
+    rows = perceive_demos(list(args.tasks), args.source, args.to, perception=args.perception, visual=visuals,
+                          privileged=args.privileged, overwrite=args.overwrite, progress=not args.no_progress)
+    for r in rows:
+        err = ", ".join(f"{k} median {v:.2f} cm" for k, v in r.median_error_cm.items()) or "kept (already perceived)"
+        print(f"{r.task}: {r.episodes} episodes, {r.env_steps} steps -> {r.path} ({err}; {r.wall_s:.1f} s)")
     return 0
 
 
@@ -484,7 +497,8 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--methods", type=name_list,
                    help="comma-separated row kinds: base, vlapro, gated (k=2, gate fitted leave one task out on seen "
                         "tasks), dropout (k=2 oracle on a build with instruction dropout), source_lora, reconditioned, "
-                        "source_expert (default: all; with --quick all but gated and dropout)")
+                        "temperature (k=2 at eq. 6 temperature 0.05, ablation), source_expert (default: all; with --quick all but "
+                        "gated, dropout and temperature)")
     p.add_argument("--extractors", type=name_list, default=("oracle", "learned"),
                    help="procedural-state extractors of the vlapro rows: oracle, learned, zero_shot, zero_shot_proprio "
                    "(default oracle,learned)")
@@ -493,6 +507,10 @@ def _main(argv: Sequence[str] | None) -> int:
                    "folder (default: the simulator's state, privileged)")
     p.add_argument("--visual", default=None, help="the envs' visual randomisation: randomized, low, medium, high "
                    "(default: clean scenes; it changes the frames, never the state)")
+    p.add_argument("--train-on", default="state", choices=["state", "perceived"],
+                   help="with --perception: 'state' (runs trained on the simulator's state, default) or 'perceived' "
+                   "(the pixel rows: runs under ROOT/perceived trained on the demos the backbone perceived, nothing "
+                   "privileged at training or inference)")
     p.add_argument("--k", type=int_list, help="memories fused per chunk, e.g. 1,2,3 (default 1,2,3; 2 with --quick)")
     p.add_argument("--trials", type=pos_int, help="episodes per task, method and training seed (default 30; 10 with --quick)")
     p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
@@ -527,7 +545,7 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--overwrite", action="store_true", help="replace a dataset of another config")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=_cmd_frames)
-    p = sub.add_parser("perception", help="the perception backbone (train)")
+    p = sub.add_parser("perception", help="the perception backbone (train, ship) and demos it perceived")
     psub = p.add_subparsers(dest="perception_command", required=True)
     p = psub.add_parser("train", help="train the backbone on a `vlapro frames` dataset; held-out error vs the mean")
     p.add_argument("--data", required=True, help="a `vlapro frames` folder")
@@ -551,6 +569,19 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--model", required=True, help="a `vlapro perception train` folder (its MODEL_eval.json beside it)")
     p.add_argument("--to", required=True, help="destination folder (vlapro_envs/data/perception: the package default)")
     p.set_defaults(fn=_cmd_perception_ship)
+    p = psub.add_parser("demos", help="recorded demos replayed with the object and goal read from frames by a backbone "
+                        "(what the pixel rows train on)")
+    p.add_argument("--from", dest="source", required=True, help="the recorded demos' root (`vlapro demos --root`)")
+    p.add_argument("--to", required=True, help="root of the perceived demos (rerun to resume)")
+    p.add_argument("--tasks", type=name_list, required=True, help="comma-separated tasks whose demos exist under --from")
+    p.add_argument("--perception", default="default", help="'default' (the shipped backbone) or a backbone folder")
+    p.add_argument("--visuals", type=name_list, default=("clean", "randomized"),
+                   help="visual conditions cycled over episodes: clean or a level (default clean,randomized)")
+    p.add_argument("--privileged", default="zero", choices=["zero", "keep"],
+                   help="the object's quaternion and the second object: zeroed (default) or the simulator's")
+    p.add_argument("--overwrite", action="store_true", help="replace demos perceived with other settings")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=_cmd_perception_demos)
     p = sub.add_parser("memory", help="the procedural memory bank of a trained run (add a new task's memory)")
     msub = p.add_subparsers(dest="memory_command", required=True)
     p = msub.add_parser("add", help="add a new task's memory (its LoRA from the base adapter on its demos, D_i indexed); "

@@ -362,12 +362,14 @@ def record_demos(
 
 
 def _matches(path: Path, cfg: _Config, n: int) -> bool:
-    """Whether the dataset at ``path`` was recorded with exactly these parameters."""
+    """Whether the dataset at ``path`` was recorded with exactly these parameters (its observations may be perceived)."""
     try:
         meta = dataset_folder_metadata(path)
     except (OSError, ValueError):
         return False
-    return meta.get("vlapro", {}).get("recording") == cfg.to_dict() | {"n_episodes": n}
+    recording = dict(meta.get("vlapro", {}).get("recording") or {})
+    recording.pop("observation", None)  # demos replayed with perceived observations (.demo_perceive) hold the same episodes
+    return recording == cfg.to_dict() | {"n_episodes": n}
 
 
 def record_split(

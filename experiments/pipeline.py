@@ -61,6 +61,7 @@ __all__ = [
     "DROPOUT_ABLATION",
     "datasets_dir",
     "train_task_memory",
+    "record_build_demos",
 ]
 
 QUICK_SEEN = task_set("relational-seen")
@@ -292,7 +293,6 @@ def build(
     from vlapro_envs.storage import atomic_write_text, dumps_json
 
     from ..catalog import get_task
-    from .demos import record_split
 
     seeds = train_seeds
     if isinstance(seeds, (int, str)) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
@@ -313,12 +313,11 @@ def build(
 
     # (a) demonstrations ------------------------------------------------------------------------
     t0 = time.perf_counter()
-    demo_rows = []
-    for split, tasks, n in (("pretrain", pre, config.episodes_pretrain), ("seen", seen, config.episodes_seen)):
-        for s in record_split(split, n, datasets, seed=config.demo_seed, tasks=tasks, progress=progress):
-            demo_rows.append({"task": s.task, "episodes": s.episodes, "env_steps": s.env_steps,
-                              "recorded": not s.skipped_existing, "wall_s": s.wall_s})
+    demo_rows = record_build_demos(config, datasets, progress=progress)
     summary["stages"]["demos"] = {"wall_s": time.perf_counter() - t0, "datasets": str(datasets), "tasks": demo_rows}
+    observation = _observation(datasets, [*pre, *seen])
+    if observation is not None:
+        summary["observation"] = observation
 
     field_embedder = embedder if embedder is not None else MiniLMEmbedder()
     if instruction_embedder is None:
@@ -367,6 +366,33 @@ def build(
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "summary.json", dumps_json(summary))
     return BuildResult(root, datasets, runs, summary, root / "summary.json")
+
+
+def record_build_demos(config: PipelineConfig, datasets: str | Path, *, progress: bool = True) -> list[dict[str, Any]]:
+    """Record the demonstrations ``config``'s pretrain and seen tasks need under ``datasets``, where missing
+    (``config.episodes_pretrain`` / ``episodes_seen`` each, from ``config.demo_seed``); one row per task."""
+    from .demos import record_split
+
+    seen, pre, _ = config.resolved()
+    rows = []
+    for split, tasks, n in (("pretrain", pre, config.episodes_pretrain), ("seen", seen, config.episodes_seen)):
+        for s in record_split(split, n, Path(datasets), seed=config.demo_seed, tasks=tasks, progress=progress):
+            rows.append({"task": s.task, "episodes": s.episodes, "env_steps": s.env_steps,
+                         "recorded": not s.skipped_existing, "wall_s": s.wall_s})
+    return rows
+
+
+def _observation(datasets: Path, tasks: Sequence[str]) -> dict[str, Any] | None:
+    """What the demos under ``datasets`` observe (:func:`.demo_perceive.observation_block`), ``None`` for the
+    simulator's state; demos of one build must all observe the same."""
+    from .demos import dataset_path
+    from .minari_format import dataset_folder_metadata
+
+    blocks = [dataset_folder_metadata(dataset_path(t, datasets))["vlapro"]["recording"].get("observation") for t in tasks]
+    if any(b != blocks[0] for b in blocks):
+        raise PipelineError(f"the demos under {datasets} mix observations ({blocks}); perceive every task's demos "
+                            "the same way (vlapro perception demos)")
+    return blocks[0]
 
 
 def train_task_memory(backbone: Any, run: str | Path, task: str, windows: Any, *, config: Any, seed: int,

@@ -11,22 +11,12 @@ torch = pytest.importorskip("torch")
 
 import vlapro_envs  # noqa: E402,F401
 from vlapro_envs.policies.frame_shards import depth_to_mm  # noqa: E402
-from vlapro_envs.policies.perception import Perception, PerceptionConfig  # noqa: E402
 from vlapro_envs.rendering import camera_geometry, crop_frame  # noqa: E402
 from vlapro_envs.wrappers import PerceivedStateWrapper  # noqa: E402
 from vlapro_envs.wrappers.errors import SpaceMismatchError, WrapperArgumentError  # noqa: E402
 
-ENV = "VLAPro/pick-place-v0"
-
-
-def _backbone(size: int = 64, crop=(8, 8, 48, 48), seed: int = 0) -> Perception:
-    env = gym.make(ENV)
-    env.reset(seed=0)
-    mw = env.unwrapped.unwrapped_metaworld
-    geometry = camera_geometry(mw.model, mw.data, "corner2", size, crop)
-    env.close()
-    torch.manual_seed(seed)
-    return Perception(PerceptionConfig(width=8, hidden=16, targets=("obj", "goal", "grip"), camera=geometry.to_dict()))
+from perception_support import ENV  # noqa: E402
+from perception_support import tiny_backbone as _backbone  # noqa: E402
 
 
 def test_render_rgbd_is_the_observation_camera_with_metric_depth():

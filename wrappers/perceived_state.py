@@ -14,12 +14,19 @@ if TYPE_CHECKING:  # torch and the policies load only when a wrapper is built
     from vlapro_envs.policies.behavior_vla import BehaviorVLA
     from vlapro_envs.policies.perception import Perception
 
-__all__ = ["PerceivedStateWrapper", "BACKBONE_SLOTS"]
+__all__ = ["PerceivedStateWrapper", "BACKBONE_SLOTS", "PRIVILEGED_SLOTS", "PRIVILEGED"]
 
 META_WORLD_STATE = 39
 """Size of the Meta-World state: slots 0-17 now, 18-35 the same at the previous frame, 36-38 the goal."""
 BACKBONE_SLOTS = {"obj": (4, 5, 6), "goal": (36, 37, 38), "hand": (0, 1, 2), "grip": (3,)}
 """The Meta-World state slots each of the perception backbone's targets fills."""
+PRIVILEGED_SLOTS = (*range(7, 18), *range(25, 36))
+"""Meta-World state slots that neither a backbone reads nor proprioception holds: the object's quaternion and
+the second object (pose), now (7-17) and at the previous frame (25-35)."""
+PRIVILEGED = ("keep", "zero")
+"""What :class:`PerceivedStateWrapper` does with :data:`PRIVILEGED_SLOTS`: keep the simulator's values (a policy
+trained on true states needs them; the row is then privileged in those slots), or zero them (a policy that
+observes perception, proprioception and the instruction only: trained on demos perceived the same way)."""
 READ_BY_DEFAULT = ("obj", "goal")
 """What a backbone replaces by default: the object and the goal (hand and gripper are proprioception)."""
 
@@ -104,6 +111,11 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
     the simulator's. So a policy trained on true states acts on what the frames convey: the
     readout's error reaches it, and nothing else changes. ``slots`` picks a subset of the readable
     slots to replace (the others keep the simulator's values), to tell which reading hurts.
+    ``privileged`` (:data:`PRIVILEGED`): ``"keep"`` (default) leaves the simulator's values in
+    :data:`PRIVILEGED_SLOTS`; ``"zero"`` sets them to 0, so the observation holds the backbone's
+    readings, proprioception and nothing else the simulator knows: the pixel rows, whose policies
+    are trained on demos perceived the same way
+    (:func:`vlapro_envs.experiments.demo_perceive.perceive_demos`).
     ``info["perceived_state"]`` holds the slots, this step's readings and true values, and the
     mean absolute error of the readings over the episode so far (state units; metres for positions).
     """
@@ -113,9 +125,12 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         """``None``: the model is a live object a spec cannot hold (as for :class:`PhasePriorWrapper`)."""
         return None
 
-    def __init__(self, env: gym.Env, model: Perception | BehaviorVLA | None = None, slots: Sequence[int] | None = None) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, slots=None if slots is None else tuple(slots))
+    def __init__(self, env: gym.Env, model: Perception | BehaviorVLA | None = None, slots: Sequence[int] | None = None,
+                 privileged: str = "keep") -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, slots=None if slots is None else tuple(slots), privileged=privileged)
         super().__init__(env)
+        if privileged not in PRIVILEGED:
+            raise WrapperArgumentError(f"PerceivedStateWrapper: privileged must be one of {list(PRIVILEGED)}, got {privileged!r}")
         space = env.observation_space
         state = space["state"] if isinstance(space, spaces.Dict) and "state" in space.spaces else space
         if not isinstance(state, spaces.Box) or len(state.shape) != 1:
@@ -139,6 +154,11 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         # in the Meta-World state, slot s < 18 has its previous-frame copy at s + 18
         self._now = [k for k, s in enumerate(self.slots) if s < 18] if state.shape[0] == META_WORLD_STATE else []
         self.previous = [self.slots[k] + 18 for k in self._now]
+        if privileged == "zero" and state.shape[0] != META_WORLD_STATE:
+            raise SpaceMismatchError(f"PerceivedStateWrapper: privileged='zero' knows the {META_WORLD_STATE}-dim Meta-World "
+                                     f"state's slots, the env's state has {state.shape[0]}")
+        self.privileged = privileged
+        self._hidden = list(PRIVILEGED_SLOTS) if privileged == "zero" else []
         self.model = model
         self.observation_space = state
         self.last_reading: np.ndarray | None = None
@@ -157,7 +177,8 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
         return obs, reward, terminated, truncated, self._info(info)
 
     def _info(self, info: dict[str, Any]) -> dict[str, Any]:
-        return {**info, "perceived_state": {"slots": list(self.slots), "read": self.last_reading.copy(),
+        return {**info, "perceived_state": {"slots": list(self.slots), "privileged": self.privileged,
+                                            "read": self.last_reading.copy(),
                                             "true": self._true.copy(), "mean_abs_error": self._abs_error / self._reads}}
 
     def observation(self, observation: Any) -> np.ndarray:
@@ -171,4 +192,5 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
             prev = reading if self._prev is None else self._prev
             state[self.previous] = prev[self._now]
         self._prev, self.last_reading = reading, reading
+        state[self._hidden] = 0
         return state

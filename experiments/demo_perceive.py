@@ -1,0 +1,271 @@
+"""Demonstrations as a pixel policy sees them: each recorded episode replayed with its object and goal read from frames.
+
+:func:`perceive_demos` replays every episode of a task's recorded dataset
+(:mod:`vlapro_envs.experiments.demos`: ``reset(seed=...)``, then the expert's recorded actions;
+the physics is deterministic, so the replay is the recording, checked at every step) in an env
+wrapped in :class:`~vlapro_envs.wrappers.perceived_state.PerceivedStateWrapper`, and writes a
+new Minari dataset of the same episodes whose observations are what the wrapper returns: the
+perception backbone's object and goal read from the env's RGB-D frame, proprioception, and with
+``privileged="zero"`` (the default) nothing else the simulator knows. Actions, rewards, stages
+and procedural states are the recording's. A policy trained on these demos reads the frozen
+backbone's features (its keypoints back-projected to the world: the object's and the goal's xyz)
+instead of the simulator's state, and is evaluated behind the same wrapper
+(``vlapro eval --train-on perceived``), so nothing privileged reaches it at training or at inference.
+
+``visual`` sets the frames' visual condition per episode: ``None`` (clean), a level of
+:mod:`vlapro_envs.visual` (``"randomized"``...), or a sequence of them cycled over the episodes
+(the default :data:`TRAIN_VISUALS` alternates clean and ``"randomized"``: the backbone's errors of
+both conditions are in the training data, as domain randomisation has it). Visual randomisation
+never touches the physics: the replay check holds under every level.
+
+Datasets are written atomically (one per task, :func:`.minari_format.build_dataset`); a dataset
+already perceived with the same source seeds, backbone and settings is kept (a rerun resumes), one
+perceived otherwise is refused unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from vlapro_envs.errors import VLAProError
+
+from .demo_errors import DatasetExistsError, DemosArgumentError, DemosError
+from .minari_format import (build_dataset, clean_leftovers, dataset_folder_metadata, dataset_id, dataset_metadata,
+                            resolve_root)
+
+__all__ = ["perceive_demos", "PerceiveSummary", "ReplayMismatchError", "TRAIN_VISUALS", "observation_block"]
+
+TRAIN_VISUALS: tuple[str | None, ...] = (None, "randomized")
+"""The default visual conditions of perceived demos, cycled over episodes: clean, then ``visual="randomized"``."""
+PROPRIO = (0, 1, 2, 3)
+"""Meta-World state slots of proprioception (hand xyz, gripper) that a replay must reproduce exactly."""
+
+
+class ReplayMismatchError(DemosError, RuntimeError):
+    """A recorded episode did not replay to its recorded states (the env or its version changed since recording)."""
+
+
+@dataclass
+class PerceiveSummary:
+    """What :func:`perceive_demos` did for one task."""
+
+    task: str
+    path: Path
+    episodes: int
+    env_steps: int
+    skipped_existing: bool
+    median_error_cm: dict[str, float]
+    wall_s: float
+
+
+def _backbone(perception: Any) -> tuple[Any, str, str]:
+    """``(model, name, sha256 of its weights)`` for ``"default"``, a checkpoint folder, or a loaded model."""
+    from vlapro_envs.policies.perception import DEFAULT_PERCEPTION, Perception, default_perception, load_perception
+
+    if isinstance(perception, Perception):
+        return perception, "in-memory", "unknown"
+    if not isinstance(perception, (str, os.PathLike)) or not str(perception):
+        raise DemosArgumentError(f"perception must be 'default', a perception checkpoint folder or a Perception, "
+                                 f"got {perception!r}")
+    if str(perception) == "default":
+        from importlib.resources import files
+
+        folder = Path(str(files("vlapro_envs").joinpath(DEFAULT_PERCEPTION)))
+    else:
+        folder = Path(perception)
+    model = default_perception() if str(perception) == "default" else load_perception(folder)
+    digest = hashlib.sha256((folder / "perception.safetensors").read_bytes()).hexdigest()
+    return model, str(perception), digest
+
+
+def observation_block(perception: str, sha256: str, visual: Sequence[str | None], privileged: str) -> dict[str, Any]:
+    """What a perceived dataset's observations are (its metadata's ``vlapro.recording.observation``)."""
+    return {"kind": "perceived", "perception": perception, "perception_sha256": sha256,
+            "visual": [v for v in visual], "privileged": privileged}
+
+
+def _visuals(visual: Any) -> list[str | None]:
+    from vlapro_envs.visual import resolve_visual
+
+    seq = [visual] if visual is None or isinstance(visual, str) else list(visual)
+    if not seq:
+        raise DemosArgumentError("visual must be None, a visual level or a non-empty sequence of them, got []")
+    for v in seq:
+        if v is not None:
+            try:
+                resolve_visual(v)
+            except VLAProError as exc:
+                raise DemosArgumentError(f"visual: {exc}") from None
+    return seq
+
+
+def _replay(env: Any, episode: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The episode replayed behind the wrapper: ``(observations (T+1, 39), |read - true| per step (T+1, slots))``."""
+    obs, info = env.reset(seed=episode.seed)
+    rec = np.asarray(episode.observations)
+    out, err = [obs], []
+
+    def check(t: int, obs: np.ndarray, info: dict) -> None:
+        ps = info["perceived_state"]
+        true = rec[t][ps["slots"]]
+        if not (np.array_equal(obs[list(PROPRIO)], rec[t][list(PROPRIO)]) and np.array_equal(ps["true"], true)):
+            raise ReplayMismatchError(
+                f"{episode.task!r} episode seed {episode.seed}: step {t} of the replay differs from the recording "
+                f"(max |diff| {np.abs(obs[list(PROPRIO)] - rec[t][list(PROPRIO)]).max():.3g} in proprioception); "
+                f"record the demos again with this version of the suite")
+        err.append(np.abs(ps["read"] - true))
+
+    check(0, obs, info)
+    for t, action in enumerate(episode.actions, start=1):
+        obs, _, _, _, info = env.step(action)
+        check(t, obs, info)
+        out.append(obs)
+    return np.stack(out), np.stack(err)
+
+
+def _arrays(episode: Any, observations: np.ndarray) -> dict[str, np.ndarray]:
+    from vlapro_envs.schema import SCORED_FIELDS
+
+    arrays = {"obs": observations, "actions": np.asarray(episode.actions, dtype=np.float32),
+              "rewards": np.asarray(episode.rewards, dtype=np.float64),
+              "terminations": np.asarray(episode.terminations, dtype=bool),
+              "truncations": np.asarray(episode.truncations, dtype=bool),
+              "stage": np.asarray(episode.stages, dtype=np.int16), "success": np.asarray(episode.successes, dtype=bool)}
+    for f in (*SCORED_FIELDS, "subtask"):
+        arrays[f"ps.{f}"] = np.asarray(episode.procedural_state_codes[f], dtype=np.int16)
+    return arrays
+
+
+def perceive_demos(
+    tasks: Sequence[str],
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    perception: Any = "default",
+    visual: Any = TRAIN_VISUALS,
+    privileged: str = "zero",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> list[PerceiveSummary]:
+    """Write each task's recorded demos under ``source`` to ``out`` with perceived observations (module doc).
+
+    Args:
+        tasks: catalog task names whose datasets exist under ``source``.
+        source: the recorded demos' root (``vlapro demos --root``); ``out``: the perceived demos' root.
+        perception: ``"default"`` (the shipped backbone), a checkpoint folder, or a loaded backbone.
+        visual: the frames' visual condition, per episode cycled (module doc).
+        privileged: :data:`~vlapro_envs.wrappers.perceived_state.PRIVILEGED` (``"zero"``: the
+            object's quaternion and the second object are zeroed, as at evaluation with ``--train-on perceived``).
+        overwrite: replace a dataset perceived with other settings.
+        progress: a tqdm bar over episodes.
+
+    Returns one :class:`PerceiveSummary` per task, with the backbone's median error (cm, Euclidean)
+    on the replayed frames against the simulator.
+    """
+    import gymnasium as gym
+
+    from vlapro_envs.catalog import get_task
+    from vlapro_envs.storage import SaveLockedError, path_lock
+    from vlapro_envs.wrappers.perceived_state import PRIVILEGED, PerceivedStateWrapper
+
+    from .demo_load import load_demos
+    from .demo_record import MAX_EPISODE_STEPS
+
+    if isinstance(tasks, str) or not tasks:
+        raise DemosArgumentError(f"tasks must be a non-empty list of task names, got {tasks!r}")
+    if privileged not in PRIVILEGED:
+        raise DemosArgumentError(f"privileged must be one of {list(PRIVILEGED)}, got {privileged!r}")
+    visuals = _visuals(visual)
+    src, dst = resolve_root(source), resolve_root(out)
+    if src == dst:
+        raise DemosArgumentError(f"out must differ from source ({src}): perceived demos never replace the recording")
+    model, name, digest = _backbone(perception)
+    block = observation_block(name, digest, visuals, privileged)
+    specs = [get_task(t) for t in tasks]
+    episodes = {s.name: load_demos(s.name, src) for s in specs}  # every source checked before any work
+    total = sum(len(e) for e in episodes.values())
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="perceiving demos", unit="ep", dynamic_ncols=True, file=sys.stderr)
+    summaries = []
+    try:
+        for spec in specs:
+            t0 = time.perf_counter()
+            eps = episodes[spec.name]
+            final = dst / dataset_id(spec.name)
+            meta = dataset_folder_metadata(src / dataset_id(spec.name))
+            vl = dict(meta["vlapro"])
+            want = dict(vl["recording"]) | {"observation": block}
+            try:
+                with path_lock(final, f"the perceived demonstrations of task {spec.name!r}"):
+                    clean_leftovers(final)
+                    if final.exists():
+                        have = dataset_folder_metadata(final).get("vlapro", {})
+                        if have.get("recording") == want and have.get("seeds") == vl["seeds"]:
+                            summaries.append(PerceiveSummary(spec.name, final, len(eps), sum(len(e) for e in eps), True,
+                                                             {}, time.perf_counter() - t0))
+                            if bar is not None:
+                                bar.update(len(eps))
+                            continue
+                        if not overwrite:
+                            raise DatasetExistsError(f"{final} holds demos of {spec.name!r} perceived with other settings "
+                                                     f"or sources; pass overwrite=True (--overwrite) to replace them")
+                    envs: dict[Any, Any] = {}
+                    arrays, errors = {}, []
+                    try:
+                        for i, ep in enumerate(eps):
+                            v = visuals[i % len(visuals)]
+                            if v not in envs:
+                                kw = {"max_episode_steps": MAX_EPISODE_STEPS} | ({"visual": v} if v is not None else {})
+                                envs[v] = PerceivedStateWrapper(gym.make(spec.env_id, **kw), model, privileged=privileged)
+                            obs, err = _replay(envs[v], ep)
+                            arrays[ep.seed] = _arrays(ep, obs)
+                            errors.append(err)
+                            if bar is not None:
+                                bar.update(1)
+                        first = next(iter(envs.values()))
+                        metas = [{"seed": e.seed, "instruction": e.instruction, "instruction_index": e.instruction_index,
+                                  "success": e.success, "steps_to_success": e.steps_to_success} for e in eps]
+                        algorithm = str(meta.get("algorithm_name", "scripted-expert (?)"))
+                        fresh = dataset_metadata(spec, want, int(vl["n_successes"]), list(vl["seeds"]),
+                                                 list(vl["failed_seeds"]), list(vl["skipped_seeds"]), int(vl["attempts"]),
+                                                 int(vl["total_env_steps"]), algorithm="")
+                        fresh["algorithm_name"] = f"{algorithm}, observations perceived by backbone {name}"
+                        fresh["description"] += (f" Observations: the object and goal read from RGB-D frames by the "
+                                                 f"perception backbone {name} (privileged slots: {privileged}).")
+                        build_dataset(final, metas, arrays.__getitem__, fresh, _SpecEnv(first), jpeg=False)
+                    finally:
+                        for env in envs.values():
+                            env.close()
+            except SaveLockedError as exc:
+                raise DemosError(f"{exc}; two processes cannot perceive one dataset at once") from None
+            err = np.concatenate(errors)
+            slots = first.slots
+            named = {"obj": [4, 5, 6], "goal": [36, 37, 38]}
+            mae = {k: float(100 * np.median(np.linalg.norm(err[:, [slots.index(s) for s in v]], axis=1)))
+                   for k, v in named.items() if all(s in slots for s in v)}
+            summaries.append(PerceiveSummary(spec.name, final, len(eps), int(sum(len(e) for e in eps)), False, mae,
+                                             time.perf_counter() - t0))
+    finally:
+        if bar is not None:
+            bar.close()
+    return summaries
+
+
+class _SpecEnv:
+    """What :func:`.minari_format.build_dataset` reads of an env (spec and spaces): the suite env's own spec."""
+
+    def __init__(self, wrapped: Any) -> None:
+        self.spec = wrapped.env.spec  # the wrapper's own spec is None (it holds a live model)
+        self.observation_space = wrapped.observation_space
+        self.action_space = wrapped.action_space
