@@ -248,6 +248,7 @@ def eval_config(args: argparse.Namespace) -> Any:
     import shlex
 
     from vlapro_envs.experiments.eval_config import EvalConfig
+    from vlapro_envs.experiments.gate_fit import GateFitConfig
 
     argv = sys.argv[1:] if args.argv is None else args.argv
     return EvalConfig(
@@ -256,7 +257,9 @@ def eval_config(args: argparse.Namespace) -> Any:
         train_seeds=tuple(args.seeds), reuse=not args.rebuild, fresh=args.fresh, backend=args.backend,
         workers=args.workers, address=args.address, job_timeout=args.job_timeout, out=args.out, name=None, plots=not args.no_plots,
         progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv),
-        perception=args.perception, visual=args.visual, train_on=args.train_on)
+        perception=args.perception, visual=args.visual, train_on=args.train_on,
+        gate_fit=GateFitConfig(chunks=args.gate_chunks, credit=args.gate_credit, loto_base=not args.no_gate_loto_base,
+                               continuation=args.gate_continuation))
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -516,6 +519,15 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
     p.add_argument("--gate-trials", type=pos_int, default=10,
                    help="episodes per seen task of the gated rows' gate-fitting rollouts (default 10)")
+    p.add_argument("--gate-credit", default="chunk", choices=["chunk", "return", "switch"],
+                   help="the gated rows' credit per chunk: chunk (its own effect on success, default), return (the same "
+                        "continuations by shaped return), switch (memories on from the chunk on)")
+    p.add_argument("--gate-chunks", type=pos_int, default=4, help="chunk boundaries credited per gate-fitting episode "
+                   "(default 4; two continuations each)")
+    p.add_argument("--gate-continuation", type=pos_int, default=None,
+                   help="at most this many steps per credit continuation (default: to the episode's end)")
+    p.add_argument("--no-gate-loto-base", action="store_true",
+                   help="fit the gate on the run's own base (trained on each seen task) instead of leave-one-task-out bases")
     p.add_argument("--max-steps", type=pos_int, default=500)
     _add_backend(p)
     p.add_argument("--out", help="folder for vlapro_<track>[_quick]_table1.{json,md} and the PNGs (default ROOT/eval)")

@@ -181,6 +181,8 @@ class EvalConfig:
         bootstrap: bootstrap draws for the CIs.
         gate_trials: episodes per seen task of the gate-fitting rollouts (gated rows only, :mod:`.gating`).
         gate_seed: their first episode seed (disjoint from the demos' and the evaluation's).
+        gate_fit: how the gated rows' gates are fitted, a :class:`.gate_fit.GateFitConfig` (``None``:
+            its defaults: per-chunk success credit at 4 boundaries an episode, leave-one-task-out bases).
 
     How it runs:
         quick: the quick preset (:data:`PRESETS`) for every field left ``None``.
@@ -223,6 +225,7 @@ class EvalConfig:
     bootstrap: int = 2000
     gate_trials: int = 10
     gate_seed: int = 2000
+    gate_fit: Any = None
     quick: bool = False
     kinds: tuple[str, ...] | None = None
     extractors: tuple[str, ...] = ("oracle", "learned")
@@ -301,6 +304,12 @@ class EvalConfig:
             if self.track != "open" and t not in tracks[self.track].unseen_tasks:
                 raise EvalError("EvalConfig.tasks", t, f"is not an unseen task of track {self.track!r} "
                                 f"({list(tracks[self.track].unseen_tasks)})")
+        from .gate_fit import GateFitConfig
+
+        if self.gate_fit is None:
+            set_("gate_fit", GateFitConfig())
+        if not isinstance(self.gate_fit, GateFitConfig):
+            raise EvalError("EvalConfig.gate_fit", self.gate_fit, "must be None or a gate_fit.GateFitConfig")
         for name, low in (("trials", 1), ("max_steps", 1), ("learned_epochs", 1), ("bootstrap", 10), ("eval_seed", 0),
                           ("gate_trials", 1), ("gate_seed", 0)):
             check_int(f"EvalConfig.{name}", getattr(self, name), low=low, error=EvalError)
@@ -395,6 +404,6 @@ class EvalConfig:
         return {"tasks": list(self.tasks), "methods": [m.name for m in self.methods], "track": self.track,
                 "trials": self.trials, "eval_seed": self.eval_seed, "max_steps": self.max_steps,
                 "learned_epochs": self.learned_epochs, "bootstrap": self.bootstrap, "gate_trials": self.gate_trials,
-                "gate_seed": self.gate_seed, "eval_seeds": list(self.episode_seeds),
+                "gate_seed": self.gate_seed, "gate_fit": self.gate_fit.to_dict(), "eval_seeds": list(self.episode_seeds),
                 "observations": self.observations, "train_on": self.train_on,
                 "visual": self.visual or "clean"}

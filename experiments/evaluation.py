@@ -424,7 +424,7 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
         ablation_runs, ablation_wall = _ablation_runs(root, c)
     t_gates = time.perf_counter()
     fits_gates = bool(c.fitted_gates or _ablation_gates(c))
-    gates = _fit_gates(root, runs, c, backend_obj) if fits_gates else {}
+    gates = _fit_gates(root, runs, c, backend_obj, fit=c.gate_fit) if fits_gates else {}
     gates_wall = time.perf_counter() - t_gates if fits_gates else None
     out = Path(c.out).expanduser() if c.out is not None else top / "eval"
     jobs = table1_jobs(c, runs, ablation_runs=ablation_runs)

@@ -75,6 +75,18 @@ def test_cli_parses_into_one_config():
     assert [m.name for m in c.methods] == ["base", "vlapro[oracle,k=1]", "vlapro[learned,k=1]"]
 
 
+def test_the_gate_fit_flags_reach_the_config_and_a_bad_fit_is_refused():
+    from vlapro_envs.experiments.gate_fit import GateFitConfig
+
+    assert eval_config(_args()).gate_fit == GateFitConfig()  # the defaults: chunk credit on leave-one-task-out bases
+    c = eval_config(_args("--gate-credit", "switch", "--gate-chunks", "2", "--gate-continuation", "100",
+                          "--no-gate-loto-base"))
+    assert c.gate_fit == GateFitConfig(chunks=2, credit="switch", loto_base=False, continuation=100)
+    assert c.to_dict()["gate_fit"]["credit"] == "switch"
+    with pytest.raises(EvalError, match="GateFitConfig"):
+        EvalConfig(gate_fit={"credit": "chunk"})
+
+
 def test_cli_refuses_a_bad_track_and_a_missing_ceiling(capsys, tmp_path):
     assert main(["eval", "--root", str(tmp_path), "--track", "nope"]) == 2
     assert "EvalConfig.track must be 'open' or one of ['paper']" in capsys.readouterr().err
