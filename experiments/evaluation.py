@@ -327,8 +327,31 @@ def format_markdown(result: Mapping[str, Any]) -> str:
     return text
 
 
+def _former_gates_markdown(gates: Mapping[str, Any]) -> str:
+    """The gates' table as reports of the former fit (episode gain per chunk, before ``gate_fit``) wrote it."""
+    text = ("\nRetrieval gates, fitted on seen tasks only (each task's own memory left out of the bank) and frozen "
+            "before the unseen episodes: the gate opens iff top-1 score >= min score and top-1/top-2 margin >= "
+            "min margin (and, where required, the actions agree). Gain: chunk-summed success over the base on "
+            "seen tasks; leave-one-task-out is the gain on each task under the gate fitted without it.\n\n"
+            "| gate | training seed | min score | min margin | action agreement | LOTO gain | always-open gain "
+            "| seen chunks |\n|---|---|---|---|---|---|---|---|\n")
+    fmt_t = lambda v: "none" if v is None else f"{v:.3f}"  # noqa: E731
+    for name, g in gates.items():
+        for seed, d in g["gates"].items():
+            r = d.get("report", {})
+            text += (f"| {name} | {seed} | {fmt_t(d['min_score'])} | {fmt_t(d['min_margin'])} | "
+                     f"{'required' if d['require_action_agreement'] else 'no'} | {r.get('loto_gain', float('nan')):.1f} | "
+                     f"{r.get('always_open_gain', float('nan')):.1f} | {r.get('samples', 0)} |\n")
+    return text
+
+
 def gates_markdown(gates: Mapping[str, Any]) -> str:
-    """The fitted gates' table: rule, fit, leave-one-task-out and always-open gains, samples; and their cost."""
+    """The fitted gates' table: rule, fit, leave-one-task-out and always-open gains, samples; and their cost.
+
+    Reports whose gates all come from the former fit (no ``report["fit"]``: the committed tables before
+    :mod:`.gate_fit`) keep the table they were written with (:func:`_former_gates_markdown`)."""
+    if not any(d.get("report", {}).get("fit") for g in gates.values() for d in g["gates"].values()):
+        return _former_gates_markdown(gates)
     text = ("\nRetrieval gates, fitted on seen tasks only and frozen before the unseen episodes. `loto-*` "
             "(the gated rows, vlapro_envs.experiments.gate_fit): each seen task run on a base LoRA trained without it, "
             "its own memory left out of the bank, gain = per-chunk credit (the continuation's success from the chunk's "
