@@ -27,12 +27,28 @@ Every unit (a seed's models, a cell) is cached under ``--out`` and reused on a r
 settings, so an interrupted run resumes. CPU departures from the paper: 64x64 frames (the paper
 uses 224), a light CNN trained from scratch, stage-1 / stage-2 steps as in the state table.
 
+**``--perception NAME``: the table from perceived state, nothing privileged.** The state table's models
+(state VBE, state flow; the paper's mask, pooled normalisation) trained on the seen tasks' state demos
+(recorded under ``<out>/demos``) replayed through the perception backbone ``NAME`` (``default``: the shipped
+one; or a backbone folder) into ``<out>/perceived-demos``
+(:func:`vlapro_envs.experiments.demo_perceive.perceive_demos`, ``privileged="zero"``, clean and randomised
+frames alternating): their 39-d states hold the backbone's object and goal xyz read from each RGB-D frame,
+proprioception, and zeros where the simulator alone knows (object quaternion, second object). Normalisation
+statistics come from those demos. Every cell's envs are ``PerceivedStateWrapper(privileged="zero")`` on the
+same backbone (job options :func:`vlapro_envs.experiments.behavior_cells.perceived_options`), clean and
+``visual="randomized"``, so the flow, the VBE and the VBE's retrieval query (which reads the first state)
+read the frozen backbone's features, proprioception and the instruction. The frame flags do not apply.
+Results default to ``docs/results/behaviorvla_perceived/behaviorvla_perceived.{json,md,png}``.
+
     python benchmarks/behaviorvla_visual.py --out artifacts/behaviorvla-visual --results docs/results/behaviorvla_visual
+    python benchmarks/behaviorvla_visual.py --perception default --out artifacts/behaviorvla-perceived \
+        --tasks pick-place,pick-place-behind,push,block-place,block-place-behind,block-place-left,block-place-right,block-push-behind
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -41,8 +57,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from vlapro_envs.experiments.behavior_cells import BEHAVIOR_EVAL_SEEN as EVAL_SEEN
-from vlapro_envs.experiments.behavior_cells import cell_jobs, rate_table, run_cells, versus
-from vlapro_envs.experiments.behavior_units import encoder_job, train_job
+from vlapro_envs.experiments.behavior_cells import cell_jobs, perceived_options, rate_table, run_cells, versus
+from vlapro_envs.experiments.behavior_units import encoder_job, perceive_job, train_job
 from vlapro_envs.experiments.engine import make_backend
 from vlapro_envs.experiments.results import environment, markdown_table, run_line, write_json, write_png, write_text
 from vlapro_envs.experiments.units import map_units
@@ -83,6 +99,18 @@ STATE_CONTEXT_ROW = "flow+pbd (state context)"
 its models in ``seed_<s>/frame-context/``); the earlier flow+pbd, whose context reads states, stays as this row."""
 VBE_TWINS = {"flow+vbe": "flow", "behaviorvla": "flow+pbd"}
 """Each row with the VBE -> the same row without it (the paper's claim: the first beats the second under shift)."""
+TRAIN_GROUPS = (("flow+vbe", "behaviorvla"), ("flow", "flow+pbd"))
+"""Per training seed two jobs, so two cores stay busy: the VBE rows (stage 1 first) and the VBE-free rows."""
+PERCEIVED_DEMOS = "perceived-demos"
+"""``--perception``: the seen tasks' demos replayed through the backbone, under ``--out``."""
+PERCEIVED_NAME = "behaviorvla_perceived"
+"""``--perception``: the results' folder (under ``docs/results/``) and file stem by default."""
+REFERENCE_ROWS = {"flow": "flow", "flow+vbe": "flow+vbe", "flow+pbd": "flow+pbd (paper mask m in {0,1})",
+                  "behaviorvla": "behaviorvla (paper mask m in {0,1})"}
+"""``--reference``: each row -> the state table's row trained the same way (the paper's mask, pooled normalisation)."""
+FRAME_FLAGS = ("frame_size", "image_encoder", "image_shift", "camera", "image_pretrain", "image_frozen", "image_wander",
+               "image_expert", "image_wander_visual", "shared_encoder", "vbe_encoder", "frame_context", "encoders_only")
+"""The pixel models' flags (``--frame-size`` ...), which ``--perception`` (state models) refuses."""
 
 
 def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
@@ -104,8 +132,8 @@ def _train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
             base["image_expert"] = a.image_expert
         if a.image_wander_visual is not None:
             base["image_wander_visual"] = a.image_wander_visual
-    groups = [["flow+vbe", "behaviorvla"], ["flow", "flow+pbd"]]  # the second keeps flow+pbd: its cached models
-    if a.frame_context:                                               # are the state-context row
+    groups = [list(g) for g in TRAIN_GROUPS]  # the second keeps flow+pbd: its cached models are the state-context row
+    if a.frame_context:
         groups.append(["flow+pbd"])
     shared = {s: {"frame_encoder": str(a.out / f"seed_{s}" / "frame_encoder")} if a.shared_encoder else {}
               for s in seeds}
@@ -125,6 +153,78 @@ def _subdir(a: argparse.Namespace, row: str) -> str:
     if a.frame_context and row == "flow+pbd":
         return FRAME_CONTEXT_DIR
     return VBE_ENCODER_DIR if a.vbe_encoder and ABLATIONS[row][0] else ""  # (use_vbe, use_pbd)
+
+
+def _perceived_train_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
+    """``--perception``: per seed the two groups of :data:`TRAIN_GROUPS` as state models (state VBE, whose query
+    reads the first state; state flow) on the perceived demos, with the state table's best recipe (the paper's
+    mask, ``prior_scale_max`` None; pooled normalisation, the config default)."""
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN
+
+    base = {"tasks": list(BEHAVIOR_SEEN), "demos_root": str(a.out / PERCEIVED_DEMOS), "demos": a.demos,
+            "stage1_steps": a.stage1_steps, "stage2_steps": a.stage2_steps, "fresh": a.fresh,
+            "prior_scale_max": None, "perception": a.perception}
+    return [{**base, "run": str(a.out / f"seed_{s}"), "seed": s, "configs": list(g)} for g in TRAIN_GROUPS for s in seeds]
+
+
+def _perceive(a: argparse.Namespace) -> list[dict]:
+    """``--perception``: the seen tasks' state demos recorded under ``--demos-root`` (where missing), then replayed
+    through the backbone into ``<out>/perceived-demos`` (:func:`~vlapro_envs.experiments.behavior_units.perceive_job`,
+    the tasks split over the workers; the datasets already perceived the same way are kept)."""
+    from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, load_training_demos
+    from vlapro_envs.experiments.demo_perceive import TRAIN_VISUALS
+
+    load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos)  # the simulator's state, recorded once, here
+    n = max(1, min(a.workers, len(BEHAVIOR_SEEN)))
+    jobs = [{"tasks": list(BEHAVIOR_SEEN[i::n]), "source": str(a.demos_root), "out": str(a.out / PERCEIVED_DEMOS),
+             "perception": a.perception, "visual": list(TRAIN_VISUALS)} for i in range(n)]
+    return [r for rows in map_units(perceive_job, jobs, n, "perceive demos") for r in rows]
+
+
+def _model_reads(a: argparse.Namespace, seeds: Sequence[int], rows: Sequence[str]) -> dict:
+    """What each row's model reads of its observation at inference (``BehaviorVLA.privileged_inputs``: the parts
+    that read the state's object and goal slots; with ``--perception`` those slots are the backbone's readings)."""
+    from vlapro_envs.policies.behavior_vla import load_behavior_vla
+
+    return {r: list(load_behavior_vla(a.out / f"seed_{seeds[0]}" / _subdir(a, r) / r).privileged_inputs) for r in rows}
+
+
+def _perceived_error(cells: Sequence[dict], got: Sequence[dict], tasks: Sequence[str]) -> dict | None:
+    """The backbone's mean absolute error (cm, per coordinate) on the cells' own rollouts, object and goal, over the
+    cells of ``tasks``; None where the cells were not perceived."""
+    errs = [r["perceived"] for c, r in zip(cells, got) if c["task"] in tasks and "perceived" in r]
+    if not errs:
+        return None
+    out = {}
+    for name, want in (("obj", (4, 5, 6)), ("goal", (36, 37, 38))):
+        vals = [e["mean_abs_error"][e["slots"].index(s)] for e in errs for s in want if s in e["slots"]]
+        if vals:
+            out[name] = 100 * float(np.mean(vals))
+    return out
+
+
+def _reference(path: Path, table: dict, tasks: dict, seeds: Sequence[int], episodes: int) -> dict:
+    """``--reference``: the state table's (``benchmarks/behaviorvla_eval.py``'s results ``path``) rows of the same
+    recipe (:data:`REFERENCE_ROWS`) on the simulator's state, for the same training seeds and tasks and the first
+    ``episodes`` of its episode seeds (the same env seeds, 1000, ...), beside this run's clean rows: each split's
+    mean and this run's clean row minus it (paired over (training seed, task), rliable 95 % CI)."""
+    state = json.loads(Path(path).read_text(encoding="utf-8"))
+    out: dict[str, Any] = {"file": str(Path(path).resolve().relative_to(ROOT)) if Path(path).resolve().is_relative_to(ROOT)
+                           else str(path), "run_line": state.get("run_line"), "episodes": episodes,
+                           "max_steps": 500, "rows": REFERENCE_ROWS, "seen": {}, "unseen": {}}
+    for split, ts in tasks.items():
+        for name, key in REFERENCE_ROWS.items():
+            row = state["ablation"][split].get(key)
+            if row is None or any(t not in row or str(s) not in row[t]["flags"]
+                                  or len(row[t]["flags"][str(s)]) < episodes for t in ts for s in seeds):
+                raise SystemExit(f"--reference {path}: its {split} row {key!r} lacks {episodes} episodes of training "
+                                 f"seeds {list(seeds)} on {ts}")
+            ref = {t: {"flags": {str(s): row[t]["flags"][str(s)][:episodes] for s in seeds}} for t in ts}
+            mean = float(np.mean([ref[t]["flags"][str(s)] for t in ts for s in seeds]))
+            d = versus({"perceived": table["clean"][split][name], "state": ref}, ts, seeds, baseline="state")
+            out[split][name] = {"mean": mean, "flags": {t: ref[t]["flags"] for t in ts},
+                                "perceived_minus_state": d["perceived"]}
+    return out
 
 
 def _encoder_jobs(a: argparse.Namespace, seeds: Sequence[int]) -> list[dict]:
@@ -166,16 +266,33 @@ def _context_text(result: dict) -> str:
             f"(`context_obs=\"frame\"`), the earlier one, on the whole state, is the row `{STATE_CONTEXT_ROW}`")
 
 
+def _models_text(result: dict) -> str:
+    """The first paragraph's account of the models and what they observe."""
+    if not result.get("perception"):
+        return (f"Pixel models ({result['frame_size']}x{result['frame_size']} frames, image encoder "
+                f"`{result.get('image_encoder', 'light_cnn')}`, training shift {result.get('image_shift', 0)} px, camera "
+                f"`{result.get('camera', 'corner2')}`{_pretrain_text(result)}{_context_text(result)}) "
+                "trained on clean scenes, ")
+    reads = "; ".join(f"{r}: {', '.join(v) or 'nothing'}" for r, v in result.get("model_reads", {}).items())
+    return (f"State models on **perceived state, nothing privileged**: {result['observations']}. Trained (stage 1 "
+            f"{result['stage1_steps']} steps, stage 2 {result['stage2_steps']} steps, {result['demos']} demos per seen "
+            f"task, the paper's mask m in {{0, 1}}, pooled normalisation with statistics from the perceived demos) "
+            f"on the seen tasks' demos replayed through the same backbone, clean and randomised frames alternating. "
+            f"The parts of each model that read the (perceived) object and goal slots: {reads}. ")
+
+
 def format_markdown(result: dict) -> str:
-    lines = [f"# BehaviorVLA under visual shift ({result['run_line']})", "",
-             f"Pixel models ({result['frame_size']}x{result['frame_size']} frames, image encoder "
-             f"`{result.get('image_encoder', 'light_cnn')}`, training shift {result.get('image_shift', 0)} px, camera "
-             f"`{result.get('camera', 'corner2')}`{_pretrain_text(result)}"
-             f"{_context_text(result)}) "
-             "trained on clean scenes, "
-             f"{len(result['seeds'])} training seeds x {result['episodes']} episodes per cell of at most "
+    title = "from perceived state" if result.get("perception") else "under visual shift"
+    lines = [f"# BehaviorVLA {title} ({result['run_line']})", "",
+             _models_text(result) +
+             f"{len(result['seeds'])} training seed{'s' if len(result['seeds']) > 1 else ''} x {result['episodes']} "
+             "episodes per cell of at most "
              f"{result['max_steps']} steps, lambda = 1, K = 5. "
-             "Differences: mean paired difference over (training seed, task), rliable stratified bootstrap 95 % CI.", ""]
+             + ("Differences: mean paired difference over (training seed, task), rliable stratified bootstrap 95 % CI."
+                if len(result["seeds"]) > 1 else
+                "Differences: mean paired difference over the tasks; one training seed, so the 95 % CI is the paired "
+                "episode bootstrap (the rows' cells share their env seeds; the training seed's own variation is not "
+                "in it)."), ""]
     for split in ("seen", "unseen"):
         tasks = result["tasks"][split]
         rows = []
@@ -200,6 +317,30 @@ def format_markdown(result: dict) -> str:
                                     f"{result['table'][lv][sp][name][t]['trials']}" for sp, t in cols)])
     lines += ["## Per task (successes / trials over the training seeds)", "",
               markdown_table(["scene", "row", *(f"{t} ({sp})" for sp, t in cols)], per), ""]
+    ref = result.get("reference")
+    if ref:
+        rows = [[name, split, f"{ref[split][name]['mean']:.2f}",
+                 f"{result['table']['clean'][split][name]['mean']:.2f}", _fmt(ref[split][name]["perceived_minus_state"])]
+                for split in ("seen", "unseen") for name in result["rows"] if name in ref[split]]
+        lines += ["## Against the same recipe on the simulator's state", "",
+                  f"The state table's rows trained the same way (`{ref['file']}`: "
+                  + ", ".join(f"`{k}`" for k in ref["rows"].values())
+                  + f"), the same training seed{'s' if len(result['seeds']) > 1 else ''} and the first "
+                  f"{ref['episodes']} of its episode seeds (the same env seeds), at most {ref['max_steps']} steps; "
+                  "its models read the simulator's object, goal and quaternion.", "",
+                  markdown_table(["row", "split", "simulator state", "perceived, clean", "perceived minus state"],
+                                 rows), ""]
+    if result.get("perceived_error"):
+        err = [[lv, sp, *(f"{result['perceived_error'][lv][sp].get(k, float('nan')):.1f}" for k in ("obj", "goal"))]
+               for lv in LEVELS for sp in ("seen", "unseen") if result["perceived_error"][lv][sp]]
+        demo = result.get("perceived_demos", [])
+        lines += ["## The backbone's readings on the policies' own rollouts", "",
+                  "Mean |read - true| per coordinate (cm) over every step of every episode of the four rows"
+                  + (f"; on the training demos the median Euclidean error was object "
+                     f"{np.median([d['median_error_cm']['obj'] for d in demo if d['median_error_cm']]):.1f} cm, goal "
+                     f"{np.median([d['median_error_cm']['goal'] for d in demo if d['median_error_cm']]):.1f} cm (median "
+                     f"over tasks)" if any(d["median_error_cm"] for d in demo) else "") + ".", "",
+                  markdown_table(["scene", "split", "object (cm)", "goal (cm)"], err), ""]
     return "\n".join(lines)
 
 
@@ -223,7 +364,9 @@ def _plot(result: dict, path: Path) -> str:
         ax.set_ylim(0, 1)
     axes[0].set_ylabel("success rate (95% CI)")
     axes[1].legend(fontsize=8)
-    fig.suptitle(f"BehaviorVLA, pixel models ({result['frame_size']} px, {result.get('image_encoder', 'light_cnn')}), "
+    fig.suptitle(f"BehaviorVLA, state models on perceived state (backbone {result['perception']}, nothing privileged)"
+                 if result.get("perception") else
+                 f"BehaviorVLA, pixel models ({result['frame_size']} px, {result.get('image_encoder', 'light_cnn')}), "
                  "trained on clean scenes")
     fig.tight_layout()
     return write_png(fig, path)
@@ -289,7 +432,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "the flow reads of O_0 and O_t, the frame and the robot's state slots, instead of the whole "
                         "state (BehaviorVLAConfig.context_obs='frame'; models in "
                         f"seed_<s>/{FRAME_CONTEXT_DIR}/); the earlier row stays as '{STATE_CONTEXT_ROW}'")
-    p.add_argument("--name", default="behaviorvla_visual", help="results file stem (default behaviorvla_visual)")
+    p.add_argument("--perception", default=None, metavar="BACKBONE",
+                   help="the table from perceived state, nothing privileged: state models trained on the seen demos "
+                        "replayed through this perception backbone ('default': the shipped one; or a backbone folder) "
+                        "and evaluated behind PerceivedStateWrapper(privileged='zero') on it (module doc; the frame "
+                        f"flags do not apply; results default to docs/results/{PERCEIVED_NAME}/{PERCEIVED_NAME}.*)")
+    p.add_argument("--reference", type=Path, default=None, metavar="JSON",
+                   help="the state table's results (benchmarks/behaviorvla_eval.py, e.g. docs/results/"
+                        "behaviorvla_ablation/behaviorvla_ablation.json): its rows of the same recipe (REFERENCE_ROWS), "
+                        "training seeds and first --episodes episode seeds are set beside the clean rows")
+    p.add_argument("--name", default=None,
+                   help=f"results file stem (default behaviorvla_visual; with --perception {PERCEIVED_NAME})")
     p.add_argument("--stage1-steps", type=int, default=600)
     p.add_argument("--stage2-steps", type=int, default=2000)
     p.add_argument("--tasks", default="pick-place,block-place-behind",
@@ -303,7 +456,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local instance)")
     p.add_argument("--out", type=Path, default=ROOT / "artifacts" / "behaviorvla-visual")
     p.add_argument("--demos-root", type=Path, default=None, help="frame demos (default <out>/demos)")
-    p.add_argument("--results", type=Path, default=RESULTS / "behaviorvla_visual")
+    p.add_argument("--results", type=Path, default=None,
+                   help=f"results folder (default docs/results/behaviorvla_visual; with --perception "
+                        f"docs/results/{PERCEIVED_NAME})")
     p.add_argument("--fresh", action="store_true", help="ignore cached units")
     p.add_argument("--train-only", action="store_true", help="train (or load) the models and stop")
     p.add_argument("--encoders-only", action="store_true",
@@ -311,6 +466,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "readout_shift.py (needs --shared-encoder)")
     a = p.parse_args(argv)
     a.demos_root = a.demos_root or a.out / "demos"
+    a.name = a.name or (PERCEIVED_NAME if a.perception else "behaviorvla_visual")
+    a.results = a.results or RESULTS / (PERCEIVED_NAME if a.perception else "behaviorvla_visual")
+    if a.perception is not None:
+        given = [f"--{f.replace('_', '-')}" for f in FRAME_FLAGS if getattr(a, f) != p.get_default(f)]
+        if given:
+            p.error(f"--perception trains state models on perceived demos; the pixel models' flags {given} do not apply")
+        if not a.perception:
+            p.error("--perception needs 'default' or a backbone folder")
+        if a.perception != "default":
+            a.perception = str(Path(a.perception).resolve())
     seeds = [int(s) for s in a.seeds.split(",")]
     from vlapro_envs.policies.behavior_config import ABLATIONS
     from vlapro_envs.experiments.behavior import BEHAVIOR_SEEN, BEHAVIOR_UNSEEN, load_training_demos
@@ -343,13 +508,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
             p.error(f"{flag} must be >= 0 episodes per task, got {n}")
     tasks = {"seen": [t for t in EVAL_SEEN if t in chosen], "unseen": [t for t in BEHAVIOR_UNSEEN if t in chosen]}
     t0 = time.perf_counter()
-    load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
-                        camera=a.camera)  # once, here
+    perceived = _perceive(a) if a.perception else None
+    if perceived is None:
+        load_training_demos(BEHAVIOR_SEEN, a.demos_root, a.demos, pixels=True, frame_size=a.frame_size,
+                            camera=a.camera)  # once, here
     encoders = (map_units(encoder_job, _encoder_jobs(a, seeds), min(a.workers, len(seeds)),
                          "pretrain (shared frame encoders)") if a.shared_encoder else [])
     if a.encoders_only:
         return {"frame_encoders": encoders}
-    train = map_units(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)")
+    train = (map_units(train_job, _perceived_train_jobs(a, seeds), a.workers, "train (state models, perceived demos)")
+             if perceived is not None else map_units(train_job, _train_jobs(a, seeds), a.workers, "train (pixel models)"))
     if a.train_only:
         return {"train": train}
     rows = list(ABLATIONS) + ([STATE_CONTEXT_ROW] if a.frame_context else [])
@@ -357,7 +525,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for s in seeds:  # seed by seed, both scenes of a seed together: a run stopped early has whole seeds checkpointed
         for lv in LEVELS:
             kw = dict(env_kwargs={**({} if lv == "clean" else {"visual": lv}),
-                                  **({} if a.camera is None else {"camera_name": a.camera})}, max_steps=a.max_steps)
+                                  **({} if a.camera is None else {"camera_name": a.camera})}, max_steps=a.max_steps,
+                      options=perceived_options(a.perception) if a.perception else ())
             per += [(lv, c) for c in cell_jobs(a.out, [s], list(ABLATIONS), tasks["seen"] + tasks["unseen"], [1.0],
                                                 [5], a.episodes, subdir={r: _subdir(a, r) for r in ABLATIONS}, **kw)]
             if a.frame_context:  # the earlier flow+pbd: the same jobs (and cached cells) as without the option
@@ -388,6 +557,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
                        for n in rows}
                   for sp in tasks},
     }
+    if perceived is not None:
+        result.update(perception=a.perception, perceived_demos=perceived, demos=a.demos,
+                      stage1_steps=a.stage1_steps, stage2_steps=a.stage2_steps,
+                      observations=("the 39-d state with the object and goal xyz (slots 4-6, 22-24, 36-38) read from "
+                                    f"each RGB-D frame by the perception backbone `{a.perception}`, hand xyz and "
+                                    "gripper (0-3, 18-21) from proprioception, zeros in the object-quaternion and "
+                                    "second-object slots (7-17, 25-35): `PerceivedStateWrapper(privileged=\"zero\")`, "
+                                    "and the instruction; the VBE's retrieval query reads the first such state"),
+                      model_reads=_model_reads(a, seeds, rows),
+                      perceived_error={lv: {sp: _perceived_error(cells[lv], got[lv], tasks[sp]) for sp in tasks}
+                                       for lv in LEVELS})
+    if a.reference is not None:
+        result["reference"] = _reference(a.reference, table, tasks, seeds, a.episodes)
     units = [r["wall_s"] for r in encoders + train] + [r["wall_s"] for lv in LEVELS for r in got[lv]]
     result["unit_seconds"] = float(sum(units))
     result["wall_s"] = time.perf_counter() - t0

@@ -38,6 +38,7 @@ __all__ = [
     "training_tasks",
     "BehaviorBuildError",
     "load_training_demos",
+    "demos_observation",
     "build_behavior",
     "rollout_success",
     "wandering_frames",
@@ -102,17 +103,26 @@ def training_tasks(spec: str | Sequence[str], *, must_include: Sequence[str] = (
 
 def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *, seed: int = 0,
                         pixels: bool = False, frame_size: int | None = None, camera: str | None = None,
-                        progress: bool = True) -> list[Any]:
+                        perceived: bool = False, progress: bool = True) -> list[Any]:
     """The tasks' expert demonstrations under ``root`` (recorded first where missing), ``episodes`` each.
 
     ``pixels``: record missing datasets with frames (``frame_size`` square, default 224; from
     ``camera``, default the env's) and refuse state-only ones, or ones whose frames are of another
     size or from another camera.
+
+    ``perceived``: the demos must be perceived ones with nothing privileged
+    (:func:`vlapro_envs.experiments.demo_perceive.perceive_demos` with ``privileged="zero"``): a missing
+    dataset is refused instead of recorded (a recording would hold the simulator's state), and so is one
+    that observes anything else (:func:`demos_observation`).
     """
     from ..catalog import get_task
     from ..rendering import DEFAULT_CAMERA
     from .demos import DEFAULT_FRAME_SIZE, dataset_path, load_demos, record_demos, recording_camera
 
+    if perceived and pixels:
+        raise BehaviorBuildError("perceived demos hold the perceived state, not frames: pixels=True cannot read them")
+    if perceived:  # every dataset there and perceived the same way, before any is read
+        demos_observation([get_task(t).name for t in tasks], root, perceived=True)
     out = []
     for t in tasks:
         name = get_task(t).name
@@ -142,6 +152,39 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
                                      f"--overwrite`")
         out.extend(eps[:episodes])
     return out
+
+
+def demos_observation(tasks: Sequence[str], root: str | Path, *, perceived: bool = False) -> dict[str, Any] | None:
+    """What the tasks' demos under ``root`` observe: their recording's ``observation`` block
+    (:func:`vlapro_envs.experiments.demo_perceive.observation_block`), ``None`` for the simulator's state.
+
+    The tasks' demos must all observe the same. ``perceived=True`` also requires every dataset to exist and to be
+    perceived with ``privileged="zero"`` (the backbone's object and goal, proprioception, nothing else of the
+    simulator). Raises :class:`BehaviorBuildError` otherwise, naming the dataset and the command that makes it.
+    """
+    from .demos import dataset_path
+    from .minari_format import dataset_folder_metadata
+
+    blocks = []
+    for t in tasks:
+        path = dataset_path(t, root)
+        if not (path / "data" / "metadata.json").is_file():
+            if perceived:
+                raise BehaviorBuildError(f"{path} holds no demos of {t!r}; record them, then perceive them "
+                                         f"(vlapro_envs.experiments.demo_perceive.perceive_demos, privileged='zero') "
+                                         f"into {root}")
+            blocks.append(None)
+            continue
+        block = dataset_folder_metadata(path).get("vlapro", {}).get("recording", {}).get("observation")
+        if perceived and (not isinstance(block, Mapping) or block.get("kind") != "perceived"
+                          or block.get("privileged") != "zero"):
+            raise BehaviorBuildError(f"{path} observes {block or 'the simulator state'}, not a perceived state with "
+                                     f"nothing privileged (perceive_demos(..., privileged='zero'))")
+        blocks.append(block)
+    if any(b != blocks[0] for b in blocks):
+        raise BehaviorBuildError(f"the demos under {root} mix observations ({blocks}); perceive every task's demos "
+                                 f"the same way")
+    return blocks[0] if blocks else None
 
 
 def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: Any,
@@ -444,6 +487,31 @@ def _model_with_memory(job: Any, cache: dict, model: Any, encoder: Any, n: Any) 
     return cache[key]
 
 
+def _perceived_wrap(job: Any, cache: dict, model: Any, reader: Any, slots: tuple[int, ...] | None
+                    ) -> tuple[Any, tuple[Any, ...]]:
+    """``(wrap, identity)`` of a behaviorvla job's perceived-state wrapper (:func:`build_behavior_method`): the
+    ``positions_from`` model's readout, or the ``perception`` option's backbone; ``(None, (None,))`` for neither."""
+    which = job.option("perception")
+    if reader is not None:
+        if which:
+            raise BehaviorBuildError(f"options positions_from and perception={which!r} both replace the state's "
+                                     f"object and goal: give one")
+        from vlapro_envs.wrappers import PerceivedStateWrapper
+
+        return (lambda env: PerceivedStateWrapper(env, reader, slots)), ("positions_from", str(job.option("positions_from")),
+                                                                         slots)
+    if not which:
+        if job.option("privileged") is not None:
+            raise BehaviorBuildError("option privileged is the perceived-state wrapper's: it needs option perception")
+        return None, (None,)
+    if model.needs_pixels:
+        raise BehaviorBuildError(f"option perception={which!r} feeds a state model the perceived state; the model at "
+                                 f"{job.run} reads frames itself")
+    from .methods import perceived_state_wrap
+
+    return perceived_state_wrap(job, cache), ("perception", str(which), str(job.option("privileged", "keep")))
+
+
 def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, Any]:
     """Engine method kind ``behaviorvla``: the model saved at ``job.run`` (a config folder of
     :func:`build_behavior`), guidance ``params["guidance"]`` (lambda; default the config's), ``params["K"]``
@@ -458,7 +526,16 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     ``flow_image_pretrain`` > 0): a state model then acts on the state with the readout's
     slots read from the frame (:class:`~wrappers.PerceivedStateWrapper`), the envs rendering at
     that model's frame size; option ``positions_slots`` (a subset of its readout's slots) replaces
-    only those. Each record's ``extra`` then holds the readings' mean absolute error per slot."""
+    only those. Each record's ``extra`` then holds the readings' mean absolute error per slot.
+
+    Job option ``perception`` (``"default"``, the shipped backbone, or a backbone folder;
+    :func:`~vlapro_envs.experiments.methods.perceived_state_wrap`, as VLA-Pro's jobs take it) with option
+    ``privileged`` (``"zero"`` for a model trained on perceived demos:
+    :func:`~vlapro_envs.experiments.behavior_cells.perceived_options` gives both): a state
+    model then acts on ``PerceivedStateWrapper(env, backbone, privileged=...)``'s observation, the object and
+    goal read from each RGB-D frame, so its flow, its VBE and the VBE's retrieval query at ``reset``
+    (:meth:`~vlapro_envs.policies.online_prior.OnlinePrior.begin`) read the perceived state, never the
+    simulator's object or goal. Records' ``extra`` hold the readings' mean absolute error per slot too."""
     from vlapro_envs.policies.behavior_policy import BehaviorVLAPolicy
 
     from ..catalog import get_task
@@ -490,6 +567,7 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     slots = None if slots is None else tuple(int(x) for x in slots)
     if slots is not None and reader is None:
         raise BehaviorBuildError("option positions_slots needs option positions_from (the model whose readout reads them)")
+    wrap, wrap_id = _perceived_wrap(job, cache, model, reader, slots)
     frames = shape or (reader.image_shape if reader is not None else None)
     kw = {} if frames is None else {"obs_mode": "state+pixels", "height": int(frames[0]), "width": int(frames[1])}
     kw.update(dict(job.env_kwargs))
@@ -497,14 +575,12 @@ def build_behavior_method(job: Any, cache: dict) -> tuple[BehaviorController, An
     from .engine import pooled_env
 
     def make(i: int) -> Any:
-        base = pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
-        if reader is None:
+        base = pooled_env(cache, env_id, i, max_steps=job.max_steps, sensor=wrap_id[0] == "perception", **kw)
+        if wrap is None:
             return base
-        from vlapro_envs.wrappers import PerceivedStateWrapper
-
-        wkey = ("perceived-env", str(source), slots, env_id, job.max_steps, tuple(sorted(kw.items())), i)
+        wkey = ("perceived-env", wrap_id, env_id, job.max_steps, tuple(sorted(kw.items())), i)
         if wkey not in cache or cache[wkey].env is not base:  # the pool may have remade its env
-            cache[wkey] = PerceivedStateWrapper(base, reader, slots)
+            cache[wkey] = wrap(base)
         return cache[wkey]
 
     make.pooled = True

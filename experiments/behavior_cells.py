@@ -24,13 +24,23 @@ import numpy as np
 
 from vlapro_envs.tracks import task_set
 
-__all__ = ["EVAL_SEED0", "BEHAVIOR_EVAL_SEEN", "cell_jobs", "run_cells", "rate_table", "sweep_table", "versus"]
+__all__ = ["EVAL_SEED0", "BEHAVIOR_EVAL_SEEN", "ONE_SEED_CI", "perceived_options", "cell_jobs", "run_cells",
+           "rate_table", "sweep_table", "versus"]
 
 EVAL_SEED0 = 1000
 """First env seed of every evaluation cell (training demos use 0.., held-out demos 500..)."""
 BEHAVIOR_EVAL_SEEN = task_set("behaviorvla-eval-seen")
 """The 4 seen tasks of BehaviorVLA's table 3, ``data/tracks.json``'s ``behaviorvla-eval-seen`` set (in distribution; the unseen ones are
 :data:`vlapro_envs.experiments.behavior.BEHAVIOR_UNSEEN`)."""
+
+
+def perceived_options(perception: str | Path) -> tuple[tuple[str, Any], ...]:
+    """The job options of a cell whose state model was trained on perceived demos (nothing privileged): every
+    env behind ``PerceivedStateWrapper(env, backbone, privileged="zero")``, ``perception`` the backbone
+    (``"default"``, the shipped one, or a backbone folder, made absolute so that a worker anywhere finds it;
+    :func:`vlapro_envs.experiments.behavior.build_behavior_method`)."""
+    which = "default" if str(perception) == "default" else str(Path(perception).resolve())
+    return (("perception", which), ("privileged", "zero"))
 
 
 def cell_jobs(out: Path, seeds: Sequence[int], configs: Sequence[str], tasks: Sequence[str],
@@ -67,7 +77,8 @@ def run_cells(cells: Sequence[dict], backend: Any, checkpoint_dir: str | Path, *
               desc: str = "cells") -> list[dict]:
     """Run cells on the rollout engine (``backend``; each job checkpointed under ``checkpoint_dir``);
     ``{"successes": [...], "seeds", "wall_s"}`` per cell (and ``"retrieved"``: eq. 6's fused prototypes' tasks
-    per episode, where the method logs them)."""
+    per episode, where the method logs them; ``"perceived"``: a perceived-state cell's ``slots`` and their readings'
+    ``mean_abs_error`` against the simulator, averaged over its episodes)."""
     from vlapro_envs.experiments.engine import records_by_job, run_jobs
 
     if not cells:
@@ -81,6 +92,10 @@ def run_cells(cells: Sequence[dict], backend: Any, checkpoint_dir: str | Path, *
         by_job[j] = {"successes": [bool(r.success) for r in recs], "seeds": list(j.seeds), "wall_s": wall}
         if all("retrieved" in r.extra for r in recs):  # eq. 6's fused prototypes' tasks, per episode
             by_job[j]["retrieved"] = [list(r.extra["retrieved"]) for r in recs]
+        if recs and all("perceived_mean_abs_error" in r.extra for r in recs):  # a perceived-state job's readings
+            by_job[j]["perceived"] = {"slots": list(recs[0].extra["perceived_slots"]),
+                                      "mean_abs_error": np.mean([r.extra["perceived_mean_abs_error"] for r in recs],
+                                                                0).tolist()}
     return [by_job[c["job"]] for c in cells]
 
 
@@ -118,18 +133,33 @@ def sweep_table(cells: list[dict], results: list[dict], by: str, sweep_tasks: Se
     return out
 
 
+ONE_SEED_CI = "paired episode bootstrap (one training seed)"
+"""How :func:`versus` bounds a difference measured on one training seed (its ``"ci"``)."""
+
+
 def versus(rows: dict, tasks: Sequence[str], seeds: Sequence[int], baseline: str = "flow") -> dict:
     """Each row's mean paired difference to ``baseline`` (default the plain flow) over (training seed, task),
-    with rliable's stratified-bootstrap 95 % CI (:func:`vlapro_envs.experiments.stats.aggregate`)."""
-    from vlapro_envs.experiments.stats import aggregate
+    with rliable's stratified-bootstrap 95 % CI (:func:`vlapro_envs.experiments.stats.aggregate`).
 
-    scores = {}
-    for name, row in rows.items():
-        per = np.zeros((len(seeds), len(tasks)))
-        for ti, t in enumerate(tasks):
-            flags = row[t]["flags"]
-            for si, sd in enumerate(seeds):
-                per[si, ti] = float(np.mean(flags[str(sd)] if str(sd) in flags else flags[sd]))
-        scores[name] = per
+    With one training seed rliable's bootstrap over runs has nothing to resample (its interval is the point), so
+    the CI is then the paired episode bootstrap (:func:`vlapro_envs.experiments.stats.bootstrap_ci` of the
+    per-episode differences: the cells share their env seeds, so episode ``i`` of a row and of the baseline start
+    from the same state), and the entry says so (``"ci"``: :data:`ONE_SEED_CI`); it then bounds the episode draw,
+    not the training seed's."""
+    from vlapro_envs.experiments.stats import aggregate, bootstrap_ci
+
+    def flags(row: dict, t: str, sd: int) -> list:
+        f = row[t]["flags"]
+        return f[str(sd)] if str(sd) in f else f[sd]
+
+    scores = {name: np.array([[float(np.mean(flags(row, t, sd))) for t in tasks] for sd in seeds])
+              for name, row in rows.items()}
     agg = aggregate(scores, baseline=baseline)
-    return {n: {"diff": agg[n]["diff_vs_base"], "diff_ci95": agg[n]["diff_ci95"]} for n in rows if n != baseline}
+    out = {n: {"diff": agg[n]["diff_vs_base"], "diff_ci95": agg[n]["diff_ci95"]} for n in rows if n != baseline}
+    base = [flags(rows[baseline], t, seeds[0]) for t in tasks] if len(seeds) == 1 else None
+    for n in out if base is not None else ():
+        mine = [flags(rows[n], t, seeds[0]) for t in tasks]
+        if all(len(a) == len(b) == len(base[0]) for a, b in zip(mine, base)):  # equal episodes: paired by env seed
+            _, lo, hi = bootstrap_ci(np.asarray(mine, float)[None] - np.asarray(base, float)[None])
+            out[n].update(diff_ci95=[lo, hi], ci=ONE_SEED_CI)
+    return out

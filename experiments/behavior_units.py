@@ -8,6 +8,7 @@ rerun with the same settings returns at once (``args["fresh"]`` retrains). They 
 :func:`vlapro_envs.experiments.units.map_units`, one payload per process:
 
 * :func:`train_job`: stage 1 and the table-3 rows (:data:`vlapro_envs.policies.behavior_config.ABLATIONS`);
+* :func:`perceive_job`: recorded demos replayed through a perception backbone (the perceived-state rows' data);
 * :func:`encoder_job`: the flow's frame encoder pretrained once, shared by the pixel rows;
 * :func:`variant_job`: extra full models on a seed's stage-1 VBE (``args["variants"]``);
 * :func:`normalization_job`, :func:`prev_dropout_job`: a stage-1 VBE of their own, then full models on it.
@@ -35,6 +36,7 @@ __all__ = [
     "extra_frames",
     "build_record",
     "train_job",
+    "perceive_job",
     "encoder_job",
     "variant_job",
     "normalization_job",
@@ -134,7 +136,9 @@ def train_job(args: dict) -> dict:
     ``flow_obs`` (what the flow reads), ``frame_size`` (the demos' frame side) and ``camera`` (their
     camera) for the pixel models, ``context_obs`` (what the frame context reads,
     ``BehaviorVLAConfig.context_obs``), ``preset`` (the model size), ``image_encoder`` and ``image_shift``
-    (:func:`model_size`).
+    (:func:`model_size`), ``perception`` (the backbone the demos under ``demos_root`` were perceived with, by
+    :func:`perceive_job`: they are then refused unless perceived with nothing privileged; the normalisation
+    statistics come from them, as all training does).
     """
     worker_threads()
     from dataclasses import replace
@@ -151,13 +155,38 @@ def train_job(args: dict) -> dict:
     vision, flow_obs = args.get("vision", "state"), args.get("flow_obs", "state")
     pixels = vision == "pixels" or flow_obs != "state"
     demos = load_training_demos(args["tasks"], args["demos_root"], args["demos"], pixels=pixels,
-                                frame_size=args.get("frame_size"), camera=args.get("camera"), progress=False)
+                                frame_size=args.get("frame_size"), camera=args.get("camera"),
+                                perceived=bool(args.get("perception")), progress=False)
     scale = args.get("prior_scale_max")  # fix 2 (docs/behaviorvla.md): the prior strength drawn over [0, max] in training
     s1, base = model_size(args, vision)
     cfgs = {n: replace(base, use_vbe=v, use_pbd=p, prior_scale_max=scale if p else None, steps=args["stage2_steps"],
                        lr=1e-3, flow_obs=flow_obs, context_obs=args.get("context_obs", "state"))
             for n, (v, p) in ABLATIONS.items() if n in names}
     return build_record(done, args, demos, s1, cfgs)
+
+
+def perceive_job(args: dict) -> list[dict]:
+    """``args["tasks"]``' demos under ``args["source"]`` replayed through the backbone ``args["perception"]`` into
+    ``args["out"]`` with nothing privileged (:func:`vlapro_envs.experiments.demo_perceive.perceive_demos`,
+    ``privileged="zero"``, frames of the visual conditions ``args["visual"]`` cycled over the episodes). The
+    datasets are their own cache (a rerun keeps the ones perceived the same way), and the records (with the backbone's
+    median error on the demos' frames, measured when they were perceived) are cached beside their root as
+    ``<out>.<digest>.json``; one record per task."""
+    worker_threads()
+    from vlapro_envs.experiments.demo_perceive import perceive_demos
+    from vlapro_envs.experiments.results import digest
+
+    out_root = Path(args["out"])  # beside the datasets' root, not in it: the backbone's errors of the first run
+    done = out_root.with_name(f"{out_root.name}.{digest(args)}.json")
+    rows = perceive_demos(args["tasks"], args["source"], args["out"], perception=args["perception"],
+                          visual=args["visual"], privileged="zero", progress=False)
+    c = cached_json(done, args)
+    if c is not None and all(r.skipped_existing for r in rows):
+        return c["rows"]
+    out = [{"task": r.task, "episodes": r.episodes, "env_steps": r.env_steps, "median_error_cm": r.median_error_cm,
+            "wall_s": r.wall_s} for r in rows]
+    write_json(done, {"fingerprint": args, "rows": out})
+    return out
 
 
 def encoder_job(args: dict) -> dict:
