@@ -191,3 +191,19 @@ def test_the_evaluation_runs_pixel_rows_behind_the_zeroing_wrapper_and_refuses_s
         EvalConfig(quick=True, train_on="perceived")
     with pytest.raises(EvalError, match="train_on"):
         EvalConfig(quick=True, perception="default", train_on="pixels")
+
+
+def test_the_cli_perceives_demos_and_refuses_an_unknown_privileged_choice(recorded, tmp_path, capsys):
+    from vlapro_envs.experiments.cli import main
+
+    root, _, folder = recorded
+    argv = ["perception", "demos", "--from", str(root), "--to", str(tmp_path), "--tasks", "pick-place",
+            "--perception", str(folder), "--visuals", "clean", "--no-progress"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "pick-place: 2 episodes" in out and "obj median" in out
+    got = load_demos("pick-place", tmp_path)
+    assert len(got) == 2 and not got[0].observations[:, list(PRIVILEGED_SLOTS)].any()
+    assert main(argv) == 0 and "kept (already perceived)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(argv + ["--privileged", "some"])
