@@ -155,36 +155,14 @@ def load_training_demos(tasks: Sequence[str], root: str | Path, episodes: int, *
 
 
 def demos_observation(tasks: Sequence[str], root: str | Path, *, perceived: bool = False) -> dict[str, Any] | None:
-    """What the tasks' demos under ``root`` observe: their recording's ``observation`` block
-    (:func:`vlapro_envs.experiments.demo_perceive.observation_block`), ``None`` for the simulator's state.
+    """:func:`vlapro_envs.experiments.demo_perceive.demos_observation`, its refusals as :class:`BehaviorBuildError`."""
+    from .demo_perceive import ObservationError
+    from .demo_perceive import demos_observation as observed
 
-    The tasks' demos must all observe the same. ``perceived=True`` also requires every dataset to exist and to be
-    perceived with ``privileged="zero"`` (the backbone's object and goal, proprioception, nothing else of the
-    simulator). Raises :class:`BehaviorBuildError` otherwise, naming the dataset and the command that makes it.
-    """
-    from .demos import dataset_path
-    from .minari_format import dataset_folder_metadata
-
-    blocks = []
-    for t in tasks:
-        path = dataset_path(t, root)
-        if not (path / "data" / "metadata.json").is_file():
-            if perceived:
-                raise BehaviorBuildError(f"{path} holds no demos of {t!r}; record them, then perceive them "
-                                         f"(vlapro_envs.experiments.demo_perceive.perceive_demos, privileged='zero') "
-                                         f"into {root}")
-            blocks.append(None)
-            continue
-        block = dataset_folder_metadata(path).get("vlapro", {}).get("recording", {}).get("observation")
-        if perceived and (not isinstance(block, Mapping) or block.get("kind") != "perceived"
-                          or block.get("privileged") != "zero"):
-            raise BehaviorBuildError(f"{path} observes {block or 'the simulator state'}, not a perceived state with "
-                                     f"nothing privileged (perceive_demos(..., privileged='zero'))")
-        blocks.append(block)
-    if any(b != blocks[0] for b in blocks):
-        raise BehaviorBuildError(f"the demos under {root} mix observations ({blocks}); perceive every task's demos "
-                                 f"the same way")
-    return blocks[0] if blocks else None
+    try:
+        return observed(tasks, root, perceived=perceived)
+    except ObservationError as exc:
+        raise BehaviorBuildError(str(exc)) from None
 
 
 def build_behavior(demos: Sequence[Any], out: str | Path, *, seed: int, embed: Any,

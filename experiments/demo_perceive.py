@@ -31,7 +31,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -41,12 +41,17 @@ from .demo_errors import DatasetExistsError, DemosArgumentError, DemosError
 from .minari_format import (build_dataset, clean_leftovers, dataset_folder_metadata, dataset_id, dataset_metadata,
                             resolve_root)
 
-__all__ = ["perceive_demos", "PerceiveSummary", "ReplayMismatchError", "TRAIN_VISUALS", "observation_block"]
+__all__ = ["perceive_demos", "PerceiveSummary", "ReplayMismatchError", "ObservationError", "TRAIN_VISUALS",
+           "observation_block", "demos_observation"]
 
 TRAIN_VISUALS: tuple[str | None, ...] = (None, "randomized")
 """The default visual conditions of perceived demos, cycled over episodes: clean, then ``visual="randomized"``."""
 PROPRIO = (0, 1, 2, 3)
 """Meta-World state slots of proprioception (hand xyz, gripper) that a replay must reproduce exactly."""
+
+
+class ObservationError(DemosError, ValueError):
+    """Demos that observe something else than asked, or a mix of observations (:func:`demos_observation`)."""
 
 
 class ReplayMismatchError(DemosError, RuntimeError):
@@ -90,6 +95,38 @@ def observation_block(perception: str, sha256: str, visual: Sequence[str | None]
     """What a perceived dataset's observations are (its metadata's ``vlapro.recording.observation``)."""
     return {"kind": "perceived", "perception": perception, "perception_sha256": sha256,
             "visual": [v for v in visual], "privileged": privileged}
+
+
+def demos_observation(tasks: Sequence[str], root: str | Path, *, perceived: bool = False) -> dict[str, Any] | None:
+    """What the tasks' demos under ``root`` observe: their recording's ``observation`` block
+    (:func:`observation_block`), ``None`` for the simulator's state.
+
+    The tasks' demos must all observe the same. ``perceived=True`` also requires every dataset to exist and to be
+    perceived with ``privileged="zero"`` (the backbone's object and goal, proprioception, nothing else of the
+    simulator). Raises :class:`ObservationError` otherwise, naming the dataset and the command that makes it.
+    """
+    from .minari_format import dataset_path
+
+    blocks = []
+    for t in tasks:
+        path = dataset_path(t, root)
+        if not (path / "data" / "metadata.json").is_file():
+            if perceived:
+                raise ObservationError(f"{path} holds no demos of {t!r}; record them, then perceive them "
+                                       f"(vlapro_envs.experiments.demo_perceive.perceive_demos, privileged='zero') "
+                                       f"into {root}")
+            blocks.append(None)
+            continue
+        block = dataset_folder_metadata(path).get("vlapro", {}).get("recording", {}).get("observation")
+        if perceived and (not isinstance(block, Mapping) or block.get("kind") != "perceived"
+                          or block.get("privileged") != "zero"):
+            raise ObservationError(f"{path} observes {block or 'the simulator state'}, not a perceived state with "
+                                   f"nothing privileged (perceive_demos(..., privileged='zero'))")
+        blocks.append(block)
+    if any(b != blocks[0] for b in blocks):
+        raise ObservationError(f"the demos under {root} mix observations ({blocks}); perceive every task's demos "
+                               f"the same way")
+    return blocks[0] if blocks else None
 
 
 def _visuals(visual: Any) -> list[str | None]:

@@ -383,16 +383,14 @@ def record_build_demos(config: PipelineConfig, datasets: str | Path, *, progress
 
 
 def _observation(datasets: Path, tasks: Sequence[str]) -> dict[str, Any] | None:
-    """What the demos under ``datasets`` observe (:func:`.demo_perceive.observation_block`), ``None`` for the
-    simulator's state; demos of one build must all observe the same."""
-    from .demos import dataset_path
-    from .minari_format import dataset_folder_metadata
+    """What the demos under ``datasets`` observe (:func:`.demo_perceive.demos_observation`), ``None`` for the
+    simulator's state; demos of one build must all observe the same (:class:`PipelineError` otherwise)."""
+    from .demo_perceive import ObservationError, demos_observation
 
-    blocks = [dataset_folder_metadata(dataset_path(t, datasets))["vlapro"]["recording"].get("observation") for t in tasks]
-    if any(b != blocks[0] for b in blocks):
-        raise PipelineError(f"the demos under {datasets} mix observations ({blocks}); perceive every task's demos "
-                            "the same way (vlapro perception demos)")
-    return blocks[0]
+    try:
+        return demos_observation(tasks, datasets)
+    except ObservationError as exc:
+        raise PipelineError(f"{exc} (vlapro perception demos)") from None
 
 
 def train_task_memory(backbone: Any, run: str | Path, task: str, windows: Any, *, config: Any, seed: int,
