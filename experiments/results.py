@@ -85,9 +85,30 @@ def publish(name: str, result: dict[str, Any], md: str, results: str | Path) -> 
 def run_line(script: str, argv: Sequence[str] | None = None) -> str:
     """The command that produced a result, in backticks: ``python benchmarks/<script> <args>`` (``argv``, default
     ``sys.argv[1:]``), each argument shell-quoted so the line can be pasted back. ``script`` is the path under
-    ``benchmarks/`` (e.g. ``"bench_env.py"``, ``"studies/pixel_readout.py"``)."""
-    args = sys.argv[1:] if argv is None else list(argv)
+    ``benchmarks/`` (e.g. ``"bench_env.py"``, ``"studies/pixel_readout.py"``). An absolute path under the
+    working directory (``/home/me/vlapro-envs/artifacts/quick``, or ``--root=...``) is written relative to
+    it, so a committed result names no machine path.
+
+    Example:
+        >>> import os
+        >>> run_line("x.py", ["--root", os.path.join(os.getcwd(), "artifacts", "q"), "--n=3"])
+        '`python benchmarks/x.py --root artifacts/q --n=3`'
+    """
+    args = [_relative_arg(a) for a in (sys.argv[1:] if argv is None else list(argv))]
     return f"`{shlex.join(['python', f'benchmarks/{script}', *args])}`"
+
+
+def _relative_arg(arg: str) -> str:
+    """``arg`` (or the value of ``--flag=value``) as a path relative to the working directory, if it is an absolute one under it."""
+    flag, eq, value = arg.partition("=") if arg.startswith("-") else ("", "", arg)
+    path = Path(value)
+    if not path.is_absolute():
+        return arg
+    try:
+        rel = path.relative_to(Path.cwd())
+    except ValueError:
+        return arg
+    return f"{flag}{eq}{rel.as_posix() or '.'}"
 
 
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:

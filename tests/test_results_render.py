@@ -7,6 +7,7 @@ holds; these tests re-run the package's own renderers on the committed JSON and 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -35,3 +36,24 @@ def test_behaviorvla_ablation_rerenders_from_its_json():
     md = ablation_markdown(json.loads(path.read_text()),
                            earlier_build="docs/results/previous_build/behaviorvla_ablation.json")
     assert path.with_suffix(".md").read_text() == md
+
+
+MACHINE_PATH = re.compile(r"(?<![\w.])(/tmp|/work|/root|/home|/Users|/private|/var/folders)/")
+
+
+def test_committed_results_and_docs_name_no_machine_path():
+    """Results and docs name paths relative to the repo (or a root the user chose), never this machine's."""
+    repo = RESULTS.parents[1]
+    files = [*RESULTS.rglob("*.json"), *RESULTS.rglob("*.md"), *(repo / "docs").glob("*.md"), repo / "README.md",
+             *(repo / "vlapro_envs" / "data" / "perception").glob("*.*")]
+    bad = [f"{f.relative_to(repo)}: {m.group(0)}..." for f in files if f.suffix in (".json", ".md")
+           for m in MACHINE_PATH.finditer(f.read_text(encoding="utf-8"))]
+    assert not bad, bad
+
+
+def test_run_line_writes_paths_under_the_working_directory_relative_to_it(tmp_path, monkeypatch):
+    from vlapro_envs.experiments.results import run_line
+
+    monkeypatch.chdir(tmp_path)
+    line = run_line("x.py", ["--root", str(tmp_path / "artifacts" / "q"), f"--out={tmp_path / 'o'}", "/elsewhere/p"])
+    assert line == "`python benchmarks/x.py --root artifacts/q --out=o /elsewhere/p`"

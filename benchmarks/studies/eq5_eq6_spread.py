@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -62,8 +63,9 @@ def gaps_study(checkpoints: Path) -> dict:
     for f in sorted(checkpoints.glob("*.json")):
         for r in json.loads(f.read_text()).get("records", []):
             m = r["method"]
-            if not m.startswith("vlapro[") or "temperature=" in m:
-                continue
+            k = re.search(r"[,\[]k=(\d+)", m)
+            if not m.startswith("vlapro[") or "temperature=" in m or k is None or int(k.group(1)) < 2:
+                continue  # k=1 rows fuse only ties: no eq. 6 weighting to measure
             for q in r["extra"].get("queries", []):
                 cell = per.setdefault(m, {"gaps": [], "boundaries": 0, "default_row": 0})
                 cell["boundaries"] += 1
