@@ -37,6 +37,8 @@ import numpy as np
 
 from vlapro_envs.errors import VLAProError
 
+from vlapro_envs.wrappers.perceived_state import BACKBONE_SLOTS, READ_BY_DEFAULT
+
 from .demo_errors import DatasetExistsError, DemosArgumentError, DemosError
 from .minari_format import (build_dataset, clean_leftovers, dataset_folder_metadata, dataset_id, dataset_metadata,
                             resolve_root)
@@ -46,7 +48,9 @@ __all__ = ["perceive_demos", "PerceiveSummary", "ReplayMismatchError", "Observat
 
 TRAIN_VISUALS: tuple[str | None, ...] = (None, "randomized")
 """The default visual conditions of perceived demos, cycled over episodes: clean, then ``visual="randomized"``."""
-PROPRIO = (0, 1, 2, 3)
+
+
+PROPRIO = [*BACKBONE_SLOTS["hand"], *BACKBONE_SLOTS["grip"]]
 """Meta-World state slots of proprioception (hand xyz, gripper) that a replay must reproduce exactly."""
 
 
@@ -153,10 +157,10 @@ def _replay(env: Any, episode: Any) -> tuple[np.ndarray, np.ndarray]:
     def check(t: int, obs: np.ndarray, info: dict) -> None:
         ps = info["perceived_state"]
         true = rec[t][ps["slots"]]
-        if not (np.array_equal(obs[list(PROPRIO)], rec[t][list(PROPRIO)]) and np.array_equal(ps["true"], true)):
+        if not (np.array_equal(obs[PROPRIO], rec[t][PROPRIO]) and np.array_equal(ps["true"], true)):
             raise ReplayMismatchError(
                 f"{episode.task!r} episode seed {episode.seed}: step {t} of the replay differs from the recording "
-                f"(max |diff| {np.abs(obs[list(PROPRIO)] - rec[t][list(PROPRIO)]).max():.3g} in proprioception); "
+                f"(max |diff| {np.abs(obs[PROPRIO] - rec[t][PROPRIO]).max():.3g} in proprioception); "
                 f"record the demos again with this version of the suite")
         err.append(np.abs(ps["read"] - true))
 
@@ -288,9 +292,8 @@ def perceive_demos(
                 raise DemosError(f"{exc}; two processes cannot perceive one dataset at once") from None
             err = np.concatenate(errors)
             slots = first.slots
-            named = {"obj": [4, 5, 6], "goal": [36, 37, 38]}
             mae = {k: float(100 * np.median(np.linalg.norm(err[:, [slots.index(s) for s in v]], axis=1)))
-                   for k, v in named.items() if all(s in slots for s in v)}
+                   for k, v in BACKBONE_SLOTS.items() if k in READ_BY_DEFAULT and all(s in slots for s in v)}
             summaries.append(PerceiveSummary(spec.name, final, len(eps), int(sum(len(e) for e in eps)), False, mae,
                                              time.perf_counter() - t0))
     finally:

@@ -53,7 +53,7 @@ def gate_path(run: str | Path, name: str) -> Path:
     return Path(run) / GATES_DIR / f"{name}.json"
 
 
-def _tree_digest(path: Path, skip: tuple[str, ...] = ()) -> str | None:
+def tree_digest(path: Path, skip: tuple[str, ...] = ()) -> str | None:
     """sha256 over a folder's files (relative path + content hash), hidden names and top-level
     folders ``skip`` left out; None if absent."""
     if not path.exists():
@@ -137,10 +137,10 @@ class Checkpoints:
         fp = {"format": CHECKPOINT_FORMAT, "job": job.to_dict()}
         if job.run is not None:
             if job.run not in self._digests:  # gates are fitted after some jobs ran: each gated job digests its own
-                self._digests[job.run] = _tree_digest(Path(job.run), skip=(GATES_DIR,))
+                self._digests[job.run] = tree_digest(Path(job.run), skip=(GATES_DIR,))
             fp["run_digest"] = self._digests[job.run]
             if job.method.gate is not None:
-                fp["gate_digest"] = _tree_digest(gate_path(job.run, job.method.gate))
+                fp["gate_digest"] = tree_digest(gate_path(job.run, job.method.gate))
             fp["job"] = {**fp["job"], "run": None}  # the folder's content decides, not where it lies
         return fp
 

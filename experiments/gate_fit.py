@@ -45,7 +45,6 @@ Example:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import time
@@ -60,7 +59,7 @@ import numpy as np
 from vlapro_envs.errors import ConfigError, check_bool, check_choice, check_int, check_number
 
 from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
-from .engine_checkpoints import GATES_DIR
+from .engine_checkpoints import GATES_DIR, tree_digest
 from .methods import PolicyController, load_run_context
 
 __all__ = [
@@ -257,10 +256,8 @@ def train_loto_base(run: str | Path, held_out: str | None, *, datasets: str | Pa
     from vlapro_envs.policies.base import InstructionEncoder, save_policy
     from vlapro_envs.policies.train import merge_adapter, train_base_lora
 
-    from vlapro_envs.catalog import get_task
-
     from .embedders import resolve_embedder
-    from .pipeline import _windows  # the pipeline's own windows of a task set (read, not changed)
+    from .pipeline import task_instructions, task_windows
 
     run = Path(run)
     cfg, tasks = _base_recipe(run)
@@ -274,10 +271,10 @@ def train_loto_base(run: str | Path, held_out: str | None, *, datasets: str | Pa
     t0 = time.perf_counter()
     backbone = load_policy(run / "backbone")
     encoder = InstructionEncoder(resolve_embedder(embedder) if isinstance(embedder, str) else embedder)
-    windows = _windows(keep, Path(datasets), backbone.config.horizon)
+    windows = task_windows(keep, Path(datasets), backbone.config.horizon)
     lora_out = None if out is None else Path(out) / "base_lora"
     model, result = train_base_lora(backbone, windows, config=cfg, encoder=encoder,
-                                    instructions={t: list(get_task(t).instructions) for t in keep}, out_dir=lora_out)
+                                    instructions=task_instructions(keep), out_dir=lora_out)
     policy = merge_adapter(backbone, lora_out if lora_out is not None else model)
     if out is not None:
         save_policy(policy, Path(out) / "policy", extra={"stage": f"baseline without {held_out} (leave-one-task-out)",
@@ -316,14 +313,6 @@ def build_loto_bases(run: str | Path, tasks: Sequence[str], *, datasets: str | P
         atomic_write_text(record, dumps_json({**want, **summary}))
         out[t] = {**want, **summary, "reused": False}
     return out
-
-
-def _policy_digest(folder: Path) -> str:
-    """sha256 of a saved policy's files: the credit jobs' fingerprint follows the base they run."""
-    h = hashlib.sha256()
-    for p in sorted(q for q in folder.iterdir() if q.is_file()):
-        h.update(p.name.encode() + b"\0" + hashlib.sha256(p.read_bytes()).digest())
-    return h.hexdigest()[:16]
 
 
 # -- the credit rollouts ---------------------------------------------------------------------------
@@ -481,7 +470,7 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
             common: tuple[tuple[str, Any], ...] = (("embedder", embedder),)
             if config.loto_base:
                 policy = loto_folder(run, t) / "policy"
-                common += (("policy", policy.relative_to(run).as_posix()), ("policy_digest", _policy_digest(policy)))
+                common += (("policy", policy.relative_to(run).as_posix()), ("policy_digest", tree_digest(policy)[:16]))
             jobs.append(Job(Method("base"), t, tuple(seeds), train_seed, str(run), max_steps, options=common))
             credit = (("exclude", t), ("source", t), ("credit_chunks", config.chunks), ("credit_seed", config.seed))
             credit += (("credit_steps", config.continuation),) if config.continuation is not None else ()

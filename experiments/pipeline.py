@@ -62,6 +62,8 @@ __all__ = [
     "datasets_dir",
     "train_task_memory",
     "record_build_demos",
+    "task_windows",
+    "task_instructions",
 ]
 
 QUICK_SEEN = task_set("relational-seen")
@@ -236,7 +238,8 @@ def _with_seed(cfg: Any, seed: int, progress: bool) -> Any:
     return dataclasses.replace(cfg, seed=int(seed), progress=bool(progress))
 
 
-def _windows(tasks: Sequence[str], datasets: Path, horizon: int) -> Any:
+def task_windows(tasks: Sequence[str], datasets: Path, horizon: int) -> Any:
+    """The training windows (``horizon``-step action chunks) of ``tasks``' demos under ``datasets``, tasks sorted."""
     from vlapro_envs.policies.data import DemoWindows
 
     from .demos import dataset_path
@@ -244,7 +247,8 @@ def _windows(tasks: Sequence[str], datasets: Path, horizon: int) -> Any:
     return DemoWindows([dataset_path(t, datasets) for t in tasks], horizon=horizon, tasks=sorted(tasks))
 
 
-def _instructions(tasks: Iterable[str]) -> dict[str, list[str]]:
+def task_instructions(tasks: Iterable[str]) -> dict[str, list[str]]:
+    """Each task's instruction paraphrases, as the trainers take them."""
     from ..catalog import get_task
 
     return {t: list(get_task(t).instructions) for t in tasks}
@@ -325,10 +329,10 @@ def build(
     encoder = InstructionEncoder(instruction_embedder)
     h = config.policy.horizon
     t0 = time.perf_counter()
-    pre_w = _windows(pre, datasets, h)
-    seen_w = _windows(seen, datasets, h)
-    task_w = {t: _windows([t], datasets, h) for t in mem}
-    instr = _instructions([*pre, *seen])
+    pre_w = task_windows(pre, datasets, h)
+    seen_w = task_windows(seen, datasets, h)
+    task_w = {t: task_windows([t], datasets, h) for t in mem}
+    instr = task_instructions([*pre, *seen])
     summary["stages"]["windows"] = {"wall_s": time.perf_counter() - t0, "pretrain": len(pre_w), "seen": len(seen_w)}
 
     runs = []

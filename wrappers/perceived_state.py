@@ -192,5 +192,6 @@ class PerceivedStateWrapper(gym.ObservationWrapper[np.ndarray, Any, Any], gym.ut
             prev = reading if self._prev is None else self._prev
             state[self.previous] = prev[self._now]
         self._prev, self.last_reading = reading, reading
-        state[self._hidden] = 0
+        if self._hidden:
+            state[self._hidden] = 0
         return state
