@@ -167,6 +167,10 @@ def _check_lerobot_export(args: argparse.Namespace) -> None:
     from vlapro_envs.experiments.lerobot_bridge.dataset import export_obs_type
 
     export_obs_type(args.state, args.pixels)  # a --state no observation type serves fails before recording
+    if args.phase_prior is not None:  # a folder that serves no prior fails before recording
+        from vlapro_envs.experiments.lerobot_bridge.prior import load_prior_model
+
+        load_prior_model(args.phase_prior)
 
 
 def _export_lerobot(args: argparse.Namespace, tasks: list[str], root: Any) -> int:
@@ -177,9 +181,10 @@ def _export_lerobot(args: argparse.Namespace, tasks: list[str], root: Any) -> in
 
     t0 = time.perf_counter()
     s = export_lerobot(tasks, args.out, root=root, repo_id=args.repo_id, video=args.video, overwrite=args.overwrite,
-                       max_episodes=args.episodes, state=args.state)
+                       max_episodes=args.episodes, state=args.state, phase_prior=args.phase_prior, progress=True)
+    prior = f"; phase prior {s['phase_prior']['dim']} floats in observation.state" if s["phase_prior"] else ""
     print(f"LeRobotDataset {s['repo_id']} at {s['root']}: {s['episodes']} episodes, {s['frames']} frames "
-          f"({', '.join(s['tasks'])}; state {s['state']}, obs_type {s['obs_type']}) in {time.perf_counter() - t0:.1f} s")
+          f"({', '.join(s['tasks'])}; state {s['state']}, obs_type {s['obs_type']}{prior}) in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -463,6 +468,9 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--state", choices=["none", "agent_pos", "full"], default=None,
                    help="with --format lerobot: the state features: none, agent_pos (hand + gripper; default with --pixels) "
                         "or full (agent_pos + the 39-dim state; default without --pixels, refused with it)")
+    p.add_argument("--phase-prior", default=None, metavar="MODEL",
+                   help="with --format lerobot: a BehaviorVLA checkpoint folder whose phase prior (z_phase, prior mean "
+                        "and scale, as PhasePriorWrapper gives them) is appended to observation.state")
     p.set_defaults(fn=_cmd_demos)
     p = sub.add_parser("train", help="VLA-Pro Algorithm 1: backbone, base LoRA, task LoRAs and the memory bank")
     p.add_argument("--root", required=True, help="output folder (datasets, runs, summary.json)")

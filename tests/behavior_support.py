@@ -11,7 +11,45 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["hand_rollout"]
+__all__ = ["hand_rollout", "hash_encoder", "tiny_prior_models"]
+
+
+def hash_encoder(dim: int = 16) -> Any:
+    """An InstructionEncoder of deterministic ``dim``-float pseudo-embeddings (sha256-seeded), so no text model loads."""
+    import hashlib
+
+    from vlapro_envs.memory.embedders import FunctionEmbedder
+    from vlapro_envs.policies.base import InstructionEncoder
+
+    def vec(text: str) -> np.ndarray:
+        return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=dim)
+
+    return InstructionEncoder(FunctionEmbedder(lambda texts: [vec(t) for t in texts], id=f"test-hash-{dim}"))
+
+
+def tiny_prior_models(episodes: Any, embed: Any, dim: int) -> tuple[Any, Any]:
+    """``(model, no_pbd)``: a tiny BehaviorVLA with VBE + PBD trained a few steps on ``episodes`` (its phase prior
+    is real, if untrained), and the same without the PBD (``use_pbd=False``, untrained), for the prior's tests."""
+    from vlapro_envs.memory.prototypes import PrototypeConfig
+    from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
+    from vlapro_envs.policies.behavior_data import BehaviorSequences
+    from vlapro_envs.policies.behavior_vla import BehaviorVLA, build_prototype_bank
+    from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
+    from vlapro_envs.policies.stage2 import train_stage2
+    from vlapro_envs.policies.vbe import VBEConfig
+
+    data = BehaviorSequences(episodes, frame_skip=4)
+    s1 = train_stage1(data, embed, Stage1Config(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2), steps=5,
+                                                batch_size=4, instruction_dim=dim, progress=False))
+    bank = build_prototype_bank(s1, data, embed, PrototypeConfig(K=3, kappa=0.1))
+    kw = dict(obs_dim=data.obs_dim, action_dim=data.action_dim, instruction_dim=dim, pooled=data.pooled,
+              stage1=s1, bank=bank)
+    model = BehaviorVLA(BehaviorVLAConfig(use_vbe=True, use_pbd=True, K=3, steps=5, batch_size=32, flow_hidden=32,
+                                          pbd_hidden=32, progress=False), **kw)
+    train_stage2(model, data, embed)
+    no_pbd = BehaviorVLA(BehaviorVLAConfig(use_vbe=True, use_pbd=False, K=3, steps=1, flow_hidden=8,
+                                           progress=False), **kw)
+    return model, no_pbd
 
 
 def hand_rollout(model: Any, encoder: Any, task: str, seed: int, max_steps: int, **env_kwargs: Any) -> dict[str, Any]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import warnings
 
 import gymnasium as gym
@@ -12,17 +11,14 @@ import torch
 
 import vlapro_envs  # noqa: F401  (registers the VLAPro ids)
 from vlapro_envs.memory.embedders import FunctionEmbedder
-from vlapro_envs.memory.prototypes import PrototypeConfig
 from vlapro_envs.policies.base import InstructionEncoder
-from vlapro_envs.policies.behavior_data import BehaviorSequences
-from vlapro_envs.policies.behavior_vla import BehaviorVLA, build_prototype_bank
+from vlapro_envs.policies.behavior_vla import BehaviorVLA
 from vlapro_envs.policies.behavior_config import BehaviorVLAConfig
 from vlapro_envs.policies.online_prior import OnlinePrior
-from vlapro_envs.policies.stage2 import train_stage2
-from vlapro_envs.policies.stage1 import Stage1Config, train_stage1
-from vlapro_envs.policies.vbe import VBEConfig
 from vlapro_envs.experiments.demos import load_demos, record_demos
 from vlapro_envs.wrappers import PhasePriorWrapper
+
+from behavior_support import hash_encoder, tiny_prior_models
 
 torch.set_num_threads(1)
 
@@ -30,11 +26,7 @@ DIM = 16
 TASK = "VLAPro/push-v0"
 
 
-def _hash_vec(text: str) -> np.ndarray:
-    return np.random.default_rng(int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)).normal(size=DIM)
-
-
-EMBED = InstructionEncoder(FunctionEmbedder(lambda texts: [_hash_vec(t) for t in texts], id="test-hash-16"))
+EMBED = hash_encoder(DIM)
 """Deterministic 16-dim pseudo-embeddings, so no model loads."""
 
 
@@ -45,18 +37,7 @@ def trained(tmp_path_factory):
     for task in ("reach", "push"):
         record_demos(task, n_episodes=2, root=root, progress=False)
         episodes += load_demos(task, root=root)
-    data = BehaviorSequences(episodes, frame_skip=4)
-    s1 = train_stage1(data, EMBED, Stage1Config(vbe=VBEConfig(d_model=16, n_layers=1, n_heads=2), steps=5,
-                                                batch_size=4, instruction_dim=DIM, progress=False))
-    bank = build_prototype_bank(s1, data, EMBED, PrototypeConfig(K=3, kappa=0.1))
-    kw = dict(obs_dim=data.obs_dim, action_dim=data.action_dim, instruction_dim=DIM, pooled=data.pooled,
-              stage1=s1, bank=bank)
-    model = BehaviorVLA(BehaviorVLAConfig(use_vbe=True, use_pbd=True, K=3, steps=5, batch_size=32, flow_hidden=32,
-                                          pbd_hidden=32, progress=False), **kw)
-    train_stage2(model, data, EMBED)
-    no_pbd = BehaviorVLA(BehaviorVLAConfig(use_vbe=True, use_pbd=False, K=3, steps=1, flow_hidden=8,
-                                           progress=False), **kw)
-    return model, no_pbd
+    return tiny_prior_models(episodes, EMBED, DIM)
 
 
 class Recorder(gym.Wrapper):

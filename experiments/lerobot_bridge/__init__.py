@@ -11,7 +11,9 @@
   engine (``Method("lerobot")``), fed the observation its ``input_features`` name, batched,
   optionally under procedural memory;
 * :mod:`.bank`: that memory for a LeRobot policy, one peft LoRA per seen task trained with the
-  policy's own loss on an exported dataset, and the task's procedural states from its codes.
+  policy's own loss on an exported dataset, and the task's procedural states from its codes;
+* :mod:`.prior`: BehaviorVLA's phase prior (``PhasePriorWrapper``) as a LeRobot policy's input,
+  appended to ``observation.state`` in the export (``--phase-prior``) and in the engine alike.
 
 An export and the engine agree by construction: ``--state`` (``none``, ``agent_pos``: the default
 with frames, ``full``: the default without) picks the dataset's state features, each export maps

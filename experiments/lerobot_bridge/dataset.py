@@ -23,7 +23,11 @@ One frame per action: frame ``t`` of a ``T``-step episode holds observation ``t`
   ``procedural_state.<field>`` for the five fields (int64 codes; the table of each field's values
   is in ``meta/vlapro.json``: the schema's values for the four scored fields, the sorted
   subtasks for ``subtask``);
-* the frame's ``task`` is the episode's instruction (LeRobot's language input).
+* the frame's ``task`` is the episode's instruction (LeRobot's language input);
+* with ``phase_prior`` (``--phase-prior MODEL``, a BehaviorVLA folder), BehaviorVLA's phase prior
+  appended to ``observation.state``: ``[agent_pos | z_phase | prior_mean | prior_scale]``, the
+  entries ``PhasePriorWrapper`` gives at each step (:mod:`.prior`), recorded in ``meta/vlapro.json``
+  with what the prior observes; ``Method("lerobot", params=(("phase_prior", MODEL),))`` serves the same.
 
 The folder appears whole or not at all: it is written in a temporary sibling and renamed into
 place by :mod:`vlapro_envs.storage`.
@@ -84,9 +88,10 @@ def export_obs_type(state: str | None, pixels: bool) -> tuple[str, str]:
 
 
 def dataset_features(image_shape: tuple[int, int, int] | None, *, video: bool = False,
-                     state: str | None = None) -> dict[str, dict[str, Any]]:
+                     state: str | None = None, prior_names: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
     """The ``features`` argument of ``LeRobotDataset.create`` for our demos (``image_shape``: ``None`` for
-    state demos; ``state``: one of :data:`STATE_OPTIONS`, ``None`` for the default of :func:`export_obs_type`).
+    state demos; ``state``: one of :data:`STATE_OPTIONS`, ``None`` for the default of :func:`export_obs_type`;
+    ``prior_names``: ``observation.state``'s names with a phase prior, :func:`.prior.prior_names`).
 
     Example:
         >>> f = dataset_features((64, 64, 3))
@@ -96,8 +101,11 @@ def dataset_features(image_shape: tuple[int, int, int] | None, *, video: bool = 
     state, _ = export_obs_type(state, image_shape is not None)
     scalar = lambda dtype: {"dtype": dtype, "shape": (1,), "names": None}  # noqa: E731
     f: dict[str, dict[str, Any]] = {"action": {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]}}
+    if prior_names is not None and state == "none":
+        raise LeRobotExportError("--state", state, "leaves no observation.state to carry the phase prior; use agent_pos")
     if state != "none":
-        f["observation.state"] = {"dtype": "float32", "shape": (AGENT_POS_DIM,), "names": ["x", "y", "z", "gripper"]}
+        names = list(prior_names) if prior_names is not None else ["x", "y", "z", "gripper"]
+        f["observation.state"] = {"dtype": "float32", "shape": (len(names),), "names": names}
     if state == "full":
         f["observation.environment_state"] = {"dtype": "float32", "shape": (39,), "names": None}
     if image_shape is not None:
@@ -126,17 +134,23 @@ def _split_obs(observations: Any) -> tuple[np.ndarray, np.ndarray | None]:
     return np.asarray(observations), None
 
 
-def episode_frames(episode: Any, tables: dict[str, list[str]], state_option: str | None = None) -> Iterator[dict[str, Any]]:
+def episode_frames(episode: Any, tables: dict[str, list[str]], state_option: str | None = None,
+                   prior: np.ndarray | None = None) -> Iterator[dict[str, Any]]:
     """The LeRobot frames of one :class:`~vlapro_envs.experiments.demo_load.DemoEpisode` (``T`` frames; see the
-    module docstring), with the features of :func:`dataset_features` for the same ``state_option``."""
+    module docstring), with the features of :func:`dataset_features` for the same ``state_option``; ``prior``:
+    the episode's ``(T, D + 2A)`` phase-prior entries (:func:`.prior.episode_prior`), appended to ``observation.state``."""
     state, pixels = _split_obs(episode.observations)
     state_option, _ = export_obs_type(state_option, pixels is not None)
     n = len(episode.actions)
+    if prior is not None and (state_option == "none" or np.shape(prior)[0] != n):
+        raise LeRobotExportError("prior", np.shape(prior), f"must be one row per action ({n}) and needs a state "
+                                 f"option with observation.state (got {state_option!r})")
     index = {f: {v: i for i, v in enumerate(tables[f])} for f in FIELDS}
     for t in range(n):
         frame: dict[str, Any] = {"action": np.asarray(episode.actions[t], dtype=np.float32)}
         if state_option != "none":
-            frame["observation.state"] = state[t, :AGENT_POS_DIM].astype(np.float32)
+            own = state[t, :AGENT_POS_DIM].astype(np.float32)
+            frame["observation.state"] = own if prior is None else np.concatenate([own, np.asarray(prior[t], np.float32)])
         if state_option == "full":
             frame["observation.environment_state"] = state[t].astype(np.float32)
         frame.update({
@@ -156,11 +170,14 @@ def episode_frames(episode: Any, tables: dict[str, list[str]], state_option: str
 
 def export_lerobot(tasks: Sequence[str], out: str | os.PathLike, *, root: str | os.PathLike | None = None,
                    repo_id: str = "vlapro/demos", video: bool = False, overwrite: bool = False,
-                   max_episodes: int | None = None, state: str | None = None) -> dict[str, Any]:
+                   max_episodes: int | None = None, state: str | None = None, phase_prior: str | os.PathLike | None = None,
+                   prior_embed: Any = None, progress: bool = False) -> dict[str, Any]:
     """Write the demos of ``tasks`` (Minari datasets under ``root``) as one LeRobotDataset at ``out``.
 
     Needs LeRobot (``pip install "lerobot[dataset]"``, Python >= 3.12). ``state``: one of
     :data:`STATE_OPTIONS` (``None``: ``agent_pos`` for pixel demos, ``full`` for state demos).
+    ``phase_prior``: a BehaviorVLA checkpoint folder whose phase prior is appended to ``observation.state``
+    (:mod:`.prior`; ``prior_embed``: its instruction embedder, default the project's MiniLM encoder).
     Returns a summary: ``{"root", "repo_id", "episodes", "frames", "tasks", "state", "obs_type"}``.
     Raises :class:`LeRobotExportError` when ``out`` exists and ``overwrite`` is false, when a task
     has no episodes, or for a ``state`` no observation type serves (frames with ``full``).
@@ -185,14 +202,28 @@ def export_lerobot(tasks: Sequence[str], out: str | os.PathLike, *, root: str | 
     shape = shapes.pop()
     state, obs_type = export_obs_type(state, shape is not None)
     tables = code_tables(episodes)
+    priors: list[Any] = [None] * len(episodes)
+    meta_prior = None
+    if phase_prior is not None:
+        from .prior import episode_prior, load_prior_model, prior_meta, prior_names
+
+        model = load_prior_model(phase_prior)
+        if state == "none":
+            raise LeRobotExportError("--state", state, "leaves no observation.state to carry the phase prior; use agent_pos")
+        from tqdm.auto import tqdm
+
+        priors = [episode_prior(model, ep, prior_embed) for ep in tqdm(episodes, desc="phase prior", disable=not progress)]
+        meta_prior = prior_meta(model, phase_prior)
+        names = prior_names(model)
     frames = 0
     with atomic_directory(out) as tmp:
         tmp.rmdir()  # LeRobotDataset.create makes its root itself
-        ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=dataset_features(shape, video=video, state=state),
+        ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=dataset_features(shape, video=video, state=state,
+                                                                  prior_names=names if meta_prior else None),
                                    root=tmp, robot_type="sawyer", use_videos=video)
         try:
-            for ep in episodes:
-                for frame in episode_frames(ep, tables, state):
+            for ep, prior in zip(episodes, priors):
+                for frame in episode_frames(ep, tables, state, prior):
                     ds.add_frame(frame)
                     frames += 1
                 ds.save_episode()
@@ -200,7 +231,8 @@ def export_lerobot(tasks: Sequence[str], out: str | os.PathLike, *, root: str | 
             ds.finalize()
         atomic_write_text(tmp / "meta" / "vlapro.json", dumps_json({
             "schema_version": SCHEMA_VERSION, "fields": list(FIELDS), "codes": tables, "state": state, "obs_type": obs_type,
+            "phase_prior": meta_prior,
             "episodes": [{"task": ep.task, "seed": ep.seed, "success": ep.success} for ep in episodes],
         }))
     return {"root": str(out), "repo_id": repo_id, "episodes": len(episodes), "frames": frames, "tasks": list(tasks),
-            "state": state, "obs_type": obs_type}
+            "state": state, "obs_type": obs_type, "phase_prior": meta_prior}

@@ -55,13 +55,14 @@ def _pixels_key(cameras: tuple[str, ...]) -> list[str]:
 
 
 def observation_features(obs_type: str, cameras: tuple[str, ...] | list[str], height: int, width: int,
-                         action_dim: int = 4) -> tuple[dict[str, tuple[str, tuple[int, ...]]], dict[str, str]]:
+                         action_dim: int = 4, prior_dim: int = 0) -> tuple[dict[str, tuple[str, tuple[int, ...]]], dict[str, str]]:
     """LeRobot's ``(features, features_map)`` of this observation, as plain data.
 
     ``features``: env key -> ``(feature type name, shape)`` with LeRobot's ``FeatureType`` names
     (``ACTION``, ``STATE``, ``VISUAL``, ``ENV``; frames channel-last, as the env returns them);
     ``features_map``: env key -> policy key (``observation.image``, ``observation.images.<cam>``,
-    ``observation.state``, ``observation.environment_state``, ``action``).
+    ``observation.state``, ``observation.environment_state``, ``action``). ``prior_dim``: floats of a phase
+    prior appended to ``agent_pos`` (:mod:`.prior`; 0: none).
 
     Example:
         >>> f, m = observation_features("pixels_agent_pos", ("corner2",), 96, 96)
@@ -81,8 +82,10 @@ def observation_features(obs_type: str, cameras: tuple[str, ...] | list[str], he
     else:
         features["environment_state"] = ("ENV", (_STATE_DIM,))
         fmap["environment_state"] = "observation.environment_state"
+    if prior_dim and obs_type == "pixels":
+        raise ConfigError("obs_type", obs_type, "has no agent_pos to carry a phase prior; use pixels_agent_pos")
     if obs_type != "pixels":
-        features["agent_pos"] = ("STATE", (AGENT_POS_DIM,))
+        features["agent_pos"] = ("STATE", (AGENT_POS_DIM + int(prior_dim),))
         fmap["agent_pos"] = "observation.state"
     return features, fmap
 
@@ -163,7 +166,8 @@ class LeRobotObservation(gym.Wrapper):
     Args:
         env: a suite env made with ``obs_mode="state+pixels"`` (pixel obs types) or ``"state"``
             (``environment_state_agent_pos``); a family env works too (``task`` follows the
-            drawn task).
+            drawn task). Under a :class:`~vlapro_envs.wrappers.PhasePriorWrapper` (not ``flat``), the
+            prior's entries are appended to ``agent_pos`` (:func:`.prior.with_prior`; not with ``pixels``).
         obs_type: one of :data:`OBS_TYPES`.
         cameras: the cameras of the frames; the first must be the env's own ``camera_name``,
             the others are rendered here from the same simulation state.
@@ -182,11 +186,20 @@ class LeRobotObservation(gym.Wrapper):
     def __init__(self, env: gym.Env, obs_type: str = "pixels_agent_pos", cameras: tuple[str, ...] | None = None) -> None:
         super().__init__(env)
         self.obs_type = check_choice("obs_type", obs_type, OBS_TYPES)
+        from .prior import PRIOR_PARTS
+
         inner = env.observation_space
+        self.prior_dim = 0
+        if isinstance(inner, spaces.Dict) and all(k in inner.spaces for k in PRIOR_PARTS):  # a PhasePriorWrapper below
+            self.prior_dim = sum(int(np.prod(inner.spaces[k].shape)) for k in PRIOR_PARTS)
+            if obs_type == "pixels":
+                raise ConfigError("obs_type", obs_type, "has no agent_pos to carry the phase prior of the env below; "
+                                  "use pixels_agent_pos")
         wants_pixels = obs_type != "environment_state_agent_pos"
         if wants_pixels and not (isinstance(inner, spaces.Dict) and "pixels" in inner.spaces):
             raise ConfigError("env", env, f"must be made with obs_mode='state+pixels' for obs_type={obs_type!r}")
-        if not wants_pixels and not isinstance(inner, spaces.Box):
+        state_box = inner.spaces.get("observation") if self.prior_dim and not wants_pixels else inner
+        if not wants_pixels and not isinstance(state_box, spaces.Box):
             raise ConfigError("env", env, "must be made with obs_mode='state' for obs_type='environment_state_agent_pos'")
         base = env.unwrapped
         own = getattr(base, "_ctor", {}).get("camera_name") or getattr(base, "_kwargs", {}).get("camera_name", "corner2")
@@ -206,7 +219,8 @@ class LeRobotObservation(gym.Wrapper):
         else:
             space["environment_state"] = spaces.Box(-np.inf, np.inf, (_STATE_DIM,), np.float64)
         if obs_type != "pixels":
-            space["agent_pos"] = spaces.Box(-1000.0, 1000.0, (AGENT_POS_DIM,), np.float64)
+            space["agent_pos"] = spaces.Box(-np.inf if self.prior_dim else -1000.0, np.inf if self.prior_dim else 1000.0,
+                                            (AGENT_POS_DIM + self.prior_dim,), np.float64)
         self.observation_space = spaces.Dict(space)
         self._task = ""
         self._instruction = ""
@@ -260,13 +274,20 @@ class LeRobotObservation(gym.Wrapper):
 
     def _observation(self, obs: Any) -> dict[str, Any]:
         if self.obs_type == "environment_state_agent_pos":
-            state = np.asarray(obs, dtype=np.float64)
-            return {"environment_state": state.copy(), "agent_pos": agent_pos(state)}
+            state = np.asarray(obs["observation"] if self.prior_dim else obs, dtype=np.float64)
+            return {"environment_state": state.copy(), "agent_pos": self._agent_pos(state, obs)}
         state, frame = obs["state"], obs["pixels"]
         if len(self.cameras) == 1:
             out: dict[str, Any] = {"pixels": frame}
         else:
             out = {"pixels": {self.cameras[0]: frame, **{c: self._frame(c) for c in self.cameras[1:]}}}
         if self.obs_type == "pixels_agent_pos":
-            out["agent_pos"] = agent_pos(state)
+            out["agent_pos"] = self._agent_pos(state, obs)
         return out
+
+    def _agent_pos(self, state: np.ndarray, obs: Any) -> np.ndarray:
+        if not self.prior_dim:
+            return agent_pos(state)
+        from .prior import with_prior
+
+        return with_prior(agent_pos(state), obs)

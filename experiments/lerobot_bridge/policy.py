@@ -31,8 +31,10 @@ is a folder saved by LeRobot (``policy.save_pretrained`` / ``lerobot-train``'s
 
 Params (JSON scalars): ``obs_type`` (``auto``), ``size`` (frame side; default the policy's),
 ``camera`` (``corner2``: the env camera of a single ``observation.image``), ``memory`` (False),
-``k`` (2), ``device`` (``cpu``). The PhasePriorWrapper (BehaviorVLA) needs BehaviorVLA's own
-decoder and is not applied to a LeRobot policy.
+``k`` (2), ``device`` (``cpu``), ``phase_prior`` (a BehaviorVLA checkpoint folder: each env is wrapped in
+:class:`~vlapro_envs.wrappers.PhasePriorWrapper` and its prior appended to ``observation.state``, the
+layout of an export with ``--phase-prior``, :mod:`.prior`; a policy whose ``observation.state`` width is not
+``4 + D + 2A`` is refused, as is one trained with a prior and run without it).
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ import numpy as np
 
 from vlapro_envs.errors import ConfigError
 
-from .observations import OBS_TYPES, LeRobotObservation, PolicyFeaturesError, PolicyObservation, policy_observation
+from .observations import (AGENT_POS_DIM, OBS_TYPES, LeRobotObservation, PolicyFeaturesError, PolicyObservation,
+                           policy_observation)
 
 __all__ = ["LeRobotController", "policy_batch", "load_pretrained", "build_lerobot_method", "POLICY_CACHE_KEY",
            "resolve_observation", "check_chunk_policy", "select_rows"]
@@ -132,6 +135,7 @@ class LeRobotController:
             raise ConfigError("chunk_len", chunk_len, f"must be the policy's n_action_steps ({self.chunk_len}) under memory")
         self.t = 0
         self.forwards = 0  # chunk forwards under memory (one per fused-set group per chunk)
+        self.notes: dict[str, Any] = {}  # added to every episode's record (e.g. what a phase prior observes)
 
     def reset(self, obs: Any, infos: Sequence[Mapping[str, Any]]) -> None:
         self.policy.reset()  # empties the action queue: a new batch of episodes
@@ -197,7 +201,8 @@ class LeRobotController:
         return np.clip(a, -1.0, 1.0)
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
-        return {"retrievals": self.retrievals[i]} if self.handle is not None else {}
+        out = {"retrievals": self.retrievals[i]} if self.handle is not None else {}
+        return {**self.notes, **out}
 
 
 def resolve_observation(policy: Any, obs_type: str = "auto", size: int | None = None) -> PolicyObservation:
@@ -238,6 +243,44 @@ def load_pretrained(run: str | Path, device: str = "cpu") -> tuple[Any, Any, Any
     return policy, pre, post
 
 
+def _state_width(policy: Any) -> int | None:
+    feats = getattr(getattr(policy, "config", None), "input_features", None) or {}
+    f = feats.get("observation.state")
+    if f is None:
+        return None
+    shape = f.get("shape") if isinstance(f, Mapping) else getattr(f, "shape", f)
+    return int(tuple(shape)[-1])
+
+
+def _phase_prior(path: Any, policy: Any, view: PolicyObservation, cache: dict) -> tuple[Any, Any]:
+    """``(model, embed)`` of param ``phase_prior`` (``(None, None)`` without), checked against the policy's
+    ``observation.state`` width; loaded once per engine cache (``cache[(PRIOR_CACHE_KEY, path)]``)."""
+    from .prior import PRIOR_CACHE_KEY, PhasePriorError, load_prior_model, prior_dim
+
+    width = _state_width(policy)
+    if path is None:
+        if width is not None and width != AGENT_POS_DIM and view.obs_type != "pixels":
+            raise PhasePriorError("Method('lerobot') phase_prior", None,
+                                  f"is needed: this policy reads a {width}-float observation.state, not agent_pos's "
+                                  f"{AGENT_POS_DIM}; pass the BehaviorVLA folder its dataset was exported with (--phase-prior)")
+        return None, None
+    key = (PRIOR_CACHE_KEY, str(path))
+    if key not in cache:
+        from vlapro_envs.policies.base import InstructionEncoder
+
+        cache[key] = (load_prior_model(path), InstructionEncoder())
+    model, embed = cache[key]
+    if view.obs_type == "pixels":
+        raise PhasePriorError("Method('lerobot') phase_prior", str(path), "needs a policy that reads observation.state "
+                              "(pixels_agent_pos or environment_state_agent_pos); this one reads frames alone")
+    want = AGENT_POS_DIM + prior_dim(model)
+    if width is not None and width != want:
+        raise PhasePriorError("Method('lerobot') phase_prior", str(path),
+                              f"gives observation.state {want} floats (agent_pos {AGENT_POS_DIM} + prior {prior_dim(model)}); "
+                              f"this policy reads {width}: train it on an export made with this --phase-prior")
+    return model, embed
+
+
 def build_lerobot_method(job: Any, cache: dict) -> tuple[LeRobotController, Callable[[int], Any]]:
     """The engine builder of ``Method("lerobot")`` (see the module docstring)."""
     from vlapro_envs import get_task
@@ -253,6 +296,7 @@ def build_lerobot_method(job: Any, cache: dict) -> tuple[LeRobotController, Call
     policy, pre, post = cache[key]
     size = m.param("size", None)
     view = resolve_observation(policy, m.param("obs_type", "auto"), None if size is None else int(size))
+    prior_model, prior_embed = _phase_prior(m.param("phase_prior", None), policy, view, cache)
     if view.obs_type == "environment_state_agent_pos":
         kw: dict[str, Any] = {"obs_mode": "state"}
     else:
@@ -274,8 +318,12 @@ def build_lerobot_method(job: Any, cache: dict) -> tuple[LeRobotController, Call
         bank, handle = cache[bkey], cache[bkey + ("handle",)]
 
     def make(i: int) -> Any:
-        env = LeRobotObservation(pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw), view.obs_type,
-                                 view.cameras or None)
+        env = pooled_env(cache, env_id, i, max_steps=job.max_steps, **kw)
+        if prior_model is not None:
+            from vlapro_envs.wrappers import PhasePriorWrapper
+
+            env = PhasePriorWrapper(env, prior_model, prior_embed)
+        env = LeRobotObservation(env, view.obs_type, view.cameras or None)
         if bank is not None:
             from vlapro_envs.policies.oracle_extractor import OracleExtractor
             from vlapro_envs.wrappers import ProceduralMemoryWrapper
@@ -285,5 +333,10 @@ def build_lerobot_method(job: Any, cache: dict) -> tuple[LeRobotController, Call
         return env
 
     make.pooled = True
-    return LeRobotController(policy, preprocessor=pre, postprocessor=post, handle=handle, chunk_len=chunk_len,
-                             device=device), make
+    controller = LeRobotController(policy, preprocessor=pre, postprocessor=post, handle=handle, chunk_len=chunk_len,
+                                   device=device)
+    if prior_model is not None:
+        from .prior import prior_meta
+
+        controller.notes["phase_prior"] = prior_meta(prior_model, m.param("phase_prior"))
+    return controller, make
