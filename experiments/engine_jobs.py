@@ -68,9 +68,10 @@ def register_method_kind(kind: str, builder: str) -> None:
     METHOD_KINDS[kind] = builder
 
 
-EXTRACTORS = ("oracle", "learned", "zero_shot", "zero_shot_proprio")
+EXTRACTORS = ("oracle", "learned", "learned_tokens", "zero_shot", "zero_shot_proprio")
 """The ``vlapro`` rows' extractors: the suite's ground truth (privileged), the classifier trained on seen
-tasks, and the zero-shot one (:mod:`vlapro_envs.policies.zero_shot_extractor`) on the instruction and the
+tasks (``learned``; ``learned_tokens``: issue 38's mended one, :mod:`vlapro_envs.policies.token_extractor`),
+and the zero-shot one (:mod:`vlapro_envs.policies.zero_shot_extractor`) on the instruction and the
 state (perceived under ``EvalConfig.perception``) or on the instruction and proprioception alone."""
 
 

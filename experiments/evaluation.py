@@ -140,40 +140,69 @@ def _seen_episodes(root: Path, tasks: Sequence[str]) -> list[Any]:
 
 
 def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str | Path]], *, epochs: int,
-                               embedder: str = "minilm", progress: bool = False) -> dict[int, dict[str, Any]]:
-    """Fit (or reuse) each run's :class:`~vlapro_envs.policies.extractors.LearnedExtractor`, seeded by its training seed.
+                               embedder: str = "minilm", progress: bool = False,
+                               extractors: Sequence[str] = ("learned",)) -> dict[int, dict[str, Any]]:
+    """Fit (or reuse) each run's fitted extractors, seeded by its training seed.
 
-    Trained on the seen demonstrations the pipeline recorded, saved as ``<run>/learned_extractor``;
-    a saved one is reused when its epochs and seed match.
+    ``extractors``: rows of :data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`. ``"learned"``:
+    the :class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor` (``epochs`` epochs), saved as
+    ``<run>/learned_extractor``; ``"learned_tokens"``: the
+    :class:`~vlapro_envs.policies.token_extractor.TokenExtractor` (its config's defaults, seeded by the
+    training seed), saved as ``<run>/learned_tokens_extractor``. Trained on the seen demonstrations the
+    pipeline recorded; a saved one is reused when its epochs and seed match. Returns, per seed, the
+    learned row's entry (as before) and, when fitted, ``"learned_tokens"``: the token row's.
     """
     from vlapro_envs.memory.bank import ProceduralMemoryBank
     from vlapro_envs.policies.extractors import ExtractorFormatError
     from vlapro_envs.policies.learned_extractor import LearnedExtractor
+    from vlapro_envs.policies.token_extractor import TokenExtractor, TokenExtractorConfig
 
     from .embedders import resolve_embedder
+    from .methods import LEARNED_EXTRACTORS
 
+    unknown = [e for e in extractors if e not in LEARNED_EXTRACTORS]
+    if unknown:
+        raise EvalError("extractors", unknown, f"must be fitted extractor rows {list(LEARNED_EXTRACTORS)}")
     emb = resolve_embedder(embedder)
     root = Path(root)
     info: dict[int, dict[str, Any]] = {}
     for seed, run in runs:
-        path = Path(run) / "learned_extractor"
-        if path.is_dir():
-            try:
-                ext = LearnedExtractor.load(path, emb)
-                fit = ext.config.get("fit", {})
-                if fit.get("epochs") == epochs and fit.get("seed") == seed:
-                    info[seed] = {"reused": True, "epochs": epochs}
-                    continue
-            except ExtractorFormatError:
-                pass
-        t0 = time.perf_counter()
-        summary = root / "summary.json"
-        seen = json.loads(summary.read_text()).get("config", {}).get("seen_tasks") if summary.is_file() else None
-        seen = seen or ProceduralMemoryBank.load(Path(run) / "bank").tasks
-        eps = _seen_episodes(root, seen)
-        ext = LearnedExtractor.fit(eps, emb, epochs=epochs, seed=seed, progress=progress)
-        ext.save(path)
-        info[seed] = {"reused": False, "epochs": epochs, "fit_wall_s": time.perf_counter() - t0}
+        eps = None
+
+        def seen_episodes() -> list[Any]:
+            summary = root / "summary.json"
+            seen = json.loads(summary.read_text()).get("config", {}).get("seen_tasks") if summary.is_file() else None
+            seen = seen or ProceduralMemoryBank.load(Path(run) / "bank").tasks
+            return _seen_episodes(root, seen)
+
+        entry: dict[str, Any] = {}
+        for name in extractors:
+            path = Path(run) / LEARNED_EXTRACTORS[name]
+            cls = TokenExtractor if name == "learned_tokens" else LearnedExtractor
+            want = TokenExtractorConfig(seed=seed) if name == "learned_tokens" else None
+            n_epochs = want.epochs if want is not None else epochs
+            if path.is_dir():
+                try:
+                    ext = cls.load(path, emb)
+                    if name == "learned_tokens":
+                        same = ext.config == want
+                    else:
+                        fit = ext.config.get("fit", {})
+                        same = fit.get("epochs") == epochs and fit.get("seed") == seed
+                    if same:
+                        entry[name] = {"reused": True, "epochs": n_epochs}
+                        continue
+                except ExtractorFormatError:
+                    pass
+            t0 = time.perf_counter()
+            eps = seen_episodes() if eps is None else eps
+            if name == "learned_tokens":
+                ext = TokenExtractor.fit(eps, emb, want, progress=progress)
+            else:
+                ext = LearnedExtractor.fit(eps, emb, epochs=epochs, seed=seed, progress=progress)
+            ext.save(path)
+            entry[name] = {"reused": False, "epochs": n_epochs, "fit_wall_s": time.perf_counter() - t0}
+        info[seed] = {**entry.get("learned", {}), **({"learned_tokens": entry["learned_tokens"]} if "learned_tokens" in entry else {})}
     return info
 
 
@@ -316,13 +345,15 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                      f"| {v['p_improve']:.2f} |\n")
     if result.get("gates"):
         text += gates_markdown(result["gates"])
-    if s.get("extraction"):
+    for key, what in (("extraction", "Learned extractor"), ("extraction_learned_tokens", "Token extractor (learned_tokens)")):
+        if not s.get(key):
+            continue
         from vlapro_envs.schema import SCORED_FIELDS
 
-        text += ("\nLearned extractor on the unseen tasks (per-field accuracy at chunk boundaries along the task's own "
+        text += (f"\n{what} on the unseen tasks (per-field accuracy at chunk boundaries along the task's own "
                  "expert demos, never trained on; mean over training seeds).\n\n| task | "
                  + " | ".join(SCORED_FIELDS) + " | all four |\n|---|" + "---|" * (len(SCORED_FIELDS) + 1) + "\n")
-        for t, v in s["extraction"].items():
+        for t, v in s[key].items():
             text += f"| {t} | " + " | ".join(f"{v[f]:.2f}" for f in SCORED_FIELDS) + f" | {v['all']:.2f} |\n"
     return text
 
@@ -439,8 +470,9 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     import torch
 
     torch.set_num_threads(1)  # as in every engine worker: small nets, and the cores go to the rollouts
+    fitted = _fitted_extractors(c)
     learned = (prepare_learned_extractors(root, runs, epochs=c.learned_epochs, embedder=c.instruction_embedder,
-                                          progress=c.progress) if c.needs_learned else {})
+                                          progress=c.progress, extractors=fitted) if fitted else {})
     ablation_runs: list[tuple[int, Path]] = []
     ablation_wall = None
     if c.needs_ablation:
@@ -457,9 +489,9 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
                        progress=c.progress, desc="eval episodes", stats=engine_stats)
     eval_wall = time.perf_counter() - t_eval
     summary = summarize(records, c)
-    if c.needs_learned:
-        summary["extraction"] = extractor_accuracy(root, runs, c.tasks, embedder=c.instruction_embedder,
-                                                   progress=c.progress)
+    for name in fitted:  # "extraction": the learned row (as before); "extraction_learned_tokens": the token row
+        summary["extraction" if name == "learned" else f"extraction_{name}"] = extractor_accuracy(
+            root, runs, c.tasks, embedder=c.instruction_embedder, progress=c.progress, extractor=name)
     result = {
         "description": "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)",
         "command": c.command,
@@ -504,7 +536,7 @@ def _perceived_demos(top: Path, config: EvalConfig) -> tuple[Path, Path, float]:
     source = top / config.preset.demos
     record_build_demos(config.build_config, source, progress=config.progress)
     seen, pre, _ = config.build_config.resolved()
-    root = top / PERCEIVED_RUNS
+    root = top / config.perceived_runs  # keyed by the backbone: another backbone's rows never reuse these
     datasets = root / config.preset.demos
     perceive_demos([*pre, *seen], source, datasets, perception=config.perception, privileged="zero",
                    progress=config.progress)
@@ -614,24 +646,32 @@ def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig,
     return out
 
 
+def _fitted_extractors(c: Any) -> list[str]:
+    """The fitted extractor rows (:data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) ``c``'s vlapro rows use."""
+    from .methods import LEARNED_EXTRACTORS
+
+    used = {m.extractor for m in c.methods if m.kind == "vlapro"}
+    return [e for e in LEARNED_EXTRACTORS if e in used]
+
+
 def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
                        embedder: str = "minilm", episodes: int = 5, seed: int = 2000, chunk_len: int = 8,
-                       progress: bool = False) -> dict[str, Any]:
-    """Per-field accuracy of each run's learned extractor on unseen tasks, along their own expert's demos.
+                       progress: bool = False, extractor: str = "learned") -> dict[str, Any]:
+    """Per-field accuracy of each run's fitted ``extractor`` (a row of
+    :data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) on unseen tasks, along their own expert's demos.
 
     The demos (``episodes`` per task from ``seed``, recorded once under ``root/datasets-unseen-eval``)
     are used for this measurement only, never for training; one query per ``chunk_len`` steps,
     history from the extractor's own predictions. Returns ``{task: {field: mean accuracy}}``.
     """
-    from vlapro_envs.policies.learned_extractor import LearnedExtractor
-
     from .demos import dataset_path, load_demos, record_demos
     from .embedders import resolve_embedder
+    from .methods import load_learned_extractor
 
     emb = resolve_embedder(embedder)
     data = Path(root) / "datasets-unseen-eval"
     out: dict[str, Any] = {}
-    exts = {s: LearnedExtractor.load(Path(run) / "learned_extractor", emb) for s, run in runs}
+    exts = {s: load_learned_extractor(extractor, run, emb) for s, run in runs}
     for t in tasks:
         if not dataset_path(t, data).exists():
             record_demos(t, n_episodes=episodes, root=data, seed=seed, progress=progress)

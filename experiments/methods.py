@@ -56,6 +56,31 @@ class RetrievalCadenceError(VLAProError, RuntimeError):
 ZERO_SHOT_EXTRACTORS = {"zero_shot": "state", "zero_shot_proprio": "proprio"}
 """The zero-shot extractor rows (:mod:`vlapro_envs.policies.zero_shot_extractor`): name -> what the stage is read from."""
 
+LEARNED_EXTRACTORS = {"learned": "learned_extractor", "learned_tokens": "learned_tokens_extractor"}
+"""The extractor rows fitted per training run on its seen demos: name -> their folder in the run
+(:class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor`, the closed-set classifier;
+:class:`~vlapro_envs.policies.token_extractor.TokenExtractor`, issue 38's mended one). Fitted by
+:func:`vlapro_envs.experiments.evaluation.prepare_learned_extractors`."""
+
+
+def load_learned_extractor(name: str, run: str | Path, embedder: Any) -> Any:
+    """The run's fitted extractor of row ``name`` (one of :data:`LEARNED_EXTRACTORS`)."""
+    from .engine import EngineError
+
+    if name not in LEARNED_EXTRACTORS:
+        raise EngineError(f"no extractor row {name!r}; the fitted ones are {list(LEARNED_EXTRACTORS)}")
+    path = Path(run) / LEARNED_EXTRACTORS[name]
+    if not path.is_dir():
+        raise EngineError(f"no {name} extractor in {path}; fit it before evaluating "
+                          "(vlapro_envs.experiments.evaluation.prepare_learned_extractors)")
+    if name == "learned_tokens":
+        from vlapro_envs.policies.token_extractor import TokenExtractor
+
+        return TokenExtractor.load(path, embedder)
+    from vlapro_envs.policies.learned_extractor import LearnedExtractor
+
+    return LearnedExtractor.load(path, embedder)
+
 
 class RunContext:
     """One training seed's models, loaded once per worker process and shared by its jobs."""
@@ -80,7 +105,6 @@ class RunContext:
         self.encoder = InstructionEncoder(self.embedder)
         self.horizon = self.policy.config.horizon
         self.extractors: dict[str, Any] = {"oracle": OracleExtractor()}
-        self._learned_path = run_path / "learned_extractor"
         self._rankings: dict[tuple, list[str]] = {}
         self._without: dict[str, Any] = {}
 
@@ -90,14 +114,7 @@ class RunContext:
 
             self.extractors[name] = ZeroShotExtractor(self.embedder, perception=ZERO_SHOT_EXTRACTORS[name])
         if name not in self.extractors:
-            from vlapro_envs.policies.learned_extractor import LearnedExtractor
-
-            if not self._learned_path.is_dir():
-                from .engine import EngineError
-
-                raise EngineError(f"no learned extractor in {self._learned_path}; fit it before evaluating "
-                                  "(vlapro_envs.experiments.evaluation.prepare_learned_extractors)")
-            self.extractors[name] = LearnedExtractor.load(self._learned_path, self.embedder)
+            self.extractors[name] = load_learned_extractor(name, self.run, self.embedder)
         return self.extractors[name]
 
     def bank_without(self, task: str | None) -> Any:

@@ -39,12 +39,13 @@ from .retrieval import (
     RetrievalConfig,
     VALUE_CODES,
     RetrievedMemory,
+    SoftProceduralState,
     action_weights,
     check_k,
     fusion_weights,
     validate_method,
 )
-from vlapro_envs.schema import SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
+from vlapro_envs.schema import SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState, ProceduralStateError
 from vlapro_envs.errors import short_repr
 
 from vlapro_envs.storage import (
@@ -267,6 +268,8 @@ class ProceduralMemoryBank:
         when ``config.min_score`` rejects every candidate (the caller runs the base model).
         With ``config.ties="fuse"`` (default) memories tied with the k-th score are all
         returned, so the list can be longer than ``k``; order: score, then task name.
+        A :class:`~vlapro_envs.memory.retrieval.SoftProceduralState` query is scored by the expected
+        eq. 5 similarity under its per-field probabilities (:mod:`vlapro_envs.memory.retrieval`).
         """
         cfg = self.config if config is None else config
         if not isinstance(cfg, RetrievalConfig):
@@ -279,8 +282,12 @@ class ProceduralMemoryBank:
         index = self._get_index()
         if method == "auto":
             method = "index" if index.n_states >= cfg.index_min_states else "exact"
+        soft = None
+        if isinstance(query, SoftProceduralState):  # expected eq. 5 under the query's per-field distributions
+            table = np.asarray([action_weights(a, cfg) for a in SCHEMA["action"]], dtype=np.float64)
+            soft = index.soft_value_cosines(query, table)
         tasks, scores, rows = index.search(query, action_weights(query.action, cfg), k, method,
-                                           name_rank=self._name_rank(), ties=cfg.ties)
+                                           name_rank=self._name_rank(), ties=cfg.ties, value_cosines=soft)
         if cfg.min_score is not None:
             keep = scores >= cfg.min_score
             tasks, scores, rows = tasks[keep], scores[keep], [r for r, kp in zip(rows, keep) if kp]

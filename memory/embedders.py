@@ -166,6 +166,14 @@ class MiniLMEmbedder:
             dtype=np.float32,
         )
 
+    def token_embeddings(self, texts: list[str]) -> list[np.ndarray]:
+        """Each text's contextual token vectors, (n_tokens, 384) float32 each ([CLS] and [SEP] included,
+        no padding); their normalised mean is the text's embedding (the model's mean pooling)."""
+        model = self._load()
+        out = model.encode(list(texts), batch_size=self.batch_size, output_value="token_embeddings",
+                           convert_to_numpy=False, show_progress_bar=False)
+        return [np.asarray(t.detach().cpu().numpy(), dtype=np.float32) for t in out]
+
     def __repr__(self) -> str:
         return f"MiniLMEmbedder(device={self.device!r})"
 

@@ -43,12 +43,21 @@ insertion order:
   ablation of ``"fuse"``; names carry no procedural meaning).
 
 Results are ordered by score (best first), then task name.
+
+Soft queries (ours): an extractor that gives a distribution over each field's values instead of one
+value returns a :class:`SoftProceduralState` (the argmax state plus, per field, the probabilities of
+SCHEMA's values). Its score is eq. 5's *expected* value when the query's fields are drawn
+independently from those distributions: ``E[Sim] = sum_a p_a(a) [w_a(a) cos(E(a), E(z_a)) +
+sum_{f != a} w_f(a) sum_v p_f(v) cos(E(v), E(z_f))]``. Eq. 5 is linear in each field's cosine and
+the weights depend on the action alone, so the expectation is again one vector per field over its
+values (:func:`expected_value_cosines`), and both paths (exact and index), eq. 4's per-task max
+(:func:`task_scores`) and eq. 6 are unchanged. A one-hot distribution gives the hard query's scores.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from types import MappingProxyType
 from typing import Mapping, Sequence
 
@@ -63,6 +72,7 @@ from vlapro_envs.schema import (
     SCORED_FIELDS,
     WEIGHT_ROWS,
     ProceduralState,
+    ProceduralStateError,
     eq5_weights,
 )
 
@@ -70,6 +80,8 @@ __all__ = [
     "RetrievalConfig",
     "RetrievedMemory",
     "ProceduralIndex",
+    "SoftProceduralState",
+    "expected_value_cosines",
     "action_weights",
     "procedural_similarity",
     "task_scores",
@@ -336,6 +348,107 @@ def fusion_weights(scores: np.ndarray, temperature: float = 1.0) -> np.ndarray:
     return e / e.sum()
 
 
+PROB_TOL = 1e-4
+"""How far a soft query's per-field probabilities may sum from 1 (float32 softmax outputs)."""
+
+
+@dataclass(frozen=True)
+class SoftProceduralState(ProceduralState):
+    """A query state with a distribution over each scored field's values (an extractor's soft output).
+
+    The five fields are the argmax state (what the history, reports and ``key()`` read); ``probabilities``
+    holds, per scored field in :data:`~vlapro_envs.schema.SCORED_FIELDS` order, the probability of each
+    of that field's values in :data:`~vlapro_envs.schema.SCHEMA` order (non-negative, summing to 1).
+    Retrieval scores it by the expected eq. 5 similarity (module docstring). ``to_dict`` gives the five
+    fields only, as for any state; ``probabilities`` takes no part in ``==``.
+
+    Example:
+        >>> z = SoftProceduralState.from_probabilities({"action": {"pick": 0.7, "place": 0.3},
+        ...     "entity_shape": {"cuboid": 1.0}, "ee_orientation": {"vertical": 1.0}, "target_point": {"center": 1.0}})
+        >>> z.key(), round(z.distribution("action")["place"], 2)
+        (('pick', 'cuboid', 'vertical', 'center'), 0.3)
+    """
+
+    probabilities: tuple[tuple[float, ...], ...] = field(default=(), compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        rows = self.probabilities
+        if not isinstance(rows, (tuple, list)) or len(rows) != len(SCORED_FIELDS):
+            raise ProceduralStateError(f"probabilities must hold one row per scored field {list(SCORED_FIELDS)}, "
+                                       f"got {type(rows).__name__} of length {len(rows) if hasattr(rows, '__len__') else '?'}")
+        out = []
+        for f, row in zip(SCORED_FIELDS, rows):
+            try:
+                r = np.asarray(row, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ProceduralStateError(f"probabilities of {f} must be numbers, got {row!r:.80}") from None
+            if r.shape != (len(SCHEMA[f]),) or not np.all(np.isfinite(r)) or (r < 0).any() or abs(r.sum() - 1.0) > PROB_TOL:
+                raise ProceduralStateError(
+                    f"probabilities of {f} must be {len(SCHEMA[f])} finite numbers >= 0 summing to 1 "
+                    f"(SCHEMA order {list(SCHEMA[f])}), got {row!r:.200}")
+            out.append(tuple(float(x) for x in r))
+        object.__setattr__(self, "probabilities", tuple(out))
+
+    @classmethod
+    def from_probabilities(cls, probs: Mapping[str, Mapping[str, float] | Sequence[float]], subtask: str = "") -> "SoftProceduralState":
+        """The state of each field's most probable value (ties: the first in SCHEMA order) carrying ``probs``
+        (per field a ``{value: p}`` mapping, missing values 0, or a row in SCHEMA order)."""
+        if not isinstance(probs, Mapping) or set(probs) != set(SCORED_FIELDS):
+            raise ProceduralStateError(f"probs must map each of {list(SCORED_FIELDS)} to its distribution, got {probs!r:.200}")
+        rows = []
+        for f in SCORED_FIELDS:
+            p = probs[f]
+            if isinstance(p, Mapping):
+                unknown = [v for v in p if v not in VALUE_CODES[f]]
+                if unknown:
+                    raise ProceduralStateError(f"{f} has no values {unknown}; allowed: {list(SCHEMA[f])}")
+                p = [float(p.get(v, 0.0)) for v in SCHEMA[f]]
+            rows.append(tuple(p))
+        try:
+            best = [SCHEMA[f][int(np.argmax(np.asarray(r, dtype=np.float64)))] if len(r) == len(SCHEMA[f]) else None
+                    for f, r in zip(SCORED_FIELDS, rows)]
+        except (TypeError, ValueError):
+            raise ProceduralStateError(f"probabilities must be numbers, got {probs!r:.200}") from None
+        if None in best:
+            bad = SCORED_FIELDS[best.index(None)]
+            raise ProceduralStateError(f"probabilities of {bad} must have {len(SCHEMA[bad])} entries (SCHEMA order)")
+        return cls(subtask, *best, probabilities=tuple(rows))
+
+    def distribution(self, field_name: str) -> dict[str, float]:
+        """``{value: probability}`` of one scored field."""
+        if field_name not in SCORED_FIELDS:
+            raise ProceduralStateError(f"unknown scored field {field_name!r}; the scored fields are {list(SCORED_FIELDS)}")
+        j = SCORED_FIELDS.index(field_name)
+        return dict(zip(SCHEMA[field_name], self.probabilities[j]))
+
+    def to_dict(self) -> dict[str, str]:
+        d = asdict(self)
+        d.pop("probabilities")
+        return d
+
+
+def expected_value_cosines(probabilities: Sequence[Sequence[float]], gram: Sequence[np.ndarray],
+                           weight_table: np.ndarray) -> list[np.ndarray]:
+    """Per field f, ``E[w_f(a) cos(E(q_f), E(v))]`` for every allowed value v, the query's fields drawn
+    independently from ``probabilities`` (the soft query's eq. 5, module docstring).
+
+    ``gram[j]``: field j's value-by-value cosines; ``weight_table``: (n_actions, 4), row a = eq. 5's
+    weights for action a. Summing the four vectors gathered at a state's codes gives its expected score.
+
+    Example:
+        >>> g = [np.eye(2)] * 4; w = np.array([[0.4, 0.2, 0.2, 0.2], [0.1, 0.3, 0.3, 0.3]])
+        >>> [v.round(2).tolist() for v in expected_value_cosines([[0.5, 0.5], [1, 0], [1, 0], [0, 1]], g, w)]
+        [[0.2, 0.05], [0.25, 0.0], [0.25, 0.0], [0.0, 0.25]]
+    """
+    p = [np.asarray(r, dtype=np.float64) for r in probabilities]
+    pa = p[0]
+    out = [(pa * weight_table[:, 0]) @ gram[0]]  # the action's weight depends on the action itself
+    for j in range(1, 4):
+        out.append(float(pa @ weight_table[:, j]) * (p[j] @ gram[j]))
+    return out
+
+
 @dataclass(frozen=True)
 class RetrievedMemory:
     """One retrieved memory: task, eq. 4 score, eq. 6 fusion weight, and its best-matching state."""
@@ -381,9 +494,14 @@ class ProceduralIndex:
             weights[j] * self.gram[j][VALUE_CODES[f][getattr(query, f)]] for j, f in enumerate(SCORED_FIELDS)
         ]
 
-    def state_scores(self, query: ProceduralState, weights: Sequence[float]) -> np.ndarray:
-        """Eq. 5 for every stored state (the "exact" path), float64, shape (N,)."""
-        wc = self.weighted_value_cosines(query, weights)
+    def soft_value_cosines(self, query: SoftProceduralState, weight_table: np.ndarray) -> list[np.ndarray]:
+        """Per field, the soft query's expected weighted cosine with every allowed value (:func:`expected_value_cosines`)."""
+        return expected_value_cosines(query.probabilities, self.gram, weight_table)
+
+    def state_scores(self, query: ProceduralState, weights: Sequence[float], *, value_cosines: list[np.ndarray] | None = None) -> np.ndarray:
+        """Eq. 5 for every stored state (the "exact" path), float64, shape (N,); ``value_cosines``
+        (per-field vectors over values, e.g. a soft query's) replaces ``query`` and ``weights``."""
+        wc = self.weighted_value_cosines(query, weights) if value_cosines is None else value_cosines
         out = wc[0][self.codes[:, 0]]
         for j in range(1, 4):
             out = out + wc[j][self.codes[:, j]]
@@ -400,39 +518,40 @@ class ProceduralIndex:
         ends = np.append(starts[1:], len(pair_key))
         self._index = (pair_key % _N_COMBOS, pair_first, starts, ends)
 
-    def combo_scores(self, query: ProceduralState, weights: Sequence[float]) -> np.ndarray:
+    def combo_scores(self, query: ProceduralState, weights: Sequence[float], *, value_cosines: list[np.ndarray] | None = None) -> np.ndarray:
         """``<concat_f(w_f E(q_f)), concat_f(E(z_f))>`` for every possible state z, flat, SCHEMA order.
 
         Each ``E(z_f)`` is one of the field's cached value vectors, so the inner product
         factorises into per-field value cosines, summed by broadcasting (as :meth:`state_scores`
         sums them, so both paths give bit-identical scores).
         """
-        a, o, e, p = self.weighted_value_cosines(query, weights)
+        a, o, e, p = self.weighted_value_cosines(query, weights) if value_cosines is None else value_cosines
         return (a[:, None, None, None] + o[None, :, None, None] + e[None, None, :, None] + p[None, None, None, :]).ravel()
 
-    def index_scores(self, query: ProceduralState, weights: Sequence[float]):
+    def index_scores(self, query: ProceduralState, weights: Sequence[float], *, value_cosines: list[np.ndarray] | None = None):
         """(scores of the distinct pairs, their representative state rows, per-task starts)."""
         if self._index is None:
             self.build_index()
         pair_combo, pair_first, starts, ends = self._index
-        return self.combo_scores(query, weights)[pair_combo], pair_first, starts, ends
+        return self.combo_scores(query, weights, value_cosines=value_cosines)[pair_combo], pair_first, starts, ends
 
     def search(self, query: ProceduralState, weights: Sequence[float], k: int, method: str = "exact",
-               name_rank: np.ndarray | None = None, ties: str = "fuse"):
+               name_rank: np.ndarray | None = None, ties: str = "fuse", *, value_cosines: list[np.ndarray] | None = None):
         """Top-k tasks: (task indices best first, their scores, their best-matching state rows).
 
         ``name_rank``: each task's rank by name (:func:`top_k_ties`); ``None``: plain
-        :func:`top_k` (ties to the lower index, i.e. to storage order).
+        :func:`top_k` (ties to the lower index, i.e. to storage order). ``value_cosines``: per-field
+        vectors over values that replace ``query`` and ``weights`` (a soft query's expected cosines).
         """
         n_tasks = len(self.task_starts)
         if n_tasks == 0:
             raise EmptyBankError("the bank holds no memories; add tasks before retrieving")
         k = check_k(k, n_tasks)
         if method == "exact":
-            rows = self.state_scores(query, weights)
+            rows = self.state_scores(query, weights, value_cosines=value_cosines)
             rep, starts, ends = None, self.task_starts, self.task_ends
         elif method == "index":
-            rows, rep, starts, ends = self.index_scores(query, weights)
+            rows, rep, starts, ends = self.index_scores(query, weights, value_cosines=value_cosines)
         else:
             raise RetrievalError(f"method must be 'auto', 'exact' or 'index', got {method!r}")
         scores = task_scores(rows, starts)

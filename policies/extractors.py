@@ -4,7 +4,7 @@ Every extractor follows :class:`ProceduralStateExtractor`: ``reset(instruction)`
 episode, then ``extractor(obs, info, history) -> ProceduralState`` before each action chunk,
 where ``history`` is ``H_<t``, the episode's earlier query states with consecutive repeats
 removed (:func:`append_dedup`). This module holds what every extractor shares: the protocol, the
-history rule, :func:`as_state` and :func:`image_of`, and the extractors' errors. Four implementations
+history rule, :func:`as_state` and :func:`image_of`, and the extractors' errors. Five implementations
 live beside it:
 
 * :class:`~vlapro_envs.policies.oracle_extractor.OracleExtractor`: the suite's ground truth,
@@ -13,6 +13,9 @@ live beside it:
   vision-language model prompted with the appendix A.1 prompt through any ``client(prompt, image) -> str``.
 * :class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor`: a small torch classifier trained
   on seen-task demonstrations (the only one that needs torch, imported on first use).
+* :class:`~vlapro_envs.policies.token_extractor.TokenExtractor`: the learned one mended (the
+  ``learned_tokens`` row): token attention per field, recombined instructions, a scene signal for the
+  stage, soft per-field probabilities in the query.
 * :class:`~vlapro_envs.policies.zero_shot_extractor.ZeroShotExtractor`: no training; fields composed from the instruction's words by the text embedder, the stage from the suite's predicates on the state vector.
 """
 
@@ -37,6 +40,10 @@ __all__ = [
     "dedup_states",
     "as_state",
     "image_of",
+    "episode_parts",
+    "field_accuracy",
+    "field_accuracy_by_task",
+    "FieldAccuracy",
 ]
 
 
@@ -115,3 +122,105 @@ def image_of(obs: Any) -> Any | None:
     if isinstance(obs, np.ndarray) and obs.dtype == np.uint8 and obs.ndim == 3 and obs.shape[-1] == 3:
         return obs
     return None
+
+
+def episode_parts(ep: Any, i: int, task_states: Mapping[str, Sequence[Any]] | None):
+    """``(state observations (T+1, d), procedural states (T+1), instruction)`` of one demonstration episode
+    (a :class:`~vlapro_envs.experiments.demo_load.DemoEpisode` or a mapping with the same names; ``stages`` are
+    decoded with ``task_states`` when it has no ``procedural_states``)."""
+
+    def get(name: str) -> Any:
+        return ep.get(name) if isinstance(ep, Mapping) else getattr(ep, name, None)
+
+    obs = get("observations")
+    if obs is None:
+        raise ExtractorArgumentError(f"episode {i} has no 'observations'")
+    obs = np.asarray(obs["state"] if isinstance(obs, Mapping) else obs, dtype=np.float64)
+    if obs.ndim != 2:
+        raise ExtractorArgumentError(f"episode {i}: observations must be (T+1, d) state vectors, got shape {obs.shape}")
+    states = get("procedural_states")
+    if states is not None:
+        states = [as_state(s, f"episode {i} procedural state") for s in states]
+    else:
+        stages, task = get("stages"), get("task")
+        d = None if task_states is None else task_states.get(task)
+        if stages is None or d is None:
+            raise ExtractorArgumentError(
+                f"episode {i} (task {short_repr(task)}) has no 'procedural_states'; give episodes that carry them "
+                f"(vlapro_envs.experiments.demos.load_demos) or pass task_states={{task: D_i}} to decode its 'stages'"
+            )
+        d = [as_state(s, f"task_states[{task!r}]") for s in d]
+        stages = np.asarray(stages, dtype=np.int64)
+        if stages.min() < 0 or stages.max() >= len(d):
+            raise ExtractorArgumentError(f"episode {i}: stages span {stages.min()}..{stages.max()}, task {short_repr(task)} has {len(d)} states")
+        states = [d[s] for s in stages]
+    n = min(len(obs), len(states))
+    if n == 0:
+        raise ExtractorArgumentError(f"episode {i} has no observations with procedural states")
+    instruction = get("instruction")
+    if not isinstance(instruction, str):
+        raise ExtractorArgumentError(f"episode {i} needs its instruction as a string, got {short_repr(instruction)}")
+    return obs[:n], states[:n], instruction
+
+def field_accuracy(extractor: Any, episodes: Iterable[Any], *, chunk_len: int = 1, teacher_forcing: bool = False,
+                   task_states: Mapping[str, Sequence[Any]] | None = None) -> dict[str, float]:
+    """Per-field accuracy of ``extractor`` on ``episodes``, run as the memory wrapper runs it.
+
+    At every chunk boundary (``t = 0, chunk_len, 2 chunk_len, ...``) the state is predicted from
+    ``obs[t]``, the instruction and the history, and compared with the ground truth at ``t``; the
+    history grows by the *predicted* states (deduplicated, :func:`append_dedup`), as at run time, or by
+    the true ones with ``teacher_forcing=True``. Returns each scored field's accuracy, ``"all"`` (all
+    four right) and ``"n"`` (states scored).
+    """
+    from vlapro_envs.schema import SCORED_FIELDS
+
+    if isinstance(chunk_len, bool) or not isinstance(chunk_len, int) or chunk_len < 1:
+        raise ExtractorArgumentError(f"chunk_len must be an int >= 1, got {short_repr(chunk_len)}")
+    right = np.zeros(len(SCORED_FIELDS) + 1)
+    count = 0
+    for i, ep in enumerate(episodes):
+        obs, states, instruction = episode_parts(ep, i, task_states)
+        extractor.reset(instruction)
+        history: list[ProceduralState] = []
+        for t in range(0, len(states), chunk_len):
+            pred = extractor(obs[t], {}, history)
+            hit = np.asarray(pred.key()) == np.asarray(states[t].key())
+            right += np.append(hit, hit.all())
+            count += 1
+            append_dedup(history, states[t] if teacher_forcing else pred)
+    if count == 0:
+        raise ExtractorArgumentError("no episodes given to evaluate")
+    acc = right / count
+    return {**{f: float(a) for f, a in zip(SCORED_FIELDS, acc[:-1])}, "all": float(acc[-1]), "n": count}
+
+
+def field_accuracy_by_task(extractor: Any, episodes: Iterable[Any], **kwargs: Any) -> dict[str, dict[str, float]]:
+    """:func:`field_accuracy` per task (``ep.task``), e.g. on unseen tasks' demonstrations, plus ``"mean"``
+    (the unweighted mean over tasks of each field's and ``"all"``'s accuracy)."""
+    from vlapro_envs.schema import SCORED_FIELDS
+
+    groups: dict[str, list[Any]] = {}
+    for i, ep in enumerate(episodes):
+        task = ep.get("task") if isinstance(ep, Mapping) else getattr(ep, "task", None)
+        if not isinstance(task, str):
+            raise ExtractorArgumentError(f"episode {i} has no task name; evaluate_by_task groups episodes by task")
+        groups.setdefault(task, []).append(ep)
+    if not groups:
+        raise ExtractorArgumentError("no episodes given to evaluate")
+    out = {t: field_accuracy(extractor, eps, **kwargs) for t, eps in groups.items()}
+    keys = (*SCORED_FIELDS, "all")
+    out["mean"] = {k: float(np.mean([out[t][k] for t in groups])) for k in keys}
+    out["mean"]["n"] = int(sum(out[t]["n"] for t in groups))
+    return out
+
+
+class FieldAccuracy:
+    """``evaluate`` / ``evaluate_by_task`` for an extractor class (:func:`field_accuracy`, :func:`field_accuracy_by_task`)."""
+
+    def evaluate(self, episodes: Iterable[Any], **kwargs: Any) -> dict[str, float]:
+        """Per-field accuracy along ``episodes``, run as the memory wrapper runs it (:func:`field_accuracy`)."""
+        return field_accuracy(self, episodes, **kwargs)
+
+    def evaluate_by_task(self, episodes: Iterable[Any], **kwargs: Any) -> dict[str, dict[str, float]]:
+        """:meth:`evaluate` per task, plus ``"mean"`` (:func:`field_accuracy_by_task`)."""
+        return field_accuracy_by_task(self, episodes, **kwargs)

@@ -20,7 +20,8 @@ import numpy as np
 from vlapro_envs.errors import short_repr
 from vlapro_envs.schema import SCHEMA, SCHEMA_VERSION, SCORED_FIELDS, ProceduralState
 
-from .extractors import ExtractorArgumentError, ExtractorFormatError, ExtractorStateError, append_dedup, as_state
+from .extractors import (ExtractorArgumentError, ExtractorFormatError, ExtractorStateError, append_dedup, as_state,
+                         FieldAccuracy, episode_parts)
 
 __all__ = [
     "LearnedExtractor",
@@ -73,43 +74,6 @@ def _state_vector(obs: Any) -> np.ndarray:
     if x.ndim != 1:
         raise ExtractorArgumentError(f"LearnedExtractor reads a 1-D state observation (or a Dict with 'state'), got shape {x.shape}")
     return x
-
-
-def _episode_parts(ep: Any, i: int, task_states: Mapping[str, Sequence[Any]] | None):
-    """(state observations (T+1, d), procedural states (T+1), instruction) of one episode."""
-
-    def get(name: str) -> Any:
-        return ep.get(name) if isinstance(ep, Mapping) else getattr(ep, name, None)
-
-    obs = get("observations")
-    if obs is None:
-        raise ExtractorArgumentError(f"episode {i} has no 'observations'")
-    obs = np.asarray(obs["state"] if isinstance(obs, Mapping) else obs, dtype=np.float64)
-    if obs.ndim != 2:
-        raise ExtractorArgumentError(f"episode {i}: observations must be (T+1, d) state vectors, got shape {obs.shape}")
-    states = get("procedural_states")
-    if states is not None:
-        states = [as_state(s, f"episode {i} procedural state") for s in states]
-    else:
-        stages, task = get("stages"), get("task")
-        d = None if task_states is None else task_states.get(task)
-        if stages is None or d is None:
-            raise ExtractorArgumentError(
-                f"episode {i} (task {short_repr(task)}) has no 'procedural_states'; give episodes that carry them "
-                f"(vlapro_envs.experiments.demos.load_demos) or pass task_states={{task: D_i}} to decode its 'stages'"
-            )
-        d = [as_state(s, f"task_states[{task!r}]") for s in d]
-        stages = np.asarray(stages, dtype=np.int64)
-        if stages.min() < 0 or stages.max() >= len(d):
-            raise ExtractorArgumentError(f"episode {i}: stages span {stages.min()}..{stages.max()}, task {short_repr(task)} has {len(d)} states")
-        states = [d[s] for s in stages]
-    n = min(len(obs), len(states))
-    if n == 0:
-        raise ExtractorArgumentError(f"episode {i} has no observations with procedural states")
-    instruction = get("instruction")
-    if not isinstance(instruction, str):
-        raise ExtractorArgumentError(f"episode {i} needs its instruction as a string, got {short_repr(instruction)}")
-    return obs[:n], states[:n], instruction
 
 
 def _cosine_warmup(step: int, total: int, warmup: int) -> float:
@@ -200,7 +164,7 @@ def _build_net(in_dim: int, hidden: int, architecture: str = "shared", columns: 
     return _Net()
 
 
-class LearnedExtractor:
+class LearnedExtractor(FieldAccuracy):
     """A learned ``E(O_t, l, H_<t)`` (VLA-Pro eq. 3): a small classifier over the schema's values.
 
     Input: the state observation normalised by the training mean and std (the std floored at
@@ -332,7 +296,7 @@ class LearnedExtractor:
         if not (callable(embedder) and isinstance(getattr(embedder, "id", None), str)):
             raise ExtractorArgumentError(f"embedder must be callable as embedder(list[str]) -> array with a string `id`, got {short_repr(embedder)}")
 
-        parts = [_episode_parts(ep, i, task_states) for i, ep in enumerate(episodes)]
+        parts = [episode_parts(ep, i, task_states) for i, ep in enumerate(episodes)]
         if not parts:
             raise ExtractorArgumentError("no episodes given; the learned extractor needs at least one demonstration")
         dims = {p[0].shape[1] for p in parts}
@@ -429,52 +393,6 @@ class LearnedExtractor:
         return ext
 
     # ------------------------------------------------------------------- evaluation
-    def evaluate(self, episodes: Iterable[Any], *, chunk_len: int = 1, teacher_forcing: bool = False,
-                 task_states: Mapping[str, Sequence[Any]] | None = None) -> dict[str, float]:
-        """Per-field accuracy on ``episodes``, run as the memory wrapper runs it.
-
-        At every chunk boundary (``t = 0, chunk_len, 2 chunk_len, ...``) the state is predicted
-        from ``obs[t]``, the instruction and the history, and compared with the ground truth at
-        ``t``; the history grows by the *predicted* states (deduplicated), as at run time, or by
-        the true ones with ``teacher_forcing=True``. Returns each scored field's accuracy,
-        ``"all"`` (all four right) and ``"n"`` (states scored).
-        """
-        if isinstance(chunk_len, bool) or not isinstance(chunk_len, int) or chunk_len < 1:
-            raise ExtractorArgumentError(f"chunk_len must be an int >= 1, got {short_repr(chunk_len)}")
-        right = np.zeros(len(SCORED_FIELDS) + 1)
-        count = 0
-        for i, ep in enumerate(episodes):
-            obs, states, instruction = _episode_parts(ep, i, task_states)
-            self.reset(instruction)
-            history: list[ProceduralState] = []
-            for t in range(0, len(states), chunk_len):
-                pred = self(obs[t], {}, history)
-                hit = np.asarray(pred.key()) == np.asarray(states[t].key())
-                right += np.append(hit, hit.all())
-                count += 1
-                append_dedup(history, states[t] if teacher_forcing else pred)
-        if count == 0:
-            raise ExtractorArgumentError("no episodes given to evaluate")
-        acc = right / count
-        return {**{f: float(a) for f, a in zip(SCORED_FIELDS, acc[:-1])}, "all": float(acc[-1]), "n": count}
-
-    def evaluate_by_task(self, episodes: Iterable[Any], **kwargs: Any) -> dict[str, dict[str, float]]:
-        """:meth:`evaluate` per task (``ep.task``), e.g. on unseen tasks' demonstrations, plus ``"mean"``
-        (the unweighted mean over tasks of each field's and ``"all"``'s accuracy)."""
-        groups: dict[str, list[Any]] = {}
-        for i, ep in enumerate(episodes):
-            task = ep.get("task") if isinstance(ep, Mapping) else getattr(ep, "task", None)
-            if not isinstance(task, str):
-                raise ExtractorArgumentError(f"episode {i} has no task name; evaluate_by_task groups episodes by task")
-            groups.setdefault(task, []).append(ep)
-        if not groups:
-            raise ExtractorArgumentError("no episodes given to evaluate")
-        out = {t: self.evaluate(eps, **kwargs) for t, eps in groups.items()}
-        keys = (*SCORED_FIELDS, "all")
-        out["mean"] = {k: float(np.mean([out[t][k] for t in groups])) for k in keys}
-        out["mean"]["n"] = int(sum(out[t]["n"] for t in groups))
-        return out
-
     # ------------------------------------------------------------------- storage
     def save(self, path: str | Path) -> Path:
         """Write ``extractor.json`` and ``model.safetensors`` into directory ``path`` atomically.
