@@ -350,10 +350,29 @@ def _cmd_perception_demos(args: argparse.Namespace) -> int:
 
     visuals = [None if v == "clean" else v for v in args.visuals]
     rows = perceive_demos(list(args.tasks), args.source, args.to, perception=args.perception, visual=visuals,
-                          privileged=args.privileged, overwrite=args.overwrite, progress=not args.no_progress)
+                          privileged=args.privileged, overwrite=args.overwrite, progress=not args.no_progress,
+                          frames=args.frames)
     for r in rows:
         err = ", ".join(f"{k} median {v:.2f} cm" for k, v in r.median_error_cm.items()) or "kept (already perceived)"
         print(f"{r.task}: {r.episodes} episodes, {r.env_steps} steps -> {r.path} ({err}; {r.wall_s:.1f} s)")
+    return 0
+
+
+def _cmd_perception_finetune(args: argparse.Namespace) -> int:
+    """Fine-tune a backbone through the policy's loss on a build's demos (vlapro_envs.experiments.perception_finetune)."""
+    import shlex
+
+    from vlapro_envs.experiments.perception_finetune import FinetuneConfig, finetune_perception, format_finetune
+
+    cfg = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, policy_lr=args.policy_lr, warmup_frac=args.warmup_frac,
+                         policy_weight=args.policy_weight, aux_weight=args.aux_weight, heatmap=args.heatmap,
+                         policy_warmup=args.policy_warmup, shift=args.shift, seed=args.seed, threads=args.threads)
+    argv = sys.argv[1:] if args.argv is None else args.argv
+    r = finetune_perception(args.root, args.out, frames=args.frames, test_frames=args.test_frames, config=cfg,
+                            perception=args.perception, policy=args.policy, track=args.track, quick=args.quick,
+                            instruction_embedder=args.embedder, overwrite=args.overwrite, progress=not args.no_progress,
+                            command="vlapro " + " ".join(shlex.quote(a) for a in argv))
+    print(format_finetune(r))
     return 0
 
 
@@ -511,8 +530,8 @@ def _main(argv: Sequence[str] | None) -> int:
                         "temperature (k=2 at eq. 6 temperature 0.05, ablation), source_expert (default: all; with --quick all but "
                         "gated, dropout and temperature)")
     p.add_argument("--extractors", type=name_list, default=("oracle", "learned"),
-                   help="procedural-state extractors of the vlapro rows: oracle, learned, zero_shot, zero_shot_proprio "
-                   "(default oracle,learned)")
+                   help="procedural-state extractors of the vlapro rows: oracle, learned, learned_tokens, zero_shot, "
+                   "zero_shot_proprio (default oracle,learned)")
     p.add_argument("--perception", default=None,
                    help="read the object and goal from RGB-D frames: 'default' (the shipped backbone) or a backbone "
                    "folder (default: the simulator's state, privileged)")
@@ -589,6 +608,33 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--model", required=True, help="a `vlapro perception train` folder (its MODEL_eval.json beside it)")
     p.add_argument("--to", required=True, help="destination folder (vlapro_envs/data/perception: the package default)")
     p.set_defaults(fn=_cmd_perception_ship)
+    p = psub.add_parser("finetune", help="fine-tune a backbone through the policy's loss on a build's demos (their "
+                        "frames replayed, the BC loss back-propagated into it, its perception loss kept); save and measure it")
+    p.add_argument("--root", required=True, help="the build's root: its demos are ROOT/datasets[-quick] (recorded where missing)")
+    p.add_argument("--out", required=True, help="folder of the fine-tuned backbone (perception.json + .safetensors + eval.json)")
+    p.add_argument("--frames", help="the demos' frame dataset (default OUT-frames; written where missing, kept on a rerun)")
+    p.add_argument("--test-frames", help="a `vlapro frames` dataset whose held-out frames measure both backbones "
+                   "(artifacts/perception/frames128: the shipped card's)")
+    p.add_argument("--perception", default="default", help="the backbone to start from: 'default' (shipped) or a folder")
+    p.add_argument("--policy", help="a policy folder to start the joint policy from (default: a fresh BasePolicy)")
+    p.add_argument("--track", default="paper", help="the build's track (default paper)")
+    p.add_argument("--quick", action="store_true", help="the quick preset's build (its demos: ROOT/datasets-quick)")
+    p.add_argument("--embedder", default="minilm", help="the policy's instruction embedder (default minilm)")
+    p.add_argument("--steps", type=pos_int, default=1500)
+    p.add_argument("--batch", type=pos_int, default=32)
+    p.add_argument("--lr", type=pos_float, default=1e-4, help="the backbone's peak learning rate (default 1e-4)")
+    p.add_argument("--warmup-frac", type=float, default=0.1, help="fraction of steps of linear lr warm-up (default 0.1)")
+    p.add_argument("--policy-lr", type=pos_float, default=3e-4)
+    p.add_argument("--policy-weight", type=float, default=1.0, help="weight of the BC loss (default 1; 0: perception only)")
+    p.add_argument("--aux-weight", type=float, default=0.1, help="weight of the backbone's perception loss (default 0.1)")
+    p.add_argument("--heatmap", type=float, default=1.0, help="the heatmap term inside the perception loss (default 1)")
+    p.add_argument("--policy-warmup", type=nonneg_int, default=0, help="first steps training the policy alone (default 0)")
+    p.add_argument("--shift", type=nonneg_int, default=4, help="DrQ random-shift padding in pixels (default 4)")
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--threads", type=pos_int, default=2, help="torch threads (default 2)")
+    p.add_argument("--overwrite", action="store_true", help="replace a backbone fine-tuned with other settings")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=_cmd_perception_finetune, argv=None if argv is None else list(argv))
     p = psub.add_parser("demos", help="recorded demos replayed with the object and goal read from frames by a backbone "
                         "(what the pixel rows train on)")
     p.add_argument("--from", dest="source", required=True, help="the recorded demos' root (`vlapro demos --root`)")
@@ -600,6 +646,8 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--privileged", default="zero", choices=["zero", "keep"],
                    help="the object's quaternion and the second object: zeroed (default) or the simulator's")
     p.add_argument("--overwrite", action="store_true", help="replace demos perceived with other settings")
+    p.add_argument("--frames", help="the demos' frames (`vlapro perception finetune --frames`): the sensor plays them back "
+                   "instead of rendering (same observations, the physics still replayed and checked)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=_cmd_perception_demos)
     p = sub.add_parser("memory", help="the procedural memory bank of a trained run (add a new task's memory)")

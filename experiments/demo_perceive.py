@@ -31,7 +31,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -44,7 +44,7 @@ from .minari_format import (build_dataset, clean_leftovers, dataset_folder_metad
                             resolve_root)
 
 __all__ = ["perceive_demos", "PerceiveSummary", "ReplayMismatchError", "ObservationError", "TRAIN_VISUALS",
-           "observation_block", "demos_observation"]
+           "observation_block", "demos_observation", "replay_episode", "backbone", "perceived_folder"]
 
 TRAIN_VISUALS: tuple[str | None, ...] = (None, "randomized")
 """The default visual conditions of perceived demos, cycled over episodes: clean, then ``visual="randomized"``."""
@@ -75,7 +75,7 @@ class PerceiveSummary:
     wall_s: float
 
 
-def _backbone(perception: Any) -> tuple[Any, str, str]:
+def backbone(perception: Any) -> tuple[Any, str, str]:
     """``(model, name, sha256 of its weights)`` for ``"default"``, a checkpoint folder, or a loaded model."""
     from vlapro_envs.policies.perception import DEFAULT_PERCEPTION, Perception, default_perception, load_perception
 
@@ -93,6 +93,15 @@ def _backbone(perception: Any) -> tuple[Any, str, str]:
     model = default_perception() if str(perception) == "default" else load_perception(folder)
     digest = hashlib.sha256((folder / "perception.safetensors").read_bytes()).hexdigest()
     return model, str(perception), digest
+
+
+def perceived_folder(perception: Any, base: str = "perceived") -> str:
+    """The folder name under a root of the runs trained on demos ``perception`` perceived: ``base`` for the
+    shipped backbone (``"default"``), ``<base>-<first 12 hex of its weights' sha256>`` for any other, so the
+    rows of two backbones never share (or overwrite) perceived demos and runs."""
+    if str(perception) == "default":
+        return base
+    return f"{base}-{backbone(perception)[2][:12]}"
 
 
 def observation_block(perception: str, sha256: str, visual: Sequence[str | None], privileged: str) -> dict[str, Any]:
@@ -148,8 +157,13 @@ def _visuals(visual: Any) -> list[str | None]:
     return seq
 
 
-def _replay(env: Any, episode: Any) -> tuple[np.ndarray, np.ndarray]:
-    """The episode replayed behind the wrapper: ``(observations (T+1, 39), |read - true| per step (T+1, slots))``."""
+def replay_episode(env: Any, episode: Any, on_step: Callable[[int, np.ndarray, dict], None] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """``episode`` (a recorded :class:`~.demo_load.DemoEpisode`) replayed behind ``env`` (a
+    :class:`~vlapro_envs.wrappers.perceived_state.PerceivedStateWrapper`): ``reset(seed)``, then the recorded
+    actions, the physics checked against the recording at every step (:class:`ReplayMismatchError`).
+    ``on_step(t, observation, info)`` runs after each checked step (``t = 0`` after the reset).
+    Returns ``(observations (T+1, 39), |read - true| per step (T+1, slots))``."""
     obs, info = env.reset(seed=episode.seed)
     rec = np.asarray(episode.observations)
     out, err = [obs], []
@@ -163,6 +177,8 @@ def _replay(env: Any, episode: Any) -> tuple[np.ndarray, np.ndarray]:
                 f"(max |diff| {np.abs(obs[PROPRIO] - rec[t][PROPRIO]).max():.3g} in proprioception); "
                 f"record the demos again with this version of the suite")
         err.append(np.abs(ps["read"] - true))
+        if on_step is not None:
+            on_step(t, obs, info)
 
     check(0, obs, info)
     for t, action in enumerate(episode.actions, start=1):
@@ -195,6 +211,7 @@ def perceive_demos(
     privileged: str = "zero",
     overwrite: bool = False,
     progress: bool = True,
+    frames: str | os.PathLike | None = None,
 ) -> list[PerceiveSummary]:
     """Write each task's recorded demos under ``source`` to ``out`` with perceived observations (module doc).
 
@@ -207,6 +224,10 @@ def perceive_demos(
             object's quaternion and the second object are zeroed, as at evaluation with ``--train-on perceived``).
         overwrite: replace a dataset perceived with other settings.
         progress: a tqdm bar over episodes.
+        frames: a :func:`.demo_frames.record_demo_frames` dataset of these demos at the backbone's camera and
+            these visuals: the wrapper's sensor then returns the recorded frames instead of rendering them
+            (the physics is still replayed and checked at every step), so the observations are the same, at
+            a fraction of the cost (the render is most of it).
 
     Returns one :class:`PerceiveSummary` per task, with the backbone's median error (cm, Euclidean)
     on the replayed frames against the simulator.
@@ -228,10 +249,11 @@ def perceive_demos(
     src, dst = resolve_root(source), resolve_root(out)
     if src == dst:
         raise DemosArgumentError(f"out must differ from source ({src}): perceived demos never replace the recording")
-    model, name, digest = _backbone(perception)
+    model, name, digest = backbone(perception)
     block = observation_block(name, digest, visuals, privileged)
     specs = [get_task(t) for t in tasks]
     episodes = {s.name: load_demos(s.name, src) for s in specs}  # every source checked before any work
+    sensor = None if frames is None else _RecordedSensor(frames, model, visuals, [s.name for s in specs])
     total = sum(len(e) for e in episodes.values())
     bar = None
     if progress:
@@ -269,7 +291,9 @@ def perceive_demos(
                             if v not in envs:
                                 kw = {"max_episode_steps": MAX_EPISODE_STEPS} | ({"visual": v} if v is not None else {})
                                 envs[v] = PerceivedStateWrapper(gym.make(spec.env_id, **kw), model, privileged=privileged)
-                            obs, err = _replay(envs[v], ep)
+                            if sensor is not None:
+                                sensor.install(envs[v], spec.name, ep.seed)
+                            obs, err = replay_episode(envs[v], ep)
                             arrays[ep.seed] = _arrays(ep, obs)
                             errors.append(err)
                             if bar is not None:
@@ -300,6 +324,49 @@ def perceive_demos(
         if bar is not None:
             bar.close()
     return summaries
+
+
+class _RecordedSensor:
+    """The env's RGB-D sensor played back from a demo-frames dataset: ``render_rgbd`` returns episode ``seed``'s
+    recorded frame of the current step (the stored crop put back on a blank frame of the camera's size, depth in
+    metres from the stored millimetres, so the wrapper's crop and conversion give the stored arrays exactly)."""
+
+    def __init__(self, frames: Any, model: Any, visuals: Sequence[str | None], tasks: Sequence[str]) -> None:
+        from vlapro_envs.policies.frame_shards import read_index
+
+        index = read_index(frames)
+        want = [("clean" if v is None else str(v)) for v in visuals]
+        geometry = model.config.geometry
+        if index.get("kind") != "demo-frames" or index.get("camera") != geometry.to_dict() or \
+                index["config"].get("visual") != want or not set(tasks) <= set(index["tasks"]):
+            raise DemosArgumentError(f"frames {str(frames)!r}: not a demo-frames dataset of tasks {list(tasks)} at this "
+                                     f"backbone's camera with visuals {want} (record_demo_frames writes one)")
+        self.root, self.geometry, self.task, self.rows, self.data = frames, geometry, None, None, None
+
+    def install(self, env: Any, task: str, seed: int) -> None:
+        from vlapro_envs.policies.frame_shards import load_frames
+
+        if task != self.task:
+            self.data, self.task = load_frames(self.root, tasks=[task]), task
+        rows = np.flatnonzero(self.data["seed"] == seed)
+        if not len(rows):
+            raise ReplayMismatchError(f"frames {str(self.root)!r} hold no episode of {task!r} with seed {seed}")
+        self.rows, self.at = rows, 0
+        env.unwrapped.render_rgbd = self._render  # the instance's sensor; physics and the replay check stay the env's
+
+    def _render(self, width: Any = None, height: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        from vlapro_envs.policies.frame_shards import DEPTH_SCALE
+
+        if self.at >= len(self.rows):
+            raise ReplayMismatchError(f"{self.task!r}: the replay asked for more frames than were recorded")
+        g, i = self.geometry, self.rows[self.at]
+        self.at += 1
+        top, left, h, w = g.crop if g.crop else (0, 0, g.size, g.size)
+        rgb = np.zeros((g.size, g.size, 3), dtype=np.uint8)
+        depth = np.zeros((g.size, g.size), dtype=np.float32)
+        rgb[top:top + h, left:left + w] = self.data["rgb"][i]
+        depth[top:top + h, left:left + w] = self.data["depth"][i].astype(np.float32) / np.float32(DEPTH_SCALE)
+        return rgb, depth
 
 
 class _SpecEnv:

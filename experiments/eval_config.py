@@ -276,8 +276,10 @@ class EvalConfig:
                             "the runs train on demos that backbone perceived")
         observed = {"state": "_perceived", "perceived": "_pixel"}[self.train_on] if self.perception else ""
         seen = observed + ("" if self.visual is None else f"_{self.visual}")
-        if self.name is None:
-            set_("name", f"vlapro_{self.track}{preset.tag}{seen}_table1")
+        if self.name is None:  # the CLI's name: another backbone's report (its folder's name) never overwrites the default's
+            tag = ("" if self.perception in (None, "default") else
+                   "_" + "".join(ch if ch.isalnum() or ch in "-." else "-" for ch in Path(str(self.perception)).name))
+            set_("name", f"vlapro_{self.track}{preset.tag}{observed}{tag}{seen[len(observed):]}_table1")
         elif self.name == "vlapro_table1" and seen:  # the default name: a perceived report never overwrites a state one
             set_("name", f"vlapro_table1{seen}")
         if self.build_config is None:
@@ -373,16 +375,23 @@ class EvalConfig:
         return {t: tr.source_of(t) for t in self.tasks}
 
     @property
-    def needs_learned(self) -> bool:
-        return any(m.kind == "vlapro" and m.extractor == "learned" for m in self.methods)
-
-    @property
     def fitted_gates(self) -> tuple[tuple[str, int], ...]:
         """``(extractor, k)`` of each row whose gate :func:`.evaluation.run_eval` fits (named by :func:`.gating.gate_name`)."""
         from .gating import gate_name
 
         return tuple(dict.fromkeys((m.extractor, m.k) for m in self.methods
                                    if m.kind == "vlapro" and m.gate == gate_name(m.extractor, m.k)))
+
+    @property
+    def perceived_runs(self) -> str:
+        """The folder under the root of the runs (and perceived demos) of ``train_on="perceived"``:
+        :data:`PERCEIVED_RUNS` for the shipped backbone, ``perceived-<12 hex of the weights' sha256>`` for another
+        (:func:`.demo_perceive.perceived_folder`), so two backbones' rows never share or overwrite runs."""
+        from .demo_perceive import perceived_folder
+
+        if self.perception is None:
+            raise EvalError("EvalConfig.perception", None, "has no perceived runs: set perception ('default' or a folder)")
+        return perceived_folder(self.perception, PERCEIVED_RUNS)
 
     @property
     def observations(self) -> str:

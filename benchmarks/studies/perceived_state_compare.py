@@ -22,10 +22,14 @@ from vlapro_envs.storage import atomic_write_bytes, atomic_write_text, dumps_jso
 REPORTS = {"true state": "vlapro_paper_quick_table1.json", "perceived, clean": "vlapro_paper_quick_perceived_table1.json",
            "perceived, randomized": "vlapro_paper_quick_perceived_randomized_table1.json",
            "pixel, clean": "vlapro_paper_quick_pixel_table1.json",
-           "pixel, randomized": "vlapro_paper_quick_pixel_randomized_table1.json"}
+           "pixel, randomized": "vlapro_paper_quick_pixel_randomized_table1.json",
+           "pixel fine-tuned, clean": "vlapro_paper_quick_pixel_finetuned_table1.json",
+           "pixel fine-tuned, randomized": "vlapro_paper_quick_pixel_finetuned_randomized_table1.json"}
 """Column -> report. ``perceived``: policies trained on the simulator's state, acting on the backbone's readings
 (object quaternion and second object still the simulator's); ``pixel``: policies trained on demos the backbone
-perceived, acting on the same, nothing privileged (``vlapro eval --train-on perceived``)."""
+perceived, acting on the same, nothing privileged (``vlapro eval --train-on perceived``); ``pixel fine-tuned``: the
+same with the backbone fine-tuned through the policy's loss (``vlapro perception finetune``, then ``vlapro eval
+--perception artifacts/perception/finetuned --train-on perceived``)."""
 
 
 def _num(v: float | None, fmt: str) -> str:
