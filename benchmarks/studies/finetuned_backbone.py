@@ -38,7 +38,9 @@ def main(argv: list[str] | None = None) -> int:
            "test_frames": acc["frames"], "frames": acc["finetuned"]["frames"], "run": {k: ft[k] for k in (
                "command", "parent", "parent_sha256", "demos", "frames", "tasks", "windows", "frames_count", "policy_init",
                "config", "cpu_s", "wall_s", "threads", "fixed_batch_losses")}, "median_cm": {}}
-    lines = ["# The backbone fine-tuned through the policy's loss, against the shipped one", "",
+    how = ("through the policy's loss" if ft["config"].get("policy_weight", 1.0) else
+           "on its own perception loss alone (policy_weight 0: the control)")
+    lines = [f"# The backbone fine-tuned {how}, against the shipped one", "",
              f"Written by `{out['script']}` from `{args.model}/eval.json`. Command: `{ft['command']}` "
              f"({ft['config']['steps']} steps of batch {ft['config']['batch']} on {ft['windows']} demo windows of "
              f"{len(ft['tasks'])} tasks, {ft['frames_count']} frames; {ft['wall_s']:.0f} s wall, {ft['cpu_s']:.0f} s CPU "
