@@ -33,25 +33,17 @@ ROWS = ("learned", "learned_tokens", "learned_tokens[perceived]", "zero_shot", "
 
 
 def evaluate(ex, episodes, chunk: int, hide: bool = False) -> dict[str, float]:
-    """Per-field accuracy of ``ex`` along ``episodes`` (a query every ``chunk`` steps, its own predictions as history)."""
-    from vlapro_envs.policies.extractors import append_dedup
-    from vlapro_envs.schema import ProceduralState
+    """Per-field accuracy of ``ex`` along ``episodes`` (a query every ``chunk`` steps, its own predictions as
+    history: :func:`~vlapro_envs.policies.extractors.field_accuracy`); ``hide``: the privileged slots zeroed first."""
+    from vlapro_envs.policies.extractors import field_accuracy
 
-    right, n = np.zeros(5), 0
-    for ep in episodes:
-        ex.reset(ep.instruction)
-        history: list = []
-        states = [ProceduralState.from_dict(s) for s in ep.procedural_states]
-        for t in range(0, len(states), chunk):
-            obs = np.array(ep.observations[t], dtype=np.float64)
-            if hide:
-                obs[HIDDEN] = 0.0
-            pred = ex(obs, {}, history)
-            hit = np.asarray(pred.key()) == np.asarray(states[t].key())
-            right += np.append(hit, hit.all())
-            n += 1
-            append_dedup(history, pred)
-    return {**{k: float(v) for k, v in zip(KEYS, right / max(1, n))}, "n": n}
+    def seen(ep):
+        obs = np.array(ep.observations, dtype=np.float64)
+        if hide:
+            obs[:, HIDDEN] = 0.0
+        return {"observations": obs, "procedural_states": ep.procedural_states, "instruction": ep.instruction}
+
+    return field_accuracy(ex, [seen(ep) for ep in episodes], chunk_len=chunk)
 
 
 def main(argv=None) -> int:

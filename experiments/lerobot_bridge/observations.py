@@ -186,8 +186,9 @@ class LeRobotObservation(gym.Wrapper):
     def __init__(self, env: gym.Env, obs_type: str = "pixels_agent_pos", cameras: tuple[str, ...] | None = None) -> None:
         super().__init__(env)
         self.obs_type = check_choice("obs_type", obs_type, OBS_TYPES)
-        from .prior import PRIOR_PARTS
+        from .prior import PRIOR_PARTS, with_prior
 
+        self._with_prior = with_prior  # bound once: the prior's entries are appended at every step
         inner = env.observation_space
         self.prior_dim = 0
         if isinstance(inner, spaces.Dict) and all(k in inner.spaces for k in PRIOR_PARTS):  # a PhasePriorWrapper below
@@ -288,6 +289,4 @@ class LeRobotObservation(gym.Wrapper):
     def _agent_pos(self, state: np.ndarray, obs: Any) -> np.ndarray:
         if not self.prior_dim:
             return agent_pos(state)
-        from .prior import with_prior
-
-        return with_prior(agent_pos(state), obs)
+        return self._with_prior(agent_pos(state), obs)

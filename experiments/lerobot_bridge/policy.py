@@ -335,8 +335,11 @@ def build_lerobot_method(job: Any, cache: dict) -> tuple[LeRobotController, Call
     make.pooled = True
     controller = LeRobotController(policy, preprocessor=pre, postprocessor=post, handle=handle, chunk_len=chunk_len,
                                    device=device)
-    if prior_model is not None:
-        from .prior import prior_meta
+    if prior_model is not None:  # what the records say of the prior, hashed once per engine cache
+        from .prior import PRIOR_CACHE_KEY, prior_meta
 
-        controller.notes["phase_prior"] = prior_meta(prior_model, m.param("phase_prior"))
+        mkey = (PRIOR_CACHE_KEY, str(m.param("phase_prior")), "meta")
+        if mkey not in cache:
+            cache[mkey] = prior_meta(prior_model, m.param("phase_prior"))
+        controller.notes["phase_prior"] = cache[mkey]
     return controller, make
