@@ -366,9 +366,11 @@ def _cmd_perception_finetune(args: argparse.Namespace) -> int:
 
     cfg = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, policy_lr=args.policy_lr, warmup_frac=args.warmup_frac,
                          policy_weight=args.policy_weight, aux_weight=args.aux_weight, heatmap=args.heatmap,
-                         policy_warmup=args.policy_warmup, shift=args.shift, seed=args.seed, threads=args.threads)
+                         policy_warmup=args.policy_warmup, replay_weight=args.replay_weight,
+                         replay_batch=args.replay_batch, shift=args.shift, seed=args.seed, threads=args.threads)
     argv = sys.argv[1:] if args.argv is None else args.argv
-    r = finetune_perception(args.root, args.out, frames=args.frames, test_frames=args.test_frames, config=cfg,
+    r = finetune_perception(args.root, args.out, frames=args.frames, test_frames=args.test_frames,
+                            replay_frames=args.replay_frames, config=cfg,
                             perception=args.perception, policy=args.policy, track=args.track, quick=args.quick,
                             instruction_embedder=args.embedder, overwrite=args.overwrite, progress=not args.no_progress,
                             command="vlapro " + " ".join(shlex.quote(a) for a in argv))
@@ -629,6 +631,11 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--aux-weight", type=float, default=0.1, help="weight of the backbone's perception loss (default 0.1)")
     p.add_argument("--heatmap", type=float, default=1.0, help="the heatmap term inside the perception loss (default 1)")
     p.add_argument("--policy-warmup", type=nonneg_int, default=0, help="first steps training the policy alone (default 0)")
+    p.add_argument("--replay-frames", help="a `vlapro frames` dataset whose training frames are rehearsed at every "
+                   "step (the parent's own: artifacts/perception/frames128 for the shipped backbone); needs --replay-weight")
+    p.add_argument("--replay-weight", type=float, default=0.0,
+                   help="weight of the perception loss on the rehearsal frames (default 0: no rehearsal)")
+    p.add_argument("--replay-batch", type=pos_int, default=32, help="rehearsal frames per step (default 32)")
     p.add_argument("--shift", type=nonneg_int, default=4, help="DrQ random-shift padding in pixels (default 4)")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=pos_int, default=2, help="torch threads (default 2)")

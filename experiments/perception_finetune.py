@@ -84,6 +84,12 @@ class FinetuneConfig:
         heatmap: weight of the heatmap term inside the perception loss (as the backbone's training).
         policy_warmup: first steps in which only the policy learns (the backbone frozen): a fresh policy's
             first gradients are noise to the backbone.
+        replay_weight: weight of the perception loss on a batch of rehearsal frames (the parent's own training
+            frames, ``role="train"`` of a ``vlapro frames`` dataset: every catalog task, every randomisation axis,
+            arm poses decorrelated from the objects) added at every step the backbone trains; 0: none. The demos'
+            frames hold only the build's tasks with the hand at the object, so without it the backbone forgets
+            what the rest taught it (measured: the control run of ``docs/perception.md``).
+        replay_batch: rehearsal frames per step.
         shift: DrQ's random-shift padding in pixels.
         grad_clip: max global gradient norm of each network.
         weight_decay: AdamW's, both networks.
@@ -101,6 +107,8 @@ class FinetuneConfig:
     aux_weight: float = 0.1
     heatmap: float = 1.0
     policy_warmup: int = 0
+    replay_weight: float = 0.0
+    replay_batch: int = 32
     shift: int = 4
     grad_clip: float = 1.0
     weight_decay: float = 1e-5
@@ -109,13 +117,13 @@ class FinetuneConfig:
     log_every: int = 50
 
     def __post_init__(self) -> None:
-        for name, low in (("steps", 1), ("batch", 1), ("policy_warmup", 0), ("shift", 0), ("seed", 0), ("threads", 1),
-                          ("log_every", 1)):
+        for name, low in (("steps", 1), ("batch", 1), ("policy_warmup", 0), ("replay_batch", 1), ("shift", 0),
+                          ("seed", 0), ("threads", 1), ("log_every", 1)):
             check_int(f"FinetuneConfig.{name}", getattr(self, name), low=low)
         for name in ("lr", "policy_lr", "grad_clip"):
             check_number(f"FinetuneConfig.{name}", getattr(self, name), low=0.0, low_open=True, high=10.0)
         check_number("FinetuneConfig.warmup_frac", self.warmup_frac, low=0.0, high=1.0)
-        for name in ("policy_weight", "aux_weight", "heatmap", "weight_decay"):
+        for name in ("policy_weight", "aux_weight", "heatmap", "weight_decay", "replay_weight"):
             check_number(f"FinetuneConfig.{name}", getattr(self, name), low=0.0)
         if self.policy_weight == 0 and self.aux_weight == 0:
             raise ConfigError("FinetuneConfig.aux_weight", self.aux_weight, "policy_weight and aux_weight are both 0: "
@@ -129,7 +137,10 @@ class FinetuneConfig:
         return from_dict(cls, data)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if self.replay_weight == 0:  # a run without rehearsal keeps the fingerprint it had before the field existed
+            del d["replay_weight"], d["replay_batch"]
+        return d
 
 
 def _offsets(backbone: Perception) -> dict[str, int]:
@@ -138,6 +149,40 @@ def _offsets(backbone: Perception) -> dict[str, int]:
         out[t] = j
         j += TARGET_DIMS[t]
     return out
+
+
+def _labels(frames: Mapping[str, Any], backbone: Perception) -> torch.Tensor:
+    """The frames' labels in ``backbone``'s target order, (frames, D) float32."""
+    return torch.as_tensor(np.concatenate([np.asarray(frames[t], dtype=np.float32).reshape(len(frames[t]), -1)
+                                           for t in backbone.config.targets], 1))
+
+
+@dataclass
+class ReplayData:
+    """Rehearsal frames (``rgb``, ``depth``) and their ``labels`` in the backbone's target order."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    labels: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+
+def replay_data(frames: Mapping[str, Any], backbone: Perception) -> ReplayData:
+    """Rehearsal frames from a frame dataset (:func:`load_frames`' dict, e.g. ``role="train"`` of the parent's own
+    dataset); they must hold the backbone's targets and its frame size (:class:`FinetuneError` otherwise)."""
+    missing = [t for t in backbone.config.targets if t not in frames]
+    if missing:
+        raise FinetuneError(f"the rehearsal frames lack the backbone's targets {missing}")
+    want = backbone.frame_shape
+    got = tuple(np.asarray(frames["rgb"]).shape[1:3])
+    if want is not None and got != tuple(want):
+        raise FinetuneError(f"the rehearsal frames are {got[0]}x{got[1]}, the backbone reads {want[0]}x{want[1]} "
+                            "(its camera's crop); record them with the backbone's size and crop")
+    if backbone.config.inputs != "rgb" and "depth" not in frames:
+        raise FinetuneError("the backbone reads depth and the rehearsal frames have none; record them with depth")
+    return ReplayData(frames["rgb"], frames.get("depth"), _labels(frames, backbone))
 
 
 @dataclass
@@ -188,18 +233,25 @@ def joint_data(frames: Mapping[str, Any], episodes: Sequence[Any], backbone: Per
         raise FinetuneError("the frames' hand labels differ from the demos' recorded hand: the frames were recorded "
                             "from other demos; record them again")
     state[:, list(PRIVILEGED_SLOTS)] = 0.0
-    labels = np.concatenate([np.asarray(frames[t], dtype=np.float32).reshape(len(frames[t]), -1)
-                             for t in backbone.config.targets], 1)
-    return JointData(wt, row, prev, frames["rgb"], frames["depth"], torch.as_tensor(labels), torch.as_tensor(state))
+    return JointData(wt, row, prev, frames["rgb"], frames["depth"], _labels(frames, backbone), torch.as_tensor(state))
 
 
 class JointTrainer:
     """One backbone and one policy trained together (module doc): :meth:`step` is one optimiser step,
-    :meth:`losses` the losses of a batch without training (no shift, eval mode)."""
+    :meth:`losses` the losses of a batch without training (no shift, eval mode). ``replay``: rehearsal frames,
+    required when ``config.replay_weight > 0`` and refused otherwise."""
 
-    def __init__(self, backbone: Perception, policy: BasePolicy, data: JointData, config: FinetuneConfig) -> None:
+    def __init__(self, backbone: Perception, policy: BasePolicy, data: JointData, config: FinetuneConfig,
+                 replay: ReplayData | None = None) -> None:
         if not isinstance(config, FinetuneConfig):
             raise FinetuneError(f"config must be a FinetuneConfig, got {type(config).__name__}")
+        if (replay is None) != (config.replay_weight == 0):
+            raise FinetuneError(f"replay_weight is {config.replay_weight} and rehearsal frames were "
+                                f"{'not ' if replay is None else ''}given: give both (a weight > 0 and the frames) "
+                                "or neither")
+        if replay is not None and len(replay) == 0:
+            raise FinetuneError("the rehearsal frames are empty")
+        self.replay = replay
         if policy.config.horizon != data.windows.horizon:
             raise FinetuneError(f"the policy's horizon is {policy.config.horizon}, the windows' {data.windows.horizon}")
         self.backbone, self.policy, self.data, self.config = backbone, policy, data, config
@@ -244,6 +296,20 @@ class JointTrainer:
         bc = chunk_loss(self.policy(state, b["instruction"]), b["actions"], b["mask"])
         return {"bc": bc, "aux": aux, "total": c.policy_weight * bc + c.aux_weight * aux}
 
+    def _replay_loss(self, rows: np.ndarray, shift: int, gen: torch.Generator) -> torch.Tensor:
+        """The backbone's own perception loss (its training's, heatmap term included) on rehearsal frames ``rows``."""
+        r, c = self.replay, self.config
+        x = frames_to_input(r.rgb[rows], None if r.depth is None else r.depth[rows], self.bcfg)
+        xs = None
+        if shift:
+            x, xs = random_shift(x, shift, gen, return_shift=True)
+        pred, logits = self.backbone.net(x, xs, with_logits=True)
+        true = r.labels[rows]
+        loss = perception_loss(pred, true, self.bcfg, self.backbone.std)
+        if self.bcfg.points and c.heatmap > 0:
+            loss = loss + c.heatmap * heatmap_loss(logits, true, self.bcfg, tuple(x.shape[-2:]), xs)
+        return loss
+
     def losses(self, idx: torch.Tensor) -> dict[str, float]:
         """The losses of windows ``idx`` without shift, in eval mode (the first paraphrase of each instruction
         draw is seeded, so a fixed batch gives fixed losses)."""
@@ -265,6 +331,10 @@ class JointTrainer:
         self.backbone.net.train()
         out = self._losses(idx, c.shift, self.gen, backbone_grad=not warm)
         loss = out["total"] if not warm else c.policy_weight * out["bc"]
+        if self.replay is not None and train_backbone:
+            rows = torch.randint(0, len(self.replay), (c.replay_batch,), generator=self.gen).numpy()
+            out["replay"] = self._replay_loss(rows, c.shift, self.gen)
+            loss = loss + c.replay_weight * out["replay"]
         if not torch.isfinite(loss):
             raise FinetuneError(f"the joint loss became {float(loss)} at step {self.steps_done}; lower lr (now {c.lr})")
         self.opt_b.zero_grad(set_to_none=True)
@@ -300,6 +370,7 @@ def finetune_perception(
     *,
     frames: str | Path | None = None,
     test_frames: str | Path | None = None,
+    replay_frames: str | Path | None = None,
     config: FinetuneConfig | None = None,
     perception: Any = "default",
     policy: str | Path | None = None,
@@ -320,6 +391,8 @@ def finetune_perception(
         frames: the demos' frame dataset (default ``<out>-frames``; written where missing, kept on a rerun).
         test_frames: a frame dataset whose ``test`` role is the held-out set (``artifacts/perception/frames128``
             for the shipped backbone's card); ``None``: no accuracy is measured.
+        replay_frames: a frame dataset whose ``train`` role is rehearsed at every step (``config.replay_weight``;
+            the parent's own training frames, ``artifacts/perception/frames128`` for the shipped backbone).
         config: :class:`FinetuneConfig`; perception: the parent (``"default"``, a folder).
         policy: the policy to start from (a :func:`save_policy` folder, e.g. a pixel run's ``policy``);
             ``None``: a fresh :class:`BasePolicy` (the build's config), its normaliser fitted on the windows'
@@ -355,6 +428,14 @@ def finetune_perception(
         if not (Path(policy) / "model.safetensors").is_file():
             raise FinetuneError(f"policy {str(policy)!r} is not a policy folder (no model.safetensors)")
         policy_sha = hashlib.sha256((Path(policy) / "model.safetensors").read_bytes()).hexdigest()
+    if (replay_frames is None) != (cfg.replay_weight == 0):
+        raise FinetuneError(f"replay_weight is {cfg.replay_weight} and replay_frames is {replay_frames!r}: give both "
+                            "(--replay-weight W > 0 --replay-frames DIR) or neither")
+    replay_index = None
+    if replay_frames is not None:
+        from vlapro_envs.policies.frame_shards import read_index
+
+        replay_index = hashlib.sha256(json.dumps(read_index(Path(replay_frames)), sort_keys=True).encode()).hexdigest()
     if build is not None and not isinstance(build, PipelineConfig):
         raise FinetuneError(f"build must be None or a PipelineConfig, got {type(build).__name__}")
     which: dict[str, Any] = {"track": track} if build is None else {"build": build.to_dict()}
@@ -364,7 +445,8 @@ def finetune_perception(
     tasks = [*pre, *seen]
     datasets = datasets_dir(root, quick)
     fingerprint = _fingerprint({"config": cfg.to_dict(), "parent": parent_sha, "policy": policy_sha, "tasks": tasks,
-                                **which, "quick": quick, "embedder": instruction_embedder})
+                                **which, "quick": quick, "embedder": instruction_embedder,
+                                **({} if replay_index is None else {"replay": replay_index})})
     have = None if overwrite else _existing(out)
     if have is not None:
         if have.get("fingerprint") == fingerprint:
@@ -384,10 +466,11 @@ def finetune_perception(
     data = joint_data(data_frames, episodes, model, encoder, task_instructions(tasks), pol.config.horizon)
     if policy is None:  # the recorded states (true object and goal), privileged slots zeroed
         pol.fit_normalizer(data.state.numpy())
+    replay = None if replay_frames is None else replay_data(load_frames(replay_frames, role="train"), model)
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
-        trainer = JointTrainer(model, pol, data, cfg)
+        trainer = JointTrainer(model, pol, data, cfg, replay)
         fixed = torch.randint(0, len(data), (256,), generator=torch.Generator().manual_seed(cfg.seed + 1))
         before = trainer.losses(fixed)
         log: list[dict[str, float]] = []
@@ -428,6 +511,8 @@ def finetune_perception(
         "track": track, "quick": quick, "windows": len(data), "frames_count": int(len(data_frames["rgb"])),
         "policy_init": None if policy is None else {"path": _portable(policy), "sha256": policy_sha},
         "instruction_embedder": instruction_embedder, "config": cfg.to_dict(), "command": command,
+        "replay": None if replay is None else {"frames": _portable(replay_frames), "count": len(replay),
+                                               "index_sha256": replay_index},
         "cpu_s": round(cpu_s, 1), "wall_s": round(wall_s, 1), "threads": cfg.threads,
         "fixed_batch_losses": {"before": before, "after": after}, "log": log}}
     files = {FINETUNE_EVAL: dumps_json({"finetuned": model.info["finetuned"], "accuracy": accuracy})}

@@ -26,7 +26,7 @@ from vlapro_envs.experiments.demos import load_demos, record_demos  # noqa: E402
 from vlapro_envs.experiments.eval_config import EvalConfig  # noqa: E402
 from vlapro_envs.experiments.frames import FramesExistError  # noqa: E402
 from vlapro_envs.experiments.perception_finetune import (FinetuneConfig, FinetuneError, FinetuneExistsError,  # noqa: E402
-                                                         JointTrainer, finetune_perception, joint_data)
+                                                         JointTrainer, finetune_perception, joint_data, replay_data)
 from vlapro_envs.experiments.pipeline import datasets_dir, task_instructions  # noqa: E402
 from vlapro_envs.policies.base import BasePolicy, InstructionEncoder, PolicyConfig  # noqa: E402
 from vlapro_envs.policies.frame_shards import depth_to_mm, load_frames  # noqa: E402
@@ -50,7 +50,7 @@ def demos(tmp_path_factory):
     return root, model, root.parent / "backbone", frames
 
 
-def _trainer(demos, **kw):
+def _trainer(demos, replay=None, **kw):
     root, model, _, frames = demos
     bb = copy.deepcopy(model)
     data = joint_data(load_frames(frames), load_demos("pick-place", root), bb, InstructionEncoder(HASH),
@@ -58,7 +58,7 @@ def _trainer(demos, **kw):
     torch.manual_seed(0)
     policy = BasePolicy(PolicyConfig(hidden=(32, 32), language_dim=8, horizon=4))
     policy.fit_normalizer(data.state.numpy())
-    return JointTrainer(bb, policy, data, FinetuneConfig(**{"steps": 50, "batch": 16, **kw})), bb, policy, data
+    return JointTrainer(bb, policy, data, FinetuneConfig(**{"steps": 50, "batch": 16, **kw}), replay), bb, policy, data
 
 
 def test_demo_frames_are_the_sensor_frames_of_the_replay_with_the_simulator_labels(demos):
@@ -142,6 +142,54 @@ def test_with_no_policy_weight_the_step_is_the_backbones_own_training_step(demos
     assert all(torch.equal(v, p0[k]) for k, v in policy.state_dict().items())  # the policy is not trained
 
 
+def test_rehearsal_keeps_the_backbone_reading_frames_the_policy_loss_does_not_train_on(demos):
+    """With the BC loss alone driving the backbone, rehearsing frames lowers their perception loss; without, it does not."""
+    _, model, _, frames = demos
+    f = load_frames(frames)
+    held = replay_data({k: (v[1::2] if isinstance(v, np.ndarray) else v) for k, v in f.items()}, model)
+    common = dict(lr=3e-3, policy_lr=1e-3, aux_weight=0.0, shift=0, seed=1)
+    plain, bb_plain, *_ = _trainer(demos, **common)
+    rehearse, bb_re, *_ = _trainer(demos, replay=held, replay_weight=1.0, replay_batch=16, **common)
+    rows = np.arange(min(32, len(held)))
+
+    def replay_loss(tr):
+        tr.backbone.net.eval()
+        with torch.no_grad():
+            tr.replay = held
+            return float(tr._replay_loss(rows, 0, None))
+
+    plain.replay = held
+    start = replay_loss(plain)
+    plain.replay = None
+    idx = torch.arange(16)
+    for _ in range(30):
+        plain.step(idx)
+        out = rehearse.step(idx)
+    assert "replay" in out and "replay" not in plain.step(idx)
+    with_rehearsal, without = replay_loss(rehearse), replay_loss(plain)
+    assert with_rehearsal < 0.7 * start and with_rehearsal < 0.7 * without
+
+
+def test_rehearsal_needs_both_its_weight_and_its_frames(demos, tmp_path):
+    _, model, folder, frames = demos
+    held = replay_data(load_frames(frames), model)
+    with pytest.raises(FinetuneError, match="give both"):
+        _trainer(demos, replay=held)  # frames, no weight
+    with pytest.raises(FinetuneError, match="give both"):
+        _trainer(demos, replay_weight=0.5)  # a weight, no frames
+    with pytest.raises(ConfigError, match="replay_weight"):
+        FinetuneConfig(replay_weight=-1.0)
+    with pytest.raises(FinetuneError, match="give both"):
+        finetune_perception(tmp_path / "root", tmp_path / "out", replay_frames=frames, perception=folder,
+                            build=tiny_pipeline(), config=FinetuneConfig(steps=2), progress=False)
+    small = {k: (v[:, :20, :20] if k in ("rgb", "depth") else v) for k, v in load_frames(frames).items()}
+    with pytest.raises(FinetuneError, match="20x20"):
+        replay_data(small, model)
+    # a run without rehearsal keeps the config (and so the fingerprint) it had before rehearsal existed
+    assert "replay_weight" not in FinetuneConfig().to_dict()
+    assert FinetuneConfig(replay_weight=0.5).to_dict()["replay_batch"] == 32
+
+
 def test_frames_of_other_demos_are_refused(demos, tmp_path):
     root, model, _, frames = demos
     record_demos("pick-place", 2, tmp_path, seed=50, progress=False)
@@ -189,6 +237,12 @@ def test_finetune_saves_a_perception_checkpoint_that_names_its_parent_and_reruns
         finetune_perception(root, out, config=FinetuneConfig(steps=4, batch=8, threads=1), **kw)
     with pytest.raises(FinetuneError, match="policy"):
         finetune_perception(root, tmp_path / "other", config=cfg, policy=tmp_path, **kw)
+    # with rehearsal of a frame dataset's training frames: its own fingerprint, recorded in the metadata
+    re_cfg = FinetuneConfig(steps=2, batch=8, threads=1, log_every=1, replay_weight=1.0, replay_batch=4)
+    r2 = finetune_perception(root, tmp_path / "rehearsed", config=re_cfg, replay_frames=tmp_path / "frames", **kw)
+    rep = r2["finetuned"]["replay"]
+    assert rep["count"] == len(f["rgb"]) and len(rep["index_sha256"]) == 64 and "replay" in r2["finetuned"]["log"][0]
+    assert r2["finetuned"]["fingerprint"] != info["fingerprint"] and not str(tmp_path) in json.dumps(r2["finetuned"])
 
 
 def test_another_backbone_gets_its_own_perceived_runs_and_report(demos):

@@ -38,8 +38,12 @@ def main(argv: list[str] | None = None) -> int:
            "test_frames": acc["frames"], "frames": acc["finetuned"]["frames"], "run": {k: ft[k] for k in (
                "command", "parent", "parent_sha256", "demos", "frames", "tasks", "windows", "frames_count", "policy_init",
                "config", "cpu_s", "wall_s", "threads", "fixed_batch_losses")}, "median_cm": {}}
+    out["run"]["replay"] = ft.get("replay")
     how = ("through the policy's loss" if ft["config"].get("policy_weight", 1.0) else
            "on its own perception loss alone (policy_weight 0: the control)")
+    if ft.get("replay"):
+        how += (f", rehearsing {ft['replay']['count']} frames of `{ft['replay']['frames']}` "
+                f"(weight {ft['config']['replay_weight']}, {ft['config']['replay_batch']} a step)")
     lines = [f"# The backbone fine-tuned {how}, against the shipped one", "",
              f"Written by `{out['script']}` from `{args.model}/eval.json`. Command: `{ft['command']}` "
              f"({ft['config']['steps']} steps of batch {ft['config']['batch']} on {ft['windows']} demo windows of "
