@@ -30,6 +30,7 @@ from .engine import EpisodeRecord
 __all__ = [
     "score_matrix",
     "aggregate",
+    "probability_of_improvement",
     "performance_profiles",
     "bootstrap_ci",
     "reciprocal_rank",
@@ -50,6 +51,23 @@ def score_matrix(records: Sequence[EpisodeRecord], method: str, tasks: Sequence[
                 raise ConfigError("records", f"{method} on {t}, training seed {s}", "hold no episode for this cell")
             out[si, ti] = float(np.mean(flags))
     return out, seeds
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """P(X_m > Y_m) averaged over tasks m: rliable's ``metrics.probability_of_improvement`` (Agarwal et al.,
+    NeurIPS 2021), vectorised.
+
+    Per task, the Mann-Whitney U statistic of X over Y (pairs of runs where X's score is greater, ties counting
+    one half) over ``runs_x x runs_y``; rliable computes it with one ``scipy.stats.mannwhitneyu`` call per task,
+    which inside its 2,000-draw bootstrap was about a fifth of the main job's wall time (profiled). The same
+    value as rliable's function (tested against it); identical columns give 0.5 as there.
+    """
+    x, y = np.asarray(scores_x, dtype=float), np.asarray(scores_y, dtype=float)
+    if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1]:
+        raise ConfigError("scores", f"{x.shape} and {y.shape}", "must be (runs, tasks) matrices with the same tasks")
+    dx = x[:, None, :] - y[None, :, :]
+    per_task = ((dx > 0).sum(axis=(0, 1)) + 0.5 * (dx == 0).sum(axis=(0, 1))) / (x.shape[0] * y.shape[0])
+    return float(np.mean(per_task))
 
 
 def aggregate(scores: Mapping[str, np.ndarray], *, baseline: str | None = "base", reps: int = 2000,
@@ -84,7 +102,7 @@ def aggregate(scores: Mapping[str, np.ndarray], *, baseline: str | None = "base"
             pairs[m] = (x, b)
         if pairs:
             with _global_seed(seed + 1):
-                p, c = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
+                p, c = rly.get_interval_estimates(pairs, probability_of_improvement, reps=reps,
                                                   random_state=np.random.RandomState(seed + 1))
             diffs = {m: x - bb for m, (x, bb) in pairs.items()}  # paired by (run, task)
             with _global_seed(seed + 2):

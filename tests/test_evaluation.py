@@ -8,6 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
+from vlapro_envs.errors import ConfigError
+
 from vlapro_envs.experiments.engine import EpisodeRecord, Method
 from vlapro_envs.experiments.evaluation import (
     EvalConfig,
@@ -16,7 +18,8 @@ from vlapro_envs.experiments.evaluation import (
     run_eval,
     table1_methods,
 )
-from vlapro_envs.experiments.stats import aggregate, bootstrap_ci, mean_reciprocal_rank, reciprocal_rank
+from vlapro_envs.experiments.stats import (aggregate, bootstrap_ci, mean_reciprocal_rank, probability_of_improvement,
+                                           reciprocal_rank)
 from vlapro_envs.memory.embedders import ExactMatchEmbedder
 
 from pipeline_support import tiny_pipeline as _tiny
@@ -172,6 +175,36 @@ def test_aggregates_follow_rliable():
     noisy = {"base": scores["base"], "same": np.clip(scores["base"] + rng.normal(0, 0.05, (3, 5)), 0, 1)}
     lo, hi = aggregate(noisy, reps=300)["same"]["diff_ci95"]
     assert lo < 0 < hi
+
+
+def test_probability_of_improvement_is_rliables_and_so_are_the_aggregates_built_on_it():
+    """The vectorised statistic equals rliable's per-task Mann-Whitney loop, on success-rate matrices with ties,
+    identical columns and unequal run counts, and inside the bootstrap (the aggregate's interval)."""
+    import rliable.library as rly
+    import rliable.metrics as metrics
+
+    from vlapro_envs.experiments.stats import _global_seed
+
+    rng = np.random.default_rng(4)
+    for runs_x, runs_y, tasks in ((1, 1, 10), (3, 3, 10), (5, 2, 4), (3, 1, 6)):
+        for _ in range(20):
+            x = rng.integers(0, 11, (runs_x, tasks)) / 10  # 10-episode success rates: many ties
+            y = rng.integers(0, 11, (runs_y, tasks)) / 10
+            y[:, 0] = x[0, 0] if runs_x == 1 else y[:, 0]
+            if runs_x == runs_y:
+                y[:, 1] = x[:, 1]  # an identical column
+            assert probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y), abs=1e-12)
+    x, y = rng.integers(0, 11, (3, 10)) / 10, rng.integers(0, 11, (3, 10)) / 10
+    with _global_seed(1):  # arch's bootstrap also draws from numpy's global generator
+        ours = rly.get_interval_estimates({"m": (x, y)}, probability_of_improvement, reps=200,
+                                          random_state=np.random.RandomState(1))
+    with _global_seed(1):
+        theirs = rly.get_interval_estimates({"m": (x, y)}, metrics.probability_of_improvement, reps=200,
+                                            random_state=np.random.RandomState(1))
+    assert np.ptp(np.ravel(ours[1]["m"])) > 0  # an interval, not a point
+    np.testing.assert_allclose(np.ravel(ours[1]["m"]), np.ravel(theirs[1]["m"]), atol=1e-12)
+    with pytest.raises(ConfigError, match="same tasks"):
+        probability_of_improvement(np.zeros((2, 3)), np.zeros((2, 4)))
 
 
 def test_bootstrap_ci():
