@@ -37,6 +37,15 @@ Measured in one run, on this machine:
    with the baseline, the base policy's forward at batch 1; ratios against it. The extractor's
    ``reset`` (once per episode; the zero-shot plan and the learned instruction embedding are
    memoised per instruction) is timed apart, cold (the text model already loaded).
+6. **The README's main job on a fresh clone** (run first). ``git clone`` of this checkout's HEAD into a
+   temporary folder, then the README's main-job command (its first ``bash`` block that runs
+   ``vlapro eval``: venv, ``pip install ".[eval]"``, the quick pipeline), each ``&&`` step timed
+   (the goal: the whole at most 5 minutes, install included). pip's download cache is whatever
+   this machine holds (the JSON records its size); a machine with an empty cache downloads more.
+   ``--no-main-job`` skips it.
+
+The three goal figures (the base's eval ratio, the per-sample fused forward at batch 1 and 32,
+the main job's time) head the results, measured in this one run.
 
 Needs a trained run (``--root``: the main job's ``vlapro eval --quick --root artifacts/quick``
 folder; built with the quick preset if missing). Writes ``docs/results/speed/engine_bench.{json,md,png}``.
@@ -45,9 +54,14 @@ folder; built with the quick preset if missing). Writes ``docs/results/speed/eng
 from __future__ import annotations
 
 import argparse
+import json
 import copy
 import os
+import re
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -294,6 +308,99 @@ def extractor_markdown(e: dict) -> list[str]:
             markdown_table(["per chunk", "us", "/ base forward", "reset, cold (ms)"], table)]
 
 
+MAIN_JOB_GOAL_S = 300.0
+"""The README's main job on a fresh machine, install included, at most 5 minutes (issue 39)."""
+EVAL_RATIO_GOAL = 0.8
+FUSED_RATIO_GOAL = 1.2
+
+
+def readme_main_job(readme: Path) -> list[str]:
+    """The README's main-job command split at ``&&``: its first ``bash`` block that runs ``vlapro eval``."""
+    for block in re.findall(r"```bash\n(.*?)```", readme.read_text(), re.DOTALL):
+        if "vlapro eval" in block:
+            return [step.strip() for step in " ".join(block.replace("\\\n", " ").split()).split(" && ")]
+    raise SystemExit(f"{readme.name} has no ```bash block that runs `vlapro eval`: nothing to time as the main job")
+
+
+def _tree_mb(path: Path) -> float:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 2**20 if path.is_dir() else 0.0
+
+
+def main_job_fresh(repo: Path, *, timeout_s: float = 1800.0) -> dict:
+    """Part 6: the README's main job in a fresh clone of ``repo``'s HEAD, each ``&&`` step timed (s)."""
+    steps = readme_main_job(repo / "README.md")
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "PYTHONHOME")}
+    venv_bin = str(Path(sys.prefix) / "bin")
+    env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if p != venv_bin)
+    cache = subprocess.run(["python3", "-m", "pip", "cache", "dir"], capture_output=True, text=True, env=env, timeout=60)
+    cache_mb = _tree_mb(Path(cache.stdout.strip())) if cache.returncode == 0 else None
+    deadline = time.monotonic() + timeout_s
+    with tempfile.TemporaryDirectory(prefix="vlapro-main-job-") as tmp:
+        clone = Path(tmp) / "vlapro-envs"
+        subprocess.run(["git", "clone", "--quiet", str(repo), str(clone)], check=True, timeout=300)
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=clone, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        timed = []
+        for step in steps:
+            t0 = time.perf_counter()
+            try:
+                p = subprocess.run(step, shell=True, cwd=clone, env=env, capture_output=True, text=True,
+                                   timeout=max(1.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                raise SystemExit(f"the main job ran past {timeout_s:.0f} s at `{step}`") from None
+            timed.append({"command": step, "wall_s": time.perf_counter() - t0})
+            if p.returncode:
+                raise SystemExit(f"the main job's step `{step}` failed (exit {p.returncode}):\n{p.stderr[-3000:]}")
+        venv_mb = _tree_mb(clone / ".venv")
+        printed = p.stdout.strip().splitlines()
+        written = sorted(clone.glob("artifacts/quick/eval/*_table1.json"))
+        phases = json.loads(written[0].read_text()).get("wall_s") if written else None  # the job's own split
+    install = sum(t["wall_s"] for t in timed if "vlapro eval" not in t["command"])
+    total = sum(t["wall_s"] for t in timed)
+    return {"commit": commit, "steps": timed, "install_s": install, "job_s": total - install, "total_s": total,
+            "goal_s": MAIN_JOB_GOAL_S, "pip_cache_mb": cache_mb, "venv_mb": venv_mb, "job_phases_s": phases,
+            "printed_tail": printed[-16:]}
+
+
+def goals_markdown(result: dict) -> list[str]:
+    """The three speed goals of issue 39, as this run measured them."""
+    rows = []
+    for r in result["steps"]:
+        rows.append([f"evaluation steps/s over raw Meta-World's, base, {r['task']} (same episodes)",
+                     f"{r['base_ratio']:.2f}", f">= {EVAL_RATIO_GOAL}", "met" if r["base_ratio"] >= EVAL_RATIO_GOAL else "missed"])
+    for bt, v in result["forward_us"].items():
+        rows.append([f"per-sample fused forward k=2 over the base's, batch {bt}", f"{v['per_sample_k2_ratio']:.2f}x",
+                     f"<= {FUSED_RATIO_GOAL}x", "met" if v["per_sample_k2_ratio"] <= FUSED_RATIO_GOAL else "missed"])
+    mj = result.get("main_job")
+    if mj:
+        rows.append(["the README's main job on a fresh clone, install included (s)",
+                     f"{mj['total_s']:.0f} (install {mj['install_s']:.0f}, job {mj['job_s']:.0f})",
+                     f"<= {mj['goal_s']:.0f}", "met" if mj["total_s"] <= mj["goal_s"] else "missed"])
+    else:
+        rows.append(["the README's main job on a fresh clone, install included (s)", "not measured in this run",
+                     f"<= {MAIN_JOB_GOAL_S:.0f}", ""])
+    return ["## The speed goals, measured in this run", "",
+            markdown_table(["figure", "measured", "goal", ""], rows)]
+
+
+def main_job_markdown(mj: dict) -> list[str]:
+    """Part 6's section."""
+    cache = "unknown" if mj["pip_cache_mb"] is None else f"{mj['pip_cache_mb']:.0f} MB"
+    md = ["", "## The README's main job on a fresh clone", "",
+          f"`git clone` of commit `{mj['commit'][:12]}` into a temporary folder, then the README's command, "
+          f"each step timed; pip's download cache held {cache} before the run (a machine with an empty one "
+          f"downloads what it lacks); the venv came to {mj['venv_mb']:.0f} MB.", "",
+          markdown_table(["step", "wall s"], [[f"`{t['command']}`", f"{t['wall_s']:.1f}"] for t in mj["steps"]]
+                         + [["total", f"{mj['total_s']:.1f}"]])]
+    ph = mj.get("job_phases_s")
+    if ph:
+        parts = ", ".join(f"{k.replace('_', ' ')} {v:.0f} s" for k, v in ph.items() if v is not None and k != "total")
+        rest = ph["total"] - sum(v for k, v in ph.items() if v is not None and k != "total")
+        md += ["", f"The job's own split (its results JSON's `wall_s`): {parts}, the rest (fitting the learned "
+               f"extractor, its accuracy, the statistics and the report) {rest:.0f} s, of {ph['total']:.0f} s."]
+    return md
+
+
 def render(result: dict) -> str:
     """The results Markdown of one ``result`` (what :func:`main` writes to JSON)."""
     rows, fwd, bk = result["steps"], result["forward_us"], result["backends"]
@@ -305,6 +412,7 @@ def render(result: dict) -> str:
         f" Measured alone by `{f['command']}`; load average at its end {loads(f['load_average'])}.")
     md = ["# Rollout engine benchmark", "", f"`{result['command']}`; load average at the end "
           f"{loads(result['load_average'])} (2 cores, shared with other work: ratios, not absolute times).", "",
+          *goals_markdown(result), "",
           "## Evaluation steps/s against raw Meta-World (one core)", "",
           f"Medians of {repeats} interleaved rounds. Raw, same episodes: the task's Meta-World env reset from each "
           "episode's seed and stepped with the actions the base job sent it (resets included); raw, random steps: "
@@ -332,6 +440,8 @@ def render(result: dict) -> str:
           "(success or step count) run alone than in their job's batch."]
     if result.get("extractors"):
         md += extractor_markdown(result["extractors"])
+    if result.get("main_job"):
+        md += main_job_markdown(result["main_job"])
     return "\n".join(md)
 
 
@@ -344,6 +454,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-ray", action="store_true")
     ap.add_argument("--out", type=Path, default=RESULTS / "speed" / "engine_bench")
     ap.add_argument("--trials", type=int, default=300, help="interleaved trials of the fused-forward timing")
+    ap.add_argument("--no-main-job", action="store_true",
+                    help="skip part 6, the README's main job on a fresh clone (about 5 minutes)")
     ap.add_argument("--forward-only", action="store_true",
                     help="measure the fused forward alone and write it into the existing results")
     a = ap.parse_args(argv)
@@ -375,6 +487,11 @@ def main(argv=None) -> dict:
         print(md[md.index("## Fused forward"):md.index("## Batching")].strip())
         print(md[md.index("## Extractor per chunk"):].strip())
         return result
+    main_job = None  # first: the part whose figure is absolute seconds, before this process holds models and envs
+    if not a.no_main_job:
+        print("part 6: the README's main job on a fresh clone", file=sys.stderr, flush=True)
+        main_job = main_job_fresh(ROOT)
+        print(f"part 6 done: {main_job['total_s']:.0f} s", file=sys.stderr, flush=True)
     tasks = [t for t in a.tasks.split(",") if t]
     seeds = tuple(range(1000, 1000 + a.episodes))
     rows = []
@@ -415,6 +532,10 @@ def main(argv=None) -> dict:
                           "identical_to_local_1": ref is None or [r.to_dict() for r in recs] == ref}
         if ref is None:
             ref = [r.to_dict() for r in recs]
+    if not a.no_ray:
+        import ray
+
+        ray.shutdown()  # its idle workers would otherwise run beside the parts below
     diffs = total = 0
     for job in jl:
         together = run_job(job)
@@ -423,7 +544,7 @@ def main(argv=None) -> dict:
             total += 1
             diffs += (alone.success, alone.steps) != (r.success, r.steps)
     fwd = forward_ratios(run, a.trials)
-    result = {"command": command, "steps": rows, "repeats": a.repeats,
+    result = {"main_job": main_job, "command": command, "steps": rows, "repeats": a.repeats,
               "backends": {"jobs": len(jl), "episodes": sum(len(j.seeds) for j in jl), **backends},
               "rounding": {"episodes": total, "outcome_differs": diffs}, "forward_us": fwd,
               "extractors": extractor_latency(run),
