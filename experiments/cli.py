@@ -22,7 +22,8 @@ from typing import Any, Sequence
 
 from vlapro_envs.errors import ConfigError, UnknownTaskError, VLAProError
 
-from .cliargs import SuggestingParser, family, int_list, name_list, nonneg_int, pos_float, pos_int, task_name, task_names
+from .cliargs import (SuggestingParser, family, int_list, name_list, nonneg_int, pos_float, pos_int, pos_int_or_end,
+                      task_name, task_names)
 from .engine import make_backend
 
 __all__ = ["main", "eval_config", "CLIError"]
@@ -264,7 +265,7 @@ def eval_config(args: argparse.Namespace) -> Any:
         progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv),
         perception=args.perception, visual=args.visual, train_on=args.train_on,
         gate_fit=GateFitConfig(chunks=args.gate_chunks, credit=args.gate_credit, loto_base=not args.no_gate_loto_base,
-                               continuation=args.gate_continuation))
+                               continuation=args.gate_continuation, stretch=args.gate_stretch))
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -555,6 +556,8 @@ def _main(argv: Sequence[str] | None) -> int:
                    "(default 4; two continuations each)")
     p.add_argument("--gate-continuation", type=pos_int, default=None,
                    help="at most this many steps per credit continuation (default: to the episode's end)")
+    p.add_argument("--gate-stretch", type=pos_int_or_end, default=1, metavar="M|end", help="chunks of memories in "
+                   "the credit's memory continuation before the base (default 1: the chunk alone; end: to the episode's end)")
     p.add_argument("--no-gate-loto-base", action="store_true",
                    help="fit the gate on the run's own base (trained on each seen task) instead of leave-one-task-out bases")
     p.add_argument("--max-steps", type=pos_int, default=500)

@@ -27,7 +27,7 @@ from typing import Any, Sequence
 from vlapro_envs.errors import VLAProError, short_repr
 
 __all__ = ["FlagValueError", "SuggestingParser", "family", "int_list", "name_list", "nonneg_int", "pos_int",
-           "pos_float", "task_name", "task_names"]
+           "pos_int_or_end", "pos_float", "task_name", "task_names"]
 
 
 class FlagValueError(VLAProError, argparse.ArgumentTypeError):
@@ -52,6 +52,16 @@ def nonneg_int(text: str) -> int:
 def pos_int(text: str) -> int:
     """An int >= 1 (a count)."""
     return _int(text, 1, "an int >= 1")
+
+
+def pos_int_or_end(text: str) -> int | None:
+    """An int >= 1 (chunks), or ``end`` (``None``: to the episode's end; ``--gate-stretch``)."""
+    if text.strip().lower() == "end":
+        return None
+    try:
+        return pos_int(text)
+    except FlagValueError:
+        raise FlagValueError(f"{short_repr(text)} is neither an int >= 1 (chunks) nor 'end'") from None
 
 
 def pos_float(text: str) -> float:

@@ -21,11 +21,14 @@ gated rows' gates (``vlapro[<extractor>,k=<k>,gate=loto-<extractor>-k<k>]``) in 
    ``vlapro`` row would with an always-open gate (the *trunk*), on the episode seeds of the gate
    fit. At ``chunks`` chunk boundaries of each episode, drawn with a seeded generator, it saves the
    episode (:func:`vlapro_envs.envstate.snapshot_episode`), restores it into two spare envs and
-   runs both continuations to the episode's end: the memories on for that chunk (the trunk's own
-   chunk), then the base; and the base for that chunk, then the base. The chunk's credit is the
-   first's success minus the second's. Both continuations run the base after the chunk, so they
-   need none of the memory wrapper's state; the policy runner's state at a chunk boundary is the
-   instruction alone (a chunk is planned from the observation at its start).
+   runs both continuations to the episode's end: the memories on for ``stretch`` chunks (the
+   first is the trunk's own chunk; each later one planned as the trunk plans it), then the base;
+   and the base throughout. The chunk's credit is the first's success minus the second's
+   (:func:`chunk_credit`). A stretch over one chunk carries the memory wrapper's episode state
+   (:meth:`~vlapro_envs.wrappers.memory.ProceduralMemoryWrapper.episode_state`) and a copy of the
+   extractor in its episode's state (:func:`copy_extractor`) into the spare env's wrapper; the
+   policy runner's state at a chunk boundary is the instruction alone (a chunk is planned from the
+   observation at its start).
 3. **The fit** (:func:`vlapro_envs.policies.gate.fit_gate`): the thresholds that maximise the summed
    credit of the chunks the gate opens, "always closed" included, thresholds with room; saved as
    ``<run>/gates/loto-<extractor>-k<k>.json`` with the fit's settings in ``report["fit"]`` (a
@@ -64,12 +67,15 @@ from .methods import PolicyController, load_run_context
 
 __all__ = [
     "GATE_FIT",
+    "STRETCH_END",
     "CREDITS",
     "REWARD_BOUND",
     "LOTO_DIR",
     "GateFitConfig",
     "GateFitError",
     "chunk_credit",
+    "copy_extractor",
+    "ContinuationRunner",
     "credit_method",
     "credit_jobs",
     "credit_samples",
@@ -89,6 +95,8 @@ CREDITS = ("chunk", "return", "switch")
 """What a chunk's credit measures (:func:`chunk_credit`)."""
 REWARD_BOUND = 10.0
 """Meta-World's per-step reward is at most 10: the ``return`` credit counts each step after a success at it."""
+STRETCH_END = "end"
+"""Job option ``credit_stretch`` of a stretch to the episode's end (:class:`GateFitConfig`'s ``stretch=None``)."""
 LOTO_DIR = "loto"
 """``<run>/gates/loto/<task>/``: the leave-one-task-out base of ``task`` (``base_lora``, ``policy``, ``loto.json``).
 Under the run's ``gates`` folder, which the engine's checkpoint fingerprints leave out of the run's digest,
@@ -101,7 +109,8 @@ class GateFitError(ConfigError):
 
 @dataclass(frozen=True)
 class GateFitConfig:
-    """How :func:`fit_credit_gates` fits a gate (module docstring).
+    """How :func:`fit_credit_gates` fits a gate (module docstring). ``to_dict`` leaves ``stretch`` out at its
+    default (1), so the fit signatures of gates saved before it existed still match (:func:`fit_signature`).
 
     Args:
         chunks: chunk boundaries credited per episode, drawn without replacement from the
@@ -119,6 +128,13 @@ class GateFitConfig:
         continuation: at most this many steps per continuation after its chunk's start (``None``:
             to the episode's end, ``max_steps``). A cap makes the credit "success within that many
             steps"; it bounds the cost.
+        stretch: chunks the memory continuation runs the memories for, from the credited chunk on,
+            before the base takes over (``m``; 1: the chunk alone, the default; ``None``: to the
+            episode's end, a rerun of the trunk from the chunk on). Each later chunk of the stretch
+            is planned as the trunk plans it: the job's extractor (in the episode's state, with its
+            history) gives the query state, top-k memories are retrieved and fused. The cost in env
+            steps is the same for every ``m``; the memory continuation also runs the extractor and
+            retrieval at each of its chunk boundaries.
     """
 
     chunks: int = 4
@@ -127,6 +143,7 @@ class GateFitConfig:
     min_gap: float = 1e-3
     seed: int = 0
     continuation: int | None = None
+    stretch: int | None = 1
 
     def __post_init__(self) -> None:
         check_int("GateFitConfig.chunks", self.chunks, low=1, high=1000, error=GateFitError)
@@ -137,9 +154,18 @@ class GateFitConfig:
         check_int("GateFitConfig.seed", self.seed, low=0, error=GateFitError)
         if self.continuation is not None:
             check_int("GateFitConfig.continuation", self.continuation, low=1, error=GateFitError)
+        if self.stretch is not None:
+            try:
+                check_int("GateFitConfig.stretch", self.stretch, low=1, error=GateFitError)
+            except GateFitError:
+                raise GateFitError("GateFitConfig.stretch", self.stretch, "must be an int >= 1 (chunks of memories "
+                                   "before the base) or None (memories to the episode's end)") from None
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if d["stretch"] == 1:  # the default: signatures (and saved gates) of the fit before stretches stay as they were
+            del d["stretch"]
+        return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "GateFitConfig":
@@ -152,12 +178,16 @@ def chunk_credit(entry: Mapping[str, Any], *, trunk_success: bool, credit: str =
     """A chunk's credit from its two continuations (one entry of a ``gate_credit`` record's ``credit`` log).
 
     With ``s`` the episode's saved state at the chunk's start, ``S(.)`` a continuation's success
-    (1 or 0) by the episode's end:
+    (1 or 0) by the episode's end (or its step cap), ``m`` the stretch (:class:`GateFitConfig`'s
+    ``stretch``, recorded in the entry as ``"stretch"`` when it is not 1; ``None``: to the end):
 
-    * ``"chunk"``: ``S(memories on this chunk, then the base | s) - S(the base on this chunk, then the base | s)``,
-      the chunk's own effect: the advantage of opening the gate on this one chunk over the base's
-      value, the one-step policy improvement from the base;
-    * ``"return"``: the same two continuations compared by ``G / (REWARD_BOUND * L)``, ``G`` the
+    * ``"chunk"``: ``S(memories on for m chunks from this one, then the base | s) - S(the base throughout | s)``.
+      With ``m = 1`` (the default) it is the chunk's own effect: the advantage of opening the gate on
+      this one chunk over the base's value, the one-step policy improvement from the base. With
+      ``m > 1`` it credits the chunk with the effect of a stretch of ``m`` open chunks starting at
+      it, which sees a memory whose help needs several chunks in a row (the stretch's first chunk
+      is the trunk's own; each later one is planned as the trunk plans it);
+    * ``"return"``: the same two continuations (the memory one over its stretch) compared by ``G / (REWARD_BOUND * L)``, ``G`` the
       continuation's summed Meta-World reward with every step after a success counted at
       :data:`REWARD_BOUND`, ``L`` the steps it may run (its ``limit``): the difference of the mean
       per-step shaped reward, in ``[-1, 1]``. Meta-World's reward grows as the gripper, object and
@@ -318,16 +348,87 @@ def build_loto_bases(run: str | Path, tasks: Sequence[str], *, datasets: str | P
 # -- the credit rollouts ---------------------------------------------------------------------------
 
 
+def copy_extractor(extractor: Any, pristine: Any = None) -> Any:
+    """A copy of ``extractor`` in its episode's state that shares nothing live with it.
+
+    The engine gives each episode ``copy.copy`` of the job's extractor (``pristine``), which relies
+    on the extractors' convention (``ZeroShotExtractor.reset``, ``TokenExtractor.reset``): ``reset``
+    and the calls *rebind* the attributes that hold the episode's state (plan, stage, scene view,
+    frames, instruction) and mutate no shared one but memo caches (models, embedders, configs). So
+    an attribute still ``pristine``'s own object is shared and every other one (the episode's state)
+    deep-copied: the copy continues the episode as the original would, neither moving the other.
+
+    Example:
+        >>> from vlapro_envs.policies.oracle_extractor import OracleExtractor
+        >>> e = OracleExtractor()
+        >>> copy_extractor(e, e) is not e
+        True
+    """
+    import copy
+
+    if not hasattr(extractor, "__dict__"):
+        return copy.deepcopy(extractor)
+    shared = vars(pristine) if pristine is not None and hasattr(pristine, "__dict__") else {}
+    out = copy.copy(extractor)
+    for name, value in vars(extractor).items():
+        if not (name in shared and shared[name] is value):
+            out.__dict__[name] = copy.deepcopy(value)
+    return out
+
+
+class ContinuationRunner(PolicyController):
+    """Plans a branch's continuations: row ``r`` runs the memories for its first ``stretch[r]`` chunks, then the base.
+
+    A memory row's first chunk is the trunk's own (``first`` of :meth:`reset`: row -> its planned
+    actions); each later chunk of its stretch is planned as the trunk plans it, from its memory
+    wrapper's ``info["memory"]`` (the extractor's query state given the history, top-k, eq. 6).
+    At a boundary the rows in their stretch are planned in one forward and the others (the base)
+    in another: with ``stretch`` 1 everywhere, one base forward of all rows, as before stretches.
+    """
+
+    def __init__(self, ctx: Any, job: Job, stretch: Sequence[float]) -> None:
+        super().__init__(ctx, job)
+        self.kind, self.log = "vlapro", False
+        self.stretch = [float(m) for m in stretch]
+
+    def reset(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], first: Mapping[int, np.ndarray] | None = None) -> None:
+        super().reset(obs, infos)
+        self.first = dict(first or {})
+
+    def _weights_and_instruction(self, i: int, info: Mapping[str, Any]) -> tuple[dict[str, float], str]:
+        if self.t // self.H >= self.stretch[i] or self.t == 0:  # past the stretch, or the trunk's own first chunk
+            return {}, self.instructions[i]
+        return super()._weights_and_instruction(i, info)
+
+    def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
+        if self.t % self.H == 0:
+            j, idx = self.t // self.H, np.flatnonzero(active)
+            if j == 0:  # every row's first chunk planned on the base; the memory rows then take the trunk's
+                self.plan_chunks(idx, obs, infos)
+                for r, actions in self.first.items():
+                    self.actions[r] = actions
+            else:
+                on = np.array([i for i in idx if j < self.stretch[i]], dtype=int)
+                self.plan_chunks(np.array([i for i in idx if j >= self.stretch[i]], dtype=int), obs, infos)
+                self.plan_chunks(on, obs, infos)
+        a = self.actions[:, self.t % self.H]
+        self.t += 1
+        return a
+
+
 class CreditController(PolicyController):
     """The ``vlapro`` row with an always-open gate (the trunk), branching at its credited chunks (module docstring).
 
     Each credited chunk adds to the episode's log ``credit`` one entry ``{"chunk", "step", "limit",
-    "features", "memory": outcome, "base": outcome}`` (``limit``: the steps a continuation may run),
-    an outcome being the continuation's ``success``, ``steps`` (run after the chunk's start),
-    ``reward`` (summed) and last ``stage``.
+    "features", "memory": outcome, "base": outcome}`` (``limit``: the steps a continuation may run;
+    with a stretch other than 1 also ``"stretch"``: its chunks, ``None`` to the end), an outcome
+    being the continuation's ``success``, ``steps`` (run after the chunk's start), ``reward``
+    (summed) and last ``stage``. ``branch(env, i)``: a memory wrapper on spare ``env`` that
+    continues trunk episode ``i``'s retrieval state (used when the stretch is over 1 chunk).
     """
 
-    def __init__(self, ctx: Any, job: Job, trunk: list[Any], spare: Callable[[int], Any]) -> None:
+    def __init__(self, ctx: Any, job: Job, trunk: list[Any], spare: Callable[[int], Any],
+                 branch: Callable[[Any, int], Any] | None = None) -> None:
         super().__init__(ctx, job)
         self.kind, self.log = "vlapro", True  # the trunk is the vlapro row (its retrieval log too)
         self.job = job
@@ -338,6 +439,12 @@ class CreditController(PolicyController):
         self.seed = int(job.option("credit_seed", GateFitConfig.seed))
         cap = job.option("credit_steps")
         self.cap = None if cap is None else int(cap)
+        m = job.option("credit_stretch", 1)
+        self.stretch: int | None = None if m == STRETCH_END else int(m)
+        self.branch = branch
+        if self.stretch != 1 and branch is None:
+            raise GateFitError("CreditController branch", branch, "must be given for a stretch over one chunk "
+                               "(the memory wrapper that continues a trunk episode)")
 
     def reset(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
         super().reset(obs, infos)
@@ -363,29 +470,27 @@ class CreditController(PolicyController):
         envs = []
         for j, i in enumerate(rows):
             snap = snapshot_episode(self.trunk[i].env)  # the suite env under gym.make's wrappers, below the memory wrapper
-            for b in (0, 1):  # 0: memories on this chunk; 1: the base on it
+            for b in (0, 1):  # 0: memories on for the stretch; 1: the base throughout
                 env = self.spare(2 * j + b)
                 restore_episode(env, snap)
+                if b == 0 and self.stretch != 1:  # later chunks of the stretch retrieve: the trunk's wrapper state, copied
+                    env = self.branch(env, i)
                 envs.append(env)
         start = c * self.H
         limit = self.job.max_steps - start if self.cap is None else min(self.cap, self.job.max_steps - start)
-        runner = PolicyController(self.ctx, self.job)
-        runner.kind, runner.log = "base", False  # after the chunk, both run the base (the engine's base row)
+        m = math.inf if self.stretch is None else self.stretch
+        runner = ContinuationRunner(self.ctx, self.job, [m if b == 0 else 0 for _ in rows for b in (0, 1)])
         x = np.stack([np.asarray(obs[i]) for i in rows for _ in (0, 1)])
-        binfos = [{"instruction": self.instructions[i]} for i in rows for _ in (0, 1)]
-        runner.reset(x, binfos)
+        binfos: list[Mapping[str, Any]] = [{"instruction": self.instructions[i]} for i in rows for _ in (0, 1)]
+        runner.reset(x, binfos, first={2 * j: self.actions[i] for j, i in enumerate(rows)})  # the trunk's own chunk
         out = [{"success": False, "steps": 0, "reward": 0.0, "stage": int(infos[i]["stage"])} for i in rows for _ in (0, 1)]
         active = np.ones(len(envs), dtype=bool)
         while active.any():
-            u = runner.t
             a = runner.act(x, binfos, active)
-            if u == 0:  # the memory continuation's first chunk is the trunk's own chunk, exactly
-                for j, i in enumerate(rows):
-                    runner.actions[2 * j] = self.actions[i]
-                a = runner.actions[:, 0]
             for r in np.flatnonzero(active):
                 o, rew, term, trunc, info = envs[r].step(a[r])
                 x[r] = o
+                binfos[r] = info
                 rec = out[r]
                 rec["steps"] += 1
                 rec["reward"] += float(rew)
@@ -394,9 +499,11 @@ class CreditController(PolicyController):
                 if term or trunc or rec["steps"] >= limit:
                     active[r] = False
         for j, i in enumerate(rows):
-            self.credit[i].append({"chunk": c, "step": start, "limit": limit,
-                                   "features": dict(infos[i]["memory"]["gate_features"]),
-                                   "memory": out[2 * j], "base": out[2 * j + 1]})
+            entry = {"chunk": c, "step": start, "limit": limit, "features": dict(infos[i]["memory"]["gate_features"]),
+                     "memory": out[2 * j], "base": out[2 * j + 1]}
+            if self.stretch != 1:
+                entry["stretch"] = self.stretch
+            self.credit[i].append(entry)
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
         return {**super().extra(i, info), "credit": self.credit[i]}
@@ -407,8 +514,9 @@ def build_credit_method(job: Job, cache: dict) -> tuple[CreditController, Callab
 
     Job options: ``embedder``, ``exclude`` (the task's own memory, left out), ``source``,
     ``policy`` (the leave-one-task-out base, relative to the run), ``credit_chunks``,
-    ``credit_seed``, ``credit_steps`` (:class:`GateFitConfig`'s ``chunks``, ``seed``,
-    ``continuation``). State observations only; no perception wrapper (its state is not copied).
+    ``credit_seed``, ``credit_steps``, ``credit_stretch`` (:class:`GateFitConfig`'s ``chunks``,
+    ``seed``, ``continuation``, ``stretch``; :data:`STRETCH_END` for ``None``). State observations
+    only; no perception wrapper (its state is not copied).
     """
     import copy
 
@@ -446,7 +554,12 @@ def build_credit_method(job: Job, cache: dict) -> tuple[CreditController, Callab
     def spare(j: int) -> Any:  # continuation envs: the same pool, past the job's own episodes
         return pooled_env(cache, env_id, n + j, max_steps=job.max_steps, **kwargs)
 
-    return CreditController(ctx, job, trunk, spare), make
+    def branch(env: Any, i: int) -> Any:  # spare env (holding trunk episode i's state) under a memory wrapper that continues it
+        w = ProceduralMemoryWrapper(env, bank, base_ext, None, k=min(int(k), len(bank)), chunk_len=ctx.horizon, gate=gate)
+        w.restore_episode_state(trunk[i].episode_state(), copy_extractor(trunk[i].extractor, base_ext))
+        return w
+
+    return CreditController(ctx, job, trunk, spare, branch), make
 
 
 # -- jobs, samples and the fit ------------------------------------------------------------------------
@@ -474,6 +587,8 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
             jobs.append(Job(Method("base"), t, tuple(seeds), train_seed, str(run), max_steps, options=common))
             credit = (("exclude", t), ("source", t), ("credit_chunks", config.chunks), ("credit_seed", config.seed))
             credit += (("credit_steps", config.continuation),) if config.continuation is not None else ()
+            if config.stretch != 1:  # left out at 1: the jobs (and checkpoints) of the fit before stretches stay valid
+                credit += (("credit_stretch", STRETCH_END if config.stretch is None else int(config.stretch)),)
             for e in extractors:
                 jobs.append(Job(credit_method(e, k), t, tuple(seeds), train_seed, str(run), max_steps,
                                 options=common + credit))

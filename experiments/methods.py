@@ -239,9 +239,16 @@ class PolicyController:
 
     def act(self, obs: np.ndarray, infos: Sequence[Mapping[str, Any]], active: np.ndarray) -> np.ndarray:
         if self.t % self.H == 0:
-            import torch
+            self.plan_chunks(np.flatnonzero(active), obs, infos)
+        a = self.actions[:, self.t % self.H]
+        self.t += 1
+        return a
 
-            idx = np.flatnonzero(active)
+    def plan_chunks(self, idx: np.ndarray, obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
+        """Plan the chunk of episodes ``idx`` (at a chunk boundary) in one batched forward, each under its fused adapter."""
+        import torch
+
+        if len(idx):
             plans = [self._weights_and_instruction(i, infos[i]) for i in idx]
             emb = self.ctx.encoder([p[1] for p in plans])
             weights = [p[0] for p in plans]
@@ -258,9 +265,6 @@ class PolicyController:
                     self.ctx.handle.deactivate()
             self.chunks[idx] = out.numpy()
             self.actions[idx] = np.clip(self.chunks[idx], -1.0, 1.0)  # clipped once per chunk, not once per step
-        a = self.actions[:, self.t % self.H]
-        self.t += 1
-        return a
 
     def extra(self, i: int, info: Mapping[str, Any]) -> dict[str, Any]:
         return {"queries": self.queries[i]} if self.log else {}

@@ -14,7 +14,8 @@ min_score`` and ``margin >= min_margin`` and, when ``require_action_agreement``,
 agree; otherwise the chunk runs the base. :func:`fit_gate` picks the gate on **seen tasks only**
 from :class:`GateSample` chunks, each with its own ``gain``: the chunk's credit, what running the
 memories on that chunk changed (:mod:`vlapro_envs.experiments.gate_fit` measures it by rerunning
-the episode from the chunk's saved state with and without the memory). The search
+the episode from the chunk's saved state with and without the memory; with a stretch ``m > 1``, the
+memory on for ``m`` chunks from that one). The search
 (:func:`best_gate`) maximises the summed credit of the chunks the gate opens, over "always
 closed", "always open" and every threshold pair; each threshold is a midpoint between two
 observed values at least ``min_gap`` apart (:func:`threshold_candidates`), so it never sits in
@@ -126,7 +127,8 @@ class GateSample:
 
     ``gain``: the chunk's own credit, what fusing the memories on this chunk changed against the
     base on it (:mod:`vlapro_envs.experiments.gate_fit`: success of the continuation from the
-    chunk's saved state with the memory on for the chunk minus with the base on it). The search
+    chunk's saved state with the memory on for the chunk, or for its ``stretch`` of chunks from it,
+    then the base, minus with the base throughout). The search
     weighs each chunk by it, so a chunk counts once, however long its episode.
     """
 

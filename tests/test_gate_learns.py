@@ -24,6 +24,7 @@ from vlapro_envs.policies.gate import (
     threshold_candidates,
 )
 
+from gate_support import drive_credit_job
 from pipeline_support import tiny_pipeline
 
 F = GateFeatures
@@ -204,29 +205,6 @@ def tiny_run(tmp_path_factory):
     return root
 
 
-def _drive(job, cache):
-    """The engine's loop (engine_episodes.run_job), keeping each trunk episode's per-step rewards."""
-    from vlapro_envs.experiments.gate_fit import build_credit_method
-
-    ctrl, make = build_credit_method(job, cache)
-    envs = [make(i) for i in range(len(job.seeds))]
-    first = [e.reset(seed=s) for e, s in zip(envs, job.seeds)]
-    obs = np.stack([o for o, _ in first])
-    infos = [i for _, i in first]
-    ctrl.reset(obs, infos)
-    active = np.ones(len(envs), dtype=bool)
-    rewards = [[] for _ in envs]
-    while active.any():
-        actions = ctrl.act(obs, infos, active)
-        for i in np.flatnonzero(active):
-            o, r, term, trunc, info = envs[i].step(actions[i])
-            obs[i], infos[i] = o, info
-            rewards[i].append(float(r))
-            if term or trunc or len(rewards[i]) >= job.max_steps:
-                active[i] = False
-    return ctrl, rewards
-
-
 def test_the_memory_continuation_of_the_last_chunk_is_the_trunk_itself(tiny_run):
     """On the last chunk "memories on, then the base" is what the trunk did: same steps, bit-identical rewards."""
     from vlapro_envs.experiments.engine import Job
@@ -235,7 +213,7 @@ def test_the_memory_continuation_of_the_last_chunk_is_the_trunk_itself(tiny_run)
     run = str(tiny_run / "seed_0")
     opts = (("embedder", "hash"), ("exclude", "push"), ("source", "push"), ("credit_chunks", 3), ("credit_seed", 0))
     job = Job(credit_method("oracle", 1), "push", (2000, 2001), 0, run, 24, options=opts)
-    ctrl, rewards = _drive(job, {})
+    ctrl, rewards, _ = drive_credit_job(job, {})
     for i, per in enumerate(rewards):
         entries = {e["chunk"]: e for e in ctrl.credit[i]}
         assert set(entries) == {0, 1, 2}  # 3 chunks of 8 in 24 steps, all credited

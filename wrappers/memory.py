@@ -221,6 +221,42 @@ class ProceduralMemoryWrapper(gym.Wrapper[ObsType, ActType, ObsType, ActType], g
             self.handle.activate({r.task: r.weight for r in self._retrieved})
         append_dedup(self._history, query)
 
+    def episode_state(self) -> dict[str, Any]:
+        """A copy of this episode's retrieval state at the current step, for :meth:`restore_episode_state`.
+
+        What the next chunk boundary reads and writes: ``H_<t`` (``history``), the step count,
+        the chunk index, the current chunk's query state, retrieved memories and gate verdict
+        (with the features it read). The extractor's own per-episode state is not in it: the
+        caller copies the extractor (:func:`vlapro_envs.experiments.gate_fit.copy_extractor`).
+        Used to branch an episode at a chunk boundary with the wrapped env's snapshot
+        (:func:`vlapro_envs.envstate.snapshot_episode`).
+        """
+        if self._needs_reset:
+            raise ResetNeeded("ProceduralMemoryWrapper.episode_state: no episode is running (reset() first)")
+        return {"history": list(self._history), "steps": self._steps, "chunk": self._chunk, "query": self._query,
+                "retrieved": list(self._retrieved), "gated": self._gated,
+                "gate_features": None if self._gate_features is None else dict(self._gate_features)}
+
+    def restore_episode_state(self, state: dict[str, Any], extractor: Any) -> None:
+        """Continue another wrapper's episode from its :meth:`episode_state` with ``extractor`` (in that
+        episode's state) as this wrapper's extractor; the wrapped env must hold the same episode
+        (:func:`vlapro_envs.envstate.restore_episode`). The current chunk's fused adapter, if this wrapper
+        has a module, is loaded as that episode had it."""
+        if not (callable(extractor) and callable(getattr(extractor, "reset", None))):
+            raise WrapperArgumentError(f"extractor must have reset(instruction) and __call__, got {extractor!r}")
+        self._end_chunk()
+        self.extractor = extractor
+        self._history = list(state["history"])
+        self._steps = int(state["steps"])
+        self._chunk = int(state["chunk"])
+        self._query = state["query"]
+        self._retrieved = list(state["retrieved"])
+        self._gated = bool(state["gated"])
+        self._gate_features = None if state["gate_features"] is None else dict(state["gate_features"])
+        self._needs_reset = False
+        if self.handle is not None and self._retrieved and not self._gated:
+            self.handle.activate({r.task: r.weight for r in self._retrieved})
+
     def _end_chunk(self) -> None:
         """Algorithm 1 line 14: unload the fused adapter; the module is the base model again."""
         if self.handle is not None and self.handle.active:
