@@ -465,14 +465,14 @@ class CreditController(PolicyController):
 
     def _branch(self, c: int, rows: list[int], obs: np.ndarray, infos: Sequence[Mapping[str, Any]]) -> None:
         """Both continuations of each of ``rows`` from chunk ``c``'s start, batched together."""
-        from vlapro_envs.envstate import snapshot_episode, restore_episode
-
-        envs = []
+        from vlapro_envs.envstate import restore_episode, snapshot_episode
+        envs, plain = [], []
         for j, i in enumerate(rows):
             snap = snapshot_episode(self.trunk[i].env)  # the suite env under gym.make's wrappers, below the memory wrapper
             for b in (0, 1):  # 0: memories on for the stretch; 1: the base throughout
                 env = self.spare(2 * j + b)
                 restore_episode(env, snap)
+                plain.append(env)
                 if b == 0 and self.stretch != 1:  # later chunks of the stretch retrieve: the trunk's wrapper state, copied
                     env = self.branch(env, i)
                 envs.append(env)
@@ -486,8 +486,10 @@ class CreditController(PolicyController):
         out = [{"success": False, "steps": 0, "reward": 0.0, "stage": int(infos[i]["stage"])} for i in rows for _ in (0, 1)]
         active = np.ones(len(envs), dtype=bool)
         while active.any():
-            a = runner.act(x, binfos, active)
+            t, a = runner.t, runner.act(x, binfos, active)  # t: the step about to run
             for r in np.flatnonzero(active):
+                if envs[r] is not plain[r] and t + 1 > (runner.stretch[r] - 1) * self.H:
+                    envs[r] = plain[r]  # past its stretch's last retrieval: nothing reads the wrapper's any more
                 o, rew, term, trunc, info = envs[r].step(a[r])
                 x[r] = o
                 binfos[r] = info

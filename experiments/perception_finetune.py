@@ -284,10 +284,7 @@ class JointTrainer:
             if shift:
                 xp, ps = random_shift(xp, shift, gen, return_shift=True)
             prev = self.backbone.net(xp, ps)
-        true = d.labels[d.row[i]]
-        aux = perception_loss(pred, true, self.bcfg, self.backbone.std)
-        if self.bcfg.points and c.heatmap > 0:
-            aux = aux + c.heatmap * heatmap_loss(logits, true, self.bcfg, tuple(x.shape[-2:]), xs)
+        aux = self._perception_loss(pred, logits, d.labels[d.row[i]], x, xs)
         state = d.state[idx].clone()
         state[:, list(BACKBONE_SLOTS["obj"])] = pred[:, self.obj:self.obj + 3]
         state[:, list(BACKBONE_SLOTS["goal"])] = pred[:, self.goal:self.goal + 3]
@@ -298,16 +295,20 @@ class JointTrainer:
 
     def _replay_loss(self, rows: np.ndarray, shift: int, gen: torch.Generator) -> torch.Tensor:
         """The backbone's own perception loss (its training's, heatmap term included) on rehearsal frames ``rows``."""
-        r, c = self.replay, self.config
+        r = self.replay
         x = frames_to_input(r.rgb[rows], None if r.depth is None else r.depth[rows], self.bcfg)
         xs = None
         if shift:
             x, xs = random_shift(x, shift, gen, return_shift=True)
         pred, logits = self.backbone.net(x, xs, with_logits=True)
-        true = r.labels[rows]
+        return self._perception_loss(pred, logits, r.labels[rows], x, xs)
+
+    def _perception_loss(self, pred: torch.Tensor, logits: torch.Tensor, true: torch.Tensor, x: torch.Tensor,
+                         xs: torch.Tensor | None) -> torch.Tensor:
+        """The backbone's own training loss on input ``x`` (shift ``xs``): readout, plus the heatmap term."""
         loss = perception_loss(pred, true, self.bcfg, self.backbone.std)
-        if self.bcfg.points and c.heatmap > 0:
-            loss = loss + c.heatmap * heatmap_loss(logits, true, self.bcfg, tuple(x.shape[-2:]), xs)
+        if self.bcfg.points and self.config.heatmap > 0:
+            loss = loss + self.config.heatmap * heatmap_loss(logits, true, self.bcfg, tuple(x.shape[-2:]), xs)
         return loss
 
     def losses(self, idx: torch.Tensor) -> dict[str, float]:
