@@ -194,7 +194,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from vlapro_envs.experiments.pipeline import build, evaluate, format_table
     from vlapro_envs.storage import atomic_write_text, dumps_json
 
-    result = build(args.root, train_seeds=list(args.seeds), quick=args.quick)
+    result = build(args.root, train_seeds=list(args.seeds), quick=args.quick, workers=args.workers or os.cpu_count() or 1)
     print(f"built {len(result.runs)} run(s) under {result.root} in {result.summary['wall_s']:.0f} s; summary: {result.summary_path}")
     if args.eval:
         for run in result.runs:
@@ -501,6 +501,7 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--eval", action="store_true", help="then measure base vs. base + memory on 4 seen and 4 unseen tasks")
     p.add_argument("--eval-episodes", type=pos_int, default=10, help="episodes per task and condition (default 10)")
     p.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first evaluation seed (default 1000)")
+    p.add_argument("--workers", type=pos_int, help="processes for the demos and the task LoRAs (default: all cores)")
     p.set_defaults(fn=_cmd_train)
     p = sub.add_parser("behavior", help="BehaviorVLA: stage 1 (VBE), prototype bank, stage 2 for table 3's configurations")
     p.add_argument("--root", required=True, help="output folder (demos/, seed_<s>/<config>/ checkpoints)")

@@ -389,8 +389,12 @@ def record_split(
     max_attempts: int | None = None,
     frame_size: int | None = None,
     camera: str | None = None,
+    workers: int = 1,
 ) -> list[RecordSummary]:
     """:func:`record_demos` for every task of ``split`` (or exactly ``tasks``, any split), one bar over all.
+
+    ``workers``: processes recording tasks side by side (spawned; the same datasets as one process,
+    each task's seeds drawn in order as ever; the bar then counts tasks).
 
     Resuming a split: a task whose dataset already exists *with exactly these parameters* is
     complete and is skipped (``skipped_existing=True``), so rerunning an interrupted split run
@@ -408,6 +412,7 @@ def record_split(
         if not names:
             raise DemosArgumentError("tasks is empty; give at least one task name")
     n = _check_int("n_episodes", n_episodes, 1)
+    workers = _check_int("workers", workers, 1)
     root_p = resolve_root(root)
     todo, done = [], []
     for name in names:
@@ -430,6 +435,16 @@ def record_split(
             attempts=meta["attempts"], env_steps=meta["total_env_steps"], resumed_episodes=0,
             wall_s=0.0, size_bytes=_size(path), skipped_existing=True,
         )
+    kwargs = dict(n_episodes=n, root=root_p, seed=seed, keep_failures=keep_failures, pixels=pixels, overwrite=overwrite,
+                  progress=False, jpeg=jpeg, post_success_steps=post_success_steps, max_episode_steps=max_episode_steps,
+                  max_attempts=max_attempts, frame_size=frame_size, camera=camera)
+    if workers > 1 and len(todo) > 1:
+        from vlapro_envs.experiments.units import map_units
+
+        got = map_units(_record_unit, [{"task": name, **kwargs} for name in todo], min(workers, len(todo)),
+                        "demos" if tasks is not None else f"{split} demos", progress=progress)
+        summaries.update(zip(todo, got))
+        todo = []
     bar_cm: Any = nullcontext(None)
     if progress and todo:
         from tqdm import tqdm
@@ -440,9 +455,10 @@ def record_split(
         for name in todo:
             if bar is not None:
                 bar.set_postfix_str(name)
-            summaries[name] = record_demos(
-                name, n, root_p, seed, keep_failures, pixels, overwrite, progress=False, jpeg=jpeg,
-                post_success_steps=post_success_steps, max_episode_steps=max_episode_steps,
-                max_attempts=max_attempts, frame_size=frame_size, camera=camera, _bar=bar,
-            )
+            summaries[name] = record_demos(name, **kwargs, _bar=bar)
     return [summaries[name] for name in names]
+
+
+def _record_unit(p: dict[str, Any]) -> RecordSummary:
+    """One task's :func:`record_demos` in a worker process (:func:`record_split` with ``workers > 1``)."""
+    return record_demos(p.pop("task"), **p)

@@ -429,6 +429,13 @@ def _run_line(result: Mapping[str, Any]) -> str:
 # -- the whole job ----------------------------------------------------------------------------------------
 
 
+def _build_workers(config: EvalConfig) -> int:
+    """Processes of the build's independent units (demos, task LoRAs): ``config.workers``, at most this
+    machine's cores (a Ray backend's workers may be elsewhere), all of them for ``None``."""
+    cores = os.cpu_count() or 1
+    return cores if config.workers is None else max(1, min(int(config.workers), cores))
+
+
 def _complete(run: Path) -> bool:
     return (run / "policy").is_dir() and (run / "bank" / "bank.json").is_file()
 
@@ -463,7 +470,8 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     build_wall = None
     if todo:
         r = build(root, train_seeds=todo, config=c.build_config, datasets=datasets, embedder=c.embedder,
-                  instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress)
+                  instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress,
+                  workers=_build_workers(c))
         build_wall = r.summary["wall_s"]
     _check_observation(root, c)
     runs = [(s, root / f"seed_{s}") for s in c.train_seeds]
@@ -534,7 +542,7 @@ def _perceived_demos(top: Path, config: EvalConfig) -> tuple[Path, Path, float]:
 
     t0 = time.perf_counter()
     source = top / config.preset.demos
-    record_build_demos(config.build_config, source, progress=config.progress)
+    record_build_demos(config.build_config, source, progress=config.progress, workers=_build_workers(config))
     seen, pre, _ = config.build_config.resolved()
     root = top / config.perceived_runs  # keyed by the backbone: another backbone's rows never reuse these
     datasets = root / config.preset.demos
@@ -567,7 +575,8 @@ def _ablation_runs(root: Path, config: EvalConfig) -> tuple[list[tuple[int, Path
     if todo:
         cfg = dataclasses.replace(c.build_config, instruction_dropout=DROPOUT_ABLATION)
         r = build(abl, train_seeds=todo, config=cfg, embedder=c.embedder, datasets=root / c.preset.demos,
-                  instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress)
+                  instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress,
+                  workers=_build_workers(c))
         wall = r.summary["wall_s"]
     return [(s, abl / f"seed_{s}") for s in c.train_seeds], wall
 

@@ -264,6 +264,7 @@ def build(
     instruction_embedder: Any = None,
     progress: bool = True,
     datasets: str | Path | None = None,
+    workers: int = 1,
 ) -> BuildResult:
     """Record demos if missing, train backbone, base LoRA and task LoRAs, build and save the bank.
 
@@ -281,6 +282,9 @@ def build(
         datasets: folder of the demonstrations (recorded there if missing; default
             ``root/datasets``, ``root/datasets-quick`` in quick mode), e.g. another build's, to
             train a variant on the same demos.
+        workers: processes for the stages whose units are independent: the demos (one task each) and
+            the task LoRAs (one each, a thread each): the same files as ``workers=1``, bit for bit
+            (tested), in about half the time on two cores.
 
     Returns a :class:`BuildResult`; ``summary`` (also ``summary.json``) holds every stage's
     losses and wall times.
@@ -299,6 +303,8 @@ def build(
     from ..catalog import get_task
 
     seeds = train_seeds
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise PipelineError(f"workers must be an int >= 1, got {workers!r}")
     if isinstance(seeds, (int, str)) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
         raise PipelineError(f"train_seeds must be a non-empty list of ints, got {seeds!r}")
     if len(set(seeds)) != len(seeds):
@@ -317,7 +323,7 @@ def build(
 
     # (a) demonstrations ------------------------------------------------------------------------
     t0 = time.perf_counter()
-    demo_rows = record_build_demos(config, datasets, progress=progress)
+    demo_rows = record_build_demos(config, datasets, progress=progress, workers=workers)
     summary["stages"]["demos"] = {"wall_s": time.perf_counter() - t0, "datasets": str(datasets), "tasks": demo_rows}
     observation = _observation(datasets, [*pre, *seen])
     if observation is not None:
@@ -348,11 +354,8 @@ def build(
         rs["base_lora"] = _brief(r_base)
         policy = merge_adapter(backbone, run / "base_lora")
         save_policy(policy, run / "policy", extra={"stage": "baseline (backbone + base LoRA merged)", "seed": seed})
-        task_results = {}
-        for t in mem:
-            task_results[t] = train_task_memory(backbone, run, t, task_w[t], config=config.task_lora, seed=seed,
-                                                encoder=encoder, instructions=instr, progress=progress)
-        rs["task_loras"] = task_results
+        rs["task_loras"] = _train_task_memories(backbone, run, mem, task_w, datasets, config=config.task_lora, seed=seed,
+                                                encoder=encoder, instructions=instr, progress=progress, workers=workers)
         # (c) the bank ----------------------------------------------------------------------
         t0 = time.perf_counter()
         bank = ProceduralMemoryBank(field_embedder)
@@ -372,15 +375,18 @@ def build(
     return BuildResult(root, datasets, runs, summary, root / "summary.json")
 
 
-def record_build_demos(config: PipelineConfig, datasets: str | Path, *, progress: bool = True) -> list[dict[str, Any]]:
+def record_build_demos(config: PipelineConfig, datasets: str | Path, *, progress: bool = True,
+                       workers: int = 1) -> list[dict[str, Any]]:
     """Record the demonstrations ``config``'s pretrain and seen tasks need under ``datasets``, where missing
-    (``config.episodes_pretrain`` / ``episodes_seen`` each, from ``config.demo_seed``); one row per task."""
+    (``config.episodes_pretrain`` / ``episodes_seen`` each, from ``config.demo_seed``, tasks on ``workers``
+    processes); one row per task."""
     from .demos import record_split
 
     seen, pre, _ = config.resolved()
     rows = []
     for split, tasks, n in (("pretrain", pre, config.episodes_pretrain), ("seen", seen, config.episodes_seen)):
-        for s in record_split(split, n, Path(datasets), seed=config.demo_seed, tasks=tasks, progress=progress):
+        for s in record_split(split, n, Path(datasets), seed=config.demo_seed, tasks=tasks, progress=progress,
+                              workers=workers):
             rows.append({"task": s.task, "episodes": s.episodes, "env_steps": s.env_steps,
                          "recorded": not s.skipped_existing, "wall_s": s.wall_s})
     return rows
@@ -413,6 +419,44 @@ def train_task_memory(backbone: Any, run: str | Path, task: str, windows: Any, *
     _, result = train_task_lora(backbone, run / "base_lora", windows, config=_with_seed(config, seed, progress),
                                 encoder=encoder, instructions=instructions, out_dir=run / "task_loras" / task)
     return _brief(result)
+
+
+def _train_task_memories(backbone: Any, run: Path, tasks: Sequence[str], windows: Mapping[str, Any], datasets: Path, *,
+                         config: Any, seed: int, encoder: Any, instructions: Mapping[str, Sequence[str]], progress: bool,
+                         workers: int) -> dict[str, Any]:
+    """:func:`train_task_memory` for each of ``tasks``, in this process or on ``workers`` spawned ones.
+
+    A worker loads the backbone ``run/backbone`` saved (float32 safetensors: the same weights), rebuilds
+    the task's windows from ``datasets`` and embeds instructions from this process's table
+    (:meth:`~vlapro_envs.policies.base.InstructionEncoder.from_table`: the same vectors, no model to
+    load), and trains on one thread: the LoRAs are the serial ones bit for bit (tested).
+    """
+    if workers <= 1 or len(tasks) < 2:
+        return {t: train_task_memory(backbone, run, t, windows[t], config=config, seed=seed, encoder=encoder,
+                                     instructions=instructions, progress=progress) for t in tasks}
+    from .units import map_units
+
+    texts = sorted({i for v in instructions.values() for i in v})
+    table = (encoder.id, encoder.table(texts))
+    payloads = [{"run": str(run), "task": t, "datasets": str(datasets), "horizon": windows[t].horizon, "config": config,
+                 "seed": seed, "encoder": table, "instructions": {k: list(v) for k, v in instructions.items()}}
+                for t in tasks]
+    got = map_units(_task_memory_unit, payloads, min(workers, len(tasks)), f"task LoRAs (seed {seed})", progress=progress)
+    return dict(zip(tasks, got))
+
+
+def _task_memory_unit(p: dict[str, Any]) -> dict[str, Any]:
+    """One task LoRA in a worker process (:func:`_train_task_memories`)."""
+    import torch
+
+    from vlapro_envs.policies.base import InstructionEncoder
+
+    torch.set_num_threads(1)  # a thread a worker: the workers share the cores
+    encoder = InstructionEncoder.from_table(p["encoder"][1], p["encoder"][0])
+    run = Path(p["run"])
+    return train_task_memory(run / "backbone", run, p["task"], task_windows([p["task"]], Path(p["datasets"]), p["horizon"]),
+                             config=p["config"], seed=p["seed"], encoder=encoder, instructions=p["instructions"],
+                             progress=False)
 
 
 def datasets_dir(root: str | Path, quick: bool) -> Path:

@@ -359,7 +359,8 @@ def make_lora(
 
 
 def save_adapter(peft_model: Any, path: str | Path, adapter_name: str = "default") -> Path:
-    """Save one adapter of a ``PeftModel`` atomically, in peft's format (its own ``save_pretrained``)."""
+    """Save one adapter of a ``PeftModel`` atomically, in peft's format (its own ``save_pretrained``), its
+    ``target_modules`` sorted, so that the same adapter writes the same bytes in any process."""
     path = Path(path)
     with atomic_directory(path) as tmp:
         peft_model.save_pretrained(str(tmp), selected_adapters=[adapter_name], safe_serialization=True)
@@ -368,5 +369,9 @@ def save_adapter(peft_model: Any, path: str | Path, adapter_name: str = "default
             for f in sub.iterdir():
                 f.rename(tmp / f.name)
             sub.rmdir()
+        cfg = json.loads((tmp / CONFIG_FILE).read_text(encoding="utf-8"))
+        if isinstance(cfg.get("target_modules"), list):  # peft writes its set in hash order: a process's PYTHONHASHSEED
+            cfg["target_modules"] = sorted(cfg["target_modules"])
+            (tmp / CONFIG_FILE).write_text(json.dumps(cfg, indent=2, sort_keys=True), encoding="utf-8")  # as peft does
         LoRAAdapter.from_dir(tmp)  # refuse now what a bank would refuse later
     return path

@@ -338,6 +338,36 @@ class InstructionEncoder:
             return torch.zeros(0, 0)
         return torch.stack([self._cache[t] for t in texts])
 
+    def table(self, texts: Sequence[str]) -> dict[str, np.ndarray]:
+        """``{text: embedding}`` for ``texts`` (embedded now where not cached): what :meth:`from_table` takes."""
+        vectors = self(list(texts))
+        return {t: vectors[i].numpy().copy() for i, t in enumerate(texts)}
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any], id: str) -> "InstructionEncoder":
+        """An encoder that answers exactly ``table``'s texts with its vectors and has no model to load: a
+        worker process's copy of a parent's encoder (:meth:`table`), same ``id``, same vectors bit for bit.
+        Any other text raises :class:`~vlapro_envs.memory.errors.EmbeddingError`."""
+        enc = cls(_TableEmbedder(table, id))
+        for t, v in table.items():
+            enc._cache[t] = torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
+        return enc
+
+
+class _TableEmbedder:
+    """The embedder of :meth:`InstructionEncoder.from_table`: it knows its table's texts and refuses others."""
+
+    def __init__(self, table: Mapping[str, Any], id: str) -> None:
+        self.texts = frozenset(table)
+        self.id = str(id)
+
+    def __call__(self, texts: list[str]) -> np.ndarray:
+        from vlapro_envs.memory.errors import EmbeddingError
+
+        unknown = sorted(set(texts) - self.texts)
+        raise EmbeddingError(f"instruction(s) {unknown[:3]} are not in this encoder's table of {len(self.texts)} "
+                                f"texts ({self.id}); build it with InstructionEncoder.table over every instruction it will see")
+
 
 # -- running ------------------------------------------------------------------------------------
 

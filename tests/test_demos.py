@@ -310,6 +310,19 @@ def test_pixels_from_a_chosen_camera(tmp_path):
         record_demos("reach", 1, tmp_path / "x", pixels=True, camera="front", progress=False)
 
 
+def test_a_split_on_two_workers_records_the_serial_datasets(tmp_path):
+    one = record_split(tasks=["reach", "push"], n_episodes=1, root=tmp_path / "one", progress=False)
+    two = record_split(tasks=["reach", "push"], n_episodes=1, root=tmp_path / "two", progress=False, workers=2)
+    assert [s.task for s in two] == ["reach", "push"] and [s.seeds for s in two] == [s.seeds for s in one]
+    for t in ("reach", "push"):
+        a, b = demos.load_demos(t, tmp_path / "one"), demos.load_demos(t, tmp_path / "two")
+        assert [e.seed for e in a] == [e.seed for e in b]
+        assert all(np.array_equal(x.actions, y.actions) and np.array_equal(x.observations, y.observations)
+                   for x, y in zip(a, b))
+    with pytest.raises(DemosArgumentError, match="workers must be >= 1"):
+        record_split(tasks=["reach"], n_episodes=1, root=tmp_path / "x", workers=0)
+
+
 def test_cli(tmp_path, capsys):
     from vlapro_envs.experiments.cli import main
 

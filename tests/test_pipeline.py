@@ -9,6 +9,7 @@ import torch
 
 from vlapro_envs.memory import LoRAAdapter, ProceduralMemoryBank, attach
 from vlapro_envs.memory.embedders import ExactMatchEmbedder
+from vlapro_envs.memory.errors import EmbeddingError
 from vlapro_envs.policies.base import InstructionEncoder, PolicyRunner, load_policy
 from vlapro_envs import get_task
 from vlapro_envs.experiments.engine import EngineError, Job, LocalBackend, Method, run_job
@@ -73,10 +74,12 @@ def _losses(root):
     return {p.relative_to(root).as_posix(): json.loads(p.read_text())["log"] for p in sorted(root.rglob("train_log.json"))}
 
 
-def test_two_builds_into_two_roots_are_bit_for_bit(built, tmp_path):
-    """A second, independent build (its own demos, its own root) writes the same bytes; another seed does not."""
+def test_two_builds_into_two_roots_are_bit_for_bit_on_one_worker_or_two(built, tmp_path):
+    """A second, independent build (its own demos, its own root), its demos and task LoRAs on two spawned
+    worker processes (a thread each, instructions from the parent's table), writes the bytes the serial
+    build wrote; another seed does not (next test)."""
     again = build(tmp_path / "again", train_seeds=[0], config=_tiny(), embedder=ExactMatchEmbedder(), instruction_embedder=HASH,
-                  progress=False)
+                  progress=False, workers=2)
     assert all(r["recorded"] for r in again.summary["stages"]["demos"]["tasks"])  # nothing shared with `built`
     a, b = _artifacts(built.root), _artifacts(again.root)
     assert len(a) > 20 and any(k.endswith(".hdf5") for k in a) and any(k.endswith(".safetensors") for k in a)
@@ -146,6 +149,15 @@ def test_evaluate_runs_base_and_memory_on_the_engine(built):
         evaluate(run["run"], episode_seeds=3)
 
 
+def test_an_encoder_from_a_table_answers_its_texts_bit_for_bit_and_refuses_others():
+    enc = InstructionEncoder(HASH)
+    twin = InstructionEncoder.from_table(enc.table(["push the puck", "reach the goal"]), enc.id)
+    assert twin.id == enc.id
+    assert torch.equal(twin(["reach the goal", "push the puck"]), enc(["reach the goal", "push the puck"]))
+    with pytest.raises(EmbeddingError, match="not in this encoder's table"):
+        twin(["open the door"])
+
+
 def test_config_errors_name_the_problem(tmp_path):
     with pytest.raises(PipelineError, match="unknown task 'nope'"):
         PipelineConfig(seen_tasks=("nope",)).resolved()
@@ -155,6 +167,8 @@ def test_config_errors_name_the_problem(tmp_path):
         PipelineConfig(seen_tasks=("push",), memory_tasks=("reach",)).resolved()
     with pytest.raises(PipelineError, match="seeds"):
         build(tmp_path, train_seeds=[], config=_tiny())
+    with pytest.raises(PipelineError, match="workers must be an int >= 1, got 0"):
+        build(tmp_path, config=_tiny(), workers=0)
     assert PipelineConfig.quick().resolved()[0][0] == "pick-place"
 
 
