@@ -393,8 +393,9 @@ def record_split(
 ) -> list[RecordSummary]:
     """:func:`record_demos` for every task of ``split`` (or exactly ``tasks``, any split), one bar over all.
 
-    ``workers``: processes recording tasks side by side (spawned; the same datasets as one process,
-    each task's seeds drawn in order as ever; the bar then counts tasks).
+    ``workers``: processes recording tasks side by side (forked on Linux, else spawned:
+    :data:`vlapro_envs.experiments.units.FORK`; the same datasets as one process, each task's seeds
+    drawn in order as ever; the bar then counts tasks).
 
     Resuming a split: a task whose dataset already exists *with exactly these parameters* is
     complete and is skipped (``skipped_existing=True``), so rerunning an interrupted split run
@@ -439,10 +440,10 @@ def record_split(
                   progress=False, jpeg=jpeg, post_success_steps=post_success_steps, max_episode_steps=max_episode_steps,
                   max_attempts=max_attempts, frame_size=frame_size, camera=camera)
     if workers > 1 and len(todo) > 1:
-        from vlapro_envs.experiments.units import map_units
+        from vlapro_envs.experiments.units import FORK, map_units
 
         got = map_units(_record_unit, [{"task": name, **kwargs} for name in todo], min(workers, len(todo)),
-                        "demos" if tasks is not None else f"{split} demos", progress=progress)
+                        "demos" if tasks is not None else f"{split} demos", progress=progress, start_method=FORK)
         summaries.update(zip(todo, got))
         todo = []
     bar_cm: Any = nullcontext(None)

@@ -283,8 +283,8 @@ def build(
             ``root/datasets``, ``root/datasets-quick`` in quick mode), e.g. another build's, to
             train a variant on the same demos.
         workers: processes for the stages whose units are independent: the demos (one task each) and
-            the task LoRAs (one each, a thread each): the same files as ``workers=1``, bit for bit
-            (tested), in about half the time on two cores.
+            the task LoRAs (one each, a thread each; forked on Linux): the same files as ``workers=1``,
+            bit for bit (tested), in about half the time on two cores.
 
     Returns a :class:`BuildResult`; ``summary`` (also ``summary.json``) holds every stage's
     losses and wall times.
@@ -424,7 +424,9 @@ def train_task_memory(backbone: Any, run: str | Path, task: str, windows: Any, *
 def _train_task_memories(backbone: Any, run: Path, tasks: Sequence[str], windows: Mapping[str, Any], datasets: Path, *,
                          config: Any, seed: int, encoder: Any, instructions: Mapping[str, Sequence[str]], progress: bool,
                          workers: int) -> dict[str, Any]:
-    """:func:`train_task_memory` for each of ``tasks``, in this process or on ``workers`` spawned ones.
+    """:func:`train_task_memory` for each of ``tasks``, in this process or on ``workers`` others (forked
+    where the platform has fork: :data:`.units.FORK`; a spawned worker would spend longer importing
+    torch than training one quick-preset LoRA).
 
     A worker loads the backbone ``run/backbone`` saved (float32 safetensors: the same weights), rebuilds
     the task's windows from ``datasets`` and embeds instructions from this process's table
@@ -434,14 +436,15 @@ def _train_task_memories(backbone: Any, run: Path, tasks: Sequence[str], windows
     if workers <= 1 or len(tasks) < 2:
         return {t: train_task_memory(backbone, run, t, windows[t], config=config, seed=seed, encoder=encoder,
                                      instructions=instructions, progress=progress) for t in tasks}
-    from .units import map_units
+    from .units import FORK, map_units
 
     texts = sorted({i for v in instructions.values() for i in v})
     table = (encoder.id, encoder.table(texts))
     payloads = [{"run": str(run), "task": t, "datasets": str(datasets), "horizon": windows[t].horizon, "config": config,
                  "seed": seed, "encoder": table, "instructions": {k: list(v) for k, v in instructions.items()}}
                 for t in tasks]
-    got = map_units(_task_memory_unit, payloads, min(workers, len(tasks)), f"task LoRAs (seed {seed})", progress=progress)
+    got = map_units(_task_memory_unit, payloads, min(workers, len(tasks)), f"task LoRAs (seed {seed})", progress=progress,
+                    start_method=FORK)
     return dict(zip(tasks, got))
 
 
@@ -451,7 +454,7 @@ def _task_memory_unit(p: dict[str, Any]) -> dict[str, Any]:
 
     from vlapro_envs.policies.base import InstructionEncoder
 
-    torch.set_num_threads(1)  # a thread a worker: the workers share the cores
+    torch.set_num_threads(1)  # first: a forked worker must not use the parent's thread pool; and the workers share the cores
     encoder = InstructionEncoder.from_table(p["encoder"][1], p["encoder"][0])
     run = Path(p["run"])
     return train_task_memory(run / "backbone", run, p["task"], task_windows([p["task"]], Path(p["datasets"]), p["horizon"]),
