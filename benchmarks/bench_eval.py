@@ -389,7 +389,8 @@ def main_job_markdown(mj: dict) -> list[str]:
     md = ["", "## The README's main job on a fresh clone", "",
           f"`git clone` of commit `{mj['commit'][:12]}` into a temporary folder, then the README's command, "
           f"each step timed; pip's download cache held {cache} before the run (a machine with an empty one "
-          f"downloads what it lacks); the venv came to {mj['venv_mb']:.0f} MB.", "",
+          f"downloads what it lacks); the venv came to {mj['venv_mb']:.0f} MB."
+          + (f" Measured alone by `{mj['command']}`." if mj.get("command") else ""), "",
           markdown_table(["step", "wall s"], [[f"`{t['command']}`", f"{t['wall_s']:.1f}"] for t in mj["steps"]]
                          + [["total", f"{mj['total_s']:.1f}"]])]
     ph = mj.get("job_phases_s")
@@ -458,6 +459,8 @@ def main(argv=None) -> dict:
                     help="skip part 6, the README's main job on a fresh clone (about 5 minutes)")
     ap.add_argument("--forward-only", action="store_true",
                     help="measure the fused forward alone and write it into the existing results")
+    ap.add_argument("--main-job-only", action="store_true",
+                    help="measure part 6 alone (the README's main job) and write it into the existing results")
     a = ap.parse_args(argv)
     import torch
 
@@ -486,6 +489,19 @@ def main(argv=None) -> dict:
         write_text(a.out.with_suffix(".md"), md)
         print(md[md.index("## Fused forward"):md.index("## Batching")].strip())
         print(md[md.index("## Extractor per chunk"):].strip())
+        return result
+    if a.main_job_only:
+        import json
+
+        path = a.out.with_suffix(".json")
+        if not path.is_file():
+            raise SystemExit(f"--main-job-only writes into {path}, which does not exist yet; run the whole benchmark first")
+        result = json.loads(path.read_text())
+        result["main_job"] = {**main_job_fresh(ROOT), "command": command}
+        write_json(path, result)
+        md = render(result)
+        write_text(a.out.with_suffix(".md"), md)
+        print(md[md.index("## The README's main job"):].strip())
         return result
     main_job = None  # first: the part whose figure is absolute seconds, before this process holds models and envs
     if not a.no_main_job:

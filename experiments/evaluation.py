@@ -35,6 +35,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .engine import EpisodeRecord, Job, Method, make_backend, run_jobs
+from .extractor_fit import _fitted_extractors, extractor_accuracy, fit_beside, prepare_learned_extractors
+from .units import FORK
 from .eval_config import (
     ABLATION_BUILD,
     ABLATION_TEMPERATURE,
@@ -120,90 +122,6 @@ def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *,
                                 env_kwargs=(("visual", config.visual),) if config.visual else (),
                                 options=(("embedder", embedder), ("source", sources[t])) + perceive))
     return jobs
-
-
-# -- the learned extractor ---------------------------------------------------------------------------
-
-
-def _seen_episodes(root: Path, tasks: Sequence[str]) -> list[Any]:
-    from .demos import dataset_path, load_demos
-
-    summary = root / "summary.json"
-    datasets = None
-    if summary.is_file():
-        datasets = json.loads(summary.read_text()).get("stages", {}).get("demos", {}).get("datasets")
-    cands = ([Path(datasets)] if datasets else []) + [root / "datasets-quick", root / "datasets"]
-    for d in cands:
-        if all(dataset_path(t, d).exists() for t in tasks):
-            return [e for t in tasks for e in load_demos(t, root=d)]
-    raise EvalError("root", str(root), f"holds no demonstrations of {list(tasks)} (looked in datasets-quick/, datasets/)")
-
-
-def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str | Path]], *, epochs: int,
-                               embedder: str = "minilm", progress: bool = False,
-                               extractors: Sequence[str] = ("learned",)) -> dict[int, dict[str, Any]]:
-    """Fit (or reuse) each run's fitted extractors, seeded by its training seed.
-
-    ``extractors``: rows of :data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`. ``"learned"``:
-    the :class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor` (``epochs`` epochs), saved as
-    ``<run>/learned_extractor``; ``"learned_tokens"``: the
-    :class:`~vlapro_envs.policies.token_extractor.TokenExtractor` (its config's defaults, seeded by the
-    training seed), saved as ``<run>/learned_tokens_extractor``. Trained on the seen demonstrations the
-    pipeline recorded; a saved one is reused when its epochs and seed match. Returns, per seed, the
-    learned row's entry (as before) and, when fitted, ``"learned_tokens"``: the token row's.
-    """
-    from vlapro_envs.memory.bank import ProceduralMemoryBank
-    from vlapro_envs.policies.extractors import ExtractorFormatError
-    from vlapro_envs.policies.learned_extractor import LearnedExtractor
-    from vlapro_envs.policies.token_extractor import TokenExtractor, TokenExtractorConfig
-
-    from .embedders import resolve_embedder
-    from .methods import LEARNED_EXTRACTORS
-
-    unknown = [e for e in extractors if e not in LEARNED_EXTRACTORS]
-    if unknown:
-        raise EvalError("extractors", unknown, f"must be fitted extractor rows {list(LEARNED_EXTRACTORS)}")
-    emb = resolve_embedder(embedder)
-    root = Path(root)
-    info: dict[int, dict[str, Any]] = {}
-    for seed, run in runs:
-        eps = None
-
-        def seen_episodes() -> list[Any]:
-            summary = root / "summary.json"
-            seen = json.loads(summary.read_text()).get("config", {}).get("seen_tasks") if summary.is_file() else None
-            seen = seen or ProceduralMemoryBank.load(Path(run) / "bank").tasks
-            return _seen_episodes(root, seen)
-
-        entry: dict[str, Any] = {}
-        for name in extractors:
-            path = Path(run) / LEARNED_EXTRACTORS[name]
-            cls = TokenExtractor if name == "learned_tokens" else LearnedExtractor
-            want = TokenExtractorConfig(seed=seed) if name == "learned_tokens" else None
-            n_epochs = want.epochs if want is not None else epochs
-            if path.is_dir():
-                try:
-                    ext = cls.load(path, emb)
-                    if name == "learned_tokens":
-                        same = ext.config == want
-                    else:
-                        fit = ext.config.get("fit", {})
-                        same = fit.get("epochs") == epochs and fit.get("seed") == seed
-                    if same:
-                        entry[name] = {"reused": True, "epochs": n_epochs}
-                        continue
-                except ExtractorFormatError:
-                    pass
-            t0 = time.perf_counter()
-            eps = seen_episodes() if eps is None else eps
-            if name == "learned_tokens":
-                ext = TokenExtractor.fit(eps, emb, want, progress=progress)
-            else:
-                ext = LearnedExtractor.fit(eps, emb, epochs=epochs, seed=seed, progress=progress)
-            ext.save(path)
-            entry[name] = {"reused": False, "epochs": n_epochs, "fit_wall_s": time.perf_counter() - t0}
-        info[seed] = {**entry.get("learned", {}), **({"learned_tokens": entry["learned_tokens"]} if "learned_tokens" in entry else {})}
-    return info
 
 
 # -- summary -------------------------------------------------------------------------------------------
@@ -453,7 +371,7 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     logs too (the returned result always has them).
     """
     from .embedders import resolve_embedder
-    from .pipeline import build
+    from .pipeline import build, record_build_demos
 
     config = EvalConfig() if config is None else config
     if not isinstance(config, EvalConfig):
@@ -468,19 +386,23 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
         root, datasets, perceive_wall = _perceived_demos(top, c)
     todo = [s for s in c.train_seeds if not (c.reuse and _complete(root / f"seed_{s}"))]
     build_wall = None
-    if todo:
-        r = build(root, train_seeds=todo, config=c.build_config, datasets=datasets, embedder=c.embedder,
-                  instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress,
-                  workers=_build_workers(c))
-        build_wall = r.summary["wall_s"]
-    _check_observation(root, c)
     runs = [(s, root / f"seed_{s}") for s in c.train_seeds]
-    import torch
-
-    torch.set_num_threads(1)  # as in every engine worker: small nets, and the cores go to the rollouts
     fitted = _fitted_extractors(c)
-    learned = (prepare_learned_extractors(root, runs, epochs=c.learned_epochs, embedder=c.instruction_embedder,
-                                          progress=c.progress, extractors=fitted) if fitted else {})
+    beside = bool(todo and fitted and FORK == "fork" and _build_workers(c) > 1)  # the fit beside a fresh build
+    if beside and c.train_on == "state":  # the seen demos first (perceived ones are there already)
+        record_build_demos(c.build_config, datasets, progress=c.progress, workers=_build_workers(c))
+    with fit_beside(beside, root, runs, epochs=c.learned_epochs, embedder=c.instruction_embedder, progress=c.progress and not beside,
+                    extractors=fitted, **({"seen_tasks": c.build_config.resolved()[0], "datasets": datasets} if beside else {})) as fit:
+        if todo:
+            r = build(root, train_seeds=todo, config=c.build_config, datasets=datasets, embedder=c.embedder,
+                      instruction_embedder=resolve_embedder(c.instruction_embedder), progress=c.progress,
+                      workers=_build_workers(c))
+            build_wall = r.summary["wall_s"]
+        _check_observation(root, c)
+        import torch
+
+        torch.set_num_threads(1)  # as in every engine worker: small nets, and the cores go to the rollouts
+        learned = fit() if fitted else {}
     ablation_runs: list[tuple[int, Path]] = []
     ablation_wall = None
     if c.needs_ablation:
@@ -499,7 +421,8 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
     summary = summarize(records, c)
     for name in fitted:  # "extraction": the learned row (as before); "extraction_learned_tokens": the token row
         summary["extraction" if name == "learned" else f"extraction_{name}"] = extractor_accuracy(
-            root, runs, c.tasks, embedder=c.instruction_embedder, progress=c.progress, extractor=name)
+            root, runs, c.tasks, embedder=c.instruction_embedder, progress=c.progress, extractor=name,
+            workers=_build_workers(c))
     result = {
         "description": "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)",
         "command": c.command,
@@ -652,42 +575,6 @@ def _fit_gates(root: Path, runs: Sequence[tuple[int, Path]], config: EvalConfig,
                          "success": rep["success"], "gates": {s: g[name] for s, g in rep["gates"].items()},
                          **({"cost": {m: c for m, c in rep["cost"].items() if m == credit_method(extractor, k).name},
                              "loto": rep["loto"], "fit": rep["fit"]} if kind == "credit" else {})}
-    return out
-
-
-def _fitted_extractors(c: Any) -> list[str]:
-    """The fitted extractor rows (:data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) ``c``'s vlapro rows use."""
-    from .methods import LEARNED_EXTRACTORS
-
-    used = {m.extractor for m in c.methods if m.kind == "vlapro"}
-    return [e for e in LEARNED_EXTRACTORS if e in used]
-
-
-def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
-                       embedder: str = "minilm", episodes: int = 5, seed: int = 2000, chunk_len: int = 8,
-                       progress: bool = False, extractor: str = "learned") -> dict[str, Any]:
-    """Per-field accuracy of each run's fitted ``extractor`` (a row of
-    :data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) on unseen tasks, along their own expert's demos.
-
-    The demos (``episodes`` per task from ``seed``, recorded once under ``root/datasets-unseen-eval``)
-    are used for this measurement only, never for training; one query per ``chunk_len`` steps,
-    history from the extractor's own predictions. Returns ``{task: {field: mean accuracy}}``.
-    """
-    from .demos import dataset_path, load_demos, record_demos
-    from .embedders import resolve_embedder
-    from .methods import load_learned_extractor
-
-    emb = resolve_embedder(embedder)
-    data = Path(root) / "datasets-unseen-eval"
-    out: dict[str, Any] = {}
-    exts = {s: load_learned_extractor(extractor, run, emb) for s, run in runs}
-    for t in tasks:
-        if not dataset_path(t, data).exists():
-            record_demos(t, n_episodes=episodes, root=data, seed=seed, progress=progress)
-        demos = load_demos(t, root=data)
-        per = [{"train_seed": s, **ext.evaluate(demos, chunk_len=chunk_len)} for s, ext in exts.items()]
-        keys = [k for k in per[0] if k not in ("train_seed", "n")]
-        out[t] = {**{k: float(np.mean([p[k] for p in per])) for k in keys}, "n": per[0]["n"], "per_seed": per}
     return out
 
 

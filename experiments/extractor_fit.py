@@ -1,0 +1,172 @@
+"""The fitted extractor rows of table 1: fit (or reuse) each run's, and measure them on unseen tasks' demos.
+
+:func:`prepare_learned_extractors` fits the rows of
+:data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS` a config asks for, per training run, on the
+seen demonstrations the build recorded; :func:`extractor_accuracy` scores them per field along the
+unseen tasks' own expert demos. :func:`vlapro_envs.experiments.evaluation.run_eval` calls both (the fit
+in a background process beside a fresh build, :func:`fit_beside`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+from .eval_config import EvalError
+
+__all__ = ["extractor_accuracy", "fit_beside", "prepare_learned_extractors"]
+
+
+def _seen_episodes(root: Path, tasks: Sequence[str], datasets: str | Path | None = None) -> list[Any]:
+    from .demos import dataset_path, load_demos
+
+    summary = root / "summary.json"
+    if datasets is None and summary.is_file():
+        datasets = json.loads(summary.read_text()).get("stages", {}).get("demos", {}).get("datasets")
+    cands = ([Path(datasets)] if datasets else []) + [root / "datasets-quick", root / "datasets"]
+    for d in cands:
+        if all(dataset_path(t, d).exists() for t in tasks):
+            return [e for t in tasks for e in load_demos(t, root=d)]
+    raise EvalError("root", str(root), f"holds no demonstrations of {list(tasks)} (looked in datasets-quick/, datasets/)")
+
+
+def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str | Path]], *, epochs: int,
+                               embedder: str = "minilm", progress: bool = False,
+                               extractors: Sequence[str] = ("learned",), seen_tasks: Sequence[str] | None = None,
+                               datasets: str | Path | None = None) -> dict[int, dict[str, Any]]:
+    """Fit (or reuse) each run's fitted extractors, seeded by its training seed.
+
+    ``extractors``: rows of :data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`. ``"learned"``:
+    the :class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor` (``epochs`` epochs), saved as
+    ``<run>/learned_extractor``; ``"learned_tokens"``: the
+    :class:`~vlapro_envs.policies.token_extractor.TokenExtractor` (its config's defaults, seeded by the
+    training seed), saved as ``<run>/learned_tokens_extractor``. Trained on the seen demonstrations the
+    pipeline recorded; a saved one is reused when its epochs and seed match. Returns, per seed, the
+    learned row's entry (as before) and, when fitted, ``"learned_tokens"``: the token row's.
+    ``seen_tasks`` / ``datasets``: the seen tasks and their demos' folder, for runs not built yet (by
+    default read from ``root/summary.json``, else the run's bank).
+    """
+    from vlapro_envs.memory.bank import ProceduralMemoryBank
+    from vlapro_envs.policies.extractors import ExtractorFormatError
+    from vlapro_envs.policies.learned_extractor import LearnedExtractor
+    from vlapro_envs.policies.token_extractor import TokenExtractor, TokenExtractorConfig
+
+    from .embedders import resolve_embedder
+    from .methods import LEARNED_EXTRACTORS
+
+    unknown = [e for e in extractors if e not in LEARNED_EXTRACTORS]
+    if unknown:
+        raise EvalError("extractors", unknown, f"must be fitted extractor rows {list(LEARNED_EXTRACTORS)}")
+    emb = resolve_embedder(embedder)
+    root = Path(root)
+    info: dict[int, dict[str, Any]] = {}
+    for seed, run in runs:
+        eps = None
+
+        def seen_episodes() -> list[Any]:
+            summary = root / "summary.json"
+            seen = list(seen_tasks) if seen_tasks is not None else None
+            if seen is None and summary.is_file():
+                seen = json.loads(summary.read_text()).get("config", {}).get("seen_tasks")
+            seen = seen or ProceduralMemoryBank.load(Path(run) / "bank").tasks
+            return _seen_episodes(root, seen, datasets)
+
+        entry: dict[str, Any] = {}
+        for name in extractors:
+            path = Path(run) / LEARNED_EXTRACTORS[name]
+            cls = TokenExtractor if name == "learned_tokens" else LearnedExtractor
+            want = TokenExtractorConfig(seed=seed) if name == "learned_tokens" else None
+            n_epochs = want.epochs if want is not None else epochs
+            if path.is_dir():
+                try:
+                    ext = cls.load(path, emb)
+                    if name == "learned_tokens":
+                        same = ext.config == want
+                    else:
+                        fit = ext.config.get("fit", {})
+                        same = fit.get("epochs") == epochs and fit.get("seed") == seed
+                    if same:
+                        entry[name] = {"reused": True, "epochs": n_epochs}
+                        continue
+                except ExtractorFormatError:
+                    pass
+            t0 = time.perf_counter()
+            eps = seen_episodes() if eps is None else eps
+            if name == "learned_tokens":
+                ext = TokenExtractor.fit(eps, emb, want, progress=progress)
+            else:
+                ext = LearnedExtractor.fit(eps, emb, epochs=epochs, seed=seed, progress=progress)
+            ext.save(path)
+            entry[name] = {"reused": False, "epochs": n_epochs, "fit_wall_s": time.perf_counter() - t0}
+        info[seed] = {**entry.get("learned", {}), **({"learned_tokens": entry["learned_tokens"]} if "learned_tokens" in entry else {})}
+    return info
+
+
+def _fitted_extractors(c: Any) -> list[str]:
+    """The fitted extractor rows (:data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) ``c``'s vlapro rows use."""
+    from .methods import LEARNED_EXTRACTORS
+
+    used = {m.extractor for m in c.methods if m.kind == "vlapro"}
+    return [e for e in LEARNED_EXTRACTORS if e in used]
+
+
+def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
+                       embedder: str = "minilm", episodes: int = 5, seed: int = 2000, chunk_len: int = 8,
+                       progress: bool = False, extractor: str = "learned", workers: int = 1) -> dict[str, Any]:
+    """Per-field accuracy of each run's fitted ``extractor`` (a row of
+    :data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) on unseen tasks, along their own expert's demos.
+
+    The demos (``episodes`` per task from ``seed``, recorded once under ``root/datasets-unseen-eval``)
+    are used for this measurement only, never for training; one query per ``chunk_len`` steps,
+    history from the extractor's own predictions (``workers``: processes recording the demos).
+    Returns ``{task: {field: mean accuracy}}``.
+    """
+    from .demos import dataset_path, load_demos, record_split
+    from .embedders import resolve_embedder
+    from .methods import load_learned_extractor
+
+    emb = resolve_embedder(embedder)
+    data = Path(root) / "datasets-unseen-eval"
+    out: dict[str, Any] = {}
+    exts = {s: load_learned_extractor(extractor, run, emb) for s, run in runs}
+    missing = [t for t in tasks if not dataset_path(t, data).exists()]
+    if missing:
+        record_split(tasks=missing, n_episodes=episodes, root=data, seed=seed, progress=progress, workers=workers)
+    for t in tasks:
+        demos = load_demos(t, root=data)
+        per = [{"train_seed": s, **ext.evaluate(demos, chunk_len=chunk_len)} for s, ext in exts.items()]
+        keys = [k for k in per[0] if k not in ("train_seed", "n")]
+        out[t] = {**{k: float(np.mean([p[k] for p in per])) for k in keys}, "n": per[0]["n"], "per_seed": per}
+    return out
+
+
+@contextmanager
+def fit_beside(active: bool, *args: Any, **kwargs: Any) -> Iterator[Callable[[], dict[int, dict[str, Any]]]]:
+    """:func:`prepare_learned_extractors` ``(*args, **kwargs)`` in one forked process while the block runs
+    (``active``; else in this process when asked): yields a function that returns its result.
+
+    :func:`~vlapro_envs.experiments.evaluation.run_eval` fits beside a fresh build, whose backbone and
+    base LoRA leave the second core mostly idle; the fit reads only the seen demos, runs on one thread
+    as in this process, and saves the same files (tested against the serial fit).
+    """
+    if not active:
+        yield lambda: prepare_learned_extractors(*args, **kwargs)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as ex:
+        fut = ex.submit(_fit_unit, args, kwargs)
+        yield fut.result
+
+
+def _fit_unit(args: tuple, kwargs: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    import torch
+
+    torch.set_num_threads(1)  # first: a forked worker must not use the parent's thread pool; and as run_eval fits
+    return prepare_learned_extractors(*args, **kwargs)
