@@ -146,27 +146,56 @@ def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]],
 
 
 @contextmanager
-def fit_beside(active: bool, *args: Any, **kwargs: Any) -> Iterator[Callable[[], dict[int, dict[str, Any]]]]:
+def fit_beside(active: bool, *args: Any, timeout: float = 3600.0,
+               **kwargs: Any) -> Iterator[Callable[[], dict[int, dict[str, Any]]]]:
     """:func:`prepare_learned_extractors` ``(*args, **kwargs)`` in one forked process while the block runs
     (``active``; else in this process when asked): yields a function that returns its result.
 
     :func:`~vlapro_envs.experiments.evaluation.run_eval` fits beside a fresh build, whose backbone and
     base LoRA leave the second core mostly idle; the fit reads only the seen demos, runs on one thread
-    as in this process, and saves the same files (tested against the serial fit).
+    as in this process, and saves the same files (tested against the serial fit). Its error is raised
+    in the caller; a fit not done ``timeout`` seconds after the call (the engine's job timeout) is
+    killed and raises :class:`EvalError`, and so is one the block leaves without asking for.
     """
     if not active:
         yield lambda: prepare_learned_extractors(*args, **kwargs)
         return
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as ex:
-        fut = ex.submit(_fit_unit, args, kwargs)
-        yield fut.result
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_fit_unit, args=(send, args, kwargs), daemon=True)
+    start = time.monotonic()
+    proc.start()
+    send.close()
+
+    def result() -> dict[int, dict[str, Any]]:
+        if not recv.poll(max(0.0, timeout - (time.monotonic() - start))):
+            raise EvalError("learned extractor fit", f"{timeout:.0f} s", "did not finish in its time; it was stopped")
+        try:
+            ok, value = recv.recv()
+        except EOFError:
+            raise EvalError("learned extractor fit", proc.exitcode, "its process died before it answered") from None
+        if not ok:
+            raise value
+        return value
+
+    try:
+        yield result
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join()
+        recv.close()
 
 
-def _fit_unit(args: tuple, kwargs: dict[str, Any]) -> dict[int, dict[str, Any]]:
+def _fit_unit(send: Any, args: tuple, kwargs: dict[str, Any]) -> None:
     import torch
 
     torch.set_num_threads(1)  # first: a forked worker must not use the parent's thread pool; and as run_eval fits
-    return prepare_learned_extractors(*args, **kwargs)
+    try:
+        send.send((True, prepare_learned_extractors(*args, **kwargs)))
+    except BaseException as exc:  # noqa: BLE001 - the caller raises it
+        send.send((False, exc))
+    finally:
+        send.close()

@@ -122,6 +122,20 @@ def test_rerun_resumes_from_checkpoints_with_the_same_numbers(result):
     assert again["summary"] == res["summary"] and again["records"] == res["records"]
 
 
+def test_a_fresh_run_on_two_workers_fits_the_learned_extractor_beside_the_build_to_the_same_bytes(result, tmp_path):
+    """workers=2: the demos and task LoRAs on forked workers, the learned extractor fitted in a forked
+    process while the backbone and base LoRA train (extractor_fit.fit_beside): the same files as the
+    fixture's run on one worker."""
+    root, _ = result
+    learned = [m for m in METHODS if m.name == "vlapro[learned,k=1]"]
+    res = run_eval(tmp_path, _config(tasks=TASKS[:1], methods=[METHODS[0], *learned], train_seeds=(0,), build_config=_tiny(),
+                                     embedder=ExactMatchEmbedder(), instruction_embedder="hash", workers=2, progress=False))
+    assert res["learned_extractor"]["0"]["reused"] is False
+    for f in ("model.safetensors", "extractor.json"):
+        assert (tmp_path / "seed_0" / "learned_extractor" / f).read_bytes() == (root / "seed_0" / "learned_extractor" / f).read_bytes()
+    assert (tmp_path / "seed_0" / "bank" / "bank.json").read_bytes() == (root / "seed_0" / "bank" / "bank.json").read_bytes()
+
+
 def _records(successes):
     """Episode records from ``{(method, train_seed, task): [flags]}``, eval seeds 1000, 1001, ..."""
     return [EpisodeRecord(m, t, s, 1000 + i, bool(f), 8, 0.0, None, {})

@@ -42,3 +42,18 @@ def test_a_failed_fit_in_the_background_raises_in_the_caller(tmp_path):
         with fit_beside(FORK == "fork", tmp_path, [(0, tmp_path / "seed_0")], epochs=1, embedder="hash",
                         seen_tasks=["push"], datasets=tmp_path / "nothing") as fit:
             fit()
+
+
+@pytest.mark.skipif(FORK != "fork", reason="the background fit forks (Linux)")
+def test_a_fit_past_its_time_is_stopped_with_a_clear_error(tmp_path, monkeypatch):
+    import time
+
+    from vlapro_envs.experiments import extractor_fit
+    from vlapro_envs.experiments.eval_config import EvalError
+
+    monkeypatch.setattr(extractor_fit, "prepare_learned_extractors", lambda *a, **k: time.sleep(60))  # inherited by the fork
+    t0 = time.monotonic()
+    with pytest.raises(EvalError, match="did not finish in its time"):
+        with fit_beside(True, tmp_path, [], epochs=1, timeout=1.0) as fit:
+            fit()
+    assert time.monotonic() - t0 < 10
