@@ -148,7 +148,8 @@ def extractor_accuracy(root: str | Path, runs: Sequence[tuple[int, str | Path]],
 @contextmanager
 def fit_beside(active: bool, *args: Any, timeout: float = 3600.0,
                **kwargs: Any) -> Iterator[Callable[[], dict[int, dict[str, Any]]]]:
-    """:func:`prepare_learned_extractors` ``(*args, **kwargs)`` in one forked process while the block runs
+    """:func:`prepare_learned_extractors` ``(*args, **kwargs)`` in one process (forked on Linux,
+    :data:`.units.FORK`) while the block runs
     (``active``; else in this process when asked): yields a function that returns its result.
 
     :func:`~vlapro_envs.experiments.evaluation.run_eval` fits beside a fresh build, whose backbone and
@@ -162,7 +163,9 @@ def fit_beside(active: bool, *args: Any, timeout: float = 3600.0,
         return
     import multiprocessing as mp
 
-    ctx = mp.get_context("fork")
+    from .units import FORK
+
+    ctx = mp.get_context(FORK)
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_fit_unit, args=(send, args, kwargs), daemon=True)
     start = time.monotonic()
