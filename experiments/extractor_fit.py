@@ -19,7 +19,8 @@ import numpy as np
 
 from .eval_config import EvalError
 
-__all__ = ["extractor_accuracy", "fit_beside", "prepare_learned_extractors"]
+__all__ = ["extractor_accuracy", "extractor_recipe", "fit_beside", "fit_or_reuse_extractor", "prepare_learned_extractors",
+           "recipe_epochs", "saved_recipe", "seen_task_list"]
 
 
 def _seen_episodes(root: Path, tasks: Sequence[str], datasets: str | Path | None = None) -> list[Any]:
@@ -35,6 +36,89 @@ def _seen_episodes(root: Path, tasks: Sequence[str], datasets: str | Path | None
     raise EvalError("root", str(root), f"holds no demonstrations of {list(tasks)} (looked in datasets-quick/, datasets/)")
 
 
+def seen_task_list(root: str | Path, run: str | Path, seen_tasks: Sequence[str] | None = None) -> list[str]:
+    """The seen tasks a run's fitted extractors are trained on, in the order their demos are read (which
+    sets the fit's sample order): ``seen_tasks``, else ``root/summary.json``'s ``config.seen_tasks``, else
+    the run's bank's tasks."""
+    from vlapro_envs.memory.bank import ProceduralMemoryBank
+
+    seen = list(seen_tasks) if seen_tasks is not None else None
+    summary = Path(root) / "summary.json"
+    if seen is None and summary.is_file():
+        seen = json.loads(summary.read_text()).get("config", {}).get("seen_tasks")
+    return [str(t) for t in (seen or ProceduralMemoryBank.load(Path(run) / "bank").tasks)]
+
+
+def extractor_recipe(name: str, *, seed: int, epochs: int | None) -> dict[str, Any]:
+    """What a fitted extractor row is trained by, as :func:`prepare_learned_extractors` trains a run's:
+    ``"learned"``: ``{"epochs", "seed"}`` (:meth:`LearnedExtractor.fit
+    <vlapro_envs.policies.learned_extractor.LearnedExtractor.fit>`'s other arguments at their defaults);
+    ``"learned_tokens"``: ``{"config"}``, the :class:`~vlapro_envs.policies.token_extractor.TokenExtractorConfig`
+    at its defaults seeded by ``seed`` (its own epochs; ``epochs`` unused). JSON-ready.
+
+    Example:
+        >>> extractor_recipe("learned", seed=3, epochs=30)
+        {'epochs': 30, 'seed': 3}
+    """
+    from .methods import LEARNED_EXTRACTORS
+
+    if name not in LEARNED_EXTRACTORS:
+        raise EvalError("extractor", name, f"must be a fitted extractor row {list(LEARNED_EXTRACTORS)}")
+    from vlapro_envs.errors import check_int
+
+    seed = check_int(f"{name} extractor seed", seed, low=0, error=EvalError)
+    if name == "learned_tokens":
+        from vlapro_envs.policies.token_extractor import TokenExtractorConfig
+
+        return {"config": TokenExtractorConfig(seed=seed).to_dict()}
+    return {"epochs": check_int(f"{name} extractor epochs", epochs, low=1, error=EvalError), "seed": seed}
+
+
+def saved_recipe(name: str, ext: Any) -> dict[str, Any]:
+    """The recipe (:func:`extractor_recipe`'s form) a fitted extractor of row ``name`` records it was trained by."""
+    if name == "learned_tokens":
+        return {"config": ext.config.to_dict()}
+    fit = ext.config.get("fit", {})
+    return {"epochs": fit.get("epochs"), "seed": fit.get("seed")}
+
+
+def recipe_epochs(recipe: dict[str, Any]) -> int:
+    """The epochs a recipe (:func:`extractor_recipe`) trains for."""
+    return int(recipe["config"]["epochs"] if "config" in recipe else recipe["epochs"])
+
+
+def fit_or_reuse_extractor(name: str, path: Path | None, embedder: Any, recipe: dict[str, Any],
+                           episodes: Callable[[], list[Any]], *, reuse: bool = True,
+                           progress: bool = False) -> tuple[Any, dict[str, Any]]:
+    """The extractor of row ``name`` trained by ``recipe`` (:func:`extractor_recipe`): the one saved at ``path``
+    when it loads and records that recipe (and ``reuse``), else fitted on ``episodes()`` (the demos, read only
+    when a fit is due) and saved at ``path`` (its own format, ``extractor.json`` + ``model.safetensors``,
+    atomically; ``None``: not saved). The one fit of a fitted row: :func:`prepare_learned_extractors` (a run's)
+    and :func:`vlapro_envs.experiments.loto.train_loto_extractor` (a run's without one seen task) both call it.
+    Returns the extractor and ``{"reused", "epochs"}`` (and ``"fit_wall_s"`` after a fit)."""
+    from vlapro_envs.policies.extractors import ExtractorFormatError
+    from vlapro_envs.policies.learned_extractor import LearnedExtractor
+    from vlapro_envs.policies.token_extractor import TokenExtractor, TokenExtractorConfig
+
+    cls = TokenExtractor if name == "learned_tokens" else LearnedExtractor
+    if reuse and path is not None and path.is_dir():
+        try:
+            ext = cls.load(path, embedder)
+            if saved_recipe(name, ext) == recipe:
+                return ext, {"reused": True, "epochs": recipe_epochs(recipe)}
+        except ExtractorFormatError:
+            pass
+    t0 = time.perf_counter()
+    eps = episodes()
+    if name == "learned_tokens":
+        ext = TokenExtractor.fit(eps, embedder, TokenExtractorConfig.from_dict(recipe["config"]), progress=progress)
+    else:
+        ext = LearnedExtractor.fit(eps, embedder, epochs=recipe["epochs"], seed=recipe["seed"], progress=progress)
+    if path is not None:
+        ext.save(path)
+    return ext, {"reused": False, "epochs": recipe_epochs(recipe), "fit_wall_s": time.perf_counter() - t0}
+
+
 def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str | Path]], *, epochs: int,
                                embedder: str = "minilm", progress: bool = False,
                                extractors: Sequence[str] = ("learned",), seen_tasks: Sequence[str] | None = None,
@@ -46,16 +130,11 @@ def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str |
     ``<run>/learned_extractor``; ``"learned_tokens"``: the
     :class:`~vlapro_envs.policies.token_extractor.TokenExtractor` (its config's defaults, seeded by the
     training seed), saved as ``<run>/learned_tokens_extractor``. Trained on the seen demonstrations the
-    pipeline recorded; a saved one is reused when its epochs and seed match. Returns, per seed, the
-    learned row's entry (as before) and, when fitted, ``"learned_tokens"``: the token row's.
+    pipeline recorded; a saved one is reused when its epochs and seed match (:func:`fit_or_reuse_extractor`).
+    Returns, per seed, the learned row's entry (as before) and, when fitted, ``"learned_tokens"``: the token row's.
     ``seen_tasks`` / ``datasets``: the seen tasks and their demos' folder, for runs not built yet (by
-    default read from ``root/summary.json``, else the run's bank).
+    default read from ``root/summary.json``, else the run's bank: :func:`seen_task_list`).
     """
-    from vlapro_envs.memory.bank import ProceduralMemoryBank
-    from vlapro_envs.policies.extractors import ExtractorFormatError
-    from vlapro_envs.policies.learned_extractor import LearnedExtractor
-    from vlapro_envs.policies.token_extractor import TokenExtractor, TokenExtractorConfig
-
     from .embedders import resolve_embedder
     from .methods import LEARNED_EXTRACTORS
 
@@ -66,43 +145,18 @@ def prepare_learned_extractors(root: str | Path, runs: Sequence[tuple[int, str |
     root = Path(root)
     info: dict[int, dict[str, Any]] = {}
     for seed, run in runs:
-        eps = None
+        eps: list[Any] = []
 
-        def seen_episodes() -> list[Any]:
-            summary = root / "summary.json"
-            seen = list(seen_tasks) if seen_tasks is not None else None
-            if seen is None and summary.is_file():
-                seen = json.loads(summary.read_text()).get("config", {}).get("seen_tasks")
-            seen = seen or ProceduralMemoryBank.load(Path(run) / "bank").tasks
-            return _seen_episodes(root, seen, datasets)
+        def seen_episodes() -> list[Any]:  # read once per run, when a first fit is due
+            if not eps:
+                eps.extend(_seen_episodes(root, seen_task_list(root, run, seen_tasks), datasets))
+            return eps
 
         entry: dict[str, Any] = {}
         for name in extractors:
-            path = Path(run) / LEARNED_EXTRACTORS[name]
-            cls = TokenExtractor if name == "learned_tokens" else LearnedExtractor
-            want = TokenExtractorConfig(seed=seed) if name == "learned_tokens" else None
-            n_epochs = want.epochs if want is not None else epochs
-            if path.is_dir():
-                try:
-                    ext = cls.load(path, emb)
-                    if name == "learned_tokens":
-                        same = ext.config == want
-                    else:
-                        fit = ext.config.get("fit", {})
-                        same = fit.get("epochs") == epochs and fit.get("seed") == seed
-                    if same:
-                        entry[name] = {"reused": True, "epochs": n_epochs}
-                        continue
-                except ExtractorFormatError:
-                    pass
-            t0 = time.perf_counter()
-            eps = seen_episodes() if eps is None else eps
-            if name == "learned_tokens":
-                ext = TokenExtractor.fit(eps, emb, want, progress=progress)
-            else:
-                ext = LearnedExtractor.fit(eps, emb, epochs=epochs, seed=seed, progress=progress)
-            ext.save(path)
-            entry[name] = {"reused": False, "epochs": n_epochs, "fit_wall_s": time.perf_counter() - t0}
+            recipe = extractor_recipe(name, seed=seed, epochs=epochs)
+            _, entry[name] = fit_or_reuse_extractor(name, Path(run) / LEARNED_EXTRACTORS[name], emb, recipe,
+                                                    seen_episodes, progress=progress)
         info[seed] = {**entry.get("learned", {}), **({"learned_tokens": entry["learned_tokens"]} if "learned_tokens" in entry else {})}
     return info
 

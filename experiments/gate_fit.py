@@ -1,4 +1,4 @@
-"""Fitting the retrieval gate where seen tasks resemble unseen ones: leave-one-task-out bases, per-chunk credit.
+"""Fitting the retrieval gate where seen tasks resemble unseen ones: leave-one-task-out models, per-chunk credit.
 
 The gate (:mod:`vlapro_envs.policies.gate`, beyond the paper) must learn, on seen tasks only,
 where fusing the retrieved memories helps an unseen task. :func:`fit_credit_gates` fits the
@@ -17,6 +17,11 @@ gated rows' gates (``vlapro[<extractor>,k=<k>,gate=loto-<extractor>-k<k>]``) in 
    was trained on ``T``, so ``T`` would come back through every memory. The residual keeps what
    ``j``'s own fine-tuning added and cancels the shared start. (Re-training every task LoRA from
    each leave-one-task-out base would remove the last trace, at ``n (n - 1)`` task LoRAs a seed.)
+   A fitted extractor (``learned``, ``learned_tokens``) is left out of ``T`` too: the rollouts on
+   ``T`` read the queries of the run's extractor re-fitted by its own recipe without ``T``'s demos
+   (:func:`~.loto.train_loto_extractor`, ``<run>/gates/loto/<T>/<its folder>``), not the run's,
+   whose queries on ``T`` come from ``T``'s own labels. The oracle and zero-shot extractors learn
+   nothing and are the run's. :mod:`.loto` keeps both kinds of leave-one-task-out artefact.
 2. **Credit per chunk** (:func:`chunk_credit`). A ``gate_credit`` job runs ``T`` as the
    ``vlapro`` row would with an always-open gate (the *trunk*), on the episode seeds of the gate
    fit. At ``chunks`` chunk boundaries of each episode, drawn with a seeded generator, it saves the
@@ -36,7 +41,8 @@ gated rows' gates (``vlapro[<extractor>,k=<k>,gate=loto-<extractor>-k<k>]``) in 
 
 The cost, per episode: the trunk, plus ``2 x chunks`` continuations of on average half an
 episode, plus one ``base`` episode per task and seed (the leave-one-task-out base's success, for
-the report); per training seed, one base LoRA per memory task (:class:`GateFitConfig` says more;
+the report); per training seed, one base LoRA per memory task and, for a fitted extractor, one extractor
+per memory task (:class:`GateFitConfig` says more;
 docs/vlapro.md has the measured numbers).
 
 Example:
@@ -48,7 +54,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import zlib
@@ -59,11 +64,13 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from vlapro_envs.errors import ConfigError, check_bool, check_choice, check_int, check_number
+from vlapro_envs.errors import check_bool, check_choice, check_int, check_number
 
 from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
-from .engine_checkpoints import GATES_DIR, tree_digest
-from .methods import PolicyController, load_run_context
+from .engine_checkpoints import tree_digest
+from .loto import (LOTO_DIR, GateFitError, build_loto_bases, build_loto_extractors, loto_extractor_path, loto_folder,
+                   train_loto_base, train_loto_extractor)
+from .methods import LEARNED_EXTRACTORS, PolicyController, load_learned_extractor, load_run_context
 
 __all__ = [
     "GATE_FIT",
@@ -84,6 +91,9 @@ __all__ = [
     "loto_folder",
     "train_loto_base",
     "build_loto_bases",
+    "loto_extractor_path",
+    "train_loto_extractor",
+    "build_loto_extractors",
     "build_credit_method",
     "CreditController",
     "fit_credit_gates",
@@ -97,14 +107,6 @@ REWARD_BOUND = 10.0
 """Meta-World's per-step reward is at most 10: the ``return`` credit counts each step after a success at it."""
 STRETCH_END = "end"
 """Job option ``credit_stretch`` of a stretch to the episode's end (:class:`GateFitConfig`'s ``stretch=None``)."""
-LOTO_DIR = "loto"
-"""``<run>/gates/loto/<task>/``: the leave-one-task-out base of ``task`` (``base_lora``, ``policy``, ``loto.json``).
-Under the run's ``gates`` folder, which the engine's checkpoint fingerprints leave out of the run's digest,
-so building it leaves every finished job of the run valid."""
-
-
-class GateFitError(ConfigError):
-    """A gate-fit setting or input that cannot be used (names the field and what is allowed)."""
 
 
 @dataclass(frozen=True)
@@ -121,8 +123,9 @@ class GateFitConfig:
             continuations compared by their shaped return: dense where success rarely moves) or
             ``"switch"`` (the trunk's success, memories on from the chunk on, minus the base from
             the chunk on: the effect of opening from here on). All come from the same rollouts.
-        loto_base: run each task's rollouts on its leave-one-task-out base (False: the run's own
-            base, which was trained on the task: the former, pessimistic setting).
+        loto_base: run each task's rollouts on its leave-one-task-out base and, for a fitted
+            extractor, its leave-one-task-out extractor (False: the run's own base and extractor,
+            both trained on the task: the former setting).
         min_gap: :func:`~vlapro_envs.policies.gate.threshold_candidates`' least gap between values.
         seed: seed of the chunk draw (with the episode seed and the task).
         continuation: at most this many steps per continuation after its chunk's start (``None``:
@@ -238,111 +241,6 @@ def credit_method(extractor: str, k: int) -> Method:
     check_choice("extractor", extractor, EXTRACTORS, error=GateFitError)
     check_int("k", k, low=1, high=64, error=GateFitError)
     return Method("gate_credit", params=(("extractor", extractor), ("k", int(k))))
-
-
-# -- leave-one-task-out bases ------------------------------------------------------------------------
-
-
-def loto_folder(run: str | Path, task: str) -> Path:
-    """``<run>/gates/loto/<task>``: where ``task``'s leave-one-task-out base is kept."""
-    return Path(run) / GATES_DIR / LOTO_DIR / task
-
-
-def _base_recipe(run: Path) -> tuple[Any, list[str]]:
-    """The run's base LoRA config and training tasks, from its ``base_lora/train_log.json``, the tasks in
-    the build's order (its ``summary.json``'s ``seen_tasks``: the order of the demo files sets which
-    window each sampled index is)."""
-    from vlapro_envs.policies.train import LoRATrainConfig
-
-    log = run / "base_lora" / "train_log.json"
-    try:
-        d = json.loads(log.read_text(encoding="utf-8"))
-        cfg = LoRATrainConfig.from_dict(d["config"])
-        tasks = [str(t) for t in d["tasks"]]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise GateFitError("run", str(run), f"needs a readable base_lora/train_log.json (the base LoRA's recipe): {exc}") from None
-    try:
-        order = [str(t) for t in json.loads((run.parent / "summary.json").read_text(encoding="utf-8"))["config"]["seen_tasks"]]
-    except (OSError, ValueError, KeyError, TypeError):
-        order = []
-    if sorted(order) == sorted(tasks):
-        tasks = order
-    import dataclasses
-
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, progress=False)), tasks
-
-
-def train_loto_base(run: str | Path, held_out: str | None, *, datasets: str | Path, embedder: Any,
-                    out: str | Path | None = None) -> tuple[Any, dict[str, Any]]:
-    """The base LoRA of ``run`` re-trained without ``held_out``'s demos (``None``: none left out).
-
-    The recipe is the run's own (``base_lora/train_log.json``: rank, steps, lr, training seed),
-    on ``run/backbone``, with the demos under ``datasets`` of the run's base tasks less
-    ``held_out``; ``held_out=None`` reproduces ``run/base_lora``. ``embedder``: the run's
-    instruction embedder (a name or an embedder). With ``out``, writes ``out/base_lora`` (peft's
-    format) and ``out/policy`` (the backbone with it merged, the run-time base). Returns the
-    base-merged policy and a summary (tasks, wall time, final loss).
-    """
-    from vlapro_envs.policies.base import InstructionEncoder, save_policy
-    from vlapro_envs.policies.train import merge_adapter, train_base_lora
-
-    from .embedders import resolve_embedder
-    from .pipeline import task_instructions, task_windows
-
-    run = Path(run)
-    cfg, tasks = _base_recipe(run)
-    if held_out is not None and held_out not in tasks:
-        raise GateFitError("held_out", held_out, f"is not among the tasks the run's base was trained on ({tasks})")
-    keep = [t for t in tasks if t != held_out]
-    if not keep:
-        raise GateFitError("held_out", held_out, "leaves no task to train the base on")
-    from vlapro_envs.policies.base import load_policy
-
-    t0 = time.perf_counter()
-    backbone = load_policy(run / "backbone")
-    encoder = InstructionEncoder(resolve_embedder(embedder) if isinstance(embedder, str) else embedder)
-    windows = task_windows(keep, Path(datasets), backbone.config.horizon)
-    lora_out = None if out is None else Path(out) / "base_lora"
-    model, result = train_base_lora(backbone, windows, config=cfg, encoder=encoder,
-                                    instructions=task_instructions(keep), out_dir=lora_out)
-    policy = merge_adapter(backbone, lora_out if lora_out is not None else model)
-    if out is not None:
-        save_policy(policy, Path(out) / "policy", extra={"stage": f"baseline without {held_out} (leave-one-task-out)",
-                                                          "held_out": held_out, "seed": cfg.train.seed})
-    return policy, {"held_out": held_out, "tasks": keep, "wall_s": time.perf_counter() - t0,
-                    "final_loss": result.final_loss, "steps": cfg.train.steps, "encoder": encoder.id}
-
-
-def build_loto_bases(run: str | Path, tasks: Sequence[str], *, datasets: str | Path, embedder: Any,
-                     progress: bool = False) -> dict[str, Any]:
-    """Each of ``tasks``' leave-one-task-out base under :func:`loto_folder`, trained where missing or stale.
-
-    A folder is reused when its ``loto.json`` names the same held-out task, training tasks,
-    recipe and instruction embedder. Returns ``{task: summary}`` (``reused``, ``wall_s``...).
-    """
-    from vlapro_envs.storage import atomic_write_text, dumps_json
-
-    run = Path(run)
-    cfg, base_tasks = _base_recipe(run)
-    out: dict[str, Any] = {}
-    for t in tasks:
-        folder = loto_folder(run, t)
-        want = {"held_out": t, "tasks": [x for x in base_tasks if x != t], "config": cfg.to_dict(),
-                "embedder": embedder if isinstance(embedder, str) else str(getattr(embedder, "id", embedder))}
-        record = folder / "loto.json"
-        try:
-            old = json.loads(record.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            old = None
-        if isinstance(old, dict) and {k: old.get(k) for k in want} == want and (folder / "policy").is_dir():
-            out[t] = {**old, "reused": True}
-            continue
-        if progress:
-            print(f"gate fit: leave-one-task-out base without {t} ({run.name})", flush=True)
-        _, summary = train_loto_base(run, t, datasets=datasets, embedder=embedder, out=folder)
-        atomic_write_text(record, dumps_json({**want, **summary}))
-        out[t] = {**want, **summary, "reused": False}
-    return out
 
 
 # -- the credit rollouts ---------------------------------------------------------------------------
@@ -517,7 +415,9 @@ def build_credit_method(job: Job, cache: dict) -> tuple[CreditController, Callab
     Job options: ``embedder``, ``exclude`` (the task's own memory, left out), ``source``,
     ``policy`` (the leave-one-task-out base, relative to the run), ``credit_chunks``,
     ``credit_seed``, ``credit_steps``, ``credit_stretch`` (:class:`GateFitConfig`'s ``chunks``,
-    ``seed``, ``continuation``, ``stretch``; :data:`STRETCH_END` for ``None``). State observations
+    ``seed``, ``continuation``, ``stretch``; :data:`STRETCH_END` for ``None``), ``extractor_folder``
+    (a fitted extractor's folder, relative to the run, holding the extractor in the run's layout: the
+    task's leave-one-task-out one, :func:`credit_jobs`; the run's own without it). State observations
     only; no perception wrapper (its state is not copied).
     """
     import copy
@@ -538,7 +438,7 @@ def build_credit_method(job: Job, cache: dict) -> tuple[CreditController, Callab
                            "(a branched episode copies the suite env and gym.make's wrappers only)")
     ctx = load_run_context(job, cache)
     bank = ctx.bank_without(job.option("exclude"))
-    base_ext = ctx.extractor(extractor)
+    base_ext = _credit_extractor(job, ctx, cache, extractor)
     gate = RetrievalGate()  # always open: the wrapper reports the gate's features at every chunk
     env_id = get_task(job.task).env_id
     kwargs = dict(job.env_kwargs)
@@ -564,20 +464,53 @@ def build_credit_method(job: Job, cache: dict) -> tuple[CreditController, Callab
     return CreditController(ctx, job, trunk, spare, branch), make
 
 
+def _credit_extractor(job: Job, ctx: Any, cache: dict, extractor: str) -> Any:
+    """The job's extractor: the fitted one in its ``extractor_folder`` (memoised per worker), else the run's."""
+    folder = job.option("extractor_folder")
+    if folder is None:
+        return ctx.extractor(extractor)
+    if extractor not in LEARNED_EXTRACTORS:
+        raise GateFitError("gate_credit extractor_folder", folder, f"is for a fitted extractor {list(LEARNED_EXTRACTORS)}; "
+                           f"the job's is {extractor!r}")
+    where = Path(job.run) / folder
+    if not (where / LEARNED_EXTRACTORS[extractor]).is_dir():
+        raise GateFitError("gate_credit extractor_folder", folder, f"holds no {extractor} extractor "
+                           f"({where / LEARNED_EXTRACTORS[extractor]}): build it (loto.build_loto_extractors)")
+    key = ("loto_extractor", job.run, folder, extractor, ctx.embedder.id, job.option("extractor_digest"))
+    if key not in cache:
+        cache[key] = load_learned_extractor(extractor, where, ctx.embedder)
+    return cache[key]
+
+
 # -- jobs, samples and the fit ------------------------------------------------------------------------
 
 
 def fit_signature(config: GateFitConfig, *, extractor: str, k: int, trials: int, seed: int, max_steps: int,
                   embedder: str) -> dict[str, Any]:
-    """``report["fit"]`` of a gate fitted with these settings (a saved gate is reused only if it matches)."""
-    return {"method": GATE_FIT, **config.to_dict(), "extractor": extractor, "k": int(k), "trials": int(trials),
-            "episode_seed": int(seed), "max_steps": int(max_steps), "embedder": str(embedder)}
+    """``report["fit"]`` of a gate fitted with these settings (a saved gate is reused only if it matches).
+
+    A fitted extractor's (:data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) on leave-one-task-out
+    bases adds ``"loto_extractor": True`` (its rollouts read the leave-one-task-out extractors,
+    :func:`credit_jobs`), so its gates fitted before, on queries from the run's own extractor, are fitted
+    again; every other signature is as it was, and so are its saved gates.
+    """
+    sig = {"method": GATE_FIT, **config.to_dict(), "extractor": extractor, "k": int(k), "trials": int(trials),
+           "episode_seed": int(seed), "max_steps": int(max_steps), "embedder": str(embedder)}
+    return {**sig, "loto_extractor": True} if _loto_extractor(config, extractor) else sig
+
+
+def _loto_extractor(config: GateFitConfig, extractor: str) -> bool:
+    """Whether ``extractor``'s credit rollouts read leave-one-task-out extractors: a fitted one, on leave-one-task-out bases."""
+    return bool(config.loto_base) and extractor in LEARNED_EXTRACTORS
 
 
 def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, extractors: Sequence[str], k: int,
                 seeds: Sequence[int], config: GateFitConfig, max_steps: int = 500, embedder: str = "minilm") -> list[Job]:
     """Per run and task: ``base`` and one ``gate_credit`` job per extractor, on the task's leave-one-task-out
-    base when ``config.loto_base`` (built first: :func:`build_loto_bases`)."""
+    base when ``config.loto_base`` (built first: :func:`build_loto_bases`); a fitted extractor's job then also
+    reads the task's leave-one-task-out extractor (options ``extractor_folder``, the task's :func:`loto_folder`
+    relative to the run, and ``extractor_digest``; built first: :func:`build_loto_extractors`). The oracle's and
+    zero-shot extractors' jobs are as they were."""
     jobs = []
     for train_seed, run in runs:
         run = Path(run).resolve()
@@ -585,6 +518,9 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
             common: tuple[tuple[str, Any], ...] = (("embedder", embedder),)
             if config.loto_base:
                 policy = loto_folder(run, t) / "policy"
+                if not policy.is_dir():
+                    raise GateFitError("task", t, f"has no leave-one-task-out base at {policy}: build it first "
+                                       "(vlapro_envs.experiments.loto.build_loto_bases)")
                 common += (("policy", policy.relative_to(run).as_posix()), ("policy_digest", tree_digest(policy)[:16]))
             jobs.append(Job(Method("base"), t, tuple(seeds), train_seed, str(run), max_steps, options=common))
             credit = (("exclude", t), ("source", t), ("credit_chunks", config.chunks), ("credit_seed", config.seed))
@@ -592,8 +528,16 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
             if config.stretch != 1:  # left out at 1: the jobs (and checkpoints) of the fit before stretches stay valid
                 credit += (("credit_stretch", STRETCH_END if config.stretch is None else int(config.stretch)),)
             for e in extractors:
+                own: tuple[tuple[str, Any], ...] = ()
+                if _loto_extractor(config, e):
+                    path = loto_extractor_path(run, t, e)
+                    if not path.is_dir():
+                        raise GateFitError("extractor", e, f"has no leave-one-task-out extractor without {t!r} at {path}: "
+                                           "build it first (vlapro_envs.experiments.loto.build_loto_extractors)")
+                    own = (("extractor_folder", loto_folder(run, t).relative_to(run).as_posix()),
+                           ("extractor_digest", tree_digest(path)[:16]))
                 jobs.append(Job(credit_method(e, k), t, tuple(seeds), train_seed, str(run), max_steps,
-                                options=common + credit))
+                                options=common + credit + own))
     return jobs
 
 
@@ -644,9 +588,10 @@ def fit_credit_gates(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str
                      checkpoint_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Fit and save the gate of each (run, extractor) on ``tasks`` (seen tasks with a memory; module docstring).
 
-    ``datasets``: the build's demonstrations (for the leave-one-task-out bases); ``trials``
-    episodes per task from episode seed ``seed``. Returns ``{"tasks", "seeds", "k", "fit", "wall_s":
-    {"loto", "rollouts", "total"}, "loto": {train seed: {task: base summary}}, "gates": {train seed:
+    ``datasets``: the build's demonstrations (for the leave-one-task-out bases and fitted extractors, each
+    by the run's own recipe); ``trials`` episodes per task from episode seed ``seed``. Returns ``{"tasks",
+    "seeds", "k", "fit", "wall_s": {"loto", "loto_extractors", "rollouts", "total"}, "loto": {train seed: {task:
+    base summary, with ``"extractors": {extractor: record}`` for the fitted extractors}}, "gates": {train seed:
     {gate name: gate.to_dict()}}, "alternatives": {train seed: {gate name: {other credit: the gate it would
     fit}}}, "success": {train seed: {method: mean success}}, "cost": {method: {train seed: counts}}}``.
     """
@@ -663,6 +608,12 @@ def fit_credit_gates(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str
     loto = {str(s): build_loto_bases(run, tasks, datasets=datasets, embedder=embedder, progress=progress)
             for s, run in runs} if config.loto_base else {}
     t_loto = time.perf_counter() - t0
+    fitted = [e for e in extractors if _loto_extractor(config, e)]
+    for s, run in runs if fitted else ():  # each seen task's fitted extractors without it, before the rollouts
+        for t, per in build_loto_extractors(run, tasks, fitted, datasets=datasets, embedder=embedder,
+                                            progress=progress).items():
+            loto[str(s)][t]["extractors"] = per
+    t_loto_ext = time.perf_counter() - t0 - t_loto
     seeds = tuple(range(seed, seed + trials))
     jobs = credit_jobs(runs, tasks, extractors=extractors, k=k, seeds=seeds, config=config, max_steps=max_steps,
                        embedder=embedder)
@@ -696,5 +647,5 @@ def fit_credit_gates(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str
         success.setdefault(str(r.train_seed), {}).setdefault(r.method, []).append(float(r.success))
     success = {s: {m: sum(v) / len(v) for m, v in per.items()} for s, per in success.items()}
     return {"tasks": list(tasks), "seeds": list(seeds), "k": int(k), "fit": config.to_dict(),
-            "wall_s": {"loto": t_loto, "rollouts": t_roll, "total": time.perf_counter() - t0},
+            "wall_s": {"loto": t_loto, "loto_extractors": t_loto_ext, "rollouts": t_roll, "total": time.perf_counter() - t0},
             "loto": loto, "gates": gates, "alternatives": alternatives, "success": success, "cost": cost}
