@@ -285,7 +285,7 @@ def _cmd_frames(args: argparse.Namespace) -> int:
 
     kw: dict[str, Any] = dict(tasks=tuple(args.tasks or ()), bimanual=not args.no_bimanual, episodes=args.episodes,
                               steps=args.steps, every=args.every, size=args.size, depth=not args.no_depth,
-                              seed=args.seed, episodes_per_shard=args.episodes_per_shard)
+                              seed=args.seed, episodes_per_shard=args.episodes_per_shard, segmentation=args.segmentation)
     if args.visuals:
         kw["visuals"] = tuple(args.visuals)
     if args.camera:
@@ -560,7 +560,8 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--gate-stretch", type=pos_int_or_end, default=1, metavar="M|end", help="chunks of memories in "
                    "the credit's memory continuation before the base (default 1: the chunk alone; end: to the episode's end)")
     p.add_argument("--no-gate-loto-base", action="store_true",
-                   help="fit the gate on the run's own base (trained on each seen task) instead of leave-one-task-out bases")
+                   help="fit the gate on the run's own base and fitted extractors (trained on each seen task) instead of "
+                        "leave-one-task-out ones")
     p.add_argument("--max-steps", type=pos_int, default=500)
     _add_backend(p)
     p.add_argument("--out", help="folder for vlapro_<track>[_quick]_table1.{json,md} and the PNGs (default ROOT/eval)")
@@ -585,6 +586,7 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--camera", default=None, help="camera (default corner2)")
     p.add_argument("--visuals", type=name_list, help="visual conditions (default: all of experiments.frames.VISUALS)")
     p.add_argument("--no-depth", action="store_true", help="do not store depth")
+    p.add_argument("--segmentation", action="store_true", help="also store a semantic mask per frame (frame_shards.SEGMENTATION_CLASSES)")
     p.add_argument("--episodes-per-shard", type=pos_int, default=12)
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace a dataset of another config")

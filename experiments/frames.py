@@ -17,7 +17,10 @@ and draws one of :data:`VISUALS`: clean, the suite's ``low`` / ``medium`` (``"ra
 RGB image and (``depth=True``) its depth from the same draw
 (:meth:`~vlapro_envs.rendering.FastRenderer.render_rgbd`), labelled from the simulator: hand,
 object, second object and goal xyz, gripper opening, gripper-object contact, stage (the
-annotation's procedural state) and success (:data:`vlapro_envs.policies.frame_shards.LABELS`).
+annotation's procedural state) and success (:data:`vlapro_envs.policies.frame_shards.LABELS`);
+with ``segmentation=True`` also a semantic mask (:data:`~vlapro_envs.policies.frame_shards.SEGMENTATION_CLASSES`)
+from MuJoCo's segmentation draw (:meth:`~vlapro_envs.rendering.FastRenderer.render_segmentation`),
+whose object, second-object and goal classes are the bodies and sites those labels are read from.
 
 Tasks of the ``unseen`` split (the catalog's and the bimanual family's) are written with role
 ``"test"``: held out. Shards are ``safetensors`` written atomically through
@@ -43,11 +46,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
+import mujoco
 import numpy as np
 
 from vlapro_envs.config import from_dict
 from vlapro_envs.errors import ConfigError, VLAProError, check_bool, check_int, check_number
-from vlapro_envs.policies.frame_shards import DEPTH_SCALE, FRAMES_FORMAT, depth_to_mm, read_index
+from vlapro_envs.policies.frame_shards import (DEPTH_SCALE, FRAMES_FORMAT, SEGMENTATION_CLASSES, depth_to_mm,
+                                                read_index)
 from vlapro_envs.rendering import CAMERAS, CameraGeometry, FastRenderer, camera_geometry, crop_frame
 from vlapro_envs.storage import atomic_write_bytes, atomic_write_text, dumps_json, path_lock, sha256_bytes
 from vlapro_envs.visual import LEVELS, VisualConfig, VisualRandomizer
@@ -92,6 +97,9 @@ class FramesConfig:
             :class:`~vlapro_envs.rendering.CameraGeometry`, in ``index.json``'s ``camera``, maps it back to the world).
         camera: one of :data:`vlapro_envs.rendering.CAMERAS`.
         depth: also store depth.
+        segmentation: also store a semantic mask per frame (uint8 ids of
+            :data:`~vlapro_envs.policies.frame_shards.SEGMENTATION_CLASSES`). Off by default; when off
+            it is left out of :meth:`to_dict`, so older configs keep their fingerprints and datasets.
         visuals: names of :data:`VISUALS` to draw from (cycled over a task's episodes).
         modes: names of :data:`MODES` (cycled over a task's episodes).
         noise: the action noise's standard deviation in ``expert_noise`` / ``off_path``.
@@ -115,6 +123,7 @@ class FramesConfig:
     test_split: str = "unseen"
     episodes_per_shard: int = 12
     seed: int = 0
+    segmentation: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tasks", tuple(self.tasks))
@@ -123,6 +132,7 @@ class FramesConfig:
         object.__setattr__(self, "crop", tuple(self.crop))
         check_bool("FramesConfig.bimanual", self.bimanual)
         check_bool("FramesConfig.depth", self.depth)
+        check_bool("FramesConfig.segmentation", self.segmentation)
         check_int("FramesConfig.episodes", self.episodes, low=1)
         check_int("FramesConfig.steps", self.steps, low=1, high=499)
         check_int("FramesConfig.every", self.every, low=1, high=self.steps)
@@ -155,10 +165,11 @@ class FramesConfig:
         """The stored frames' :class:`~vlapro_envs.rendering.CameraGeometry` in a scene of ``model`` at ``data``."""
         return camera_geometry(model, data, self.camera, self.size, self.crop or None)
 
-
-
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        out = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        if not self.segmentation:  # the configs (and fingerprints) of datasets from before the field
+            del out["segmentation"]
+        return out
 
 
 def frame_tasks(config: FramesConfig) -> list[tuple[str, bool, str]]:
@@ -217,7 +228,9 @@ class _Scene:
         self.expert = make_expert(task)
         self.renderer = FastRenderer(self.model, width=config.size, height=config.size, camera_name=config.camera)
         self.visuals = [VisualRandomizer(self.model, VISUALS[v], config.camera) for v in config.visuals]
-        self._gripper, self._objects = _contact_sets(self.model)
+        self.kinds = _body_kinds(self.model)
+        self._gripper, self._objects = _contact_sets(self.model, self.kinds)
+        self._classes: tuple[np.ndarray, np.ndarray] | None = None
 
     def apply_visual(self, which: int, seed: int, labels: dict[str, np.ndarray]) -> None:
         rz = self.visuals[which]
@@ -244,6 +257,23 @@ class _Scene:
             "stage": np.array([int(info["stage"])]), "success": np.array([int(bool(info["success"]))]),
         }
 
+    def resolve_classes(self, labels: dict[str, np.ndarray]) -> None:
+        """The semantic class of every model geom and site, from the labels at a reset (see :func:`_classes`)."""
+        self._classes = _classes(self.model, self.data, self.kinds, labels)
+
+    def segmentation(self) -> np.ndarray:
+        """The uint8 semantic mask of the current state (after :meth:`resolve_classes`)."""
+        if self._classes is None:
+            raise VLAProError("_Scene.segmentation: call resolve_classes(labels) after the reset first")
+        seg = self.renderer.render_segmentation(self.data)
+        objid, objtype = seg[..., 0], seg[..., 1]
+        out = np.zeros(objid.shape, dtype=np.uint8)  # (-1, -1): nothing drawn
+        for kind, table in zip((int(mujoco.mjtObj.mjOBJ_GEOM), int(mujoco.mjtObj.mjOBJ_SITE)), self._classes):
+            hit = objtype == kind  # an int: against MuJoCo's enum object numpy compares pixel by pixel in Python
+            out[hit] = table[objid[hit]]
+        out[objtype == int(mujoco.mjtObj.mjOBJ_UNKNOWN)] = _CLASS["distractor"]  # the renderer's decorations
+        return out
+
     def hands(self, obs: np.ndarray) -> list[np.ndarray]:
         return [obs[0:3], obs[43:46]] if self.bimanual else [obs[0:3]]
 
@@ -252,24 +282,95 @@ class _Scene:
         self.env.close()
 
 
-def _contact_sets(model: Any) -> tuple[set[int], set[int]]:
-    """Geoms of the grippers (the subtrees of every ``hand`` body) and of the task's objects
-    (bodies under neither the world, the table, the wall, a robot nor a mocap)."""
-    hands = [b for b in range(model.nbody) if model.body(b).name.split("/")[-1] == "hand"]
+_CLASS = {name: i for i, name in enumerate(SEGMENTATION_CLASSES)}
+
+
+def _body_kinds(model: Any) -> np.ndarray:
+    """Each body's :data:`_CLASS` before the labels: ``gripper`` (the subtrees of every ``hand``
+    body), ``arm`` (the rest of a robot that holds a hand), ``scene`` (the world, the table, the
+    wall, the mocaps, what hangs under them) and ``fixture`` (the task's objects: every other body)."""
+    hands = {b for b in range(model.nbody) if model.body(b).name.split("/")[-1] == "hand"}
     robots = {int(model.body_rootid[b]) for b in hands}
     static = {0} | {b for b in range(model.nbody) if model.body(b).name.split("/")[-1] in ("tablelink", "RetainingWall", "mocap")}
+    kinds = np.full(model.nbody, _CLASS["fixture"], dtype=np.uint8)
+    for b in range(model.nbody):
+        up = b
+        while up > 0 and up not in hands:
+            up = int(model.body_parentid[up])
+        root = int(model.body_rootid[b])
+        kinds[b] = (_CLASS["gripper"] if up > 0 else _CLASS["arm"] if root in robots
+                    else _CLASS["scene"] if b in static or root in static else _CLASS["fixture"])
+    return kinds
 
-    def under(body: int, tops: list[int]) -> bool:
-        while body > 0:
-            if body in tops:
-                return True
-            body = int(model.body_parentid[body])
-        return False
 
-    gripper = {g for g in range(model.ngeom) if under(int(model.geom_bodyid[g]), hands)}
-    objects = {g for g in range(model.ngeom)
-               if int(model.body_rootid[model.geom_bodyid[g]]) not in robots | static and int(model.geom_bodyid[g]) not in static}
-    return gripper, objects
+def _contact_sets(model: Any, kinds: np.ndarray) -> tuple[set[int], set[int]]:
+    """Geoms of the grippers and of the task's objects (:func:`_body_kinds`)."""
+    body_kind = kinds[model.geom_bodyid]
+    return ({int(g) for g in np.flatnonzero(body_kind == _CLASS["gripper"])},
+            {int(g) for g in np.flatnonzero(body_kind == _CLASS["fixture"])})
+
+
+_OBJECT_REACH = 0.1
+"""Metres: an ``obj`` / ``obj2`` label is read from the task-object body nearest it, within this."""
+
+
+def _welded_below(model: Any, top: int) -> np.ndarray:
+    """Bodies of ``top``'s subtree that move with it (no joint between): a bool mask over bodies."""
+    weld, parent = model.body_weldid, model.body_parentid
+    out = np.zeros(model.nbody, dtype=bool)
+    out[top] = True
+    for b in range(top + 1, model.nbody):  # a parent's id is below its children's
+        out[b] = out[parent[b]] and weld[b] == weld[top]
+    return out
+
+
+def _source_body(model: Any, data: Any, kinds: np.ndarray, point: np.ndarray) -> int:
+    """The task-object body a label ``point`` is read from, -1 if none is within :data:`_OBJECT_REACH`:
+    the one whose position, centre of mass, or a site or geom of which, is nearest, a moving body
+    (one with a joint: a button, not its case) before a fixed one."""
+    entities = [(data.xpos, np.arange(model.nbody)), (data.xipos, np.arange(model.nbody)),
+                (data.site_xpos, model.site_bodyid), (data.geom_xpos, model.geom_bodyid)]
+    fixture = kinds == _CLASS["fixture"]
+    for allowed in (fixture & (model.body_weldid != 0), fixture):
+        best, where = _OBJECT_REACH, -1
+        for pos, owner in entities:
+            dist = np.where(allowed[owner], np.linalg.norm(pos - point, axis=1), np.inf)
+            if dist.size and dist.min() < best:
+                best, where = float(dist.min()), int(owner[int(np.argmin(dist))])
+        if where >= 0:
+            return where
+    return -1
+
+
+def _classes(model: Any, data: Any, kinds: np.ndarray, labels: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 :data:`_CLASS` per geom and per site, the object classes from where the labels are read.
+
+    ``obj`` (``obj2``) is read from :func:`_source_body` (Meta-World reads it off a body, site or
+    geom position, a few with a fixed offset): that body and the bodies welded under it (the
+    hammer's geoms hang under its free body) are ``object`` (``object2``), geoms and sites.
+    ``goal`` marks the sites (to 1 mm: Meta-World's goal sites) and the bodies fixed to the world,
+    with what is welded under them, whose position is the goal label (a bin, a hoop; not a part of
+    the objects' own assembly, as a window's frame); a goal that is nowhere drawn has no pixel.
+    ``object`` wins over ``object2`` over ``goal`` where they share a body (a handover's bar).
+    """
+    body = kinds.copy()
+    sources = [(_source_body(model, data, kinds, np.asarray(labels[name], dtype=np.float64)), _CLASS[cls])
+               for name, cls in (("obj2", "object2"), ("obj", "object")) if np.any(labels[name])]
+    site = np.zeros(model.nsite, dtype=bool)
+    goal = np.asarray(labels["goal"], dtype=np.float64)
+    if goal.any():
+        fixed = (model.body_weldid == 0) & (kinds != _CLASS["arm"]) & (kinds != _CLASS["gripper"])
+        site = fixed[model.site_bodyid] & (np.linalg.norm(data.site_xpos - goal, axis=1) < 1e-3)
+        near = np.minimum(*(np.linalg.norm(pos - goal, axis=1) for pos in (data.xpos, data.xipos))) < 1e-3
+        own = np.isin(model.body_rootid, [model.body_rootid[b] for b, _ in sources if b >= 0])
+        for b in np.flatnonzero(fixed & near & ~own & (kinds == _CLASS["fixture"])):
+            body[_welded_below(model, int(b))] = _CLASS["goal"]
+    for b, cls in sources:
+        if b >= 0:
+            body[_welded_below(model, b)] = cls
+    sites = body[model.site_bodyid]
+    sites[site & (sites != _CLASS["object"]) & (sites != _CLASS["object2"])] = _CLASS["goal"]
+    return body[model.geom_bodyid], sites
 
 
 class _Driver:
@@ -334,6 +435,8 @@ def iter_episode(scene: _Scene, config: FramesConfig, task: str, episode: int) -
     obs, info = scene.env.reset(seed=seed % (2**31))
     labels = scene.labels(obs, info)
     scene.apply_visual(visual, seed, labels)
+    if config.segmentation:
+        scene.resolve_classes(labels)
     driver = _Driver(config.modes[mode], scene, rng, config.noise)
     for t in range(1, config.steps + 1):
         obs, _, _, _, info = scene.env.step(driver(obs).astype(np.float32))
@@ -346,13 +449,16 @@ def iter_episode(scene: _Scene, config: FramesConfig, task: str, episode: int) -
         else:
             rgb = scene.renderer.render(scene.data)
         rgb = crop_frame(rgb, config.crop)
+        if config.segmentation:
+            row["segmentation"] = crop_frame(scene.segmentation(), config.crop)
         row.update(rgb=rgb, episode=np.array([episode]), step=np.array([t]), mode=np.array([mode]),
                    visual=np.array([visual]))
         yield row
 
 
-_DTYPES = {"rgb": np.uint8, "depth": np.uint16, "arms": np.uint8, "contact": np.uint8, "stage": np.int16,
-           "success": np.uint8, "episode": np.int32, "step": np.int16, "mode": np.uint8, "visual": np.uint8}
+_DTYPES = {"rgb": np.uint8, "depth": np.uint16, "segmentation": np.uint8, "arms": np.uint8, "contact": np.uint8,
+           "stage": np.int16, "success": np.uint8, "episode": np.int32, "step": np.int16, "mode": np.uint8,
+           "visual": np.uint8}
 _SCALARS = ("grip", "grip2", "arms", "contact", "stage", "success", "episode", "step", "mode", "visual")
 
 
@@ -420,7 +526,10 @@ def generate_frames(config: FramesConfig, out: str | Path, *, overwrite: bool = 
                              "frames_per_episode": per_ep, "depth_scale": DEPTH_SCALE, "tasks": {}, "shards": []}
     from vlapro_envs.policies.frame_shards import LABELS
 
-    index["labels"] = {k: v for k, v in LABELS.items() if k != "depth" or config.depth}
+    index["labels"] = {k: v for k, v in LABELS.items()
+                       if (k != "depth" or config.depth) and (k != "segmentation" or config.segmentation)}
+    if config.segmentation:
+        index["segmentation_classes"] = dict(SEGMENTATION_CLASSES)
     bar = tqdm(total=len(tasks) * config.episodes, desc="frames", unit="ep", disable=not progress)
     with path_lock(out, "a frame dataset"), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # Meta-World's experts

@@ -410,15 +410,22 @@ class FastRenderer:
             atexit.register(_close_all)
         _LIVE.add(self)
 
-    def render(self, data: Any) -> np.ndarray:
-        """One upright frame of ``data`` (makes the GL context on the first call in this process)."""
+    def _build(self, data: Any) -> int:
+        """Make the context current and build the scene of ``data`` and its decorations; returns the
+        number of the scene's geoms before the decorations (those after it are :attr:`decorate`'s)."""
         if not self.is_open:
             self._open()
         self._gl.make_current()
         mujoco.mjv_updateScene(self.model, data, self._opt, self._pert, self._cam,
                                mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        built = int(self._scene.ngeom)
         if self.decorate is not None:
             self.decorate(self._scene)
+        return built
+
+    def render(self, data: Any) -> np.ndarray:
+        """One upright frame of ``data`` (makes the GL context on the first call in this process)."""
+        self._build(data)
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(self._buf, None, self._rect, self._con)
         # OpenGL's rows run bottom-up: flip vertically, or rotate by 180 degrees for the corner cameras
@@ -436,6 +443,41 @@ class FastRenderer:
         near, far = float(self.model.vis.map.znear) * extent, float(self.model.vis.map.zfar) * extent
         depth = near / (1.0 - buf.astype(np.float64) * (1.0 - near / far))
         return rgb, np.ascontiguousarray((depth[:, ::-1] if self.rotate180 else depth[::-1]).astype(np.float32))
+
+    def render_segmentation(self, data: Any) -> np.ndarray:
+        """What each pixel of the upright frame of ``data`` shows: int32 ``(H, W, 2)`` of ``(objid, objtype)``.
+
+        MuJoCo's segmentation draw (``mjRND_SEGMENT`` + ``mjRND_IDCOLOR``: every scene geom flat in the
+        colour of its ``segid + 1``, unlit and untextured), decoded as
+        ``mujoco.Renderer.enable_segmentation_rendering`` does: ``objtype`` a ``mujoco.mjtObj``
+        (``mjOBJ_GEOM``: ``objid`` is the model's geom id; ``mjOBJ_SITE``: a site id) and ``(-1, -1)``
+        where nothing is drawn. The :attr:`decorate` geoms (``vlapro_envs.visual``'s distractors) read
+        ``(k, mjOBJ_UNKNOWN)``, ``k`` their order of addition. The same camera, flip and pixel grid as
+        :meth:`render`, so the mask aligns with its frame pixel for pixel; the scene's flags are put
+        back after the draw, so later RGB frames are unchanged.
+        """
+        built = self._build(data)
+        scene = self._scene
+        for i in range(built, scene.ngeom):  # mjv_initGeom leaves segid stale: give each its own colour
+            scene.geoms[i].segid = i
+        flags = scene.flags.copy()
+        scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            mujoco.mjr_render(self._rect, scene, self._con)
+        finally:
+            np.copyto(scene.flags, flags)
+        mujoco.mjr_readPixels(self._buf, None, self._rect, self._con)
+        ids = self._buf.astype(np.int32)
+        ids = ids[..., 0] + (ids[..., 1] << 8) + (ids[..., 2] << 16)  # segid + 1; 0 where nothing is drawn
+        table = np.full((scene.ngeom + 1, 2), -1, dtype=np.int32)
+        for i in range(scene.ngeom):
+            geom = scene.geoms[i]
+            if 0 <= geom.segid < scene.ngeom:
+                table[geom.segid + 1] = ((i - built, int(mujoco.mjtObj.mjOBJ_UNKNOWN)) if i >= built
+                                         else (geom.objid, int(geom.objtype)))
+        out = table[np.where(ids <= scene.ngeom, ids, 0)]
+        return np.ascontiguousarray(out[:, ::-1] if self.rotate180 else out[::-1])
 
     def upload_texture(self, texid: int) -> None:
         """Send ``model.tex_data`` of texture ``texid`` to the GPU (no-op before the first render)."""
