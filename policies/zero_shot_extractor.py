@@ -162,9 +162,9 @@ KEYWORDS: Mapping[str, tuple[tuple[str, str], ...]] = MappingProxyType({
     "target_point": (
         (r"\b(behind|past|beyond)\b", "back"), (r"\bin front of\b", "front"), (r"\bleft\b", "left"),
         (r"\bright\b", "right"), (r"\b(into|inside|through)\b", "inside"), (r"\b(edge|end)\b", "end"),
-        (r"\b(under|underneath|beneath)\b", "bottom"), (r"\bshelf\b", "top"),
+        (r"\b(under|underneath|beneath)\b", "bottom"), (r"\bshel(f|ve|ves)\b", "top"),
         (r"\b(open|opened|closed|shut)\b", GOAL_DIRECTION),
-        (r"\b(at|on|onto|to) the (goal|marker|target|blue marker|goal position)\b", "center"),
+        (r"\b(at|on|onto|to)( top of)? the (blue )?(goal|marker|target|dot|goal position)\b", "center"),
         (r"^(open|closed|shut|sideways|forward|across)$", GOAL_DIRECTION),
     ),
 })
@@ -184,12 +184,19 @@ own tests for a pick, a lift over an obstacle and a push around one); every othe
 
 OBSTACLES = re.compile(r"\b(wall|obstacle|barrier|fence)\b")
 _RELATION_HEADS = ("behind", "into", "inside", "onto", "on", "at", "to", "toward", "towards", "past", "around",
-                   "over", "under", "underneath", "off", "out", "across", "along", "beside", "near", "through",
+                   "over", "under", "underneath", "off", "out", "across", "along", "beside", "near", "through", "against",
                    "above", "below", "so", "sideways", "forward", "in", "open", "closed", "shut", "from", "with",
                    "left", "right", "until", "beneath", "farther", "beyond")
 _PARTICLES = ("up", "down", "off", "out", "over", "away", "back", "in")
 _OBJECT_WORDS = ("the", "a", "an", "it", "its", "this", "that")
 _FILLERS = ("please", "could", "you", "first", "just", "then", "now", "also")
+_DESTINATION_HEADS = ("onto", "into", "to", "toward", "towards", "on", "behind", "past", "beyond", "under",
+                      "underneath", "beneath", "inside", "left", "right")
+"""Heads of a relation that names where a carried object ends ("onto the shelf"): a pick clause with one is a carry."""
+_ROBOT_WORDS = ("gripper", "hand", "fingers", "finger", "arm", "claw", "end-effector", "effector")
+"""The robot's own parts: never the entity; a clause that moves one ("set the gripper against the disc") is an approach."""
+_STATE_WORDS = {"closed": "push", "shut": "push"}
+"""A goal state named as the clause's complement ("get the drawer closed"), and the act that reaches it (as the verb "close")."""
 _SUBORDINATE = re.compile(r"\b(after|before|by|while)\s+(\w+)ing\b.*$")
 
 
@@ -289,7 +296,7 @@ def split_instruction(instruction: str) -> list[Clause]:
         if len(w) > 1 and w[1] in _PARTICLES and (len(w) == 2 or w[2] in _OBJECT_WORDS):
             verb, i = f"{w[0]} {w[1]}", 2
         j = i + 1 if i < len(w) else i
-        while j < len(w) and w[j] not in _RELATION_HEADS and w[j] not in _PARTICLES:
+        while j < len(w) and ((w[j] not in _RELATION_HEADS and w[j] not in _PARTICLES) or w[j - 1] in ("the", "a", "an")):
             j += 1
         obj = " ".join(w[i:j])
         rest = w[j:]
@@ -387,8 +394,14 @@ def compose_plan(instruction: str, embedder: Any, *, keywords: bool = True) -> t
         action = match.best("action", f"{c.verb} {c.obj}".strip())
         if match.keyword("action", c.verb) is None and c.manner:  # "move it ... by pushing it": the manner names the act
             action = match.best("action", c.manner)
-        if [w for w in c.obj.split() if w not in _OBJECT_WORDS]:
-            obj_words = [w for w in c.obj.split() if w not in _OBJECT_WORDS]
+        elif match.keyword("action", c.verb) is None:  # "get the drawer closed": the goal state names the act
+            action = next((_STATE_WORDS[r.split()[0]] for r in c.relations if r.split()[0] in _STATE_WORDS), action)
+        words = [w for w in c.obj.split() if w not in _OBJECT_WORDS]
+        if words and set(words) <= set(_ROBOT_WORDS):  # "set the gripper against the disc": an approach to the landmark
+            action = "reach"
+            words = [w for w in (c.relations[-1].split()[1:] if c.relations else []) if w not in _OBJECT_WORDS]
+        if words and c.obj.split()[0] != "it":  # "leave it sitting on ...": "it" is the object; the rest is no new one
+            obj_words = words
             entity = match.best("entity_shape", " ".join(obj_words))
         kw = match.keyword("ee_orientation", f"{c.text} {c.manner}")
         if action in CARRY_ACTIONS:
@@ -397,12 +410,19 @@ def compose_plan(instruction: str, embedder: Any, *, keywords: bool = True) -> t
             orient = kw or match.best("ee_orientation", " ".join(obj_words) or entity.replace("_", " "))
         relations = [r for r in c.relations if not OBSTACLES.search(r)]
         obstacle = [r for r in c.relations if OBSTACLES.search(r)]
+        carry = action == "pick" and any(r.split()[0] in _DESTINATION_HEADS for r in relations)
+        if carry and not any(s.action == "pick" for s in plan):  # "lift it onto the shelf": a pick, then a place there
+            plan.append(PlanStage(f"pick up {c.obj}", "pick", entity, "vertical", "center", "pick"))
+        if carry:
+            action = "place"
         if action == "pick" and not relations:
             target = "center"  # a pick acts at the object's centre unless the clause names a part
         elif relations:
             target = match.best("target_point", relations[-1])
         else:
-            target = GOAL_DIRECTION
+            target = match.keyword("target_point", c.verb) or GOAL_DIRECTION  # "shelve it": the verb names the place
+        if action == "push" and target in ("top", "bottom"):
+            target = GOAL_DIRECTION  # a push slides on the table: "under the machine" is where it ends, the scene gives the way
         fallback = match.best("target_point", relations[-1] if relations else c.text, exclude=(GOAL_DIRECTION,))
         if action == "place" and plan and plan[-1].action == "push":  # "push it past the marker and leave it behind it"
             plan[-1] = PlanStage(plan[-1].subtask, "push", entity, plan[-1].ee_orientation, target, None, fallback)

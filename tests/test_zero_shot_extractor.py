@@ -62,6 +62,38 @@ def test_new_combinations_of_object_and_relation(minilm):
     assert _plan("Put the mug to the left of the marker.", minilm)[-1] == ("place", "upright_cylindrical", "vertical", "left")
 
 
+@pytest.mark.parametrize("instruction, plan", [
+    # a pick clause that names where the object ends is a carry: a pick, then a place there
+    ("Grasp the ball and lift it onto the shelf.", [("pick", "spherical", "vertical", "center"),
+                                                   ("place", "spherical", "vertical", "top")]),
+    ("Move the mug behind the blue dot by lifting it.", [("pick", "upright_cylindrical", "vertical", "center"),
+                                                       ("place", "upright_cylindrical", "vertical", "back")]),
+    # "it" is the object; what follows it is no new object ("sitting" is not a peg)
+    ("Lift the cube and leave it resting to the left of the marker.", [("pick", "cuboid", "vertical", "center"),
+                                                                      ("place", "cuboid", "vertical", "left")]),
+    # the robot's own gripper is never the entity: an approach to the landmark, folded into the stage it serves
+    ("Put the gripper against the ball and push it into the net.", [("push", "spherical", "horizontal", "inside")]),
+    # on top of a flat marker is on it; shelve names the shelf
+    ("Grab the puck and set it on top of the blue marker.", [("pick", "upright_cylindrical", "vertical", "center"),
+                                                            ("place", "upright_cylindrical", "vertical", "center")]),
+    ("Pick the ball up and shelve it.", [("pick", "spherical", "vertical", "center"),
+                                         ("place", "spherical", "vertical", "top")]),
+])
+def test_clauses_compose_carries_pronouns_approaches_and_landmarks(minilm, instruction, plan):
+    assert _plan(instruction, minilm) == plan
+
+
+def test_goal_states_adjectives_and_table_pushes(minilm):
+    # "get the window closed": the goal state names the act (as the verb "close" does); the direction from the scene
+    assert _plan("Get the window closed.", minilm) == [("push", "window", "horizontal", "goal_direction")]
+    # "the open drawer": an adjective after an article, not a relation; the drawer is the entity
+    assert _plan("Slide the open drawer shut.", minilm)[0][:2] == ("push", "drawer")
+    # a push slides on the table: "under the shelf" is where the puck ends, not a vertical target
+    assert _plan("Push the puck under the shelf.", minilm) == [("push", "upright_cylindrical", "vertical", "goal_direction")]
+    # a press keeps its vertical target
+    assert _plan("Press the button down from the top.", minilm)[0][0] == "press"
+
+
 def _obs(hand, grip, obj, goal=(0.0, 0.8, 0.02)):
     o = np.zeros(39)
     o[0:3], o[3], o[4:7], o[36:39] = hand, grip, obj, goal
