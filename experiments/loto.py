@@ -78,6 +78,13 @@ def _record_matching(record: Path, want: dict[str, Any]) -> dict[str, Any] | Non
     return old if isinstance(old, dict) and {k: old.get(k) for k in want} == want else None
 
 
+def _embedder(embedder: Any) -> Any:
+    """The instruction embedder ``embedder`` names (:func:`.embedders.resolve_embedder`), or ``embedder`` itself."""
+    from .embedders import resolve_embedder
+
+    return resolve_embedder(embedder) if isinstance(embedder, str) else embedder
+
+
 def _base_recipe(run: Path) -> tuple[Any, list[str]]:
     """The run's base LoRA config and training tasks, from its ``base_lora/train_log.json``, the tasks in
     the build's order (its ``summary.json``'s ``seen_tasks``: the order of the demo files sets which
@@ -116,7 +123,6 @@ def train_loto_base(run: str | Path, held_out: str | None, *, datasets: str | Pa
     from vlapro_envs.policies.base import InstructionEncoder, save_policy
     from vlapro_envs.policies.train import merge_adapter, train_base_lora
 
-    from .embedders import resolve_embedder
     from .pipeline import task_instructions, task_windows
 
     run = Path(run)
@@ -130,7 +136,7 @@ def train_loto_base(run: str | Path, held_out: str | None, *, datasets: str | Pa
 
     t0 = time.perf_counter()
     backbone = load_policy(run / "backbone")
-    encoder = InstructionEncoder(resolve_embedder(embedder) if isinstance(embedder, str) else embedder)
+    encoder = InstructionEncoder(_embedder(embedder))
     windows = task_windows(keep, Path(datasets), backbone.config.horizon)
     lora_out = None if out is None else Path(out) / "base_lora"
     model, result = train_base_lora(backbone, windows, config=cfg, encoder=encoder,
@@ -237,12 +243,11 @@ def train_loto_extractor(run: str | Path, held_out: str | None, extractor: str, 
     """
     from vlapro_envs.storage import atomic_write_text, dumps_json
 
-    from .embedders import resolve_embedder
     from .extractor_fit import _seen_episodes, fit_or_reuse_extractor, seen_task_list
 
     run = Path(run)
     _extractor_folder(extractor)
-    emb = resolve_embedder(embedder) if isinstance(embedder, str) else embedder
+    emb = _embedder(embedder)
     tasks = seen_task_list(run.parent, run)
     if held_out is not None and held_out not in tasks:
         raise GateFitError("held_out", held_out, f"is not among the seen tasks the run's extractors are fitted on ({tasks})")
@@ -281,11 +286,9 @@ def build_loto_extractors(run: str | Path, tasks: Sequence[str], extractors: Seq
     """Each of ``extractors``' leave-one-task-out extractor for each of ``tasks`` (:func:`train_loto_extractor`,
     at :func:`loto_extractor_path`), fitted where missing or stale. Returns ``{task: {extractor: record}}``
     (``reused``, ``tasks``, ``episodes``, ``wall_s``...)."""
-    from .embedders import resolve_embedder
-
     for e in extractors:
         _extractor_folder(e)
-    emb = resolve_embedder(embedder) if isinstance(embedder, str) else embedder
+    emb = _embedder(embedder)
     out: dict[str, dict[str, Any]] = {}
     for t in tasks:
         for e in extractors:

@@ -392,9 +392,10 @@ def compose_plan(instruction: str, embedder: Any, *, keywords: bool = True) -> t
     entity, obj_words = "other", []
     for c in clauses:
         action = match.best("action", f"{c.verb} {c.obj}".strip())
-        if match.keyword("action", c.verb) is None and c.manner:  # "move it ... by pushing it": the manner names the act
+        named = match.keyword("action", c.verb) is not None
+        if not named and c.manner:  # "move it ... by pushing it": the manner names the act
             action = match.best("action", c.manner)
-        elif match.keyword("action", c.verb) is None:  # "get the drawer closed": the goal state names the act
+        elif not named:  # "get the drawer closed": the goal state names the act
             action = next((_STATE_WORDS[r.split()[0]] for r in c.relations if r.split()[0] in _STATE_WORDS), action)
         words = [w for w in c.obj.split() if w not in _OBJECT_WORDS]
         if words and set(words) <= set(_ROBOT_WORDS):  # "set the gripper against the disc": an approach to the landmark
@@ -410,11 +411,8 @@ def compose_plan(instruction: str, embedder: Any, *, keywords: bool = True) -> t
             orient = kw or match.best("ee_orientation", " ".join(obj_words) or entity.replace("_", " "))
         relations = [r for r in c.relations if not OBSTACLES.search(r)]
         obstacle = [r for r in c.relations if OBSTACLES.search(r)]
-        carry = action == "pick" and any(r.split()[0] in _DESTINATION_HEADS for r in relations)
-        if carry and not any(s.action == "pick" for s in plan):  # "lift it onto the shelf": a pick, then a place there
-            plan.append(PlanStage(f"pick up {c.obj}", "pick", entity, "vertical", "center", "pick"))
-        if carry:
-            action = "place"
+        if action == "pick" and any(r.split()[0] in _DESTINATION_HEADS for r in relations):
+            action = "place"  # "lift it onto the shelf": a carry, so a place there (its pick is implied below)
         if action == "pick" and not relations:
             target = "center"  # a pick acts at the object's centre unless the clause names a part
         elif relations:
