@@ -158,7 +158,7 @@ KEYWORDS: Mapping[str, tuple[tuple[str, str], ...]] = MappingProxyType({
         (r"\b(ball|sphere)\b", "spherical"), (r"\b(bowl|bin|basket)\b", "open_container"),
         (r"\b(plate|drawer|door|window|button|lever|dial|faucet|peg|ring|stick|handle)\b", "="),
     ),
-    "ee_orientation": ((r"\b(sweep|sweeps|kick|kicks|sideways)\b", "horizontal"),),
+    "ee_orientation": ((r"\b(sweep|sweeps|sweeping|brush|brushes|kick|kicks|sideways)\b", "horizontal"),),
     "target_point": (
         (r"\b(behind|past|beyond)\b", "back"), (r"\bin front of\b", "front"), (r"\bleft\b", "left"),
         (r"\bright\b", "right"), (r"\b(into|inside|through)\b", "inside"), (r"\b(edge|end)\b", "end"),
@@ -170,6 +170,12 @@ KEYWORDS: Mapping[str, tuple[tuple[str, str], ...]] = MappingProxyType({
 })
 """Exact keyword rules, tried before the embedder when ``keywords=True``: ``(regex, value)``; the
 entity value ``"="`` means the matched word is itself the schema value."""
+
+LEAVES_SURFACE = re.compile(r"\bhole\b")
+"""Landmarks of a push that makes an object on the table drop out of its surface ("push the block into the hole"):
+such a push sweeps it from the side (``horizontal``), as the seen sweep-into's annotation has it, whatever the
+object; a push of an object already picked up is a carry and stays ``vertical``. Written from the seen tasks'
+errors only (a development set): the unseen sweep's "off the edge" is left to the embedder on purpose."""
 
 CARRY_ACTIONS = ("pick", "place", "insert")
 """Actions that carry a grasped object, from above in this suite (``vertical``, by rule)."""
@@ -421,6 +427,9 @@ def compose_plan(instruction: str, embedder: Any, *, keywords: bool = True) -> t
             target = match.keyword("target_point", c.verb) or GOAL_DIRECTION  # "shelve it": the verb names the place
         if action == "push" and target in ("top", "bottom"):
             target = GOAL_DIRECTION  # a push slides on the table: "under the machine" is where it ends, the scene gives the way
+        if (action == "push" and kw is None and relations and LEAVES_SURFACE.search(relations[-1])
+                and not any(s.action == "pick" for s in plan)):
+            orient = "horizontal"  # "push the block off the edge": a push that makes the object leave the table sweeps it from the side
         fallback = match.best("target_point", relations[-1] if relations else c.text, exclude=(GOAL_DIRECTION,))
         if action == "place" and plan and plan[-1].action == "push":  # "push it past the marker and leave it behind it"
             plan[-1] = PlanStage(plan[-1].subtask, "push", entity, plan[-1].ee_orientation, target, None, fallback)

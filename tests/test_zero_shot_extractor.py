@@ -94,6 +94,17 @@ def test_goal_states_adjectives_and_table_pushes(minilm):
     assert _plan("Press the button down from the top.", minilm)[0][0] == "press"
 
 
+
+def test_a_push_into_a_hole_sweeps_from_the_side_unless_carried(minilm):
+    # recombined (no catalog instruction): a low puck, which the embedder meets from above, pushed into a hole
+    assert _plan("Nudge the puck into the hole.", minilm) == [("push", "upright_cylindrical", "horizontal", "inside")]
+    # the same push of a puck already picked up is a carry: it stays vertical
+    assert [s[2] for s in _plan("Pick up the puck and push it into the hole.", minilm)] == ["vertical", "vertical"]
+    # "brush" is a sweep word, as "sweep" is
+    assert _plan("Brush the puck to the goal.", minilm)[0][2] == "horizontal"
+    # a push onto a marker keeps the object's own orientation
+    assert _plan("Nudge the puck onto the blue marker.", minilm)[0][2] == "vertical"
+
 def _obs(hand, grip, obj, goal=(0.0, 0.8, 0.02)):
     o = np.zeros(39)
     o[0:3], o[3], o[4:7], o[36:39] = hand, grip, obj, goal
