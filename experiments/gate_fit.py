@@ -70,7 +70,7 @@ from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
 from .engine_checkpoints import tree_digest
 from .loto import (LOTO_DIR, GateFitError, build_loto_bases, build_loto_extractors, loto_extractor_path, loto_folder,
                    train_loto_base, train_loto_extractor)
-from .methods import LEARNED_EXTRACTORS, PolicyController, load_learned_extractor, load_run_context
+from .methods import LEARNED_EXTRACTORS, PolicyController, extractor_code_digest, load_learned_extractor, load_run_context
 
 __all__ = [
     "GATE_FIT",
@@ -492,10 +492,13 @@ def fit_signature(config: GateFitConfig, *, extractor: str, k: int, trials: int,
     A fitted extractor's (:data:`~vlapro_envs.experiments.methods.LEARNED_EXTRACTORS`) on leave-one-task-out
     bases adds ``"loto_extractor": True`` (its rollouts read the leave-one-task-out extractors,
     :func:`credit_jobs`), so its gates fitted before, on queries from the run's own extractor, are fitted
-    again; every other signature is as it was, and so are its saved gates.
+    again. A zero-shot extractor's adds ``"extractor_code"`` (:func:`~vlapro_envs.experiments.methods.extractor_code_digest`):
+    its gates are fitted again after its code changes. The oracle's signature is as it was, and so are its saved gates.
     """
     sig = {"method": GATE_FIT, **config.to_dict(), "extractor": extractor, "k": int(k), "trials": int(trials),
            "episode_seed": int(seed), "max_steps": int(max_steps), "embedder": str(embedder)}
+    code = extractor_code_digest(extractor)
+    sig = {**sig, "extractor_code": code} if code else sig
     return {**sig, "loto_extractor": True} if _loto_extractor(config, extractor) else sig
 
 
@@ -509,8 +512,8 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
     """Per run and task: ``base`` and one ``gate_credit`` job per extractor, on the task's leave-one-task-out
     base when ``config.loto_base`` (built first: :func:`build_loto_bases`); a fitted extractor's job then also
     reads the task's leave-one-task-out extractor (options ``extractor_folder``, the task's :func:`loto_folder`
-    relative to the run, and ``extractor_digest``; built first: :func:`build_loto_extractors`). The oracle's and
-    zero-shot extractors' jobs are as they were."""
+    relative to the run, and ``extractor_digest``; built first: :func:`build_loto_extractors`); a zero-shot
+    extractor's carries its code's digest (option ``extractor_code``). The oracle's jobs are as they were."""
     jobs = []
     for train_seed, run in runs:
         run = Path(run).resolve()
@@ -536,6 +539,8 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
                                            "build it first (vlapro_envs.experiments.loto.build_loto_extractors)")
                     own = (("extractor_folder", loto_folder(run, t).relative_to(run).as_posix()),
                            ("extractor_digest", tree_digest(path)[:16]))
+                elif extractor_code_digest(e):
+                    own = (("extractor_code", extractor_code_digest(e)),)
                 jobs.append(Job(credit_method(e, k), t, tuple(seeds), train_seed, str(run), max_steps,
                                 options=common + credit + own))
     return jobs

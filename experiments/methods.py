@@ -56,6 +56,24 @@ class RetrievalCadenceError(VLAProError, RuntimeError):
 ZERO_SHOT_EXTRACTORS = {"zero_shot": "state", "zero_shot_proprio": "proprio"}
 """The zero-shot extractor rows (:mod:`vlapro_envs.policies.zero_shot_extractor`): name -> what the stage is read from."""
 
+def extractor_code_digest(name: str | None) -> str | None:
+    """What identifies a code-defined extractor's behaviour, for checkpoints: sha256 (16 hex) of its module's source.
+
+    The zero-shot rows (:data:`ZERO_SHOT_EXTRACTORS`) train nothing, so no run folder holds them and
+    the checkpoint's run digest cannot tell two versions apart; their jobs carry this digest of
+    :mod:`vlapro_envs.policies.zero_shot_extractor` (its rules and value texts are data in that file),
+    so a record written before a change to it is re-run, not reused. ``None`` for every other extractor
+    (the oracle reads the simulator's annotation; a fitted one is digested with its run or folder).
+    """
+    if name not in ZERO_SHOT_EXTRACTORS:
+        return None
+    import hashlib
+
+    from vlapro_envs.policies import zero_shot_extractor
+
+    return hashlib.sha256(Path(zero_shot_extractor.__file__).read_bytes()).hexdigest()[:16]
+
+
 LEARNED_EXTRACTORS = {"learned": "learned_extractor", "learned_tokens": "learned_tokens_extractor"}
 """The extractor rows fitted per training run on its seen demos: name -> their folder in the run
 (:class:`~vlapro_envs.policies.learned_extractor.LearnedExtractor`, the closed-set classifier;

@@ -277,6 +277,37 @@ def test_tracks_give_their_own_sources():
         table1_jobs(cfg, [(0, "run")])
 
 
+def test_zero_shot_checkpoints_are_tied_to_the_extractors_code(tmp_path, monkeypatch):
+    """A zero-shot row trains nothing, so its job carries a digest of the extractor's source: a checkpoint
+    written before the code changed is re-run, not reused; the oracle's jobs (and checkpoints) are as before."""
+    import hashlib
+    from pathlib import Path
+
+    from vlapro_envs.experiments import evaluation, methods
+    from vlapro_envs.experiments.engine_checkpoints import Checkpoints
+    from vlapro_envs.experiments.engine_jobs import EpisodeRecord
+    from vlapro_envs.policies import zero_shot_extractor
+
+    source = hashlib.sha256(Path(zero_shot_extractor.__file__).read_bytes()).hexdigest()[:16]
+    assert methods.extractor_code_digest("zero_shot") == methods.extractor_code_digest("zero_shot_proprio") == source
+    assert methods.extractor_code_digest("oracle") is None and methods.extractor_code_digest("learned") is None
+    cfg = EvalConfig(track="paper", tasks=("sweep",), methods=(Method("vlapro", "oracle", 1), Method("vlapro", "zero_shot", 1)),
+                     trials=2)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "weights.bin").write_bytes(b"1")
+    oracle, zero = evaluation.table1_jobs(cfg, [(0, str(run))])
+    assert oracle.option("extractor_code") is None and zero.option("extractor_code") == source
+    ck = Checkpoints(tmp_path / "ck", fresh=False)
+    for j in (oracle, zero):
+        ck.save(j, [EpisodeRecord(j.method.name, j.task, j.train_seed, s, False, 500, 0.0) for s in j.seeds], 1.0)
+    monkeypatch.setattr(evaluation, "extractor_code_digest",
+                        lambda e: None if e not in methods.ZERO_SHOT_EXTRACTORS else "0" * 16)  # the code changed
+    oracle2, zero2 = evaluation.table1_jobs(cfg, [(0, str(run))])
+    assert oracle2.key == oracle.key and ck.load(oracle2) is not None
+    assert zero2.key != zero.key and ck.load(zero2) is None
+
+
 def test_cli_flags_are_typed(capsys):
     from vlapro_envs.experiments.cli import main
 

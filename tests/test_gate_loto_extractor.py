@@ -176,12 +176,17 @@ def test_a_learned_rows_credit_job_reads_its_tasks_loto_extractor_and_the_oracle
     # without leave-one-task-out bases the learned job is the former one (the run's own extractor)
     former = credit_jobs([(0, run)], ["push"], extractors=["learned"], config=GateFitConfig(loto_base=False), **kw)[1]
     assert "extractor_folder" not in dict(former.options)
-    # signatures: the oracle's and zero-shot's as saved before; the fitted extractors' changed, only on LOTO bases
+    # signatures: the oracle's as saved before; the zero-shot's add its code's digest; the fitted extractors'
+    # changed, only on LOTO bases
+    from vlapro_envs.experiments.methods import extractor_code_digest
+
     sig = dict(k=2, trials=10, seed=2000, max_steps=500, embedder="minilm")
     earlier = {"chunks": 4, "continuation": None, "credit": "chunk", "embedder": "minilm", "episode_seed": 2000,
                "k": 2, "loto_base": True, "max_steps": 500, "method": GATE_FIT, "min_gap": 0.001, "seed": 0, "trials": 10}
-    for e in ("oracle", "zero_shot", "zero_shot_proprio"):
-        assert fit_signature(GateFitConfig(), extractor=e, **sig) == {**earlier, "extractor": e}
+    assert fit_signature(GateFitConfig(), extractor="oracle", **sig) == {**earlier, "extractor": "oracle"}
+    for e in ("zero_shot", "zero_shot_proprio"):
+        assert fit_signature(GateFitConfig(), extractor=e, **sig) == {**earlier, "extractor": e,
+                                                                      "extractor_code": extractor_code_digest(e)}
     for e in FITTED:
         assert fit_signature(GateFitConfig(), extractor=e, **sig) == {**earlier, "extractor": e, "loto_extractor": True}
         assert fit_signature(GateFitConfig(loto_base=False), extractor=e, **sig) == {**earlier, "extractor": e,
