@@ -36,7 +36,7 @@ import numpy as np
 
 from .engine import EpisodeRecord, Job, Method, make_backend, run_jobs
 from .extractor_fit import _fitted_extractors, extractor_accuracy, fit_beside, prepare_learned_extractors
-from .methods import extractor_code_digest
+from .methods import extractor_code_options
 from .units import FORK
 from .eval_config import (
     ABLATION_BUILD,
@@ -119,11 +119,10 @@ def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *,
             for seed, run in (ablation_runs if m.param("build") == ABLATION_BUILD else runs):
                 perceive = ((("perception", config.perception),) + ((("privileged", "zero"),)
                             if config.train_on == "perceived" else ())) if config.perception else ()
-                code = extractor_code_digest(m.extractor) if m.kind == "vlapro" else None
                 jobs.append(Job(m, t, config.episode_seeds, seed, str(Path(run).resolve()), config.max_steps,
                                 env_kwargs=(("visual", config.visual),) if config.visual else (),
                                 options=(("embedder", embedder), ("source", sources[t])) + perceive
-                                + ((("extractor_code", code),) if code else ())))
+                                + (extractor_code_options(m.extractor) if m.kind == "vlapro" else ())))
     return jobs
 
 

@@ -70,7 +70,8 @@ from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
 from .engine_checkpoints import tree_digest
 from .loto import (LOTO_DIR, GateFitError, build_loto_bases, build_loto_extractors, loto_extractor_path, loto_folder,
                    train_loto_base, train_loto_extractor)
-from .methods import LEARNED_EXTRACTORS, PolicyController, extractor_code_digest, load_learned_extractor, load_run_context
+from .methods import (LEARNED_EXTRACTORS, PolicyController, extractor_code_options, load_learned_extractor,
+                      load_run_context)
 
 __all__ = [
     "GATE_FIT",
@@ -497,8 +498,7 @@ def fit_signature(config: GateFitConfig, *, extractor: str, k: int, trials: int,
     """
     sig = {"method": GATE_FIT, **config.to_dict(), "extractor": extractor, "k": int(k), "trials": int(trials),
            "episode_seed": int(seed), "max_steps": int(max_steps), "embedder": str(embedder)}
-    code = extractor_code_digest(extractor)
-    sig = {**sig, "extractor_code": code} if code else sig
+    sig = {**sig, **dict(extractor_code_options(extractor))}
     return {**sig, "loto_extractor": True} if _loto_extractor(config, extractor) else sig
 
 
@@ -531,7 +531,7 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
             if config.stretch != 1:  # left out at 1: the jobs (and checkpoints) of the fit before stretches stay valid
                 credit += (("credit_stretch", STRETCH_END if config.stretch is None else int(config.stretch)),)
             for e in extractors:
-                own: tuple[tuple[str, Any], ...] = ()
+                own: tuple[tuple[str, Any], ...]
                 if _loto_extractor(config, e):
                     path = loto_extractor_path(run, t, e)
                     if not path.is_dir():
@@ -539,8 +539,8 @@ def credit_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *,
                                            "build it first (vlapro_envs.experiments.loto.build_loto_extractors)")
                     own = (("extractor_folder", loto_folder(run, t).relative_to(run).as_posix()),
                            ("extractor_digest", tree_digest(path)[:16]))
-                elif extractor_code_digest(e):
-                    own = (("extractor_code", extractor_code_digest(e)),)
+                else:
+                    own = extractor_code_options(e)
                 jobs.append(Job(credit_method(e, k), t, tuple(seeds), train_seed, str(run), max_steps,
                                 options=common + credit + own))
     return jobs

@@ -38,7 +38,7 @@ from typing import Any, Sequence
 from vlapro_envs.policies.gate import MIN_GAP
 
 from .engine import EpisodeRecord, Job, Method, gate_path, run_jobs
-from .methods import extractor_code_digest
+from .methods import extractor_code_options
 
 __all__ = ["GATE_SEED", "EPISODE_FIT", "gate_name", "episode_gate_name", "gate_jobs", "gate_samples", "fit_gates"]
 
@@ -77,10 +77,9 @@ def gate_jobs(runs: Sequence[tuple[int, str | Path]], tasks: Sequence[str], *, e
         for t in tasks:
             jobs.append(Job(Method("base"), t, tuple(seeds), seed, run, max_steps, options=(("embedder", embedder),)))
             for e in extractors:
-                code = extractor_code_digest(e)
                 jobs.append(Job(Method("vlapro", extractor=e, k=int(k)), t, tuple(seeds), seed, run, max_steps,
                                 options=(("embedder", embedder), ("exclude", t), ("gate_features", True),
-                                         ("source", t)) + ((("extractor_code", code),) if code else ())))
+                                         ("source", t)) + extractor_code_options(e)))
     return jobs
 
 

@@ -37,6 +37,7 @@ eq. 4 scores (for fig. 7b's similarity)]``. Logs written before the scores were 
 from __future__ import annotations
 
 import copy
+import functools
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -56,6 +57,8 @@ class RetrievalCadenceError(VLAProError, RuntimeError):
 ZERO_SHOT_EXTRACTORS = {"zero_shot": "state", "zero_shot_proprio": "proprio"}
 """The zero-shot extractor rows (:mod:`vlapro_envs.policies.zero_shot_extractor`): name -> what the stage is read from."""
 
+
+@functools.lru_cache(maxsize=None)
 def extractor_code_digest(name: str | None) -> str | None:
     """What identifies a code-defined extractor's behaviour, for checkpoints: sha256 (16 hex) of its module's source.
 
@@ -64,6 +67,7 @@ def extractor_code_digest(name: str | None) -> str | None:
     :mod:`vlapro_envs.policies.zero_shot_extractor` (its rules and value texts are data in that file),
     so a record written before a change to it is re-run, not reused. ``None`` for every other extractor
     (the oracle reads the simulator's annotation; a fitted one is digested with its run or folder).
+    Read once per process (the source does not change under a running process).
     """
     if name not in ZERO_SHOT_EXTRACTORS:
         return None
@@ -72,6 +76,12 @@ def extractor_code_digest(name: str | None) -> str | None:
     from vlapro_envs.policies import zero_shot_extractor
 
     return hashlib.sha256(Path(zero_shot_extractor.__file__).read_bytes()).hexdigest()[:16]
+
+
+def extractor_code_options(name: str | None) -> tuple[tuple[str, str], ...]:
+    """A job's ``options`` entry for :func:`extractor_code_digest`: ``(("extractor_code", digest),)``, or ``()``."""
+    code = extractor_code_digest(name)
+    return (("extractor_code", code),) if code else ()
 
 
 LEARNED_EXTRACTORS = {"learned": "learned_extractor", "learned_tokens": "learned_tokens_extractor"}

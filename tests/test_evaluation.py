@@ -301,7 +301,7 @@ def test_zero_shot_checkpoints_are_tied_to_the_extractors_code(tmp_path, monkeyp
     ck = Checkpoints(tmp_path / "ck", fresh=False)
     for j in (oracle, zero):
         ck.save(j, [EpisodeRecord(j.method.name, j.task, j.train_seed, s, False, 500, 0.0) for s in j.seeds], 1.0)
-    monkeypatch.setattr(evaluation, "extractor_code_digest",
+    monkeypatch.setattr(methods, "extractor_code_digest",
                         lambda e: None if e not in methods.ZERO_SHOT_EXTRACTORS else "0" * 16)  # the code changed
     oracle2, zero2 = evaluation.table1_jobs(cfg, [(0, str(run))])
     assert oracle2.key == oracle.key and ck.load(oracle2) is not None
