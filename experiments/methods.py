@@ -58,24 +58,45 @@ ZERO_SHOT_EXTRACTORS = {"zero_shot": "state", "zero_shot_proprio": "proprio"}
 """The zero-shot extractor rows (:mod:`vlapro_envs.policies.zero_shot_extractor`): name -> what the stage is read from."""
 
 
+def code_digest(source: str) -> str:
+    """sha256 (16 hex) of a module's code without its comments and docstrings: what the code does, not how it reads.
+
+    The source is parsed (:func:`ast.parse` drops comments), every docstring (a module's, class's or
+    function's leading string statement) is removed and the tree is dumped without line numbers, so an
+    edited comment, docstring or blank line keeps the digest while any changed name, constant or
+    statement changes it. The dump follows the running Python's ``ast`` grammar, so a digest is
+    compared between runs of one interpreter version (a checkpoint written under another is re-run).
+    """
+    import ast
+    import hashlib
+
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
+                and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return hashlib.sha256(ast.dump(tree, include_attributes=False).encode()).hexdigest()[:16]
+
+
 @functools.lru_cache(maxsize=None)
 def extractor_code_digest(name: str | None) -> str | None:
-    """What identifies a code-defined extractor's behaviour, for checkpoints: sha256 (16 hex) of its module's source.
+    """What identifies a code-defined extractor's behaviour, for checkpoints: :func:`code_digest` of its module.
 
     The zero-shot rows (:data:`ZERO_SHOT_EXTRACTORS`) train nothing, so no run folder holds them and
     the checkpoint's run digest cannot tell two versions apart; their jobs carry this digest of
     :mod:`vlapro_envs.policies.zero_shot_extractor` (its rules and value texts are data in that file),
-    so a record written before a change to it is re-run, not reused. ``None`` for every other extractor
-    (the oracle reads the simulator's annotation; a fitted one is digested with its run or folder).
-    Read once per process (the source does not change under a running process).
+    so a record written before a change to its code is re-run, not reused; a change to its comments or
+    docstrings keeps the records. ``None`` for every other extractor (the oracle reads the simulator's
+    annotation; a fitted one is digested with its run or folder). Read once per process (the source
+    does not change under a running process).
     """
     if name not in ZERO_SHOT_EXTRACTORS:
         return None
-    import hashlib
-
     from vlapro_envs.policies import zero_shot_extractor
 
-    return hashlib.sha256(Path(zero_shot_extractor.__file__).read_bytes()).hexdigest()[:16]
+    return code_digest(Path(zero_shot_extractor.__file__).read_text(encoding="utf-8"))
 
 
 def extractor_code_options(name: str | None) -> tuple[tuple[str, str], ...]:

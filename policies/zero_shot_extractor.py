@@ -429,7 +429,7 @@ def compose_plan(instruction: str, embedder: Any, *, keywords: bool = True) -> t
             target = GOAL_DIRECTION  # a push slides on the table: "under the machine" is where it ends, the scene gives the way
         if (action == "push" and kw is None and relations and LEAVES_SURFACE.search(relations[-1])
                 and not any(s.action == "pick" for s in plan)):
-            orient = "horizontal"  # "push the block off the edge": a push that makes the object leave the table sweeps it from the side
+            orient = "horizontal"  # "push the block into the hole": a push that drops the object out of the table sweeps it from the side
         fallback = match.best("target_point", relations[-1] if relations else c.text, exclude=(GOAL_DIRECTION,))
         if action == "place" and plan and plan[-1].action == "push":  # "push it past the marker and leave it behind it"
             plan[-1] = PlanStage(plan[-1].subtask, "push", entity, plan[-1].ee_orientation, target, None, fallback)

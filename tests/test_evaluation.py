@@ -288,8 +288,10 @@ def test_zero_shot_checkpoints_are_tied_to_the_extractors_code(tmp_path, monkeyp
     from vlapro_envs.experiments.engine_jobs import EpisodeRecord
     from vlapro_envs.policies import zero_shot_extractor
 
-    source = hashlib.sha256(Path(zero_shot_extractor.__file__).read_bytes()).hexdigest()[:16]
+    text = Path(zero_shot_extractor.__file__).read_text(encoding="utf-8")
+    source = methods.code_digest(text)
     assert methods.extractor_code_digest("zero_shot") == methods.extractor_code_digest("zero_shot_proprio") == source
+    assert len(source) == 16 and source != hashlib.sha256(text.encode()).hexdigest()[:16]
     assert methods.extractor_code_digest("oracle") is None and methods.extractor_code_digest("learned") is None
     cfg = EvalConfig(track="paper", tasks=("sweep",), methods=(Method("vlapro", "oracle", 1), Method("vlapro", "zero_shot", 1)),
                      trials=2)
@@ -306,6 +308,28 @@ def test_zero_shot_checkpoints_are_tied_to_the_extractors_code(tmp_path, monkeyp
     oracle2, zero2 = evaluation.table1_jobs(cfg, [(0, str(run))])
     assert oracle2.key == oracle.key and ck.load(oracle2) is not None
     assert zero2.key != zero.key and ck.load(zero2) is None
+
+
+def test_the_extractors_code_digest_ignores_comments_and_docstrings_not_code():
+    """Editing the zero-shot extractor's comments, docstrings or blank lines keeps its checkpoints; a changed
+    rule (a constant, a name, a statement) re-runs them."""
+    from pathlib import Path
+
+    from vlapro_envs.experiments.methods import code_digest
+    from vlapro_envs.policies import zero_shot_extractor
+
+    text = Path(zero_shot_extractor.__file__).read_text(encoding="utf-8")
+    base = code_digest(text)
+    rule = 'LEAVES_SURFACE = re.compile(r"\\bhole\\b")'
+    assert text.count(rule) == 1 and '"""' in text
+    reworded = text.replace('"""', '"""Reworded. ', 1).replace(rule, rule + "  # a new comment", 1) + "\n\n# the end\n"
+    assert code_digest(reworded) == base
+    doc = 'def f(x):\n    """Doc."""\n    return x  # x\n'
+    assert code_digest(doc) == code_digest("def f(x):\n\n    return x\n") != code_digest("def f(x):\n    return -x\n")
+    assert code_digest("def f():\n    \"\"\"Only a docstring.\"\"\"\n") == code_digest("def f():\n    pass\n")
+    assert code_digest(text.replace(rule, rule.replace("hole", "holes?"), 1)) != base      # a rule changed
+    assert code_digest(text + "\nEXTRA = 1\n") != base                                     # a statement added
+    assert code_digest(text.replace("_relation_words", "_relation_terms")) != base          # a name changed
 
 
 def test_cli_flags_are_typed(capsys):
