@@ -136,14 +136,16 @@ def test_stuck_workers_are_killed_at_their_timeout_rerun_once_then_named(tmp_pat
     monkeypatch.setenv(FAULT_ENV, f"{marker}:{js[1].key}:2")
     monkeypatch.setenv(FAULT_KIND_ENV, "stop")
     t0 = time.perf_counter()
+    # each job runs ~0.2 s; the limit leaves room for a loaded machine (CI beside other work: a 1 s limit
+    # once killed a healthy job there), while the stuck ones still end within two limits each
     with pytest.raises(JobTimeoutError) as info:
-        run_jobs([js[0], stuck, *js[1:]], LocalBackend(2, job_timeout=1.0), checkpoint_dir=tmp_path / "ck",
+        run_jobs([js[0], stuck, *js[1:]], LocalBackend(2, job_timeout=4.0), checkpoint_dir=tmp_path / "ck",
                  progress=False)
     wall = time.perf_counter() - t0
     assert marker.read_text() == js[1].key  # that worker did SIGSTOP itself mid-job
     err = info.value
     assert isinstance(err, TimeoutError) and isinstance(err, EngineError) and isinstance(err, VLAProError)
-    assert err.job_key == stuck.key and err.tries == 2 and stuck.key in str(err) and "job_timeout=1 s" in str(err)
+    assert err.job_key == stuck.key and err.tries == 2 and stuck.key in str(err) and "job_timeout=4 s" in str(err)
     assert not any(j.key in str(err) for j in js)
     assert _runs(log) == {js[0].key: 1, js[1].key: 2, js[2].key: 1, stuck.key: 2}  # each stuck try killed, re-run once
     monkeypatch.delenv(FAULT_ENV)
@@ -151,8 +153,8 @@ def test_stuck_workers_are_killed_at_their_timeout_rerun_once_then_named(tmp_pat
     resumed = run_jobs(js, _NoRuns(), checkpoint_dir=tmp_path / "ck", progress=False, stats=st)
     assert st["resumed"] == 3  # nothing lost: every other job, the re-run one included, was checkpointed
     assert _dicts(resumed) == _dicts(run_jobs(js, LocalBackend(1), progress=False))  # the re-run gave the same records
-    assert wall < 30
-    print(f"SIGSTOP once + deadlock on every try, job_timeout=1 s: JobTimeoutError after {wall:.1f} s")
+    assert wall < 60  # two 4 s tries of the stuck job, one of the stopped one, worker start-up on a loaded machine
+    print(f"SIGSTOP once + deadlock on every try, job_timeout=4 s: JobTimeoutError after {wall:.1f} s")
 
 
 # -- blame ------------------------------------------------------------------------------------------
