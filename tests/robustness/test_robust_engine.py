@@ -206,7 +206,11 @@ def _alive(pid: int) -> bool:
 
 
 PARENT = """
+import signal
 import sys
+# a Python started from a terminal handles SIGINT; one started in the background of a non-interactive shell
+# (nohup ... &, which CI or a user's script may do) inherits SIGINT ignored and would never see the signal
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from vlapro_envs.experiments.engine import Job, LocalBackend, Method, register_method_kind, run_jobs
 register_method_kind("countdown", "test_robust_engine:build_countdown")
 if __name__ == "__main__":
