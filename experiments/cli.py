@@ -22,8 +22,8 @@ from typing import Any, Sequence
 
 from vlapro_envs.errors import ConfigError, UnknownTaskError, VLAProError
 
-from .cliargs import (SuggestingParser, family, int_list, name_list, nonneg_int, pos_float, pos_int, pos_int_or_end,
-                      task_name, task_names)
+from .cliargs import (SuggestingParser, add_backend, command_line, family, int_list, name_list, nonneg_int, pos_float,
+                      pos_int, pos_int_or_end, task_name, task_names, timeout_kwargs)
 from .engine import make_backend
 
 __all__ = ["main", "eval_config", "CLIError"]
@@ -236,7 +236,7 @@ def _cmd_behavior(args: argparse.Namespace) -> int:
         jobs = [Job(Method("behaviorvla", params=(("config", n),)), t, seeds, args.seed, str((run / n).resolve()))
                 for n in out["models"] for t in tasks]
         recs = run_jobs(jobs, make_backend(args.backend, workers=args.workers, address=args.address,
-                                           **_timeout(args)))
+                                           **timeout_kwargs(args)))
         print("| config | " + " | ".join(tasks) + " |")
         print("|---|" + "---|" * len(tasks))
         for n in out["models"]:
@@ -251,18 +251,15 @@ def eval_config(args: argparse.Namespace) -> Any:
 
     A flag left out is ``None`` and takes the preset's value (``--quick`` or not): the CLI decides nothing.
     """
-    import shlex
-
     from vlapro_envs.experiments.eval_config import EvalConfig
     from vlapro_envs.experiments.gate_fit import GateFitConfig
 
-    argv = sys.argv[1:] if args.argv is None else args.argv
     return EvalConfig(
         track=args.track, quick=args.quick, tasks=args.tasks, kinds=args.methods, extractors=tuple(args.extractors),
         ks=args.k, trials=args.trials, eval_seed=args.eval_seed, max_steps=args.max_steps, gate_trials=args.gate_trials,
         train_seeds=tuple(args.seeds), reuse=not args.rebuild, fresh=args.fresh, backend=args.backend,
         workers=args.workers, address=args.address, job_timeout=args.job_timeout, out=args.out, name=None, plots=not args.no_plots,
-        progress=not args.no_progress, command="vlapro " + " ".join(shlex.quote(a) for a in argv),
+        progress=not args.no_progress, command=command_line(args),
         perception=args.perception, visual=args.visual, train_on=args.train_on,
         gate_fit=GateFitConfig(chunks=args.gate_chunks, credit=args.gate_credit, loto_base=not args.no_gate_loto_base,
                                continuation=args.gate_continuation, stretch=args.gate_stretch))
@@ -326,7 +323,7 @@ def _cmd_perception(args: argparse.Namespace) -> int:
     model = train_perception(train, cfg, callback=log, checkpoint=lambda m, step: save_perception(m, args.out),
                              checkpoint_every=args.checkpoint_every)
     size = int(train["rgb"].shape[1])
-    result = {"command": "vlapro " + " ".join(sys.argv[1:]), "data": str(args.data), "config": model.config.to_dict(),
+    result = {"command": command_line(args), "data": str(args.data), "config": model.config.to_dict(),
               "frames_config": (train.get("index") or {}).get("config"),
               "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": model.info["cpu_s"],
               "train": {"frames": int(len(train["rgb"])), "tasks": sorted(set(train["task_names"][i] for i in set(train["task"].tolist())))},
@@ -361,20 +358,17 @@ def _cmd_perception_demos(args: argparse.Namespace) -> int:
 
 def _cmd_perception_finetune(args: argparse.Namespace) -> int:
     """Fine-tune a backbone through the policy's loss on a build's demos (vlapro_envs.experiments.perception_finetune)."""
-    import shlex
-
     from vlapro_envs.experiments.perception_finetune import FinetuneConfig, finetune_perception, format_finetune
 
     cfg = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr, policy_lr=args.policy_lr, warmup_frac=args.warmup_frac,
                          policy_weight=args.policy_weight, aux_weight=args.aux_weight, heatmap=args.heatmap,
                          policy_warmup=args.policy_warmup, replay_weight=args.replay_weight,
                          replay_batch=args.replay_batch, shift=args.shift, seed=args.seed, threads=args.threads)
-    argv = sys.argv[1:] if args.argv is None else args.argv
     r = finetune_perception(args.root, args.out, frames=args.frames, test_frames=args.test_frames,
                             replay_frames=args.replay_frames, config=cfg,
                             perception=args.perception, policy=args.policy, track=args.track, quick=args.quick,
                             instruction_embedder=args.embedder, overwrite=args.overwrite, progress=not args.no_progress,
-                            command="vlapro " + " ".join(shlex.quote(a) for a in argv))
+                            command=command_line(args))
     print(format_finetune(r))
     return 0
 
@@ -390,15 +384,12 @@ def _cmd_perception_ship(args: argparse.Namespace) -> int:
 
 def _cmd_memory_add(args: argparse.Namespace) -> int:
     """Add a new task's memory to a trained bank; with --eval, base and VLA-Pro before and after (experiments.expand)."""
-    import shlex
-
     from vlapro_envs.experiments.expand import add_and_evaluate, format_expansion
 
-    argv = sys.argv[1:] if args.argv is None else args.argv
     res = add_and_evaluate(args.root, args.task, out=args.out, episodes=args.episodes, seed=args.seed, demos=args.demos,
                            evaluate=args.eval, tasks=args.eval_tasks, trials=args.trials, eval_seed=args.eval_seed,
                            embedder=args.embedder, workers=args.workers, results=args.results,
-                           command="vlapro " + " ".join(shlex.quote(a) for a in argv), progress=not args.no_progress)
+                           command=command_line(args), progress=not args.no_progress)
     e = res["expansion"]
     print(f"added the memory of {e['task']} ({e['episodes']} demos, final loss {e['final_loss']:.4f}) to {res['out']} "
           f"in {e['wall_s']['total']:.1f} s; the bank holds {len(e['bank_tasks'])} memories")
@@ -408,19 +399,16 @@ def _cmd_memory_add(args: argparse.Namespace) -> int:
     return 0
 
 
-def _timeout(args: argparse.Namespace) -> dict[str, float]:
-    """``job_timeout`` for :func:`make_backend` when ``--job-timeout`` was given (else its default)."""
-    return {} if args.job_timeout is None else {"job_timeout": args.job_timeout}
+def _cmd_merge(args: argparse.Namespace) -> int:
+    """Table 1 run in parts (``vlapro eval --tasks``), merged into one (experiments.merge)."""
+    from vlapro_envs.experiments.evaluation import format_markdown
+    from vlapro_envs.experiments.merge import merge_tables
 
-
-def _add_backend(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", default="local", choices=["local", "ray"],
-                   help="local worker processes (default) or a Ray cluster")
-    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
-    p.add_argument("--workers", type=pos_int, help="local worker processes / local Ray CPUs (default: all cores)")
-    p.add_argument("--job-timeout", type=pos_float, default=None, metavar="SECONDS",
-                   help="local backend: a job still running after this long has its worker killed and is rerun once, "
-                        "then reported (default: 3600)")
+    res = merge_tables(args.parts, out=args.out, name=args.name, plots=not args.no_plots,
+                       command=command_line(args))
+    print(format_markdown(res))
+    print(f"written to {args.out}: {', '.join(res['written'])}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -516,7 +504,7 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--lr", type=pos_float, default=1e-3, help="learning rate of both stages (CPU recipe; paper 1e-4/5e-5)")
     p.add_argument("--eval-episodes", type=nonneg_int, default=0, help="then this many episodes per training task (default 0)")
     p.add_argument("--eval-seed", type=nonneg_int, default=1000)
-    _add_backend(p)
+    add_backend(p)
     p.set_defaults(fn=_cmd_behavior)
     p = sub.add_parser("eval", help="VLA-Pro table 1 on unseen tasks: base, VLA-Pro (oracle/learned, k), references")
     p.add_argument("--root", required=True, help="pipeline folder (runs are built there if missing, reused if complete)")
@@ -563,7 +551,7 @@ def _main(argv: Sequence[str] | None) -> int:
                    help="fit the gate on the run's own base and fitted extractors (trained on each seen task) instead of "
                         "leave-one-task-out ones")
     p.add_argument("--max-steps", type=pos_int, default=500)
-    _add_backend(p)
+    add_backend(p)
     p.add_argument("--out", help="folder for vlapro_<track>[_quick]_table1.{json,md} and the PNGs (default ROOT/eval)")
     p.add_argument("--rebuild", action="store_true", help="retrain runs even if complete")
     p.add_argument("--fresh", action="store_true",
@@ -682,6 +670,12 @@ def _main(argv: Sequence[str] | None) -> int:
     p.add_argument("--results", help="folder for expand_<task>.{json,md} (default: an expansion/ folder beside the run written)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=_cmd_memory_add, argv=None if argv is None else list(argv))
+    p = sub.add_parser("merge", help="merge table 1 run in parts (`vlapro eval --tasks`) into the one table")
+    p.add_argument("parts", nargs="+", help="the parts' table-1 JSONs (the same command but for --tasks and --out)")
+    p.add_argument("--out", required=True, help="folder for the merged table (JSON, Markdown, PNGs)")
+    p.add_argument("--name", help="file stem (default: the first part's)")
+    p.add_argument("--no-plots", action="store_true")
+    p.set_defaults(fn=_cmd_merge, argv=None if argv is None else list(argv))
     args = parser.parse_args(argv)
     import warnings
 

@@ -26,8 +26,8 @@ from typing import Any, Sequence
 
 from vlapro_envs.errors import VLAProError, short_repr
 
-__all__ = ["FlagValueError", "SuggestingParser", "family", "int_list", "name_list", "nonneg_int", "pos_int",
-           "pos_int_or_end", "pos_float", "task_name", "task_names"]
+__all__ = ["FlagValueError", "SuggestingParser", "add_backend", "command_line", "family", "int_list", "name_list", "nonneg_int", "pos_int",
+           "pos_int_or_end", "pos_float", "task_name", "task_names", "timeout_kwargs"]
 
 
 class FlagValueError(VLAProError, argparse.ArgumentTypeError):
@@ -185,3 +185,27 @@ class SuggestingParser(argparse.ArgumentParser):
             message = "unrecognized arguments: " + " ".join(extras)
             owner.error(owner.suggestion(message) if not isinstance(owner, SuggestingParser) else message)
         return parsed
+
+
+def timeout_kwargs(args: argparse.Namespace) -> dict[str, float]:
+    """``job_timeout`` for :func:`.engine.make_backend` when ``--job-timeout`` was given (else its default)."""
+    return {} if args.job_timeout is None else {"job_timeout": args.job_timeout}
+
+
+def add_backend(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", default="local", choices=["local", "ray"],
+                   help="local worker processes (default) or a Ray cluster")
+    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--workers", type=pos_int, help="local worker processes / local Ray CPUs (default: all cores)")
+    p.add_argument("--job-timeout", type=pos_float, default=None, metavar="SECONDS",
+                   help="local backend: a job still running after this long has its worker killed and is rerun once, "
+                        "then reported (default: 3600)")
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The command as typed, for a report: ``vlapro`` and the arguments (``args.argv``, else ``sys.argv``), shell-quoted."""
+    import shlex
+    import sys
+
+    argv = sys.argv[1:] if getattr(args, "argv", None) is None else args.argv
+    return "vlapro " + " ".join(shlex.quote(a) for a in argv)

@@ -74,6 +74,8 @@ __all__ = [
     "retrieval_summary",
     "similarity_gain",
     "similarity_gain_markdown",
+    "similarity_rows",
+    "vs_reconditioned",
     "format_markdown",
     "run_eval",
     "extractor_accuracy",
@@ -180,7 +182,13 @@ def similarity_gain(records: Sequence[EpisodeRecord], summary: Mapping[str, Any]
     points = [{"method": m, "task": t, "similarity": float(np.mean(v)), "boundaries": len(v),
                "gain": float(cells[m][t]["mean"] - cells[base][t]["mean"])}
               for (m, t), v in sims.items() if t in cells[m] and t in cells[base]]
-    points.sort(key=lambda p: (summary["methods"].index(p["method"]), summary["tasks"].index(p["task"])))
+    return similarity_rows(points, summary)
+
+
+def similarity_rows(points: Sequence[Mapping[str, Any]], summary: Mapping[str, Any]) -> dict[str, Any]:
+    """Fig. 7b's ``{"points", "rows"}`` from its (row, task) points: ordered as ``summary``'s rows and
+    tasks, with each row's Pearson r of similarity against gain (``None`` under 3 tasks or a constant)."""
+    points = sorted(points, key=lambda p: (summary["methods"].index(p["method"]), summary["tasks"].index(p["task"])))
     rows: dict[str, Any] = {}
     for m in dict.fromkeys(p["method"] for p in points):
         x = np.array([p["similarity"] for p in points if p["method"] == m])
@@ -215,15 +223,21 @@ def summarize(records: Sequence[EpisodeRecord], config: EvalConfig) -> dict[str,
     sg = similarity_gain(records, s)
     if sg["points"]:
         s["similarity_gain"] = sg
-    if "reconditioned" in names:  # fusion against retrieval as re-conditioning alone (paired, same runs and tasks)
-        from .stats import aggregate
-
-        ref = np.asarray(s["scores"]["reconditioned"])
-        rows = [m.name for m in config.methods if m.kind == "vlapro"]
-        agg = aggregate({"reconditioned": ref, **{m: np.asarray(s["scores"][m]) for m in rows}},
-                        baseline="reconditioned", reps=config.bootstrap)
-        s["vs_reconditioned"] = {m: {k: agg[m][k] for k in ("diff_vs_base", "diff_ci95", "p_improve")} for m in rows}
+    if "reconditioned" in names:
+        s["vs_reconditioned"] = vs_reconditioned(s, reps=config.bootstrap)
     return s
+
+
+def vs_reconditioned(summary: Mapping[str, Any], *, reps: int) -> dict[str, Any]:
+    """Fusion against retrieval as re-conditioning alone: each ``vlapro`` row of ``summary`` minus the
+    ``reconditioned`` row, paired over (training seed, task), with rliable's stratified bootstrap CI."""
+    from .stats import aggregate
+
+    ref = np.asarray(summary["scores"]["reconditioned"])
+    rows = [m for m in summary["methods"] if m.startswith("vlapro[")]
+    agg = aggregate({"reconditioned": ref, **{m: np.asarray(summary["scores"][m]) for m in rows}},
+                    baseline="reconditioned", reps=reps)
+    return {m: {k: agg[m][k] for k in ("diff_vs_base", "diff_ci95", "p_improve")} for m in rows}
 
 
 def format_markdown(result: Mapping[str, Any]) -> str:

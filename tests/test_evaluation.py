@@ -122,6 +122,49 @@ def test_rerun_resumes_from_checkpoints_with_the_same_numbers(result):
     assert again["summary"] == res["summary"] and again["records"] == res["records"]
 
 
+def test_a_table_run_in_parts_by_task_merges_into_the_whole_tables_numbers(result, tmp_path):
+    """`vlapro merge`: table 1 run task by task (each part resuming the whole run's checkpoints) merges
+    into what the whole command wrote: aggregates, cells, scores, profiles, retrieval, fig. 7b, the rows
+    against re-conditioning, the extractor's accuracy. Parts that are not one table split by task are refused."""
+    from vlapro_envs.experiments.cli import main
+    from vlapro_envs.experiments.merge import MergeError, merge_results, merge_tables
+
+    root, res = result
+    whole = json.loads((root / "eval" / "vlapro_table1.json").read_text())
+    paths = []
+    for t in TASKS:
+        out = tmp_path / t
+        run_eval(root, _config(tasks=(t,), train_seeds=(0,), instruction_embedder="hash", workers=1, progress=False,
+                               out=out, command=f"vlapro eval --tasks {t} --out {out}"))
+        paths.append(out / "vlapro_table1.json")
+    merged = merge_tables(paths, out=tmp_path / "merged", command="vlapro merge ...")
+    on_disk = json.loads((tmp_path / "merged" / "vlapro_table1.json").read_text())
+    assert set(on_disk["summary"]) == set(whole["summary"])
+    for key, value in whole["summary"].items():  # every number of the whole run's summary, bit for bit
+        assert on_disk["summary"][key] == value, key
+    assert {n: g["gates"] for n, g in merged["gates"].items()} == {n: g["gates"] for n, g in whole["gates"].items()}
+    assert on_disk["records"] == whole["records"]
+    assert on_disk["config"] == whole["config"] and len(on_disk["merged_from"]) == 2
+    assert "Merged by task from 2 parts" in (tmp_path / "merged" / "vlapro_table1.md").read_text()
+    back = merge_results([json.loads(p.read_text()) for p in reversed(paths)])  # the order given is the table's
+    assert back["summary"]["tasks"] == list(reversed(TASKS))
+    assert all(back["summary"]["cells"][m][t] == whole["summary"]["cells"][m][t] for m in whole["summary"]["methods"]
+               for t in TASKS)
+    assert main(["merge", *map(str, paths), "--out", str(tmp_path / "cli"), "--no-plots"]) == 0
+    assert json.loads((tmp_path / "cli" / "vlapro_table1.json").read_text())["summary"] == on_disk["summary"]
+    parts = [json.loads(p.read_text()) for p in paths]
+    with pytest.raises(MergeError, match="disjoint"):
+        merge_results([parts[0], parts[0]])
+    other = {**parts[1], "config": {**parts[1]["config"], "trials": 5}}
+    with pytest.raises(MergeError, match="every setting but their tasks"):
+        merge_results([parts[0], other])
+    with pytest.raises(MergeError, match="but for --tasks and --out"):
+        merge_results([parts[0], {**parts[1], "command": parts[1]["command"] + " --trials 5"}])
+    with pytest.raises(MergeError, match="table-1 JSON"):
+        merge_results([parts[0], {"description": "something else", "records": []}])
+    assert main(["merge", str(paths[0]), str(tmp_path / "missing.json"), "--out", str(tmp_path / "x")]) == 2
+
+
 def test_a_fresh_run_on_two_workers_fits_the_learned_extractor_beside_the_build_to_the_same_bytes(result, tmp_path):
     """workers=2: the demos and task LoRAs on forked workers, the learned extractor fitted in a forked
     process while the backbone and base LoRA train (extractor_fit.fit_beside): the same files as the
