@@ -11,7 +11,8 @@ task: fig. 7a's retrieval cells, fig. 7b's (row, task) similarity points (their 
 from the merged cells), the extractors' per-task accuracy. The parts must be one table split by
 tasks: the same command but for ``--tasks`` and ``--out``, the same training seeds, rows, episode
 seeds and settings, disjoint tasks, and the same fitted gates; anything else is refused with what
-differs (:class:`MergeError`).
+differs (:class:`MergeError`). The code each part ran is not compared (a part's JSON does not
+record it): the merged JSON keeps every part's command, wall time and environment (``merged_from``).
 
 Example:
     >>> from vlapro_envs.experiments.merge import merge_tables   # doctest: +SKIP
