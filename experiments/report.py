@@ -137,8 +137,8 @@ def _plots(summary: Mapping[str, Any], out: Path, name: str, title: str) -> list
     written.append(save_figure(fig, out / f"{name}_aggregate.png"))
     # 2. per-task gain over the base
     base = summary.get("baseline")
-    if base:
-        rows = [m for m in methods if m != base]
+    rows = [m for m in methods if m != base]
+    if base and rows:  # a table of the base alone has no gain to draw
         gain = np.array([[summary["cells"][m][t]["mean"] - summary["cells"][base][t]["mean"] for t in tasks] for m in rows])
         fig, ax = plt.subplots(figsize=(0.55 * len(tasks) + 3, 0.4 * len(rows) + 1.8))
         im = ax.imshow(gain, cmap="RdBu", vmin=-1, vmax=1, aspect="auto")

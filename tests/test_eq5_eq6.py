@@ -333,3 +333,13 @@ def test_fig_7b_needs_a_base_and_logged_scores():
             del q[6:]
     s = summarize_records(records, ["base", "vlapro[oracle,k=2]"], ["t1", "t2", "t3"], baseline="base", reps=50)
     assert similarity_gain(records, s)["points"] == []
+
+
+def test_a_table_of_the_base_alone_is_written_without_a_gain_figure(tmp_path):
+    """`vlapro eval --methods base` (a table of one row): every file but the gain heatmap, which has no row to draw."""
+    from vlapro_envs.experiments.report import summarize_records, write_report
+
+    s = summarize_records(_records(), ["base"], ["t1", "t2", "t3"], baseline="base", reps=50)
+    written = write_report(s, tmp_path, "tab", plots=True)
+    assert written == ["tab.json", "tab.md", "tab_aggregate.png", "tab_profiles.png"]
+    assert all((tmp_path / f).stat().st_size > 0 for f in written)
