@@ -9,8 +9,9 @@ seeded per cell, every aggregate's per call). What a part's JSON keeps only as a
 (the per-chunk retrieval logs stay in the checkpoints of the machine that ran it) is joined task by
 task: fig. 7a's retrieval cells, fig. 7b's (row, task) similarity points (their gains recomputed
 from the merged cells), the extractors' per-task accuracy. The parts must be one table split by
-tasks: the same command but for ``--tasks`` and ``--out``, the same training seeds, rows, episode
-seeds and settings, disjoint tasks, and the same fitted gates; anything else is refused with what
+tasks: the same command but for ``--tasks``, ``--out`` and how each part ran (``--workers``,
+``--backend``, ``--address``, ``--job-timeout``, ``--no-progress``, ``--no-plots``), the same training
+seeds, rows, episode seeds and settings, disjoint tasks, and the same fitted gates; anything else is refused with what
 differs (:class:`MergeError`). The code each part ran is not compared (a part's JSON does not
 record it): the merged JSON keeps every part's command, wall time and environment (``merged_from``).
 
@@ -36,7 +37,9 @@ from .engine import EpisodeRecord
 __all__ = ["MergeError", "merge_results", "merge_tables"]
 
 DESCRIPTION = "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)"
-_SPLIT_FLAGS = ("--tasks", "--out")  # what may differ between the parts' commands
+_SPLIT_FLAGS = ("--tasks", "--out", "--workers", "--backend", "--address", "--job-timeout")
+"""Flags (with a value) the parts' commands may differ in: the split and where and how each part ran."""
+_RUN_SWITCHES = ("--no-progress", "--no-plots")  # switches that change nothing measured
 _PER_TASK = ("extraction", "extraction_learned_tokens")  # summary keys of per-task extractor accuracy
 
 
@@ -52,6 +55,8 @@ def _command_without_split(command: str) -> list[str]:
             continue
         if w in _SPLIT_FLAGS:
             skip = True
+            continue
+        if w in _RUN_SWITCHES:
             continue
         if any(w.startswith(f + "=") for f in _SPLIT_FLAGS):
             continue
@@ -92,7 +97,8 @@ def merge_results(parts: Sequence[Mapping[str, Any]], *, command: str = "") -> d
         if not isinstance(p, Mapping) or p.get("description") != DESCRIPTION or "records" not in p:
             raise MergeError(f"part {i + 1}", _describe(p), f"must be a table-1 JSON ({DESCRIPTION!r})")
     _same(parts, "command", lambda p: _command_without_split(p.get("command", "")),
-          "the parts' commands must be the same but for --tasks and --out")
+          "the parts' commands must be the same but for --tasks, --out and how they ran "
+          "(--workers, --backend, --address, --job-timeout, --no-progress, --no-plots)")
     config = _same(parts, "config", lambda p: {k: v for k, v in p["config"].items() if k != "tasks"},
                    "the parts must share every setting but their tasks")
     _same(parts, "training_seeds", lambda p: p["training_seeds"], "the parts must share their training seeds")

@@ -135,7 +135,8 @@ def test_a_table_run_in_parts_by_task_merges_into_the_whole_tables_numbers(resul
     for t in TASKS:
         out = tmp_path / t
         run_eval(root, _config(tasks=(t,), train_seeds=(0,), instruction_embedder="hash", workers=1, progress=False,
-                               out=out, command=f"vlapro eval --tasks {t} --out {out}"))
+                               out=out, command=f"vlapro eval --tasks {t} --out {out}"
+                               + (" --workers 2 --no-progress" if t == TASKS[1] else "")))  # how a part ran: not compared
         paths.append(out / "vlapro_table1.json")
     merged = merge_tables(paths, out=tmp_path / "merged", command="vlapro merge ...")
     on_disk = json.loads((tmp_path / "merged" / "vlapro_table1.json").read_text())
@@ -158,7 +159,7 @@ def test_a_table_run_in_parts_by_task_merges_into_the_whole_tables_numbers(resul
     other = {**parts[1], "config": {**parts[1]["config"], "trials": 5}}
     with pytest.raises(MergeError, match="every setting but their tasks"):
         merge_results([parts[0], other])
-    with pytest.raises(MergeError, match="but for --tasks and --out"):
+    with pytest.raises(MergeError, match="but for --tasks, --out and how they ran"):
         merge_results([parts[0], {**parts[1], "command": parts[1]["command"] + " --trials 5"}])
     with pytest.raises(MergeError, match="table-1 JSON"):
         merge_results([parts[0], {"description": "something else", "records": []}])
