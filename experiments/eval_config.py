@@ -405,6 +405,19 @@ class EvalConfig:
         return f"{seen}; object quaternion and second object from the simulator (privileged); policies trained on state"
 
     @property
+    def job_perception(self) -> tuple[tuple[str, str], ...]:
+        """The engine job options of what the policies observe: ``perception`` (the backbone) and, for the
+        runs trained on perceived demos, ``privileged="zero"``; ``()`` on the simulator's state."""
+        if self.perception is None:
+            return ()
+        return (("perception", self.perception),) + ((("privileged", "zero"),) if self.train_on == "perceived" else ())
+
+    @property
+    def job_env_kwargs(self) -> tuple[tuple[str, str], ...]:
+        """The engine jobs' env keyword arguments: ``visual=`` when set, else none."""
+        return (("visual", self.visual),) if self.visual else ()
+
+    @property
     def needs_ablation(self) -> bool:
         return any(m.param("build") == ABLATION_BUILD for m in self.methods)
 

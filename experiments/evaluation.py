@@ -68,6 +68,7 @@ __all__ = [
     "FULL_TASKS",
     "QUICK_TASKS",
     "LABELS",
+    "TABLE1_DESCRIPTION",
     "table1_jobs",
     "prepare_learned_extractors",
     "summarize",
@@ -80,6 +81,9 @@ __all__ = [
     "run_eval",
     "extractor_accuracy",
 ]
+
+TABLE1_DESCRIPTION = "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)"
+"""A table-1 result's ``description`` (what :mod:`.merge` recognises a part by)."""
 
 LABELS = {
     "base": "the base policy (backbone + base LoRA) on the task's instruction",
@@ -119,11 +123,9 @@ def table1_jobs(config: EvalConfig, runs: Sequence[tuple[int, str | Path]], *,
                 jobs.append(Job(m, t, config.episode_seeds, None, None, config.max_steps, options=(("source", sources[t]),)))
                 continue
             for seed, run in (ablation_runs if m.param("build") == ABLATION_BUILD else runs):
-                perceive = ((("perception", config.perception),) + ((("privileged", "zero"),)
-                            if config.train_on == "perceived" else ())) if config.perception else ()
                 jobs.append(Job(m, t, config.episode_seeds, seed, str(Path(run).resolve()), config.max_steps,
-                                env_kwargs=(("visual", config.visual),) if config.visual else (),
-                                options=(("embedder", embedder), ("source", sources[t])) + perceive
+                                env_kwargs=config.job_env_kwargs,
+                                options=(("embedder", embedder), ("source", sources[t])) + config.job_perception
                                 + (extractor_code_options(m.extractor) if m.kind == "vlapro" else ())))
     return jobs
 
@@ -440,7 +442,7 @@ def run_eval(root: str | Path, config: EvalConfig | None = None) -> dict[str, An
             root, runs, c.tasks, embedder=c.instruction_embedder, progress=c.progress, extractor=name,
             workers=_build_workers(c))
     result = {
-        "description": "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)",
+        "description": TABLE1_DESCRIPTION,
         "command": c.command,
         "quick": c.quick,
         "config": c.to_dict(),

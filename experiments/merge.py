@@ -36,11 +36,9 @@ from .engine import EpisodeRecord
 
 __all__ = ["MergeError", "merge_results", "merge_tables"]
 
-DESCRIPTION = "VLA-Pro table 1 on vlapro-envs (vlapro_envs.experiments.evaluation)"
 _SPLIT_FLAGS = ("--tasks", "--out", "--workers", "--backend", "--address", "--job-timeout")
 """Flags (with a value) the parts' commands may differ in: the split and where and how each part ran."""
 _RUN_SWITCHES = ("--no-progress", "--no-plots")  # switches that change nothing measured
-_PER_TASK = ("extraction", "extraction_learned_tokens")  # summary keys of per-task extractor accuracy
 
 
 class MergeError(ConfigError):
@@ -88,14 +86,14 @@ def merge_results(parts: Sequence[Mapping[str, Any]], *, command: str = "") -> d
 
     The merged tasks are the parts' in the order given. Raises :class:`MergeError` unless the parts
     are one table split by tasks (module docstring)."""
-    from .evaluation import similarity_rows, vs_reconditioned
+    from .evaluation import TABLE1_DESCRIPTION, similarity_rows, vs_reconditioned
     from .report import summarize_records
 
     if len(parts) < 2:
         raise MergeError("parts", len(parts), "must be at least two table-1 results")
     for i, p in enumerate(parts):
-        if not isinstance(p, Mapping) or p.get("description") != DESCRIPTION or "records" not in p:
-            raise MergeError(f"part {i + 1}", _describe(p), f"must be a table-1 JSON ({DESCRIPTION!r})")
+        if not isinstance(p, Mapping) or p.get("description") != TABLE1_DESCRIPTION or "records" not in p:
+            raise MergeError(f"part {i + 1}", _describe(p), f"must be a table-1 JSON ({TABLE1_DESCRIPTION!r})")
     _same(parts, "command", lambda p: _command_without_split(p.get("command", "")),
           "the parts' commands must be the same but for --tasks, --out and how they ran "
           "(--workers, --backend, --address, --job-timeout, --no-progress, --no-plots)")
@@ -129,7 +127,8 @@ def merge_results(parts: Sequence[Mapping[str, Any]], *, command: str = "") -> d
         summary["similarity_gain"] = similarity_rows(points, summary)
     if "reconditioned" in methods:
         summary["vs_reconditioned"] = vs_reconditioned(summary, reps=reps)
-    for key in _PER_TASK:
+    # the extractors' per-task accuracy: "extraction" (learned) and "extraction_<name>" (evaluation.run_eval)
+    for key in dict.fromkeys(k for p in parts for k in p["summary"] if k.startswith("extraction")):
         joined = {t: v for p in parts for t, v in p["summary"].get(key, {}).items()}
         if joined:
             summary[key] = joined

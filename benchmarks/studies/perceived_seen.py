@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+from vlapro_envs.experiments.cliargs import int_list, nonneg_int, pos_int
 from vlapro_envs.experiments.engine import Job, Method, make_backend, run_jobs
 from vlapro_envs.experiments.eval_config import EvalConfig
 from vlapro_envs.experiments.report import format_markdown, summarize_records, write_report
@@ -59,22 +60,20 @@ def _config(cond: dict, seeds: tuple[int, ...]) -> EvalConfig:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", default="artifacts/quick", help="the table-1 root holding seed_<s>/ and perceived/seed_<s>/")
-    ap.add_argument("--seeds", default="0,1,2", help="training seeds (comma-separated)")
-    ap.add_argument("--trials", type=int, default=10, help="episodes per (condition, task, training seed)")
-    ap.add_argument("--eval-seed", type=int, default=1000, help="first episode seed (table 1's)")
+    ap.add_argument("--seeds", type=int_list, default=(0, 1, 2), help="training seeds (comma-separated)")
+    ap.add_argument("--trials", type=pos_int, default=10, help="episodes per (condition, task, training seed)")
+    ap.add_argument("--eval-seed", type=nonneg_int, default=1000, help="first episode seed (table 1's)")
     ap.add_argument("--conditions", default=",".join(CONDITIONS), help=f"comma-separated, of {list(CONDITIONS)}")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=pos_int, default=2)
     ap.add_argument("--dir", default="docs/results/perceived_state/seen")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    seeds = tuple(int(s) for s in args.seeds.split(","))
+    seeds = args.seeds
     conditions = [c.strip() for c in args.conditions.split(",")]
     unknown = [c for c in conditions if c not in CONDITIONS]
     if unknown or "true state" not in conditions:
         raise SystemExit(f"--conditions: {unknown or 'true state missing'}; allowed: {list(CONDITIONS)} "
                          "('true state' is the reference and must be one of them)")
-    if args.trials < 1:
-        raise SystemExit("--trials must be >= 1")
     root = Path(args.root)
     tasks = list(list_tracks()["paper"].seen)
     episode_seeds = tuple(range(args.eval_seed, args.eval_seed + args.trials))
@@ -84,18 +83,17 @@ def main(argv: list[str] | None = None) -> int:
         config = _config(cond, seeds)
         observed[name] = config.observations + ("" if cond["visual"] is None else f"; visual={cond['visual']!r}")
         folder = root / config.perceived_runs if cond["runs"] == "perceived" else root
-        perceive = (() if cond["perception"] is None else (("perception", cond["perception"]),)
-                    + ((("privileged", "zero"),) if cond["runs"] == "perceived" else ()))
         jobs[name] = []
         for s in seeds:
             run = folder / f"seed_{s}"
             if not (run / "policy").is_dir():
                 flags = " --perception default --train-on perceived" if cond["runs"] == "perceived" else ""
                 raise SystemExit(f"{run}: no trained run; build it with `vlapro eval --quick --track paper --root {root} "
-                                 f"--seeds {args.seeds} --methods base --trials 1{flags}` (or the table-1 command)")
-            jobs[name] += [Job(Method("base"), t, episode_seeds, s, str(run.resolve()), 500,
-                               env_kwargs=(("visual", cond["visual"]),) if cond["visual"] else (),
-                               options=(("embedder", "minilm"),) + perceive) for t in tasks]
+                                 f"--seeds {','.join(map(str, seeds))} --methods base --trials 1{flags}` (or the table-1 command)")
+            jobs[name] += [Job(Method("base"), t, episode_seeds, s, str(run.resolve()), config.max_steps,
+                               env_kwargs=config.job_env_kwargs,
+                               options=(("embedder", config.instruction_embedder),) + config.job_perception)
+                           for t in tasks]
     t0 = time.perf_counter()
     backend = make_backend("local", workers=args.workers)
     records, stats = [], {"jobs": 0, "resumed": 0, "run": 0}
